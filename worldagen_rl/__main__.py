@@ -1,0 +1,7 @@
+"""``python -m worldagen_rl VERB ...`` is ``worldagen VERB ...``."""
+
+import sys
+
+from worldagen_rl.cli import main
+
+sys.exit(main())

@@ -1,0 +1,137 @@
+"""The ``worldagen`` command: ``worldagen VERB [RECIPE.yaml] [key=value ...]``.
+
+Verbs:
+
+* ``envs``: list the registered environments.
+* ``collect``: roll scripted experts out into a trajectory store.
+* ``pretrain``: train WorldAgen on the store.
+* ``eval``: roll the trained actor out and report success.
+* ``ttt``: explore, adapt and evaluate per shifted scene.
+* ``quickstart``: collect, pretrain and evaluate in one go (the README's command).
+* ``model-info PRESET``: parameter counts, tokens and FLOPs per unit.
+* ``convert SRC --format libero|lerobot|calvin DEST``: a dataset into our store.
+* ``bench [--quick]``: the benchmark suite.
+
+A bad recipe stops before any work with a one-line message and exit code 2.
+
+Examples:
+    >>> main(["pretrain", "model.n=4", "model.m=2"])
+    worldagen: <overrides>: model.n: expected n <= m (observation chunk no longer than the action chunk), got n=4, m=2
+    2
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Sequence
+
+from worldagen_rl.recipe import RecipeError, load_recipe
+
+RECIPE_VERBS = ("collect", "pretrain", "eval", "ttt", "quickstart")
+
+
+def _split(args: Sequence[str]) -> tuple[str | None, list[str]]:
+    path = None
+    overrides = []
+    for arg in args:
+        if "=" not in arg and path is None and (arg.endswith((".yaml", ".yml")) or not overrides):
+            path = arg
+        else:
+            overrides.append(arg)
+    return path, overrides
+
+
+def _envs() -> int:
+    from worldagen_rl.envs.registry import list_envs
+
+    rows = [("name", "cameras (default first)", "action", "state", "horizon", "instruction")]
+    for info in list_envs():
+        cams = ", ".join(info.default_cameras) + (
+            " | " + ", ".join(c for c in info.cameras if c not in info.default_cameras)
+            if len(info.cameras) > len(info.default_cameras)
+            else ""
+        )
+        instruction = info.instruction if not info.subtasks else " -> ".join(info.subtasks)
+        rows.append((info.name, cams, str(info.action_dim), str(info.state_dim), str(info.horizon), instruction))
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]) - 1)]
+    for row in rows:
+        print("  ".join(c.ljust(w) for c, w in zip(row, widths)) + "  " + row[-1])
+    return 0
+
+
+def _run_recipe_verb(verb: str, cfg) -> int:
+    if verb == "collect":
+        from worldagen_rl.train.jobs import run_collect
+
+        run_collect(cfg)
+    elif verb == "pretrain":
+        from worldagen_rl.train.pretrain import pretrain
+
+        pretrain(cfg)
+    elif verb == "eval":
+        from worldagen_rl.train.evaluate import run_eval
+
+        run_eval(cfg)
+    elif verb == "ttt":
+        from worldagen_rl.ttt.loop import run_ttt
+
+        run_ttt(cfg)
+    elif verb == "quickstart":
+        from worldagen_rl.train.jobs import quickstart
+
+        quickstart(cfg)
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the CLI; returns the process exit code."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    verbs = RECIPE_VERBS + ("envs", "model-info", "convert", "bench")
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in verbs:
+        print(__doc__.split("Examples:")[0].strip())
+        if argv and argv[0] not in ("-h", "--help"):
+            print(f"\nworldagen: unknown verb {argv[0]!r}; expected one of {', '.join(verbs)}")
+            return 2
+        return 0
+    verb, rest = argv[0], argv[1:]
+    try:
+        if verb == "envs":
+            return _envs()
+        if verb == "model-info":
+            from worldagen_rl.models.info import print_model_info
+
+            parser = argparse.ArgumentParser(prog="worldagen model-info")
+            parser.add_argument("preset", nargs="?", default="tiny")
+            print_model_info(parser.parse_args(rest).preset)
+            return 0
+        if verb == "convert":
+            from worldagen_rl.data.convert import convert
+
+            parser = argparse.ArgumentParser(prog="worldagen convert")
+            parser.add_argument("src")
+            parser.add_argument("dest")
+            parser.add_argument("--format", required=True, choices=("libero", "lerobot", "calvin"))
+            parser.add_argument("--image-size", type=int, default=None)
+            args = parser.parse_args(rest)
+            convert(args.src, args.format, args.dest, image_size=args.image_size)
+            return 0
+        if verb == "bench":
+            from benchmarks.__main__ import main as bench_main
+
+            return bench_main(rest)
+        path, overrides = _split(rest)
+        if verb == "quickstart" and path is None:
+            overrides = ["logger.backend=csv", *overrides]
+        cfg = load_recipe(path, overrides)
+        from worldagen_rl.recipe import check_env
+
+        check_env(cfg, path or "<defaults>")
+        return _run_recipe_verb(verb, cfg)
+    except RecipeError as err:
+        print(f"worldagen: {err}")
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

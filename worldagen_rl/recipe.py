@@ -1,0 +1,285 @@
+"""Recipes: typed YAML configs checked before any work is done.
+
+A recipe has groups (``env``, ``data``, ``model``, ``loss``, ``optim``,
+``train``, ``eval``, ``ttt``, ``logger``). It is merged onto the typed schema
+below (OmegaConf structured configs), then ``key=value`` overrides are merged
+on top, then the values that no type can check (``n <= m``, a camera the env
+lacks, a store that must exist) are checked. Any problem raises a
+:class:`RecipeError` whose one-line message names the key, the file and what
+was expected; the CLI prints it and exits with code 2.
+
+Examples:
+    >>> recipe = load_recipe(None, ["train.steps=3", "model.m=4"])
+    >>> recipe.train.steps, recipe.model.m
+    (3, 4)
+    >>> try:
+    ...     load_recipe(None, ["model.n=5", "model.m=3"])
+    ... except RecipeError as err:
+    ...     print(err)
+    <overrides>: model.n: expected n <= m (observation chunk no longer than the action chunk), got n=5, m=3
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional
+
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+
+class RecipeError(ValueError):
+    """A recipe that cannot be run; the message is one line."""
+
+
+@dataclass
+class EnvConfig:
+    name: str = "robosuite/Lift"  # a registry name (`worldagen envs` lists them)
+    tasks: list[str] = field(default_factory=list)  # several env names: one multi-task model
+    cameras: list[str] = field(default_factory=list)  # empty: the env's default cameras
+    size: int = 64  # image height and width
+    shift: dict[str, Any] = field(default_factory=dict)  # {shift name: value}, see envs/shifts.py
+    horizon: Optional[int] = None  # None: the task's standard horizon
+
+
+@dataclass
+class DataConfig:
+    store: str = "runs/${run_name}/demos"  # the trajectory store (written by collect)
+    episodes: int = 100  # expert episodes to collect (per task)
+    workers: int = 2  # parallel env workers while collecting
+    seed: int = 0  # seed of the first collected episode; episode k uses seed + k
+    action_noise: float = 0.1  # std of the noise added to executed expert actions
+    stop_after_success: int = 8  # steps recorded after the task is solved
+    keep_failed: bool = False  # keep unsuccessful expert episodes
+    batch_size: int = 64  # windows per training batch
+
+
+@dataclass
+class ModelConfig:
+    preset: str = "tiny"  # "tiny" or "paper"; the fields below override the preset when set
+    n: int = 1  # observation chunk length
+    m: int = 5  # action chunk length
+    units: int = 3  # trajectory units per window (N)
+    causal: bool = False  # DESIGN.md "Decisions": frames never from inside the chunk
+    backbone: Optional[str] = None  # "qwen3" or "gpt2"
+    depth: Optional[int] = None
+    width: Optional[int] = None
+    heads: Optional[int] = None
+    text_encoder: Optional[str] = None  # "learned", "minilm" or "clip"
+    world_model: bool = True  # False: the paper's "without world modelling" ablation
+    mask: str = "strict"  # "strict" or "reference" (the authors' layout)
+    pretrained: Optional[str] = None  # a local path to backbone weights
+
+
+@dataclass
+class LossConfig:
+    arm_weight: float = 1.0
+    gripper_weight: float = 0.01
+    obs_weight: float = 0.1
+    obs_norm: str = "raw"  # "raw" or "patch" (per-patch normalised targets)
+
+
+@dataclass
+class OptimConfig:
+    lr: float = 1e-3
+    weight_decay: float = 0.01
+    warmup_steps: int = 50
+    min_lr_ratio: float = 0.1  # cosine decays to lr * min_lr_ratio
+    clip_grad: float = 1.0
+
+
+@dataclass
+class TrainConfig:
+    steps: int = 1000  # optimiser steps (a fixed number, never a time budget)
+    seed: int = 0
+    checkpoint_every: int = 250
+    log_every: int = 10
+    resume: bool = False
+    device: str = "cpu"
+    bf16: bool = False  # autocast on a GPU
+    compile: bool = False  # torch.compile the model
+    threads: int = 0  # torch threads; 0 keeps torch's default
+    max_bad_steps: int = 5  # stop after this many non-finite losses
+
+
+@dataclass
+class EvalConfig:
+    episodes: int = 50
+    workers: int = 1
+    seed: int = 100_000  # never used for demonstrations
+    replan_interval: Optional[int] = None  # None: open loop over each chunk
+    history: Optional[int] = None  # past units kept when acting; None: units - 1
+    videos: int = 2  # mp4 of the first episodes
+    world_step: bool = True  # run the world step and report its prediction error
+    checkpoint: str = ""  # empty: the run's last checkpoint
+
+
+@dataclass
+class TTTConfig:
+    scenes: list[dict[str, Any]] = field(default_factory=list)  # one shift each
+    explore: str = "random"  # "random", "noisy_policy" or "policy"
+    explore_noise: float = 0.3
+    frames: int = 60  # frames per exploration
+    windows: int = 6  # windows sampled per exploration
+    explorations: int = 6  # explorations (seeds) per scene
+    mode: str = "lora"  # "lora" or "full"
+    rank: int = 64
+    alpha: int = 32
+    dropout: float = 0.0
+    lr: float = 5e-4
+    weight_decay: float = 0.01
+    clip_grad: float = 0.1
+    steps: int = 1  # "single-epoch single-step"
+    heldout_episodes: int = 4  # shifted expert episodes for the world-model loss
+    seeds: list[int] = field(default_factory=lambda: [0])
+
+
+@dataclass
+class LoggerConfig:
+    backend: str = "csv"  # "csv", "tensorboard", "wandb" or "" (off)
+    project: str = "worldagen"
+
+
+@dataclass
+class Recipe:
+    run_name: str = "lift"
+    out_dir: str = "runs/${run_name}"
+    env: EnvConfig = field(default_factory=EnvConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    ttt: TTTConfig = field(default_factory=TTTConfig)
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
+
+
+_CHOICES = {
+    "model.preset": ("tiny", "paper"),
+    "model.backbone": ("qwen3", "gpt2", None),
+    "model.text_encoder": ("learned", "minilm", "clip", None),
+    "model.mask": ("strict", "reference"),
+    "loss.obs_norm": ("raw", "patch"),
+    "ttt.explore": ("random", "noisy_policy", "policy"),
+    "ttt.mode": ("lora", "full"),
+    "logger.backend": ("csv", "tensorboard", "wandb", ""),
+}
+_POSITIVE = (
+    "env.size", "data.episodes", "data.workers", "data.batch_size", "model.n", "model.m",
+    "model.units", "train.steps", "train.checkpoint_every", "train.log_every", "eval.episodes",
+    "eval.workers", "ttt.frames", "ttt.windows", "ttt.explorations", "ttt.rank", "ttt.steps",
+)
+
+
+def _select(cfg: DictConfig, key: str):
+    return OmegaConf.select(cfg, key)
+
+
+def _check_values(cfg: DictConfig, where: str) -> None:
+    def fail(key: str, msg: str):
+        raise RecipeError(f"{where}: {key}: {msg}")
+
+    for key, choices in _CHOICES.items():
+        value = _select(cfg, key)
+        if value not in choices:
+            fail(key, f"expected one of {[c for c in choices if c is not None]}, got {value!r}")
+    for key in _POSITIVE:
+        value = _select(cfg, key)
+        if value < 1:
+            fail(key, f"expected a positive integer, got {value}")
+    n, m = cfg.model.n, cfg.model.m
+    if n > m:
+        fail("model.n", f"expected n <= m (observation chunk no longer than the action chunk), got n={n}, m={m}")
+    for key in ("data.action_noise", "optim.lr", "ttt.lr", "optim.clip_grad", "ttt.clip_grad"):
+        if _select(cfg, key) < 0:
+            fail(key, f"expected a non-negative number, got {_select(cfg, key)}")
+    if cfg.eval.replan_interval is not None and not 1 <= cfg.eval.replan_interval <= m:
+        fail("eval.replan_interval", f"expected an integer in [1, m={m}], got {cfg.eval.replan_interval}")
+
+
+def check_env(cfg: DictConfig, where: str) -> None:
+    """Check the env names and cameras against the registry (imports the env modules)."""
+    from worldagen_rl.envs.registry import env_info
+
+    names = list(cfg.env.tasks) or [cfg.env.name]
+    for i, name in enumerate(names):
+        key = f"env.tasks[{i}]" if cfg.env.tasks else "env.name"
+        try:
+            info = env_info(name)
+        except ValueError as err:
+            raise RecipeError(f"{where}: {key}: {err}") from None
+        for cam in cfg.env.cameras:
+            if cam not in info.cameras:
+                raise RecipeError(
+                    f"{where}: env.cameras: {name} has no camera {cam!r}; expected some of {list(info.cameras)}"
+                )
+
+
+def check_store(cfg: DictConfig, where: str) -> None:
+    """Check that the recipe's trajectory store exists (before pretraining)."""
+    path = Path(cfg.data.store)
+    if not (path / "meta.json").is_file():
+        raise RecipeError(
+            f"{where}: data.store: expected an existing trajectory store (run `worldagen collect` first), "
+            f"no {path / 'meta.json'}"
+        )
+
+
+def load_recipe(path: str | Path | None, overrides: list[str] = ()) -> DictConfig:
+    """Load, merge and check a recipe.
+
+    Args:
+        path: a YAML file, or ``None`` for the embedded defaults (the quickstart).
+        overrides: ``key=value`` strings, applied after the file.
+
+    Returns:
+        the resolved recipe (a read-only :class:`~omegaconf.DictConfig`).
+
+    Raises:
+        RecipeError: with a one-line message naming the key and the file.
+    """
+    where = str(path) if path is not None else "<defaults>"
+    cfg = OmegaConf.structured(Recipe)
+    try:
+        if path is not None:
+            if not Path(path).is_file():
+                raise RecipeError(f"{where}: no such recipe file")
+            try:
+                loaded = OmegaConf.load(path)
+            except Exception as err:  # yaml errors come in many types
+                raise RecipeError(f"{where}: not valid YAML ({str(err).splitlines()[0]})") from None
+            if not isinstance(loaded, DictConfig):
+                raise RecipeError(f"{where}: expected a mapping of groups at the top level")
+            cfg = OmegaConf.merge(cfg, loaded)
+        if overrides:
+            where = "<overrides>" if path is None else f"{where} (with overrides)"
+            bad = [o for o in overrides if "=" not in o]
+            if bad:
+                raise RecipeError(f"{where}: {bad[0]!r}: expected key=value")
+            cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides)))
+        OmegaConf.resolve(cfg)
+    except OmegaConfBaseException as err:
+        msg = err.msg.splitlines()[0] if err.msg else type(err).__name__
+        raise RecipeError(f"{where}: {err.full_key or '?'}: {msg}") from None
+    _check_values(cfg, where)
+    OmegaConf.set_readonly(cfg, True)
+    return cfg
+
+
+def save_recipe(cfg: DictConfig, path: str | Path) -> None:
+    """Write the resolved recipe as JSON (atomically) beside a checkpoint or result."""
+    path = Path(path)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(OmegaConf.to_container(cfg, resolve=True), indent=2))
+    tmp.replace(path)
+
+
+def recipe_from_json(path: str | Path) -> DictConfig:
+    """Read back a recipe saved by :func:`save_recipe` (checked again)."""
+    data = json.loads(Path(path).read_text())
+    cfg = OmegaConf.merge(OmegaConf.structured(Recipe), OmegaConf.create(data))
+    _check_values(cfg, str(path))
+    return cfg
