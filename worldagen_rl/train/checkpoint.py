@@ -1,0 +1,234 @@
+"""Checkpoints that never need pickle: safetensors for tensors, JSON for the rest.
+
+A run folder holds one folder per checkpoint and a ``last`` pointer::
+
+    run/
+      checkpoints/
+        step-000250/
+          model.safetensors        the model's state dict
+          config.json              the resolved recipe
+          training_state/
+            tensors.safetensors    optimiser moments, RNG states
+            state.json             everything else (step, scheduler, python/numpy RNG)
+        last                       text file: the name of the newest complete checkpoint
+
+A checkpoint is written under a temporary name and renamed when complete,
+and ``last`` is replaced atomically after that, so a run killed at any
+moment leaves the previous checkpoint and pointer intact.
+
+Examples:
+    >>> import tempfile, torch
+    >>> model = torch.nn.Linear(2, 2)
+    >>> opt = torch.optim.AdamW(model.parameters())
+    >>> model(torch.ones(1, 2)).sum().backward(); opt.step()
+    >>> with tempfile.TemporaryDirectory() as run:
+    ...     _ = save_checkpoint(run, step=1, model=model, optimizer=opt)
+    ...     ckpt = latest_checkpoint(run)
+    ...     state = load_checkpoint(ckpt, model=model, optimizer=opt)
+    >>> state["step"]
+    1
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that is missing, truncated or altered; the message names the file."""
+
+
+def _flatten(obj: Any, tensors: dict[str, torch.Tensor], prefix: str = "t") -> Any:
+    """Replace every tensor in a nested container by a reference into ``tensors``."""
+    if isinstance(obj, torch.Tensor):
+        key = f"{prefix}{len(tensors)}"
+        tensors[key] = obj.detach().cpu().contiguous()
+        return {"__tensor__": key}
+    if isinstance(obj, dict):
+        if not all(isinstance(k, (str, int)) for k in obj):
+            raise TypeError(f"cannot store dict keys of type {[type(k) for k in obj]}")
+        # JSON keys are strings: remember which ones were ints (optimizer param ids)
+        return {"__dict__": [[k, _flatten(v, tensors, prefix)] for k, v in obj.items()]}
+    if isinstance(obj, (list, tuple)):
+        return {"__list__": [_flatten(v, tensors, prefix) for v in obj], "tuple": isinstance(obj, tuple)}
+    if isinstance(obj, np.ndarray):
+        return {"__ndarray__": obj.tolist(), "dtype": str(obj.dtype)}
+    if obj is None or isinstance(obj, (bool, int, float, str)):
+        return obj
+    if isinstance(obj, (np.integer, np.floating)):
+        return obj.item()
+    raise TypeError(f"cannot store a {type(obj).__name__} in a checkpoint")
+
+
+def _unflatten(obj: Any, tensors: dict[str, torch.Tensor]) -> Any:
+    if isinstance(obj, dict):
+        if "__tensor__" in obj:
+            return tensors[obj["__tensor__"]]
+        if "__dict__" in obj:
+            return {k: _unflatten(v, tensors) for k, v in obj["__dict__"]}
+        if "__list__" in obj:
+            items = [_unflatten(v, tensors) for v in obj["__list__"]]
+            return tuple(items) if obj["tuple"] else items
+        if "__ndarray__" in obj:
+            return np.asarray(obj["__ndarray__"], dtype=obj["dtype"])
+    return obj
+
+
+def _write_json(path: Path, data: Any) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(data, f, indent=1)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def rng_state() -> dict[str, Any]:
+    """The python, numpy and torch RNG states (torch's as a tensor)."""
+    return {
+        "python": random.getstate(),
+        "numpy": np.random.get_state(),
+        "torch": torch.get_rng_state(),
+    }
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    """Restore what :func:`rng_state` returned."""
+    version, internal, gauss = state["python"]
+    random.setstate((version, tuple(internal), gauss))
+    name, keys, pos, has_gauss, cached = state["numpy"]
+    np.random.set_state((name, np.asarray(keys, dtype=np.uint32), pos, has_gauss, cached))
+    torch.set_rng_state(state["torch"])
+
+
+def save_checkpoint(
+    run_dir: str | Path,
+    *,
+    step: int,
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer | None = None,
+    scheduler: Any = None,
+    recipe: dict | None = None,
+    extra: dict | None = None,
+) -> Path:
+    """Write ``run_dir/checkpoints/step-XXXXXX`` atomically and point ``last`` at it.
+
+    Returns:
+        the checkpoint folder.
+    """
+    root = Path(run_dir) / "checkpoints"
+    root.mkdir(parents=True, exist_ok=True)
+    name = f"step-{step:06d}"
+    final = root / name
+    tmp = root / f".{name}.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    (tmp / "training_state").mkdir(parents=True)
+    state_dict = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    save_file(state_dict, str(tmp / "model.safetensors"))
+    if recipe is not None:
+        _write_json(tmp / "config.json", recipe)
+    tensors: dict[str, torch.Tensor] = {}
+    state = {
+        "step": step,
+        "optimizer": _flatten(optimizer.state_dict(), tensors) if optimizer is not None else None,
+        "scheduler": _flatten(scheduler.state_dict(), tensors) if scheduler is not None else None,
+        "rng": _flatten(rng_state(), tensors),
+        "extra": _flatten(extra or {}, tensors),
+    }
+    save_file(tensors, str(tmp / "training_state" / "tensors.safetensors"))
+    _write_json(tmp / "training_state" / "state.json", state)
+    if final.exists():  # a checkpoint of the same step from a run that resumed before it
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    pointer_tmp = root / ".last.tmp"
+    pointer_tmp.write_text(name)
+    os.replace(pointer_tmp, root / "last")
+    return final
+
+
+def latest_checkpoint(run_dir: str | Path) -> Path | None:
+    """The checkpoint ``last`` points at, or ``None`` if the run has none."""
+    root = Path(run_dir) / "checkpoints"
+    pointer = root / "last"
+    if not pointer.is_file():
+        return None
+    path = root / pointer.read_text().strip()
+    if not path.is_dir():
+        raise CheckpointError(f"{pointer}: points at {path.name}, which does not exist")
+    return path
+
+
+def load_model_state(ckpt: str | Path) -> dict[str, torch.Tensor]:
+    """The model state dict of a checkpoint folder (or a ``.safetensors`` file)."""
+    ckpt = Path(ckpt)
+    file = ckpt if ckpt.suffix == ".safetensors" else ckpt / "model.safetensors"
+    if not file.is_file():
+        raise CheckpointError(f"{file}: no such checkpoint file")
+    try:
+        return load_file(str(file))
+    except (SafetensorError, OSError, ValueError) as err:
+        raise CheckpointError(f"{file}: unreadable safetensors file ({err})") from None
+
+
+def load_checkpoint(
+    ckpt: str | Path,
+    *,
+    model: torch.nn.Module | None = None,
+    optimizer: torch.optim.Optimizer | None = None,
+    scheduler: Any = None,
+    restore_rng: bool = False,
+) -> dict[str, Any]:
+    """Load a checkpoint into the given objects; returns its training state.
+
+    Raises:
+        CheckpointError: naming the file, if anything is missing, truncated or
+            does not match the model.
+    """
+    ckpt = Path(ckpt)
+    if model is not None:
+        state_dict = load_model_state(ckpt)
+        try:
+            model.load_state_dict(state_dict, strict=True)
+        except RuntimeError as err:
+            first = str(err).splitlines()[0]
+            raise CheckpointError(f"{ckpt / 'model.safetensors'}: does not match the model ({first})") from None
+    state_file = ckpt / "training_state" / "state.json"
+    tensor_file = ckpt / "training_state" / "tensors.safetensors"
+    try:
+        state = json.loads(state_file.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise CheckpointError(f"{state_file}: unreadable training state ({err})") from None
+    try:
+        tensors = load_file(str(tensor_file))
+    except (SafetensorError, OSError, ValueError) as err:
+        raise CheckpointError(f"{tensor_file}: unreadable safetensors file ({err})") from None
+    try:
+        state = {k: _unflatten(v, tensors) for k, v in state.items()}
+    except KeyError as err:
+        raise CheckpointError(f"{tensor_file}: missing tensor {err}") from None
+    if optimizer is not None and state.get("optimizer") is not None:
+        optimizer.load_state_dict(state["optimizer"])
+    if scheduler is not None and state.get("scheduler") is not None:
+        scheduler.load_state_dict(state["scheduler"])
+    if restore_rng:
+        set_rng_state(state["rng"])
+    return state
+
+
+def read_config(ckpt: str | Path) -> dict:
+    """The resolved recipe saved beside a checkpoint."""
+    file = Path(ckpt) / "config.json"
+    try:
+        return json.loads(file.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise CheckpointError(f"{file}: unreadable recipe ({err})") from None
