@@ -1,0 +1,131 @@
+"""CalvinReader on a tiny split folder written here in CALVIN's published layout.
+
+Field list and shapes, from CALVIN's ``dataset/README.md`` (mees/calvin, "Data Structure")::
+
+    episode_XXXXXXX.npz  rgb_static  (200, 200, 3) uint8     rgb_gripper (84, 84, 3) uint8
+                         actions     (7,) float32  absolute tcp pos (3), euler (3), gripper (close = -1, open = 1)
+                         rel_actions (7,) float32  relative, same gripper
+                         robot_obs   (15,) float32 tcp pos (3), euler (3), gripper width (1),
+                                                   arm joints (7), gripper action (1)
+                         scene_obs   (24,) float32
+    ep_start_end_ids.npy                [N, 2] first and last frame of each play episode
+    lang_annotations/auto_lang_ann.npy  {"info": {"indx": [(start, end), ...]},
+                                         "language": {"ann": [...], "task": [...], "emb": ...}}
+"""
+
+import numpy as np
+import pytest
+import torch
+
+from worldagen_rl.data._canonical import DataFormatError
+from worldagen_rl.data.calvin import CalvinReader
+
+WINDOWS = [(2, 5), (7, 9), (3, 4)]
+ANN = ["push the button", "open the drawer", "lift the red block"]
+TASKS = ["press_button", "open_drawer", "lift_red_block_table"]
+
+
+def _write_split(root, frames=range(0, 12), skip_field=None, bad=None):
+    rng = np.random.default_rng(1)
+    truth = {}
+    for i in frames:
+        robot_obs = rng.normal(size=15).astype(np.float32)
+        robot_obs[14] = rng.choice([-1.0, 1.0])
+        rel = rng.uniform(-1, 1, 7).astype(np.float32)
+        rel[6] = rng.choice([-1.0, 1.0])
+        step = {
+            "rgb_static": rng.integers(0, 256, (200, 200, 3), dtype=np.uint8),
+            "rgb_gripper": rng.integers(0, 256, (84, 84, 3), dtype=np.uint8),
+            "rgb_tactile": np.zeros((160, 120, 6), np.uint8),
+            "depth_static": np.zeros((200, 200), np.float32),
+            "depth_gripper": np.zeros((84, 84), np.float32),
+            "actions": rng.normal(size=7).astype(np.float32),
+            "rel_actions": rel,
+            "robot_obs": robot_obs,
+            "scene_obs": np.zeros(24, np.float32),
+        }
+        if bad is not None and bad[0] == i:
+            step[bad[1]] = bad[2]
+        if skip_field is not None and skip_field[0] == i:
+            del step[skip_field[1]]
+        np.savez(root / f"episode_{i:07d}.npz", **step)
+        truth[i] = step
+    np.save(root / "ep_start_end_ids.npy", np.array([[0, 5], [6, 11]]))
+    (root / "lang_annotations").mkdir()
+    np.save(
+        root / "lang_annotations" / "auto_lang_ann.npy",
+        {
+            "info": {"indx": WINDOWS, "episodes": []},
+            "language": {"ann": ANN, "task": TASKS, "emb": np.zeros((3, 1, 384), np.float32)},
+        },
+        allow_pickle=True,
+    )
+    return truth
+
+
+def test_windows_are_episodes_with_every_array_in_place(tmp_path):
+    truth = _write_split(tmp_path)
+    reader = CalvinReader(tmp_path)
+    assert len(reader) == 3 and reader.tasks == TASKS
+    for (start, end), ann, ep in zip(WINDOWS, ANN, reader):
+        frames = range(start, end + 1)  # both ends inclusive
+        length = len(frames)
+        assert ep.batch_size == (length,)
+        image = ep["observation", "image"]
+        assert image.dtype == torch.uint8 and image.shape == (length, 3, 200, 200)
+        assert np.array_equal(image.numpy(), np.stack([truth[i]["rgb_static"] for i in frames]).transpose(0, 3, 1, 2))
+        wrist = ep["observation", "wrist_image"]
+        assert wrist.shape == (length, 3, 84, 84)
+        assert np.array_equal(wrist.numpy(), np.stack([truth[i]["rgb_gripper"] for i in frames]).transpose(0, 3, 1, 2))
+        robot_obs = np.stack([truth[i]["robot_obs"] for i in frames])
+        state = ep["observation", "state"]
+        assert state.dtype == torch.float32 and state.shape == (length, 7)
+        np.testing.assert_array_equal(state[:, :6].numpy(), robot_obs[:, :6])
+        # CALVIN: open = +1; ours: +1 closes
+        np.testing.assert_array_equal(state[:, 6].numpy(), -robot_obs[:, 14])
+        rel = np.stack([truth[i]["rel_actions"] for i in frames])
+        np.testing.assert_array_equal(ep["action"][:, :6].numpy(), rel[:, :6])
+        np.testing.assert_array_equal(ep["action"][:, 6].numpy(), -rel[:, 6])
+        assert ep["language_instruction"] == [ann] * length
+        assert ep["done"].squeeze(-1).tolist() == [False] * (length - 1) + [True]
+        assert ep["step_count"].squeeze(-1).tolist() == list(range(length))
+
+
+def test_absolute_actions(tmp_path):
+    truth = _write_split(tmp_path)
+    ep = CalvinReader(tmp_path, action_key="actions").read(CalvinReader(tmp_path).episode_ids()[1])
+    absolute = np.stack([truth[i]["actions"] for i in range(7, 10)])
+    np.testing.assert_array_equal(ep["action"][:, :6].numpy(), absolute[:, :6])
+
+
+def test_missing_step_file_is_named(tmp_path):
+    _write_split(tmp_path, frames=[i for i in range(12) if i != 8])
+    reader = CalvinReader(tmp_path)
+    with pytest.raises(DataFormatError, match="episode_0000008.npz"):
+        reader.read(reader.episode_ids()[1])
+
+
+def test_missing_field_is_named(tmp_path):
+    _write_split(tmp_path, skip_field=(3, "robot_obs"))
+    with pytest.raises(DataFormatError, match=r"episode_0000003.npz: missing field 'robot_obs'"):
+        list(CalvinReader(tmp_path))
+
+
+def test_wrong_shape_is_named(tmp_path):
+    _write_split(tmp_path, bad=(4, "rgb_gripper", np.zeros((64, 64, 3), np.uint8)))
+    with pytest.raises(DataFormatError, match=r"'rgb_gripper' has shape \(64, 64, 3\), expected \(84, 84, 3\)"):
+        list(CalvinReader(tmp_path))
+
+
+def test_bad_annotations(tmp_path):
+    _write_split(tmp_path)
+    np.save(tmp_path / "lang_annotations" / "auto_lang_ann.npy",
+            {"info": {"indx": [(4, 8)]}, "language": {"ann": ["x"], "task": ["y"]}}, allow_pickle=True)
+    with pytest.raises(DataFormatError, match=r"window \(4, 8\) does not lie inside one episode"):
+        CalvinReader(tmp_path)
+    np.save(tmp_path / "lang_annotations" / "auto_lang_ann.npy", {"info": {"indx": [(0, 1)]}}, allow_pickle=True)
+    with pytest.raises(DataFormatError, match=r"missing field \['language'\]\['ann'\]"):
+        CalvinReader(tmp_path)
+    (tmp_path / "ep_start_end_ids.npy").unlink()
+    with pytest.raises(DataFormatError, match="ep_start_end_ids.npy"):
+        CalvinReader(tmp_path)
