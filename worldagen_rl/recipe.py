@@ -1,7 +1,8 @@
 """Recipes: typed YAML configs checked before any work is done.
 
 A recipe has groups (``env``, ``data``, ``model``, ``loss``, ``optim``,
-``train``, ``eval``, ``ttt``, ``logger``). It is merged onto the typed schema
+``train``, ``eval``, ``ttt``, ``logger``); ``base: other.yaml`` at its top
+merges another recipe (relative to this file) underneath it. It is merged onto the typed schema
 below (OmegaConf structured configs), then ``key=value`` overrides are merged
 on top, then the values that no type can check (``n <= m``, a camera the env
 lacks, a store that must exist) are checked. Any problem raises a
@@ -228,6 +229,26 @@ def check_store(cfg: DictConfig, where: str) -> None:
         )
 
 
+def _read_layers(path: Path, seen: tuple = ()) -> list[DictConfig]:
+    """The YAML files of a recipe, its ``base:`` chain first (each tagged with its file)."""
+    if path.resolve() in seen:
+        raise RecipeError(f"{path}: base: the chain of base recipes loops")
+    if not path.is_file():
+        raise RecipeError(f"{path}: no such recipe file")
+    try:
+        loaded = OmegaConf.load(path)
+    except Exception as err:  # yaml errors come in many types
+        raise RecipeError(f"{path}: not valid YAML ({str(err).splitlines()[0]})") from None
+    if not isinstance(loaded, DictConfig):
+        raise RecipeError(f"{path}: expected a mapping of groups at the top level")
+    layers = []
+    base = loaded.pop("base", None)
+    if base is not None:
+        layers = _read_layers(path.parent / str(base), seen + (path.resolve(),))
+    loaded["__file__"] = str(path)
+    return layers + [loaded]
+
+
 def load_recipe(path: str | Path | None, overrides: list[str] = ()) -> DictConfig:
     """Load, merge and check a recipe.
 
@@ -245,15 +266,10 @@ def load_recipe(path: str | Path | None, overrides: list[str] = ()) -> DictConfi
     cfg = OmegaConf.structured(Recipe)
     try:
         if path is not None:
-            if not Path(path).is_file():
-                raise RecipeError(f"{where}: no such recipe file")
-            try:
-                loaded = OmegaConf.load(path)
-            except Exception as err:  # yaml errors come in many types
-                raise RecipeError(f"{where}: not valid YAML ({str(err).splitlines()[0]})") from None
-            if not isinstance(loaded, DictConfig):
-                raise RecipeError(f"{where}: expected a mapping of groups at the top level")
-            cfg = OmegaConf.merge(cfg, loaded)
+            for layer in _read_layers(Path(path)):
+                where = layer.pop("__file__")
+                cfg = OmegaConf.merge(cfg, layer)
+            where = str(path)
         if overrides:
             where = "<overrides>" if path is None else f"{where} (with overrides)"
             bad = [o for o in overrides if "=" not in o]

@@ -1,0 +1,8 @@
+# Evaluate the pretrained model on gym/FetchPush, on seeds never used for demonstrations.
+# worldagen eval recipes/fetch_push/eval.yaml [key=value ...]
+base: pretrain.yaml
+eval:
+  episodes: 50
+  workers: 2
+  seed: 100000
+  videos: 2

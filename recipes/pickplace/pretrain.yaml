@@ -1,0 +1,16 @@
+# Pretrain the tiny WorldAgen on the robosuite/PickPlace demonstrations.
+# worldagen pretrain recipes/pickplace/pretrain.yaml [key=value ...]
+base: collect.yaml
+model:
+  preset: tiny
+  n: 1
+  m: 5
+  units: 3
+data:
+  batch_size: 64
+optim:
+  lr: 0.001
+  warmup_steps: 50
+train:
+  steps: 6000
+  checkpoint_every: 250

@@ -1,0 +1,81 @@
+"""Recipes: the schema, overrides, and the battery of bad recipes (one line, exit code 2)."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from worldagen_rl.cli import main
+from worldagen_rl.recipe import RecipeError, load_recipe, recipe_from_json, save_recipe
+
+RECIPES = sorted(Path(__file__).resolve().parents[1].joinpath("recipes").rglob("*.yaml"))
+
+
+def test_defaults_and_overrides():
+    cfg = load_recipe(None, ["train.steps=7", "env.cameras=[agentview]", "model.units=2"])
+    assert cfg.train.steps == 7 and list(cfg.env.cameras) == ["agentview"] and cfg.model.units == 2
+    assert cfg.data.store == "runs/lift/demos"  # interpolated from run_name
+
+
+def test_saved_recipe_reads_back(tmp_path):
+    cfg = load_recipe(None, ["run_name=x", "optim.lr=0.002"])
+    save_recipe(cfg, tmp_path / "recipe.json")
+    again = recipe_from_json(tmp_path / "recipe.json")
+    assert again.optim.lr == 0.002 and again.out_dir == "runs/x"
+
+
+BAD = {
+    "unknown key": ("model:\n  widht: 3\n", "model.widht"),
+    "unknown group": ("modle:\n  width: 3\n", "modle"),
+    "wrong type": ("train:\n  steps: many\n", "train.steps"),
+    "n > m": ("model:\n  n: 4\n  m: 2\n", "model.n"),
+    "bad choice": ("model:\n  mask: leaky\n", "model.mask"),
+    "negative": ("data:\n  episodes: 0\n", "data.episodes"),
+    "unknown env": ("env:\n  name: robosuite/Juggle\n", "env.name"),
+    "unknown camera": ("env:\n  name: robosuite/Lift\n  cameras: [ceiling]\n", "env.cameras"),
+    "not yaml": ("model: [unclosed\n", "not valid YAML"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_recipe_one_line_exit_2(tmp_path, capsys, case):
+    text, needle = BAD[case]
+    path = tmp_path / "bad.yaml"
+    path.write_text(text)
+    code = main(["pretrain", str(path)])
+    out = capsys.readouterr().out.strip()
+    assert code == 2
+    assert len(out.splitlines()) == 1, out
+    assert needle in out and str(path) in out
+
+
+def test_missing_recipe_file(capsys):
+    assert main(["eval", "no/such/recipe.yaml"]) == 2
+    assert "no such recipe file" in capsys.readouterr().out
+
+
+def test_missing_store_is_named(tmp_path, capsys):
+    assert main(["pretrain", f"data.store={tmp_path}/nothing", "logger.backend="]) == 2
+    out = capsys.readouterr().out
+    assert "data.store" in out and "worldagen collect" in out
+
+
+def test_bad_override_syntax():
+    with pytest.raises(RecipeError, match="expected key=value"):
+        load_recipe(None, ["train.steps=3", "oops"])
+
+
+def test_module_entry_point_exit_code():
+    proc = subprocess.run([sys.executable, "-m", "worldagen_rl", "pretrain", "model.n=9"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2 and "model.n" in proc.stdout
+
+
+@pytest.mark.parametrize("path", RECIPES, ids=[str(p.relative_to(p.parents[1])) for p in RECIPES])
+def test_every_shipped_recipe_validates(path):
+    from worldagen_rl.recipe import check_env
+
+    cfg = load_recipe(path)
+    if not cfg.env.name.startswith(("libero", "calvin")):
+        check_env(cfg, str(path))
