@@ -1,0 +1,203 @@
+import pytest
+import torch
+
+from worldagen_rl.ttt.adapters import GPT2_TARGETS, QWEN3_TARGETS, AdapterError, AdapterManager, lora_targets
+
+
+def _out(net, x):
+    with torch.no_grad():
+        return net(inputs_embeds=x).last_hidden_state
+
+
+def _act(manager, name, seed=0):
+    """Give an adapter non-zero B (a fresh one is a no-op), as training would."""
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in manager.parameters(name):
+            p.add_(0.1 * torch.randn(p.shape, generator=gen))
+
+
+@pytest.fixture
+def x():
+    return torch.randn(2, 6, 32, generator=torch.Generator().manual_seed(1))
+
+
+def test_targets_per_family(backbone_factory):
+    net = backbone_factory()
+    targets = lora_targets(net)
+    assert targets in (QWEN3_TARGETS, GPT2_TARGETS)
+    manager = AdapterManager(net, rank=4)
+    manager.add("s")
+    wrapped = {name.rsplit(".", 1)[-1] for name, m in net.named_modules() if hasattr(m, "lora_A")}
+    assert wrapped == set(targets)
+    # 2 layers x (7 Qwen3 projections, or GPT-2's c_attn + 2 c_proj + c_fc), A and B each
+    per_layer = 7 if targets == QWEN3_TARGETS else 4
+    assert len(manager.parameters("s")) == 2 * 2 * per_layer
+
+
+def test_no_targets_is_an_error():
+    with pytest.raises(AdapterError, match="no LoRA target"):
+        AdapterManager(torch.nn.Sequential(torch.nn.Linear(2, 2)))
+
+
+def test_fresh_adapter_is_a_noop_and_removal_is_exact(backbone_factory, x):
+    net = backbone_factory()
+    keys = list(net.state_dict())
+    base = _out(net, x)
+    manager = AdapterManager(net, rank=4)
+    manager.add("s", seed=0)
+    assert torch.equal(_out(net, x), base)  # B starts at zero
+    _act(manager, "s")
+    assert not torch.equal(_out(net, x), base)
+    with manager.disabled():
+        assert torch.equal(_out(net, x), base)
+    assert not torch.equal(_out(net, x), base)
+    manager.remove("s")
+    assert torch.equal(_out(net, x), base)  # atol 0
+    assert list(net.state_dict()) == keys  # original modules are back
+    assert manager.names == [] and manager.active is None
+
+
+def test_base_requires_grad_flags_are_kept(backbone_factory):
+    net = backbone_factory()
+    flags = {n: p.requires_grad for n, p in net.named_parameters()}
+    manager = AdapterManager(net, rank=2)
+    manager.add("s")
+    assert all(p.requires_grad for p in manager.parameters("s"))
+    manager.remove("s")
+    assert {n: p.requires_grad for n, p in net.named_parameters()} == flags
+
+
+def test_switch_between_adapters(backbone_factory, x):
+    net = backbone_factory()
+    base = _out(net, x)
+    manager = AdapterManager(net, rank=4)
+    manager.add("a", seed=0)
+    _act(manager, "a", seed=0)
+    out_a = _out(net, x)
+    manager.add("b", seed=1, rank=2)
+    _act(manager, "b", seed=1)
+    out_b = _out(net, x)
+    assert manager.active == "b" and not torch.equal(out_a, out_b)
+    manager.activate("a")
+    assert torch.equal(_out(net, x), out_a)
+    manager.activate(None)
+    assert torch.equal(_out(net, x), base)
+    manager.activate("b")
+    assert torch.equal(_out(net, x), out_b)
+    manager.remove("b")  # the active one: the base model runs, "a" is kept
+    assert manager.active is None and manager.names == ["a"]
+    assert torch.equal(_out(net, x), base)
+    manager.activate("a")
+    assert torch.equal(_out(net, x), out_a)
+    assert manager.config("a")["rank"] == 4
+
+
+def test_merge_and_exact_unmerge(backbone_factory, x):
+    net = backbone_factory()
+    weights = {k: v.clone() for k, v in net.state_dict().items()}
+    manager = AdapterManager(net, rank=4)
+    manager.add("s", seed=0)
+    _act(manager, "s")
+    adapted = _out(net, x)
+    manager.merge()
+    assert manager.merged == "s"
+    changed = [k for k, v in net.state_dict().items() if "base_layer" in k and k.endswith("weight")]
+    merged_weights = dict(net.state_dict())
+    assert changed and all(not torch.equal(merged_weights[k], weights[k.replace(".base_layer", "")]) for k in changed)
+    torch.testing.assert_close(_out(net, x), adapted, rtol=1e-5, atol=1e-5)
+    manager.unmerge()
+    assert manager.merged is None
+    torch.testing.assert_close(_out(net, x), adapted, rtol=1e-5, atol=1e-5)  # unmerged, still active
+    for key, value in net.state_dict().items():
+        if "lora_" not in key:
+            assert torch.equal(value, weights[key.replace(".base_layer", "")]), key  # bit-exact
+    manager.remove("s")
+    assert all(torch.equal(v, weights[k]) for k, v in net.state_dict().items())
+
+
+def test_switching_away_from_a_merged_adapter_unmerges_exactly(tiny_qwen3):
+    net = tiny_qwen3()
+    weights = {k: v.clone() for k, v in net.state_dict().items()}
+    manager = AdapterManager(net, rank=4)
+    manager.add("a", seed=0)
+    _act(manager, "a")
+    manager.add("b", seed=1)
+    manager.merge("a")
+    manager.activate("b")
+    assert manager.merged is None
+    manager.remove_all()
+    assert all(torch.equal(v, weights[k]) for k, v in net.state_dict().items())
+
+
+def test_save_load_round_trip(backbone_factory, x, tmp_path):
+    net = backbone_factory()
+    manager = AdapterManager(net, rank=4, alpha=8)
+    manager.add("scene", seed=0)
+    _act(manager, "scene")
+    adapted = _out(net, x)
+    path = manager.save("scene", tmp_path / "scene.safetensors")
+    manager.remove("scene")
+
+    fresh = backbone_factory()  # same seed: same base weights
+    other = AdapterManager(fresh, rank=64)
+    assert other.load(path) == "scene"
+    assert other.config("scene") == {"rank": 4, "alpha": 8.0, "dropout": 0.0, "target_modules": sorted(other.target_modules)}
+    assert torch.equal(_out(fresh, x), adapted)  # atol 0
+
+
+def _saved(tmp_path, tiny_qwen3):
+    net = tiny_qwen3()
+    manager = AdapterManager(net, rank=4)
+    manager.add("s", seed=0)
+    _act(manager, "s")
+    path = manager.save("s", tmp_path / "s.safetensors")
+    manager.remove("s")
+    return manager, path
+
+
+def test_truncated_file_is_a_one_line_error(tmp_path, tiny_qwen3):
+    manager, path = _saved(tmp_path, tiny_qwen3)
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(AdapterError) as err:
+        manager.load(path)
+    assert str(path) in str(err.value) and "\n" not in str(err.value)
+    assert manager.names == []
+
+
+def test_altered_tensor_bytes_are_detected(tmp_path, tiny_qwen3):
+    manager, path = _saved(tmp_path, tiny_qwen3)
+    data = bytearray(path.read_bytes())
+    data[-3] ^= 0xFF  # inside the last tensor's data: the header still parses
+    path.write_bytes(bytes(data))
+    with pytest.raises(AdapterError, match="SHA-256") as err:
+        manager.load(path)
+    assert str(path) in str(err.value) and "\n" not in str(err.value)
+    assert manager.names == []
+
+
+def test_missing_file_and_foreign_backbone(tmp_path, tiny_qwen3):
+    manager, path = _saved(tmp_path, tiny_qwen3)
+    with pytest.raises(AdapterError, match="no such adapter file"):
+        manager.load(tmp_path / "absent.safetensors")
+    wider = AdapterManager(tiny_qwen3(width=64), rank=4)
+    with pytest.raises(AdapterError, match="shape") as err:
+        wider.load(path)
+    assert str(path) in str(err.value)
+    assert wider.names == []
+
+
+@pytest.mark.parametrize("kwargs, field", [({"rank": 0}, "rank"), ({"alpha": 0}, "alpha"), ({"dropout": 1.0}, "dropout")])
+def test_bad_settings_name_the_field(kwargs, field, tiny_qwen3):
+    with pytest.raises(AdapterError, match=field):
+        AdapterManager(tiny_qwen3(), **kwargs)
+
+
+def test_duplicate_and_unknown_names(tiny_qwen3):
+    manager = AdapterManager(tiny_qwen3(), rank=2)
+    manager.add("s")
+    with pytest.raises(AdapterError, match="exists already"):
+        manager.add("s")
+    with pytest.raises(AdapterError, match="no adapter named 'z'"):
+        manager.activate("z")
