@@ -116,7 +116,7 @@ def _flag(value: np.ndarray | torch.Tensor | None, length: int, *, last: bool) -
         out = torch.zeros(length, 1, dtype=torch.bool)
         out[-1] = last
         return out
-    return torch.as_tensor(np.asarray(value)).reshape(length, 1).to(torch.bool)
+    return torch.tensor(np.asarray(value)).reshape(length, 1).to(torch.bool)
 
 
 def make_episode(
@@ -173,7 +173,7 @@ def make_episode(
     if reward is None:
         reward_t = success_t.to(torch.float32)
     else:
-        reward_t = torch.as_tensor(np.asarray(reward, dtype=np.float32)).reshape(length, 1)
+        reward_t = torch.tensor(np.asarray(reward, dtype=np.float32)).reshape(length, 1)
     if isinstance(instruction, str):
         instructions = [instruction] * length
     else:
@@ -185,8 +185,8 @@ def make_episode(
     td = TensorDict(
         {
             IMAGE_KEY: _frames(image),
-            STATE_KEY: torch.as_tensor(np.asarray(state, dtype=np.float32)),
-            ACTION_KEY: torch.as_tensor(np.asarray(action, dtype=np.float32)),
+            STATE_KEY: torch.tensor(np.asarray(state, dtype=np.float32)),
+            ACTION_KEY: torch.tensor(np.asarray(action, dtype=np.float32)),
             "reward": reward_t,
             "done": done_t,
             "terminated": terminated_t,

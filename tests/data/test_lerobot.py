@@ -1,0 +1,216 @@
+"""LeRobotReader on a tiny LeRobotDataset v3.0 written here from the published layout.
+
+Layout, from huggingface/lerobot (``CODEBASE_VERSION = "v3.0"``):
+
+- ``src/lerobot/datasets/utils.py``: ``INFO_PATH = "meta/info.json"``,
+  ``DEFAULT_TASKS_PATH = "meta/tasks.parquet"``,
+  ``DEFAULT_EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"``,
+  ``DEFAULT_DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"``,
+  ``DEFAULT_VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"``,
+  ``DEFAULT_FEATURES`` (timestamp float32, frame_index, episode_index, index,
+  task_index int64) and ``create_empty_dataset_info`` (the info.json fields);
+  camera features are ``observation.images.<name>`` with
+  ``names = ["height", "width", "channels"]``.
+- ``src/lerobot/datasets/dataset_metadata.py``: ``save_episode_tasks`` (a
+  pandas frame ``{"task_index"}`` indexed by ``"task"``) and
+  ``_save_episode_metadata`` (episode rows with ``dataset_from_index``,
+  ``dataset_to_index``, ``data/chunk_index``, ``data/file_index``,
+  ``meta/episodes/chunk_index``, ``meta/episodes/file_index``);
+  ``lerobot_dataset.py`` ``_save_episode_video``: ``videos/<key>/chunk_index``,
+  ``file_index``, ``from_timestamp``, ``to_timestamp`` (episodes back to back in one mp4).
+"""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+pa = pytest.importorskip("pyarrow", reason="pyarrow must import (with numpy<2 it needs pyarrow<26)")
+import imageio_ffmpeg  # noqa: E402
+import pandas as pd  # noqa: E402
+import pyarrow.parquet as pq  # noqa: E402
+
+from worldagen_rl.data._canonical import DataFormatError, make_episode  # noqa: E402
+from worldagen_rl.data.lerobot import LeRobotReader, write_lerobot  # noqa: E402
+
+FPS = 10
+TASKS = ["put the bowl on the plate", "open the drawer"]
+CAMS = {"observation.images.image": (16, 12), "observation.images.wrist_image": (8, 8)}
+
+
+def _mp4(path, frames):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    h, w = frames.shape[1:3]
+    writer = imageio_ffmpeg.write_frames(
+        str(path), (w, h), fps=FPS, codec="libx264rgb", pix_fmt_in="rgb24", pix_fmt_out="rgb24",
+        output_params=["-qp", "0"], macro_block_size=1, quality=None,
+    )
+    writer.send(None)
+    for frame in frames:
+        writer.send(np.ascontiguousarray(frame))
+    writer.close()
+
+
+def _write_dataset(root, lengths=(4, 3, 5), files=(0, 0, 1), task_of=(0, 1, 0), drop_column=None, state_dim=7):
+    """Episodes ``lengths``; episode i lives in data/video file ``files[i]``."""
+    rng = np.random.default_rng(3)
+    truth, frames_by_file, rows_by_file, episode_rows = [], {}, {}, []
+    index = 0
+    video_offset = {}
+    for ep, (length, file_index, task) in enumerate(zip(lengths, files, task_of)):
+        cams = {k: rng.integers(0, 256, (length, *hw, 3), dtype=np.uint8) for k, hw in CAMS.items()}
+        state = rng.normal(size=(length, state_dim)).astype(np.float32)
+        action = rng.uniform(-1, 1, (length, 7)).astype(np.float32)
+        reward = np.zeros(length, np.float32)
+        reward[-1] = 1.0
+        done = np.zeros(length, bool)
+        done[-1] = True
+        truth.append(dict(cams=cams, state=state, action=action, reward=reward, done=done, task=TASKS[task]))
+        frames = rows_by_file.setdefault(file_index, [])
+        for t in range(length):
+            frames.append({
+                "observation.state": state[t].tolist(), "action": action[t].tolist(),
+                "next.reward": float(reward[t]), "next.done": bool(done[t]),
+                "timestamp": t / FPS, "frame_index": t, "episode_index": ep, "index": index + t, "task_index": task,
+            })
+        row = {"episode_index": ep, "tasks": [TASKS[task]], "length": length,
+               "data/chunk_index": 0, "data/file_index": file_index,
+               "dataset_from_index": index, "dataset_to_index": index + length,
+               "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0}
+        for key, value in cams.items():
+            start = video_offset.get((key, file_index), 0)
+            row.update({f"videos/{key}/chunk_index": 0, f"videos/{key}/file_index": file_index,
+                        f"videos/{key}/from_timestamp": start / FPS,
+                        f"videos/{key}/to_timestamp": (start + length) / FPS})
+            video_offset[(key, file_index)] = start + length
+            frames_by_file.setdefault((key, file_index), []).append(value)
+        episode_rows.append(row)
+        index += length
+    for file_index, rows in rows_by_file.items():
+        table = pa.Table.from_pylist(rows)
+        table = table.set_column(
+            0, "observation.state",
+            pa.FixedSizeListArray.from_arrays(pa.array(np.array([r["observation.state"] for r in rows]).reshape(-1), pa.float32()), state_dim),
+        )
+        table = table.set_column(
+            1, "action", pa.FixedSizeListArray.from_arrays(pa.array(np.array([r["action"] for r in rows]).reshape(-1), pa.float32()), 7)
+        )
+        if drop_column:
+            table = table.drop_columns([drop_column])
+        path = root / f"data/chunk-000/file-{file_index:03d}.parquet"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(table, path)
+    for (key, file_index), parts in frames_by_file.items():
+        _mp4(root / f"videos/{key}/chunk-000/file-{file_index:03d}.mp4", np.concatenate(parts))
+    (root / "meta/episodes/chunk-000").mkdir(parents=True)
+    pq.write_table(pa.Table.from_pylist(episode_rows), root / "meta/episodes/chunk-000/file-000.parquet")
+    pd.DataFrame({"task_index": [0, 1]}, index=pd.Index(TASKS, name="task")).to_parquet(root / "meta/tasks.parquet")
+    features = {
+        **{k: {"dtype": "video", "shape": [*hw, 3], "names": ["height", "width", "channels"]} for k, hw in CAMS.items()},
+        "observation.state": {"dtype": "float32", "shape": [7], "names": None},
+        "action": {"dtype": "float32", "shape": [7], "names": None},
+        "next.reward": {"dtype": "float32", "shape": [1], "names": None},
+        "next.done": {"dtype": "bool", "shape": [1], "names": None},
+        "timestamp": {"dtype": "float32", "shape": [1], "names": None},
+        "frame_index": {"dtype": "int64", "shape": [1], "names": None},
+        "episode_index": {"dtype": "int64", "shape": [1], "names": None},
+        "index": {"dtype": "int64", "shape": [1], "names": None},
+        "task_index": {"dtype": "int64", "shape": [1], "names": None},
+    }
+    info = {"codebase_version": "v3.0", "robot_type": "panda", "total_episodes": len(lengths),
+            "total_frames": index, "total_tasks": 2, "chunks_size": 1000, "data_files_size_in_mb": 100,
+            "video_files_size_in_mb": 500, "fps": FPS, "splits": {"train": f"0:{len(lengths)}"},
+            "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+            "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
+            "features": features}
+    (root / "meta/info.json").write_text(json.dumps(info, indent=4))
+    return truth
+
+
+def test_every_column_lands_under_its_key(tmp_path):
+    truth = _write_dataset(tmp_path)
+    reader = LeRobotReader(tmp_path)
+    assert reader.camera_map == {"observation.images.image": "image", "observation.images.wrist_image": "wrist_image"}
+    episodes = list(reader)
+    assert [ep.batch_size[0] for ep in episodes] == [4, 3, 5]
+    for ep, src in zip(episodes, truth):
+        length = len(src["action"])
+        image = ep["observation", "image"]
+        assert image.dtype == torch.uint8 and image.shape == (length, 3, 16, 12)
+        # frames of the right episode, though episodes share one mp4 (from_timestamp offsets)
+        assert np.array_equal(image.numpy(), src["cams"]["observation.images.image"].transpose(0, 3, 1, 2))
+        wrist = src["cams"]["observation.images.wrist_image"].transpose(0, 3, 1, 2)
+        assert np.array_equal(ep["observation", "wrist_image"].numpy(), wrist)
+        assert ep["observation", "state"].dtype == torch.float32
+        assert np.array_equal(ep["observation", "state"].numpy(), src["state"])
+        assert np.array_equal(ep["action"].numpy(), src["action"])
+        assert ep["language_instruction"] == [src["task"]] * length
+        assert ep["reward"].squeeze(-1).tolist() == src["reward"].tolist()
+        assert ep["done"].squeeze(-1).tolist() == src["done"].tolist()
+        assert ep["step_count"].squeeze(-1).tolist() == list(range(length))
+    meta = reader.metadata()
+    assert meta.action_dim == 7 and meta.control_frequency_hz == FPS and meta.embodiment_id == "panda"
+
+
+def test_missing_column_is_named(tmp_path):
+    _write_dataset(tmp_path, drop_column="observation.state")
+    with pytest.raises(DataFormatError, match=r"file-000.parquet: missing column 'observation.state'"):
+        list(LeRobotReader(tmp_path))
+
+
+def test_wrong_state_width_is_named(tmp_path):
+    _write_dataset(tmp_path, state_dim=6)
+    with pytest.raises(DataFormatError, match=r"'observation.state' holds 24 values for 4 frames, expected 7"):
+        list(LeRobotReader(tmp_path))
+
+
+def test_missing_video_and_meta(tmp_path):
+    _write_dataset(tmp_path)
+    (tmp_path / "videos/observation.images.wrist_image/chunk-000/file-001.mp4").unlink()
+    reader = LeRobotReader(tmp_path)
+    reader.read("000000")
+    with pytest.raises(DataFormatError, match=r"missing video file .*wrist_image/chunk-000/file-001.mp4"):
+        reader.read("000002")
+    (tmp_path / "meta/tasks.parquet").unlink()
+    with pytest.raises(DataFormatError, match=r"missing 'meta/tasks.parquet'"):
+        LeRobotReader(tmp_path)
+    with pytest.raises(DataFormatError, match=r"missing 'meta/info.json'"):
+        LeRobotReader(tmp_path / "videos")
+
+
+def test_old_version_is_refused(tmp_path):
+    _write_dataset(tmp_path)
+    info = json.loads((tmp_path / "meta/info.json").read_text())
+    info["codebase_version"] = "v2.1"
+    (tmp_path / "meta/info.json").write_text(json.dumps(info))
+    with pytest.raises(DataFormatError, match="codebase_version 'v2.1'"):
+        LeRobotReader(tmp_path)
+
+
+def test_write_then_read_back_identically(tmp_path):
+    rng = np.random.default_rng(5)
+    episodes = []
+    for length, text in ((3, "a"), (5, "b"), (2, "a")):
+        success = np.zeros(length, bool)
+        success[-1] = length != 5
+        done = np.zeros(length, bool)
+        done[-1] = True
+        episodes.append(make_episode(
+            image=rng.integers(0, 256, (length, 16, 12, 3), dtype=np.uint8),
+            wrist_image=rng.integers(0, 256, (length, 8, 8, 3), dtype=np.uint8),
+            state=rng.normal(size=(length, 7)), action=rng.uniform(-1, 1, (length, 7)),
+            instruction=text, success=success, done=done,
+        ))
+    root = write_lerobot(episodes, tmp_path / "ds", fps=FPS, robot_type="panda")
+    assert json.loads((root / "meta/info.json").read_text())["total_frames"] == 10
+    # lerobot's own load_tasks reads the task strings from the index
+    assert list(pd.read_parquet(root / "meta/tasks.parquet").index) == ["a", "b"]
+    back = list(LeRobotReader(root))
+    assert len(back) == 3
+    for original, read in zip(episodes, back):
+        assert (original == read).all(), "every tensor comes back bit for bit"
+        assert read["language_instruction"] == original["language_instruction"]
+    assert back[1]["truncated"][-1].item() and not back[1]["success"].any()
+    with pytest.raises(FileExistsError):
+        write_lerobot(episodes, root, fps=FPS)
