@@ -1,0 +1,525 @@
+"""Scripted experts: waypoint controllers on privileged simulator state.
+
+An expert reads the raw simulator (``base_env.sim_env`` of our envs: the
+robosuite env object, or the ``.unwrapped`` gymnasium Fetch env) and returns
+the action a learned policy would send, in the toolkit's layout:
+
+* robosuite (Panda, OSC_POSE, ``controller="BASIC"``): 7 floats in [-1, 1],
+  position delta (3, 1 = 5 cm), axis-angle delta in the world frame
+  (3, 1 = 0.5 rad), gripper (+1 close, -1 open);
+* Fetch: 4 floats in [-1, 1], position delta (3, 1 = 5 cm), gripper in the
+  toolkit's convention (+1 close, -1 open; the env's transform flips
+  Fetch's native sign).
+
+Every expert is a small phase machine whose transitions look at the state,
+never at the clock alone, so it recovers when it is driven with noisy
+executed actions (label the clean action, execute ``clean + noise``) and
+retries a missed grasp. Each episode draws a little randomness (speed,
+heights, grasp offsets, waiting times) from the expert's seed, so
+demonstrations are not identical.
+
+Two ways to run an expert as a TorchRL policy:
+
+* :class:`ExpertPolicy` (in-process env): a TensorDictModule-like callable
+  that writes ``"action"`` (clean action plus optional execution noise) and
+  the clean label under :data:`EXPERT_ACTION_KEY`.
+* :class:`ExpertAction` (a :class:`~torchrl.envs.transforms.Transform`):
+  appended to an env (inside a ``ParallelEnv`` worker too), it writes the
+  expert's next action under :data:`EXPERT_ACTION_KEY` at reset and after
+  every step; :class:`CopyExpertAction` is the matching policy that copies it
+  to ``"action"`` (plus optional noise).
+
+Examples:
+    >>> import numpy as np
+    >>> from worldagen_rl.envs.experts import make_expert, list_experts
+    >>> "robosuite/Lift" in list_experts()
+    True
+    >>> expert = make_expert("gym/FetchReach", seed=0)
+    >>> expert.action_dim
+    4
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import Composite, Unbounded
+from torchrl.envs.transforms import Transform
+
+#: where the expert's clean action is written (by :class:`ExpertAction` and
+#: :class:`ExpertPolicy`): the label a behaviour-cloning loss should learn.
+EXPERT_ACTION_KEY = ("expert", "action")
+
+# OSC_POSE scales [-1, 1] to these deltas (robosuite's BASIC controller).
+_POS_SCALE = 0.05
+_ROT_SCALE = 0.5
+
+
+# --------------------------------------------------------------------------
+# small geometry helpers
+# --------------------------------------------------------------------------
+
+
+def _quat_wxyz_to_mat(q: np.ndarray) -> np.ndarray:
+    w, x, y, z = q
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def _rotvec(R: np.ndarray) -> np.ndarray:
+    """Axis-angle vector of the rotation matrix ``R`` (angle in [0, pi])."""
+    cos = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
+    angle = math.acos(cos)
+    if angle < 1e-6:
+        return np.zeros(3)
+    if angle > math.pi - 1e-4:
+        # near pi the antisymmetric part vanishes: read the axis off R + I
+        axis = np.sqrt(np.clip((np.diag(R) + 1.0) / 2.0, 0.0, None))
+        k = int(np.argmax(axis))
+        col = (R[:, k] + np.eye(3)[:, k]) / 2.0
+        axis = col / max(np.linalg.norm(col), 1e-9)
+        return axis * angle
+    axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    return axis / (2.0 * math.sin(angle)) * angle
+
+
+def _wrap(angle: float) -> float:
+    return (angle + math.pi) % (2 * math.pi) - math.pi
+
+
+def _down_frame(yaw: float, tilt: np.ndarray | None = None) -> np.ndarray:
+    """Gripper-down orientation whose fingers close along world direction ``yaw``.
+
+    The Panda's grip site closes its fingers along its local x axis and
+    points its local z axis out of the hand.
+    """
+    x = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+    z = np.array([0.0, 0.0, -1.0]) if tilt is None else tilt / np.linalg.norm(tilt)
+    x = x - z * (x @ z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    return np.stack([x, y, z], axis=1)
+
+
+def _nearest_yaw(candidate: float, current: float, period: float) -> float:
+    """The angle ``candidate + k * period`` closest to ``current``."""
+    return current + _wrap((candidate - current) * (2 * math.pi / period)) * period / (2 * math.pi)
+
+
+def _yaw_of(mat: np.ndarray, axis: int = 0) -> float:
+    v = mat[:, axis]
+    return math.atan2(v[1], v[0])
+
+
+# --------------------------------------------------------------------------
+# the expert interface
+# --------------------------------------------------------------------------
+
+
+class ScriptedExpert:
+    """Base class: a stateful scripted controller for one task.
+
+    Subclasses implement :meth:`_act` (the phase machine) and may extend
+    :meth:`_new_episode` (per-episode randomness). Call :meth:`reset` at the
+    start of every episode; :meth:`act` also notices a new episode by itself
+    when the simulator's clock goes back to zero.
+
+    Args:
+        seed: seeds the expert's own randomness (per-episode speed, heights,
+            offsets, waiting times); the env is seeded separately.
+        randomize: when ``False`` every episode uses the nominal parameters.
+            Defaults to ``True``.
+
+    Attributes:
+        env_name: the registry name the expert is made for.
+        action_dim: size of the returned action.
+        phase: name of the current phase (for logging and tests).
+
+    Examples:
+        >>> expert = make_expert("robosuite/Lift", seed=1)
+        >>> expert.reset()
+        >>> expert.phase
+        'approach'
+    """
+
+    env_name: str = ""
+    action_dim: int = 7
+
+    def __init__(self, seed: int = 0, *, randomize: bool = True) -> None:
+        self.seed = int(seed)
+        self.randomize = bool(randomize)
+        self._rng = np.random.default_rng(self.seed)
+        self._last_time = math.inf
+        self.reset()
+
+    # -- public API --------------------------------------------------------
+    def reset(self) -> None:
+        """Start a new episode: draw this episode's parameters, go to the first phase."""
+        self.t = 0
+        self.phase_t = 0
+        self._last_time = math.inf
+        self._new_episode()
+
+    def act(self, sim_env) -> np.ndarray:
+        """The next action for ``sim_env`` (float32, every entry in [-1, 1])."""
+        now = float(self._sim_time(sim_env))
+        if now < self._last_time and self.t > 0:
+            self.reset()
+        self._last_time = now
+        action = np.asarray(self._act(sim_env), dtype=np.float64)
+        if action.shape != (self.action_dim,):
+            raise RuntimeError(
+                f"{type(self).__name__} produced an action of shape {action.shape}, "
+                f"expected ({self.action_dim},)"
+            )
+        self.t += 1
+        self.phase_t += 1
+        return np.clip(action, -1.0, 1.0).astype(np.float32)
+
+    # -- for subclasses ----------------------------------------------------
+    def _new_episode(self) -> None:
+        self.phase = self._first_phase
+        self.gain = self._draw(0.8, 1.2, 1.0)
+
+    _first_phase = "approach"
+
+    def _act(self, sim_env) -> np.ndarray:
+        raise NotImplementedError
+
+    def _sim_time(self, sim_env) -> float:
+        return sim_env.sim.data.time
+
+    def _draw(self, low: float, high: float, nominal: float) -> float:
+        return float(self._rng.uniform(low, high)) if self.randomize else float(nominal)
+
+    def _goto(self, phase: str) -> None:
+        self.phase = phase
+        self.phase_t = 0
+
+
+# --------------------------------------------------------------------------
+# robosuite (Panda, OSC_POSE)
+# --------------------------------------------------------------------------
+
+
+class _PandaExpert(ScriptedExpert):
+    """Helpers shared by the robosuite experts (Panda with OSC_POSE)."""
+
+    action_dim = 7
+
+    def _eef(self, env) -> tuple[np.ndarray, np.ndarray]:
+        sid = env.robots[0].eef_site_id["right"]
+        return env.sim.data.site_xpos[sid].copy(), env.sim.data.site_xmat[sid].reshape(3, 3).copy()
+
+    def _finger_gap(self, env) -> float:
+        idx = env.robots[0]._ref_gripper_joint_pos_indexes["right"]
+        q = env.sim.data.qpos[idx]
+        return float(q[0] - q[1])
+
+    def _body_pose(self, env, body_id: int) -> tuple[np.ndarray, np.ndarray]:
+        return (
+            env.sim.data.body_xpos[body_id].copy(),
+            _quat_wxyz_to_mat(env.sim.data.body_xquat[body_id]),
+        )
+
+    def _pose_action(
+        self,
+        env,
+        target_pos: np.ndarray,
+        target_mat: np.ndarray | None,
+        gripper: float,
+        max_speed: float = 1.0,
+        rot_gain: float = 1.0,
+    ) -> np.ndarray:
+        pos, mat = self._eef(env)
+        dpos = (np.asarray(target_pos) - pos) * (self.gain / _POS_SCALE)
+        norm = np.linalg.norm(dpos)
+        if norm > max_speed:
+            dpos *= max_speed / norm
+        if target_mat is None:
+            drot = np.zeros(3)
+        else:
+            drot = _rotvec(target_mat @ mat.T) * (rot_gain / _ROT_SCALE)
+            drot = np.clip(drot, -1.0, 1.0)
+        return np.concatenate([dpos, drot, [gripper]])
+
+    @staticmethod
+    def _ori_error(env_mat: np.ndarray, target_mat: np.ndarray) -> float:
+        return float(np.linalg.norm(_rotvec(target_mat @ env_mat.T)))
+
+
+class LiftExpert(_PandaExpert):
+    """Lift: align with the cube's yaw (modulo 90 degrees), descend, close, lift.
+
+    Phases: ``approach`` (above the cube, fingers open, yaw matched),
+    ``descend``, ``grasp`` (close for about 10 steps), ``lift`` (raise; back
+    to ``approach`` if the cube slips out of the hand).
+
+    Examples:
+        >>> LiftExpert(seed=0).action_dim
+        7
+    """
+
+    env_name = "robosuite/Lift"
+
+    def _new_episode(self) -> None:
+        super()._new_episode()
+        self.hover = self._draw(0.06, 0.12, 0.08)
+        self.grasp_dz = self._draw(-0.008, 0.004, -0.002)
+        self.grasp_dxy = self._rng.uniform(-0.004, 0.004, size=2) if self.randomize else np.zeros(2)
+        self.close_steps = int(round(self._draw(9, 14, 11)))
+        self.lift_height = self._draw(0.12, 0.2, 0.15)
+        self.speed = self._draw(0.7, 1.0, 1.0)
+        self.yaw = None
+
+    def _act(self, env) -> np.ndarray:
+        cube_pos, cube_mat = self._body_pose(env, env.cube_body_id)
+        pos, mat = self._eef(env)
+        if self.yaw is None or self.phase == "approach":
+            self.yaw = _nearest_yaw(_yaw_of(cube_mat), _yaw_of(mat), math.pi / 2)
+        target_mat = _down_frame(self.yaw)
+        grasp = cube_pos + np.array([*self.grasp_dxy, self.grasp_dz])
+        if self.phase == "approach":
+            above = grasp + np.array([0.0, 0.0, self.hover])
+            action = self._pose_action(env, above, target_mat, -1.0, self.speed)
+            xy_err = np.linalg.norm((above - pos)[:2])
+            if xy_err < 0.012 and abs(above[2] - pos[2]) < 0.03 and self._ori_error(mat, target_mat) < 0.15:
+                self._goto("descend")
+            return action
+        if self.phase == "descend":
+            action = self._pose_action(env, grasp, target_mat, -1.0, self.speed * 0.7)
+            if np.linalg.norm((grasp - pos)[:2]) > 0.03:
+                self._goto("approach")
+            elif abs(grasp[2] - pos[2]) < 0.008 or (self.phase_t > 30 and grasp[2] - pos[2] > -0.015):
+                self._goto("grasp")
+            return action
+        if self.phase == "grasp":
+            action = self._pose_action(env, grasp, target_mat, 1.0, 0.5)
+            if self.phase_t >= self.close_steps:
+                self.lift_from = pos.copy()
+                self._goto("lift")
+            return action
+        # lift
+        target = self.lift_from + np.array([0.0, 0.0, self.lift_height])
+        action = self._pose_action(env, target, target_mat, 1.0, self.speed * 0.6)
+        if np.linalg.norm(cube_pos - pos) > 0.04 or self._finger_gap(env) < 0.005:
+            self._goto("approach")  # dropped or missed: open and try again
+        return action
+
+
+# --------------------------------------------------------------------------
+# gymnasium-robotics Fetch (v4, 50-step episodes)
+# --------------------------------------------------------------------------
+
+
+class _FetchExpert(ScriptedExpert):
+    """Helpers shared by the Fetch experts: 4-d action, gripper +1 closes."""
+
+    action_dim = 4
+
+    def _new_episode(self) -> None:
+        super()._new_episode()
+        # the mocap lags its target: a proportional gain above 1 settles faster
+        self.gain = self._draw(1.6, 2.2, 1.8)
+
+    def _sim_time(self, env) -> float:
+        return env.data.time
+
+    def _state(self, env) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """Gripper position, object position, goal, finger opening (metres)."""
+        obs = env._get_obs()["observation"]
+        goal = np.asarray(env.goal, dtype=np.float64).copy()
+        if not env.has_object:  # FetchReach: gripper pos, finger joints, velocities
+            return obs[0:3].copy(), obs[0:3].copy(), goal, float(obs[3] + obs[4])
+        return obs[0:3].copy(), obs[3:6].copy(), goal, float(obs[9] + obs[10])
+
+    def _move(self, grip: np.ndarray, target: np.ndarray, gripper: float, max_speed: float = 1.0) -> np.ndarray:
+        d = (np.asarray(target) - grip) * (self.gain / _POS_SCALE)
+        norm = np.max(np.abs(d))
+        if norm > max_speed:
+            d *= max_speed / norm
+        return np.concatenate([d, [gripper]])
+
+
+class FetchReachExpert(_FetchExpert):
+    """FetchReach: move the gripper to the goal and hold it there.
+
+    Examples:
+        >>> FetchReachExpert(seed=0).action_dim
+        4
+    """
+
+    env_name = "gym/FetchReach"
+    _first_phase = "reach"
+
+    def _new_episode(self) -> None:
+        super()._new_episode()
+        self.speed = self._draw(0.6, 1.0, 1.0)
+
+    def _act(self, env) -> np.ndarray:
+        grip, _, goal, _ = self._state(env)
+        return self._move(grip, goal, -1.0, self.speed)
+
+
+class FetchPushExpert(_FetchExpert):
+    """FetchPush: get behind the block (seen from the goal), lower, push, stop at the goal.
+
+    Phases: ``approach`` (high, behind the block), ``lower``, ``push``
+    (re-aimed every step; it rises and re-approaches when the block drifts off
+    the line), ``hold`` (within 1.5 cm of the goal).
+
+    Examples:
+        >>> FetchPushExpert(seed=0).action_dim
+        4
+    """
+
+    env_name = "gym/FetchPush"
+    _BLOCK_HALF = 0.025
+
+    def _new_episode(self) -> None:
+        super()._new_episode()
+        self.back = self._draw(0.055, 0.07, 0.06)
+        # the fingers reach ~4 cm below the grip site: pass over the block higher than that
+        self.hover = self._draw(0.07, 0.09, 0.08)
+        self.push_speed = self._draw(0.5, 0.8, 0.6)
+
+    def _act(self, env) -> np.ndarray:
+        grip, obj, goal, _ = self._state(env)
+        to_goal = (goal - obj)[:2]
+        dist = float(np.linalg.norm(to_goal))
+        if dist < 0.015:
+            self._goto("hold")
+        if self.phase == "hold":
+            if dist > 0.03:
+                self._goto("approach")
+            up = np.array([grip[0], grip[1], obj[2] + 0.02])
+            return self._move(grip, up, 1.0, 0.3) * np.array([0, 0, 1, 1])
+        u = to_goal / max(dist, 1e-6)
+        behind = np.array([*(obj[:2] - u * self.back), obj[2]])
+        rel = (obj - grip)[:2]
+        lateral = abs(rel[0] * u[1] - rel[1] * u[0])
+        along = float(rel @ u)
+        if self.phase == "approach":
+            target = behind + np.array([0.0, 0.0, self.hover])
+            if grip[2] < target[2] - 0.015 and np.linalg.norm((target - grip)[:2]) > 0.02:
+                # rise on the spot first: a straight line would sweep through the block
+                return self._move(grip, np.array([grip[0], grip[1], target[2]]), 1.0)
+            if np.linalg.norm((target - grip)[:2]) < 0.01:
+                self._goto("lower")
+            return self._move(grip, target, 1.0)
+        if self.phase == "lower":
+            if np.linalg.norm((behind - grip)[:2]) > 0.02:
+                self._goto("approach")
+            elif grip[2] - obj[2] < 0.01:
+                self._goto("push")
+            return self._move(grip, behind, 1.0)
+        # push: the fingertip aims through the block's centre towards the goal
+        if lateral > 0.012 or along < 0.01:
+            self._goto("approach")
+            return self._move(grip, grip + np.array([0.0, 0.0, 0.05]), 1.0)
+        contact = self._BLOCK_HALF + 0.01
+        # slow down near the goal: the block slides on after the last touch
+        step = min(0.5 * dist, 0.03)
+        speed = self.push_speed * float(np.clip(dist / 0.06, 0.3, 1.0))
+        target = np.array([*(obj[:2] - u * contact + u * step), obj[2]])
+        # steer the line: push slightly across to cancel the block's lateral offset
+        target[:2] += (rel - along * u) * 1.0
+        return self._move(grip, target, 1.0, speed)
+
+
+class FetchPickAndPlaceExpert(_FetchExpert):
+    """FetchPickAndPlace: above the block, descend, close, carry to the goal, hold.
+
+    Phases: ``approach``, ``descend``, ``grasp``, ``carry`` (back to
+    ``approach`` when the block is not between the fingers).
+
+    Examples:
+        >>> FetchPickAndPlaceExpert(seed=0).action_dim
+        4
+    """
+
+    env_name = "gym/FetchPickAndPlace"
+
+    def _new_episode(self) -> None:
+        super()._new_episode()
+        self.hover = self._draw(0.03, 0.06, 0.04)
+        self.close_steps = int(round(self._draw(3, 5, 4)))
+        # the fingertips reach the table when the grip site is ~5 mm below the block's centre
+        self.grasp_dz = self._draw(0.0, 0.008, 0.004)
+
+    def _act(self, env) -> np.ndarray:
+        grip, obj, goal, opening = self._state(env)
+        grasp = obj + np.array([0.0, 0.0, self.grasp_dz])
+        if self.phase == "descend":
+            self.last_opening = opening
+        if self.phase == "approach":
+            target = grasp + np.array([0.0, 0.0, self.hover])
+            if np.linalg.norm((target - grip)[:2]) < 0.01 and grip[2] - grasp[2] < self.hover + 0.02:
+                self._goto("descend")
+            return self._move(grip, target, -1.0)
+        if self.phase == "descend":
+            if np.linalg.norm((grasp - grip)[:2]) > 0.02:
+                self._goto("approach")
+            elif abs(grasp[2] - grip[2]) < 0.01:
+                self._goto("grasp")
+            return self._move(grip, grasp, -1.0)
+        if self.phase == "grasp":
+            # closed once the fingers stop moving on the block (or close on nothing)
+            settled = self.phase_t >= 3 and abs(opening - self.last_opening) < 0.001
+            self.last_opening = opening
+            if (settled and self.phase_t >= self.close_steps) or self.phase_t >= 15:
+                self._goto("carry")
+            return self._move(grip, grasp, 1.0)
+        # carry
+        if np.linalg.norm(obj - grip) > 0.03 or opening < 0.02:
+            self._goto("approach")
+            return self._move(grip, grip + np.array([0.0, 0.0, 0.03]), -1.0)
+        return self._move(grip, goal + (grip - obj), 1.0)
+
+
+# --------------------------------------------------------------------------
+# registry of experts
+# --------------------------------------------------------------------------
+
+_EXPERTS: dict[str, type[ScriptedExpert]] = {
+    cls.env_name: cls
+    for cls in (LiftExpert, FetchReachExpert, FetchPushExpert, FetchPickAndPlaceExpert)
+}
+
+
+def list_experts() -> list[str]:
+    """Env names that have a scripted expert, sorted."""
+    return sorted(_EXPERTS)
+
+
+def make_expert(env_name: str, seed: int = 0, **kwargs) -> ScriptedExpert:
+    """The scripted expert for ``env_name`` (a registry name such as ``"robosuite/Lift"``).
+
+    Args:
+        env_name: registry name of the env.
+        seed: seed of the expert's own randomness. Defaults to ``0``.
+        **kwargs: passed to the expert's constructor (e.g. ``randomize=False``).
+
+    Raises:
+        ValueError: naming ``env_name`` and the envs that have an expert.
+
+    Examples:
+        >>> make_expert("robosuite/Lift", seed=3).env_name
+        'robosuite/Lift'
+    """
+    try:
+        cls = _EXPERTS[env_name]
+    except KeyError:
+        raise ValueError(
+            f"no scripted expert for env {env_name!r}; experts exist for: {', '.join(list_experts())}"
+        ) from None
+    return cls(seed=seed, **kwargs)
