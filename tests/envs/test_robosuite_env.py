@@ -1,0 +1,181 @@
+"""RobosuiteEnv: specs, keys, seeding, resets, the PickPlace chain and construction errors."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np
+import pytest
+import torch
+from torchrl.data.vla import validate_vla_tensordict
+from torchrl.envs.utils import check_env_specs
+
+from worldagen_rl.envs.robosuite_env import TASKS, RobosuiteEnv, _axis_angle_xpos
+from worldagen_rl.keys import (
+    IMAGE_KEY,
+    INSTRUCTION_KEY,
+    STATE_KEY,
+    SUCCESS_KEY,
+    VECTOR_KEY,
+    WRIST_IMAGE_KEY,
+)
+
+SIZE = 32
+
+
+@pytest.fixture(scope="module")
+def lift():
+    env = RobosuiteEnv("Lift", size=SIZE, seed=0)
+    yield env
+    env.close()
+
+
+def _step(env, td, action):
+    td = td.clone()
+    td.set("action", torch.as_tensor(action, dtype=torch.float32))
+    return env.step(td)["next"]
+
+
+def _move_free_body(env, joint: str, delta) -> None:
+    sim = env.sim_env.sim
+    start, _ = sim.model.get_joint_qpos_addr(joint)
+    sim.data.qpos[start : start + 3] += np.asarray(delta)
+    sim.data.qvel[:] = 0.0
+    sim.forward()
+
+
+def test_lift_keys_shapes_and_vla_schema(lift):
+    td = lift.rollout(4)
+    validate_vla_tensordict(td)
+    assert td[IMAGE_KEY].shape == (4, 3, SIZE, SIZE) and td[IMAGE_KEY].dtype == torch.uint8
+    assert td[WRIST_IMAGE_KEY].shape == (4, 3, SIZE, SIZE)
+    assert td[STATE_KEY].shape == (4, 7) and td[STATE_KEY].dtype == torch.float32
+    assert td[VECTOR_KEY].shape == (4, 10)
+    assert td[SUCCESS_KEY].dtype == torch.bool and td[SUCCESS_KEY].shape == (4, 1)
+    assert td[INSTRUCTION_KEY][0] == "lift the red cube"
+    # the images carry the scene, not an empty buffer
+    assert td[IMAGE_KEY].float().std() > 5 and td[WRIST_IMAGE_KEY].float().std() > 5
+    assert not torch.equal(td[IMAGE_KEY][0], td[WRIST_IMAGE_KEY][0])
+
+
+def test_lift_check_env_specs(lift):
+    check_env_specs(lift)
+
+
+def test_image_is_right_way_up(lift):
+    """Moving the cube away from agentview (towards the robot, -x) moves it up the image."""
+
+    def red_row() -> float:
+        obs = lift.sim_env._get_observations(force_update=True)
+        image = lift._image(obs, "agentview").numpy().astype(int)
+        red = image[0] - np.maximum(image[1], image[2]) > 60
+        assert red.sum() > 0, "the red cube is not in view"
+        return float(np.nonzero(red)[0].mean())
+
+    lift.reset()
+    before = red_row()
+    _move_free_body(lift, lift.sim_env.cube.joints[0], [-0.12, 0.0, 0.0])
+    assert red_row() < before - 1.0
+
+
+def test_state_orientation_has_no_sign_jump():
+    # the gripper-down pose tilted a little either way: a w >= 0 convention jumps from +pi to -pi there
+    a = _axis_angle_xpos(np.array([1.0, 0.0, 0.0, 0.01]))
+    b = _axis_angle_xpos(np.array([1.0, 0.0, 0.0, -0.01]))
+    assert np.linalg.norm(a - b) < 0.05
+    assert np.allclose(_axis_angle_xpos(np.array([0.0, 0.0, 0.0, 1.0])), 0.0)
+    # a 90 degree turn about z
+    half = np.sqrt(0.5)
+    assert np.allclose(_axis_angle_xpos(np.array([0.0, 0.0, half, half])), [0.0, 0.0, np.pi / 2])
+
+
+def test_state_matches_robosuite_and_gripper_sign(lift):
+    td = lift.reset()
+    eef = lift.sim_env._get_observations(force_update=True)["robot0_eef_pos"]
+    assert np.allclose(td[STATE_KEY][:3].numpy(), eef, atol=1e-5)
+    close = np.zeros(7)
+    close[-1] = 1.0
+    for _ in range(15):
+        td = _step(lift, td, close)
+    assert td[STATE_KEY][-1] > 0.8  # +1 closed
+    for _ in range(15):
+        td = _step(lift, td, -close)
+    assert td[STATE_KEY][-1] < -0.8  # -1 open
+
+
+def test_same_seed_same_first_observation():
+    a = RobosuiteEnv("Lift", cameras=("agentview",), size=SIZE, seed=3)
+    b = RobosuiteEnv("Lift", cameras=("agentview",), size=SIZE, seed=3)
+    try:
+        ta, tb = a.reset(), b.reset()
+        assert torch.equal(ta[IMAGE_KEY], tb[IMAGE_KEY])
+        assert torch.equal(ta[STATE_KEY], tb[STATE_KEY])
+        assert torch.equal(ta[VECTOR_KEY], tb[VECTOR_KEY])
+        a.set_seed(5)
+        b.set_seed(5)
+        assert torch.equal(a.reset()[VECTOR_KEY], b.reset()[VECTOR_KEY])
+        a.set_seed(6)
+        b.set_seed(7)
+        assert not torch.equal(a.reset()[VECTOR_KEY][:3], b.reset()[VECTOR_KEY][:3])
+    finally:
+        a.close()
+        b.close()
+
+
+def test_truncates_at_horizon_and_resets_after_done():
+    env = RobosuiteEnv("Lift", cameras=(), seed=0, horizon=3)
+    try:
+        assert IMAGE_KEY not in env.observation_spec.keys(True)
+        td = env.rollout(10)
+        assert td.shape == (3,)
+        assert td["next", "truncated"][-1].item() and td["next", "done"][-1].item()
+        assert not td["next", "terminated"].any()
+        td = env.reset()
+        assert not td["done"].item()
+        assert env.rollout(10).shape == (3,)
+    finally:
+        env.close()
+
+
+def test_terminates_on_success_unless_told_not_to():
+    for terminate in (True, False):
+        env = RobosuiteEnv("Lift", cameras=(), seed=0, terminate_on_success=terminate)
+        try:
+            td = env.reset()
+            assert not td[SUCCESS_KEY].item()
+            _move_free_body(env, env.sim_env.cube.joints[0], [0.0, 0.0, 0.2])  # robosuite tests the height
+            td = _step(env, td, np.zeros(7))
+            assert td[SUCCESS_KEY].item() and td["reward"].item() == 1.0
+            assert td["terminated"].item() is terminate and td["done"].item() is terminate
+        finally:
+            env.close()
+
+
+def test_paraphrases_are_drawn_at_reset():
+    env = RobosuiteEnv("Lift", cameras=(), seed=0, paraphrase=True)
+    try:
+        seen = {env.reset()[INSTRUCTION_KEY] for _ in range(24)}
+        assert seen <= set(TASKS["Lift"].wordings()) and len(seen) >= 3
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("cameras", [("frontview", "agentview"), ("eye_in_hand",), ("sideview",)])
+def test_bad_camera_is_a_value_error_naming_it(cameras):
+    task = "PickPlace" if cameras == ("sideview",) else "Lift"  # the bins arena has no sideview
+    with pytest.raises(ValueError, match=cameras[-1] if len(cameras) == 1 else "primary camera"):
+        RobosuiteEnv(task, cameras=cameras, size=SIZE)
+
+
+def test_bad_camera_lists_the_valid_ones():
+    with pytest.raises(ValueError, match="valid cameras: agentview, frontview"):
+        RobosuiteEnv("Lift", cameras=("nope",))
+
+
+def test_unknown_task_and_bad_size():
+    with pytest.raises(ValueError, match="'Lifts'"):
+        RobosuiteEnv("Lifts")
+    with pytest.raises(ValueError, match="size=0"):
+        RobosuiteEnv("Lift", size=0)
