@@ -1,0 +1,170 @@
+"""convert(): published layouts into our store (statistics, resume, resizing), and export to LeRobot.
+
+The source files are written here from the published field lists: LIBERO's
+``scripts/create_dataset.py`` (Lifelong-Robot-Learning/LIBERO: ``data/demo_i/actions``,
+``obs/agentview_rgb``, ``obs/eye_in_hand_rgb``, ``obs/ee_states``, ``obs/gripper_states``,
+``data.attrs["problem_info"]``) and CALVIN's ``dataset/README.md`` (mees/calvin:
+``episode_XXXXXXX.npz`` with ``rgb_static`` 200x200x3, ``rgb_gripper`` 84x84x3,
+``robot_obs`` 15, ``rel_actions`` 7; ``ep_start_end_ids.npy``;
+``lang_annotations/auto_lang_ann.npy``).
+"""
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from worldagen_rl.data.convert import convert, export_lerobot
+from worldagen_rl.data.libero import LiberoDemoReader
+from worldagen_rl.data.store import StoreError, TrajectoryStore
+
+COMPARED = [
+    ("observation", "image"), ("observation", "wrist_image"), ("observation", "state"), "action",
+    "reward", "done", "terminated", "truncated", "success", "step_count",
+]
+
+
+def _libero(path, lengths, instruction="put the bowl on the plate", seed=0):
+    rng = np.random.default_rng(seed)
+    with h5py.File(path, "w") as f:
+        data = f.create_group("data")
+        data.attrs["problem_info"] = json.dumps({"language_instruction": instruction})
+        for i, T in enumerate(lengths):
+            g = data.create_group(f"demo_{i}")
+            g["actions"] = rng.uniform(-1, 1, (T, 7))
+            g["obs/agentview_rgb"] = rng.integers(0, 256, (T, 16, 16, 3), dtype=np.uint8)
+            g["obs/eye_in_hand_rgb"] = rng.integers(0, 256, (T, 16, 16, 3), dtype=np.uint8)
+            g["obs/ee_states"] = rng.normal(size=(T, 6))
+            g["obs/gripper_states"] = np.stack([rng.uniform(0, 0.04, T), -rng.uniform(0, 0.04, T)], -1)
+            g["obs/joint_states"] = rng.normal(size=(T, 7))
+
+
+def _same(a, b):
+    for key in COMPARED:
+        if key in a.keys(True) or key in b.keys(True):
+            assert torch.equal(torch.as_tensor(a.get(key)), torch.as_tensor(b.get(key))), key
+    assert list(a["language_instruction"]) == list(b["language_instruction"])
+
+
+@pytest.fixture
+def libero_dir(tmp_path):
+    src = tmp_path / "libero_spatial"
+    src.mkdir()
+    _libero(src / "pick_up_the_bowl_demo.hdf5", [6, 4, 5], "pick up the bowl")
+    _libero(src / "open_the_drawer_demo.hdf5", [3, 7], "open the drawer", seed=1)
+    return src
+
+
+def test_libero_into_store_with_statistics(libero_dir, tmp_path):
+    store = convert(libero_dir, "libero", tmp_path / "store", progress=False)
+    reader = LiberoDemoReader(libero_dir)
+    assert store.num_episodes == 5 and store.episode_lengths == [3, 7, 6, 4, 5]
+    assert store.info["env"] == "libero/libero_spatial"
+    assert store.info["extra"]["source"]["episode_ids"] == reader.episode_ids()
+    for stored, original in zip(store.episodes(), reader):
+        _same(stored, original)
+    states = torch.cat([ep["observation", "state"] for ep in reader])
+    meta = json.loads((tmp_path / "store" / "meta.json").read_text())
+    assert "observation/state" in meta["stats"] and "action" in meta["stats"]
+    stats = store.stats["observation/state"]
+    torch.testing.assert_close(stats["min"], states.min(0).values)
+    torch.testing.assert_close(stats["mean"], states.mean(0), rtol=1e-5, atol=1e-6)
+    assert store.metadata.action_dim == 7 and store.metadata.gripper_mode == "binary"
+
+
+def test_resume_after_an_interruption(libero_dir, tmp_path, monkeypatch):
+    reads = []
+    original = LiberoDemoReader.read
+
+    def failing(self, episode_id):
+        reads.append(episode_id)
+        if len(reads) == 3:
+            raise KeyboardInterrupt
+        return original(self, episode_id)
+
+    monkeypatch.setattr(LiberoDemoReader, "read", failing)
+    with pytest.raises(KeyboardInterrupt):
+        convert(libero_dir, "libero", tmp_path / "store", progress=False)
+    assert TrajectoryStore.open(tmp_path / "store").num_episodes == 2
+    monkeypatch.setattr(LiberoDemoReader, "read", original)
+
+    counted = []
+    monkeypatch.setattr(LiberoDemoReader, "read", lambda self, i: counted.append(i) or original(self, i))
+    resumed = convert(libero_dir, "libero", tmp_path / "store", progress=False)
+    assert len(counted) == 3, "the two stored episodes are not read again"
+    fresh = convert(libero_dir, "libero", tmp_path / "fresh", progress=False)
+    assert resumed.episode_lengths == fresh.episode_lengths
+    for a, b in zip(resumed.episodes(), fresh.episodes()):
+        _same(a, b)
+    # a finished conversion resumes to a no-op
+    assert convert(libero_dir, "libero", tmp_path / "store", progress=False).num_episodes == 5
+
+
+def test_resume_refuses_another_source(libero_dir, tmp_path):
+    convert(libero_dir, "libero", tmp_path / "store", progress=False)
+    other = tmp_path / "other"
+    other.mkdir()
+    _libero(other / "stack_the_cups_demo.hdf5", [4])
+    with pytest.raises(StoreError, match="another source"):
+        convert(other, "libero", tmp_path / "store", progress=False)
+    with pytest.raises(StoreError, match="already a store"):
+        convert(libero_dir, "libero", tmp_path / "store", progress=False, resume=False)
+
+
+def test_image_size(libero_dir, tmp_path):
+    store = convert(libero_dir, "libero", tmp_path / "store", progress=False, image_size=8)
+    ep = store.episode(0)
+    assert ep["observation", "image"].shape[1:] == (3, 8, 8) and ep["observation", "wrist_image"].dtype == torch.uint8
+    assert store.info["image_size"] == [8, 8]
+
+
+def _calvin(root):
+    rng = np.random.default_rng(2)
+    for i in range(6):
+        np.savez(root / f"episode_{i:07d}.npz",
+                 rgb_static=rng.integers(0, 256, (200, 200, 3), dtype=np.uint8),
+                 rgb_gripper=rng.integers(0, 256, (84, 84, 3), dtype=np.uint8),
+                 robot_obs=rng.normal(size=15).astype(np.float32),
+                 rel_actions=rng.uniform(-1, 1, 7).astype(np.float32),
+                 actions=rng.normal(size=7).astype(np.float32))
+    np.save(root / "ep_start_end_ids.npy", np.array([[0, 5]]))
+    (root / "lang_annotations").mkdir()
+    np.save(root / "lang_annotations" / "auto_lang_ann.npy",
+            {"info": {"indx": [(0, 3), (2, 5)]},
+             "language": {"ann": ["open the drawer", "push the blue block"], "task": ["open_drawer", "push_blue"]}},
+            allow_pickle=True)
+
+
+def test_calvin_cameras_of_two_sizes_become_one(tmp_path):
+    src = tmp_path / "task_D_D" / "training"
+    src.mkdir(parents=True)
+    _calvin(src)
+    store = convert(src, "calvin", tmp_path / "store", progress=False)
+    assert store.info["env"] == "calvin/task_D_D" and store.episode_lengths == [4, 4]
+    ep = store.episode(1)
+    assert ep["observation", "image"].shape[1:] == (3, 200, 200)
+    assert ep["observation", "wrist_image"].shape[1:] == (3, 200, 200)
+    assert ep["language_instruction"][0] == "push the blue block"
+    small = convert(src, "calvin", tmp_path / "small", progress=False, image_size=32)
+    assert small.episode(0)["observation", "wrist_image"].shape[1:] == (3, 32, 32)
+
+
+def test_export_lerobot_reads_back_identically(libero_dir, tmp_path):
+    pytest.importorskip("pyarrow", reason="pyarrow must import (with numpy<2 it needs pyarrow<26)")
+    from worldagen_rl.data.lerobot import LeRobotReader
+
+    store = convert(libero_dir, "libero", tmp_path / "store", progress=False)
+    root = export_lerobot(store, tmp_path / "lerobot")
+    info = json.loads((root / "meta" / "info.json").read_text())
+    assert info["codebase_version"] == "v3.0" and info["fps"] == 20.0 and info["total_episodes"] == 5
+    back = LeRobotReader(root)
+    assert len(back) == store.num_episodes
+    for stored, read in zip(store.episodes(), back):
+        _same(stored, read)
+    # and the way back in: a store made from the export equals the original
+    again = convert(root, "lerobot", tmp_path / "again", progress=False)
+    assert again.episode_lengths == store.episode_lengths
+    for a, b in zip(again.episodes(), store.episodes()):
+        _same(a, b)

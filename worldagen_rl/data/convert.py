@@ -1,0 +1,264 @@
+"""Convert LIBERO, LeRobotDataset v3.0 and CALVIN data into our trajectory store, and back out.
+
+``worldagen convert SRC --format libero|lerobot|calvin DEST`` calls
+:func:`convert`: each source episode (read by
+:class:`~worldagen_rl.data.libero.LiberoDemoReader`,
+:class:`~worldagen_rl.data.lerobot.LeRobotReader` or
+:class:`~worldagen_rl.data.calvin.CalvinReader`) is appended atomically to a
+:class:`~worldagen_rl.data.store.TrajectoryStore`, whose ``meta.json`` keeps
+the statistics (state and action min / max / mean / std) as episodes land.
+
+Resuming: the store records, at creation, the ordered list of the source's
+episode ids (``extra["source"]["episode_ids"]``). Episodes are always added in
+that order and each one atomically, so a store with ``k`` episodes holds
+exactly the first ``k``; a second run skips them and goes on. A source whose
+ids no longer start with the stored ones is refused (it is another dataset).
+
+:func:`export_lerobot` writes a store as a LeRobotDataset v3.0 folder, so
+that LeRobot's tools (and :class:`~worldagen_rl.data.lerobot.LeRobotReader`)
+read our data.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+from tqdm.auto import tqdm
+
+from worldagen_rl.data._canonical import EpisodeReader
+from worldagen_rl.data.store import StoreError, TrajectoryStore
+from worldagen_rl.keys import CAMERA_KEYS
+
+__all__ = ["FORMATS", "convert", "export_lerobot", "make_reader", "resize_images"]
+
+FORMATS = ("libero", "lerobot", "calvin")
+
+
+def make_reader(src: str | Path, fmt: str, **kwargs) -> EpisodeReader:
+    """The reader of format ``fmt`` over ``src`` (extra keyword arguments go to it).
+
+    Examples:
+        >>> make_reader("/nonexistent", "hdf5")
+        Traceback (most recent call last):
+        ...
+        ValueError: format must be one of ('libero', 'lerobot', 'calvin'), got 'hdf5'
+    """
+    if fmt == "libero":
+        from worldagen_rl.data.libero import LiberoDemoReader
+
+        return LiberoDemoReader(src, **kwargs)
+    if fmt == "lerobot":
+        from worldagen_rl.data.lerobot import LeRobotReader
+
+        return LeRobotReader(src, **kwargs)
+    if fmt == "calvin":
+        from worldagen_rl.data.calvin import CalvinReader
+
+        return CalvinReader(src, **kwargs)
+    raise ValueError(f"format must be one of {FORMATS}, got {fmt!r}")
+
+
+def resize_images(episode: TensorDict, size: int, *, chunk: int = 64) -> TensorDict:
+    """Resize every camera of ``episode`` (uint8 ``[T, 3, H, W]``) to ``size x size``, in place.
+
+    Bilinear with antialiasing (area-like when shrinking), rounded back to
+    uint8; cameras already of that size are left untouched.
+
+    Examples:
+        >>> ep = TensorDict({("observation", "image"): torch.full((2, 3, 8, 8), 200, dtype=torch.uint8)}, [2])
+        >>> out = resize_images(ep, 4)
+        >>> out["observation", "image"].shape, int(out["observation", "image"].max())
+        (torch.Size([2, 3, 4, 4]), 200)
+    """
+    for key in CAMERA_KEYS.values():
+        if key not in episode.keys(include_nested=True):
+            continue
+        images = episode.get(key)
+        if tuple(images.shape[-2:]) == (size, size):
+            continue
+        parts = []
+        for start in range(0, images.shape[0], chunk):
+            x = images[start : start + chunk].float()
+            y = torch.nn.functional.interpolate(x, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
+            parts.append(y.round_().clamp_(0, 255).to(torch.uint8))
+        episode.set(key, torch.cat(parts))
+    return episode
+
+
+def _cameras(episode: TensorDict) -> list[str]:
+    return [name for name, key in CAMERA_KEYS.items() if key in episode.keys(include_nested=True)]
+
+
+def _default_env(src: Path, fmt: str) -> str:
+    name = src.resolve().name
+    if fmt == "calvin" and name in ("training", "validation"):
+        name = src.resolve().parent.name
+    if src.is_file():
+        name = src.stem
+    return f"{fmt}/{name}"
+
+
+def convert(
+    src: str | Path,
+    fmt: str,
+    dest: str | Path,
+    *,
+    progress: bool = True,
+    resume: bool = True,
+    image_size: int | None = None,
+    env: str | None = None,
+    **reader_kwargs,
+) -> TrajectoryStore:
+    """Convert a LIBERO / LeRobotDataset v3.0 / CALVIN dataset into a trajectory store.
+
+    Args:
+        src: the source (LIBERO: a ``*_demo.hdf5`` file or a folder of them;
+            LeRobot: the dataset folder; CALVIN: a split folder such as
+            ``task_ABC_D/training``).
+        fmt: ``"libero"``, ``"lerobot"`` or ``"calvin"``.
+        dest: the store's folder.
+
+    Keyword Args:
+        progress (bool): show a tqdm bar over episodes. Defaults to ``True``.
+        resume (bool): if ``dest`` is a store made from the same source, skip
+            the episodes it holds and add the rest. With ``False`` an existing
+            ``dest`` is an error. Defaults to ``True``.
+        image_size (int, optional): resize every camera to this square side.
+            ``None`` keeps the source's size where all cameras share one
+            square size, and otherwise resizes them all to the primary
+            camera's height (CALVIN: 200; the model takes one square size).
+        env (str, optional): the store's ``env`` name. Defaults to
+            ``"<fmt>/<source folder name>"``.
+        **reader_kwargs: passed to the reader (e.g. ``action_key="actions"``
+            for CALVIN, ``camera_map=...`` for LeRobot).
+
+    Returns:
+        the store, opened read-only.
+
+    Examples:
+        >>> import tempfile, os, h5py, numpy as np
+        >>> root = tempfile.mkdtemp()
+        >>> with h5py.File(os.path.join(root, "close_the_drawer_demo.hdf5"), "w") as f:
+        ...     for k, T in enumerate((5, 4)):
+        ...         f[f"data/demo_{k}/actions"] = np.zeros((T, 7))
+        ...         f[f"data/demo_{k}/obs/agentview_rgb"] = np.zeros((T, 8, 8, 3), np.uint8)
+        ...         f[f"data/demo_{k}/obs/eye_in_hand_rgb"] = np.zeros((T, 8, 8, 3), np.uint8)
+        ...         f[f"data/demo_{k}/obs/ee_states"] = np.zeros((T, 6))
+        ...         f[f"data/demo_{k}/obs/gripper_states"] = np.zeros((T, 2))
+        >>> store = convert(root, "libero", os.path.join(root, "store"), progress=False)
+        >>> store.num_episodes, store.num_steps, store.instructions
+        (2, 9, ['close the drawer'])
+    """
+    src, dest = Path(src), Path(dest)
+    reader = make_reader(src, fmt, **reader_kwargs)
+    ids = reader.episode_ids()
+    if not ids:
+        raise ValueError(f"{src}: the {fmt} source holds no episode")
+    source = {"format": fmt, "path": str(src.resolve()), "episode_ids": ids}
+    store = None
+    if (dest / "meta.json").is_file():
+        if not resume:
+            raise StoreError(f"{dest}: already a store; pass resume=True to add the missing episodes")
+        store = TrajectoryStore.open(dest, writable=True)
+        recorded = (store.info.get("extra") or {}).get("source")
+        if not recorded or recorded.get("format") != fmt:
+            raise StoreError(f"{dest}: not a store converted from {fmt} data; cannot resume into it")
+        done = recorded["episode_ids"][: store.num_episodes]
+        if ids[: len(done)] != done:
+            first = next(i for i, (a, b) in enumerate(zip(ids, done)) if a != b) if len(ids) >= len(done) else len(ids)
+            store.close()
+            raise StoreError(
+                f"{dest}: holds {len(done)} episodes of another source ({recorded['path']}); "
+                f"episode {first} differs (stored {done[first] if first < len(done) else None!r}, "
+                f"source {ids[first] if first < len(ids) else None!r})"
+            )
+        if recorded["episode_ids"] != ids:
+            store.update_extra(source=source)
+        skip = store.num_episodes
+    else:
+        skip = 0
+    bar = tqdm(total=len(ids), initial=skip, desc=f"convert {fmt}", unit="ep", disable=not progress)
+    try:
+        for episode_id in ids[skip:]:
+            episode = reader.read(episode_id)
+            cameras = _cameras(episode)
+            sizes = {tuple(episode.get(CAMERA_KEYS[c]).shape[-2:]) for c in cameras}
+            size = image_size
+            if size is None and (len(sizes) > 1 or any(h != w for h, w in sizes)):
+                size = int(episode.get(CAMERA_KEYS[cameras[0]]).shape[-2])
+            if size is not None:
+                resize_images(episode, size)
+            if store is None:
+                meta = reader.metadata()
+                height = int(episode.get(CAMERA_KEYS[cameras[0]]).shape[-2])
+                store = TrajectoryStore.create(
+                    dest,
+                    env=env or _default_env(src, fmt),
+                    cameras=cameras,
+                    image_size=size if size is not None else height,
+                    control_frequency_hz=meta.control_frequency_hz,
+                    embodiment_id=meta.embodiment_id,
+                    action_space=meta.action_space,
+                    gripper_mode=meta.gripper_mode,
+                    action_names=meta.action_names,
+                    extra={"source": source},
+                )
+            store.add_episode(episode, info={"source_id": episode_id})
+            bar.update(1)
+    finally:
+        bar.close()
+        if store is not None:
+            store.close()
+    return TrajectoryStore.open(dest)
+
+
+def export_lerobot(
+    store: TrajectoryStore | str | Path,
+    dest: str | Path,
+    *,
+    fps: float | None = None,
+    codec: str = "libx264rgb",
+    overwrite: bool = False,
+) -> Path:
+    """Write a trajectory store as a LeRobotDataset v3.0 folder.
+
+    Args:
+        store: the store (or its folder).
+        dest: the LeRobot dataset folder to create.
+
+    Keyword Args:
+        fps (float, optional): the frame rate. Defaults to the store's
+            ``control_frequency_hz``; required when the store has none.
+        codec (str): ``"libx264rgb"`` (lossless, default) or a lossy codec
+            such as ``"libsvtav1"`` (see :func:`~worldagen_rl.data.lerobot.write_lerobot`).
+        overwrite (bool): replace ``dest`` if it exists. Defaults to ``False``.
+
+    Returns:
+        the dataset folder.
+
+    Examples:
+        >>> import tempfile
+        >>> from worldagen_rl.data.lerobot import LeRobotReader
+        >>> root = tempfile.mkdtemp()
+        >>> store = TrajectoryStore.create(root + "/s", env="toy", cameras=["image"], image_size=8,
+        ...                                control_frequency_hz=20.0)
+        >>> ep = TensorDict({("observation", "image"): torch.zeros(3, 3, 8, 8, dtype=torch.uint8),
+        ...                  ("observation", "state"): torch.zeros(3, 7), "action": torch.zeros(3, 7)}, [3])
+        >>> _ = ep.set_non_tensor("language_instruction", "wave")
+        >>> _ = store.add_episode(ep)
+        >>> len(LeRobotReader(export_lerobot(store, root + "/lerobot")))
+        1
+    """
+    from worldagen_rl.data.lerobot import write_lerobot
+
+    if not isinstance(store, TrajectoryStore):
+        store = TrajectoryStore.open(store)
+    meta = store.metadata
+    fps = fps if fps is not None else meta.control_frequency_hz
+    if fps is None:
+        raise ValueError(f"{store.path}: the store records no control_frequency_hz; pass fps=")
+    return write_lerobot(
+        store.episodes(), dest, fps=float(fps), robot_type=meta.embodiment_id, codec=codec, overwrite=overwrite
+    )
