@@ -1,0 +1,396 @@
+"""The TTT trainer hook: ``loss_obs`` alone, into the adapter's parameters alone.
+
+Stage 2 of the paper's test-time training is a plain TorchRL
+:class:`~torchrl.trainers.Trainer` whose data source is the exploration
+collector, with two pieces from this module:
+
+* :class:`TTTHook` (a :class:`~torchrl.trainers.TrainerHookBase`) decides
+  *what* trains. At ``setup`` it freezes every parameter of the model except
+  the trainable set (the active LoRA adapter's ``lora_A``/``lora_B``, or
+  every backbone weight in full fine-tuning), puts the model in eval mode
+  with only the backbone in train mode (so LoRA dropout, if any, acts and no
+  normalisation statistics move), and starts the clock; at
+  ``batch_process`` it turns the collected trajectories into windows of
+  units (the exploration's ``windows`` builder) and stops the exploration
+  clock; at ``process_optim_batch`` it checks that every unit carries the
+  no-language instruction and hands over *all* windows (the paper's
+  "single-epoch single-step": one optimiser step over every window); at
+  ``shutdown`` it gives back every ``requires_grad`` flag and leaves the
+  model in eval mode.
+* :class:`ObservationLossStepper` (a
+  :class:`~torchrl.trainers.DefaultOptimizationStepper` with
+  ``loss_components=["loss_obs"]``) does the step: backward of ``loss_obs``
+  only, gradient-norm clipping, one optimiser step at a constant learning
+  rate (no warm-up: the authors' released schedule has multiplier 0 at step
+  0, which makes its single step a no-op), and a record of which parameters
+  received a gradient.
+
+:func:`ttt_optimizer` builds the AdamW optimiser with DESIGN.md's defaults.
+
+Examples:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from torchrl.objectives import LossModule
+    >>> class Toy(LossModule):  # a "backbone" with a c_fc projection, and an actor head
+    ...     def __init__(self):
+    ...         super().__init__()
+    ...         self.backbone = torch.nn.Module(); self.backbone.c_fc = torch.nn.Linear(4, 4)
+    ...         self.actor_head = torch.nn.Linear(4, 1)
+    ...     def forward(self, td):
+    ...         h = self.backbone.c_fc(td["x"])
+    ...         return TensorDict(loss_obs=(h - td["y"]).pow(2).mean(), loss_arm=self.actor_head(h).pow(2).mean())
+    >>> loss = Toy()
+    >>> from worldagen_rl.ttt.adapters import AdapterManager
+    >>> adapters = AdapterManager(loss, rank=2); adapters.add("scene", seed=0)
+    >>> hook = TTTHook(loss, adapters=adapters, instruction=None)  # toy data: no instruction
+    >>> data = TensorDict(x=torch.randn(8, 4), y=torch.randn(8, 4), batch_size=[8])
+    >>> stats = hook.run_steps(loss, data, steps=1)
+    >>> sorted(hook.stepper.grad_names) == sorted(hook.trainable_names)
+    True
+    >>> loss.training
+    False
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Callable, Sequence
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+from torchrl.trainers import DefaultOptimizationStepper, Trainer, TrainerHookBase
+
+from worldagen_rl.keys import INSTRUCTION_KEY, NO_LANGUAGE, UNIT
+from worldagen_rl.ttt.adapters import AdapterManager, find_backbone
+
+__all__ = ["ObservationLossStepper", "TTTHook", "check_no_language", "ttt_optimizer"]
+
+MODES = ("lora", "full")
+
+
+def ttt_optimizer(params: Sequence[nn.Parameter], lr: float = 5e-4, weight_decay: float = 0.01) -> torch.optim.AdamW:
+    """AdamW at a constant learning rate (DESIGN.md "TTT defaults": lr 5e-4, weight decay 0.01).
+
+    Raises:
+        ValueError: an empty parameter list or a learning rate that is not positive
+            (a zero rate would make the step change nothing, as in the authors' code).
+
+    Examples:
+        >>> opt = ttt_optimizer([torch.nn.Parameter(torch.zeros(1))])
+        >>> opt.param_groups[0]["lr"], opt.param_groups[0]["weight_decay"]
+        (0.0005, 0.01)
+    """
+    params = list(params)
+    if not params:
+        raise ValueError("ttt_optimizer: no trainable parameters (was the adapter added and activated?)")
+    if not lr > 0:
+        raise ValueError(f"ttt.lr: expected a positive learning rate, got {lr} (a zero rate changes nothing)")
+    if weight_decay < 0:
+        raise ValueError(f"ttt.weight_decay: expected a non-negative number, got {weight_decay}")
+    return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
+
+
+def check_no_language(batch: TensorDictBase, text: str = NO_LANGUAGE) -> None:
+    """Raise unless every unit's instruction in ``batch`` is ``text``.
+
+    Reads ``("unit", "language_instruction")`` (a string per unit).
+
+    Raises:
+        ValueError: the key is missing or some unit carries another instruction
+            (the first one found is named).
+
+    Examples:
+        >>> from tensordict import TensorDict, NonTensorData
+        >>> td = TensorDict(batch_size=[2, 3])
+        >>> td[UNIT, INSTRUCTION_KEY] = NonTensorData("no lang", batch_size=[2, 3])
+        >>> check_no_language(td)
+        >>> td[UNIT, INSTRUCTION_KEY] = NonTensorData("lift the cube", batch_size=[2, 3])
+        >>> check_no_language(td)
+        Traceback (most recent call last):
+        ...
+        ValueError: TTT batch: ('unit', 'language_instruction') must be 'no lang' on every unit, found 'lift the cube'
+    """
+    key = (UNIT, INSTRUCTION_KEY)
+    if key not in batch.keys(True):
+        raise ValueError(f"TTT batch: no {key} entry; relabel the exploration with RelabelInstruction({text!r})")
+    values = batch.get(key)
+    flat = values.tolist() if hasattr(values, "tolist") else values
+    stack = [flat]
+    while stack:
+        item = stack.pop()
+        if isinstance(item, (list, tuple)):
+            stack.extend(item)
+        elif item != text:
+            raise ValueError(f"TTT batch: {key} must be {text!r} on every unit, found {item!r}")
+
+
+class ObservationLossStepper(DefaultOptimizationStepper):
+    """One optimiser step on ``loss_obs`` alone, recording which parameters got a gradient.
+
+    Args:
+        loss_components: the loss entries to back-propagate. Defaults to
+            ``("loss_obs",)``.
+
+    Attributes:
+        grad_names: names (in the model given to :meth:`watch`) of the
+            parameters that had a gradient at the last step, before the
+            optimiser cleared them.
+        history: per step, the back-propagated loss and the gradient norm
+            before clipping.
+
+    Raises:
+        RuntimeError: a non-finite loss (nothing is stepped), or a loss
+            component that the loss module does not return.
+
+    Examples:
+        >>> ObservationLossStepper().loss_components
+        {'loss_obs'}
+    """
+
+    def __init__(self, loss_components: Sequence[str] = ("loss_obs",)) -> None:
+        super().__init__(loss_components=list(loss_components))
+        self.grad_names: list[str] = []
+        self.history: list[dict[str, float]] = []
+        self._named: list[tuple[str, nn.Parameter]] = []
+
+    def watch(self, model: nn.Module) -> None:
+        """Record gradients of ``model``'s parameters (by name) at each step."""
+        self._named = list(model.named_parameters())
+
+    def step(self, trainer: Trainer, sub_batch: TensorDictBase) -> TensorDictBase:
+        losses = trainer.compute_loss(sub_batch)
+        missing = sorted(self.loss_components - set(losses.keys()))
+        if missing:
+            raise RuntimeError(f"TTT: the loss module returned no {missing[0]!r}; it returned {sorted(losses.keys())}")
+        loss = sum(losses.get(k) for k in sorted(self.loss_components))
+        if not torch.isfinite(loss):
+            raise RuntimeError(f"TTT: non-finite {sorted(self.loss_components)} ({float(loss)}); no step taken")
+        loss.backward()
+        self.grad_names = [n for n, p in self._named if p.grad is not None]
+        params = [p for group in trainer.optimizer.param_groups for p in group["params"]]
+        norm = nn.utils.clip_grad_norm_(params, trainer.clip_norm if trainer.clip_norm is not None else math.inf)
+        trainer.optimizer.step()
+        trainer.optimizer.zero_grad(set_to_none=True)
+        self.history.append({"loss": float(loss.detach()), "grad_norm": float(norm)})
+        losses = losses.detach()
+        losses["grad_norm"] = torch.as_tensor(float(norm))
+        return losses
+
+
+class TTTHook(TrainerHookBase):
+    """Restricts a TorchRL ``Trainer`` to test-time training of the world model.
+
+    Args:
+        model: the network (or the loss module holding it): everything in it
+            except the trainable set is frozen while the trainer runs.
+
+    Keyword Args:
+        mode: ``"lora"`` (train the active adapter of ``adapters``) or
+            ``"full"`` (every backbone weight: the paper's full fine-tuning
+            comparison). Defaults to ``"lora"``.
+        adapters: the :class:`~worldagen_rl.ttt.adapters.AdapterManager`
+            whose active adapter trains (``mode="lora"``).
+        backbone: the module whose weights train in ``mode="full"``.
+            Defaults to ``find_backbone(model)`` (or ``adapters.backbone``).
+        windows: turns a collected batch of steps into the batch of unit
+            windows the loss reads (``batch_process``); ``None`` when the
+            collector yields windows already. Defaults to ``None``.
+        instruction: the instruction every unit must carry. Defaults to
+            :data:`~worldagen_rl.keys.NO_LANGUAGE`; ``None`` skips the check.
+
+    Attributes:
+        trainable_names: the names of the parameters that train.
+        timings: ``{"explore_s", "adapt_s"}`` wall seconds of the last run
+            (collection plus window cutting, then the optimiser steps).
+        stepper: the :class:`ObservationLossStepper` :meth:`make_trainer` uses.
+
+    Examples:
+        See the module docstring.
+    """
+
+    def __init__(
+        self,
+        model: nn.Module,
+        *,
+        mode: str = "lora",
+        adapters: AdapterManager | None = None,
+        backbone: nn.Module | None = None,
+        windows: Callable[[TensorDictBase], TensorDictBase] | None = None,
+        instruction: str | None = NO_LANGUAGE,
+    ) -> None:
+        if mode not in MODES:
+            raise ValueError(f"ttt.mode: expected one of {list(MODES)}, got {mode!r}")
+        if mode == "lora" and (adapters is None or adapters.active is None):
+            raise ValueError("TTTHook(mode='lora') needs an AdapterManager with an active adapter")
+        self.model = model
+        self.mode = mode
+        self.adapters = adapters
+        if backbone is None:
+            backbone = adapters.backbone if adapters is not None else find_backbone(model)
+        self.backbone = backbone
+        self.windows = windows
+        self.instruction = instruction
+        self.stepper = ObservationLossStepper()
+        self.stepper.watch(model)
+        self.timings = {"explore_s": 0.0, "adapt_s": 0.0}
+        self.last_batch: TensorDictBase | None = None
+        self._flags: dict[nn.Parameter, bool] | None = None
+        self._t0 = self._t1 = 0.0
+
+    # --------------------------------------------------------- what trains
+    def trainable(self) -> list[nn.Parameter]:
+        """The parameters that train: the active adapter's, or every backbone weight."""
+        if self.mode == "lora":
+            return self.adapters.parameters(self.adapters.active)
+        return [p for n, p in self.backbone.named_parameters() if "lora_" not in n]
+
+    @property
+    def trainable_names(self) -> list[str]:
+        ids = {id(p) for p in self.trainable()}
+        return [n for n, p in self.model.named_parameters() if id(p) in ids]
+
+    # ------------------------------------------------------------ trainer ops
+    def setup(self) -> None:
+        """Freeze all but the trainable set; eval mode except the backbone; start the clock."""
+        if self._flags is None:
+            self._flags = {p: p.requires_grad for p in self.model.parameters()}
+        keep = {id(p) for p in self.trainable()}
+        for p in self.model.parameters():
+            p.requires_grad_(id(p) in keep)
+        self.model.eval()
+        self.backbone.train()
+        self.timings = {"explore_s": 0.0, "adapt_s": 0.0}
+        self._t0 = time.perf_counter()
+
+    def make_windows(self, batch: TensorDictBase) -> TensorDictBase:
+        """``batch_process``: the collected steps -> windows of units; stops the exploration clock."""
+        out = self.windows(batch) if self.windows is not None else batch
+        self._t1 = time.perf_counter()
+        self.timings["explore_s"] = self._t1 - self._t0
+        return out
+
+    def optim_batch(self, batch: TensorDictBase) -> TensorDictBase:
+        """``process_optim_batch``: every window, once checked for the no-language instruction."""
+        if self.instruction is not None:
+            check_no_language(batch, self.instruction)
+        self.last_batch = batch
+        return batch
+
+    def stop_clock(self) -> None:
+        """``post_steps``: the adaptation clock stops once the optimiser steps are done."""
+        self.timings["adapt_s"] = time.perf_counter() - self._t1
+
+    def teardown(self) -> None:
+        """``shutdown``: give back every ``requires_grad`` flag; the model ends in eval mode."""
+        if self._flags is not None:
+            for p, flag in self._flags.items():
+                p.requires_grad_(flag)
+            self._flags = None
+        self.model.eval()
+
+    def register(self, trainer: Trainer, name: str = "ttt") -> None:
+        trainer.register_op("setup", self.setup)
+        trainer.register_op("batch_process", self.make_windows)
+        trainer.register_op("process_optim_batch", self.optim_batch)
+        trainer.register_op("post_steps", self.stop_clock)
+        trainer.register_op("shutdown", self.teardown)
+        trainer.register_module(name, self)
+
+    def state_dict(self) -> dict:
+        return {"mode": self.mode, "timings": dict(self.timings)}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        self.timings = dict(state_dict.get("timings", self.timings))
+
+    # ---------------------------------------------------------------- driving
+    def make_trainer(
+        self,
+        collector,
+        loss_module,
+        *,
+        total_frames: int,
+        steps: int = 1,
+        lr: float = 5e-4,
+        weight_decay: float = 0.01,
+        clip_grad: float = 0.1,
+        logger=None,
+    ) -> Trainer:
+        """A ``Trainer`` over ``collector`` with this hook and an :class:`ObservationLossStepper`.
+
+        Args:
+            collector: yields the exploration batch (``total_frames`` frames in all).
+            loss_module: returns ``loss_obs`` (``WorldAgenLoss``).
+
+        Keyword Args:
+            total_frames: frames the collector yields (one batch: one adaptation).
+            steps: optimiser steps over all windows. Defaults to ``1``.
+            lr, weight_decay: AdamW's (constant learning rate). Defaults to ``5e-4``, ``0.01``.
+            clip_grad: gradient-norm clip. Defaults to ``0.1``.
+            logger: a TorchRL logger, or ``None``.
+        """
+        if int(steps) != steps or steps < 1:
+            raise ValueError(f"ttt.steps: expected a positive integer, got {steps!r}")
+        trainer = Trainer(
+            collector=collector,
+            total_frames=total_frames,
+            frame_skip=1,
+            optim_steps_per_batch=int(steps),
+            loss_module=loss_module,
+            optimizer=ttt_optimizer(self.trainable(), lr=lr, weight_decay=weight_decay),
+            optimization_stepper=self.stepper,
+            logger=logger,
+            clip_grad_norm=True,
+            clip_norm=clip_grad,
+            progress_bar=False,
+            save_trainer_interval=10**12,
+            log_interval=10**12,
+        )
+        self.register(trainer)
+        return trainer
+
+    def run_steps(
+        self,
+        loss_module,
+        windows: TensorDictBase,
+        *,
+        steps: int = 1,
+        lr: float = 5e-4,
+        weight_decay: float = 0.01,
+        clip_grad: float = 0.1,
+    ) -> list[dict[str, float]]:
+        """Adapt on ``windows`` already built (a one-batch data source stands in for the collector).
+
+        Returns:
+            per step, the loss and the gradient norm before clipping.
+        """
+        saved, self.windows = self.windows, None
+        try:
+            trainer = self.make_trainer(
+                _OneBatch(windows), loss_module, total_frames=windows.numel(), steps=steps, lr=lr,
+                weight_decay=weight_decay, clip_grad=clip_grad,
+            )
+            start = len(self.stepper.history)
+            try:
+                trainer.train()
+            finally:
+                self.teardown()
+        finally:
+            self.windows = saved
+        return self.stepper.history[start:]
+
+
+class _OneBatch:
+    """A data source yielding one ready batch (windows built elsewhere), collector-shaped for ``Trainer``."""
+
+    init_random_frames = 0
+
+    def __init__(self, batch: TensorDictBase) -> None:
+        self.batch = batch
+
+    def __iter__(self):
+        yield self.batch
+
+    def shutdown(self) -> None:
+        pass
