@@ -316,6 +316,155 @@ class LiftExpert(_PandaExpert):
         return action
 
 
+class _PandaPickPlace(_PandaExpert):
+    """Pick an object and put it down at a place: the shared phase machine.
+
+    Phases: ``approach`` (above the object, yaw matched, open), ``descend``,
+    ``grasp``, ``lift``, ``carry`` (at a safe height above the place),
+    ``lower``, ``release``, ``retreat``; then the next object, or ``done``.
+    A grasp that fails (the object is not in the hand while lifting,
+    carrying or lowering) sends the machine back to ``approach``.
+
+    Subclasses define :meth:`_object` (the object to move now, or ``None``
+    when all are placed), :meth:`_place` (where its centre goes) and may
+    override :meth:`_grasp_yaw`, :meth:`_grasp_point`.
+    """
+
+    #: extra height of the carry above the place (m)
+    carry_clearance = 0.10
+    #: height above the place at which the object is let go (m)
+    release_height = 0.01
+
+    def _new_episode(self) -> None:
+        super()._new_episode()
+        self.hover = self._draw(0.06, 0.10, 0.08)
+        self.grasp_dz = self._draw(-0.006, 0.004, -0.001)
+        self.close_steps = int(round(self._draw(9, 13, 11)))
+        self.open_steps = int(round(self._draw(5, 9, 7)))
+        self.speed = self._draw(0.75, 1.0, 1.0)
+        self.place_jitter = self._rng.uniform(-0.004, 0.004, size=2) if self.randomize else np.zeros(2)
+        self.yaw = None
+        self.hand_offset = np.zeros(3)
+        self.current = None
+
+    # -- hooks ---------------------------------------------------------------
+    def _object(self, env) -> tuple[np.ndarray, np.ndarray] | None:
+        raise NotImplementedError
+
+    def _place(self, env) -> np.ndarray:
+        raise NotImplementedError
+
+    def _grasp_yaw(self, env, obj_pos: np.ndarray, obj_mat: np.ndarray, current: float) -> float:
+        return _nearest_yaw(_yaw_of(obj_mat), current, math.pi / 2)
+
+    def _grasp_point(self, env, obj_pos: np.ndarray, obj_mat: np.ndarray) -> np.ndarray:
+        return obj_pos + np.array([0.0, 0.0, self.grasp_dz])
+
+    def _in_hand(self, env, obj_pos: np.ndarray, pos: np.ndarray) -> bool:
+        return np.linalg.norm(obj_pos - pos - self.hand_offset) < 0.03 and self._finger_gap(env) > 0.006
+
+    # -- the machine ---------------------------------------------------------
+    def _act(self, env) -> np.ndarray:
+        pos, mat = self._eef(env)
+        obj = self._object(env)
+        if obj is None:
+            self._goto("done")
+        if self.phase in ("done", "retreat"):
+            up = np.array([pos[0], pos[1], max(pos[2], self._safe_z(env))])
+            if self.phase == "retreat" and (self.phase_t > 12 or pos[2] >= up[2] - 0.01):
+                self._goto("approach" if obj is not None else "done")
+            return self._pose_action(env, up, self._hold_mat(mat), -1.0, self.speed)
+        obj_pos, obj_mat = obj
+        if self.yaw is None or self.phase == "approach":
+            self.yaw = self._grasp_yaw(env, obj_pos, obj_mat, _yaw_of(mat))
+        grasp_mat = _down_frame(self.yaw)
+        grasp = self._grasp_point(env, obj_pos, obj_mat)
+        if self.phase == "approach":
+            above = grasp + np.array([0.0, 0.0, self.hover])
+            if np.linalg.norm((above - pos)[:2]) > 0.03 and pos[2] < above[2] - 0.03:
+                # rise before travelling so the hand does not sweep through objects
+                target = np.array([pos[0], pos[1], above[2]])
+                return self._pose_action(env, target, grasp_mat, -1.0, self.speed)
+            if (
+                np.linalg.norm((above - pos)[:2]) < 0.012
+                and abs(above[2] - pos[2]) < 0.03
+                and self._ori_error(mat, grasp_mat) < 0.15
+            ):
+                self._goto("descend")
+            return self._pose_action(env, above, grasp_mat, -1.0, self.speed)
+        if self.phase == "descend":
+            if np.linalg.norm((grasp - pos)[:2]) > 0.03:
+                self._goto("approach")
+            elif abs(grasp[2] - pos[2]) < 0.008 or (self.phase_t > 30 and grasp[2] - pos[2] > -0.015):
+                self._goto("grasp")
+            return self._pose_action(env, grasp, grasp_mat, -1.0, self.speed * 0.7)
+        if self.phase == "grasp":
+            if self.phase_t >= self.close_steps:
+                self.hand_offset = obj_pos - pos
+                self.lift_mat = mat.copy()
+                self._goto("lift")
+            return self._pose_action(env, grasp, grasp_mat, 1.0, 0.5)
+        if not self._in_hand(env, obj_pos, pos):
+            self._goto("approach")  # missed or dropped: open and try again
+            return self._pose_action(env, pos + np.array([0, 0, 0.02]), None, -1.0)
+        place = self._place(env)
+        place = place + np.array([*self.place_jitter, 0.0])
+        safe_z = self._safe_z(env)
+        hand_target = place - self.hand_offset
+        hold = self._carry_mat(env, mat)
+        if self.phase == "lift":
+            target = np.array([pos[0], pos[1], safe_z])
+            if pos[2] > safe_z - 0.03:
+                self._goto("carry")
+            return self._pose_action(env, target, hold, 1.0, self.speed * 0.8)
+        if self.phase == "carry":
+            target = np.array([hand_target[0], hand_target[1], safe_z])
+            if np.linalg.norm((target - pos)[:2]) < 0.01:
+                self._goto("lower")
+            return self._pose_action(env, target, hold, 1.0, self.speed)
+        if self.phase == "lower":
+            target = hand_target + np.array([0.0, 0.0, self.release_height])
+            if np.linalg.norm((target - pos)[:2]) > 0.03:
+                self._goto("carry")
+            elif abs(target[2] - pos[2]) < 0.01 or (self.phase_t > 40):
+                self._goto("release")
+            return self._pose_action(env, target, hold, 1.0, self.speed * 0.6)
+        # release
+        if self.phase_t >= self.open_steps:
+            self._goto("retreat")
+        return self._pose_action(env, pos, hold, -1.0, 0.3)
+
+    def _safe_z(self, env) -> float:
+        return float(self._place(env)[2] + self.carry_clearance)
+
+    def _carry_mat(self, env, mat: np.ndarray) -> np.ndarray:
+        return _down_frame(self.yaw)
+
+    def _hold_mat(self, mat: np.ndarray) -> np.ndarray:
+        return _down_frame(_yaw_of(mat))
+
+
+class StackExpert(_PandaPickPlace):
+    """Stack: pick the red cube (A) and set it on the green one (B), then let go.
+
+    Examples:
+        >>> StackExpert(seed=0).phase
+        'approach'
+    """
+
+    env_name = "robosuite/Stack"
+    carry_clearance = 0.08
+
+    def _object(self, env):
+        if self.phase == "done" or (self.phase == "retreat" and env._check_success()):
+            return None
+        return self._body_pose(env, env.cubeA_body_id)
+
+    def _place(self, env) -> np.ndarray:
+        b = env.sim.data.body_xpos[env.cubeB_body_id]
+        return b + np.array([0.0, 0.0, env.cubeB.size[2] + env.cubeA.size[2] + 0.005])
+
+
 # --------------------------------------------------------------------------
 # gymnasium-robotics Fetch (v4, 50-step episodes)
 # --------------------------------------------------------------------------
@@ -492,7 +641,7 @@ class FetchPickAndPlaceExpert(_FetchExpert):
 
 _EXPERTS: dict[str, type[ScriptedExpert]] = {
     cls.env_name: cls
-    for cls in (LiftExpert, FetchReachExpert, FetchPushExpert, FetchPickAndPlaceExpert)
+    for cls in (LiftExpert, StackExpert, FetchReachExpert, FetchPushExpert, FetchPickAndPlaceExpert)
 }
 
 
