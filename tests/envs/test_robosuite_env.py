@@ -10,13 +10,16 @@ import numpy as np
 import pytest
 import torch
 from torchrl.data.vla import validate_vla_tensordict
+from torchrl.envs import ParallelEnv, SerialEnv
 from torchrl.envs.utils import check_env_specs
 
-from worldagen_rl.envs.robosuite_env import TASKS, RobosuiteEnv, _axis_angle_xpos
+from worldagen_rl.envs.registry import env_info, make_env
+from worldagen_rl.envs.robosuite_env import TASKS, WRIST_CAMERA, RobosuiteEnv, _axis_angle_xpos
 from worldagen_rl.keys import (
     IMAGE_KEY,
     INSTRUCTION_KEY,
     STATE_KEY,
+    SUBTASKS_DONE_KEY,
     SUCCESS_KEY,
     VECTOR_KEY,
     WRIST_IMAGE_KEY,
@@ -179,3 +182,130 @@ def test_unknown_task_and_bad_size():
         RobosuiteEnv("Lifts")
     with pytest.raises(ValueError, match="size=0"):
         RobosuiteEnv("Lift", size=0)
+
+
+# ---------------------------------------------------------------- every task
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_check_env_specs_every_task(task):
+    env = RobosuiteEnv(task, size=SIZE, seed=0)
+    try:
+        check_env_specs(env)
+        td = env.rollout(2)
+        validate_vla_tensordict(td)
+        assert td[INSTRUCTION_KEY][0] == TASKS[task].wordings()[0]
+        assert td[VECTOR_KEY].shape[-1] > 0
+        assert (SUBTASKS_DONE_KEY in td.keys()) is bool(TASKS[task].subtasks)
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("name", [f"robosuite/{task}" for task in sorted(TASKS)])
+def test_registry_describes_every_task(name):
+    info = env_info(name)
+    assert info.action_dim == 7 and info.state_dim == 7
+    assert info.default_cameras == ("agentview", WRIST_CAMERA)
+    assert set(info.default_cameras) <= set(info.cameras)
+    assert info.horizon == TASKS[name.split("/")[1]].horizon
+    assert len(info.paraphrases) >= 2
+
+
+def test_make_env_builds_with_the_factory_arguments():
+    env = make_env("robosuite/Lift", cameras=("agentview",), size=24, seed=1)
+    try:
+        td = env.reset()
+        assert td[IMAGE_KEY].shape == (3, 24, 24) and WRIST_IMAGE_KEY not in td.keys(True)
+    finally:
+        env.close()
+
+
+# --------------------------------------------------------------- the chain
+def _place_in_bin(env, name: str) -> None:
+    sim_env = env.sim_env
+    index = [o.name for o in sim_env.objects].index(name)
+    target = sim_env.target_bin_placements[index].copy()
+    sim = sim_env.sim
+    start, _ = sim.model.get_joint_qpos_addr(sim_env.objects[index].joints[0])
+    # keep the height the object rests at in its start bin: the two bins' floors are level
+    sim.data.qpos[start : start + 2] = target[:2]
+    sim.data.qvel[:] = 0.0
+    sim.forward()
+
+
+def test_chain_switches_instruction_and_counts_subtasks_in_order():
+    env = RobosuiteEnv("PickPlace", cameras=(), seed=0)
+    words = [instruction for _, instruction, _ in TASKS["PickPlace"].subtasks]
+    try:
+        td = env.reset()
+        assert td[SUBTASKS_DONE_KEY].item() == 0 and td[INSTRUCTION_KEY] == words[0]
+        # milk before the cereal box: placed, but out of order, so nothing is done yet
+        _place_in_bin(env, "Milk")
+        td = _step(env, td, np.zeros(7))
+        assert td[SUBTASKS_DONE_KEY].item() == 0 and td[INSTRUCTION_KEY] == words[0]
+        assert td["reward"].item() == 0.0
+        # the cereal box completes sub-task 1, and the milk already in its bin completes sub-task 2
+        _place_in_bin(env, "Cereal")
+        td = _step(env, td, np.zeros(7))
+        assert td[SUBTASKS_DONE_KEY].item() == 2 and td[INSTRUCTION_KEY] == words[2]
+        assert td["reward"].item() == 2.0 and not td[SUCCESS_KEY].item()
+        _place_in_bin(env, "Bread")
+        td = _step(env, td, np.zeros(7))
+        assert td[SUBTASKS_DONE_KEY].item() == 3 and td[INSTRUCTION_KEY] == words[3]
+        assert not td["done"].item()
+        _place_in_bin(env, "Can")
+        td = _step(env, td, np.zeros(7))
+        assert td[SUBTASKS_DONE_KEY].item() == 4 and td[SUCCESS_KEY].item()
+        assert td["terminated"].item() and td["done"].item()
+        td = env.reset()
+        assert td[SUBTASKS_DONE_KEY].item() == 0 and td[INSTRUCTION_KEY] == words[0]
+    finally:
+        env.close()
+
+
+def test_chain_paraphrases_follow_the_subtask():
+    env = RobosuiteEnv("PickPlace", cameras=(), seed=1, paraphrase=True)
+    try:
+        td = env.reset()
+        assert td[INSTRUCTION_KEY] in TASKS["PickPlace"].wordings(0)
+        _place_in_bin(env, "Cereal")
+        td = _step(env, td, np.zeros(7))
+        assert td[INSTRUCTION_KEY] in TASKS["PickPlace"].wordings(1)
+    finally:
+        env.close()
+
+
+# ------------------------------------------------------ batched envs
+def _lift_32():
+    return make_env("robosuite/Lift", size=SIZE, seed=0)
+
+
+def _chain_32():
+    return make_env("robosuite/PickPlace", cameras=("agentview",), size=SIZE, seed=0)
+
+
+@pytest.mark.parametrize("make", [_lift_32, _chain_32], ids=["Lift", "PickPlace"])
+def test_check_env_specs_serial_env(make):
+    env = SerialEnv(2, make)
+    try:
+        check_env_specs(env, seed=0)
+        td = env.rollout(2)
+        validate_vla_tensordict(td)
+        assert td[IMAGE_KEY].shape == (2, 2, 3, SIZE, SIZE)
+    finally:
+        env.close()
+
+
+# each worker process imports torch and robosuite afresh: about a minute per env on 2 busy cores
+@pytest.mark.parametrize(
+    "make", [_lift_32, pytest.param(_chain_32, marks=pytest.mark.slow)], ids=["Lift", "PickPlace"]
+)
+def test_check_env_specs_parallel_env(make):
+    env = ParallelEnv(2, make)
+    try:
+        check_env_specs(env, seed=0)
+        td = env.rollout(2)
+        validate_vla_tensordict(td)
+        assert td[IMAGE_KEY].shape == (2, 2, 3, SIZE, SIZE)
+        instructions = td.reshape(-1)[INSTRUCTION_KEY]
+        assert len(instructions) == 4 and set(instructions) <= {"lift the red cube", "put the cereal box in its bin"}
+    finally:
+        env.close()
