@@ -329,7 +329,7 @@ class TrajectoryStore:
             The new store, open for writing.
         """
         path = Path(path)
-        if path.exists() and (not path.is_dir() or any(path.iterdir())):
+        if path.exists() and not cls._is_blank(path):
             raise StoreError(f"{path}: already exists and is not an empty folder; open it instead")
         for camera in cameras:
             if camera not in CAMERA_KEYS:
@@ -403,6 +403,19 @@ class TrajectoryStore:
                 os.close(lock_fd)
             raise
         return store
+
+    @staticmethod
+    def _is_blank(path: Path) -> bool:
+        """Empty, or only what a create() killed before its first meta.json left."""
+        if not path.is_dir():
+            return False
+        for child in path.iterdir():
+            if child.name == ".lock" or child.name.startswith(f".{_META}.tmp-"):
+                continue
+            if child.name == "episodes" and child.is_dir() and not any(child.iterdir()):
+                continue
+            return False
+        return True
 
     @staticmethod
     def _lock(path: Path) -> int:

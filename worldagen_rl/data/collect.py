@@ -1,0 +1,491 @@
+"""Roll scripted experts out into a :class:`~worldagen_rl.data.store.TrajectoryStore`.
+
+:func:`collect_demos` runs ``workers`` copies of an env (a TorchRL
+``SerialEnv`` of one, or a ``ParallelEnv``), each wrapped with
+:class:`EpisodeSeeds`: inside the worker, that transform seeds every episode
+from the worker's share of the schedule ``seed, seed + 1, ...`` (episode
+``k`` uses seed ``seed + k``), runs the scripted expert on the raw simulator
+and writes its clean action under :data:`EXPERT_ACTION_KEY` and the episode's
+seed under :data:`SEED_KEY`. The main process executes the clean action plus
+Gaussian noise (``action_noise``, drawn from a generator seeded by the
+episode's seed) and stores the clean action as the label.
+
+An episode ends when the env says so, ``stop_after_success`` steps after the
+task is first solved, at ``max_steps``, or when the state stops being finite
+(unstable physics: that episode is counted as failed and reported, the other
+workers go on, nothing of it reaches the store). Only successful episodes are
+kept unless ``keep_failed``.
+
+Every attempt is recorded in the store as it ends, so a run that is killed
+and started again skips the seeds already tried and continues until the
+store holds ``num_episodes`` episodes; an episode in flight at the kill is
+simply rolled out again.
+
+Examples:
+    >>> import tempfile
+    >>> from worldagen_rl.data.collect import collect_demos
+    >>> report = collect_demos("robosuite/Lift", tempfile.mkdtemp() + "/lift", 1,
+    ...     size=32, cameras=["agentview"], progress=False)  # doctest: +SKIP
+    >>> report.episodes_in_store  # doctest: +SKIP
+    1
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Composite, Unbounded
+from torchrl.envs import EnvBase, ParallelEnv, SerialEnv, TransformedEnv
+from torchrl.envs.transforms import Transform
+from torchrl.envs.utils import step_mdp
+
+from worldagen_rl.data.store import OUTCOME_KEYS, StoreError, TrajectoryStore
+from worldagen_rl.keys import ACTION_KEY, CAMERA_KEYS, INSTRUCTION_KEY, STATE_KEY, SUCCESS_KEY
+
+__all__ = ["CollectReport", "EXPERT_ACTION_KEY", "EpisodeSeeds", "SEED_KEY", "collect_demos"]
+
+#: where the expert's clean action is written (the label the store keeps).
+EXPERT_ACTION_KEY = ("expert", "action")
+#: the seed of the worker's current episode, written at reset and after every step.
+SEED_KEY = ("collect", "seed")
+# a state entry beyond this is treated like a NaN: the simulation has blown up.
+_EXPLODED = 1e6
+
+
+# --------------------------------------------------------------------------
+# inside each worker
+# --------------------------------------------------------------------------
+
+
+class EpisodeSeeds(Transform):
+    """Seeds every episode of an env from a schedule and labels it with a scripted expert.
+
+    Meant to run inside each worker of a batched env: worker ``w`` of ``W``
+    plays the episodes ``k = w, w + W, w + 2W, ...`` (seed ``base + k``),
+    skipping the seeds in ``skip``. Before each reset it calls
+    ``base_env.set_seed(base + k)`` and builds a fresh expert with that seed,
+    so an episode depends on its seed alone. It writes :data:`SEED_KEY`
+    (int64 ``[1]``) and, when ``env_name`` is given, the expert's next action
+    under :data:`EXPERT_ACTION_KEY` at reset and after every step.
+
+    Args:
+        base: the schedule's first seed.
+
+    Keyword Args:
+        offset: this worker's first episode index. Defaults to ``0``.
+        stride: distance between this worker's episode indices. Defaults to ``1``.
+        skip: seeds never to play (those a previous run already tried). Defaults to ``()``.
+        env_name: registry name whose expert (:func:`worldagen_rl.envs.experts.make_expert`)
+            labels the steps; ``None`` when the env writes :data:`EXPERT_ACTION_KEY`
+            itself. Defaults to ``None``.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.envs import TransformedEnv
+        >>> from torchrl.testing.mocking_classes import ContinuousActionVecMockEnv
+        >>> env = TransformedEnv(ContinuousActionVecMockEnv(), EpisodeSeeds(10, offset=1, stride=2, skip=[11]))
+        >>> [int(env.reset()["collect", "seed"]) for _ in range(3)]
+        [13, 15, 17]
+    """
+
+    def __init__(
+        self,
+        base: int,
+        *,
+        offset: int = 0,
+        stride: int = 1,
+        skip: Sequence[int] = (),
+        env_name: str | None = None,
+    ) -> None:
+        super().__init__(in_keys=[], out_keys=[SEED_KEY])
+        if stride < 1 or offset < 0:
+            raise ValueError(f"EpisodeSeeds: need offset >= 0 and stride >= 1, got {offset} and {stride}")
+        self.base, self.offset, self.stride = int(base), int(offset), int(stride)
+        self.skip = frozenset(int(s) for s in skip)
+        self.env_name = env_name
+        self._next_index = self.offset
+        self.seed: int | None = None
+        self.expert = None
+
+    def _next_seed(self) -> int:
+        while True:
+            seed = self.base + self._next_index
+            self._next_index += self.stride
+            if seed not in self.skip:
+                return seed
+
+    def _base_env(self) -> EnvBase:
+        parent = self.parent
+        return parent.base_env if parent is not None else None
+
+    def _reset_env_preprocess(self, tensordict):
+        self.seed = self._next_seed()
+        self._base_env().set_seed(self.seed)
+        return tensordict
+
+    def _write(self, out: TensorDictBase) -> TensorDictBase:
+        out.set(SEED_KEY, torch.tensor([self.seed], dtype=torch.int64))
+        if self.expert is not None:
+            sim_env = self._base_env().sim_env
+            try:
+                action = torch.as_tensor(self.expert.act(sim_env), dtype=torch.float32)
+            except (ValueError, FloatingPointError, np.linalg.LinAlgError):
+                # an expert reading a blown-up simulator; the collector sees the NaN and ends the episode.
+                action = torch.full(self._action_shape, float("nan"))
+            out.set(EXPERT_ACTION_KEY, action)
+        return out
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        if self.env_name is not None:
+            from worldagen_rl.envs.experts import make_expert
+
+            self.expert = make_expert(self.env_name, seed=self.seed)
+            self.expert.reset()
+        return self._write(tensordict_reset)
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return self._write(next_tensordict)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        observation_spec[SEED_KEY] = Unbounded(shape=(1,), dtype=torch.int64, device=observation_spec.device)
+        if self.env_name is not None:
+            action_spec = self.parent.full_action_spec[ACTION_KEY]
+            self._action_shape = tuple(action_spec.shape)
+            observation_spec[EXPERT_ACTION_KEY] = action_spec.clone()
+        return observation_spec
+
+
+class _WorkerEnv:
+    """Picklable factory of one worker's env (for ``SerialEnv`` / ``ParallelEnv``)."""
+
+    def __init__(self, env_name, env_factory, env_kwargs, seeds_kwargs) -> None:
+        self.env_name = env_name
+        self.env_factory = env_factory
+        self.env_kwargs = env_kwargs
+        self.seeds_kwargs = seeds_kwargs
+
+    def __call__(self) -> EnvBase:
+        factory = self.env_factory
+        if factory is None:
+            from worldagen_rl.envs import make_env as factory
+        env = factory(self.env_name, **self.env_kwargs)
+        labelled = EXPERT_ACTION_KEY in env.observation_spec.keys(True, True)
+        return TransformedEnv(
+            env, EpisodeSeeds(**self.seeds_kwargs, env_name=None if labelled else self.env_name)
+        )
+
+
+# --------------------------------------------------------------------------
+# the report
+# --------------------------------------------------------------------------
+
+
+@dataclass
+class CollectReport:
+    """What a :func:`collect_demos` run did.
+
+    Attributes:
+        store_path: the store's folder.
+        env_name: the env's registry name.
+        episodes_in_store: episodes the store holds at the end.
+        episodes_before: episodes it held when the run started (> 0: a resumed run).
+        attempts: episodes rolled out to the end by this run.
+        kept: episodes this run added to the store.
+        successes: successful attempts of this run.
+        failed_seeds: seeds of this run's unsuccessful attempts.
+        unstable: ``{"seed", "step", "key"}`` for each episode ended by non-finite state.
+        steps: env steps taken by this run (all workers, discarded episodes included).
+        seconds: wall time of the run.
+        finished: whether the store reached ``num_episodes``; ``False`` when
+            ``max_attempts`` ran out first.
+    """
+
+    store_path: str
+    env_name: str
+    episodes_in_store: int
+    episodes_before: int
+    attempts: int = 0
+    kept: int = 0
+    successes: int = 0
+    failed_seeds: list[int] = field(default_factory=list)
+    unstable: list[dict] = field(default_factory=list)
+    steps: int = 0
+    seconds: float = 0.0
+    finished: bool = True
+
+    @property
+    def steps_per_second(self) -> float:
+        """Env steps per second of wall time."""
+        return self.steps / self.seconds if self.seconds > 0 else 0.0
+
+    @property
+    def success_rate(self) -> float:
+        """Successful attempts over attempts (``nan`` before any attempt)."""
+        return self.successes / self.attempts if self.attempts else float("nan")
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-ready dict, with ``steps_per_second`` and ``success_rate``."""
+        out = asdict(self)
+        out.update(steps_per_second=self.steps_per_second, success_rate=self.success_rate)
+        return out
+
+
+# --------------------------------------------------------------------------
+# the loop
+# --------------------------------------------------------------------------
+
+
+class _Episode:
+    """The steps of one worker's current episode, as they come."""
+
+    def __init__(self, seed: int, action_noise: float) -> None:
+        self.seed = seed
+        self.steps: list[TensorDict] = []
+        self.success_at: int | None = None
+        self.noise = torch.Generator().manual_seed(seed)
+        self.action_noise = action_noise
+
+
+def _first_non_finite(td: TensorDictBase) -> str | None:
+    for key, value in td.items(True, True):
+        if isinstance(value, torch.Tensor) and value.is_floating_point():
+            if not torch.isfinite(value).all():
+                return str(key)
+    state = td.get(STATE_KEY, None)
+    if state is not None and state.abs().max() > _EXPLODED:
+        return f"{STATE_KEY} (|x| > {_EXPLODED:g})"
+    return None
+
+
+def _store_settings(env: EnvBase, env_name: str, cameras, size) -> dict[str, Any]:
+    spec = env.observation_spec
+    keys = set(spec.keys(True, True))
+    store_cameras = [name for name, key in CAMERA_KEYS.items() if key in keys]
+    image_size = None
+    if store_cameras:
+        image_size = list(spec[CAMERA_KEYS[store_cameras[0]]].shape[-2:])
+    instruction = None
+    try:
+        from worldagen_rl.envs import env_info
+
+        instruction = env_info(env_name).instruction
+    except (ValueError, ImportError):
+        pass
+    return {"cameras": store_cameras, "image_size": image_size, "instruction": instruction}
+
+
+def collect_demos(
+    env_name: str,
+    store_path: str | os.PathLike,
+    num_episodes: int,
+    *,
+    workers: int = 1,
+    seed: int = 0,
+    action_noise: float = 0.1,
+    keep_failed: bool = False,
+    stop_after_success: int = 8,
+    cameras: Sequence[str] | None = None,
+    size: int = 64,
+    max_steps: int | None = None,
+    max_attempts: int | None = None,
+    env_kwargs: dict | None = None,
+    env_factory: Callable[..., EnvBase] | None = None,
+    progress: bool = True,
+) -> CollectReport:
+    """Roll a scripted expert out until the store at ``store_path`` holds ``num_episodes`` episodes.
+
+    Creates the store if it does not exist; otherwise continues it (it must
+    be a store of ``env_name``), skipping every seed already tried.
+
+    Args:
+        env_name: registry name of the env (and of its expert), e.g. ``"robosuite/Lift"``.
+        store_path: folder of the trajectory store.
+        num_episodes: episodes the store must hold at the end.
+
+    Keyword Args:
+        workers: env copies; ``> 1`` runs them in a ``ParallelEnv``. Defaults to ``1``.
+        seed: seed of episode 0; episode ``k`` uses ``seed + k``. Defaults to ``0``.
+        action_noise: std of the Gaussian noise added to the executed action
+            (the stored label is the clean expert action). Defaults to ``0.1``.
+        keep_failed: keep unsuccessful episodes too. Defaults to ``False``.
+        stop_after_success: steps recorded after the task is first solved. Defaults to ``8``.
+        cameras: cameras to render (the env's names); ``None``: the env's defaults.
+            Defaults to ``None``.
+        size: image height and width. Defaults to ``64``.
+        max_steps: longest episode; ``None``: the registered env's horizon (500 if
+            unregistered). Defaults to ``None``.
+        max_attempts: episodes this run may roll out before giving up; ``None``:
+            ``3 * num_episodes + 2 * workers``. Defaults to ``None``.
+        env_kwargs: more keyword arguments for the env factory. Robosuite envs get
+            ``terminate_on_success=False`` unless it is set here, so that the steps
+            after success can be recorded. Defaults to ``None``.
+        env_factory: ``env_factory(env_name, cameras=..., size=..., **env_kwargs) -> EnvBase``
+            (picklable when ``workers > 1``); ``None``: :func:`worldagen_rl.envs.make_env`.
+            Defaults to ``None``.
+        progress: show a tqdm bar (episodes, steps/s, ETA). Defaults to ``True``.
+
+    Returns:
+        A :class:`CollectReport`.
+
+    Raises:
+        StoreError: ``store_path`` is a store of another env, or damaged.
+        ValueError: a bad argument (named).
+    """
+    if num_episodes < 0:
+        raise ValueError(f"num_episodes must be >= 0, got {num_episodes}")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    if action_noise < 0:
+        raise ValueError(f"action_noise must be >= 0, got {action_noise}")
+    if stop_after_success < 0:
+        raise ValueError(f"stop_after_success must be >= 0, got {stop_after_success}")
+    store_path = Path(store_path)
+    started = time.perf_counter()
+
+    store = None
+    if (store_path / "meta.json").exists():
+        store = TrajectoryStore.open(store_path, writable=True)
+        if store.info["env"] != env_name:
+            store.close()
+            raise StoreError(f"{store_path / 'meta.json'}: a store of {store.info['env']!r}, not of {env_name!r}")
+    before = store.num_episodes if store is not None else 0
+    report = CollectReport(str(store_path), env_name, episodes_in_store=before, episodes_before=before)
+    if before >= num_episodes:
+        if store is not None:
+            store.close()
+        return report
+
+    if max_steps is None:
+        try:
+            from worldagen_rl.envs import env_info
+
+            max_steps = env_info(env_name).horizon
+        except ValueError:
+            max_steps = 500
+    if max_attempts is None:
+        max_attempts = 3 * num_episodes + 2 * workers
+    kwargs = dict(env_kwargs or {})
+    if env_factory is None and env_name.startswith("robosuite/"):
+        kwargs.setdefault("terminate_on_success", False)
+    kwargs.update(size=size)
+    if cameras is not None:
+        kwargs.update(cameras=list(cameras))
+    skip = sorted({a["seed"] for a in store.attempts if a["seed"] is not None}) if store is not None else []
+    factories = [
+        _WorkerEnv(env_name, env_factory, kwargs, dict(base=seed, offset=w, stride=workers, skip=skip))
+        for w in range(workers)
+    ]
+    env = SerialEnv(1, factories) if workers == 1 else ParallelEnv(workers, factories)
+
+    bar = None
+    try:
+        td = env.reset()
+        if store is None:
+            settings = _store_settings(env, env_name, cameras, size)
+            store = TrajectoryStore.create(
+                store_path,
+                env=env_name,
+                **settings,
+                embodiment_id="panda" if env_name.startswith("robosuite/") else None,
+                extra={"collect": {"seed": seed, "action_noise": action_noise, "stop_after_success": stop_after_success,
+                                   "keep_failed": keep_failed, "max_steps": max_steps, "cameras": cameras, "size": size}},
+            )
+        if progress:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=num_episodes, initial=before, unit="ep", desc=f"collect {env_name}", dynamic_ncols=True)
+        spec = env.full_action_spec[ACTION_KEY]
+        low = getattr(spec.space, "low", None) if hasattr(spec, "space") else None
+        high = getattr(spec.space, "high", None) if hasattr(spec, "space") else None
+        current = [_Episode(int(td[SEED_KEY][w]), action_noise) for w in range(workers)]
+        finished = False
+
+        while not finished:
+            clean = td.get(EXPERT_ACTION_KEY).clone()
+            noise = torch.stack([torch.randn(clean.shape[1:], generator=ep.noise) for ep in current])
+            executed = clean + action_noise * noise
+            if low is not None:
+                executed = torch.maximum(torch.minimum(executed, high), low)
+            # a NaN label (expert on a broken sim) must not be sent to the simulator.
+            executed = torch.nan_to_num(executed, nan=0.0)
+            td.set(ACTION_KEY, executed)
+            td = env.step(td)
+            report.steps += workers
+            nxt = td.get("next")
+            ended = torch.zeros(workers, dtype=torch.bool)
+            for w, ep in enumerate(current):
+                t = len(ep.steps)
+                bad = _first_non_finite(nxt[w].exclude(SEED_KEY)) or _first_non_finite(
+                    td[w].exclude("next").select(EXPERT_ACTION_KEY)
+                )
+                if bad is not None:
+                    report.unstable.append({"seed": ep.seed, "step": t, "key": bad})
+                    report.attempts += 1
+                    report.failed_seeds.append(ep.seed)
+                    store.record_attempt(seed=ep.seed, success=False, length=t + 1, reason=f"non-finite {bad}")
+                    ended[w] = True
+                    continue
+                step = td[w].exclude("next", SEED_KEY, "expert").clone()
+                step.set(ACTION_KEY, clean[w])
+                out = nxt[w]
+                for key in OUTCOME_KEYS:
+                    if key in out.keys():
+                        step.set(key, out.get(key).clone())
+                ep.steps.append(step)
+                success = bool(out.get(SUCCESS_KEY, torch.zeros(1, dtype=torch.bool)).any())
+                if success and ep.success_at is None:
+                    ep.success_at = t
+                done = bool(out.get("done").any())
+                cut = (ep.success_at is not None and t - ep.success_at >= stop_after_success) or t + 1 >= max_steps
+                if done or cut:
+                    ended[w] = True
+                    solved = ep.success_at is not None
+                    report.attempts += 1
+                    report.successes += int(solved)
+                    if not solved:
+                        report.failed_seeds.append(ep.seed)
+                    need = store.num_episodes < num_episodes
+                    if need and (solved or keep_failed):
+                        episode = torch.stack(ep.steps)
+                        if cut and not done:
+                            episode["done"][-1] = True
+                            if "truncated" in episode.keys():
+                                episode["truncated"][-1] = True
+                        store.add_episode(episode, seed=ep.seed, success=solved,
+                                          info={"success_step": ep.success_at})
+                        report.kept += 1
+                        if bar is not None:
+                            bar.update(1)
+                    elif need:
+                        store.record_attempt(seed=ep.seed, success=solved, length=len(ep.steps), reason="failed")
+            if bar is not None:
+                elapsed = time.perf_counter() - started
+                bar.set_postfix(steps_s=f"{report.steps / max(elapsed, 1e-9):.0f}",
+                                ok=f"{report.successes}/{report.attempts}", refresh=False)
+            if store.num_episodes >= num_episodes:
+                break
+            if report.attempts >= max_attempts:
+                report.finished = False
+                break
+            td = step_mdp(td, exclude_action=False)
+            if ended.any():
+                td.set("_reset", ended.unsqueeze(-1))
+                td = env.reset(td)
+                for w in ended.nonzero().squeeze(-1).tolist():
+                    current[w] = _Episode(int(td[SEED_KEY][w]), action_noise)
+    finally:
+        if bar is not None:
+            bar.close()
+        env.close(raise_if_closed=False)
+        report.seconds = time.perf_counter() - started
+        if store is not None:
+            report.episodes_in_store = store.num_episodes
+            store.close()
+    return report
