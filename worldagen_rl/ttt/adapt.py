@@ -1,0 +1,189 @@
+"""Stage 2 of test-time training, per scene: explore, cut windows, adapt; and what to measure.
+
+:func:`adapt` wires the pieces: a TorchRL ``Trainer`` whose data source is
+the exploration collector, with a :class:`~worldagen_rl.ttt.hook.TTTHook`
+that turns the collected batch into no-language unit windows and restricts
+the optimiser step to ``loss_obs`` and to the trainable set (the active LoRA
+adapter, or every backbone weight with ``mode="full"``).
+
+:class:`WeightSnapshot` keeps an exact copy of the backbone so that a scene
+adapted by full fine-tuning can be undone bit for bit before the next one
+(a LoRA scene is undone by removing its adapter).
+
+:func:`observation_loss` is the world model's loss (``loss_obs``) on a set
+of windows, with no gradient: the held-out figure reported before and after
+adaptation.
+
+Examples:
+    >>> import torch
+    >>> lin = torch.nn.Linear(2, 2)
+    >>> snap = WeightSnapshot(lin)
+    >>> with torch.no_grad():
+    ...     _ = lin.weight.add_(1.0)
+    >>> snap.restore(); snap.matches()
+    True
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+
+from worldagen_rl.ttt.adapters import AdapterManager
+from worldagen_rl.ttt.hook import TTTHook
+
+__all__ = ["AdaptationReport", "WeightSnapshot", "adapt", "observation_loss"]
+
+
+@dataclass
+class AdaptationReport:
+    """What one scene's adaptation did.
+
+    Attributes:
+        mode: ``"lora"`` or ``"full"``.
+        windows: unit windows the optimiser saw (every step saw all of them).
+        steps: optimiser steps.
+        loss_obs: ``loss_obs`` at each step (before that step's update).
+        grad_norm: gradient norm at each step, before clipping.
+        trainable: number of trained parameters (scalars).
+        explore_s: wall seconds of exploration and window cutting.
+        adapt_s: wall seconds of the optimiser steps.
+    """
+
+    mode: str
+    windows: int
+    steps: int
+    loss_obs: list[float] = field(default_factory=list)
+    grad_norm: list[float] = field(default_factory=list)
+    trainable: int = 0
+    explore_s: float = 0.0
+    adapt_s: float = 0.0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class WeightSnapshot:
+    """An exact copy of a module's parameters and buffers, to put back later.
+
+    Args:
+        module: the module (the backbone, for full fine-tuning).
+
+    Examples:
+        See the module docstring.
+    """
+
+    def __init__(self, module: nn.Module) -> None:
+        self.module = module
+        self.state = {k: v.detach().clone() for k, v in module.state_dict().items()}
+
+    def restore(self) -> None:
+        """Copy the saved values back in place (the tensors the model holds are kept)."""
+        current = self.module.state_dict()
+        if set(current) != set(self.state):
+            extra = sorted(set(current) ^ set(self.state))
+            raise RuntimeError(f"WeightSnapshot: the module's entries changed since the snapshot ({extra[0]})")
+        with torch.no_grad():
+            for key, value in current.items():
+                value.copy_(self.state[key])
+
+    def matches(self) -> bool:
+        """True when the module's values equal the snapshot bit for bit."""
+        current = self.module.state_dict()
+        return set(current) == set(self.state) and all(torch.equal(current[k], v) for k, v in self.state.items())
+
+
+def observation_loss(loss_module, windows: TensorDictBase, *, batch_size: int = 64, key: str = "loss_obs") -> float:
+    """Mean ``loss_obs`` over ``windows`` (in batches, without gradients, model in eval mode).
+
+    Args:
+        loss_module: returns ``key`` for a batch of windows.
+        windows: unit windows ``[W, N]``.
+
+    Keyword Args:
+        batch_size: windows per forward pass. Defaults to ``64``.
+        key: the loss entry. Defaults to ``"loss_obs"``.
+
+    Returns:
+        the window-weighted mean of the per-batch losses.
+    """
+    if windows.shape[0] == 0:
+        raise ValueError("observation_loss: no windows")
+    was_training = loss_module.training
+    loss_module.eval()
+    total, count = 0.0, 0
+    try:
+        with torch.no_grad():
+            for start in range(0, windows.shape[0], batch_size):
+                batch = windows[start : start + batch_size].clone()
+                out = loss_module(batch)
+                if key not in out.keys():
+                    raise KeyError(f"observation_loss: the loss module returned no {key!r}; it returned {sorted(out.keys())}")
+                total += float(out.get(key)) * batch.shape[0]
+                count += batch.shape[0]
+    finally:
+        loss_module.train(was_training)
+    return total / count
+
+
+def adapt(
+    model: nn.Module,
+    loss_module,
+    collector,
+    windows,
+    *,
+    total_frames: int,
+    mode: str = "lora",
+    adapters: AdapterManager | None = None,
+    steps: int = 1,
+    lr: float = 5e-4,
+    weight_decay: float = 0.01,
+    clip_grad: float = 0.1,
+    logger=None,
+) -> tuple[AdaptationReport, TTTHook]:
+    """Explore with ``collector`` and adapt ``model`` on the windows cut from it.
+
+    Args:
+        model: the network (``WorldAgen``).
+        loss_module: returns ``loss_obs`` (``WorldAgenLoss`` over ``model``).
+        collector: the exploration collector (one batch of ``total_frames``).
+        windows: collected steps -> unit windows
+            (:class:`~worldagen_rl.ttt.explore.ExplorationWindows`).
+
+    Keyword Args:
+        total_frames: frames the collector yields.
+        mode: ``"lora"`` (the active adapter of ``adapters`` trains) or
+            ``"full"`` (every backbone weight). Defaults to ``"lora"``.
+        adapters: the adapter manager (``mode="lora"``).
+        steps: optimiser steps over all windows. Defaults to ``1``.
+        lr, weight_decay, clip_grad: AdamW and clipping (DESIGN.md defaults).
+        logger: a TorchRL logger, or ``None``.
+
+    Returns:
+        the report and the hook (its ``last_batch`` holds the windows used).
+    """
+    hook = TTTHook(model, mode=mode, adapters=adapters, windows=windows)
+    trainable = sum(p.numel() for p in hook.trainable())
+    trainer = hook.make_trainer(
+        collector, loss_module, total_frames=total_frames, steps=steps, lr=lr, weight_decay=weight_decay,
+        clip_grad=clip_grad, logger=logger,
+    )
+    try:
+        trainer.train()
+    finally:
+        hook.teardown()
+    history = hook.stepper.history
+    report = AdaptationReport(
+        mode=mode,
+        windows=int(hook.last_batch.shape[0]) if hook.last_batch is not None else 0,
+        steps=len(history),
+        loss_obs=[h["loss"] for h in history],
+        grad_norm=[h["grad_norm"] for h in history],
+        trainable=trainable,
+        explore_s=hook.timings["explore_s"],
+        adapt_s=hook.timings["adapt_s"],
+    )
+    return report, hook
