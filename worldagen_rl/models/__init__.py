@@ -1,1 +1,35 @@
-"""models."""
+"""The WorldAgen model: config, encoders, mask, backbone, heads, actor.
+
+Examples:
+    >>> from worldagen_rl.models import WorldAgen, tiny
+    >>> model = WorldAgen(tiny(depth=1))
+    >>> model.config.tokens_per_unit
+    28
+"""
+
+from worldagen_rl.models.config import PRESETS, WorldAgenConfig, paper, preset, tiny
+from worldagen_rl.models.mask import Token, UnitLayout, attention_mask, batch_mask
+from worldagen_rl.models.text import (
+    CLIPTextEncoder,
+    LearnedTextEncoder,
+    MiniLMTextEncoder,
+    make_text_encoder,
+)
+from worldagen_rl.models.worldagen import WorldAgen
+
+__all__ = [
+    "CLIPTextEncoder",
+    "LearnedTextEncoder",
+    "MiniLMTextEncoder",
+    "PRESETS",
+    "Token",
+    "UnitLayout",
+    "WorldAgen",
+    "WorldAgenConfig",
+    "attention_mask",
+    "batch_mask",
+    "make_text_encoder",
+    "paper",
+    "preset",
+    "tiny",
+]

@@ -1,1 +1,5 @@
-"""objectives."""
+"""Objectives: :class:`WorldAgenLoss`."""
+
+from worldagen_rl.objectives.loss import WorldAgenLoss
+
+__all__ = ["WorldAgenLoss"]

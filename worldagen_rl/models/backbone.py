@@ -1,0 +1,162 @@
+"""The backbone: transformers' Qwen3 or GPT-2 decoder blocks run under a custom mask.
+
+The blocks come from ``Qwen3Model`` / ``GPT2Model`` built from a config
+(random init) or loaded from a local folder, so their module names are the
+ones peft's LoRA targets (``q_proj`` ... ``down_proj`` for Qwen3). We call
+the blocks ourselves rather than the models' ``forward``: the token
+embeddings are ours (``inputs_embeds`` only), the 4-d boolean mask
+``[B, 1, Lq, Lk]`` (True = attend) goes to SDPA as it is, and a
+:class:`KVRecorder` stands in for transformers' cache so that the acting
+cache can keep, drop and regroup the keys/values of single tokens.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+__all__ = ["Backbone", "KVRecorder"]
+
+
+class KVRecorder:
+    """A minimal cache for transformers' attention layers.
+
+    Each layer calls ``update(k, v, layer_idx)``: the recorder keeps the new
+    keys/values (``new[layer_idx]``) and returns them prefixed by the past
+    ones (``past[layer_idx]``), if any. It is duck-typed to what Qwen3's and
+    GPT-2's attention use of a ``Cache``.
+
+    Args:
+        past: per layer ``(keys, values)`` of shape ``[B, kv_heads, Lp, head_dim]``,
+            or ``None`` (nothing cached yet).
+        layers: number of layers.
+
+    Examples:
+        >>> rec = KVRecorder(None, layers=1)
+        >>> k, v = rec.update(torch.zeros(1, 2, 3, 4), torch.zeros(1, 2, 3, 4), 0)
+        >>> k.shape, rec.new[0][0].shape
+        (torch.Size([1, 2, 3, 4]), torch.Size([1, 2, 3, 4]))
+    """
+
+    is_compileable = False
+
+    def __init__(self, past: list[tuple[torch.Tensor, torch.Tensor]] | None, layers: int):
+        self.past = past
+        self.new: list[tuple[torch.Tensor, torch.Tensor] | None] = [None] * layers
+
+    def update(self, key_states, value_states, layer_idx, *args, **kwargs):
+        self.new[layer_idx] = (key_states, value_states)
+        if self.past is None:
+            return key_states, value_states
+        pk, pv = self.past[layer_idx]
+        return torch.cat([pk, key_states], dim=-2), torch.cat([pv, value_states], dim=-2)
+
+    def get_seq_length(self, layer_idx: int = 0) -> int:
+        return 0 if self.past is None else self.past[layer_idx][0].shape[-2]
+
+
+class Backbone(nn.Module):
+    """Decoder blocks over token embeddings with an explicit mask and positions.
+
+    Args:
+        config: a :class:`~worldagen_rl.models.config.WorldAgenConfig`
+            (``backbone``, ``depth``, ``width``, ``heads``, ``kv_heads``,
+            ``head_dim``, ``mlp_width``, ``backbone_path``, ``dropout``).
+        max_positions: the most positions a context uses (GPT-2's learned
+            position table size).
+
+    Examples:
+        >>> from worldagen_rl.models.config import tiny
+        >>> bb = Backbone(tiny(depth=1), max_positions=8)
+        >>> h = torch.zeros(2, 8, 128)
+        >>> mask = torch.ones(2, 1, 8, 8, dtype=torch.bool)
+        >>> pos = torch.arange(8).expand(2, 8)
+        >>> bb(h, mask, pos).shape
+        torch.Size([2, 8, 128])
+    """
+
+    def __init__(self, config, max_positions: int):
+        super().__init__()
+        self.kind = config.backbone
+        self.depth = config.depth
+        if self.kind == "qwen3":
+            from transformers import Qwen3Config, Qwen3Model
+
+            hf = Qwen3Config(
+                vocab_size=1, hidden_size=config.width, intermediate_size=config.mlp_width,
+                num_hidden_layers=config.depth, num_attention_heads=config.heads,
+                num_key_value_heads=config.kv_heads, head_dim=config.head_dim,
+                max_position_embeddings=max(max_positions, 32), attention_dropout=config.dropout,
+                use_cache=False, tie_word_embeddings=False,
+            )
+            cls = Qwen3Model
+        else:
+            from transformers import GPT2Config, GPT2Model
+
+            hf = GPT2Config(
+                vocab_size=1, n_embd=config.width, n_layer=config.depth, n_head=config.heads,
+                n_inner=config.mlp_width, n_positions=max_positions, attn_pdrop=config.dropout,
+                resid_pdrop=0.0, embd_pdrop=0.0, use_cache=False, bos_token_id=None, eos_token_id=None,
+            )
+            cls = GPT2Model
+        hf._attn_implementation = "sdpa"
+        if config.backbone_path is not None:
+            self.model = cls.from_pretrained(config.backbone_path, local_files_only=True, attn_implementation="sdpa")
+            self._check_pretrained(config, max_positions)
+        else:
+            self.model = cls(hf)
+        # token embeddings are ours: the vocabulary table is never used
+        if self.kind == "qwen3":
+            self.model.embed_tokens = None
+        else:
+            self.model.wte = None
+
+    def _check_pretrained(self, config, max_positions: int) -> None:
+        hf = self.model.config
+        got = hf.hidden_size if self.kind == "qwen3" else hf.n_embd
+        layers = hf.num_hidden_layers if self.kind == "qwen3" else hf.n_layer
+        if got != config.width or layers != config.depth:
+            raise ValueError(
+                f"backbone_path {config.backbone_path}: width {got}, depth {layers} do not match "
+                f"the config's width {config.width}, depth {config.depth}"
+            )
+        if self.kind == "gpt2" and hf.n_positions < max_positions:
+            raise ValueError(f"backbone_path: GPT-2 has {hf.n_positions} positions, the context needs {max_positions}")
+
+    @property
+    def blocks(self) -> nn.ModuleList:
+        """The decoder blocks (``layers`` for Qwen3, ``h`` for GPT-2)."""
+        return self.model.layers if self.kind == "qwen3" else self.model.h
+
+    def forward(
+        self,
+        hidden: torch.Tensor,
+        mask: torch.Tensor,
+        positions: torch.Tensor,
+        cache: KVRecorder | None = None,
+    ) -> torch.Tensor:
+        """Run every block.
+
+        Args:
+            hidden: ``[B, Lq, width]`` token embeddings.
+            mask: bool ``[B, 1, Lq, Lp + Lq]`` (True = attend), ``Lp`` the cached length.
+            positions: int64 ``[B, Lq]`` position of every query token.
+            cache: past keys/values to prepend, and where new ones are recorded.
+
+        Returns:
+            ``[B, Lq, width]`` after the final norm.
+        """
+        if self.kind == "qwen3":
+            pos_emb = self.model.rotary_emb(hidden, positions)
+            for block in self.model.layers:
+                hidden = block(
+                    hidden, attention_mask=mask, position_ids=positions, cache=cache,
+                    use_cache=cache is not None, position_embeddings=pos_emb,
+                )
+            return self.model.norm(hidden)
+        hidden = hidden + self.model.wpe(positions)
+        for block in self.model.h:
+            hidden = block(hidden, cache=cache, attention_mask=mask, use_cache=cache is not None)
+            if isinstance(hidden, tuple):
+                hidden = hidden[0]
+        return self.model.ln_f(hidden)

@@ -1,0 +1,377 @@
+"""WorldAgen: one Transformer, an agent head and a world-model head, over trajectory units.
+
+Read top to bottom: the inputs are checked (:meth:`WorldAgen.read`), every
+unit becomes ``G, S_i, A_i, O_i, O_p, A_p`` tokens (:meth:`WorldAgen.embed`),
+the backbone runs under the mixed unidirectional mask
+(:mod:`worldagen_rl.models.mask`), and the A_p / O_p outputs go to the heads.
+
+Inputs (``[*B, N]`` units, as ``worldagen_rl.keys`` lays them out)::
+
+    unit/observation/<camera>   uint8 [*B, N, n, 3, H, W]
+    unit/observation/state      float [*B, N, n, S]
+    unit/action                 float [*B, N, m, A]   (zeros where acting)
+    unit/instruction_embedding  float [*B, N, E]
+    unit/action_is_pad          bool  [*B, N, m]      optional
+    unit/is_first               bool  [*B, N]         optional: no reading across an episode start
+    unit/is_pad                 bool  [*B, N]         optional: empty history slots
+
+Outputs::
+
+    unit/pred/action            float [*B, N, m, A]   arm tanh; gripper 2*sigmoid(logit)-1
+    unit/pred/gripper_logit     float [*B, N, m]
+    unit/pred/<camera>          float [*B, N, n, P, p*p*3]   (world_model=True)
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+
+from worldagen_rl.keys import unit_key
+from worldagen_rl.models.backbone import Backbone, KVRecorder
+from worldagen_rl.models.config import WorldAgenConfig
+from worldagen_rl.models.encoders import ArmGripperEncoder, ImageEncoder
+from worldagen_rl.models.heads import ActionHead, WorldHead
+from worldagen_rl.models.mask import Token, UnitLayout, batch_mask
+
+__all__ = ["WorldAgen", "unit_positions"]
+
+OBS = "observation"
+PRED = "pred"
+
+
+def unit_positions(is_pad: torch.Tensor | None, is_first: torch.Tensor | None, batch: int, units: int, device=None):
+    """Index of every unit among the real (not padded) units of its episode segment, ``[B, N]``.
+
+    A token's position is ``unit_position * tokens_per_unit + its offset in the
+    unit``, so padded history slots and a window's start do not shift it, and
+    the acting cache and the full forward give every token the same position.
+
+    Examples:
+        >>> unit_positions(torch.tensor([[True, False, False]]), None, 1, 3).tolist()
+        [[0, 0, 1]]
+        >>> unit_positions(None, torch.tensor([[False, True, False]]), 1, 3).tolist()
+        [[0, 0, 1]]
+    """
+    real = torch.ones(batch, units, dtype=torch.long, device=device)
+    if is_pad is not None:
+        real = (~is_pad.reshape(batch, units)).long()
+    before = torch.cumsum(real, dim=1) - real
+    if is_first is not None:
+        first = is_first.reshape(batch, units)
+        # real units before the latest episode start at or before each unit
+        start = torch.where(first, before, torch.zeros_like(before))
+        start = torch.cummax(start, dim=1).values
+        before = before - start
+    return before
+
+
+class WorldAgen(TensorDictModuleBase):
+    """The WorldAgen model as a TensorDict module.
+
+    Args:
+        config: the sizes and switches (:class:`~worldagen_rl.models.config.WorldAgenConfig`).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from worldagen_rl.models.config import tiny
+        >>> model = WorldAgen(tiny(depth=1))
+        >>> td = model.dummy_input(batch=2)
+        >>> out = model(td)
+        >>> out["unit", "pred", "action"].shape
+        torch.Size([2, 3, 5, 7])
+        >>> out["unit", "pred", "image"].shape
+        torch.Size([2, 3, 1, 16, 768])
+    """
+
+    def __init__(self, config: WorldAgenConfig):
+        super().__init__()
+        if not isinstance(config, WorldAgenConfig):
+            raise TypeError(f"config must be a WorldAgenConfig, got {type(config).__name__}")
+        self.config = config
+        self.layout = UnitLayout.from_config(config)
+        c, w = config, config.width
+        self.image_encoder = ImageEncoder(c) if c.cameras else None
+        self.state_encoder = ArmGripperEncoder(c.state_dim, w, c.gripper)
+        self.action_encoder = ArmGripperEncoder(c.action_dim, w, c.gripper)
+        self.instruction_proj = nn.Linear(c.instruction_dim, w)
+        self.type_embedding = nn.Parameter(torch.randn(len(Token), w) * 0.02)
+        self.frame_embedding = nn.Parameter(torch.randn(c.n, w) * 0.02)
+        self.action_embedding = nn.Parameter(torch.randn(c.m, w) * 0.02)
+        self.obs_embedding = nn.Parameter(torch.randn(max(c.obs_tokens, 1), w) * 0.02)
+        # placeholders: learned queries initialised at zero + a position embedding per query
+        self.action_query = nn.Parameter(torch.zeros(c.m, w))
+        self.action_query_pos = nn.Parameter(torch.randn(c.m, w) * 0.02)
+        if c.world_model:
+            self.obs_query = nn.Parameter(torch.zeros(c.n * c.obs_tokens, w))
+            self.obs_query_pos = nn.Parameter(torch.randn(c.n * c.obs_tokens, w) * 0.02)
+        self.backbone = Backbone(c, max_positions=c.units * self.layout.size)
+        self.action_head = ActionHead(w, c.arm_dim, c.gripper)
+        self.world_head = WorldHead(c) if c.world_model else None
+        self.in_keys = self.input_keys(optional=False)
+        self.out_keys = self.output_keys()
+
+    # -- keys ----------------------------------------------------------------
+    def input_keys(self, optional: bool = True) -> list:
+        """The keys the model reads (with the optional pad / start flags when ``optional``)."""
+        keys = [unit_key(OBS, cam) for cam in self.config.cameras]
+        keys += [unit_key(OBS, "state"), unit_key("action"), unit_key("instruction_embedding")]
+        if optional:
+            keys += [unit_key("action_is_pad"), unit_key("is_first"), unit_key("is_pad")]
+        return keys
+
+    def output_keys(self) -> list:
+        """The keys the model writes."""
+        keys = [unit_key(PRED, "action")]
+        if self.config.gripper:
+            keys.append(unit_key(PRED, "gripper_logit"))
+        if self.config.world_model:
+            keys += [unit_key(PRED, cam) for cam in self.config.cameras]
+        return keys
+
+    def _expected(self) -> dict:
+        c = self.config
+        spec = {unit_key(OBS, cam): ((c.n, 3, c.image_size, c.image_size), "uint8") for cam in c.cameras}
+        spec[unit_key(OBS, "state")] = ((c.n, c.state_dim), "float")
+        spec[unit_key("action")] = ((c.m, c.action_dim), "float")
+        spec[unit_key("instruction_embedding")] = ((c.instruction_dim,), "float")
+        spec[unit_key("action_is_pad")] = ((c.m,), "bool")
+        spec[unit_key("is_first")] = ((), "bool")
+        spec[unit_key("is_pad")] = ((), "bool")
+        return spec
+
+    # -- reading -------------------------------------------------------------
+    def read(self, tensordict: TensorDictBase) -> dict:
+        """Check and gather the inputs, ``*B`` flattened to one batch dim.
+
+        Returns:
+            a dict with ``images`` ({camera: [B, N, n, 3, H, W]}), ``state``,
+            ``action``, ``instruction``, the optional ``action_is_pad``,
+            ``is_first``, ``is_pad`` (or ``None``), and ``lead`` (the ``*B`` shape).
+
+        Raises:
+            KeyError: a required key is missing (the key is named).
+            ValueError: a wrong shape or dtype (the key, expected and actual
+                shape and dtype are named).
+        """
+        spec = self._expected()
+        lead = None
+        values = {}
+        for key, (suffix, kind) in spec.items():
+            optional = key[-1] in ("action_is_pad", "is_first", "is_pad")
+            value = tensordict.get(key, None)
+            if value is None:
+                if optional:
+                    values[key] = None
+                    continue
+                raise KeyError(f"WorldAgen: missing input {key}; it reads {self.input_keys(optional=False)}")
+            if not isinstance(value, torch.Tensor):
+                raise ValueError(f"WorldAgen input {key}: expected a tensor, got {type(value).__name__}")
+            ok_dtype = {
+                "uint8": value.dtype == torch.uint8,
+                "float": value.dtype.is_floating_point,
+                "bool": value.dtype == torch.bool,
+            }[kind]
+            nd = len(suffix)
+            shape = tuple(value.shape)
+            this_lead = shape[: len(shape) - nd] if nd else shape
+            ok_shape = len(shape) >= nd + 2 and shape[len(shape) - nd :] == suffix
+            if ok_shape and lead is not None:
+                ok_shape = this_lead == lead
+            if not (ok_dtype and ok_shape):
+                expect_lead = "*B, N" if lead is None else ", ".join(map(str, lead))
+                expected = f"[{expect_lead}{', ' if suffix else ''}{', '.join(map(str, suffix))}]"
+                raise ValueError(
+                    f"WorldAgen input {key}: expected shape {expected} ({kind}), "
+                    f"got {list(shape)} ({str(value.dtype).replace('torch.', '')})"
+                )
+            lead = this_lead if lead is None else lead
+            values[key] = value
+        *batch, units = lead
+        if units > self.config.units:
+            raise ValueError(
+                f"WorldAgen: {units} units in the input, the config allows at most units={self.config.units}"
+            )
+        b = 1
+        for d in batch:
+            b *= d
+
+        def flat(v):
+            return None if v is None else v.reshape(b, units, *v.shape[len(lead) :])
+
+        c = self.config
+        return dict(
+            lead=tuple(batch),
+            images={cam: flat(values[unit_key(OBS, cam)]) for cam in c.cameras},
+            state=flat(values[unit_key(OBS, "state")]).float(),
+            action=flat(values[unit_key("action")]).float(),
+            instruction=flat(values[unit_key("instruction_embedding")]).float(),
+            action_is_pad=flat(values[unit_key("action_is_pad")]),
+            is_first=flat(values[unit_key("is_first")]),
+            is_pad=flat(values[unit_key("is_pad")]),
+        )
+
+    # -- tokens --------------------------------------------------------------
+    def embed_instruction(self, instruction: torch.Tensor) -> torch.Tensor:
+        """``[B, N, E]`` -> G tokens ``[B, N, 1, w]``."""
+        return (self.instruction_proj(instruction) + self.type_embedding[Token.G]).unsqueeze(2)
+
+    def embed_state(self, state: torch.Tensor) -> torch.Tensor:
+        """``[B, N, n, S]`` -> S tokens ``[B, N, n, w]``."""
+        return self.state_encoder(state) + self.frame_embedding + self.type_embedding[Token.S]
+
+    def embed_action(self, action: torch.Tensor) -> torch.Tensor:
+        """``[B, N, m, A]`` -> A tokens ``[B, N, m, w]``."""
+        return self.action_encoder(action) + self.action_embedding + self.type_embedding[Token.A]
+
+    def embed_observation(self, images: dict) -> torch.Tensor:
+        """``{camera: uint8 [B, N, n, 3, H, W]}`` -> O tokens ``[B, N, n*C*R, w]`` (frame-major)."""
+        first = next(iter(images.values()))
+        b, units, n = first.shape[:3]
+        flat = {cam: img.reshape(b * units * n, *img.shape[3:]) for cam, img in images.items()}
+        tokens = self.image_encoder(flat).reshape(b, units, n, self.config.obs_tokens, -1)
+        tokens = tokens + self.obs_embedding + self.frame_embedding[:, None] + self.type_embedding[Token.O]
+        return tokens.reshape(b, units, n * self.config.obs_tokens, -1)
+
+    def obs_queries(self, b: int, units: int) -> torch.Tensor:
+        """O_p tokens ``[B, N, n*C*R, w]``."""
+        q = self.obs_query + self.obs_query_pos + self.type_embedding[Token.OP]
+        return q.expand(b, units, -1, -1)
+
+    def action_queries(self, b: int, units: int) -> torch.Tensor:
+        """A_p tokens ``[B, N, m, w]``."""
+        q = self.action_query + self.action_query_pos + self.type_embedding[Token.AP]
+        return q.expand(b, units, -1, -1)
+
+    def embed(self, x: dict, parts: tuple[Token, ...] | None = None) -> torch.Tensor:
+        """Tokens of every unit in layout order, ``[B, N, T, w]``.
+
+        Args:
+            x: the output of :meth:`read` (or the same fields).
+            parts: the token types to build (layout order kept); all by default.
+        """
+        b, units = x["state"].shape[:2]
+        parts = tuple(t for t, _ in self.layout.counts()) if parts is None else parts
+        build = {
+            Token.G: lambda: self.embed_instruction(x["instruction"]),
+            Token.S: lambda: self.embed_state(x["state"]),
+            Token.A: lambda: self.embed_action(x["action"]),
+            Token.O: lambda: self.embed_observation(x["images"]),
+            Token.OP: lambda: self.obs_queries(b, units),
+            Token.AP: lambda: self.action_queries(b, units),
+        }
+        return torch.cat([build[t]() for t, _ in self.layout.counts() if t in parts], dim=2)
+
+    def positions(self, x: dict) -> torch.Tensor:
+        """Position of every token, ``[B, N * T]``."""
+        b, units = x["state"].shape[:2]
+        unit_pos = unit_positions(x["is_pad"], x["is_first"], b, units, x["state"].device)
+        offsets = torch.arange(self.layout.size, device=unit_pos.device)
+        return (unit_pos[:, :, None] * self.layout.size + offsets).reshape(b, -1)
+
+    # -- heads ---------------------------------------------------------------
+    def decode_actions(self, tokens: torch.Tensor) -> dict:
+        """A_p outputs ``[..., m, w]`` -> ``action`` ``[..., m, A]`` and ``gripper_logit``."""
+        arm, logit = self.action_head(tokens)
+        if logit is None:
+            return {"action": arm}
+        return {"action": torch.cat([arm, torch.tanh(logit / 2).unsqueeze(-1)], -1), "gripper_logit": logit}
+
+    def decode_observations(self, tokens: torch.Tensor) -> dict:
+        """O_p outputs ``[B, N, n*C*R, w]`` -> ``{camera: [B, N, n, P, p*p*3]}``."""
+        c = self.config
+        b, units = tokens.shape[:2]
+        x = tokens.reshape(b * units * c.n, len(c.cameras), c.resampler_tokens, -1)
+        patches = self.world_head(x).reshape(b, units, c.n, len(c.cameras), c.patches, c.patch_dim)
+        return {cam: patches[:, :, :, i] for i, cam in enumerate(c.cameras)}
+
+    # -- forward -------------------------------------------------------------
+    def run(self, x: dict, cache: KVRecorder | None = None) -> dict:
+        """The full (uncached) forward on gathered inputs; returns prediction tensors ``[B, N, ...]``."""
+        b, units = x["state"].shape[:2]
+        tokens = self.embed(x).reshape(b, units * self.layout.size, -1)
+        mask = batch_mask(
+            self.layout, units, mode=self.config.mask, is_pad=x["is_pad"],
+            action_is_pad=x["action_is_pad"], is_first=x["is_first"],
+        )
+        if mask.shape[0] != b:
+            mask = mask.expand(b, -1, -1, -1)
+        hidden = self.backbone(tokens, mask, self.positions(x), cache=cache)
+        hidden = hidden.reshape(b, units, self.layout.size, -1)
+        out = self.decode_actions(hidden[:, :, self.layout.slice(Token.AP)])
+        if self.config.world_model:
+            out.update(self.decode_observations(hidden[:, :, self.layout.slice(Token.OP)]))
+        return out
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        x = self.read(tensordict)
+        out = self.run(x)
+        units = x["state"].shape[1]
+        for name, value in out.items():
+            tensordict.set(unit_key(PRED, name), value.reshape(*x["lead"], units, *value.shape[2:]))
+        return tensordict
+
+    # -- helpers -------------------------------------------------------------
+    def dummy_input(self, batch: int = 2, units: int | None = None, seed: int = 0) -> TensorDictBase:
+        """Random inputs of the right keys, shapes and dtypes (tests, benchmarks, doctests)."""
+        from tensordict import TensorDict
+
+        c = self.config
+        units = c.units if units is None else units
+        g = torch.Generator().manual_seed(seed)
+        data = {
+            OBS: {
+                cam: torch.randint(0, 256, (batch, units, c.n, 3, c.image_size, c.image_size), generator=g, dtype=torch.uint8)
+                for cam in c.cameras
+            },
+            "action": torch.rand(batch, units, c.m, c.action_dim, generator=g) * 2 - 1,
+            "action_is_pad": torch.zeros(batch, units, c.m, dtype=torch.bool),
+            "instruction_embedding": torch.randn(batch, units, c.instruction_dim, generator=g),
+            "is_first": torch.zeros(batch, units, dtype=torch.bool),
+            "target": {
+                cam: torch.randint(0, 256, (batch, units, c.n, 3, c.image_size, c.image_size), generator=g, dtype=torch.uint8)
+                for cam in c.cameras
+            },
+            "target_is_pad": torch.zeros(batch, units, dtype=torch.bool),
+        }
+        data[OBS]["state"] = torch.randn(batch, units, c.n, c.state_dim, generator=g)
+        return TensorDict({"unit": TensorDict(data, batch_size=[batch, units])}, batch_size=[batch])
+
+    def actor(self, **kwargs):
+        """The acting policy: a :class:`~worldagen_rl.models.actor.WorldAgenActor` over this model.
+
+        Keyword arguments go to :class:`~worldagen_rl.models.actor.WorldAgenActor`.
+        """
+        from worldagen_rl.models.actor import WorldAgenActor
+
+        return WorldAgenActor(self, **kwargs)
+
+    def num_parameters(self, trainable: bool = False) -> int:
+        """Parameter count (all, or only those with ``requires_grad``)."""
+        return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable)
+
+    # -- checkpoints ---------------------------------------------------------
+    def save(self, folder: str | Path) -> Path:
+        """Write ``model.safetensors`` and ``config.json`` into ``folder``."""
+        from safetensors.torch import save_model
+
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        self.config.save(folder / "config.json")
+        save_model(self, str(folder / "model.safetensors"))
+        return folder
+
+    @classmethod
+    def load(cls, folder: str | Path, map_location: str = "cpu") -> "WorldAgen":
+        """Rebuild a model written by :meth:`save` (weights loaded strictly)."""
+        from safetensors.torch import load_model
+
+        folder = Path(folder)
+        model = cls(WorldAgenConfig.load(folder / "config.json"))
+        load_model(model, str(folder / "model.safetensors"), strict=True, device=map_location)
+        return model
