@@ -15,7 +15,7 @@ name                      value          effect
 ``friction``              (0, 100]       object geoms' sliding friction times the value
 ``damping``               [0, 100]       every hinge / slide joint's damping times the value
 ``light``                 [0, 10]        light (and headlight) diffuse / specular times the value
-``light_dir``             [0, 90]        each light's direction turned by that many degrees
+``light_dir``             [0, 90]        each light's direction tilted by that many degrees
 ``table_color``           [0, 1]         table (bins) colour blended towards a random colour
 ``object_color``          [0, 1]         object colours blended towards random colours
 ``camera_pos``            [0, 0.5]       world-fixed cameras moved by up to that many metres
@@ -204,9 +204,11 @@ class ShiftUndo:
 
 
 # ----------------------------------------------------------------- shifts
-def _random_rotation(rng: np.random.Generator, degrees: float) -> np.ndarray:
-    """A rotation matrix by exactly ``degrees`` about a random axis."""
+def _random_rotation(rng: np.random.Generator, degrees: float, normal_to: np.ndarray | None = None) -> np.ndarray:
+    """A rotation matrix by exactly ``degrees`` about a random axis (perpendicular to ``normal_to`` if given)."""
     axis = rng.normal(size=3)
+    if normal_to is not None:
+        axis = np.cross(normal_to, axis)
     axis /= np.linalg.norm(axis)
     angle = math.radians(degrees)
     quat = np.concatenate([[math.cos(angle / 2)], math.sin(angle / 2) * axis])
@@ -391,7 +393,7 @@ class LightShift(Shift):
 
 @dataclass(frozen=True)
 class LightDirShift(Shift):
-    """Each light's direction turned by the value in degrees, about a random axis.
+    """Each light's direction tilted by the value in degrees, towards a random side.
 
     Examples:
         >>> LightDirShift(30.0).identity
@@ -406,7 +408,8 @@ class LightDirShift(Shift):
     def apply_value(self, model, value, rng, targets) -> None:
         self._require(range(model.nlight), "lights")
         for light in range(model.nlight):
-            turned = _random_rotation(rng, value) @ model.light_dir[light]
+            direction = np.array(model.light_dir[light])
+            turned = _random_rotation(rng, value, normal_to=direction) @ direction
             model.light_dir[light] = turned / np.linalg.norm(turned)
 
 
