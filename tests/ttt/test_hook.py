@@ -3,41 +3,28 @@ import math
 import pytest
 import torch
 from tensordict import NonTensorData
-from torchrl.objectives import LossModule
 
 from worldagen_rl.keys import INSTRUCTION_KEY, NO_LANGUAGE, UNIT
 from worldagen_rl.models.config import tiny
 from worldagen_rl.models.worldagen import WorldAgen
+from worldagen_rl.objectives.loss import WorldAgenLoss
 from worldagen_rl.ttt.adapt import WeightSnapshot, observation_loss
 from worldagen_rl.ttt.adapters import AdapterManager
 from worldagen_rl.ttt.hook import TTTHook, check_no_language, ttt_optimizer
 
 
-class _Loss(LossModule):
-    """loss_obs (pixel MSE) and loss_arm over a WorldAgen (until WorldAgenLoss is wired in)."""
+class _Loss(WorldAgenLoss):
+    """WorldAgenLoss; with ``nan_arm`` its loss_arm is NaN (so any step that used it would poison the weights)."""
 
     def __init__(self, model, nan_arm=False):
-        super().__init__()
-        self.model = model
+        super().__init__(model)
         self.nan_arm = nan_arm
 
     def forward(self, td):
-        from tensordict import TensorDict
-
-        out = self.model(td)
-        c = self.model.config
-        p = c.patch_size
-        losses = {}
-        obs = 0.0
-        for cam in c.cameras:
-            tgt = out[UNIT, "target", cam].float() / 255
-            *lead, C, H, W = tgt.shape
-            tgt = tgt.reshape(-1, C, H // p, p, W // p, p).permute(0, 2, 4, 3, 5, 1).reshape(*lead, -1, p * p * C)
-            obs = obs + (out[UNIT, "pred", cam] - tgt).pow(2).mean()
-        losses["loss_obs"] = obs
-        arm = (out[UNIT, "pred", "action"] - out[UNIT, "action"]).pow(2).mean()
-        losses["loss_arm"] = arm * float("nan") if self.nan_arm else arm
-        return TensorDict(losses, batch_size=[])
+        out = super().forward(td)
+        if self.nan_arm:
+            out["loss_arm"] = out["loss_arm"] * float("nan")
+        return out
 
 
 def _model(seed=0):
