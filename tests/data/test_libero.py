@@ -82,9 +82,10 @@ def test_every_array_lands_under_its_key(tmp_path):
         state = ep["observation", "state"]
         assert state.dtype == torch.float32 and state.shape == (len(src["actions"]), 7)
         np.testing.assert_allclose(state[:, :6].numpy(), src["obs/ee_states"], rtol=1e-6)
+        # gripper from the finger opening (0 .. 0.08 m): +1 closed, -1 open, as the gripper action
         width = src["obs/gripper_states"][:, 0] - src["obs/gripper_states"][:, 1]
-        np.testing.assert_allclose(state[:, 6].numpy(), width, rtol=1e-6)
-        assert (state[:, 6] >= 0).all()
+        np.testing.assert_allclose(state[:, 6].numpy(), 1 - 2 * width / 0.08, rtol=1e-5, atol=1e-6)
+        assert ((state[:, 6] >= -1) & (state[:, 6] <= 1)).all()
         assert ep["action"].dtype == torch.float32
         np.testing.assert_allclose(ep["action"].numpy(), src["actions"], rtol=1e-6)
         assert ep["language_instruction"] == [INSTRUCTION] * len(src["actions"])

@@ -13,9 +13,13 @@ LIBERO ships one HDF5 file per task (``<task>_demo.hdf5``), written by its
     data/demo_k/obs/joint_states          [T, 7]
     data/demo_k/rewards, dones            [T]     (optional here)
 
-The state is mapped to our 7 (:func:`libero_state`): ``ee_states`` (6) and the
-finger opening width ``gripper_states[:, 0] - gripper_states[:, 1]`` in metres
-(the Panda's left finger joint is positive, its right one negative).
+The state is mapped to our 7 (:func:`libero_state`): ``ee_states`` (6) and a
+gripper value from the finger opening ``w = gripper_states[:, 0] -
+gripper_states[:, 1]`` (the Panda's left finger joint is positive, its right
+one negative; ``w`` runs from 0 to 0.08 m): ``clip(1 - 2 w / 0.08, -1, 1)``,
++1 fully closed and -1 fully open, the convention of
+:class:`~worldagen_rl.envs.robosuite_env.RobosuiteEnv` and of the gripper
+action.
 
 Frames are turned right way up: LIBERO's renders use the OpenGL convention
 (first row at the bottom), so both H and W are flipped (a 180 degree
@@ -39,7 +43,7 @@ from torchrl.data.vla import RobotDatasetMetadata
 from worldagen_rl.data._canonical import DataFormatError, EpisodeReader, check_array, make_episode
 from worldagen_rl.keys import IMAGE_KEY, WRIST_IMAGE_KEY
 
-__all__ = ["LiberoDemoReader", "instruction_from_filename", "libero_state"]
+__all__ = ["PANDA_FINGER_RANGE", "LiberoDemoReader", "gripper_from_fingers", "instruction_from_filename", "libero_state"]
 
 _SCENE_PREFIX = re.compile(r"^(?:[A-Z0-9]+_)*SCENE\d+_")
 
@@ -64,18 +68,32 @@ def instruction_from_filename(path: str | Path) -> str:
     return stem.replace("_", " ").strip()
 
 
+#: the Panda's finger opening range in metres (two prismatic joints of 0.04 m each)
+PANDA_FINGER_RANGE = 0.08
+
+
+def gripper_from_fingers(gripper_states: np.ndarray) -> np.ndarray:
+    """The gripper value ``[..., 1]`` from the two finger joints ``[..., 2]``: +1 closed, -1 open.
+
+    Examples:
+        >>> gripper_from_fingers(np.array([[0.04, -0.04], [0.0, 0.0], [0.02, -0.02]])).ravel().tolist()
+        [-1.0, 1.0, 0.0]
+    """
+    width = gripper_states[..., 0:1] - gripper_states[..., 1:2]
+    return np.clip(1.0 - 2.0 * width / PANDA_FINGER_RANGE, -1.0, 1.0)
+
+
 def libero_state(ee_states: np.ndarray, gripper_states: np.ndarray) -> np.ndarray:
     """Our 7-d state from LIBERO's ``ee_states`` (6) and ``gripper_states`` (2).
 
-    Returns ``[..., 7]`` float32: eef position (3), axis-angle (3), finger
-    opening width in metres (left finger joint minus right finger joint).
+    Returns ``[..., 7]`` float32: eef position (3), axis-angle (3) as LIBERO
+    recorded them, and :func:`gripper_from_fingers`.
 
     Examples:
-        >>> libero_state(np.zeros((1, 6)), np.array([[0.03, -0.03]]))[0, 6].round(3)
-        0.06
+        >>> libero_state(np.zeros((1, 6)), np.array([[0.04, -0.04]])).tolist()
+        [[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]]
     """
-    width = gripper_states[..., 0:1] - gripper_states[..., 1:2]
-    return np.concatenate([ee_states, width], axis=-1).astype(np.float32)
+    return np.concatenate([ee_states, gripper_from_fingers(gripper_states)], axis=-1).astype(np.float32)
 
 
 def _demo_order(name: str) -> tuple[int, str]:
