@@ -346,6 +346,7 @@ class _PandaPickPlace(_PandaExpert):
         self.yaw = None
         self.hand_offset = np.zeros(3)
         self.current = None
+        self.retreat_z = -math.inf
 
     # -- hooks ---------------------------------------------------------------
     def _object(self, env) -> tuple[np.ndarray, np.ndarray] | None:
@@ -370,7 +371,7 @@ class _PandaPickPlace(_PandaExpert):
         if obj is None:
             self._goto("done")
         if self.phase in ("done", "retreat"):
-            up = np.array([pos[0], pos[1], max(pos[2], self._safe_z(env))])
+            up = np.array([pos[0], pos[1], max(pos[2], self.retreat_z)])
             if self.phase == "retreat" and (self.phase_t > 12 or pos[2] >= up[2] - 0.01):
                 self._goto("approach" if obj is not None else "done")
             return self._pose_action(env, up, self._hold_mat(mat), -1.0, self.speed)
@@ -431,6 +432,7 @@ class _PandaPickPlace(_PandaExpert):
             return self._pose_action(env, target, hold, 1.0, self.speed * 0.6)
         # release
         if self.phase_t >= self.open_steps:
+            self.retreat_z = safe_z
             self._goto("retreat")
         return self._pose_action(env, pos, hold, -1.0, 0.3)
 
@@ -463,6 +465,92 @@ class StackExpert(_PandaPickPlace):
     def _place(self, env) -> np.ndarray:
         b = env.sim.data.body_xpos[env.cubeB_body_id]
         return b + np.array([0.0, 0.0, env.cubeB.size[2] + env.cubeA.size[2] + 0.005])
+
+
+class _BinExpert(_PandaPickPlace):
+    """PickPlace family: carry objects from the left bin into their quadrant of the right bin.
+
+    ``order`` lists the objects to move (robosuite names); each goes to its
+    own quadrant (``env.target_bin_placements``) and is dropped from a few
+    centimetres above the bin floor.
+    """
+
+    order: tuple[str, ...] = ()
+    carry_clearance = 0.0
+    release_height = 0.0
+    wall_margin = 0.03
+
+    def _new_episode(self) -> None:
+        super()._new_episode()
+        self.drop = self._draw(0.015, 0.03, 0.02)
+        self.carry_clearance = self._draw(0.03, 0.05, 0.04)
+        self.placed: set[str] = set()
+
+    def _name(self, env) -> str | None:
+        if self.phase == "retreat" and self.current is not None:
+            env._check_success()  # refreshes env.objects_in_bins
+            if env.objects_in_bins[env.object_to_id[self.current.lower()]]:
+                self.placed.add(self.current)
+        if self.phase == "approach" or self.current is None:
+            env._check_success()
+            todo = [
+                n for n in self.order
+                if n not in self.placed and not env.objects_in_bins[env.object_to_id[n.lower()]]
+            ]
+            self.current = todo[0] if todo else None
+        return self.current
+
+    def _object(self, env):
+        name = self._name(env)
+        if name is None:
+            return None
+        return self._body_pose(env, env.obj_body_id[name])
+
+    def _obj_model(self, env):
+        return env.objects[env.object_to_id[self.current.lower()]]
+
+    def _quadrant(self, env) -> tuple[np.ndarray, np.ndarray]:
+        """Low and high x, y corners of the current object's quadrant (as ``env.not_in_bin`` reads them)."""
+        i = env.object_to_id[self.current.lower()]
+        low = np.array(env.bin2_pos[:2], dtype=np.float64)
+        if i in (0, 2):
+            low[0] -= env.bin_size[0] / 2
+        if i < 2:
+            low[1] -= env.bin_size[1] / 2
+        return low, low + np.asarray(env.bin_size[:2]) / 2
+
+    def _place(self, env) -> np.ndarray:
+        # the quadrant's point nearest the robot, a margin inside its walls:
+        # the far quadrant's centre lies at the edge of the Panda's reach
+        low, high = self._quadrant(env)
+        margin = self._obj_model(env).horizontal_radius + self.wall_margin
+        base = env.sim.data.body_xpos[env.sim.model.body_name2id("robot0_base")][:2]
+        xy = np.clip(base, low + margin, high - margin)
+        z = self._floor_z(env) - self._obj_model(env).bottom_offset[2] + self.drop
+        return np.array([xy[0], xy[1], z])
+
+    def _floor_z(self, env) -> float:
+        return float(env.bin2_pos[2] + 0.02)  # the floor slab is 2 cm thick above bin2_pos
+
+    def _safe_z(self, env) -> float:
+        # the object's bottom passes 4 cm above the bins' walls (6 cm above the floor)
+        bottom = self._floor_z(env) + 0.10 + self.carry_clearance
+        return float(bottom - self._obj_model(env).bottom_offset[2] - self.hand_offset[2])
+
+
+class PickPlaceCanExpert(_BinExpert):
+    """PickPlaceCan: put the can into its quadrant of the right bin.
+
+    Examples:
+        >>> PickPlaceCanExpert(seed=0).order
+        ('Can',)
+    """
+
+    env_name = "robosuite/PickPlaceCan"
+    order = ("Can",)
+
+    def _grasp_yaw(self, env, obj_pos, obj_mat, current: float) -> float:
+        return current if self.yaw is None else self.yaw  # a cylinder: any closing axis
 
 
 # --------------------------------------------------------------------------
@@ -641,7 +729,7 @@ class FetchPickAndPlaceExpert(_FetchExpert):
 
 _EXPERTS: dict[str, type[ScriptedExpert]] = {
     cls.env_name: cls
-    for cls in (LiftExpert, StackExpert, FetchReachExpert, FetchPushExpert, FetchPickAndPlaceExpert)
+    for cls in (LiftExpert, StackExpert, PickPlaceCanExpert, FetchReachExpert, FetchPushExpert, FetchPickAndPlaceExpert)
 }
 
 
