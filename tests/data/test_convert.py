@@ -168,3 +168,43 @@ def test_export_lerobot_reads_back_identically(libero_dir, tmp_path):
     assert again.episode_lengths == store.episode_lengths
     for a, b in zip(again.episodes(), store.episodes()):
         _same(a, b)
+
+
+def test_convert_then_train_one_step_with_the_tiny_preset(tmp_path):
+    """A converted LIBERO store feeds the whole training path: window sampler, units, model, loss, step."""
+    from worldagen_rl.models import WorldAgen, tiny
+    from worldagen_rl.models.text import LearnedTextEncoder
+    from worldagen_rl.objectives.loss import WorldAgenLoss
+    from worldagen_rl.transforms.units import TrajectoryUnits, window_length
+
+    torch.manual_seed(0)
+    src = tmp_path / "libero_goal"
+    src.mkdir()
+    _libero(src / "open_the_middle_drawer_demo.hdf5", [24, 22], "open the middle drawer")
+    _libero(src / "push_the_plate_demo.hdf5", [21], "push the plate to the front of the stove", seed=4)
+    store = convert(src, "libero", tmp_path / "store", progress=False, image_size=64)
+
+    encoder = LearnedTextEncoder(store.instructions)
+    config = tiny(instruction_dim=encoder.dim)
+    n, m, units = config.n, config.m, config.units
+    length = window_length(n, m, units)
+    windows = store.window_buffer(slice_len=length, batch_size=2).sample()
+    batch = TrajectoryUnits(n, m, units)(windows)
+    assert batch.batch_size == (2, units)
+    strings = [s for row in batch["unit", "language_instruction"] for s in row]
+    assert set(strings) <= set(store.instructions)
+    batch["unit", "instruction_embedding"] = encoder(strings).reshape(2, units, -1)
+
+    model = WorldAgen(config)
+    loss = WorldAgenLoss(model)
+    optimizer = torch.optim.AdamW(loss.parameters(), lr=1e-3)
+    before = {k: v.detach().clone() for k, v in model.named_parameters()}
+    out = loss(batch)
+    total = sum(v for k, v in out.items() if k.startswith("loss_"))
+    assert torch.isfinite(total) and {"loss_arm", "loss_gripper", "loss_obs"} <= set(out.keys())
+    optimizer.zero_grad()
+    total.backward()
+    optimizer.step()
+    moved = [k for k, v in model.named_parameters() if not torch.equal(v, before[k])]
+    assert moved, "one optimiser step changes the weights"
+    assert torch.isfinite(loss(batch)["loss_arm"])
