@@ -203,6 +203,7 @@ class CollectReport:
         unstable: ``{"seed", "step", "key"}`` for each episode ended by non-finite state.
         steps: env steps taken by this run (all workers, discarded episodes included).
         seconds: wall time of the run.
+        startup_seconds: the part of ``seconds`` spent starting the envs (up to the first reset).
         finished: whether the store reached ``num_episodes``; ``False`` when
             ``max_attempts`` ran out first.
     """
@@ -218,12 +219,14 @@ class CollectReport:
     unstable: list[dict] = field(default_factory=list)
     steps: int = 0
     seconds: float = 0.0
+    startup_seconds: float = 0.0
     finished: bool = True
 
     @property
     def steps_per_second(self) -> float:
-        """Env steps per second of wall time."""
-        return self.steps / self.seconds if self.seconds > 0 else 0.0
+        """Env steps per second of wall time once the envs are up (store writes included)."""
+        rolling = self.seconds - self.startup_seconds
+        return self.steps / rolling if rolling > 0 else 0.0
 
     @property
     def success_rate(self) -> float:
@@ -264,7 +267,7 @@ def _first_non_finite(td: TensorDictBase) -> str | None:
     return None
 
 
-def _store_settings(env: EnvBase, env_name: str, cameras, size) -> dict[str, Any]:
+def _store_settings(env: EnvBase, env_name: str, registered: bool) -> dict[str, Any]:
     spec = env.observation_spec
     keys = set(spec.keys(True, True))
     store_cameras = [name for name, key in CAMERA_KEYS.items() if key in keys]
@@ -272,12 +275,10 @@ def _store_settings(env: EnvBase, env_name: str, cameras, size) -> dict[str, Any
     if store_cameras:
         image_size = list(spec[CAMERA_KEYS[store_cameras[0]]].shape[-2:])
     instruction = None
-    try:
+    if registered:
         from worldagen_rl.envs import env_info
 
         instruction = env_info(env_name).instruction
-    except (ValueError, ImportError):
-        pass
     return {"cameras": store_cameras, "image_size": image_size, "instruction": instruction}
 
 
@@ -319,8 +320,8 @@ def collect_demos(
         cameras: cameras to render (the env's names); ``None``: the env's defaults.
             Defaults to ``None``.
         size: image height and width. Defaults to ``64``.
-        max_steps: longest episode; ``None``: the registered env's horizon (500 if
-            unregistered). Defaults to ``None``.
+        max_steps: longest episode; ``None``: the registered env's horizon (500 with
+            an ``env_factory``). Defaults to ``None``.
         max_attempts: episodes this run may roll out before giving up; ``None``:
             ``3 * num_episodes + 2 * workers``. Defaults to ``None``.
         env_kwargs: more keyword arguments for the env factory. Robosuite envs get
@@ -363,16 +364,17 @@ def collect_demos(
         return report
 
     if max_steps is None:
-        try:
+        if env_factory is None:
             from worldagen_rl.envs import env_info
 
             max_steps = env_info(env_name).horizon
-        except ValueError:
+        else:
             max_steps = 500
     if max_attempts is None:
         max_attempts = 3 * num_episodes + 2 * workers
     kwargs = dict(env_kwargs or {})
-    if env_factory is None and env_name.startswith("robosuite/"):
+    robosuite = env_name.startswith("robosuite/")
+    if env_factory is None and robosuite:
         kwargs.setdefault("terminate_on_success", False)
     kwargs.update(size=size)
     if cameras is not None:
@@ -387,13 +389,16 @@ def collect_demos(
     bar = None
     try:
         td = env.reset()
+        report.startup_seconds = time.perf_counter() - started
         if store is None:
-            settings = _store_settings(env, env_name, cameras, size)
+            settings = _store_settings(env, env_name, registered=env_factory is None)
             store = TrajectoryStore.create(
                 store_path,
                 env=env_name,
                 **settings,
-                embodiment_id="panda" if env_name.startswith("robosuite/") else None,
+                embodiment_id="panda" if robosuite else None,
+                # robosuite's default control rate; its envs here never change it.
+                control_frequency_hz=float(kwargs.get("control_freq", 20)) if robosuite else None,
                 extra={"collect": {"seed": seed, "action_noise": action_noise, "stop_after_success": stop_after_success,
                                    "keep_failed": keep_failed, "max_steps": max_steps, "cameras": cameras, "size": size}},
             )
@@ -466,8 +471,8 @@ def collect_demos(
                     elif need:
                         store.record_attempt(seed=ep.seed, success=solved, length=len(ep.steps), reason="failed")
             if bar is not None:
-                elapsed = time.perf_counter() - started
-                bar.set_postfix(steps_s=f"{report.steps / max(elapsed, 1e-9):.0f}",
+                rolling = time.perf_counter() - started - report.startup_seconds
+                bar.set_postfix(steps_s=f"{report.steps / max(rolling, 1e-9):.1f}",
                                 ok=f"{report.successes}/{report.attempts}", refresh=False)
             if store.num_episodes >= num_episodes:
                 break
