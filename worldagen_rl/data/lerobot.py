@@ -39,9 +39,6 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.compute as pc
-import pyarrow.parquet as pq
 import torch
 from tensordict import TensorDict
 from torchrl.data.vla import RobotDatasetMetadata
@@ -67,6 +64,20 @@ IMAGE_PREFIX = "observation.images."
 CAMERA_FEATURES = {"image": IMAGE_PREFIX + "image", "wrist_image": IMAGE_PREFIX + "wrist_image"}
 _CAMERA_KEYS = {"image": IMAGE_KEY, "wrist_image": WRIST_IMAGE_KEY}
 _FLAG_COLUMNS = {"next.done": "done", "next.success": "success", "next.truncated": "truncated"}
+
+
+def _arrow():
+    """pyarrow, imported on first use so that this module imports without it."""
+    try:
+        import pyarrow
+        import pyarrow.compute
+        import pyarrow.parquet
+    except ImportError as err:
+        raise ImportError(
+            f"LeRobotDataset frames are parquet files, and pyarrow failed to import ({err}); "
+            "with this toolkit's numpy<2, install pyarrow>=15,<26"
+        ) from None
+    return pyarrow, pyarrow.compute, pyarrow.parquet
 
 
 def _ffmpeg():
@@ -123,6 +134,7 @@ def _encode_video(path: Path, frames: np.ndarray, fps: float, codec: str) -> Non
 
 
 def _list_column(table: pa.Table, name: str, where: str, width: int) -> np.ndarray:
+    pa, _, _ = _arrow()
     column = table.column(name).combine_chunks()
     if pa.types.is_list(column.type) or pa.types.is_fixed_size_list(column.type) or pa.types.is_large_list(column.type):
         flat = column.flatten().to_numpy(zero_copy_only=False)
@@ -219,6 +231,7 @@ class LeRobotReader(EpisodeReader):
         self._table_cache: tuple[Path, pa.Table] | None = None
 
     def _load_tasks(self) -> dict[int, str]:
+        _, _, pq = _arrow()
         path = self.root / "meta" / "tasks.parquet"
         if not path.is_file():
             raise DataFormatError(f"{self.root}: missing 'meta/tasks.parquet'")
@@ -230,6 +243,7 @@ class LeRobotReader(EpisodeReader):
         return dict(zip(table.column("task_index").to_pylist(), table.column(text_column).to_pylist()))
 
     def _load_episodes(self) -> list[dict]:
+        _, _, pq = _arrow()
         files = sorted((self.root / "meta" / "episodes").glob("*/*.parquet"))
         if not files:
             raise DataFormatError(f"{self.root}: no 'meta/episodes/chunk-*/file-*.parquet'")
@@ -252,6 +266,7 @@ class LeRobotReader(EpisodeReader):
         return [f"{int(row['episode_index']):06d}" for row in self.episodes]
 
     def _table(self, path: Path) -> pa.Table:
+        _, _, pq = _arrow()
         if self._table_cache is None or self._table_cache[0] != path:
             if not path.is_file():
                 raise DataFormatError(f"missing data file {str(path)!r}")
@@ -282,6 +297,7 @@ class LeRobotReader(EpisodeReader):
         return check_array(np.stack(images), where=where, field=source, tail=(*size, 3))
 
     def read(self, episode_id: str) -> TensorDict:
+        pa, pc, _ = _arrow()
         index = int(episode_id)
         row = next((r for r in self.episodes if int(r["episode_index"]) == index), None)
         if row is None:
@@ -391,6 +407,7 @@ def write_lerobot(
         >>> json.loads((root / "meta" / "info.json").read_text())["codebase_version"]
         'v3.0'
     """
+    pa, _, pq = _arrow()
     dest = Path(dest)
     if dest.exists():
         if not overwrite:
