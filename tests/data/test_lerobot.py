@@ -214,3 +214,55 @@ def test_write_then_read_back_identically(tmp_path):
     assert back[1]["truncated"][-1].item() and not back[1]["success"].any()
     with pytest.raises(FileExistsError):
         write_lerobot(episodes, root, fps=FPS)
+
+
+def _solid_frames(length, episode, hw):
+    """Frames of one colour each, distinct per (episode, step), that survive lossy coding."""
+    values = 40 + 60 * episode + 12 * np.arange(length)
+    return np.broadcast_to(values[:, None, None, None], (length, *hw, 3)).astype(np.uint8).copy()
+
+
+def test_lossy_av1_video_as_lerobot_records_it(tmp_path):
+    """LeRobot's default encoding (libsvtav1, yuv420p, keyframe every 2): frames close, episodes in place."""
+    truth = _write_dataset(tmp_path)
+    hw = CAMS["observation.images.image"]
+    for file_index, episodes in ((0, (0, 1)), (1, (2,))):
+        frames = np.concatenate([_solid_frames(len(truth[e]["action"]), e, hw) for e in episodes])
+        path = tmp_path / f"videos/observation.images.image/chunk-000/file-{file_index:03d}.mp4"
+        writer = imageio_ffmpeg.write_frames(
+            str(path), (hw[1], hw[0]), fps=FPS, codec="libsvtav1", pix_fmt_in="rgb24", pix_fmt_out="yuv420p",
+            output_params=["-g", "2", "-crf", "30"], macro_block_size=1, quality=None,
+        )
+        writer.send(None)
+        for frame in frames:
+            writer.send(frame)
+        writer.close()
+    for e, ep in enumerate(LeRobotReader(tmp_path)):
+        expected = 40 + 60 * e + 12 * np.arange(ep.batch_size[0])
+        means = ep["observation", "image"].float().mean((1, 2, 3)).numpy()
+        np.testing.assert_allclose(means, expected, atol=4)
+
+
+def test_image_features_stored_in_parquet(tmp_path):
+    """``dtype: "image"`` features: PNG bytes in the data parquet ({"bytes", "path"} structs, HF datasets' Image)."""
+    import io
+
+    from PIL import Image
+
+    truth = _write_dataset(tmp_path)
+    info = json.loads((tmp_path / "meta/info.json").read_text())
+    info["features"]["observation.images.wrist_image"]["dtype"] = "image"
+    (tmp_path / "meta/info.json").write_text(json.dumps(info))
+    for file_index, episodes in ((0, (0, 1)), (1, (2,))):
+        path = tmp_path / f"data/chunk-000/file-{file_index:03d}.parquet"
+        table = pq.read_table(path)
+        cells = []
+        for e in episodes:
+            for frame in truth[e]["cams"]["observation.images.wrist_image"]:
+                buffer = io.BytesIO()
+                Image.fromarray(frame).save(buffer, format="PNG")
+                cells.append({"bytes": buffer.getvalue(), "path": None})
+        pq.write_table(table.append_column("observation.images.wrist_image", pa.array(cells)), path)
+    for ep, src in zip(LeRobotReader(tmp_path), truth):
+        wrist = src["cams"]["observation.images.wrist_image"].transpose(0, 3, 1, 2)
+        assert np.array_equal(ep["observation", "wrist_image"].numpy(), wrist)
