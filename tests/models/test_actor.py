@@ -1,0 +1,165 @@
+"""The acting policy: VLA wrapper contract, two-step inference, the key/value cache."""
+
+import pytest
+import torch
+from _models_util import small_config
+from tensordict import TensorDict
+from torchrl.modules.vla import VLAWrapperBase
+
+from worldagen_rl.keys import unit_key
+from worldagen_rl.models import WorldAgen
+
+
+class _Episodes:
+    """A stand-in for UnitHistory: per row, the last N units, pads first, current action zero."""
+
+    def __init__(self, model, rows, seed=0):
+        self.cfg = model.config
+        self.g = torch.Generator().manual_seed(seed)
+        self.units = [[] for _ in range(rows)]
+
+    def new_unit(self, row):
+        c = self.cfg
+        unit = {
+            "obs": {cam: torch.randint(0, 256, (c.n, 3, c.image_size, c.image_size), generator=self.g, dtype=torch.uint8)
+                    for cam in c.cameras},
+            "state": torch.randn(c.n, c.state_dim, generator=self.g),
+            "instr": torch.randn(c.instruction_dim, generator=self.g) if not self.units[row] else self.units[row][0]["instr"],
+            "action": torch.zeros(c.m, c.action_dim),
+            "pad": torch.zeros(c.m, dtype=torch.bool),
+            "first": not self.units[row],
+        }
+        self.units[row].append(unit)
+
+    def reset(self, row):
+        self.units[row] = []
+
+    def executed(self, row, chunk):
+        unit = self.units[row][-1]
+        unit["action"] = chunk.clone()
+        if unit["first"]:
+            unit["action"][self.cfg.n :] = 0
+            unit["pad"][self.cfg.n :] = True
+
+    def view(self, rows=None):
+        c, slots = self.cfg, self.cfg.units
+        rows = range(len(self.units)) if rows is None else rows
+        data = {k: [] for k in ("state", "action", "action_is_pad", "instruction_embedding", "is_first", "is_pad")}
+        data.update({cam: [] for cam in c.cameras})
+        for r in rows:
+            last = self.units[r][-slots:]
+            blank = [None] * (slots - len(last))
+            for u in blank + last:
+                for cam in c.cameras:
+                    data[cam].append(torch.zeros(c.n, 3, c.image_size, c.image_size, dtype=torch.uint8) if u is None else u["obs"][cam])
+                data["state"].append(torch.zeros(c.n, c.state_dim) if u is None else u["state"])
+                data["action"].append(torch.zeros(c.m, c.action_dim) if u is None else u["action"])
+                data["action_is_pad"].append(torch.ones(c.m, dtype=torch.bool) if u is None else u["pad"])
+                data["instruction_embedding"].append(torch.zeros(c.instruction_dim) if u is None else u["instr"])
+                data["is_first"].append(torch.tensor(False if u is None else u["first"]))
+                data["is_pad"].append(torch.tensor(u is None))
+            self.units[r][-1]["action"] = torch.zeros(c.m, c.action_dim)
+        b = len(list(rows))
+        stack = {k: torch.stack(v).reshape(b, slots, *v[0].shape) for k, v in data.items()}
+        obs = {cam: stack.pop(cam) for cam in c.cameras}
+        obs["state"] = stack.pop("state")
+        return TensorDict({"unit": TensorDict({"observation": obs, **stack}, batch_size=[b, slots])}, batch_size=[b])
+
+
+def test_actor_is_a_vla_wrapper(model):
+    actor = model.actor()
+    assert isinstance(actor, VLAWrapperBase)
+    assert actor.out_keys == [("vla_action", "chunk")]
+    assert unit_key("observation", "image") in actor.in_keys
+
+
+def test_chunk_gripper_is_binary_and_arm_bounded(model):
+    eps = _Episodes(model, 2)
+    for r in range(2):
+        eps.new_unit(r)
+    chunk = model.actor()(eps.view())["vla_action", "chunk"]
+    assert chunk.shape == (2, model.config.m, model.config.action_dim)
+    assert set(chunk[..., -1].unique().tolist()) <= {-1.0, 1.0}
+    assert chunk[..., :-1].abs().max() <= 1
+
+
+@pytest.mark.parametrize("backbone", ["qwen3", "gpt2"])
+def test_cached_and_uncached_agree_while_the_context_grows_and_slides(backbone):
+    torch.manual_seed(0)
+    model = WorldAgen(small_config(backbone=backbone, units=4)).eval()
+    cached, uncached = model.actor(cache=True), model.actor(cache=False)
+    eps = _Episodes(model, rows=3)
+    worst = 0.0
+    for step in range(7):
+        for r in range(3):
+            if r == 2 and step == 2:
+                eps.reset(r)  # this env resets on its own: rows at different unit counts
+            eps.new_unit(r)
+        td = eps.view()
+        a = cached(td.clone())["vla_action", "chunk"]
+        b = uncached(td.clone())["vla_action", "chunk"]
+        worst = max(worst, (a - b).abs().max().item())
+        for r in range(3):
+            eps.executed(r, b[r])
+    assert worst < 1e-5
+    # units 1..3 of rows 0-1 and 1..3 of row 2 came from the cache; full contexts slide
+    assert cached.stats["cached"] >= 8
+    assert cached.stats["uncached"] >= 3
+
+
+def test_cache_serves_rows_filtered_by_the_executor(model):
+    cached, uncached = model.actor(cache=True), model.actor(cache=False)
+    eps = _Episodes(model, rows=3, seed=1)
+    for r in range(3):
+        eps.new_unit(r)
+    out = cached(eps.view())["vla_action", "chunk"]
+    for r in range(3):
+        eps.executed(r, out[r])
+    eps.new_unit(1)  # only env 1 re-plans
+    td = eps.view(rows=[1])
+    a = cached(td.clone())["vla_action", "chunk"]
+    b = uncached(td.clone())["vla_action", "chunk"]
+    assert torch.allclose(a, b, atol=1e-5)
+    assert cached.stats == {"cached": 4, "uncached": 0}
+
+
+def test_a_history_that_differs_from_the_plan_is_recomputed(model):
+    cached, uncached = model.actor(cache=True), model.actor(cache=False)
+    eps = _Episodes(model, rows=1, seed=2)
+    eps.new_unit(0)
+    out = cached(eps.view())["vla_action", "chunk"]
+    eps.executed(0, out[0] * 0.5)  # e.g. actions clipped on the way to the env
+    eps.new_unit(0)
+    td = eps.view()
+    assert torch.allclose(cached(td.clone())["vla_action", "chunk"], uncached(td.clone())["vla_action", "chunk"], atol=1e-5)
+    assert cached.stats["uncached"] == 1
+
+
+def test_world_step_matches_the_full_forward_with_predicted_actions(model):
+    eps = _Episodes(model, rows=2, seed=3)
+    actors = [model.actor(world_step=True, cache=True), model.actor(world_step=True, cache=False)]
+    for step in range(2):
+        for r in range(2):
+            eps.new_unit(r)
+        td = eps.view()
+        outs = [a(td.clone()) for a in actors]
+        chunk = outs[1]["vla_action", "chunk"]
+        full = td.clone()
+        full["unit", "action"][:, -1] = chunk
+        if step == 0:
+            full["unit", "action"][:, -1, model.config.n :] = 0
+            full["unit", "action_is_pad"][:, -1, model.config.n :] = True
+        ref = model(full)
+        for cam in model.config.cameras:
+            for out in outs:
+                assert torch.allclose(out["world", "pred", cam], ref["unit", "pred", cam][:, -1], atol=1e-5)
+        err = outs[0]["world", "error"]
+        assert err.shape == (2,) and (err.isnan().all() if step == 0 else err.isfinite().all())
+        for r in range(2):
+            eps.executed(r, chunk[r])
+
+
+def test_world_step_needs_a_world_model():
+    model = WorldAgen(small_config(world_model=False))
+    with pytest.raises(ValueError, match="world_step"):
+        model.actor(world_step=True)
