@@ -19,6 +19,7 @@ from worldagen_rl.keys import (
     INSTRUCTION_KEY,
     STATE_KEY,
     STEP_COUNT_KEY,
+    SUBTASKS_DONE_KEY,
     SUCCESS_KEY,
     VECTOR_KEY,
     WRIST_IMAGE_KEY,
@@ -222,4 +223,160 @@ def test_fetch_parallel_env(closing):
     td = env.rollout(3)
     assert td[IMAGE_KEY].shape == (2, 3, 3, 16, 16)
     assert td[STATE_KEY].shape == (2, 3, 4)
+    validate_vla_tensordict(td)
+
+
+# ------------------------------------------------------------------ shifts
+
+
+def test_fetch_shift_changes_the_model_and_the_pixels(closing):
+    plain = make_env("gym/FetchPush", size=SIZE, seed=0)
+    shifted = make_env("gym/FetchPush", size=SIZE, seed=0, shift={"mass": 3.0, "camera_pos": 0.1})
+    closing(plain)
+    closing(shifted)
+    body = plain.mj_model.body("object0").id
+    assert shifted.mj_model.body_mass[body] == pytest.approx(3 * plain.mj_model.body_mass[body])
+    cam = plain.mj_model.camera("external_camera_0").id
+    assert not torch.equal(
+        torch.as_tensor(plain.mj_model.cam_pos[cam]), torch.as_tensor(shifted.mj_model.cam_pos[cam])
+    )
+    a, b = plain.reset(), shifted.reset()
+    assert torch.equal(a[VECTOR_KEY], b[VECTOR_KEY])  # same layout: only the world changed
+    assert not torch.equal(a[IMAGE_KEY], b[IMAGE_KEY])
+
+
+def test_fetch_no_shift_is_identical_and_noise_is_a_transform(closing):
+    a = make_env("gym/FetchPush", size=SIZE, seed=0, shift=None)
+    b = make_env("gym/FetchPush", size=SIZE, seed=0, shift={})
+    noisy = make_env("gym/FetchPush", size=SIZE, seed=0, shift="noise:0.1")
+    for env in (a, b, noisy):
+        closing(env)
+    ta, tb, tn = a.reset(), b.reset(), noisy.reset()
+    assert torch.equal(ta[IMAGE_KEY], tb[IMAGE_KEY])
+    assert torch.equal(ta[VECTOR_KEY], tn[VECTOR_KEY])
+    assert not torch.equal(ta[IMAGE_KEY], tn[IMAGE_KEY])
+    assert type(noisy.transform[-1]).__name__ == "ObservationNoise"
+
+
+def test_fetch_layout_shift_scales_the_object_range_and_refuses_impossible_ones(closing):
+    env = make_env("gym/FetchPickAndPlace", size=8, seed=0, shift="layout:2")
+    closing(env)
+    assert env.sim_env.obj_range == pytest.approx(0.3)
+    with pytest.raises(ValueError, match="layout"):
+        make_env("gym/FetchPickAndPlace", size=8, shift="layout:0.5")
+    with pytest.raises(ValueError, match="weight"):
+        make_env("gym/FetchPush", size=8, shift="weight:2")
+
+
+# ------------------------------------------------------------------ kitchen
+
+
+def _complete(env, task):
+    """Drives the kitchen's sim state to ``task``'s goal (no policy needed)."""
+    import mujoco
+    from gymnasium_robotics.envs.franka_kitchen.kitchen_env import OBS_ELEMENT_GOALS, OBS_ELEMENT_INDICES
+
+    sim = env.sim_env
+    sim.data.qpos[OBS_ELEMENT_INDICES[task]] = OBS_ELEMENT_GOALS[task]
+    sim.data.qvel[:] = 0
+    mujoco.mj_forward(sim.model, sim.data)
+
+
+def test_kitchen_specs_and_schema(closing):
+    env = make_env("gym/FrankaKitchen", size=SIZE, seed=0)
+    closing(env)
+    info = env_info("gym/FrankaKitchen")
+    check_env_specs(env)
+    assert env.action_spec.shape == (info.action_dim,) == (9,)
+    assert env.observation_spec[STATE_KEY].shape == (info.state_dim,) == (9,)
+    td = env.rollout(3)
+    validate_vla_tensordict(td)
+    assert td[IMAGE_KEY].shape == (3, 3, SIZE, SIZE)
+    assert td["next", SUBTASKS_DONE_KEY].dtype == torch.int64
+    assert td[0][INSTRUCTION_KEY] == info.subtasks[0] == info.instruction
+
+
+def test_kitchen_instruction_switches_when_a_subtask_is_done(closing):
+    env = make_env("gym/FrankaKitchen", size=8, seed=0)
+    closing(env)
+    info = env_info("gym/FrankaKitchen")
+    td = env.reset()
+    assert td[SUBTASKS_DONE_KEY].item() == 0 and td[INSTRUCTION_KEY] == info.subtasks[0]
+    zero = torch.zeros(9)
+
+    # the second sub-task done out of turn does not advance the chain
+    _complete(env, "kettle")
+    td = env.step(td.set("action", zero))["next"]
+    assert td[SUBTASKS_DONE_KEY].item() == 0 and td[INSTRUCTION_KEY] == info.subtasks[0]
+
+    _complete(env, "microwave")
+    td = env.step(td.set("action", zero))["next"]
+    assert td[SUBTASKS_DONE_KEY].item() == 2  # microwave, then the kettle already done
+    assert td[INSTRUCTION_KEY] == info.subtasks[2] and not td[SUCCESS_KEY].item()
+
+    _complete(env, "light switch")
+    _complete(env, "slide cabinet")
+    td = env.step(td.set("action", zero))
+    assert td["next", SUBTASKS_DONE_KEY].item() == 4
+    assert td["next", SUCCESS_KEY].item() and td["next", "terminated"].item()
+    assert td["next", INSTRUCTION_KEY] == info.subtasks[-1]
+
+    again = env.reset()
+    assert again[SUBTASKS_DONE_KEY].item() == 0 and again[INSTRUCTION_KEY] == info.subtasks[0]
+
+
+def test_kitchen_gripper_plus_one_closes(closing):
+    env = make_env("gym/FrankaKitchen", size=8, seed=0)
+    closing(env)
+    td = env.reset()
+
+    def gap_after(value, steps=5):
+        nonlocal td
+        action = torch.zeros(9)
+        action[7:] = value
+        for _ in range(steps):
+            td = env.step(td.set("action", action))["next"]
+        return td[STATE_KEY][7:].sum().item()
+
+    closed = gap_after(+1.0)
+    opened = gap_after(-1.0)
+    assert closed < 0.02 < 0.05 < opened, (closed, opened)
+
+
+def test_kitchen_same_seed_same_first_observation_and_custom_chain(closing):
+    a = make_env("gym/FrankaKitchen", size=8, seed=5)
+    b = make_env("gym/FrankaKitchen", size=8, seed=5)
+    chain = make_env("gym/FrankaKitchen", size=8, seed=6, subtasks=["light switch", "hinge cabinet"])
+    for env in (a, b, chain):
+        closing(env)
+    ta, tb = a.reset(), b.reset()
+    assert torch.equal(ta[STATE_KEY], tb[STATE_KEY]) and torch.equal(ta[VECTOR_KEY], tb[VECTOR_KEY])
+    tc = chain.reset()
+    assert not torch.equal(ta[STATE_KEY], tc[STATE_KEY])  # another seed, other observation noise
+    assert tc[INSTRUCTION_KEY] == "turn on the light switch"
+    with pytest.raises(ValueError, match="'fridge'"):
+        make_env("gym/FrankaKitchen", subtasks=["fridge"])
+
+
+def test_kitchen_bad_camera_and_camera_shift_on_a_free_camera():
+    with pytest.raises(ValueError, match="'wrist'.*overview"):
+        make_env("gym/FrankaKitchen", cameras=["wrist"])
+    with pytest.raises(ValueError, match="camera_pos"):
+        make_env("gym/FrankaKitchen", size=8, shift="camera_pos:0.1")
+
+
+def _kitchen(seed):
+    return make_env("gym/FrankaKitchen", size=16, seed=seed)
+
+
+@pytest.mark.slow
+def test_kitchen_serial_and_parallel_env(closing):
+    serial = SerialEnv(2, [functools.partial(_kitchen, 0), functools.partial(_kitchen, 1)])
+    closing(serial)
+    check_env_specs(serial)
+    parallel = ParallelEnv(2, functools.partial(env_info("gym/FrankaKitchen").factory, size=16, seed=0))
+    closing(parallel)
+    check_env_specs(parallel)
+    td = parallel.rollout(3)
+    assert td[IMAGE_KEY].shape == (2, 3, 3, 16, 16)
     validate_vla_tensordict(td)

@@ -690,10 +690,56 @@ def _camera_keys(cameras: Sequence[str], valid: Sequence[str], wrist: str | None
     return keys
 
 
-def _apply_shift(shift, env: GymRoboticsEnv, seed: int | None):
-    if shift is None:
-        return
-    raise NotImplementedError("shifts for gymnasium-robotics envs land with worldagen_rl.envs.shifts")
+# Fetch redraws the object until it lies 10 cm from the gripper, inside a square of
+# half-side obj_range: below 0.1 m that rejection loop slows down and below 0.071 m never ends.
+_FETCH_MIN_OBJ_RANGE = 0.1
+
+
+def _apply_shift(shift, seed: int | None, base: GymRoboticsEnv, cameras: Sequence[str | FreeCamera], env: str):
+    """Applies the model shifts of ``shift`` to ``base``'s MuJoCo model; returns the scene.
+
+    The objects are the bodies with a free joint (Fetch's block or puck, the
+    kitchen's kettle), the table is found by name, and camera shifts move the
+    rendered model cameras.
+    """
+    from worldagen_rl.envs.shifts import ShiftTargets, make_shift
+
+    scene = make_shift(shift, seed=seed)
+    if scene is None:
+        return None
+    model = base.mj_model
+    moves_cameras = [s.name for s in scene.shifts if s.name in ("camera_pos", "camera_rot")]
+    free = [c for c in cameras if isinstance(c, FreeCamera)]
+    if moves_cameras and free:
+        raise ValueError(
+            f"shift {moves_cameras[0]!r} moves the model's cameras, but {env} renders a free camera; "
+            "render a model camera instead"
+        )
+    found = ShiftTargets.from_model(model)
+    camera_ids = tuple(model.camera(c).id for c in cameras if not isinstance(c, FreeCamera))
+    targets = ShiftTargets(found.object_bodies, found.table_geoms, camera_ids)
+    undo = scene.apply(model, targets, env=base.sim_env)
+    obj_range = getattr(base.sim_env, "obj_range", None)
+    if getattr(base.sim_env, "has_object", False) and obj_range < _FETCH_MIN_OBJ_RANGE:
+        undo.restore(model)
+        raise ValueError(
+            f"shift 'layout' {scene.values['layout']:g} gives {env} an object range of {obj_range:.3f} m; "
+            f"Fetch draws the object at least 10 cm from the gripper, which needs a range >= {_FETCH_MIN_OBJ_RANGE} m"
+        )
+    mujoco.mj_forward(model, base.mj_data)
+    return scene
+
+
+def _finish(base: GymRoboticsEnv, transforms: list, scene, seed: int | None) -> TransformedEnv:
+    env = TransformedEnv(base, transforms[0])
+    for t in transforms[1:]:
+        env.append_transform(t)
+    if scene is not None:
+        for t in scene.transforms():  # observation noise, after the cameras
+            env.append_transform(t)
+    if seed is not None:
+        env.set_seed(seed)
+    return env
 
 
 def make_fetch_env(
@@ -707,6 +753,7 @@ def make_fetch_env(
     paraphrase: bool = False,
     fast_render: bool = True,
     reward_type: str = "sparse",
+    shift_seed: int | None = None,
 ) -> TransformedEnv:
     """A Fetch task with the canonical VLA keys.
 
@@ -721,7 +768,10 @@ def make_fetch_env(
             image key, another to the image key. Defaults to
             ``("external_camera_0",)``.
         size: image height and width. Defaults to ``64``.
-        shift: a distribution shift. Defaults to ``None``.
+        shift: a distribution shift, anything
+            :func:`~worldagen_rl.envs.shifts.make_shift` reads (model shifts
+            act on :attr:`GymRoboticsEnv.mj_model`, ``noise`` is appended as
+            a transform). Defaults to ``None``.
         seed: seed of the first reset (and of the paraphrase draws).
 
     Keyword Args:
@@ -731,6 +781,7 @@ def make_fetch_env(
             reset. Defaults to ``False``.
         fast_render (bool, optional): see :class:`MujocoCameras`. Defaults to ``True``.
         reward_type (str, optional): ``"sparse"`` or ``"dense"``. Defaults to ``"sparse"``.
+        shift_seed (int, optional): seed of the shift's scene. Defaults to ``seed``.
 
     Examples:
         >>> env = make_fetch_env("FetchPush", size=16, seed=1)
@@ -748,7 +799,9 @@ def make_fetch_env(
         raise ValueError(f"reward_type must be 'sparse' or 'dense', got {reward_type!r}")
     base = GymRoboticsEnv(spec.gym_id, reward_type=reward_type, max_episode_steps=FETCH_HORIZON)
     base.set_info_dict_reader(SuccessInfoReader())
-    _apply_shift(shift, base, seed)
+    scene = _apply_shift(
+        shift, seed if shift_seed is None else shift_seed, base, list(camera_keys.values()), f"gym/{task}"
+    )
     vector_dim = base.observation_spec["observation"].shape[-1] + 3
     transforms = [
         GoalEnvObservation(
@@ -761,12 +814,7 @@ def make_fetch_env(
     ]
     if terminate_on_success:
         transforms.append(TerminateTransform(_success))
-    env = TransformedEnv(base, transforms[0])
-    for t in transforms[1:]:
-        env.append_transform(t)
-    if seed is not None:
-        env.set_seed(seed)
-    return env
+    return _finish(base, transforms, scene, seed)
 
 
 def _fetch_factory(task: str, cameras=None, size: int = 64, shift=None, seed=None, **kwargs):
@@ -787,3 +835,111 @@ for _task, _spec in FETCH_TASKS.items():
             horizon=FETCH_HORIZON,
         )
     )
+
+
+def make_kitchen_env(
+    cameras: Sequence[str] | None = None,
+    size: int = 64,
+    shift=None,
+    seed: int | None = None,
+    *,
+    subtasks: Sequence[str] = KITCHEN_DEFAULT_CHAIN,
+    terminate_on_success: bool = True,
+    paraphrase: bool = False,
+    fast_render: bool = True,
+    max_episode_steps: int = KITCHEN_HORIZON,
+    shift_seed: int | None = None,
+) -> TransformedEnv:
+    """FrankaKitchen-v1 as a chain of sub-tasks, with the canonical VLA keys.
+
+    The instruction is the first sub-task not yet done, in the chain's order,
+    and switches as soon as it is done (as CALVIN does); ``"subtasks_done"``
+    counts the sub-tasks done in order and ``"success"`` is True once all are.
+    Action (9, in [-1, 1]): joint velocities of the 7 arm joints and of the 2
+    fingers (+1 closes, flipped from the Franka's sign). State (9): the
+    joint positions.
+
+    Args:
+        cameras: one of ``"overview"`` (a free camera on the microwave,
+            kettle and burners), ``"left_cap"``, ``"right_cap"``. Defaults to
+            ``("overview",)``.
+        size: image height and width. Defaults to ``64``.
+        shift: a distribution shift, anything
+            :func:`~worldagen_rl.envs.shifts.make_shift` reads (model shifts
+            act on :attr:`GymRoboticsEnv.mj_model`, ``noise`` is appended as
+            a transform). Defaults to ``None``.
+        seed: seed of the first reset (and of the paraphrase draws).
+
+    Keyword Args:
+        subtasks (sequence of str, optional): the chain, names from
+            :data:`KITCHEN_SUBTASKS`. Defaults to microwave, kettle, light
+            switch, slide cabinet.
+        terminate_on_success (bool, optional): end the episode once the
+            whole chain is done. Defaults to ``True``.
+        paraphrase (bool, optional): draw each sub-task's wording at each
+            reset. Defaults to ``False``.
+        fast_render (bool, optional): see :class:`MujocoCameras`. Defaults to ``True``.
+        max_episode_steps (int, optional): truncation. Defaults to ``280``.
+        shift_seed (int, optional): seed of the shift's scene. Defaults to ``seed``.
+
+    Examples:
+        >>> env = make_kitchen_env(size=16, seed=0)
+        >>> td = env.reset()
+        >>> td["language_instruction"], td["subtasks_done"]
+        ('open the microwave door', tensor([0]))
+        >>> env.action_spec.shape, td["observation", "state"].shape
+        (torch.Size([9]), torch.Size([9]))
+        >>> env.close()
+    """
+    subtasks = tuple(subtasks)
+    unknown = [t for t in subtasks if t not in KITCHEN_SUBTASKS]
+    if unknown or not subtasks or len(set(subtasks)) != len(subtasks):
+        raise ValueError(
+            f"bad kitchen chain {list(subtasks)!r}: give distinct sub-tasks from {list(KITCHEN_SUBTASKS)}"
+        )
+    camera_keys = _camera_keys(
+        ("overview",) if cameras is None else cameras, tuple(KITCHEN_CAMERAS), None, "gym/FrankaKitchen"
+    )
+    base = GymRoboticsEnv(
+        "FrankaKitchen-v1",
+        tasks_to_complete=list(subtasks),
+        terminate_on_tasks_completed=terminate_on_success,
+        max_episode_steps=int(max_episode_steps),
+    )
+    base.set_info_dict_reader(SubtaskChainReader(subtasks))
+    rendered = {k: KITCHEN_CAMERAS[c] for k, c in camera_keys.items()}
+    scene = _apply_shift(
+        shift, seed if shift_seed is None else shift_seed, base, list(rendered.values()), "gym/FrankaKitchen"
+    )
+    transforms = [
+        GoalEnvObservation(kitchen_state, KITCHEN_STATE_DIM, kitchen_vector, KITCHEN_VECTOR_DIM),
+        MujocoCameras(rendered, size, fast=fast_render),
+        TaskInstruction(
+            [KITCHEN_SUBTASKS[t] for t in subtasks], paraphrase=paraphrase, subtask_key=SUBTASKS_DONE_KEY, seed=seed
+        ),
+        StepCounter(),
+        GripperSign((7, 8)),
+    ]
+    if terminate_on_success:
+        transforms.append(TerminateTransform(_success))
+    return _finish(base, transforms, scene, seed)
+
+
+def _kitchen_factory(cameras=None, size: int = 64, shift=None, seed=None, **kwargs):
+    return make_kitchen_env(cameras=cameras, size=size, shift=shift, seed=seed, **kwargs)
+
+
+register(
+    EnvInfo(
+        name="gym/FrankaKitchen",
+        factory=_kitchen_factory,
+        cameras=tuple(KITCHEN_CAMERAS),
+        default_cameras=("overview",),
+        action_dim=9,
+        state_dim=KITCHEN_STATE_DIM,
+        instruction=KITCHEN_SUBTASKS[KITCHEN_DEFAULT_CHAIN[0]][0],
+        paraphrases=KITCHEN_SUBTASKS[KITCHEN_DEFAULT_CHAIN[0]][1:],
+        horizon=KITCHEN_HORIZON,
+        subtasks=tuple(KITCHEN_SUBTASKS[t][0] for t in KITCHEN_DEFAULT_CHAIN),
+    )
+)
