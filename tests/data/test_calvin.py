@@ -42,7 +42,7 @@ def _write_split(root, frames=range(0, 12), skip_field=None, bad=None):
             "actions": rng.normal(size=7).astype(np.float32),
             "rel_actions": rel,
             "robot_obs": robot_obs,
-            "scene_obs": np.zeros(24, np.float32),
+            "scene_obs": rng.normal(size=24).astype(np.float32),
         }
         if bad is not None and bad[0] == i:
             step[bad[1]] = bad[2]
@@ -129,3 +129,12 @@ def test_bad_annotations(tmp_path):
     (tmp_path / "ep_start_end_ids.npy").unlink()
     with pytest.raises(DataFormatError, match="ep_start_end_ids.npy"):
         CalvinReader(tmp_path)
+
+
+def test_scene_obs_as_vector(tmp_path):
+    truth = _write_split(tmp_path)
+    ep = CalvinReader(tmp_path, vector=True).read(CalvinReader(tmp_path).episode_ids()[2])
+    vector = ep["observation", "vector"]
+    assert vector.dtype == torch.float32 and vector.shape == (2, 24)
+    np.testing.assert_array_equal(vector.numpy(), np.stack([truth[i]["scene_obs"] for i in (3, 4)]))
+    assert ("observation", "vector") not in next(iter(CalvinReader(tmp_path))).keys(True)

@@ -29,11 +29,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import torch
 from tensordict import TensorDict
 from torchrl.data.vla import RobotDatasetMetadata
 
 from worldagen_rl.data._canonical import DataFormatError, EpisodeReader, check_array, make_episode
-from worldagen_rl.keys import IMAGE_KEY, WRIST_IMAGE_KEY
+from worldagen_rl.keys import IMAGE_KEY, VECTOR_KEY, WRIST_IMAGE_KEY
 
 __all__ = ["CalvinReader", "calvin_state", "load_calvin_annotations"]
 
@@ -44,6 +45,7 @@ STEP_FIELDS = {
     "robot_obs": (15,),
     "rel_actions": (7,),
     "actions": (7,),
+    "scene_obs": (24,),
 }
 
 
@@ -119,6 +121,9 @@ class CalvinReader(EpisodeReader):
             act with) or ``"actions"`` (absolute tcp pose).
         annotations (str): the annotation file, relative to ``src``.
             Defaults to ``"lang_annotations/auto_lang_ann.npy"``.
+        vector (bool): also write ``scene_obs`` (24: door, drawer, button,
+            switch, two lights, three block poses) as ``("observation",
+            "vector")``. Defaults to ``False`` (CALVIN's policies do not see it).
 
     Attributes:
         tasks (list of str): the CALVIN task name of each episode, in order.
@@ -150,6 +155,7 @@ class CalvinReader(EpisodeReader):
         *,
         action_key: str = "rel_actions",
         annotations: str = "lang_annotations/auto_lang_ann.npy",
+        vector: bool = False,
     ) -> None:
         self.src = Path(src)
         if not self.src.is_dir():
@@ -157,6 +163,7 @@ class CalvinReader(EpisodeReader):
         if action_key not in ("rel_actions", "actions"):
             raise ValueError(f"action_key must be 'rel_actions' or 'actions', got {action_key!r}")
         self.action_key = action_key
+        self.vector = vector
         ids_path = self.src / "ep_start_end_ids.npy"
         if not ids_path.is_file():
             raise DataFormatError(f"{self.src}: missing file 'ep_start_end_ids.npy' (CALVIN split layout)")
@@ -181,7 +188,8 @@ class CalvinReader(EpisodeReader):
             raise DataFormatError(f"{self.src}: missing step file {path.name!r}")
         with np.load(path) as step:
             out = {}
-            for key in ("rgb_static", "rgb_gripper", "robot_obs", self.action_key):
+            keys = ["rgb_static", "rgb_gripper", "robot_obs", self.action_key] + (["scene_obs"] if self.vector else [])
+            for key in keys:
                 if key not in step.files:
                     raise DataFormatError(f"{path}: missing field {key!r}")
                 value = step[key]
@@ -204,13 +212,16 @@ class CalvinReader(EpisodeReader):
                 )
         action = stacked[self.action_key].astype(np.float32)
         action[:, 6] = -action[:, 6]
-        return make_episode(
+        episode = make_episode(
             image=stacked["rgb_static"],
             wrist_image=stacked["rgb_gripper"],
             state=calvin_state(stacked["robot_obs"]),
             action=action,
             instruction=self.instructions[number],
         )
+        if self.vector:
+            episode.set(VECTOR_KEY, torch.tensor(stacked["scene_obs"], dtype=torch.float32))
+        return episode
 
     def metadata(self) -> RobotDatasetMetadata:
         """CALVIN's embodiment and action convention (a Panda at 30 Hz)."""
