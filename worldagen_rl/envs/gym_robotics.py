@@ -54,6 +54,7 @@ from torchrl.envs import GymEnv, StepCounter, TerminateTransform, Transform, Tra
 from torchrl.envs.gym_like import BaseInfoDictReader
 
 from worldagen_rl.envs.registry import EnvInfo, register
+from worldagen_rl.envs.render import fast_render_model, fast_render_scene
 from worldagen_rl.keys import (
     ACTION_KEY,
     IMAGE_KEY,
@@ -134,7 +135,7 @@ def _make_renderer(model: mujoco.MjModel, size: int, fast: bool) -> mujoco.Rende
     vis = model.vis
     saved = (vis.quality.offsamples, vis.global_.offwidth, vis.global_.offheight)
     if fast:
-        vis.quality.offsamples = 0
+        fast_render_model(model)
         vis.global_.offwidth = size
         vis.global_.offheight = size
     else:
@@ -145,12 +146,7 @@ def _make_renderer(model: mujoco.MjModel, size: int, fast: bool) -> mujoco.Rende
     finally:
         vis.quality.offsamples, vis.global_.offwidth, vis.global_.offheight = saved
     if fast:
-        for flag in (
-            mujoco.mjtRndFlag.mjRND_SHADOW,
-            mujoco.mjtRndFlag.mjRND_REFLECTION,
-            mujoco.mjtRndFlag.mjRND_SKYBOX,
-        ):
-            renderer.scene.flags[flag] = 0
+        fast_render_scene(renderer.scene)
     return renderer
 
 
