@@ -60,7 +60,7 @@ from torchrl.envs.transforms import Transform
 from torchrl.envs.utils import RandomPolicy
 from torchrl.modules import AdditiveGaussianModule
 
-from worldagen_rl.keys import ACTION_KEY, EPISODE_KEY, INSTRUCTION_KEY, NO_LANGUAGE, STEP_COUNT_KEY
+from worldagen_rl.keys import ACTION_KEY, EPISODE_KEY, INSTRUCTION_KEY, NO_LANGUAGE, STEP_COUNT_KEY, UNIT
 from worldagen_rl.transforms.units import TrajectoryUnits
 
 __all__ = [
@@ -153,7 +153,8 @@ def trajectory_steps(batch: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]
     """Per step of ``[E, T]`` collected data: a trajectory id and the step's index in it.
 
     Uses the collector's ``("collector", "traj_ids")`` when present, else the
-    ``done`` flags (a step after a done starts a new trajectory).
+    store's ``"episode"`` index, else the ``done`` flags (a step after a done
+    starts a new trajectory).
 
     Examples:
         >>> from tensordict import TensorDict
@@ -164,6 +165,8 @@ def trajectory_steps(batch: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]
     """
     E, T = batch.shape
     ids = batch.get(TRAJ_IDS_KEY, None)
+    if ids is None:
+        ids = batch.get(EPISODE_KEY, None)
     if ids is None:
         done = batch.get(("next", "done")).reshape(E, T)
         starts = torch.zeros_like(done)
@@ -260,7 +263,9 @@ class ExplorationWindows(Transform):
         L = self.window_length
         rows = torch.tensor([e for e, _ in self.starts])
         cols = torch.tensor([s for _, s in self.starts]).view(-1, 1) + torch.arange(L)
-        keep = [k for k in batch.keys(True, True) if not (isinstance(k, tuple) and k[0] in ("next", "collector"))]
+        # step-level keys only: not the next step, the collector's, or the env's own unit history
+        skip = ("next", "collector", UNIT, "vla_action")
+        keep = [k for k in batch.keys(True, True) if (k[0] if isinstance(k, tuple) else k) not in skip]
         win = batch.select(*keep)[rows.view(-1, 1), cols]
         if STEP_COUNT_KEY not in win.keys():
             win.set(STEP_COUNT_KEY, steps[rows.view(-1, 1), cols].unsqueeze(-1))

@@ -1,0 +1,170 @@
+"""The TTT loop end to end: measure, explore, adapt, measure again, report; the model is left as it was."""
+
+import functools
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from torchrl.envs import SerialEnv
+
+from worldagen_rl.keys import INSTRUCTION_EMBEDDING_KEY, NO_LANGUAGE
+from worldagen_rl.models.config import tiny
+from worldagen_rl.models.text import LearnedTextEncoder
+from worldagen_rl.models.worldagen import WorldAgen
+from worldagen_rl.objectives.loss import WorldAgenLoss
+from worldagen_rl.transforms import TrajectoryUnits
+from worldagen_rl.ttt.adapt import observation_loss
+from worldagen_rl.ttt.adapters import AdapterManager
+from worldagen_rl.ttt.explore import ExplorationWindows
+from worldagen_rl.ttt.hook import check_no_language
+from worldagen_rl.ttt.loop import TTTParts, TTTSettings, run_scenes, write_report
+
+_spec = importlib.util.spec_from_file_location("_ttt_toy_env", Path(__file__).parents[1] / "data" / "_toy_env.py")
+_toy = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(_toy)
+
+SIZE = 32
+
+
+def _encoder():
+    return LearnedTextEncoder([_toy.INSTRUCTION])
+
+
+def _encode(td, enc=_encoder()):
+    """The step transform pretraining would apply: embed each step's instruction."""
+    texts = td.get("language_instruction")
+    text = texts if isinstance(texts, str) else texts.tolist()[0][0]
+    emb = enc([text])[0]
+    td.set(INSTRUCTION_EMBEDDING_KEY, emb.expand(*td.batch_size, emb.numel()).clone())
+    return td
+
+
+def _windows(count):
+    return ExplorationWindows(TrajectoryUnits(n=1, m=5, num_units=3), count, step_transforms=[_encode])
+
+
+def _heldout_windows(make_env):
+    env = make_env(seed=123)
+    torch.manual_seed(123)
+    steps = env.rollout(40, break_when_any_done=False).unsqueeze(0)
+    env.close()
+    return _windows(4)(steps)
+
+
+class Recorder:
+    """An evaluation that records which model it met (base or adapted) and measures its world model."""
+
+    def __init__(self, model, heldout):
+        self.model, self.heldout, self.calls = model, heldout, []
+
+    def __call__(self, task, scene, seed):
+        adapted = any("lora_A" in n for n, _ in self.model.named_parameters())
+        self.calls.append((task, scene.values, seed, adapted))
+        loss = observation_loss(WorldAgenLoss(self.model), self.heldout)
+        return {"success": float(loss < 0.02), "success_low": 0.0, "success_high": 1.0, "episodes": 1,
+                "chain_length": 0.0}
+
+
+def _parts(model, make_env, heldout):
+    def explore_env(task, scene, seed, count):
+        return SerialEnv(count, [functools.partial(make_env, seed=1000 * seed + k) for k in range(count)]), None
+
+    return TTTParts(
+        model=model, make_loss=WorldAgenLoss, windows=_windows, explore_env=explore_env,
+        heldout=lambda task, scene, seed: heldout, evaluate=Recorder(model, heldout), tasks=["toy/Reach"],
+    )
+
+
+@pytest.fixture
+def toy():
+    torch.manual_seed(0)
+    model = WorldAgen(tiny(image_size=SIZE, depth=2, instruction_dim=_encoder().dim)).eval()
+    make_env = functools.partial(_toy.ToyReachEnv, size=SIZE, horizon=200, terminate_on_success=False)
+
+    def seeded(seed):
+        env = make_env()
+        env.set_seed(seed)
+        return env
+
+    return model, seeded, _heldout_windows(lambda seed: seeded(seed))
+
+
+def _settings(**kw):
+    base = dict(scenes=[{"mass": 2.0}, {"light": [0.2, 0.5]}], frames=24, windows=2, explorations=2, rank=8,
+                lr=5e-3, heldout_episodes=1, seeds=[0], grid_frames=2)
+    base.update(kw)
+    return TTTSettings(**base)
+
+
+def test_lora_scenes_report_and_leave_the_model_as_it_was(toy, tmp_path):
+    model, make_env, heldout = toy
+    weights = {k: v.clone() for k, v in model.state_dict().items()}
+    parts = _parts(model, make_env, heldout)
+    results = run_scenes(parts, _settings(), tmp_path, progress=False)
+
+    assert [r["shift"] for r in results][0] == {"mass": 2.0}
+    assert 0.2 <= results[1]["shift"]["light"] <= 0.5  # the scene's sampled value
+    # before: the base model; after: the scene's adapter
+    assert [c[3] for c in parts.evaluate.calls] == [False, True, False, True]
+    for r in results:
+        assert r["after"]["world_model_loss"] != r["before"]["world_model_loss"]
+        assert r["adaptation"]["windows"] == 2 * 2 and r["adaptation"]["steps"] == 1
+        assert r["explore_s"] > 0 and r["adapt_s"] > 0
+        assert Path(r["adapter_file"]).is_file()
+        assert (tmp_path / f"frames_{r['scene']}.png").is_file()
+    # every scene starts from, and ends at, the pretrained weights
+    assert list(model.state_dict()) == list(weights)
+    assert all(torch.equal(v, weights[k]) for k, v in model.state_dict().items())
+
+    # a saved adapter gives back the scene's adapted world model exactly
+    manager = AdapterManager(model, rank=8)
+    manager.load(results[0]["adapter_file"], name="again")
+    assert observation_loss(WorldAgenLoss(model), heldout) == results[0]["after"]["world_model_loss"]
+    manager.remove_all()
+
+    payload = write_report(results, tmp_path, None)
+    saved = json.loads((tmp_path / "ttt.json").read_text())
+    assert saved["overall"]["scenes"] == 2 and saved == json.loads(json.dumps(payload))
+    assert "overall (2)" in (tmp_path / "ttt.md").read_text()
+    assert (tmp_path / "ttt_before_after.png").stat().st_size > 0
+
+
+def test_exploration_batch_fed_to_adaptation_is_no_language(toy, tmp_path):
+    model, make_env, heldout = toy
+    from worldagen_rl.ttt import adapt as adapt_module
+
+    seen = []
+    original = adapt_module.TTTHook.optim_batch
+
+    def spy(self, batch):
+        seen.append(batch)
+        return original(self, batch)
+
+    adapt_module.TTTHook.optim_batch = spy
+    try:
+        run_scenes(_parts(model, make_env, heldout), _settings(scenes=[{"mass": 2.0}]), tmp_path, progress=False)
+    finally:
+        adapt_module.TTTHook.optim_batch = original
+    assert len(seen) == 1
+    check_no_language(seen[0])
+    assert seen[0]["unit", "language_instruction"] == NO_LANGUAGE
+    no_lang = _encoder()([NO_LANGUAGE])[0]
+    assert torch.equal(seen[0]["unit", "instruction_embedding"][0, 0], no_lang)
+
+
+def test_full_fine_tuning_scene_is_undone_exactly(toy, tmp_path):
+    model, make_env, heldout = toy
+    weights = {k: v.clone() for k, v in model.state_dict().items()}
+    results = run_scenes(_parts(model, make_env, heldout), _settings(scenes=[{"mass": 2.0}], mode="full"),
+                         tmp_path, progress=False)
+    assert results[0]["adapter_file"] is None and results[0]["mode"] == "full"
+    assert results[0]["after"]["world_model_loss"] != results[0]["before"]["world_model_loss"]
+    assert all(torch.equal(v, weights[k]) for k, v in model.state_dict().items())
+
+
+def test_no_scenes_is_an_error(toy, tmp_path):
+    model, make_env, heldout = toy
+    with pytest.raises(ValueError, match="ttt.scenes"):
+        run_scenes(_parts(model, make_env, heldout), _settings(scenes=[]), tmp_path, progress=False)

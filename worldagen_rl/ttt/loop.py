@@ -1,0 +1,518 @@
+"""``worldagen ttt RECIPE.yaml``: for every scene, measure, explore, adapt, measure again.
+
+A *scene* (DESIGN.md) is one sampled shift held fixed: each entry of
+``ttt.scenes`` is a shift spec (:func:`~worldagen_rl.envs.shifts.make_shift`)
+and each seed of ``ttt.seeds`` samples it once; exploration, held-out data
+and evaluation all run in that same scene. Per scene:
+
+1. *before*: the world model's ``loss_obs`` on held-out shifted expert
+   trajectories, and the policy's success rate (Wilson 95% interval) and
+   chain length;
+2. explore (``ttt.explorations`` seeds x ``ttt.frames`` frames, one
+   batched collector) and adapt (a fresh LoRA adapter named after the scene,
+   or full fine-tuning of the backbone), timed apart;
+3. *after*: the same figures with the adapter active; the adapter is saved
+   (``ttt/adapters/<scene>.safetensors``) and removed (full fine-tuning: the
+   backbone is restored from its exact snapshot), so every scene starts from
+   the pretrained model.
+
+Written to ``<out_dir>/ttt/``: ``ttt.json`` (per scene and overall),
+``ttt.md`` (the table), ``ttt_before_after.png`` (a chart per shift),
+``frames_<scene>.png`` (real next frames beside the predictions before and
+after adaptation), and the resolved recipe.
+
+The loop itself (:func:`run_scenes`) takes a :class:`TTTParts`: the model
+and the factories it needs. :func:`ttt_parts` builds them from a recipe and
+a pretrained checkpoint through the toolkit's training factory
+(``worldagen_rl.train.factory``) and evaluation
+(``worldagen_rl.train.evaluate``); tests build small ones by hand.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+
+from worldagen_rl.keys import UNIT
+from worldagen_rl.ttt.adapt import AdaptationReport, WeightSnapshot, adapt, observation_loss
+from worldagen_rl.ttt.adapters import AdapterManager
+from worldagen_rl.ttt.explore import ExplorationWindows, exploration_collector, exploration_policy
+
+__all__ = [
+    "SceneResult",
+    "TTTParts",
+    "TTTSettings",
+    "plot_before_after",
+    "plot_frame_grid",
+    "predict_frames",
+    "run_scenes",
+    "run_ttt",
+    "scene_name",
+    "summarize",
+    "ttt_parts",
+    "write_report",
+]
+
+
+@dataclass
+class TTTSettings:
+    """The ``ttt`` group of a recipe, as plain values (see ``worldagen_rl.recipe.TTTConfig``)."""
+
+    scenes: list[dict] = field(default_factory=list)
+    explore: str = "random"
+    explore_noise: float = 0.3
+    frames: int = 60
+    windows: int = 6
+    explorations: int = 6
+    mode: str = "lora"
+    rank: int = 64
+    alpha: float = 32
+    dropout: float = 0.0
+    lr: float = 5e-4
+    weight_decay: float = 0.01
+    clip_grad: float = 0.1
+    steps: int = 1
+    heldout_episodes: int = 4
+    seeds: list[int] = field(default_factory=lambda: [0])
+    grid_frames: int = 4  # columns of the predicted-vs-real frame grid
+
+    @classmethod
+    def from_recipe(cls, cfg) -> TTTSettings:
+        from omegaconf import OmegaConf
+
+        values = OmegaConf.to_container(cfg.ttt, resolve=True)
+        known = {k: v for k, v in values.items() if k in cls.__dataclass_fields__}
+        return cls(**known)
+
+
+@dataclass
+class TTTParts:
+    """What the TTT loop needs from the rest of the toolkit.
+
+    Attributes:
+        model: the pretrained ``WorldAgen`` (adapted in place, restored after each scene).
+        make_loss: ``make_loss(model) -> LossModule`` returning ``loss_obs``
+            (called after the adapter is added, so the loss sees its parameters).
+        windows: ``windows(count) -> ExplorationWindows``: cuts the exploration
+            batch into ``count`` no-language windows per trajectory, with
+            pretraining's ``TrajectoryUnits`` and the step transforms the
+            exploration env has not applied already.
+        explore_env: ``explore_env(task, scene, seed, count) -> (env, actor)``: the
+            scene's env batched over ``count`` explorations (seeded from ``seed``)
+            and the pretrained actor acting in it (for the policy kinds).
+        heldout: ``heldout(task, scene, seed) -> TensorDict | None``: unit windows
+            of shifted expert trajectories, for the world-model loss and the frame grid.
+        evaluate: ``evaluate(task, scene, seed) -> dict`` with ``success``,
+            ``success_low``, ``success_high``, ``episodes``, ``chain_length``:
+            the policy's evaluation in the scene, with the model as it is now.
+        tasks: the env names to adapt on.
+        action_key: where the actor writes the action that the noise perturbs.
+    """
+
+    model: nn.Module
+    make_loss: Callable[[nn.Module], Any]
+    windows: Callable[[int], ExplorationWindows]
+    explore_env: Callable[[str, Any, int, int], tuple[Any, Any]]
+    heldout: Callable[[str, Any, int], TensorDictBase | None]
+    evaluate: Callable[[str, Any, int], dict]
+    tasks: list[str]
+    action_key: Any = "action"
+
+
+@dataclass
+class SceneResult:
+    """Before/after figures of one scene."""
+
+    scene: str
+    task: str
+    shift: dict[str, float]
+    seed: int
+    mode: str
+    before: dict[str, Any]
+    after: dict[str, Any]
+    adaptation: AdaptationReport
+    adapter_file: str | None = None
+
+    def to_dict(self) -> dict:
+        return {
+            "scene": self.scene,
+            "task": self.task,
+            "shift": self.shift,
+            "seed": self.seed,
+            "mode": self.mode,
+            "before": self.before,
+            "after": self.after,
+            "explore_s": round(self.adaptation.explore_s, 3),
+            "adapt_s": round(self.adaptation.adapt_s, 3),
+            "adaptation": self.adaptation.to_dict(),
+            "adapter_file": self.adapter_file,
+        }
+
+
+def scene_name(task: str, index: int, shift: dict[str, float], seed: int) -> str:
+    """A file-safe, readable scene name (no ``.``: it also names the scene's LoRA adapter).
+
+    Examples:
+        >>> scene_name("robosuite/Lift", 0, {"mass": 2.0, "light": 0.25}, 1)
+        'Lift-0-mass2-light0p25-seed1'
+    """
+    parts = "-".join(f"{k}{v:.3g}".replace(".", "p") for k, v in shift.items()) or "none"
+    return f"{task.rsplit('/', 1)[-1]}-{index}-{parts}-seed{seed}".replace(" ", "")
+
+
+# ------------------------------------------------------------------ measures
+def predict_frames(model: nn.Module, windows: TensorDictBase, count: int, camera: str | None = None):
+    """Real and predicted next frames of the first ``count`` windows' last unit, uint8 ``[count, H, W, 3]``.
+
+    Args:
+        model: the ``WorldAgen`` (run as it is now: base or adapted).
+        windows: unit windows with world-model targets.
+        count: frames to return.
+        camera: which camera. Defaults to the model's first.
+
+    Returns:
+        ``(real, predicted)``.
+    """
+    from worldagen_rl.models.heads import unpatchify
+
+    c = model.config
+    camera = camera or c.cameras[0]
+    batch = windows[:count].clone()
+    was = model.training
+    model.eval()
+    with torch.no_grad():
+        out = model(batch)
+    model.train(was)
+    pred = out.get((UNIT, "pred", camera))[:, -1, 0]  # last unit, first frame of the chunk
+    pred = unpatchify(pred.float().clamp(0, 1), c.patch_size, c.image_size)
+    real = batch.get((UNIT, "target", camera))[:, -1, 0]
+    to_img = lambda x: x.permute(0, 2, 3, 1).cpu().numpy()  # noqa: E731
+    return to_img(real), to_img((pred * 255).round().to(torch.uint8))
+
+
+def plot_frame_grid(real: np.ndarray, before: np.ndarray, after: np.ndarray, path: Path, title: str = "") -> Path:
+    """Rows: real next frame, prediction before TTT, prediction after TTT; one column per window."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cols = real.shape[0]
+    fig, axes = plt.subplots(3, cols, figsize=(1.8 * cols, 5.6), squeeze=False)
+    for row, (label, imgs) in enumerate((("real", real), ("before TTT", before), ("after TTT", after))):
+        for col in range(cols):
+            ax = axes[row][col]
+            ax.imshow(imgs[col])
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if col == 0:
+                ax.set_ylabel(label)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_before_after(results: list[dict], path: Path) -> Path:
+    """Per shift family, success rate (with its 95% interval) and world-model loss before/after."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups: dict[str, list[dict]] = {}
+    for r in results:
+        groups.setdefault("+".join(r["shift"]) or "none", []).append(r)
+    names = list(groups)
+    x = np.arange(len(names))
+    fig, (ax_s, ax_w) = plt.subplots(1, 2, figsize=(max(6, 2.2 * len(names) + 2), 3.8))
+    for offset, when, colour in ((-0.18, "before", "#999999"), (0.18, "after", "#2a7ab9")):
+        rates, lows, highs, losses = [], [], [], []
+        for name in names:
+            rs = groups[name]
+            k = sum(r[when]["success"] * r[when]["episodes"] for r in rs)
+            n = sum(r[when]["episodes"] for r in rs)
+            from worldagen_rl.train.metrics import wilson_interval
+
+            lo, hi = wilson_interval(round(k), n)
+            rates.append(k / n if n else 0.0)
+            lows.append(rates[-1] - lo)
+            highs.append(hi - rates[-1])
+            vals = [r[when]["world_model_loss"] for r in rs if r[when]["world_model_loss"] is not None]
+            losses.append(float(np.mean(vals)) if vals else np.nan)
+        ax_s.bar(x + offset, rates, 0.36, yerr=[lows, highs], capsize=3, color=colour, label=f"{when} TTT")
+        ax_w.bar(x + offset, losses, 0.36, color=colour, label=f"{when} TTT")
+    for ax, label in ((ax_s, "success rate (95% CI)"), (ax_w, "held-out loss_obs")):
+        ax.set_xticks(x, names, rotation=20, ha="right")
+        ax.set_ylabel(label)
+        ax.grid(axis="y", alpha=0.3)
+    ax_s.set_ylim(0, 1)
+    ax_s.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def summarize(results: list[dict]) -> dict:
+    """Overall figures: pooled success rates (Wilson interval), mean chain length, mean losses and times."""
+    from worldagen_rl.train.metrics import wilson_interval
+
+    out = {"scenes": len(results)}
+    for when in ("before", "after"):
+        k = sum(r[when]["success"] * r[when]["episodes"] for r in results)
+        n = sum(r[when]["episodes"] for r in results)
+        lo, hi = wilson_interval(round(k), n)
+        losses = [r[when]["world_model_loss"] for r in results if r[when]["world_model_loss"] is not None]
+        out[when] = {
+            "success": round(k / n, 4) if n else 0.0,
+            "success_low": round(lo, 3),
+            "success_high": round(hi, 3),
+            "episodes": n,
+            "chain_length": float(np.mean([r[when]["chain_length"] for r in results])) if results else 0.0,
+            "world_model_loss": float(np.mean(losses)) if losses else None,
+        }
+    out["explore_s_median"] = float(np.median([r["explore_s"] for r in results])) if results else 0.0
+    out["adapt_s_median"] = float(np.median([r["adapt_s"] for r in results])) if results else 0.0
+    return out
+
+
+def write_report(results: list[dict], folder: Path, cfg=None) -> dict:
+    """``ttt.json``, ``ttt.md`` and ``ttt_before_after.png`` in ``folder``; returns the JSON payload."""
+    from worldagen_rl.train.metrics import markdown_table
+
+    folder.mkdir(parents=True, exist_ok=True)
+    payload = {"scenes": results, "overall": summarize(results)}
+    (folder / "ttt.json").write_text(json.dumps(payload, indent=2))
+
+    def rate(d):
+        return f"{100 * d['success']:.1f}% [{100 * d['success_low']:.1f}, {100 * d['success_high']:.1f}]"
+
+    def loss(d):
+        return "-" if d["world_model_loss"] is None else f"{d['world_model_loss']:.5f}"
+
+    rows = [
+        {
+            "scene": r["scene"],
+            "mode": r["mode"],
+            "loss_obs before": loss(r["before"]),
+            "loss_obs after": loss(r["after"]),
+            "success before": rate(r["before"]),
+            "success after": rate(r["after"]),
+            "chain before": f"{r['before']['chain_length']:.2f}",
+            "chain after": f"{r['after']['chain_length']:.2f}",
+            "explore s": f"{r['explore_s']:.1f}",
+            "adapt s": f"{r['adapt_s']:.2f}",
+        }
+        for r in results
+    ]
+    overall = payload["overall"]
+    rows.append(
+        {
+            "scene": f"overall ({overall['scenes']})",
+            "mode": results[0]["mode"] if results else "-",
+            "loss_obs before": loss(overall["before"]),
+            "loss_obs after": loss(overall["after"]),
+            "success before": rate(overall["before"]),
+            "success after": rate(overall["after"]),
+            "chain before": f"{overall['before']['chain_length']:.2f}",
+            "chain after": f"{overall['after']['chain_length']:.2f}",
+            "explore s": f"{overall['explore_s_median']:.1f} (median)",
+            "adapt s": f"{overall['adapt_s_median']:.2f} (median)",
+        }
+    )
+    table = markdown_table(rows)
+    (folder / "ttt.md").write_text(table + "\n")
+    if results:
+        plot_before_after(results, folder / "ttt_before_after.png")
+    if cfg is not None:
+        from worldagen_rl.recipe import save_recipe
+
+        save_recipe(cfg, folder / "recipe.json")
+    print(table)
+    return payload
+
+
+# ---------------------------------------------------------------------- loop
+def _measure(parts: TTTParts, loss_module, heldout, task, scene, seed) -> dict:
+    figures = dict(parts.evaluate(task, scene, seed))
+    figures["world_model_loss"] = observation_loss(loss_module, heldout) if heldout is not None else None
+    return {k: figures.get(k) for k in ("success", "success_low", "success_high", "episodes", "chain_length",
+                                         "world_model_loss")}
+
+
+def run_scenes(parts: TTTParts, settings: TTTSettings, out: Path, *, progress: bool = True) -> list[dict]:
+    """Measure, explore, adapt and measure again for every task x scene x seed.
+
+    Args:
+        parts: the model and factories (:class:`TTTParts`).
+        settings: the ``ttt`` group (:class:`TTTSettings`).
+        out: the folder for adapters and frame grids.
+
+    Returns:
+        one :meth:`SceneResult.to_dict` per scene.
+    """
+    from worldagen_rl.envs.shifts import make_shift
+
+    if not settings.scenes:
+        raise ValueError("ttt.scenes: expected at least one shift (e.g. [{mass: 2.0}]), got none")
+    out.mkdir(parents=True, exist_ok=True)
+    model = parts.model
+    manager = None
+    if settings.mode == "lora":
+        manager = AdapterManager(model, rank=settings.rank, alpha=settings.alpha, dropout=settings.dropout)
+    results = []
+    for task in parts.tasks:
+        for index, spec in enumerate(settings.scenes):
+            for seed in settings.seeds:
+                scene = make_shift(dict(spec), seed=seed)
+                shift = scene.values if scene is not None else {}
+                name = scene_name(task, index, shift, seed)
+                t_scene = time.perf_counter()
+                heldout = parts.heldout(task, scene, seed)
+                base_loss = parts.make_loss(model)
+                before = _measure(parts, base_loss, heldout, task, scene, seed)
+                frames = settings.grid_frames if heldout is not None else 0
+                if frames:
+                    real, pred_before = predict_frames(model, heldout, frames)
+
+                snapshot = None
+                if manager is not None:
+                    manager.add(name, seed=seed)
+                else:
+                    snapshot = WeightSnapshot(_backbone(model))
+                loss_module = parts.make_loss(model)
+                env, actor = parts.explore_env(task, scene, seed, settings.explorations)
+                policy = exploration_policy(
+                    settings.explore, env.full_action_spec[parts.action_key], actor,
+                    noise=settings.explore_noise, action_key=parts.action_key,
+                )
+                torch.manual_seed(seed)
+                collector = exploration_collector(env, policy, settings.frames)
+                report, _ = adapt(
+                    model, loss_module, collector, parts.windows(settings.windows),
+                    total_frames=settings.frames * settings.explorations, mode=settings.mode, adapters=manager,
+                    steps=settings.steps, lr=settings.lr, weight_decay=settings.weight_decay,
+                    clip_grad=settings.clip_grad,
+                )
+                after = _measure(parts, loss_module, heldout, task, scene, seed)
+                if frames:
+                    _, pred_after = predict_frames(model, heldout, frames)
+                    plot_frame_grid(real, pred_before, pred_after, out / f"frames_{name}.png", title=name)
+
+                adapter_file = None
+                if manager is not None:
+                    adapter_file = str(manager.save(name, out / "adapters" / f"{name}.safetensors"))
+                    manager.remove(name)
+                else:
+                    snapshot.restore()
+                result = SceneResult(name, task, shift, seed, settings.mode, before, after, report, adapter_file)
+                results.append(result.to_dict())
+                if progress:
+                    print(
+                        f"[ttt] {name}: loss_obs {before['world_model_loss']} -> {after['world_model_loss']}, "
+                        f"success {before['success']} -> {after['success']}, explore {report.explore_s:.1f}s, "
+                        f"adapt {report.adapt_s:.2f}s, scene {time.perf_counter() - t_scene:.1f}s",
+                        flush=True,
+                    )
+    return results
+
+
+def _backbone(model: nn.Module) -> nn.Module:
+    from worldagen_rl.ttt.adapters import find_backbone
+
+    return find_backbone(model)
+
+
+# ---------------------------------------------------------------- recipe glue
+#: seed offsets of a scene's data, so that exploration, held-out demonstrations,
+#: evaluation and the pretraining demonstrations (``data.seed + k``) never share an episode
+EXPLORE_SEED = 50_000
+HELDOUT_SEED = 70_000
+
+
+def ttt_parts(cfg, checkpoint: str | None = None) -> TTTParts:
+    """The :class:`TTTParts` of a recipe, through the training factory and evaluation.
+
+    * model: the run's pretrained checkpoint (``load_trained``);
+    * exploration env: the acting env of evaluation (``make_policy_env``:
+      state and action scaling, instruction encoding, unit history, the chunk
+      executor as actor), in the scene, batched over ``ttt.explorations``
+      workers seeded from ``50000 + 1000 * seed``; its steps are already
+      scaled, so exploration windows only re-encode the relabelled
+      instruction before ``TrajectoryUnits``;
+    * held-out data: ``ttt.heldout_episodes`` scripted-expert episodes in the
+      scene (``collect_demos``, seeds from ``70000 + 1000 * seed``, stored under
+      ``<out_dir>/ttt/heldout/``), cut with pretraining's full window transforms;
+    * evaluation: ``eval.episodes`` episodes in the scene from seed
+      ``eval.seed + 1000 * seed`` (``rollout_episodes``).
+    """
+    from worldagen_rl.data.collect import collect_demos
+    from worldagen_rl.data.store import TrajectoryStore
+    from worldagen_rl.objectives.loss import WorldAgenLoss
+    from worldagen_rl.train import factory
+    from worldagen_rl.train.evaluate import EvalResult, rollout_episodes
+
+    model, fparts = factory.load_trained(cfg, checkpoint)
+    *step_transforms, units = factory.window_transforms(cfg, fparts.stats, fparts.text_encoder)
+    encode = step_transforms[-1]  # EncodeInstruction (the scaling transforms come before it)
+    out = Path(cfg.out_dir) / "ttt"
+
+    def windows(count: int) -> ExplorationWindows:
+        return ExplorationWindows(units, count, step_transforms=[encode])
+
+    def explore_env(task, scene, seed, count):
+        return factory.make_policy_env(cfg, fparts, task, seed=EXPLORE_SEED + 1000 * seed, shift=scene, workers=count)
+
+    def heldout(task, scene, seed):
+        if cfg.ttt.heldout_episodes < 1:
+            return None
+        shift = scene.values if scene is not None else {}
+        folder = out / "heldout" / scene_name(task, 0, shift, seed)
+        collect_demos(
+            task, folder, cfg.ttt.heldout_episodes, seed=HELDOUT_SEED + 1000 * seed,
+            action_noise=cfg.data.action_noise, stop_after_success=cfg.data.stop_after_success,
+            cameras=list(cfg.env.cameras) or None, size=cfg.env.size,
+            env_kwargs={"shift": scene} if scene is not None else None, progress=False,
+        )
+        store = TrajectoryStore.open(folder)
+        try:
+            cutter = ExplorationWindows(units, 8, step_transforms=step_transforms)
+            pieces = [cutter(ep.unsqueeze(0)) for ep in store.episodes() if ep.shape[0] >= cutter.window_length]
+        finally:
+            store.close()
+        return torch.cat(pieces, 0) if pieces else None
+
+    def evaluate(task, scene, seed):
+        env, policy = factory.make_policy_env(cfg, fparts, task, seed=cfg.eval.seed + 1000 * seed, shift=scene)
+        try:
+            episodes, _, _ = rollout_episodes(env, policy, cfg.eval.episodes, progress=False)
+        finally:
+            env.close()
+        return EvalResult(task, episodes).summary()
+
+    return TTTParts(
+        model=model, make_loss=WorldAgenLoss, windows=windows, explore_env=explore_env, heldout=heldout,
+        evaluate=evaluate, tasks=list(fparts.tasks),
+    )
+
+
+def run_ttt(cfg, *, progress: bool = True, checkpoint: str | None = None) -> dict:
+    """``worldagen ttt``: every scene of the recipe; writes ``<out_dir>/ttt/`` and returns its JSON."""
+    settings = TTTSettings.from_recipe(cfg)
+    torch.manual_seed(settings.seeds[0] if settings.seeds else 0)
+    parts = ttt_parts(cfg, checkpoint)
+    out = Path(cfg.out_dir) / "ttt"
+    results = run_scenes(parts, settings, out, progress=progress)
+    return write_report(results, out, cfg)
