@@ -136,9 +136,10 @@ class WorldAgen(TensorDictModuleBase):
 
     def _expected(self) -> dict:
         c = self.config
-        spec = {unit_key(OBS, cam): ((c.n, 3, c.image_size, c.image_size), "uint8") for cam in c.cameras}
+        # the action comes first: its leading dims [*B, N] are what the others are checked against
+        spec = {unit_key("action"): ((c.m, c.action_dim), "float")}
         spec[unit_key(OBS, "state")] = ((c.n, c.state_dim), "float")
-        spec[unit_key("action")] = ((c.m, c.action_dim), "float")
+        spec.update({unit_key(OBS, cam): ((c.n, 3, c.image_size, c.image_size), "uint8") for cam in c.cameras})
         spec[unit_key("instruction_embedding")] = ((c.instruction_dim,), "float")
         spec[unit_key("action_is_pad")] = ((c.m,), "bool")
         spec[unit_key("is_first")] = ((), "bool")

@@ -1,0 +1,173 @@
+"""The full model: shapes, input errors, checkpoints, configs, overfitting."""
+
+import pytest
+import torch
+from _models_util import small_config
+
+from worldagen_rl.keys import unit_key
+from worldagen_rl.models import WorldAgen, WorldAgenConfig, paper, preset, tiny
+from worldagen_rl.objectives import WorldAgenLoss
+
+
+def test_output_shapes(model):
+    c = model.config
+    out = model(model.dummy_input(batch=3))
+    assert out["unit", "pred", "action"].shape == (3, c.units, c.m, c.action_dim)
+    assert out["unit", "pred", "gripper_logit"].shape == (3, c.units, c.m)
+    for cam in c.cameras:
+        assert out["unit", "pred", cam].shape == (3, c.units, c.n, c.patches, c.patch_dim)
+    assert out["unit", "pred", "action"][..., :-1].abs().max() <= 1
+
+
+def test_extra_batch_dims_and_fewer_units(model):
+    td = model.dummy_input(batch=4, units=2)
+    flat = model(td.clone())["unit", "pred", "action"]
+    nested = td.reshape(2, 2)
+    out = model(nested)["unit", "pred", "action"]
+    assert out.shape[:3] == (2, 2, 2)
+    assert torch.allclose(out.reshape(flat.shape), flat, atol=1e-6)
+
+
+def test_no_world_model_removes_the_queries():
+    model = WorldAgen(small_config(world_model=False))
+    assert model.layout.size == 1 + 1 + 5 + 8 + 5
+    out = model(model.dummy_input(batch=2))
+    assert unit_key("pred", "image") not in out.keys(True)
+    assert "loss_obs" not in WorldAgenLoss(model)(model.dummy_input(batch=2)).keys()
+
+
+@pytest.mark.parametrize(
+    "key, change, message",
+    [
+        (("unit", "observation", "image"), lambda v: v[..., :16, :16], r"expected shape \[2, 3, 1, 3, 32, 32\] \(uint8\), got \[2, 3, 1, 3, 16, 16\]"),
+        (("unit", "observation", "image"), lambda v: v.float(), r"\(uint8\), got .* \(float32\)"),
+        (("unit", "action"), lambda v: v[..., :6], r"unit', 'action'\): expected shape \[\*B, N, 5, 7\] \(float\), got \[2, 3, 5, 6\]"),
+        (("unit", "observation", "state"), lambda v: v.to(torch.int64), r"state'\): expected shape .*\(float\), got \[2, 3, 1, 7\] \(int64\)"),
+        (("unit", "is_first"), lambda v: v.float(), r"is_first'\): expected shape \[2, 3\] \(bool\)"),
+    ],
+)
+def test_bad_input_names_key_and_shapes(model, key, change, message):
+    td = model.dummy_input(batch=2)
+    value = change(td.get(key))
+    td = td.exclude(key)
+    td["unit"].batch_size = []
+    td.set(key, value)
+    with pytest.raises(ValueError, match=message):
+        model(td)
+
+
+def test_missing_key_is_named(model):
+    td = model.dummy_input(batch=2).exclude(("unit", "instruction_embedding"))
+    with pytest.raises(KeyError, match="instruction_embedding"):
+        model(td)
+
+
+def test_too_many_units(model):
+    model2 = WorldAgen(small_config(units=2))
+    with pytest.raises(ValueError, match="at most units=2"):
+        model2(model.dummy_input(batch=1, units=3))
+
+
+@pytest.mark.parametrize("backbone", ["qwen3", "gpt2"])
+def test_save_load_identical(tmp_path, backbone):
+    torch.manual_seed(1)
+    model = WorldAgen(small_config(backbone=backbone)).eval()
+    td = model.dummy_input(batch=2)
+    model.save(tmp_path / "ckpt")
+    assert (tmp_path / "ckpt" / "model.safetensors").exists()
+    again = WorldAgen.load(tmp_path / "ckpt").eval()
+    assert again.config == model.config
+    a, b = model(td.clone()), again(td.clone())
+    for key in model.out_keys:
+        torch.testing.assert_close(a[key], b[key], atol=0, rtol=0)
+
+
+@pytest.mark.parametrize(
+    "field, value, message",
+    [
+        ("backbone", "llama", "WorldAgenConfig.backbone"),
+        ("n", 7, "WorldAgenConfig.n: must be <= m"),
+        ("kv_heads", 3, "WorldAgenConfig.kv_heads"),
+        ("patch_size", 10, "WorldAgenConfig.patch_size"),
+        ("mask", "leaky", "WorldAgenConfig.mask"),
+        ("obs_weight", -1.0, "WorldAgenConfig.obs_weight"),
+        ("depth", 0, "WorldAgenConfig.depth"),
+        ("encoder_patch_size", 6, "WorldAgenConfig.encoder_patch_size"),
+    ],
+)
+def test_config_checks_itself(field, value, message):
+    with pytest.raises(ValueError, match=message):
+        tiny(**{field: value})
+
+
+def test_config_round_trip(tmp_path):
+    cfg = paper(text_encoder="minilm", instruction_dim=384)
+    cfg.save(tmp_path / "c.json")
+    assert WorldAgenConfig.load(tmp_path / "c.json") == cfg
+    with pytest.raises(ValueError, match="unknown field"):
+        WorldAgenConfig.from_dict({"widht": 3})
+    assert preset("tiny") == tiny()
+
+
+def test_gpt2_needs_plain_heads():
+    with pytest.raises(ValueError, match="gpt2"):
+        tiny(backbone="gpt2", kv_heads=2)
+
+
+def test_tiny_preset_size():
+    model = WorldAgen(tiny())
+    assert 0.8e6 < model.num_parameters() < 2e6
+
+
+def test_frozen_vit_encoder_from_a_local_checkpoint(tmp_path):
+    from safetensors.torch import save_file
+
+    cfg = small_config(image_encoder="vit", encoder_width=32, encoder_depth=1, encoder_heads=2, encoder_patch_size=16)
+    donor = WorldAgen(cfg)
+    weights = {k: v.contiguous() for k, v in donor.image_encoder.vit.vit.state_dict().items()}
+    save_file(weights, str(tmp_path / "vit.safetensors"))
+    model = WorldAgen(small_config(image_encoder="vit", encoder_width=32, encoder_depth=1, encoder_heads=2,
+                                   encoder_patch_size=16, encoder_path=str(tmp_path / "vit.safetensors")))
+    assert model.config.freeze_encoder
+    vit = model.image_encoder.vit.vit
+    assert torch.equal(vit.patch_embed.proj.weight, donor.image_encoder.vit.vit.patch_embed.proj.weight)
+    assert not any(p.requires_grad for p in vit.parameters())
+    assert model.num_parameters(trainable=True) < model.num_parameters()
+    model.train()
+    assert not vit.training
+
+
+def _smooth_targets(td, cameras, g):
+    for cam in cameras:
+        shape = td["unit", "target", cam].shape
+        blocks = torch.randint(0, 256, (*shape[:-2], 4, 4), generator=g, dtype=torch.uint8)
+        td["unit", "target", cam] = blocks.repeat_interleave(shape[-1] // 4, -1).repeat_interleave(shape[-2] // 4, -2)
+
+
+@pytest.mark.slow
+def test_tiny_overfits_16_units():
+    torch.manual_seed(0)
+    model = WorldAgen(tiny())
+    loss = WorldAgenLoss(model)
+    td = model.dummy_input(batch=8, units=2, seed=3)  # 16 units
+    g = torch.Generator().manual_seed(1)
+    _smooth_targets(td, model.config.cameras, g)
+    action = torch.rand(8, 2, 5, 7, generator=g) * 1.8 - 0.9
+    action[..., -1] = torch.sign(action[..., -1])
+    td["unit", "action"] = action
+    opt = torch.optim.AdamW(model.parameters(), 2e-3, weight_decay=0.0)
+    for _ in range(1500):
+        out = loss(td.clone())
+        total = sum(out[k] for k in out.keys() if k.startswith("loss_"))
+        opt.zero_grad()
+        total.backward()
+        opt.step()
+        terms = {k: float(out[k]) for k in out.keys() if k.startswith("loss_")}
+        if max(terms.values()) < 1e-3:
+            with torch.no_grad():
+                pred = model(td.clone())["unit", "pred", "action"]
+            if (pred[..., :-1] - action[..., :-1]).abs().max() < 0.02:
+                break
+    assert max(terms.values()) < 1e-3, terms
+    assert (pred[..., :-1] - action[..., :-1]).abs().max() < 0.02
+    assert ((pred[..., -1] > 0) == (action[..., -1] > 0)).all()
