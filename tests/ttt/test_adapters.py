@@ -201,3 +201,34 @@ def test_duplicate_and_unknown_names(tiny_qwen3):
         manager.add("s")
     with pytest.raises(AdapterError, match="no adapter named 'z'"):
         manager.activate("z")
+
+
+@pytest.mark.parametrize("backbone", ["qwen3", "gpt2"])
+def test_worldagen_backbone_adapter_is_exactly_removable(backbone):
+    from worldagen_rl.models.config import tiny
+    from worldagen_rl.models.worldagen import WorldAgen
+
+    torch.manual_seed(0)
+    model = WorldAgen(tiny(image_size=32, depth=1, backbone=backbone)).eval()
+    td = model.dummy_input(batch=2)
+    keys = ("unit", "pred", "action"), ("unit", "pred", "image")
+    with torch.no_grad():
+        base = model(td.clone())
+    weights = {k: v.clone() for k, v in model.state_dict().items()}
+    manager = AdapterManager(model, rank=4)
+    assert manager.backbone is model.backbone
+    manager.add("scene", seed=0)
+    # only the backbone carries LoRA, never the heads or the encoders
+    assert all(n.startswith("backbone.") for n, _ in model.named_parameters() if "lora_" in n)
+    _act(manager, "scene")
+    with torch.no_grad():
+        adapted = model(td.clone())
+        assert not torch.equal(adapted[keys[1]], base[keys[1]])
+        manager.merge()
+        torch.testing.assert_close(model(td.clone())[keys[1]], adapted[keys[1]], rtol=1e-4, atol=1e-5)
+        manager.unmerge()
+        manager.remove("scene")
+        again = model(td.clone())
+    for key in keys:
+        assert torch.equal(again[key], base[key])  # atol 0
+    assert all(torch.equal(v, weights[k]) for k, v in model.state_dict().items())
