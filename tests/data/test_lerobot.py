@@ -266,3 +266,14 @@ def test_image_features_stored_in_parquet(tmp_path):
     for ep, src in zip(LeRobotReader(tmp_path), truth):
         wrist = src["cams"]["observation.images.wrist_image"].transpose(0, 3, 1, 2)
         assert np.array_equal(ep["observation", "wrist_image"].numpy(), wrist)
+
+
+def test_any_reading_order_gives_the_same_frames(tmp_path):
+    """The reader keeps a decoder open for in-order reads; out-of-order reads seek, with the same result."""
+    truth = _write_dataset(tmp_path, lengths=(4, 3, 5, 2), files=(0, 0, 0, 1), task_of=(0, 1, 0, 1))
+    reader = LeRobotReader(tmp_path)
+    for index in (3, 1, 0, 1, 2, 0):
+        ep = reader.read(f"{index:06d}")
+        expected = truth[index]["cams"]["observation.images.image"].transpose(0, 3, 1, 2)
+        assert np.array_equal(ep["observation", "image"].numpy(), expected), index
+    reader.close()

@@ -86,33 +86,57 @@ def _ffmpeg():
     return imageio_ffmpeg
 
 
-def _decode_video(path: Path, start_s: float, count: int, fps: float, size: tuple[int, int]) -> np.ndarray:
-    """``count`` frames of ``path`` from time ``start_s``, as ``[count, H, W, 3]`` uint8."""
-    if not path.is_file():
-        raise DataFormatError(f"missing video file {str(path)!r}")
-    # ffmpeg's accurate input seek drops frames before -ss; half a frame early keeps the first one
-    seek = max(0.0, start_s - 0.5 / fps)
-    reader = _ffmpeg().read_frames(str(path), input_params=["-ss", f"{seek:.6f}"], pix_fmt="rgb24")
-    meta = next(reader)
-    width, height = meta["size"]
-    if (height, width) != tuple(size):
-        reader.close()
-        raise DataFormatError(
-            f"{path}: frames are {height}x{width}, but meta/info.json declares {size[0]}x{size[1]}"
-        )
-    frames = []
-    try:
-        for raw in reader:
+class _VideoStream:
+    """Frames of one mp4, decoded by one ffmpeg process for as long as they are read in order.
+
+    Episodes lie back to back in a v3.0 video file, so a conversion that
+    reads them in order asks for frame ``k`` right after frame ``k - 1``: the
+    open decoder just goes on. Any other start seeks with a new process.
+    """
+
+    def __init__(self, path: Path, fps: float, size: tuple[int, int]) -> None:
+        if not path.is_file():
+            raise DataFormatError(f"missing video file {str(path)!r}")
+        self.path, self.fps, self.size = path, fps, tuple(size)
+        self._reader = None
+        self._next = -1
+
+    def close(self) -> None:
+        if self._reader is not None:
+            self._reader.close()
+            self._reader = None
+
+    def _open(self, frame: int) -> None:
+        self.close()
+        # ffmpeg's accurate input seek drops frames before -ss; half a frame early keeps the first one
+        seek = max(0.0, frame / self.fps - 0.5 / self.fps)
+        reader = _ffmpeg().read_frames(str(self.path), input_params=["-ss", f"{seek:.6f}"], pix_fmt="rgb24")
+        width, height = next(reader)["size"]
+        if (height, width) != self.size:
+            reader.close()
+            raise DataFormatError(
+                f"{self.path}: frames are {height}x{width}, but meta/info.json declares {self.size[0]}x{self.size[1]}"
+            )
+        self._reader, self._next = reader, frame
+
+    def read(self, start_s: float, count: int) -> np.ndarray:
+        """``count`` frames from time ``start_s``, as ``[count, H, W, 3]`` uint8."""
+        frame = int(round(start_s * self.fps))
+        if self._reader is None or frame != self._next:
+            self._open(frame)
+        height, width = self.size
+        frames = []
+        for raw in self._reader:
             frames.append(np.frombuffer(raw, np.uint8).reshape(height, width, 3))
             if len(frames) == count:
                 break
-    finally:
-        reader.close()
-    if len(frames) != count:
-        raise DataFormatError(
-            f"{path}: {len(frames)} frames from {start_s:.3f}s, expected {count} (the episode's length)"
-        )
-    return np.stack(frames)
+        self._next += len(frames)
+        if len(frames) != count:
+            self.close()
+            raise DataFormatError(
+                f"{self.path}: {len(frames)} frames from {start_s:.3f}s, expected {count} (the episode's length)"
+            )
+        return np.stack(frames)
 
 
 def _encode_video(path: Path, frames: np.ndarray, fps: float, codec: str) -> None:
@@ -229,6 +253,17 @@ class LeRobotReader(EpisodeReader):
         self.tasks = self._load_tasks()
         self.episodes = self._load_episodes()
         self._table_cache: tuple[Path, pa.Table] | None = None
+        self._streams: dict[str, _VideoStream] = {}
+
+    def close(self) -> None:
+        """Stop the video decoders this reader keeps open (also done when it is garbage-collected)."""
+        streams = getattr(self, "_streams", {})
+        for stream in streams.values():
+            stream.close()
+        streams.clear()
+
+    def __del__(self) -> None:
+        self.close()
 
     def _load_tasks(self) -> dict[int, str]:
         _, _, pq = _arrow()
@@ -285,7 +320,12 @@ class LeRobotReader(EpisodeReader):
                 file_index=int(row[f"videos/{source}/file_index"]),
             )
             start = float(row[f"videos/{source}/from_timestamp"]) + float(frames.column("timestamp")[0].as_py())
-            return _decode_video(path, start, frames.num_rows, self.fps, size)
+            stream = self._streams.get(source)
+            if stream is None or stream.path != path:
+                if stream is not None:
+                    stream.close()
+                stream = self._streams[source] = _VideoStream(path, self.fps, size)
+            return stream.read(start, frames.num_rows)
         from PIL import Image
 
         if source not in frames.column_names:
