@@ -277,3 +277,25 @@ def test_any_reading_order_gives_the_same_frames(tmp_path):
         expected = truth[index]["cams"]["observation.images.image"].transpose(0, 3, 1, 2)
         assert np.array_equal(ep["observation", "image"].numpy(), expected), index
     reader.close()
+
+
+def test_state_map_for_a_port_with_its_own_state(tmp_path):
+    """A LIBERO port's 8-d state (eef pos 3, axis-angle 3, finger joints 2) mapped to our 7."""
+    from worldagen_rl.data.libero import libero_state
+
+    truth = _write_dataset(tmp_path, state_dim=8)
+    info = json.loads((tmp_path / "meta/info.json").read_text())
+    info["features"]["observation.state"]["shape"] = [8]
+    (tmp_path / "meta/info.json").write_text(json.dumps(info))
+    kept = next(iter(LeRobotReader(tmp_path)))
+    assert kept["observation", "state"].shape == (4, 8)
+    reader = LeRobotReader(tmp_path, state_map=lambda s: libero_state(s[:, :6], s[:, 6:8]))
+    ep = next(iter(reader))
+    src = truth[0]["state"]
+    assert ep["observation", "state"].shape == (4, 7)
+    np.testing.assert_allclose(ep["observation", "state"][:, :6].numpy(), src[:, :6])
+    np.testing.assert_allclose(ep["observation", "state"][:, 6].numpy(),
+                               np.clip(1 - 2 * (src[:, 6] - src[:, 7]) / 0.08, -1, 1), rtol=1e-5, atol=1e-6)
+    bad = LeRobotReader(tmp_path, state_map=lambda s: s[0])
+    with pytest.raises(DataFormatError, match=r"state_map\(observation.state\)"):
+        next(iter(bad))

@@ -35,7 +35,7 @@ import io
 import json
 import math
 import shutil
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 
 import numpy as np
@@ -189,6 +189,13 @@ class LeRobotReader(EpisodeReader):
         ends_in_success (bool): for datasets without a ``next.success``
             column, whether each episode ends solved (true of demonstration
             sets). Defaults to ``True``.
+        state_map (callable, optional): maps the dataset's ``[T, D]`` state
+            to ours (``[T, 7]``: position, orientation, gripper), e.g. for a
+            LIBERO port whose state is eef position (3), axis-angle (3) and
+            the two finger joints (2):
+            ``lambda s: libero_state(s[:, :6], s[:, 6:8])`` with
+            :func:`~worldagen_rl.data.libero.libero_state`. Defaults to
+            ``None`` (the state is kept as stored).
 
     Examples:
         >>> import tempfile
@@ -211,8 +218,10 @@ class LeRobotReader(EpisodeReader):
         state_key: str = "observation.state",
         action_key: str = "action",
         ends_in_success: bool = True,
+        state_map: Callable[[np.ndarray], np.ndarray] | None = None,
     ) -> None:
         self.root = Path(root)
+        self.state_map = state_map
         info_path = self.root / "meta" / "info.json"
         if not info_path.is_file():
             raise DataFormatError(f"{self.root}: missing 'meta/info.json' (not a LeRobotDataset folder)")
@@ -252,6 +261,7 @@ class LeRobotReader(EpisodeReader):
         self.camera_map = dict(camera_map)
         self.tasks = self._load_tasks()
         self.episodes = self._load_episodes()
+        self._rows = {int(row["episode_index"]): row for row in self.episodes}
         self._table_cache: tuple[Path, pa.Table] | None = None
         self._streams: dict[str, _VideoStream] = {}
 
@@ -339,7 +349,7 @@ class LeRobotReader(EpisodeReader):
     def read(self, episode_id: str) -> TensorDict:
         pa, pc, _ = _arrow()
         index = int(episode_id)
-        row = next((r for r in self.episodes if int(r["episode_index"]) == index), None)
+        row = self._rows.get(index)
         if row is None:
             raise KeyError(f"{self.root}: no episode {index}")
         path = self.root / self.info["data_path"].format(
@@ -360,7 +370,11 @@ class LeRobotReader(EpisodeReader):
         width = {k: int(math.prod(self.features[k]["shape"])) for k in (self.state_key, self.action_key)}
         state = _list_column(frames, self.state_key, where, width[self.state_key])
         action = _list_column(frames, self.action_key, where, width[self.action_key])
-        check_array(state, where=where, field=self.state_key, tail=(7,))
+        if self.state_map is not None:
+            state = check_array(
+                self.state_map(state), where=where, field=f"state_map({self.state_key})", tail=(None,),
+                length=frames.num_rows,
+            )
         flags = {}
         for column, name in _FLAG_COLUMNS.items():
             if column in frames.column_names:
