@@ -196,8 +196,11 @@ class MujocoCameras(Transform):
         self.fast = fast
         self._renderer: mujoco.Renderer | None = None
         self._mjv_cameras: dict[NestedKey, str | mujoco.MjvCamera] | None = None
+        self._sim = None
 
     def _sim_env(self):
+        if self._sim is not None:
+            return self._sim
         parent = self.parent
         if parent is None:
             raise RuntimeError("MujocoCameras must sit in a TransformedEnv")
@@ -206,6 +209,7 @@ class MujocoCameras(Transform):
             raise RuntimeError(
                 f"MujocoCameras needs a base env exposing `sim_env`; got {type(parent.base_env).__name__}"
             )
+        self._sim = sim_env  # looked up once: `parent` rebuilds a view of the env on each call
         return sim_env
 
     def _setup(self, model: mujoco.MjModel) -> None:
@@ -259,6 +263,7 @@ class MujocoCameras(Transform):
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+        self._sim = None
 
     def __getstate__(self):
         # a GL context cannot travel between processes; the copy makes its own.
@@ -266,6 +271,7 @@ class MujocoCameras(Transform):
         state = dict(state)
         state["_renderer"] = None
         state["_mjv_cameras"] = None
+        state["_sim"] = None
         return state
 
 
@@ -289,12 +295,11 @@ class GoalEnvObservation(Transform):
 
     Examples:
         >>> from torchrl.envs import TransformedEnv
-        >>> base = GymRoboticsEnv("FetchReach-v4")
-        >>> t = GoalEnvObservation(fetch_state, 4, fetch_vector, 13)
-        >>> env = TransformedEnv(base, t)
+        >>> base = GymRoboticsEnv("FetchPush-v4")
+        >>> env = TransformedEnv(base, GoalEnvObservation(fetch_state, 4, fetch_vector, 25 + 3))
         >>> td = env.reset()
         >>> td["observation", "state"].dtype, td["observation", "vector"].shape
-        (torch.float32, torch.Size([13]))
+        (torch.float32, torch.Size([28]))
         >>> env.close()
     """
 
