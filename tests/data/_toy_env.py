@@ -7,6 +7,7 @@ subprocesses import it, so it must stay importable from ``tests/data``.
 from __future__ import annotations
 
 import time
+from types import SimpleNamespace
 
 import torch
 from tensordict import TensorDict
@@ -25,16 +26,21 @@ class ToyReachEnv(EnvBase):
         terminate_on_success: end the episode on success.
         nan_seeds: episodes with these seeds get a NaN state at ``nan_step``.
         nan_step: the step at which those episodes blow up.
+        warn_seeds: episodes with these seeds raise a MuJoCo-like bad-qacc warning
+            (in ``sim_env.data.warning``) at ``nan_step`` and jump back to their start.
         fail_seeds: episodes whose expert pushes away from the goal (never solved).
         step_delay: seconds slept per step (so that a test can kill mid-run).
     """
 
     def __init__(self, *, size=8, horizon=40, terminate_on_success=True, nan_seeds=(), nan_step=3,
-                 fail_seeds=(), step_delay=0.0, cameras=None):
+                 warn_seeds=(), fail_seeds=(), step_delay=0.0, cameras=None):
         super().__init__(batch_size=torch.Size([]))
         self.size, self.horizon, self.terminate_on_success = size, horizon, terminate_on_success
         self.nan_seeds, self.nan_step, self.fail_seeds = set(nan_seeds), nan_step, set(fail_seeds)
         self.step_delay = step_delay
+        self.warn_seeds = set(warn_seeds)
+        # the shape of mujoco.MjData.warning: 8 entries with a .number count each.
+        self.sim_env = SimpleNamespace(data=SimpleNamespace(warning=[SimpleNamespace(number=0) for _ in range(8)]))
         image = Bounded(0, 255, shape=(3, size, size), dtype=torch.uint8)
         self.observation_spec = Composite(
             observation=Composite(image=image, wrist_image=image.clone(), state=Unbounded(shape=(7,))),
@@ -79,6 +85,7 @@ class ToyReachEnv(EnvBase):
         self.seed_now = self._seed
         self.t = 0
         self.pos = torch.rand(3, generator=self._rng) - 0.5
+        self.start = self.pos.clone()
         self.goal = torch.rand(3, generator=self._rng) - 0.5
         td, _ = self._obs()
         td.update(self.full_done_spec.zero())
@@ -89,6 +96,9 @@ class ToyReachEnv(EnvBase):
             time.sleep(self.step_delay)
         self.pos = (self.pos + 0.1 * tensordict["action"][:3]).clamp(-1, 1)
         self.t += 1
+        if self.seed_now in self.warn_seeds and self.t == self.nan_step:
+            self.sim_env.data.warning[6].number += 1  # mjWARN_BADQACC
+            self.pos = self.start.clone()
         td, success = self._obs()
         terminated = success and self.terminate_on_success
         truncated = self.t >= self.horizon and not terminated

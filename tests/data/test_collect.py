@@ -104,7 +104,7 @@ def test_failed_and_unstable_episodes(tmp_path):
     assert report.failed_seeds == [1, 2]
     assert report.unstable == [{"seed": 1, "step": 2, "key": str(STATE_KEY)}]
     reasons = {a["seed"]: a["reason"] for a in store.attempts}
-    assert reasons[1].startswith("non-finite") and reasons[2] == "failed" and reasons[0] is None
+    assert reasons[1].startswith("unstable") and reasons[2] == "failed" and reasons[0] is None
     for ep in store.episodes():
         for key, value in ep.items(True, True):
             if value.is_floating_point():
@@ -115,6 +115,13 @@ def test_failed_and_unstable_episodes(tmp_path):
     assert store.seeds == [0, 2, 3] and store.successes == [True, False, True]
     assert store.episode_lengths[1] == 40  # ran to max_steps
     assert kept.unstable[0]["seed"] == 1  # an unstable episode is never kept
+
+
+def test_mujoco_bad_state_warning_ends_the_episode(tmp_path):
+    # MuJoCo resets an unstable simulation by itself: the state stays finite, only the warning tells.
+    report = collect(tmp_path / "s", 2, env_kwargs={"warn_seeds": [0], "nan_step": 2})
+    assert report.unstable == [{"seed": 0, "step": 1, "key": "state (MuJoCo warned of a bad qpos/qvel/qacc)"}]
+    assert TrajectoryStore.open(tmp_path / "s").seeds == [1, 2]
 
 
 def test_resume_continues_exactly(tmp_path, reference):

@@ -236,6 +236,8 @@ def test_altered_bytes_caught_by_checksum(filled):
         (lambda raw: b"", "not valid JSON"),
         (lambda raw: json.dumps({"format": "other"}).encode(), "not a trajectory store"),
         (lambda raw: raw.replace(b'"episodes": [', b'"episodes": [7, '), r"episodes\[0\] is malformed"),
+        (lambda raw: raw.replace(b'"dtype": "uint8"', b'"dtype": "uint9"', 1), "unknown dtype 'uint9'"),
+        (lambda raw: raw.replace(b'"shape": [', b'"shape": [-1, ', 1), "schema entry .* is malformed"),
     ],
 )
 def test_damaged_meta_names_meta(filled, damage, match):

@@ -41,7 +41,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Composite, Unbounded
+from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase, ParallelEnv, SerialEnv, TransformedEnv
 from torchrl.envs.transforms import Transform
 from torchrl.envs.utils import step_mdp
@@ -49,12 +49,17 @@ from torchrl.envs.utils import step_mdp
 from worldagen_rl.data.store import OUTCOME_KEYS, StoreError, TrajectoryStore
 from worldagen_rl.keys import ACTION_KEY, CAMERA_KEYS, INSTRUCTION_KEY, STATE_KEY, SUCCESS_KEY
 
-__all__ = ["CollectReport", "EXPERT_ACTION_KEY", "EpisodeSeeds", "SEED_KEY", "collect_demos"]
+__all__ = ["CollectReport", "EXPERT_ACTION_KEY", "EpisodeSeeds", "SEED_KEY", "UNSTABLE_KEY", "collect_demos"]
 
 #: where the expert's clean action is written (the label the store keeps).
 EXPERT_ACTION_KEY = ("expert", "action")
 #: the seed of the worker's current episode, written at reset and after every step.
 SEED_KEY = ("collect", "seed")
+#: True once MuJoCo has warned about a bad qpos / qvel / qacc in this episode
+#: (MuJoCo then resets the simulation by itself, so the state stays finite but is garbage).
+UNSTABLE_KEY = ("collect", "unstable")
+# mjtWarning values of mjWARN_BADQPOS, mjWARN_BADQVEL, mjWARN_BADQACC.
+_BAD_STATE_WARNINGS = (4, 5, 6)
 # a state entry beyond this is treated like a NaN: the simulation has blown up.
 _EXPLODED = 1e6
 
@@ -72,8 +77,10 @@ class EpisodeSeeds(Transform):
     skipping the seeds in ``skip``. Before each reset it calls
     ``base_env.set_seed(base + k)`` and builds a fresh expert with that seed,
     so an episode depends on its seed alone. It writes :data:`SEED_KEY`
-    (int64 ``[1]``) and, when ``env_name`` is given, the expert's next action
-    under :data:`EXPERT_ACTION_KEY` at reset and after every step.
+    (int64 ``[1]``), :data:`UNSTABLE_KEY` (bool ``[1]``: MuJoCo warned about a
+    bad state since the reset, read from ``base_env.sim_env`` where there is
+    one) and, when ``env_name`` is given, the expert's next action under
+    :data:`EXPERT_ACTION_KEY`, at reset and after every step.
 
     Args:
         base: the schedule's first seed.
@@ -113,6 +120,7 @@ class EpisodeSeeds(Transform):
         self._next_index = self.offset
         self.seed: int | None = None
         self.expert = None
+        self._warnings_at_reset = 0
 
     def _next_seed(self) -> int:
         while True:
@@ -130,8 +138,21 @@ class EpisodeSeeds(Transform):
         self._base_env().set_seed(self.seed)
         return tensordict
 
+    def _mujoco_warnings(self) -> int:
+        """MuJoCo's bad-state warning count of the base env's simulator (0 without one)."""
+        sim_env = getattr(self._base_env(), "sim_env", None)
+        data = getattr(getattr(sim_env, "sim", None), "data", None)  # robosuite
+        if data is None:
+            data = getattr(getattr(sim_env, "unwrapped", sim_env), "data", None)  # gymnasium MujocoEnv
+        data = getattr(data, "_data", data)  # robosuite wraps mujoco.MjData
+        warning = getattr(data, "warning", None)
+        if warning is None:
+            return 0
+        return sum(int(warning[i].number) for i in _BAD_STATE_WARNINGS)
+
     def _write(self, out: TensorDictBase) -> TensorDictBase:
         out.set(SEED_KEY, torch.tensor([self.seed], dtype=torch.int64))
+        out.set(UNSTABLE_KEY, torch.tensor([self._mujoco_warnings() > self._warnings_at_reset]))
         if self.expert is not None:
             sim_env = self._base_env().sim_env
             try:
@@ -143,6 +164,7 @@ class EpisodeSeeds(Transform):
         return out
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        self._warnings_at_reset = self._mujoco_warnings()
         if self.env_name is not None:
             from worldagen_rl.envs.experts import make_expert
 
@@ -155,6 +177,7 @@ class EpisodeSeeds(Transform):
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         observation_spec[SEED_KEY] = Unbounded(shape=(1,), dtype=torch.int64, device=observation_spec.device)
+        observation_spec[UNSTABLE_KEY] = Categorical(2, shape=(1,), dtype=torch.bool, device=observation_spec.device)
         if self.env_name is not None:
             action_spec = self.parent.full_action_spec[ACTION_KEY]
             self._action_shape = tuple(action_spec.shape)
@@ -200,7 +223,8 @@ class CollectReport:
         kept: episodes this run added to the store.
         successes: successful attempts of this run.
         failed_seeds: seeds of this run's unsuccessful attempts.
-        unstable: ``{"seed", "step", "key"}`` for each episode ended by non-finite state.
+        unstable: ``{"seed", "step", "key"}`` for each episode ended by unstable physics
+            (a non-finite or exploding entry, or a MuJoCo bad-state warning).
         steps: env steps taken by this run (all workers, discarded episodes included).
         seconds: wall time of the run.
         startup_seconds: the part of ``seconds`` spent starting the envs (up to the first reset).
@@ -427,17 +451,19 @@ def collect_demos(
             ended = torch.zeros(workers, dtype=torch.bool)
             for w, ep in enumerate(current):
                 t = len(ep.steps)
-                bad = _first_non_finite(nxt[w].exclude(SEED_KEY)) or _first_non_finite(
+                bad = _first_non_finite(nxt[w].exclude("collect")) or _first_non_finite(
                     td[w].exclude("next").select(EXPERT_ACTION_KEY)
                 )
+                if bad is None and bool(nxt[w].get(UNSTABLE_KEY).any()):
+                    bad = "state (MuJoCo warned of a bad qpos/qvel/qacc)"
                 if bad is not None:
                     report.unstable.append({"seed": ep.seed, "step": t, "key": bad})
                     report.attempts += 1
                     report.failed_seeds.append(ep.seed)
-                    store.record_attempt(seed=ep.seed, success=False, length=t + 1, reason=f"non-finite {bad}")
+                    store.record_attempt(seed=ep.seed, success=False, length=t + 1, reason=f"unstable {bad}")
                     ended[w] = True
                     continue
-                step = td[w].exclude("next", SEED_KEY, "expert").clone()
+                step = td[w].exclude("next", "collect", "expert").clone()
                 step.set(ACTION_KEY, clean[w])
                 out = nxt[w]
                 for key in OUTCOME_KEYS:

@@ -463,6 +463,12 @@ class TrajectoryStore:
                 raise StoreError(f"{where}: episodes[{i}] is malformed: {record!r}")
         if meta["episodes"] and not isinstance(meta.get("schema"), dict):
             raise StoreError(f"{where}: field 'schema' missing although the store has episodes")
+        for name, spec in (meta.get("schema") or {}).items():
+            if not (isinstance(spec, dict) and isinstance(spec.get("shape"), list)
+                    and all(isinstance(n, int) and n >= 0 for n in spec["shape"])
+                    and isinstance(spec.get("dtype"), str)):
+                raise StoreError(f"{where}: schema entry {name!r} is malformed: {spec!r}")
+            _dtype(spec["dtype"], where)
 
     def _remove_leftovers(self) -> None:
         """Delete what a killed writer left: temporary folders and unlisted episodes."""
@@ -488,7 +494,11 @@ class TrajectoryStore:
                 raise StoreError(f"{meta_path}: missing (episode {i} of {self.path})") from None
             if zlib.crc32(raw) != entry["crc32"]:
                 raise StoreError(f"{meta_path}: altered (its crc32 differs from {self.path / _META})")
-            record = json.loads(raw)
+            try:
+                record = json.loads(raw)
+                self._check_record(record, meta_path)
+            except json.JSONDecodeError as err:
+                raise StoreError(f"{meta_path}: not valid JSON ({err.msg})") from None
             if record.get("length") != entry["length"]:
                 raise StoreError(f"{meta_path}: length {record.get('length')} but {_META} says {entry['length']}")
             files = record.get("files", {})
@@ -513,6 +523,19 @@ class TrajectoryStore:
                     raise StoreError(f"{file}: altered (crc32 mismatch)")
             records.append(record)
         self._episode_meta = records
+
+    @staticmethod
+    def _check_record(record: Any, where: Path) -> None:
+        if not isinstance(record, dict) or not isinstance(record.get("files"), dict):
+            raise StoreError(f"{where}: not an episode record")
+        for name, spec in record["files"].items():
+            ok = (isinstance(spec, dict) and isinstance(spec.get("path"), str) and isinstance(spec.get("shape"), list)
+                  and isinstance(spec.get("dtype"), str) and isinstance(spec.get("bytes"), int)
+                  and isinstance(spec.get("crc32"), int) and not Path(spec["path"]).is_absolute()
+                  and ".." not in Path(spec["path"]).parts)
+            if not ok:
+                raise StoreError(f"{where}: file entry {name!r} is malformed: {spec!r}")
+            _dtype(spec["dtype"], where)
 
     # -- what is in it -------------------------------------------------------
     @property
