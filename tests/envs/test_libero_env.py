@@ -164,3 +164,20 @@ def test_errors_are_clear():
     # LIBERO is never installed beside robosuite 1.5.2, so building the real one names the way out
     with pytest.raises(ImportError, match="docs/libero.md"):
         make_libero_env("libero_10", 0)
+
+
+def _make_adapted():
+    return make_libero_env("libero_10", 1, base_env=_base()[0])
+
+
+@pytest.mark.slow
+def test_parallel_env():
+    from torchrl.envs import ParallelEnv
+
+    env = ParallelEnv(2, _make_adapted)
+    try:
+        check_env_specs(env)
+        rollout = env.rollout(5)
+        assert rollout["next", "observation", "state"].shape == (2, 5, 7)
+    finally:
+        env.close()
