@@ -118,6 +118,25 @@ def test_image_size(libero_dir, tmp_path):
     ep = store.episode(0)
     assert ep["observation", "image"].shape[1:] == (3, 8, 8) and ep["observation", "wrist_image"].dtype == torch.uint8
     assert store.info["image_size"] == [8, 8]
+    with pytest.raises(StoreError, match=r"holds images of size \[8, 8\]"):
+        convert(libero_dir, "libero", tmp_path / "store", progress=False, image_size=16)
+
+
+def test_files_of_another_size_follow_the_first(tmp_path):
+    src = tmp_path / "mixed"
+    src.mkdir()
+    _libero(src / "a_first_demo.hdf5", [3])
+    with h5py.File(src / "b_bigger_demo.hdf5", "w") as f:
+        g = f.create_group("data/demo_0")
+        g["actions"] = np.zeros((2, 7))
+        g["obs/agentview_rgb"] = np.full((2, 32, 32, 3), 90, np.uint8)
+        g["obs/eye_in_hand_rgb"] = np.full((2, 32, 32, 3), 90, np.uint8)
+        g["obs/ee_states"] = np.zeros((2, 6))
+        g["obs/gripper_states"] = np.zeros((2, 2))
+    store = convert(src, "libero", tmp_path / "store", progress=False)
+    assert store.info["image_size"] == [16, 16]
+    resized = store.episode(1)["observation", "image"]
+    assert resized.shape == (2, 3, 16, 16) and (resized == 90).all()
 
 
 def _calvin(root):

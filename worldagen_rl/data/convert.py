@@ -126,9 +126,10 @@ def convert(
             the episodes it holds and add the rest. With ``False`` an existing
             ``dest`` is an error. Defaults to ``True``.
         image_size (int, optional): resize every camera to this square side.
-            ``None`` keeps the source's size where all cameras share one
-            square size, and otherwise resizes them all to the primary
-            camera's height (CALVIN: 200; the model takes one square size).
+            ``None`` takes the first episode's size where all its cameras
+            share one square size, and otherwise the primary camera's height
+            (CALVIN: 200); every later episode is resized to it (the model
+            takes one square size). A resumed store keeps its size.
         env (str, optional): the store's ``env`` name. Defaults to
             ``"<fmt>/<source folder name>"``.
         **reader_kwargs: passed to the reader (e.g. ``action_key="actions"``
@@ -177,27 +178,31 @@ def convert(
         if recorded["episode_ids"] != ids:
             store.update_extra(source=source)
         skip = store.num_episodes
+        stored_size = store.info.get("image_size")
+        if image_size is not None and stored_size and list(stored_size) != [image_size, image_size]:
+            store.close()
+            raise StoreError(f"{dest}: holds images of size {stored_size}, not the image_size={image_size} asked for")
+        size = stored_size[0] if stored_size else image_size
     else:
-        skip = 0
+        skip, size = 0, image_size
     bar = tqdm(total=len(ids), initial=skip, desc=f"convert {fmt}", unit="ep", disable=not progress)
     try:
         for episode_id in ids[skip:]:
             episode = reader.read(episode_id)
             cameras = _cameras(episode)
-            sizes = {tuple(episode.get(CAMERA_KEYS[c]).shape[-2:]) for c in cameras}
-            size = image_size
-            if size is None and (len(sizes) > 1 or any(h != w for h, w in sizes)):
-                size = int(episode.get(CAMERA_KEYS[cameras[0]]).shape[-2])
-            if size is not None:
-                resize_images(episode, size)
+            if size is None:
+                # the first episode fixes the size: its own where its cameras agree on a square one
+                sizes = {tuple(episode.get(CAMERA_KEYS[c]).shape[-2:]) for c in cameras}
+                first = int(episode.get(CAMERA_KEYS[cameras[0]]).shape[-2])
+                size = first if len(sizes) > 1 or any(h != w for h, w in sizes) else sizes.pop()[0]
+            resize_images(episode, size)
             if store is None:
                 meta = reader.metadata()
-                height = int(episode.get(CAMERA_KEYS[cameras[0]]).shape[-2])
                 store = TrajectoryStore.create(
                     dest,
                     env=env or _default_env(src, fmt),
                     cameras=cameras,
-                    image_size=size if size is not None else height,
+                    image_size=size,
                     control_frequency_hz=meta.control_frequency_hz,
                     embodiment_id=meta.embodiment_id,
                     action_space=meta.action_space,
