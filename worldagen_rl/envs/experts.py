@@ -592,6 +592,7 @@ class DoorExpert(_PandaExpert):
         self.grip_local = None
         self.start_pos = None
         self.waypoint = 0
+        self.q_cmd = None
 
     def _frames(self, env):
         d = env.sim.data
@@ -654,6 +655,7 @@ class DoorExpert(_PandaExpert):
             if self.phase_t >= self.close_steps:
                 # the hand's pose in the lever's frame, held from now on
                 self.grip_local = (lmat.T @ (grasp - lpos), lmat.T @ grasp_mat)
+                self.q_cmd = None
                 self._goto("turn")
             return self._pose_action(env, grasp, grasp_mat, 1.0, 0.5)
         local_pos, local_mat = self.grip_local
@@ -663,7 +665,12 @@ class DoorExpert(_PandaExpert):
             self._goto("approach")  # slipped off the lever
             return self._pose_action(env, pos + np.array([0.0, 0.0, 0.03]), None, -1.0)
         if self.phase == "turn":
-            dq = float(np.clip(self.turn_to - q, -self.turn_rate, self.turn_rate))
+            # the commanded angle runs ahead of the lever's by up to 0.35 rad, so a
+            # lever slipping in the fingers is still pushed past the latch
+            if self.q_cmd is None:
+                self.q_cmd = q
+            self.q_cmd = min(self.q_cmd + self.turn_rate, self.turn_to + 0.1)
+            dq = float(np.clip(self.q_cmd - q, -0.35, 0.35))
             if q > 1.3:
                 self._goto("pull")
             target, target_mat = self._lever_pose(env, dq, 0.0, local_pos, local_mat)
