@@ -181,3 +181,26 @@ def test_parallel_env():
         assert rollout["next", "observation", "state"].shape == (2, 5, 7)
     finally:
         env.close()
+
+
+def test_transform_in_a_replay_buffer_and_compose():
+    from tensordict import TensorDict
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+    from torchrl.envs import Compose, StepCounter, TransformedEnv
+
+    from worldagen_rl.envs.libero_env import LiberoStateTransform
+
+    # a stored LiberoEnv rollout (9-d states) read back through the transform
+    states = torch.zeros(6, 9)
+    states[:, 6] = 1.0
+    states[:, 7:] = torch.tensor([0.04, -0.04])
+    rb = ReplayBuffer(storage=LazyTensorStorage(6), transform=LiberoStateTransform(), batch_size=3)
+    rb.extend(TensorDict({("observation", "state"): states}, [6]))
+    sample = rb.sample()
+    assert sample["observation", "state"].shape == (3, 7)
+    assert (sample["observation", "state"][:, 6] == -1).all()
+    env = TransformedEnv(_base()[0], Compose(LiberoStateTransform(), StepCounter()))
+    check_env_specs(env)
+    assert env.rollout(3)["next", "observation", "state"].shape == (3, 7)
+    with pytest.raises(ValueError, match="expected LiberoEnv's 9-d state"):
+        LiberoStateTransform()(TensorDict({("observation", "state"): torch.zeros(2, 7)}, [2]))
