@@ -73,6 +73,7 @@ class StepEncodingEnv(EnvBase):
         self.reward_spec = Unbounded(shape=(1,))
         self._t = 0
         self._episode = -1
+        self.received: list[torch.Tensor] = []  # every action the env was stepped with
 
     def _obs(self) -> TensorDict:
         t, e = self._t, self._episode
@@ -101,6 +102,7 @@ class StepEncodingEnv(EnvBase):
         return out
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        self.received.append(tensordict.get("action").clone())
         self._t += 1
         out = self._obs()
         done = torch.tensor([self._t >= self.max_steps])

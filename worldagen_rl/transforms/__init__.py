@@ -1,7 +1,48 @@
-"""TorchRL transforms: trajectory units (Algorithm 1), the online unit history, chunk execution,
-instruction relabelling and encoding, action and state scaling, observation noise."""
+"""TorchRL transforms: trajectory units (Algorithm 1), the online unit history, the acting clock,
+instruction relabelling and encoding, action and state scaling, observation noise.
 
+Offline (replay buffer), on step-level windows ``[B, L]``::
+
+    Compose(action_scaling(stats, in_keys_inv=[]), StateNormalization.from_stats(stats),
+            TrajectoryUnits(n, m, N))
+
+Online (env), the same scaling, then the history the model reads::
+
+    Compose(InitTracker(), action_scaling(stats), StateNormalization.from_stats(stats),
+            UnitHistory(n, m, N - 1))    # acted by UnitChunkExecutor(model, n, m)
+"""
+
+from worldagen_rl.transforms.history import UnitHistory
+from worldagen_rl.transforms.instruction import EncodeInstruction, RelabelInstruction
+from worldagen_rl.transforms.multistep import UnitChunkExecutor
 from worldagen_rl.transforms.noise import ObservationNoise
-from worldagen_rl.transforms.units import TrajectoryUnits, window_length
+from worldagen_rl.transforms.scaling import StateNormalization, action_scaling, load_stats
+from worldagen_rl.transforms.units import (
+    TrajectoryUnits,
+    action_indices,
+    gather_units,
+    observation_indices,
+    target_indices,
+    unit_containing,
+    unit_start,
+    window_length,
+)
 
-__all__ = ["ObservationNoise", "TrajectoryUnits", "window_length"]
+__all__ = [
+    "EncodeInstruction",
+    "ObservationNoise",
+    "RelabelInstruction",
+    "StateNormalization",
+    "TrajectoryUnits",
+    "UnitChunkExecutor",
+    "UnitHistory",
+    "action_indices",
+    "action_scaling",
+    "gather_units",
+    "load_stats",
+    "observation_indices",
+    "target_indices",
+    "unit_containing",
+    "unit_start",
+    "window_length",
+]
