@@ -168,3 +168,7 @@ def test_no_scenes_is_an_error(toy, tmp_path):
     model, make_env, heldout = toy
     with pytest.raises(ValueError, match="ttt.scenes"):
         run_scenes(_parts(model, make_env, heldout), _settings(scenes=[]), tmp_path, progress=False)
+    with pytest.raises(ValueError, match=r"ttt.scenes\[1\]: unknown shift 'obs_noise'"):
+        run_scenes(_parts(model, make_env, heldout), _settings(scenes=[{"mass": 2.0}, {"obs_noise": 0.1}]),
+                   tmp_path, progress=False)
+    assert not any(tmp_path.iterdir())  # nothing was run

@@ -367,6 +367,11 @@ def run_scenes(parts: TTTParts, settings: TTTSettings, out: Path, *, progress: b
 
     if not settings.scenes:
         raise ValueError("ttt.scenes: expected at least one shift (e.g. [{mass: 2.0}]), got none")
+    for index, spec in enumerate(settings.scenes):  # every scene is checked before any work
+        try:
+            make_shift(dict(spec), seed=0)
+        except (ValueError, TypeError) as err:
+            raise ValueError(f"ttt.scenes[{index}]: {err}") from None
     out.mkdir(parents=True, exist_ok=True)
     model = parts.model
     manager = None
