@@ -14,6 +14,7 @@ from torchrl.envs import ParallelEnv, SerialEnv
 from torchrl.envs.utils import check_env_specs
 
 from worldagen_rl.envs.registry import env_info, make_env
+from worldagen_rl.envs.render import make_robosuite_context_current
 from worldagen_rl.envs.robosuite_env import TASKS, WRIST_CAMERA, RobosuiteEnv, _axis_angle_xpos
 from worldagen_rl.keys import (
     IMAGE_KEY,
@@ -71,6 +72,7 @@ def test_image_is_right_way_up(lift):
     """Moving the cube away from agentview (towards the robot, -x) moves it up the image."""
 
     def red_row() -> float:
+        make_robosuite_context_current(lift.sim_env.sim)
         obs = lift.sim_env._get_observations(force_update=True)
         image = lift._image(obs, "agentview").numpy().astype(int)
         red = image[0] - np.maximum(image[1], image[2]) > 60
@@ -309,3 +311,22 @@ def test_check_env_specs_parallel_env(make):
         assert len(instructions) == 4 and set(instructions) <= {"lift the red cube", "put the cereal box in its bin"}
     finally:
         env.close()
+
+
+def test_envs_in_one_process_render_their_own_scene():
+    """robosuite renders into the current GL context: each env must make its own current."""
+    a = RobosuiteEnv("Lift", cameras=("agentview",), size=SIZE, seed=0)
+    alone = a.reset()[IMAGE_KEY]
+    b = RobosuiteEnv("Lift", cameras=("agentview",), size=SIZE, seed=0, shift="light:0.2")
+    c = RobosuiteEnv("Lift", cameras=("agentview",), size=SIZE, seed=0)
+    c.close()  # leaves a freed context behind
+    try:
+        dark = b.reset()[IMAGE_KEY]
+        a.set_seed(0)
+        assert torch.equal(a.reset()[IMAGE_KEY], alone)
+        assert dark.float().mean() < alone.float().mean() - 20
+        b.set_seed(0)
+        assert torch.equal(b.reset()[IMAGE_KEY], dark)
+    finally:
+        a.close()
+        b.close()

@@ -326,3 +326,22 @@ def test_compose_shift_objects_pass_through():
     assert make_shift(scene) is scene
     assert make_shift(MassShift(2.0), seed=0).values == {"mass": 2.0}
     assert "mass:2" in repr(scene)
+
+
+def test_set_shift_switches_scenes_and_none_restores_the_unshifted_env(lift):
+    base = _first_obs(lift)
+    model = lift.sim_env.sim.model._model
+    mass = model.body_mass.copy()
+    try:
+        lift.set_shift("light:0.3+mass:2", seed=0)
+        dim = _first_obs(lift)
+        assert dim[IMAGE_KEY].float().mean() < base[IMAGE_KEY].float().mean() - 5
+        lift.set_shift({"table_color": 1.0}, seed=0)  # the light and mass shifts are undone first
+        assert np.array_equal(model.body_mass, mass)
+        assert not torch.equal(_first_obs(lift)[IMAGE_KEY], base[IMAGE_KEY])
+        with pytest.raises(ValueError, match="noise acts on observations"):
+            lift.set_shift("noise:0.1")
+    finally:
+        lift.set_shift(None)
+    assert lift.shift is None
+    assert torch.equal(_first_obs(lift)[IMAGE_KEY], base[IMAGE_KEY])

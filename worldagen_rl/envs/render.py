@@ -23,6 +23,7 @@ __all__ = [
     "fast_render_scene",
     "fast_render_robosuite",
     "fast_render_gymnasium",
+    "make_robosuite_context_current",
 ]
 
 #: scene flags turned off by the fast mode: they cost most of a CPU frame.
@@ -91,10 +92,27 @@ def fast_render_robosuite(sim) -> None:
     fast_render_model(sim.model._model)
     if context is None:
         return
+    context.gl_ctx.make_current()
     context.con.free()
     del context.con
     context._set_mujoco_context_and_buffers()
     fast_render_scene(context.scn)
+
+
+def make_robosuite_context_current(sim) -> None:
+    """Makes the GL context of a robosuite ``MjSim`` current, if it has one.
+
+    robosuite renders into whatever context is current, and never makes its
+    own current after creating it: with two robosuite envs in one process
+    (or one env after another was closed) its frames come from the wrong, or
+    a freed, context. Call this before each step or reset that renders.
+
+    Args:
+        sim: ``robosuite_env.sim``.
+    """
+    context = getattr(sim, "_render_context_offscreen", None)
+    if context is not None:
+        context.gl_ctx.make_current()
 
 
 def fast_render_gymnasium(mujoco_renderer) -> None:

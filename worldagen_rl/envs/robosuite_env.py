@@ -59,7 +59,7 @@ from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded  
 from torchrl.envs import EnvBase  # noqa: E402
 
 from worldagen_rl.envs.registry import EnvInfo, register  # noqa: E402
-from worldagen_rl.envs.render import fast_render_robosuite  # noqa: E402
+from worldagen_rl.envs.render import fast_render_robosuite, make_robosuite_context_current  # noqa: E402
 from worldagen_rl.keys import (  # noqa: E402
     ACTION_KEY,
     IMAGE_KEY,
@@ -315,16 +315,8 @@ class RobosuiteEnv(EnvBase):
         self.vector = bool(vector)
         self.fast_render = bool(fast_render)
 
-        # imported here: shifts imports this module's neighbours, not the reverse.
-        from worldagen_rl.envs.shifts import make_shift
-
-        self.shift = make_shift(shift, seed=shift_seed if shift_seed is not None else seed)
-        if self.shift is not None and self.shift.transform_shifts():
-            names = ", ".join(s.name for s in self.shift.transform_shifts())
-            raise ValueError(
-                f"shift {names} acts on observations, not on the simulator: build the env with "
-                "worldagen_rl.envs.make_env or wrap it with worldagen_rl.envs.shifts.shift_env"
-            )
+        self._shift_seed = shift_seed if shift_seed is not None else seed
+        scene = self._read_shift(shift, self._shift_seed)
 
         super().__init__(device=device, batch_size=torch.Size([]))
         # robosuite renders upside down under its default "opengl" convention.
@@ -356,9 +348,9 @@ class RobosuiteEnv(EnvBase):
             )
         if self.fast_render and cameras:
             fast_render_robosuite(self.sim_env.sim)
+        self.shift = None
         self._shift_undo = None
-        if self.shift is not None:
-            self._shift_undo = self.shift.apply_robosuite(self.sim_env)
+        self.set_shift(scene)
         self._chain_index = [self._object_index(obj) for obj, _, _ in self.task.subtasks]
         self._gripper_joints = self._finger_joint_addresses()
         self._np_rng = np.random.default_rng(seed)
@@ -368,6 +360,47 @@ class RobosuiteEnv(EnvBase):
         self._make_specs()
         if seed is not None:
             self.set_seed(seed)
+
+    # ------------------------------------------------------------------ shifts
+    @staticmethod
+    def _read_shift(shift, seed):
+        from worldagen_rl.envs.shifts import make_shift
+
+        scene = make_shift(shift, seed=seed)
+        if scene is not None and scene.transform_shifts():
+            names = ", ".join(s.name for s in scene.transform_shifts())
+            raise ValueError(
+                f"shift {names} acts on observations, not on the simulator: build the env with "
+                "worldagen_rl.envs.registry.make_env or wrap it with worldagen_rl.envs.shifts.shift_env"
+            )
+        return scene
+
+    def set_shift(self, shift, *, seed: int | None = None):
+        """Replaces the scene: restores the unshifted world, then applies ``shift``.
+
+        The model changes (mass, light, colours, cameras, ...) take effect at
+        once; a ``layout`` shift at the next reset. ``None`` removes the shift,
+        leaving the env exactly as built without one.
+
+        Args:
+            shift: anything :func:`~worldagen_rl.envs.shifts.make_shift` reads, or ``None``.
+
+        Keyword Args:
+            seed (int, optional): the scene's seed; defaults to the env's ``shift_seed``.
+
+        Returns:
+            the applied :class:`~worldagen_rl.envs.shifts.ComposeShift`, or ``None``.
+        """
+        scene = self._read_shift(shift, seed if seed is not None else self._shift_seed)
+        if self._shift_undo is not None:
+            self._shift_undo.restore(self.sim_env.sim.model._model)
+            self._shift_undo = None
+        self.shift = scene
+        if scene is not None:
+            self._shift_undo = scene.apply_robosuite(self.sim_env)
+        else:
+            self.sim_env.sim.forward()
+        return scene
 
     # ------------------------------------------------------------------ set-up
     def _object_index(self, name: str) -> int:
@@ -384,6 +417,7 @@ class RobosuiteEnv(EnvBase):
         return qpos_addr, width
 
     def _make_specs(self) -> None:
+        make_robosuite_context_current(self.sim_env.sim)
         obs = self.sim_env.reset()
         observation = Composite(shape=())
         image_spec = Bounded(0, 255, shape=(3, self.size, self.size), dtype=torch.uint8, device=self.device)
@@ -476,6 +510,7 @@ class RobosuiteEnv(EnvBase):
 
     # ------------------------------------------------------------------ EnvBase
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        make_robosuite_context_current(self.sim_env.sim)
         obs = self.sim_env.reset()
         self._elapsed = 0
         self._subtasks_done = 0
@@ -488,6 +523,7 @@ class RobosuiteEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get(ACTION_KEY).detach().cpu().numpy().astype(np.float64)
+        make_robosuite_context_current(self.sim_env.sim)
         obs, _, _, _ = self.sim_env.step(np.clip(action, -1.0, 1.0))
         self._elapsed += 1
         success, newly_done = self._update_progress()
