@@ -40,7 +40,8 @@ def closing():
 
 @pytest.mark.parametrize("name", FETCH_NAMES)
 def test_fetch_specs_and_schema(name, closing):
-    env = make_env(name, size=SIZE, seed=0)
+    # no termination on success: random actions can reach FetchReach's goal at once
+    env = make_env(name, size=SIZE, seed=0, terminate_on_success=False)
     closing(env)
     info = env_info(name)
     check_env_specs(env)
@@ -211,7 +212,7 @@ def test_fetch_serial_env(closing):
     env = SerialEnv(2, [functools.partial(_fetch, 0), functools.partial(_fetch, 1)])
     closing(env)
     check_env_specs(env)
-    td = env.rollout(3)
+    td = env.rollout(3, break_when_any_done=False)
     assert td[IMAGE_KEY].shape == (2, 3, 3, 16, 16)
     validate_vla_tensordict(td)
 
@@ -220,7 +221,7 @@ def test_fetch_parallel_env(closing):
     env = ParallelEnv(2, functools.partial(env_info("gym/FetchPush").factory, size=16, seed=0))
     closing(env)
     check_env_specs(env)
-    td = env.rollout(3)
+    td = env.rollout(3, break_when_any_done=False)
     assert td[IMAGE_KEY].shape == (2, 3, 3, 16, 16)
     assert td[STATE_KEY].shape == (2, 3, 4)
     validate_vla_tensordict(td)
@@ -289,7 +290,7 @@ def test_kitchen_specs_and_schema(closing):
     check_env_specs(env)
     assert env.action_spec.shape == (info.action_dim,) == (9,)
     assert env.observation_spec[STATE_KEY].shape == (info.state_dim,) == (9,)
-    td = env.rollout(3)
+    td = env.rollout(3, break_when_any_done=False)
     validate_vla_tensordict(td)
     assert td[IMAGE_KEY].shape == (3, 3, SIZE, SIZE)
     assert td["next", SUBTASKS_DONE_KEY].dtype == torch.int64
@@ -377,6 +378,6 @@ def test_kitchen_serial_and_parallel_env(closing):
     parallel = ParallelEnv(2, functools.partial(env_info("gym/FrankaKitchen").factory, size=16, seed=0))
     closing(parallel)
     check_env_specs(parallel)
-    td = parallel.rollout(3)
+    td = parallel.rollout(3, break_when_any_done=False)
     assert td[IMAGE_KEY].shape == (2, 3, 3, 16, 16)
     validate_vla_tensordict(td)
