@@ -57,7 +57,7 @@ def assert_online_equals_offline(rollout_1d, n, m, k, causal, full_rollouts=None
                     continue
                 if J >= N:
                     continue
-                r = ref[J]["unit"]
+                r = ref["unit"][J]
                 assert not bool(slot["is_pad"])
                 for name in ("image", "wrist_image", "state", "vector"):
                     assert (slot["observation", name] == r["observation", name]).all(), (t, i, name)

@@ -64,7 +64,7 @@ def check_units(units, starts, n, m, N, causal, switch_every=None, wrist_offset=
             obs = paper_obs(j, n, m, causal)
             tgt = paper_obs(j + 1, n, m, causal)
             acts = paper_actions(j, n, m)
-            u = units[b, i]["unit"]
+            u = units["unit"][b, i]
             assert u["observation", "state"][:, 0].long().tolist() == obs
             assert u["observation", "state"][:, 1].long().tolist() == [b] * n
             assert decode_image_steps(u["observation", "image"]).tolist() == obs
@@ -79,9 +79,9 @@ def check_units(units, starts, n, m, N, causal, switch_every=None, wrist_offset=
             assert bool(u["is_first"]) == (j == 0)
             assert not bool(u["is_pad"]) and not bool(u["target_is_pad"])
             s = paper_start(j, n, m)
-            assert int(units[b, i]["step_count"]) == s
+            assert int(u["step_count"]) == s
             expected_task = "task 0" if switch_every is None else f"task {s // switch_every}"
-            assert units[b, i]["unit", "language_instruction"] == expected_task
+            assert u["language_instruction"] == expected_task
 
 
 chunks = st.integers(1, 5).flatmap(lambda n: st.tuples(st.just(n), st.integers(n, 7)))
@@ -98,7 +98,7 @@ def test_index_sets_match_the_paper_at_any_window_start(nm, N, causal, data):
     L = window_length(n, m, N, causal) + extra
     window = step_window(B, L, starts=starts, switch_every=3, embed_dim=2)
     units = TrajectoryUnits(n, m, N, causal=causal)(window)
-    assert units.batch_size == torch.Size([B, N])
+    assert units.batch_size == torch.Size([B]) and units["unit"].batch_size == torch.Size([B, N])
     check_units(units, starts, n, m, N, causal, switch_every=3)
     j0 = torch.tensor([paper_first_unit(int(t), n, m, causal) for t in starts])
     first_steps = [[paper_start(int(j) + i, n, m) for i in range(N)] for j in j0]
@@ -115,7 +115,7 @@ def test_window_from_step_zero_is_algorithm_1(nm, N, causal):
     units = TrajectoryUnits(n, m, N, causal=causal)(window)
     for b in range(2):
         for i in range(N):
-            u = units[b, i]["unit"]
+            u = units["unit"][b, i]
             assert u["observation", "state"][:, 0].long().tolist() == paper_obs(i, n, m, causal)
             assert decode_image_steps(u["target", "image"]).tolist() == paper_obs(i + 1, n, m, causal)
             acts = paper_actions(i, n, m)
@@ -214,13 +214,14 @@ def test_window_spanning_two_episodes_pads_what_it_touches():
 def test_plain_tensordict_batch_shapes():
     t = TrajectoryUnits(1, 3, 2)
     window = step_window(4, t.min_length, with_step_count=False)
-    assert t(window[0]).batch_size == torch.Size([2])
+    single = t(window[0])
+    assert single.batch_size == torch.Size([]) and single["unit"].batch_size == torch.Size([2])
     stacked = torch.stack([window, window], 0)  # [2, 4, L]
     out = t(stacked)
-    assert out.batch_size == torch.Size([2, 4, 2])
+    assert out.batch_size == torch.Size([2, 4]) and out["unit"].batch_size == torch.Size([2, 4, 2])
     assert (out[1]["unit", "observation", "state"] == t(window)["unit", "observation", "state"]).all()
     flat = TrajectoryUnits(1, 3, 2, slice_len=t.min_length)(window.reshape(-1))
-    assert flat.batch_size == torch.Size([4, 2])
+    assert flat["unit"].batch_size == torch.Size([4, 2])
 
 
 def test_only_named_cameras_are_cut():
@@ -257,13 +258,13 @@ def test_replay_buffer_with_slice_sampler(storage, tmp_path):
     seen_first = set()
     for _ in range(5):
         out = rb.sample()
-        assert out.batch_size == torch.Size([B, N])
-        steps = out["step_count"][..., 0]
+        assert out["unit"].batch_size == torch.Size([B, N])
+        steps = out["unit", "step_count"][..., 0]
         # every row: consecutive units of its own episode
         assert ((steps[:, 1:] - steps[:, :-1]) == torch.where(steps[:, :-1] == 0, n, m)).all()
         state = out["unit", "observation", "state"]
         assert (state[..., 0, 0].long() == steps).all()
-        assert (state[..., 0, 1].long() == out["episode"]).all()
+        assert (state[..., 0, 1].long() == out["episode"].unsqueeze(-1)).all()
         if storage is LazyTensorStorage:
             # torchrl 0.14.1's LazyMemmapStorage keeps one string for a whole
             # NonTensorStack, so per-step instructions are checked in memory only
@@ -273,11 +274,33 @@ def test_replay_buffer_with_slice_sampler(storage, tmp_path):
     assert len(seen_first) > 2
 
 
+def test_store_window_buffer(tmp_path):
+    # the trajectory store's sampler: [B, L] windows through a TensorDictReplayBuffer,
+    # which writes its "index" info into the transformed sample
+    from worldagen_rl.data.store import TrajectoryStore
+
+    store = TrajectoryStore.create(tmp_path / "s", env="toy/Step", cameras=["image", "wrist_image"], image_size=2)
+    for e in range(4):
+        ep = step_window(1, 25, switch_every=3)[0].exclude("episode", "step_count")
+        ep["observation", "state"][:, 1] = e
+        store.add_episode(ep, seed=e)
+    units = TrajectoryUnits(1, 5, 3)
+    rb = store.window_buffer(units.sampler_slice_len, 16, transform=units)
+    out = rb.sample()
+    assert out["unit"].batch_size == torch.Size([16, 3]) and out["index"].shape[:2] == (16, 20)
+    steps = out["unit", "step_count"][..., 0]
+    assert (out["unit", "observation", "state"][..., 0, 0].long() == steps).all()
+    assert (out["unit", "observation", "state"][..., 0, 1].long() == out["episode"].unsqueeze(-1)).all()
+    expected = [[f"task {int(s) // 3}" for s in row] for row in steps]
+    assert out["unit", "language_instruction"] == expected
+    store.close()
+
+
 def test_compose_and_forward_only():
-    t = Compose(TrajectoryUnits(1, 3, 2), ExcludeTransform("step_count"))
+    t = Compose(TrajectoryUnits(1, 3, 2), ExcludeTransform(("unit", "step_count")))
     out = t(step_window(2, 10, starts=torch.tensor([0, 5])))
-    assert out.batch_size == torch.Size([2, 2])
-    assert "step_count" not in out.keys()
+    assert out["unit"].batch_size == torch.Size([2, 2])
+    assert ("unit", "step_count") not in out.keys(True)
     # the inverse (used by ReplayBuffer.extend) leaves stored steps untouched
     window = step_window(2, 10)
     assert TrajectoryUnits(1, 3, 2).inv(window.clone()).batch_size == window.batch_size

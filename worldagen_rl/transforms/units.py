@@ -377,12 +377,17 @@ class TrajectoryUnits(Transform):
     ``action_is_pad`` for actions, ``target_is_pad`` for targets, ``is_pad``
     for the unit's observations.
 
-    The output is a new TensorDict of batch ``[B, N]`` holding ``"unit"`` (the
-    layout of :mod:`worldagen_rl.keys`) and, when the window has them,
-    ``"episode"`` and ``"step_count"`` (of each unit's first step). Works as a
-    replay-buffer transform (``ReplayBuffer(transform=...)``, with
-    ``slice_len`` set since a SliceSampler returns flat ``[B * L]`` batches),
-    inside :class:`~torchrl.envs.transforms.Compose`, and on a plain TensorDict.
+    The output is a new TensorDict with the window's batch ``[B]`` (the time
+    dimension dropped) holding ``"unit"`` of batch ``[B, N]`` (the layout of
+    :mod:`worldagen_rl.keys`, plus ``("unit", "step_count")``, the episode step
+    of each unit's first step, when the window has ``"step_count"``) and the
+    window's ``"episode"`` ``[B]``. Keeping the root at ``[B]`` lets a
+    :class:`~torchrl.data.TensorDictReplayBuffer` write its sample info
+    (``"index"`` ``[B, L]``) after the transform. Works as a replay-buffer
+    transform (the store's ``window_buffer`` samples ``[B, L]`` windows; with a
+    plain ``SliceSampler``, which returns flat ``[B * L]`` batches, set
+    ``slice_len`` and use a :class:`~torchrl.data.ReplayBuffer`), inside
+    :class:`~torchrl.envs.transforms.Compose`, and on a plain TensorDict.
 
     Args:
         n (int): observation chunk length (``1 <= n <= m``).
@@ -414,8 +419,8 @@ class TrajectoryUnits(Transform):
         ...     batch_size=[1, L],
         ... )
         >>> units = TrajectoryUnits(n=1, m=5, num_units=3)(window)
-        >>> units.batch_size
-        torch.Size([1, 3])
+        >>> units.batch_size, units["unit"].batch_size
+        (torch.Size([1]), torch.Size([1, 3]))
         >>> units["unit", "observation", "state"].flatten().tolist()
         [0.0, 1.0, 6.0]
         >>> units["unit", "target", "image"][0, :, 0, 0, 0, 0].tolist()
@@ -480,7 +485,7 @@ class TrajectoryUnits(Transform):
         if tensordict.ndim > 2:
             lead = tensordict.shape[:-1]
             out = self.forward(tensordict.reshape(-1, tensordict.shape[-1]))
-            return out.reshape(*lead, self.num_units)
+            return out.reshape(*lead)
         return self._units(tensordict)
 
     def _units(self, window: TensorDictBase) -> TensorDict:
@@ -517,7 +522,7 @@ class TrajectoryUnits(Transform):
         content, first_pos = gather_units(
             window, unit_ids, to_position, n=n, m=m, causal=self.causal, cameras=self.cameras
         )
-        units = TensorDict({UNIT: content}, batch_size=[B, N], device=device)
+        units = TensorDict({UNIT: content}, batch_size=[B], device=device)
         row = torch.arange(B, device=device).view(B, 1, 1) * L
 
         # a window that runs past its episode: pad whatever reads the other episode
@@ -547,11 +552,11 @@ class TrajectoryUnits(Transform):
         instruction = window.get(INSTRUCTION_KEY, None)
         if instruction is not None:
             units.set((UNIT, INSTRUCTION_KEY), _gather_strings(instruction, first_pos))
-        first_flat = (row.view(B, 1) + first_pos).reshape(-1)
         if episode is not None:
-            units.set(EPISODE_KEY, episode.reshape(-1)[first_flat].view(B, N))
+            units.set(EPISODE_KEY, episode[:, 0])
         if step_count is not None:
-            units.set(STEP_COUNT_KEY, step_count.reshape(-1)[first_flat].view(B, N, 1))
+            first_flat = (row.view(B, 1) + first_pos).reshape(-1)
+            units.set((UNIT, STEP_COUNT_KEY), step_count.reshape(-1)[first_flat].view(B, N, 1))
         return units
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
