@@ -136,6 +136,16 @@ def test_resume_continues_exactly(tmp_path, reference):
     assert again.attempts == 0 and again.steps == 0
 
 
+def test_leaves_torch_threads_as_they_were(tmp_path):
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        collect(tmp_path / "s", 1)
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_refuses_a_store_of_another_env(tmp_path):
     collect(tmp_path / "s", 1)
     with pytest.raises(StoreError, match="not of 'toy/Other'"):

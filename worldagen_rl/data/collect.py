@@ -280,15 +280,26 @@ class _Episode:
         self.action_noise = action_noise
 
 
-def _first_non_finite(td: TensorDictBase) -> str | None:
-    for key, value in td.items(True, True):
+def _unstable_workers(nxt: TensorDictBase, clean: torch.Tensor) -> list[str | None]:
+    """Per worker, why its step looks like unstable physics (``None``: it does not)."""
+    workers = nxt.shape[0]
+    reasons: list[str | None] = [None] * workers
+
+    def flag(mask: torch.Tensor, reason: str) -> None:
+        for w in mask.nonzero().squeeze(-1).tolist():
+            reasons[w] = reasons[w] or reason
+
+    for key, value in nxt.exclude("collect").items(True, True):
         if isinstance(value, torch.Tensor) and value.is_floating_point():
-            if not torch.isfinite(value).all():
-                return str(key)
-    state = td.get(STATE_KEY, None)
-    if state is not None and state.abs().max() > _EXPLODED:
-        return f"{STATE_KEY} (|x| > {_EXPLODED:g})"
-    return None
+            flag(~torch.isfinite(value.reshape(workers, -1)).all(-1), str(key))
+    state = nxt.get(STATE_KEY, None)
+    if state is not None:
+        flag(state.reshape(workers, -1).abs().amax(-1) > _EXPLODED, f"{STATE_KEY} (|x| > {_EXPLODED:g})")
+    flag(~torch.isfinite(clean.reshape(workers, -1)).all(-1), str(EXPERT_ACTION_KEY))
+    unstable = nxt.get(UNSTABLE_KEY, None)
+    if unstable is not None:
+        flag(unstable.reshape(workers, -1).any(-1), "state (MuJoCo warned of a bad qpos/qvel/qacc)")
+    return reasons
 
 
 def _store_settings(env: EnvBase, env_name: str, registered: bool) -> dict[str, Any]:
@@ -373,6 +384,9 @@ def collect_demos(
         raise ValueError(f"stop_after_success must be >= 0, got {stop_after_success}")
     store_path = Path(store_path)
     started = time.perf_counter()
+    # closing a batched env raises this process's torch threads (TorchRL hands the
+    # workers' threads back); the caller's setting must survive a collection.
+    threads = torch.get_num_threads()
 
     store = None
     if (store_path / "meta.json").exists():
@@ -448,14 +462,17 @@ def collect_demos(
             td = env.step(td)
             report.steps += workers
             nxt = td.get("next")
+            reasons = _unstable_workers(nxt, clean)
+            rows = td.exclude("next", "collect", "expert")
+            rows.set(ACTION_KEY, clean)
+            outcomes = nxt.select(*OUTCOME_KEYS, strict=False)
+            rows.update(outcomes)
+            successes = outcomes.get(SUCCESS_KEY, torch.zeros(workers, 1, dtype=torch.bool)).reshape(workers, -1).any(-1)
+            dones = outcomes.get("done").reshape(workers, -1).any(-1)
             ended = torch.zeros(workers, dtype=torch.bool)
             for w, ep in enumerate(current):
                 t = len(ep.steps)
-                bad = _first_non_finite(nxt[w].exclude("collect")) or _first_non_finite(
-                    td[w].exclude("next").select(EXPERT_ACTION_KEY)
-                )
-                if bad is None and bool(nxt[w].get(UNSTABLE_KEY).any()):
-                    bad = "state (MuJoCo warned of a bad qpos/qvel/qacc)"
+                bad = reasons[w]
                 if bad is not None:
                     report.unstable.append({"seed": ep.seed, "step": t, "key": bad})
                     report.attempts += 1
@@ -463,17 +480,10 @@ def collect_demos(
                     store.record_attempt(seed=ep.seed, success=False, length=t + 1, reason=f"unstable {bad}")
                     ended[w] = True
                     continue
-                step = td[w].exclude("next", "collect", "expert").clone()
-                step.set(ACTION_KEY, clean[w])
-                out = nxt[w]
-                for key in OUTCOME_KEYS:
-                    if key in out.keys():
-                        step.set(key, out.get(key).clone())
-                ep.steps.append(step)
-                success = bool(out.get(SUCCESS_KEY, torch.zeros(1, dtype=torch.bool)).any())
-                if success and ep.success_at is None:
+                ep.steps.append(rows[w].clone())
+                if successes[w] and ep.success_at is None:
                     ep.success_at = t
-                done = bool(out.get("done").any())
+                done = bool(dones[w])
                 cut = (ep.success_at is not None and t - ep.success_at >= stop_after_success) or t + 1 >= max_steps
                 if done or cut:
                     ended[w] = True
@@ -515,6 +525,7 @@ def collect_demos(
         if bar is not None:
             bar.close()
         env.close(raise_if_closed=False)
+        torch.set_num_threads(threads)
         report.seconds = time.perf_counter() - started
         if store is not None:
             report.episodes_in_store = store.num_episodes
