@@ -325,3 +325,20 @@ def test_window_buffer_keys_transform_and_errors(filled):
         rb.extend(TensorDict({"action": torch.zeros(1, 7)}, [1]))
     with pytest.raises(RuntimeError, match="read-only"):
         rb.storage.set(0, TensorDict({"action": torch.zeros(7)}, []))
+
+
+def test_windows_carry_per_step_instructions_of_a_chain(tmp_path):
+    from tensordict import NonTensorStack
+
+    store = new_store(tmp_path / "s")
+    ep = make_episode(8, seed=0).exclude(INSTRUCTION_KEY)
+    steps = ["pick the can"] * 3 + ["pick the milk"] * 5  # a chained task changes sub-task at step 3
+    ep.set(INSTRUCTION_KEY, NonTensorStack.from_list(steps))
+    store.add_episode(ep)
+    assert store.episode(0)["language_instruction"] == steps
+    w = store.window_buffer(4, 16, generator=torch.Generator().manual_seed(1)).sample()
+    starts = w["step_count"][:, 0, 0].tolist()
+    assert len(set(starts)) > 2
+    for b, t0 in enumerate(starts):
+        assert w["language_instruction"][b] == steps[t0 : t0 + 4]
+        assert w[b, 2]["language_instruction"] == steps[t0 + 2]

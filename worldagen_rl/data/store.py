@@ -1112,10 +1112,27 @@ class EpisodeStorage(Storage):
             pieces = [views[j][lo:hi] for views, lo, hi in runs]
             out.set(key, torch.cat(pieces) if len(pieces) > 1 else pieces[0].clone())
         out.set(EPISODE_KEY, episodes)
+        out = out.reshape(shape)
         if self._has_instruction:
+            out.set(INSTRUCTION_KEY, self._instructions(self._instruction_table()[flat].reshape(shape)))
+        return out
+
+    def _instructions(self, ids: torch.Tensor):
+        """The NonTensor instructions of ``ids`` (any shape), built from few objects.
+
+        A row of ``[B, L]`` windows with one instruction (the usual case) is one
+        ``NonTensorData`` of batch ``[L]``; stacking 32 of those costs ~30x less than
+        stacking 512 per-step strings.
+        """
+        table = self.store._meta["instructions"]
+        if ids.ndim == 0:
+            return NonTensorData(table[int(ids)])
+        if ids.ndim == 1:
+            if bool((ids == ids[0]).all()):
+                return NonTensorData(table[int(ids[0])], batch_size=ids.shape)
             strings = self._instruction_data()
-            out.set(INSTRUCTION_KEY, NonTensorStack(*[strings[i] for i in self._instruction_table()[flat].tolist()]))
-        return out.reshape(shape)
+            return NonTensorStack(*[strings[i] for i in ids.tolist()])
+        return NonTensorStack(*[self._instructions(row) for row in ids.unbind(0)])
 
     def _views(self, episode: int) -> list[torch.Tensor]:
         # plain tensors on the memory-mapped storage: slicing a MemoryMappedTensor
