@@ -170,6 +170,15 @@ def test_fetch_wrist_camera_and_bad_cameras(closing):
         make_env("gym/FetchPush", cameras=["external_camera_0", "head_camera_rgb"])
 
 
+def test_fetch_without_cameras_is_state_only(closing):
+    env = make_env("gym/FetchPush", cameras=(), seed=0)
+    closing(env)
+    check_env_specs(env)
+    td = env.rollout(3)
+    assert IMAGE_KEY not in td.keys(True)
+    validate_vla_tensordict(td)  # the state is the perception
+
+
 def test_fast_render_settings_leave_the_model_as_it_was(closing):
     import mujoco
 

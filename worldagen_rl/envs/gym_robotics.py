@@ -672,7 +672,10 @@ def _success(next_tensordict: TensorDictBase) -> torch.Tensor:
 
 
 def _camera_keys(cameras: Sequence[str], valid: Sequence[str], wrist: str | None, env: str) -> dict:
-    """``{key: camera}``: the wrist camera to the wrist-image key, another to the image key."""
+    """``{key: camera}``: the wrist camera to the wrist-image key, another to the image key.
+
+    No camera (``()``) gives a state-only env that renders nothing.
+    """
     if isinstance(cameras, str):
         cameras = (cameras,)
     keys = {}
@@ -686,8 +689,6 @@ def _camera_keys(cameras: Sequence[str], valid: Sequence[str], wrist: str | None
                 f"ask for one primary camera (and {wrist!r} for the wrist)" if wrist else f"ask for one camera"
             )
         keys[key] = cam
-    if not keys:
-        raise ValueError(f"no camera asked for {env}; valid cameras: {list(valid)}")
     return keys
 
 
@@ -766,8 +767,8 @@ def make_fetch_env(
         task: one of :data:`FETCH_TASKS` (``"FetchReach"``, ``"FetchPush"``,
             ``"FetchPickAndPlace"``, ``"FetchSlide"``).
         cameras: camera names; ``gripper_camera_rgb`` goes to the wrist
-            image key, another to the image key. Defaults to
-            ``("external_camera_0",)``.
+            image key, another to the image key; ``()`` renders nothing (a
+            state-only env). Defaults to ``("external_camera_0",)``.
         size: image height and width. Defaults to ``64``.
         shift: a distribution shift, anything
             :func:`~worldagen_rl.envs.shifts.make_shift` reads (model shifts
@@ -808,7 +809,7 @@ def make_fetch_env(
         GoalEnvObservation(
             functools.partial(fetch_state, fingers=9 if spec.has_object else 3), 4, fetch_vector, vector_dim
         ),
-        MujocoCameras(camera_keys, size, fast=fast_render),
+        *([MujocoCameras(camera_keys, size, fast=fast_render)] if camera_keys else []),
         TaskInstruction([(spec.instruction, *spec.paraphrases)], paraphrase=paraphrase, seed=seed),
         StepCounter(),
         GripperSign((-1,)),
@@ -862,8 +863,8 @@ def make_kitchen_env(
 
     Args:
         cameras: one of ``"overview"`` (a free camera on the microwave,
-            kettle and burners), ``"left_cap"``, ``"right_cap"``. Defaults to
-            ``("overview",)``.
+            kettle and burners), ``"left_cap"``, ``"right_cap"``; ``()``
+            renders nothing. Defaults to ``("overview",)``.
         size: image height and width. Defaults to ``64``.
         shift: a distribution shift, anything
             :func:`~worldagen_rl.envs.shifts.make_shift` reads (model shifts
@@ -914,7 +915,7 @@ def make_kitchen_env(
     )
     transforms = [
         GoalEnvObservation(kitchen_state, KITCHEN_STATE_DIM, kitchen_vector, KITCHEN_VECTOR_DIM),
-        MujocoCameras(rendered, size, fast=fast_render),
+        *([MujocoCameras(rendered, size, fast=fast_render)] if rendered else []),
         TaskInstruction(
             [KITCHEN_SUBTASKS[t] for t in subtasks], paraphrase=paraphrase, subtask_key=SUBTASKS_DONE_KEY, seed=seed
         ),
