@@ -120,8 +120,12 @@ def save_checkpoint(
     scheduler: Any = None,
     recipe: dict | None = None,
     extra: dict | None = None,
+    files: dict[str, Any] | None = None,
 ) -> Path:
     """Write ``run_dir/checkpoints/step-XXXXXX`` atomically and point ``last`` at it.
+
+    Args:
+        files: more JSON files to write inside the checkpoint, ``{name: data}``.
 
     Returns:
         the checkpoint folder.
@@ -137,6 +141,8 @@ def save_checkpoint(
     save_file(state_dict, str(tmp / "model.safetensors"))
     if recipe is not None:
         _write_json(tmp / "config.json", recipe)
+    for file_name, data in (files or {}).items():
+        _write_json(tmp / file_name, data)
     tensors: dict[str, torch.Tensor] = {}
     state = {
         "step": step,

@@ -1,0 +1,78 @@
+"""Pretraining: the loop runs, logs, checkpoints, and a killed run resumes to the same losses."""
+
+import json
+
+import pytest
+import torch
+
+from worldagen_rl.recipe import load_recipe
+from worldagen_rl.train.checkpoint import latest_checkpoint
+from worldagen_rl.train.pretrain import NonFiniteLossError, pretrain
+
+TINY = [
+    "model.depth=1", "model.width=32", "model.heads=2", "model.kv_heads=2", "model.head_dim=16",
+    "model.mlp_width=64", "env.size=32", "data.batch_size=4", "optim.warmup_steps=2", "train.log_every=1",
+    "train.threads=1",
+]
+
+
+def _cfg(tmp_path, store, *extra):
+    return load_recipe(None, [f"out_dir={tmp_path}/run", f"data.store={store}", *TINY, *extra])
+
+
+def _losses(run):
+    return [json.loads(line) for line in (run / "losses.jsonl").read_text().splitlines()]
+
+
+def test_runs_logs_and_checkpoints(tmp_path, synthetic_store):
+    cfg = _cfg(tmp_path, synthetic_store, "train.steps=4", "train.checkpoint_every=2")
+    summary = pretrain(cfg, progress=False)
+    run = tmp_path / "run"
+    assert summary["steps"] == 4 and set(summary["losses"]) == {"loss_arm", "loss_gripper", "loss_obs"}
+    assert latest_checkpoint(run).name == "step-000004"
+    assert (run / "losses.png").stat().st_size > 0
+    assert (run / "recipe.json").is_file() and (latest_checkpoint(run) / "config.json").is_file()
+    records = _losses(run)
+    assert [r["step"] for r in records] == [1, 2, 3, 4]
+    assert all(r["lr"] > 0 for r in records), "no step may have a zero learning rate"
+    assert list((run / "logs").rglob("*.csv")), "the csv logger wrote nothing"
+
+
+def test_killed_run_resumes_to_the_same_losses(tmp_path, synthetic_store):
+    full = _cfg(tmp_path / "a", synthetic_store, "train.steps=6", "train.checkpoint_every=3")
+    pretrain(full, progress=False)
+    expected = _losses(tmp_path / "a" / "run")
+
+    killed = _cfg(tmp_path / "b", synthetic_store, "train.steps=6", "train.checkpoint_every=3")
+    pretrain(killed, progress=False, stop_after=4)  # dies one step after the checkpoint at 3
+    resumed = _cfg(tmp_path / "b", synthetic_store, "train.steps=6", "train.checkpoint_every=3", "train.resume=true")
+    pretrain(resumed, progress=False)
+    got = _losses(tmp_path / "b" / "run")
+    assert [r["step"] for r in got] == [1, 2, 3, 4, 5, 6]
+    for a, b in zip(expected, got):
+        for key in ("loss_arm", "loss_gripper", "loss_obs"):
+            assert a[key] == pytest.approx(b[key], rel=1e-6, abs=1e-9), (a["step"], key)
+
+
+def test_non_finite_loss_stops_and_keeps_checkpoint(tmp_path, synthetic_store, monkeypatch):
+    cfg = _cfg(tmp_path, synthetic_store, "train.steps=2", "train.checkpoint_every=2")
+    pretrain(cfg, progress=False)
+    ckpt = latest_checkpoint(tmp_path / "run")
+    before = (ckpt / "model.safetensors").read_bytes()
+
+    from worldagen_rl.objectives import WorldAgenLoss
+
+    real_forward = WorldAgenLoss.forward
+
+    def poisoned(self, td):
+        out = real_forward(self, td)
+        out["loss_obs"] = out["loss_obs"] * float("nan")
+        return out
+
+    monkeypatch.setattr(WorldAgenLoss, "forward", poisoned)
+    again = _cfg(tmp_path, synthetic_store, "train.steps=4", "train.checkpoint_every=1", "train.resume=true",
+                 "train.max_bad_steps=3")
+    with pytest.raises(NonFiniteLossError, match=r"step 2: loss_obs non-finite in 3 steps"):
+        pretrain(again, progress=False)
+    assert latest_checkpoint(tmp_path / "run") == ckpt
+    assert (ckpt / "model.safetensors").read_bytes() == before

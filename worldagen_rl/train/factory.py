@@ -1,0 +1,342 @@
+"""``make_*`` factories that turn a recipe into the parts the loops run.
+
+The same pieces build the offline side (store windows -> units -> model ->
+loss) and the online side (env -> transforms -> unit history -> actor), so
+training and acting read the same TensorDicts.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from worldagen_rl.keys import ACTION_KEY, CAMERA_KEYS, NO_LANGUAGE, STATE_KEY
+from worldagen_rl.recipe import RecipeError
+from worldagen_rl.train.jobs import task_names
+
+#: recipe ``model`` fields that are WorldAgenConfig fields of the same name
+_MODEL_FIELDS = (
+    "n", "m", "units", "backbone", "backbone_path", "depth", "width", "heads", "kv_heads", "head_dim",
+    "mlp_width", "image_encoder", "encoder_path", "resampler_tokens", "text_encoder", "world_model",
+    "mask", "dropout",
+)
+#: what a checkpoint needs besides its weights to act: written beside model.safetensors
+WORLDAGEN_JSON = "worldagen.json"
+
+
+@dataclass
+class Parts:
+    """What the loops need, built from one recipe."""
+
+    model: Any
+    loss: Any
+    tasks: list[str]
+    text_encoder: Callable
+    vocabulary: list[str]
+    stats: dict
+    cameras: list[str]
+    buffers: list = field(default_factory=list)  # one window buffer per task's store
+    transform: Any = None  # windows -> units
+    cfg_logger: Any = None
+
+    def next_batch(self):
+        """A batch of units: windows from every task's store, concatenated, then cut into units.
+
+        The units transform runs after sampling (not inside the buffer), since it
+        changes the batch shape from ``[B, L]`` steps to ``[B]`` windows of units.
+        """
+        windows = [b.sample() for b in self.buffers]
+        windows = windows[0] if len(windows) == 1 else torch.cat(windows, 0)
+        return self.transform(windows.exclude("index"))
+
+    def make_logger(self, out: Path):
+        return make_logger(self.cfg_logger, out) if self.cfg_logger is not None else None
+
+
+def make_logger(logger_cfg: DictConfig, out: Path):
+    """A TorchRL logger (csv, tensorboard or wandb) in ``out/logs``, or ``None`` when off."""
+    if not logger_cfg.backend:
+        return None
+    from torchrl.record.loggers import get_logger
+
+    return get_logger(logger_cfg.backend, logger_name=str(out / "logs"), experiment_name="pretrain",
+                      **({"project": logger_cfg.project} if logger_cfg.backend == "wandb" else {}))
+
+
+def store_paths(cfg: DictConfig) -> list[Path]:
+    """The trajectory store of each task (one task: ``data.store`` itself)."""
+    names = task_names(cfg)
+    root = Path(cfg.data.store)
+    return [root] if len(names) == 1 else [root / name.replace("/", "_") for name in names]
+
+
+def open_stores(cfg: DictConfig):
+    from worldagen_rl.data.store import StoreError, TrajectoryStore
+
+    stores = []
+    for path in store_paths(cfg):
+        try:
+            stores.append(TrajectoryStore.open(path))
+        except (StoreError, FileNotFoundError) as err:
+            raise RecipeError(f"recipe: data.store: {err}") from None
+    return stores
+
+
+def merged_stats(stores) -> dict:
+    """Per-dimension min/max/mean/std of state and action over every store."""
+    out = {}
+    for key in ("observation/state", "action"):
+        parts = [s.stats[key] for s in stores if key in s.stats]
+        if not parts:
+            continue
+        count = sum(p["count"] for p in parts)
+        mean = sum(p["mean"] * p["count"] for p in parts) / count
+        var = sum((p["std"] ** 2 + (p["mean"] - mean) ** 2) * p["count"] for p in parts) / count
+        out[key] = {
+            "min": torch.stack([p["min"] for p in parts]).amin(0),
+            "max": torch.stack([p["max"] for p in parts]).amax(0),
+            "mean": mean,
+            "std": var.sqrt(),
+        }
+    return out
+
+
+def model_config(cfg: DictConfig, *, cameras, state_dim: int, action_dim: int, instruction_dim: int):
+    """The :class:`~worldagen_rl.models.config.WorldAgenConfig` a recipe asks for."""
+    from worldagen_rl.models.config import preset
+
+    overrides = {k: cfg.model[k] for k in _MODEL_FIELDS if cfg.model[k] is not None}
+    overrides.update(
+        cameras=tuple(cameras), image_size=cfg.env.size, state_dim=state_dim, action_dim=action_dim,
+        instruction_dim=instruction_dim, arm_weight=cfg.loss.arm_weight,
+        gripper_weight=cfg.loss.gripper_weight, obs_weight=cfg.loss.obs_weight, obs_norm=cfg.loss.obs_norm,
+    )
+    try:
+        return preset(cfg.model.preset, **overrides)
+    except ValueError as err:
+        # WorldAgenConfig names its field: point at the recipe key
+        raise RecipeError(f"recipe: model: {err}") from None
+
+
+def text_encoder_for(cfg: DictConfig, vocabulary: list[str]):
+    from worldagen_rl.models.text import make_text_encoder
+
+    vocab = sorted(set(vocabulary) | {NO_LANGUAGE})
+    return make_text_encoder(cfg.model.text_encoder, vocabulary=vocab, path=cfg.model.text_encoder_path), vocab
+
+
+def scaling_transforms(stats: dict, *, env: bool) -> list:
+    """Arm actions to [-1, 1] from the store's min/max and the state to zero mean, unit std.
+
+    On an env (``env=True``) the action scaling runs in reverse: the policy acts
+    in the scaled space and the env receives its own units.
+    """
+    from worldagen_rl.transforms.scaling import StateNormalization, action_scaling
+
+    return [
+        action_scaling(stats) if env else action_scaling(stats, in_keys_inv=[]),
+        StateNormalization.from_stats(stats),
+    ]
+
+
+def window_transforms(cfg: DictConfig, stats: dict, text_encoder) -> list:
+    """Window-level transforms, in order: scaling, instruction encoding, units."""
+    from worldagen_rl.transforms.instruction import EncodeInstruction
+    from worldagen_rl.transforms.units import TrajectoryUnits
+
+    return [
+        *scaling_transforms(stats, env=False),
+        EncodeInstruction(text_encoder),
+        TrajectoryUnits(cfg.model.n, cfg.model.m, cfg.model.units, causal=cfg.model.causal),
+    ]
+
+
+def build_training(cfg: DictConfig) -> Parts:
+    """Store windows -> units -> model -> loss, as the recipe says."""
+    from torchrl.data import ReplayBuffer  # noqa: F401  (the buffer type users get)
+    from torchrl.envs import Compose
+
+    from worldagen_rl.models import WorldAgen
+    from worldagen_rl.objectives import WorldAgenLoss
+    from worldagen_rl.transforms.units import window_length
+
+    stores = open_stores(cfg)
+    cameras = list(stores[0].info["cameras"])
+    stats = merged_stats(stores)
+    vocabulary = sorted({text for s in stores for text in s.instructions})
+    text_encoder, vocab = text_encoder_for(cfg, vocabulary)
+    state_dim = int(stats["observation/state"]["mean"].numel())
+    action_dim = int(stats["action"]["mean"].numel())
+    config = model_config(cfg, cameras=cameras, state_dim=state_dim, action_dim=action_dim,
+                          instruction_dim=text_encoder.dim)
+    model = WorldAgen(config)
+    loss = WorldAgenLoss(model)
+    slice_len = window_length(cfg.model.n, cfg.model.m, cfg.model.units, causal=cfg.model.causal)
+    transform = Compose(*window_transforms(cfg, stats, text_encoder))
+    buffers = [s.window_buffer(slice_len, cfg.data.batch_size // len(stores) or 1) for s in stores]
+    return Parts(model=model, loss=loss, tasks=task_names(cfg), text_encoder=text_encoder, vocabulary=vocab,
+                 stats=stats, cameras=cameras, buffers=buffers, transform=transform, cfg_logger=cfg.logger)
+
+
+def acting_state(parts: Parts) -> dict:
+    """What acting needs besides the weights (saved as ``worldagen.json`` in each checkpoint)."""
+    return {
+        "model": parts.model.config.to_dict(),
+        "vocabulary": parts.vocabulary,
+        "cameras": parts.cameras,
+        "stats": {k: {s: v.tolist() for s, v in d.items() if torch.is_tensor(v)} for k, d in parts.stats.items()},
+    }
+
+
+def load_trained(cfg: DictConfig, checkpoint: str | None = None):
+    """The trained model of a run (its ``last`` checkpoint, or the one given) and its parts."""
+    from worldagen_rl.models import WorldAgen
+    from worldagen_rl.models.config import WorldAgenConfig
+    from worldagen_rl.objectives import WorldAgenLoss
+    from worldagen_rl.train.checkpoint import CheckpointError, latest_checkpoint, load_model_state
+
+    ckpt = Path(checkpoint) if checkpoint else latest_checkpoint(cfg.out_dir)
+    if ckpt is None:
+        raise RecipeError(f"recipe: eval.checkpoint: no checkpoint in {cfg.out_dir} (run `worldagen pretrain` first)")
+    meta_file = ckpt / WORLDAGEN_JSON
+    try:
+        meta = json.loads(meta_file.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise CheckpointError(f"{meta_file}: unreadable ({err})") from None
+    config = WorldAgenConfig.from_dict(meta["model"])
+    model = WorldAgen(config)
+    try:
+        model.load_state_dict(load_model_state(ckpt), strict=True)
+    except RuntimeError as err:
+        raise CheckpointError(f"{ckpt / 'model.safetensors'}: does not match the model ({str(err).splitlines()[0]})")
+    model.eval()
+    text_encoder, vocab = text_encoder_for(cfg, meta["vocabulary"])
+    stats = {k: {s: torch.tensor(v) for s, v in d.items()} for k, d in meta["stats"].items()}
+    parts = Parts(model=model, loss=WorldAgenLoss(model), tasks=task_names(cfg), text_encoder=text_encoder,
+                  vocabulary=vocab, stats=stats, cameras=meta["cameras"])
+    return model, parts
+
+
+def make_policy_env(cfg: DictConfig, parts: Parts, task: str, *, seed: int, shift=None, workers: int | None = None):
+    """The env the actor acts in (batched over ``eval.workers``) and the chunk-executing policy."""
+    from functools import partial
+
+    from torchrl.envs import Compose, InitTracker, ParallelEnv, SerialEnv, StepCounter, TransformedEnv
+
+    from worldagen_rl.envs import make_env
+    from worldagen_rl.transforms.history import UnitHistory
+    from worldagen_rl.transforms.instruction import EncodeInstruction
+    from worldagen_rl.transforms.multistep import UnitChunkExecutor
+
+    workers = workers or cfg.eval.workers
+    kwargs = {"size": cfg.env.size}
+    if cfg.env.cameras:
+        kwargs["cameras"] = tuple(cfg.env.cameras)
+    shift = shift if shift is not None else (OmegaConf.to_container(cfg.env.shift) or None)
+    if shift:
+        kwargs["shift"] = shift
+    if cfg.env.horizon is not None:
+        kwargs["max_steps"] = cfg.env.horizon
+    factories = [partial(make_env, task, seed=seed + 7919 * w, **kwargs) for w in range(workers)]
+    base = ParallelEnv(workers, factories) if workers > 1 else SerialEnv(1, factories)
+    history = cfg.eval.history if cfg.eval.history is not None else cfg.model.units - 1
+    env = TransformedEnv(
+        base,
+        Compose(
+            InitTracker(),
+            StepCounter(),
+            *scaling_transforms(parts.stats, env=True),
+            EncodeInstruction(parts.text_encoder),
+            UnitHistory(cfg.model.n, cfg.model.m, history, causal=cfg.model.causal, cameras=parts.cameras),
+        ),
+    )
+    env.set_seed(seed)
+    actor = parts.model.actor(world_step=cfg.eval.world_step)
+    policy = UnitChunkExecutor(actor, n=cfg.model.n, m=cfg.model.m)
+    return env, policy
+
+
+def rollout_windows(rollouts: list, n: int, m: int, units: int, causal: bool = False):
+    """Cut finished rollouts (step TensorDicts ``[T]``) into windows of ``units`` whole units each.
+
+    Windows start at the episode's unit boundaries ``0, N, 2N, ...`` and are
+    as long as :func:`~worldagen_rl.transforms.window_length` says; windows
+    that would run past an episode's end are dropped.
+    """
+    from worldagen_rl.transforms.units import window_length
+    from worldagen_rl.transforms.units import unit_start
+
+    length = window_length(n, m, units, causal=causal)
+    windows = []
+    for rollout in rollouts:
+        first = 0
+        while True:
+            start = int(unit_start(torch.tensor(first), n, m))
+            if start + length > rollout.shape[0]:
+                break
+            windows.append(rollout[start : start + length])
+            first += units
+    return torch.stack(windows) if windows else None
+
+
+@torch.no_grad()
+def world_model_error(cfg: DictConfig, parts: Parts, rollouts: list, *, return_grid: bool = False):
+    """The world model's unweighted pixel MSE on units cut from finished rollouts.
+
+    The rollouts hold the observations the env gave and the actions that were
+    executed, so this is the teacher-forced prediction error of the next
+    observation chunk on the evaluation's own trajectories.
+
+    Returns:
+        ``(error, figure)``: the MSE (``None`` when no whole window fits, or the
+        model has no world head) and, with ``return_grid``, a matplotlib figure of
+        real and predicted next frames of the primary camera (else ``None``).
+    """
+    from worldagen_rl.models.heads import unpatchify
+    from worldagen_rl.transforms.units import TrajectoryUnits
+
+    model = parts.model
+    if not model.config.world_model:
+        return None, None
+    keep = [ACTION_KEY, STATE_KEY, "step_count", "instruction_embedding", "language_instruction",
+            *[CAMERA_KEYS[c] for c in parts.cameras]]
+    batch = rollout_windows([r.select(*keep, strict=False) for r in rollouts], cfg.model.n, cfg.model.m,
+                            cfg.model.units, cfg.model.causal)
+    if batch is None:
+        return None, None
+    units = TrajectoryUnits(cfg.model.n, cfg.model.m, cfg.model.units, causal=cfg.model.causal)(batch)
+    was_training = model.training
+    model.eval()
+    out = parts.loss(units)
+    model.train(was_training)
+    error = float(out["loss_obs"] / model.config.obs_weight)
+    if not return_grid:
+        return error, None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cam = parts.cameras[0]
+    size, patch = model.config.image_size, model.config.patch_size
+    real = units.get(("unit", "target", cam))[:, :, 0].flatten(0, 1)  # [W*N, 3, H, W] uint8
+    pred = unpatchify(units.get(("unit", "pred", cam))[:, :, 0].flatten(0, 1), patch, size).clamp(0, 1)
+    shown = min(6, real.shape[0])
+    fig, axes = plt.subplots(2, shown, figsize=(1.6 * shown, 3.4), squeeze=False)
+    for i in range(shown):
+        axes[0, i].imshow(real[i].permute(1, 2, 0).numpy())
+        axes[1, i].imshow(pred[i].permute(1, 2, 0).numpy())
+        axes[0, i].set_axis_off()
+        axes[1, i].set_axis_off()
+    axes[0, 0].set_title("real next frame", fontsize=8, loc="left")
+    axes[1, 0].set_title(f"predicted (MSE {error:.4f})", fontsize=8, loc="left")
+    fig.tight_layout()
+    return error, fig
+
+
+__all__ = ["Parts", "build_training", "load_trained", "make_policy_env", "model_config"]

@@ -1,0 +1,105 @@
+"""The jobs behind ``worldagen collect`` and ``worldagen quickstart``."""
+
+from __future__ import annotations
+
+import json
+import resource
+import time
+from pathlib import Path
+
+from omegaconf import DictConfig, OmegaConf
+
+from worldagen_rl.recipe import save_recipe
+from worldagen_rl.train.metrics import markdown_table
+
+
+def env_kwargs(cfg: DictConfig) -> dict:
+    """The keyword arguments of ``make_env`` that a recipe's ``env`` group sets."""
+    kwargs = {"size": cfg.env.size}
+    if cfg.env.cameras:
+        kwargs["cameras"] = tuple(cfg.env.cameras)
+    return kwargs
+
+
+def task_names(cfg: DictConfig) -> list[str]:
+    """The env names a recipe trains on: ``env.tasks`` or ``[env.name]``."""
+    return list(cfg.env.tasks) or [cfg.env.name]
+
+
+def run_collect(cfg: DictConfig, *, progress: bool = True) -> list:
+    """Collect expert demonstrations for every task of the recipe into ``data.store``.
+
+    With several tasks, each task gets a sub-store ``data.store/<task>``, and the
+    window sampler reads them together.
+    """
+    from worldagen_rl.data.collect import collect_demos
+
+    names = task_names(cfg)
+    reports = []
+    for i, name in enumerate(names):
+        store = Path(cfg.data.store) if len(names) == 1 else Path(cfg.data.store) / name.replace("/", "_")
+        report = collect_demos(
+            name,
+            store,
+            cfg.data.episodes,
+            workers=cfg.data.workers,
+            seed=cfg.data.seed + 1_000_000 * i,
+            action_noise=cfg.data.action_noise,
+            keep_failed=cfg.data.keep_failed,
+            stop_after_success=cfg.data.stop_after_success,
+            cameras=tuple(cfg.env.cameras) or None,
+            size=cfg.env.size,
+            max_steps=cfg.env.horizon,
+            progress=progress,
+        )
+        reports.append(report)
+    Path(cfg.data.store).mkdir(parents=True, exist_ok=True)
+    save_recipe(cfg, Path(cfg.data.store) / "collect_recipe.json")
+    return reports
+
+
+def peak_memory_mb() -> float:
+    """Peak resident memory of this process and its finished children, in MiB."""
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return max(own, children) / 1024
+
+
+def quickstart(cfg: DictConfig, *, progress: bool = True) -> dict:
+    """Collect expert demonstrations, pretrain the tiny model and evaluate it.
+
+    The embedded defaults (``worldagen quickstart`` with no recipe) do Lift from
+    two 64 px cameras and proprioception: 100 demonstrations, 1,000 optimiser
+    steps, 50 evaluation episodes on seeds never used for demonstrations.
+    Every stage resumes if the command is run again after a kill.
+    """
+    from worldagen_rl.train.evaluate import run_eval
+    from worldagen_rl.train.pretrain import pretrain
+
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    times = {}
+    t = time.perf_counter()
+    run_collect(cfg, progress=progress)
+    times["collect_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    resumed = OmegaConf.merge(cfg, {"train": {"resume": True}})
+    train_summary = pretrain(resumed, progress=progress)
+    times["pretrain_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    result = run_eval(cfg, progress=progress)
+    times["eval_s"] = time.perf_counter() - t
+    summary = {
+        "task": cfg.env.name,
+        "success": result["overall"]["success"],
+        "episodes": result["overall"]["episodes"],
+        "train_steps": train_summary["steps"],
+        "units_per_s": round(train_summary["units_per_s"], 1),
+        **{k: round(v, 1) for k, v in times.items()},
+        "total_s": round(sum(times.values()), 1),
+        "peak_memory_mb": round(peak_memory_mb(), 1),
+    }
+    (out / "quickstart.json").write_text(json.dumps(summary, indent=2))
+    print()
+    print(markdown_table([summary]))
+    return summary

@@ -1,0 +1,211 @@
+"""Pretraining: store -> window sampler -> TrajectoryUnits -> WorldAgen -> WorldAgenLoss.
+
+AdamW with a cosine schedule after a linear warm-up, gradient clipping,
+optional bf16 autocast and ``torch.compile`` on a GPU, TorchRL loggers, a
+tqdm bar, atomic checkpoints every ``train.checkpoint_every`` steps and at
+the end, exact resume (``train.resume=true``), and a PNG of the loss curves.
+Under ``torchrun`` it trains with DDP (gloo on CPU, NCCL on GPU); only rank 0
+writes.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tqdm.auto import tqdm
+
+from worldagen_rl.recipe import RecipeError, check_store, save_recipe
+from worldagen_rl.train.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+
+
+class NonFiniteLossError(RuntimeError):
+    """Raised after ``train.max_bad_steps`` steps with a non-finite loss."""
+
+
+def cosine_with_warmup(warmup: int, total: int, min_ratio: float):
+    """The learning-rate multiplier at each step: linear warm-up, then cosine.
+
+    The warm-up starts at ``1 / (warmup + 1)``, never at zero, so that the
+    first step changes the weights (the authors' schedule starts at zero).
+
+    Examples:
+        >>> f = cosine_with_warmup(2, 10, 0.1)
+        >>> [round(f(s), 3) for s in (0, 1, 2, 10)]
+        [0.333, 0.667, 1.0, 0.1]
+    """
+
+    def factor(step: int) -> float:
+        if step < warmup:
+            return (step + 1) / (warmup + 1)
+        progress = min(1.0, (step - warmup) / max(1, total - warmup))
+        return min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+
+    return factor
+
+
+def _distributed() -> tuple[int, int]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and not torch.distributed.is_initialized():
+        backend = "nccl" if torch.cuda.is_available() else "gloo"
+        torch.distributed.init_process_group(backend)
+    rank = torch.distributed.get_rank() if world > 1 else 0
+    return rank, world
+
+
+def plot_losses(records: list[dict], path: Path) -> None:
+    """A PNG of every logged ``loss_*`` term against the step."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    keys = sorted({k for r in records for k in r if k.startswith("loss_")})
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for key in keys:
+        steps = [r["step"] for r in records if key in r]
+        ax.plot(steps, [r[key] for r in records if key in r], label=key)
+    ax.set_yscale("log")
+    ax.set_xlabel("optimiser step")
+    ax.set_ylabel("loss (weighted)")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool = True) -> dict:
+    """Run (or resume) pretraining as the recipe says.
+
+    Args:
+        cfg: a recipe from :func:`worldagen_rl.recipe.load_recipe`.
+        stop_after: stop (without a final checkpoint) after this many steps of
+            this call; used by tests that simulate a killed run.
+        progress: show a tqdm bar.
+
+    Returns:
+        a summary: final losses, steps, units/s, peak memory, run folder.
+    """
+    from worldagen_rl.train.factory import WORLDAGEN_JSON, acting_state, build_training
+
+    check_store(cfg, "recipe")
+    rank, world = _distributed()
+    out = Path(cfg.out_dir)
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+        save_recipe(cfg, out / "recipe.json")
+    if cfg.train.threads:
+        torch.set_num_threads(cfg.train.threads)
+    torch.manual_seed(cfg.train.seed + rank)
+    parts = build_training(cfg)
+    model, loss_fn = parts.model, parts.loss
+    device = torch.device(cfg.train.device)
+    model.to(device)
+    params = [p for p in loss_fn.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(params, lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, cosine_with_warmup(cfg.optim.warmup_steps, cfg.train.steps, cfg.optim.min_lr_ratio)
+    )
+    start = 0
+    records: list[dict] = []
+    history_file = out / "losses.jsonl"
+    if cfg.train.resume:
+        ckpt = latest_checkpoint(out)
+        if ckpt is not None:
+            state = load_checkpoint(ckpt, model=model, optimizer=optimizer, scheduler=scheduler, restore_rng=True)
+            start = state["step"]
+            if rank:
+                torch.manual_seed(cfg.train.seed + rank + start)
+        if history_file.exists():  # keep only what the checkpoint covers
+            records = [json.loads(line) for line in history_file.read_text().splitlines() if line.strip()]
+            records = [r for r in records if r["step"] <= start]
+    elif rank == 0 and history_file.exists():
+        history_file.unlink()
+    if rank == 0:
+        history_file.write_text("".join(json.dumps(r) + "\n" for r in records))
+    train_module = loss_fn
+    if world > 1:
+        train_module = torch.nn.parallel.DistributedDataParallel(loss_fn)
+    step_fn = torch.compile(train_module) if cfg.train.compile else train_module
+    logger = parts.make_logger(out) if rank == 0 else None
+    autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.train.bf16)
+
+    model.train()
+    bad_steps = 0
+    units_seen = 0
+    t0 = time.perf_counter()
+    bar = tqdm(
+        total=cfg.train.steps, initial=start, desc="pretrain", unit="step", disable=not progress or rank != 0,
+        dynamic_ncols=True,
+    )
+    last = {}
+    step = start
+    done_here = 0
+    while step < cfg.train.steps:
+        batch = parts.next_batch().to(device)
+        with autocast:
+            losses = step_fn(batch)
+        terms = {k: v for k, v in losses.items() if k.startswith("loss_")}
+        total = sum(terms.values())
+        if not torch.isfinite(total):
+            bad = [k for k, v in terms.items() if not torch.isfinite(v)]
+            bad_steps += 1
+            optimizer.zero_grad(set_to_none=True)
+            tqdm.write(f"step {step}: non-finite {', '.join(bad)}; step skipped ({bad_steps}/{cfg.train.max_bad_steps})")
+            if bad_steps >= cfg.train.max_bad_steps:
+                raise NonFiniteLossError(
+                    f"step {step}: {', '.join(bad)} non-finite in {bad_steps} steps; stopped, last good "
+                    f"checkpoint left as it was"
+                )
+            continue
+        optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.optim.clip_grad)
+        optimizer.step()
+        scheduler.step()
+        step += 1
+        done_here += 1
+        units_seen += batch.batch_size[0] * cfg.model.units * world
+        last = {k: v.item() for k, v in terms.items()}
+        if rank == 0 and (step % cfg.train.log_every == 0 or step == cfg.train.steps):
+            record = {"step": step, **last, "lr": scheduler.get_last_lr()[0], "grad_norm": grad_norm.item()}
+            records.append(record)
+            with open(history_file, "a") as f:
+                f.write(json.dumps(record) + "\n")
+            if logger is not None:
+                for key, value in record.items():
+                    if key != "step":
+                        logger.log_scalar(key, value, step=step)
+        elapsed = time.perf_counter() - t0
+        bar.set_postfix(loss_arm=f"{last.get('loss_arm', 0):.4f}", units_s=f"{units_seen / elapsed:.0f}")
+        bar.update(1)
+        if rank == 0 and (step % cfg.train.checkpoint_every == 0 or step == cfg.train.steps):
+            save_checkpoint(
+                out, step=step, model=model, optimizer=optimizer, scheduler=scheduler,
+                recipe=OmegaConf.to_container(cfg, resolve=True), files={WORLDAGEN_JSON: acting_state(parts)},
+            )
+        if stop_after is not None and done_here >= stop_after:
+            break
+    bar.close()
+    elapsed = time.perf_counter() - t0
+    summary = {
+        "steps": step,
+        "losses": last,
+        "units_per_s": units_seen / elapsed if elapsed > 0 else 0.0,
+        "seconds": elapsed,
+        "run": str(out),
+    }
+    if rank == 0 and step == cfg.train.steps and records:
+        plot_losses(records, out / "losses.png")
+    if world > 1:
+        torch.distributed.barrier()
+    return summary
+
+
+__all__ = ["NonFiniteLossError", "RecipeError", "cosine_with_warmup", "plot_losses", "pretrain"]
