@@ -95,7 +95,7 @@ def run(quick: bool = False) -> dict:
         quick: Lift, FetchPickAndPlace and FrankaKitchen only, with shorter blocks.
 
     Returns:
-        ``{"envs": [...], "render": [...], "parallel": {...}, "load_average": ...}``.
+        ``{"envs": [...], "render": [...], "wrapper": {...}, "parallel": {...}, "load_average": ...}``.
     """
     torch.set_num_threads(1)
     steps, repeats, warmup = (20, 3, 20) if quick else (50, 5, 30)
@@ -136,6 +136,11 @@ def run(quick: bool = False) -> dict:
         print(f"render {name:28s} fast {row.get('fast', float('nan')):7.1f}  default "
               f"{row.get('default', float('nan')):7.1f}  x{row.get('speedup', float('nan')):.2f}")
 
+    results["wrapper"] = _wrapper_overhead(steps, repeats, warmup)
+    w = results["wrapper"]
+    print(f"robosuite Lift two 64 px cameras: raw robosuite step {w['raw']:.1f} steps/s, "
+          f"RobosuiteEnv.rollout {w['env']:.1f} steps/s (ratio {w['ratio']:.2f})")
+
     make_lift = partial(make_env, "robosuite/Lift", size=64, seed=0)
     parallel = {"env": "robosuite/Lift", "cameras": list(env_info("robosuite/Lift").default_cameras)}
     for workers in (1, 2):
@@ -152,6 +157,33 @@ def run(quick: bool = False) -> dict:
     RESULTS.write_text(json.dumps(results, indent=2))
     print(f"load average {results['load_average']}, wrote {RESULTS}")
     return results
+
+
+def _wrapper_overhead(steps: int, repeats: int, warmup: int) -> dict:
+    """Lift (two 64 px cameras, fast render): the raw robosuite step loop vs our env, interleaved."""
+    import numpy as np
+
+    from worldagen_rl.envs.robosuite_env import RobosuiteEnv
+
+    env = RobosuiteEnv("Lift", size=64, seed=0)
+    try:
+        env.rollout(warmup, break_when_any_done=False)
+        raw, ours = [], []
+        action = np.zeros(7)
+        for _ in range(repeats):
+            env.reset()
+            start = time.perf_counter()
+            for _ in range(steps):
+                env.sim_env.step(action)
+            raw.append(steps / (time.perf_counter() - start))
+            env.reset()
+            start = time.perf_counter()
+            env.rollout(steps, break_when_any_done=False)
+            ours.append(steps / (time.perf_counter() - start))
+    finally:
+        env.close()
+    raw_median, env_median = statistics.median(raw), statistics.median(ours)
+    return {"raw": raw_median, "env": env_median, "ratio": env_median / raw_median}
 
 
 def _print_row(row: dict) -> None:

@@ -345,3 +345,13 @@ def test_set_shift_switches_scenes_and_none_restores_the_unshifted_env(lift):
         lift.set_shift(None)
     assert lift.shift is None
     assert torch.equal(_first_obs(lift)[IMAGE_KEY], base[IMAGE_KEY])
+
+
+def test_shifted_env_passes_check_env_specs():
+    from torchrl.envs.utils import check_env_specs
+
+    env = make_env("robosuite/Lift", cameras=("agentview",), size=SIZE, seed=0, shift="noise:0.1+light:0.5")
+    try:
+        check_env_specs(env)
+    finally:
+        env.close()
