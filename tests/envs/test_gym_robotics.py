@@ -140,13 +140,17 @@ def test_gripper_plus_one_closes_the_fingers(closing):
     assert closed < 0.01, closed  # +1 closes
 
 
-def test_gripper_sign_transform_is_an_involution():
-    t = GripperSign(dims=(-1,))
-    action = torch.tensor([[0.5, -0.2, 0.1, 0.7]])
-    flipped = t._inv_apply_transform(action)
-    assert flipped[0, -1].item() == pytest.approx(-0.7)
-    torch.testing.assert_close(flipped[..., :3], action[..., :3])
-    torch.testing.assert_close(t._inv_apply_transform(flipped), action)
+def test_gripper_sign_flips_only_the_gripper_dims_and_leaves_the_input_alone():
+    from tensordict import TensorDict
+
+    action = torch.tensor([0.5, -0.2, 0.1, 0.7, 0.0, 0.3, -0.4, 1.0, -1.0])
+    td = TensorDict(action=action.clone())
+    out = GripperSign(dims=(7, 8)).inv(td)
+    torch.testing.assert_close(out["action"][:7], action[:7])
+    torch.testing.assert_close(out["action"][7:], -action[7:])
+    torch.testing.assert_close(td["action"], action)  # the policy's action is not changed in place
+    twice = GripperSign(dims=(7, 8)).inv(out.clone())
+    torch.testing.assert_close(twice["action"], action)
 
 
 def test_fetch_paraphrases_drawn_at_reset(closing):

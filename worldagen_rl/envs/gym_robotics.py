@@ -378,9 +378,6 @@ class GripperSign(Transform):
         sign[list(self.dims)] = -1
         return action * sign
 
-    def _apply_transform(self, action: torch.Tensor) -> torch.Tensor:
-        return self._inv_apply_transform(action)  # an involution
-
     def transform_action_spec(self, action_spec):
         spec = action_spec[ACTION_KEY] if isinstance(action_spec, Composite) else action_spec
         low, high = spec.space.low, spec.space.high
