@@ -212,7 +212,7 @@ def test_registry_describes_every_task(name):
 
 
 def test_make_env_builds_with_the_factory_arguments():
-    env = make_env("robosuite/Lift", cameras=("agentview",), size=24, seed=1)
+    env = make_env("robosuite/Lift", cameras="agentview", size=24, seed=1)  # one name, not a sequence
     try:
         td = env.reset()
         assert td[IMAGE_KEY].shape == (3, 24, 24) and WRIST_IMAGE_KEY not in td.keys(True)

@@ -355,3 +355,28 @@ def test_shifted_env_passes_check_env_specs():
         check_env_specs(env)
     finally:
         env.close()
+
+
+_EVERY_MODEL_SHIFT = {
+    "mass": 2.0, "friction": 0.5, "damping": 2.0, "light": 0.5, "light_dir": 20.0, "table_color": 1.0,
+    "object_color": 1.0, "camera_pos": 0.02, "camera_rot": 5.0, "layout": 2.0,
+}
+
+
+@pytest.mark.parametrize("task", ["Stack", "PickPlaceCan", "NutAssemblyRound", "Door", "PickPlace"])
+def test_every_shift_finds_its_targets_in_every_task(task):
+    env = RobosuiteEnv(task, cameras=(), seed=0)
+    model = env.sim_env.sim.model._model
+    fields = ("body_mass", "geom_friction", "dof_damping", "light_diffuse", "light_dir", "geom_rgba",
+              "mat_rgba", "cam_pos", "cam_quat")
+    before = {name: np.array(getattr(model, name), copy=True) for name in fields}
+    try:
+        env.set_shift(_EVERY_MODEL_SHIFT, seed=0)
+        for name in fields:
+            assert not np.array_equal(getattr(model, name), before[name]), f"{task}: {name} unchanged"
+        env.reset()
+        env.set_shift(None)
+        for name in fields:
+            assert np.array_equal(getattr(model, name), before[name]), f"{task}: {name} not restored"
+    finally:
+        env.close()

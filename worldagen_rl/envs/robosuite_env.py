@@ -245,6 +245,11 @@ class RobosuiteEnv(EnvBase):
         device: the device of the output tensors. Defaults to ``"cpu"``.
         **robosuite_kwargs: passed to ``robosuite.make`` (e.g. ``placement_initializer``).
 
+    Seeding: :meth:`set_seed` reseeds robosuite's generator in place (its
+    placement samplers hold a reference to it), so ``env.set_seed(s);
+    env.reset()`` starts the same episode for the same ``s``; later resets
+    continue that stream.
+
     Attributes:
         sim_env: the raw robosuite environment (privileged state:
             ``env.sim_env.sim.data``, ``env.sim_env._check_success()``).
@@ -284,9 +289,9 @@ class RobosuiteEnv(EnvBase):
         if task not in TASKS:
             raise ValueError(f"unknown robosuite task {task!r}; valid tasks: {', '.join(TASKS)}")
         self.task = TASKS[task]
-        cameras = _DEFAULT_CAMERAS if cameras is None else tuple(cameras)
         if isinstance(cameras, str):
             cameras = (cameras,)
+        cameras = _DEFAULT_CAMERAS if cameras is None else tuple(cameras)
         for camera in cameras:
             if camera not in self.task.cameras:
                 raise ValueError(
