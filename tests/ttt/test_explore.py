@@ -43,7 +43,7 @@ def test_windows_follow_each_trajectory_and_carry_no_language():
     cut = ExplorationWindows(units, windows=3)
     batch = _steps(E=2, T=40, done_at=[(0, 15)])  # row 0: trajectories of 16 and 24 steps
     out = cut(batch)
-    assert out.batch_size == torch.Size([6, 3])
+    assert out.batch_size == torch.Size([6]) and out[UNIT].batch_size == torch.Size([6, 3])
     check_no_language(out)
     assert batch[INSTRUCTION_KEY] == "lift the red cube"  # the collected data is left as it was
     L = cut.window_length

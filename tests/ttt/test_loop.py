@@ -9,16 +9,16 @@ import pytest
 import torch
 from torchrl.envs import SerialEnv
 
-from worldagen_rl.keys import INSTRUCTION_EMBEDDING_KEY, NO_LANGUAGE
+from worldagen_rl.keys import NO_LANGUAGE
 from worldagen_rl.models.config import tiny
 from worldagen_rl.models.text import LearnedTextEncoder
 from worldagen_rl.models.worldagen import WorldAgen
 from worldagen_rl.objectives.loss import WorldAgenLoss
-from worldagen_rl.transforms import TrajectoryUnits
+from worldagen_rl.transforms import EncodeInstruction, TrajectoryUnits
 from worldagen_rl.ttt.adapt import observation_loss
 from worldagen_rl.ttt.adapters import AdapterManager
 from worldagen_rl.ttt.explore import ExplorationWindows
-from worldagen_rl.ttt.hook import check_no_language
+from worldagen_rl.ttt.hook import TTTHook, check_no_language
 from worldagen_rl.ttt.loop import TTTParts, TTTSettings, run_scenes, write_report
 
 _spec = importlib.util.spec_from_file_location("_ttt_toy_env", Path(__file__).parents[1] / "data" / "_toy_env.py")
@@ -32,17 +32,9 @@ def _encoder():
     return LearnedTextEncoder([_toy.INSTRUCTION])
 
 
-def _encode(td, enc=_encoder()):
-    """The step transform pretraining would apply: embed each step's instruction."""
-    texts = td.get("language_instruction")
-    text = texts if isinstance(texts, str) else texts.tolist()[0][0]
-    emb = enc([text])[0]
-    td.set(INSTRUCTION_EMBEDDING_KEY, emb.expand(*td.batch_size, emb.numel()).clone())
-    return td
-
-
 def _windows(count):
-    return ExplorationWindows(TrajectoryUnits(n=1, m=5, num_units=3), count, step_transforms=[_encode])
+    # what pretraining applies to a window: the instruction embedding (the toy needs no scaling)
+    return ExplorationWindows(TrajectoryUnits(n=1, m=5, num_units=3), count, step_transforms=[EncodeInstruction(_encoder())])
 
 
 def _heldout_windows(make_env):
@@ -131,22 +123,17 @@ def test_lora_scenes_report_and_leave_the_model_as_it_was(toy, tmp_path):
     assert (tmp_path / "ttt_before_after.png").stat().st_size > 0
 
 
-def test_exploration_batch_fed_to_adaptation_is_no_language(toy, tmp_path):
+def test_exploration_batch_fed_to_adaptation_is_no_language(toy, tmp_path, monkeypatch):
     model, make_env, heldout = toy
-    from worldagen_rl.ttt import adapt as adapt_module
-
     seen = []
-    original = adapt_module.TTTHook.optim_batch
+    original = TTTHook.optim_batch
 
     def spy(self, batch):
         seen.append(batch)
         return original(self, batch)
 
-    adapt_module.TTTHook.optim_batch = spy
-    try:
-        run_scenes(_parts(model, make_env, heldout), _settings(scenes=[{"mass": 2.0}]), tmp_path, progress=False)
-    finally:
-        adapt_module.TTTHook.optim_batch = original
+    monkeypatch.setattr(TTTHook, "optim_batch", spy)
+    run_scenes(_parts(model, make_env, heldout), _settings(scenes=[{"mass": 2.0}]), tmp_path, progress=False)
     assert len(seen) == 1
     check_no_language(seen[0])
     assert seen[0]["unit", "language_instruction"] == NO_LANGUAGE

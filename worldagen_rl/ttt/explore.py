@@ -16,7 +16,8 @@ one of three policies (:func:`exploration_policy`):
 
 :class:`ExplorationWindows` turns that batch into what adaptation reads:
 the instruction of every step is replaced by the no-language token
-(:data:`~worldagen_rl.keys.NO_LANGUAGE`),
+(:data:`~worldagen_rl.keys.NO_LANGUAGE`, by
+:class:`~worldagen_rl.transforms.RelabelInstruction`),
 any further step transforms run (instruction encoding, action scaling: the
 ones pretraining used), ``windows`` windows per exploration are taken at
 evenly spaced starts inside each trajectory, and the same
@@ -39,8 +40,8 @@ Examples:
     ... }, batch_size=[E, T])
     >>> cut = ExplorationWindows(TrajectoryUnits(n=1, m=5, num_units=3), windows=3)
     >>> units = cut(steps)
-    >>> units.batch_size, cut.window_length
-    (torch.Size([6, 3]), 20)
+    >>> units.batch_size, units["unit"].batch_size, cut.window_length  # 2 explorations x 3 windows of 3 units
+    (torch.Size([6]), torch.Size([6, 3]), 20)
     >>> units["unit", "language_instruction"]
     'no lang'
     >>> cut.starts  # (exploration, first step) of each window
@@ -195,7 +196,7 @@ def evenly_spaced(count: int, low: int, high: int) -> list[int]:
 
 
 class ExplorationWindows(Transform):
-    """Exploration steps ``[E, T]`` -> no-language units ``[W, N]`` for adaptation.
+    """Exploration steps ``[E, T]`` -> ``W`` windows of no-language units (``"unit"``: ``[W, N]``).
 
     Args:
         units: the :class:`~worldagen_rl.transforms.TrajectoryUnits` of pretraining.
@@ -224,12 +225,15 @@ class ExplorationWindows(Transform):
         step_transforms: Sequence[Callable[[TensorDictBase], TensorDictBase]] = (),
         window_length: int | None = None,
     ) -> None:
+        from worldagen_rl.transforms import RelabelInstruction
+
         super().__init__(in_keys=[], out_keys=[])
         if int(windows) != windows or windows < 1:
             raise ValueError(f"ttt.windows: expected a positive integer, got {windows!r}")
         self.units = units
         self.windows = int(windows)
         self.instruction = instruction
+        self.relabel = RelabelInstruction(text=instruction)
         self.step_transforms = list(step_transforms)
         self.window_length = int(window_length) if window_length is not None else units.sampler_slice_len
         self.starts: list[tuple[int, int]] = []
@@ -270,7 +274,9 @@ class ExplorationWindows(Transform):
         if STEP_COUNT_KEY not in win.keys():
             win.set(STEP_COUNT_KEY, steps[rows.view(-1, 1), cols].unsqueeze(-1))
         win.set(EPISODE_KEY, ids[rows.view(-1, 1), cols])
-        win.set(INSTRUCTION_KEY, NonTensorData(self.instruction, batch_size=win.batch_size))
+        if INSTRUCTION_KEY not in win.keys():  # an env without instructions: the relabel still applies
+            win.set(INSTRUCTION_KEY, NonTensorData(self.instruction, batch_size=win.batch_size))
+        win = self.relabel(win)
         for transform in self.step_transforms:
             win = transform(win)
         return self.units(win)
