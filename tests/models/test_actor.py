@@ -123,16 +123,16 @@ def test_cache_serves_rows_filtered_by_the_executor(model):
     assert cached.stats == {"cached": 4, "uncached": 0}
 
 
-def test_a_history_that_differs_from_the_plan_is_recomputed(model):
+def test_the_cache_fills_the_actions_the_history_says_were_executed(model):
     cached, uncached = model.actor(cache=True), model.actor(cache=False)
     eps = _Episodes(model, rows=1, seed=2)
-    eps.new_unit(0)
-    out = cached(eps.view())["vla_action", "chunk"]
-    eps.executed(0, out[0] * 0.5)  # e.g. actions clipped on the way to the env
-    eps.new_unit(0)
-    td = eps.view()
-    assert torch.allclose(cached(td.clone())["vla_action", "chunk"], uncached(td.clone())["vla_action", "chunk"], atol=1e-5)
-    assert cached.stats["uncached"] == 1
+    for step in range(3):
+        eps.new_unit(0)
+        td = eps.view()
+        a = cached(td.clone())["vla_action", "chunk"]
+        assert torch.allclose(a, uncached(td.clone())["vla_action", "chunk"], atol=1e-5)
+        eps.executed(0, a[0] * 0.5)  # not what was planned (e.g. clipped on the way to the env)
+    assert cached.stats == {"cached": 3, "uncached": 0}
 
 
 def test_world_step_matches_the_full_forward_with_predicted_actions(model):

@@ -11,26 +11,28 @@ Two-step inference per unit:
 
 1. agent step: the unit's G, S, O tokens and the A_p queries, over the
    history, give the chunk Â_i (its A_i slot is not read, by the mask);
-2. fill: Â_i is embedded into the A_i slot, whose keys/values join the
-   history; with ``world_step=True`` the O_p queries run in the same pass
-   and their prediction of the next observation chunk (``[*B, n, P, p*p*3]``)
-   is written under ``("world", "pred", <camera>)``; at the next unit its
+2. world step (``world_step=True``): Â_i fills the A_i slot and the O_p
+   queries predict the next observation chunk (``[*B, n, P, p*p*3]``,
+   written under ``("world", "pred", <camera>)``); at the next unit its
    error against the observation that came (MSE on patches, NaN where there
    was no prediction) is written under ``("world", "error")`` ``[*B]``.
 
 The cache keeps, per episode, the keys/values of every G, S, A, O token of
-its units (placeholders are never read by other tokens, so never cached),
-so a new unit costs one unit of compute. Rows are matched to their cache
-entry by the content of their history (a hash of each unit's images, state
-and instruction, and an exact check of its actions), so rows filtered by
+its units (placeholders are never read by other tokens, so never cached).
+A unit's A_i slot is filled with the actions the history says were
+executed, in the same backbone pass as the next unit's agent step: the
+queries ``[A_{i-1}, G_i, S_i, O_i, A_p]`` run together over the cache
+(within a pass each token reads the others' keys of the same layer, so
+this is exact), and a new unit costs one unit of compute and one pass.
+Rows are matched to their cache entry by the content of their history (a
+hash of each unit's images, state and instruction), so rows filtered by
 ``MultiStepActorWrapper``, envs that reset on their own and rows at
 different unit counts all work: rows are grouped by cached length and each
 group runs batched. A row whose history is not cached (the first call
-after a reset of the cache, a history whose actions differ from what was
-planned) runs the full forward once and is cached from there. Once the
-context holds N units it slides: positions and every layer's keys change,
-so each later unit is a full recompute (DESIGN.md: drop the oldest unit and
-recompute); nothing approximate is kept.
+after :meth:`WorldAgenActor.reset`) runs the full forward once and is
+cached from there. Once the context holds N units it slides: positions and
+every layer's keys change, so each later unit is a full recompute
+(DESIGN.md: drop the oldest unit and recompute); nothing approximate is kept.
 """
 
 from __future__ import annotations
@@ -59,14 +61,13 @@ _CACHED = (Token.G, Token.S, Token.A, Token.O)
 
 @dataclass
 class _Entry:
-    """The cached keys/values of one episode's units (all real, one segment)."""
+    """Cached keys/values of one episode: ``units`` units, the last without its A slot."""
 
-    keys: list[torch.Tensor]  # per layer [kv_heads, L, head_dim]
+    keys: list[torch.Tensor]  # per layer [kv_heads, L, head_dim], layout order
     values: list[torch.Tensor]
     index: torch.Tensor  # [L] position of each token = its index in the full layout
     key_ok: torch.Tensor  # [L] False for padded action inputs
     units: int
-    actions: torch.Tensor  # [units, m, A] what fills each unit's A slot
 
 
 class WorldAgenActor(VLAWrapperBase):
@@ -143,7 +144,7 @@ class WorldAgenActor(VLAWrapperBase):
     def _chain(hashes: list[bytes]) -> bytes:
         return hashlib.blake2b(b"".join(hashes), digest_size=16).digest()
 
-    # -- inference ---------------------------------------------------------
+    # -- helpers -----------------------------------------------------------
     def _chunk(self, decoded: dict) -> torch.Tensor:
         """Executable chunk: arm as predicted, gripper thresholded to +-1."""
         action = decoded["action"]
@@ -169,13 +170,65 @@ class WorldAgenActor(VLAWrapperBase):
             ok &= seg == seg[:, -1:]
         return ok
 
+    def _unit_index(self, unit: int, types) -> torch.Tensor:
+        """Positions (= full-layout indices) of the given token types of unit ``unit``."""
+        idx = [torch.arange(self.layout.slice(t).start, self.layout.slice(t).stop) for t in types]
+        return torch.cat(idx) + unit * self.layout.size
+
+    def _run_tokens(self, tokens, q_index, past, k_index, key_ok, q_ok):
+        """Backbone on query tokens ``[B, t, w]`` over cached keys; returns (hidden, new K/V per layer).
+
+        ``key_ok [B, Lp]`` / ``q_ok [B, t]`` are False for keys nobody may read
+        (padded action inputs); every token still reads itself.
+        """
+        every = torch.cat([k_index, q_index])
+        mask = self._full_mask[q_index][:, every].unsqueeze(0)
+        mask = mask & torch.cat([key_ok, q_ok], 1)[:, None, :]
+        mask = mask | (every[None, :] == q_index[:, None]).unsqueeze(0)
+        rec = KVRecorder(past, self._cfg.depth)
+        hidden = self.model.backbone(tokens, mask.unsqueeze(1), q_index.expand(len(tokens), -1), cache=rec)
+        return hidden, rec.new
+
+    @staticmethod
+    def _rows(x: dict, rows: torch.Tensor, units: slice) -> dict:
+        out = {}
+        for k, v in x.items():
+            if k == "lead" or v is None:
+                out[k] = v
+            elif isinstance(v, dict):
+                out[k] = {c: t[rows][:, units] for c, t in v.items()}
+            else:
+                out[k] = v[rows][:, units]
+        return out
+
+    @staticmethod
+    def _stack(entries: list[_Entry], depth: int):
+        past = [(torch.stack([e.keys[i] for e in entries]), torch.stack([e.values[i] for e in entries]))
+                for i in range(depth)]
+        return past, entries[0].index, torch.stack([e.key_ok for e in entries])
+
+    def _entries_from(self, past, k_index, key_ok, new, q_index, q_ok, keep: torch.Tensor, units: int):
+        """Per-row entries: the past plus the kept new tokens, in layout order."""
+        index = torch.cat([k_index, q_index[keep]])
+        order = index.argsort()
+        out = []
+        for j in range(key_ok.shape[0]):
+            keys, values = [], []
+            for layer, (k, v) in enumerate(new):
+                pk, pv = (past[layer][0][j], past[layer][1][j]) if past is not None else (k[j, :, :0], v[j, :, :0])
+                keys.append(torch.cat([pk, k[j][:, keep]], 1)[:, order])
+                values.append(torch.cat([pv, v[j][:, keep]], 1)[:, order])
+            ok = torch.cat([key_ok[j], q_ok[j, keep]])[order]
+            out.append(_Entry(keys=keys, values=values, index=index[order], key_ok=ok, units=units))
+        return out
+
+    # -- inference ---------------------------------------------------------
     @torch.no_grad()
     def _act(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         model, cfg = self.model, self._cfg
         x = model.read(tensordict)
         b, units = x["state"].shape[:2]
         visible = self._visible(x)
-        first = visible.float().argmax(dim=1)  # the first unit the current one reads
         is_first = x["is_first"][:, -1] if x["is_first"] is not None else torch.zeros(b, dtype=torch.bool)
         hashes = [[self._unit_hash(x, r, u) for u in range(units) if visible[r, u]] for r in range(b)]
         extras = {WORLD_ERROR_KEY: self._world_errors(x, hashes)} if self._world_step else {}
@@ -184,56 +237,146 @@ class WorldAgenActor(VLAWrapperBase):
         groups: dict[int, list[tuple[int, _Entry | None]]] = {}
         misses = []
         for r in range(b):
-            entry, hit = None, False
-            if self.use_cache and len(hashes[r]) == 1:
-                hit = True  # nothing to read but the unit itself
-            elif self.use_cache:
-                entry = self._entries.get(self._chain(hashes[r][:-1]))
-                if entry is not None:
-                    hist = x["action"][r, int(first[r]) : units - 1]
-                    hit = hist.shape == entry.actions.shape and torch.allclose(hist, entry.actions, atol=1e-6, rtol=0)
-            if hit:
-                groups.setdefault(0 if entry is None else entry.index.numel(), []).append((r, entry))
+            if not self.use_cache:
+                misses.append(r)
+            elif len(hashes[r]) == 1:
+                groups.setdefault(0, []).append((r, None))  # nothing to read but the unit itself
+            elif (entry := self._entries.get(self._chain(hashes[r][:-1]))) is not None:
+                groups.setdefault(entry.index.numel(), []).append((r, entry))
             else:
                 misses.append(r)
 
         chunk = torch.zeros(b, cfg.m, cfg.action_dim, dtype=x["action"].dtype)
-        world: dict[str, torch.Tensor] = {}
         fresh: dict[int, _Entry] = {}
-
-        def place(rows, part, entries, pred):
-            chunk[rows] = part
-            for r, e in zip(rows.tolist(), entries):
-                if e is not None:
-                    fresh[r] = e
-            for cam, value in pred.items():
-                world.setdefault(cam, torch.zeros(b, *value.shape[1:], dtype=value.dtype))[rows] = value
-
+        done: list[tuple[torch.Tensor, list[_Entry]]] = []
         for members in groups.values():
             rows = torch.tensor([r for r, _ in members])
-            place(rows, *self._cached_step(x, rows, [e for _, e in members], is_first[rows]))
+            part, entries = self._cached_step(x, rows, [e for _, e in members])
+            chunk[rows] = part
+            done.append((rows, entries))
             self.stats["cached"] += len(rows)
         if misses:
             rows = torch.tensor(misses)
+            part, entries = self._uncached_step(x, rows, visible[rows])
+            chunk[rows] = part
+            done.append((rows, entries))
             self.stats["uncached"] += len(rows)
-            place(rows, *self._uncached_step(x, rows, visible[rows], is_first[rows]))
+        for rows, entries in done:
+            fresh.update((r, e) for r, e in zip(rows.tolist(), entries) if e is not None)
 
-        if self.use_cache:
-            for r, entry in fresh.items():
-                if len(hashes[r]) > 1:
-                    self._entries.pop(self._chain(hashes[r][:-1]), None)
-                if entry.units < cfg.units:  # a full context can never be extended: it slides
-                    self._entries[self._chain(hashes[r])] = entry
-            while len(self._entries) > self.max_entries:
-                self._entries.pop(next(iter(self._entries)))
         if self._world_step:
+            world = self._world_predictions(x, done, chunk, is_first)
             for r in range(b):
                 self._world[hashes[r][-1]] = {cam: world[cam][r] for cam in world}
             while len(self._world) > self.max_entries:
                 self._world.pop(next(iter(self._world)))
             for cam, value in world.items():
                 extras[(*WORLD_PRED_KEY, cam)] = value.reshape(*x["lead"], *value.shape[1:])
+        for r, entry in fresh.items():
+            if len(hashes[r]) > 1:
+                self._entries.pop(self._chain(hashes[r][:-1]), None)
+            if entry.units < cfg.units:  # the next unit still fits; a full context slides
+                self._entries[self._chain(hashes[r])] = entry
+        while len(self._entries) > self.max_entries:
+            self._entries.pop(next(iter(self._entries)))
         return chunk.reshape(*x["lead"], *chunk.shape[1:]), extras
+
+    def _cached_step(self, x: dict, rows: torch.Tensor, entries: list):
+        """One pass over the cache: the last unit's executed actions, then this unit's agent step."""
+        model, lay, cfg = self.model, self.layout, self._cfg
+        n_rows = len(rows)
+        cur = self._rows(x, rows, slice(-1, None))
+        agent = (Token.G, Token.S, Token.O, Token.AP)
+        if entries[0] is None:
+            past, k_index, key_ok, unit = None, torch.zeros(0, dtype=torch.long), torch.zeros(n_rows, 0, dtype=torch.bool), 0
+            tokens = model.embed(cur, parts=agent).reshape(n_rows, -1, cfg.width)
+            q_index = self._unit_index(0, agent)
+            q_ok = torch.ones(n_rows, len(q_index), dtype=torch.bool)
+        else:
+            past, k_index, key_ok = self._stack(entries, cfg.depth)
+            unit = entries[0].units
+            prev = self._rows(x, rows, slice(-2, -1))
+            a_tokens = model.embed_action(prev["action"]).reshape(n_rows, lay.m, -1)
+            tokens = torch.cat([a_tokens, model.embed(cur, parts=agent).reshape(n_rows, -1, cfg.width)], 1)
+            q_index = torch.cat([self._unit_index(unit - 1, (Token.A,)), self._unit_index(unit, agent)])
+            a_ok = ~prev["action_is_pad"][:, 0] if prev["action_is_pad"] is not None else torch.ones(n_rows, lay.m, dtype=torch.bool)
+            q_ok = torch.cat([a_ok, torch.ones(n_rows, len(q_index) - lay.m, dtype=torch.bool)], 1)
+        hidden, new = self._run_tokens(tokens, q_index, past, k_index, key_ok, q_ok)
+        chunk = self._chunk(model.decode_actions(hidden[:, -lay.m :]))
+        keep = torch.arange(len(q_index) - lay.m)  # everything but the A_p queries
+        return chunk, self._entries_from(past, k_index, key_ok, new, q_index, q_ok, keep, unit + 1)
+
+    def _uncached_step(self, x: dict, rows: torch.Tensor, visible: torch.Tensor):
+        """The full forward for rows without a cache entry; builds their entries when caching."""
+        model, lay, cfg = self.model, self.layout, self._cfg
+        sub = self._rows(x, rows, slice(None))
+        sub["action"] = sub["action"].clone()
+        sub["action"][:, -1] = 0  # the agent step never reads it; keep the input clean anyway
+        b, units = sub["state"].shape[:2]
+        rec = KVRecorder(None, cfg.depth) if self.use_cache else None
+        out = model.run(sub, cache=rec)
+        chunk = self._chunk({k: v[:, -1] for k, v in out.items() if k in ("action", "gripper_logit")})
+        if not self.use_cache:
+            return chunk, [None] * b
+        # keep the G, S, A, O keys of the visible history and G, S, O of the current unit
+        positions = model.positions(sub)
+        types = torch.tensor([int(t) for t in lay.types()] * units)
+        unit_of = torch.arange(units).repeat_interleave(lay.size)
+        cached = torch.isin(types, torch.tensor([int(t) for t in _CACHED]))
+        cached &= ~((unit_of == units - 1) & (types == int(Token.A)))
+        key_ok = torch.ones(b, units, lay.size, dtype=torch.bool)
+        if sub["action_is_pad"] is not None:
+            key_ok[:, :, lay.slice(Token.A)] = ~sub["action_is_pad"]
+        key_ok = key_ok.reshape(b, -1)
+        entries = []
+        for j in range(b):
+            idx = (cached & visible[j].repeat_interleave(lay.size)).nonzero().squeeze(-1)
+            entries.append(
+                _Entry(
+                    keys=[k[j][:, idx] for k, _ in rec.new], values=[v[j][:, idx] for _, v in rec.new],
+                    index=positions[j, idx], key_ok=key_ok[j, idx], units=int(visible[j].sum()),
+                )
+            )
+        return chunk, entries
+
+    def _world_predictions(self, x: dict, done: list, chunk: torch.Tensor, is_first: torch.Tensor) -> dict:
+        """The world step: Â_i in the A_i slot and the O_p queries, per group of equal cache length."""
+        model, lay, cfg = self.model, self.layout, self._cfg
+        b = chunk.shape[0]
+        actions, a_pad = self._unit_actions(chunk, is_first)
+        world: dict[str, torch.Tensor] = {}
+
+        def put(rows, pred):
+            for cam, value in pred.items():
+                world.setdefault(cam, torch.zeros(b, *value.shape[1:], dtype=value.dtype))[rows] = value
+
+        if not self.use_cache:
+            sub = self._rows(x, torch.arange(b), slice(None))
+            sub["action"] = sub["action"].clone()
+            sub["action"][:, -1] = actions
+            pad = sub["action_is_pad"]
+            sub["action_is_pad"] = torch.zeros(b, sub["state"].shape[1], lay.m, dtype=torch.bool) if pad is None else pad.clone()
+            sub["action_is_pad"][:, -1] = a_pad
+            out = model.run(sub)
+            put(torch.arange(b), {cam: out[cam][:, -1] for cam in cfg.cameras})
+            return world
+        by_len: dict[int, list[tuple[int, _Entry]]] = {}
+        for rows, entries in done:
+            for r, e in zip(rows.tolist(), entries):
+                by_len.setdefault(e.index.numel(), []).append((r, e))
+        for members in by_len.values():
+            rows = torch.tensor([r for r, _ in members])
+            past, k_index, key_ok = self._stack([e for _, e in members], cfg.depth)
+            unit = members[0][1].units - 1
+            cur = self._rows(x, rows, slice(-1, None))
+            cur["action"] = actions[rows].unsqueeze(1)
+            tokens = model.embed(cur, parts=(Token.A, Token.OP)).reshape(len(rows), -1, cfg.width)
+            q_index = self._unit_index(unit, (Token.A, Token.OP))
+            q_ok = torch.cat([~a_pad[rows], torch.ones(len(rows), len(q_index) - lay.m, dtype=torch.bool)], 1)
+            hidden, _ = self._run_tokens(tokens, q_index, past, k_index, key_ok, q_ok)
+            op = hidden[:, lay.m :].reshape(len(rows), 1, -1, cfg.width)
+            put(rows, {cam: v[:, 0] for cam, v in model.decode_observations(op).items()})
+        return world
 
     def _world_errors(self, x: dict, hashes: list[list[bytes]]) -> torch.Tensor:
         """MSE of the last world prediction against the observation that came (NaN where none)."""
@@ -252,176 +395,6 @@ class WorldAgenActor(VLAWrapperBase):
                 per_cam.append((value - target).square().mean())
             err[r] = torch.stack(per_cam).mean()
         return err.reshape(x["lead"])
-
-    # -- the two paths -----------------------------------------------------
-    def _unit_index(self, unit: int, types) -> torch.Tensor:
-        """Positions (= full-layout indices) of the given token types of unit ``unit``."""
-        idx = [torch.arange(self.layout.slice(t).start, self.layout.slice(t).stop) for t in types]
-        return torch.cat(idx) + unit * self.layout.size
-
-    def _run_tokens(self, tokens, q_index, past, k_index, key_ok, q_ok=None):
-        """Backbone on query tokens ``[B, t, w]`` over cached keys; returns (hidden, new K/V per layer).
-
-        ``key_ok [B, Lp]`` / ``q_ok [B, t]`` are False for keys nobody may read
-        (padded action inputs); every token still reads itself.
-        """
-        every = torch.cat([k_index, q_index])
-        if q_ok is None:
-            q_ok = torch.ones(len(tokens), len(q_index), dtype=torch.bool)
-        mask = self._full_mask[q_index][:, every].unsqueeze(0)
-        mask = mask & torch.cat([key_ok, q_ok], 1)[:, None, :]
-        mask = mask | (every[None, :] == q_index[:, None]).unsqueeze(0)
-        rec = KVRecorder(past, self._cfg.depth)
-        hidden = self.model.backbone(tokens, mask.unsqueeze(1), q_index.expand(len(tokens), -1), cache=rec)
-        return hidden, rec.new
-
-    @staticmethod
-    def _rows(x: dict, rows: torch.Tensor, last_only: bool) -> dict:
-        pick = (lambda v: v[rows][:, -1:]) if last_only else (lambda v: v[rows])
-        out = {}
-        for k, v in x.items():
-            if k == "lead" or v is None:
-                out[k] = v
-            elif isinstance(v, dict):
-                out[k] = {c: pick(t) for c, t in v.items()}
-            else:
-                out[k] = pick(v)
-        return out
-
-    def _cached_step(self, x: dict, rows: torch.Tensor, entries: list, is_first: torch.Tensor):
-        """Agent step over cached history, then the fill step."""
-        model, lay, cfg = self.model, self.layout, self._cfg
-        cur = self._rows(x, rows, last_only=True)
-        cur["action"] = torch.zeros_like(cur["action"])
-        n_rows = len(rows)
-        unit = 0 if entries[0] is None else entries[0].units
-        if entries[0] is None:
-            past, k_index = None, torch.zeros(0, dtype=torch.long)
-            key_ok = torch.zeros(n_rows, 0, dtype=torch.bool)
-            prev_actions = cur["action"][:, :0]
-        else:
-            past = [(torch.stack([e.keys[i] for e in entries]), torch.stack([e.values[i] for e in entries]))
-                    for i in range(cfg.depth)]
-            k_index = entries[0].index
-            key_ok = torch.stack([e.key_ok for e in entries])
-            prev_actions = torch.stack([e.actions for e in entries])
-        types = (Token.G, Token.S, Token.O, Token.AP)
-        tokens = model.embed(cur, parts=types).reshape(n_rows, -1, cfg.width)
-        q_index = self._unit_index(unit, types)
-        hidden, new = self._run_tokens(tokens, q_index, past, k_index, key_ok)
-        keep = len(q_index) - lay.m  # G, S, O are kept; the A_p queries are not
-        decoded = model.decode_actions(hidden[:, keep:])
-        chunk = self._chunk(decoded)
-        kept = [(k[:, :, :keep], v[:, :, :keep]) for k, v in new]
-        if past is not None:
-            kept = [(torch.cat([pk, k], 2), torch.cat([pv, v], 2)) for (pk, pv), (k, v) in zip(past, kept)]
-        partial = [
-            _Entry(
-                keys=[k[j] for k, _ in kept], values=[v[j] for _, v in kept],
-                index=torch.cat([k_index, q_index[:keep]]),
-                key_ok=torch.cat([key_ok[j], torch.ones(keep, dtype=torch.bool)]),
-                units=unit, actions=prev_actions[j],
-            )
-            for j in range(n_rows)
-        ]
-        actions, a_pad = self._unit_actions(chunk, is_first)
-        entries_out, world = self._fill(cur, partial, actions, a_pad)
-        return chunk, entries_out, world
-
-    def _uncached_step(self, x: dict, rows: torch.Tensor, visible: torch.Tensor, is_first: torch.Tensor):
-        """The full forward for rows without a cache entry; builds their entries when caching."""
-        model, lay, cfg = self.model, self.layout, self._cfg
-        sub = self._rows(x, rows, last_only=False)
-        b, units = sub["state"].shape[:2]
-        rec = KVRecorder(None, cfg.depth) if self.use_cache else None
-        out = model.run(sub, cache=rec)
-        chunk = self._chunk({k: v[:, -1] for k, v in out.items() if k in ("action", "gripper_logit")})
-        actions, a_pad = self._unit_actions(chunk, is_first)
-        if not self.use_cache:
-            world = {}
-            if self._world_step:
-                sub["action"] = sub["action"].clone()
-                sub["action"][:, -1] = actions
-                pad = sub["action_is_pad"]
-                sub["action_is_pad"] = (torch.zeros(b, units, lay.m, dtype=torch.bool) if pad is None else pad.clone())
-                sub["action_is_pad"][:, -1] = a_pad
-                out2 = model.run(sub)
-                world = {cam: out2[cam][:, -1] for cam in cfg.cameras}
-            return chunk, [None] * b, world
-        # keep the G, S, A, O keys of the visible history and G, S, O of the current unit
-        positions = model.positions(sub)
-        types = torch.tensor([int(t) for t in lay.types()] * units)
-        unit_of = torch.arange(units).repeat_interleave(lay.size)
-        cached = torch.isin(types, torch.tensor([int(t) for t in _CACHED]))
-        cached &= ~((unit_of == units - 1) & (types == int(Token.A)))
-        key_ok = torch.ones(b, units, lay.size, dtype=torch.bool)
-        if sub["action_is_pad"] is not None:
-            key_ok[:, :, lay.slice(Token.A)] = ~sub["action_is_pad"]
-        key_ok = key_ok.reshape(b, -1)
-        partial = []
-        for j in range(b):
-            idx = (cached & visible[j].repeat_interleave(lay.size)).nonzero().squeeze(-1)
-            first = int(visible[j].float().argmax())
-            partial.append(
-                _Entry(
-                    keys=[k[j][:, idx] for k, _ in rec.new], values=[v[j][:, idx] for _, v in rec.new],
-                    index=positions[j, idx], key_ok=key_ok[j, idx],
-                    units=int(visible[j].sum()) - 1, actions=sub["action"][j, first : units - 1],
-                )
-            )
-        entries_out: list = [None] * b
-        world: dict[str, torch.Tensor] = {}
-        by_len: dict[int, list[int]] = {}
-        for j, e in enumerate(partial):
-            by_len.setdefault(e.index.numel(), []).append(j)
-        for members in by_len.values():
-            idx = torch.tensor(members)
-            cur = self._rows(sub, idx, last_only=True)
-            got, pred = self._fill(cur, [partial[j] for j in members], actions[idx], a_pad[idx])
-            for j, e in zip(members, got):
-                entries_out[j] = e
-            for cam, value in pred.items():
-                world.setdefault(cam, torch.zeros(b, *value.shape[1:], dtype=value.dtype))[idx] = value
-        return chunk, entries_out, world
-
-    def _fill(self, cur: dict, partial: list, actions: torch.Tensor, a_pad: torch.Tensor):
-        """Embed Â_i into the A slot over a cache that holds everything else the unit reads.
-
-        ``cur`` holds the rows' current unit (``[B', 1, ...]``); returns the
-        finished entries (in layout order) and, with the world step, the
-        predicted next observation chunk per camera.
-        """
-        model, lay, cfg = self.model, self.layout, self._cfg
-        n_rows = len(partial)
-        past = [(torch.stack([e.keys[i] for e in partial]), torch.stack([e.values[i] for e in partial]))
-                for i in range(cfg.depth)]
-        k_index = partial[0].index
-        key_ok = torch.stack([e.key_ok for e in partial])
-        unit = partial[0].units
-        cur = dict(cur, action=actions.unsqueeze(1))
-        types = (Token.A, Token.OP) if self._world_step else (Token.A,)
-        tokens = model.embed(cur, parts=types).reshape(n_rows, -1, cfg.width)
-        q_index = self._unit_index(unit, types)
-        q_ok = torch.cat([~a_pad, torch.ones(n_rows, len(q_index) - lay.m, dtype=torch.bool)], 1)
-        hidden, new = self._run_tokens(tokens, q_index, past, k_index, key_ok, q_ok)
-        world = {}
-        if self._world_step:
-            op = hidden[:, lay.m :].reshape(n_rows, 1, -1, cfg.width)
-            world = {cam: v[:, 0] for cam, v in model.decode_observations(op).items()}
-        index = torch.cat([k_index, q_index[: lay.m]])
-        order = index.argsort()  # layout order, so equal-length entries share one index
-        out = []
-        for j, e in enumerate(partial):
-            keys = [torch.cat([pk[j], k[j, :, : lay.m]], 1)[:, order] for (pk, _), (k, _) in zip(past, new)]
-            values = [torch.cat([pv[j], v[j, :, : lay.m]], 1)[:, order] for (_, pv), (_, v) in zip(past, new)]
-            out.append(
-                _Entry(
-                    keys=keys, values=values, index=index[order],
-                    key_ok=torch.cat([key_ok[j], ~a_pad[j]])[order],
-                    units=unit + 1, actions=torch.cat([e.actions, actions[j : j + 1]]),
-                )
-            )
-        return out, world
 
     # -- TensorDict API ----------------------------------------------------
     def forward(self, tensordict: TensorDictBase, *, tensordict_out: TensorDictBase | None = None, **kwargs) -> TensorDictBase:

@@ -1,0 +1,253 @@
+"""Model figures: training units/s and MFU, agent-step latency cached and uncached.
+
+Run as ``python benchmarks/model.py [--quick]``. Prints a table and writes
+``benchmarks/results/model.json``.
+
+* Training step: forward + backward + AdamW step of ``WorldAgenLoss`` on
+  random windows of ``units`` units; units/s = windows/s x units (median of
+  timed steps after warm-up).
+* MFU: the step's matmul FLOPs (forward and backward, counted by
+  ``FlopCounterMode`` on the meta device: every mm / addmm / bmm /
+  convolution / attention, 2 per multiply-add) per second, against this
+  machine's fp32 matmul rate *at the model's own matrix sizes*: every
+  mm / addmm / bmm / convolution the same step issues on the CPU is recorded
+  with its shapes and replayed alone, and the rate is their FLOPs over their
+  time. MFU < 100% is then the cost of everything that is not a matmul
+  (norms, activations, rotary, copies, Python) and of small-matrix
+  inefficiency that the replay does not share.
+* Agent step: one env (batch 1), history k = 1, 3, 6 (a context of k + 1
+  units), the cached step (history already in the cache) and the uncached
+  full forward, median milliseconds; world step off (the acting default).
+
+Timings on a shared 2-core machine are noisy: medians, with every ratio
+measured in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+
+import torch
+from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils._pytree import tree_map
+
+from worldagen_rl.models import WorldAgen, preset
+from worldagen_rl.objectives import WorldAgenLoss
+
+RESULTS = Path(__file__).resolve().parent / "results" / "model.json"
+_MATMULS = ("mm", "addmm", "bmm", "convolution", "convolution_backward")
+
+
+class _MatmulRecorder(TorchDispatchMode):
+    """Records the shapes of every matmul-like op issued while active."""
+
+    def __init__(self):
+        super().__init__()
+        self.ops: dict[tuple, list] = {}
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        out = func(*args, **kwargs)
+        if func.overloadpacket.__name__ in _MATMULS:
+            spec = lambda t: ("T", tuple(t.shape), t.dtype) if isinstance(t, torch.Tensor) else t  # noqa: E731
+            sig = (func, repr(tree_map(spec, args)), repr(tree_map(spec, kwargs)))
+            entry = self.ops.setdefault(sig, [func, tree_map(spec, args), tree_map(spec, kwargs), 0])
+            entry[3] += 1
+        return out
+
+
+def _materialise(spec):
+    if isinstance(spec, tuple) and len(spec) == 3 and spec[0] == "T":
+        return torch.randn(spec[1], dtype=spec[2]) if spec[2].is_floating_point else torch.zeros(spec[1], dtype=spec[2])
+    return spec
+
+
+def matmul_rate(ops: dict, repeats: int = 3) -> dict:
+    """Replay recorded matmuls alone: their FLOPs, time and rate (FLOP/s)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    flops, seconds = 0, 0.0
+    for func, args, kwargs, count in ops.values():
+        is_leaf = lambda x: isinstance(x, tuple) and len(x) == 3 and x[0] == "T"  # noqa: E731
+        real_args = tree_map(_materialise, args, is_leaf=is_leaf)
+        real_kwargs = tree_map(_materialise, kwargs, is_leaf=is_leaf)
+        counter = FlopCounterMode(display=False)
+        with counter:
+            func(*real_args, **real_kwargs)
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            func(*real_args, **real_kwargs)
+            times.append(time.perf_counter() - t0)
+        flops += counter.get_total_flops() * count
+        seconds += statistics.median(times) * count
+    return {"flops": flops, "seconds": seconds, "rate": flops / max(seconds, 1e-12)}
+
+
+def _step_fn(model, loss, optimizer, batch):
+    def step():
+        out = loss(batch.copy())
+        total = sum(out[k] for k in out.keys() if k.startswith("loss_"))
+        optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        optimizer.step()
+
+    return step
+
+
+def _meta_step_flops(config, batch: int) -> int:
+    """Forward + backward matmul FLOPs of one training step (meta device)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with torch.device("meta"):
+        model = WorldAgen(config)
+    loss = WorldAgenLoss(model)
+    td = model.dummy_input(batch=batch).to("meta")
+    counter = FlopCounterMode(display=False)
+    with counter:
+        out = loss(td)
+        sum(out[k] for k in out.keys() if k.startswith("loss_")).backward()
+    return int(counter.get_total_flops())
+
+
+def train_figures(name: str, batch: int, steps: int, warmup: int = 2, **overrides) -> dict:
+    config = preset(name, **overrides)
+    torch.manual_seed(0)
+    model = WorldAgen(config).train()
+    loss = WorldAgenLoss(model)
+    params = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(params, lr=1e-4)
+    td = model.dummy_input(batch=batch)
+    step = _step_fn(model, loss, optimizer, td)
+    for _ in range(warmup):
+        step()
+    times = []
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        step()
+        times.append(time.perf_counter() - t0)
+    median = statistics.median(times)
+    recorder = _MatmulRecorder()
+    with recorder:
+        step()
+    rate = matmul_rate(recorder.ops)
+    flops = _meta_step_flops(config, batch)
+    achieved = flops / median
+    return {
+        "preset": name,
+        "batch_windows": batch,
+        "units_per_window": config.units,
+        "step_s_median": median,
+        "units_per_s": batch * config.units / median,
+        "windows_per_s": batch / median,
+        "step_matmul_flops": flops,
+        "achieved_flops_per_s": achieved,
+        "matmul_rate_at_model_sizes_flops_per_s": rate["rate"],
+        "mfu": achieved / rate["rate"],
+    }
+
+
+def agent_step_figures(name: str, ks=(1, 3, 6), repeats: int = 10, **overrides) -> list[dict]:
+    rows = []
+    for k in ks:
+        config = preset(name, units=k + 1, **overrides)
+        torch.manual_seed(0)
+        model = WorldAgen(config).eval()
+        cached, uncached = model.actor(cache=True), model.actor(cache=False)
+        td = _history(model, cached, k)
+        saved = dict(cached._entries)
+
+        def run_cached():
+            cached._entries = dict(saved)
+            cached(td.clone())
+
+        def run_uncached():
+            uncached(td.clone())
+
+        times = {}
+        for label, fn in (("cached", run_cached), ("uncached", run_uncached)):
+            fn()
+            samples = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                fn()
+                samples.append(time.perf_counter() - t0)
+            times[label] = statistics.median(samples) * 1e3
+        cached._entries = dict(saved)
+        before = dict(cached.stats)
+        a = cached(td.clone())["vla_action", "chunk"]
+        assert cached.stats["cached"] == before["cached"] + 1, "the timed step was not served from the cache"
+        b = uncached(td.clone())["vla_action", "chunk"]
+        rows.append({
+            "preset": name, "k": k, "cached_ms": times["cached"], "uncached_ms": times["uncached"],
+            "speedup": times["uncached"] / times["cached"], "max_action_diff": float((a - b).abs().max()),
+        })
+    return rows
+
+
+def _history(model, actor, k: int):
+    """A [1, k+1] UnitHistory-like view whose first k units are in ``actor``'s cache."""
+    c = model.config
+    td = model.dummy_input(batch=1, units=k + 1, seed=1)
+    td["unit", "is_first"][:, 0] = True
+    td["unit", "action_is_pad"][:, 0, c.n :] = True
+    for j in range(k):
+        part = td.clone()
+        part["unit"] = td["unit"][:, : j + 1].clone()
+        part["unit", "action"][:, j] = 0
+        chunk = actor(part)["vla_action", "chunk"]
+        executed = chunk.clone()
+        if j == 0:
+            executed[:, c.n :] = 0
+        td["unit", "action"][:, j] = executed
+    td["unit", "action"][:, k] = 0
+    return td
+
+
+def run(quick: bool = False) -> dict:
+    torch.set_num_threads(2)
+    results = {"threads": torch.get_num_threads(), "train": [], "agent_step": []}
+    results["train"].append(train_figures("tiny", batch=16 if quick else 64, steps=3 if quick else 8))
+    results["agent_step"] += agent_step_figures("tiny", repeats=5 if quick else 20)
+    if not quick:
+        results["train"].append(train_figures("paper", batch=1, steps=2, warmup=1, freeze_encoder=True))
+        results["agent_step"] += agent_step_figures("paper", repeats=3, freeze_encoder=True)
+    tiny_train = results["train"][0]
+    k3 = next(r for r in results["agent_step"] if r["preset"] == "tiny" and r["k"] == 3)
+    results["targets"] = {
+        "tiny_mfu_ge_0.15": tiny_train["mfu"] >= 0.15,
+        "tiny_cached_k3_le_10ms": k3["cached_ms"] <= 10.0,
+        "tiny_cached_k3_speedup_ge_2": k3["speedup"] >= 2.0,
+    }
+    return results
+
+
+def print_table(results: dict) -> None:
+    print(f"{'preset':<7}{'batch':>6}{'units/s':>10}{'GFLOP/s':>10}{'matmul GFLOP/s':>16}{'MFU':>7}")
+    for r in results["train"]:
+        print(f"{r['preset']:<7}{r['batch_windows']:>6}{r['units_per_s']:>10.1f}{r['achieved_flops_per_s'] / 1e9:>10.1f}"
+              f"{r['matmul_rate_at_model_sizes_flops_per_s'] / 1e9:>16.1f}{r['mfu']:>7.1%}")
+    print(f"\n{'preset':<7}{'k':>3}{'cached ms':>11}{'uncached ms':>13}{'speed-up':>10}{'max |diff|':>12}")
+    for r in results["agent_step"]:
+        print(f"{r['preset']:<7}{r['k']:>3}{r['cached_ms']:>11.2f}{r['uncached_ms']:>13.2f}{r['speedup']:>10.2f}"
+              f"{r['max_action_diff']:>12.2e}")
+    print("\ntargets:", results["targets"])
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true")
+    args = parser.parse_args(argv)
+    results = run(quick=args.quick)
+    print_table(results)
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(json.dumps(results, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
