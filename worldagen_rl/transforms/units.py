@@ -347,9 +347,22 @@ def _gather_strings(strings, positions: torch.Tensor):
     if isinstance(strings, NonTensorData) or not isinstance(strings, NonTensorStack):
         data = strings.data if isinstance(strings, NonTensorData) else strings
         return NonTensorData(data=data, batch_size=[B, N])
-    table = np.asarray(strings.tolist(), dtype=object)
-    picked = table[np.arange(B)[:, None], positions.cpu().numpy()]
-    return NonTensorStack.from_list(picked.tolist())
+    rows = strings.tensordicts
+    if (
+        strings.stack_dim == 0
+        and len(rows) == B
+        and all(isinstance(r, NonTensorStack) and r.stack_dim == 0 for r in rows)
+    ):
+        # reading the leaves directly costs ~1 us per unit; tolist() of the whole
+        # [B, L] stack costs ~10 us per step
+        picked = [[row.tensordicts[p].data for p in pr] for row, pr in zip(rows, positions.tolist())]
+    else:
+        table = np.asarray(strings.tolist(), dtype=object)
+        picked = table[np.arange(B)[:, None], positions.cpu().numpy()].tolist()
+    first = picked[0][0]
+    if all(x == first for row in picked for x in row):
+        return NonTensorData(data=first, batch_size=[B, N])
+    return NonTensorStack.from_list(picked)
 
 
 # --------------------------------------------------------------------------
