@@ -372,11 +372,15 @@ class GripperSign(Transform):
     def __init__(self, dims: Sequence[int] = (-1,)) -> None:
         super().__init__(in_keys=[], out_keys=[], in_keys_inv=[ACTION_KEY], out_keys_inv=[ACTION_KEY])
         self.dims = tuple(int(d) for d in dims)
+        self._sign: torch.Tensor | None = None
 
     def _inv_apply_transform(self, action: torch.Tensor) -> torch.Tensor:
-        sign = torch.ones(action.shape[-1], dtype=action.dtype, device=action.device)
-        sign[list(self.dims)] = -1
-        return action * sign
+        sign = self._sign
+        if sign is None or sign.shape[-1] != action.shape[-1] or sign.dtype != action.dtype:
+            sign = torch.ones(action.shape[-1], dtype=action.dtype, device=action.device)
+            sign[list(self.dims)] = -1
+            self._sign = sign  # made once: this runs at every step
+        return action * sign.to(action.device)
 
     def transform_action_spec(self, action_spec):
         spec = action_spec[ACTION_KEY] if isinstance(action_spec, Composite) else action_spec
