@@ -375,6 +375,8 @@ def test_kitchen_same_seed_same_first_observation_and_custom_chain(closing):
 def test_kitchen_bad_camera_and_camera_shift_on_a_free_camera():
     with pytest.raises(ValueError, match="'wrist'.*overview"):
         make_env("gym/FrankaKitchen", cameras=["wrist"])
+    with pytest.raises(ValueError, match="'overview' and 'left_cap'.*one camera"):
+        make_env("gym/FrankaKitchen", cameras=["overview", "left_cap"])
     with pytest.raises(ValueError, match="camera_pos"):
         make_env("gym/FrankaKitchen", size=8, shift="camera_pos:0.1")
 

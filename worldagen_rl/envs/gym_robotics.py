@@ -685,10 +685,8 @@ def _camera_keys(cameras: Sequence[str], valid: Sequence[str], wrist: str | None
             raise ValueError(f"unknown camera {cam!r} for {env}; valid cameras: {list(valid)}")
         key = WRIST_IMAGE_KEY if cam == wrist else IMAGE_KEY
         if key in keys:
-            raise ValueError(
-                f"cameras {keys[key]!r} and {cam!r} of {env} would both write {key}; "
-                f"ask for one primary camera (and {wrist!r} for the wrist)" if wrist else f"ask for one camera"
-            )
+            hint = f"ask for one primary camera (and {wrist!r} for the wrist)" if wrist else "ask for one camera"
+            raise ValueError(f"cameras {keys[key]!r} and {cam!r} of {env} would both write {key}; {hint}")
         keys[key] = cam
     return keys
 
