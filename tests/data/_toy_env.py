@@ -6,6 +6,7 @@ subprocesses import it, so it must stay importable from ``tests/data``.
 
 from __future__ import annotations
 
+import os
 import time
 from types import SimpleNamespace
 
@@ -29,16 +30,19 @@ class ToyReachEnv(EnvBase):
         warn_seeds: episodes with these seeds raise a MuJoCo-like bad-qacc warning
             (in ``sim_env.data.warning``) at ``nan_step`` and jump back to their start.
         fail_seeds: episodes whose expert pushes away from the goal (never solved).
+        crash_seeds: episodes whose process dies (``os._exit``) at step 2, like a worker
+            killed by a segfault in the simulator.
         step_delay: seconds slept per step (so that a test can kill mid-run).
     """
 
     def __init__(self, *, size=8, horizon=40, terminate_on_success=True, nan_seeds=(), nan_step=3,
-                 warn_seeds=(), fail_seeds=(), step_delay=0.0, cameras=None):
+                 warn_seeds=(), fail_seeds=(), crash_seeds=(), step_delay=0.0, cameras=None):
         super().__init__(batch_size=torch.Size([]))
         self.size, self.horizon, self.terminate_on_success = size, horizon, terminate_on_success
         self.nan_seeds, self.nan_step, self.fail_seeds = set(nan_seeds), nan_step, set(fail_seeds)
         self.step_delay = step_delay
         self.warn_seeds = set(warn_seeds)
+        self.crash_seeds = set(crash_seeds)
         # the shape of mujoco.MjData.warning: 8 entries with a .number count each.
         self.sim_env = SimpleNamespace(data=SimpleNamespace(warning=[SimpleNamespace(number=0) for _ in range(8)]))
         image = Bounded(0, 255, shape=(3, size, size), dtype=torch.uint8)
@@ -94,6 +98,8 @@ class ToyReachEnv(EnvBase):
     def _step(self, tensordict):
         if self.step_delay:
             time.sleep(self.step_delay)
+        if self.seed_now in self.crash_seeds and self.t == 2:
+            os._exit(3)
         self.pos = (self.pos + 0.1 * tensordict["action"][:3]).clamp(-1, 1)
         self.t += 1
         if self.seed_now in self.warn_seeds and self.t == self.nan_step:

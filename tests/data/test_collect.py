@@ -273,3 +273,19 @@ def test_parallel_workers_give_the_same_episodes_and_survive_a_nan(tmp_path):
         a, b = one.episode(one.seeds.index(seed)), two.episode(two.seeds.index(seed))
         for key in a.exclude("episode", "language_instruction").keys(True, True):
             assert torch.equal(a.get(key), b.get(key)), (seed, key)
+
+
+@pytest.mark.slow
+def test_a_dead_worker_fails_clearly_and_the_rerun_resumes(tmp_path, reference):
+    with pytest.raises(RuntimeError, match=r"worker process died.*run the same command again"):
+        collect(tmp_path / "s", 6, workers=2, env_kwargs={"crash_seeds": [3]})
+    survived = TrajectoryStore.open(tmp_path / "s", verify="checksum")
+    assert 3 not in survived.seeds
+    report = collect(tmp_path / "s", 6)
+    assert report.episodes_before == survived.num_episodes
+    store = TrajectoryStore.open(tmp_path / "s")
+    assert store.num_episodes == 6
+    for i, seed in enumerate(store.seeds):
+        if seed in reference.seeds:
+            ref = reference.episode(reference.seeds.index(seed))
+            assert torch.equal(store.episode(i)["action"], ref["action"])

@@ -317,6 +317,19 @@ def _store_settings(env: EnvBase, env_name: str, registered: bool) -> dict[str, 
     return {"cameras": store_cameras, "image_size": image_size, "instruction": instruction}
 
 
+def _close(env: EnvBase) -> None:
+    """Close a batched env, even one with a dead worker (then stop the live ones)."""
+    try:
+        env.close(raise_if_closed=False)
+    except (ValueError, RuntimeError, OSError, EOFError, BrokenPipeError):
+        # TorchRL cannot close a ParallelEnv whose worker died; the error that
+        # killed the run is the one to report, so stop what is left and go on.
+        for process in getattr(env, "_workers", None) or []:
+            if process.is_alive():
+                process.terminate()
+                process.join(timeout=10)
+
+
 def collect_demos(
     env_name: str,
     store_path: str | os.PathLike,
@@ -521,10 +534,18 @@ def collect_demos(
                 td = env.reset(td)
                 for w in ended.nonzero().squeeze(-1).tolist():
                     current[w] = _Episode(int(td[SEED_KEY][w]), action_noise)
+    except RuntimeError as err:
+        if "dead" not in str(err):
+            raise
+        kept = store.num_episodes if store is not None else 0
+        raise RuntimeError(
+            f"collect {env_name}: an env worker process died ({err}); {store_path} keeps its {kept} "
+            "finished episodes, run the same command again to resume"
+        ) from err
     finally:
         if bar is not None:
             bar.close()
-        env.close(raise_if_closed=False)
+        _close(env)
         torch.set_num_threads(threads)
         report.seconds = time.perf_counter() - started
         if store is not None:
