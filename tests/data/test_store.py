@@ -342,3 +342,21 @@ def test_windows_carry_per_step_instructions_of_a_chain(tmp_path):
     for b, t0 in enumerate(starts):
         assert w["language_instruction"][b] == steps[t0 : t0 + 4]
         assert w[b, 2]["language_instruction"] == steps[t0 + 2]
+
+
+def test_only_recent_episodes_stay_memory_mapped(filled, monkeypatch):
+    import worldagen_rl.data.store as store_module
+
+    monkeypatch.setattr(store_module, "MAX_OPEN_EPISODES", 2)
+    path, episodes = filled
+    store = TrajectoryStore.open(path)
+    for i in (0, 1, 2, 0):
+        assert torch.equal(store.episode(i)["action"], episodes[i]["action"])
+    assert list(store._cache) == [2, 0]
+    rb = store.window_buffer(3, 50)
+    for _ in range(3):
+        w = rb.sample()
+        assert len(rb.storage._view_cache) <= 2
+        for b in range(0, 50, 7):
+            i, t0 = int(w["episode"][b, 0]), int(w["step_count"][b, 0])
+            assert torch.equal(w["action"][b], episodes[i]["action"][t0 : t0 + 3])

@@ -47,7 +47,7 @@ from torchrl.envs.transforms import Transform
 from torchrl.envs.utils import step_mdp
 
 from worldagen_rl.data.store import OUTCOME_KEYS, StoreError, TrajectoryStore
-from worldagen_rl.keys import ACTION_KEY, CAMERA_KEYS, INSTRUCTION_KEY, STATE_KEY, SUCCESS_KEY
+from worldagen_rl.keys import ACTION_KEY, CAMERA_KEYS, STATE_KEY, SUCCESS_KEY
 
 __all__ = ["CollectReport", "EXPERT_ACTION_KEY", "EpisodeSeeds", "SEED_KEY", "UNSTABLE_KEY", "collect_demos"]
 

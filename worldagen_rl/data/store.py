@@ -60,6 +60,7 @@ import math
 import os
 import shutil
 import zlib
+from collections import OrderedDict
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -104,6 +105,8 @@ STATS_KEYS = (STATE_KEY, ACTION_KEY, VECTOR_KEY)
 OUTCOME_KEYS = ("reward", "done", "terminated", "truncated", SUCCESS_KEY, SUBTASKS_DONE_KEY)
 # never stored: bookkeeping of replay buffers / collectors, or recomputed on read.
 _NOT_STORED = {"next", "index", "is_init", "collector", "_reset", EPISODE_KEY, "expert"}
+#: episodes whose files stay memory-mapped at once (least recently read ones are closed).
+MAX_OPEN_EPISODES = 1024
 _META = "meta.json"
 _EPISODE_META = "episode.json"
 
@@ -118,6 +121,13 @@ class StoreError(RuntimeError):
 # --------------------------------------------------------------------------
 # small helpers
 # --------------------------------------------------------------------------
+
+
+def _evict(cache: OrderedDict) -> None:
+    # each open episode holds one mmap per file; Linux allows ~65k mmaps per
+    # process (vm.max_map_count), so only the most recently read episodes stay open.
+    while len(cache) > MAX_OPEN_EPISODES:
+        cache.popitem(last=False)
 
 
 def _key_str(key: NestedKey) -> str:
@@ -282,7 +292,7 @@ class TrajectoryStore:
         self.writable = writable
         self._lock_fd = lock_fd
         self._episode_meta: list[dict] = []
-        self._cache: dict[int, TensorDict] = {}
+        self._cache: OrderedDict[int, TensorDict] = OrderedDict()
 
     # -- construction -------------------------------------------------------
     @classmethod
@@ -856,6 +866,7 @@ class TrajectoryStore:
         """The memory-mapped tensors of episode ``index`` (cached)."""
         td = self._cache.get(index)
         if td is not None:
+            self._cache.move_to_end(index)
             return td
         entry = self._meta["episodes"][index]
         record = self._episode_meta[index]
@@ -871,6 +882,7 @@ class TrajectoryStore:
                 raise StoreError(f"{file}: cannot be memory-mapped ({str(err).splitlines()[0]})") from None
             td.set(_key_tuple(name), tensor)
         self._cache[index] = td
+        _evict(self._cache)
         return td
 
     def episode(self, index: int) -> TensorDict:
@@ -1068,7 +1080,7 @@ class EpisodeStorage(Storage):
         self.ends[self.offsets[1:] - 1] = True
         self._instruction_ids = None
         self._instruction_strings: list[NonTensorData] = []
-        self._view_cache: dict[int, list[torch.Tensor]] = {}
+        self._view_cache: OrderedDict[int, list[torch.Tensor]] = OrderedDict()
 
     def __len__(self) -> int:
         return self.max_size
@@ -1138,10 +1150,13 @@ class EpisodeStorage(Storage):
         # plain tensors on the memory-mapped storage: slicing a MemoryMappedTensor
         # costs ~50 us of bookkeeping per slice, a plain view ~2 us.
         views = self._view_cache.get(episode)
-        if views is None:
+        if views is not None:
+            self._view_cache.move_to_end(episode)
+        else:
             td = self.store._tensors(episode)
             views = [td.get(key).as_subclass(torch.Tensor) for key in self._keys]
             self._view_cache[episode] = views
+            _evict(self._view_cache)
         return views
 
     def _instruction_data(self) -> list[NonTensorData]:
@@ -1175,7 +1190,7 @@ class EpisodeStorage(Storage):
         state = super().__getstate__()
         state["_instruction_ids"] = None
         state["_instruction_strings"] = []
-        state["_view_cache"] = {}
+        state["_view_cache"] = OrderedDict()
         return state
 
     def __repr__(self) -> str:
