@@ -557,9 +557,6 @@ class GymRoboticsEnv(GymEnv):
         >>> env.close()
     """
 
-    def __init__(self, env_name: str, **kwargs) -> None:
-        super().__init__(env_name, **kwargs)
-
     @property
     def sim_env(self):
         """The raw gymnasium env (``MujocoRobotEnv`` for Fetch, ``KitchenEnv``)."""
@@ -598,19 +595,31 @@ FETCH_TASKS: dict[str, _FetchTask] = {
     "FetchPush": _FetchTask(
         "FetchPush-v4",
         "push the black block to the red target",
-        ("slide the block along the table to the red dot", "push the cube onto the red marker", "move the block to the target by pushing it"),
+        (
+            "slide the block along the table to the red dot",
+            "push the cube onto the red marker",
+            "move the block to the target by pushing it",
+        ),
         has_object=True,
     ),
     "FetchPickAndPlace": _FetchTask(
         "FetchPickAndPlace-v4",
         "pick up the black block and place it at the red target",
-        ("grasp the cube and put it on the red dot", "lift the block and move it to the red marker", "pick the block and carry it to the target"),
+        (
+            "grasp the cube and put it on the red dot",
+            "lift the block and move it to the red marker",
+            "pick the block and carry it to the target",
+        ),
         has_object=True,
     ),
     "FetchSlide": _FetchTask(
         "FetchSlide-v4",
         "slide the puck to the red target",
-        ("hit the puck so it slides to the red dot", "send the puck across the table to the red marker", "push the puck to slide onto the target"),
+        (
+            "hit the puck so it slides to the red dot",
+            "send the puck across the table to the red marker",
+            "push the puck to slide onto the target",
+        ),
         has_object=True,
     ),
 }
@@ -623,11 +632,23 @@ FETCH_WRIST_CAMERA = "gripper_camera_rgb"
 #: FrankaKitchen sub-tasks and their wordings (canonical first).
 KITCHEN_SUBTASKS: dict[str, tuple[str, ...]] = {
     "microwave": ("open the microwave door", "pull the microwave door open", "swing the microwave open"),
-    "kettle": ("move the kettle to the top left burner", "put the kettle on the back left burner", "slide the kettle onto the top left stove"),
+    "kettle": (
+        "move the kettle to the top left burner",
+        "put the kettle on the back left burner",
+        "slide the kettle onto the top left stove",
+    ),
     "light switch": ("turn on the light switch", "flip the light switch on", "switch the light on"),
     "slide cabinet": ("open the slide cabinet", "slide the cabinet door open", "push the sliding cabinet door open"),
-    "hinge cabinet": ("open the left hinge cabinet", "swing the left cabinet door open", "pull open the hinged cabinet on the left"),
-    "bottom burner": ("turn the knob of the bottom burner", "switch on the bottom burner", "twist the bottom burner knob"),
+    "hinge cabinet": (
+        "open the left hinge cabinet",
+        "swing the left cabinet door open",
+        "pull open the hinged cabinet on the left",
+    ),
+    "bottom burner": (
+        "turn the knob of the bottom burner",
+        "switch on the bottom burner",
+        "twist the bottom burner knob",
+    ),
     "top burner": ("turn the knob of the top burner", "switch on the top burner", "twist the top burner knob"),
 }
 #: the D4RL "kitchen-complete" chain.
