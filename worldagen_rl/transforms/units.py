@@ -244,9 +244,10 @@ def window_length(
 
 
 def _flat_gather(value: torch.Tensor, flat: torch.Tensor, out_shape: Sequence[int]) -> torch.Tensor:
-    # value: [B, L, *F]; flat: integer positions into B * L
+    # value: [B, L, *F]; flat: integer positions into B * L; one row per step
     feat = value.shape[2:]
-    return value.reshape(-1, *feat).index_select(0, flat.reshape(-1)).reshape(*out_shape, *feat)
+    rows = value.reshape(value.shape[0] * value.shape[1], -1)
+    return rows.index_select(0, flat.reshape(-1)).reshape(*out_shape, *feat)
 
 
 def gather_units(
@@ -341,6 +342,18 @@ def gather_units(
     return out, first_pos.squeeze(-1)
 
 
+def _direct(row) -> bool:
+    # a row of a [B, L] stack: one string for the row, or a flat stack of strings
+    if isinstance(row, NonTensorData):
+        return True
+    return (
+        isinstance(row, NonTensorStack)
+        and row.stack_dim == 0
+        and isinstance(row.tensordicts[0], NonTensorData)
+        and row.tensordicts[0].batch_size == ()
+    )
+
+
 def _gather_strings(strings, positions: torch.Tensor):
     """Picks strings ``[B, L]`` (NonTensorData or NonTensorStack) at ``positions`` ``[B, N]``."""
     B, N = positions.shape
@@ -348,14 +361,13 @@ def _gather_strings(strings, positions: torch.Tensor):
         data = strings.data if isinstance(strings, NonTensorData) else strings
         return NonTensorData(data=data, batch_size=[B, N])
     rows = strings.tensordicts
-    if (
-        strings.stack_dim == 0
-        and len(rows) == B
-        and all(isinstance(r, NonTensorStack) and r.stack_dim == 0 for r in rows)
-    ):
+    if strings.stack_dim == 0 and len(rows) == B and all(_direct(r) for r in rows):
         # reading the leaves directly costs ~1 us per unit; tolist() of the whole
         # [B, L] stack costs ~10 us per step
-        picked = [[row.tensordicts[p].data for p in pr] for row, pr in zip(rows, positions.tolist())]
+        picked = [
+            [row.data if isinstance(row, NonTensorData) else row.tensordicts[p].data for p in pr]
+            for row, pr in zip(rows, positions.tolist())
+        ]
     else:
         table = np.asarray(strings.tolist(), dtype=object)
         picked = table[np.arange(B)[:, None], positions.cpu().numpy()].tolist()
