@@ -230,6 +230,13 @@ class CollectReport:
         startup_seconds: the part of ``seconds`` spent starting the envs (up to the first reset).
         finished: whether the store reached ``num_episodes``; ``False`` when
             ``max_attempts`` ran out first.
+
+    Examples:
+        >>> report = CollectReport("demos", "robosuite/Lift", episodes_in_store=4, episodes_before=1,
+        ...                        attempts=4, kept=3, successes=3, failed_seeds=[2], steps=200,
+        ...                        seconds=12.0, startup_seconds=2.0)
+        >>> report.steps_per_second, report.success_rate
+        (20.0, 0.75)
     """
 
     store_path: str

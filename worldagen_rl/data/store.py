@@ -115,6 +115,15 @@ class StoreError(RuntimeError):
     """A store on disk is missing, truncated, altered or of another kind.
 
     The message is one line and names the file at fault.
+
+    Examples:
+        >>> import tempfile
+        >>> folder = tempfile.mkdtemp()
+        >>> try:
+        ...     TrajectoryStore.open(folder)
+        ... except StoreError as err:
+        ...     print(str(err).replace(folder, "FOLDER"))
+        FOLDER/meta.json: missing; FOLDER is not a trajectory store
     """
 
 
@@ -926,7 +935,9 @@ class TrajectoryStore:
         """A replay buffer of windows of ``slice_len`` consecutive steps inside one episode.
 
         Sampling uses TorchRL's :class:`~torchrl.data.SliceSampler` (strict
-        length: episodes shorter than ``slice_len`` are never sampled) on an
+        length: episodes shorter than ``slice_len`` are never sampled), given the
+        episode boundaries from the store's records (``ends``: what
+        ``traj_key="episode"`` would find, without reading the key from disk), on an
         :class:`EpisodeStorage` that reads the memory-mapped files, so a store
         larger than memory still trains. A sample is a ``[batch_size, slice_len]``
         TensorDict with the step keys, ``"episode"`` ``[B, L]``, ``"step_count"``
