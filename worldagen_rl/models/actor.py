@@ -223,7 +223,7 @@ class WorldAgenActor(VLAWrapperBase):
         return out
 
     # -- inference ---------------------------------------------------------
-    @torch.no_grad()
+    @torch.inference_mode()
     def _act(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         model, cfg = self.model, self._cfg
         x = model.read(tensordict)
@@ -314,23 +314,24 @@ class WorldAgenActor(VLAWrapperBase):
         sub["action"][:, -1] = 0  # the agent step never reads it; keep the input clean anyway
         b, units = sub["state"].shape[:2]
         rec = KVRecorder(None, cfg.depth) if self.use_cache else None
-        out = model.run(sub, cache=rec)
+        out = model.run(sub, cache=rec, world=False)  # the agent step: no O_p queries, no world head
         chunk = self._chunk({k: v[:, -1] for k, v in out.items() if k in ("action", "gripper_logit")})
         if not self.use_cache:
             return chunk, [None] * b
         # keep the G, S, A, O keys of the visible history and G, S, O of the current unit
-        positions = model.positions(sub)
-        types = torch.tensor([int(t) for t in lay.types()] * units)
-        unit_of = torch.arange(units).repeat_interleave(lay.size)
+        built = model.token_index(units, world=False)  # full-layout index of every token run
+        positions = model.positions(sub)[:, built]
+        types = torch.tensor([int(t) for t in lay.types()] * units)[built]
+        unit_of = torch.arange(units).repeat_interleave(lay.size)[built]
         cached = torch.isin(types, torch.tensor([int(t) for t in _CACHED]))
         cached &= ~((unit_of == units - 1) & (types == int(Token.A)))
         key_ok = torch.ones(b, units, lay.size, dtype=torch.bool)
         if sub["action_is_pad"] is not None:
             key_ok[:, :, lay.slice(Token.A)] = ~sub["action_is_pad"]
-        key_ok = key_ok.reshape(b, -1)
+        key_ok = key_ok.reshape(b, -1)[:, built]
         entries = []
         for j in range(b):
-            idx = (cached & visible[j].repeat_interleave(lay.size)).nonzero().squeeze(-1)
+            idx = (cached & visible[j][unit_of]).nonzero().squeeze(-1)
             entries.append(
                 _Entry(
                     keys=[k[j][:, idx] for k, _ in rec.new], values=[v[j][:, idx] for _, v in rec.new],

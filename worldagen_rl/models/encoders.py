@@ -25,37 +25,44 @@ _IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 class ConvStem(nn.Module):
-    """Strided 2x2 convolutions, each halving the image, to patch tokens.
+    """Strided 2x2 convolutions, each halving the image, to patch tokens; one stem per camera.
+
+    The cameras' stems run as one grouped convolution (``groups = cameras``),
+    which is the same as separate stems but one kernel call per layer.
 
     Args:
         width: output channels (token width).
         stride: total down-sampling, a power of two (64 px, 8 -> an 8x8 grid).
-        channels: input channels. Defaults to ``3``.
+        cameras: number of cameras (independent stems). Defaults to ``1``.
 
     Examples:
-        >>> stem = ConvStem(width=32, stride=8)
-        >>> stem(torch.zeros(2, 3, 64, 64)).shape
-        torch.Size([2, 64, 32])
+        >>> stem = ConvStem(width=32, stride=8, cameras=2)
+        >>> stem(torch.zeros(4, 2, 3, 64, 64)).shape
+        torch.Size([4, 2, 64, 32])
     """
 
-    def __init__(self, width: int, stride: int, channels: int = 3):
+    def __init__(self, width: int, stride: int, cameras: int = 1):
         super().__init__()
+        self.cameras = cameras
         layers = int(math.log2(stride))
         widths = [max(width // 2 ** (layers - 1 - i), 16) for i in range(layers)]
         widths[-1] = width
-        convs, c_in = [], channels
+        convs, c_in = [], 3
         for i, c_out in enumerate(widths):
-            convs.append(nn.Conv2d(c_in, c_out, kernel_size=2, stride=2))
+            convs.append(nn.Conv2d(c_in * cameras, c_out * cameras, kernel_size=2, stride=2, groups=cameras))
             if i < layers - 1:
-                convs.append(nn.GroupNorm(1, c_out))
+                convs.append(nn.GroupNorm(cameras, c_out * cameras))  # = one GroupNorm(1) per camera
                 convs.append(nn.GELU())
             c_in = c_out
         self.net = nn.Sequential(*convs)
         self.norm = nn.LayerNorm(width)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        """``[B, 3, H, W]`` float in [-1, 1] -> ``[B, (H/s)*(W/s), width]``."""
-        return self.norm(self.net(images).flatten(2).transpose(1, 2))
+        """``[B, C, 3, H, W]`` float in [-1, 1] -> ``[B, C, (H/s)*(W/s), width]``."""
+        b, c = images.shape[:2]
+        x = self.net(images.flatten(1, 2))  # [B, C*width, h, w]
+        x = x.view(b, c, -1, x.shape[-2] * x.shape[-1]).transpose(2, 3)
+        return self.norm(x)
 
 
 class ViTPatchEncoder(nn.Module):
@@ -114,22 +121,25 @@ class _CrossAttention(nn.Module):
 class PerceiverResampler(nn.Module):
     """Learned latents that cross-attend to (tokens + latents), then an MLP, per layer.
 
+    One set of weights for every camera, with a set of latents per camera.
+
     Args:
         width: token width.
-        tokens: latents out (the resampler tokens per camera).
+        tokens: latents out per camera (the resampler tokens).
         depth: layers. Defaults to ``1``.
         heads: attention heads. Defaults to ``4``.
         mlp_ratio: MLP hidden size / width. Defaults to ``2``.
+        cameras: latent sets. Defaults to ``1``.
 
     Examples:
-        >>> res = PerceiverResampler(width=32, tokens=3)
-        >>> res(torch.zeros(5, 64, 32)).shape
-        torch.Size([5, 3, 32])
+        >>> res = PerceiverResampler(width=32, tokens=3, cameras=2)
+        >>> res(torch.zeros(5, 2, 64, 32)).shape
+        torch.Size([5, 2, 3, 32])
     """
 
-    def __init__(self, width: int, tokens: int, depth: int = 1, heads: int = 4, mlp_ratio: float = 2):
+    def __init__(self, width: int, tokens: int, depth: int = 1, heads: int = 4, mlp_ratio: float = 2, cameras: int = 1):
         super().__init__()
-        self.latents = nn.Parameter(torch.randn(tokens, width) * 0.02)
+        self.latents = nn.Parameter(torch.randn(cameras, tokens, width) * 0.02)
         self.layers = nn.ModuleList()
         for _ in range(depth):
             self.layers.append(
@@ -148,21 +158,24 @@ class PerceiverResampler(nn.Module):
         self.norm = nn.LayerNorm(width)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """``[B, P, width]`` -> ``[B, tokens, width]``."""
-        lat = self.latents.expand(x.shape[0], -1, -1)
+        """``[B, C, P, width]`` -> ``[B, C, tokens, width]``."""
+        b, c, p, w = x.shape
+        lat = self.latents.expand(b, -1, -1, -1).reshape(b * c, -1, w)
+        x = x.reshape(b * c, p, w)
         for layer in self.layers:
             ln = layer["norm_l"](lat)
             lat = lat + layer["attn"](ln, torch.cat([layer["norm_x"](x), ln], dim=1))
             lat = lat + layer["mlp"](layer["norm_mlp"](lat))
-        return self.norm(lat)
+        return self.norm(lat).view(b, c, -1, w)
 
 
 class ImageEncoder(nn.Module):
     """All cameras of a frame to ``len(cameras) * resampler_tokens`` backbone tokens.
 
     A conv stem per camera (``image_encoder="conv"``) or one ViT shared by
-    the cameras (``"vit"``, frozen when ``freeze_encoder``), then a Perceiver
-    resampler per camera and a projection to the backbone width.
+    the cameras (``"vit"``, frozen when ``freeze_encoder``), then the
+    Perceiver resampler (its latents per camera) and a projection to the
+    backbone width.
 
     Args:
         config: a :class:`~worldagen_rl.models.config.WorldAgenConfig`.
@@ -178,11 +191,11 @@ class ImageEncoder(nn.Module):
         super().__init__()
         self.cameras = tuple(config.cameras)
         self.kind = config.image_encoder
-        ew = config.encoder_width
+        ew, c = config.encoder_width, len(self.cameras)
         if self.kind == "conv":
-            self.stems = nn.ModuleDict({c: ConvStem(ew, config.encoder_patch_size) for c in self.cameras})
+            self.stem = ConvStem(ew, config.encoder_patch_size, cameras=c)
             grid = (config.image_size // config.encoder_patch_size) ** 2
-            self.pos = nn.ParameterDict({c: nn.Parameter(torch.randn(grid, ew) * 0.02) for c in self.cameras})
+            self.pos = nn.Parameter(torch.randn(c, grid, ew) * 0.02)
         else:
             self.vit = ViTPatchEncoder(
                 config.image_size, config.encoder_patch_size, ew, config.encoder_depth,
@@ -193,33 +206,31 @@ class ImageEncoder(nn.Module):
             if config.freeze_encoder:
                 self.vit.requires_grad_(False)
         self.frozen = self.kind == "vit" and config.freeze_encoder
-        heads = config.encoder_heads if ew % config.encoder_heads == 0 else 1
-        self.resamplers = nn.ModuleDict(
-            {c: PerceiverResampler(ew, config.resampler_tokens, config.resampler_depth, heads) for c in self.cameras}
-        )
-        self.proj = nn.ModuleDict({c: nn.Linear(ew, config.width) for c in self.cameras})
+        self.resampler = PerceiverResampler(ew, config.resampler_tokens, config.resampler_depth, config.encoder_heads, cameras=c)
+        self.proj = nn.Linear(ew, config.width)
 
-    def patch_tokens(self, camera: str, images: torch.Tensor) -> torch.Tensor:
-        """The patch encoder alone: uint8 ``[B, 3, H, W]`` -> ``[B, P, encoder_width]``.
+    def patch_tokens(self, images: torch.Tensor) -> torch.Tensor:
+        """The patch encoder alone: uint8 ``[B, C, 3, H, W]`` -> ``[B, C, P, encoder_width]``.
 
         With a frozen encoder this is what a feature cache would store.
         """
         x = images.float() / 255.0
         if self.kind == "conv":
-            return self.stems[camera](x * 2.0 - 1.0) + self.pos[camera]
-        x = (x - self.mean) / self.std
+            return self.stem(x * 2.0 - 1.0) + self.pos
+        b, c = x.shape[:2]
+        x = (x.flatten(0, 1) - self.mean) / self.std
         if self.frozen:
             with torch.no_grad():
-                return self.vit(x)
-        return self.vit(x)
+                tokens = self.vit(x)
+        else:
+            tokens = self.vit(x)
+        return tokens.view(b, c, *tokens.shape[1:])
 
     def forward(self, images: dict[str, torch.Tensor]) -> torch.Tensor:
         """``{camera: uint8 [B, 3, H, W]}`` -> ``[B, len(cameras) * R, width]`` (camera-major)."""
-        out = []
-        for cam in self.cameras:
-            tokens = self.patch_tokens(cam, images[cam])
-            out.append(self.proj[cam](self.resamplers[cam](tokens)))
-        return torch.cat(out, dim=1)
+        x = torch.stack([images[cam] for cam in self.cameras], dim=1)
+        tokens = self.proj(self.resampler(self.patch_tokens(x)))
+        return tokens.flatten(1, 2)
 
     def train(self, mode: bool = True):
         super().train(mode)

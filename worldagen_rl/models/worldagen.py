@@ -292,20 +292,38 @@ class WorldAgen(TensorDictModuleBase):
         return {cam: patches[:, :, :, i] for i, cam in enumerate(c.cameras)}
 
     # -- forward -------------------------------------------------------------
-    def run(self, x: dict, cache: KVRecorder | None = None) -> dict:
-        """The full (uncached) forward on gathered inputs; returns prediction tensors ``[B, N, ...]``."""
+    def token_index(self, units: int, world: bool = True) -> torch.Tensor:
+        """Full-layout indices of the tokens a forward builds (without O_p when ``world=False``)."""
+        types = torch.tensor([int(t) for t in self.layout.types()] * units)
+        keep = torch.ones_like(types, dtype=torch.bool) if world else types != int(Token.OP)
+        return keep.nonzero().squeeze(-1)
+
+    def run(self, x: dict, cache: KVRecorder | None = None, world: bool = True) -> dict:
+        """The full (uncached) forward on gathered inputs; returns prediction tensors ``[B, N, ...]``.
+
+        With ``world=False`` the O_p queries are left out of the sequence and
+        the world head does not run (no other token reads O_p, so the action
+        predictions are the same): the agent step alone, as acting uses it.
+        """
         b, units = x["state"].shape[:2]
-        tokens = self.embed(x).reshape(b, units * self.layout.size, -1)
+        world = world and self.config.world_model
+        parts = tuple(t for t, _ in self.layout.counts() if world or t != Token.OP)
+        tokens = self.embed(x, parts=parts).reshape(b, -1, self.config.width)
         mask = batch_mask(
             self.layout, units, mode=self.config.mask, is_pad=x["is_pad"],
             action_is_pad=x["action_is_pad"], is_first=x["is_first"],
         )
         if mask.shape[0] != b:
             mask = mask.expand(b, -1, -1, -1)
-        hidden = self.backbone(tokens, mask, self.positions(x), cache=cache)
-        hidden = hidden.reshape(b, units, self.layout.size, -1)
-        out = self.decode_actions(hidden[:, :, self.layout.slice(Token.AP)])
-        if self.config.world_model:
+        positions = self.positions(x)
+        if self.config.world_model and not world:
+            keep = self.token_index(units, world=False)
+            mask = mask[:, :, keep][:, :, :, keep]
+            positions = positions[:, keep]
+        hidden = self.backbone(tokens, mask, positions, cache=cache)
+        hidden = hidden.reshape(b, units, -1, self.config.width)
+        out = self.decode_actions(hidden[:, :, -self.config.m :])  # A_p closes every unit
+        if world:
             out.update(self.decode_observations(hidden[:, :, self.layout.slice(Token.OP)]))
         return out
 
