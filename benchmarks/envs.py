@@ -4,7 +4,10 @@ Run as ``python benchmarks/envs.py [--quick]``. Prints a table and writes
 ``benchmarks/results/envs.json``. Each figure is the median over repeated
 blocks of random-action steps (after a warm-up that covers robosuite's numba
 compilation), so one busy moment of a shared machine does not set it; the
-fast/default and ParallelEnv ratios are measured in the same run. An env that
+fast/default and ParallelEnv ratios are measured in the same run. Beside the
+wall-clock rate, ``steps_per_cpu_s`` divides by the CPU time of this process
+(its render threads included): on a machine shared with other jobs it shows
+what one free core gives, where the wall-clock rate shows the share it got. An env that
 is not registered (yet) is skipped with a note.
 
 Targets (issue 2, a 2-core machine): Lift with two 64 px cameras >= 30 steps/s,
@@ -58,26 +61,34 @@ def _cameras(name: str, cameras):
     return cameras
 
 
-def _steps_per_second(env, steps: int, repeats: int, warmup: int) -> list[float]:
+def _steps_per_second(env, steps: int, repeats: int, warmup: int) -> tuple[list[float], list[float]]:
+    """Wall-clock and CPU-time rates of ``repeats`` blocks of ``steps`` random-action steps."""
     env.set_seed(0)
     env.reset()
     env.rollout(warmup, break_when_any_done=False)
     frames = env.batch_size.numel() if len(env.batch_size) else 1
-    rates = []
+    wall, cpu = [], []
     for _ in range(repeats):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         env.rollout(steps, break_when_any_done=False)
-        rates.append(steps * frames / (time.perf_counter() - start))
-    return rates
+        wall.append(steps * frames / (time.perf_counter() - start))
+        cpu.append(steps * frames / max(time.process_time() - start_cpu, 1e-9))
+    return wall, cpu
 
 
 def _measure(make, steps: int, repeats: int, warmup: int) -> dict:
     env = make()
     try:
-        rates = _steps_per_second(env, steps, repeats, warmup)
+        wall, cpu = _steps_per_second(env, steps, repeats, warmup)
     finally:
         env.close()
-    return {"steps_per_s": statistics.median(rates), "blocks": [round(r, 2) for r in rates]}
+    return {
+        "steps_per_s": statistics.median(wall),
+        # steps per CPU-second of this process (its render threads included): what one free
+        # core gives, nearly independent of how many other jobs share the machine.
+        "steps_per_cpu_s": statistics.median(cpu),
+        "blocks": [round(r, 2) for r in wall],
+    }
 
 
 def _registered(name: str) -> str | None:
@@ -112,6 +123,7 @@ def run(quick: bool = False) -> dict:
                 row.update(_measure(partial(make_env, name, cameras=cams, size=64, seed=0), steps, repeats, warmup))
                 if target is not None:
                     row["meets_target"] = row["steps_per_s"] >= target
+                    row["meets_target_per_cpu_s"] = row["steps_per_cpu_s"] >= target
             except Exception as err:  # a broken env must not hide the others' figures
                 note = f"failed: {type(err).__name__}: {err}".splitlines()[0][:200]
         if note is not None:
@@ -128,18 +140,22 @@ def run(quick: bool = False) -> dict:
         try:
             for label, fast in (("fast", True), ("default", False)):
                 make = partial(make_env, name, cameras=cams, size=64, seed=0, fast_render=fast)
-                row[label] = _measure(make, max(steps // 2, 10), repeats, warmup)["steps_per_s"]
+                figures = _measure(make, max(steps // 2, 10), repeats, warmup)
+                row[label], row[f"{label}_per_cpu_s"] = figures["steps_per_s"], figures["steps_per_cpu_s"]
             row["speedup"] = row["fast"] / row["default"]
+            row["speedup_per_cpu_s"] = row["fast_per_cpu_s"] / row["default_per_cpu_s"]
         except Exception as err:
             row["note"] = f"failed: {type(err).__name__}: {err}".splitlines()[0][:200]
         results["render"].append(row)
         print(f"render {name:28s} fast {row.get('fast', float('nan')):7.1f}  default "
-              f"{row.get('default', float('nan')):7.1f}  x{row.get('speedup', float('nan')):.2f}")
+              f"{row.get('default', float('nan')):7.1f}  x{row.get('speedup', float('nan')):.2f} "
+              f"(per cpu-s x{row.get('speedup_per_cpu_s', float('nan')):.2f})")
 
     results["wrapper"] = _wrapper_overhead(steps, repeats, warmup)
     w = results["wrapper"]
-    print(f"robosuite Lift two 64 px cameras: raw robosuite step {w['raw']:.1f} steps/s, "
-          f"RobosuiteEnv.rollout {w['env']:.1f} steps/s (ratio {w['ratio']:.2f})")
+    print(f"robosuite Lift two 64 px cameras: raw robosuite step {w['raw']:.1f} steps/s "
+          f"({w['raw_per_cpu_s']:.1f}/cpu-s), RobosuiteEnv.rollout {w['env']:.1f} steps/s "
+          f"({w['env_per_cpu_s']:.1f}/cpu-s), ratio {w['ratio']:.2f}")
 
     make_lift = partial(make_env, "robosuite/Lift", size=64, seed=0)
     parallel = {"env": "robosuite/Lift", "cameras": list(env_info("robosuite/Lift").default_cameras)}
@@ -168,22 +184,30 @@ def _wrapper_overhead(steps: int, repeats: int, warmup: int) -> dict:
     env = RobosuiteEnv("Lift", size=64, seed=0)
     try:
         env.rollout(warmup, break_when_any_done=False)
-        raw, ours = [], []
+        raw, ours, raw_cpu, ours_cpu = [], [], [], []
         action = np.zeros(7)
         for _ in range(repeats):
             env.reset()
-            start = time.perf_counter()
+            start, start_cpu = time.perf_counter(), time.process_time()
             for _ in range(steps):
                 env.sim_env.step(action)
             raw.append(steps / (time.perf_counter() - start))
+            raw_cpu.append(steps / (time.process_time() - start_cpu))
             env.reset()
-            start = time.perf_counter()
+            start, start_cpu = time.perf_counter(), time.process_time()
             env.rollout(steps, break_when_any_done=False)
             ours.append(steps / (time.perf_counter() - start))
+            ours_cpu.append(steps / (time.process_time() - start_cpu))
     finally:
         env.close()
-    raw_median, env_median = statistics.median(raw), statistics.median(ours)
-    return {"raw": raw_median, "env": env_median, "ratio": env_median / raw_median}
+    med = statistics.median
+    return {
+        "raw": med(raw),
+        "env": med(ours),
+        "ratio": med(ours) / med(raw),
+        "raw_per_cpu_s": med(raw_cpu),
+        "env_per_cpu_s": med(ours_cpu),
+    }
 
 
 def _print_row(row: dict) -> None:
@@ -193,7 +217,9 @@ def _print_row(row: dict) -> None:
         return
     target = f">= {row['target']:.0f}" if row.get("target") else ""
     verdict = {True: "ok", False: "BELOW"}.get(row.get("meets_target"), "")
-    print(f"{row['env']:28s} {cams:32s} {row['steps_per_s']:8.1f} steps/s {target:>7s} {verdict}")
+    verdict_cpu = {True: "ok", False: "BELOW"}.get(row.get("meets_target_per_cpu_s"), "")
+    print(f"{row['env']:28s} {cams:32s} {row['steps_per_s']:8.1f} steps/s {verdict:5s} "
+          f"{row['steps_per_cpu_s']:8.1f} steps/cpu-s {verdict_cpu:5s} {target}")
 
 
 if __name__ == "__main__":

@@ -805,12 +805,12 @@ def shift_env(env, shift, *, seed: int | None = None, model_applied: bool = Fals
         ``env`` itself when there is nothing to add, else a ``TransformedEnv``.
 
     Examples:
-        >>> from torchrl.envs import TransformedEnv
-        >>> from worldagen_rl.envs.robosuite_env import RobosuiteEnv
-        >>> env = shift_env(RobosuiteEnv("Lift", cameras=("agentview",), size=16), "noise:0.1", seed=0)
-        >>> isinstance(env, TransformedEnv)
-        True
-        >>> env.close()
+        >>> from torchrl.envs import GymEnv
+        >>> env = shift_env(GymEnv("Pendulum-v1"), "noise:0.1", seed=0)
+        >>> type(env.transform[0]).__name__
+        'ObservationNoise'
+        >>> shift_env(GymEnv("Pendulum-v1"), None).__class__.__name__
+        'GymEnv'
     """
     from torchrl.envs import Compose, TransformedEnv
 
