@@ -171,3 +171,22 @@ def test_tiny_overfits_16_units():
     assert max(terms.values()) < 1e-3, terms
     assert (pred[..., :-1] - action[..., :-1]).abs().max() < 0.02
     assert ((pred[..., -1] > 0) == (action[..., -1] > 0)).all()
+
+
+def test_agent_only_forward_matches_the_full_forward(model):
+    x = model.read(model.dummy_input(batch=2))
+    full, agent = model.run(x), model.run(x, world=False)
+    assert set(agent) == {"action", "gripper_logit"}
+    for key in agent:
+        torch.testing.assert_close(agent[key], full[key], atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("backbone", ["qwen3", "gpt2"])
+def test_backbone_from_a_local_pretrained_folder(tmp_path, backbone):
+    donor = WorldAgen(small_config(backbone=backbone))
+    donor.backbone.model.save_pretrained(tmp_path / "bb")
+    model = WorldAgen(small_config(backbone=backbone, backbone_path=str(tmp_path / "bb")))
+    for (name, a), (_, b) in zip(donor.backbone.named_parameters(), model.backbone.named_parameters()):
+        assert torch.equal(a, b), name
+    with pytest.raises(ValueError, match="do not match"):
+        WorldAgen(small_config(backbone=backbone, depth=3, backbone_path=str(tmp_path / "bb")))
