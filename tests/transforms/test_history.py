@@ -24,7 +24,8 @@ def reference_units(episode: TensorDictBase, n: int, m: int, causal: bool):
     L = episode.shape[0]
     N = (L - n) // m
     assert N >= 1, "episode too short for a reference"
-    return TrajectoryUnits(n, m, N, causal=causal)(episode.select(*STEP_KEYS).exclude("step_count")), N
+    # the episode from its step 0: aligned on step_count or not, the same units
+    return TrajectoryUnits(n, m, N, causal=causal)(episode.select(*STEP_KEYS)), N
 
 
 def split_episodes(rollout_1d: TensorDictBase):
@@ -51,7 +52,7 @@ def assert_online_equals_offline(rollout_1d, n, m, k, causal, full_rollouts=None
                 J = j - k + i
                 slot = view[i]
                 if J < 0:
-                    assert bool(slot["is_pad"]) and slot["action_is_pad"].all()
+                    assert bool(slot["is_pad"]) and slot["action_is_pad"].all() and int(slot["step_count"]) == 0
                     assert (slot["observation", "state"] == 0).all() and (slot["action"] == 0).all()
                     assert slot["language_instruction"] == ""
                     continue
@@ -62,6 +63,7 @@ def assert_online_equals_offline(rollout_1d, n, m, k, causal, full_rollouts=None
                 for name in ("image", "wrist_image", "state", "vector"):
                     assert (slot["observation", name] == r["observation", name]).all(), (t, i, name)
                 assert bool(slot["is_first"]) == bool(r["is_first"])
+                assert int(slot["step_count"]) == int(r["step_count"])
                 assert (slot["action_is_pad"] == r["action_is_pad"]).all()
                 assert slot["language_instruction"] == r["language_instruction"]
                 if i < k:

@@ -8,7 +8,8 @@ index code as the offline :class:`~worldagen_rl.transforms.units.TrajectoryUnits
 (:func:`~worldagen_rl.transforms.units.gather_units`), and writes them under
 ``"unit"`` with batch ``[*B, k + 1]``: the current unit last, its action
 zeros (it has not been planned yet), ``("unit", "is_pad")`` True for history
-slots that the episode has not reached.
+slots that the episode has not reached, ``("unit", "step_count")`` the episode
+step at which each unit starts (as offline).
 
 The current unit at episode step ``t`` is the unit containing ``t``: the
 view changes at unit boundaries (``0, n, n + m, ...``), where the acting
@@ -24,7 +25,6 @@ from collections.abc import Sequence
 import torch
 from tensordict import NonTensorData, NonTensorStack, TensorDict, TensorDictBase
 from torchrl.data.tensor_specs import Binary, Composite, NonTensor, Unbounded
-
 from torchrl.envs.transforms import Transform
 
 from worldagen_rl.keys import (
@@ -34,10 +34,11 @@ from worldagen_rl.keys import (
     INSTRUCTION_EMBEDDING_KEY,
     INSTRUCTION_KEY,
     STATE_KEY,
+    STEP_COUNT_KEY,
     UNIT,
     VECTOR_KEY,
 )
-from worldagen_rl.transforms.units import check_unit_sizes, gather_units, unit_containing
+from worldagen_rl.transforms.units import check_unit_sizes, gather_units, unit_containing, unit_start
 
 __all__ = ["UnitHistory"]
 
@@ -216,6 +217,7 @@ class UnitHistory(Transform):
             return value.masked_fill(mask, 0)
 
         content = content.apply(blank)
+        content.set(STEP_COUNT_KEY, unit_start(unit_ids, self.n, self.m).clamp_min(0).masked_fill(empty, 0).unsqueeze(-1))
         content.set("is_pad", empty)
         content.set(ACTION_IS_PAD_KEY, content.get(ACTION_IS_PAD_KEY) | empty.unsqueeze(-1))
         if self._strings:
@@ -312,6 +314,7 @@ class UnitHistory(Transform):
             feature = action_spec.shape[len(batch):]
             unit[ACTION_KEY] = Unbounded(shape=(*shape, self.m, *feature), dtype=action_spec.dtype, device=action_spec.device)
         unit[ACTION_IS_PAD_KEY] = Binary(shape=(*shape, self.m), dtype=torch.bool, device=observation_spec.device)
+        unit[STEP_COUNT_KEY] = Unbounded(shape=(*shape, 1), dtype=torch.int64, device=observation_spec.device)
         unit["is_first"] = Binary(shape=shape, dtype=torch.bool, device=observation_spec.device)
         unit["is_pad"] = Binary(shape=shape, dtype=torch.bool, device=observation_spec.device)
         if INSTRUCTION_EMBEDDING_KEY in keys:

@@ -38,7 +38,6 @@ from collections.abc import Callable, Sequence
 import numpy as np
 import torch
 from tensordict import NonTensorData, NonTensorStack, TensorDict, TensorDictBase
-from tensordict.utils import NestedKey
 from torchrl.envs.transforms import Transform
 
 from worldagen_rl.keys import (
