@@ -28,9 +28,10 @@ AFTER = 3  # stop_after_success used throughout
 def collect(path, n, **kwargs):
     env_kwargs = {"terminate_on_success": False, **kwargs.pop("env_kwargs", {})}
     kwargs.setdefault("stop_after_success", AFTER)
+    kwargs.setdefault("action_noise", NOISE)
     return collect_demos(
         "toy/Reach", path, n, env_factory=make_toy_env, size=8, max_steps=40,
-        action_noise=NOISE, env_kwargs=env_kwargs, progress=False, **kwargs,
+        env_kwargs=env_kwargs, progress=False, **kwargs,
     )
 
 
@@ -146,10 +147,12 @@ def test_leaves_torch_threads_as_they_were(tmp_path):
         torch.set_num_threads(before)
 
 
-def test_refuses_a_store_of_another_env(tmp_path):
+def test_refuses_a_store_of_another_env_or_settings(tmp_path):
     collect(tmp_path / "s", 1)
     with pytest.raises(StoreError, match="not of 'toy/Other'"):
         collect_demos("toy/Other", tmp_path / "s", 2, env_factory=make_toy_env, progress=False)
+    with pytest.raises(StoreError, match=r"meta\.json: collected with action_noise=0\.1, this run asks action_noise=0\.3"):
+        collect(tmp_path / "s", 2, action_noise=0.3)
 
 
 def test_gives_up_after_max_attempts(tmp_path):

@@ -358,7 +358,9 @@ def collect_demos(
     """Roll a scripted expert out until the store at ``store_path`` holds ``num_episodes`` episodes.
 
     Creates the store if it does not exist; otherwise continues it (it must
-    be a store of ``env_name``), skipping every seed already tried.
+    be a store of ``env_name`` collected with the same ``seed``,
+    ``action_noise``, ``stop_after_success``, ``size`` and ``cameras``),
+    skipping every seed already tried.
 
     Args:
         env_name: registry name of the env (and of its expert), e.g. ``"robosuite/Lift"``.
@@ -391,7 +393,7 @@ def collect_demos(
         A :class:`CollectReport`.
 
     Raises:
-        StoreError: ``store_path`` is a store of another env, or damaged.
+        StoreError: ``store_path`` is a store of another env or of other settings, or damaged.
         ValueError: a bad argument (named).
     """
     if num_episodes < 0:
@@ -414,6 +416,17 @@ def collect_demos(
         if store.info["env"] != env_name:
             store.close()
             raise StoreError(f"{store_path / 'meta.json'}: a store of {store.info['env']!r}, not of {env_name!r}")
+        # a resumed run must make the episodes the first run would have made.
+        recorded = (store.info.get("extra") or {}).get("collect") or {}
+        asked = {"seed": seed, "action_noise": action_noise, "stop_after_success": stop_after_success,
+                 "size": size, "cameras": list(cameras) if cameras is not None else None}
+        for name, value in asked.items():
+            if name in recorded and recorded[name] != value:
+                store.close()
+                raise StoreError(
+                    f"{store_path / 'meta.json'}: collected with {name}={recorded[name]!r}, this run asks "
+                    f"{name}={value!r}; use another store or the same settings"
+                )
     before = store.num_episodes if store is not None else 0
     report = CollectReport(str(store_path), env_name, episodes_in_store=before, episodes_before=before)
     if before >= num_episodes:
@@ -458,7 +471,8 @@ def collect_demos(
                 # robosuite's default control rate; its envs here never change it.
                 control_frequency_hz=float(kwargs.get("control_freq", 20)) if robosuite else None,
                 extra={"collect": {"seed": seed, "action_noise": action_noise, "stop_after_success": stop_after_success,
-                                   "keep_failed": keep_failed, "max_steps": max_steps, "cameras": cameras, "size": size}},
+                                   "keep_failed": keep_failed, "max_steps": max_steps, "size": size,
+                                   "cameras": list(cameras) if cameras is not None else None}},
             )
         if progress:
             from tqdm.auto import tqdm
