@@ -190,3 +190,26 @@ def test_backbone_from_a_local_pretrained_folder(tmp_path, backbone):
         assert torch.equal(a, b), name
     with pytest.raises(ValueError, match="do not match"):
         WorldAgen(small_config(backbone=backbone, depth=3, backbone_path=str(tmp_path / "bb")))
+
+
+def test_precomputed_features_replace_the_pixels_of_a_frozen_encoder():
+    torch.manual_seed(0)
+    cfg = small_config(image_encoder="vit", encoder_width=32, encoder_depth=1, encoder_heads=2,
+                       encoder_patch_size=16, freeze_encoder=True)
+    model = WorldAgen(cfg).eval()
+    td = model.dummy_input(batch=2)
+    feats = model.image_features({cam: td["unit", "observation", cam] for cam in cfg.cameras})
+    assert feats["image"].shape == (2, 3, 1, 4, 32)
+    from_pixels = model(td.clone())
+    cached = td.clone()
+    for cam in cfg.cameras:
+        cached["unit", "features", cam] = feats[cam]
+        del cached["unit", "observation", cam]
+    from_features = model(cached)
+    for key in model.out_keys:
+        torch.testing.assert_close(from_features[key], from_pixels[key], atol=0, rtol=0)
+    trainable = WorldAgen(small_config())
+    bad = trainable.dummy_input(batch=1)
+    bad["unit", "features", "image"] = torch.zeros(1, 3, 1, 16, 128)
+    with pytest.raises(ValueError, match="frozen"):
+        trainable(bad)

@@ -134,8 +134,9 @@ class WorldAgenActor(VLAWrapperBase):
     @staticmethod
     def _unit_hash(x: dict, row: int, unit: int) -> bytes:
         h = hashlib.blake2b(digest_size=16)
-        for cam in sorted(x["images"]):
-            h.update(x["images"][cam][row, unit].contiguous().cpu().numpy().tobytes())
+        frames = x["images"] if x["images"] is not None else x["features"]
+        for cam in sorted(frames):
+            h.update(frames[cam][row, unit].contiguous().cpu().numpy().tobytes())
         h.update(x["state"][row, unit].contiguous().cpu().numpy().tobytes())
         h.update(x["instruction"][row, unit].contiguous().cpu().numpy().tobytes())
         return h.digest()
@@ -384,7 +385,7 @@ class WorldAgenActor(VLAWrapperBase):
         b = x["state"].shape[0]
         err = torch.full((b,), float("nan"))
         for r in range(b):
-            if len(hashes[r]) < 2 or hashes[r][-2] not in self._world:
+            if len(hashes[r]) < 2 or hashes[r][-2] not in self._world or x["images"] is None:
                 continue
             pred = self._world.pop(hashes[r][-2])
             per_cam = []

@@ -226,11 +226,14 @@ class ImageEncoder(nn.Module):
             tokens = self.vit(x)
         return tokens.view(b, c, *tokens.shape[1:])
 
+    def encode_patches(self, tokens: torch.Tensor) -> torch.Tensor:
+        """Patch tokens ``[B, C, P, encoder_width]`` -> backbone tokens ``[B, C * R, width]``."""
+        return self.proj(self.resampler(tokens)).flatten(1, 2)
+
     def forward(self, images: dict[str, torch.Tensor]) -> torch.Tensor:
         """``{camera: uint8 [B, 3, H, W]}`` -> ``[B, len(cameras) * R, width]`` (camera-major)."""
         x = torch.stack([images[cam] for cam in self.cameras], dim=1)
-        tokens = self.proj(self.resampler(self.patch_tokens(x)))
-        return tokens.flatten(1, 2)
+        return self.encode_patches(self.patch_tokens(x))
 
     def train(self, mode: bool = True):
         super().train(mode)

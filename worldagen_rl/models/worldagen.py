@@ -14,6 +14,8 @@ Inputs (``[*B, N]`` units, as ``worldagen_rl.keys`` lays them out)::
     unit/action_is_pad          bool  [*B, N, m]      optional
     unit/is_first               bool  [*B, N]         optional: no reading across an episode start
     unit/is_pad                 bool  [*B, N]         optional: empty history slots
+    unit/features/<camera>      float [*B, N, n, P_e, D_e]  optional, frozen encoder only: the
+                                patch encoder's tokens, read instead of the pixels (a feature cache)
 
 Outputs::
 
@@ -42,6 +44,8 @@ __all__ = ["WorldAgen", "unit_positions"]
 
 OBS = "observation"
 PRED = "pred"
+FEATURES = "features"
+_OPTIONAL = ("action_is_pad", "is_first", "is_pad")
 
 
 def unit_positions(is_pad: torch.Tensor | None, is_first: torch.Tensor | None, batch: int, units: int, device=None):
@@ -144,7 +148,27 @@ class WorldAgen(TensorDictModuleBase):
         spec[unit_key("action_is_pad")] = ((c.m,), "bool")
         spec[unit_key("is_first")] = ((), "bool")
         spec[unit_key("is_pad")] = ((), "bool")
+        if c.cameras:
+            grid = (c.image_size // c.encoder_patch_size) ** 2
+            for cam in c.cameras:
+                spec[unit_key(FEATURES, cam)] = ((c.n, grid, c.encoder_width), "float")
         return spec
+
+    def uses_features(self, tensordict: TensorDictBase) -> bool:
+        """Whether the batch carries precomputed patch-encoder features for every camera."""
+        cams = self.config.cameras
+        found = [tensordict.get(unit_key(FEATURES, cam), None) is not None for cam in cams]
+        if not any(found):
+            return False
+        if not self.config.freeze_encoder:
+            raise ValueError(
+                f"WorldAgen input {unit_key(FEATURES, cams[0])}: precomputed features need a frozen "
+                "image encoder (freeze_encoder=True); a trainable encoder must see the pixels"
+            )
+        if not all(found):
+            missing = [unit_key(FEATURES, c) for c, f in zip(cams, found) if not f]
+            raise KeyError(f"WorldAgen: features for some cameras but not {missing}")
+        return True
 
     # -- reading -------------------------------------------------------------
     def read(self, tensordict: TensorDictBase) -> dict:
@@ -161,10 +185,12 @@ class WorldAgen(TensorDictModuleBase):
                 shape and dtype are named).
         """
         spec = self._expected()
+        features = bool(self.config.cameras) and self.uses_features(tensordict)
         lead = None
         values = {}
         for key, (suffix, kind) in spec.items():
-            optional = key[-1] in ("action_is_pad", "is_first", "is_pad")
+            is_image = key in {unit_key(OBS, cam) for cam in self.config.cameras}
+            optional = key[-1] in _OPTIONAL or key[1] == FEATURES or (features and is_image)
             value = tensordict.get(key, None)
             if value is None:
                 if optional:
@@ -208,7 +234,8 @@ class WorldAgen(TensorDictModuleBase):
         c = self.config
         return dict(
             lead=tuple(batch),
-            images={cam: flat(values[unit_key(OBS, cam)]) for cam in c.cameras},
+            images=None if features else {cam: flat(values[unit_key(OBS, cam)]) for cam in c.cameras},
+            features={cam: flat(values[unit_key(FEATURES, cam)]).float() for cam in c.cameras} if features else None,
             state=flat(values[unit_key(OBS, "state")]).float(),
             action=flat(values[unit_key("action")]).float(),
             instruction=flat(values[unit_key("instruction_embedding")]).float(),
@@ -230,14 +257,31 @@ class WorldAgen(TensorDictModuleBase):
         """``[B, N, m, A]`` -> A tokens ``[B, N, m, w]``."""
         return self.action_encoder(action) + self.action_embedding + self.type_embedding[Token.A]
 
-    def embed_observation(self, images: dict) -> torch.Tensor:
-        """``{camera: uint8 [B, N, n, 3, H, W]}`` -> O tokens ``[B, N, n*C*R, w]`` (frame-major)."""
-        first = next(iter(images.values()))
+    def embed_observation(self, images: dict | None, features: dict | None = None) -> torch.Tensor:
+        """``{camera: uint8 [B, N, n, 3, H, W]}`` (or precomputed ``features``) -> O tokens
+        ``[B, N, n*C*R, w]`` (frame-major)."""
+        source = features if features is not None else images
+        first = source[self.config.cameras[0]]
         b, units, n = first.shape[:3]
-        flat = {cam: img.reshape(b * units * n, *img.shape[3:]) for cam, img in images.items()}
-        tokens = self.image_encoder(flat).reshape(b, units, n, self.config.obs_tokens, -1)
+        stacked = torch.stack([source[cam] for cam in self.config.cameras], dim=3).flatten(0, 2)
+        if features is None:
+            stacked = self.image_encoder.patch_tokens(stacked)
+        tokens = self.image_encoder.encode_patches(stacked).reshape(b, units, n, self.config.obs_tokens, -1)
         tokens = tokens + self.obs_embedding + self.frame_embedding[:, None] + self.type_embedding[Token.O]
         return tokens.reshape(b, units, n * self.config.obs_tokens, -1)
+
+    @torch.no_grad()
+    def image_features(self, images: dict) -> dict:
+        """The frozen patch encoder on ``{camera: uint8 [..., 3, H, W]}`` -> ``{camera: [..., P_e, D_e]}``.
+
+        Store these beside the trajectories (``unit/features/<camera>`` in a
+        batch) and training reads tokens, not pixels.
+        """
+        cams = self.config.cameras
+        lead = images[cams[0]].shape[:-3]
+        x = torch.stack([images[cam].reshape(-1, *images[cam].shape[-3:]) for cam in cams], dim=1)
+        tokens = self.image_encoder.patch_tokens(x)
+        return {cam: tokens[:, i].reshape(*lead, *tokens.shape[2:]) for i, cam in enumerate(cams)}
 
     def obs_queries(self, b: int, units: int) -> torch.Tensor:
         """O_p tokens ``[B, N, n*C*R, w]``."""
@@ -262,7 +306,7 @@ class WorldAgen(TensorDictModuleBase):
             Token.G: lambda: self.embed_instruction(x["instruction"]),
             Token.S: lambda: self.embed_state(x["state"]),
             Token.A: lambda: self.embed_action(x["action"]),
-            Token.O: lambda: self.embed_observation(x["images"]),
+            Token.O: lambda: self.embed_observation(x["images"], x.get("features")),
             Token.OP: lambda: self.obs_queries(b, units),
             Token.AP: lambda: self.action_queries(b, units),
         }
