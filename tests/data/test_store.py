@@ -267,6 +267,9 @@ def test_leftovers_of_a_killed_writer_are_not_part_of_the_store(filled):
     os.rename(episodes / "ep_000001", episodes / "ep_000002")  # now listed dir 1 is missing
     with pytest.raises(StoreError, match="ep_000001"):
         TrajectoryStore.open(path)
+    with pytest.raises(StoreError, match="ep_000001"):
+        TrajectoryStore.open(path, writable=True)  # a damaged store: nothing is deleted
+    assert (episodes / "ep_000003").is_dir() and (episodes / ".tmp-ep_000003-999").is_dir()
     os.rename(episodes / "ep_000002", episodes / "ep_000001")
     os.rename(episodes / "ep_000003", episodes / "ep_000002")
     (episodes / "ep_000003").mkdir()

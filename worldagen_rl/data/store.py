@@ -410,15 +410,18 @@ class TrajectoryStore:
         if not (path / _META).is_file():
             raise StoreError(f"{path / _META}: missing; {path} is not a trajectory store")
         lock_fd = cls._lock(path) if writable else None
+        store = None
         try:
             meta = _read_json(path / _META)
             cls._check_meta(meta, path / _META)
             store = cls(path, meta, writable=writable, lock_fd=lock_fd)
-            if writable:
-                store._remove_leftovers()
             store._load_episode_records(verify)
+            if writable:  # only once the store is known good: a damaged one is left as it is
+                store._remove_leftovers()
         except BaseException:
-            if lock_fd is not None:
+            if store is not None:
+                store.close()
+            elif lock_fd is not None:
                 os.close(lock_fd)
             raise
         return store
