@@ -488,7 +488,7 @@ def ttt_parts(cfg, checkpoint: str | None = None) -> TTTParts:
         collect_demos(
             task, folder, cfg.ttt.heldout_episodes, seed=HELDOUT_SEED + 1000 * seed,
             action_noise=cfg.data.action_noise, stop_after_success=cfg.data.stop_after_success,
-            cameras=list(cfg.env.cameras) or None, size=cfg.env.size,
+            cameras=list(cfg.env.cameras) or None, size=cfg.env.size, max_steps=cfg.env.horizon,
             env_kwargs={"shift": scene} if scene is not None else None, progress=False,
         )
         store = TrajectoryStore.open(folder)
@@ -504,7 +504,7 @@ def ttt_parts(cfg, checkpoint: str | None = None) -> TTTParts:
         try:
             episodes, _, _ = rollout_episodes(env, policy, cfg.eval.episodes, progress=False)
         finally:
-            env.close()
+            env.close(raise_if_closed=False)  # the collector closes it when it ends well
         return EvalResult(task, episodes).summary()
 
     return TTTParts(
