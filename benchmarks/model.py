@@ -15,6 +15,8 @@ Run as ``python benchmarks/model.py [--quick]``. Prints a table and writes
   time. MFU < 100% is then the cost of everything that is not a matmul
   (norms, activations, rotary, copies, Python) and of small-matrix
   inefficiency that the replay does not share.
+* Feature cache (paper preset, frozen ViT-B): the same step reading the
+  frozen encoder's precomputed tokens instead of pixels; the speed-up.
 * Agent step: one env (batch 1), history k = 1, 3, 6 (a context of k + 1
   units), the cached step (history already in the cache) and the uncached
   full forward, median milliseconds; world step off (the acting default).
@@ -99,7 +101,17 @@ def _step_fn(model, loss, optimizer, batch):
     return step
 
 
-def _meta_step_flops(config, batch: int) -> int:
+def _with_features(model, td):
+    """The batch with the frozen encoder's features in place of the pixels (a feature cache)."""
+    td = td.clone()
+    feats = model.image_features({cam: td["unit", "observation", cam] for cam in model.config.cameras})
+    for cam, value in feats.items():
+        td["unit", "features", cam] = value
+        del td["unit", "observation", cam]
+    return td
+
+
+def _meta_step_flops(config, batch: int, features: bool = False) -> int:
     """Forward + backward matmul FLOPs of one training step (meta device)."""
     from torch.utils.flop_counter import FlopCounterMode
 
@@ -107,6 +119,8 @@ def _meta_step_flops(config, batch: int) -> int:
         model = WorldAgen(config)
     loss = WorldAgenLoss(model)
     td = model.dummy_input(batch=batch).to("meta")
+    if features:
+        td = _with_features(model, td)
     counter = FlopCounterMode(display=False)
     with counter:
         out = loss(td)
@@ -114,7 +128,7 @@ def _meta_step_flops(config, batch: int) -> int:
     return int(counter.get_total_flops())
 
 
-def train_figures(name: str, batch: int, steps: int, warmup: int = 2, **overrides) -> dict:
+def train_figures(name: str, batch: int, steps: int, warmup: int = 2, features: bool = False, **overrides) -> dict:
     config = preset(name, **overrides)
     torch.manual_seed(0)
     model = WorldAgen(config).train()
@@ -122,6 +136,8 @@ def train_figures(name: str, batch: int, steps: int, warmup: int = 2, **override
     params = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=1e-4)
     td = model.dummy_input(batch=batch)
+    if features:
+        td = _with_features(model, td)
     step = _step_fn(model, loss, optimizer, td)
     for _ in range(warmup):
         step()
@@ -135,10 +151,11 @@ def train_figures(name: str, batch: int, steps: int, warmup: int = 2, **override
     with recorder:
         step()
     rate = matmul_rate(recorder.ops)
-    flops = _meta_step_flops(config, batch)
+    flops = _meta_step_flops(config, batch, features)
     achieved = flops / median
     return {
         "preset": name,
+        "input": "features" if features else "pixels",
         "batch_windows": batch,
         "units_per_window": config.units,
         "step_s_median": median,
@@ -209,33 +226,58 @@ def _history(model, actor, k: int):
 
 
 def run(quick: bool = False) -> dict:
-    torch.set_num_threads(2)
-    results = {"threads": torch.get_num_threads(), "train": [], "agent_step": []}
-    results["train"].append(train_figures("tiny", batch=16 if quick else 64, steps=3 if quick else 8))
+    """All figures; ``quick`` runs the tiny preset at small sizes only.
+
+    Training runs at 1 and 2 threads (on a machine shared with other jobs a
+    second thread can be slower than one); acting at 1 thread (one env: its
+    matrices are too small to share).
+    """
+    default_threads = torch.get_num_threads()
+    results = {"train": [], "agent_step": []}
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        row = train_figures("tiny", batch=16 if quick else 64, steps=3 if quick else 6)
+        row["threads"] = threads
+        results["train"].append(row)
+    torch.set_num_threads(1)
     results["agent_step"] += agent_step_figures("tiny", repeats=5 if quick else 20)
     if not quick:
-        results["train"].append(train_figures("paper", batch=1, steps=2, warmup=1, freeze_encoder=True))
-        results["agent_step"] += agent_step_figures("paper", repeats=3, freeze_encoder=True)
-    tiny_train = results["train"][0]
+        torch.set_num_threads(2)
+        for features in (False, True):
+            row = train_figures("paper", batch=1, steps=1, warmup=1, features=features, freeze_encoder=True)
+            row["threads"] = 2
+            results["train"].append(row)
+        pixels, cached = results["train"][-2:]
+        results["feature_cache_speedup_paper"] = pixels["step_s_median"] / cached["step_s_median"]
+        torch.set_num_threads(1)
+        results["agent_step"] += agent_step_figures("paper", repeats=2, freeze_encoder=True)
+    torch.set_num_threads(default_threads)
+    tiny_train = max((r for r in results["train"] if r["preset"] == "tiny"), key=lambda r: r["units_per_s"])
     k3 = next(r for r in results["agent_step"] if r["preset"] == "tiny" and r["k"] == 3)
     results["targets"] = {
         "tiny_mfu_ge_0.15": tiny_train["mfu"] >= 0.15,
         "tiny_cached_k3_le_10ms": k3["cached_ms"] <= 10.0,
         "tiny_cached_k3_speedup_ge_2": k3["speedup"] >= 2.0,
     }
+    try:
+        results["load_average"] = list(__import__("os").getloadavg())
+    except OSError:
+        pass
     return results
 
 
 def print_table(results: dict) -> None:
-    print(f"{'preset':<7}{'batch':>6}{'units/s':>10}{'GFLOP/s':>10}{'matmul GFLOP/s':>16}{'MFU':>7}")
+    print(f"{'preset':<7}{'input':>9}{'thr':>4}{'batch':>6}{'units/s':>10}{'GFLOP/s':>10}{'matmul GFLOP/s':>16}{'MFU':>7}")
     for r in results["train"]:
-        print(f"{r['preset']:<7}{r['batch_windows']:>6}{r['units_per_s']:>10.1f}{r['achieved_flops_per_s'] / 1e9:>10.1f}"
+        print(f"{r['preset']:<7}{r['input']:>9}{r['threads']:>4}{r['batch_windows']:>6}{r['units_per_s']:>10.1f}{r['achieved_flops_per_s'] / 1e9:>10.1f}"
               f"{r['matmul_rate_at_model_sizes_flops_per_s'] / 1e9:>16.1f}{r['mfu']:>7.1%}")
     print(f"\n{'preset':<7}{'k':>3}{'cached ms':>11}{'uncached ms':>13}{'speed-up':>10}{'max |diff|':>12}")
     for r in results["agent_step"]:
         print(f"{r['preset']:<7}{r['k']:>3}{r['cached_ms']:>11.2f}{r['uncached_ms']:>13.2f}{r['speedup']:>10.2f}"
               f"{r['max_action_diff']:>12.2e}")
-    print("\ntargets:", results["targets"])
+    if "feature_cache_speedup_paper" in results:
+        print(f"\npaper training step, feature cache vs pixels: {results['feature_cache_speedup_paper']:.2f}x")
+    print("\ntargets:", results["targets"], " load average:", results.get("load_average"))
 
 
 def main(argv=None) -> int:

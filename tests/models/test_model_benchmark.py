@@ -1,0 +1,22 @@
+"""benchmarks/model.py at toy sizes: figures are produced and well formed (no timing asserted)."""
+
+import math
+
+from benchmarks.model import agent_step_figures, train_figures
+
+SMALL = dict(image_size=32, depth=1, decoder_width=32)
+
+
+def test_train_figures_are_well_formed():
+    row = train_figures("tiny", batch=2, steps=1, warmup=0, **SMALL)
+    for key in ("units_per_s", "achieved_flops_per_s", "matmul_rate_at_model_sizes_flops_per_s", "mfu"):
+        assert math.isfinite(row[key]) and row[key] > 0, key
+    assert row["step_matmul_flops"] > 0 and row["input"] == "pixels"
+
+
+def test_agent_step_figures_are_well_formed():
+    rows = agent_step_figures("tiny", ks=(1, 2), repeats=1, **SMALL)
+    assert [r["k"] for r in rows] == [1, 2]
+    for r in rows:
+        assert r["cached_ms"] > 0 and r["uncached_ms"] > 0
+        assert r["max_action_diff"] < 1e-5
