@@ -19,6 +19,11 @@ this format only from a Hugging Face hub snapshot (``snapshot_download``, the
 folder offline; the ``lerobot`` package pins its own torch. This one needs
 only pyarrow and the ffmpeg binary shipped by ``imageio-ffmpeg``.
 
+Checked against LeRobot itself: lerobot 0.4.4's ``LeRobotDataset`` (the
+last release for Python 3.11, ``CODEBASE_VERSION = "v3.0"``) loads a folder
+written by :func:`write_lerobot`, and every frame (decoded with PyAV), state,
+action, episode index, frame index and task it returns equals the store's.
+
 Column mapping to :mod:`worldagen_rl.keys`: ``observation.state`` -> state,
 ``action`` -> action, ``task_index`` (through ``tasks.parquet``) ->
 ``language_instruction``, ``next.reward`` / ``next.done`` / ``next.success``
