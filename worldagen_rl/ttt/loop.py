@@ -488,6 +488,7 @@ def ttt_parts(cfg, checkpoint: str | None = None) -> TTTParts:
         collect_demos(
             task, folder, cfg.ttt.heldout_episodes, seed=HELDOUT_SEED + 1000 * seed,
             action_noise=cfg.data.action_noise, stop_after_success=cfg.data.stop_after_success,
+            keep_failed=True,  # the world model's data: an unsolved episode is as good as a solved one
             cameras=list(cfg.env.cameras) or None, size=cfg.env.size, max_steps=cfg.env.horizon,
             env_kwargs={"shift": scene} if scene is not None else None, progress=False,
         )
