@@ -227,3 +227,24 @@ def test_convert_then_train_one_step_with_the_tiny_preset(tmp_path):
     moved = [k for k, v in model.named_parameters() if not torch.equal(v, before[k])]
     assert moved, "one optimiser step changes the weights"
     assert torch.isfinite(loss(batch)["loss_arm"])
+
+
+def test_convert_then_pretrain_one_step(tmp_path):
+    """The same through `worldagen pretrain`'s own loop (recipe defaults, tiny preset, one step)."""
+    from worldagen_rl.recipe import load_recipe
+    from worldagen_rl.train.checkpoint import latest_checkpoint
+    from worldagen_rl.train.pretrain import pretrain
+
+    src = tmp_path / "libero_object"
+    src.mkdir()
+    _libero(src / "pick_up_the_ketchup_demo.hdf5", [24, 22], "pick up the ketchup and place it in the basket")
+    _libero(src / "pick_up_the_milk_demo.hdf5", [21], "pick up the milk and place it in the basket", seed=5)
+    overrides = [f"out_dir={tmp_path}/run", f"data.store={tmp_path}/store", "model.preset=tiny",
+                 "train.steps=1", "train.threads=1", "data.batch_size=2", "optim.warmup_steps=0"]
+    cfg = load_recipe(None, overrides)
+    convert(src, "libero", tmp_path / "store", progress=False, image_size=cfg.env.size)
+    summary = pretrain(cfg, progress=False)
+    assert summary["steps"] == 1
+    assert {"loss_arm", "loss_gripper", "loss_obs"} <= set(summary["losses"])
+    assert all(np.isfinite(v) for v in summary["losses"].values())
+    assert latest_checkpoint(tmp_path / "run").name == "step-000001"
