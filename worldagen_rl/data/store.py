@@ -1094,6 +1094,7 @@ class EpisodeStorage(Storage):
         self.ends[self.offsets[1:] - 1] = True
         self._instruction_ids = None
         self._instruction_strings: list[NonTensorData] = []
+        self._row_cache: dict[tuple[int, int], NonTensorData] = {}
         self._view_cache: OrderedDict[int, list[torch.Tensor]] = OrderedDict()
 
     def __len__(self) -> int:
@@ -1155,10 +1156,26 @@ class EpisodeStorage(Storage):
             return NonTensorData(table[int(ids)])
         if ids.ndim == 1:
             if bool((ids == ids[0]).all()):
-                return NonTensorData(table[int(ids[0])], batch_size=ids.shape)
+                return self._constant_row(int(ids[0]), ids.shape[0])
             strings = self._instruction_data()
             return NonTensorStack(*[strings[i] for i in ids.tolist()])
+        if ids.ndim == 2 and ids.shape[1] > 0:
+            uniform = (ids == ids[:, :1]).all(1).tolist()
+            first = ids[:, 0].tolist()
+            length = ids.shape[1]
+            return NonTensorStack(*[
+                self._constant_row(i, length) if same else self._instructions(row)
+                for i, same, row in zip(first, uniform, ids.unbind(0))
+            ])
         return NonTensorStack(*[self._instructions(row) for row in ids.unbind(0)])
+
+    def _constant_row(self, instruction: int, length: int) -> NonTensorData:
+        # shared between samples: a NonTensorData holds an immutable str.
+        row = self._row_cache.get((instruction, length))
+        if row is None:
+            row = NonTensorData(self.store._meta["instructions"][instruction], batch_size=[length])
+            self._row_cache[(instruction, length)] = row
+        return row
 
     def _views(self, episode: int) -> list[torch.Tensor]:
         # plain tensors on the memory-mapped storage: slicing a MemoryMappedTensor
@@ -1204,6 +1221,7 @@ class EpisodeStorage(Storage):
         state = super().__getstate__()
         state["_instruction_ids"] = None
         state["_instruction_strings"] = []
+        state["_row_cache"] = {}
         state["_view_cache"] = OrderedDict()
         return state
 
