@@ -47,12 +47,12 @@ from torchrl.envs.transforms import Transform
 from torchrl.envs.utils import step_mdp
 
 from worldagen_rl.data.store import OUTCOME_KEYS, StoreError, TrajectoryStore
+# where the expert's clean action is written: the label the store keeps.
+from worldagen_rl.envs.experts import EXPERT_ACTION_KEY
 from worldagen_rl.keys import ACTION_KEY, CAMERA_KEYS, STATE_KEY, SUCCESS_KEY
 
 __all__ = ["CollectReport", "EXPERT_ACTION_KEY", "EpisodeSeeds", "SEED_KEY", "UNSTABLE_KEY", "collect_demos"]
 
-#: where the expert's clean action is written (the label the store keeps).
-EXPERT_ACTION_KEY = ("expert", "action")
 #: the seed of the worker's current episode, written at reset and after every step.
 SEED_KEY = ("collect", "seed")
 #: True once MuJoCo has warned about a bad qpos / qvel / qacc in this episode
@@ -76,7 +76,10 @@ class EpisodeSeeds(Transform):
     plays the episodes ``k = w, w + W, w + 2W, ...`` (seed ``base + k``),
     skipping the seeds in ``skip``. Before each reset it calls
     ``base_env.set_seed(base + k)`` and builds a fresh expert with that seed,
-    so an episode depends on its seed alone. It writes :data:`SEED_KEY`
+    so an episode depends on its seed alone (unlike
+    :class:`~worldagen_rl.envs.experts.ExpertAction`, whose expert's randomness
+    runs on across episodes: there an episode would depend on the ones its
+    worker played before, and a resumed run would differ). It writes :data:`SEED_KEY`
     (int64 ``[1]``), :data:`UNSTABLE_KEY` (bool ``[1]``: MuJoCo warned about a
     bad state since the reset, read from ``base_env.sim_env`` where there is
     one) and, when ``env_name`` is given, the expert's next action under
