@@ -209,7 +209,7 @@ def test_convert_then_train_one_step_with_the_tiny_preset(tmp_path):
     length = window_length(n, m, units)
     windows = store.window_buffer(slice_len=length, batch_size=2).sample()
     batch = TrajectoryUnits(n, m, units)(windows)
-    assert batch.batch_size == (2, units)
+    assert batch["unit"].batch_size == (2, units)
     strings = [s for row in batch["unit", "language_instruction"] for s in row]
     assert set(strings) <= set(store.instructions)
     batch["unit", "instruction_embedding"] = encoder(strings).reshape(2, units, -1)
