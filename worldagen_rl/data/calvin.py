@@ -15,8 +15,12 @@ its ``dataset/README.md`` (mees/calvin) lays out:
   ``{"info": {"indx": [(start, end), ...]}, "language": {"ann": [...], "task": [...], "emb": ...}}``
   saved with ``np.save`` (a pickle).
 
-Each annotated window ``start..end`` (both inclusive, as CALVIN's own loaders
-read them) becomes one episode with instruction ``ann[i]``.
+Each annotated window ``start..end`` becomes one episode with instruction
+``ann[i]``. Both ends are inclusive: CALVIN's own loader
+(``calvin_agent/datasets/disk_dataset.py``) walks
+``range(start_idx, end_idx + 1 - window)``, and its split tool keeps a window
+only where it lies inside one play episode of ``ep_start_end_ids.npy``, which
+this reader checks too.
 
 Conventions (ours, see :mod:`worldagen_rl.keys`): the state is tcp position
 (3), euler orientation (3) and the gripper action; the action is
