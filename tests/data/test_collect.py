@@ -292,3 +292,22 @@ def test_a_dead_worker_fails_clearly_and_the_rerun_resumes(tmp_path, reference):
         if seed in reference.seeds:
             ref = reference.episode(reference.seeds.index(seed))
             assert torch.equal(store.episode(i)["action"], ref["action"])
+
+
+@pytest.mark.slow
+def test_robosuite_lift_end_to_end(tmp_path):
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    report = collect_demos("robosuite/Lift", tmp_path / "lift", 1, size=32, progress=False)
+    assert report.episodes_in_store == 1 and report.successes == 1
+    store = TrajectoryStore.open(tmp_path / "lift", verify="checksum")
+    ep = store.episode(0)
+    T = ep.shape[0]
+    assert ep[IMAGE_KEY].shape == (T, 3, 32, 32) and ep[IMAGE_KEY].dtype == torch.uint8
+    assert ep[WRIST_IMAGE_KEY].shape == (T, 3, 32, 32)
+    assert ep["action"].abs().max() <= 1 and ep["action"].shape == (T, 7)
+    first = int(ep["success"].squeeze(-1).float().argmax())
+    assert ep["success"][first:].all() and T == first + 8 + 1  # stop_after_success=8 by default
+    assert ep["language_instruction"][0] == store.instructions[0]
+    meta = store.metadata
+    assert meta.action_dim == 7 and meta.control_frequency_hz == 20.0 and meta.embodiment_id == "panda"
+    assert store.info["extra"]["collect"]["size"] == 32
