@@ -244,7 +244,8 @@ def export_lerobot(
         the dataset folder.
 
     Examples:
-        >>> import tempfile
+        >>> import pytest, tempfile
+        >>> _ = pytest.importorskip("pyarrow")  # parquet
         >>> from worldagen_rl.data.lerobot import LeRobotReader
         >>> root = tempfile.mkdtemp()
         >>> store = TrajectoryStore.create(root + "/s", env="toy", cameras=["image"], image_size=8,

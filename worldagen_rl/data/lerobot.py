@@ -203,7 +203,8 @@ class LeRobotReader(EpisodeReader):
             ``None`` (the state is kept as stored).
 
     Examples:
-        >>> import tempfile
+        >>> import pytest, tempfile
+        >>> _ = pytest.importorskip("pyarrow")  # parquet
         >>> from worldagen_rl.data._canonical import make_episode
         >>> ep = make_episode(image=np.zeros((3, 8, 8, 3), np.uint8), state=np.zeros((3, 7)),
         ...                   action=np.ones((3, 7)), instruction="stack the blocks")
@@ -458,7 +459,8 @@ def write_lerobot(
         the dataset folder.
 
     Examples:
-        >>> import tempfile
+        >>> import pytest, tempfile
+        >>> _ = pytest.importorskip("pyarrow")  # parquet
         >>> from worldagen_rl.data._canonical import make_episode
         >>> ep = make_episode(image=np.zeros((2, 8, 8, 3), np.uint8), state=np.zeros((2, 7)),
         ...                   action=np.zeros((2, 7)), instruction="noop")
