@@ -392,9 +392,10 @@ class TrajectoryUnits(Transform):
     episode's own unit grid: each row takes the ``N`` consecutive units that
     start at the first unit boundary at or after its first step, so a window
     of :func:`window_length` steps always suffices (rows of a batch may start
-    at different units). Note that with uniformly random window starts,
-    episode unit 0 is drawn once per ``m`` draws of a later unit (only a
-    window starting at step 0 yields it).
+    at different units). With uniformly random window starts, a window
+    begins at episode unit 0 from one start (step 0), at unit 1 from ``n``
+    starts and at any later unit from ``m``: the first units of an episode are
+    drawn less often than the others.
 
     Steps whose ``"step_count"`` (or ``"episode"``) does not continue the
     window's first step (a window spanning two episodes) pad what they touch:
