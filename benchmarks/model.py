@@ -22,7 +22,9 @@ Run as ``python benchmarks/model.py [--quick]``. Prints a table and writes
   full forward, median milliseconds; world step off (the acting default).
 
 Timings on a shared 2-core machine are noisy: medians, with every ratio
-measured in the same run.
+measured in the same run, and beside each wall-clock figure the process's
+CPU time (``time.process_time``), which other jobs on the machine do not
+inflate as much (per CPU-second figures).
 """
 
 from __future__ import annotations
@@ -141,12 +143,14 @@ def train_figures(name: str, batch: int, steps: int, warmup: int = 2, features: 
     step = _step_fn(model, loss, optimizer, td)
     for _ in range(warmup):
         step()
-    times = []
+    times, cpu = [], []
     for _ in range(steps):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         step()
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     median = statistics.median(times)
+    cpu_median = statistics.median(cpu)
     recorder = _MatmulRecorder()
     with recorder:
         step()
@@ -160,6 +164,8 @@ def train_figures(name: str, batch: int, steps: int, warmup: int = 2, features: 
         "units_per_window": config.units,
         "step_s_median": median,
         "units_per_s": batch * config.units / median,
+        "step_cpu_s_median": cpu_median,
+        "units_per_cpu_s": batch * config.units / cpu_median,
         "windows_per_s": batch / median,
         "step_matmul_flops": flops,
         "achieved_flops_per_s": achieved,
@@ -185,15 +191,17 @@ def agent_step_figures(name: str, ks=(1, 3, 6), repeats: int = 10, **overrides) 
         def run_uncached():
             uncached(td.clone())
 
-        times = {}
+        times, cpu = {}, {}
         for label, fn in (("cached", run_cached), ("uncached", run_uncached)):
             fn()
-            samples = []
+            samples, cpu_samples = [], []
             for _ in range(repeats):
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 fn()
                 samples.append(time.perf_counter() - t0)
+                cpu_samples.append(time.process_time() - c0)
             times[label] = statistics.median(samples) * 1e3
+            cpu[label] = statistics.median(cpu_samples) * 1e3
         cached._entries = dict(saved)
         before = dict(cached.stats)
         a = cached(td.clone())["vla_action", "chunk"]
@@ -202,6 +210,8 @@ def agent_step_figures(name: str, ks=(1, 3, 6), repeats: int = 10, **overrides) 
         rows.append({
             "preset": name, "k": k, "cached_ms": times["cached"], "uncached_ms": times["uncached"],
             "speedup": times["uncached"] / times["cached"], "max_action_diff": float((a - b).abs().max()),
+            "cached_cpu_ms": cpu["cached"], "uncached_cpu_ms": cpu["uncached"],
+            "speedup_cpu": cpu["uncached"] / cpu["cached"],
         })
     return rows
 
@@ -267,14 +277,17 @@ def run(quick: bool = False) -> dict:
 
 
 def print_table(results: dict) -> None:
-    print(f"{'preset':<7}{'input':>9}{'thr':>4}{'batch':>6}{'units/s':>10}{'GFLOP/s':>10}{'matmul GFLOP/s':>16}{'MFU':>7}")
+    print(f"{'preset':<7}{'input':>9}{'thr':>4}{'batch':>6}{'units/s':>10}{'units/CPU-s':>12}{'GFLOP/s':>10}"
+          f"{'matmul GFLOP/s':>16}{'MFU':>7}")
     for r in results["train"]:
-        print(f"{r['preset']:<7}{r['input']:>9}{r['threads']:>4}{r['batch_windows']:>6}{r['units_per_s']:>10.1f}{r['achieved_flops_per_s'] / 1e9:>10.1f}"
+        print(f"{r['preset']:<7}{r['input']:>9}{r['threads']:>4}{r['batch_windows']:>6}{r['units_per_s']:>10.1f}"
+              f"{r['units_per_cpu_s']:>12.1f}{r['achieved_flops_per_s'] / 1e9:>10.1f}"
               f"{r['matmul_rate_at_model_sizes_flops_per_s'] / 1e9:>16.1f}{r['mfu']:>7.1%}")
-    print(f"\n{'preset':<7}{'k':>3}{'cached ms':>11}{'uncached ms':>13}{'speed-up':>10}{'max |diff|':>12}")
+    print(f"\n{'preset':<7}{'k':>3}{'cached ms':>11}{'uncached ms':>13}{'speed-up':>10}{'CPU ms c/u':>16}"
+          f"{'CPU speed-up':>14}{'max |diff|':>12}")
     for r in results["agent_step"]:
         print(f"{r['preset']:<7}{r['k']:>3}{r['cached_ms']:>11.2f}{r['uncached_ms']:>13.2f}{r['speedup']:>10.2f}"
-              f"{r['max_action_diff']:>12.2e}")
+              f"{r['cached_cpu_ms']:>8.2f}/{r['uncached_cpu_ms']:<7.2f}{r['speedup_cpu']:>14.2f}{r['max_action_diff']:>12.2e}")
     if "feature_cache_speedup_paper" in results:
         print(f"\npaper training step, feature cache vs pixels: {results['feature_cache_speedup_paper']:.2f}x")
     print("\ntargets:", results["targets"], " load average:", results.get("load_average"))

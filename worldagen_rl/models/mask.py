@@ -45,7 +45,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from enum import IntEnum
-from functools import lru_cache
+from functools import cached_property, lru_cache
 
 import torch
 
@@ -93,6 +93,10 @@ class UnitLayout:
 
     def counts(self) -> tuple[tuple[Token, int], ...]:
         """``(type, count)`` in layout order (types with no token are left out)."""
+        return self._counts
+
+    @cached_property
+    def _counts(self) -> tuple[tuple[Token, int], ...]:
         counts = (
             (Token.G, 1),
             (Token.S, self.n),
@@ -103,7 +107,7 @@ class UnitLayout:
         )
         return tuple((t, c) for t, c in counts if c > 0)
 
-    @property
+    @cached_property
     def size(self) -> int:
         """Tokens per unit."""
         return sum(c for _, c in self.counts())
@@ -112,14 +116,17 @@ class UnitLayout:
         """The type of every token of one unit, in order."""
         return [t for t, c in self.counts() for _ in range(c)]
 
+    @cached_property
+    def _slices(self) -> dict:
+        out, start = {}, 0
+        for t, c in self.counts():
+            out[t] = slice(start, start + c)
+            start += c
+        return out
+
     def slice(self, token: Token) -> slice:
         """Where the tokens of one type lie inside a unit."""
-        start = 0
-        for t, c in self.counts():
-            if t == token:
-                return slice(start, start + c)
-            start += c
-        return slice(start, start)
+        return self._slices.get(token, slice(self.size, self.size))
 
 
 def attention_mask(layout: UnitLayout, units: int, mode: str = "strict") -> torch.Tensor:
