@@ -63,8 +63,8 @@ def make_reader(src: str | Path, fmt: str, **kwargs) -> EpisodeReader:
 def resize_images(episode: TensorDict, size: int, *, chunk: int = 64) -> TensorDict:
     """Resize every camera of ``episode`` (uint8 ``[T, 3, H, W]``) to ``size x size``, in place.
 
-    Bilinear with antialiasing (area-like when shrinking), rounded back to
-    uint8; cameras already of that size are left untouched.
+    Bilinear (antialiased when shrinking), rounded back to uint8; cameras
+    already of that size are left untouched.
 
     Examples:
         >>> ep = TensorDict({("observation", "image"): torch.full((2, 3, 8, 8), 200, dtype=torch.uint8)}, [2])
@@ -81,7 +81,9 @@ def resize_images(episode: TensorDict, size: int, *, chunk: int = 64) -> TensorD
         parts = []
         for start in range(0, images.shape[0], chunk):
             x = images[start : start + chunk].float()
-            y = torch.nn.functional.interpolate(x, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
+            # antialiasing matters only when shrinking, and its kernel is several times slower
+            shrink = size < max(images.shape[-2:])
+            y = torch.nn.functional.interpolate(x, size=(size, size), mode="bilinear", antialias=shrink, align_corners=False)
             parts.append(y.round_().clamp_(0, 255).to(torch.uint8))
         episode.set(key, torch.cat(parts))
     return episode
