@@ -7,7 +7,9 @@ Examples:
     28
 """
 
+from worldagen_rl.models.actor import WorldAgenActor
 from worldagen_rl.models.config import PRESETS, WorldAgenConfig, paper, preset, tiny
+from worldagen_rl.models.info import model_info, print_model_info
 from worldagen_rl.models.mask import Token, UnitLayout, attention_mask, batch_mask
 from worldagen_rl.models.text import (
     CLIPTextEncoder,
@@ -25,11 +27,14 @@ __all__ = [
     "Token",
     "UnitLayout",
     "WorldAgen",
+    "WorldAgenActor",
     "WorldAgenConfig",
     "attention_mask",
     "batch_mask",
     "make_text_encoder",
+    "model_info",
     "paper",
     "preset",
+    "print_model_info",
     "tiny",
 ]

@@ -150,7 +150,12 @@ class WorldAgenLoss(LossModule):
         return patches
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        """Run the model on the batch (unless predictions are present) and return the loss terms."""
+        """Run the model on the batch and return the loss terms.
+
+        The model runs on a shallow copy of the batch (the caller's TensorDict
+        is not written to); predictions already present under
+        ``pred_action`` (a model call in the same step) are used as they are.
+        """
         keys = self.tensor_keys
         if tensordict.get(keys.pred_action, None) is None:
             tensordict = self.model(tensordict.copy())
