@@ -8,7 +8,8 @@ Run as ``python benchmarks/store.py [--quick]``. Prints a table and writes
   labelling every step and every kept episode written to the store; steps/s
   counts every env step over the wall time after the envs are up. 1 and 2
   workers run one after the other in the same process, so their ratio is
-  measured under the same machine load.
+  measured under the same machine load; so is a bare loop of the same env and
+  expert (no noise, no checks, no store), which shows what collection itself costs.
 * Window sampling: a store of synthetic episodes (two 64 px cameras, state,
   action, instruction) read through
   :meth:`~worldagen_rl.data.store.TrajectoryStore.window_buffer` with ``T = 16``
@@ -57,6 +58,28 @@ def bench_collection(root: Path, workers: int, episodes: int) -> dict:
     }
 
 
+def bench_bare_loop(steps: int) -> float:
+    """Steps/s of the same env + expert without collect_demos around it (no noise, no store)."""
+    from torchrl.envs import SerialEnv
+    from torchrl.envs.utils import step_mdp
+
+    from worldagen_rl.data.collect import EXPERT_ACTION_KEY, _WorkerEnv
+
+    env = SerialEnv(1, [_WorkerEnv("robosuite/Lift", None, {"size": 64, "terminate_on_success": False},
+                                   {"base": 1000})])
+    try:
+        td = env.reset()
+        start = time.perf_counter()
+        for _ in range(steps):
+            td.set("action", td.get(EXPERT_ACTION_KEY))
+            td = step_mdp(env.step(td), exclude_action=False)
+            if td.get("done").any():
+                td = env.reset()
+        return steps / (time.perf_counter() - start)
+    finally:
+        env.close()
+
+
 def synthetic_store(path: Path, episodes: int, length: int, size: int = 64) -> tuple[TrajectoryStore, float]:
     store = TrajectoryStore.create(path, env="bench/Synthetic", cameras=["image", "wrist_image"], image_size=size)
     g = torch.Generator().manual_seed(0)
@@ -102,7 +125,8 @@ def bench_windows(store: TrajectoryStore, *, slice_len: int, batch_size: int, pr
 
 def run(quick: bool = False) -> dict:
     """Measure and save the figures; ``quick`` shrinks every run (a smoke test)."""
-    torch.set_num_threads(1)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the training loop reads windows: one thread beside the model
     root = Path(tempfile.mkdtemp(prefix="store_bench_"))
     results: dict = {"quick": quick, "training_windows_per_s": TRAINING_WINDOWS_PER_S}
     try:
@@ -110,6 +134,10 @@ def run(quick: bool = False) -> dict:
         collection = [bench_collection(root, 1, episodes), bench_collection(root, 2, episodes)]
         results["collection"] = collection
         results["collection_ratio_2_over_1"] = round(collection[1]["steps_per_s"] / collection[0]["steps_per_s"], 3)
+        bare = bench_bare_loop(40 if quick else 150)
+        torch.set_num_threads(1)
+        results["bare_env_expert_steps_per_s"] = round(bare, 2)
+        results["collect_over_bare_1_worker"] = round(collection[0]["steps_per_s"] / bare, 3)
 
         n, T = (12, 100) if quick else (60, 150)
         store, write_s = synthetic_store(root / "synthetic", n, T)
@@ -133,17 +161,20 @@ def run(quick: bool = False) -> dict:
             row["store"] = "robosuite/Lift (collected above)"
             row["over_training"] = round(row["windows_per_s"] / TRAINING_WINDOWS_PER_S, 1)
             results["windows_lift"] = row
+        results["torch_threads"] = torch.get_num_threads()
     finally:
         shutil.rmtree(root, ignore_errors=True)
+        torch.set_num_threads(threads)
     results["load_average"] = os.getloadavg()
     results["cpu_count"] = os.cpu_count()
-    results["torch_threads"] = torch.get_num_threads()
 
     print("\ncollection, robosuite/Lift, two 64 px cameras, expert + store writes")
     print(f"{'workers':>8} {'episodes':>9} {'steps':>7} {'startup s':>10} {'steps/s':>9}")
     for row in collection:
         print(f"{row['workers']:>8} {row['episodes']:>9} {row['steps']:>7} {row['startup_s']:>10} {row['steps_per_s']:>9}")
     print(f"ratio 2 workers / 1 worker: {results['collection_ratio_2_over_1']}")
+    print(f"bare env + expert loop (1 env, no store): {results['bare_env_expert_steps_per_s']} steps/s; "
+          f"collect_demos / bare: {results['collect_over_bare_1_worker']}")
     s = results["synthetic_store"]
     print(f"\nsynthetic store: {s['episodes']} episodes, {s['steps']} steps, {s['megabytes']} MB, "
           f"add_episode {s['median_add_episode_s']} s ({s['write_mb_per_s']} MB/s)")
