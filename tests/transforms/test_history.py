@@ -241,3 +241,24 @@ def test_chunk_executor_needs_init_tracker():
         env.rollout(3, UnitChunkExecutor(actor, n=1, m=3))
     with pytest.raises(ValueError, match="n=4.*m=3"):
         UnitChunkExecutor(actor, n=4, m=3)
+
+
+def test_chunk_executor_in_a_collector():
+    # the clock survives the collector's batch boundaries and per-env resets
+    from torchrl.collectors import Collector
+
+    n, m = 1, 3
+    makers = [partial(StepEncodingEnv, max_steps=7), partial(StepEncodingEnv, max_steps=12)]
+    env = TransformedEnv(SerialEnv(2, makers), Compose(InitTracker(), UnitHistory(n, m, 1)))
+    actor = TensorDictModule(
+        ChunkPlanner(m), in_keys=["step_count", ("unit", "observation", "state")], out_keys=[("vla_action", "chunk")]
+    )
+    collector = Collector(env, UnitChunkExecutor(actor, n=n, m=m), frames_per_batch=20, total_frames=60)
+    batches = 0
+    for batch in collector:
+        t = batch["step_count"][..., 0]
+        start = torch.where(t < n, torch.zeros_like(t), n + ((t - n) // m) * m)
+        assert (batch["action"][..., 0].long() == start).all()
+        batches += 1
+    collector.shutdown()
+    assert batches == 3
