@@ -213,3 +213,13 @@ def test_precomputed_features_replace_the_pixels_of_a_frozen_encoder():
     bad["unit", "features", "image"] = torch.zeros(1, 3, 1, 16, 128)
     with pytest.raises(ValueError, match="frozen"):
         trainable(bad)
+
+
+def test_robot_without_gripper():
+    model = WorldAgen(small_config(gripper=False, action_dim=9, state_dim=9))
+    td = model.dummy_input(batch=2)
+    out = model(td)
+    assert out["unit", "pred", "action"].shape[-1] == 9
+    assert unit_key("pred", "gripper_logit") not in out.keys(True)
+    assert "loss_gripper" not in WorldAgenLoss(model)(model.dummy_input(batch=2)).keys()
+    assert model.actor()(model.dummy_input(batch=2, units=1))["vla_action", "chunk"].shape == (2, 5, 9)
