@@ -56,10 +56,15 @@ class UnitHistory(Transform):
     Each env of a batched env (or of a :class:`~torchrl.envs.SerialEnv` /
     :class:`~torchrl.envs.ParallelEnv` wrapped by it) has its own history,
     cleared when that env is reset (the ``"_reset"`` mask); inside the workers
-    of a ParallelEnv each worker keeps its own. Actions are recorded as they
-    reach this transform on their way to the env, i.e. in the action space of
-    the transforms outside it: place it after :class:`~torchrl.envs.transforms.ActionScaling`
-    so the history holds the scaled actions the model predicts.
+    of a ParallelEnv each worker keeps its own (there, build the ParallelEnv
+    with ``use_buffers=False``: torchrl 0.14.1's shared buffers lazily stack
+    the units' nested instruction strings, which its ``step_mdp`` cannot
+    copy; a UnitHistory around the ParallelEnv needs nothing of the kind).
+
+    Actions are recorded as they reach this transform on their way to the
+    env, i.e. in the action space of the transforms outside it: place it after
+    :class:`~torchrl.envs.transforms.ActionScaling` so the history holds the
+    scaled actions the model predicts.
 
     Args:
         n (int): observation chunk length (``1 <= n <= m``).
