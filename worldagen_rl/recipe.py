@@ -59,19 +59,34 @@ class DataConfig:
 
 @dataclass
 class ModelConfig:
-    preset: str = "tiny"  # "tiny" or "paper"; the fields below override the preset when set
+    """The model group: a preset, and any WorldAgenConfig field to override it (None: the preset's).
+
+    Cameras, image size, state and action sizes come from the store.
+    """
+
+    preset: str = "tiny"  # "tiny" or "paper"
     n: int = 1  # observation chunk length
     m: int = 5  # action chunk length
     units: int = 3  # trajectory units per window (N)
     causal: bool = False  # DESIGN.md "Decisions": frames never from inside the chunk
     backbone: Optional[str] = None  # "qwen3" or "gpt2"
+    backbone_path: Optional[str] = None  # a local folder of pretrained transformers weights
     depth: Optional[int] = None
     width: Optional[int] = None
     heads: Optional[int] = None
-    text_encoder: Optional[str] = None  # "learned", "minilm" or "clip"
+    kv_heads: Optional[int] = None
+    head_dim: Optional[int] = None
+    mlp_width: Optional[int] = None
+    image_encoder: Optional[str] = None  # "conv" or "vit"
+    encoder_path: Optional[str] = None  # a local frozen ViT checkpoint
+    encoder_width: Optional[int] = None  # width of the image encoder's patch tokens
+    resampler_tokens: Optional[int] = None
+    decoder_width: Optional[int] = None  # width of the world head's ViT decoder
+    text_encoder: str = "learned"  # "learned", "minilm" or "clip"
+    text_encoder_path: Optional[str] = None  # CLIP: a local folder with the text tower
     world_model: bool = True  # False: the paper's "without world modelling" ablation
     mask: str = "strict"  # "strict" or "reference" (the authors' layout)
-    pretrained: Optional[str] = None  # a local path to backbone weights
+    dropout: Optional[float] = None
 
 
 @dataclass
@@ -139,7 +154,7 @@ class TTTConfig:
 
 @dataclass
 class LoggerConfig:
-    backend: str = "csv"  # "csv", "tensorboard", "wandb" or "" (off)
+    backend: Optional[str] = "csv"  # "csv", "tensorboard", "wandb", or empty (`logger.backend=`): off
     project: str = "worldagen"
 
 
@@ -161,12 +176,13 @@ class Recipe:
 _CHOICES = {
     "model.preset": ("tiny", "paper"),
     "model.backbone": ("qwen3", "gpt2", None),
-    "model.text_encoder": ("learned", "minilm", "clip", None),
+    "model.text_encoder": ("learned", "minilm", "clip"),
+    "model.image_encoder": ("conv", "vit", None),
     "model.mask": ("strict", "reference"),
     "loss.obs_norm": ("raw", "patch"),
     "ttt.explore": ("random", "noisy_policy", "policy"),
     "ttt.mode": ("lora", "full"),
-    "logger.backend": ("csv", "tensorboard", "wandb", ""),
+    "logger.backend": ("csv", "tensorboard", "wandb", "", None),
 }
 _POSITIVE = (
     "env.size", "data.episodes", "data.workers", "data.batch_size", "model.n", "model.m",

@@ -22,7 +22,8 @@ from worldagen_rl.train.jobs import task_names
 #: recipe ``model`` fields that are WorldAgenConfig fields of the same name
 _MODEL_FIELDS = (
     "n", "m", "units", "backbone", "backbone_path", "depth", "width", "heads", "kv_heads", "head_dim",
-    "mlp_width", "image_encoder", "encoder_path", "resampler_tokens", "text_encoder", "world_model",
+    "mlp_width", "image_encoder", "encoder_path", "encoder_width", "resampler_tokens", "decoder_width",
+    "text_encoder", "world_model",
     "mask", "dropout",
 )
 #: what a checkpoint needs besides its weights to act: written beside model.safetensors
@@ -240,8 +241,6 @@ def make_policy_env(cfg: DictConfig, parts: Parts, task: str, *, seed: int, shif
     shift = shift if shift is not None else (OmegaConf.to_container(cfg.env.shift) or None)
     if shift:
         kwargs["shift"] = shift
-    if cfg.env.horizon is not None:
-        kwargs["max_steps"] = cfg.env.horizon
     factories = [partial(make_env, task, seed=seed + 7919 * w, **kwargs) for w in range(workers)]
     base = ParallelEnv(workers, factories) if workers > 1 else SerialEnv(1, factories)
     history = cfg.eval.history if cfg.eval.history is not None else cfg.model.units - 1
@@ -249,7 +248,7 @@ def make_policy_env(cfg: DictConfig, parts: Parts, task: str, *, seed: int, shif
         base,
         Compose(
             InitTracker(),
-            StepCounter(),
+            StepCounter(max_steps=cfg.env.horizon),  # None: the env's own horizon
             *scaling_transforms(parts.stats, env=True),
             EncodeInstruction(parts.text_encoder),
             UnitHistory(cfg.model.n, cfg.model.m, history, causal=cfg.model.causal, cameras=parts.cameras),
@@ -312,6 +311,7 @@ def world_model_error(cfg: DictConfig, parts: Parts, rollouts: list, *, return_g
     units = TrajectoryUnits(cfg.model.n, cfg.model.m, cfg.model.units, causal=cfg.model.causal)(batch)
     was_training = model.training
     model.eval()
+    units = model(units)  # the loss reuses predictions already in the batch
     out = parts.loss(units)
     model.train(was_training)
     error = float(out["loss_obs"] / model.config.obs_weight)

@@ -1,0 +1,41 @@
+"""Evaluation: a checkpoint rolls out in the real env through a collector; figures, videos, determinism."""
+
+import json
+
+import pytest
+
+from worldagen_rl.recipe import load_recipe
+from worldagen_rl.train.evaluate import run_eval
+from worldagen_rl.train.pretrain import pretrain
+
+TINY = [
+    "model.depth=1", "model.width=32", "model.heads=2", "model.kv_heads=2", "model.head_dim=16",
+    "model.mlp_width=64", "env.size=32", "data.batch_size=4", "train.threads=1", "logger.backend=",
+    "env.horizon=21", "eval.episodes=2", "eval.videos=1", "eval.workers=1",
+]
+
+
+@pytest.fixture
+def trained(tmp_path, synthetic_store):
+    cfg = load_recipe(None, [f"out_dir={tmp_path}/run", f"data.store={synthetic_store}", *TINY, "train.steps=2"])
+    pretrain(cfg, progress=False)
+    return cfg
+
+
+def test_eval_writes_figures_and_is_deterministic(trained, tmp_path):
+    first = run_eval(trained, progress=False)
+    out = tmp_path / "run" / "eval"
+    saved = json.loads((out / "eval.json").read_text())
+    assert saved[0]["task"] == "robosuite/Lift" and saved[0]["episodes"] == 2
+    assert 0 <= saved[0]["success_low"] <= saved[0]["success"] <= saved[0]["success_high"] <= 1
+    assert saved[0]["episode_length"] == 21  # an untrained policy runs to the horizon
+    assert saved[0]["world_model_error"] > 0  # one whole window (20 steps) fits in each rollout
+    assert (out / "robosuite_Lift_world_model.png").stat().st_size > 0
+    assert "success [95% CI]" in (out / "eval.md").read_text()
+    assert list((out / "videos").rglob("*.mp4"))
+    assert (out / "recipe.json").is_file()
+    second = run_eval(trained, progress=False)
+    for result in (first, second):
+        for task in result["tasks"]:
+            task.pop("seconds")
+    assert first == second, "same checkpoint and seed must give the same figures"
