@@ -1,0 +1,103 @@
+"""Run every benchmark: ``python -m benchmarks [--quick] [--only NAME ...]`` (also ``worldagen bench``).
+
+Prints one table of every figure and writes
+``benchmarks/results/<machine>-<date>.json``. Each benchmark is a module of
+this folder with a ``run(quick: bool) -> dict`` function; a benchmark that
+fails is reported as failed and the others still run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import importlib
+import json
+import platform
+import socket
+import sys
+import time
+import traceback
+from pathlib import Path
+
+import torch
+
+HERE = Path(__file__).resolve().parent
+#: in the order they run; the quick suite runs every one at its quick size
+BENCHMARKS = ("envs", "store", "units", "model", "experts", "ttt", "convert", "soak")
+
+
+def machine() -> dict:
+    """What the figures were measured on."""
+    info = {
+        "host": socket.gethostname(),
+        "cpu": platform.processor() or platform.machine(),
+        "cores": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "python": platform.python_version(),
+    }
+    if torch.cuda.is_available():
+        info["gpu"] = torch.cuda.get_device_name(0)
+    return info
+
+
+def flatten(prefix: str, value, out: dict) -> None:
+    """Nested figures as ``a.b.c: value`` rows (lists of scalars kept as they are)."""
+    if isinstance(value, dict):
+        for key, sub in value.items():
+            flatten(f"{prefix}.{key}" if prefix else str(key), sub, out)
+    elif isinstance(value, list) and value and isinstance(value[0], dict):
+        for i, sub in enumerate(value):
+            flatten(f"{prefix}[{i}]", sub, out)
+    else:
+        out[prefix] = value
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="small sizes: the whole suite in a few minutes")
+    parser.add_argument("--only", nargs="*", default=None, help=f"a subset of {', '.join(BENCHMARKS)}")
+    parser.add_argument("--out", default=None, help="the JSON file (default benchmarks/results/<machine>-<date>.json)")
+    args = parser.parse_args(argv)
+    names = args.only or list(BENCHMARKS)
+    unknown = [n for n in names if n not in BENCHMARKS]
+    if unknown:
+        parser.error(f"unknown benchmark(s) {unknown}; expected some of {list(BENCHMARKS)}")
+    sys.path.insert(0, str(HERE.parent))
+    results = {"machine": machine(), "quick": args.quick, "date": datetime.date.today().isoformat(), "benchmarks": {}}
+    for name in names:
+        try:
+            module = importlib.import_module(f"benchmarks.{name}")
+        except ModuleNotFoundError as err:
+            if err.name == f"benchmarks.{name}":
+                results["benchmarks"][name] = {"status": "absent"}
+                continue
+            raise
+        t0 = time.perf_counter()
+        try:
+            figures = module.run(quick=args.quick)
+            results["benchmarks"][name] = {"status": "ok", "seconds": round(time.perf_counter() - t0, 1),
+                                           "figures": figures}
+        except Exception as err:  # one failing benchmark must not hide the others' figures
+            traceback.print_exc()
+            results["benchmarks"][name] = {"status": "failed", "error": f"{type(err).__name__}: {err}"}
+    rows = {}
+    for name, res in results["benchmarks"].items():
+        if res["status"] == "ok":
+            flatten(name, res["figures"], rows)
+        else:
+            rows[name] = res["status"] + (f" ({res['error']})" if "error" in res else "")
+    width = max(len(k) for k in rows) if rows else 10
+    print(f"\n{'figure'.ljust(width)}  value")
+    for key, value in rows.items():
+        shown = f"{value:.4g}" if isinstance(value, float) else str(value)
+        print(f"{key.ljust(width)}  {shown}")
+    out = Path(args.out) if args.out else HERE / "results" / f"{socket.gethostname()}-{results['date']}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(results, indent=2, default=str))
+    print(f"\nwrote {out}")
+    failed = [n for n, r in results["benchmarks"].items() if r["status"] == "failed"]
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
