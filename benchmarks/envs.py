@@ -140,7 +140,8 @@ def run(quick: bool = False) -> dict:
         try:
             for label, fast in (("fast", True), ("default", False)):
                 make = partial(make_env, name, cameras=cams, size=64, seed=0, fast_render=fast)
-                figures = _measure(make, max(steps // 2, 10), repeats, warmup)
+                # the default render of FrankaKitchen runs at about 1 step/s: keep its blocks short
+                figures = _measure(make, 10, 3, 10)
                 row[label], row[f"{label}_per_cpu_s"] = figures["steps_per_s"], figures["steps_per_cpu_s"]
             row["speedup"] = row["fast"] / row["default"]
             row["speedup_per_cpu_s"] = row["fast_per_cpu_s"] / row["default_per_cpu_s"]
