@@ -320,3 +320,21 @@ def test_plain_window_dict_without_optional_keys():
     keys = set(units["unit"].keys(True, True))
     assert ("observation", "vector") not in keys and "language_instruction" not in keys
     assert ("target", "image") in keys
+
+
+def test_inside_a_module_chain():
+    # TorchRL's "transform in a model" contract: transforms are modules taking a TensorDict
+    from worldagen_rl.transforms import StateNormalization, action_scaling
+
+    stats = {"action": {"min": -torch.ones(2), "max": torch.ones(2) * 3}, "observation/state": {"mean": torch.zeros(3), "std": torch.ones(3)}}
+    chain = torch.nn.Sequential(
+        action_scaling(stats, in_keys_inv=[]), StateNormalization.from_stats(stats), TrajectoryUnits(1, 3, 2)
+    )
+    window = step_window(2, 7, with_step_count=False)
+    out = chain(window.clone())
+    plain = TrajectoryUnits(1, 3, 2)(window)
+    assert torch.equal(out["unit", "observation", "state"], plain["unit", "observation", "state"])
+    # arm action 0 -> (a - 1) / 2; the gripper (last dim) passes through
+    expected = (plain["unit", "action"][..., 0] - 1) / 2
+    assert torch.allclose(out["unit", "action"][..., 0][~plain["unit", "action_is_pad"]], expected[~plain["unit", "action_is_pad"]])
+    assert torch.equal(out["unit", "action"][..., 1], plain["unit", "action"][..., 1])
