@@ -223,3 +223,17 @@ def test_robot_without_gripper():
     assert unit_key("pred", "gripper_logit") not in out.keys(True)
     assert "loss_gripper" not in WorldAgenLoss(model)(model.dummy_input(batch=2)).keys()
     assert model.actor()(model.dummy_input(batch=2, units=1))["vla_action", "chunk"].shape == (2, 5, 9)
+
+
+def test_vector_world_target():
+    model = WorldAgen(small_config(vector_dim=6))
+    td = model.dummy_input(batch=2)
+    out = model(td.clone())
+    assert out["unit", "pred", "vector"].shape == (2, 3, 1, 6)
+    loss = WorldAgenLoss(model)
+    base = loss(td.clone())["loss_obs"]
+    td2 = td.clone()
+    td2["unit", "target", "vector"] += 1.0
+    assert loss(td2)["loss_obs"] > base
+    with pytest.raises(ValueError, match="vector_dim"):
+        small_config(vector_dim=3, world_model=False)

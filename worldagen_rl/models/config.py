@@ -74,6 +74,9 @@ class WorldAgenConfig:
         instruction_dim: E, the size of an instruction embedding (minilm 384,
             CLIP ViT-B/32 512, learned: vocabulary size + 2). Defaults to ``16``.
         state_dim: S, the robot state size. Defaults to ``7``.
+        vector_dim: D of ``("observation", "vector")`` (object poses); when > 0
+            the world model also predicts the next chunk's vector (an MLP on
+            each frame's O_p tokens; never an input). Defaults to ``0`` (off).
         action_dim: A, the action size. Defaults to ``7``.
         gripper: the last state and action dimension is a gripper (embedded
             apart, predicted as a logit). Defaults to ``True``.
@@ -131,6 +134,7 @@ class WorldAgenConfig:
     text_encoder: str = "learned"
     instruction_dim: int = 16
     state_dim: int = 7
+    vector_dim: int = 0
     action_dim: int = 7
     gripper: bool = True
     arm_weight: float = 1.0
@@ -164,6 +168,10 @@ class WorldAgenConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 self._fail(name, f"must be a positive int, got {value!r}")
+        if isinstance(self.vector_dim, bool) or not isinstance(self.vector_dim, int) or self.vector_dim < 0:
+            self._fail("vector_dim", f"must be an int >= 0, got {self.vector_dim!r}")
+        if self.vector_dim and not self.world_model:
+            self._fail("vector_dim", "the vector is a world-model target: needs world_model=True")
         if self.n > self.m:
             self._fail("n", f"must be <= m ({self.m}), got {self.n}")
         if self.heads % self.kv_heads:

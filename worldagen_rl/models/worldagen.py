@@ -22,6 +22,7 @@ Outputs::
     unit/pred/action            float [*B, N, m, A]   arm tanh; gripper 2*sigmoid(logit)-1
     unit/pred/gripper_logit     float [*B, N, m]
     unit/pred/<camera>          float [*B, N, n, P, p*p*3]   (world_model=True)
+    unit/pred/vector            float [*B, N, n, D]   (vector_dim > 0)
 """
 
 from __future__ import annotations
@@ -117,6 +118,8 @@ class WorldAgen(TensorDictModuleBase):
         self.backbone = Backbone(c, max_positions=c.units * self.layout.size)
         self.action_head = ActionHead(w, c.arm_dim, c.gripper)
         self.world_head = WorldHead(c) if c.world_model else None
+        if c.vector_dim:
+            self.vector_head = nn.Sequential(nn.LayerNorm(w), nn.Linear(w, w), nn.GELU(), nn.Linear(w, c.vector_dim))
         self.in_keys = self.input_keys(optional=False)
         self.out_keys = self.output_keys()
 
@@ -136,6 +139,8 @@ class WorldAgen(TensorDictModuleBase):
             keys.append(unit_key(PRED, "gripper_logit"))
         if self.config.world_model:
             keys += [unit_key(PRED, cam) for cam in self.config.cameras]
+        if self.config.vector_dim:
+            keys.append(unit_key(PRED, "vector"))
         return keys
 
     def _expected(self) -> dict:
@@ -368,7 +373,11 @@ class WorldAgen(TensorDictModuleBase):
         hidden = hidden.reshape(b, units, -1, self.config.width)
         out = self.decode_actions(hidden[:, :, -self.config.m :])  # A_p closes every unit
         if world:
-            out.update(self.decode_observations(hidden[:, :, self.layout.slice(Token.OP)]))
+            obs_queries = hidden[:, :, self.layout.slice(Token.OP)]
+            out.update(self.decode_observations(obs_queries))
+            if self.config.vector_dim:
+                frames = obs_queries.reshape(b, units, self.config.n, self.config.obs_tokens, -1).mean(3)
+                out["vector"] = self.vector_head(frames)
         return out
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -402,6 +411,8 @@ class WorldAgen(TensorDictModuleBase):
             },
             "target_is_pad": torch.zeros(batch, units, dtype=torch.bool),
         }
+        if c.vector_dim:
+            data["target"]["vector"] = torch.randn(batch, units, c.n, c.vector_dim, generator=g)
         data[OBS]["state"] = torch.randn(batch, units, c.n, c.state_dim, generator=g)
         return TensorDict({"unit": TensorDict(data, batch_size=[batch, units])}, batch_size=[batch])
 

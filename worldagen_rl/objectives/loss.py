@@ -4,7 +4,9 @@
 * ``loss_gripper``: BCE of the gripper logit against ``g > 0`` (+1 closes; weight 0.01);
 * ``loss_obs``: MSE on pixel patches of the next observation chunk, raw
   ([0, 1]) or normalised per patch (MAE / Seer), averaged over cameras
-  (weight 0.1, i.e. the authors' 0.1 x 0.5 x (MSE primary + MSE wrist)).
+  (weight 0.1, i.e. the authors' 0.1 x 0.5 x (MSE primary + MSE wrist));
+  with a vector target (``vector_dim > 0``) its MSE is one more term of
+  that mean.
 
 Each weight is applied inside its term, and nothing else is returned under
 a key starting with ``"loss"`` (TorchRL's trainer sums every such key); the
@@ -116,12 +118,15 @@ class WorldAgenLoss(LossModule):
         self.gripper = cfg.gripper
         self.world_model = cfg.world_model
         self.patch_size = cfg.patch_size
+        self.vector = cfg.vector_dim > 0
         self._set_in_keys()
 
     def _set_in_keys(self):
         keys = list(self.model.in_keys) + [self.tensor_keys.action]
         if self.world_model:
             keys += [self._camera_key(self.tensor_keys.target, cam) for cam in self.cameras]
+        if self.vector:
+            keys.append(self._camera_key(self.tensor_keys.target, "vector"))
         self.in_keys = list(dict.fromkeys(keys))
         out = ["loss_arm"] + (["loss_gripper"] if self.gripper else []) + (["loss_obs"] if self.world_model else [])
         self.out_keys = out + ["total_loss"]
@@ -199,6 +204,10 @@ class WorldAgenLoss(LossModule):
                         f"its target patches {list(goal.shape)}"
                     )
                 per_camera.append(_masked_mean((guess - goal).square(), target_ok))
+            if self.vector:
+                goal = self._get(tensordict, self._camera_key(keys.target, "vector"))
+                guess = self._get(tensordict, self._camera_key(keys.pred, "vector"))
+                per_camera.append(_masked_mean((guess - goal.to(guess.dtype)).square(), target_ok))
             out["loss_obs"] = self.obs_weight * torch.stack(per_camera).mean()
         total = sum(out.values())
         return TensorDict({**out, "total_loss": total.detach()}, batch_size=[])
