@@ -481,6 +481,7 @@ class _BinExpert(_PandaPickPlace):
 
     def _new_episode(self) -> None:
         super()._new_episode()
+        self.rest_h: dict[str, float] = {}
         self.drop = self._draw(0.015, 0.03, 0.02)
         self.carry_clearance = self._draw(0.03, 0.05, 0.04)
         self.placed: set[str] = set()
@@ -503,7 +504,15 @@ class _BinExpert(_PandaPickPlace):
         name = self._name(env)
         if name is None:
             return None
-        return self._body_pose(env, env.obj_body_id[name])
+        pos, mat = self._body_pose(env, env.obj_body_id[name])
+        if name not in self.rest_h:
+            # the body origin's height above the floor when the object stands
+            # (robosuite's bottom_offset is off by up to 2.5 cm for these meshes)
+            self.rest_h[name] = float(np.clip(pos[2] - self._floor_z(env), 0.02, 0.09))
+        return pos, mat
+
+    def _rest(self, env) -> float:
+        return self.rest_h.get(self.current, -self._obj_model(env).bottom_offset[2])
 
     def _obj_model(self, env):
         return env.objects[env.object_to_id[self.current.lower()]]
@@ -525,7 +534,7 @@ class _BinExpert(_PandaPickPlace):
         margin = self._obj_model(env).horizontal_radius + self.wall_margin
         base = env.sim.data.body_xpos[env.sim.model.body_name2id("robot0_base")][:2]
         xy = np.clip(base, low + margin, high - margin)
-        z = self._floor_z(env) - self._obj_model(env).bottom_offset[2] + self.drop
+        z = self._floor_z(env) + self._rest(env) + self.drop
         return np.array([xy[0], xy[1], z])
 
     def _floor_z(self, env) -> float:
@@ -534,7 +543,7 @@ class _BinExpert(_PandaPickPlace):
     def _safe_z(self, env) -> float:
         # the object's bottom passes 4 cm above the bins' walls (6 cm above the floor)
         bottom = self._floor_z(env) + 0.10 + self.carry_clearance
-        return float(bottom - self._obj_model(env).bottom_offset[2] - self.hand_offset[2])
+        return float(bottom + self._rest(env) - self.hand_offset[2])
 
 
 class PickPlaceCanExpert(_BinExpert):
@@ -825,6 +834,74 @@ class NutAssemblyRoundExpert(_PandaExpert):
         _, d1, d2 = best
         self.yaw = current + d1
         self.final_yaw = self.yaw + d2
+
+
+class PickPlaceChainExpert(_BinExpert):
+    """PickPlace, four objects in the chain's order: Cereal, Milk, Bread, Can.
+
+    The cereal goes first: once knocked flat it cannot be grasped (the hand
+    opens 8 cm). For each object the closing axis is chosen among those the
+    hand can span (the cereal box only across its 3 cm side) to keep the
+    fingers away from its neighbours and the bin's walls; a missed grasp is
+    seen from the fingers and retried. About 700-1000 steps for all four.
+
+    Examples:
+        >>> PickPlaceChainExpert(seed=0).order
+        ('Cereal', 'Milk', 'Bread', 'Can')
+    """
+
+    env_name = "robosuite/PickPlace"
+    order = ("Cereal", "Milk", "Bread", "Can")
+    #: half extents (m) along the object's local x and y, and the closing axes the hand can span
+    _SHAPES = {
+        "Cereal": ((0.015, 0.05), (0,)),
+        "Milk": ((0.02, 0.02), (0, 1)),
+        "Bread": ((0.02, 0.024), (0, 1)),
+        "Can": ((0.025, 0.025), None),  # round: any yaw
+    }
+
+    def _grasp_yaw(self, env, obj_pos, obj_mat, current: float) -> float:
+        (hx, hy), axes = self._SHAPES[self.current]
+        if axes is None:
+            candidates = [(current + k * math.pi / 8, 0.025) for k in range(-4, 4)]
+        else:
+            candidates = []
+            for axis in axes:
+                base_yaw = _yaw_of(obj_mat, axis=axis)
+                yaw = _nearest_yaw(base_yaw, current, math.pi)
+                candidates.append((yaw, (hx, hy)[axis]))
+        others = [
+            env.sim.data.body_xpos[env.obj_body_id[o.name]][:2]
+            for o in env.objects
+            if o.name != self.current
+        ]
+        low = np.array([env.bin1_pos[0] - env.bin_size[0] / 2, env.bin1_pos[1] - env.bin_size[1] / 2])
+        high = low + np.asarray(env.bin_size[:2])
+
+        def clearance(yaw: float, half: float) -> float:
+            u = np.array([math.cos(yaw), math.sin(yaw)])
+            worst = math.inf
+            for sign in (1.0, -1.0):
+                finger = obj_pos[:2] + sign * u * (half + 0.02)
+                for other in others:
+                    worst = min(worst, float(np.linalg.norm(finger - other)) - 0.03)
+                worst = min(worst, float(np.min(finger - low)), float(np.min(high - finger)))
+            return worst
+
+        if self.yaw is not None and self.phase != "approach":
+            return self.yaw
+        q7 = float(env.robots[0]._joint_positions[6])  # turns by minus the hand's yaw change
+
+        def score(yaw: float, half: float) -> float:
+            wrist = 0.0 if abs(q7 - (yaw - current)) < 2.6 else -1.0
+            return clearance(yaw, half) - 0.02 * abs(yaw - current) + wrist
+
+        return max((score(y, h), y) for y, h in candidates)[1]
+
+    def _in_hand(self, env, obj_pos: np.ndarray, pos: np.ndarray) -> bool:
+        # a tall box swings about the fingers: trust the fingers (not closed on
+        # nothing) more than the object's distance
+        return np.linalg.norm(obj_pos - pos) < 0.08 and self._finger_gap(env) > 0.008
 
 
 # --------------------------------------------------------------------------
@@ -1210,13 +1287,43 @@ class CopyExpertAction(TensorDictModuleBase):
         return tensordict
 
 
+class ExpertEnvFactory:
+    """Picklable env factory for worker processes: ``make_env(env_name, **env_kwargs)`` + :class:`ExpertAction`.
+
+    Args:
+        env_name: registry name, e.g. ``"robosuite/Lift"``.
+        seed: seed of the expert's randomness. Defaults to ``0``.
+        **env_kwargs: passed to :func:`~worldagen_rl.envs.registry.make_env`.
+
+    Examples:
+        >>> factory = ExpertEnvFactory("gym/FetchReach", cameras=())
+        >>> env = factory()
+        >>> env.rollout(2, CopyExpertAction())["expert", "action"].shape
+        torch.Size([2, 4])
+        >>> env.close()
+    """
+
+    def __init__(self, env_name: str, seed: int = 0, **env_kwargs) -> None:
+        self.env_name = env_name
+        self.seed = int(seed)
+        self.env_kwargs = env_kwargs
+
+    def __call__(self):
+        from torchrl.envs import TransformedEnv
+
+        from worldagen_rl.envs.registry import make_env
+
+        env = make_env(self.env_name, **self.env_kwargs)
+        return TransformedEnv(env, ExpertAction(self.env_name, self.seed))
+
+
 # --------------------------------------------------------------------------
 # registry of experts
 # --------------------------------------------------------------------------
 
 _EXPERTS: dict[str, type[ScriptedExpert]] = {
     cls.env_name: cls
-    for cls in (LiftExpert, StackExpert, PickPlaceCanExpert, DoorExpert, NutAssemblyRoundExpert, FetchReachExpert, FetchPushExpert, FetchPickAndPlaceExpert)
+    for cls in (LiftExpert, StackExpert, PickPlaceCanExpert, PickPlaceChainExpert, DoorExpert, NutAssemblyRoundExpert, FetchReachExpert, FetchPushExpert, FetchPickAndPlaceExpert)
 }
 
 
