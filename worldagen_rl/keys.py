@@ -30,6 +30,7 @@ offline and by UnitHistory online)::
     unit/target/vector          float [n, D]         optional
     unit/target_is_pad          bool  []             True where the target does not exist
     unit/is_first               bool  []             the episode's unit 0
+    unit/step_count             int64 [1]            episode step at which the unit starts
     unit/is_pad                 bool  []             True for an empty history slot (acting)
     unit/language_instruction   NonTensor str        G_i
     unit/instruction_embedding  float [E]            G_i encoded

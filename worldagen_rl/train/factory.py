@@ -85,6 +85,8 @@ def open_stores(cfg: DictConfig):
             stores.append(TrajectoryStore.open(path))
         except (StoreError, FileNotFoundError) as err:
             raise RecipeError(f"recipe: data.store: {err}") from None
+        if stores[-1].num_episodes == 0:
+            raise RecipeError(f"recipe: data.store: {path} holds no episodes (did `worldagen collect` succeed?)")
     return stores
 
 
