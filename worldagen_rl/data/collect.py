@@ -458,7 +458,11 @@ def collect_demos(
         _WorkerEnv(env_name, env_factory, kwargs, dict(base=seed, offset=w, stride=workers, skip=skip))
         for w in range(workers)
     ]
-    env = SerialEnv(1, factories) if workers == 1 else ParallelEnv(workers, factories)
+    if workers == 1:
+        env = SerialEnv(1, factories)
+    else:
+        # each worker builds its own env and reports its specs: no throwaway envs in this process.
+        env = ParallelEnv(workers, factories, metadata_from_workers=True, use_buffers=False)
 
     bar = None
     try:
@@ -558,12 +562,13 @@ def collect_demos(
                 td = env.reset(td)
                 for w in ended.nonzero().squeeze(-1).tolist():
                     current[w] = _Episode(int(td[SEED_KEY][w]), action_noise)
-    except RuntimeError as err:
-        if "dead" not in str(err):
+    except (RuntimeError, EOFError, BrokenPipeError, ConnectionResetError) as err:
+        # TorchRL reports a dead worker as "worker N dead", or its pipe just closes.
+        if isinstance(err, RuntimeError) and "dead" not in str(err):
             raise
         kept = store.num_episodes if store is not None else 0
         raise RuntimeError(
-            f"collect {env_name}: an env worker process died ({err}); {store_path} keeps its {kept} "
+            f"collect {env_name}: an env worker process died ({type(err).__name__}: {err}); {store_path} keeps its {kept} "
             "finished episodes, run the same command again to resume"
         ) from err
     finally:
