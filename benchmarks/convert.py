@@ -8,9 +8,13 @@ The sources are synthetic files in the published layouts (LIBERO's HDF5 at
 written by :func:`~worldagen_rl.data.lerobot.write_lerobot`), so the figures
 are the readers' and the store's cost, not a disk's: steps per second over
 the wall time of one :func:`~worldagen_rl.data.convert.convert` call (median
-of ``repeats`` calls into fresh stores). Sizes: what a full LIBERO suite
-(about 50 demos x 10 tasks x ~150 steps) or CALVIN split would take follows
-by division.
+of ``repeats`` calls into fresh stores), with one torch thread. Cases:
+``libero_128px`` (kept at 128 px), ``libero_to_64px``, ``calvin_200px`` (the
+84 px wrist camera brought to 200), ``calvin_to_128px``,
+``export_lerobot_<codec>`` (store at 64 px to LeRobot, lossless
+``libx264rgb`` or LeRobot's own ``libsvtav1``) and
+``lerobot_<codec>_to_store``. What a whole LIBERO suite or CALVIN split
+takes follows by division.
 """
 
 from __future__ import annotations
@@ -86,34 +90,40 @@ def run(quick: bool = False) -> dict:
     files, demos, length = (2, 2, 50) if quick else (2, 5, 120)
     windows, window = (4, 32) if quick else (10, 64)
     tmp = Path(tempfile.mkdtemp(prefix="bench_convert_"))
-    rows = []
+    cases: dict[str, dict] = {}
+
+    def record(case: str, steps: int, seconds: float) -> None:
+        cases[case] = {"steps": steps, "seconds": round(seconds, 3), "steps_per_s": round(steps / seconds, 1)}
+
+    counter = iter(range(10**6))
     try:
         steps = _libero_files(tmp / "libero", files, demos, length)
-        counter = iter(range(10**6))
-        for label, kwargs in (("libero 128px -> store", {}), ("libero 128px -> store at 64px", {"image_size": 64})):
-            seconds = _timed(lambda: convert(tmp / "libero", "libero", tmp / f"s{next(counter)}", progress=False,
-                                             **kwargs), repeats)
-            rows.append({"case": label, "steps": steps, "seconds": round(seconds, 3),
-                         "steps_per_s": round(steps / seconds, 1)})
+        for case, kwargs in (("libero_128px", {}), ("libero_to_64px", {"image_size": 64})):
+            record(case, steps, _timed(lambda: convert(tmp / "libero", "libero", tmp / f"s{next(counter)}",
+                                                       progress=False, **kwargs), repeats))
         frames = _calvin_split(tmp / "calvin", windows, window)
-        for label, kwargs in (("calvin 200/84px -> store at 200px", {}), ("calvin -> store at 128px", {"image_size": 128})):
-            seconds = _timed(lambda: convert(tmp / "calvin", "calvin", tmp / f"s{next(counter)}", progress=False,
-                                             **kwargs), repeats)
-            rows.append({"case": label, "steps": frames, "seconds": round(seconds, 3),
-                         "steps_per_s": round(frames / seconds, 1)})
-        store = convert(tmp / "libero", "libero", tmp / "store64", progress=False, image_size=64)
-        for codec in ("libx264rgb", "libsvtav1"):
-            seconds = _timed(lambda: export_lerobot(store, tmp / f"lerobot_{codec}", codec=codec, overwrite=True),
-                             repeats)
-            rows.append({"case": f"store 64px -> lerobot ({codec})", "steps": store.num_steps,
-                         "seconds": round(seconds, 3), "steps_per_s": round(store.num_steps / seconds, 1)})
-            seconds = _timed(lambda: convert(tmp / f"lerobot_{codec}", "lerobot", tmp / f"s{next(counter)}",
-                                             progress=False), repeats)
-            rows.append({"case": f"lerobot ({codec}) -> store", "steps": store.num_steps,
-                         "seconds": round(seconds, 3), "steps_per_s": round(store.num_steps / seconds, 1)})
+        for case, kwargs in (("calvin_200px", {}), ("calvin_to_128px", {"image_size": 128})):
+            record(case, frames, _timed(lambda: convert(tmp / "calvin", "calvin", tmp / f"s{next(counter)}",
+                                                        progress=False, **kwargs), repeats))
+        try:
+            import pyarrow  # noqa: F401
+        except ImportError as err:
+            skipped = f"skipped: pyarrow does not import ({err})"
+        else:
+            skipped = None
+            store = convert(tmp / "libero", "libero", tmp / "store64", progress=False, image_size=64)
+            for codec in ("libx264rgb", "libsvtav1"):
+                record(f"export_lerobot_{codec}", store.num_steps, _timed(
+                    lambda: export_lerobot(store, tmp / f"lerobot_{codec}", codec=codec, overwrite=True), repeats))
+                record(f"lerobot_{codec}_to_store", store.num_steps, _timed(
+                    lambda: convert(tmp / f"lerobot_{codec}", "lerobot", tmp / f"s{next(counter)}", progress=False),
+                    repeats))
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    return {"quick": quick, "repeats": repeats, "threads": 1, "rows": rows}
+    out = {"quick": quick, "repeats": repeats, "threads": 1, "cases": cases}
+    if skipped:
+        out["lerobot"] = skipped
+    return out
 
 
 def main(argv=None) -> dict:
@@ -121,9 +131,11 @@ def main(argv=None) -> dict:
     parser.add_argument("--quick", action="store_true", help="small sources, one repeat")
     args = parser.parse_args(argv)
     result = run(quick=args.quick)
-    print(f"{'case':40s} {'steps':>7s} {'seconds':>9s} {'steps/s':>9s}")
-    for row in result["rows"]:
-        print(f"{row['case']:40s} {row['steps']:7d} {row['seconds']:9.3f} {row['steps_per_s']:9.1f}")
+    print(f"{'case':28s} {'steps':>7s} {'seconds':>9s} {'steps/s':>9s}")
+    for case, row in result["cases"].items():
+        print(f"{case:28s} {row['steps']:7d} {row['seconds']:9.3f} {row['steps_per_s']:9.1f}")
+    if "lerobot" in result:
+        print(f"lerobot cases {result['lerobot']}")
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(result, indent=2))
     print(f"wrote {RESULTS}")
