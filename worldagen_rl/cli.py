@@ -24,11 +24,14 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 from typing import Sequence
 
 from worldagen_rl.recipe import RecipeError, load_recipe
 
 RECIPE_VERBS = ("collect", "pretrain", "eval", "ttt", "quickstart")
+#: errors whose message is complete in one line (the file, key or step it is about)
+_ONE_LINE_ERRORS = ("StoreError", "CheckpointError", "AdapterError", "DataFormatError", "NonFiniteLossError")
 
 
 def _split(args: Sequence[str]) -> tuple[str | None, list[str]]:
@@ -117,6 +120,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             convert(args.src, args.format, args.dest, image_size=args.image_size)
             return 0
         if verb == "bench":
+            # the benchmarks live beside the package in a checkout, not inside it
+            sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
             from benchmarks.__main__ import main as bench_main
 
             return bench_main(rest)
@@ -131,6 +136,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     except RecipeError as err:
         print(f"worldagen: {err}")
         return 2
+    except FileNotFoundError as err:
+        print(f"worldagen: {err}")
+        return 2
+    except Exception as err:
+        # our own errors already name the file, key or step: one line, no traceback
+        if type(err).__name__ in _ONE_LINE_ERRORS:
+            print(f"worldagen: {type(err).__name__}: {err}")
+            return 1
+        raise
 
 
 if __name__ == "__main__":  # pragma: no cover

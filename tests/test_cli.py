@@ -1,0 +1,47 @@
+"""The worldagen command's verbs that need no recipe."""
+
+from worldagen_rl.cli import main
+
+
+def test_envs_lists_every_registered_env(capsys):
+    assert main(["envs"]) == 0
+    out = capsys.readouterr().out
+    for name in ("robosuite/Lift", "robosuite/PickPlace", "gym/FetchPickAndPlace", "gym/FrankaKitchen"):
+        assert name in out
+    assert "lift the red cube" in out and "agentview" in out
+
+
+def test_unknown_verb_is_exit_2(capsys):
+    assert main(["juggle"]) == 2
+    assert "unknown verb 'juggle'" in capsys.readouterr().out
+
+
+def test_help_lists_the_verbs(capsys):
+    assert main(["--help"]) == 0
+    out = capsys.readouterr().out
+    for verb in ("collect", "pretrain", "eval", "ttt", "quickstart", "model-info", "convert", "bench"):
+        assert verb in out
+
+
+def test_model_info_prints_counts(capsys):
+    assert main(["model-info", "tiny"]) == 0
+    out = capsys.readouterr().out.lower()
+    assert "param" in out and "flop" in out
+
+
+def test_convert_names_a_missing_source(tmp_path, capsys):
+    code = main(["convert", str(tmp_path / "nothing"), str(tmp_path / "dest"), "--format", "calvin"])
+    out = capsys.readouterr().out.strip()
+    assert code in (1, 2) and len(out.splitlines()) == 1 and "nothing" in out
+
+
+def test_corrupt_checkpoint_is_one_line(tmp_path, capsys):
+    import torch
+
+    from worldagen_rl.train.checkpoint import save_checkpoint
+
+    ckpt = save_checkpoint(tmp_path / "run", step=1, model=torch.nn.Linear(2, 2))
+    (ckpt / "worldagen.json").write_text("{not json")
+    code = main(["eval", f"out_dir={tmp_path}/run", "eval.episodes=1"])
+    out = capsys.readouterr().out.strip()
+    assert code == 1 and len(out.splitlines()) == 1 and "worldagen.json" in out
