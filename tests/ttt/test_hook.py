@@ -29,7 +29,7 @@ class _Loss(WorldAgenLoss):
 
 def _model(seed=0):
     torch.manual_seed(seed)
-    return WorldAgen(tiny(image_size=32, depth=2)).eval()
+    return WorldAgen(tiny(image_size=32, depth=2, width=64, heads=2, kv_heads=2, mlp_width=128, encoder_width=64)).eval()
 
 
 def _windows(model, batch=4, instruction=NO_LANGUAGE):

@@ -26,6 +26,8 @@ _toy = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(_toy)
 
 SIZE = 32
+#: the tiny preset made smaller still, so that a whole loop runs in seconds
+SMALL = dict(depth=1, width=32, heads=2, kv_heads=2, head_dim=16, mlp_width=64, encoder_width=32, decoder_width=32)
 
 
 def _encoder():
@@ -72,7 +74,7 @@ def _parts(model, make_env, heldout):
 @pytest.fixture
 def toy():
     torch.manual_seed(0)
-    model = WorldAgen(tiny(image_size=SIZE, depth=2, instruction_dim=_encoder().dim)).eval()
+    model = WorldAgen(tiny(image_size=SIZE, instruction_dim=_encoder().dim, **SMALL)).eval()
     make_env = functools.partial(_toy.ToyReachEnv, size=SIZE, horizon=200, terminate_on_success=False)
 
     def seeded(seed):
