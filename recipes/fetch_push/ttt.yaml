@@ -17,5 +17,5 @@ ttt:
   scenes:
     - {mass: 3.0}
     - {light: 0.4}
-    - {obs_noise: 0.1}
+    - {noise: 0.1}
     - {layout: 1.5}
