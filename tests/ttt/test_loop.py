@@ -118,7 +118,9 @@ def test_lora_scenes_report_and_leave_the_model_as_it_was(toy, tmp_path):
     assert observation_loss(WorldAgenLoss(model), heldout) == results[0]["after"]["world_model_loss"]
     manager.remove_all()
 
+    assert len(json.loads((tmp_path / "ttt_partial.json").read_text())["scenes"]) == 2
     payload = write_report(results, tmp_path, None)
+    assert not (tmp_path / "ttt_partial.json").exists()
     saved = json.loads((tmp_path / "ttt.json").read_text())
     assert saved["overall"]["scenes"] == 2 and saved == json.loads(json.dumps(payload))
     assert "overall (2)" in (tmp_path / "ttt.md").read_text()

@@ -16,7 +16,12 @@ and evaluation all run in that same scene. Per scene:
    backbone is restored from its exact snapshot), so every scene starts from
    the pretrained model.
 
-Written to ``<out_dir>/ttt/``: ``ttt.json`` (per scene and overall),
+The world-model figure is ``loss_obs`` as the loss module returns it
+(weighted by ``loss.obs_weight``, 0.1 by default: divide by it for the
+pixel MSE that evaluation's ``world_model_error`` reports).
+
+Written to ``<out_dir>/ttt/``: ``ttt.json`` (per scene and overall;
+``ttt_partial.json`` holds the finished scenes while the run goes on),
 ``ttt.md`` (the table), ``ttt_before_after.png`` (a chart per shift),
 ``frames_<scene>.png`` (real next frames beside the predictions before and
 after adaptation), and the resolved recipe.
@@ -295,6 +300,7 @@ def write_report(results: list[dict], folder: Path, cfg=None) -> dict:
     folder.mkdir(parents=True, exist_ok=True)
     payload = {"scenes": results, "overall": summarize(results)}
     (folder / "ttt.json").write_text(json.dumps(payload, indent=2))
+    (folder / "ttt_partial.json").unlink(missing_ok=True)
 
     def rate(d):
         return f"{100 * d['success']:.1f}% [{100 * d['success_low']:.1f}, {100 * d['success_high']:.1f}]"
@@ -424,6 +430,8 @@ def run_scenes(parts: TTTParts, settings: TTTSettings, out: Path, *, progress: b
                     snapshot.restore()
                 result = SceneResult(name, task, shift, seed, settings.mode, before, after, report, adapter_file)
                 results.append(result.to_dict())
+                # a long run that is stopped keeps every finished scene
+                (out / "ttt_partial.json").write_text(json.dumps({"scenes": results}, indent=2))
                 if progress:
                     print(
                         f"[ttt] {name}: loss_obs {before['world_model_loss']} -> {after['world_model_loss']}, "
