@@ -403,31 +403,37 @@ def run_scenes(parts: TTTParts, settings: TTTSettings, out: Path, *, progress: b
                     manager.add(name, seed=seed)
                 else:
                     snapshot = WeightSnapshot(_backbone(model))
-                loss_module = parts.make_loss(model)
-                env, actor = parts.explore_env(task, scene, seed, settings.explorations)
-                policy = exploration_policy(
-                    settings.explore, env.full_action_spec[parts.action_key], actor,
-                    noise=settings.explore_noise, action_key=parts.action_key,
-                )
-                torch.manual_seed(seed)
-                collector = exploration_collector(env, policy, settings.frames)
-                report, _ = adapt(
-                    model, loss_module, collector, parts.windows(settings.windows),
-                    total_frames=settings.frames * settings.explorations, mode=settings.mode, adapters=manager,
-                    steps=settings.steps, lr=settings.lr, weight_decay=settings.weight_decay,
-                    clip_grad=settings.clip_grad,
-                )
-                after = _measure(parts, loss_module, heldout, task, scene, seed)
-                if frames:
-                    _, pred_after = predict_frames(model, heldout, frames)
-                    plot_frame_grid(real, pred_before, pred_after, out / f"frames_{name}.png", title=name)
-
                 adapter_file = None
-                if manager is not None:
-                    adapter_file = str(manager.save(name, out / "adapters" / f"{name}.safetensors"))
-                    manager.remove(name)
-                else:
-                    snapshot.restore()
+                collector = None
+                try:
+                    loss_module = parts.make_loss(model)
+                    env, actor = parts.explore_env(task, scene, seed, settings.explorations)
+                    policy = exploration_policy(
+                        settings.explore, env.full_action_spec[parts.action_key], actor,
+                        noise=settings.explore_noise, action_key=parts.action_key,
+                    )
+                    torch.manual_seed(seed)
+                    collector = exploration_collector(env, policy, settings.frames)
+                    report, _ = adapt(
+                        model, loss_module, collector, parts.windows(settings.windows),
+                        total_frames=settings.frames * settings.explorations, mode=settings.mode,
+                        adapters=manager, steps=settings.steps, lr=settings.lr,
+                        weight_decay=settings.weight_decay, clip_grad=settings.clip_grad,
+                    )
+                    after = _measure(parts, loss_module, heldout, task, scene, seed)
+                    if frames:
+                        _, pred_after = predict_frames(model, heldout, frames)
+                        plot_frame_grid(real, pred_before, pred_after, out / f"frames_{name}.png", title=name)
+                    if manager is not None:
+                        adapter_file = str(manager.save(name, out / "adapters" / f"{name}.safetensors"))
+                finally:
+                    # whatever happened, the next scene starts from the pretrained model
+                    if collector is not None:
+                        collector.shutdown()
+                    if manager is not None and name in manager.names:
+                        manager.remove(name)
+                    if snapshot is not None:
+                        snapshot.restore()
                 result = SceneResult(name, task, shift, seed, settings.mode, before, after, report, adapter_file)
                 results.append(result.to_dict())
                 # a long run that is stopped keeps every finished scene
