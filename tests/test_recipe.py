@@ -43,7 +43,7 @@ def test_bad_recipe_one_line_exit_2(tmp_path, capsys, case):
     text, needle = BAD[case]
     path = tmp_path / "bad.yaml"
     path.write_text(text)
-    code = main(["pretrain", str(path)])
+    code = main(["collect", str(path)])
     out = capsys.readouterr().out.strip()
     assert code == 2
     assert len(out.splitlines()) == 1, out
@@ -77,5 +77,5 @@ def test_every_shipped_recipe_validates(path):
     from worldagen_rl.recipe import check_env
 
     cfg = load_recipe(path)
-    if not cfg.env.name.startswith(("libero", "calvin")):
+    if not cfg.env.name.startswith("calvin/"):  # CALVIN's simulator is not wrapped: its recipes only pretrain
         check_env(cfg, str(path))

@@ -129,9 +129,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         if verb == "quickstart" and path is None:
             overrides = ["logger.backend=csv", *overrides]
         cfg = load_recipe(path, overrides)
-        from worldagen_rl.recipe import check_env
+        if verb != "pretrain":  # pretraining reads the store, not the env
+            from worldagen_rl.recipe import check_env
 
-        check_env(cfg, path or "<defaults>")
+            check_env(cfg, path or "<defaults>")
         return _run_recipe_verb(verb, cfg)
     except RecipeError as err:
         print(f"worldagen: {err}")

@@ -1,5 +1,5 @@
 # The paper's LIBERO-10 setting (n=1, m=3, 3 units, paper preset). Needs a GPU and the LIBERO data:
-#   worldagen convert /path/to/libero_10 --format libero data/libero_10
+#   worldagen convert /path/to/libero_10 data/libero_10 --format libero --image-size 128
 # and, for evaluation, the separate LIBERO environment (docs/libero.md).
 run_name: libero_10
 env:

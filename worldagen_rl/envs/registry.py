@@ -22,6 +22,7 @@ from torchrl.envs import EnvBase
 _ENV_MODULES = (
     "worldagen_rl.envs.robosuite_env",
     "worldagen_rl.envs.gym_robotics",
+    "worldagen_rl.envs.libero_env",  # registers libero/<suite>; LIBERO itself is imported only when built
 )
 
 
