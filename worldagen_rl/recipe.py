@@ -125,7 +125,7 @@ class EvalConfig:
     episodes: int = 50
     workers: int = 1
     seed: int = 100_000  # never used for demonstrations
-    replan_interval: Optional[int] = None  # None: open loop over each chunk
+    replan_interval: Optional[int] = None  # None or m: open loop over each unit's chunk
     history: Optional[int] = None  # past units kept when acting; None: units - 1
     videos: int = 2  # mp4 of the first episodes
     world_step: bool = True  # run the world step and report its prediction error
@@ -213,8 +213,11 @@ def _check_values(cfg: DictConfig, where: str) -> None:
     for key in ("data.action_noise", "optim.lr", "ttt.lr", "optim.clip_grad", "ttt.clip_grad"):
         if _select(cfg, key) < 0:
             fail(key, f"expected a non-negative number, got {_select(cfg, key)}")
-    if cfg.eval.replan_interval is not None and not 1 <= cfg.eval.replan_interval <= m:
-        fail("eval.replan_interval", f"expected an integer in [1, m={m}], got {cfg.eval.replan_interval}")
+    if cfg.eval.replan_interval not in (None, m):
+        # the unit clock re-plans at unit boundaries; mid-unit the model would read the same unit
+        # (O_i is the chunk's first frame) and return the same chunk
+        fail("eval.replan_interval", f"expected null or m={m} (open loop over each unit's chunk), got "
+             f"{cfg.eval.replan_interval}")
 
 
 def check_env(cfg: DictConfig, where: str) -> None:
