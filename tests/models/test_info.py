@@ -24,3 +24,10 @@ def test_paper_info_compares_with_the_paper():
     assert 90e6 < comp["ours_trainable_with_frozen_vit"] < 150e6
     assert info["params"]["image_encoder.vit"] > 85e6
     assert info["tokens_per_unit"] == 36
+
+
+def test_module_flops_add_up_to_the_total():
+    info = model_info("tiny")
+    parts = info["forward_flops_per_unit_by_module"]
+    assert "image_encoder" in parts and parts["image_encoder"] > 0
+    assert abs(sum(parts.values()) - info["forward_flops_per_unit"]) / info["forward_flops_per_unit"] < 1e-6

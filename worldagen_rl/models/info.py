@@ -49,10 +49,17 @@ def count_flops(model, batch: int = 1, units: int | None = None) -> dict:
     counter = FlopCounterMode(display=False)
     with counter:
         model(td)
+    flat = {name: int(sum(c.values())) for name, c in counter.get_flop_counts().items()}
+    root = type(model).__name__
     per_module = {}
-    for name, counts in counter.get_flop_counts().items():
-        if name.count(".") == 1:
-            per_module[name.split(".", 1)[1]] = int(sum(counts.values()))
+    for child, _ in model.named_children():
+        prefix = f"{root}.{child}"
+        names = [n for n in flat if n == prefix or n.startswith(prefix + ".")]
+        if not names:
+            continue
+        # a module called through a method is tracked by its submodules only: sum the shallowest
+        depth = min(n.count(".") for n in names)
+        per_module[child] = sum(flat[n] for n in names if n.count(".") == depth)
     return {"total": int(counter.get_total_flops()), "modules": per_module}
 
 
