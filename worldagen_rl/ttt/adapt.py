@@ -51,6 +51,10 @@ class AdaptationReport:
         trainable: number of trained parameters (scalars).
         explore_s: wall seconds of exploration and window cutting.
         adapt_s: wall seconds of the optimiser steps.
+
+    Examples:
+        >>> AdaptationReport("lora", windows=36, steps=1, loss_obs=[0.02]).to_dict()["windows"]
+        36
     """
 
     mode: str
@@ -73,7 +77,11 @@ class WeightSnapshot:
         module: the module (the backbone, for full fine-tuning).
 
     Examples:
-        See the module docstring.
+        >>> lin = torch.nn.Linear(2, 2)
+        >>> snap = WeightSnapshot(lin)
+        >>> _ = torch.nn.init.zeros_(lin.bias)
+        >>> snap.matches(), (snap.restore(), snap.matches())[1]
+        (False, True)
     """
 
     def __init__(self, module: nn.Module) -> None:

@@ -214,6 +214,14 @@ class ExplorationWindows(Transform):
     Raises:
         ValueError: ``windows < 1``; at cutting time, an exploration with no
             trajectory as long as a window (the lengths are named).
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> steps = TensorDict({("observation", "state"): torch.zeros(1, 25, 7), "action": torch.zeros(1, 25, 7),
+        ...                     ("next", "done"): torch.zeros(1, 25, 1, dtype=torch.bool)}, batch_size=[1, 25])
+        >>> cut = ExplorationWindows(TrajectoryUnits(n=1, m=5, num_units=3), windows=2)
+        >>> cut(steps)["unit"].batch_size, cut.starts
+        (torch.Size([2, 3]), [(0, 0), (0, 5)])
     """
 
     def __init__(

@@ -207,7 +207,11 @@ class TTTHook(TrainerHookBase):
         stepper: the :class:`ObservationLossStepper` :meth:`make_trainer` uses.
 
     Examples:
-        See the module docstring.
+        >>> net = torch.nn.Module(); net.backbone = torch.nn.Linear(2, 2); net.head = torch.nn.Linear(2, 1)
+        >>> TTTHook(net, mode="full").trainable_names  # full fine-tuning: the backbone, never the head
+        ['backbone.weight', 'backbone.bias']
+
+        A whole LoRA adaptation is in the module docstring.
     """
 
     def __init__(

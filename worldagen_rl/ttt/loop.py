@@ -70,7 +70,14 @@ __all__ = [
 
 @dataclass
 class TTTSettings:
-    """The ``ttt`` group of a recipe, as plain values (see ``worldagen_rl.recipe.TTTConfig``)."""
+    """The ``ttt`` group of a recipe, as plain values (see ``worldagen_rl.recipe.TTTConfig``).
+
+    Examples:
+        >>> from worldagen_rl.recipe import load_recipe
+        >>> s = TTTSettings.from_recipe(load_recipe(None, ["ttt.rank=16"]))
+        >>> s.rank, s.lr, s.steps, s.frames, s.windows
+        (16, 0.0005, 1, 60, 6)
+    """
 
     scenes: list[dict] = field(default_factory=list)
     explore: str = "random"
@@ -121,6 +128,10 @@ class TTTParts:
             the policy's evaluation in the scene, with the model as it is now.
         tasks: the env names to adapt on.
         action_key: where the actor writes the action that the noise perturbs.
+
+    Examples:
+        :func:`ttt_parts` builds them from a recipe; ``tests/ttt/test_loop.py`` builds
+        small ones by hand (a toy env, a tiny model) and runs :func:`run_scenes` on them.
     """
 
     model: nn.Module
@@ -135,7 +146,15 @@ class TTTParts:
 
 @dataclass
 class SceneResult:
-    """Before/after figures of one scene."""
+    """Before/after figures of one scene.
+
+    Examples:
+        >>> figures = {"success": 0.5, "world_model_loss": 0.01}
+        >>> r = SceneResult("Lift-0-mass2-seed0", "robosuite/Lift", {"mass": 2.0}, 0, "lora",
+        ...                 figures, figures, AdaptationReport("lora", windows=36, steps=1))
+        >>> r.to_dict()["shift"], r.to_dict()["adaptation"]["windows"]
+        ({'mass': 2.0}, 36)
+    """
 
     scene: str
     task: str
