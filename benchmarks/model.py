@@ -174,6 +174,35 @@ def train_figures(name: str, batch: int, steps: int, warmup: int = 2, features: 
     }
 
 
+def feature_cache_figures(name: str = "paper", steps: int = 2, **overrides) -> dict:
+    """Training steps from pixels and from the frozen encoder's cached features, interleaved."""
+    config = preset(name, freeze_encoder=True, **overrides)
+    torch.manual_seed(0)
+    model = WorldAgen(config).train()
+    loss = WorldAgenLoss(model)
+    optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
+    pixels = model.dummy_input(batch=1)
+    fns = {"pixels": _step_fn(model, loss, optimizer, pixels),
+           "features": _step_fn(model, loss, optimizer, _with_features(model, pixels))}
+    for fn in fns.values():
+        fn()
+    wall, cpu = {k: [] for k in fns}, {k: [] for k in fns}
+    for _ in range(steps):
+        for label, fn in fns.items():
+            t0, c0 = time.perf_counter(), time.process_time()
+            fn()
+            wall[label].append(time.perf_counter() - t0)
+            cpu[label].append(time.process_time() - c0)
+    out = {"preset": name, "batch_windows": 1}
+    for label in fns:
+        out[f"{label}_step_s"] = statistics.median(wall[label])
+        out[f"{label}_step_cpu_s"] = statistics.median(cpu[label])
+        out[f"{label}_step_matmul_flops"] = _meta_step_flops(config, 1, features=label == "features")
+    out["speedup"] = out["pixels_step_s"] / out["features_step_s"]
+    out["speedup_cpu"] = out["pixels_step_cpu_s"] / out["features_step_cpu_s"]
+    return out
+
+
 def agent_step_figures(name: str, ks=(1, 3, 6), repeats: int = 10, **overrides) -> list[dict]:
     rows = []
     for k in ks:
@@ -246,20 +275,20 @@ def run(quick: bool = False) -> dict:
     results = {"train": [], "agent_step": []}
     for threads in (1, 2):
         torch.set_num_threads(threads)
-        row = train_figures("tiny", batch=16 if quick else 64, steps=3 if quick else 6)
+        row = train_figures("tiny", batch=16 if quick else 64, steps=3 if quick or threads == 2 else 6)
         row["threads"] = threads
         results["train"].append(row)
+        print("train", json.dumps(row), flush=True)
     torch.set_num_threads(1)
     results["agent_step"] += agent_step_figures("tiny", repeats=5 if quick else 20)
     if not quick:
-        torch.set_num_threads(2)
-        for features in (False, True):
-            row = train_figures("paper", batch=1, steps=1, warmup=1, features=features, freeze_encoder=True)
-            row["threads"] = 2
-            results["train"].append(row)
-        pixels, cached = results["train"][-2:]
-        results["feature_cache_speedup_paper"] = pixels["step_s_median"] / cached["step_s_median"]
-        torch.set_num_threads(1)
+        torch.set_num_threads(1)  # one thread: on a shared machine a second one mostly waits
+        row = train_figures("paper", batch=1, steps=1, warmup=1, freeze_encoder=True)
+        row["threads"] = 1
+        results["train"].append(row)
+        print("train", json.dumps(row), flush=True)
+        results["feature_cache"] = feature_cache_figures("paper")
+        print("feature_cache", json.dumps(results["feature_cache"]), flush=True)
         results["agent_step"] += agent_step_figures("paper", repeats=2, freeze_encoder=True)
     torch.set_num_threads(default_threads)
     tiny_train = max((r for r in results["train"] if r["preset"] == "tiny"), key=lambda r: r["units_per_s"])
@@ -288,8 +317,10 @@ def print_table(results: dict) -> None:
     for r in results["agent_step"]:
         print(f"{r['preset']:<7}{r['k']:>3}{r['cached_ms']:>11.2f}{r['uncached_ms']:>13.2f}{r['speedup']:>10.2f}"
               f"{r['cached_cpu_ms']:>8.2f}/{r['uncached_cpu_ms']:<7.2f}{r['speedup_cpu']:>14.2f}{r['max_action_diff']:>12.2e}")
-    if "feature_cache_speedup_paper" in results:
-        print(f"\npaper training step, feature cache vs pixels: {results['feature_cache_speedup_paper']:.2f}x")
+    if "feature_cache" in results:
+        fc = results["feature_cache"]
+        print(f"\npaper training step, cached features vs pixels: {fc['speedup']:.2f}x wall "
+              f"({fc['pixels_step_s']:.1f} s -> {fc['features_step_s']:.1f} s), {fc['speedup_cpu']:.2f}x CPU time")
     print("\ntargets:", results["targets"], " load average:", results.get("load_average"))
 
 
