@@ -31,7 +31,7 @@ RESULTS = Path(__file__).parent / "results" / "experts.json"
 SEED_BASE = 10_000
 
 
-def run_task(name: str, episodes: int, noise: float = 0.0, seed_base: int = SEED_BASE) -> dict:
+def run_task(name: str, episodes: int, noise: float = 0.0, seed_base: int = SEED_BASE, verbose: bool = False) -> dict:
     """Roll the expert of ``name`` out for ``episodes`` seeded episodes; success and timing."""
     env = make_env(name, cameras=())
     policy = ExpertPolicy(env, name, seed=seed_base, noise_std=noise)
@@ -52,6 +52,8 @@ def run_task(name: str, episodes: int, noise: float = 0.0, seed_base: int = SEED
             subtasks.append(int(td["next", SUBTASKS_DONE_KEY].max()))
         if not ok:
             failed_seeds.append(seed)
+        if verbose:
+            print(f"  {name} seed {seed}: {'ok' if ok else 'FAILED'} in {td.shape[0]} steps", flush=True)
     env.close()
     row = {
         "episodes": episodes,
@@ -69,7 +71,13 @@ def run_task(name: str, episodes: int, noise: float = 0.0, seed_base: int = SEED
     return row
 
 
-def run(quick: bool = False, tasks: list[str] | None = None, episodes: int | None = None, noise: float = 0.0) -> dict:
+def run(
+    quick: bool = False,
+    tasks: list[str] | None = None,
+    episodes: int | None = None,
+    noise: float = 0.0,
+    verbose: bool = False,
+) -> dict:
     """Success, mean episode length and steps/s of every expert.
 
     Args:
@@ -77,6 +85,7 @@ def run(quick: bool = False, tasks: list[str] | None = None, episodes: int | Non
         tasks: registry names to run; every expert when ``None``.
         episodes: episodes per task (overrides ``quick``).
         noise: std of the execution noise added to the expert's actions.
+        verbose: print every episode's outcome.
 
     Returns:
         ``{task: row}``, each row with ``success``, ``mean_length``, ``steps_per_s``, ...
@@ -85,7 +94,7 @@ def run(quick: bool = False, tasks: list[str] | None = None, episodes: int | Non
     n = episodes if episodes is not None else (5 if quick else 50)
     results = {}
     for name in tasks or list_experts():
-        results[name] = run_task(name, n, noise)
+        results[name] = run_task(name, n, noise, verbose=verbose)
         print(_table({name: results[name]}, header=not results or len(results) == 1), flush=True)
     return results
 
@@ -108,8 +117,9 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=None)
     parser.add_argument("--noise", type=float, default=0.0, help="execution noise std")
     parser.add_argument("--out", type=Path, default=RESULTS)
+    parser.add_argument("--verbose", action="store_true", help="print every episode")
     args = parser.parse_args()
-    results = run(args.quick, args.tasks, args.episodes, args.noise)
+    results = run(args.quick, args.tasks, args.episodes, args.noise, args.verbose)
     merged = json.loads(args.out.read_text()) if args.out.exists() else {}
     merged.update(results)
     args.out.parent.mkdir(parents=True, exist_ok=True)

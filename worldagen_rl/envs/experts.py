@@ -346,6 +346,7 @@ class _PandaPickPlace(_PandaExpert):
         self.hand_offset = np.zeros(3)
         self.current = None
         self.retreat_z = -math.inf
+        self.retries = 0
 
     # -- hooks ---------------------------------------------------------------
     def _object(self, env) -> tuple[np.ndarray, np.ndarray] | None:
@@ -377,7 +378,7 @@ class _PandaPickPlace(_PandaExpert):
         obj_pos, obj_mat = obj
         if self.yaw is None or self.phase == "approach":
             self.yaw = self._grasp_yaw(env, obj_pos, obj_mat, _yaw_of(mat))
-        grasp_mat = _down_frame(self.yaw)
+        grasp_mat = self._grasp_frame(env, obj_pos)
         grasp = self._grasp_point(env, obj_pos, obj_mat)
         if self.phase == "approach":
             above = grasp + np.array([0.0, 0.0, self.hover])
@@ -397,11 +398,14 @@ class _PandaPickPlace(_PandaExpert):
                 self._goto("approach")
             elif abs(grasp[2] - pos[2]) < 0.008 or (self.phase_t > 30 and grasp[2] - pos[2] > -0.015):
                 self._goto("grasp")
+            elif self.phase_t > 40:
+                # a finger rests on a neighbour or a wall: rise and plan the grasp again
+                self.retries += 1
+                self._goto("approach")
             return self._pose_action(env, grasp, grasp_mat, -1.0, self.speed * 0.7)
         if self.phase == "grasp":
             if self.phase_t >= self.close_steps:
                 self.hand_offset = obj_pos - pos
-                self.lift_mat = mat.copy()
                 self._goto("lift")
             return self._pose_action(env, grasp, grasp_mat, 1.0, 0.5)
         if not self._in_hand(env, obj_pos, pos):
@@ -437,6 +441,9 @@ class _PandaPickPlace(_PandaExpert):
 
     def _safe_z(self, env) -> float:
         return float(self._place(env)[2] + self.carry_clearance)
+
+    def _grasp_frame(self, env, obj_pos: np.ndarray) -> np.ndarray:
+        return _down_frame(self.yaw)
 
     def _carry_mat(self, env, mat: np.ndarray) -> np.ndarray:
         return _down_frame(self.yaw)
@@ -878,15 +885,19 @@ class PickPlaceChainExpert(_BinExpert):
         low = np.array([env.bin1_pos[0] - env.bin_size[0] / 2, env.bin1_pos[1] - env.bin_size[1] / 2])
         high = low + np.asarray(env.bin_size[:2])
 
-        def clearance(yaw: float, half: float) -> float:
+        def finger_clearances(yaw: float, half: float) -> list[float]:
             u = np.array([math.cos(yaw), math.sin(yaw)])
-            worst = math.inf
+            out = []
             for sign in (1.0, -1.0):
                 finger = obj_pos[:2] + sign * u * (half + 0.02)
+                worst = min(float(np.min(finger - low)), float(np.min(high - finger)))
                 for other in others:
                     worst = min(worst, float(np.linalg.norm(finger - other)) - 0.03)
-                worst = min(worst, float(np.min(finger - low)), float(np.min(high - finger)))
-            return worst
+                out.append(worst)
+            return out
+
+        def clearance(yaw: float, half: float) -> float:
+            return min(finger_clearances(yaw, half))
 
         if self.yaw is not None and self.phase != "approach":
             return self.yaw
@@ -896,7 +907,36 @@ class PickPlaceChainExpert(_BinExpert):
             wrist = 0.0 if abs(q7 - (yaw - current)) < 2.6 else -1.0
             return clearance(yaw, half) - 0.02 * abs(yaw - current) + wrist
 
-        return max((score(y, h), y) for y, h in candidates)[1]
+        _, yaw, half = max((score(y, h), y, h) for y, h in candidates)
+        # slide the grasp centre away from a crowded finger: the far finger may
+        # come as close as the object's face, the near one gains the room
+        plus, minus = finger_clearances(yaw, half)
+        room = min(max(0.0, 0.035 - half), 0.025)
+        need = float(np.clip(0.015 - min(plus, minus), 0.0, room) + self.retries * 0.01)
+        u = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+        self.grasp_shift = -u * min(need, room) if plus < minus else u * min(need, room)
+        return yaw
+
+    def _grasp_point(self, env, obj_pos: np.ndarray, obj_mat: np.ndarray) -> np.ndarray:
+        return super()._grasp_point(env, obj_pos, obj_mat) + self.grasp_shift
+
+    def _grasp_frame(self, env, obj_pos: np.ndarray) -> np.ndarray:
+        # the far side of the bin is at the edge of the arm's reach with the hand
+        # pointing straight down: lean it out by up to 20 degrees there
+        base = env.sim.data.body_xpos[env.sim.model.body_name2id("robot0_base")]
+        out = obj_pos[:2] - base[:2]
+        dist = float(np.linalg.norm(out))
+        lean = math.radians(20.0) * float(np.clip((dist - 0.70) / 0.08, 0.0, 1.0))
+        if lean == 0.0:
+            return _down_frame(self.yaw)
+        r = out / dist
+        z = np.array([math.sin(lean) * r[0], math.sin(lean) * r[1], -math.cos(lean)])
+        return _down_frame(self.yaw, tilt=z)
+
+    def _new_episode(self) -> None:
+        super()._new_episode()
+        self.grasp_shift = np.zeros(3)
+        self.retries = 0
 
     def _in_hand(self, env, obj_pos: np.ndarray, pos: np.ndarray) -> bool:
         # a tall box swings about the fingers: trust the fingers (not closed on
