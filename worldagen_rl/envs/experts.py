@@ -917,16 +917,25 @@ class PickPlaceChainExpert(_BinExpert):
         self.grasp_shift = -u * min(need, room) if plus < minus else u * min(need, room)
         return yaw
 
+    #: grasp height above the floor for the tall objects standing up (near their top:
+    #: the hand then stays inside the arm's reach at the far side of the bin)
+    _GRIP_HEIGHT = {"Cereal": 0.115, "Milk": 0.12}
+
     def _grasp_point(self, env, obj_pos: np.ndarray, obj_mat: np.ndarray) -> np.ndarray:
-        return super()._grasp_point(env, obj_pos, obj_mat) + self.grasp_shift
+        point = super()._grasp_point(env, obj_pos, obj_mat) + self.grasp_shift
+        height = self._GRIP_HEIGHT.get(self.current)
+        rest = self.rest_h.get(self.current)
+        if height is not None and rest is not None and obj_pos[2] - self._floor_z(env) > 0.8 * rest and obj_mat[2, 2] > 0.9:
+            point[2] = max(point[2], self._floor_z(env) + height)
+        return point
 
     def _grasp_frame(self, env, obj_pos: np.ndarray) -> np.ndarray:
         # the far side of the bin is at the edge of the arm's reach with the hand
-        # pointing straight down: lean it out by up to 20 degrees there
+        # pointing straight down: lean it out by up to 30 degrees there
         base = env.sim.data.body_xpos[env.sim.model.body_name2id("robot0_base")]
         out = obj_pos[:2] - base[:2]
         dist = float(np.linalg.norm(out))
-        lean = math.radians(20.0) * float(np.clip((dist - 0.70) / 0.08, 0.0, 1.0))
+        lean = math.radians(30.0) * float(np.clip((dist - 0.68) / 0.10, 0.0, 1.0))
         if lean == 0.0:
             return _down_frame(self.yaw)
         r = out / dist
