@@ -859,11 +859,12 @@ class PickPlaceChainExpert(_BinExpert):
 
     env_name = "robosuite/PickPlace"
     order = ("Cereal", "Milk", "Bread", "Can")
-    #: half extents (m) along the object's local x and y, and the closing axes the hand can span
+    #: half extents (m) along the object body's x and y (the cereal's and the bread's
+    #: meshes are turned 90 degrees in their bodies), and the closing axes the hand can span
     _SHAPES = {
-        "Cereal": ((0.015, 0.05), (0,)),
+        "Cereal": ((0.05, 0.015), (1,)),
         "Milk": ((0.02, 0.02), (0, 1)),
-        "Bread": ((0.02, 0.024), (0, 1)),
+        "Bread": ((0.024, 0.02), (0, 1)),
         "Can": ((0.025, 0.025), None),  # round: any yaw
     }
 
