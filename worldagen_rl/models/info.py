@@ -119,9 +119,10 @@ def _paper_comparison(config: WorldAgenConfig, info: dict) -> dict:
         "explanation": (
             f"Trainable: {trainable / 1e6:.0f}M here against the paper's 120M: the backbone "
             f"({info['params']['backbone'] / 1e6:.0f}M: 24 x (q/k/v/o at 12 heads x 128 = 1536 wide "
-            "over a 384 hidden, 2.4M, + a 3 x 384 x 1536 MLP, 1.8M)), the per-camera Perceiver "
-            "resamplers at the ViT width and the decoder; the authors' resampler and heads are "
-            "larger (Seer's resampler has several layers), which this preset does not copy. "
+            "over a 384 hidden, 2.4M, + a 3 x 384 x 1536 MLP, 1.8M)), one Perceiver resampler at the "
+            "ViT width with latents per camera and the 2-block ViT decoder. The missing ~10M is most "
+            "likely the authors' larger resampler (Seer's has several layers) and heads, which this "
+            "preset does not copy (an estimate: their weights were not available here). "
             f"Total: the model holds {in_model / 1e6:.0f}M with the frozen ViT-B/16 "
             f"(86M); adding CLIP's text tower (63M) gives {(in_model + text) / 1e6:.0f}M, adding the "
             f"whole CLIP ViT-B/32 (151M, as the authors' code loads it, image tower unused) gives "
