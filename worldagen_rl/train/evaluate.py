@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -49,8 +49,6 @@ class EvalResult:
     episodes: list[EpisodeResult]
     world_model_error: float | None = None
     seconds: float = 0.0
-    frames: list[np.ndarray] = field(default_factory=list, repr=False)
-    rollouts: list[TensorDictBase] = field(default_factory=list, repr=False)
 
     @property
     def success(self) -> SuccessRate:
