@@ -201,6 +201,7 @@ def run_eval(cfg: DictConfig, *, progress: bool = True, checkpoint: str | None =
     model, parts = load_trained(cfg, checkpoint or cfg.eval.checkpoint or None)
     out = Path(cfg.out_dir) / "eval"
     results = []
+    outcomes = []  # every episode of every task, for the overall rate
     for task_i, task in enumerate(parts.tasks):
         t0 = time.perf_counter()
         env, policy = make_policy_env(cfg, parts, task, seed=cfg.eval.seed + 1000 * task_i)
@@ -210,6 +211,7 @@ def run_eval(cfg: DictConfig, *, progress: bool = True, checkpoint: str | None =
         )
         env.close()
         result = EvalResult(task, episodes, seconds=time.perf_counter() - t0)
+        outcomes += [e.success for e in episodes]
         if cfg.eval.world_step and rollouts:
             from worldagen_rl.train.factory import world_model_error
 
@@ -219,12 +221,10 @@ def run_eval(cfg: DictConfig, *, progress: bool = True, checkpoint: str | None =
                 grid.savefig(out / f"{task.replace('/', '_')}_world_model.png", dpi=120)
         save_videos(frames, out / "videos" / task.replace("/", "_"))
         results.append(result.summary())
-    overall_eps = sum(r["episodes"] for r in results)
-    overall_success = sum(r["success"] * r["episodes"] for r in results)
-    rate = SuccessRate.of([True] * round(overall_success) + [False] * (overall_eps - round(overall_success)))
+    rate = SuccessRate.of(outcomes)
     write_results(results, out, cfg)
     return {"tasks": results, "overall": {"success": rate.rate, "low": rate.low, "high": rate.high,
-                                          "episodes": overall_eps}}
+                                          "episodes": rate.episodes}}
 
 
 __all__ = ["EpisodeResult", "EvalResult", "rollout_episodes", "run_eval", "save_videos", "write_results"]
