@@ -948,6 +948,14 @@ class PickPlaceChainExpert(_BinExpert):
         self.grasp_shift = np.zeros(3)
         self.retries = 0
 
+    def _carry_mat(self, env, mat: np.ndarray) -> np.ndarray:
+        # crossing from one bin to the other turns the first joint by up to a
+        # radian; holding the hand's world yaw would drive the last wrist joint
+        # into its limit, so let the object turn in the hand and steer that joint
+        # back towards the middle of its range instead
+        q7 = float(env.robots[0]._joint_positions[6])
+        return _down_frame(_yaw_of(mat) + 0.5 * (q7 - float(np.clip(q7, -1.8, 1.8))))
+
     def _in_hand(self, env, obj_pos: np.ndarray, pos: np.ndarray) -> bool:
         # a tall box swings about the fingers: trust the fingers (not closed on
         # nothing) more than the object's distance
