@@ -15,6 +15,7 @@ import json
 import platform
 import socket
 import sys
+import tempfile
 import time
 import traceback
 from pathlib import Path
@@ -72,6 +73,9 @@ def main(argv=None) -> int:
                 results["benchmarks"][name] = {"status": "absent"}
                 continue
             raise
+        if args.quick and hasattr(module, "RESULTS"):
+            # a smoke-test run must not overwrite the module's published full-size figures
+            module.RESULTS = Path(tempfile.mkdtemp(prefix="bench-")) / Path(module.RESULTS).name
         t0 = time.perf_counter()
         try:
             figures = module.run(quick=args.quick)

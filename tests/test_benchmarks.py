@@ -33,6 +33,11 @@ def test_quick_benchmark_writes_figures(tmp_path, name, capsys):
     figures = list(_numbers(entry["figures"]))
     assert figures and all(math.isfinite(v) for v in figures)
     assert "figure" in capsys.readouterr().out
+    import importlib
+
+    published = importlib.import_module(f"benchmarks.{name}").RESULTS
+    assert "results" not in str(published.parent) or not published.exists() or \
+        json.loads(published.read_text()).get("quick") is not True, "a quick run overwrote the published figures"
 
 
 def test_unknown_benchmark_is_refused():
