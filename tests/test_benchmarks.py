@@ -3,6 +3,7 @@
 import json
 import math
 import numbers
+from pathlib import Path
 
 import pytest
 
@@ -25,6 +26,8 @@ def _numbers(value):
 @pytest.mark.parametrize("name", ["units", "model", "store"])
 def test_quick_benchmark_writes_figures(tmp_path, name, capsys):
     out = tmp_path / "results.json"
+    published = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / f"{name}.json"
+    before = published.read_bytes() if published.exists() else None
     assert main(["--quick", "--only", name, "--out", str(out)]) == 0
     results = json.loads(out.read_text())
     assert results["quick"] is True and results["machine"]["torch"]
@@ -33,11 +36,8 @@ def test_quick_benchmark_writes_figures(tmp_path, name, capsys):
     figures = list(_numbers(entry["figures"]))
     assert figures and all(math.isfinite(v) for v in figures)
     assert "figure" in capsys.readouterr().out
-    import importlib
-
-    published = importlib.import_module(f"benchmarks.{name}").RESULTS
-    assert "results" not in str(published.parent) or not published.exists() or \
-        json.loads(published.read_text()).get("quick") is not True, "a quick run overwrote the published figures"
+    after = published.read_bytes() if published.exists() else None
+    assert after == before, "a quick run overwrote the published full-size figures"
 
 
 def test_unknown_benchmark_is_refused():
