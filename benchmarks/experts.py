@@ -2,7 +2,7 @@
 
 Each task runs ``episodes`` episodes through the real env (``make_env(name,
 cameras=())``: no rendering, the env's own horizon, ending on success) on
-seeds ``10_000 + k`` (the experts were written on seeds 0-299), with the
+seeds ``10_000 + k`` (the experts were written on seeds below 300), with the
 expert acting through :class:`~worldagen_rl.envs.experts.ExpertPolicy`.
 Success is the env's ``success`` flag (for the PickPlace chain: all four
 objects in their bins). Prints a table and writes
