@@ -150,6 +150,7 @@ class TTTConfig:
     steps: int = 1  # "single-epoch single-step"
     heldout_episodes: int = 4  # shifted expert episodes for the world-model loss
     seeds: list[int] = field(default_factory=lambda: [0])
+    grid_frames: int = 4  # columns of the predicted-vs-real frame grid
 
 
 @dataclass

@@ -38,7 +38,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -47,6 +47,7 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 
+from worldagen_rl.recipe import TTTConfig
 from worldagen_rl.keys import UNIT
 from worldagen_rl.ttt.adapt import AdaptationReport, WeightSnapshot, adapt, observation_loss
 from worldagen_rl.ttt.adapters import AdapterManager
@@ -69,8 +70,9 @@ __all__ = [
 
 
 @dataclass
-class TTTSettings:
-    """The ``ttt`` group of a recipe, as plain values (see ``worldagen_rl.recipe.TTTConfig``).
+class TTTSettings(TTTConfig):
+    """The ``ttt`` group of a recipe, as plain values: the fields and defaults of
+    :class:`worldagen_rl.recipe.TTTConfig`, read from a resolved recipe.
 
     Examples:
         >>> from worldagen_rl.recipe import load_recipe
@@ -78,24 +80,6 @@ class TTTSettings:
         >>> s.rank, s.lr, s.steps, s.frames, s.windows
         (16, 0.0005, 1, 60, 6)
     """
-
-    scenes: list[dict] = field(default_factory=list)
-    explore: str = "random"
-    explore_noise: float = 0.3
-    frames: int = 60
-    windows: int = 6
-    explorations: int = 6
-    mode: str = "lora"
-    rank: int = 64
-    alpha: float = 32
-    dropout: float = 0.0
-    lr: float = 5e-4
-    weight_decay: float = 0.01
-    clip_grad: float = 0.1
-    steps: int = 1
-    heldout_episodes: int = 4
-    seeds: list[int] = field(default_factory=lambda: [0])
-    grid_frames: int = 4  # columns of the predicted-vs-real frame grid
 
     @classmethod
     def from_recipe(cls, cfg) -> TTTSettings:
