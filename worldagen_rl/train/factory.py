@@ -17,7 +17,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from worldagen_rl.keys import ACTION_KEY, CAMERA_KEYS, NO_LANGUAGE, STATE_KEY
 from worldagen_rl.recipe import RecipeError
-from worldagen_rl.train.jobs import task_names
+from worldagen_rl.train.jobs import env_kwargs, task_names
 
 #: recipe ``model`` fields that are WorldAgenConfig fields of the same name
 _MODEL_FIELDS = (
@@ -237,9 +237,7 @@ def make_policy_env(cfg: DictConfig, parts: Parts, task: str, *, seed: int, shif
     from worldagen_rl.transforms.multistep import UnitChunkExecutor
 
     workers = workers or cfg.eval.workers
-    kwargs = {"size": cfg.env.size}
-    if cfg.env.cameras:
-        kwargs["cameras"] = tuple(cfg.env.cameras)
+    kwargs = env_kwargs(cfg)
     shift = shift if shift is not None else (OmegaConf.to_container(cfg.env.shift) or None)
     if shift:
         kwargs["shift"] = shift
