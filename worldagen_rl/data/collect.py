@@ -335,9 +335,12 @@ def _close(env: EnvBase) -> None:
         # TorchRL cannot close a ParallelEnv whose worker died; the error that
         # killed the run is the one to report, so stop what is left and go on.
         for process in getattr(env, "_workers", None) or []:
-            if process.is_alive():
-                process.terminate()
-                process.join(timeout=10)
+            try:
+                if process.is_alive():
+                    process.terminate()
+                    process.join(timeout=10)
+            except ValueError:  # TorchRL's partial close already closed this process object
+                continue
 
 
 def collect_demos(
