@@ -21,7 +21,7 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
 from worldagen_rl.recipe import RecipeError, check_store, save_recipe
-from worldagen_rl.train.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+from worldagen_rl.train.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint, save_checkpoint
 
 
 class NonFiniteLossError(RuntimeError):
@@ -56,6 +56,36 @@ def _distributed() -> tuple[int, int]:
         torch.distributed.init_process_group(backend)
     rank = torch.distributed.get_rank() if world > 1 else 0
     return rank, world
+
+
+def read_records(path: str | Path) -> list[dict]:
+    """The records of a run's ``losses.jsonl``.
+
+    A last line cut short (a run killed while appending it) is dropped: the
+    resumed run logs that step again. Any other unreadable line is an error.
+
+    Raises:
+        CheckpointError: naming the file and the line, for a damaged line before the last.
+
+    Examples:
+        >>> import tempfile
+        >>> path = Path(tempfile.mkdtemp()) / "losses.jsonl"
+        >>> _ = path.write_text('{"step": 1, "loss_arm": 0.5}\\n{"step": 2, "loss_a')
+        >>> read_records(path)
+        [{'step': 1, 'loss_arm': 0.5}]
+    """
+    lines = Path(path).read_text().splitlines()
+    records = []
+    for number, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError as err:
+            if number == len(lines):
+                break
+            raise CheckpointError(f"{path}: line {number} is not a JSON record ({err})") from None
+    return records
 
 
 def plot_losses(records: list[dict], path: Path) -> None:
@@ -123,12 +153,14 @@ def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool =
             if rank:
                 torch.manual_seed(cfg.train.seed + rank + start)
         if history_file.exists():  # keep only what the checkpoint covers
-            records = [json.loads(line) for line in history_file.read_text().splitlines() if line.strip()]
-            records = [r for r in records if r["step"] <= start]
+            records = [r for r in read_records(history_file) if r["step"] <= start]
     elif rank == 0 and history_file.exists():
         history_file.unlink()
     if rank == 0:
-        history_file.write_text("".join(json.dumps(r) + "\n" for r in records))
+        # atomically: a kill during this rewrite must not lose the records of a resumed run
+        tmp = history_file.with_name(history_file.name + ".tmp")
+        tmp.write_text("".join(json.dumps(r) + "\n" for r in records))
+        os.replace(tmp, history_file)
     train_module = loss_fn
     if world > 1:
         train_module = torch.nn.parallel.DistributedDataParallel(loss_fn)
@@ -208,4 +240,4 @@ def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool =
     return summary
 
 
-__all__ = ["NonFiniteLossError", "RecipeError", "cosine_with_warmup", "plot_losses", "pretrain"]
+__all__ = ["NonFiniteLossError", "RecipeError", "cosine_with_warmup", "plot_losses", "pretrain", "read_records"]
