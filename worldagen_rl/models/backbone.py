@@ -5,7 +5,9 @@ The blocks come from ``Qwen3Model`` / ``GPT2Model`` built from a config
 ones peft's LoRA targets (``q_proj`` ... ``down_proj`` for Qwen3). We call
 the blocks ourselves rather than the models' ``forward``: the token
 embeddings are ours (``inputs_embeds`` only), the 4-d boolean mask
-``[B, 1, Lq, Lk]`` (True = attend) goes to SDPA as it is, and a
+``[B, 1, Lq, Lk]`` (True = attend) goes to the attention implementation
+the config names (:func:`attention_inputs`: SDPA reads it as it is, eager
+as an additive float mask, FlexAttention as a block mask), and a
 :class:`KVRecorder` stands in for transformers' cache so that the acting
 cache can keep, drop and regroup the keys/values of single tokens.
 """
@@ -15,7 +17,40 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-__all__ = ["Backbone", "KVRecorder"]
+__all__ = ["Backbone", "KVRecorder", "attention_inputs"]
+
+
+def attention_inputs(mask: torch.Tensor, implementation: str, dtype: torch.dtype = torch.float32):
+    """The boolean mask ``[B, 1, Lq, Lk]`` (True = attend) as ``implementation`` reads it.
+
+    ``"sdpa"`` takes it as it is; ``"eager"`` adds the mask to the scores, so
+    it becomes 0 where allowed and the dtype's lowest value elsewhere;
+    ``"flex_attention"`` gets a ``BlockMask`` whose ``mask_mod`` reads the same
+    tensor (blocks that are all False are skipped, the rest are masked
+    element-wise), so every implementation applies the same mask.
+
+    Examples:
+        >>> mask = torch.tensor([[True, False], [True, True]]).reshape(1, 1, 2, 2)
+        >>> attention_inputs(mask, "eager")[0, 0, 0].tolist()
+        [0.0, -3.4028234663852886e+38]
+        >>> attention_inputs(mask, "sdpa") is mask
+        True
+    """
+    if implementation == "sdpa":
+        return mask
+    if implementation == "eager":
+        return torch.zeros(mask.shape, dtype=dtype, device=mask.device).masked_fill(~mask, torch.finfo(dtype).min)
+    if implementation == "flex_attention":
+        from torch.nn.attention.flex_attention import create_block_mask
+
+        dense = mask[:, 0]
+        batch, _, lq, lk = mask.shape
+
+        def mask_mod(b, h, q, kv):
+            return dense[b, q, kv]
+
+        return create_block_mask(mask_mod, batch, None, lq, lk, device=mask.device)
+    raise ValueError(f"attention implementation must be 'sdpa', 'eager' or 'flex_attention', got {implementation!r}")
 
 
 class KVRecorder:
@@ -61,7 +96,8 @@ class Backbone(nn.Module):
     Args:
         config: a :class:`~worldagen_rl.models.config.WorldAgenConfig`
             (``backbone``, ``depth``, ``width``, ``heads``, ``kv_heads``,
-            ``head_dim``, ``mlp_width``, ``backbone_path``, ``dropout``).
+            ``head_dim``, ``mlp_width``, ``backbone_path``, ``dropout``,
+            ``attn_implementation``).
         max_positions: the most positions a context uses (GPT-2's learned
             position table size).
 
@@ -99,9 +135,12 @@ class Backbone(nn.Module):
                 resid_pdrop=0.0, embd_pdrop=0.0, use_cache=False, bos_token_id=None, eos_token_id=None,
             )
             cls = GPT2Model
-        hf._attn_implementation = "sdpa"
+        self.attn_implementation = config.attn_implementation
+        hf._attn_implementation = self.attn_implementation
         if config.backbone_path is not None:
-            self.model = cls.from_pretrained(config.backbone_path, local_files_only=True, attn_implementation="sdpa")
+            self.model = cls.from_pretrained(
+                config.backbone_path, local_files_only=True, attn_implementation=self.attn_implementation
+            )
             self._check_pretrained(config, max_positions)
         else:
             self.model = cls(hf)
@@ -146,6 +185,7 @@ class Backbone(nn.Module):
         Returns:
             ``[B, Lq, width]`` after the final norm.
         """
+        mask = attention_inputs(mask, self.attn_implementation, hidden.dtype)
         if self.kind == "qwen3":
             pos_emb = self.model.rotary_emb(hidden, positions)
             for block in self.model.layers:

@@ -18,6 +18,8 @@ IMAGE_ENCODERS = ("conv", "vit")
 TEXT_ENCODERS = ("learned", "minilm", "clip")
 OBS_NORMS = ("raw", "patch")
 MASK_MODES = ("strict", "reference")
+#: how the backbone's attention runs (transformers' ``attn_implementation``)
+ATTN_IMPLEMENTATIONS = ("sdpa", "eager", "flex_attention")
 
 
 @dataclass
@@ -94,6 +96,13 @@ class WorldAgenConfig:
             instruction) or ``"reference"`` (the authors' layout: action
             inputs read the instruction). Defaults to ``"strict"``.
         dropout: dropout in the backbone attention. Defaults to ``0.0``.
+        attn_implementation: how the backbone's attention runs: ``"sdpa"``
+            (``scaled_dot_product_attention`` with the boolean mask),
+            ``"eager"`` (matmul + softmax with the mask as an additive float
+            mask) or ``"flex_attention"`` (``torch.nn.attention.flex_attention``,
+            compiled, with a block mask built from the same boolean mask; no
+            dropout; torch has no FlexAttention backward on the CPU, so there
+            it only acts). All give the same outputs. Defaults to ``"sdpa"``.
 
     Examples:
         >>> cfg = WorldAgenConfig(width=64, heads=2, kv_heads=2, head_dim=32)
@@ -144,6 +153,7 @@ class WorldAgenConfig:
     world_model: bool = True
     mask: str = "strict"
     dropout: float = 0.0
+    attn_implementation: str = "sdpa"
 
     def __post_init__(self) -> None:
         self.cameras = tuple(self.cameras)
@@ -153,6 +163,7 @@ class WorldAgenConfig:
             "text_encoder": TEXT_ENCODERS,
             "obs_norm": OBS_NORMS,
             "mask": MASK_MODES,
+            "attn_implementation": ATTN_IMPLEMENTATIONS,
         }
         for name, allowed in choices.items():
             value = getattr(self, name)
@@ -205,6 +216,8 @@ class WorldAgenConfig:
                 self._fail(name, f"must be a float >= 0, got {value!r}")
         if not 0.0 <= self.dropout < 1.0:
             self._fail("dropout", f"must be in [0, 1), got {self.dropout!r}")
+        if self.attn_implementation == "flex_attention" and self.dropout:
+            self._fail("attn_implementation", f"'flex_attention' has no attention dropout: needs dropout=0, got {self.dropout!r}")
         if self.encoder_path is not None:
             if self.image_encoder != "vit":
                 self._fail("encoder_path", "pretrained weights are for the 'vit' image_encoder")
