@@ -245,10 +245,10 @@ def agent_step_figures(name: str, ks=(1, 3, 6), repeats: int = 10, **overrides) 
     return rows
 
 
-def _history(model, actor, k: int):
-    """A [1, k+1] UnitHistory-like view whose first k units are in ``actor``'s cache."""
+def _history(model, actor, k: int, batch: int = 1):
+    """A [batch, k+1] UnitHistory-like view whose first k units are in ``actor``'s cache."""
     c = model.config
-    td = model.dummy_input(batch=1, units=k + 1, seed=1)
+    td = model.dummy_input(batch=batch, units=k + 1, seed=1)
     td["unit", "is_first"][:, 0] = True
     td["unit", "action_is_pad"][:, 0, c.n :] = True
     for j in range(k):
