@@ -35,6 +35,10 @@ BAD = {
     "unknown env": ("env:\n  name: robosuite/Juggle\n", "env.name"),
     "unknown camera": ("env:\n  name: robosuite/Lift\n  cameras: [ceiling]\n", "env.cameras"),
     "not yaml": ("model: [unclosed\n", "not valid YAML"),
+    "replan past the chunk": ("model:\n  m: 5\neval:\n  replan_interval: 6\n", "eval.replan_interval"),
+    "replan zero": ("eval:\n  replan_interval: 0\n", "eval.replan_interval"),
+    "ensemble without every step": ("eval:\n  replan_interval: 2\n  temporal_ensemble: 0.1\n", "eval.temporal_ensemble"),
+    "negative ensemble": ("eval:\n  temporal_ensemble: -0.5\n", "eval.temporal_ensemble"),
 }
 
 

@@ -55,6 +55,7 @@ class DataConfig:
     stop_after_success: int = 8  # steps recorded after the task is solved
     keep_failed: bool = False  # keep unsuccessful expert episodes
     batch_size: int = 64  # windows per training batch
+    random_start: bool = False  # each window's unit grid starts at a random step below m (any step starts a unit)
 
 
 @dataclass
@@ -125,7 +126,8 @@ class EvalConfig:
     episodes: int = 50
     workers: int = 1
     seed: int = 100_000  # never used for demonstrations
-    replan_interval: Optional[int] = None  # None or m: open loop over each unit's chunk
+    replan_interval: Optional[int] = None  # 1..m; None: m, open loop over each unit's chunk
+    temporal_ensemble: Optional[float] = None  # ACT's k: re-plan every step, average the chunks' predictions
     history: Optional[int] = None  # past units kept when acting; None: units - 1
     videos: int = 2  # mp4 of the first episodes
     world_step: bool = True  # run the world step and report its prediction error
@@ -214,11 +216,14 @@ def _check_values(cfg: DictConfig, where: str) -> None:
     for key in ("data.action_noise", "optim.lr", "ttt.lr", "optim.clip_grad", "ttt.clip_grad"):
         if _select(cfg, key) < 0:
             fail(key, f"expected a non-negative number, got {_select(cfg, key)}")
-    if cfg.eval.replan_interval not in (None, m):
-        # the unit clock re-plans at unit boundaries; mid-unit the model would read the same unit
-        # (O_i is the chunk's first frame) and return the same chunk
-        fail("eval.replan_interval", f"expected null or m={m} (open loop over each unit's chunk), got "
-             f"{cfg.eval.replan_interval}")
+    interval = cfg.eval.replan_interval
+    if interval is not None and not 1 <= interval <= m:
+        fail("eval.replan_interval", f"expected null or an integer in [1, m={m}], got {interval}")
+    if cfg.eval.temporal_ensemble is not None:
+        if cfg.eval.temporal_ensemble < 0:
+            fail("eval.temporal_ensemble", f"expected null or a number >= 0, got {cfg.eval.temporal_ensemble}")
+        if interval not in (None, 1):
+            fail("eval.temporal_ensemble", f"re-plans every step: eval.replan_interval must be null or 1, got {interval}")
 
 
 def check_env(cfg: DictConfig, where: str) -> None:

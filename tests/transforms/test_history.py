@@ -93,6 +93,43 @@ def test_online_history_equals_offline_units(n, m, k, causal):
     assert compared >= 20
 
 
+def _cut(episode: TensorDictBase, r: int) -> TensorDictBase:
+    """The episode taken to begin at its step ``r`` (what ``random_start`` / ``anchor="current"`` read)."""
+    cut = episode[r:].clone()
+    cut["step_count"] = cut["step_count"] - r
+    return cut
+
+
+@pytest.mark.parametrize("n,m,k,causal", [(1, 5, 2, False), (1, 3, 1, False), (2, 4, 2, True)])
+def test_sliding_history_equals_the_units_of_the_episode_cut_where_its_grid_starts(n, m, k, causal):
+    rollout = TransformedEnv(
+        StepEncodingEnv(max_steps=30, switch_every=4), UnitHistory(n, m, k, causal=causal, anchor="current")
+    ).rollout(30, StepActionPolicy())
+    compared = 0
+    for t in range(rollout.shape[0]):
+        r = t if t < n else (t - n) % m
+        ref, N = reference_units(_cut(rollout, r), n, m, causal)
+        j = 0 if t - r < n else 1 + (t - r - n) // m
+        view = rollout[t]["unit"]
+        assert int(view[-1]["step_count"]) == t  # the current unit starts now
+        for i in range(k + 1):
+            J, slot = j - k + i, view[i]
+            assert bool(slot["is_pad"]) == (J < 0)
+            if J < 0 or J >= N:
+                continue
+            ref_unit = ref["unit"][J]
+            for name in ("image", "wrist_image", "state", "vector"):
+                assert (slot["observation", name] == ref_unit["observation", name]).all(), (t, i, name)
+            assert int(slot["step_count"]) == int(ref_unit["step_count"]) + r
+            assert bool(slot["is_first"]) == bool(ref_unit["is_first"])
+            assert (slot["action_is_pad"] == ref_unit["action_is_pad"]).all()
+            assert slot["language_instruction"] == ref_unit["language_instruction"]
+            if i < k:
+                assert (slot["action"] == ref_unit["action"]).all(), (t, i)
+            compared += 1
+    assert compared >= 40
+
+
 def test_n_greater_than_one_needs_causal_and_sizes_are_checked():
     with pytest.raises(ValueError, match="n=2 > 1 needs causal=True"):
         UnitHistory(2, 3, 1)
@@ -100,6 +137,8 @@ def test_n_greater_than_one_needs_causal_and_sizes_are_checked():
         UnitHistory(4, 3, 1, causal=True)
     with pytest.raises(ValueError, match="history=-1"):
         UnitHistory(1, 3, -1)
+    with pytest.raises(ValueError, match="anchor.*'now'"):
+        UnitHistory(1, 3, 1, anchor="now")
     with pytest.raises(RuntimeError, match="TrajectoryUnits"):
         UnitHistory(1, 3, 1)(StepEncodingEnv().reset())
     with pytest.raises(KeyError, match="wrist_image"):
@@ -262,3 +301,62 @@ def test_chunk_executor_in_a_collector():
         batches += 1
     collector.shutdown()
     assert batches == 3
+
+
+@pytest.mark.parametrize("n,m,r", [(1, 5, 2), (1, 5, 1), (2, 4, 3), (1, 3, 3)])
+def test_chunk_executor_replans_every_r_steps_on_a_sliding_grid(n, m, r):
+    lengths = [9, 14]
+    makers = [partial(StepEncodingEnv, max_steps=L) for L in lengths]
+    env = TransformedEnv(
+        SerialEnv(2, makers), Compose(InitTracker(), UnitHistory(n, m, 1, causal=n > 1, anchor="current"))
+    )
+    actor = TensorDictModule(
+        ChunkPlanner(m), in_keys=["step_count", ("unit", "observation", "state")], out_keys=[("vla_action", "chunk")]
+    )
+    rollout = env.rollout(30, UnitChunkExecutor(actor, n=n, m=m, replan_interval=r), break_when_any_done=False)
+    t = rollout["step_count"][..., 0]
+    first = min(n, r)
+    planned = torch.where(t < first, torch.zeros_like(t), first + ((t - first) // r) * r)
+    assert (rollout["action"][..., 0].long() == planned).all()
+    assert (rollout["action"][..., 1].long() == t - planned).all()
+    # on the sliding grid, the unit read when planning at step s is the one starting at s
+    assert (rollout["action"][..., 2].long() == planned).all()
+
+
+def test_temporal_ensemble_averages_every_live_chunk_with_act_weights():
+    n, m, k = 1, 4, 0.5
+    makers = [partial(StepEncodingEnv, max_steps=6), partial(StepEncodingEnv, max_steps=11)]
+    env = TransformedEnv(SerialEnv(2, makers), Compose(InitTracker(), UnitHistory(n, m, 1, anchor="current")))
+
+    class Planner(torch.nn.Module):
+        def forward(self, step_count):
+            t = step_count.float()  # chunk row r planned at step s predicts s * 10 + r, gripper sign(s - 3)
+            rows = torch.arange(m).float()
+            chunk = torch.zeros(*step_count.shape[:-1], m, 7)
+            chunk[..., 0] = t * 10 + rows
+            chunk[..., -1] = torch.where(t > 3, 1.0, -1.0)
+            return chunk
+
+    actor = TensorDictModule(Planner(), in_keys=["step_count"], out_keys=[("vla_action", "chunk")])
+    policy = UnitChunkExecutor(actor, n=n, m=m, temporal_ensemble=k)
+    rollout = env.rollout(20, policy, break_when_any_done=False)
+    for b in range(2):
+        for t_env, action in zip(rollout[b]["step_count"][:, 0].tolist(), rollout[b]["action"]):
+            # live predictions for step t: chunks planned at s = t-m+1..t (s >= 0; s = 0 plans only n)
+            planned = [s for s in range(max(0, t_env - m + 1), t_env + 1) if s > 0 or t_env < n]
+            weights = torch.exp(-k * torch.arange(len(planned)).float())  # oldest first
+            preds = torch.tensor([s * 10 + (t_env - s) for s in planned]).float()
+            assert action[0] == pytest.approx(float((weights * preds).sum() / weights.sum()), abs=1e-5)
+            gripper = float((weights * torch.tensor([1.0 if s > 3 else -1.0 for s in planned])).sum())
+            assert action[-1] == (1.0 if gripper > 0 else -1.0)
+
+
+def test_chunk_executor_rejects_bad_intervals():
+    actor = TensorDictModule(lambda s: s.float().unsqueeze(-2).expand(*s.shape[:-1], 3, 7), ["step_count"], [("vla_action", "chunk")])
+    for bad in (0, 4, 1.5):
+        with pytest.raises(ValueError, match=f"replan_interval={bad}"):
+            UnitChunkExecutor(actor, n=1, m=3, replan_interval=bad)
+    with pytest.raises(ValueError, match="replan_interval=2 must be None or 1"):
+        UnitChunkExecutor(actor, n=1, m=3, replan_interval=2, temporal_ensemble=0.01)
+    with pytest.raises(ValueError, match="temporal_ensemble=-1"):
+        UnitChunkExecutor(actor, n=1, m=3, temporal_ensemble=-1)

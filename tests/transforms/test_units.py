@@ -105,6 +105,50 @@ def test_index_sets_match_the_paper_at_any_window_start(nm, N, causal, data):
     assert units["unit", "instruction_embedding"][..., 0].long().tolist() == first_steps
 
 
+@settings(max_examples=30, deadline=None)
+@given(nm=chunks, N=st.integers(1, 3), causal=st.booleans(), data=st.data())
+def test_random_start_cuts_the_units_of_the_episode_begun_at_some_step_below_m(nm, N, causal, data):
+    n, m = nm
+    B = 64
+    starts = torch.tensor(data.draw(st.lists(st.integers(0, 2 * m + n), min_size=B, max_size=B)))
+    window = step_window(B, window_length(n, m, N, causal), starts=starts)
+    torch.manual_seed(data.draw(st.integers(0, 2**16)))
+    units = TrajectoryUnits(n, m, N, causal=causal, random_start=True)(window)
+    seen = set()
+    for b, t0 in enumerate(starts.tolist()):
+        obs = units["unit", "observation", "state"][b, :, :, 0].long().tolist()
+        acts = units["unit", "action"][b, :, :, 0].long()
+        targets = decode_image_steps(units["unit", "target", "image"][b]).tolist()
+        first = units["unit", "is_first"][b].tolist()
+
+        def is_the_episode_begun_at(p):
+            # the episode begun at step p: its unit j is the paper's unit j shifted by p
+            j0 = paper_first_unit(max(t0 - p, 0), n, m, causal)
+            for i in range(N):
+                real = [s + p for s in paper_actions(j0 + i, n, m)]
+                if (obs[i] != [s + p for s in paper_obs(j0 + i, n, m, causal)]
+                        or acts[i, : len(real)].tolist() != real
+                        or targets[i] != [s + p for s in paper_obs(j0 + i + 1, n, m, causal)]
+                        or first[i] != (j0 + i == 0)):
+                    return False
+            return True
+
+        begun_at = [p for p in range(m) if is_the_episode_begun_at(p)]
+        assert begun_at, (b, t0, obs)
+        seen.update(begun_at)
+    assert len(seen) > 1 or m == 1  # the start is drawn, not fixed
+
+
+def test_random_start_draws_every_start_below_m_and_needs_step_count():
+    n, m, N = 1, 5, 3
+    window = step_window(400, window_length(n, m, N), starts=torch.full((400,), 20))
+    units = TrajectoryUnits(n, m, N, random_start=True)(window)
+    first = units["unit", "step_count"][:, 0, 0]
+    assert sorted(((first - n) % m).unique().tolist()) == list(range(m))
+    with pytest.raises(ValueError, match="random_start=True needs.*step_count"):
+        TrajectoryUnits(n, m, N, random_start=True)(step_window(1, 16, with_step_count=False).exclude("episode"))
+
+
 @settings(max_examples=40, deadline=None)
 @given(nm=chunks, N=st.integers(1, 4), causal=st.booleans())
 def test_window_from_step_zero_is_algorithm_1(nm, N, causal):

@@ -155,7 +155,8 @@ def window_transforms(cfg: DictConfig, stats: dict, text_encoder) -> list:
     return [
         *scaling_transforms(stats, env=False),
         EncodeInstruction(text_encoder),
-        TrajectoryUnits(cfg.model.n, cfg.model.m, cfg.model.units, causal=cfg.model.causal),
+        TrajectoryUnits(cfg.model.n, cfg.model.m, cfg.model.units, causal=cfg.model.causal,
+                        random_start=cfg.data.random_start),
     ]
 
 
@@ -244,6 +245,9 @@ def make_policy_env(cfg: DictConfig, parts: Parts, task: str, *, seed: int, shif
     factories = [partial(make_env, task, seed=seed + 7919 * w, **kwargs) for w in range(workers)]
     base = ParallelEnv(workers, factories) if workers > 1 else SerialEnv(1, factories)
     history = cfg.eval.history if cfg.eval.history is not None else cfg.model.units - 1
+    interval = cfg.eval.replan_interval or cfg.model.m
+    # re-planning inside a unit needs a grid that starts a unit wherever it re-plans
+    sliding = interval < cfg.model.m or cfg.eval.temporal_ensemble is not None
     env = TransformedEnv(
         base,
         Compose(
@@ -251,12 +255,15 @@ def make_policy_env(cfg: DictConfig, parts: Parts, task: str, *, seed: int, shif
             StepCounter(max_steps=cfg.env.horizon),  # None: the env's own horizon
             *scaling_transforms(parts.stats, env=True),
             EncodeInstruction(parts.text_encoder),
-            UnitHistory(cfg.model.n, cfg.model.m, history, causal=cfg.model.causal, cameras=parts.cameras),
+            UnitHistory(cfg.model.n, cfg.model.m, history, causal=cfg.model.causal, cameras=parts.cameras,
+                        anchor="current" if sliding else "episode"),
         ),
     )
     env.set_seed(seed)
-    actor = parts.model.actor(world_step=cfg.eval.world_step)
-    policy = UnitChunkExecutor(actor, n=cfg.model.n, m=cfg.model.m)
+    # a sliding grid changes every unit of the context at every step: nothing to cache
+    actor = parts.model.actor(world_step=cfg.eval.world_step, cache=not sliding)
+    policy = UnitChunkExecutor(actor, n=cfg.model.n, m=cfg.model.m, replan_interval=cfg.eval.replan_interval,
+                               temporal_ensemble=cfg.eval.temporal_ensemble)
     return env, policy
 
 

@@ -16,6 +16,13 @@ view changes at unit boundaries (``0, n, n + m, ...``), where the acting
 clock re-plans (see :class:`~worldagen_rl.transforms.multistep.UnitChunkExecutor`).
 Its observation chunk must exist at the unit's first step, so acting with
 ``n > 1`` requires ``causal=True`` (DESIGN.md "Decisions").
+
+With ``anchor="current"`` the grid slides instead: at every step the episode
+is taken to begin ``r`` steps in (``r = (t - n) mod m``, or ``t`` itself
+before step ``n``), so that the current step starts a unit and the units before it are
+the ``m``-step stretches that end there. Re-planning at any step then reads a
+fresh unit, which is what ``UnitChunkExecutor(replan_interval=...)`` needs;
+training sees such grids with ``TrajectoryUnits(random_start=True)``.
 """
 
 from __future__ import annotations
@@ -72,6 +79,9 @@ class UnitHistory(Transform):
         history (int): k, the number of past units kept besides the current one.
         causal (bool, optional): cut observation chunks by the causal rule
             (required when ``n > 1``). Defaults to ``False``.
+        anchor (str, optional): ``"episode"`` (the episode's own unit grid: the
+            view changes at unit boundaries) or ``"current"`` (the grid slides so
+            that the current step starts a unit). Defaults to ``"episode"``.
 
     Keyword Args:
         cameras (sequence of str, optional): the cameras to keep (names of
@@ -86,19 +96,24 @@ class UnitHistory(Transform):
         >>> from torchrl.envs import TransformedEnv
         >>> from torchrl.testing.mocking_classes import ContinuousActionVecMockEnv
         >>> from torchrl.envs.transforms import Compose, RenameTransform
-        >>> env = TransformedEnv(
-        ...     ContinuousActionVecMockEnv(),
-        ...     Compose(
-        ...         RenameTransform(["observation"], ["state"]),
-        ...         RenameTransform(["state"], [("observation", "state")]),
-        ...         UnitHistory(n=1, m=3, history=2),
-        ...     ),
-        ... )
-        >>> rollout = env.rollout(5)
+        >>> def make_env(**kwargs):
+        ...     return TransformedEnv(
+        ...         ContinuousActionVecMockEnv(),
+        ...         Compose(
+        ...             RenameTransform(["observation"], ["state"]),
+        ...             RenameTransform(["state"], [("observation", "state")]),
+        ...             UnitHistory(n=1, m=3, history=2, **kwargs),
+        ...         ),
+        ...     )
+        >>> rollout = make_env().rollout(5)
         >>> rollout["unit", "observation", "state"].shape  # [T, k + 1, n, S]
         torch.Size([5, 3, 1, 7])
         >>> rollout["unit", "is_pad"][:, :].tolist()  # units 0, 1, 1, 1, 2
         [[True, True, False], [True, False, False], [True, False, False], [True, False, False], [False, False, False]]
+        >>> rollout["unit", "step_count"][:, -1, 0].tolist()  # the current unit's first step
+        [0, 1, 1, 1, 4]
+        >>> make_env(anchor="current").rollout(5)["unit", "step_count"][:, -1, 0].tolist()  # it starts now
+        [0, 1, 2, 3, 4]
     """
 
     def __init__(
@@ -109,8 +124,11 @@ class UnitHistory(Transform):
         causal: bool = False,
         *,
         cameras: Sequence[str] | None = None,
+        anchor: str = "episode",
     ) -> None:
         check_unit_sizes(n, m)
+        if anchor not in ("episode", "current"):
+            raise ValueError(f"UnitHistory: anchor must be 'episode' or 'current', got {anchor!r}.")
         if int(history) != history or history < 0:
             raise ValueError(f"UnitHistory: history={history} must be an integer >= 0.")
         if n > 1 and not causal:
@@ -126,6 +144,7 @@ class UnitHistory(Transform):
         super().__init__(in_keys=[], out_keys=[UNIT])
         self.n, self.m, self.history, self.causal = int(n), int(m), int(history), bool(causal)
         self.cameras = None if cameras is None else list(cameras)
+        self.anchor = anchor
         # ring capacity: the oldest needed frame is at most (k + 1) m + m - 1 steps back
         self.capacity = (self.history + 2) * self.m
         self._vocab: dict[str, int] = {}
@@ -201,13 +220,21 @@ class UnitHistory(Transform):
 
     def _view(self, batch_shape: torch.Size) -> TensorDict:
         k, C = self.history, self.capacity
-        j = unit_containing(self._t, self.n, self.m)
+        t = self._t
+        shift = torch.zeros_like(t)
+        if self.anchor == "current":
+            shift = torch.where(t < self.n, t, (t - self.n) % self.m)
+        j = unit_containing(t - shift, self.n, self.m)
         unit_ids = j.unsqueeze(-1) + torch.arange(-k, 1, device=j.device)
         empty = unit_ids < 0
+
+        def to_position(grid_steps: torch.Tensor) -> torch.Tensor:
+            return (grid_steps + shift.view(-1, *([1] * (grid_steps.ndim - 1)))) % C
+
         content, first_pos = gather_units(
             self._ring,
             unit_ids.clamp_min(0),
-            lambda steps: steps % C,
+            to_position,
             n=self.n,
             m=self.m,
             causal=self.causal,
@@ -222,7 +249,8 @@ class UnitHistory(Transform):
             return value.masked_fill(mask, 0)
 
         content = content.apply(blank)
-        content.set(STEP_COUNT_KEY, unit_start(unit_ids, self.n, self.m).clamp_min(0).masked_fill(empty, 0).unsqueeze(-1))
+        starts = unit_start(unit_ids, self.n, self.m).clamp_min(0) + shift.unsqueeze(-1)
+        content.set(STEP_COUNT_KEY, starts.masked_fill(empty, 0).unsqueeze(-1))
         content.set("is_pad", empty)
         content.set(ACTION_IS_PAD_KEY, content.get(ACTION_IS_PAD_KEY) | empty.unsqueeze(-1))
         if self._strings:
@@ -333,5 +361,5 @@ class UnitHistory(Transform):
     def __repr__(self) -> str:
         return (
             f"{type(self).__name__}(n={self.n}, m={self.m}, history={self.history}, "
-            f"causal={self.causal})"
+            f"causal={self.causal}, anchor={self.anchor!r})"
         )

@@ -1,4 +1,4 @@
-"""The acting clock: unit 0 executes n actions, every later unit m, open loop over each chunk.
+"""The acting clock: unit 0 executes n actions, every later unit m (or ``replan_interval``).
 
 TorchRL's :class:`~torchrl.modules.tensordict_module.actors.MultiStepActorWrapper`
 executes an action chunk one env step at a time and re-plans on ``"is_init"``
@@ -7,6 +7,15 @@ shorter than the others (``n`` actions, padded to ``m``), so
 :class:`UnitChunkExecutor` re-plans after ``n`` steps for the first chunk of
 an episode and after ``m`` for every later one. The env clock is unchanged:
 one action per env step.
+
+With ``replan_interval=r < m`` it re-plans every ``r`` steps (receding
+horizon). Re-planning inside a unit of the episode's own grid would read the
+same unit again, so this goes with ``UnitHistory(anchor="current")``, whose
+grid slides so that every step starts a unit (and a model trained with
+``TrajectoryUnits(random_start=True)``). ``temporal_ensemble=k`` re-plans at
+every step and executes, for each step, the average of every chunk's
+prediction for it, weighted ``exp(-k i)`` from the oldest (``i = 0``) to the
+newest, as ACT does (Zhao et al., 2023); TorchRL has no such executor.
 """
 
 from __future__ import annotations
@@ -43,6 +52,16 @@ class UnitChunkExecutor(MultiStepActorWrapper):
         m (int): action chunk length, the actor's chunk length.
 
     Keyword Args:
+        replan_interval (int, optional): re-plan after this many actions of a
+            chunk (``1 <= r <= m``; unit 0's chunk after ``min(n, r)``).
+            Defaults to ``None`` (``m``: open loop over each chunk).
+        temporal_ensemble (float, optional): ACT's weight ``k >= 0``: re-plan
+            every step and execute the weighted average of the chunks'
+            predictions for the step (a chunk of unit 0 predicts only its first
+            ``n``). Needs ``replan_interval`` ``None`` or 1. Defaults to ``None``.
+        binary_dims (sequence of int): action dimensions that are a sign
+            (the gripper, +1 / -1): their ensembled average is thresholded
+            back to +1 / -1. Defaults to ``(-1,)``.
         action_keys, chunk_keys, init_key: as in
             :class:`~torchrl.modules.tensordict_module.actors.MultiStepActorWrapper`.
 
@@ -63,6 +82,16 @@ class UnitChunkExecutor(MultiStepActorWrapper):
         ...     td["is_init"] = torch.zeros(1, 1, dtype=torch.bool)
         >>> planned_at  # re-planned at steps 0, 1, 4 (unit boundaries), 7, ...
         [0, 1, 1, 1, 4, 4, 4]
+        >>> policy = UnitChunkExecutor(actor, n=1, m=3, temporal_ensemble=0.0, binary_dims=())
+        >>> td = TensorDict({"is_init": torch.ones(1, 1, dtype=torch.bool)}, batch_size=[1])
+        >>> executed = []
+        >>> for t in range(5):
+        ...     td["step"] = torch.tensor([[t]])
+        ...     td = policy(td)
+        ...     executed.append(round(float(td["action"]), 2))
+        ...     td["is_init"] = torch.zeros(1, 1, dtype=torch.bool)
+        >>> executed  # the mean over the chunks planned at t - 2, t - 1, t (unit 0's only for step 0)
+        [0.0, 1.0, 1.5, 2.0, 3.0]
     """
 
     def __init__(
@@ -71,11 +100,25 @@ class UnitChunkExecutor(MultiStepActorWrapper):
         n: int,
         m: int,
         *,
+        replan_interval: int | None = None,
+        temporal_ensemble: float | None = None,
+        binary_dims: tuple[int, ...] = (-1,),
         action_keys: list[NestedKey] | None = None,
         chunk_keys: list[NestedKey] | None = None,
         init_key: NestedKey | None = None,
     ) -> None:
         check_unit_sizes(n, m)
+        if replan_interval is not None and not (1 <= int(replan_interval) <= m and int(replan_interval) == replan_interval):
+            raise ValueError(f"UnitChunkExecutor: replan_interval={replan_interval} must be an integer in [1, m={m}].")
+        if temporal_ensemble is not None:
+            if temporal_ensemble < 0:
+                raise ValueError(f"UnitChunkExecutor: temporal_ensemble={temporal_ensemble} must be >= 0.")
+            if replan_interval not in (None, 1):
+                raise ValueError(
+                    f"UnitChunkExecutor: temporal_ensemble re-plans every step; replan_interval={replan_interval} "
+                    "must be None or 1."
+                )
+            replan_interval = 1
         super().__init__(
             actor,
             n_steps=m,
@@ -84,6 +127,11 @@ class UnitChunkExecutor(MultiStepActorWrapper):
             init_key=init_key,
         )
         self.n, self.m = int(n), int(m)
+        self.interval = int(replan_interval) if replan_interval is not None else self.m
+        self.temporal_ensemble = None if temporal_ensemble is None else float(temporal_ensemble)
+        self.binary_dims = tuple(binary_dims)
+        self._chunks: torch.Tensor | None = None  # [B, m (age), m, A]: the chunk planned `age` steps ago
+        self._valid: torch.Tensor | None = None  # [B, m (age), m]
 
     @property
     def chunk_index_key(self) -> NestedKey:
@@ -107,7 +155,7 @@ class UnitChunkExecutor(MultiStepActorWrapper):
                 raise self._NO_INIT_ERR
             counter = torch.zeros_like(is_init, dtype=torch.int32)
             chunk_index = torch.zeros_like(is_init, dtype=torch.long)
-        length = torch.where(chunk_index == 0, self.n, self.m)
+        length = torch.where(chunk_index == 0, min(self.n, self.interval), self.interval)
         finished = counter >= length
         replan = is_init | finished
         chunk_index = torch.where(is_init, torch.zeros_like(chunk_index), chunk_index + finished.long())
@@ -119,5 +167,44 @@ class UnitChunkExecutor(MultiStepActorWrapper):
         tensordict.update(proxy.exclude(self.init_key))
         tensordict.set(self.chunk_index_key, chunk_index)
 
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict = super().forward(tensordict)
+        if self.temporal_ensemble is not None:
+            self._ensemble(tensordict)
+        return tensordict
+
+    def _ensemble(self, tensordict: TensorDictBase) -> None:
+        """Replaces each action by the weighted mean of every live chunk's prediction for this step."""
+        for action_key, cache_key in self._actor_keys_map.items():
+            chunk = tensordict.get(cache_key)  # [*B, m, A], planned at this step
+            batch = chunk.shape[:-2]
+            flat = chunk.reshape(-1, self.m, chunk.shape[-1])
+            rows = flat.shape[0]
+            is_init = tensordict.get(self.init_key).reshape(rows)
+            if self._chunks is None or self._chunks.shape[0] != rows or self._chunks.shape[-1] != flat.shape[-1]:
+                self._chunks = flat.new_zeros(rows, self.m, self.m, flat.shape[-1])
+                self._valid = torch.zeros(rows, self.m, self.m, dtype=torch.bool, device=flat.device)
+            self._valid[is_init] = False
+            self._chunks = torch.roll(self._chunks, 1, dims=1)
+            self._valid = torch.roll(self._valid, 1, dims=1)
+            self._chunks[:, 0] = flat
+            first = tensordict.get(self.chunk_index_key).reshape(rows) == 0
+            self._valid[:, 0] = True
+            self._valid[first, 0, self.n:] = False  # unit 0's chunk plans only n actions
+            age = torch.arange(self.m, device=flat.device)
+            # the prediction for this step of the chunk planned `age` steps ago is its row `age`
+            preds = self._chunks[:, age, age]  # [B, m (age), A]
+            valid = self._valid[:, age, age]  # [B, m]
+            # ACT: w = exp(-k i), i = 0 for the oldest live prediction
+            older = (valid.flip(1).long().cumsum(1) - 1).flip(1)  # i: the live predictions older than this one
+            weight = torch.exp(-self.temporal_ensemble * older.to(flat.dtype)) * valid
+            action = (weight.unsqueeze(-1) * preds).sum(1) / weight.sum(1, keepdim=True)
+            for dim in self.binary_dims:
+                action[:, dim] = torch.where(action[:, dim] > 0, 1.0, -1.0).to(action.dtype)
+            tensordict.set(action_key, action.reshape(*batch, -1))
+
     def __repr__(self) -> str:
-        return f"{type(self).__name__}(n={self.n}, m={self.m}, actor={self.actor})"
+        return (
+            f"{type(self).__name__}(n={self.n}, m={self.m}, replan_interval={self.interval}, "
+            f"temporal_ensemble={self.temporal_ensemble}, actor={self.actor})"
+        )

@@ -397,6 +397,15 @@ class TrajectoryUnits(Transform):
     starts and at any later unit from ``m``: the first units of an episode are
     drawn less often than the others.
 
+    With ``random_start=True`` (windows with ``"step_count"`` only), each row
+    takes its episode to begin at a random step ``p`` in ``[0, m)``, drawn
+    from torch's global generator: the unit grid shifts by ``p`` and the
+    steps before ``p`` are not read, so every step of an episode can start a
+    unit instead of one in ``m``. It is the offline side of acting on a
+    sliding unit clock (``UnitHistory(anchor="current")``, which re-anchors
+    the grid so the current step starts a unit).
+    The window length :func:`window_length` gives still suffices.
+
     Steps whose ``"step_count"`` (or ``"episode"``) does not continue the
     window's first step (a window spanning two episodes) pad what they touch:
     ``action_is_pad`` for actions, ``target_is_pad`` for targets, ``is_pad``
@@ -428,6 +437,9 @@ class TrajectoryUnits(Transform):
         slice_len (int, optional): when the input is flat (one batch
             dimension), reshape it to ``[-1, slice_len]`` first. Defaults to
             ``None`` (a flat input is one window).
+        random_start (bool, optional): shift each row's unit grid by a random
+            start in ``[0, m)`` (see above). Defaults to ``False`` (the
+            episode's own grid, Algorithm 1).
 
     Raises:
         ValueError: ``n > m``, ``N < 1``, or a window too short for the units.
@@ -463,6 +475,7 @@ class TrajectoryUnits(Transform):
         *,
         cameras: Sequence[str] | None = None,
         slice_len: int | None = None,
+        random_start: bool = False,
     ) -> None:
         check_unit_sizes(n, m, num_units)
         super().__init__(in_keys=[], out_keys=[UNIT])
@@ -478,6 +491,7 @@ class TrajectoryUnits(Transform):
                 f"{self.min_length} (n={n}, m={m}, N={num_units})."
             )
         self.slice_len = slice_len
+        self.random_start = bool(random_start)
 
     @property
     def min_length(self) -> int:
@@ -528,6 +542,11 @@ class TrajectoryUnits(Transform):
         else:
             step_count = step_count.reshape(B, L).long()
             t0 = step_count[:, 0]
+            if self.random_start:
+                # the episode "begins" at step p: grid steps are episode steps - p
+                t0 = t0 - torch.randint(0, m, (B,), device=device)
+        if self.random_start and step_count is None:
+            raise ValueError("TrajectoryUnits: random_start=True needs windows with a \"step_count\" entry.")
         unit_ids = self._first_units(t0).unsqueeze(-1) + torch.arange(N, device=t0.device)
 
         def to_position(episode_steps: torch.Tensor) -> torch.Tensor:
@@ -553,7 +572,7 @@ class TrajectoryUnits(Transform):
         # a window that runs past its episode: pad whatever reads the other episode
         continues = None
         if step_count is not None:
-            continues = step_count == t0.unsqueeze(1) + torch.arange(L, device=device)
+            continues = step_count == step_count[:, :1] + torch.arange(L, device=device)
         episode = window.get(EPISODE_KEY, None)
         if episode is not None:
             episode = episode.reshape(B, L)
@@ -597,5 +616,5 @@ class TrajectoryUnits(Transform):
     def __repr__(self) -> str:
         return (
             f"{type(self).__name__}(n={self.n}, m={self.m}, num_units={self.num_units}, "
-            f"causal={self.causal})"
+            f"causal={self.causal}, random_start={self.random_start})"
         )
