@@ -135,6 +135,23 @@ def test_the_cache_fills_the_actions_the_history_says_were_executed(model):
     assert cached.stats == {"cached": 3, "uncached": 0}
 
 
+def test_a_changed_older_action_is_a_cache_miss(model):
+    # the entry holds the keys of every earlier unit's actions: if the history says other
+    # actions were executed, the cache must not serve the stale keys
+    cached, uncached = model.actor(cache=True), model.actor(cache=False)
+    eps = _Episodes(model, rows=1, seed=4)
+    for step in range(3):
+        eps.new_unit(0)
+        td = eps.view()
+        if step == 2:
+            td["unit", "action"][0, 0, 0] += 0.5  # unit 0's first executed action, two units back
+        a = cached(td.clone())["vla_action", "chunk"]
+        b = uncached(td.clone())["vla_action", "chunk"]
+        assert torch.allclose(a, b, atol=1e-5)
+        eps.executed(0, b[0])
+    assert cached.stats == {"cached": 2, "uncached": 1}
+
+
 def test_world_step_matches_the_full_forward_with_predicted_actions(model):
     eps = _Episodes(model, rows=2, seed=3)
     actors = [model.actor(world_step=True, cache=True), model.actor(world_step=True, cache=False)]

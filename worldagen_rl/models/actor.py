@@ -25,7 +25,8 @@ queries ``[A_{i-1}, G_i, S_i, O_i, A_p]`` run together over the cache
 (within a pass each token reads the others' keys of the same layer, so
 this is exact), and a new unit costs one unit of compute and one pass.
 Rows are matched to their cache entry by the content of their history (a
-hash of each unit's images, state and instruction), so rows filtered by
+digest of each unit's images, state and instruction, and of the executed
+actions whose keys the entry holds), so rows filtered by
 ``MultiStepActorWrapper``, envs that reset on their own and rows at
 different unit counts all work: rows are grouped by cached length and each
 group runs batched. A row whose history is not cached (the first call
@@ -40,6 +41,7 @@ from __future__ import annotations
 import hashlib
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.modules.vla import VLAWrapperBase
@@ -47,7 +49,6 @@ from torchrl.modules.vla import VLAWrapperBase
 from worldagen_rl.models.backbone import KVRecorder
 from worldagen_rl.models.heads import patchify
 from worldagen_rl.models.mask import Token, attention_mask
-from worldagen_rl.models.worldagen import unit_positions
 
 __all__ = ["WORLD_ERROR_KEY", "WORLD_PRED_KEY", "WorldAgenActor"]
 
@@ -61,13 +62,30 @@ _CACHED = (Token.G, Token.S, Token.A, Token.O)
 
 @dataclass
 class _Entry:
-    """Cached keys/values of one episode: ``units`` units, the last without its A slot."""
+    """Cached keys/values of one episode: ``units`` units, the last without its A slot.
 
-    keys: list[torch.Tensor]  # per layer [kv_heads, L, head_dim], layout order
+    Tokens are kept in the order the cached steps append them: per unit
+    ``G, S, O`` then ``A`` (the last unit's A comes with the next step), so
+    the positions are a function of ``units`` alone (:meth:`WorldAgenActor._cache_index`).
+    """
+
+    keys: list[torch.Tensor]  # per layer [kv_heads, L, head_dim]
     values: list[torch.Tensor]
-    index: torch.Tensor  # [L] position of each token = its index in the full layout
     key_ok: torch.Tensor  # [L] False for padded action inputs
     units: int
+
+
+class _Recorder(KVRecorder):
+    """A :class:`KVRecorder` that also keeps each layer's past + new keys/values (the next entry)."""
+
+    def __init__(self, past, layers: int):
+        super().__init__(past, layers)
+        self.full: list[tuple[torch.Tensor, torch.Tensor] | None] = [None] * layers
+
+    def update(self, key_states, value_states, layer_idx, *args, **kwargs):
+        keys, values = super().update(key_states, value_states, layer_idx, *args, **kwargs)
+        self.full[layer_idx] = (keys, values)
+        return keys, values
 
 
 class WorldAgenActor(VLAWrapperBase):
@@ -108,6 +126,8 @@ class WorldAgenActor(VLAWrapperBase):
         self.max_entries = int(max_entries)
         self.layout = model.layout
         self._full_mask = attention_mask(self.layout, cfg.units, cfg.mask)
+        # index tensors and layout masks depend only on unit counts: built once each
+        self._memo: dict[tuple, object] = {}
         self.reset()
 
     # -- keys --------------------------------------------------------------
@@ -132,18 +152,37 @@ class WorldAgenActor(VLAWrapperBase):
 
     # -- hashing -----------------------------------------------------------
     @staticmethod
-    def _unit_hash(x: dict, row: int, unit: int) -> bytes:
-        h = hashlib.blake2b(digest_size=16)
+    def _unit_hashes(x: dict, row: int, units: list[int]) -> list[bytes]:
+        """One digest per unit of ``row``: its images (or features), state and instruction.
+
+        The arrays are hashed in place (numpy views of the row, no byte copies).
+        """
         frames = x["images"] if x["images"] is not None else x["features"]
-        for cam in sorted(frames):
-            h.update(frames[cam][row, unit].contiguous().cpu().numpy().tobytes())
-        h.update(x["state"][row, unit].contiguous().cpu().numpy().tobytes())
-        h.update(x["instruction"][row, unit].contiguous().cpu().numpy().tobytes())
-        return h.digest()
+        arrays = [frames[cam][row].cpu().numpy() for cam in sorted(frames)]
+        arrays += [x["state"][row].cpu().numpy(), x["instruction"][row].cpu().numpy()]
+        out = []
+        for u in units:
+            h = hashlib.sha1(usedforsecurity=False)
+            for a in arrays:
+                h.update(np.ascontiguousarray(a[u]))
+            out.append(h.digest())
+        return out
 
     @staticmethod
-    def _chain(hashes: list[bytes]) -> bytes:
-        return hashlib.blake2b(b"".join(hashes), digest_size=16).digest()
+    def _chain(hashes: list[bytes], actions: bytes = b"") -> bytes:
+        """The key of a history: its units' digests and the actions its cache entry holds."""
+        return hashlib.sha1(b"".join(hashes) + actions, usedforsecurity=False).digest()
+
+    @staticmethod
+    def _actions_bytes(x: dict, row: int, units: list[int]) -> bytes:
+        """The executed actions (and their pad flags) of ``units`` of ``row``, as bytes."""
+        if not units:
+            return b""
+        sel = slice(units[0], units[-1] + 1)  # the visible units are contiguous
+        out = x["action"][row, sel].cpu().numpy().tobytes()
+        if x["action_is_pad"] is not None:
+            out += x["action_is_pad"][row, sel].cpu().numpy().tobytes()
+        return out
 
     # -- helpers -----------------------------------------------------------
     def _chunk(self, decoded: dict) -> torch.Tensor:
@@ -173,55 +212,76 @@ class WorldAgenActor(VLAWrapperBase):
 
     def _unit_index(self, unit: int, types) -> torch.Tensor:
         """Positions (= full-layout indices) of the given token types of unit ``unit``."""
-        idx = [torch.arange(self.layout.slice(t).start, self.layout.slice(t).stop) for t in types]
-        return torch.cat(idx) + unit * self.layout.size
+        key = ("unit", unit, tuple(types))
+        if key not in self._memo:
+            idx = [torch.arange(self.layout.slice(t).start, self.layout.slice(t).stop) for t in types]
+            self._memo[key] = torch.cat(idx) + unit * self.layout.size
+        return self._memo[key]
 
-    def _run_tokens(self, tokens, q_index, past, k_index, key_ok, q_ok):
-        """Backbone on query tokens ``[B, t, w]`` over cached keys; returns (hidden, new K/V per layer).
+    def _cache_index(self, units: int) -> torch.Tensor:
+        """Positions of the tokens an entry of ``units`` units holds, in its order."""
+        key = ("entry", units)
+        if key not in self._memo:
+            parts = []
+            for u in range(units):
+                parts.append(self._unit_index(u, (Token.G, Token.S, Token.O)))
+                if u < units - 1:
+                    parts.append(self._unit_index(u, (Token.A,)))
+            self._memo[key] = torch.cat(parts) if parts else torch.zeros(0, dtype=torch.long)
+        return self._memo[key]
+
+    def _layout_mask(self, units: int, q_index: torch.Tensor, kind: str) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(allowed, itself)`` ``[t, Lp + t]``: the layout mask of queries ``q_index`` over an
+        entry of ``units`` units and the queries, and where a query meets its own key."""
+        key = ("mask", kind, units)
+        if key not in self._memo:
+            every = torch.cat([self._cache_index(units), q_index])
+            itself = every[None, :] == q_index[:, None]
+            self._memo[key] = (self._full_mask[q_index][:, every] | itself, itself)
+        return self._memo[key]
+
+    def _run_tokens(self, tokens, q_index, past, key_ok, q_ok, units: int, kind: str):
+        """Backbone on query tokens ``[B, t, w]`` over an entry of ``units`` units.
 
         ``key_ok [B, Lp]`` / ``q_ok [B, t]`` are False for keys nobody may read
-        (padded action inputs); every token still reads itself.
+        (padded action inputs); every token still reads itself. Returns the
+        hidden states, the ok flags ``[B, Lp + t]`` and the recorder (whose
+        ``full`` holds every layer's past + new keys/values).
         """
-        every = torch.cat([k_index, q_index])
-        mask = self._full_mask[q_index][:, every].unsqueeze(0)
-        mask = mask & torch.cat([key_ok, q_ok], 1)[:, None, :]
-        mask = mask | (every[None, :] == q_index[:, None]).unsqueeze(0)
-        rec = KVRecorder(past, self._cfg.depth)
+        allowed, itself = self._layout_mask(units, q_index, kind)
+        ok = torch.cat([key_ok, q_ok], 1)
+        mask = (allowed.unsqueeze(0) & ok[:, None, :]) | itself
+        rec = _Recorder(past, self._cfg.depth)
         hidden = self.model.backbone(tokens, mask.unsqueeze(1), q_index.expand(len(tokens), -1), cache=rec)
-        return hidden, rec.new
+        return hidden, ok, rec
 
     @staticmethod
-    def _rows(x: dict, rows: torch.Tensor, units: slice) -> dict:
+    def _rows(x: dict, rows: torch.Tensor | None, units: slice) -> dict:
+        """The fields of ``x`` at ``rows`` (all rows when ``None``) and ``units``."""
+
+        def take(t):
+            t = t[:, units]
+            return t if rows is None else t[rows]
+
         out = {}
         for k, v in x.items():
             if k == "lead" or v is None:
                 out[k] = v
             elif isinstance(v, dict):
-                out[k] = {c: t[rows][:, units] for c, t in v.items()}
+                out[k] = {c: take(t) for c, t in v.items()}
             else:
-                out[k] = v[rows][:, units]
+                out[k] = take(v)
         return out
 
     @staticmethod
     def _stack(entries: list[_Entry], depth: int):
+        if len(entries) == 1:
+            e = entries[0]
+            past = [(e.keys[i].unsqueeze(0), e.values[i].unsqueeze(0)) for i in range(depth)]
+            return past, e.key_ok.unsqueeze(0)
         past = [(torch.stack([e.keys[i] for e in entries]), torch.stack([e.values[i] for e in entries]))
                 for i in range(depth)]
-        return past, entries[0].index, torch.stack([e.key_ok for e in entries])
-
-    def _entries_from(self, past, k_index, key_ok, new, q_index, q_ok, keep: torch.Tensor, units: int):
-        """Per-row entries: the past plus the kept new tokens, in layout order."""
-        index = torch.cat([k_index, q_index[keep]])
-        order = index.argsort()
-        out = []
-        for j in range(key_ok.shape[0]):
-            keys, values = [], []
-            for layer, (k, v) in enumerate(new):
-                pk, pv = (past[layer][0][j], past[layer][1][j]) if past is not None else (k[j, :, :0], v[j, :, :0])
-                keys.append(torch.cat([pk, k[j][:, keep]], 1)[:, order])
-                values.append(torch.cat([pv, v[j][:, keep]], 1)[:, order])
-            ok = torch.cat([key_ok[j], q_ok[j, keep]])[order]
-            out.append(_Entry(keys=keys, values=values, index=index[order], key_ok=ok, units=units))
-        return out
+        return past, torch.stack([e.key_ok for e in entries])
 
     # -- inference ---------------------------------------------------------
     @torch.inference_mode()
@@ -229,9 +289,10 @@ class WorldAgenActor(VLAWrapperBase):
         model, cfg = self.model, self._cfg
         x = model.read(tensordict)
         b, units = x["state"].shape[:2]
-        visible = self._visible(x)
+        visible = self._visible(x).tolist()
+        shown = [[u for u in range(units) if visible[r][u]] for r in range(b)]
         is_first = x["is_first"][:, -1] if x["is_first"] is not None else torch.zeros(b, dtype=torch.bool)
-        hashes = [[self._unit_hash(x, r, u) for u in range(units) if visible[r, u]] for r in range(b)]
+        hashes = [self._unit_hashes(x, r, shown[r]) for r in range(b)]
         extras = {WORLD_ERROR_KEY: self._world_errors(x, hashes)} if self._world_step else {}
 
         # rows with a cache entry, grouped by cached length; the others take the full forward
@@ -242,28 +303,29 @@ class WorldAgenActor(VLAWrapperBase):
                 misses.append(r)
             elif len(hashes[r]) == 1:
                 groups.setdefault(0, []).append((r, None))  # nothing to read but the unit itself
-            elif (entry := self._entries.get(self._chain(hashes[r][:-1]))) is not None:
-                groups.setdefault(entry.index.numel(), []).append((r, entry))
+            elif (entry := self._entries.get(self._key(x, r, shown[r][:-1], hashes[r][:-1]))) is not None:
+                groups.setdefault(entry.units, []).append((r, entry))
             else:
                 misses.append(r)
 
-        chunk = torch.zeros(b, cfg.m, cfg.action_dim, dtype=x["action"].dtype)
-        fresh: dict[int, _Entry] = {}
-        done: list[tuple[torch.Tensor, list[_Entry]]] = []
+        parts: list[tuple[list[int], torch.Tensor, list]] = []
         for members in groups.values():
-            rows = torch.tensor([r for r, _ in members])
-            part, entries = self._cached_step(x, rows, [e for _, e in members])
-            chunk[rows] = part
-            done.append((rows, entries))
+            rows = [r for r, _ in members]
+            part, entries = self._cached_step(x, self._select(rows, b), [e for _, e in members])
+            parts.append((rows, part, entries))
             self.stats["cached"] += len(rows)
         if misses:
-            rows = torch.tensor(misses)
-            part, entries = self._uncached_step(x, rows, visible[rows])
-            chunk[rows] = part
-            done.append((rows, entries))
-            self.stats["uncached"] += len(rows)
-        for rows, entries in done:
-            fresh.update((r, e) for r, e in zip(rows.tolist(), entries) if e is not None)
+            part, entries = self._uncached_step(x, self._select(misses, b), [shown[r] for r in misses])
+            parts.append((misses, part, entries))
+            self.stats["uncached"] += len(misses)
+        if len(parts) == 1 and len(parts[0][0]) == b:
+            chunk = parts[0][1]  # one group in row order: no scatter
+        else:
+            chunk = torch.zeros(b, cfg.m, cfg.action_dim, dtype=x["action"].dtype)
+            for rows, part, _ in parts:
+                chunk[torch.tensor(rows)] = part
+        done = [(rows, entries) for rows, _, entries in parts]
+        fresh = {r: e for rows, entries in done for r, e in zip(rows, entries) if e is not None}
 
         if self._world_step:
             world = self._world_predictions(x, done, chunk, is_first)
@@ -275,39 +337,66 @@ class WorldAgenActor(VLAWrapperBase):
                 extras[(*WORLD_PRED_KEY, cam)] = value.reshape(*x["lead"], *value.shape[1:])
         for r, entry in fresh.items():
             if len(hashes[r]) > 1:
-                self._entries.pop(self._chain(hashes[r][:-1]), None)
+                self._entries.pop(self._key(x, r, shown[r][:-1], hashes[r][:-1]), None)
             if entry.units < cfg.units:  # the next unit still fits; a full context slides
-                self._entries[self._chain(hashes[r])] = entry
+                self._entries[self._key(x, r, shown[r], hashes[r])] = entry
         while len(self._entries) > self.max_entries:
             self._entries.pop(next(iter(self._entries)))
         return chunk.reshape(*x["lead"], *chunk.shape[1:]), extras
 
-    def _cached_step(self, x: dict, rows: torch.Tensor, entries: list):
+    def _key(self, x: dict, row: int, units: list[int], hashes: list[bytes]) -> bytes:
+        """The cache key of the history ``units`` of ``row``: every unit's content and the
+        actions its entry holds (all but the last unit's, which the next step embeds)."""
+        return self._chain(hashes, self._actions_bytes(x, row, units[:-1]))
+
+    @staticmethod
+    def _select(rows: list[int], b: int) -> torch.Tensor | None:
+        """An index tensor for ``rows``, or ``None`` when they are all ``b`` rows in order."""
+        return None if rows == list(range(b)) else torch.tensor(rows)
+
+    def _cached_step(self, x: dict, rows: torch.Tensor | None, entries: list):
         """One pass over the cache: the last unit's executed actions, then this unit's agent step."""
         model, lay, cfg = self.model, self.layout, self._cfg
-        n_rows = len(rows)
+        n_rows = len(entries)
         cur = self._rows(x, rows, slice(-1, None))
         agent = (Token.G, Token.S, Token.O, Token.AP)
         if entries[0] is None:
-            past, k_index, key_ok, unit = None, torch.zeros(0, dtype=torch.long), torch.zeros(n_rows, 0, dtype=torch.bool), 0
+            past, key_ok, unit = None, torch.zeros(n_rows, 0, dtype=torch.bool), 0
             tokens = model.embed(cur, parts=agent).reshape(n_rows, -1, cfg.width)
             q_index = self._unit_index(0, agent)
             q_ok = torch.ones(n_rows, len(q_index), dtype=torch.bool)
         else:
-            past, k_index, key_ok = self._stack(entries, cfg.depth)
+            past, key_ok = self._stack(entries, cfg.depth)
             unit = entries[0].units
             prev = self._rows(x, rows, slice(-2, -1))
             a_tokens = model.embed_action(prev["action"]).reshape(n_rows, lay.m, -1)
             tokens = torch.cat([a_tokens, model.embed(cur, parts=agent).reshape(n_rows, -1, cfg.width)], 1)
-            q_index = torch.cat([self._unit_index(unit - 1, (Token.A,)), self._unit_index(unit, agent)])
+            q_index = self._unit_index(unit - 1, (Token.A,))
+            q_index = self._memo.setdefault(("agent_q", unit), torch.cat([q_index, self._unit_index(unit, agent)]))
             a_ok = ~prev["action_is_pad"][:, 0] if prev["action_is_pad"] is not None else torch.ones(n_rows, lay.m, dtype=torch.bool)
             q_ok = torch.cat([a_ok, torch.ones(n_rows, len(q_index) - lay.m, dtype=torch.bool)], 1)
-        hidden, new = self._run_tokens(tokens, q_index, past, k_index, key_ok, q_ok)
+        hidden, ok, rec = self._run_tokens(tokens, q_index, past, key_ok, q_ok, unit, "agent")
         chunk = self._chunk(model.decode_actions(hidden[:, -lay.m :]))
-        keep = torch.arange(len(q_index) - lay.m)  # everything but the A_p queries
-        return chunk, self._entries_from(past, k_index, key_ok, new, q_index, q_ok, keep, unit + 1)
+        # the new entry: past + [A_{i-1}, G_i, S_i, O_i], i.e. the recorded keys without the A_p queries
+        end = ok.shape[1] - lay.m
+        entries = [
+            _Entry(keys=[k[j, :, :end] for k, _ in rec.full], values=[v[j, :, :end] for _, v in rec.full],
+                   key_ok=ok[j, :end], units=unit + 1)
+            for j in range(n_rows)
+        ]
+        return chunk, entries
 
-    def _uncached_step(self, x: dict, rows: torch.Tensor, visible: torch.Tensor):
+    def _entry_order(self, units: int, start: int) -> torch.Tensor:
+        """Where the tokens of an entry (units ``start .. units-1``) lie in a full agent-step forward."""
+        key = ("order", units, start)
+        if key not in self._memo:
+            run_size = self.layout.size - (self.layout.slice(Token.OP).stop - self.layout.slice(Token.OP).start)
+            index = self._cache_index(units - start)  # positions, unit u at u * layout.size
+            unit, offset = index // self.layout.size, index % self.layout.size  # A, G, S, O lie before O_p
+            self._memo[key] = (unit + start) * run_size + offset
+        return self._memo[key]
+
+    def _uncached_step(self, x: dict, rows: torch.Tensor | None, shown: list[list[int]]):
         """The full forward for rows without a cache entry; builds their entries when caching."""
         model, lay, cfg = self.model, self.layout, self._cfg
         sub = self._rows(x, rows, slice(None))
@@ -320,24 +409,16 @@ class WorldAgenActor(VLAWrapperBase):
         if not self.use_cache:
             return chunk, [None] * b
         # keep the G, S, A, O keys of the visible history and G, S, O of the current unit
-        built = model.token_index(units, world=False)  # full-layout index of every token run
-        positions = model.positions(sub)[:, built]
-        types = torch.tensor([int(t) for t in lay.types()] * units)[built]
-        unit_of = torch.arange(units).repeat_interleave(lay.size)[built]
-        cached = torch.isin(types, torch.tensor([int(t) for t in _CACHED]))
-        cached &= ~((unit_of == units - 1) & (types == int(Token.A)))
         key_ok = torch.ones(b, units, lay.size, dtype=torch.bool)
         if sub["action_is_pad"] is not None:
             key_ok[:, :, lay.slice(Token.A)] = ~sub["action_is_pad"]
-        key_ok = key_ok.reshape(b, -1)[:, built]
+        key_ok = key_ok.reshape(b, -1)[:, model.token_index(units, world=False)]
         entries = []
         for j in range(b):
-            idx = (cached & visible[j][unit_of]).nonzero().squeeze(-1)
+            idx = self._entry_order(units, shown[j][0])
             entries.append(
-                _Entry(
-                    keys=[k[j][:, idx] for k, _ in rec.new], values=[v[j][:, idx] for _, v in rec.new],
-                    index=positions[j, idx], key_ok=key_ok[j, idx], units=int(visible[j].sum()),
-                )
+                _Entry(keys=[k[j][:, idx] for k, _ in rec.new], values=[v[j][:, idx] for _, v in rec.new],
+                       key_ok=key_ok[j, idx], units=len(shown[j]))
             )
         return chunk, entries
 
@@ -353,7 +434,7 @@ class WorldAgenActor(VLAWrapperBase):
                 world.setdefault(cam, torch.zeros(b, *value.shape[1:], dtype=value.dtype))[rows] = value
 
         if not self.use_cache:
-            sub = self._rows(x, torch.arange(b), slice(None))
+            sub = self._rows(x, None, slice(None))
             sub["action"] = sub["action"].clone()
             sub["action"][:, -1] = actions
             pad = sub["action_is_pad"]
@@ -364,18 +445,17 @@ class WorldAgenActor(VLAWrapperBase):
             return world
         by_len: dict[int, list[tuple[int, _Entry]]] = {}
         for rows, entries in done:
-            for r, e in zip(rows.tolist(), entries):
-                by_len.setdefault(e.index.numel(), []).append((r, e))
-        for members in by_len.values():
+            for r, e in zip(rows, entries):
+                by_len.setdefault(e.units, []).append((r, e))
+        for units, members in by_len.items():
             rows = torch.tensor([r for r, _ in members])
-            past, k_index, key_ok = self._stack([e for _, e in members], cfg.depth)
-            unit = members[0][1].units - 1
+            past, key_ok = self._stack([e for _, e in members], cfg.depth)
             cur = self._rows(x, rows, slice(-1, None))
             cur["action"] = actions[rows].unsqueeze(1)
             tokens = model.embed(cur, parts=(Token.A, Token.OP)).reshape(len(rows), -1, cfg.width)
-            q_index = self._unit_index(unit, (Token.A, Token.OP))
+            q_index = self._unit_index(units - 1, (Token.A, Token.OP))
             q_ok = torch.cat([~a_pad[rows], torch.ones(len(rows), len(q_index) - lay.m, dtype=torch.bool)], 1)
-            hidden, _ = self._run_tokens(tokens, q_index, past, k_index, key_ok, q_ok)
+            hidden, _, _ = self._run_tokens(tokens, q_index, past, key_ok, q_ok, units, "world")
             op = hidden[:, lay.m :].reshape(len(rows), 1, -1, cfg.width)
             put(rows, {cam: v[:, 0] for cam, v in model.decode_observations(op).items()})
         return world
