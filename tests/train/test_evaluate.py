@@ -39,3 +39,26 @@ def test_eval_writes_figures_and_is_deterministic(trained, tmp_path):
         for task in result["tasks"]:
             task.pop("seconds")
     assert first == second, "same checkpoint and seed must give the same figures"
+
+
+def test_eval_can_re_plan_every_step_on_a_sliding_grid(trained):
+    from omegaconf import OmegaConf
+
+    from worldagen_rl.train.factory import load_trained, make_policy_env
+
+    cfg = OmegaConf.merge(trained, {"eval": {"temporal_ensemble": 0.01, "episodes": 1, "videos": 0}})
+    _, parts = load_trained(cfg)
+    env, policy = make_policy_env(cfg, parts, "robosuite/Lift", seed=3)
+    try:
+        assert env.transform[-1].anchor == "current" and not policy.actor.use_cache
+        assert policy.interval == 1 and policy.temporal_ensemble == 0.01
+        rollout = env.rollout(7, policy)
+    finally:
+        env.close()
+    # every step is the start of the unit the actor read
+    assert rollout["unit", "step_count"][0, :, -1, 0].tolist() == list(range(7))
+    first, second = run_eval(cfg, progress=False), run_eval(cfg, progress=False)
+    for result in (first, second):
+        for task in result["tasks"]:
+            task.pop("seconds")
+    assert first == second

@@ -4,8 +4,11 @@ The env (batched when ``eval.workers > 1``) is wrapped with the same
 transforms training used (state normalisation, instruction encoding) and
 with :class:`~worldagen_rl.transforms.UnitHistory`, which builds the unit
 TensorDict the model reads; the actor's chunks are executed step by step by
-:class:`~worldagen_rl.transforms.UnitChunkExecutor` (open loop by default,
-``eval.replan_interval`` otherwise). Reported: success rate with a 95%
+:class:`~worldagen_rl.transforms.UnitChunkExecutor`: open loop over each
+unit's chunk by default; with ``eval.replan_interval < m`` or
+``eval.temporal_ensemble`` it re-plans inside units on a sliding unit grid
+(``UnitHistory(anchor="current")``, for models trained with
+``data.random_start``). Reported: success rate with a 95%
 interval, the chain length of chained tasks, episode length, the world
 model's prediction error on the rollouts, a JSON file and a markdown table,
 mp4 videos of the first episodes and a PNG grid of predicted next frames
