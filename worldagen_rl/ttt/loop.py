@@ -24,7 +24,16 @@ Written to ``<out_dir>/ttt/``: ``ttt.json`` (per scene and overall;
 ``ttt_partial.json`` holds the finished scenes while the run goes on),
 ``ttt.md`` (the table), ``ttt_before_after.png`` (a chart per shift),
 ``frames_<scene>.png`` (real next frames beside the predictions before and
-after adaptation), and the resolved recipe.
+after adaptation), ``scenes/<scene>.json`` (one finished scene each), and
+the resolved recipe.
+
+Resuming: a scene's result file is written atomically (a temporary file
+renamed into place) after its adapter and frame grid, so it exists exactly
+when the scene is finished. A run that is killed and started again keeps
+every finished scene as it is and recomputes only the others, which then
+come out as in an uninterrupted run: each scene depends on its own seed
+alone. A result file written under other ``ttt`` settings (rank, lr,
+frames, ...) is refused with a message naming the file and the setting.
 
 The loop itself (:func:`run_scenes`) takes a :class:`TTTParts`: the model
 and the factories it needs. :func:`ttt_parts` builds them from a recipe and
@@ -36,6 +45,7 @@ a pretrained checkpoint through the toolkit's training factory
 from __future__ import annotations
 
 import json
+import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -60,6 +70,7 @@ __all__ = [
     "plot_before_after",
     "plot_frame_grid",
     "predict_frames",
+    "read_scene",
     "run_scenes",
     "run_ttt",
     "scene_name",
@@ -302,7 +313,7 @@ def write_report(results: list[dict], folder: Path, cfg=None) -> dict:
 
     folder.mkdir(parents=True, exist_ok=True)
     payload = {"scenes": results, "overall": summarize(results)}
-    (folder / "ttt.json").write_text(json.dumps(payload, indent=2))
+    _write_atomic(folder / "ttt.json", json.dumps(payload, indent=2))
     (folder / "ttt_partial.json").unlink(missing_ok=True)
 
     def rate(d):
@@ -342,7 +353,7 @@ def write_report(results: list[dict], folder: Path, cfg=None) -> dict:
         }
     )
     table = markdown_table(rows)
-    (folder / "ttt.md").write_text(table + "\n")
+    _write_atomic(folder / "ttt.md", table + "\n")
     if results:
         plot_before_after(results, folder / "ttt_before_after.png")
     if cfg is not None:
@@ -351,6 +362,65 @@ def write_report(results: list[dict], folder: Path, cfg=None) -> dict:
         save_recipe(cfg, folder / "recipe.json")
     print(table)
     return payload
+
+
+# ------------------------------------------------------------------- resuming
+#: ``ttt`` settings that do not change a scene's figures (the scene list may grow between runs)
+_NOT_IN_RESULT = ("scenes", "seeds", "grid_frames")
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` so that a kill at any moment leaves the old file or the new one."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _result_settings(settings: TTTSettings) -> dict:
+    from dataclasses import asdict
+
+    return {k: v for k, v in asdict(settings).items() if k not in _NOT_IN_RESULT}
+
+
+def read_scene(path: Path, settings: TTTSettings) -> dict | None:
+    """The finished scene stored at ``path`` (``None`` if it is not there).
+
+    Args:
+        path: ``<out>/scenes/<scene>.json``.
+        settings: this run's settings; the file must have been written under the same ones.
+
+    Raises:
+        CheckpointError: the file is not a scene result (truncated or altered); names the file.
+        RecipeError: the file was written with other ``ttt`` settings; names the file and the setting.
+
+    Examples:
+        >>> import tempfile
+        >>> read_scene(Path(tempfile.mkdtemp()) / "Lift-0-mass2-seed0.json", TTTSettings()) is None
+        True
+    """
+    from worldagen_rl.recipe import RecipeError
+    from worldagen_rl.train.checkpoint import CheckpointError
+
+    if not path.is_file():
+        return None
+    try:
+        saved = json.loads(path.read_text())
+        recorded, result = dict(saved["settings"]), dict(saved["result"])
+        missing = sorted({"scene", "task", "shift", "seed", "mode", "before", "after", "explore_s", "adapt_s"}
+                         - set(result))
+        if missing:
+            raise KeyError(", ".join(missing))
+    except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
+        raise CheckpointError(f"{path}: not a TTT scene result ({type(err).__name__}: {err}); "
+                              "delete it to run the scene again") from None
+    for key, value in _result_settings(settings).items():
+        if recorded.get(key) != value:
+            raise RecipeError(f"{path}: finished with ttt.{key}={recorded.get(key)!r}, this run asks "
+                              f"ttt.{key}={value!r}; use another out_dir or the same settings")
+    return result
 
 
 # ---------------------------------------------------------------------- loop
@@ -364,10 +434,13 @@ def _measure(parts: TTTParts, loss_module, heldout, task, scene, seed) -> dict:
 def run_scenes(parts: TTTParts, settings: TTTSettings, out: Path, *, progress: bool = True) -> list[dict]:
     """Measure, explore, adapt and measure again for every task x scene x seed.
 
+    A scene whose result file ``out/scenes/<scene>.json`` exists (a run that
+    was stopped and started again) is kept as it is, not run again.
+
     Args:
         parts: the model and factories (:class:`TTTParts`).
         settings: the ``ttt`` group (:class:`TTTSettings`).
-        out: the folder for adapters and frame grids.
+        out: the folder for adapters, frame grids and scene results.
 
     Returns:
         one :meth:`SceneResult.to_dict` per scene.
@@ -393,6 +466,13 @@ def run_scenes(parts: TTTParts, settings: TTTSettings, out: Path, *, progress: b
                 scene = make_shift(dict(spec), seed=seed)
                 shift = scene.values if scene is not None else {}
                 name = scene_name(task, index, shift, seed)
+                scene_file = out / "scenes" / f"{name}.json"
+                kept = read_scene(scene_file, settings)
+                if kept is not None:
+                    results.append(kept)
+                    if progress:
+                        print(f"[ttt] {name}: finished by an earlier run, kept ({scene_file})", flush=True)
+                    continue
                 t_scene = time.perf_counter()
                 heldout = parts.heldout(task, scene, seed)
                 base_loss = parts.make_loss(model)
@@ -439,8 +519,11 @@ def run_scenes(parts: TTTParts, settings: TTTSettings, out: Path, *, progress: b
                         snapshot.restore()
                 result = SceneResult(name, task, shift, seed, settings.mode, before, after, report, adapter_file)
                 results.append(result.to_dict())
-                # a long run that is stopped keeps every finished scene
-                (out / "ttt_partial.json").write_text(json.dumps({"scenes": results}, indent=2))
+                # the scene's commit point: from here on a stopped run keeps it (written last, atomically)
+                scene_file.parent.mkdir(parents=True, exist_ok=True)
+                _write_atomic(scene_file, json.dumps({"settings": _result_settings(settings),
+                                                      "result": results[-1]}, indent=2))
+                _write_atomic(out / "ttt_partial.json", json.dumps({"scenes": results}, indent=2))
                 if progress:
                     print(
                         f"[ttt] {name}: loss_obs {before['world_model_loss']} -> {after['world_model_loss']}, "

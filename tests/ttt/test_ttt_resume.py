@@ -1,0 +1,128 @@
+"""SIGKILL of a TTT run at several points, then the same run again: finished scenes are kept, the rest resumes.
+
+The killed process (``_ttt_kill.py``) runs the toy TTT loop and kills itself
+inside the window named by the kill point. The rerun must keep every scene
+that was finished (its result file byte for byte, and it is not measured
+again), recompute the others, and end with the uninterrupted run's figures.
+"""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+import _toy_ttt
+from worldagen_rl.recipe import RecipeError
+from worldagen_rl.train.checkpoint import CheckpointError
+from worldagen_rl.ttt.loop import read_scene, run_scenes, write_report
+
+HERE = Path(__file__).parent
+ROOT = HERE.parents[1]
+TIMES = ("explore_s", "adapt_s")
+
+#: kill point -> (scene count K, scenes finished after the kill)
+KILL_POINTS = {
+    "mid_adapt-1": ("mid_adapt", 1, 0),
+    "after_adapter-2": ("after_adapter", 2, 1),
+    "mid_result-2": ("mid_result", 2, 1),
+    "after_scene-2": ("after_scene", 2, 2),
+    "mid_report": ("mid_report", 0, 3),
+}
+
+
+def _figures(scene: dict) -> dict:
+    """A scene's result without its wall times and folder (everything else must repeat exactly)."""
+    out = {k: v for k, v in scene.items() if k not in TIMES}
+    out["adapter_file"] = Path(scene["adapter_file"]).name  # the run folders differ
+    out["adaptation"] = {k: v for k, v in scene["adaptation"].items() if k not in TIMES}
+    return out
+
+
+def _close(got, want) -> bool:
+    """Equal, floats to 1e-5 relative: the same scene in two processes can differ in the last bits
+    (CPU kernels pick their vector paths by memory alignment)."""
+    if isinstance(want, dict):
+        return isinstance(got, dict) and set(got) == set(want) and all(_close(got[k], want[k]) for k in want)
+    if isinstance(want, list):
+        return isinstance(got, list) and len(got) == len(want) and all(map(_close, got, want))
+    if isinstance(want, float):
+        return got == pytest.approx(want, rel=1e-5, abs=1e-9)
+    return got == want
+
+
+def _run(out: Path):
+    torch.set_num_threads(1)
+    parts = _toy_ttt.make_parts()
+    results = run_scenes(parts, _toy_ttt.settings(), out, progress=False)
+    return parts, write_report(results, out)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    _, payload = _run(tmp_path_factory.mktemp("ttt_reference"))
+    return [_figures(s) for s in payload["scenes"]]
+
+
+#: the fast suite kills at three points; the slow one at all five
+FAST = ("mid_adapt-1", "mid_result-2", "mid_report")
+
+
+@pytest.mark.parametrize("name", [n if n in FAST else pytest.param(n, marks=pytest.mark.slow) for n in KILL_POINTS])
+@pytest.mark.timeout(600)
+def test_sigkill_then_rerun_keeps_finished_scenes(name, reference, tmp_path):
+    point, k, finished = KILL_POINTS[name]
+    out = tmp_path / "ttt"
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, str(HERE / "_ttt_kill.py"), point, str(k), str(out)], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr[-3000:]
+
+    scenes = sorted((out / "scenes").glob("*.json")) if (out / "scenes").is_dir() else []
+    assert len(scenes) == finished
+    kept = {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in scenes}
+    for p in scenes:  # what survived is complete and is the uninterrupted run's
+        assert any(_close(_figures(json.loads(p.read_bytes())["result"]), want) for want in reference), p.name
+    if finished:
+        partial = json.loads((out / "ttt_partial.json").read_text())  # never torn; written after the scene file
+        assert len(partial["scenes"]) in (finished - 1, finished)
+
+    parts, payload = _run(out)
+    assert _close([_figures(s) for s in payload["scenes"]], reference)
+    assert len(parts.evaluate.calls) == 2 * (3 - finished), "a finished scene is not measured again"
+    for file, (data, mtime) in kept.items():
+        assert (out / "scenes" / file).read_bytes() == data and (out / "scenes" / file).stat().st_mtime_ns == mtime
+    assert json.loads((out / "ttt.json").read_text()) == json.loads(json.dumps(payload))
+    assert not (out / "ttt_partial.json").exists()
+    assert [p.name for p in out.rglob(".*.tmp")] == []
+    for scene in payload["scenes"]:
+        assert Path(scene["adapter_file"]).is_file() and (out / f"frames_{scene['scene']}.png").is_file()
+
+
+def test_a_finished_run_run_again_recomputes_nothing(tmp_path):
+    _run(tmp_path)
+    before = (tmp_path / "ttt.json").read_text()
+    parts, payload = _run(tmp_path)
+    assert parts.evaluate.calls == []
+    assert [_figures(s) for s in payload["scenes"]] == [_figures(s) for s in json.loads(before)["scenes"]]
+
+
+def test_damaged_or_foreign_scene_results_are_refused_by_name(tmp_path):
+    parts = _toy_ttt.make_parts()
+    settings = _toy_ttt.settings(scenes=[{"mass": 2.0}])
+    (result,) = run_scenes(parts, settings, tmp_path, progress=False)
+    file = tmp_path / "scenes" / f"{result['scene']}.json"
+    assert read_scene(file, settings) == result
+
+    with pytest.raises(RecipeError, match=rf"{file.name}: finished with ttt.lr=0.005, this run asks ttt.lr=0.001"):
+        run_scenes(parts, _toy_ttt.settings(scenes=[{"mass": 2.0}], lr=1e-3), tmp_path, progress=False)
+    data = file.read_bytes()
+    file.write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match=rf"{file.name}: not a TTT scene result"):
+        run_scenes(parts, settings, tmp_path, progress=False)
+    assert file.read_bytes() == data[: len(data) // 2], "nothing is overwritten"
+    assert len(parts.evaluate.calls) == 2
