@@ -15,6 +15,7 @@ cache can keep, drop and regroup the keys/values of single tokens.
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 __all__ = ["Backbone", "KVRecorder", "attention_inputs"]
@@ -185,6 +186,8 @@ class Backbone(nn.Module):
         Returns:
             ``[B, Lq, width]`` after the final norm.
         """
+        if self._lean and not torch.is_grad_enabled():
+            return self._qwen3_no_grad(hidden, mask, positions, cache)
         mask = attention_inputs(mask, self.attn_implementation, hidden.dtype)
         if self.kind == "qwen3":
             pos_emb = self.model.rotary_emb(hidden, positions)
@@ -200,3 +203,49 @@ class Backbone(nn.Module):
             if isinstance(hidden, tuple):
                 hidden = hidden[0]
         return self.model.ln_f(hidden)
+
+    @property
+    def _lean(self) -> bool:
+        # the Qwen3 blocks' own forward costs ~0.1 ms of Python per layer and call (norms
+        # as 8 ops, kernel-hub and deprecation wrappers, the attention dispatch), which
+        # dominates a one-unit acting step; the same modules' math, op for op, skips it
+        if self.kind != "qwen3" or self.attn_implementation != "sdpa":
+            return False
+        attn = self.model.layers[0].self_attn
+        return attn.num_key_value_groups == 1 and attn.sliding_window is None
+
+    def _qwen3_no_grad(self, hidden, mask, positions, cache):
+        """The Qwen3 blocks under SDPA without their wrappers (inference: no gradients to record).
+
+        Calls the blocks' submodules (so LoRA-wrapped projections still apply)
+        with the operations of ``Qwen3DecoderLayer.forward``; the outputs are
+        the same (tests/models/test_backbone.py).
+        """
+        cos, sin = self.model.rotary_emb(hidden, positions)
+        cos, sin = cos.unsqueeze(1), sin.unsqueeze(1)
+        b, length, _ = hidden.shape
+
+        def norm(module, x):
+            return F.rms_norm(x, module.weight.shape, module.weight, module.variance_epsilon)
+
+        def rotate(x):
+            half = x.shape[-1] // 2
+            return x * cos + torch.cat((-x[..., half:], x[..., :half]), -1) * sin
+
+        for i, block in enumerate(self.model.layers):
+            attn, mlp = block.self_attn, block.mlp
+            x = norm(block.input_layernorm, hidden)
+            q = norm(attn.q_norm, attn.q_proj(x).view(b, length, -1, attn.head_dim)).transpose(1, 2)
+            k = norm(attn.k_norm, attn.k_proj(x).view(b, length, -1, attn.head_dim)).transpose(1, 2)
+            v = attn.v_proj(x).view(b, length, -1, attn.head_dim).transpose(1, 2)
+            q, k = rotate(q), rotate(k)
+            if cache is not None:
+                k, v = cache.update(k, v, i)
+            out = F.scaled_dot_product_attention(
+                q, k, v, attn_mask=mask, scale=attn.scaling,
+                dropout_p=attn.attention_dropout if attn.training else 0.0,
+            )
+            hidden = hidden + attn.o_proj(out.transpose(1, 2).reshape(b, length, -1))
+            x = norm(block.post_attention_layernorm, hidden)
+            hidden = hidden + mlp.down_proj(mlp.act_fn(mlp.gate_proj(x)) * mlp.up_proj(x))
+        return norm(self.model.norm, hidden)
