@@ -90,13 +90,13 @@ def count_flops(fn) -> int:
     return int(counter.get_total_flops())
 
 
-def training_step(config, batch: int):
+def training_step(config, batch: int, device: str = "cpu"):
     """A callable running one training step of a fresh ``config`` model on random windows."""
     torch.manual_seed(0)
-    model = WorldAgen(config).train()
+    model = WorldAgen(config).to(device).train()
     loss = WorldAgenLoss(model)
     optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
-    return _step_fn(model, loss, optimizer, model.dummy_input(batch=batch))
+    return _step_fn(model, loss, optimizer, model.dummy_input(batch=batch).to(device))
 
 
 def agent_steps(config, envs: int = 1) -> dict:
