@@ -152,6 +152,27 @@ def test_a_changed_older_action_is_a_cache_miss(model):
     assert cached.stats == {"cached": 2, "uncached": 1}
 
 
+def test_a_padded_slot_inside_the_history_is_served_exactly():
+    # a history [u0, u1, pad, u2]: u0 and u1 are cached, but the actions to fill are not next to u2
+    torch.manual_seed(0)
+    model = WorldAgen(small_config(units=4)).eval()
+    cached, uncached = model.actor(cache=True), model.actor(cache=False)
+    eps = _Episodes(model, rows=1, seed=5)
+    for step in range(3):
+        eps.new_unit(0)
+        td = eps.view()
+        if step == 2:  # slots [pad, u0, u1, u2] -> [u0, u1, pad, u2]
+            unit = td["unit"].clone()
+            unit[:, 0:2] = td["unit"][:, 1:3]
+            unit[:, 2] = td["unit"][:, 0]
+            td["unit"] = unit
+        a = cached(td.clone())["vla_action", "chunk"]
+        b = uncached(td.clone())["vla_action", "chunk"]
+        assert torch.allclose(a, b, atol=1e-5)
+        eps.executed(0, b[0])
+    assert cached.stats == {"cached": 2, "uncached": 1}
+
+
 def test_world_step_matches_the_full_forward_with_predicted_actions(model):
     eps = _Episodes(model, rows=2, seed=3)
     actors = [model.actor(world_step=True, cache=True), model.actor(world_step=True, cache=False)]

@@ -178,10 +178,9 @@ class WorldAgenActor(VLAWrapperBase):
         """The executed actions (and their pad flags) of ``units`` of ``row``, as bytes."""
         if not units:
             return b""
-        sel = slice(units[0], units[-1] + 1)  # the visible units are contiguous
-        out = x["action"][row, sel].cpu().numpy().tobytes()
+        out = x["action"][row, units].cpu().numpy().tobytes()
         if x["action_is_pad"] is not None:
-            out += x["action_is_pad"][row, sel].cpu().numpy().tobytes()
+            out += x["action_is_pad"][row, units].cpu().numpy().tobytes()
         return out
 
     # -- helpers -----------------------------------------------------------
@@ -303,6 +302,8 @@ class WorldAgenActor(VLAWrapperBase):
                 misses.append(r)
             elif len(hashes[r]) == 1:
                 groups.setdefault(0, []).append((r, None))  # nothing to read but the unit itself
+            elif shown[r][-2] != units - 2:
+                misses.append(r)  # a padded slot before the current unit: the last actions are not beside it
             elif (entry := self._entries.get(self._key(x, r, shown[r][:-1], hashes[r][:-1]))) is not None:
                 groups.setdefault(entry.units, []).append((r, entry))
             else:
@@ -386,14 +387,14 @@ class WorldAgenActor(VLAWrapperBase):
         ]
         return chunk, entries
 
-    def _entry_order(self, units: int, start: int) -> torch.Tensor:
-        """Where the tokens of an entry (units ``start .. units-1``) lie in a full agent-step forward."""
-        key = ("order", units, start)
+    def _entry_order(self, shown: tuple[int, ...]) -> torch.Tensor:
+        """Where the tokens of an entry over the units ``shown`` lie in a full agent-step forward."""
+        key = ("order", shown)
         if key not in self._memo:
             run_size = self.layout.size - (self.layout.slice(Token.OP).stop - self.layout.slice(Token.OP).start)
-            index = self._cache_index(units - start)  # positions, unit u at u * layout.size
-            unit, offset = index // self.layout.size, index % self.layout.size  # A, G, S, O lie before O_p
-            self._memo[key] = (unit + start) * run_size + offset
+            index = self._cache_index(len(shown))  # the k-th shown unit holds position k
+            rank, offset = index // self.layout.size, index % self.layout.size  # A, G, S, O lie before O_p
+            self._memo[key] = torch.tensor(shown)[rank] * run_size + offset
         return self._memo[key]
 
     def _uncached_step(self, x: dict, rows: torch.Tensor | None, shown: list[list[int]]):
@@ -415,7 +416,7 @@ class WorldAgenActor(VLAWrapperBase):
         key_ok = key_ok.reshape(b, -1)[:, model.token_index(units, world=False)]
         entries = []
         for j in range(b):
-            idx = self._entry_order(units, shown[j][0])
+            idx = self._entry_order(tuple(shown[j]))
             entries.append(
                 _Entry(keys=[k[j][:, idx] for k, _ in rec.new], values=[v[j][:, idx] for _, v in rec.new],
                        key_ok=key_ok[j, idx], units=len(shown[j]))
