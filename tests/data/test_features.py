@@ -8,7 +8,14 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs import Compose
 
-from worldagen_rl.data.features import FEATURES_DIR, FeatureCache, UnitFeatures, cache_features, encoder_fingerprint
+from worldagen_rl.data.features import (
+    FEATURES_DIR,
+    STORE_INDEX_KEY,
+    FeatureCache,
+    UnitFeatures,
+    cache_features,
+    encoder_fingerprint,
+)
 from worldagen_rl.data.store import StoreError, TrajectoryStore
 from worldagen_rl.models import LearnedTextEncoder, WorldAgen, tiny
 from worldagen_rl.objectives import WorldAgenLoss
@@ -108,6 +115,34 @@ def test_units_carry_the_tokens_of_their_own_frames(store):
         got = out["unit", "features", cam]
         assert got.shape == (3, 3, 1, (SIZE // 8) ** 2, 32) and frames.shape[:3] == got.shape[:3]
         assert torch.allclose(got, want, atol=1e-5)
+
+
+def test_windows_of_several_stores_read_their_own_cache(store, tmp_path):
+    other = TrajectoryStore.create(tmp_path / "more", env="toy/Push", cameras=list(CAMERAS), image_size=SIZE)
+    for seed in (10, 11):
+        other.add_episode(_episode(22, seed), seed=seed)  # episodes 0 and 1 again, other frames
+    other.close()
+    model = _model()
+    caches = []
+    for path in (store, other.path):
+        cache_features(path, model)
+        caches.append(FeatureCache.open(path, model))
+    windows = []
+    for i, path in enumerate((store, other.path)):
+        w = TrajectoryStore.open(path).window_buffer(20, batch_size=2, generator=torch.Generator().manual_seed(i)).sample()
+        w.set(STORE_INDEX_KEY, torch.full(w.shape, i, dtype=torch.int64))
+        windows.append(w.exclude("index"))
+    windows = torch.cat(windows, 0)
+    units = UnitFeatures(TrajectoryUnits(1, 5, 3), caches, drop_pixels=False)
+    out = units(windows)
+    want = model.image_features({c: out["unit", "observation", c] for c in CAMERAS})
+    for cam in CAMERAS:
+        assert torch.allclose(out["unit", "features", cam], want[cam], atol=1e-5)
+    with pytest.raises(KeyError, match=STORE_INDEX_KEY):
+        units(windows.exclude(STORE_INDEX_KEY))
+    cache_features(other.path, _model(seed=1))
+    with pytest.raises(ValueError, match="different encoders"):
+        UnitFeatures(TrajectoryUnits(1, 5, 3), [caches[0], FeatureCache.open(other.path, _model(seed=1))])
 
 
 def test_the_cache_is_incremental_and_drops_what_a_killed_writer_left(store):

@@ -58,10 +58,12 @@ from worldagen_rl.data.store import (
 )
 from worldagen_rl.keys import CAMERA_KEYS, EPISODE_KEY, STATE_KEY, STEP_COUNT_KEY, UNIT
 
-__all__ = ["FEATURES_DIR", "FeatureCache", "UnitFeatures", "cache_features", "encoder_fingerprint"]
+__all__ = ["FEATURES_DIR", "STORE_INDEX_KEY", "FeatureCache", "UnitFeatures", "cache_features", "encoder_fingerprint"]
 
 #: folder of a store that holds its feature caches
 FEATURES_DIR = "features"
+#: per-step int64 naming which of :class:`UnitFeatures`' caches a window comes from
+STORE_INDEX_KEY = "store_index"
 FORMAT = "worldagen_rl.feature_cache"
 VERSION = 1
 _META = "features.json"
@@ -448,12 +450,17 @@ class UnitFeatures(Transform):
     through it as one more column of the state, so the features are gathered
     with the same indices, and the column is removed again.
 
+    Windows from several stores (concatenated, as a recipe with several
+    tasks samples them) each read their own store's cache: pass one cache
+    per store and tag each window's steps with the store's position in that
+    list under :data:`STORE_INDEX_KEY` (int64 ``[B, L]``).
+
     Args:
         units: the pipeline's :class:`~worldagen_rl.transforms.units.TrajectoryUnits`.
-        cache: the :class:`FeatureCache` to read.
+        cache: the :class:`FeatureCache` to read, or one per store.
 
     Keyword Args:
-        cameras: cameras to read. Defaults to every camera of ``cache``.
+        cameras: cameras to read. Defaults to every camera of the (first) cache.
         drop_pixels: remove ``("unit", "observation", <camera>)``. Defaults to ``True``.
 
     Examples:
@@ -476,15 +483,21 @@ class UnitFeatures(Transform):
         (torch.Size([1, 2, 1, 4, 16]), False)
     """
 
-    def __init__(self, units: Transform, cache: FeatureCache, *, cameras: Sequence[str] | None = None,
-                 drop_pixels: bool = True):
+    def __init__(self, units: Transform, cache: FeatureCache | Sequence[FeatureCache], *,
+                 cameras: Sequence[str] | None = None, drop_pixels: bool = True):
         super().__init__(in_keys=[], out_keys=[UNIT])
         self.units = units
-        self.cache = cache
-        self.cameras = list(cache.cameras if cameras is None else cameras)
-        unknown = [c for c in self.cameras if c not in cache.cameras]
-        if unknown:
-            raise ValueError(f"UnitFeatures: cameras {unknown} are not in {cache.path} (cached: {cache.cameras})")
+        self.caches = [cache] if isinstance(cache, FeatureCache) else list(cache)
+        if not self.caches:
+            raise ValueError("UnitFeatures: no feature cache given")
+        prints = {c._meta["fingerprint"] for c in self.caches}
+        if len(prints) > 1:
+            raise ValueError(f"UnitFeatures: the caches hold features of different encoders {sorted(prints)}")
+        self.cameras = list(self.caches[0].cameras if cameras is None else cameras)
+        for c in self.caches:
+            unknown = [cam for cam in self.cameras if cam not in c.cameras]
+            if unknown:
+                raise ValueError(f"UnitFeatures: cameras {unknown} are not in {c.path} (cached: {c.cameras})")
         self.drop_pixels = bool(drop_pixels)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -512,9 +525,19 @@ class UnitFeatures(Transform):
         out.set((UNIT, *_tuple(STATE_KEY)), unit_state[..., :-1].contiguous())
         rows = torch.arange(B, device=state.device).view(B, *([1] * (unit_state.ndim - 2)))
         flat = (rows * L + unit_state[..., -1].round().long()).cpu()  # [B, N, n] positions in the window
+        source = torch.zeros(B, dtype=torch.long)
+        if len(self.caches) > 1:
+            if STORE_INDEX_KEY not in tensordict.keys():
+                raise KeyError(f"UnitFeatures: {len(self.caches)} caches, but the windows lack {STORE_INDEX_KEY!r}")
+            source = tensordict.get(STORE_INDEX_KEY).reshape(B, L)[:, 0].long().cpu()
+            if source.min() < 0 or source.max() >= len(self.caches):
+                raise IndexError(f"UnitFeatures: {STORE_INDEX_KEY!r} {source.unique().tolist()} but {len(self.caches)} caches")
         for cam in self.cameras:
-            tokens = self.cache.frames(cam, episode[flat], step[flat]).to(state.device, torch.float32)
-            out.set((UNIT, "features", cam), tokens)
+            tokens = torch.empty(*flat.shape, *self.caches[0].tokens)
+            for s in source.unique().tolist():
+                mine = source == s
+                tokens[mine] = self.caches[s].frames(cam, episode[flat[mine]], step[flat[mine]]).float()
+            out.set((UNIT, "features", cam), tokens.to(state.device))
             if self.drop_pixels:
                 key = (UNIT, *_tuple(CAMERA_KEYS[cam]))
                 if key in out.keys(True):
@@ -528,7 +551,8 @@ class UnitFeatures(Transform):
         return tensordict
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}(units={self.units!r}, cache={self.cache.path.name}, cameras={self.cameras})"
+        names = [c.path.name for c in self.caches]
+        return f"{type(self).__name__}(units={self.units!r}, caches={names}, cameras={self.cameras})"
 
 
 def _tuple(key) -> tuple:
