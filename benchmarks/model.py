@@ -19,7 +19,8 @@ Run as ``python benchmarks/model.py [--quick]``. Prints a table and writes
   frozen encoder's precomputed tokens instead of pixels; the speed-up.
 * Agent step: one env (batch 1), history k = 1, 3, 6 (a context of k + 1
   units), the cached step (history already in the cache) and the uncached
-  full forward, median milliseconds; world step off (the acting default).
+  full forward, calls interleaved, median milliseconds; world step off (the
+  acting default).
 
 Timings on a shared 2-core machine are noisy: medians, with every ratio
 measured in the same run, and beside each wall-clock figure the process's
@@ -220,17 +221,20 @@ def agent_step_figures(name: str, ks=(1, 3, 6), repeats: int = 10, **overrides) 
         def run_uncached():
             uncached(td.clone())
 
-        times, cpu = {}, {}
-        for label, fn in (("cached", run_cached), ("uncached", run_uncached)):
+        fns = (("cached", run_cached), ("uncached", run_uncached))
+        samples = {label: [] for label, _ in fns}
+        cpu_samples = {label: [] for label, _ in fns}
+        for _, fn in fns:
             fn()
-            samples, cpu_samples = [], []
-            for _ in range(repeats):
+        # interleaved, so that a change of load on a shared machine hits both alike
+        for _ in range(repeats):
+            for label, fn in fns:
                 t0, c0 = time.perf_counter(), time.process_time()
                 fn()
-                samples.append(time.perf_counter() - t0)
-                cpu_samples.append(time.process_time() - c0)
-            times[label] = statistics.median(samples) * 1e3
-            cpu[label] = statistics.median(cpu_samples) * 1e3
+                samples[label].append(time.perf_counter() - t0)
+                cpu_samples[label].append(time.process_time() - c0)
+        times = {label: statistics.median(v) * 1e3 for label, v in samples.items()}
+        cpu = {label: statistics.median(v) * 1e3 for label, v in cpu_samples.items()}
         cached._entries = dict(saved)
         before = dict(cached.stats)
         a = cached(td.clone())["vla_action", "chunk"]
@@ -280,7 +284,7 @@ def run(quick: bool = False) -> dict:
         results["train"].append(row)
         print("train", json.dumps(row), flush=True)
     torch.set_num_threads(1)
-    results["agent_step"] += agent_step_figures("tiny", repeats=5 if quick else 20)
+    results["agent_step"] += agent_step_figures("tiny", repeats=5 if quick else 200)
     if not quick:
         torch.set_num_threads(1)  # one thread: on a shared machine a second one mostly waits
         row = train_figures("paper", batch=1, steps=1, warmup=1, freeze_encoder=True)
