@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 
 import torch
-from torchrl.envs import SerialEnv
+from torchrl.envs import ParallelEnv, SerialEnv
 
 sys.path.insert(0, str(Path(__file__).parents[1] / "data"))
 import _toy_env  # noqa: E402  (by name: ParallelEnv workers unpickle its classes)
@@ -60,8 +60,21 @@ class Evaluation:
                 "chain_length": 0.0}
 
 
-def make_parts(**env_kwargs) -> TTTParts:
-    """The model (seeded), its held-out windows and the factories; ``env_kwargs`` go to the exploration envs."""
+#: a fault of the toy env, by name: its keyword arguments for an env seeded ``seed``
+FAULTS = {
+    "nan_state": lambda seed: {"nan_seeds": [seed], "nan_step": 3},
+    "mujoco_warning": lambda seed: {"warn_seeds": [seed], "nan_step": 3},
+    "crash": lambda seed: {"crash_seeds": [seed]},
+}
+
+
+def make_parts(fault: str | None = None, parallel: bool = False) -> TTTParts:
+    """The model (seeded), its held-out windows and the factories.
+
+    Args:
+        fault: a :data:`FAULTS` name for the last exploration env of every scene (the others are sound).
+        parallel: explore in a ``ParallelEnv`` (else a ``SerialEnv``).
+    """
     torch.manual_seed(0)
     model = WorldAgen(tiny(image_size=SIZE, instruction_dim=encoder().dim, **SMALL)).eval()
     env = make_env(seed=123)
@@ -72,8 +85,11 @@ def make_parts(**env_kwargs) -> TTTParts:
     def explore_env(task, scene, seed, count):
         # the toy env has no physics to shift: the scene moves its exploration seeds, so that scenes differ
         first = 1000 * seed + round(100 * sum(scene.values.values()))
-        factories = [functools.partial(make_env, seed=first + k, **env_kwargs) for k in range(count)]
-        return SerialEnv(count, factories), None
+        factories = [functools.partial(make_env, seed=first + k) for k in range(count)]
+        if fault is not None:
+            last = first + count - 1
+            factories[-1] = functools.partial(make_env, seed=last, **FAULTS[fault](last))
+        return (ParallelEnv if parallel else SerialEnv)(count, factories), None
 
     return TTTParts(model=model, make_loss=WorldAgenLoss, windows=windows, explore_env=explore_env,
                     heldout=lambda task, scene, seed: heldout, evaluate=Evaluation(model, heldout),

@@ -16,6 +16,12 @@ task is first solved, at ``max_steps``, or when the state stops being finite
 workers go on, nothing of it reaches the store). Only successful episodes are
 kept unless ``keep_failed``.
 
+The same test of unstable physics guards the envs that act through a
+TorchRL collector (evaluation, TTT exploration): :class:`UnstablePhysics`
+ends such an episode with ``terminated`` and flags it under
+:data:`PHYSICS_UNSTABLE_KEY`, with its non-finite values zeroed so that
+nothing non-finite travels on to the transforms and the model.
+
 Every attempt is recorded in the store as it ends, so a run that is killed
 and started again skips the seeds already tried and continues until the
 store holds ``num_episodes`` episodes; an episode in flight at the kill is
@@ -42,7 +48,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
-from torchrl.envs import EnvBase, ParallelEnv, SerialEnv, TransformedEnv
+from torchrl.envs import Compose, EnvBase, ParallelEnv, SerialEnv, TransformedEnv
 from torchrl.envs.transforms import Transform
 from torchrl.envs.utils import step_mdp
 
@@ -51,7 +57,19 @@ from worldagen_rl.data.store import OUTCOME_KEYS, StoreError, TrajectoryStore
 from worldagen_rl.envs.experts import EXPERT_ACTION_KEY
 from worldagen_rl.keys import ACTION_KEY, CAMERA_KEYS, STATE_KEY, SUCCESS_KEY
 
-__all__ = ["CollectReport", "EXPERT_ACTION_KEY", "EpisodeSeeds", "SEED_KEY", "UNSTABLE_KEY", "collect_demos"]
+__all__ = [
+    "CollectReport",
+    "EXPERT_ACTION_KEY",
+    "EpisodeSeeds",
+    "PHYSICS_UNSTABLE_KEY",
+    "SEED_KEY",
+    "UNSTABLE_KEY",
+    "UnstablePhysics",
+    "close_env",
+    "collect_demos",
+    "guard_physics",
+    "worker_died",
+]
 
 #: the seed of the worker's current episode, written at reset and after every step.
 SEED_KEY = ("collect", "seed")
@@ -62,6 +80,25 @@ UNSTABLE_KEY = ("collect", "unstable")
 _BAD_STATE_WARNINGS = (4, 5, 6)
 # a state entry beyond this is treated like a NaN: the simulation has blown up.
 _EXPLODED = 1e6
+#: True on the step at which :class:`UnstablePhysics` ended the episode (bool ``[1]``).
+PHYSICS_UNSTABLE_KEY = ("physics", "unstable")
+
+
+def bad_state_warnings(env: EnvBase | None) -> int:
+    """MuJoCo's bad qpos / qvel / qacc warning count of an env's simulator (0 without one).
+
+    Reads robosuite's ``env.sim_env.sim.data`` or a gymnasium MuJoCo env's
+    ``env.sim_env.unwrapped.data``.
+    """
+    sim_env = getattr(env, "sim_env", None)
+    data = getattr(getattr(sim_env, "sim", None), "data", None)  # robosuite
+    if data is None:
+        data = getattr(getattr(sim_env, "unwrapped", sim_env), "data", None)  # gymnasium MujocoEnv
+    data = getattr(data, "_data", data)  # robosuite wraps mujoco.MjData
+    warning = getattr(data, "warning", None)
+    if warning is None:
+        return 0
+    return sum(int(warning[i].number) for i in _BAD_STATE_WARNINGS)
 
 
 # --------------------------------------------------------------------------
@@ -143,15 +180,7 @@ class EpisodeSeeds(Transform):
 
     def _mujoco_warnings(self) -> int:
         """MuJoCo's bad-state warning count of the base env's simulator (0 without one)."""
-        sim_env = getattr(self._base_env(), "sim_env", None)
-        data = getattr(getattr(sim_env, "sim", None), "data", None)  # robosuite
-        if data is None:
-            data = getattr(getattr(sim_env, "unwrapped", sim_env), "data", None)  # gymnasium MujocoEnv
-        data = getattr(data, "_data", data)  # robosuite wraps mujoco.MjData
-        warning = getattr(data, "warning", None)
-        if warning is None:
-            return 0
-        return sum(int(warning[i].number) for i in _BAD_STATE_WARNINGS)
+        return bad_state_warnings(self._base_env())
 
     def _write(self, out: TensorDictBase) -> TensorDictBase:
         out.set(SEED_KEY, torch.tensor([self.seed], dtype=torch.int64))
@@ -186,6 +215,165 @@ class EpisodeSeeds(Transform):
             self._action_shape = tuple(action_spec.shape)
             observation_spec[EXPERT_ACTION_KEY] = action_spec.clone()
         return observation_spec
+
+
+class UnstablePhysics(Transform):
+    """Ends an episode whose physics went unstable, and keeps its numbers out of everything downstream.
+
+    After every step, a sub-env is unstable when any floating entry of its
+    next step is non-finite, its state exceeds ``1e6`` in magnitude, MuJoCo
+    warned of a bad qpos / qvel / qacc since its reset (MuJoCo then resets
+    the simulation by itself, so the state stays finite but is garbage), or
+    a guard inside its worker process already said so. Such a sub-env's step
+    gets ``terminated`` and ``done``, ``success`` false,
+    :data:`PHYSICS_UNSTABLE_KEY` true and its non-finite values replaced by
+    zeros; the collector then resets it while the other sub-envs go on. Each
+    event is also kept in :attr:`events` (``{"env", "step", "reason"}``).
+
+    Put it first in the env's transforms (:func:`guard_physics` does), so
+    that the transforms after it never see the bad values. MuJoCo's warnings
+    are read where the simulator lives in this process (an unbatched env or
+    a ``SerialEnv``'s sub-envs); inside a ``ParallelEnv``, wrap each worker's
+    env with one as well (``TransformedEnv(make_env(...), UnstablePhysics())``):
+    the outer guard honours its flag.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.envs import TransformedEnv
+        >>> from torchrl.testing.mocking_classes import ContinuousActionVecMockEnv
+        >>> env = TransformedEnv(ContinuousActionVecMockEnv(), UnstablePhysics())
+        >>> td = env.rand_step(env.reset())
+        >>> bool(td["next", "physics", "unstable"]), env.transform.events
+        (False, [])
+    """
+
+    def __init__(self) -> None:
+        super().__init__(in_keys=[], out_keys=[PHYSICS_UNSTABLE_KEY])
+        self.events: list[dict] = []
+        self._warnings_at_reset: list[int] = []
+        self._steps: torch.Tensor | None = None
+
+    def _sims(self) -> list[EnvBase | None]:
+        """The envs whose simulator this process can read, one per sub-env (``None``: unreadable)."""
+        base = self.parent.base_env if self.parent is not None else None
+        if isinstance(base, ParallelEnv):
+            return [None] * base.batch_size.numel()
+        if isinstance(base, SerialEnv):
+            # SerialEnv keeps its sub-envs in this process (a private attribute: TorchRL exposes no accessor)
+            return [getattr(e, "base_env", e) for e in getattr(base, "_envs", [])] or [None] * base.batch_size.numel()
+        return [base]
+
+    def _batch(self, td: TensorDictBase) -> int:
+        return td.batch_size.numel() if td.batch_dims else 1
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        count = self._batch(tensordict_reset)
+        warnings = [bad_state_warnings(e) for e in self._sims()]
+        reset = tensordict.get("_reset", None) if tensordict is not None else None
+        if reset is None or not self._warnings_at_reset or self._steps is None:
+            self._warnings_at_reset = warnings
+            self._steps = torch.zeros(count, dtype=torch.int64)
+        else:
+            for i in reset.reshape(count, -1).any(-1).nonzero().flatten().tolist():
+                self._warnings_at_reset[i] = warnings[i]
+                self._steps[i] = 0
+        flag = torch.zeros((*tensordict_reset.batch_size, 1), dtype=torch.bool)
+        tensordict_reset.set(PHYSICS_UNSTABLE_KEY, flag)
+        return tensordict_reset
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        count = self._batch(next_tensordict)
+        reasons: list[str | None] = [None] * count
+
+        def flag(mask: torch.Tensor, reason: str) -> None:
+            for i in mask.nonzero().flatten().tolist():
+                reasons[i] = reasons[i] or reason
+
+        inner = next_tensordict.get(PHYSICS_UNSTABLE_KEY, None)
+        if inner is not None:
+            flag(inner.reshape(count, -1).any(-1), "unstable physics (reported by the env's own guard)")
+        for key, value in next_tensordict.items(True, True):
+            if isinstance(value, torch.Tensor) and value.is_floating_point():
+                flag(~torch.isfinite(value.reshape(count, -1)).all(-1), f"non-finite {key}")
+        state = next_tensordict.get(STATE_KEY) if STATE_KEY in next_tensordict.keys(True, True) else None
+        if state is not None:
+            flag(torch.nan_to_num(state.reshape(count, -1), nan=0.0).abs().amax(-1) > _EXPLODED,
+                 f"{STATE_KEY} (|x| > {_EXPLODED:g})")
+        for i, sim in enumerate(self._sims()):
+            if sim is not None and i < len(self._warnings_at_reset) and bad_state_warnings(sim) > self._warnings_at_reset[i]:
+                reasons[i] = reasons[i] or "MuJoCo warned of a bad qpos/qvel/qacc"
+        if self._steps is None or len(self._steps) != count:
+            self._steps = torch.zeros(count, dtype=torch.int64)
+        self._steps += 1
+        bad = torch.tensor([r is not None for r in reasons])
+        for i in bad.nonzero().flatten().tolist():
+            self.events.append({"env": i, "step": int(self._steps[i]) - 1, "reason": reasons[i]})
+        out = next_tensordict
+        if bad.any():
+            mask = bad.reshape((*next_tensordict.batch_size, 1)) if next_tensordict.batch_dims else bad
+            for key, value in list(out.items(True, True)):
+                if isinstance(value, torch.Tensor) and value.is_floating_point():
+                    out.set(key, torch.nan_to_num(value, nan=0.0, posinf=0.0, neginf=0.0))
+            if state is not None:
+                out.set(STATE_KEY, out.get(STATE_KEY).clamp(-_EXPLODED, _EXPLODED))
+            for key in ("terminated", "done"):
+                if key in out.keys():
+                    out.set(key, out.get(key) | mask.reshape(out.get(key).shape))
+            if SUCCESS_KEY in out.keys():
+                out.set(SUCCESS_KEY, out.get(SUCCESS_KEY) & ~mask.reshape(out.get(SUCCESS_KEY).shape))
+        out.set(PHYSICS_UNSTABLE_KEY, bad.reshape((*next_tensordict.batch_size, 1)))
+        return out
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        observation_spec[PHYSICS_UNSTABLE_KEY] = Categorical(
+            2, shape=(*observation_spec.shape, 1), dtype=torch.bool, device=observation_spec.device
+        )
+        return observation_spec
+
+
+def guard_physics(env: EnvBase) -> TransformedEnv:
+    """``env`` with an :class:`UnstablePhysics` first among its transforms (added once).
+
+    Returns the same ``TransformedEnv`` when ``env`` is one (the guard is
+    inserted in front of its transforms), else a new one around ``env``.
+
+    Examples:
+        >>> from torchrl.testing.mocking_classes import ContinuousActionVecMockEnv
+        >>> env = guard_physics(guard_physics(ContinuousActionVecMockEnv()))
+        >>> type(env.transform).__name__
+        'UnstablePhysics'
+    """
+    if not isinstance(env, TransformedEnv):
+        return TransformedEnv(env, UnstablePhysics())
+    transforms = list(env.transform) if isinstance(env.transform, Compose) else [env.transform]
+    if not any(isinstance(t, UnstablePhysics) for t in transforms):
+        env.insert_transform(0, UnstablePhysics())
+    return env
+
+
+def physics_guard(env: EnvBase) -> UnstablePhysics | None:
+    """The :class:`UnstablePhysics` of a guarded env (``None`` if it has none)."""
+    if not isinstance(env, TransformedEnv):
+        return None
+    transforms = list(env.transform) if isinstance(env.transform, Compose) else [env.transform]
+    return next((t for t in transforms if isinstance(t, UnstablePhysics)), None)
+
+
+#: how TorchRL words a dead env worker: ParallelEnv's "Cannot proceed, worker N dead." and
+#: its process check's "At least one process failed: worker N (exit code C)."
+_DEAD_WORKER_MESSAGES = ("dead", "At least one process failed")
+
+
+def worker_died(err: BaseException) -> bool:
+    """Whether ``err`` is how TorchRL reports a dead env worker (one of its messages, or its pipe closing).
+
+    Examples:
+        >>> worker_died(RuntimeError("Cannot proceed, worker 1 dead.")), worker_died(RuntimeError("bad shape"))
+        (True, False)
+    """
+    if isinstance(err, (EOFError, BrokenPipeError, ConnectionResetError)):
+        return True
+    return isinstance(err, RuntimeError) and any(m in str(err) for m in _DEAD_WORKER_MESSAGES)
 
 
 class _WorkerEnv:
@@ -327,8 +515,8 @@ def _store_settings(env: EnvBase, env_name: str, registered: bool) -> dict[str, 
     return {"cameras": store_cameras, "image_size": image_size, "instruction": instruction}
 
 
-def _close(env: EnvBase) -> None:
-    """Close a batched env, even one with a dead worker (then stop the live ones)."""
+def close_env(env: EnvBase) -> None:
+    """Close a (batched) env, even one with a dead worker (then stop the live ones)."""
     try:
         env.close(raise_if_closed=False)
     except (ValueError, RuntimeError, OSError, EOFError, BrokenPipeError):
@@ -566,8 +754,7 @@ def collect_demos(
                 for w in ended.nonzero().squeeze(-1).tolist():
                     current[w] = _Episode(int(td[SEED_KEY][w]), action_noise)
     except (RuntimeError, EOFError, BrokenPipeError, ConnectionResetError) as err:
-        # TorchRL reports a dead worker as "worker N dead", or its pipe just closes.
-        if isinstance(err, RuntimeError) and "dead" not in str(err):
+        if not worker_died(err):
             raise
         kept = store.num_episodes if store is not None else 0
         raise RuntimeError(
@@ -577,7 +764,7 @@ def collect_demos(
     finally:
         if bar is not None:
             bar.close()
-        _close(env)
+        close_env(env)
         torch.set_num_threads(threads)
         report.seconds = time.perf_counter() - started
         if store is not None:

@@ -14,12 +14,20 @@ model's prediction error on the rollouts, a JSON file and a markdown table,
 mp4 videos of the first episodes and a PNG grid of predicted next frames
 beside the real ones. Seeds are fixed and saved: the same checkpoint and
 seed give the same figures.
+
+Faults: every rollout runs behind :class:`~worldagen_rl.data.collect.UnstablePhysics`,
+so an episode whose physics goes unstable (NaN or exploding state, MuJoCo
+bad-state warnings) in one env is ended, counted as failed and reported
+(``unstable`` in the figures) while the other envs go on, and no NaN reaches
+the model; an env worker process that dies stops the evaluation with a
+one-line ``RuntimeError`` naming it, never a hang.
 """
 
 from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,6 +37,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from tqdm.auto import tqdm
 
+from worldagen_rl.data.collect import PHYSICS_UNSTABLE_KEY
 from worldagen_rl.keys import IMAGE_KEY, SUBTASKS_DONE_KEY, SUCCESS_KEY
 from worldagen_rl.recipe import save_recipe
 from worldagen_rl.train.metrics import SuccessRate, average_chain_length, markdown_table
@@ -36,12 +45,25 @@ from worldagen_rl.train.metrics import SuccessRate, average_chain_length, markdo
 
 @dataclass
 class EpisodeResult:
-    """One finished evaluation episode."""
+    """One finished evaluation episode.
+
+    Attributes:
+        success: whether the task was solved (never for an unstable episode).
+        length: env steps.
+        subtasks_done: sub-tasks finished (chained tasks; else 0 or 1).
+        seed_slot: the episode's index among its env's episodes.
+        unstable: the episode was ended by unstable physics (counted as failed).
+
+    Examples:
+        >>> EpisodeResult(success=False, length=3, unstable=True).unstable
+        True
+    """
 
     success: bool
     length: int
     subtasks_done: int = 0
     seed_slot: int = 0
+    unstable: bool = False
 
 
 @dataclass
@@ -68,6 +90,7 @@ class EvalResult:
             "chain_length": average_chain_length(e.subtasks_done for e in self.episodes),
             "episode_length": float(np.mean([e.length for e in self.episodes])) if self.episodes else 0.0,
             "world_model_error": self.world_model_error,
+            "unstable": sum(e.unstable for e in self.episodes),
             "seconds": round(self.seconds, 1),
         }
 
@@ -78,16 +101,20 @@ def _finished_episodes(batch: TensorDictBase) -> list[tuple[int, EpisodeResult, 
     success = batch.get(("next", SUCCESS_KEY)).squeeze(-1)
     step_count = batch.get(("next", "step_count")).squeeze(-1) if ("next", "step_count") in batch.keys(True) else None
     chain = batch.get(("next", SUBTASKS_DONE_KEY), None)
+    unstable = batch.get(("next", *PHYSICS_UNSTABLE_KEY), None)
     out = []
     for env_i, t in done.nonzero().tolist():
         length = int(step_count[env_i, t]) if step_count is not None else t + 1
+        bad = bool(unstable[env_i, t].any()) if unstable is not None else False
+        solved = bool(success[env_i, t]) and not bad
         out.append(
             (
                 env_i,
                 EpisodeResult(
-                    success=bool(success[env_i, t]),
+                    success=solved,
                     length=length,
-                    subtasks_done=int(chain[env_i, t].item()) if chain is not None else int(bool(success[env_i, t])),
+                    subtasks_done=int(chain[env_i, t].item()) if chain is not None else int(solved),
+                    unstable=bad,
                 ),
                 t,
             )
@@ -105,19 +132,35 @@ def rollout_episodes(
     keep_rollouts: int = 0,
     progress: bool = True,
     desc: str = "eval",
+    on_episodes: Callable[[int], None] | None = None,
 ) -> tuple[list[EpisodeResult], list[np.ndarray], list[TensorDictBase]]:
     """Run ``policy`` in ``env`` through a TorchRL ``Collector`` until ``episodes`` have ended.
 
     Episodes are taken in a fixed order (env index first, then time), so the
-    same seeds give the same list whatever the timing of the workers.
+    same seeds give the same list whatever the timing of the workers. ``env``
+    gets an :class:`~worldagen_rl.data.collect.UnstablePhysics` guard in front
+    of its transforms (:func:`~worldagen_rl.data.collect.guard_physics`, once):
+    an unstable episode ends as a failure with ``unstable=True`` and is
+    neither kept as a rollout nor filmed.
+
+    Args:
+        on_episodes: called after each collected batch with the number of
+            episodes finished so far (progress hooks, the soak benchmark).
 
     Returns:
         the episode results, the primary-camera frames of the first
         ``keep_frames`` episodes of env 0 (uint8 [T, H, W, 3] each), and the
         step TensorDicts of the first ``keep_rollouts`` finished episodes.
+
+    Raises:
+        RuntimeError: one line naming ``desc`` and the dead worker, when an
+            env worker process dies.
     """
     from torchrl.collectors import Collector
 
+    from worldagen_rl.data.collect import guard_physics, worker_died
+
+    env = guard_physics(env)
     num_envs = env.batch_size[0] if env.batch_size else 1
     per_env = -(-episodes // num_envs)
     frames_per_batch = frames_per_batch or 64 * num_envs
@@ -139,9 +182,12 @@ def rollout_episodes(
                     result.seed_slot = len(results[env_i])
                     results[env_i].append(result)
                     bar.update(1)
-                    if len(rollouts) < keep_rollouts:
+                    if result.unstable:
+                        tqdm.write(f"{desc}: env {env_i} episode {result.seed_slot} ended by unstable physics "
+                                   f"at step {result.length}; counted as failed")
+                    elif len(rollouts) < keep_rollouts:
                         rollouts.append(torch.cat([*pending[env_i], piece.clone()], 0) if pending[env_i] else piece.clone())
-                    if env_i == 0 and len(frames) < keep_frames:
+                    if env_i == 0 and len(frames) < keep_frames and not result.unstable:
                         steps = [*pending[0], piece]
                         imgs = torch.cat([s.get(IMAGE_KEY) for s in steps], 0)
                         frames.append(imgs.permute(0, 2, 3, 1).cpu().numpy())
@@ -150,11 +196,24 @@ def rollout_episodes(
             for env_i in range(num_envs):
                 if starts[env_i] < batch.shape[1] and (keep_rollouts or (env_i == 0 and keep_frames)):
                     pending[env_i].append(batch[env_i, starts[env_i] :].clone())
+            if on_episodes is not None:
+                on_episodes(sum(len(r) for r in results))
             if all(len(r) >= per_env for r in results):
                 break
+    except (RuntimeError, EOFError, BrokenPipeError, ConnectionResetError) as err:
+        if not worker_died(err):
+            raise
+        done = sum(len(r) for r in results)
+        raise RuntimeError(
+            f"{desc}: an env worker process died after {done} of {episodes} episodes ({type(err).__name__}: {err}); "
+            "nothing was written, run the same command again (eval.workers=1 shows the env's own error)"
+        ) from err
     finally:
         bar.close()
-        collector.shutdown(close_env=False)  # the caller owns the env
+        try:
+            collector.shutdown(close_env=False)  # the caller owns the env
+        except (RuntimeError, EOFError, BrokenPipeError, ConnectionResetError, ValueError, OSError):
+            pass  # a collector over a dead worker cannot shut down cleanly; the error above is the one to see
     ordered = [r for env_results in results for r in env_results][:episodes]
     return ordered, frames, rollouts
 
@@ -187,6 +246,7 @@ def write_results(results: list[dict], folder: Path, cfg: DictConfig | None = No
                 "chain length": f"{r['chain_length']:.2f}",
                 "episode length": f"{r['episode_length']:.1f}",
                 "world-model error": "-" if r["world_model_error"] is None else f"{r['world_model_error']:.5f}",
+                "unstable": r.get("unstable", 0),
             }
         )
     table = markdown_table(rows)
@@ -198,6 +258,7 @@ def write_results(results: list[dict], folder: Path, cfg: DictConfig | None = No
 
 def run_eval(cfg: DictConfig, *, progress: bool = True, checkpoint: str | None = None) -> dict:
     """``worldagen eval``: evaluate a checkpoint on every task of the recipe."""
+    from worldagen_rl.data.collect import close_env
     from worldagen_rl.train.factory import make_policy_env, load_trained
 
     torch.manual_seed(cfg.eval.seed)
@@ -208,11 +269,13 @@ def run_eval(cfg: DictConfig, *, progress: bool = True, checkpoint: str | None =
     for task_i, task in enumerate(parts.tasks):
         t0 = time.perf_counter()
         env, policy = make_policy_env(cfg, parts, task, seed=cfg.eval.seed + 1000 * task_i)
-        episodes, frames, rollouts = rollout_episodes(
-            env, policy, cfg.eval.episodes, keep_frames=cfg.eval.videos, keep_rollouts=4 if cfg.eval.world_step else 0,
-            progress=progress, desc=f"eval {task}",
-        )
-        env.close()
+        try:
+            episodes, frames, rollouts = rollout_episodes(
+                env, policy, cfg.eval.episodes, keep_frames=cfg.eval.videos,
+                keep_rollouts=4 if cfg.eval.world_step else 0, progress=progress, desc=f"eval {task}",
+            )
+        finally:
+            close_env(env)  # also after a dead worker: the live ones are stopped
         result = EvalResult(task, episodes, seconds=time.perf_counter() - t0)
         outcomes += [e.success for e in episodes]
         if cfg.eval.world_step and rollouts:

@@ -51,6 +51,7 @@ class AdaptationReport:
         trainable: number of trained parameters (scalars).
         explore_s: wall seconds of exploration and window cutting.
         adapt_s: wall seconds of the optimiser steps.
+        unstable: exploration episodes ended by unstable physics (left out of the windows).
 
     Examples:
         >>> AdaptationReport("lora", windows=36, steps=1, loss_obs=[0.02]).to_dict()["windows"]
@@ -65,6 +66,7 @@ class AdaptationReport:
     trainable: int = 0
     explore_s: float = 0.0
     adapt_s: float = 0.0
+    unstable: int = 0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -193,5 +195,6 @@ def adapt(
         trainable=trainable,
         explore_s=hook.timings["explore_s"],
         adapt_s=hook.timings["adapt_s"],
+        unstable=len(getattr(windows, "unstable", ())),
     )
     return report, hook

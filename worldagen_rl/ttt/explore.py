@@ -24,7 +24,11 @@ evenly spaced starts inside each trajectory, and the same
 :class:`~worldagen_rl.transforms.TrajectoryUnits` as pretraining cuts them
 into units. A window never crosses an episode boundary: each carries its
 trajectory's ``step_count``, so units follow the episode's unit grid as in
-pretraining.
+pretraining. A trajectory that ended in unstable physics (flagged by
+:class:`~worldagen_rl.data.collect.UnstablePhysics`, which the TTT loop puts
+in front of the exploration env) gives no window: it is left out and
+counted in :attr:`ExplorationWindows.unstable`, and the other explorations
+go on.
 
 Examples:
     >>> import torch
@@ -61,6 +65,7 @@ from torchrl.envs.transforms import Transform
 from torchrl.envs.utils import RandomPolicy
 from torchrl.modules import AdditiveGaussianModule
 
+from worldagen_rl.data.collect import PHYSICS_UNSTABLE_KEY
 from worldagen_rl.keys import ACTION_KEY, EPISODE_KEY, INSTRUCTION_KEY, NO_LANGUAGE, STEP_COUNT_KEY, UNIT
 from worldagen_rl.transforms.units import TrajectoryUnits
 
@@ -211,9 +216,15 @@ class ExplorationWindows(Transform):
         window_length: steps per window. Defaults to ``units.sampler_slice_len``
             (enough for ``N`` units starting at any step).
 
+    Attributes:
+        starts: ``(exploration, step)`` of each window of the last batch cut.
+        unstable: ``(exploration, step)`` of each trajectory of the last batch
+            that ended in unstable physics (left out of the windows).
+
     Raises:
         ValueError: ``windows < 1``; at cutting time, an exploration with no
-            trajectory as long as a window (the lengths are named).
+            trajectory as long as a window (the lengths are named), or no
+            stable trajectory left in any exploration.
 
     Examples:
         >>> from tensordict import TensorDict
@@ -245,17 +256,25 @@ class ExplorationWindows(Transform):
         self.step_transforms = list(step_transforms)
         self.window_length = int(window_length) if window_length is not None else units.sampler_slice_len
         self.starts: list[tuple[int, int]] = []
+        self.unstable: list[tuple[int, int]] = []
 
     def window_starts(self, batch: TensorDictBase) -> list[tuple[int, int]]:
         """``(exploration, step)`` of each window's first step, ``windows`` per exploration."""
         E, T = batch.shape
         ids, _ = trajectory_steps(batch)
         L = self.window_length
+        flags = batch.get(("next", *PHYSICS_UNSTABLE_KEY), None)
+        bad = flags.reshape(E, T, -1).any(-1) if flags is not None else torch.zeros(E, T, dtype=torch.bool)
+        self.unstable = [tuple(et) for et in bad.nonzero().tolist()]
+        bad_ids = torch.unique(ids[bad])
         picks = []
         for e in range(E):
-            # a start is valid when the next L steps lie in the same trajectory
+            # a start is valid when the next L steps lie in the same trajectory, and it stayed stable
             same = ids[e, L - 1 :] == ids[e, : T - L + 1] if T >= L else torch.zeros(0, dtype=torch.bool)
+            same &= ~torch.isin(ids[e, : same.numel()], bad_ids)
             valid = same.nonzero().flatten().tolist()
+            if not valid and bool(bad[e].any()):
+                continue  # its unstable episode is left out; the other explorations go on
             if not valid:
                 lengths = torch.unique_consecutive(ids[e], return_counts=True)[1].tolist()
                 raise ValueError(
@@ -264,6 +283,11 @@ class ExplorationWindows(Transform):
                     f"raise ttt.frames or the env's horizon"
                 )
             picks += [(e, valid[i]) for i in evenly_spaced(self.windows, 0, len(valid) - 1)]
+        if not picks:
+            raise ValueError(
+                f"every exploration ended in unstable physics before a whole window of {L} steps "
+                f"(at (exploration, step) {self.unstable}); nothing to adapt on"
+            )
         return picks
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -35,6 +35,13 @@ come out as in an uninterrupted run: each scene depends on its own seed
 alone. A result file written under other ``ttt`` settings (rank, lr,
 frames, ...) is refused with a message naming the file and the setting.
 
+Faults: the exploration env runs behind
+:class:`~worldagen_rl.data.collect.UnstablePhysics`, so an exploration
+episode whose physics goes unstable is ended, left out of the adaptation
+windows and counted (``adaptation.unstable``), and the other explorations
+go on; an env worker process that dies stops the run with a one-line
+``RuntimeError`` naming the scene (the finished scenes are kept for the rerun).
+
 The loop itself (:func:`run_scenes`) takes a :class:`TTTParts`: the model
 and the factories it needs. :func:`ttt_parts` builds them from a recipe and
 a pretrained checkpoint through the toolkit's training factory
@@ -57,6 +64,7 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 
+from worldagen_rl.data.collect import close_env, guard_physics, worker_died
 from worldagen_rl.recipe import TTTConfig
 from worldagen_rl.keys import UNIT
 from worldagen_rl.ttt.adapt import AdaptationReport, WeightSnapshot, adapt, observation_loss
@@ -428,7 +436,7 @@ def _measure(parts: TTTParts, loss_module, heldout, task, scene, seed) -> dict:
     figures = dict(parts.evaluate(task, scene, seed))
     figures["world_model_loss"] = observation_loss(loss_module, heldout) if heldout is not None else None
     return {k: figures.get(k) for k in ("success", "success_low", "success_high", "episodes", "chain_length",
-                                         "world_model_loss")}
+                                         "world_model_loss", "unstable")}
 
 
 def run_scenes(parts: TTTParts, settings: TTTSettings, out: Path, *, progress: bool = True) -> list[dict]:
@@ -491,18 +499,31 @@ def run_scenes(parts: TTTParts, settings: TTTSettings, out: Path, *, progress: b
                 try:
                     loss_module = parts.make_loss(model)
                     env, actor = parts.explore_env(task, scene, seed, settings.explorations)
+                    env = guard_physics(env)
                     policy = exploration_policy(
                         settings.explore, env.full_action_spec[parts.action_key], actor,
                         noise=settings.explore_noise, action_key=parts.action_key,
                     )
                     torch.manual_seed(seed)
                     collector = exploration_collector(env, policy, settings.frames)
-                    report, _ = adapt(
-                        model, loss_module, collector, parts.windows(settings.windows),
-                        total_frames=settings.frames * settings.explorations, mode=settings.mode,
-                        adapters=manager, steps=settings.steps, lr=settings.lr,
-                        weight_decay=settings.weight_decay, clip_grad=settings.clip_grad,
-                    )
+                    try:
+                        report, _ = adapt(
+                            model, loss_module, collector, parts.windows(settings.windows),
+                            total_frames=settings.frames * settings.explorations, mode=settings.mode,
+                            adapters=manager, steps=settings.steps, lr=settings.lr,
+                            weight_decay=settings.weight_decay, clip_grad=settings.clip_grad,
+                        )
+                    except (RuntimeError, EOFError, BrokenPipeError, ConnectionResetError) as err:
+                        if not worker_died(err):
+                            raise
+                        raise RuntimeError(
+                            f"ttt {name}: an exploration env worker process died ({type(err).__name__}: {err}); "
+                            f"the {len(results)} finished scenes are kept in {out / 'scenes'}, run the same "
+                            "command again to resume"
+                        ) from err
+                    if report.unstable and progress:
+                        print(f"[ttt] {name}: {report.unstable} exploration episode(s) ended by unstable physics, "
+                              "left out of the adaptation", flush=True)
                     after = _measure(parts, loss_module, heldout, task, scene, seed)
                     if frames:
                         _, pred_after = predict_frames(model, heldout, frames)
@@ -512,7 +533,10 @@ def run_scenes(parts: TTTParts, settings: TTTSettings, out: Path, *, progress: b
                 finally:
                     # whatever happened, the next scene starts from the pretrained model
                     if collector is not None:
-                        collector.shutdown()
+                        try:
+                            collector.shutdown()
+                        except (RuntimeError, EOFError, BrokenPipeError, ConnectionResetError, ValueError, OSError):
+                            close_env(env)  # a dead worker: stop the live ones, keep the error that matters
                     if manager is not None and name in manager.names:
                         manager.remove(name)
                     if snapshot is not None:
@@ -603,9 +627,10 @@ def ttt_parts(cfg, checkpoint: str | None = None) -> TTTParts:
     def evaluate(task, scene, seed):
         env, policy = factory.make_policy_env(cfg, fparts, task, seed=cfg.eval.seed + 1000 * seed, shift=scene)
         try:
-            episodes, _, _ = rollout_episodes(env, policy, cfg.eval.episodes, progress=False)
+            episodes, _, _ = rollout_episodes(env, policy, cfg.eval.episodes, progress=False,
+                                              desc=f"ttt eval {task}")
         finally:
-            env.close(raise_if_closed=False)  # the collector closes it when it ends well
+            close_env(env)  # also after a dead worker: the live ones are stopped
         return EvalResult(task, episodes).summary()
 
     return TTTParts(
