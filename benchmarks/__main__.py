@@ -12,6 +12,7 @@ import argparse
 import datetime
 import importlib
 import json
+import os
 import platform
 import socket
 import sys
@@ -24,7 +25,8 @@ import torch
 
 HERE = Path(__file__).resolve().parent
 #: in the order they run; the quick suite runs every one at its quick size
-BENCHMARKS = ("envs", "store", "units", "model", "experts", "ttt", "convert", "soak")
+BENCHMARKS = ("envs", "store", "units", "model", "growth", "attention", "control", "memory", "experts", "ttt",
+              "convert", "soak")
 
 
 def machine() -> dict:
@@ -38,6 +40,8 @@ def machine() -> dict:
     }
     if torch.cuda.is_available():
         info["gpu"] = torch.cuda.get_device_name(0)
+    if hasattr(os, "getloadavg"):  # other jobs on the machine: the 1, 5, 15 minute load at the start
+        info["load_average"] = [round(x, 2) for x in os.getloadavg()]
     return info
 
 

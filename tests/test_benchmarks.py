@@ -23,7 +23,7 @@ def _numbers(value):
 
 @pytest.mark.slow
 @pytest.mark.timeout(1800)
-@pytest.mark.parametrize("name", ["units", "model", "store"])
+@pytest.mark.parametrize("name", ["units", "model", "store", "growth", "attention", "control", "memory"])
 def test_quick_benchmark_writes_figures(tmp_path, name, capsys):
     out = tmp_path / "results.json"
     published = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / f"{name}.json"
@@ -44,3 +44,97 @@ def test_unknown_benchmark_is_refused():
     with pytest.raises(SystemExit):
         main(["--only", "nothing"])
     assert "units" in BENCHMARKS
+
+
+def _finite_numbers(value) -> list:
+    found = list(_numbers(value))
+    assert found and all(math.isfinite(v) for v in found), value
+    return found
+
+
+@pytest.fixture
+def one_thread():
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_growth_axes_tables_and_plot(tmp_path, one_thread):
+    from benchmarks import growth
+
+    base = {"units": 2, "image_size": 32, "batch": 2}
+    rows = {axis: growth.axis_figures(axis, values, base, train_repeats=1, act_repeats=1)
+            for axis, values in (("units", (1, 2)), ("image_size", (32, 64)), ("batch", (1, 2)), ("envs", (1, 2)))}
+    for axis, table in rows.items():
+        assert [r[axis] for r in table] == sorted(r[axis] for r in table) and len(table) == 2
+        for row in table:
+            _finite_numbers(row)
+        first = table[0]
+        for key in [k for k in first if k.endswith("_ratio")]:
+            assert first[key] == 1.0, (axis, key)
+        if axis != "envs":  # FLOPs are counted, not timed: training cost must grow along every axis
+            assert table[1]["train_flops"] > table[0]["train_flops"], axis
+            assert table[0]["units_per_s"] > 0
+        if axis != "batch":
+            assert {"cached_ms", "uncached_ms", "speedup", "k"} <= set(first)
+            assert all(r["max_action_diff"] < 1e-4 for r in table), "cached and uncached steps disagree"
+    assert [r["k"] for r in rows["units"]] == [0, 1]
+    assert rows["envs"][1]["cached_flops"] > rows["envs"][0]["cached_flops"]
+    results = {"load_average_start": growth.load_average(), **rows}
+    png = growth.plot(results, tmp_path / "growth.png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    growth.print_table({**results, "load_average_end": None})
+
+
+@pytest.mark.slow
+def test_attention_implementations_agree_and_report_failures(capsys):
+    import torch
+
+    from benchmarks import attention
+
+    results = attention.run(quick=True)
+    rows = results["implementations"]
+    assert set(rows) == {"sdpa", "eager", "flex_attention"}
+    for impl, row in rows.items():
+        _finite_numbers({k: v for k, v in row.items() if k != "errors"})
+        assert row["forward_max_diff"] < 1e-4 and row["op_max_diff"] < 1e-4, impl
+        assert row["agent_max_diff"] < 1e-4, impl
+        assert {"forward_ms", "cached_ms", "uncached_ms", "op_ms", "mask_ms"} <= set(row), impl
+    assert "train_ms" in rows["sdpa"] and "train_ms" in rows["eager"]
+    if not torch.cuda.is_available():  # torch has no FlexAttention backward on the CPU
+        assert "backward" in rows["flex_attention"]["errors"]["train"]
+        assert "train_ms" not in rows["flex_attention"]
+    attention.print_table(results)
+    assert "flex_attention" in capsys.readouterr().out
+
+
+def test_control_rate_through_the_eval_path(monkeypatch):
+    from benchmarks import control
+
+    monkeypatch.setenv("MUJOCO_GL", "egl")
+    row = control.control_figures(steps=11, world_step=False, warmup=2)
+    _finite_numbers(row)
+    assert row["steps"] == 11 and row["cameras"] == ["image", "wrist_image"] and row["image_size"] == 64
+    # the unit clock: a query at the episode start, after unit 0's n=1 action, then every m=5 steps
+    assert row["actor_queries"] == 3
+    assert row["closed_loop_hz"] < row["policy_hz"]
+    assert row["env_ms_per_step"] > 0 and isinstance(row["meets_15hz"], bool)
+    median = control._median_row([row, dict(row, closed_loop_hz=row["closed_loop_hz"] * 3)])
+    assert median["repeats"] == 2 and len(median["closed_loop_hz_each"]) == 2
+    assert median["closed_loop_hz"] == pytest.approx(2 * row["closed_loop_hz"])
+
+
+def test_memory_is_measured_in_a_fresh_process():
+    from benchmarks import memory
+    from worldagen_rl.models import WorldAgen, tiny
+
+    row = memory.subprocess_json("benchmarks.memory", {"preset": "tiny", "what": "train", "batch": 2, "overrides": {}})
+    _finite_numbers({k: v for k, v in row.items() if k != "overrides"})
+    assert row["parameters"] == WorldAgen(tiny()).num_parameters()
+    assert row["peak_rss_mb"] >= row["rss_after_imports_mb"] > 0
+    assert row["peak_rss_above_imports_mb"] == pytest.approx(row["peak_rss_mb"] - row["rss_after_imports_mb"])
+    with pytest.raises(RuntimeError, match="what must be 'train' or 'act'"):
+        memory.subprocess_json("benchmarks.memory", {"preset": "tiny", "what": "fly", "batch": 1, "overrides": {}})
