@@ -19,18 +19,13 @@ from torchrl.envs.utils import RandomPolicy
 sys.path.insert(0, str(Path(__file__).parents[1] / "ttt"))
 import _toy_ttt  # noqa: E402
 
-from worldagen_rl.data.collect import UnstablePhysics, close_env, physics_guard  # noqa: E402
+from worldagen_rl.data.collect import GuardedFactory, close_env, physics_guard  # noqa: E402
 from worldagen_rl.train.evaluate import EvalResult, rollout_episodes  # noqa: E402
 from worldagen_rl.transforms.history import UnitHistory  # noqa: E402
 from worldagen_rl.transforms.instruction import EncodeInstruction  # noqa: E402
 from worldagen_rl.transforms.multistep import UnitChunkExecutor  # noqa: E402
 
 HORIZON = 12
-
-
-def guarded_env(**kwargs):
-    """A worker's env with its own guard, as a ParallelEnv worker needs for MuJoCo's warnings."""
-    return TransformedEnv(_toy_ttt.make_env(**kwargs), UnstablePhysics())
 
 
 def acting(base, model):
@@ -91,7 +86,9 @@ def test_unstable_env_ends_its_episodes_as_failed_and_the_other_goes_on(model, f
 @pytest.mark.timeout(300)
 def test_unstable_worker_of_a_parallel_env(model):
     bad_inputs = finite_inputs_only(model)
-    factories = [functools.partial(guarded_env, seed=0), functools.partial(guarded_env, seed=0, warn_seeds=[0])]
+    # MuJoCo's warnings are only readable inside the worker: each worker has its own guard
+    factories = [GuardedFactory(functools.partial(_toy_ttt.make_env, seed=0)),
+                 GuardedFactory(functools.partial(_toy_ttt.make_env, seed=0, warn_seeds=[0]))]
     env, policy = acting(ParallelEnv(2, factories), model)
     try:
         episodes, _, _ = rollout_episodes(env, policy, 4, progress=False)

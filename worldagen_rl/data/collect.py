@@ -61,6 +61,7 @@ __all__ = [
     "CollectReport",
     "EXPERT_ACTION_KEY",
     "EpisodeSeeds",
+    "GuardedFactory",
     "PHYSICS_UNSTABLE_KEY",
     "SEED_KEY",
     "UNSTABLE_KEY",
@@ -233,9 +234,8 @@ class UnstablePhysics(Transform):
     Put it first in the env's transforms (:func:`guard_physics` does), so
     that the transforms after it never see the bad values. MuJoCo's warnings
     are read where the simulator lives in this process (an unbatched env or
-    a ``SerialEnv``'s sub-envs); inside a ``ParallelEnv``, wrap each worker's
-    env with one as well (``TransformedEnv(make_env(...), UnstablePhysics())``):
-    the outer guard honours its flag.
+    a ``SerialEnv``'s sub-envs); inside a ``ParallelEnv``, give each worker
+    its own guard (:class:`GuardedFactory`): the outer guard honours its flag.
 
     Examples:
         >>> import torch
@@ -329,6 +329,31 @@ class UnstablePhysics(Transform):
             2, shape=(*observation_spec.shape, 1), dtype=torch.bool, device=observation_spec.device
         )
         return observation_spec
+
+
+class GuardedFactory:
+    """A picklable env factory whose env comes wrapped in :class:`UnstablePhysics`.
+
+    For the workers of a ``ParallelEnv``, whose simulators the main process
+    cannot read: ``ParallelEnv(2, [GuardedFactory(partial(make_env, name)) ...])``.
+
+    Args:
+        factory: a picklable ``factory() -> EnvBase``.
+
+    Examples:
+        >>> from torchrl.testing.mocking_classes import ContinuousActionVecMockEnv
+        >>> type(GuardedFactory(ContinuousActionVecMockEnv)().transform).__name__
+        'UnstablePhysics'
+    """
+
+    def __init__(self, factory: Callable[[], EnvBase]) -> None:
+        self.factory = factory
+
+    def __call__(self) -> TransformedEnv:
+        return TransformedEnv(self.factory(), UnstablePhysics())
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.factory!r})"
 
 
 def guard_physics(env: EnvBase) -> TransformedEnv:
