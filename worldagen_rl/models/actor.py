@@ -178,9 +178,11 @@ class WorldAgenActor(VLAWrapperBase):
         """The executed actions (and their pad flags) of ``units`` of ``row``, as bytes."""
         if not units:
             return b""
-        out = x["action"][row, units].cpu().numpy().tobytes()
+        # the shown units are contiguous unless a padded slot lies among them: then gather
+        sel = slice(units[0], units[-1] + 1) if units[-1] - units[0] + 1 == len(units) else units
+        out = x["action"][row, sel].cpu().numpy().tobytes()
         if x["action_is_pad"] is not None:
-            out += x["action_is_pad"][row, units].cpu().numpy().tobytes()
+            out += x["action_is_pad"][row, sel].cpu().numpy().tobytes()
         return out
 
     # -- helpers -----------------------------------------------------------
