@@ -126,3 +126,35 @@ def test_damaged_or_foreign_scene_results_are_refused_by_name(tmp_path):
         run_scenes(parts, settings, tmp_path, progress=False)
     assert file.read_bytes() == data[: len(data) // 2], "nothing is overwritten"
     assert len(parts.evaluate.calls) == 2
+
+
+def test_a_non_finite_loss_stops_the_run_naming_it_and_the_rerun_resumes(tmp_path, monkeypatch, reference):
+    from worldagen_rl.objectives.loss import WorldAgenLoss
+    from worldagen_rl.train.pretrain import NonFiniteLossError
+
+    real_forward = WorldAgenLoss.forward
+    calls = []
+
+    def poisoned(self, td):  # loss_obs turns NaN from the second scene's adaptation on
+        out = real_forward(self, td)
+        if torch.is_grad_enabled():
+            calls.append(1)
+            if len(calls) >= 2:
+                out["loss_obs"] = out["loss_obs"] * float("nan")
+        return out
+
+    monkeypatch.setattr(WorldAgenLoss, "forward", poisoned)
+    parts = _toy_ttt.make_parts()
+    weights = {k: v.clone() for k, v in parts.model.state_dict().items()}
+    with pytest.raises(NonFiniteLossError) as info:
+        run_scenes(parts, _toy_ttt.settings(), tmp_path, progress=False)
+    second = reference[1]["scene"]
+    assert str(info.value) == (f"ttt {second}: TTT step 1: non-finite loss_obs (nan); no step taken; the model is "
+                               f"left as pretrained and the 1 finished scenes are kept in {tmp_path / 'scenes'}")
+    assert all(torch.equal(v, weights[k]) for k, v in parts.model.state_dict().items())
+    assert [p.stem for p in (tmp_path / "scenes").glob("*.json")] == [reference[0]["scene"]]
+    assert not (tmp_path / "adapters" / f"{second}.safetensors").exists()
+
+    monkeypatch.setattr(WorldAgenLoss, "forward", real_forward)
+    parts, payload = _run(tmp_path)
+    assert len(parts.evaluate.calls) == 2 * 2 and _close([_figures(s) for s in payload["scenes"]], reference)

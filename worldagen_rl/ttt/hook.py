@@ -63,6 +63,7 @@ from torch import nn
 from torchrl.trainers import DefaultOptimizationStepper, Trainer, TrainerHookBase
 
 from worldagen_rl.keys import INSTRUCTION_KEY, NO_LANGUAGE, UNIT
+from worldagen_rl.train.pretrain import NonFiniteLossError
 from worldagen_rl.ttt.adapters import AdapterManager, find_backbone
 
 __all__ = ["ObservationLossStepper", "TTTHook", "check_no_language", "ttt_optimizer"]
@@ -141,8 +142,9 @@ class ObservationLossStepper(DefaultOptimizationStepper):
             before clipping.
 
     Raises:
-        RuntimeError: a non-finite loss (nothing is stepped), or a loss
-            component that the loss module does not return.
+        NonFiniteLossError: a non-finite loss, naming the step and the loss
+            terms (nothing is stepped).
+        RuntimeError: a loss component that the loss module does not return.
 
     Examples:
         >>> ObservationLossStepper().loss_components
@@ -166,7 +168,10 @@ class ObservationLossStepper(DefaultOptimizationStepper):
             raise RuntimeError(f"TTT: the loss module returned no {missing[0]!r}; it returned {sorted(losses.keys())}")
         loss = sum(losses.get(k) for k in sorted(self.loss_components))
         if not torch.isfinite(loss):
-            raise RuntimeError(f"TTT: non-finite {sorted(self.loss_components)} ({float(loss)}); no step taken")
+            raise NonFiniteLossError(
+                f"TTT step {len(self.history) + 1}: non-finite {', '.join(sorted(self.loss_components))} "
+                f"({float(loss.detach())}); no step taken"
+            )
         loss.backward()
         self.grad_names = [n for n, p in self._named if p.grad is not None]
         params = [p for group in trainer.optimizer.param_groups for p in group["params"]]

@@ -40,7 +40,10 @@ Faults: the exploration env runs behind
 episode whose physics goes unstable is ended, left out of the adaptation
 windows and counted (``adaptation.unstable``), and the other explorations
 go on; an env worker process that dies stops the run with a one-line
-``RuntimeError`` naming the scene (the finished scenes are kept for the rerun).
+``RuntimeError`` naming the scene (the finished scenes are kept for the rerun);
+a non-finite ``loss_obs`` is never stepped: the run stops with a
+:class:`~worldagen_rl.train.pretrain.NonFiniteLossError` naming the scene, the
+step and the loss term, the model back as pretrained.
 
 The loop itself (:func:`run_scenes`) takes a :class:`TTTParts`: the model
 and the factories it needs. :func:`ttt_parts` builds them from a recipe and
@@ -66,6 +69,7 @@ from torch import nn
 
 from worldagen_rl.data.collect import close_env, guard_physics, worker_died
 from worldagen_rl.recipe import TTTConfig
+from worldagen_rl.train.pretrain import NonFiniteLossError
 from worldagen_rl.keys import UNIT
 from worldagen_rl.ttt.adapt import AdaptationReport, WeightSnapshot, adapt, observation_loss
 from worldagen_rl.ttt.adapters import AdapterManager
@@ -513,6 +517,11 @@ def run_scenes(parts: TTTParts, settings: TTTSettings, out: Path, *, progress: b
                             adapters=manager, steps=settings.steps, lr=settings.lr,
                             weight_decay=settings.weight_decay, clip_grad=settings.clip_grad,
                         )
+                    except NonFiniteLossError as err:
+                        raise NonFiniteLossError(
+                            f"ttt {name}: {err}; the model is left as pretrained and the {len(results)} finished "
+                            f"scenes are kept in {out / 'scenes'}"
+                        ) from None
                     except (RuntimeError, EOFError, BrokenPipeError, ConnectionResetError) as err:
                         if not worker_died(err):
                             raise
