@@ -40,6 +40,7 @@ from tqdm.auto import tqdm
 from worldagen_rl.data.collect import PHYSICS_UNSTABLE_KEY
 from worldagen_rl.keys import IMAGE_KEY, SUBTASKS_DONE_KEY, SUCCESS_KEY
 from worldagen_rl.recipe import save_recipe
+from worldagen_rl.train.checkpoint import write_atomic
 from worldagen_rl.train.metrics import SuccessRate, average_chain_length, markdown_table
 
 
@@ -235,7 +236,7 @@ def save_videos(frames: list[np.ndarray], folder: Path, fps: int = 20, scale: in
 def write_results(results: list[dict], folder: Path, cfg: DictConfig | None = None, name: str = "eval") -> None:
     """JSON + markdown table (+ the resolved recipe) of per-task results."""
     folder.mkdir(parents=True, exist_ok=True)
-    (folder / f"{name}.json").write_text(json.dumps(results, indent=2))
+    write_atomic(folder / f"{name}.json", json.dumps(results, indent=2))  # a killed run leaves no torn file
     rows = []
     for r in results:
         rows.append(
@@ -250,7 +251,7 @@ def write_results(results: list[dict], folder: Path, cfg: DictConfig | None = No
             }
         )
     table = markdown_table(rows)
-    (folder / f"{name}.md").write_text(table + "\n")
+    write_atomic(folder / f"{name}.md", table + "\n")
     if cfg is not None:
         save_recipe(cfg, folder / "recipe.json")
     print(table)

@@ -55,7 +55,6 @@ a pretrained checkpoint through the toolkit's training factory
 from __future__ import annotations
 
 import json
-import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -69,6 +68,7 @@ from torch import nn
 
 from worldagen_rl.data.collect import close_env, guard_physics, worker_died
 from worldagen_rl.recipe import TTTConfig
+from worldagen_rl.train.checkpoint import write_atomic
 from worldagen_rl.train.pretrain import NonFiniteLossError
 from worldagen_rl.keys import UNIT
 from worldagen_rl.ttt.adapt import AdaptationReport, WeightSnapshot, adapt, observation_loss
@@ -325,7 +325,7 @@ def write_report(results: list[dict], folder: Path, cfg=None) -> dict:
 
     folder.mkdir(parents=True, exist_ok=True)
     payload = {"scenes": results, "overall": summarize(results)}
-    _write_atomic(folder / "ttt.json", json.dumps(payload, indent=2))
+    write_atomic(folder / "ttt.json", json.dumps(payload, indent=2))
     (folder / "ttt_partial.json").unlink(missing_ok=True)
 
     def rate(d):
@@ -365,7 +365,7 @@ def write_report(results: list[dict], folder: Path, cfg=None) -> dict:
         }
     )
     table = markdown_table(rows)
-    _write_atomic(folder / "ttt.md", table + "\n")
+    write_atomic(folder / "ttt.md", table + "\n")
     if results:
         plot_before_after(results, folder / "ttt_before_after.png")
     if cfg is not None:
@@ -379,16 +379,6 @@ def write_report(results: list[dict], folder: Path, cfg=None) -> dict:
 # ------------------------------------------------------------------- resuming
 #: ``ttt`` settings that do not change a scene's figures (the scene list may grow between runs)
 _NOT_IN_RESULT = ("scenes", "seeds", "grid_frames")
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` so that a kill at any moment leaves the old file or the new one."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def _result_settings(settings: TTTSettings) -> dict:
@@ -554,9 +544,9 @@ def run_scenes(parts: TTTParts, settings: TTTSettings, out: Path, *, progress: b
                 results.append(result.to_dict())
                 # the scene's commit point: from here on a stopped run keeps it (written last, atomically)
                 scene_file.parent.mkdir(parents=True, exist_ok=True)
-                _write_atomic(scene_file, json.dumps({"settings": _result_settings(settings),
+                write_atomic(scene_file, json.dumps({"settings": _result_settings(settings),
                                                       "result": results[-1]}, indent=2))
-                _write_atomic(out / "ttt_partial.json", json.dumps({"scenes": results}, indent=2))
+                write_atomic(out / "ttt_partial.json", json.dumps({"scenes": results}, indent=2))
                 if progress:
                     print(
                         f"[ttt] {name}: loss_obs {before['world_model_loss']} -> {after['world_model_loss']}, "
