@@ -3,7 +3,9 @@
 Prints one table of every figure and writes
 ``benchmarks/results/<machine>-<date>.json``. Each benchmark is a module of
 this folder with a ``run(quick: bool) -> dict`` function; a benchmark that
-fails is reported as failed and the others still run.
+fails is reported as failed and the others still run. ``--quick`` runs the
+:data:`QUICK` subset at quick sizes (a few minutes); ``--quick --only NAME``
+runs any benchmark at its quick size.
 """
 
 from __future__ import annotations
@@ -27,6 +29,22 @@ HERE = Path(__file__).resolve().parent
 #: in the order they run; the quick suite runs every one at its quick size
 BENCHMARKS = ("envs", "store", "units", "model", "growth", "attention", "control", "memory", "experts", "ttt",
               "convert", "soak")
+#: what a bare ``--quick`` runs. Measured at quick sizes on the shared 2-core machine (load 3-5): envs 199 s and
+#: experts 122 s, the other ten 282 s together; both are left out so that the quick suite stays under 5 minutes
+#: (``--quick --only envs experts`` runs them at their quick sizes)
+QUICK = tuple(n for n in BENCHMARKS if n not in ("envs", "experts"))
+
+
+def selection(only: list[str] | None, quick: bool) -> list[str]:
+    """The benchmarks a run does: ``only`` if given, else :data:`QUICK` or :data:`BENCHMARKS`.
+
+    Examples:
+        >>> selection(None, quick=True) == list(QUICK), selection(["envs"], quick=True)
+        (True, ['envs'])
+    """
+    if only:
+        return list(only)
+    return list(QUICK if quick else BENCHMARKS)
 
 
 def machine() -> dict:
@@ -63,7 +81,7 @@ def main(argv=None) -> int:
     parser.add_argument("--only", nargs="*", default=None, help=f"a subset of {', '.join(BENCHMARKS)}")
     parser.add_argument("--out", default=None, help="the JSON file (default benchmarks/results/<machine>-<date>.json)")
     args = parser.parse_args(argv)
-    names = args.only or list(BENCHMARKS)
+    names = selection(args.only, args.quick)
     unknown = [n for n in names if n not in BENCHMARKS]
     if unknown:
         parser.error(f"unknown benchmark(s) {unknown}; expected some of {list(BENCHMARKS)}")

@@ -38,7 +38,7 @@ from benchmarks.growth import agent_steps, interleaved, load_average, training_s
 from worldagen_rl.models import WorldAgen, tiny  # noqa: E402
 from worldagen_rl.models.backbone import attention_inputs  # noqa: E402
 from worldagen_rl.models.config import ATTN_IMPLEMENTATIONS  # noqa: E402
-from worldagen_rl.models.mask import batch_mask  # noqa: E402
+from worldagen_rl.models.mask import UnitLayout, batch_mask  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results" / "attention.json"
 PRED = (("unit", "pred", "action"), ("unit", "pred", "image"))
@@ -52,7 +52,7 @@ def attention_op(impl: str, batch: int, config) -> dict:
     """The attention op alone at the model's training shapes, and the cost of building its mask."""
     from torch.nn.attention.flex_attention import flex_attention
 
-    model_layout = WorldAgen(config).layout  # cheap at the tiny size; the layout the model uses
+    model_layout = UnitLayout.from_config(config)
     is_pad = torch.zeros(batch, config.units, dtype=torch.bool)
     is_pad[0, 0] = True  # a padded history slot: the mask differs per row, as in training
     mask = batch_mask(model_layout, config.units, mode=config.mask, is_pad=is_pad)
@@ -87,8 +87,7 @@ def run(quick: bool = False) -> dict:
                "load_average_start": load_average(), "implementations": {}}
     rows = results["implementations"]
     try:
-        fns = {}
-        ref_td, ref = None, {}
+        fns, ref = {}, {}
         for impl in ATTN_IMPLEMENTATIONS:
             row = rows[impl] = {"errors": {}}
             # the first call of each: FlexAttention compiles its kernel here
@@ -102,8 +101,7 @@ def run(quick: bool = False) -> dict:
 
             torch.manual_seed(0)
             model = WorldAgen(config[impl]).eval()
-            td = model.dummy_input(batch=batch, seed=3) if ref_td is None else ref_td
-            ref_td = td
+            td = ref.setdefault("td", model.dummy_input(batch=batch, seed=3))  # one batch for all
             t0 = time.perf_counter()
             with torch.no_grad():
                 pred = model(td.clone())
@@ -142,9 +140,8 @@ def run(quick: bool = False) -> dict:
                 rows[impl]["errors"]["train"] = _error(err)
         timed.update(interleaved(train, repeats, warmup=0))
         for (impl, what), t in timed.items():
-            scale = 1e3
-            rows[impl][f"{what}_ms"] = t["s"] * scale
-            rows[impl][f"{what}_cpu_ms"] = t["cpu_s"] * scale
+            rows[impl][f"{what}_ms"] = t["s"] * 1e3
+            rows[impl][f"{what}_cpu_ms"] = t["cpu_s"] * 1e3
         for impl, row in rows.items():
             for what in ("op", "forward", "train", "cached", "uncached"):
                 if f"{what}_ms" in row and f"{what}_ms" in rows["sdpa"]:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks.__main__ import BENCHMARKS, main
+from benchmarks.__main__ import BENCHMARKS, QUICK, main, selection
 
 
 def _numbers(value):
@@ -38,6 +38,13 @@ def test_quick_benchmark_writes_figures(tmp_path, name, capsys):
     assert "figure" in capsys.readouterr().out
     after = published.read_bytes() if published.exists() else None
     assert after == before, "a quick run overwrote the published full-size figures"
+
+
+def test_quick_runs_a_subset_and_only_runs_what_it_names():
+    assert set(QUICK) < set(BENCHMARKS) and {"growth", "attention", "control", "memory"} <= set(QUICK)
+    assert selection(None, quick=False) == list(BENCHMARKS)
+    assert selection(None, quick=True) == list(QUICK)
+    assert selection(["envs", "memory"], quick=True) == ["envs", "memory"]
 
 
 def test_unknown_benchmark_is_refused():
@@ -136,5 +143,5 @@ def test_memory_is_measured_in_a_fresh_process():
     assert row["parameters"] == WorldAgen(tiny()).num_parameters()
     assert row["peak_rss_mb"] >= row["rss_after_imports_mb"] > 0
     assert row["peak_rss_above_imports_mb"] == pytest.approx(row["peak_rss_mb"] - row["rss_after_imports_mb"])
-    with pytest.raises(RuntimeError, match="what must be 'train' or 'act'"):
-        memory.subprocess_json("benchmarks.memory", {"preset": "tiny", "what": "fly", "batch": 1, "overrides": {}})
+    with pytest.raises(RuntimeError, match="exit 1.*KeyError: 'preset'"):  # the child's error reaches the caller
+        memory.subprocess_json("benchmarks.memory", {"what": "train"})
