@@ -62,7 +62,9 @@ def test_unstable_env_ends_its_episodes_as_failed_and_the_other_goes_on(model, f
                          functools.partial(_toy_ttt.make_env, seed=0, **fault)])
     env, policy = acting(base, model)
     try:
-        episodes, _, rollouts = rollout_episodes(env, policy, 4, keep_rollouts=4, progress=False)
+        # one batch: just the 2 x HORIZON steps env 0 needs for its two episodes
+        episodes, _, rollouts = rollout_episodes(env, policy, 4, keep_rollouts=4, progress=False,
+                                                 frames_per_batch=2 * 2 * HORIZON)
     finally:
         close_env(env)
     assert [(e.unstable, e.length) for e in episodes] == [(False, HORIZON)] * 2 + [(True, 3)] * 2
