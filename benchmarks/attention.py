@@ -17,7 +17,8 @@ boolean mask), timed interleaved in one run, one thread:
 * the agent step, cached and uncached, at history k = 2 (one env);
 * the largest output difference from SDPA (predictions and action chunk);
 * FlexAttention: the first call's wall time (``torch.compile`` of the
-  kernel); an implementation that fails (FlexAttention has no backward on
+  kernel), and the op without ``torch.compile`` (the unfused reference
+  path, which materialises the scores); an implementation that fails (FlexAttention has no backward on
   the CPU) is reported with its error, and the others still run.
 """
 
@@ -48,6 +49,14 @@ def _error(err: Exception) -> str:
     return f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"
 
 
+def _inductor_cache_warm() -> bool:
+    """Whether torch.compile's on-disk cache holds earlier compilations (the first flex call is then shorter)."""
+    from torch._inductor.runtime.runtime_utils import cache_dir
+
+    path = Path(cache_dir())
+    return path.is_dir() and any(path.iterdir())
+
+
 def attention_op(impl: str, batch: int, config) -> dict:
     """The attention op alone at the model's training shapes, and the cost of building its mask."""
     from torch.nn.attention.flex_attention import flex_attention
@@ -72,8 +81,18 @@ def attention_op(impl: str, batch: int, config) -> dict:
 
         def op():
             return compiled(q, k, v, block_mask=prepared)
-    return {"op": op, "mask": lambda: attention_inputs(mask, impl), "length": length,
-            "reference": lambda: torch.nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=mask)}
+    out = {"op": op, "mask": lambda: attention_inputs(mask, impl), "length": length,
+           "reference": lambda: torch.nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=mask)}
+    if impl == "flex_attention":
+        import warnings
+
+        def uncompiled():  # the unfused reference path: materialises the scores, warns once
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                return flex_attention(q, k, v, block_mask=prepared)
+
+        out["op_uncompiled"] = uncompiled
+    return out
 
 
 def run(quick: bool = False) -> dict:
@@ -84,7 +103,8 @@ def run(quick: bool = False) -> dict:
     repeats, act_repeats = (2, 3) if quick else (5, 15)
     config = {impl: tiny(attn_implementation=impl) for impl in ATTN_IMPLEMENTATIONS}
     results = {"preset": "tiny", "threads": 1, "batch": batch, "units": config["sdpa"].units,
-               "load_average_start": load_average(), "implementations": {}}
+               "load_average_start": load_average(), "inductor_cache_warm": _inductor_cache_warm(),
+               "implementations": {}}
     rows = results["implementations"]
     try:
         fns, ref = {}, {}
@@ -98,6 +118,9 @@ def run(quick: bool = False) -> dict:
             row["op_max_diff"] = float((out - op["reference"]()).abs().max())
             row["sequence_length"] = op["length"]
             fns[impl, "op"], fns[impl, "mask"] = op["op"], op["mask"]
+            if "op_uncompiled" in op:
+                row["op_uncompiled_max_diff"] = float((op["op_uncompiled"]() - op["reference"]()).abs().max())
+                fns[impl, "op_uncompiled"] = op["op_uncompiled"]
 
             torch.manual_seed(0)
             model = WorldAgen(config[impl]).eval()
@@ -168,10 +191,15 @@ def print_table(results: dict) -> None:
                 cells.append(f"{'failed':>17}")
         diff = max(row.get(k, 0.0) for k in ("op_max_diff", "forward_max_diff", "agent_max_diff"))
         print(f"{impl:<15}" + "".join(f"{c:>18}" for c in cells) + f"{diff:>12.1e}{row['op_first_call_s']:>12.2f}")
+    flex = results["implementations"].get("flex_attention", {})
+    if "op_uncompiled_ms" in flex:
+        print(f"flex_attention op without torch.compile (unfused): {flex['op_uncompiled_ms']:.2f} ms "
+              f"({flex['op_uncompiled_ms'] / flex['op_ms']:.1f}x the compiled op)")
     for impl, row in results["implementations"].items():
         for what, err in row["errors"].items():
             print(f"{impl} {what}: {err}")
-    print(f"load average: {results['load_average_start']} -> {results['load_average_end']}")
+    print(f"1st call: torch.compile's on-disk cache {'warm' if results.get('inductor_cache_warm') else 'cold'}; "
+          f"load average: {results['load_average_start']} -> {results['load_average_end']}")
 
 
 def main(argv=None) -> int:

@@ -111,6 +111,8 @@ def test_attention_implementations_agree_and_report_failures(capsys):
         assert row["agent_max_diff"] < 1e-4, impl
         assert {"forward_ms", "cached_ms", "uncached_ms", "op_ms", "mask_ms"} <= set(row), impl
     assert "train_ms" in rows["sdpa"] and "train_ms" in rows["eager"]
+    assert "op_uncompiled_ms" in rows["flex_attention"] and rows["flex_attention"]["op_uncompiled_max_diff"] < 1e-4
+    assert isinstance(results["inductor_cache_warm"], bool)
     if not torch.cuda.is_available():  # torch has no FlexAttention backward on the CPU
         assert "backward" in rows["flex_attention"]["errors"]["train"]
         assert "train_ms" not in rows["flex_attention"]
