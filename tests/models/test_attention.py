@@ -67,6 +67,7 @@ def test_eager_and_sdpa_give_the_same_outputs_and_gradients(backbone):
         torch.testing.assert_close(got_grads[name], ref_grads[name], atol=1e-5, rtol=1e-3, msg=lambda m: f"{name}: {m}")
 
 
+@pytest.mark.slow  # torch.compile of the kernel: 36 s with a cold compile cache
 def test_flex_attention_gives_the_same_outputs_and_actions():
     """Forward only: torch has no FlexAttention backward on the CPU."""
     sdpa, flex = _model("sdpa").eval(), _model("flex_attention").eval()
