@@ -187,7 +187,7 @@ def run(quick: bool = False) -> dict:
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     base, axes = (QUICK_BASE, QUICK_AXES) if quick else (BASE, AXES)
-    train_repeats, act_repeats = (2, 3) if quick else (5, 15)
+    train_repeats, act_repeats = (2, 3) if quick else (5, 25)
     results = {"preset": "tiny", "threads": 1, "base": base, "load_average_start": load_average()}
     try:
         for axis, values in axes.items():
