@@ -231,7 +231,7 @@ def plot(results: dict, path: str | Path) -> Path:
     fig, axes = plt.subplots(1, len(panels), figsize=(4 * len(panels), 3.4))
     series = (("train_step_s_ratio", "train step time"), ("train_flops_ratio", "train FLOPs"),
               ("cached_ms_ratio", "cached agent step"), ("uncached_ms_ratio", "uncached agent step"),
-              ("cached_flops_ratio", "cached FLOPs"))
+              ("cached_flops_ratio", "cached FLOPs"), ("uncached_flops_ratio", "uncached FLOPs"))
     for ax, (axis, label) in zip(axes, panels):
         rows = results[axis]
         x = [r[axis] for r in rows]
