@@ -1,8 +1,12 @@
-"""Tiny random-init transformers backbones for the adapter and hook tests."""
+"""Tiny random-init transformers backbones for the adapter and hook tests; offscreen rendering for the env tests."""
 
-import pytest
-import torch
-from transformers import GPT2Config, GPT2Model, Qwen3Config, Qwen3Model
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # mujoco reads it when first imported: before any test module here
+
+import pytest  # noqa: E402
+import torch  # noqa: E402
+from transformers import GPT2Config, GPT2Model, Qwen3Config, Qwen3Model  # noqa: E402
 
 
 def make_qwen3(seed: int = 0, width: int = 32) -> Qwen3Model:

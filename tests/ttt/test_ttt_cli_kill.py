@@ -6,23 +6,20 @@ then is in the second; the rerun keeps the first scene's result file as it
 was and finishes the second.
 """
 
+import json
 import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
-os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is first imported
+import pytest
 
-import json  # noqa: E402
-import signal  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-import pytest  # noqa: E402
-
-from worldagen_rl.cli import main  # noqa: E402
-from worldagen_rl.data.collect import collect_demos  # noqa: E402
-from worldagen_rl.recipe import load_recipe  # noqa: E402
-from worldagen_rl.train.pretrain import pretrain  # noqa: E402
+from worldagen_rl.cli import main
+from worldagen_rl.data.collect import collect_demos
+from worldagen_rl.recipe import load_recipe
+from worldagen_rl.train.pretrain import pretrain
 
 ROOT = Path(__file__).parents[2]
 TASK = "gym/FetchReach"
