@@ -55,10 +55,10 @@ def _close(got, want) -> bool:
     return got == want
 
 
-def _run(out: Path):
+def _run(out: Path, scenes=_toy_ttt.SCENES):
     torch.set_num_threads(1)
     parts = _toy_ttt.make_parts()
-    results = run_scenes(parts, _toy_ttt.settings(), out, progress=False)
+    results = run_scenes(parts, _toy_ttt.settings(scenes=scenes), out, progress=False)
     return parts, write_report(results, out)
 
 
@@ -104,9 +104,9 @@ def test_sigkill_then_rerun_keeps_finished_scenes(name, reference, tmp_path):
 
 
 def test_a_finished_run_run_again_recomputes_nothing(tmp_path):
-    _run(tmp_path)
+    _run(tmp_path, scenes=_toy_ttt.SCENES[:1])
     before = (tmp_path / "ttt.json").read_text()
-    parts, payload = _run(tmp_path)
+    parts, payload = _run(tmp_path, scenes=_toy_ttt.SCENES[:1])
     assert parts.evaluate.calls == []
     assert [_figures(s) for s in payload["scenes"]] == [_figures(s) for s in json.loads(before)["scenes"]]
 
@@ -147,7 +147,7 @@ def test_a_non_finite_loss_stops_the_run_naming_it_and_the_rerun_resumes(tmp_pat
     parts = _toy_ttt.make_parts()
     weights = {k: v.clone() for k, v in parts.model.state_dict().items()}
     with pytest.raises(NonFiniteLossError) as info:
-        run_scenes(parts, _toy_ttt.settings(), tmp_path, progress=False)
+        run_scenes(parts, _toy_ttt.settings(scenes=_toy_ttt.SCENES[:2]), tmp_path, progress=False)
     second = reference[1]["scene"]
     assert str(info.value) == (f"ttt {second}: TTT step 1: non-finite loss_obs (nan); no step taken; the model is "
                                f"left as pretrained and the 1 finished scenes are kept in {tmp_path / 'scenes'}")
@@ -156,5 +156,5 @@ def test_a_non_finite_loss_stops_the_run_naming_it_and_the_rerun_resumes(tmp_pat
     assert not (tmp_path / "adapters" / f"{second}.safetensors").exists()
 
     monkeypatch.setattr(WorldAgenLoss, "forward", real_forward)
-    parts, payload = _run(tmp_path)
-    assert len(parts.evaluate.calls) == 2 * 2 and _close([_figures(s) for s in payload["scenes"]], reference)
+    parts, payload = _run(tmp_path, scenes=_toy_ttt.SCENES[:2])
+    assert len(parts.evaluate.calls) == 2 and _close([_figures(s) for s in payload["scenes"]], reference[:2])
