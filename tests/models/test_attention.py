@@ -32,6 +32,8 @@ def test_default_is_sdpa_and_bad_values_are_refused():
         WorldAgenConfig(attn_implementation="flash")
     with pytest.raises(ValueError, match="attn_implementation.*dropout"):
         WorldAgenConfig(attn_implementation="flex_attention", dropout=0.1)
+    with pytest.raises(ValueError, match="attn_implementation.*GPT-2"):
+        tiny(backbone="gpt2", attn_implementation="flex_attention")
     with pytest.raises(ValueError, match="'flash'"):
         attention_inputs(torch.ones(1, 1, 2, 2, dtype=torch.bool), "flash")
 

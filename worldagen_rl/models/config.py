@@ -101,8 +101,9 @@ class WorldAgenConfig:
             ``"eager"`` (matmul + softmax with the mask as an additive float
             mask) or ``"flex_attention"`` (``torch.nn.attention.flex_attention``,
             compiled, with a block mask built from the same boolean mask; no
-            dropout; torch has no FlexAttention backward on the CPU, so there
-            it only acts). All give the same outputs. Defaults to ``"sdpa"``.
+            dropout; Qwen3 only; torch has no FlexAttention backward on the
+            CPU, so there it only acts). All give the same outputs. Defaults
+            to ``"sdpa"``.
 
     Examples:
         >>> cfg = WorldAgenConfig(width=64, heads=2, kv_heads=2, head_dim=32)
@@ -216,6 +217,8 @@ class WorldAgenConfig:
                 self._fail(name, f"must be a float >= 0, got {value!r}")
         if not 0.0 <= self.dropout < 1.0:
             self._fail("dropout", f"must be in [0, 1), got {self.dropout!r}")
+        if self.attn_implementation == "flex_attention" and self.backbone == "gpt2":
+            self._fail("attn_implementation", "transformers' GPT-2 has no 'flex_attention': use 'sdpa' or 'eager', or backbone='qwen3'")
         if self.attn_implementation == "flex_attention" and self.dropout:
             self._fail("attn_implementation", f"'flex_attention' has no attention dropout: needs dropout=0, got {self.dropout!r}")
         if self.encoder_path is not None:
