@@ -283,22 +283,23 @@ class UnstablePhysics(Transform):
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         count = self._batch(next_tensordict)
-        reasons: list[str | None] = [None] * count
-
-        def flag(mask: torch.Tensor, reason: str) -> None:
-            for i in mask.nonzero().flatten().tolist():
-                reasons[i] = reasons[i] or reason
-
+        # (mask over the sub-envs, reason), in order of precedence; named only when something is wrong
+        checks: list[tuple[torch.Tensor, str]] = []
         inner = next_tensordict.get(PHYSICS_UNSTABLE_KEY, None)
         if inner is not None:
-            flag(inner.reshape(count, -1).any(-1), "unstable physics (reported by the env's own guard)")
+            checks.append((inner.reshape(count, -1).any(-1), "unstable physics (reported by the env's own guard)"))
         for key, value in next_tensordict.items(True, True):
             if isinstance(value, torch.Tensor) and value.is_floating_point():
-                flag(~torch.isfinite(value.reshape(count, -1)).all(-1), f"non-finite {key}")
+                checks.append((~torch.isfinite(value.reshape(count, -1)).all(-1), f"non-finite {key}"))
         state = next_tensordict.get(STATE_KEY) if STATE_KEY in next_tensordict.keys(True, True) else None
         if state is not None:
-            flag(torch.nan_to_num(state.reshape(count, -1), nan=0.0).abs().amax(-1) > _EXPLODED,
-                 f"{STATE_KEY} (|x| > {_EXPLODED:g})")
+            exploded = torch.nan_to_num(state.reshape(count, -1), nan=0.0).abs().amax(-1) > _EXPLODED
+            checks.append((exploded, f"{STATE_KEY} (|x| > {_EXPLODED:g})"))
+        reasons: list[str | None] = [None] * count
+        if checks and bool(torch.stack([mask for mask, _ in checks]).any()):
+            for mask, reason in checks:
+                for i in mask.nonzero().flatten().tolist():
+                    reasons[i] = reasons[i] or reason
         for i, sim in enumerate(self._sims()):
             if sim is not None and i < len(self._warnings_at_reset) and bad_state_warnings(sim) > self._warnings_at_reset[i]:
                 reasons[i] = reasons[i] or "MuJoCo warned of a bad qpos/qvel/qacc"
