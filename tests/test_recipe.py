@@ -38,6 +38,7 @@ BAD = {
     "replan past the chunk": ("model:\n  m: 5\neval:\n  replan_interval: 6\n", "eval.replan_interval"),
     "replan zero": ("eval:\n  replan_interval: 0\n", "eval.replan_interval"),
     "ensemble without every step": ("eval:\n  replan_interval: 2\n  temporal_ensemble: 0.1\n", "eval.temporal_ensemble"),
+    "bad attention": ("model:\n  attn_implementation: flash\n", "model.attn_implementation"),
     "negative ensemble": ("eval:\n  temporal_ensemble: -0.5\n", "eval.temporal_ensemble"),
 }
 

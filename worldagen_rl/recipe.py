@@ -88,6 +88,7 @@ class ModelConfig:
     world_model: bool = True  # False: the paper's "without world modelling" ablation
     mask: str = "strict"  # "strict" or "reference" (the authors' layout)
     dropout: Optional[float] = None
+    attn_implementation: Optional[str] = None  # "sdpa" (the preset's), "eager" or "flex_attention"
 
 
 @dataclass
@@ -182,6 +183,7 @@ _CHOICES = {
     "model.text_encoder": ("learned", "minilm", "clip"),
     "model.image_encoder": ("conv", "vit", None),
     "model.mask": ("strict", "reference"),
+    "model.attn_implementation": ("sdpa", "eager", "flex_attention", None),
     "loss.obs_norm": ("raw", "patch"),
     "ttt.explore": ("random", "noisy_policy", "policy"),
     "ttt.mode": ("lora", "full"),

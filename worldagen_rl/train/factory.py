@@ -24,7 +24,7 @@ _MODEL_FIELDS = (
     "n", "m", "units", "backbone", "backbone_path", "depth", "width", "heads", "kv_heads", "head_dim",
     "mlp_width", "image_encoder", "encoder_path", "encoder_width", "resampler_tokens", "decoder_width",
     "text_encoder", "world_model",
-    "mask", "dropout",
+    "mask", "dropout", "attn_implementation",
 )
 #: what a checkpoint needs besides its weights to act: written beside model.safetensors
 WORLDAGEN_JSON = "worldagen.json"
@@ -261,7 +261,9 @@ def make_policy_env(cfg: DictConfig, parts: Parts, task: str, *, seed: int, shif
     )
     env.set_seed(seed)
     # a sliding grid changes every unit of the context at every step: nothing to cache
-    actor = parts.model.actor(world_step=cfg.eval.world_step, cache=not sliding)
+    # a model trained without world modelling (the ablation) has no world step to run
+    world_step = cfg.eval.world_step and parts.model.config.world_model
+    actor = parts.model.actor(world_step=world_step, cache=not sliding)
     policy = UnitChunkExecutor(actor, n=cfg.model.n, m=cfg.model.m, replan_interval=cfg.eval.replan_interval,
                                temporal_ensemble=cfg.eval.temporal_ensemble)
     return env, policy
