@@ -62,3 +62,12 @@ def test_eval_can_re_plan_every_step_on_a_sliding_grid(trained):
         for task in result["tasks"]:
             task.pop("seconds")
     assert first == second
+
+
+def test_eval_of_a_model_without_world_modelling(tmp_path, synthetic_store):
+    # the paper's ablation: eval.world_step is on by default, and there is no world head to run
+    cfg = load_recipe(None, [f"out_dir={tmp_path}/nowm", f"data.store={synthetic_store}", *TINY, "train.steps=1",
+                             "model.world_model=false", "eval.episodes=1", "eval.videos=0"])
+    pretrain(cfg, progress=False)
+    result = run_eval(cfg, progress=False)
+    assert result["tasks"][0]["episodes"] == 1 and result["tasks"][0]["world_model_error"] is None
