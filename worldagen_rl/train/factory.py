@@ -232,6 +232,7 @@ def make_policy_env(cfg: DictConfig, parts: Parts, task: str, *, seed: int, shif
 
     from torchrl.envs import Compose, InitTracker, ParallelEnv, SerialEnv, StepCounter, TransformedEnv
 
+    from worldagen_rl.data.collect import GuardedFactory
     from worldagen_rl.envs import make_env
     from worldagen_rl.transforms.history import UnitHistory
     from worldagen_rl.transforms.instruction import EncodeInstruction
@@ -243,6 +244,9 @@ def make_policy_env(cfg: DictConfig, parts: Parts, task: str, *, seed: int, shif
     if shift:
         kwargs["shift"] = shift
     factories = [partial(make_env, task, seed=seed + 7919 * w, **kwargs) for w in range(workers)]
+    if workers > 1:
+        # MuJoCo's warnings are readable only inside a worker: each guards its own physics
+        factories = [GuardedFactory(f) for f in factories]
     base = ParallelEnv(workers, factories) if workers > 1 else SerialEnv(1, factories)
     history = cfg.eval.history if cfg.eval.history is not None else cfg.model.units - 1
     interval = cfg.eval.replan_interval or cfg.model.m
