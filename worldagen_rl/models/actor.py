@@ -375,7 +375,9 @@ class WorldAgenActor(VLAWrapperBase):
             a_tokens = model.embed_action(prev["action"]).reshape(n_rows, lay.m, -1)
             tokens = torch.cat([a_tokens, model.embed(cur, parts=agent).reshape(n_rows, -1, cfg.width)], 1)
             q_index = self._unit_index(unit - 1, (Token.A,))
-            q_index = self._memo.setdefault(("agent_q", unit), torch.cat([q_index, self._unit_index(unit, agent)]))
+            if ("agent_q", unit) not in self._memo:
+                self._memo["agent_q", unit] = torch.cat([q_index, self._unit_index(unit, agent)])
+            q_index = self._memo["agent_q", unit]
             a_ok = ~prev["action_is_pad"][:, 0] if prev["action_is_pad"] is not None else torch.ones(n_rows, lay.m, dtype=torch.bool)
             q_ok = torch.cat([a_ok, torch.ones(n_rows, len(q_index) - lay.m, dtype=torch.bool)], 1)
         hidden, ok, rec = self._run_tokens(tokens, q_index, past, key_ok, q_ok, unit, "agent")
