@@ -20,7 +20,9 @@ Run as ``python benchmarks/model.py [--quick]``. Prints a table and writes
 * Agent step: one env (batch 1), history k = 1, 3, 6 (a context of k + 1
   units), the cached step (history already in the cache) and the uncached
   full forward, calls interleaved, median milliseconds; world step off (the
-  acting default).
+  acting default). Beside them the full forward of the current unit alone:
+  one unit of compute, the least an exact cached step can cost, so
+  uncached / one unit bounds the cache's speed-up (``speedup_bound``).
 
 Timings on a shared 2-core machine are noisy: medians, with every ratio
 measured in the same run, and beside each wall-clock figure the process's
@@ -221,7 +223,16 @@ def agent_step_figures(name: str, ks=(1, 3, 6), repeats: int = 10, **overrides) 
         def run_uncached():
             uncached(td.clone())
 
-        fns = (("cached", run_cached), ("uncached", run_uncached))
+        # the current unit alone (its episode's first unit): the compute of one unit, which
+        # is the least an exact cached step can cost; uncached / this bounds the speed-up
+        alone = td.clone()
+        alone["unit"] = td["unit"][:, -1:].clone()
+        alone["unit", "is_first"][:] = True
+
+        def run_one_unit():
+            uncached(alone.clone())
+
+        fns = (("cached", run_cached), ("uncached", run_uncached), ("one_unit", run_one_unit))
         samples = {label: [] for label, _ in fns}
         cpu_samples = {label: [] for label, _ in fns}
         for _, fn in fns:
@@ -245,6 +256,7 @@ def agent_step_figures(name: str, ks=(1, 3, 6), repeats: int = 10, **overrides) 
             "speedup": times["uncached"] / times["cached"], "max_action_diff": float((a - b).abs().max()),
             "cached_cpu_ms": cpu["cached"], "uncached_cpu_ms": cpu["uncached"],
             "speedup_cpu": cpu["uncached"] / cpu["cached"],
+            "one_unit_ms": times["one_unit"], "speedup_bound": times["uncached"] / times["one_unit"],
         })
     return rows
 
@@ -317,10 +329,11 @@ def print_table(results: dict) -> None:
               f"{r['units_per_cpu_s']:>12.1f}{r['achieved_flops_per_s'] / 1e9:>10.1f}"
               f"{r['matmul_rate_at_model_sizes_flops_per_s'] / 1e9:>16.1f}{r['mfu']:>7.1%}")
     print(f"\n{'preset':<7}{'k':>3}{'cached ms':>11}{'uncached ms':>13}{'speed-up':>10}{'CPU ms c/u':>16}"
-          f"{'CPU speed-up':>14}{'max |diff|':>12}")
+          f"{'CPU speed-up':>14}{'1 unit ms':>11}{'bound':>7}{'max |diff|':>12}")
     for r in results["agent_step"]:
         print(f"{r['preset']:<7}{r['k']:>3}{r['cached_ms']:>11.2f}{r['uncached_ms']:>13.2f}{r['speedup']:>10.2f}"
-              f"{r['cached_cpu_ms']:>8.2f}/{r['uncached_cpu_ms']:<7.2f}{r['speedup_cpu']:>14.2f}{r['max_action_diff']:>12.2e}")
+              f"{r['cached_cpu_ms']:>8.2f}/{r['uncached_cpu_ms']:<7.2f}{r['speedup_cpu']:>14.2f}"
+              f"{r['one_unit_ms']:>11.2f}{r['speedup_bound']:>7.2f}{r['max_action_diff']:>12.2e}")
     if "feature_cache" in results:
         fc = results["feature_cache"]
         print(f"\npaper training step, cached features vs pixels: {fc['speedup']:.2f}x wall "

@@ -18,5 +18,6 @@ def test_agent_step_figures_are_well_formed():
     rows = agent_step_figures("tiny", ks=(1, 2), repeats=1, **SMALL)
     assert [r["k"] for r in rows] == [1, 2]
     for r in rows:
-        assert r["cached_ms"] > 0 and r["uncached_ms"] > 0
+        assert r["cached_ms"] > 0 and r["uncached_ms"] > 0 and r["one_unit_ms"] > 0
+        assert math.isclose(r["speedup_bound"], r["uncached_ms"] / r["one_unit_ms"])
         assert r["max_action_diff"] < 1e-5
