@@ -56,6 +56,7 @@ class DataConfig:
     keep_failed: bool = False  # keep unsuccessful expert episodes
     batch_size: int = 64  # windows per training batch
     random_start: bool = False  # each window's unit grid starts at a random step below m (any step starts a unit)
+    features: bool = False  # train on the frozen image encoder's cached tokens (data/features.py), not pixels
 
 
 @dataclass
@@ -80,6 +81,7 @@ class ModelConfig:
     mlp_width: Optional[int] = None
     image_encoder: Optional[str] = None  # "conv" or "vit"
     encoder_path: Optional[str] = None  # a local frozen ViT checkpoint
+    freeze_encoder: Optional[bool] = None  # freeze the ViT patch encoder (always so with encoder_path)
     encoder_width: Optional[int] = None  # width of the image encoder's patch tokens
     resampler_tokens: Optional[int] = None
     decoder_width: Optional[int] = None  # width of the world head's ViT decoder

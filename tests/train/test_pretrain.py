@@ -76,3 +76,18 @@ def test_non_finite_loss_stops_and_keeps_checkpoint(tmp_path, synthetic_store, m
         pretrain(again, progress=False)
     assert latest_checkpoint(tmp_path / "run") == ckpt
     assert (ckpt / "model.safetensors").read_bytes() == before
+
+
+def test_trains_on_cached_features_of_a_frozen_encoder(tmp_path, synthetic_store):
+    from worldagen_rl.recipe import RecipeError
+
+    vit = ["model.image_encoder=vit", "model.encoder_width=32", "train.steps=2", "logger.backend="]
+    with pytest.raises(RecipeError, match="data.features: needs a frozen image encoder"):
+        pretrain(_cfg(tmp_path, synthetic_store, *vit, "data.features=true"), progress=False)
+    frozen = [*vit, "model.freeze_encoder=true"]
+    pixels = pretrain(_cfg(tmp_path / "pixels", synthetic_store, *frozen), progress=False)
+    cached = pretrain(_cfg(tmp_path / "cached", synthetic_store, *frozen, "data.features=true"), progress=False)
+    assert list((synthetic_store / "features").glob("*/features.json")), "no feature cache beside the store"
+    # the same seed, batches and weights: reading tokens instead of pixels changes no loss
+    for term in ("loss_arm", "loss_gripper", "loss_obs"):
+        assert cached["losses"][term] == pytest.approx(pixels["losses"][term], rel=1e-4, abs=1e-6), term

@@ -22,7 +22,7 @@ from worldagen_rl.train.jobs import env_kwargs, task_names
 #: recipe ``model`` fields that are WorldAgenConfig fields of the same name
 _MODEL_FIELDS = (
     "n", "m", "units", "backbone", "backbone_path", "depth", "width", "heads", "kv_heads", "head_dim",
-    "mlp_width", "image_encoder", "encoder_path", "encoder_width", "resampler_tokens", "decoder_width",
+    "mlp_width", "image_encoder", "encoder_path", "freeze_encoder", "encoder_width", "resampler_tokens", "decoder_width",
     "text_encoder", "world_model",
     "mask", "dropout", "attn_implementation",
 )
@@ -43,6 +43,7 @@ class Parts:
     cameras: list[str]
     buffers: list = field(default_factory=list)  # one window buffer per task's store
     transform: Any = None  # windows -> units
+    features: bool = False  # the units carry cached encoder tokens instead of pixels
     cfg_logger: Any = None
 
     def next_batch(self):
@@ -52,6 +53,12 @@ class Parts:
         changes the batch shape from ``[B, L]`` steps to ``[B]`` windows of units.
         """
         windows = [b.sample() for b in self.buffers]
+        if self.features:
+            from worldagen_rl.data.features import STORE_INDEX_KEY
+
+            # each window reads the feature cache of its own store
+            for i, w in enumerate(windows):
+                w.set(STORE_INDEX_KEY, torch.full(w.shape, i, dtype=torch.long))
         windows = windows[0] if len(windows) == 1 else torch.cat(windows, 0)
         return self.transform(windows.exclude("index"))
 
@@ -181,10 +188,22 @@ def build_training(cfg: DictConfig) -> Parts:
     model = WorldAgen(config)
     loss = WorldAgenLoss(model)
     slice_len = window_length(cfg.model.n, cfg.model.m, cfg.model.units, causal=cfg.model.causal)
-    transform = Compose(*window_transforms(cfg, stats, text_encoder))
+    *step_transforms, units = window_transforms(cfg, stats, text_encoder)
+    if cfg.data.features:
+        from worldagen_rl.data.features import FeatureCache, UnitFeatures, cache_features
+
+        if not config.freeze_encoder:
+            raise RecipeError("recipe: data.features: needs a frozen image encoder (model.image_encoder=vit with "
+                              "model.encoder_path or model.freeze_encoder=true)")
+        # incremental: only episodes without cached tokens are encoded
+        for store in stores:
+            cache_features(store.path, model, progress=True)
+        units = UnitFeatures(units, [FeatureCache.open(store.path, model) for store in stores])
+    transform = Compose(*step_transforms, units)
     buffers = [s.window_buffer(slice_len, cfg.data.batch_size // len(stores) or 1) for s in stores]
     return Parts(model=model, loss=loss, tasks=task_names(cfg), text_encoder=text_encoder, vocabulary=vocab,
-                 stats=stats, cameras=cameras, buffers=buffers, transform=transform, cfg_logger=cfg.logger)
+                 stats=stats, cameras=cameras, buffers=buffers, transform=transform, cfg_logger=cfg.logger,
+                 features=bool(cfg.data.features))
 
 
 def acting_state(parts: Parts) -> dict:
