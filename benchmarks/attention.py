@@ -24,8 +24,6 @@ boolean mask), timed interleaved in one run, one thread:
 
 from __future__ import annotations
 
-import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -34,6 +32,8 @@ import torch
 
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks._standalone import standalone  # noqa: E402
 
 from benchmarks.growth import agent_steps, interleaved, load_average, training_step  # noqa: E402
 from worldagen_rl.models import WorldAgen, tiny  # noqa: E402
@@ -203,16 +203,7 @@ def print_table(results: dict) -> None:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true")
-    args = parser.parse_args(argv)
-    results = run(quick=args.quick)
-    print_table(results)
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps(results, indent=2))
-    print(f"wrote {RESULTS}")
-    return 0
-
+    return standalone(__doc__, run, print_table, RESULTS, argv)
 
 if __name__ == "__main__":
     raise SystemExit(main())

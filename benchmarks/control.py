@@ -34,7 +34,6 @@ One torch thread; rendering runs on Mesa's llvmpipe.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import statistics
@@ -46,6 +45,8 @@ import torch
 
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks._standalone import standalone  # noqa: E402
 
 from benchmarks.growth import load_average  # noqa: E402
 
@@ -191,23 +192,13 @@ def print_table(results: dict) -> None:
     print(f"load average: {results['load_average_start']} -> {results['load_average_end']}")
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
-    args = parser.parse_args(argv)
-    if args.child is not None:
-        torch.set_num_threads(1)
-        spec = json.loads(args.child)
-        print(json.dumps(control_figures(spec["steps"], spec["world_step"], warmup=spec["warmup"])))
-        return 0
-    results = run(quick=args.quick)
-    print_table(results)
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps(results, indent=2))
-    print(f"wrote {RESULTS}")
-    return 0
+def _child(spec: dict) -> dict:
+    torch.set_num_threads(1)
+    return control_figures(spec["steps"], spec["world_step"], warmup=spec["warmup"])
 
+
+def main(argv=None) -> int:
+    return standalone(__doc__, run, print_table, RESULTS, argv, child=_child)
 
 if __name__ == "__main__":
     raise SystemExit(main())

@@ -24,8 +24,6 @@ the same run. One thread (``torch.set_num_threads(1)``): the machine is shared.
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
 import statistics
 import sys
@@ -36,6 +34,8 @@ import torch
 
 if __package__ in (None, ""):  # run as a script: make ``benchmarks`` importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks._standalone import standalone  # noqa: E402
 
 from benchmarks.model import _history, _meta_step_flops, _step_fn  # noqa: E402
 from worldagen_rl.models import WorldAgen, preset  # noqa: E402
@@ -255,16 +255,8 @@ def plot(results: dict, path: str | Path) -> Path:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true")
-    args = parser.parse_args(argv)
-    results = run(quick=args.quick)
-    print_table(results)
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps(results, indent=2))
-    print(f"wrote {RESULTS} and {plot(results, RESULTS.with_suffix('.png'))}")
-    return 0
-
+    return standalone(__doc__, run, print_table, RESULTS, argv,
+                      extra_output=lambda results: plot(results, RESULTS.with_suffix(".png")))
 
 if __name__ == "__main__":
     raise SystemExit(main())

@@ -21,7 +21,6 @@ AdamW, two steps so that the optimiser state exists) and its agent step
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import resource
@@ -32,6 +31,8 @@ from pathlib import Path
 
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks._standalone import standalone  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results" / "memory.json"
 ROOT = Path(__file__).resolve().parents[1]
@@ -147,21 +148,8 @@ def print_table(results: dict) -> None:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
-    args = parser.parse_args(argv)
-    if args.child is not None:
-        spec = json.loads(args.child)
-        print(json.dumps(measure(spec["preset"], spec["what"], spec["batch"], spec["overrides"])))
-        return 0
-    results = run(quick=args.quick)
-    print_table(results)
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps(results, indent=2))
-    print(f"wrote {RESULTS}")
-    return 0
-
+    return standalone(__doc__, run, print_table, RESULTS, argv,
+                      child=lambda spec: measure(spec["preset"], spec["what"], spec["batch"], spec["overrides"]))
 
 if __name__ == "__main__":
     raise SystemExit(main())

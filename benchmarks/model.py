@@ -32,14 +32,19 @@ inflate as much (per CPU-second figures).
 
 from __future__ import annotations
 
-import argparse
 import json
 import statistics
+import sys
 import time
 from pathlib import Path
 
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
+
+if __package__ in (None, ""):  # run as a script: the repo root holds the benchmarks package
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks._standalone import standalone  # noqa: E402
 from torch.utils._pytree import tree_map
 
 from worldagen_rl.models import WorldAgen, preset
@@ -342,15 +347,7 @@ def print_table(results: dict) -> None:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true")
-    args = parser.parse_args(argv)
-    results = run(quick=args.quick)
-    print_table(results)
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps(results, indent=2))
-    return 0
-
+    return standalone(__doc__, run, print_table, RESULTS, argv)
 
 if __name__ == "__main__":
     raise SystemExit(main())
