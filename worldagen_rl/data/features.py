@@ -55,6 +55,7 @@ from worldagen_rl.data.store import (
     _fsync_dir,
     _read_json,
     _write_json_atomic,
+    exclusive_lock,
 )
 from worldagen_rl.keys import CAMERA_KEYS, EPISODE_KEY, STATE_KEY, STEP_COUNT_KEY, UNIT
 
@@ -115,18 +116,6 @@ def encoder_fingerprint(model) -> str:
     for name in ("mean", "std"):  # the input normalisation is part of what the tokens mean
         h.update(getattr(encoder, name).detach().cpu().contiguous().numpy())
     return h.hexdigest()[:16]
-
-
-def _lock(path: Path) -> int:
-    import fcntl
-
-    fd = os.open(path / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        os.close(fd)
-        raise StoreError(f"{path / '.lock'}: the feature cache is being written by another process") from None
-    return fd
 
 
 def cache_features(
@@ -201,7 +190,7 @@ def cache_features(
     root = store.path / FEATURES_DIR / fingerprint
     root.mkdir(parents=True, exist_ok=True)
     _fsync_dir(root.parent)
-    fd = _lock(root)
+    fd = exclusive_lock(root, "the feature cache")
     try:
         if (root / _META).is_file():
             meta = _read_json(root / _META)

@@ -261,6 +261,17 @@ def flatten_rollout(rollout: TensorDictBase) -> TensorDict:
 # --------------------------------------------------------------------------
 
 
+def exclusive_lock(path: Path, what: str) -> int:
+    """Takes ``path/.lock`` for this process (a file descriptor to close), or a StoreError naming ``what``."""
+    fd = os.open(path / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise StoreError(f"{path / '.lock'}: {what} is being written by another process") from None
+    return fd
+
+
 class TrajectoryStore:
     """Episodes of expert (or any) demonstrations on disk, memory-mapped.
 
@@ -441,13 +452,7 @@ class TrajectoryStore:
 
     @staticmethod
     def _lock(path: Path) -> int:
-        fd = os.open(path / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(fd)
-            raise StoreError(f"{path / '.lock'}: the store is being written by another process") from None
-        return fd
+        return exclusive_lock(path, "the store")
 
     def close(self) -> None:
         """Release the writer's lock (a no-op for a reader)."""
