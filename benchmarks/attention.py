@@ -112,12 +112,18 @@ def run(quick: bool = False) -> dict:
             row = rows[impl] = {"errors": {}}
             # the first call of each: FlexAttention compiles its kernel here
             op = attention_op(impl, batch, config[impl])
-            t0 = time.perf_counter()
-            out = op["op"]()
-            row["op_first_call_s"] = time.perf_counter() - t0
-            row["op_max_diff"] = float((out - op["reference"]()).abs().max())
             row["sequence_length"] = op["length"]
-            fns[impl, "op"], fns[impl, "mask"] = op["op"], op["mask"]
+            fns[impl, "mask"] = op["mask"]
+            # torch.compile of FlexAttention on a CPU can fail to build its C++ kernel at some
+            # shapes (torch 2.14's inductor): that is a figure too, reported with its error
+            try:
+                t0 = time.perf_counter()
+                out = op["op"]()
+                row["op_first_call_s"] = time.perf_counter() - t0
+                row["op_max_diff"] = float((out - op["reference"]()).abs().max())
+                fns[impl, "op"] = op["op"]
+            except Exception as err:
+                row["errors"]["op"] = _error(err)
             if "op_uncompiled" in op:
                 row["op_uncompiled_max_diff"] = float((op["op_uncompiled"]() - op["reference"]()).abs().max())
                 fns[impl, "op_uncompiled"] = op["op_uncompiled"]
@@ -125,19 +131,22 @@ def run(quick: bool = False) -> dict:
             torch.manual_seed(0)
             model = WorldAgen(config[impl]).eval()
             td = ref.setdefault("td", model.dummy_input(batch=batch, seed=3))  # one batch for all
-            t0 = time.perf_counter()
-            with torch.no_grad():
-                pred = model(td.clone())
-            row["forward_first_call_s"] = time.perf_counter() - t0
-            if impl == "sdpa":
-                ref["pred"] = pred
-            row["forward_max_diff"] = max(float((pred[k] - ref["pred"][k]).abs().max()) for k in PRED)
-
-            def forward(model=model, td=td):
+            try:
+                t0 = time.perf_counter()
                 with torch.no_grad():
-                    model(td.clone())
+                    pred = model(td.clone())
+                row["forward_first_call_s"] = time.perf_counter() - t0
+                if impl == "sdpa":
+                    ref["pred"] = pred
+                row["forward_max_diff"] = max(float((pred[k] - ref["pred"][k]).abs().max()) for k in PRED)
 
-            fns[impl, "forward"] = forward
+                def forward(model=model, td=td):
+                    with torch.no_grad():
+                        model(td.clone())
+
+                fns[impl, "forward"] = forward
+            except Exception as err:
+                row["errors"]["forward"] = _error(err)
             acting = agent_steps(config[impl])
             try:
                 chunk = acting["cached"]()
@@ -190,9 +199,10 @@ def print_table(results: dict) -> None:
             else:
                 cells.append(f"{'failed':>17}")
         diff = max(row.get(k, 0.0) for k in ("op_max_diff", "forward_max_diff", "agent_max_diff"))
-        print(f"{impl:<15}" + "".join(f"{c:>18}" for c in cells) + f"{diff:>12.1e}{row['op_first_call_s']:>12.2f}")
+        first = f"{row['op_first_call_s']:>12.2f}" if "op_first_call_s" in row else f"{'-':>12}"
+        print(f"{impl:<15}" + "".join(f"{c:>18}" for c in cells) + f"{diff:>12.1e}{first}")
     flex = results["implementations"].get("flex_attention", {})
-    if "op_uncompiled_ms" in flex:
+    if "op_uncompiled_ms" in flex and "op_ms" in flex:
         print(f"flex_attention op without torch.compile (unfused): {flex['op_uncompiled_ms']:.2f} ms "
               f"({flex['op_uncompiled_ms'] / flex['op_ms']:.1f}x the compiled op)")
     for impl, row in results["implementations"].items():

@@ -107,9 +107,16 @@ def test_attention_implementations_agree_and_report_failures(capsys):
     assert set(rows) == {"sdpa", "eager", "flex_attention"}
     for impl, row in rows.items():
         _finite_numbers({k: v for k, v in row.items() if k != "errors"})
-        assert row["forward_max_diff"] < 1e-4 and row["op_max_diff"] < 1e-4, impl
+        # sdpa and eager always run; FlexAttention's compiled CPU kernel may fail to build at some
+        # shapes (torch 2.14's inductor), and then each stage that failed must say why
+        for stage, keys in (("op", ("op_max_diff", "op_ms")), ("forward", ("forward_max_diff", "forward_ms"))):
+            if impl == "flex_attention" and stage in row["errors"]:
+                assert row["errors"][stage] and not set(keys) & set(row), (impl, stage)
+                continue
+            assert set(keys) <= set(row), (impl, stage)
+            assert row[keys[0]] < 1e-4, (impl, stage)
         assert row["agent_max_diff"] < 1e-4, impl
-        assert {"forward_ms", "cached_ms", "uncached_ms", "op_ms", "mask_ms"} <= set(row), impl
+        assert {"cached_ms", "uncached_ms", "mask_ms"} <= set(row), impl
     assert "train_ms" in rows["sdpa"] and "train_ms" in rows["eager"]
     assert "op_uncompiled_ms" in rows["flex_attention"] and rows["flex_attention"]["op_uncompiled_max_diff"] < 1e-4
     assert isinstance(results["inductor_cache_warm"], bool)
