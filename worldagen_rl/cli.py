@@ -127,7 +127,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             return bench_main(rest)
         path, overrides = _split(rest)
         if verb == "quickstart" and path is None:
-            overrides = ["logger.backend=csv", *overrides]
+            from worldagen_rl.train.jobs import QUICKSTART_OVERRIDES
+
+            overrides = [*QUICKSTART_OVERRIDES, *overrides]
         cfg = load_recipe(path, overrides)
         if verb != "pretrain":  # pretraining reads the store, not the env
             from worldagen_rl.recipe import check_env

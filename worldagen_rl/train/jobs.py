@@ -65,6 +65,18 @@ def peak_memory_mb() -> float:
     return max(own, children) / 1024
 
 
+#: what ``worldagen quickstart`` without a recipe sets over the schema's defaults (measured on Lift,
+#: 100 demos, 1,000 steps, 50 unseen seeds: 16 resampler tokens per camera instead of the tiny
+#: preset's 4 took success from 46% to 60%; units from any step and per-step re-planning with
+#: temporal ensembling are what the probe in SIMULATORS.md did)
+QUICKSTART_OVERRIDES = (
+    "logger.backend=csv",
+    "data.random_start=true",
+    "model.resampler_tokens=16",
+    "eval.temporal_ensemble=0.01",
+)
+
+
 def quickstart(cfg: DictConfig, *, progress: bool = True) -> dict:
     """Collect expert demonstrations, pretrain the tiny model and evaluate it.
 
