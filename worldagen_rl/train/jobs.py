@@ -65,15 +65,14 @@ def peak_memory_mb() -> float:
     return max(own, children) / 1024
 
 
-#: what ``worldagen quickstart`` without a recipe sets over the schema's defaults (measured on Lift,
-#: 100 demos, 1,000 steps, 50 unseen seeds: 16 resampler tokens per camera instead of the tiny
-#: preset's 4 took success from 46% to 60%; units from any step and per-step re-planning with
-#: temporal ensembling are what the probe in SIMULATORS.md did)
+#: what ``worldagen quickstart`` without a recipe sets over the schema's defaults. Measured on Lift
+#: (100 demos, 1,000 steps, seed 0, 50 unseen seeds): 16 resampler tokens per camera instead of the
+#: tiny preset's 4 took success from 46% to 60-66%; per-step re-planning with temporal ensembling
+#: gave 60% against 66% open loop on the same checkpoint, so acting stays open loop (cached).
 QUICKSTART_OVERRIDES = (
     "logger.backend=csv",
     "data.random_start=true",
     "model.resampler_tokens=16",
-    "eval.temporal_ensemble=0.01",
 )
 
 
