@@ -7,7 +7,7 @@ from tensordict import TensorDict
 from torchrl.modules.vla import VLAWrapperBase
 
 from worldagen_rl.keys import unit_key
-from worldagen_rl.models import WorldAgen
+from worldagen_rl.models import WorldAgen, tiny
 
 
 class _Episodes:
@@ -201,3 +201,14 @@ def test_world_step_needs_a_world_model():
     model = WorldAgen(small_config(world_model=False))
     with pytest.raises(ValueError, match="world_step"):
         model.actor(world_step=True)
+
+
+def test_world_predictions_of_ended_episodes_are_dropped():
+    # each call is a new one-unit episode whose prediction is never read: the soak's slow growth
+    model = WorldAgen(tiny(depth=1)).eval()
+    actor = model.actor(world_step=True)
+    for seed in range(4 * model.config.m):
+        td = model.dummy_input(batch=1, units=1, seed=seed)
+        td["unit", "is_first"][:] = True
+        actor(td)
+    assert 1 <= len(actor._world) <= model.config.m + 1

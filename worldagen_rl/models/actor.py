@@ -146,7 +146,8 @@ class WorldAgenActor(VLAWrapperBase):
     def reset(self) -> None:
         """Forget every cached episode."""
         self._entries: dict[bytes, _Entry] = {}
-        self._world: dict[bytes, dict[str, torch.Tensor]] = {}
+        self._world: dict[bytes, tuple[int, dict[str, torch.Tensor]]] = {}  # unit hash -> (call, prediction)
+        self._calls = 0
         #: rows served from the cache / by the full forward since the last reset
         self.stats = {"cached": 0, "uncached": 0}
 
@@ -332,8 +333,14 @@ class WorldAgenActor(VLAWrapperBase):
 
         if self._world_step:
             world = self._world_predictions(x, done, chunk, is_first)
+            self._calls += 1
             for r in range(b):
-                self._world[hashes[r][-1]] = {cam: world[cam][r] for cam in world}
+                self._world[hashes[r][-1]] = (self._calls, {cam: world[cam][r] for cam in world})
+            # a prediction is read at its env's next unit, at most m calls later (one call per env
+            # step at most); an older one belongs to an episode that ended: without this, every
+            # episode's last prediction stayed until max_entries (the soak's 12 kB per episode)
+            for key in [k for k, (call, _) in self._world.items() if call < self._calls - self._cfg.m]:
+                del self._world[key]
             while len(self._world) > self.max_entries:
                 self._world.pop(next(iter(self._world)))
             for cam, value in world.items():
@@ -472,7 +479,7 @@ class WorldAgenActor(VLAWrapperBase):
         for r in range(b):
             if len(hashes[r]) < 2 or hashes[r][-2] not in self._world or x["images"] is None:
                 continue
-            pred = self._world.pop(hashes[r][-2])
+            _, pred = self._world.pop(hashes[r][-2])
             per_cam = []
             for cam, value in pred.items():
                 target = patchify(x["images"][cam][r, -1].float() / 255.0, self._cfg.patch_size)
