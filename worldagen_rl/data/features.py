@@ -55,6 +55,7 @@ from worldagen_rl.data.store import (
     _fsync_dir,
     _read_json,
     _write_json_atomic,
+    check_size,
     exclusive_lock,
 )
 from worldagen_rl.keys import CAMERA_KEYS, EPISODE_KEY, STATE_KEY, STEP_COUNT_KEY, UNIT
@@ -346,13 +347,7 @@ class FeatureCache:
         cls._check_meta(meta, path / _META, fingerprint)
         for index, record in meta["episodes"].items():
             for cam, spec in record["files"].items():
-                file = path / record["dir"] / spec["path"]
-                try:
-                    size = file.stat().st_size
-                except FileNotFoundError:
-                    raise StoreError(f"{file}: missing (episode {index})") from None
-                if size != spec["bytes"]:
-                    raise StoreError(f"{file}: {size} bytes, expected {spec['bytes']} (truncated or altered)")
+                check_size(path / record["dir"] / spec["path"], spec["bytes"], index)
         return cls(path, meta)
 
     @property

@@ -261,6 +261,16 @@ def flatten_rollout(rollout: TensorDictBase) -> TensorDict:
 # --------------------------------------------------------------------------
 
 
+def check_size(file: Path, expected: int, episode) -> None:
+    """A StoreError naming ``file`` unless it exists with ``expected`` bytes."""
+    try:
+        size = file.stat().st_size
+    except FileNotFoundError:
+        raise StoreError(f"{file}: missing (episode {episode})") from None
+    if size != expected:
+        raise StoreError(f"{file}: {size} bytes, expected {expected} (truncated or altered)")
+
+
 def exclusive_lock(path: Path, what: str) -> int:
     """Takes ``path/.lock`` for this process (a file descriptor to close), or a StoreError naming ``what``."""
     fd = os.open(path / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
@@ -540,12 +550,7 @@ class TrajectoryStore:
                     raise StoreError(f"{file}: shape {spec['shape']} but the store's schema needs {want_shape}")
                 if verify == "none":
                     continue
-                try:
-                    size = file.stat().st_size
-                except FileNotFoundError:
-                    raise StoreError(f"{file}: missing (episode {i})") from None
-                if size != spec["bytes"]:
-                    raise StoreError(f"{file}: {size} bytes, expected {spec['bytes']} (truncated or altered)")
+                check_size(file, spec["bytes"], i)
                 if verify == "checksum" and _crc32_file(file) != spec["crc32"]:
                     raise StoreError(f"{file}: altered (crc32 mismatch)")
             records.append(record)
