@@ -71,6 +71,12 @@ def test_bad_override_syntax():
         load_recipe(None, ["train.steps=3", "oops"])
 
 
+def test_value_for_a_section_says_what_was_given():
+    # "logger=csv" where logger is a section: the message shows the value, not a bare "ValidationError"
+    with pytest.raises(RecipeError, match="LoggerConfig. value: csv"):
+        load_recipe(None, ["logger=csv"])
+
+
 def test_module_entry_point_exit_code():
     proc = subprocess.run([sys.executable, "-m", "worldagen_rl", "pretrain", "model.n=9"],
                           capture_output=True, text=True)

@@ -307,8 +307,9 @@ def load_recipe(path: str | Path | None, overrides: list[str] = ()) -> DictConfi
             cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides)))
         OmegaConf.resolve(cfg)
     except OmegaConfBaseException as err:
-        msg = err.msg.splitlines()[0] if err.msg else type(err).__name__
-        raise RecipeError(f"{where}: {err.full_key or '?'}: {msg}") from None
+        # a merge error (e.g. a value where a section belongs) carries its text in str(err), not err.msg
+        text = err.msg or str(err) or type(err).__name__
+        raise RecipeError(f"{where}: {err.full_key or '?'}: {text.splitlines()[0]}") from None
     _check_values(cfg, where)
     OmegaConf.set_readonly(cfg, True)
     return cfg

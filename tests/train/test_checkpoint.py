@@ -7,6 +7,7 @@ from worldagen_rl.train.checkpoint import (
     CheckpointError,
     latest_checkpoint,
     load_checkpoint,
+    resolve_checkpoint,
     rng_state,
     save_checkpoint,
 )
@@ -95,3 +96,19 @@ def test_no_pickle_anywhere(tmp_path, monkeypatch):
     monkeypatch.setattr(torch, "load", forbidden)
     load_checkpoint(ckpt, model=model, optimizer=opt, scheduler=sched, restore_rng=True)
     assert set(rng_state()) == {"python", "numpy", "torch"}
+
+
+def test_resolve_checkpoint_accepts_folder_pointer_and_run(tmp_path):
+    model, opt, sched = _trained()
+    save_checkpoint(tmp_path, step=1, model=model)
+    save_checkpoint(tmp_path, step=2, model=model)
+    newest = tmp_path / "checkpoints" / "step-000002"
+    older = tmp_path / "checkpoints" / "step-000001"
+    assert resolve_checkpoint(tmp_path) == newest
+    assert resolve_checkpoint(tmp_path / "checkpoints" / "last") == newest
+    assert resolve_checkpoint(older) == older
+    with pytest.raises(CheckpointError, match="no such checkpoint"):
+        resolve_checkpoint(tmp_path / "nowhere")
+    (tmp_path / "checkpoints" / "last").write_text("step-000009")
+    with pytest.raises(CheckpointError, match="step-000009"):
+        resolve_checkpoint(tmp_path)

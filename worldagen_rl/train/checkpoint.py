@@ -196,6 +196,31 @@ def latest_checkpoint(run_dir: str | Path) -> Path | None:
     return path
 
 
+def resolve_checkpoint(path: str | Path) -> Path:
+    """The checkpoint folder that ``path`` names: the folder itself, a ``last`` pointer, or a run folder.
+
+    Examples:
+        >>> import tempfile, torch
+        >>> with tempfile.TemporaryDirectory() as run:
+        ...     _ = save_checkpoint(run, step=3, model=torch.nn.Linear(1, 1))
+        ...     names = [resolve_checkpoint(p).name for p in (run, f"{run}/checkpoints/last")]
+        >>> names
+        ['step-000003', 'step-000003']
+    """
+    path = Path(path)
+    if path.is_file() and path.name == "last":
+        found = latest_checkpoint(path.parent.parent)
+    elif path.is_dir() and not (path / "model.safetensors").exists() and (path / "checkpoints").is_dir():
+        found = latest_checkpoint(path)
+    elif path.exists():
+        return path
+    else:
+        raise CheckpointError(f"{path}: no such checkpoint")
+    if found is None:
+        raise CheckpointError(f"{path}: the run has no complete checkpoint")
+    return found
+
+
 def load_model_state(ckpt: str | Path) -> dict[str, torch.Tensor]:
     """The model state dict of a checkpoint folder (or a ``.safetensors`` file)."""
     ckpt = Path(ckpt)

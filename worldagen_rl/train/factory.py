@@ -221,9 +221,9 @@ def load_trained(cfg: DictConfig, checkpoint: str | None = None):
     from worldagen_rl.models import WorldAgen
     from worldagen_rl.models.config import WorldAgenConfig
     from worldagen_rl.objectives import WorldAgenLoss
-    from worldagen_rl.train.checkpoint import CheckpointError, latest_checkpoint, load_model_state
+    from worldagen_rl.train.checkpoint import CheckpointError, latest_checkpoint, load_model_state, resolve_checkpoint
 
-    ckpt = Path(checkpoint) if checkpoint else latest_checkpoint(cfg.out_dir)
+    ckpt = resolve_checkpoint(checkpoint) if checkpoint else latest_checkpoint(cfg.out_dir)
     if ckpt is None:
         raise RecipeError(f"recipe: eval.checkpoint: no checkpoint in {cfg.out_dir} (run `worldagen pretrain` first)")
     meta_file = ckpt / WORLDAGEN_JSON

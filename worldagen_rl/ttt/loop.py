@@ -642,7 +642,7 @@ def run_ttt(cfg, *, progress: bool = True, checkpoint: str | None = None) -> dic
     """``worldagen ttt``: every scene of the recipe; writes ``<out_dir>/ttt/`` and returns its JSON."""
     settings = TTTSettings.from_recipe(cfg)
     torch.manual_seed(settings.seeds[0] if settings.seeds else 0)
-    parts = ttt_parts(cfg, checkpoint)
+    parts = ttt_parts(cfg, checkpoint or cfg.eval.checkpoint or None)
     out = Path(cfg.out_dir) / "ttt"
     results = run_scenes(parts, settings, out, progress=progress)
     return write_report(results, out, cfg)
