@@ -154,6 +154,7 @@ class TTTConfig:
     clip_grad: float = 0.1
     steps: int = 1  # "single-epoch single-step"
     heldout_episodes: int = 4  # shifted expert episodes for the world-model loss
+    evaluate: bool = True  # roll the policy out before/after; false: the world-model loss alone (ablations)
     seeds: list[int] = field(default_factory=lambda: [0])
     grid_frames: int = 4  # columns of the predicted-vs-real frame grid
 

@@ -123,7 +123,28 @@ def test_lora_scenes_report_and_leave_the_model_as_it_was(toy, tmp_path):
     assert not (tmp_path / "ttt_partial.json").exists()
     saved = json.loads((tmp_path / "ttt.json").read_text())
     assert saved["overall"]["scenes"] == 2 and saved == json.loads(json.dumps(payload))
-    assert "overall (2)" in (tmp_path / "ttt.md").read_text()
+    table = (tmp_path / "ttt.md").read_text()
+    assert "overall (2)" in table and "mass (1 scenes)" in table and "light (1 scenes)" in table
+    assert set(saved["families"]) == {"mass", "light"}
+    assert saved["families"]["mass"]["after"]["world_model_loss"] == results[0]["after"]["world_model_loss"]
+    change = results[0]["after"]["world_model_loss"] - results[0]["before"]["world_model_loss"]
+    assert saved["families"]["mass"]["loss_obs_change"] == pytest.approx(change, abs=1e-6)
+    assert (tmp_path / "ttt_before_after.png").stat().st_size > 0
+
+
+def test_world_model_only_run_never_rolls_out(toy, tmp_path):
+    # ttt.evaluate=false (the ablations): held-out loss_obs before/after, no policy episodes
+    model, make_env, heldout = toy
+    parts = _parts(model, make_env, heldout)
+    results = run_scenes(parts, _settings(scenes=[{"mass": 2.0}], evaluate=False), tmp_path, progress=False)
+    assert parts.evaluate.calls == []
+    r = results[0]
+    assert r["before"]["episodes"] == 0 and r["before"]["success"] is None and r["after"]["success"] is None
+    assert r["after"]["world_model_loss"] != r["before"]["world_model_loss"]
+    payload = write_report(results, tmp_path, None)
+    assert payload["overall"]["after"]["success"] is None and payload["overall"]["after"]["episodes"] == 0
+    row = [line for line in (tmp_path / "ttt.md").read_text().splitlines() if line.startswith("| overall")][0]
+    assert "| - |" in row
     assert (tmp_path / "ttt_before_after.png").stat().st_size > 0
 
 

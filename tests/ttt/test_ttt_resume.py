@@ -128,6 +128,19 @@ def test_damaged_or_foreign_scene_results_are_refused_by_name(tmp_path):
     assert len(parts.evaluate.calls) == 2
 
 
+def test_a_result_written_before_a_setting_existed_reads_as_its_default(tmp_path):
+    parts = _toy_ttt.make_parts()
+    settings = _toy_ttt.settings(scenes=[{"mass": 2.0}])
+    (result,) = run_scenes(parts, settings, tmp_path, progress=False)
+    file = tmp_path / "scenes" / f"{result['scene']}.json"
+    saved = json.loads(file.read_text())
+    del saved["settings"]["evaluate"]  # as an older run wrote it
+    file.write_text(json.dumps(saved))
+    assert read_scene(file, settings) == result
+    with pytest.raises(RecipeError, match="ttt.evaluate=True, this run asks ttt.evaluate=False"):
+        read_scene(file, _toy_ttt.settings(scenes=[{"mass": 2.0}], evaluate=False))
+
+
 def test_a_non_finite_loss_stops_the_run_naming_it_and_the_rerun_resumes(tmp_path, monkeypatch, reference):
     from worldagen_rl.objectives.loss import WorldAgenLoss
     from worldagen_rl.train.pretrain import NonFiniteLossError

@@ -271,15 +271,11 @@ def plot_before_after(results: list[dict], path: Path) -> Path:
     for offset, when, colour in ((-0.18, "before", "#999999"), (0.18, "after", "#2a7ab9")):
         rates, lows, highs, losses = [], [], [], []
         for name in names:
+            pooled = _pooled_success(groups[name], when)
+            rates.append(pooled["success"] if pooled["episodes"] else np.nan)
+            lows.append(pooled["success"] - pooled["success_low"] if pooled["episodes"] else 0.0)
+            highs.append(pooled["success_high"] - pooled["success"] if pooled["episodes"] else 0.0)
             rs = groups[name]
-            k = sum(r[when]["success"] * r[when]["episodes"] for r in rs)
-            n = sum(r[when]["episodes"] for r in rs)
-            from worldagen_rl.train.metrics import wilson_interval
-
-            lo, hi = wilson_interval(round(k), n)
-            rates.append(k / n if n else 0.0)
-            lows.append(rates[-1] - lo)
-            highs.append(hi - rates[-1])
             vals = [r[when]["world_model_loss"] for r in rs if r[when]["world_model_loss"] is not None]
             losses.append(float(np.mean(vals)) if vals else np.nan)
         ax_s.bar(x + offset, rates, 0.36, yerr=[lows, highs], capsize=3, color=colour, label=f"{when} TTT")
@@ -296,24 +292,49 @@ def plot_before_after(results: list[dict], path: Path) -> Path:
     return path
 
 
-def summarize(results: list[dict]) -> dict:
-    """Overall figures: pooled success rates (Wilson interval), mean chain length, mean losses and times."""
+def _pooled_success(results: list[dict], when: str) -> dict:
+    """Success pooled over scenes (episodes summed, Wilson 95% interval); ``None`` where none was rolled out."""
     from worldagen_rl.train.metrics import wilson_interval
 
+    rolled = [r[when] for r in results if r[when].get("episodes")]
+    n = sum(d["episodes"] for d in rolled)
+    if not n:
+        return {"success": None, "success_low": None, "success_high": None, "episodes": 0}
+    k = round(sum(d["success"] * d["episodes"] for d in rolled))
+    lo, hi = wilson_interval(k, n)
+    return {"success": round(k / n, 4), "success_low": round(lo, 3), "success_high": round(hi, 3), "episodes": n}
+
+
+def _mean(values) -> float | None:
+    values = [v for v in values if v is not None]
+    return float(np.mean(values)) if values else None
+
+
+def summarize(results: list[dict]) -> dict:
+    """Pooled figures over ``results``: success (Wilson interval), mean chain length, losses and times.
+
+    ``loss_obs_change`` is the mean over scenes of each scene's after - before
+    held-out loss (paired: the same windows before and after), with how many
+    scenes it went down in.
+
+    Examples:
+        >>> side = lambda s, l: {"success": s, "episodes": 10, "chain_length": s, "world_model_loss": l}
+        >>> rs = [{"before": side(0.5, 0.2), "after": side(0.7, 0.1), "explore_s": 1.0, "adapt_s": 2.0}]
+        >>> o = summarize(rs)
+        >>> o["after"]["success"], o["loss_obs_change"], o["loss_obs_down"]
+        (0.7, -0.1, 1)
+    """
     out = {"scenes": len(results)}
     for when in ("before", "after"):
-        k = sum(r[when]["success"] * r[when]["episodes"] for r in results)
-        n = sum(r[when]["episodes"] for r in results)
-        lo, hi = wilson_interval(round(k), n)
-        losses = [r[when]["world_model_loss"] for r in results if r[when]["world_model_loss"] is not None]
         out[when] = {
-            "success": round(k / n, 4) if n else 0.0,
-            "success_low": round(lo, 3),
-            "success_high": round(hi, 3),
-            "episodes": n,
-            "chain_length": float(np.mean([r[when]["chain_length"] for r in results])) if results else 0.0,
-            "world_model_loss": float(np.mean(losses)) if losses else None,
+            **_pooled_success(results, when),
+            "chain_length": _mean(r[when].get("chain_length") for r in results),
+            "world_model_loss": _mean(r[when]["world_model_loss"] for r in results),
         }
+    changes = [r["after"]["world_model_loss"] - r["before"]["world_model_loss"] for r in results
+               if r["after"]["world_model_loss"] is not None and r["before"]["world_model_loss"] is not None]
+    out["loss_obs_change"] = round(float(np.mean(changes)), 6) if changes else None
+    out["loss_obs_down"] = sum(c < 0 for c in changes)
     out["explore_s_median"] = float(np.median([r["explore_s"] for r in results])) if results else 0.0
     out["adapt_s_median"] = float(np.median([r["adapt_s"] for r in results])) if results else 0.0
     return out
@@ -324,15 +345,26 @@ def write_report(results: list[dict], folder: Path, cfg=None) -> dict:
     from worldagen_rl.train.metrics import markdown_table
 
     folder.mkdir(parents=True, exist_ok=True)
-    payload = {"scenes": results, "overall": summarize(results)}
+    families: dict[str, list[dict]] = {}
+    for r in results:
+        families.setdefault("+".join(r["shift"]) or "none", []).append(r)
+    payload = {"scenes": results, "families": {f: summarize(rs) for f, rs in families.items()},
+               "overall": summarize(results)}
     write_atomic(folder / "ttt.json", json.dumps(payload, indent=2))
     (folder / "ttt_partial.json").unlink(missing_ok=True)
 
     def rate(d):
+        if d.get("success") is None:
+            return "-"
+        if d.get("success_low") is None:
+            return f"{100 * d['success']:.1f}%"
         return f"{100 * d['success']:.1f}% [{100 * d['success_low']:.1f}, {100 * d['success_high']:.1f}]"
 
     def loss(d):
         return "-" if d["world_model_loss"] is None else f"{d['world_model_loss']:.5f}"
+
+    def chain(d):
+        return "-" if d.get("chain_length") is None else f"{d['chain_length']:.2f}"
 
     rows = [
         {
@@ -342,28 +374,29 @@ def write_report(results: list[dict], folder: Path, cfg=None) -> dict:
             "loss_obs after": loss(r["after"]),
             "success before": rate(r["before"]),
             "success after": rate(r["after"]),
-            "chain before": f"{r['before']['chain_length']:.2f}",
-            "chain after": f"{r['after']['chain_length']:.2f}",
+            "chain before": chain(r["before"]),
+            "chain after": chain(r["after"]),
             "explore s": f"{r['explore_s']:.1f}",
             "adapt s": f"{r['adapt_s']:.2f}",
         }
         for r in results
     ]
-    overall = payload["overall"]
-    rows.append(
-        {
-            "scene": f"overall ({overall['scenes']})",
-            "mode": results[0]["mode"] if results else "-",
-            "loss_obs before": loss(overall["before"]),
-            "loss_obs after": loss(overall["after"]),
-            "success before": rate(overall["before"]),
-            "success after": rate(overall["after"]),
-            "chain before": f"{overall['before']['chain_length']:.2f}",
-            "chain after": f"{overall['after']['chain_length']:.2f}",
-            "explore s": f"{overall['explore_s_median']:.1f} (median)",
-            "adapt s": f"{overall['adapt_s_median']:.2f} (median)",
-        }
-    )
+    pooled = [(f"{f} ({len(families[f])} scenes)", s) for f, s in payload["families"].items()] if len(families) > 1 else []
+    for label, summary in pooled + [(f"overall ({payload['overall']['scenes']})", payload["overall"])]:
+        rows.append(
+            {
+                "scene": label,
+                "mode": results[0]["mode"] if results else "-",
+                "loss_obs before": loss(summary["before"]),
+                "loss_obs after": loss(summary["after"]),
+                "success before": rate(summary["before"]),
+                "success after": rate(summary["after"]),
+                "chain before": chain(summary["before"]),
+                "chain after": chain(summary["after"]),
+                "explore s": f"{summary['explore_s_median']:.1f} (median)",
+                "adapt s": f"{summary['adapt_s_median']:.2f} (median)",
+            }
+        )
     table = markdown_table(rows)
     write_atomic(folder / "ttt.md", table + "\n")
     if results:
@@ -418,16 +451,18 @@ def read_scene(path: Path, settings: TTTSettings) -> dict | None:
     except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
         raise CheckpointError(f"{path}: not a TTT scene result ({type(err).__name__}: {err}); "
                               "delete it to run the scene again") from None
+    defaults = _result_settings(TTTSettings())
     for key, value in _result_settings(settings).items():
-        if recorded.get(key) != value:
-            raise RecipeError(f"{path}: finished with ttt.{key}={recorded.get(key)!r}, this run asks "
+        # a setting newer than the file was at its default when the file was written
+        if recorded.get(key, defaults[key]) != value:
+            raise RecipeError(f"{path}: finished with ttt.{key}={recorded.get(key, defaults[key])!r}, this run asks "
                               f"ttt.{key}={value!r}; use another out_dir or the same settings")
     return result
 
 
 # ---------------------------------------------------------------------- loop
-def _measure(parts: TTTParts, loss_module, heldout, task, scene, seed) -> dict:
-    figures = dict(parts.evaluate(task, scene, seed))
+def _measure(parts: TTTParts, loss_module, heldout, task, scene, seed, evaluate: bool = True) -> dict:
+    figures = dict(parts.evaluate(task, scene, seed)) if evaluate else {"episodes": 0}
     figures["world_model_loss"] = observation_loss(loss_module, heldout) if heldout is not None else None
     return {k: figures.get(k) for k in ("success", "success_low", "success_high", "episodes", "chain_length",
                                          "world_model_loss", "unstable")}
@@ -478,7 +513,7 @@ def run_scenes(parts: TTTParts, settings: TTTSettings, out: Path, *, progress: b
                 t_scene = time.perf_counter()
                 heldout = parts.heldout(task, scene, seed)
                 base_loss = parts.make_loss(model)
-                before = _measure(parts, base_loss, heldout, task, scene, seed)
+                before = _measure(parts, base_loss, heldout, task, scene, seed, settings.evaluate)
                 frames = settings.grid_frames if heldout is not None else 0
                 if frames:
                     real, pred_before = predict_frames(model, heldout, frames)
@@ -523,7 +558,7 @@ def run_scenes(parts: TTTParts, settings: TTTSettings, out: Path, *, progress: b
                     if report.unstable and progress:
                         print(f"[ttt] {name}: {report.unstable} exploration episode(s) ended by unstable physics, "
                               "left out of the adaptation", flush=True)
-                    after = _measure(parts, loss_module, heldout, task, scene, seed)
+                    after = _measure(parts, loss_module, heldout, task, scene, seed, settings.evaluate)
                     if frames:
                         _, pred_after = predict_frames(model, heldout, frames)
                         plot_frame_grid(real, pred_before, pred_after, out / f"frames_{name}.png", title=name)
