@@ -7,6 +7,7 @@ Verbs:
 * ``pretrain``: train WorldAgen on the store.
 * ``eval``: roll the trained actor out and report success.
 * ``ttt``: explore, adapt and evaluate per shifted scene.
+* ``ttt-ablations``: the paper's TTT ablations (LoRA rank, TTT data, LoRA vs full) on the recipe's scenes.
 * ``quickstart``: collect, pretrain and evaluate in one go (the README's command).
 * ``model-info PRESET``: parameter counts, tokens and FLOPs per unit.
 * ``convert SRC --format libero|lerobot|calvin DEST``: a dataset into our store.
@@ -29,7 +30,7 @@ from typing import Sequence
 
 from worldagen_rl.recipe import RecipeError, load_recipe
 
-RECIPE_VERBS = ("collect", "pretrain", "eval", "ttt", "quickstart")
+RECIPE_VERBS = ("collect", "pretrain", "eval", "ttt", "ttt-ablations", "quickstart")
 #: errors whose message is complete in one line (the file, key or step it is about)
 _ONE_LINE_ERRORS = ("StoreError", "CheckpointError", "AdapterError", "DataFormatError", "NonFiniteLossError")
 
@@ -63,7 +64,7 @@ def _envs() -> int:
     return 0
 
 
-def _run_recipe_verb(verb: str, cfg) -> int:
+def _run_recipe_verb(verb: str, cfg, path: str | None = None, overrides: Sequence[str] = ()) -> int:
     if verb == "collect":
         from worldagen_rl.train.jobs import run_collect
 
@@ -80,6 +81,10 @@ def _run_recipe_verb(verb: str, cfg) -> int:
         from worldagen_rl.ttt.loop import run_ttt
 
         run_ttt(cfg)
+    elif verb == "ttt-ablations":
+        from worldagen_rl.ttt.ablations import run_ablations
+
+        run_ablations(cfg, list(overrides), recipe_path=path)
     elif verb == "quickstart":
         from worldagen_rl.train.jobs import quickstart
 
@@ -135,7 +140,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             from worldagen_rl.recipe import check_env
 
             check_env(cfg, path or "<defaults>")
-        return _run_recipe_verb(verb, cfg)
+        return _run_recipe_verb(verb, cfg, path, overrides)
     except RecipeError as err:
         print(f"worldagen: {err}")
         return 2

@@ -411,7 +411,7 @@ def write_report(results: list[dict], folder: Path, cfg=None) -> dict:
 
 # ------------------------------------------------------------------- resuming
 #: ``ttt`` settings that do not change a scene's figures (the scene list may grow between runs)
-_NOT_IN_RESULT = ("scenes", "seeds", "grid_frames")
+_NOT_IN_RESULT = ("scenes", "seeds", "grid_frames", "heldout_dir")
 
 
 def _result_settings(settings: TTTSettings) -> dict:
@@ -617,7 +617,8 @@ def ttt_parts(cfg, checkpoint: str | None = None) -> TTTParts:
       instruction before ``TrajectoryUnits``;
     * held-out data: ``ttt.heldout_episodes`` scripted-expert episodes in the
       scene (``collect_demos``, seeds from ``70000 + 1000 * seed``, stored under
-      ``<out_dir>/ttt/heldout/``), cut with pretraining's full window transforms;
+      ``ttt.heldout_dir``, by default ``<out_dir>/ttt/heldout/``), cut with
+      pretraining's full window transforms;
     * evaluation: ``eval.episodes`` episodes in the scene from seed
       ``eval.seed + 1000 * seed`` (``rollout_episodes``).
     """
@@ -642,7 +643,7 @@ def ttt_parts(cfg, checkpoint: str | None = None) -> TTTParts:
         if cfg.ttt.heldout_episodes < 1:
             return None
         shift = scene.values if scene is not None else {}
-        folder = out / "heldout" / scene_name(task, 0, shift, seed)
+        folder = Path(cfg.ttt.heldout_dir or out / "heldout") / scene_name(task, 0, shift, seed)
         collect_demos(
             task, folder, cfg.ttt.heldout_episodes, seed=HELDOUT_SEED + 1000 * seed,
             action_noise=cfg.data.action_noise, stop_after_success=cfg.data.stop_after_success,

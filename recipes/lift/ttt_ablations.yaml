@@ -1,0 +1,9 @@
+# The paper's TTT ablations on one shift family (dynamics: the cube 3x heavier), 3 seeds each:
+# LoRA rank 16..256, TTT data 6..340 windows, LoRA vs full fine-tuning. World-model loss only
+# (ttt.evaluate: false): the held-out loss_obs before and after, on the same held-out episodes for every variant.
+# worldagen ttt-ablations recipes/lift/ttt_ablations.yaml eval.checkpoint=RUN [key=value ...]
+base: ttt.yaml
+ttt:
+  evaluate: false
+  scenes:
+    - {mass: 3.0}

@@ -1,0 +1,59 @@
+"""The TTT ablations: one ``worldagen ttt`` per variant, on the same checkpoint and held-out data; tables pooled."""
+
+import json
+
+import pytest
+
+from worldagen_rl.recipe import load_recipe
+from worldagen_rl.ttt import ablations, loop
+from worldagen_rl.ttt.ablations import PAPER_ABLATIONS, run_ablations
+
+
+def _payload(cfg):
+    side = lambda loss: {"world_model_loss": loss, "success": None, "success_low": None, "episodes": 0}  # noqa: E731
+    before, after = 0.2, 0.2 - 0.001 * cfg.ttt.rank / 16
+    return {"overall": {"scenes": len(cfg.ttt.seeds), "before": side(before), "after": side(after),
+                        "loss_obs_change": after - before, "loss_obs_down": len(cfg.ttt.seeds),
+                        "explore_s_median": 1.0, "adapt_s_median": 0.5}}
+
+
+def test_each_variant_is_one_ttt_run_on_the_shared_checkpoint_and_heldout(tmp_path, monkeypatch):
+    seen = []
+
+    def fake_run_ttt(cfg, **kw):
+        seen.append(cfg)
+        return _payload(cfg)
+
+    monkeypatch.setattr(loop, "run_ttt", fake_run_ttt)
+    cfg = load_recipe("recipes/lift/ttt_ablations.yaml", [f"out_dir={tmp_path}"])
+    results = run_ablations(cfg, [f"out_dir={tmp_path}", "ttt.seeds=[0,1]"],
+                            recipe_path="recipes/lift/ttt_ablations.yaml", groups=["rank", "samples"])
+
+    assert [c.ttt.rank for c in seen[:4]] == [16, 64, 128, 256]
+    assert [c.ttt.explorations * c.ttt.windows for c in seen[4:]] == [6, 90, 204, 340]
+    root = tmp_path / "ttt_ablations"
+    for c in seen:
+        assert c.eval.checkpoint == str(tmp_path)  # every variant adapts the same pretrained run
+        assert c.ttt.heldout_dir == str(root / "heldout")
+        assert c.ttt.scenes == [{"mass": 3.0}] and not c.ttt.evaluate and list(c.ttt.seeds) == [0, 1]
+    assert len({c.out_dir for c in seen}) == len(seen)  # one folder each: they resume apart
+    saved = json.loads((root / "ablations.json").read_text())
+    assert list(saved["rank"]) == list(PAPER_ABLATIONS["rank"]) and saved == results
+    table = (root / "ablations.md").read_text()
+    assert "rank256" in table and "samples340" in table and "-8.00%" in table  # rank 256: 0.2 -> 0.184
+
+
+def test_unknown_ablation_is_named(tmp_path):
+    cfg = load_recipe(None, [f"out_dir={tmp_path}"])
+    with pytest.raises(ValueError, match="unknown 'lr'"):
+        run_ablations(cfg, groups=["lr"])
+
+
+def test_ablation_verb_reaches_run_ablations(tmp_path, monkeypatch):
+    from worldagen_rl import cli
+
+    calls = []
+    monkeypatch.setattr(ablations, "run_ablations", lambda cfg, overrides, recipe_path=None: calls.append(
+        (cfg.out_dir, overrides, recipe_path)))
+    assert cli.main(["ttt-ablations", "recipes/lift/ttt_ablations.yaml", f"out_dir={tmp_path}"]) == 0
+    assert calls == [(str(tmp_path), [f"out_dir={tmp_path}"], "recipes/lift/ttt_ablations.yaml")]

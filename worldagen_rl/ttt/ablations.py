@@ -1,0 +1,124 @@
+"""The paper's TTT ablations on one shift family: LoRA rank, amount of TTT data, LoRA vs full fine-tuning.
+
+``worldagen ttt-ablations RECIPE.yaml [key=value ...]`` runs ``worldagen ttt``
+once per variant of :data:`PAPER_ABLATIONS` on the recipe's scenes (give it one
+shift family, e.g. ``recipes/lift/ttt_ablations.yaml``), each in its own folder
+``<out_dir>/ttt_ablations/<variant>/`` so that a stopped run resumes variant by
+variant and scene by scene. Every variant adapts the same pretrained checkpoint
+(``eval.checkpoint``, else the run's last) and is measured on the same held-out
+episodes (``<out_dir>/ttt_ablations/heldout``), so the variants differ only in
+what is ablated. ``ablations.json`` and ``ablations.md`` pool each variant over
+its scenes and seeds.
+
+The amount of TTT data is, as in the paper's table, windows in all
+(explorations x windows per exploration: 6, 90, 204, 340); a 60-frame
+exploration holds 41 distinct windows of 20 steps, so 340 takes 10 explorations.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from worldagen_rl.train.checkpoint import write_atomic
+
+#: variant name -> ``ttt`` overrides; the first of each group is shared with the others' defaults
+PAPER_ABLATIONS: dict[str, dict[str, dict]] = {
+    "rank": {f"rank{r}": {"rank": r} for r in (16, 64, 128, 256)},
+    "samples": {
+        f"samples{e * w}": {"explorations": e, "windows": w} for e, w in ((6, 1), (6, 15), (6, 34), (10, 34))
+    },
+    "mode": {"lora": {"mode": "lora"}, "full": {"mode": "full"}},
+}
+
+
+def variant_overrides(cfg, group: str, name: str) -> list[str]:
+    """The recipe overrides of one variant: its ``ttt`` values, its folder, the shared checkpoint and held-out data.
+
+    Examples:
+        >>> from worldagen_rl.recipe import load_recipe
+        >>> cfg = load_recipe(None, ["out_dir=runs/x", "eval.checkpoint=runs/x/checkpoints/step-000010"])
+        >>> variant_overrides(cfg, "rank", "rank16")[:2]
+        ['ttt.rank=16', 'out_dir=runs/x/ttt_ablations/rank/rank16']
+    """
+    values = PAPER_ABLATIONS[group][name]
+    root = Path(cfg.out_dir) / "ttt_ablations"
+    checkpoint = cfg.eval.checkpoint or str(Path(cfg.out_dir))  # a run folder resolves to its last checkpoint
+    return [f"ttt.{k}={v}" for k, v in values.items()] + [
+        f"out_dir={root / group / name}",
+        f"eval.checkpoint={checkpoint}",
+        f"ttt.heldout_dir={cfg.ttt.heldout_dir or root / 'heldout'}",
+    ]
+
+
+def ablation_rows(results: dict[str, dict[str, dict]]) -> list[dict]:
+    """One table row per variant from each variant's ``ttt.json`` payload.
+
+    Examples:
+        >>> side = lambda l: {"world_model_loss": l, "success": None, "success_low": None, "episodes": 0}
+        >>> o = {"scenes": 3, "before": side(0.2), "after": side(0.1), "loss_obs_change": -0.1,
+        ...      "loss_obs_down": 3, "explore_s_median": 14.0, "adapt_s_median": 1.2}
+        >>> ablation_rows({"rank": {"rank16": {"overall": o}}})[0]["loss_obs after"]
+        '0.100000'
+    """
+
+    def rate(d):
+        return "-" if d.get("success") is None else f"{100 * d['success']:.1f}% ({d['episodes']} ep)"
+
+    rows = []
+    for group, variants in results.items():
+        for name, payload in variants.items():
+            o = payload["overall"]
+            rel = (o["loss_obs_change"] / o["before"]["world_model_loss"]
+                   if o["loss_obs_change"] is not None and o["before"]["world_model_loss"] else None)
+            rows.append({
+                "ablation": group,
+                "variant": name,
+                "scenes": str(o["scenes"]),
+                "loss_obs before": f"{o['before']['world_model_loss']:.6f}",
+                "loss_obs after": f"{o['after']['world_model_loss']:.6f}",
+                "change": "-" if rel is None else f"{100 * rel:+.2f}%",
+                "down in": f"{o['loss_obs_down']}/{o['scenes']}",
+                "success before": rate(o["before"]),
+                "success after": rate(o["after"]),
+                "explore s": f"{o['explore_s_median']:.1f}",
+                "adapt s": f"{o['adapt_s_median']:.2f}",
+            })
+    return rows
+
+
+def run_ablations(cfg, overrides: list[str] | None = None, *, recipe_path: str | None = None,
+                  groups: list[str] | None = None) -> dict:
+    """Run every variant of ``groups`` (default: all of :data:`PAPER_ABLATIONS`) and write the tables.
+
+    Args:
+        cfg: the resolved recipe (its ``ttt.scenes`` are the shift family ablated).
+        overrides: the command line's overrides, applied to every variant before its own.
+        recipe_path: the recipe file the variants are loaded from.
+        groups: which ablations to run.
+
+    Returns:
+        ``{group: {variant: ttt.json payload}}``, also written to
+        ``<out_dir>/ttt_ablations/ablations.json`` beside ``ablations.md``.
+    """
+    from worldagen_rl.recipe import load_recipe
+    from worldagen_rl.train.metrics import markdown_table
+    from worldagen_rl.ttt import loop
+
+    groups = list(groups or PAPER_ABLATIONS)
+    unknown = [g for g in groups if g not in PAPER_ABLATIONS]
+    if unknown:
+        raise ValueError(f"ttt ablations: unknown {unknown[0]!r}; expected some of {', '.join(PAPER_ABLATIONS)}")
+    root = Path(cfg.out_dir) / "ttt_ablations"
+    results: dict[str, dict[str, dict]] = {}
+    for group in groups:
+        for name in PAPER_ABLATIONS[group]:
+            print(f"[ttt-ablations] {group}: {name}", flush=True)
+            variant = load_recipe(recipe_path, list(overrides or []) + variant_overrides(cfg, group, name))
+            results.setdefault(group, {})[name] = loop.run_ttt(variant)
+            root.mkdir(parents=True, exist_ok=True)
+            write_atomic(root / "ablations.json", json.dumps(results, indent=2))
+    table = markdown_table(ablation_rows(results))
+    write_atomic(root / "ablations.md", table + "\n")
+    print(table)
+    return results
