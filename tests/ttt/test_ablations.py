@@ -6,7 +6,7 @@ import pytest
 
 from worldagen_rl.recipe import load_recipe
 from worldagen_rl.ttt import ablations, loop
-from worldagen_rl.ttt.ablations import PAPER_ABLATIONS, run_ablations
+from worldagen_rl.ttt.ablations import ABLATIONS, run_ablations
 
 
 def _payload(cfg):
@@ -38,7 +38,7 @@ def test_each_variant_is_one_ttt_run_on_the_shared_checkpoint_and_heldout(tmp_pa
         assert c.ttt.scenes == [{"mass": 3.0}] and not c.ttt.evaluate and list(c.ttt.seeds) == [0, 1]
     assert len({c.out_dir for c in seen}) == len(seen)  # one folder each: they resume apart
     saved = json.loads((root / "ablations.json").read_text())
-    assert list(saved["rank"]) == list(PAPER_ABLATIONS["rank"]) and saved == results
+    assert list(saved["rank"]) == list(ABLATIONS["rank"]) and saved == results
     table = (root / "ablations.md").read_text()
     assert "rank256" in table and "samples340" in table and "-8.00%" in table  # rank 256: 0.2 -> 0.184
 

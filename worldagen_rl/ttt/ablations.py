@@ -1,7 +1,10 @@
 """The paper's TTT ablations on one shift family: LoRA rank, amount of TTT data, LoRA vs full fine-tuning.
 
+Also the exploration policy (random actions, the actor with Gaussian noise, the actor alone), which the
+paper does not ablate.
+
 ``worldagen ttt-ablations RECIPE.yaml [key=value ...]`` runs ``worldagen ttt``
-once per variant of :data:`PAPER_ABLATIONS` on the recipe's scenes (give it one
+once per variant of :data:`ABLATIONS` on the recipe's scenes (give it one
 shift family, e.g. ``recipes/lift/ttt_ablations.yaml``), each in its own folder
 ``<out_dir>/ttt_ablations/<variant>/`` so that a stopped run resumes variant by
 variant and scene by scene. Every variant adapts the same pretrained checkpoint
@@ -23,12 +26,14 @@ from pathlib import Path
 from worldagen_rl.train.checkpoint import write_atomic
 
 #: variant name -> ``ttt`` overrides; the first of each group is shared with the others' defaults
-PAPER_ABLATIONS: dict[str, dict[str, dict]] = {
+ABLATIONS: dict[str, dict[str, dict]] = {
     "rank": {f"rank{r}": {"rank": r} for r in (16, 64, 128, 256)},
     "samples": {
         f"samples{e * w}": {"explorations": e, "windows": w} for e, w in ((6, 1), (6, 15), (6, 34), (10, 34))
     },
     "mode": {"lora": {"mode": "lora"}, "full": {"mode": "full"}},
+    # not in the paper's tables: what the exploration policy's data does to the adaptation
+    "explore": {e: {"explore": e} for e in ("random", "noisy_policy", "policy")},
 }
 
 
@@ -41,7 +46,7 @@ def variant_overrides(cfg, group: str, name: str) -> list[str]:
         >>> variant_overrides(cfg, "rank", "rank16")[:2]
         ['ttt.rank=16', 'out_dir=runs/x/ttt_ablations/rank/rank16']
     """
-    values = PAPER_ABLATIONS[group][name]
+    values = ABLATIONS[group][name]
     root = Path(cfg.out_dir) / "ttt_ablations"
     checkpoint = cfg.eval.checkpoint or str(Path(cfg.out_dir))  # a run folder resolves to its last checkpoint
     return [f"ttt.{k}={v}" for k, v in values.items()] + [
@@ -89,7 +94,7 @@ def ablation_rows(results: dict[str, dict[str, dict]]) -> list[dict]:
 
 def run_ablations(cfg, overrides: list[str] | None = None, *, recipe_path: str | None = None,
                   groups: list[str] | None = None) -> dict:
-    """Run every variant of ``groups`` (default: all of :data:`PAPER_ABLATIONS`) and write the tables.
+    """Run every variant of ``groups`` (default: all of :data:`ABLATIONS`) and write the tables.
 
     Args:
         cfg: the resolved recipe (its ``ttt.scenes`` are the shift family ablated).
@@ -105,14 +110,14 @@ def run_ablations(cfg, overrides: list[str] | None = None, *, recipe_path: str |
     from worldagen_rl.train.metrics import markdown_table
     from worldagen_rl.ttt import loop
 
-    groups = list(groups or PAPER_ABLATIONS)
-    unknown = [g for g in groups if g not in PAPER_ABLATIONS]
+    groups = list(groups or ABLATIONS)
+    unknown = [g for g in groups if g not in ABLATIONS]
     if unknown:
-        raise ValueError(f"ttt ablations: unknown {unknown[0]!r}; expected some of {', '.join(PAPER_ABLATIONS)}")
+        raise ValueError(f"ttt ablations: unknown {unknown[0]!r}; expected some of {', '.join(ABLATIONS)}")
     root = Path(cfg.out_dir) / "ttt_ablations"
     results: dict[str, dict[str, dict]] = {}
     for group in groups:
-        for name in PAPER_ABLATIONS[group]:
+        for name in ABLATIONS[group]:
             print(f"[ttt-ablations] {group}: {name}", flush=True)
             variant = load_recipe(recipe_path, list(overrides or []) + variant_overrides(cfg, group, name))
             results.setdefault(group, {})[name] = loop.run_ttt(variant)
