@@ -311,3 +311,6 @@ def test_robosuite_lift_end_to_end(tmp_path):
     meta = store.metadata
     assert meta.action_dim == 7 and meta.control_frequency_hz == 20.0 and meta.embodiment_id == "panda"
     assert store.info["extra"]["collect"]["size"] == 32
+    # the same seeds give the same store, from fresh env instances (robosuite's scene included)
+    collect_demos("robosuite/Lift", tmp_path / "again", 1, size=32, progress=False)
+    assert_same_episodes(store, TrajectoryStore.open(tmp_path / "again"))

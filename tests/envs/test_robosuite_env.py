@@ -129,6 +129,23 @@ def test_same_seed_same_first_observation():
         b.close()
 
 
+def test_an_episode_depends_on_its_seed_alone_not_on_how_the_env_was_built():
+    # robosuite draws Lift's cube size when it builds the model; collection workers are built
+    # unseeded and seeded per episode, so before MODEL_SEED the same seed gave another cube per process
+    a = RobosuiteEnv("Lift", cameras=("agentview",), size=SIZE, seed=3)
+    b = RobosuiteEnv("Lift", cameras=("agentview",), size=SIZE)
+    try:
+        size = lambda env: env.sim_env.sim.model.geom_size[env.sim_env.sim.model.geom_name2id("cube_g0")]  # noqa: E731
+        assert np.array_equal(size(a), size(b))
+        a.set_seed(70000)
+        b.set_seed(70000)
+        ta, tb = a.reset(), b.reset()
+        assert torch.equal(ta[VECTOR_KEY], tb[VECTOR_KEY]) and torch.equal(ta[IMAGE_KEY], tb[IMAGE_KEY])
+    finally:
+        a.close()
+        b.close()
+
+
 def test_truncates_at_horizon_and_resets_after_done():
     env = RobosuiteEnv("Lift", cameras=(), seed=0, horizon=3)
     try:

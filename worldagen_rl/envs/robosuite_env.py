@@ -81,6 +81,8 @@ _TABLE_CAMERAS = ("agentview", "frontview", "birdview", "sideview", "robot0_robo
 # the bins arena of PickPlace has no sideview camera.
 _BINS_CAMERAS = ("agentview", "frontview", "birdview", "robot0_robotview", WRIST_CAMERA)
 _DEFAULT_CAMERAS = ("agentview", WRIST_CAMERA)
+#: the seed robosuite builds every instance's scene from (object sizes are drawn when the model is built)
+MODEL_SEED = 0
 
 
 @dataclass(frozen=True)
@@ -245,10 +247,11 @@ class RobosuiteEnv(EnvBase):
         device: the device of the output tensors. Defaults to ``"cpu"``.
         **robosuite_kwargs: passed to ``robosuite.make`` (e.g. ``placement_initializer``).
 
-    Seeding: :meth:`set_seed` reseeds robosuite's generator in place (its
-    placement samplers hold a reference to it), so ``env.set_seed(s);
-    env.reset()`` starts the same episode for the same ``s``; later resets
-    continue that stream.
+    Seeding: robosuite builds the scene's objects (e.g. Lift's cube size) with
+    :data:`MODEL_SEED` in every instance; :meth:`set_seed` reseeds robosuite's
+    generator in place (its placement samplers hold a reference to it), so
+    ``env.set_seed(s); env.reset()`` starts the same episode for the same ``s``
+    in any instance, in any process; later resets continue that stream.
 
     Attributes:
         sim_env: the raw robosuite environment (privileged state:
@@ -342,7 +345,10 @@ class RobosuiteEnv(EnvBase):
             hard_reset=False,
             ignore_done=True,  # truncation is ours, at self.horizon
             reward_shaping=False,
-            seed=seed,
+            # robosuite draws the scene's objects (Lift's cube size, say) from this seed when it
+            # builds the model, and hard_reset=False keeps them: a fixed seed here makes every
+            # instance of a task the same scene, so that an episode depends on set_seed's seed alone
+            seed=MODEL_SEED,
             **make_kwargs,
         )
         model_cameras = set(self.sim_env.sim.model.camera_names)
@@ -365,6 +371,8 @@ class RobosuiteEnv(EnvBase):
         self._make_specs()
         if seed is not None:
             self.set_seed(seed)
+        else:  # unseeded: episodes drawn from fresh entropy (the scene itself stays MODEL_SEED's)
+            self.sim_env.rng.bit_generator.state = np.random.default_rng().bit_generator.state
 
     # ------------------------------------------------------------------ shifts
     @staticmethod
