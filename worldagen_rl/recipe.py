@@ -122,6 +122,7 @@ class TrainConfig:
     compile: bool = False  # torch.compile the model
     threads: int = 0  # torch threads; 0 keeps torch's default
     max_bad_steps: int = 5  # stop after this many non-finite losses
+    distributed: str = "ddp"  # under torchrun: "ddp" (replicas) or "fsdp" (parameters, gradients, moments sharded)
 
 
 @dataclass
@@ -190,6 +191,7 @@ _CHOICES = {
     "model.attn_implementation": ("sdpa", "eager", "flex_attention", None),
     "loss.obs_norm": ("raw", "patch"),
     "ttt.explore": ("random", "noisy_policy", "policy"),
+    "train.distributed": ("ddp", "fsdp"),
     "ttt.mode": ("lora", "full"),
     "logger.backend": ("csv", "tensorboard", "wandb", "", None),
 }

@@ -1,30 +1,79 @@
-"""The same recipe under torchrun: 2 CPU processes with DDP over gloo."""
+"""The same recipe under torchrun: 2 CPU processes over gloo, with DDP and with FSDP."""
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 
 import pytest
+import torch
 from safetensors.torch import load_file
 
-from worldagen_rl.train.checkpoint import latest_checkpoint
+from worldagen_rl.recipe import load_recipe
+from worldagen_rl.train.checkpoint import latest_checkpoint, load_checkpoint
+from worldagen_rl.train.pretrain import pretrain
 
 from test_pretrain import TINY
+
+
+def _torchrun(run, store, *extra):
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "-m", "worldagen_rl",
+           "pretrain", f"out_dir={run}", f"data.store={store}", *TINY, "train.steps=3", "logger.backend=", *extra]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=800)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return [json.loads(line) for line in (run / "losses.jsonl").read_text().splitlines()]
+
+
+def _weights(run, step):
+    return load_file(str(run / "checkpoints" / f"step-{step:06d}" / "model.safetensors"))
+
+
+def _back_to_step_2(run, to):
+    """A copy of ``run`` as if it had been killed after its step-2 checkpoint."""
+    shutil.copytree(run, to)
+    shutil.rmtree(to / "checkpoints" / "step-000003")
+    (to / "checkpoints" / "last").write_text("step-000002")
+    return to
 
 
 @pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_torchrun_two_cpu_processes(tmp_path, synthetic_store):
-    store = synthetic_store
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "-m", "worldagen_rl",
-           "pretrain", f"out_dir={tmp_path}/run", f"data.store={store}", *TINY, "train.steps=3",
-           "train.checkpoint_every=3", "logger.backend="]
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=800)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    losses = _torchrun(tmp_path / "run", synthetic_store, "train.checkpoint_every=3")
     ckpt = latest_checkpoint(tmp_path / "run")
     assert ckpt.name == "step-000003"
-    losses = [json.loads(line) for line in (tmp_path / "run" / "losses.jsonl").read_text().splitlines()]
     assert [r["step"] for r in losses] == [1, 2, 3], "only rank 0 logs"
     assert load_file(str(ckpt / "model.safetensors"))
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1500)
+def test_fsdp_trains_like_ddp_and_its_checkpoints_resume(tmp_path, synthetic_store):
+    ddp = _torchrun(tmp_path / "ddp", synthetic_store, "train.checkpoint_every=1")
+    fsdp = _torchrun(tmp_path / "fsdp", synthetic_store, "train.checkpoint_every=1", "train.distributed=fsdp")
+    # the same batches on each rank and the same averaged gradients: the same run, to float rounding
+    for a, b in zip(ddp, fsdp, strict=True):
+        assert a["step"] == b["step"] and a["loss_arm"] == pytest.approx(b["loss_arm"], rel=1e-4)
+    ddp_w, fsdp_w = _weights(tmp_path / "ddp", 3), _weights(tmp_path / "fsdp", 3)
+    assert list(ddp_w) == list(fsdp_w), "an FSDP checkpoint holds the same (whole, unprefixed) state dict"
+    assert all(torch.allclose(ddp_w[k], fsdp_w[k], atol=1e-5) for k in ddp_w)
+
+    # killed after step 2 and resumed under FSDP: rank 0 meets step 3 with the same weights and batch
+    resumed = _torchrun(_back_to_step_2(tmp_path / "fsdp", tmp_path / "fsdp_resumed"), synthetic_store,
+                        "train.checkpoint_every=1", "train.distributed=fsdp", "train.resume=true")
+    assert [r["step"] for r in resumed] == [1, 2, 3]
+    assert resumed[2]["loss_arm"] == pytest.approx(fsdp[2]["loss_arm"], rel=1e-6)
+    moments = load_checkpoint(tmp_path / "fsdp_resumed" / "checkpoints" / "step-000003")["optimizer"]["state"]
+    assert {float(s["step"]) for s in moments.values()} == {3.0}, "the AdamW moments came back from step 2"
+
+    # and the FSDP checkpoint resumes in one process (the optimiser state keyed back by index)
+    single = _back_to_step_2(tmp_path / "fsdp", tmp_path / "single")
+    cfg = load_recipe(None, [f"out_dir={single}", f"data.store={synthetic_store}", *TINY, "train.steps=3",
+                             "logger.backend=", "train.resume=true"])
+    pretrain(cfg, progress=False)
+    records = [json.loads(line) for line in (single / "losses.jsonl").read_text().splitlines()]
+    assert records[2]["loss_arm"] == pytest.approx(fsdp[2]["loss_arm"], rel=1e-6)
+    moments = load_checkpoint(single / "checkpoints" / "step-000003")["optimizer"]["state"]
+    assert {float(s["step"]) for s in moments.values()} == {3.0}

@@ -143,11 +143,16 @@ def save_checkpoint(
     recipe: dict | None = None,
     extra: dict | None = None,
     files: dict[str, Any] | None = None,
+    model_state: dict[str, torch.Tensor] | None = None,
+    optimizer_state: dict | None = None,
 ) -> Path:
     """Write ``run_dir/checkpoints/step-XXXXXX`` atomically and point ``last`` at it.
 
     Args:
         files: more JSON files to write inside the checkpoint, ``{name: data}``.
+        model_state: the state dict to write instead of ``model.state_dict()``
+            (a sharded model's, gathered whole).
+        optimizer_state: the same for ``optimizer.state_dict()``.
 
     Returns:
         the checkpoint folder.
@@ -159,7 +164,8 @@ def save_checkpoint(
     tmp = root / f".{name}.tmp"
     shutil.rmtree(tmp, ignore_errors=True)
     (tmp / "training_state").mkdir(parents=True)
-    state_dict = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    source = model_state if model_state is not None else model.state_dict()
+    state_dict = {k: v.detach().cpu().contiguous() for k, v in source.items()}
     save_file(state_dict, str(tmp / "model.safetensors"))
     if recipe is not None:
         _write_json(tmp / "config.json", recipe)
@@ -168,7 +174,8 @@ def save_checkpoint(
     tensors: dict[str, torch.Tensor] = {}
     state = {
         "step": step,
-        "optimizer": _flatten(optimizer.state_dict(), tensors) if optimizer is not None else None,
+        "optimizer": _flatten(optimizer_state if optimizer_state is not None else optimizer.state_dict(), tensors)
+        if optimizer is not None or optimizer_state is not None else None,
         "scheduler": _flatten(scheduler.state_dict(), tensors) if scheduler is not None else None,
         "rng": _flatten(rng_state(), tensors),
         "extra": _flatten(extra or {}, tensors),

@@ -21,7 +21,14 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
 from worldagen_rl.recipe import RecipeError, check_store, save_recipe
-from worldagen_rl.train.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint, save_checkpoint
+from worldagen_rl.train import distributed
+from worldagen_rl.train.checkpoint import (
+    CheckpointError,
+    latest_checkpoint,
+    load_checkpoint,
+    load_model_state,
+    save_checkpoint,
+)
 
 
 class NonFiniteLossError(RuntimeError):
@@ -47,15 +54,6 @@ def cosine_with_warmup(warmup: int, total: int, min_ratio: float):
         return min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
 
     return factor
-
-
-def _distributed() -> tuple[int, int]:
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world > 1 and not torch.distributed.is_initialized():
-        backend = "nccl" if torch.cuda.is_available() else "gloo"
-        torch.distributed.init_process_group(backend)
-    rank = torch.distributed.get_rank() if world > 1 else 0
-    return rank, world
 
 
 def read_records(path: str | Path) -> list[dict]:
@@ -125,7 +123,7 @@ def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool =
     from worldagen_rl.train.factory import WORLDAGEN_JSON, acting_state, build_training
 
     check_store(cfg, "recipe")
-    rank, world = _distributed()
+    rank, world = distributed.init_distributed()
     out = Path(cfg.out_dir)
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
@@ -137,7 +135,12 @@ def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool =
     model, loss_fn = parts.model, parts.loss
     device = torch.device(cfg.train.device)
     model.to(device)
-    params = [p for p in loss_fn.parameters() if p.requires_grad]
+    fsdp = world > 1 and cfg.train.distributed == "fsdp"
+    if fsdp:  # before the optimiser: it must hold the sharded parameters
+        distributed.shard_model(model, device)
+    named = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
+    names = [n for n, _ in named]
+    params = [p for _, p in named]
     optimizer = torch.optim.AdamW(params, lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimizer, cosine_with_warmup(cfg.optim.warmup_steps, cfg.train.steps, cfg.optim.min_lr_ratio)
@@ -148,7 +151,17 @@ def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool =
     if cfg.train.resume:
         ckpt = latest_checkpoint(out)
         if ckpt is not None:
-            state = load_checkpoint(ckpt, model=model, optimizer=optimizer, scheduler=scheduler, restore_rng=True)
+            state = load_checkpoint(ckpt, scheduler=scheduler, restore_rng=True)
+            saved_optimizer = state.get("optimizer")
+            if fsdp:
+                distributed.load_full_state(
+                    model, optimizer, load_model_state(ckpt),
+                    distributed.optimizer_state_by_name(saved_optimizer, names) if saved_optimizer else None,
+                )
+            else:
+                load_checkpoint(ckpt, model=model)
+                if saved_optimizer is not None:  # an FSDP run's is keyed by parameter name
+                    optimizer.load_state_dict(distributed.optimizer_state_by_index(saved_optimizer, names))
             start = state["step"]
             if rank:
                 torch.manual_seed(cfg.train.seed + rank + start)
@@ -162,7 +175,7 @@ def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool =
         tmp.write_text("".join(json.dumps(r) + "\n" for r in records))
         os.replace(tmp, history_file)
     train_module = loss_fn
-    if world > 1:
+    if world > 1 and not fsdp:
         train_module = torch.nn.parallel.DistributedDataParallel(loss_fn)
     step_fn = torch.compile(train_module) if cfg.train.compile else train_module
     logger = parts.make_logger(out) if rank == 0 else None
@@ -198,7 +211,7 @@ def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool =
             continue
         optimizer.zero_grad(set_to_none=True)
         total.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.optim.clip_grad)
+        grad_norm = distributed.local_value(torch.nn.utils.clip_grad_norm_(params, cfg.optim.clip_grad))
         optimizer.step()
         scheduler.step()
         step += 1
@@ -217,11 +230,15 @@ def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool =
         elapsed = time.perf_counter() - t0
         bar.set_postfix(loss_arm=f"{last.get('loss_arm', 0):.4f}", units_s=f"{units_seen / elapsed:.0f}")
         bar.update(1)
-        if rank == 0 and (step % cfg.train.checkpoint_every == 0 or step == cfg.train.steps):
-            save_checkpoint(
-                out, step=step, model=model, optimizer=optimizer, scheduler=scheduler,
-                recipe=OmegaConf.to_container(cfg, resolve=True), files={WORLDAGEN_JSON: acting_state(parts)},
-            )
+        if step % cfg.train.checkpoint_every == 0 or step == cfg.train.steps:
+            # under FSDP every rank gathers the full state (a collective); rank 0 writes it
+            model_state, optimizer_state = distributed.full_state(model, optimizer) if fsdp else (None, None)
+            if rank == 0:
+                save_checkpoint(
+                    out, step=step, model=model, optimizer=optimizer, scheduler=scheduler,
+                    recipe=OmegaConf.to_container(cfg, resolve=True), files={WORLDAGEN_JSON: acting_state(parts)},
+                    model_state=model_state, optimizer_state=optimizer_state,
+                )
         if stop_after is not None and done_here >= stop_after:
             break
     bar.close()
