@@ -105,6 +105,8 @@ def test_lora_scenes_report_and_leave_the_model_as_it_was(toy, tmp_path):
     for r in results:
         assert r["after"]["world_model_loss"] != r["before"]["world_model_loss"]
         assert r["adaptation"]["windows"] == 2 * 2 and r["adaptation"]["steps"] == 1
+        # the step lowers the loss on the windows it was taken on
+        assert r["adaptation"]["loss_obs_after"] < r["adaptation"]["loss_obs"][0]
         assert r["explore_s"] > 0 and r["adapt_s"] > 0
         assert Path(r["adapter_file"]).is_file()
         assert (tmp_path / f"frames_{r['scene']}.png").is_file()

@@ -47,6 +47,8 @@ class AdaptationReport:
         windows: unit windows the optimiser saw (every step saw all of them).
         steps: optimiser steps.
         loss_obs: ``loss_obs`` at each step (before that step's update).
+        loss_obs_after: ``loss_obs`` on the same windows after the last update
+            (the adaptation's own training loss, against the held-out figure).
         grad_norm: gradient norm at each step, before clipping.
         trainable: number of trained parameters (scalars).
         explore_s: wall seconds of exploration and window cutting.
@@ -63,6 +65,7 @@ class AdaptationReport:
     steps: int
     loss_obs: list[float] = field(default_factory=list)
     grad_norm: list[float] = field(default_factory=list)
+    loss_obs_after: float | None = None
     trainable: int = 0
     explore_s: float = 0.0
     adapt_s: float = 0.0
@@ -186,12 +189,14 @@ def adapt(
     finally:
         hook.teardown()
     history = hook.stepper.history
+    after = observation_loss(loss_module, hook.last_batch) if hook.last_batch is not None and history else None
     report = AdaptationReport(
         mode=mode,
         windows=int(hook.last_batch.shape[0]) if hook.last_batch is not None else 0,
         steps=len(history),
         loss_obs=[h["loss"] for h in history],
         grad_norm=[h["grad_norm"] for h in history],
+        loss_obs_after=after,
         trainable=trainable,
         explore_s=hook.timings["explore_s"],
         adapt_s=hook.timings["adapt_s"],
