@@ -19,7 +19,7 @@ from worldagen_rl.ttt.adapt import observation_loss
 from worldagen_rl.ttt.adapters import AdapterManager
 from worldagen_rl.ttt.explore import ExplorationWindows
 from worldagen_rl.ttt.hook import TTTHook, check_no_language
-from worldagen_rl.ttt.loop import TTTParts, TTTSettings, run_scenes, write_report
+from worldagen_rl.ttt.loop import TTTParts, TTTSettings, heldout_windows, run_scenes, write_report
 
 _spec = importlib.util.spec_from_file_location("_ttt_toy_env", Path(__file__).parents[1] / "data" / "_toy_env.py")
 _toy = importlib.util.module_from_spec(_spec)
@@ -186,3 +186,24 @@ def test_no_scenes_is_an_error(toy, tmp_path):
         run_scenes(_parts(model, make_env, heldout), _settings(scenes=[{"mass": 2.0}, {"obs_noise": 0.1}]),
                    tmp_path, progress=False)
     assert not any(tmp_path.iterdir())  # nothing was run
+
+
+def test_heldout_windows_are_the_same_whatever_the_rng(toy):
+    # pretraining's random_start grid must not make the held-out figure depend on the RNG state
+    _, make_env, _ = toy
+    env = make_env(seed=5)
+    torch.manual_seed(5)
+    steps = env.rollout(40, break_when_any_done=False).unsqueeze(0)
+    env.close()
+    random_grid = TrajectoryUnits(n=1, m=5, num_units=3, random_start=True)
+    cuts = []
+    for seed in (0, 1):
+        torch.manual_seed(seed)
+        cuts.append(heldout_windows(random_grid, [EncodeInstruction(_encoder())])(steps.clone()))
+    assert cuts[0].shape[0] == 8
+    assert torch.equal(cuts[0]["unit", "action"], cuts[1]["unit", "action"])
+    torch.manual_seed(0)
+    a = ExplorationWindows(random_grid, 8, step_transforms=[EncodeInstruction(_encoder())])(steps.clone())
+    torch.manual_seed(1)
+    b = ExplorationWindows(random_grid, 8, step_transforms=[EncodeInstruction(_encoder())])(steps.clone())
+    assert not torch.equal(a["unit", "action"], b["unit", "action"]), "the random grid would have moved them"

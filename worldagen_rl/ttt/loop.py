@@ -605,6 +605,25 @@ EXPLORE_SEED = 50_000
 HELDOUT_SEED = 70_000
 
 
+def heldout_windows(units, step_transforms, count: int = 8) -> ExplorationWindows:
+    """The cutter of held-out episodes: ``count`` windows each, on the episode's own unit grid.
+
+    Pretraining's ``units`` may start each window's grid at a random step
+    (``data.random_start``); the held-out figure must be the same windows in
+    every run and every variant, so its grid is fixed.
+
+    Examples:
+        >>> from worldagen_rl.transforms import TrajectoryUnits
+        >>> cut = heldout_windows(TrajectoryUnits(1, 5, 3, random_start=True), [])
+        >>> cut.units.random_start, cut.windows
+        (False, 8)
+    """
+    from worldagen_rl.transforms import TrajectoryUnits
+
+    fixed = TrajectoryUnits(units.n, units.m, units.num_units, causal=units.causal)
+    return ExplorationWindows(fixed, count, step_transforms=step_transforms)
+
+
 def ttt_parts(cfg, checkpoint: str | None = None) -> TTTParts:
     """The :class:`TTTParts` of a recipe, through the training factory and evaluation.
 
@@ -653,7 +672,7 @@ def ttt_parts(cfg, checkpoint: str | None = None) -> TTTParts:
         )
         store = TrajectoryStore.open(folder)
         try:
-            cutter = ExplorationWindows(units, 8, step_transforms=step_transforms)
+            cutter = heldout_windows(units, step_transforms)
             pieces = [cutter(ep.unsqueeze(0)) for ep in store.episodes() if ep.shape[0] >= cutter.window_length]
         finally:
             store.close()
