@@ -157,6 +157,7 @@ class TTTConfig:
     heldout_episodes: int = 4  # shifted expert episodes for the world-model loss
     evaluate: bool = True  # roll the policy out before/after; false: the world-model loss alone (ablations)
     heldout_dir: str = ""  # where the held-out episodes are kept (empty: <out_dir>/ttt/heldout); runs may share it
+    ablations: list[str] = field(default_factory=list)  # `worldagen ttt-ablations` groups (empty: all)
     seeds: list[int] = field(default_factory=lambda: [0])
     grid_frames: int = 4  # columns of the predicted-vs-real frame grid
 

@@ -2,6 +2,7 @@
 # LoRA rank 16..256, TTT data 6..340 windows, LoRA vs full fine-tuning. World-model loss only
 # (ttt.evaluate: false): the held-out loss_obs before and after, on the same held-out episodes for every variant.
 # worldagen ttt-ablations recipes/lift/ttt_ablations.yaml eval.checkpoint=RUN [key=value ...]
+# ttt.ablations=[rank,mode] runs some of the groups (rank, samples, mode, explore); 'ttt.scenes=[{light: 0.4}]' another family.
 base: ttt.yaml
 ttt:
   evaluate: false

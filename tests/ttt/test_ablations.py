@@ -37,10 +37,22 @@ def test_each_variant_is_one_ttt_run_on_the_shared_checkpoint_and_heldout(tmp_pa
         assert c.ttt.heldout_dir == str(root / "heldout")
         assert c.ttt.scenes == [{"mass": 3.0}] and not c.ttt.evaluate and list(c.ttt.seeds) == [0, 1]
     assert len({c.out_dir for c in seen}) == len(seen)  # one folder each: they resume apart
+    assert seen[1].out_dir == str(root / "baseline")  # rank 64 is the recipe's own setting
     saved = json.loads((root / "ablations.json").read_text())
     assert list(saved["rank"]) == list(ABLATIONS["rank"]) and saved == results
     table = (root / "ablations.md").read_text()
     assert "rank256" in table and "samples340" in table and "-8.00%" in table  # rank 256: 0.2 -> 0.184
+
+
+def test_the_recipes_own_setting_is_one_run_shared_by_the_groups(tmp_path, monkeypatch):
+    seen = []
+    monkeypatch.setattr(loop, "run_ttt", lambda cfg, **kw: seen.append(cfg.out_dir) or _payload(cfg))
+    cfg = load_recipe("recipes/lift/ttt_ablations.yaml", [f"out_dir={tmp_path}", "ttt.ablations=[rank,mode,explore]"])
+    results = run_ablations(cfg, [f"out_dir={tmp_path}"], recipe_path="recipes/lift/ttt_ablations.yaml")
+    baseline = str(tmp_path / "ttt_ablations" / "baseline")
+    assert seen.count(baseline) == 1 and len(seen) == 3 + 1 + 2 + 1  # rank 16/128/256, full, 2 explorers, baseline
+    assert results["mode"]["lora"] is results["rank"]["rank64"] is results["explore"]["random"]
+    assert list(results) == ["rank", "mode", "explore"]
 
 
 def test_unknown_ablation_is_named(tmp_path):

@@ -45,12 +45,16 @@ def variant_overrides(cfg, group: str, name: str) -> list[str]:
         >>> cfg = load_recipe(None, ["out_dir=runs/x", "eval.checkpoint=runs/x/checkpoints/step-000010"])
         >>> variant_overrides(cfg, "rank", "rank16")[:2]
         ['ttt.rank=16', 'out_dir=runs/x/ttt_ablations/rank/rank16']
+        >>> variant_overrides(cfg, "rank", "rank64")[:2]  # the recipe's own rank: the shared baseline run
+        ['ttt.rank=64', 'out_dir=runs/x/ttt_ablations/baseline']
     """
     values = ABLATIONS[group][name]
     root = Path(cfg.out_dir) / "ttt_ablations"
     checkpoint = cfg.eval.checkpoint or str(Path(cfg.out_dir))  # a run folder resolves to its last checkpoint
+    # the recipe's own settings (rank 64, LoRA, random exploration...) are one run, shared by every group
+    folder = root / "baseline" if all(cfg.ttt[k] == v for k, v in values.items()) else root / group / name
     return [f"ttt.{k}={v}" for k, v in values.items()] + [
-        f"out_dir={root / group / name}",
+        f"out_dir={folder}",
         f"eval.checkpoint={checkpoint}",
         f"ttt.heldout_dir={cfg.ttt.heldout_dir or root / 'heldout'}",
     ]
@@ -100,7 +104,7 @@ def run_ablations(cfg, overrides: list[str] | None = None, *, recipe_path: str |
         cfg: the resolved recipe (its ``ttt.scenes`` are the shift family ablated).
         overrides: the command line's overrides, applied to every variant before its own.
         recipe_path: the recipe file the variants are loaded from.
-        groups: which ablations to run.
+        groups: which ablations to run (default: the recipe's ``ttt.ablations``, else all).
 
     Returns:
         ``{group: {variant: ttt.json payload}}``, also written to
@@ -110,17 +114,20 @@ def run_ablations(cfg, overrides: list[str] | None = None, *, recipe_path: str |
     from worldagen_rl.train.metrics import markdown_table
     from worldagen_rl.ttt import loop
 
-    groups = list(groups or ABLATIONS)
+    groups = list(groups or cfg.ttt.ablations or ABLATIONS)
     unknown = [g for g in groups if g not in ABLATIONS]
     if unknown:
         raise ValueError(f"ttt ablations: unknown {unknown[0]!r}; expected some of {', '.join(ABLATIONS)}")
     root = Path(cfg.out_dir) / "ttt_ablations"
     results: dict[str, dict[str, dict]] = {}
+    done: dict[str, dict] = {}
     for group in groups:
         for name in ABLATIONS[group]:
             print(f"[ttt-ablations] {group}: {name}", flush=True)
             variant = load_recipe(recipe_path, list(overrides or []) + variant_overrides(cfg, group, name))
-            results.setdefault(group, {})[name] = loop.run_ttt(variant)
+            if variant.out_dir not in done:  # the baseline, once run for one group, serves the others
+                done[variant.out_dir] = loop.run_ttt(variant)
+            results.setdefault(group, {})[name] = done[variant.out_dir]
             root.mkdir(parents=True, exist_ok=True)
             write_atomic(root / "ablations.json", json.dumps(results, indent=2))
     table = markdown_table(ablation_rows(results))

@@ -411,7 +411,7 @@ def write_report(results: list[dict], folder: Path, cfg=None) -> dict:
 
 # ------------------------------------------------------------------- resuming
 #: ``ttt`` settings that do not change a scene's figures (the scene list may grow between runs)
-_NOT_IN_RESULT = ("scenes", "seeds", "grid_frames", "heldout_dir")
+_NOT_IN_RESULT = ("scenes", "seeds", "grid_frames", "heldout_dir", "ablations")
 
 
 def _result_settings(settings: TTTSettings) -> dict:
