@@ -14,8 +14,10 @@ what is ablated. ``ablations.json`` and ``ablations.md`` pool each variant over
 its scenes and seeds.
 
 The amount of TTT data is, as in the paper's table, windows in all
-(explorations x windows per exploration: 6, 90, 204, 340); a 60-frame
-exploration holds 41 distinct windows of 20 steps, so 340 takes 10 explorations.
+(explorations x windows per exploration: 6, 90, 204, 340). A 60-frame
+exploration holds 41 distinct windows of 20 steps, so 340 takes 5 explorations
+of 120 frames (68 windows each): 10 parallel 60-frame explorers, each a worker
+process of about 1.5 GB, ran this 24 GB machine out of memory.
 """
 
 from __future__ import annotations
@@ -29,7 +31,8 @@ from worldagen_rl.train.checkpoint import write_atomic
 ABLATIONS: dict[str, dict[str, dict]] = {
     "rank": {f"rank{r}": {"rank": r} for r in (16, 64, 128, 256)},
     "samples": {
-        f"samples{e * w}": {"explorations": e, "windows": w} for e, w in ((6, 1), (6, 15), (6, 34), (10, 34))
+        f"samples{e * w}": {"explorations": e, "windows": w, "frames": f}
+        for e, w, f in ((6, 1, 60), (6, 15, 60), (6, 34, 60), (5, 68, 120))
     },
     "mode": {"lora": {"mode": "lora"}, "full": {"mode": "full"}},
     # not in the paper's tables: what the exploration policy's data does to the adaptation
