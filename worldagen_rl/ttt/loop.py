@@ -366,37 +366,17 @@ def write_report(results: list[dict], folder: Path, cfg=None) -> dict:
     def chain(d):
         return "-" if d.get("chain_length") is None else f"{d['chain_length']:.2f}"
 
-    rows = [
-        {
-            "scene": r["scene"],
-            "mode": r["mode"],
-            "loss_obs before": loss(r["before"]),
-            "loss_obs after": loss(r["after"]),
-            "success before": rate(r["before"]),
-            "success after": rate(r["after"]),
-            "chain before": chain(r["before"]),
-            "chain after": chain(r["after"]),
-            "explore s": f"{r['explore_s']:.1f}",
-            "adapt s": f"{r['adapt_s']:.2f}",
-        }
-        for r in results
-    ]
+    def row(label, mode, before, after, explore, adapt):
+        return {"scene": label, "mode": mode, "loss_obs before": loss(before), "loss_obs after": loss(after),
+                "success before": rate(before), "success after": rate(after), "chain before": chain(before),
+                "chain after": chain(after), "explore s": explore, "adapt s": adapt}
+
+    rows = [row(r["scene"], r["mode"], r["before"], r["after"], f"{r['explore_s']:.1f}", f"{r['adapt_s']:.2f}")
+            for r in results]
     pooled = [(f"{f} ({len(families[f])} scenes)", s) for f, s in payload["families"].items()] if len(families) > 1 else []
     for label, summary in pooled + [(f"overall ({payload['overall']['scenes']})", payload["overall"])]:
-        rows.append(
-            {
-                "scene": label,
-                "mode": results[0]["mode"] if results else "-",
-                "loss_obs before": loss(summary["before"]),
-                "loss_obs after": loss(summary["after"]),
-                "success before": rate(summary["before"]),
-                "success after": rate(summary["after"]),
-                "chain before": chain(summary["before"]),
-                "chain after": chain(summary["after"]),
-                "explore s": f"{summary['explore_s_median']:.1f} (median)",
-                "adapt s": f"{summary['adapt_s_median']:.2f} (median)",
-            }
-        )
+        rows.append(row(label, results[0]["mode"] if results else "-", summary["before"], summary["after"],
+                        f"{summary['explore_s_median']:.1f} (median)", f"{summary['adapt_s_median']:.2f} (median)"))
     table = markdown_table(rows)
     write_atomic(folder / "ttt.md", table + "\n")
     if results:
