@@ -151,17 +151,16 @@ def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool =
     if cfg.train.resume:
         ckpt = latest_checkpoint(out)
         if ckpt is not None:
-            state = load_checkpoint(ckpt, scheduler=scheduler, restore_rng=True)
+            # a sharded model takes the full state dicts through FSDP's loaders below
+            state = load_checkpoint(ckpt, model=None if fsdp else model, scheduler=scheduler, restore_rng=True)
             saved_optimizer = state.get("optimizer")
             if fsdp:
                 distributed.load_full_state(
                     model, optimizer, load_model_state(ckpt),
                     distributed.optimizer_state_by_name(saved_optimizer, names) if saved_optimizer else None,
                 )
-            else:
-                load_checkpoint(ckpt, model=model)
-                if saved_optimizer is not None:  # an FSDP run's is keyed by parameter name
-                    optimizer.load_state_dict(distributed.optimizer_state_by_index(saved_optimizer, names))
+            elif saved_optimizer is not None:  # an FSDP run's is keyed by parameter name
+                optimizer.load_state_dict(distributed.optimizer_state_by_index(saved_optimizer, names))
             start = state["step"]
             if rank:
                 torch.manual_seed(cfg.train.seed + rank + start)
