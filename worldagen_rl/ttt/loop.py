@@ -255,6 +255,19 @@ def plot_frame_grid(real: np.ndarray, before: np.ndarray, after: np.ndarray, pat
     return path
 
 
+def by_family(results: list[dict]) -> dict[str, list[dict]]:
+    """Scene results grouped by shift family (the shift's names joined, e.g. ``"mass"``), in order.
+
+    Examples:
+        >>> list(by_family([{"shift": {"mass": 2.0}}, {"shift": {"light": 0.3}}, {"shift": {}}]))
+        ['mass', 'light', 'none']
+    """
+    groups: dict[str, list[dict]] = {}
+    for r in results:
+        groups.setdefault("+".join(r["shift"]) or "none", []).append(r)
+    return groups
+
+
 def plot_before_after(results: list[dict], path: Path) -> Path:
     """Per shift family, success rate (with its 95% interval) and world-model loss before/after."""
     import matplotlib
@@ -262,9 +275,7 @@ def plot_before_after(results: list[dict], path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    groups: dict[str, list[dict]] = {}
-    for r in results:
-        groups.setdefault("+".join(r["shift"]) or "none", []).append(r)
+    groups = by_family(results)
     names = list(groups)
     x = np.arange(len(names))
     fig, (ax_s, ax_w) = plt.subplots(1, 2, figsize=(max(6, 2.2 * len(names) + 2), 3.8))
@@ -345,9 +356,7 @@ def write_report(results: list[dict], folder: Path, cfg=None) -> dict:
     from worldagen_rl.train.metrics import markdown_table
 
     folder.mkdir(parents=True, exist_ok=True)
-    families: dict[str, list[dict]] = {}
-    for r in results:
-        families.setdefault("+".join(r["shift"]) or "none", []).append(r)
+    families = by_family(results)
     payload = {"scenes": results, "families": {f: summarize(rs) for f, rs in families.items()},
                "overall": summarize(results)}
     write_atomic(folder / "ttt.json", json.dumps(payload, indent=2))
