@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
@@ -20,6 +21,9 @@ def standalone(
 ) -> int:
     """Parses ``--quick``, runs the benchmark, prints its table and writes its JSON.
 
+    With ``--quick`` the JSON goes to a fresh temporary folder, never over the
+    published full-size figures at ``results_path``.
+
     Args:
         doc: the module docstring (its first line is the ``--help`` text).
         run: the module's ``run(quick=...) -> dict``.
@@ -31,8 +35,8 @@ def standalone(
         child: for benchmarks that measure in fresh subprocesses: called with the
             JSON spec passed as ``--child`` (its result printed as JSON) instead of
             running the whole benchmark.
-        extra_output: writes another file from the results (e.g. a plot) and
-            returns its path.
+        extra_output: ``extra_output(results, results_path)`` writes another file
+            beside the JSON (e.g. a plot) and returns its path.
 
     Examples:
         >>> import tempfile
@@ -50,10 +54,12 @@ def standalone(
     if child is not None and args.child is not None:
         print(json.dumps(child(json.loads(args.child))))
         return 0
+    if args.quick:  # a smoke-test run must not overwrite the published full-size figures
+        results_path = Path(tempfile.mkdtemp(prefix="bench-")) / results_path.name
     results = run(quick=args.quick)
     print_table(results)
     results_path.parent.mkdir(parents=True, exist_ok=True)
     results_path.write_text(json.dumps(results, indent=2))
-    written = [results_path] + ([extra_output(results)] if extra_output is not None else [])
+    written = [results_path] + ([extra_output(results, results_path)] if extra_output is not None else [])
     print("wrote " + " and ".join(str(p) for p in written))
     return 0

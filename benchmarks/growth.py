@@ -256,7 +256,7 @@ def plot(results: dict, path: str | Path) -> Path:
 
 def main(argv=None) -> int:
     return standalone(__doc__, run, print_table, RESULTS, argv,
-                      extra_output=lambda results: plot(results, RESULTS.with_suffix(".png")))
+                      extra_output=lambda results, path: plot(results, path.with_suffix(".png")))
 
 if __name__ == "__main__":
     raise SystemExit(main())

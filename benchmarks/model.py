@@ -23,6 +23,8 @@ Run as ``python benchmarks/model.py [--quick]``. Prints a table and writes
   acting default). Beside them the full forward of the current unit alone:
   one unit of compute, the least an exact cached step can cost, so
   uncached / one unit bounds the cache's speed-up (``speedup_bound``).
+  ``benchmarks/cache_bound.py`` asks how far that bound moves with the
+  batch and with a compiled forward.
 
 Timings on a shared 2-core machine are noisy: medians, with every ratio
 measured in the same run, and beside each wall-clock figure the process's
@@ -211,14 +213,14 @@ def feature_cache_figures(name: str = "paper", steps: int = 2, **overrides) -> d
     return out
 
 
-def agent_step_figures(name: str, ks=(1, 3, 6), repeats: int = 10, **overrides) -> list[dict]:
+def agent_step_figures(name: str, ks=(1, 3, 6), repeats: int = 10, batch: int = 1, **overrides) -> list[dict]:
     rows = []
     for k in ks:
         config = preset(name, units=k + 1, **overrides)
         torch.manual_seed(0)
         model = WorldAgen(config).eval()
         cached, uncached = model.actor(cache=True), model.actor(cache=False)
-        td = _history(model, cached, k)
+        td = _history(model, cached, k, batch=batch)
         saved = dict(cached._entries)
 
         def run_cached():
@@ -254,10 +256,10 @@ def agent_step_figures(name: str, ks=(1, 3, 6), repeats: int = 10, **overrides) 
         cached._entries = dict(saved)
         before = dict(cached.stats)
         a = cached(td.clone())["vla_action", "chunk"]
-        assert cached.stats["cached"] == before["cached"] + 1, "the timed step was not served from the cache"
+        assert cached.stats["cached"] == before["cached"] + batch, "the timed step was not served from the cache"
         b = uncached(td.clone())["vla_action", "chunk"]
         rows.append({
-            "preset": name, "k": k, "cached_ms": times["cached"], "uncached_ms": times["uncached"],
+            "preset": name, "k": k, "batch": batch, "cached_ms": times["cached"], "uncached_ms": times["uncached"],
             "speedup": times["uncached"] / times["cached"], "max_action_diff": float((a - b).abs().max()),
             "cached_cpu_ms": cpu["cached"], "uncached_cpu_ms": cpu["uncached"],
             "speedup_cpu": cpu["uncached"] / cpu["cached"],
@@ -313,7 +315,7 @@ def run(quick: bool = False) -> dict:
         results["agent_step"] += agent_step_figures("paper", repeats=2, freeze_encoder=True)
     torch.set_num_threads(default_threads)
     tiny_train = max((r for r in results["train"] if r["preset"] == "tiny"), key=lambda r: r["units_per_s"])
-    k3 = next(r for r in results["agent_step"] if r["preset"] == "tiny" and r["k"] == 3)
+    k3 = next(r for r in results["agent_step"] if r["preset"] == "tiny" and r["k"] == 3 and r["batch"] == 1)
     results["targets"] = {
         "tiny_mfu_ge_0.15": tiny_train["mfu"] >= 0.15,
         "tiny_cached_k3_le_10ms": k3["cached_ms"] <= 10.0,
@@ -333,10 +335,10 @@ def print_table(results: dict) -> None:
         print(f"{r['preset']:<7}{r['input']:>9}{r['threads']:>4}{r['batch_windows']:>6}{r['units_per_s']:>10.1f}"
               f"{r['units_per_cpu_s']:>12.1f}{r['achieved_flops_per_s'] / 1e9:>10.1f}"
               f"{r['matmul_rate_at_model_sizes_flops_per_s'] / 1e9:>16.1f}{r['mfu']:>7.1%}")
-    print(f"\n{'preset':<7}{'k':>3}{'cached ms':>11}{'uncached ms':>13}{'speed-up':>10}{'CPU ms c/u':>16}"
+    print(f"\n{'preset':<7}{'k':>3}{'batch':>6}{'cached ms':>11}{'uncached ms':>13}{'speed-up':>10}{'CPU ms c/u':>16}"
           f"{'CPU speed-up':>14}{'1 unit ms':>11}{'bound':>7}{'max |diff|':>12}")
     for r in results["agent_step"]:
-        print(f"{r['preset']:<7}{r['k']:>3}{r['cached_ms']:>11.2f}{r['uncached_ms']:>13.2f}{r['speedup']:>10.2f}"
+        print(f"{r['preset']:<7}{r['k']:>3}{r['batch']:>6}{r['cached_ms']:>11.2f}{r['uncached_ms']:>13.2f}{r['speedup']:>10.2f}"
               f"{r['cached_cpu_ms']:>8.2f}/{r['uncached_cpu_ms']:<7.2f}{r['speedup_cpu']:>14.2f}"
               f"{r['one_unit_ms']:>11.2f}{r['speedup_bound']:>7.2f}{r['max_action_diff']:>12.2e}")
     if "feature_cache" in results:

@@ -23,7 +23,7 @@ def _numbers(value):
 
 @pytest.mark.slow
 @pytest.mark.timeout(1800)
-@pytest.mark.parametrize("name", ["units", "model", "store", "growth", "attention", "control", "memory"])
+@pytest.mark.parametrize("name", ["units", "model", "cache_bound", "store", "growth", "attention", "control", "memory"])
 def test_quick_benchmark_writes_figures(tmp_path, name, capsys):
     out = tmp_path / "results.json"
     published = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / f"{name}.json"
@@ -154,3 +154,16 @@ def test_memory_is_measured_in_a_fresh_process():
     assert row["peak_rss_above_imports_mb"] == pytest.approx(row["peak_rss_mb"] - row["rss_after_imports_mb"])
     with pytest.raises(RuntimeError, match="exit 1.*KeyError: 'preset'"):  # the child's error reaches the caller
         memory.subprocess_json("benchmarks.memory", {"what": "train"})
+
+
+def test_a_quick_standalone_run_leaves_the_published_figures_alone(tmp_path, capsys):
+    from benchmarks._standalone import standalone
+
+    published = tmp_path / "figures.json"
+    published.write_text('{"full": true}')
+    assert standalone("x", lambda quick: {"quick": quick}, lambda r: None, published, ["--quick"]) == 0
+    written = Path(capsys.readouterr().out.split("wrote ")[-1].strip())
+    assert published.read_text() == '{"full": true}'
+    assert written.name == "figures.json" and written != published and json.loads(written.read_text()) == {"quick": True}
+    assert standalone("x", lambda quick: {"quick": quick}, lambda r: None, published, []) == 0
+    assert json.loads(published.read_text()) == {"quick": False}
