@@ -67,8 +67,10 @@ def peak_memory_mb() -> float:
 
 #: what ``worldagen quickstart`` without a recipe sets over the schema's defaults. Measured on Lift
 #: (100 demos, 1,000 steps, seed 0, 50 unseen seeds): 16 resampler tokens per camera instead of the
-#: tiny preset's 4 took success from 46% to 60-66% (76% for training seed 1); per-step re-planning with temporal ensembling
-#: gave 60% against 66% open loop on the same checkpoint, so acting stays open loop (cached).
+#: tiny preset's 4 took success from 46% to 60-66% (76% for training seed 1; 78% and 78% for the two
+#: seeds once every eval scene was built from MODEL_SEED); 32 tokens gave 46%, and so did 2,000 steps;
+#: per-step re-planning with temporal ensembling gave 60% against 66% open loop on the same
+#: checkpoint, so acting stays open loop (cached).
 QUICKSTART_OVERRIDES = (
     "logger.backend=csv",
     "data.random_start=true",
