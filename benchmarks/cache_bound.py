@@ -35,7 +35,7 @@ if __package__ in (None, ""):  # run as a script: the repo root holds the benchm
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks._standalone import standalone  # noqa: E402
-from benchmarks.model import agent_step_figures  # noqa: E402
+from benchmarks.model import agent_step_figures, current_unit_alone  # noqa: E402
 from worldagen_rl.models import WorldAgen, preset  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results" / "cache_bound.json"
@@ -59,10 +59,7 @@ def forward_bound_figures(name: str = "tiny", k: int = 3, batches=(1, 4), repeat
     for batch in batches:
         td = model.dummy_input(batch=batch, units=k + 1, seed=1)
         td["unit", "is_first"][:, 0] = True
-        alone = td.clone()
-        alone["unit"] = td["unit"][:, -1:].clone()
-        alone["unit", "is_first"][:] = True
-        inputs = {"context": model.read(td), "one_unit": model.read(alone)}
+        inputs = {"context": model.read(td), "one_unit": model.read(current_unit_alone(td))}
 
         def forward(x):
             return model.run(x, world=False)["action"]

@@ -232,9 +232,7 @@ def agent_step_figures(name: str, ks=(1, 3, 6), repeats: int = 10, batch: int = 
 
         # the current unit alone (its episode's first unit): the compute of one unit, which
         # is the least an exact cached step can cost; uncached / this bounds the speed-up
-        alone = td.clone()
-        alone["unit"] = td["unit"][:, -1:].clone()
-        alone["unit", "is_first"][:] = True
+        alone = current_unit_alone(td)
 
         def run_one_unit():
             uncached(alone.clone())
@@ -266,6 +264,14 @@ def agent_step_figures(name: str, ks=(1, 3, 6), repeats: int = 10, batch: int = 
             "one_unit_ms": times["one_unit"], "speedup_bound": times["uncached"] / times["one_unit"],
         })
     return rows
+
+
+def current_unit_alone(td):
+    """The last unit of a UnitHistory-like view as its episode's first: one unit of compute."""
+    alone = td.clone()
+    alone["unit"] = td["unit"][:, -1:].clone()
+    alone["unit", "is_first"][:] = True
+    return alone
 
 
 def _history(model, actor, k: int, batch: int = 1):
