@@ -71,3 +71,32 @@ def test_eval_of_a_model_without_world_modelling(tmp_path, synthetic_store):
     pretrain(cfg, progress=False)
     result = run_eval(cfg, progress=False)
     assert result["tasks"][0]["episodes"] == 1 and result["tasks"][0]["world_model_error"] is None
+
+
+@pytest.mark.slow
+def test_eval_episodes_are_the_same_scenes_whatever_the_number_of_workers(trained):
+    from omegaconf import OmegaConf
+
+    from worldagen_rl.data.collect import SEED_KEY, close_env
+    from worldagen_rl.keys import IMAGE_KEY
+    from worldagen_rl.train.evaluate import rollout_episodes
+    from worldagen_rl.train.factory import load_trained, make_policy_env
+
+    _, parts = load_trained(trained)
+    seen = {}
+    for workers in (1, 2):
+        cfg = OmegaConf.merge(trained, {"eval": {"workers": workers}})
+        env, policy = make_policy_env(cfg, parts, "robosuite/Lift", seed=500)
+        try:
+            episodes, _, rollouts = rollout_episodes(env, policy, 3, seeds=[500, 501, 502], keep_rollouts=6,
+                                                     progress=False)
+        finally:
+            close_env(env)
+        first_frames = {int(r[0][SEED_KEY]): r[0][IMAGE_KEY] for r in rollouts}
+        assert [e.seed for e in episodes] == [500, 501, 502]
+        outcomes = [(e.seed, e.length, e.success, e.unstable) for e in episodes]
+        seen[workers] = (outcomes, {s: first_frames[s] for s in (500, 501, 502)})
+    assert seen[1][0] == seen[2][0]
+    for s in (500, 501, 502):
+        assert (seen[1][1][s] == seen[2][1][s]).all(), f"seed {s}: a different scene with 2 workers"
+    assert not (seen[1][1][500] == seen[1][1][501]).all(), "two seeds, one scene"

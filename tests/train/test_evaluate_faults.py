@@ -19,7 +19,7 @@ from torchrl.envs.utils import RandomPolicy
 sys.path.insert(0, str(Path(__file__).parents[1] / "ttt"))
 import _toy_ttt  # noqa: E402
 
-from worldagen_rl.data.collect import GuardedFactory, close_env, physics_guard  # noqa: E402
+from worldagen_rl.data.collect import SEED_KEY, GuardedFactory, close_env, physics_guard, seeded_env  # noqa: E402
 from worldagen_rl.train.evaluate import EvalResult, rollout_episodes  # noqa: E402
 from worldagen_rl.transforms.history import UnitHistory  # noqa: E402
 from worldagen_rl.transforms.instruction import EncodeInstruction  # noqa: E402
@@ -122,3 +122,47 @@ def test_a_dead_worker_is_one_clear_error_not_a_hang():
     while multiprocessing.active_children() and time.monotonic() < deadline:
         time.sleep(0.2)
     assert multiprocessing.active_children() == [], "the live worker was left running"
+
+
+def seeded_toy(workers, base, **seeds_kwargs):
+    """The toy env batched over ``workers`` as ``make_policy_env`` builds it: worker w plays seeds base + w, base + w + W..."""
+    from worldagen_rl.data.collect import EpisodeSeeds
+
+    factories = [functools.partial(seeded_env, functools.partial(_toy_ttt.make_env, seed=base + w), base,
+                                   offset=w, stride=workers) for w in range(workers)]
+    if seeds_kwargs:  # a schedule that skips seeds
+        factories = [lambda: TransformedEnv(_toy_ttt.make_env(), EpisodeSeeds(base, **seeds_kwargs))]
+    return SerialEnv(len(factories), factories)
+
+
+def test_the_episodes_of_a_seed_schedule_do_not_depend_on_the_number_of_workers(model):
+    seen = {}
+    for workers in (1, 2, 3):
+        env, policy = acting(seeded_toy(workers, 100), model)
+        try:
+            episodes, _, rollouts = rollout_episodes(env, policy, 4, seeds=range(100, 104), keep_rollouts=8,
+                                                     progress=False)
+        finally:
+            close_env(env)
+        assert [e.seed for e in episodes] == [100, 101, 102, 103]
+        first_states = {int(r[0][SEED_KEY]): r[0]["observation", "state"].tolist() for r in rollouts}
+        seen[workers] = [(e.seed, e.length, e.success, first_states.get(e.seed)) for e in episodes]
+    assert seen[1] == seen[2] == seen[3]
+    assert len({str(s[3]) for s in seen[1]}) == 4, "each seed is its own scene"
+
+
+def test_a_seed_no_env_will_play_is_one_clear_error(model):
+    env, policy = acting(seeded_toy(1, 100, skip=[101]), model)
+    try:
+        with pytest.raises(RuntimeError, match="no env will play seed 101"):
+            rollout_episodes(env, policy, 3, seeds=[100, 101, 102], progress=False, desc="eval toy/Reach")
+        with pytest.raises(ValueError, match="3 distinct seeds"):
+            rollout_episodes(env, policy, 3, seeds=[100, 100, 102], progress=False)
+    finally:
+        close_env(env)
+    plain, policy = acting(SerialEnv(1, [_toy_ttt.make_env]), model)
+    try:
+        with pytest.raises(ValueError, match="writes no"):
+            rollout_episodes(plain, policy, 1, seeds=[0], progress=False)
+    finally:
+        close_env(plain)

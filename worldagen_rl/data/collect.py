@@ -69,6 +69,7 @@ __all__ = [
     "close_env",
     "collect_demos",
     "guard_physics",
+    "seeded_env",
     "worker_died",
 ]
 
@@ -332,6 +333,23 @@ class UnstablePhysics(Transform):
         return observation_spec
 
 
+def seeded_env(factory: Callable[[], EnvBase], base: int, *, offset: int = 0, stride: int = 1) -> TransformedEnv:
+    """``factory()`` behind :class:`EpisodeSeeds` (no expert): worker ``offset`` of ``stride`` of a seed schedule.
+
+    Module-level so that ``functools.partial(seeded_env, factory, base, offset=w, stride=W)``
+    pickles into a ``ParallelEnv`` worker; evaluation gives each worker one, so that episode ``k``
+    uses seed ``base + k`` however many workers share the schedule.
+
+    Examples:
+        >>> from torchrl.testing.mocking_classes import ContinuousActionVecMockEnv
+        >>> env = seeded_env(ContinuousActionVecMockEnv, 100, offset=1, stride=2)
+        >>> [int(env.reset()["collect", "seed"]) for _ in range(2)]
+        [101, 103]
+    """
+    # auto_unwrap: one TransformedEnv over the simulator, whose seed EpisodeSeeds sets
+    return TransformedEnv(factory(), EpisodeSeeds(base, offset=offset, stride=stride), auto_unwrap=True)
+
+
 class GuardedFactory:
     """A picklable env factory whose env comes wrapped in :class:`UnstablePhysics`.
 
@@ -418,7 +436,7 @@ class _WorkerEnv:
         env = factory(self.env_name, **self.env_kwargs)
         labelled = EXPERT_ACTION_KEY in env.observation_spec.keys(True, True)
         return TransformedEnv(
-            env, EpisodeSeeds(**self.seeds_kwargs, env_name=None if labelled else self.env_name)
+            env, EpisodeSeeds(**self.seeds_kwargs, env_name=None if labelled else self.env_name), auto_unwrap=True
         )
 
 

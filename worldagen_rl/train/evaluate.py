@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -37,7 +37,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from tqdm.auto import tqdm
 
-from worldagen_rl.data.collect import PHYSICS_UNSTABLE_KEY
+from worldagen_rl.data.collect import PHYSICS_UNSTABLE_KEY, SEED_KEY
 from worldagen_rl.keys import IMAGE_KEY, SUBTASKS_DONE_KEY, SUCCESS_KEY
 from worldagen_rl.recipe import save_recipe
 from worldagen_rl.train.checkpoint import write_atomic
@@ -53,6 +53,8 @@ class EpisodeResult:
         length: env steps.
         subtasks_done: sub-tasks finished (chained tasks; else 0 or 1).
         seed_slot: the episode's index among its env's episodes.
+        seed: the seed the episode was played from (``None`` when the env
+            does not say, :data:`~worldagen_rl.data.collect.SEED_KEY`).
         unstable: the episode was ended by unstable physics (counted as failed).
 
     Examples:
@@ -64,6 +66,7 @@ class EpisodeResult:
     length: int
     subtasks_done: int = 0
     seed_slot: int = 0
+    seed: int | None = None
     unstable: bool = False
 
 
@@ -103,6 +106,7 @@ def _finished_episodes(batch: TensorDictBase) -> list[tuple[int, EpisodeResult, 
     step_count = batch.get(("next", "step_count")).squeeze(-1) if ("next", "step_count") in batch.keys(True) else None
     chain = batch.get(("next", SUBTASKS_DONE_KEY), None)
     unstable = batch.get(("next", *PHYSICS_UNSTABLE_KEY), None)
+    seeds = batch.get(("next", *SEED_KEY), None)
     out = []
     for env_i, t in done.nonzero().tolist():
         length = int(step_count[env_i, t]) if step_count is not None else t + 1
@@ -115,6 +119,7 @@ def _finished_episodes(batch: TensorDictBase) -> list[tuple[int, EpisodeResult, 
                     success=solved,
                     length=length,
                     subtasks_done=int(chain[env_i, t].item()) if chain is not None else int(solved),
+                    seed=int(seeds[env_i, t].item()) if seeds is not None else None,
                     unstable=bad,
                 ),
                 t,
@@ -134,11 +139,16 @@ def rollout_episodes(
     progress: bool = True,
     desc: str = "eval",
     on_episodes: Callable[[int], None] | None = None,
+    seeds: Sequence[int] | None = None,
 ) -> tuple[list[EpisodeResult], list[np.ndarray], list[TensorDictBase]]:
     """Run ``policy`` in ``env`` through a TorchRL ``Collector`` until ``episodes`` have ended.
 
-    Episodes are taken in a fixed order (env index first, then time), so the
-    same seeds give the same list whatever the timing of the workers. ``env``
+    With ``seeds`` (an env from :func:`~worldagen_rl.train.factory.make_policy_env`,
+    whose steps carry their episode's seed), the episodes are exactly those
+    seeds, in their order, whatever the number of workers; an episode started
+    from another seed is played but not counted. Without, episodes are taken in
+    a fixed order (env index first, then time), so the same seeds give the same
+    list whatever the timing of the workers, but not whatever their number. ``env``
     gets an :class:`~worldagen_rl.data.collect.UnstablePhysics` guard in front
     of its transforms (:func:`~worldagen_rl.data.collect.guard_physics`, once):
     an unstable episode ends as a failure with ``unstable=True`` and is
@@ -147,6 +157,7 @@ def rollout_episodes(
     Args:
         on_episodes: called after each collected batch with the number of
             episodes finished so far (progress hooks, the soak benchmark).
+        seeds: the episodes to play, by seed (``len(seeds) == episodes``).
 
     Returns:
         the episode results, the primary-camera frames of the first
@@ -155,18 +166,39 @@ def rollout_episodes(
 
     Raises:
         RuntimeError: one line naming ``desc`` and the dead worker, when an
-            env worker process dies.
+            env worker process dies; or naming a seed that no env will play.
+        ValueError: ``seeds`` whose length is not ``episodes``, or for an env
+            that does not write :data:`~worldagen_rl.data.collect.SEED_KEY`.
     """
     from torchrl.collectors import Collector
 
     from worldagen_rl.data.collect import guard_physics, worker_died
 
+    if seeds is not None:
+        seeds = [int(s) for s in seeds]
+        if len(seeds) != episodes or len(set(seeds)) != episodes:
+            raise ValueError(f"{desc}: seeds must be {episodes} distinct seeds, got {len(seeds)} ({len(set(seeds))} distinct)")
+        if SEED_KEY not in env.observation_spec.keys(True, True):
+            raise ValueError(f"{desc}: seeds given but the env writes no {SEED_KEY}: build it with make_policy_env")
     env = guard_physics(env)
     num_envs = env.batch_size[0] if env.batch_size else 1
     per_env = -(-episodes // num_envs)
     frames_per_batch = frames_per_batch or 64 * num_envs
     collector = Collector(env, policy, frames_per_batch=frames_per_batch, total_frames=-1, split_trajs=False)
     results: list[list[EpisodeResult]] = [[] for _ in range(num_envs)]
+    by_seed: dict[int, EpisodeResult] = {}
+    wanted = set(seeds) if seeds is not None else set()
+
+    def accept(env_i: int, result: EpisodeResult) -> bool:
+        if seeds is None:
+            return len(results[env_i]) < per_env
+        return result.seed in wanted and result.seed not in by_seed
+
+    def finished() -> bool:
+        if seeds is None:
+            return all(len(r) >= per_env for r in results)
+        return len(by_seed) == episodes
+
     frames: list[np.ndarray] = []
     rollouts: list[TensorDictBase] = []
     pending = [[] for _ in range(num_envs)]  # env 0's frames and each env's steps of the running episode
@@ -179,9 +211,11 @@ def rollout_episodes(
             starts = [0] * num_envs
             for env_i, result, t in sorted(ends, key=lambda e: (e[0], e[2])):
                 piece = batch[env_i, starts[env_i] : t + 1]
-                if len(results[env_i]) < per_env:
+                if accept(env_i, result):
                     result.seed_slot = len(results[env_i])
                     results[env_i].append(result)
+                    if seeds is not None:
+                        by_seed[result.seed] = result
                     bar.update(1)
                     if result.unstable:
                         tqdm.write(f"{desc}: env {env_i} episode {result.seed_slot} ended by unstable physics "
@@ -199,8 +233,15 @@ def rollout_episodes(
                     pending[env_i].append(batch[env_i, starts[env_i] :].clone())
             if on_episodes is not None:
                 on_episodes(sum(len(r) for r in results))
-            if all(len(r) >= per_env for r in results):
+            if finished():
                 break
+            if seeds is not None:
+                # each env's seeds only grow: a seed below every env's current one is never played
+                current = batch.get(SEED_KEY).reshape(num_envs, -1).max(dim=1).values.min().item()
+                lost = sorted(s for s in wanted - by_seed.keys() if s < current)
+                if lost:
+                    raise RuntimeError(f"{desc}: no env will play seed {lost[0]} any more (the envs are past it); "
+                                       "the env's seed schedule skipped it")
     except (RuntimeError, EOFError, BrokenPipeError, ConnectionResetError) as err:
         if not worker_died(err):
             raise
@@ -215,6 +256,8 @@ def rollout_episodes(
             collector.shutdown(close_env=False)  # the caller owns the env
         except (RuntimeError, EOFError, BrokenPipeError, ConnectionResetError, ValueError, OSError):
             pass  # a collector over a dead worker cannot shut down cleanly; the error above is the one to see
+    if seeds is not None:
+        return [by_seed[s] for s in seeds], frames, rollouts
     ordered = [r for env_results in results for r in env_results][:episodes]
     return ordered, frames, rollouts
 
@@ -269,10 +312,12 @@ def run_eval(cfg: DictConfig, *, progress: bool = True, checkpoint: str | None =
     outcomes = []  # every episode of every task, for the overall rate
     for task_i, task in enumerate(parts.tasks):
         t0 = time.perf_counter()
-        env, policy = make_policy_env(cfg, parts, task, seed=cfg.eval.seed + 1000 * task_i)
+        first = cfg.eval.seed + 1000 * task_i
+        env, policy = make_policy_env(cfg, parts, task, seed=first)
         try:
             episodes, frames, rollouts = rollout_episodes(
-                env, policy, cfg.eval.episodes, keep_frames=cfg.eval.videos,
+                env, policy, cfg.eval.episodes, seeds=range(first, first + cfg.eval.episodes),
+                keep_frames=cfg.eval.videos,
                 keep_rollouts=4 if cfg.eval.world_step else 0, progress=progress, desc=f"eval {task}",
             )
         finally:

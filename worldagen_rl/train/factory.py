@@ -22,7 +22,7 @@ from worldagen_rl.train.jobs import env_kwargs, task_names
 #: recipe ``model`` fields that are WorldAgenConfig fields of the same name
 _MODEL_FIELDS = (
     "n", "m", "units", "backbone", "backbone_path", "depth", "width", "heads", "kv_heads", "head_dim",
-    "mlp_width", "image_encoder", "encoder_path", "freeze_encoder", "encoder_width", "resampler_tokens", "decoder_width",
+    "mlp_width", "image_encoder", "encoder_path", "freeze_encoder", "encoder_width", "encoder_kernel", "resampler_tokens", "decoder_width",
     "text_encoder", "world_model",
     "mask", "dropout", "attn_implementation",
 )
@@ -246,12 +246,20 @@ def load_trained(cfg: DictConfig, checkpoint: str | None = None):
 
 
 def make_policy_env(cfg: DictConfig, parts: Parts, task: str, *, seed: int, shift=None, workers: int | None = None):
-    """The env the actor acts in (batched over ``eval.workers``) and the chunk-executing policy."""
+    """The env the actor acts in (batched over ``eval.workers``) and the chunk-executing policy.
+
+    Episode ``k`` is played from seed ``seed + k`` (worker ``w`` of ``W`` plays
+    ``k = w, w + W, ...``, :func:`~worldagen_rl.data.collect.seeded_env`), so the
+    episodes ``seed .. seed + N - 1`` are the same scenes whatever the number of
+    workers; each step carries its episode's seed under
+    :data:`~worldagen_rl.data.collect.SEED_KEY` for
+    :func:`~worldagen_rl.train.evaluate.rollout_episodes` to pick them by.
+    """
     from functools import partial
 
     from torchrl.envs import Compose, InitTracker, ParallelEnv, SerialEnv, StepCounter, TransformedEnv
 
-    from worldagen_rl.data.collect import GuardedFactory
+    from worldagen_rl.data.collect import GuardedFactory, seeded_env
     from worldagen_rl.envs import make_env
     from worldagen_rl.transforms.history import UnitHistory
     from worldagen_rl.transforms.instruction import EncodeInstruction
@@ -262,7 +270,10 @@ def make_policy_env(cfg: DictConfig, parts: Parts, task: str, *, seed: int, shif
     shift = shift if shift is not None else (OmegaConf.to_container(cfg.env.shift) or None)
     if shift:
         kwargs["shift"] = shift
-    factories = [partial(make_env, task, seed=seed + 7919 * w, **kwargs) for w in range(workers)]
+    factories = [
+        partial(seeded_env, partial(make_env, task, seed=seed + w, **kwargs), seed, offset=w, stride=workers)
+        for w in range(workers)
+    ]
     if workers > 1:
         # MuJoCo's warnings are readable only inside a worker: each guards its own physics
         factories = [GuardedFactory(f) for f in factories]
@@ -282,7 +293,6 @@ def make_policy_env(cfg: DictConfig, parts: Parts, task: str, *, seed: int, shif
                         anchor="current" if sliding else "episode"),
         ),
     )
-    env.set_seed(seed)
     # a sliding grid changes every unit of the context at every step: nothing to cache
     # a model trained without world modelling (the ablation) has no world step to run
     world_step = cfg.eval.world_step and parts.model.config.world_model

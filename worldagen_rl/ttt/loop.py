@@ -627,8 +627,9 @@ def ttt_parts(cfg, checkpoint: str | None = None) -> TTTParts:
       scene (``collect_demos``, seeds from ``70000 + 1000 * seed``, stored under
       ``ttt.heldout_dir``, by default ``<out_dir>/ttt/heldout/``), cut with
       pretraining's full window transforms;
-    * evaluation: ``eval.episodes`` episodes in the scene from seed
-      ``eval.seed + 1000 * seed`` (``rollout_episodes``).
+    * evaluation: ``eval.episodes`` episodes in the scene, seeds
+      ``eval.seed + 1000 * seed + k`` for ``k < eval.episodes`` (``rollout_episodes``),
+      the same episodes whatever ``eval.workers``.
     """
     from worldagen_rl.data.collect import collect_demos
     from worldagen_rl.data.store import TrajectoryStore
@@ -668,10 +669,11 @@ def ttt_parts(cfg, checkpoint: str | None = None) -> TTTParts:
         return torch.cat(pieces, 0) if pieces else None
 
     def evaluate(task, scene, seed):
-        env, policy = factory.make_policy_env(cfg, fparts, task, seed=cfg.eval.seed + 1000 * seed, shift=scene)
+        first = cfg.eval.seed + 1000 * seed
+        env, policy = factory.make_policy_env(cfg, fparts, task, seed=first, shift=scene)
         try:
             episodes, _, _ = rollout_episodes(env, policy, cfg.eval.episodes, progress=False,
-                                              desc=f"ttt eval {task}")
+                                              seeds=range(first, first + cfg.eval.episodes), desc=f"ttt eval {task}")
         finally:
             close_env(env)  # also after a dead worker: the live ones are stopped
         return EvalResult(task, episodes).summary()
