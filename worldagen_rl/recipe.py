@@ -83,6 +83,7 @@ class ModelConfig:
     encoder_path: Optional[str] = None  # a local frozen ViT checkpoint
     freeze_encoder: Optional[bool] = None  # freeze the ViT patch encoder (always so with encoder_path)
     encoder_width: Optional[int] = None  # width of the image encoder's patch tokens
+    encoder_kernel: Optional[int] = None  # conv stem kernel: 2 (disjoint patches), 3 or 4 (overlapping)
     resampler_tokens: Optional[int] = None
     decoder_width: Optional[int] = None  # width of the world head's ViT decoder
     text_encoder: str = "learned"  # "learned", "minilm" or "clip"

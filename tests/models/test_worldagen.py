@@ -93,6 +93,7 @@ def test_save_load_identical(tmp_path, backbone):
         ("obs_weight", -1.0, "WorldAgenConfig.obs_weight"),
         ("depth", 0, "WorldAgenConfig.depth"),
         ("encoder_patch_size", 6, "WorldAgenConfig.encoder_patch_size"),
+        ("encoder_kernel", 5, "WorldAgenConfig.encoder_kernel"),
     ],
 )
 def test_config_checks_itself(field, value, message):
@@ -112,6 +113,25 @@ def test_config_round_trip(tmp_path):
 def test_gpt2_needs_plain_heads():
     with pytest.raises(ValueError, match="gpt2"):
         tiny(backbone="gpt2", kv_heads=2)
+
+
+def test_overlapping_conv_stem_mixes_neighbouring_patches():
+    from worldagen_rl.models.encoders import ConvStem
+
+    torch.manual_seed(0)
+    image = torch.zeros(1, 1, 3, 32, 32)
+    moved = image.clone()
+    moved[..., :, [8, 15]] = 1.0  # the edge columns of the second patch column (stride 8)
+    for kernel, leaks in ((2, False), (3, True), (4, True)):
+        stem = ConvStem(width=16, stride=8, kernel=kernel)
+        for i, layer in enumerate(stem.net):  # GroupNorm's statistics span the image: keep the convolutions' reach
+            if isinstance(layer, torch.nn.GroupNorm):
+                stem.net[i] = torch.nn.Identity()
+        a, b = stem(image), stem(moved)
+        assert a.shape == (1, 1, 16, 16)
+        change = (a - b).abs().view(4, 4, 16).amax(dim=(0, 2))  # per patch column
+        assert change[1] > 0
+        assert bool(change[[0, 2, 3]].amax() > 0) == leaks, kernel  # a neighbour sees them only with overlap
 
 
 def test_tiny_preset_size():

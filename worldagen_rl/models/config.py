@@ -60,6 +60,10 @@ class WorldAgenConfig:
         encoder_heads: ViT heads (``"vit"`` only). Defaults to ``4``.
         encoder_patch_size: patch side of the ViT, or the total stride of the
             conv stem. Defaults to ``8``.
+        encoder_kernel: kernel side of each stride-2 convolution of the conv
+            stem: ``2`` cuts the image into disjoint patches, ``3`` or ``4``
+            (padding 1) let each token see its neighbours' pixels. Defaults
+            to ``2``.
         encoder_path: a local timm checkpoint (``.safetensors`` or ``.pth``) for
             the ViT; the encoder is then frozen. Defaults to ``None``.
         freeze_encoder: freeze the patch encoder (the resampler still
@@ -134,6 +138,7 @@ class WorldAgenConfig:
     encoder_depth: int = 3
     encoder_heads: int = 4
     encoder_patch_size: int = 8
+    encoder_kernel: int = 2
     encoder_path: str | None = None
     freeze_encoder: bool = False
     resampler_tokens: int = 4
@@ -205,6 +210,8 @@ class WorldAgenConfig:
             stride = self.encoder_patch_size
             if stride & (stride - 1) or stride < 2:
                 self._fail("encoder_patch_size", f"the conv stem halves the image per layer: must be a power of two >= 2, got {stride}")
+        if self.encoder_kernel not in (2, 3, 4):
+            self._fail("encoder_kernel", f"must be 2, 3 or 4 (stride-2 convolutions, padding 1 above 2), got {self.encoder_kernel!r}")
         if self.encoder_width % self.encoder_heads:
             self._fail("encoder_heads", f"must divide encoder_width ({self.encoder_width}), got {self.encoder_heads}")
         if self.decoder_width % self.decoder_heads:

@@ -25,7 +25,7 @@ _IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 class ConvStem(nn.Module):
-    """Strided 2x2 convolutions, each halving the image, to patch tokens; one stem per camera.
+    """Stride-2 convolutions, each halving the image, to patch tokens; one stem per camera.
 
     The cameras' stems run as one grouped convolution (``groups = cameras``),
     which is the same as separate stems but one kernel call per layer.
@@ -34,14 +34,19 @@ class ConvStem(nn.Module):
         width: output channels (token width).
         stride: total down-sampling, a power of two (64 px, 8 -> an 8x8 grid).
         cameras: number of cameras (independent stems). Defaults to ``1``.
+        kernel: kernel side: ``2`` (disjoint patches, a learned patchify) or
+            ``3`` / ``4`` with padding 1 (each token also sees the pixels
+            round its patch). Defaults to ``2``.
 
     Examples:
         >>> stem = ConvStem(width=32, stride=8, cameras=2)
         >>> stem(torch.zeros(4, 2, 3, 64, 64)).shape
         torch.Size([4, 2, 64, 32])
+        >>> ConvStem(width=32, stride=8, kernel=3)(torch.zeros(1, 1, 3, 64, 64)).shape
+        torch.Size([1, 1, 64, 32])
     """
 
-    def __init__(self, width: int, stride: int, cameras: int = 1):
+    def __init__(self, width: int, stride: int, cameras: int = 1, kernel: int = 2):
         super().__init__()
         self.cameras = cameras
         layers = int(math.log2(stride))
@@ -49,7 +54,9 @@ class ConvStem(nn.Module):
         widths[-1] = width
         convs, c_in = [], 3
         for i, c_out in enumerate(widths):
-            convs.append(nn.Conv2d(c_in * cameras, c_out * cameras, kernel_size=2, stride=2, groups=cameras))
+            convs.append(
+                nn.Conv2d(c_in * cameras, c_out * cameras, kernel_size=kernel, stride=2, padding=int(kernel > 2), groups=cameras)
+            )
             if i < layers - 1:
                 convs.append(nn.GroupNorm(cameras, c_out * cameras))  # = one GroupNorm(1) per camera
                 convs.append(nn.GELU())
@@ -193,7 +200,7 @@ class ImageEncoder(nn.Module):
         self.kind = config.image_encoder
         ew, c = config.encoder_width, len(self.cameras)
         if self.kind == "conv":
-            self.stem = ConvStem(ew, config.encoder_patch_size, cameras=c)
+            self.stem = ConvStem(ew, config.encoder_patch_size, cameras=c, kernel=config.encoder_kernel)
             grid = (config.image_size // config.encoder_patch_size) ** 2
             self.pos = nn.Parameter(torch.randn(c, grid, ew) * 0.02)
         else:
