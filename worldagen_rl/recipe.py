@@ -130,7 +130,7 @@ class TrainConfig:
 class EvalConfig:
     episodes: int = 50
     workers: int = 1
-    seed: int = 100_000  # never used for demonstrations
+    seed: int = 100_000  # never used for demonstrations; episode k uses seed + k, whatever eval.workers
     replan_interval: Optional[int] = None  # 1..m; None: m, open loop over each unit's chunk
     temporal_ensemble: Optional[float] = None  # ACT's k: re-plan every step, average the chunks' predictions
     history: Optional[int] = None  # past units kept when acting; None: units - 1
