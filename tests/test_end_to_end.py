@@ -41,3 +41,4 @@ def test_quickstart_tiny(tmp_path, capsys):
     assert "peak_memory_mb" in summary and "| task |" in capsys.readouterr().out
     recipe = json.loads((tmp_path / "qs" / "recipe.json").read_text())  # the quickstart's own settings
     assert recipe["data"]["random_start"] and recipe["model"]["resampler_tokens"] == 16
+    assert recipe["model"]["encoder_kernel"] == 3

@@ -66,15 +66,16 @@ def peak_memory_mb() -> float:
 
 
 #: what ``worldagen quickstart`` without a recipe sets over the schema's defaults. Measured on Lift
-#: (100 demos, 1,000 steps, seed 0, 50 unseen seeds): 16 resampler tokens per camera instead of the
-#: tiny preset's 4 took success from 46% to 60-66% (76% for training seed 1; 78% and 78% for the two
-#: seeds once every eval scene was built from MODEL_SEED); 32 tokens gave 46%, and so did 2,000 steps;
-#: per-step re-planning with temporal ensembling gave 60% against 66% open loop on the same
-#: checkpoint, so acting stays open loop (cached).
+#: (100 demos, 1,000 steps, 50 unseen seeds, episode k = seed 100000 + k): 16 resampler tokens per camera
+#: instead of the tiny preset's 4 took success from 46% to 66-76%; 32 tokens and 2,000 steps were worse
+#: (46% each); the conv stem's 3x3 kernels (stride 2, overlapping neighbours) instead of disjoint 2x2
+#: patches took training seed 0 from 76% to 94% (4x4: see the closing note of issue 6). Per-step
+#: re-planning with temporal ensembling was no better than open loop, so acting stays open loop (cached).
 QUICKSTART_OVERRIDES = (
     "logger.backend=csv",
     "data.random_start=true",
     "model.resampler_tokens=16",
+    "model.encoder_kernel=3",
 )
 
 
