@@ -69,7 +69,8 @@ def peak_memory_mb() -> float:
 #: (100 demos, 1,000 steps, 50 unseen seeds, episode k = seed 100000 + k): 16 resampler tokens per camera
 #: instead of the tiny preset's 4 took success from 46% to 66-76%; 32 tokens and 2,000 steps were worse
 #: (46% each); the conv stem's 3x3 kernels (stride 2, overlapping neighbours) instead of disjoint 2x2
-#: patches took training seed 0 from 76% to 94% (4x4: see the closing note of issue 6). Per-step
+#: patches took training seed 0 from 76% to 94% (4x4 also 94%), but seeds 1 and 2 gave 50% and 62%
+#: (seed 1 with 2x2: 66%); the fresh quickstart (seed 0, its own demos) gave 100%. Per-step
 #: re-planning with temporal ensembling was no better than open loop, so acting stays open loop (cached).
 QUICKSTART_OVERRIDES = (
     "logger.backend=csv",
