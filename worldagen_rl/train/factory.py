@@ -270,8 +270,9 @@ def make_policy_env(cfg: DictConfig, parts: Parts, task: str, *, seed: int, shif
     shift = shift if shift is not None else (OmegaConf.to_container(cfg.env.shift) or None)
     if shift:
         kwargs["shift"] = shift
+    # every worker built from one seed: a shift with a range samples one scene for all of them
     factories = [
-        partial(seeded_env, partial(make_env, task, seed=seed + w, **kwargs), seed, offset=w, stride=workers)
+        partial(seeded_env, partial(make_env, task, seed=seed, **kwargs), seed, offset=w, stride=workers)
         for w in range(workers)
     ]
     if workers > 1:
