@@ -128,7 +128,7 @@ def seeded_toy(workers, base, **seeds_kwargs):
     """The toy env batched over ``workers`` as ``make_policy_env`` builds it: worker w plays seeds base + w, base + w + W..."""
     from worldagen_rl.data.collect import EpisodeSeeds
 
-    factories = [functools.partial(seeded_env, functools.partial(_toy_ttt.make_env, seed=base + w), base,
+    factories = [functools.partial(seeded_env, functools.partial(_toy_ttt.make_env, seed=base), base,
                                    offset=w, stride=workers) for w in range(workers)]
     if seeds_kwargs:  # a schedule that skips seeds
         factories = [lambda: TransformedEnv(_toy_ttt.make_env(), EpisodeSeeds(base, **seeds_kwargs))]

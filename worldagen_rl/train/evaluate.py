@@ -167,7 +167,7 @@ def rollout_episodes(
     Raises:
         RuntimeError: one line naming ``desc`` and the dead worker, when an
             env worker process dies; or naming a seed that no env will play.
-        ValueError: ``seeds`` whose length is not ``episodes``, or for an env
+        ValueError: ``seeds`` that are not ``episodes`` distinct seeds, or for an env
             that does not write :data:`~worldagen_rl.data.collect.SEED_KEY`.
     """
     from torchrl.collectors import Collector
