@@ -71,6 +71,8 @@ def test_unstable_env_ends_its_episodes_as_failed_and_the_other_goes_on(model, f
     assert not any(e.success for e in episodes[2:])
     summary = EvalResult("toy/Reach", episodes).summary()
     assert summary["unstable"] == 2 and summary["episodes"] == 4
+    assert [(e["unstable"], e["length"], e["success"]) for e in summary["per_episode"]] == \
+        [(e.unstable, e.length, e.success) for e in episodes]
     assert bad_inputs == [], "a non-finite value reached the model"
     events = physics_guard(env).events
     # (the collector runs on to the end of its batch: env 1 blows up again in every episode)

@@ -72,7 +72,17 @@ class EpisodeResult:
 
 @dataclass
 class EvalResult:
-    """Every episode of one task's evaluation, and what they add up to."""
+    """Every episode of one task's evaluation, and what they add up to.
+
+    :meth:`summary` is the task's row of ``eval.json``: the rates, and under
+    ``per_episode`` each episode's seed, success, length, sub-tasks and
+    ``unstable`` flag, in the order played.
+
+    Examples:
+        >>> r = EvalResult("toy/Reach", [EpisodeResult(True, 4, seed=7), EpisodeResult(False, 9, seed=8)])
+        >>> r.summary()["success"], [e["seed"] for e in r.summary()["per_episode"] if not e["success"]]
+        (0.5, [8])
+    """
 
     task: str
     episodes: list[EpisodeResult]
@@ -96,6 +106,12 @@ class EvalResult:
             "world_model_error": self.world_model_error,
             "unstable": sum(e.unstable for e in self.episodes),
             "seconds": round(self.seconds, 1),
+            # which scenes fail, not only how many (LeRobot's eval_info keeps the same per episode)
+            "per_episode": [
+                {"seed": e.seed, "success": e.success, "length": e.length,
+                 "subtasks_done": e.subtasks_done, "unstable": e.unstable}
+                for e in self.episodes
+            ],
         }
 
 
