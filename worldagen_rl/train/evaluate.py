@@ -76,7 +76,7 @@ class EvalResult:
 
     :meth:`summary` is the task's row of ``eval.json``: the rates, and under
     ``per_episode`` each episode's seed, success, length, sub-tasks and
-    ``unstable`` flag, in the order played.
+    ``unstable`` flag, in the order of ``episodes`` (seed order from a seeded eval).
 
     Examples:
         >>> r = EvalResult("toy/Reach", [EpisodeResult(True, 4, seed=7), EpisodeResult(False, 9, seed=8)])
