@@ -9,4 +9,4 @@ data:
   workers: 2
   seed: 0
   action_noise: 0.1
-  stop_after_success: 8
+  stop_after_success: 20  # Reach is solved in 1-6 steps: 20 more make every demo longer than a 20-step window

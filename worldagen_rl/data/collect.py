@@ -619,9 +619,9 @@ def collect_demos(
             an ``env_factory``). Defaults to ``None``.
         max_attempts: episodes this run may roll out before giving up; ``None``:
             ``3 * num_episodes + 2 * workers``. Defaults to ``None``.
-        env_kwargs: more keyword arguments for the env factory. Robosuite envs get
-            ``terminate_on_success=False`` unless it is set here, so that the steps
-            after success can be recorded. Defaults to ``None``.
+        env_kwargs: more keyword arguments for the env factory. Robosuite and
+            gymnasium-robotics envs get ``terminate_on_success=False`` unless it is
+            set here, so that the steps after success can be recorded. Defaults to ``None``.
         env_factory: ``env_factory(env_name, cameras=..., size=..., **env_kwargs) -> EnvBase``
             (picklable when ``workers > 1``); ``None``: :func:`worldagen_rl.envs.make_env`.
             Defaults to ``None``.
@@ -683,7 +683,7 @@ def collect_demos(
         max_attempts = 3 * num_episodes + 2 * workers
     kwargs = dict(env_kwargs or {})
     robosuite = env_name.startswith("robosuite/")
-    if env_factory is None and robosuite:
+    if env_factory is None and env_name.startswith(("robosuite/", "gym/")):  # their factories all take it
         kwargs.setdefault("terminate_on_success", False)
     kwargs.update(size=size)
     if cameras is not None:
