@@ -66,6 +66,16 @@ def test_missing_store_is_named(tmp_path, capsys):
     assert "data.store" in out and "worldagen collect" in out
 
 
+def test_missing_task_store_of_a_multi_task_recipe_is_named(tmp_path, capsys):
+    # collect writes one store per task under data.store; a missing one is named before any work
+    (tmp_path / "robosuite_Lift").mkdir()
+    (tmp_path / "robosuite_Lift" / "meta.json").write_text("{}")
+    assert main(["pretrain", f"data.store={tmp_path}", "env.tasks=[robosuite/Lift,robosuite/Door]",
+                 "logger.backend="]) == 2
+    line = capsys.readouterr().out.strip()
+    assert "data.store" in line and str(tmp_path / "robosuite_Door" / "meta.json") in line and "\n" not in line
+
+
 def test_bad_override_syntax():
     with pytest.raises(RecipeError, match="expected key=value"):
         load_recipe(None, ["train.steps=3", "oops"])

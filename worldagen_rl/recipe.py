@@ -255,13 +255,15 @@ def check_env(cfg: DictConfig, where: str) -> None:
 
 
 def check_store(cfg: DictConfig, where: str) -> None:
-    """Check that the recipe's trajectory store exists (before pretraining)."""
-    path = Path(cfg.data.store)
-    if not (path / "meta.json").is_file():
-        raise RecipeError(
-            f"{where}: data.store: expected an existing trajectory store (run `worldagen collect` first), "
-            f"no {path / 'meta.json'}"
-        )
+    """Check that the recipe's trajectory store exists (before pretraining); one per task for several tasks."""
+    from worldagen_rl.train.factory import store_paths  # the per-task layout, as collect writes it
+
+    for path in store_paths(cfg):
+        if not (path / "meta.json").is_file():
+            raise RecipeError(
+                f"{where}: data.store: expected an existing trajectory store (run `worldagen collect` first), "
+                f"no {path / 'meta.json'}"
+            )
 
 
 def _read_layers(path: Path, seen: tuple = ()) -> list[DictConfig]:
