@@ -15,7 +15,7 @@ from typing import Any, Callable
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from worldagen_rl.keys import ACTION_KEY, CAMERA_KEYS, NO_LANGUAGE, STATE_KEY
+from worldagen_rl.keys import ACTION_KEY, CAMERA_KEYS, NO_LANGUAGE, STATE_KEY, VECTOR_KEY
 from worldagen_rl.recipe import RecipeError
 from worldagen_rl.train.jobs import env_kwargs, task_names
 
@@ -52,7 +52,9 @@ class Parts:
         The units transform runs after sampling (not inside the buffer), since it
         changes the batch shape from ``[B, L]`` steps to ``[B]`` windows of units.
         """
-        windows = [b.sample() for b in self.buffers]
+        # object poses are read only as a target of a model with vector_dim; their size differs by task
+        unread = () if self.model.config.vector_dim else (VECTOR_KEY,)
+        windows = [b.sample().exclude("index", *unread) for b in self.buffers]
         if self.features:
             from worldagen_rl.data.features import STORE_INDEX_KEY
 
@@ -60,7 +62,7 @@ class Parts:
             for i, w in enumerate(windows):
                 w.set(STORE_INDEX_KEY, torch.full(w.shape, i, dtype=torch.long))
         windows = windows[0] if len(windows) == 1 else torch.cat(windows, 0)
-        return self.transform(windows.exclude("index"))
+        return self.transform(windows)
 
     def make_logger(self, out: Path):
         return make_logger(self.cfg_logger, out) if self.cfg_logger is not None else None
