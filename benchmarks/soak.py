@@ -94,10 +94,9 @@ def run(quick: bool = False) -> dict:
     with tempfile.TemporaryDirectory(prefix="soak-") as tmp:
         cfg = load_recipe(None, [f"out_dir={tmp}/run", f"data.store={tmp}/demos", *RECIPE])
         t0 = time.perf_counter()
-        # the expert solves FetchReach in a few steps: record on after success, so that windows fit
+        # the expert solves FetchReach in a few steps: stop_after_success records on after it, so that windows fit
         collect_demos(TASK, cfg.data.store, cfg.data.episodes, size=cfg.env.size, max_steps=cfg.env.horizon,
-                      stop_after_success=cfg.data.stop_after_success, env_kwargs={"terminate_on_success": False},
-                      progress=False)
+                      stop_after_success=cfg.data.stop_after_success, progress=False)
         pretrain(cfg, progress=False)
         model, parts = load_trained(cfg)
         env, policy = make_policy_env(cfg, parts, TASK, seed=cfg.eval.seed)
