@@ -40,6 +40,9 @@ BAD = {
     "ensemble without every step": ("eval:\n  replan_interval: 2\n  temporal_ensemble: 0.1\n", "eval.temporal_ensemble"),
     "bad attention": ("model:\n  attn_implementation: flash\n", "model.attn_implementation"),
     "negative ensemble": ("eval:\n  temporal_ensemble: -0.5\n", "eval.temporal_ensemble"),
+    "missed grasps past one": ("data:\n  missed_grasps: 1.5\n", "data.missed_grasps"),
+    "missed grasps on a task without them": ("env:\n  name: robosuite/Door\ndata:\n  missed_grasps: 0.5\n",
+                                             "data.missed_grasps"),
 }
 
 

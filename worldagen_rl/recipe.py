@@ -52,6 +52,7 @@ class DataConfig:
     workers: int = 2  # parallel env workers while collecting
     seed: int = 0  # seed of the first collected episode; episode k uses seed + k
     action_noise: float = 0.1  # std of the noise added to executed expert actions
+    missed_grasps: float = 0.0  # share of episodes that first miss the grasp and recover (Lift's expert)
     stop_after_success: int = 8  # steps recorded after the task is solved
     keep_failed: bool = False  # keep unsuccessful expert episodes
     batch_size: int = 64  # windows per training batch
@@ -226,6 +227,8 @@ def _check_values(cfg: DictConfig, where: str) -> None:
     for key in ("data.action_noise", "optim.lr", "ttt.lr", "optim.clip_grad", "ttt.clip_grad"):
         if _select(cfg, key) < 0:
             fail(key, f"expected a non-negative number, got {_select(cfg, key)}")
+    if not 0.0 <= cfg.data.missed_grasps <= 1.0:
+        fail("data.missed_grasps", f"expected a share in [0, 1], got {cfg.data.missed_grasps}")
     interval = cfg.eval.replan_interval
     if interval is not None and not 1 <= interval <= m:
         fail("eval.replan_interval", f"expected null or an integer in [1, m={m}], got {interval}")
@@ -238,6 +241,7 @@ def _check_values(cfg: DictConfig, where: str) -> None:
 
 def check_env(cfg: DictConfig, where: str) -> None:
     """Check the env names and cameras against the registry (imports the env modules)."""
+    from worldagen_rl.envs.experts import takes_missed_grasps
     from worldagen_rl.envs.registry import env_info
 
     names = list(cfg.env.tasks) or [cfg.env.name]
@@ -247,6 +251,11 @@ def check_env(cfg: DictConfig, where: str) -> None:
             info = env_info(name)
         except ValueError as err:
             raise RecipeError(f"{where}: {key}: {err}") from None
+        if cfg.data.missed_grasps > 0 and not takes_missed_grasps(name):
+            raise RecipeError(
+                f"{where}: data.missed_grasps: the {name} expert cannot show a missed grasp "
+                f"(only robosuite/Lift's can); expected 0, got {cfg.data.missed_grasps}"
+            )
         for cam in cfg.env.cameras:
             if cam not in info.cameras:
                 raise RecipeError(

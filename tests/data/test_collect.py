@@ -163,7 +163,9 @@ def test_gives_up_after_max_attempts(tmp_path):
 
 def test_bad_arguments_are_named(tmp_path):
     for kwargs, name in [({"workers": 0}, "workers"), ({"action_noise": -1.0}, "action_noise"),
-                         ({"stop_after_success": -1}, "stop_after_success")]:
+                         ({"stop_after_success": -1}, "stop_after_success"),
+                         ({"missed_grasps": 1.5}, "missed_grasps must be in"),
+                         ({"missed_grasps": 0.5}, "toy/Reach expert cannot show a missed grasp")]:
         with pytest.raises(ValueError, match=name):
             collect_demos("toy/Reach", tmp_path / "s", 1, env_factory=make_toy_env, progress=False, **kwargs)
 
@@ -314,3 +316,21 @@ def test_robosuite_lift_end_to_end(tmp_path):
     # the same seeds give the same store, from fresh env instances (robosuite's scene included)
     collect_demos("robosuite/Lift", tmp_path / "again", 1, size=32, progress=False)
     assert_same_episodes(store, TrajectoryStore.open(tmp_path / "again"))
+
+
+@pytest.mark.slow
+def test_robosuite_lift_missed_grasps_are_recorded_with_their_recovery(tmp_path):
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    plain = collect_demos("robosuite/Lift", tmp_path / "plain", 1, size=32, cameras=["agentview"], progress=False)
+    shown = collect_demos("robosuite/Lift", tmp_path / "missed", 1, size=32, cameras=["agentview"],
+                          missed_grasps=1.0, progress=False)
+    assert plain.successes == shown.successes == 1
+    a, b = TrajectoryStore.open(tmp_path / "plain"), TrajectoryStore.open(tmp_path / "missed")
+    assert b.info["extra"]["collect"]["missed_grasps"] == 1.0 and a.info["extra"]["collect"]["missed_grasps"] == 0.0
+    ea, eb = a.episode(0), b.episode(0)
+    assert eb.shape[0] > ea.shape[0] + 20  # the miss and the way back
+    # the stored labels are the expert's own: open (-1) while the steered hand closes on nothing, then the grasp (+1)
+    first_close = [int((ep["action"][:, -1] == 1).nonzero()[0]) for ep in (ea, eb)]
+    assert first_close[1] > first_close[0] + 20, first_close
+    with pytest.raises(StoreError, match="collected with missed_grasps=1.0, this run asks missed_grasps=0.0"):
+        collect_demos("robosuite/Lift", tmp_path / "missed", 2, size=32, cameras=["agentview"], progress=False)

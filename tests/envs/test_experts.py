@@ -113,6 +113,48 @@ def test_expert_notices_a_new_episode(lift_env):
     assert expert.phase == "approach" and expert.t == 1
 
 
+def test_lift_expert_shows_a_missed_grasp_then_recovers(lift_env):
+    policy = ExpertPolicy(lift_env, seed=4, noise_std=0.1, expert_kwargs={"missed_grasps": 1.0})
+    expert, sim = policy.expert, lift_env.sim_env
+    lift_env.set_seed(20_020)
+    td = lift_env.reset()
+    rest_z = float(sim.sim.data.body_xpos[sim.cube_body_id][2])
+    steered, last_steered = 0, None
+    for t in range(200):
+        td = lift_env.step(policy(td))
+        cube_z = float(sim.sim.data.body_xpos[sim.cube_body_id][2])
+        if expert.steered:
+            steered += 1
+            last_steered = t
+            assert cube_z < rest_z + 0.005, "the steered attempt must miss the cube"
+        elif steered and t == last_steered + 1:
+            # the miss just ended: the hand closed on nothing above the cube; the label opens it
+            assert expert._finger_gap(sim) < 0.005
+            assert expert._eef(sim)[0][2] > rest_z + 0.02
+            assert td[EXPERT_ACTION_KEY][-1] == -1.0
+        if td["next", SUCCESS_KEY].item():
+            break
+        td = td["next"]
+    assert 20 < steered < 150 and td["next", SUCCESS_KEY].item()
+
+
+def test_missed_grasps_leave_the_other_episode_parameters_alone():
+    plain, missing = make_expert("robosuite/Lift", seed=9), make_expert("robosuite/Lift", seed=9, missed_grasps=0.5)
+    shown = []
+    for _ in range(12):
+        for name in ("hover", "grasp_dz", "close_steps", "lift_height", "speed"):
+            assert getattr(plain, name) == getattr(missing, name)
+        assert (plain.grasp_dxy == missing.grasp_dxy).all() and not plain.steered
+        shown.append(missing.steered)
+        plain.reset()
+        missing.reset()
+    assert any(shown) and not all(shown)
+    with pytest.raises(ValueError, match="missed_grasps=1.5"):
+        make_expert("robosuite/Lift", missed_grasps=1.5)
+    with pytest.raises(TypeError):
+        make_expert("robosuite/Door", missed_grasps=0.5)
+
+
 def test_infer_env_name(lift_env, fetch_env):
     assert infer_env_name(lift_env) == "robosuite/Lift"
     assert infer_env_name(fetch_env) == "gym/FetchPickAndPlace"

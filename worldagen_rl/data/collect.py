@@ -54,7 +54,7 @@ from torchrl.envs.utils import step_mdp
 
 from worldagen_rl.data.store import OUTCOME_KEYS, StoreError, TrajectoryStore
 # where the expert's clean action is written: the label the store keeps.
-from worldagen_rl.envs.experts import EXPERT_ACTION_KEY
+from worldagen_rl.envs.experts import EXPERT_ACTION_KEY, EXPERT_EXECUTED_KEY
 from worldagen_rl.keys import ACTION_KEY, CAMERA_KEYS, STATE_KEY, SUCCESS_KEY
 
 __all__ = [
@@ -122,7 +122,9 @@ class EpisodeSeeds(Transform):
     (int64 ``[1]``), :data:`UNSTABLE_KEY` (bool ``[1]``: MuJoCo warned about a
     bad state since the reset, read from ``base_env.sim_env`` where there is
     one) and, when ``env_name`` is given, the expert's next action under
-    :data:`EXPERT_ACTION_KEY`, at reset and after every step.
+    :data:`EXPERT_ACTION_KEY` and the action to execute under
+    :data:`~worldagen_rl.envs.experts.EXPERT_EXECUTED_KEY` (the same unless the
+    expert steers the episode to show a recovery), at reset and after every step.
 
     Args:
         base: the schedule's first seed.
@@ -134,6 +136,8 @@ class EpisodeSeeds(Transform):
         env_name: registry name whose expert (:func:`worldagen_rl.envs.experts.make_expert`)
             labels the steps; ``None`` when the env writes :data:`EXPERT_ACTION_KEY`
             itself. Defaults to ``None``.
+        expert_kwargs: more keyword arguments for that expert (e.g. ``missed_grasps``).
+            Defaults to ``None``.
 
     Examples:
         >>> import torch
@@ -152,8 +156,10 @@ class EpisodeSeeds(Transform):
         stride: int = 1,
         skip: Sequence[int] = (),
         env_name: str | None = None,
+        expert_kwargs: dict[str, Any] | None = None,
     ) -> None:
         super().__init__(in_keys=[], out_keys=[SEED_KEY])
+        self.expert_kwargs = dict(expert_kwargs or {})
         if stride < 1 or offset < 0:
             raise ValueError(f"EpisodeSeeds: need offset >= 0 and stride >= 1, got {offset} and {stride}")
         self.base, self.offset, self.stride = int(base), int(offset), int(stride)
@@ -191,10 +197,12 @@ class EpisodeSeeds(Transform):
             sim_env = self._base_env().sim_env
             try:
                 action = torch.as_tensor(self.expert.act(sim_env), dtype=torch.float32)
+                executed = torch.as_tensor(self.expert.executed, dtype=torch.float32)
             except (ValueError, FloatingPointError, np.linalg.LinAlgError):
                 # an expert reading a blown-up simulator; the collector sees the NaN and ends the episode.
-                action = torch.full(self._action_shape, float("nan"))
+                action = executed = torch.full(self._action_shape, float("nan"))
             out.set(EXPERT_ACTION_KEY, action)
+            out.set(EXPERT_EXECUTED_KEY, executed)
         return out
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
@@ -202,7 +210,7 @@ class EpisodeSeeds(Transform):
         if self.env_name is not None:
             from worldagen_rl.envs.experts import make_expert
 
-            self.expert = make_expert(self.env_name, seed=self.seed)
+            self.expert = make_expert(self.env_name, seed=self.seed, **self.expert_kwargs)
             self.expert.reset()
         return self._write(tensordict_reset)
 
@@ -216,6 +224,7 @@ class EpisodeSeeds(Transform):
             action_spec = self.parent.full_action_spec[ACTION_KEY]
             self._action_shape = tuple(action_spec.shape)
             observation_spec[EXPERT_ACTION_KEY] = action_spec.clone()
+            observation_spec[EXPERT_EXECUTED_KEY] = action_spec.clone()
         return observation_spec
 
 
@@ -435,6 +444,9 @@ class _WorkerEnv:
             from worldagen_rl.envs import make_env as factory
         env = factory(self.env_name, **self.env_kwargs)
         labelled = EXPERT_ACTION_KEY in env.observation_spec.keys(True, True)
+        if labelled and self.seeds_kwargs.get("expert_kwargs"):
+            raise ValueError(f"{self.env_name}: the env labels its own steps, so expert options "
+                             f"{sorted(self.seeds_kwargs['expert_kwargs'])} cannot apply")
         return TransformedEnv(
             env, EpisodeSeeds(**self.seeds_kwargs, env_name=None if labelled else self.env_name), auto_unwrap=True
         )
@@ -583,6 +595,7 @@ def collect_demos(
     workers: int = 1,
     seed: int = 0,
     action_noise: float = 0.1,
+    missed_grasps: float = 0.0,
     keep_failed: bool = False,
     stop_after_success: int = 8,
     cameras: Sequence[str] | None = None,
@@ -610,6 +623,10 @@ def collect_demos(
         seed: seed of episode 0; episode ``k`` uses ``seed + k``. Defaults to ``0``.
         action_noise: std of the Gaussian noise added to the executed action
             (the stored label is the clean expert action). Defaults to ``0.1``.
+        missed_grasps: share of episodes whose first grasp the expert misses on
+            purpose and then recovers from, labelled with the recovery
+            (:class:`~worldagen_rl.envs.experts.LiftExpert`; only experts that take
+            it). Defaults to ``0.0``.
         keep_failed: keep unsuccessful episodes too. Defaults to ``False``.
         stop_after_success: steps recorded after the task is first solved. Defaults to ``8``.
         cameras: cameras to render (the env's names); ``None``: the env's defaults.
@@ -642,6 +659,15 @@ def collect_demos(
         raise ValueError(f"action_noise must be >= 0, got {action_noise}")
     if stop_after_success < 0:
         raise ValueError(f"stop_after_success must be >= 0, got {stop_after_success}")
+    expert_kwargs = {"missed_grasps": float(missed_grasps)} if missed_grasps else {}
+    if not 0.0 <= missed_grasps <= 1.0:
+        raise ValueError(f"missed_grasps must be in [0, 1], got {missed_grasps}")
+    if expert_kwargs:
+        from worldagen_rl.envs.experts import takes_missed_grasps
+
+        if not takes_missed_grasps(env_name):
+            raise ValueError(f"missed_grasps: the {env_name} expert cannot show a missed grasp; "
+                             f"only robosuite/Lift's can (use missed_grasps=0)")
     store_path = Path(store_path)
     started = time.perf_counter()
     # closing a batched env raises this process's torch threads (TorchRL hands the
@@ -657,7 +683,9 @@ def collect_demos(
         # a resumed run must make the episodes the first run would have made.
         recorded = (store.info.get("extra") or {}).get("collect") or {}
         asked = {"seed": seed, "action_noise": action_noise, "stop_after_success": stop_after_success,
-                 "size": size, "cameras": list(cameras) if cameras is not None else None}
+                 "size": size, "cameras": list(cameras) if cameras is not None else None,
+                 "missed_grasps": float(missed_grasps)}
+        recorded = {"missed_grasps": 0.0, **recorded}  # stores from before it existed had none
         for name, value in asked.items():
             if name in recorded and recorded[name] != value:
                 store.close()
@@ -690,7 +718,8 @@ def collect_demos(
         kwargs.update(cameras=list(cameras))
     skip = sorted({a["seed"] for a in store.attempts if a["seed"] is not None}) if store is not None else []
     factories = [
-        _WorkerEnv(env_name, env_factory, kwargs, dict(base=seed, offset=w, stride=workers, skip=skip))
+        _WorkerEnv(env_name, env_factory, kwargs,
+                   dict(base=seed, offset=w, stride=workers, skip=skip, expert_kwargs=expert_kwargs))
         for w in range(workers)
     ]
     if workers == 1:
@@ -712,7 +741,8 @@ def collect_demos(
                 embodiment_id="panda" if robosuite else None,
                 # robosuite's default control rate; its envs here never change it.
                 control_frequency_hz=float(kwargs.get("control_freq", 20)) if robosuite else None,
-                extra={"collect": {"seed": seed, "action_noise": action_noise, "stop_after_success": stop_after_success,
+                extra={"collect": {"seed": seed, "action_noise": action_noise, "missed_grasps": float(missed_grasps),
+                                   "stop_after_success": stop_after_success,
                                    "keep_failed": keep_failed, "max_steps": max_steps, "size": size,
                                    "cameras": list(cameras) if cameras is not None else None}},
             )
@@ -729,7 +759,7 @@ def collect_demos(
         while not finished:
             clean = td.get(EXPERT_ACTION_KEY).clone()
             noise = torch.stack([torch.randn(clean.shape[1:], generator=ep.noise) for ep in current])
-            executed = clean + action_noise * noise
+            executed = td.get(EXPERT_EXECUTED_KEY, clean) + action_noise * noise
             if low is not None:
                 executed = torch.maximum(torch.minimum(executed, high), low)
             # a NaN label (expert on a broken sim) must not be sent to the simulator.

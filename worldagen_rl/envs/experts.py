@@ -52,6 +52,9 @@ from torchrl.envs.transforms import Transform
 #: where the expert's clean action is written (by :class:`ExpertAction` and
 #: :class:`ExpertPolicy`): the label a behaviour-cloning loss should learn.
 EXPERT_ACTION_KEY = ("expert", "action")
+#: where the action to execute goes when it differs from the label (an expert
+#: steered off its course to show a recovery, :attr:`ScriptedExpert.executed`).
+EXPERT_EXECUTED_KEY = ("expert", "executed")
 
 # OSC_POSE scales [-1, 1] to these deltas (robosuite's BASIC controller).
 _POS_SCALE = 0.05
@@ -142,6 +145,9 @@ class ScriptedExpert:
         env_name: the registry name the expert is made for.
         action_dim: size of the returned action.
         phase: name of the current phase (for logging and tests).
+        executed: the action to execute for the last :meth:`act` (float32): the
+            returned label itself, unless the expert steers the episode off its
+            own course to show a recovery (:class:`LiftExpert`'s ``missed_grasps``).
 
     Examples:
         >>> expert = make_expert("robosuite/Lift", seed=1)
@@ -158,6 +164,7 @@ class ScriptedExpert:
         self.randomize = bool(randomize)
         self._rng = np.random.default_rng(self.seed)
         self._last_time = math.inf
+        self.executed: np.ndarray | None = None
         self.reset()
 
     # -- public API --------------------------------------------------------
@@ -182,7 +189,10 @@ class ScriptedExpert:
             )
         self.t += 1
         self.phase_t += 1
-        return np.clip(action, -1.0, 1.0).astype(np.float32)
+        label = np.clip(action, -1.0, 1.0).astype(np.float32)
+        steer = self._steer(sim_env)
+        self.executed = label if steer is None else np.clip(steer, -1.0, 1.0).astype(np.float32)
+        return label
 
     # -- for subclasses ----------------------------------------------------
     def _new_episode(self) -> None:
@@ -193,6 +203,10 @@ class ScriptedExpert:
 
     def _act(self, sim_env) -> np.ndarray:
         raise NotImplementedError
+
+    def _steer(self, sim_env) -> np.ndarray | None:
+        """An action to execute instead of the label this step (``None``: execute the label)."""
+        return None
 
     def _sim_time(self, sim_env) -> float:
         return sim_env.sim.data.time
@@ -263,12 +277,43 @@ class LiftExpert(_PandaExpert):
     ``descend``, ``grasp`` (close for about 10 steps), ``lift`` (raise; back
     to ``approach`` if the cube slips out of the hand).
 
+    With ``missed_grasps > 0``, that share of the episodes first shows a
+    miss and its recovery: a second, steered expert executes the first
+    attempt with its grasp point 3.2-4.5 cm beside the cube (across the
+    fingers, so they close on air), closes and rises 8-40 steps with the
+    empty hand; then this expert takes over, opens, comes back and grasps.
+    The labels (:meth:`act`'s return) are this expert's own actions on
+    every step, the recovery ones during the miss too; only
+    :attr:`executed` follows the steered attempt (DART-style: perturb what
+    is executed, never what is learned). The draw uses its own generator,
+    so the other episode parameters stay those of ``missed_grasps=0``.
+
+    Keyword Args:
+        missed_grasps: share of episodes that begin with a missed grasp, in
+            [0, 1]. Defaults to ``0.0``.
+
     Examples:
         >>> LiftExpert(seed=0).action_dim
         7
+        >>> LiftExpert(seed=0, missed_grasps=1.0).steered
+        True
     """
 
     env_name = "robosuite/Lift"
+
+    def __init__(self, seed: int = 0, *, randomize: bool = True, missed_grasps: float = 0.0) -> None:
+        if not 0.0 <= missed_grasps <= 1.0:
+            raise ValueError(f"LiftExpert: missed_grasps={missed_grasps} must be in [0, 1]")
+        self.missed_grasps = float(missed_grasps)
+        self._miss_rng = np.random.default_rng([int(seed), 11])
+        self.miss_offset: np.ndarray | None = None  # (along, across the fingers), metres: this expert aims beside the cube
+        self.notice_miss_after = 0  # lift steps before an empty hand sends it back to approach
+        super().__init__(seed, randomize=randomize)
+
+    @property
+    def steered(self) -> bool:
+        """Whether the episode's miss is still being executed (:attr:`executed` is not the label)."""
+        return self._feint is not None
 
     def _new_episode(self) -> None:
         super()._new_episode()
@@ -279,6 +324,24 @@ class LiftExpert(_PandaExpert):
         self.lift_height = self._draw(0.12, 0.2, 0.15)
         self.speed = self._draw(0.7, 1.0, 1.0)
         self.yaw = None
+        self._feint: LiftExpert | None = None
+        if self.missed_grasps > 0 and self._miss_rng.random() < self.missed_grasps:
+            rng = self._miss_rng
+            feint = LiftExpert(int(rng.integers(2**31)), randomize=self.randomize)
+            side = rng.choice([-1.0, 1.0])
+            feint.miss_offset = np.array([rng.uniform(-0.01, 0.01), side * rng.uniform(0.032, 0.045)])
+            feint.notice_miss_after = 10_000  # it never notices: this expert takes over after the rise
+            self._feint = feint
+            self._feint_rise = int(rng.integers(8, 41))
+
+    def _steer(self, env) -> np.ndarray | None:
+        feint = self._feint
+        if feint is None:
+            return None
+        action = feint.act(env)
+        if (feint.phase == "lift" and feint.phase_t >= self._feint_rise) or feint.t >= 150:
+            self._feint = None
+        return action
 
     def _act(self, env) -> np.ndarray:
         cube_pos, cube_mat = self._body_pose(env, env.cube_body_id)
@@ -287,6 +350,8 @@ class LiftExpert(_PandaExpert):
             self.yaw = _nearest_yaw(_yaw_of(cube_mat), _yaw_of(mat), math.pi / 2)
         target_mat = _down_frame(self.yaw)
         grasp = cube_pos + np.array([*self.grasp_dxy, self.grasp_dz])
+        if self.miss_offset is not None:
+            grasp = grasp + target_mat[:, :2] @ self.miss_offset
         if self.phase == "approach":
             above = grasp + np.array([0.0, 0.0, self.hover])
             action = self._pose_action(env, above, target_mat, -1.0, self.speed)
@@ -310,7 +375,8 @@ class LiftExpert(_PandaExpert):
         # lift
         target = self.lift_from + np.array([0.0, 0.0, self.lift_height])
         action = self._pose_action(env, target, target_mat, 1.0, self.speed * 0.6)
-        if np.linalg.norm(cube_pos - pos) > 0.04 or self._finger_gap(env) < 0.005:
+        missed = np.linalg.norm(cube_pos - pos) > 0.04 or self._finger_gap(env) < 0.005
+        if missed and self.phase_t >= self.notice_miss_after:
             self._goto("approach")  # dropped or missed: open and try again
         return action
 
@@ -1177,7 +1243,8 @@ class ExpertPolicy(TensorDictModuleBase):
 
     Reads the simulator behind ``env`` (``env.base_env.sim_env``), writes the
     expert's clean action under ``expert_key`` and the executed action
-    (clean plus Gaussian noise of std ``noise_std``, clipped to [-1, 1])
+    (:attr:`ScriptedExpert.executed`, the clean action unless the expert
+    steers a recovery, plus Gaussian noise of std ``noise_std``, clipped to [-1, 1])
     under ``"action"``. A new episode is noticed from the simulator's clock,
     so ``env.rollout(n, policy)`` works across resets. Not picklable into
     worker processes: there, use :class:`ExpertAction` + :class:`CopyExpertAction`.
@@ -1192,6 +1259,8 @@ class ExpertPolicy(TensorDictModuleBase):
         noise_std: std of the execution noise. Defaults to ``0.0``.
         action_key: where the executed action goes. Defaults to ``"action"``.
         expert_key: where the clean label goes. Defaults to :data:`EXPERT_ACTION_KEY`.
+        expert_kwargs: more keyword arguments for the expert (e.g. ``missed_grasps``).
+            Defaults to ``None``.
 
     Examples:
         >>> from worldagen_rl.envs.gym_robotics import GymRoboticsEnv
@@ -1211,13 +1280,14 @@ class ExpertPolicy(TensorDictModuleBase):
         noise_std: float = 0.0,
         action_key="action",
         expert_key=EXPERT_ACTION_KEY,
+        expert_kwargs: dict | None = None,
     ) -> None:
         super().__init__()
         if noise_std < 0:
             raise ValueError(f"ExpertPolicy: noise_std={noise_std} must be >= 0")
         self.__dict__["env"] = env  # a reference, not a submodule of the policy
         self.env_name = env_name if env_name is not None else infer_env_name(env)
-        self.expert = make_expert(self.env_name, seed=seed)
+        self.expert = make_expert(self.env_name, seed=seed, **(expert_kwargs or {}))
         self.noise_std = float(noise_std)
         self._rng = np.random.default_rng([seed, 7])
         self.action_key = action_key
@@ -1231,9 +1301,9 @@ class ExpertPolicy(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         clean = self.expert.act(_sim_env_of(self.env))
-        executed = clean
+        executed = self.expert.executed
         if self.noise_std > 0:
-            executed = np.clip(clean + self._rng.normal(0.0, self.noise_std, clean.shape), -1.0, 1.0)
+            executed = np.clip(executed + self._rng.normal(0.0, self.noise_std, clean.shape), -1.0, 1.0)
         device = tensordict.device
         tensordict.set(self.expert_key, torch.as_tensor(clean, dtype=torch.float32, device=device))
         tensordict.set(self.action_key, torch.as_tensor(executed, dtype=torch.float32, device=device))
@@ -1388,6 +1458,16 @@ _EXPERTS: dict[str, type[ScriptedExpert]] = {
 def list_experts() -> list[str]:
     """Env names that have a scripted expert, sorted."""
     return sorted(_EXPERTS)
+
+
+def takes_missed_grasps(env_name: str) -> bool:
+    """Whether ``env_name``'s expert can begin episodes with a missed grasp (``missed_grasps``).
+
+    Examples:
+        >>> takes_missed_grasps("robosuite/Lift"), takes_missed_grasps("robosuite/Door")
+        (True, False)
+    """
+    return issubclass(_EXPERTS.get(env_name, ScriptedExpert), LiftExpert)
 
 
 def make_expert(env_name: str, seed: int = 0, **kwargs) -> ScriptedExpert:

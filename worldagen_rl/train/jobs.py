@@ -45,6 +45,7 @@ def run_collect(cfg: DictConfig, *, progress: bool = True) -> list:
             workers=cfg.data.workers,
             seed=cfg.data.seed + 1_000_000 * i,
             action_noise=cfg.data.action_noise,
+            missed_grasps=cfg.data.missed_grasps,
             keep_failed=cfg.data.keep_failed,
             stop_after_success=cfg.data.stop_after_success,
             cameras=tuple(cfg.env.cameras) or None,
