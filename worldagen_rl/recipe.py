@@ -263,10 +263,20 @@ def check_env(cfg: DictConfig, where: str) -> None:
                 )
 
 
+def task_names(cfg: DictConfig) -> list[str]:
+    """The env names a recipe trains on: ``env.tasks`` or ``[env.name]``."""
+    return list(cfg.env.tasks) or [cfg.env.name]
+
+
+def store_paths(cfg: DictConfig) -> list[Path]:
+    """The trajectory store of each task: ``data.store`` itself for one task, ``data.store/<task>`` for several."""
+    names = task_names(cfg)
+    root = Path(cfg.data.store)
+    return [root] if len(names) == 1 else [root / name.replace("/", "_") for name in names]
+
+
 def check_store(cfg: DictConfig, where: str) -> None:
     """Check that the recipe's trajectory store exists (before pretraining); one per task for several tasks."""
-    from worldagen_rl.train.factory import store_paths  # the per-task layout, as collect writes it
-
     for path in store_paths(cfg):
         if not (path / "meta.json").is_file():
             raise RecipeError(

@@ -16,8 +16,8 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from worldagen_rl.keys import ACTION_KEY, CAMERA_KEYS, NO_LANGUAGE, STATE_KEY, VECTOR_KEY
-from worldagen_rl.recipe import RecipeError
-from worldagen_rl.train.jobs import env_kwargs, task_names
+from worldagen_rl.recipe import RecipeError, store_paths, task_names
+from worldagen_rl.train.jobs import env_kwargs
 
 #: recipe ``model`` fields that are WorldAgenConfig fields of the same name
 _MODEL_FIELDS = (
@@ -76,13 +76,6 @@ def make_logger(logger_cfg: DictConfig, out: Path):
 
     return get_logger(logger_cfg.backend, logger_name=str(out / "logs"), experiment_name="pretrain",
                       **({"project": logger_cfg.project} if logger_cfg.backend == "wandb" else {}))
-
-
-def store_paths(cfg: DictConfig) -> list[Path]:
-    """The trajectory store of each task (one task: ``data.store`` itself)."""
-    names = task_names(cfg)
-    root = Path(cfg.data.store)
-    return [root] if len(names) == 1 else [root / name.replace("/", "_") for name in names]
 
 
 def open_stores(cfg: DictConfig):

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
-from worldagen_rl.recipe import save_recipe
+from worldagen_rl.recipe import save_recipe, store_paths, task_names
 from worldagen_rl.train.metrics import markdown_table
 
 
@@ -21,11 +21,6 @@ def env_kwargs(cfg: DictConfig) -> dict:
     return kwargs
 
 
-def task_names(cfg: DictConfig) -> list[str]:
-    """The env names a recipe trains on: ``env.tasks`` or ``[env.name]``."""
-    return list(cfg.env.tasks) or [cfg.env.name]
-
-
 def run_collect(cfg: DictConfig, *, progress: bool = True) -> list:
     """Collect expert demonstrations for every task of the recipe into ``data.store``.
 
@@ -34,10 +29,8 @@ def run_collect(cfg: DictConfig, *, progress: bool = True) -> list:
     """
     from worldagen_rl.data.collect import collect_demos
 
-    names = task_names(cfg)
     reports = []
-    for i, name in enumerate(names):
-        store = Path(cfg.data.store) if len(names) == 1 else Path(cfg.data.store) / name.replace("/", "_")
+    for i, (name, store) in enumerate(zip(task_names(cfg), store_paths(cfg))):
         report = collect_demos(
             name,
             store,
