@@ -33,7 +33,8 @@ def test_collect_pretrain_resume_eval(tmp_path):
 @pytest.mark.timeout(1800)
 def test_quickstart_tiny(tmp_path, capsys):
     # the quickstart's demonstrations need the full horizon; a store made first is resumed, not redone
-    assert main(["collect", f"out_dir={tmp_path}/qs", f"data.store={tmp_path}/qs/demos", *TINY]) == 0
+    assert main(["collect", f"out_dir={tmp_path}/qs", f"data.store={tmp_path}/qs/demos", *TINY,
+                 "data.missed_grasps=0.5"]) == 0  # the quickstart's collection settings
     assert main(["quickstart", f"out_dir={tmp_path}/qs", f"data.store={tmp_path}/qs/demos", *TINY,
                  "train.steps=2", SHORT]) == 0
     summary = json.loads((tmp_path / "qs" / "quickstart.json").read_text())
@@ -41,4 +42,4 @@ def test_quickstart_tiny(tmp_path, capsys):
     assert "peak_memory_mb" in summary and "| task |" in capsys.readouterr().out
     recipe = json.loads((tmp_path / "qs" / "recipe.json").read_text())  # the quickstart's own settings
     assert recipe["data"]["random_start"] and recipe["model"]["resampler_tokens"] == 16
-    assert recipe["model"]["encoder_kernel"] == 3
+    assert recipe["model"]["encoder_kernel"] == 3 and recipe["data"]["missed_grasps"] == 0.5

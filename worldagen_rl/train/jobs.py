@@ -66,11 +66,15 @@ def peak_memory_mb() -> float:
 #: patches took training seed 0 from 76% to 94% (4x4 also 94%), but seeds 1 and 2 gave 50% and 62%
 #: (seed 1 with 2x2: 66%); the fresh quickstart (seed 0, its own demos) gave 100%. Per-step
 #: re-planning with temporal ensembling was no better than open loop, so acting stays open loop (cached).
+#: Every failure was a missed grasp never retried (the expert never missed); half the demonstrations
+#: showing a miss and its recovery (data.missed_grasps=0.5) took seeds 0/1/2 from 94/50/62% to
+#: 74/86/94% (pooled 68.7% [60.9, 75.5] -> 84.7% [78.0, 89.6]; docs/results/wm_ablation_lift).
 QUICKSTART_OVERRIDES = (
     "logger.backend=csv",
     "data.random_start=true",
     "model.resampler_tokens=16",
     "model.encoder_kernel=3",
+    "data.missed_grasps=0.5",
 )
 
 
