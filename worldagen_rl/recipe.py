@@ -244,8 +244,7 @@ def check_env(cfg: DictConfig, where: str) -> None:
     from worldagen_rl.envs.experts import takes_missed_grasps
     from worldagen_rl.envs.registry import env_info
 
-    names = list(cfg.env.tasks) or [cfg.env.name]
-    for i, name in enumerate(names):
+    for i, name in enumerate(task_names(cfg)):
         key = f"env.tasks[{i}]" if cfg.env.tasks else "env.name"
         try:
             info = env_info(name)

@@ -659,9 +659,9 @@ def collect_demos(
         raise ValueError(f"action_noise must be >= 0, got {action_noise}")
     if stop_after_success < 0:
         raise ValueError(f"stop_after_success must be >= 0, got {stop_after_success}")
-    expert_kwargs = {"missed_grasps": float(missed_grasps)} if missed_grasps else {}
     if not 0.0 <= missed_grasps <= 1.0:
         raise ValueError(f"missed_grasps must be in [0, 1], got {missed_grasps}")
+    expert_kwargs = {"missed_grasps": float(missed_grasps)} if missed_grasps else {}
     if expert_kwargs:
         from worldagen_rl.envs.experts import takes_missed_grasps
 
