@@ -70,6 +70,7 @@ def peak_memory_mb() -> float:
 #: showing a miss and its recovery (data.missed_grasps=0.5) took seeds 0/1/2 from 94/50/62% to
 #: 74/86/94% (pooled 68.7% [60.9, 75.5] -> 84.7% [78.0, 89.6]; docs/results/wm_ablation_lift); the fresh
 #: quickstart with it (seed 0, its own demos) gave 70%: chosen for the spread over seeds, not for seed 0.
+#: 150 such demos (96/70/90%) and re-planning every step (80/86/94%) left the pooled figure where it was.
 QUICKSTART_OVERRIDES = (
     "logger.backend=csv",
     "data.random_start=true",
