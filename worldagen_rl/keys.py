@@ -12,7 +12,11 @@ Step level (batch ``[*B]`` for an env, ``[*B, T]`` for a window)::
     observation/vector        float  [D]         optional object poses (never fed by default)
     language_instruction      NonTensor str
     instruction_embedding     float  [E]         written by EncodeInstruction
-    action                    float  [A]         last dim is the gripper (+1 close, -1 open)
+    action                    float  [A]         last dim is the gripper (+1 close, -1 open); in
+                                                 collected demos the expert's clean label
+    executed_action           float  [A]         collected demos: what the env executed (the label
+                                                 plus noise, or the steered miss); absent where the
+                                                 two are the same (converted datasets, rollouts)
     success                   bool   [1]
     subtasks_done             int64  [1]         chained tasks only
     step_count                int64  [1]         step index inside the episode
@@ -26,6 +30,9 @@ offline and by UnitHistory online)::
     unit/observation/vector     float [n, D]         optional
     unit/action                 float [m, A]         A_i (unit 0: n actions, padded to m)
     unit/action_is_pad          bool  [m]            True where padded
+    unit/executed_action        float [m, A]         optional: what the A_i slots read in training
+                                                     (the actions the frames followed); the
+                                                     targets stay unit/action
     unit/target/<camera>        uint8 [n, 3, H, W]   world-model target (next unit's O)
     unit/target/vector          float [n, D]         optional
     unit/target_is_pad          bool  []             True where the target does not exist
@@ -59,6 +66,8 @@ SUCCESS_KEY = "success"
 SUBTASKS_DONE_KEY = "subtasks_done"
 STEP_COUNT_KEY = "step_count"
 EPISODE_KEY = "episode"
+#: what the env executed at a collected step; ``"action"`` keeps the label (the target)
+EXECUTED_ACTION_KEY = "executed_action"
 
 #: camera name (as the model and the units call it) -> step-level key
 CAMERA_KEYS = {"image": IMAGE_KEY, "wrist_image": WRIST_IMAGE_KEY}
@@ -83,6 +92,7 @@ __all__ = [
     "ACTION_KEY",
     "CAMERA_KEYS",
     "EPISODE_KEY",
+    "EXECUTED_ACTION_KEY",
     "IMAGE_KEY",
     "INSTRUCTION_EMBEDDING_KEY",
     "INSTRUCTION_KEY",

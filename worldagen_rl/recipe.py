@@ -57,6 +57,9 @@ class DataConfig:
     keep_failed: bool = False  # keep unsuccessful expert episodes
     batch_size: int = 64  # windows per training batch
     random_start: bool = False  # each window's unit grid starts at a random step below m (any step starts a unit)
+    # the context's past actions in training: "executed" (what the frames followed, where the store
+    # has them; else the labels) or "labels" (the targets, as before stores kept executed actions)
+    context_actions: str = "executed"
     features: bool = False  # train on the frozen image encoder's cached tokens (data/features.py), not pixels
 
 
@@ -193,6 +196,7 @@ _CHOICES = {
     "model.mask": ("strict", "reference"),
     "model.attn_implementation": ("sdpa", "eager", "flex_attention", None),
     "loss.obs_norm": ("raw", "patch"),
+    "data.context_actions": ("executed", "labels"),
     "ttt.explore": ("random", "noisy_policy", "policy"),
     "train.distributed": ("ddp", "fsdp"),
     "ttt.mode": ("lora", "full"),

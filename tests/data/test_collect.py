@@ -47,7 +47,8 @@ def replay(seed: int, **env_kwargs):
         td["action"] = (clean + NOISE * torch.randn(7, generator=noise)).clamp(-1, 1)
         td = env.step(td)
         rows.append({IMAGE_KEY: td[IMAGE_KEY], WRIST_IMAGE_KEY: td[WRIST_IMAGE_KEY], STATE_KEY: td[STATE_KEY],
-                     "action": clean, "success": td["next", "success"], "reward": td["next", "reward"]})
+                     "action": clean, "executed_action": td["action"].clone(),
+                     "success": td["next", "success"], "reward": td["next", "reward"]})
         if td["next", "success"].item() and success_at is None:
             success_at = t
         if success_at is not None and t - success_at >= AFTER:
@@ -83,7 +84,8 @@ def test_round_trip_matches_a_hand_replay(tmp_path):
         T = ep.shape[0]
         assert T == success_at + AFTER + 1  # stops AFTER steps after the first success
         for key, value in want.items():
-            assert torch.equal(ep.get(key), value), key  # bit-identical, action = clean label
+            assert torch.equal(ep.get(key), value), key  # bit-identical, action = clean label, executed = noisy
+        assert not torch.equal(ep["executed_action"], ep["action"])
         assert ep["step_count"].squeeze(-1).tolist() == list(range(T))
         assert ep["episode"].tolist() == [i] * T
         assert ep["done"].squeeze(-1).tolist() == [False] * (T - 1) + [True]
@@ -135,6 +137,23 @@ def test_resume_continues_exactly(tmp_path, reference):
     assert_same_episodes(store, reference)
     again = collect(tmp_path / "s", 6)
     assert again.attempts == 0 and again.steps == 0
+
+
+def test_a_store_from_before_executed_actions_goes_on_without_them(tmp_path, reference):
+    old = TrajectoryStore.create(tmp_path / "old", env="toy/Reach", cameras=reference.info["cameras"],
+                                 image_size=reference.info["image_size"], extra=reference.info["extra"])
+    for i in range(2):
+        old.add_episode(reference.episode(i).exclude("executed_action", "episode").clone(), seed=reference.seeds[i],
+                        success=True)
+    old.close()
+    with pytest.warns(UserWarning, match="lack 'executed_action' .* resuming without it"):
+        report = collect(tmp_path / "old", 4)
+    assert report.kept == 2
+    store = TrajectoryStore.open(tmp_path / "old", verify="checksum")
+    assert "executed_action" not in store.schema and store.seeds == reference.seeds[:4]
+    for i in range(4):
+        ep, ref = store.episode(i), reference.episode(i)
+        assert "executed_action" not in ep.keys() and torch.equal(ep["action"], ref["action"])
 
 
 def test_leaves_torch_threads_as_they_were(tmp_path):
@@ -332,5 +351,8 @@ def test_robosuite_lift_missed_grasps_are_recorded_with_their_recovery(tmp_path)
     # the stored labels are the expert's own: open (-1) while the steered hand closes on nothing, then the grasp (+1)
     first_close = [int((ep["action"][:, -1] == 1).nonzero()[0]) for ep in (ea, eb)]
     assert first_close[1] > first_close[0] + 20, first_close
+    # what was executed is kept beside them: the hand closed on nothing while the labels said open
+    steered = (eb["executed_action"][:, -1] > 0.5) & (eb["action"][:, -1] == -1)
+    assert steered.sum() >= 5, int(steered.sum())
     with pytest.raises(StoreError, match="collected with missed_grasps=1.0, this run asks missed_grasps=0.0"):
         collect_demos("robosuite/Lift", tmp_path / "missed", 2, size=32, cameras=["agentview"], progress=False)

@@ -56,6 +56,32 @@ def test_bad_input_names_key_and_shapes(model, key, change, message):
         model(td)
 
 
+def test_context_reads_the_executed_actions_and_the_loss_targets_the_labels(model):
+    td = model.dummy_input(batch=2)
+    loss = WorldAgenLoss(model)
+    plain = model(td.clone())["unit", "pred", "action"]
+    same = td.clone()
+    same["unit", "executed_action"] = td["unit", "action"].clone()
+    assert torch.equal(model(same)["unit", "pred", "action"], plain)
+    # unit 0's A slots: read by the later units only
+    first = same.clone()
+    first["unit", "executed_action"][:, 0] = -first["unit", "executed_action"][:, 0]
+    out = model(first)["unit", "pred", "action"]
+    assert torch.equal(out[:, 0], plain[:, 0]) and not torch.allclose(out[:, 1:], plain[:, 1:])
+    # the last unit's A slots are read by no one: its labels are only the targets
+    last = same.clone()
+    last["unit", "executed_action"][:, -1] = 0.3
+    assert torch.equal(model(last)["unit", "pred", "action"], plain)
+    moved = same.clone()
+    moved["unit", "action"][:, -1] = -moved["unit", "action"][:, -1]
+    assert torch.equal(model(moved.clone())["unit", "pred", "action"], plain)
+    assert loss(moved)["loss_arm"] != loss(same.clone())["loss_arm"]
+    bad = td.clone()
+    bad["unit", "executed_action"] = td["unit", "action"][..., :6].clone()
+    with pytest.raises(ValueError, match=r"executed_action'\): expected shape \[2, 3, 5, 7\]"):
+        model(bad)
+
+
 def test_missing_key_is_named(model):
     td = model.dummy_input(batch=2).exclude(("unit", "instruction_embedding"))
     with pytest.raises(KeyError, match="instruction_embedding"):

@@ -7,10 +7,14 @@ from tensordict import TensorDict
 from worldagen_rl.data.store import TrajectoryStore
 
 
-def make_store(path, episodes=6, steps=30, size=32, seed=0, instructions=("lift the red cube",)):
-    """A store whose images move with the actions, so there is something to learn."""
+def make_store(path, episodes=6, steps=30, size=32, seed=0, instructions=("lift the red cube",),
+               executed=None, extra=None, env="robosuite/Lift"):
+    """A store whose images move with the actions, so there is something to learn.
+
+    ``executed(action) -> tensor``, when given, writes ``"executed_action"`` beside the labels.
+    """
     g = torch.Generator().manual_seed(seed)
-    store = TrajectoryStore.create(path, env="robosuite/Lift", cameras=["image", "wrist_image"], image_size=size)
+    store = TrajectoryStore.create(path, env=env, cameras=["image", "wrist_image"], image_size=size, extra=extra)
     for e in range(episodes):
         action = torch.rand(steps, 7, generator=g) * 2 - 1
         state = torch.cumsum(action, 0) * 0.01
@@ -26,6 +30,8 @@ def make_store(path, episodes=6, steps=30, size=32, seed=0, instructions=("lift 
             },
             batch_size=[steps],
         )
+        if executed is not None:
+            episode.set("executed_action", executed(action))
         episode.set_non_tensor("language_instruction", instructions[e % len(instructions)])
         store.add_episode(episode, seed=e, success=True)
     store.close()

@@ -8,7 +8,10 @@ from the worker's share of the schedule ``seed, seed + 1, ...`` (episode
 and writes its clean action under :data:`EXPERT_ACTION_KEY` and the episode's
 seed under :data:`SEED_KEY`. The main process executes the clean action plus
 Gaussian noise (``action_noise``, drawn from a generator seeded by the
-episode's seed) and stores the clean action as the label.
+episode's seed) and stores the clean action as the label (``"action"``)
+and what it executed beside it (``"executed_action"``): the targets are the
+labels, while the context's past actions are what the frames followed, as
+they are when the policy acts.
 
 An episode ends when the env says so, ``stop_after_success`` steps after the
 task is first solved, at ``max_steps``, or when the state stops being finite
@@ -40,6 +43,7 @@ from __future__ import annotations
 
 import os
 import time
+import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -55,7 +59,7 @@ from torchrl.envs.utils import step_mdp
 from worldagen_rl.data.store import OUTCOME_KEYS, StoreError, TrajectoryStore
 # where the expert's clean action is written: the label the store keeps.
 from worldagen_rl.envs.experts import EXPERT_ACTION_KEY, EXPERT_EXECUTED_KEY
-from worldagen_rl.keys import ACTION_KEY, CAMERA_KEYS, STATE_KEY, SUCCESS_KEY
+from worldagen_rl.keys import ACTION_KEY, CAMERA_KEYS, EXECUTED_ACTION_KEY, STATE_KEY, SUCCESS_KEY
 
 __all__ = [
     "CollectReport",
@@ -694,6 +698,15 @@ def collect_demos(
                     f"{name}={value!r}; use another store or the same settings"
                 )
     before = store.num_episodes if store is not None else 0
+    # a store begun before the executed actions were kept goes on without them (one schema per store)
+    keep_executed = store is None or before == 0 or EXECUTED_ACTION_KEY in store.schema
+    if not keep_executed:
+        warnings.warn(
+            f"{store_path}: its episodes lack {EXECUTED_ACTION_KEY!r} (collected before it was stored); "
+            "resuming without it, so training reads the labels in the context's past actions "
+            "(collect a new store to have the executed ones)",
+            stacklevel=2,
+        )
     report = CollectReport(str(store_path), env_name, episodes_in_store=before, episodes_before=before)
     if before >= num_episodes:
         if store is not None:
@@ -770,6 +783,8 @@ def collect_demos(
             nxt = td.get("next")
             reasons = _unstable_workers(nxt, clean)
             rows = td.exclude("next", "collect", "expert")
+            if keep_executed:
+                rows.set(EXECUTED_ACTION_KEY, executed)
             rows.set(ACTION_KEY, clean)
             outcomes = nxt.select(*OUTCOME_KEYS, strict=False)
             rows.update(outcomes)

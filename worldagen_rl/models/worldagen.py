@@ -10,6 +10,8 @@ Inputs (``[*B, N]`` units, as ``worldagen_rl.keys`` lays them out)::
     unit/observation/<camera>   uint8 [*B, N, n, 3, H, W]
     unit/observation/state      float [*B, N, n, S]
     unit/action                 float [*B, N, m, A]   (zeros where acting)
+    unit/executed_action        float [*B, N, m, A]   optional: what the A slots read instead of
+                                unit/action (training on demos whose labels are not what was executed)
     unit/instruction_embedding  float [*B, N, E]
     unit/action_is_pad          bool  [*B, N, m]      optional
     unit/is_first               bool  [*B, N]         optional: no reading across an episode start
@@ -46,7 +48,7 @@ __all__ = ["WorldAgen", "unit_positions"]
 OBS = "observation"
 PRED = "pred"
 FEATURES = "features"
-_OPTIONAL = ("action_is_pad", "is_first", "is_pad")
+_OPTIONAL = ("action_is_pad", "is_first", "is_pad", "executed_action")
 
 
 def unit_positions(is_pad: torch.Tensor | None, is_first: torch.Tensor | None, batch: int, units: int, device=None):
@@ -129,7 +131,7 @@ class WorldAgen(TensorDictModuleBase):
         keys = [unit_key(OBS, cam) for cam in self.config.cameras]
         keys += [unit_key(OBS, "state"), unit_key("action"), unit_key("instruction_embedding")]
         if optional:
-            keys += [unit_key("action_is_pad"), unit_key("is_first"), unit_key("is_pad")]
+            keys += [unit_key("action_is_pad"), unit_key("is_first"), unit_key("is_pad"), unit_key("executed_action")]
         return keys
 
     def output_keys(self) -> list:
@@ -147,6 +149,7 @@ class WorldAgen(TensorDictModuleBase):
         c = self.config
         # the action comes first: its leading dims [*B, N] are what the others are checked against
         spec = {unit_key("action"): ((c.m, c.action_dim), "float")}
+        spec[unit_key("executed_action")] = ((c.m, c.action_dim), "float")
         spec[unit_key(OBS, "state")] = ((c.n, c.state_dim), "float")
         spec.update({unit_key(OBS, cam): ((c.n, 3, c.image_size, c.image_size), "uint8") for cam in c.cameras})
         spec[unit_key("instruction_embedding")] = ((c.instruction_dim,), "float")
@@ -181,7 +184,8 @@ class WorldAgen(TensorDictModuleBase):
 
         Returns:
             a dict with ``images`` ({camera: [B, N, n, 3, H, W]}), ``state``,
-            ``action``, ``instruction``, the optional ``action_is_pad``,
+            ``action`` (what the A slots read: ``unit/executed_action`` where
+            the batch has it, else ``unit/action``), ``instruction``, the optional ``action_is_pad``,
             ``is_first``, ``is_pad`` (or ``None``), and ``lead`` (the ``*B`` shape).
 
         Raises:
@@ -242,7 +246,8 @@ class WorldAgen(TensorDictModuleBase):
             images=None if features else {cam: flat(values[unit_key(OBS, cam)]) for cam in c.cameras},
             features={cam: flat(values[unit_key(FEATURES, cam)]).float() for cam in c.cameras} if features else None,
             state=flat(values[unit_key(OBS, "state")]).float(),
-            action=flat(values[unit_key("action")]).float(),
+            action=flat(values[unit_key("executed_action")] if values[unit_key("executed_action")] is not None
+                        else values[unit_key("action")]).float(),
             instruction=flat(values[unit_key("instruction_embedding")]).float(),
             action_is_pad=flat(values[unit_key("action_is_pad")]),
             is_first=flat(values[unit_key("is_first")]),

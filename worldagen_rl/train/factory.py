@@ -8,6 +8,7 @@ training and acting read the same TensorDicts.
 from __future__ import annotations
 
 import json
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -15,7 +16,7 @@ from typing import Any, Callable
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from worldagen_rl.keys import ACTION_KEY, CAMERA_KEYS, NO_LANGUAGE, STATE_KEY, VECTOR_KEY
+from worldagen_rl.keys import ACTION_KEY, CAMERA_KEYS, EXECUTED_ACTION_KEY, NO_LANGUAGE, STATE_KEY, VECTOR_KEY
 from worldagen_rl.recipe import RecipeError, store_paths, task_names
 from worldagen_rl.train.jobs import env_kwargs
 
@@ -42,6 +43,7 @@ class Parts:
     stats: dict
     cameras: list[str]
     buffers: list = field(default_factory=list)  # one window buffer per task's store
+    context: Any = None  # ContextActions: run on each store's windows before they are concatenated
     transform: Any = None  # windows -> units
     features: bool = False  # the units carry cached encoder tokens instead of pixels
     cfg_logger: Any = None
@@ -55,6 +57,8 @@ class Parts:
         # object poses are read only as a target of a model with vector_dim; their size differs by task
         unread = () if self.model.config.vector_dim else (VECTOR_KEY,)
         windows = [b.sample().exclude("index", *unread) for b in self.buffers]
+        if self.context is not None:
+            windows = [self.context(w) for w in windows]
         if self.features:
             from worldagen_rl.data.features import STORE_INDEX_KEY
 
@@ -135,27 +139,32 @@ def text_encoder_for(cfg: DictConfig, vocabulary: list[str]):
     return make_text_encoder(cfg.model.text_encoder, vocabulary=vocab, path=cfg.model.text_encoder_path), vocab
 
 
-def scaling_transforms(stats: dict, *, env: bool) -> list:
+def scaling_transforms(stats: dict, *, env: bool, executed: bool = False) -> list:
     """Arm actions to [-1, 1] from the store's min/max and the state to zero mean, unit std.
 
     On an env (``env=True``) the action scaling runs in reverse: the policy acts
-    in the scaled space and the env receives its own units.
+    in the scaled space and the env receives its own units. On windows,
+    ``executed=True`` scales ``"executed_action"`` with the labels' statistics too.
     """
     from worldagen_rl.transforms.scaling import StateNormalization, action_scaling
 
+    keys = [ACTION_KEY, EXECUTED_ACTION_KEY] if executed else [ACTION_KEY]
     return [
-        action_scaling(stats) if env else action_scaling(stats, in_keys_inv=[]),
+        action_scaling(stats) if env else action_scaling(stats, in_keys=keys, in_keys_inv=[]),
         StateNormalization.from_stats(stats),
     ]
 
 
 def window_transforms(cfg: DictConfig, stats: dict, text_encoder) -> list:
-    """Window-level transforms, in order: scaling, instruction encoding, units."""
+    """Window-level transforms, in order: the context's actions, scaling, instruction encoding, units."""
+    from worldagen_rl.transforms.context import ContextActions
     from worldagen_rl.transforms.instruction import EncodeInstruction
     from worldagen_rl.transforms.units import TrajectoryUnits
 
+    source = cfg.data.context_actions
     return [
-        *scaling_transforms(stats, env=False),
+        ContextActions(source),
+        *scaling_transforms(stats, env=False, executed=source == "executed"),
         EncodeInstruction(text_encoder),
         TrajectoryUnits(cfg.model.n, cfg.model.m, cfg.model.units, causal=cfg.model.causal,
                         random_start=cfg.data.random_start),
@@ -183,7 +192,14 @@ def build_training(cfg: DictConfig) -> Parts:
     model = WorldAgen(config)
     loss = WorldAgenLoss(model)
     slice_len = window_length(cfg.model.n, cfg.model.m, cfg.model.units, causal=cfg.model.causal)
-    *step_transforms, units = window_transforms(cfg, stats, text_encoder)
+    context, *step_transforms, units = window_transforms(cfg, stats, text_encoder)
+    if context.source == "executed":
+        for store in stores:
+            # our own collections label with the clean action and execute it noisy: a store from
+            # before the executed actions were kept trains the context on the labels
+            if EXECUTED_ACTION_KEY not in store.schema and "collect" in (store.info["extra"] or {}):
+                warnings.warn(f"{store.path}: no {EXECUTED_ACTION_KEY!r} (collected before it was kept): "
+                              "the context's past actions are its labels", stacklevel=2)
     if cfg.data.features:
         from worldagen_rl.data.features import FeatureCache, UnitFeatures, cache_features
 
@@ -197,7 +213,8 @@ def build_training(cfg: DictConfig) -> Parts:
     transform = Compose(*step_transforms, units)
     buffers = [s.window_buffer(slice_len, cfg.data.batch_size // len(stores) or 1) for s in stores]
     return Parts(model=model, loss=loss, tasks=task_names(cfg), text_encoder=text_encoder, vocabulary=vocab,
-                 stats=stats, cameras=cameras, buffers=buffers, transform=transform, cfg_logger=cfg.logger,
+                 stats=stats, cameras=cameras, buffers=buffers, context=context, transform=transform,
+                 cfg_logger=cfg.logger,
                  features=bool(cfg.data.features))
 
 

@@ -3,8 +3,8 @@ instruction relabelling and encoding, action and state scaling, observation nois
 
 Offline (replay buffer), on step-level windows ``[B, L]``::
 
-    Compose(action_scaling(stats, in_keys_inv=[]), StateNormalization.from_stats(stats),
-            TrajectoryUnits(n, m, N))
+    Compose(ContextActions(), action_scaling(stats, in_keys=["action", "executed_action"], in_keys_inv=[]),
+            StateNormalization.from_stats(stats), TrajectoryUnits(n, m, N))
 
 Online (env), the same scaling, then the history the model reads::
 
@@ -12,6 +12,7 @@ Online (env), the same scaling, then the history the model reads::
             UnitHistory(n, m, N - 1))    # acted by UnitChunkExecutor(model, n, m)
 """
 
+from worldagen_rl.transforms.context import ContextActions
 from worldagen_rl.transforms.history import UnitHistory
 from worldagen_rl.transforms.instruction import EncodeInstruction, RelabelInstruction
 from worldagen_rl.transforms.multistep import UnitChunkExecutor
@@ -29,6 +30,7 @@ from worldagen_rl.transforms.units import (
 )
 
 __all__ = [
+    "ContextActions",
     "EncodeInstruction",
     "ObservationNoise",
     "RelabelInstruction",

@@ -45,6 +45,7 @@ from worldagen_rl.keys import (
     ACTION_KEY,
     CAMERA_KEYS,
     EPISODE_KEY,
+    EXECUTED_ACTION_KEY,
     INSTRUCTION_EMBEDDING_KEY,
     INSTRUCTION_KEY,
     STATE_KEY,
@@ -281,7 +282,8 @@ def gather_units(
 
     Returns:
         ``(units, first_positions)``: the content of ``"unit"`` (batch
-        ``[B, N]``: observations, state, vector, action, ``action_is_pad``,
+        ``[B, N]``: observations, state, vector, action (and
+        ``executed_action`` where the steps have it), ``action_is_pad``,
         ``is_first``, targets, instruction embedding; the instruction string is
         left to the caller) and the ``[B, N]`` positions of each unit's first
         step in ``steps``.
@@ -320,9 +322,9 @@ def gather_units(
             raise KeyError(f"gather_units: step-level key {key} is missing from {list(steps.keys(True, True))}.")
         out.set(("observation", name), _flat_gather(value, obs_flat, (B, N, n)))
 
-    action = _flat_gather(steps.get(ACTION_KEY), act_flat, (B, N, m))
-    action = action.masked_fill(act_pad.unsqueeze(-1), 0)
-    out.set(ACTION_KEY, action)
+    # the executed actions, where the steps have them, are cut like the labels (what the A slots read)
+    for key in [ACTION_KEY] + ([EXECUTED_ACTION_KEY] if EXECUTED_ACTION_KEY in steps.keys() else []):
+        out.set(key, _flat_gather(steps.get(key), act_flat, (B, N, m)).masked_fill(act_pad.unsqueeze(-1), 0))
     out.set(ACTION_IS_PAD_KEY, act_pad)
     out.set("is_first", unit_ids == 0)
     out.set("is_pad", torch.zeros(B, N, dtype=torch.bool, device=unit_ids.device))
@@ -587,9 +589,9 @@ class TrajectoryUnits(Transform):
 
             act_steps, _ = action_indices(unit_ids, n, m)
             units[UNIT, ACTION_IS_PAD_KEY] |= broken(act_steps)
-            units[UNIT, ACTION_KEY] = units[UNIT, ACTION_KEY].masked_fill(
-                units[UNIT, ACTION_IS_PAD_KEY].unsqueeze(-1), 0
-            )
+            for key in (ACTION_KEY, EXECUTED_ACTION_KEY):
+                if (UNIT, key) in units.keys(True):
+                    units[UNIT, key] = units[UNIT, key].masked_fill(units[UNIT, ACTION_IS_PAD_KEY].unsqueeze(-1), 0)
             units[UNIT, "target_is_pad"] = broken(target_indices(unit_ids, n, m, self.causal)).any(-1)
             units[UNIT, "is_pad"] = broken(observation_indices(unit_ids, n, m, self.causal)).any(-1)
 
