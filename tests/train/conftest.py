@@ -41,3 +41,9 @@ def make_store(path, episodes=6, steps=30, size=32, seed=0, instructions=("lift 
 @pytest.fixture
 def synthetic_store(tmp_path):
     return make_store(tmp_path / "demos")
+
+
+@pytest.fixture
+def store_factory():
+    """:func:`make_store` itself, for tests that build stores of their own."""
+    return make_store

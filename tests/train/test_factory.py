@@ -4,7 +4,6 @@ import warnings
 
 import pytest
 import torch
-from conftest import make_store
 
 from worldagen_rl.recipe import load_recipe
 from worldagen_rl.train.factory import build_training
@@ -16,7 +15,7 @@ TINY = [
 TASKS = ["robosuite/Lift", "robosuite/Stack"]
 
 
-def two_stores(root, collected_without=False):
+def two_stores(make_store, root, collected_without=False):
     """Lift's store with executed actions (the negated labels), Stack's without."""
     make_store(root / "robosuite_Lift", executed=lambda a: -a)
     make_store(root / "robosuite_Stack", env="robosuite/Stack", seed=1,
@@ -34,8 +33,8 @@ def _scale(parts):
     return scaling._loc_scale(torch.device("cpu"))
 
 
-def test_each_store_gives_what_it_has_and_the_batch_concatenates(tmp_path):
-    two_stores(tmp_path)
+def test_each_store_gives_what_it_has_and_the_batch_concatenates(tmp_path, store_factory):
+    two_stores(store_factory, tmp_path)
     parts = parts_for(tmp_path)
     batch = parts.next_batch()
     action, executed = batch["unit", "action"], batch["unit", "executed_action"]
@@ -51,8 +50,8 @@ def test_each_store_gives_what_it_has_and_the_batch_concatenates(tmp_path):
     assert torch.isfinite(out["loss_arm"])
 
 
-def test_labels_leave_the_executed_actions_out(tmp_path):
-    two_stores(tmp_path)
+def test_labels_leave_the_executed_actions_out(tmp_path, store_factory):
+    two_stores(store_factory, tmp_path)
     parts = parts_for(tmp_path, "data.context_actions=labels")
     batch = parts.next_batch()
     assert ("unit", "executed_action") not in batch.keys(True)
@@ -61,8 +60,8 @@ def test_labels_leave_the_executed_actions_out(tmp_path):
     assert torch.isfinite(parts.loss(parts.model(batch))["loss_arm"])
 
 
-def test_a_collected_store_without_executed_actions_is_named(tmp_path):
-    two_stores(tmp_path, collected_without=True)
+def test_a_collected_store_without_executed_actions_is_named(tmp_path, store_factory):
+    two_stores(store_factory, tmp_path, collected_without=True)
     with pytest.warns(UserWarning, match=r"robosuite_Stack: no 'executed_action' \(collected before it was kept\)"):
         parts_for(tmp_path)
     with warnings.catch_warnings():
