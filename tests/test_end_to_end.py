@@ -5,6 +5,7 @@ import json
 import pytest
 
 from worldagen_rl.cli import main
+from worldagen_rl.data.store import TrajectoryStore
 
 TINY = [
     "model.depth=1", "model.width=32", "model.heads=2", "model.kv_heads=2", "model.head_dim=16",
@@ -20,6 +21,7 @@ SHORT = "env.horizon=21"  # evaluation episodes of an untrained policy run to he
 def test_collect_pretrain_resume_eval(tmp_path):
     run = [f"out_dir={tmp_path}/run", f"data.store={tmp_path}/demos", *TINY]
     assert main(["collect", "recipes/lift/collect.yaml", *run]) == 0
+    assert "executed_action" in TrajectoryStore.open(tmp_path / "demos").schema  # beside the labels
     assert main(["pretrain", "recipes/lift/pretrain.yaml", *run, "train.steps=2", "train.checkpoint_every=1"]) == 0
     assert main(["pretrain", "recipes/lift/pretrain.yaml", *run, "train.steps=3", "train.resume=true"]) == 0
     losses = [json.loads(line) for line in (tmp_path / "run" / "losses.jsonl").read_text().splitlines()]
