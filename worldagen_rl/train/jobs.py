@@ -71,6 +71,8 @@ def peak_memory_mb() -> float:
 #: 74/86/94% (pooled 68.7% [60.9, 75.5] -> 84.7% [78.0, 89.6]; docs/results/wm_ablation_lift); the fresh
 #: quickstart with it (seed 0, its own demos) gave 70%: chosen for the spread over seeds, not for seed 0.
 #: 150 such demos (96/70/90%) and re-planning every step (80/86/94%) left the pooled figure where it was.
+#: The context's past actions from the executed actions instead of the labels (data.context_actions,
+#: "executed" by default since) took seeds 0/1/2 on one 150-demo store from 100/94/82% to 100/100/96%.
 QUICKSTART_OVERRIDES = (
     "logger.backend=csv",
     "data.random_start=true",
