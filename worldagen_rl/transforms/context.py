@@ -57,7 +57,8 @@ class ContextActions(Transform):
     def __init__(self, source: str = "executed") -> None:
         if source not in SOURCES:
             raise ValueError(f"ContextActions: source must be one of {list(SOURCES)}, got {source!r}")
-        super().__init__(in_keys=[], out_keys=[])  # on an env it writes nothing
+        # no keys: on an env (steps, resets) and in the inverse, Transform's defaults pass everything through
+        super().__init__(in_keys=[], out_keys=[])
         self.source = source
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -68,15 +69,6 @@ class ContextActions(Transform):
             if action is None:
                 raise KeyError(f"ContextActions: the windows lack {ACTION_KEY!r}: {list(tensordict.keys())}")
             tensordict.set(EXECUTED_ACTION_KEY, action.clone())
-        return tensordict
-
-    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        return next_tensordict
-
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        return tensordict_reset
-
-    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         return tensordict
 
     def __repr__(self) -> str:
