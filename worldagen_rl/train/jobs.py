@@ -73,6 +73,7 @@ def peak_memory_mb() -> float:
 #: 150 such demos (96/70/90%) and re-planning every step (80/86/94%) left the pooled figure where it was.
 #: The context's past actions from the executed actions instead of the labels (data.context_actions,
 #: "executed" by default since) took seeds 0/1/2 on one 150-demo store from 100/94/82% to 100/100/96%.
+#: The quickstart as shipped then gave 88/98/98% over training seeds 0/1/2, 94/94/100% without world modelling.
 QUICKSTART_OVERRIDES = (
     "logger.backend=csv",
     "data.random_start=true",
