@@ -81,7 +81,7 @@ def growth(episodes: list[int], rss: list[float]) -> dict:
 def run(quick: bool = False) -> dict:
     """Run the soak; ``quick``: 60 episodes sampled every 10 (a smoke test)."""
     os.environ.setdefault("MUJOCO_GL", "egl")
-    from worldagen_rl.recipe import load_recipe
+    from worldagen_rl.recipe import eval_seed, load_recipe
     from worldagen_rl.train.evaluate import rollout_episodes
     from worldagen_rl.train.factory import load_trained, make_policy_env
     from worldagen_rl.data.collect import collect_demos
@@ -99,7 +99,7 @@ def run(quick: bool = False) -> dict:
                       stop_after_success=cfg.data.stop_after_success, progress=False)
         pretrain(cfg, progress=False)
         model, parts = load_trained(cfg)
-        env, policy = make_policy_env(cfg, parts, TASK, seed=cfg.eval.seed)
+        env, policy = make_policy_env(cfg, parts, TASK, seed=eval_seed(cfg))
         setup_s = time.perf_counter() - t0
 
         next_at = [every]

@@ -134,7 +134,12 @@ class TrainConfig:
 class EvalConfig:
     episodes: int = 50
     workers: int = 1
-    seed: int = 100_000  # never used for demonstrations; episode k uses seed + k, whatever eval.workers
+    # scene seeds: episode k of task (or TTT scene seed) i is seed first + 1000 i + k, whatever eval.workers,
+    # where first is the split's seed. Settings are chosen on validation scenes, figures reported on test scenes.
+    split: str = "validation"  # "validation" or "test"
+    validation_seed: int = 100_000  # first validation scene (never used for demonstrations)
+    test_seed: int = 500_000  # first test scene: a disjoint range, for reported figures only
+    seed: Optional[int] = None  # an explicit first scene, overriding the split's (None: the split's seed)
     replan_interval: Optional[int] = None  # 1..m; None: m, open loop over each unit's chunk
     temporal_ensemble: Optional[float] = None  # ACT's k: re-plan every step, average the chunks' predictions
     history: Optional[int] = None  # past units kept when acting; None: units - 1
@@ -201,6 +206,7 @@ _CHOICES = {
     "train.distributed": ("ddp", "fsdp"),
     "ttt.mode": ("lora", "full"),
     "logger.backend": ("csv", "tensorboard", "wandb", "", None),
+    "eval.split": ("validation", "test"),
 }
 _POSITIVE = (
     "env.size", "data.episodes", "data.workers", "data.batch_size", "model.n", "model.m",
@@ -241,6 +247,51 @@ def _check_values(cfg: DictConfig, where: str) -> None:
             fail("eval.temporal_ensemble", f"expected null or a number >= 0, got {cfg.eval.temporal_ensemble}")
         if interval not in (None, 1):
             fail("eval.temporal_ensemble", f"re-plans every step: eval.replan_interval must be null or 1, got {interval}")
+    _check_seeds(cfg, fail)
+
+
+#: scene seeds a split spans per task (or TTT scene seed): episode k < 1000 of task i is first + 1000 i + k
+SCENES_PER_TASK = 1000
+
+
+def eval_seed(cfg: DictConfig) -> int:
+    """The first evaluation scene: ``eval.seed`` if set, else the seed of ``eval.split``.
+
+    Examples:
+        >>> eval_seed(load_recipe(None)), eval_seed(load_recipe(None, ["eval.split=test"]))
+        (100000, 500000)
+    """
+    if cfg.eval.seed is not None:
+        return cfg.eval.seed
+    return cfg.eval.validation_seed if cfg.eval.split == "validation" else cfg.eval.test_seed
+
+
+def _split_span(cfg: DictConfig) -> int:
+    """How many scene seeds one split spans: 1000 per task or TTT scene seed."""
+    blocks = max(len(task_names(cfg)), max(cfg.ttt.seeds, default=0) + 1)
+    return SCENES_PER_TASK * blocks
+
+
+def _check_seeds(cfg: DictConfig, fail) -> None:
+    """Validation, test and demonstration seeds never meet."""
+    if cfg.eval.episodes > SCENES_PER_TASK:
+        fail("eval.episodes", f"expected at most {SCENES_PER_TASK} (task i's scenes start 1000 after task i-1's), "
+                              f"got {cfg.eval.episodes}")
+    span = _split_span(cfg)
+    val, test = cfg.eval.validation_seed, cfg.eval.test_seed
+    if val < 0 or test < 0:
+        fail("eval.validation_seed" if val < 0 else "eval.test_seed", "expected a non-negative seed")
+    if val < test + span and test < val + span:
+        fail("eval.test_seed", f"the test scenes [{test}, {test + span}) overlap the validation scenes "
+                               f"[{val}, {val + span}); expected disjoint ranges")
+    # demonstrations of task i: data.seed + 1,000,000 i + k, k below the collection's attempts (3x + 2 workers)
+    attempts = 3 * cfg.data.episodes + 2 * cfg.data.workers
+    for i in range(len(task_names(cfg))):
+        low = cfg.data.seed + 1_000_000 * i
+        for key, first in (("eval.validation_seed", val), ("eval.test_seed", test)):
+            if low < first + span and first < low + attempts:
+                fail("data.seed", f"task {i}'s demonstrations [{low}, {low + attempts}) may use the scenes of "
+                                  f"{key.split('.')[1].split('_')[0]} [{first}, {first + span}); expected disjoint seeds")
 
 
 def check_env(cfg: DictConfig, where: str) -> None:

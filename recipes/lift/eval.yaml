@@ -4,5 +4,4 @@ base: pretrain.yaml
 eval:
   episodes: 50
   workers: 2
-  seed: 100000
   videos: 2

@@ -30,7 +30,7 @@ def test_eval_writes_figures_and_is_deterministic(trained, tmp_path):
     assert 0 <= saved[0]["success_low"] <= saved[0]["success"] <= saved[0]["success_high"] <= 1
     assert saved[0]["episode_length"] == 21  # an untrained policy runs to the horizon
     # episode k is seed eval.seed + k, and eval.json says so per episode
-    assert [e["seed"] for e in saved[0]["per_episode"]] == [trained.eval.seed, trained.eval.seed + 1]
+    assert [e["seed"] for e in saved[0]["per_episode"]] == [100_000, 100_001] and saved[0]["split"] == "validation"
     assert [e["length"] for e in saved[0]["per_episode"]] == [21, 21]
     assert saved[0]["world_model_error"] > 0  # one whole window (20 steps) fits in each rollout
     assert (out / "robosuite_Lift_world_model.png").stat().st_size > 0

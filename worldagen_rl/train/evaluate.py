@@ -39,7 +39,7 @@ from tqdm.auto import tqdm
 
 from worldagen_rl.data.collect import PHYSICS_UNSTABLE_KEY, SEED_KEY
 from worldagen_rl.keys import IMAGE_KEY, SUBTASKS_DONE_KEY, SUCCESS_KEY
-from worldagen_rl.recipe import save_recipe
+from worldagen_rl.recipe import eval_seed, save_recipe
 from worldagen_rl.train.checkpoint import write_atomic
 from worldagen_rl.train.metrics import SuccessRate, average_chain_length, markdown_table
 
@@ -317,18 +317,25 @@ def write_results(results: list[dict], folder: Path, cfg: DictConfig | None = No
 
 
 def run_eval(cfg: DictConfig, *, progress: bool = True, checkpoint: str | None = None) -> dict:
-    """``worldagen eval``: evaluate a checkpoint on every task of the recipe."""
+    """``worldagen eval``: evaluate a checkpoint on every task of the recipe.
+
+    The scenes are those of ``eval.split`` (validation by default; ``eval.split=test``
+    for reported figures only), or from ``eval.seed`` when it is set; each task's row
+    of ``eval.json`` names its split and first seed.
+    """
     from worldagen_rl.data.collect import close_env
     from worldagen_rl.train.factory import make_policy_env, load_trained
 
-    torch.manual_seed(cfg.eval.seed)
+    seed = eval_seed(cfg)
+    split = cfg.eval.split if cfg.eval.seed is None else "custom"
+    torch.manual_seed(seed)
     model, parts = load_trained(cfg, checkpoint or cfg.eval.checkpoint or None)
     out = Path(cfg.out_dir) / "eval"
     results = []
     outcomes = []  # every episode of every task, for the overall rate
     for task_i, task in enumerate(parts.tasks):
         t0 = time.perf_counter()
-        first = cfg.eval.seed + 1000 * task_i
+        first = seed + 1000 * task_i
         env, policy = make_policy_env(cfg, parts, task, seed=first)
         try:
             episodes, frames, rollouts = rollout_episodes(
@@ -348,11 +355,11 @@ def run_eval(cfg: DictConfig, *, progress: bool = True, checkpoint: str | None =
                 out.mkdir(parents=True, exist_ok=True)
                 grid.savefig(out / f"{task.replace('/', '_')}_world_model.png", dpi=120)
         save_videos(frames, out / "videos" / task.replace("/", "_"))
-        results.append(result.summary())
+        results.append({**result.summary(), "split": split, "first_seed": first})
     rate = SuccessRate.of(outcomes)
     write_results(results, out, cfg)
-    return {"tasks": results, "overall": {"success": rate.rate, "low": rate.low, "high": rate.high,
-                                          "episodes": rate.episodes}}
+    return {"tasks": results, "split": split,
+            "overall": {"success": rate.rate, "low": rate.low, "high": rate.high, "episodes": rate.episodes}}
 
 
 __all__ = ["EpisodeResult", "EvalResult", "rollout_episodes", "run_eval", "save_videos", "write_results"]

@@ -67,7 +67,7 @@ from tensordict import TensorDictBase
 from torch import nn
 
 from worldagen_rl.data.collect import close_env, guard_physics, worker_died
-from worldagen_rl.recipe import TTTConfig
+from worldagen_rl.recipe import TTTConfig, eval_seed
 from worldagen_rl.train.checkpoint import write_atomic
 from worldagen_rl.train.pretrain import NonFiniteLossError
 from worldagen_rl.keys import UNIT
@@ -628,7 +628,8 @@ def ttt_parts(cfg, checkpoint: str | None = None) -> TTTParts:
       ``ttt.heldout_dir``, by default ``<out_dir>/ttt/heldout/``), cut with
       pretraining's full window transforms;
     * evaluation: ``eval.episodes`` episodes in the scene, seeds
-      ``eval.seed + 1000 * seed + k`` for ``k < eval.episodes`` (``rollout_episodes``),
+      ``first + 1000 * seed + k`` for ``k < eval.episodes`` (``first`` the split's seed,
+      :func:`~worldagen_rl.recipe.eval_seed`; ``rollout_episodes``),
       the same episodes whatever ``eval.workers``.
     """
     from worldagen_rl.data.collect import collect_demos
@@ -669,7 +670,7 @@ def ttt_parts(cfg, checkpoint: str | None = None) -> TTTParts:
         return torch.cat(pieces, 0) if pieces else None
 
     def evaluate(task, scene, seed):
-        first = cfg.eval.seed + 1000 * seed
+        first = eval_seed(cfg) + 1000 * seed
         env, policy = factory.make_policy_env(cfg, fparts, task, seed=first, shift=scene)
         try:
             episodes, _, _ = rollout_episodes(env, policy, cfg.eval.episodes, progress=False,
