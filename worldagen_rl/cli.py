@@ -9,6 +9,8 @@ Verbs:
 * ``ttt``: explore, adapt and evaluate per shifted scene.
 * ``ttt-ablations``: the paper's TTT ablations (LoRA rank, TTT data, LoRA vs full) on the recipe's scenes.
 * ``quickstart``: collect, pretrain and evaluate in one go (the README's command).
+* ``study STUDY.yaml [--report] [--commit] [--jobs N]``: a grid of regime x arm x training seed cells,
+  each collected, pretrained and evaluated on validation and test scenes; resumable, one JSON per cell.
 * ``model-info PRESET``: parameter counts, tokens and FLOPs per unit.
 * ``convert SRC --format libero|lerobot|calvin DEST``: a dataset into our store.
 * ``bench [--quick]``: the benchmark suite.
@@ -95,7 +97,7 @@ def _run_recipe_verb(verb: str, cfg, path: str | None = None, overrides: Sequenc
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; returns the process exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    verbs = RECIPE_VERBS + ("envs", "model-info", "convert", "bench")
+    verbs = RECIPE_VERBS + ("envs", "model-info", "convert", "bench", "study")
     if not argv or argv[0] in ("-h", "--help") or argv[0] not in verbs:
         print(__doc__.split("Examples:")[0].strip())
         if argv and argv[0] not in ("-h", "--help"):
@@ -124,6 +126,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             args = parser.parse_args(rest)
             convert(args.src, args.format, args.dest, image_size=args.image_size)
             return 0
+        if verb == "study":
+            from worldagen_rl.train.study import main as study_main
+
+            return study_main(rest)
         if verb == "bench":
             # the benchmarks live beside the package in a checkout, not inside it
             sys.path.insert(0, str(Path(__file__).resolve().parents[1]))

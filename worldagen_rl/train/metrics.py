@@ -1,4 +1,4 @@
-"""Figures reported by evaluation and TTT: success rates with intervals, chain lengths."""
+"""Figures reported by evaluation, TTT and studies: success rates with intervals, paired tests, chain lengths."""
 
 from __future__ import annotations
 
@@ -55,6 +55,21 @@ class SuccessRate:
 
     def as_dict(self) -> dict:
         return asdict(self)
+
+
+def mcnemar_exact(won: int, lost: int) -> float:
+    """Two-sided exact McNemar p-value of paired outcomes: ``won`` pairs only the first arm solved, ``lost`` only the second.
+
+    The discordant pairs are a binomial(won + lost, 1/2) under no difference;
+    concordant pairs carry no information and are not counted.
+
+    Examples:
+        >>> round(mcnemar_exact(12, 2), 4), mcnemar_exact(0, 0)
+        (0.0129, 1.0)
+    """
+    n, k = won + lost, min(won, lost)
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2**n
+    return min(1.0, 2 * tail)
 
 
 def average_chain_length(subtasks_done) -> float:

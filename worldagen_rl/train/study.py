@@ -1,0 +1,622 @@
+"""Studies: a grid of cells (regime x arm x training seed) that survives machines starting empty.
+
+``worldagen study recipes/studies/<name>.yaml`` runs every cell of the grid that
+has no result yet. A cell collects (or reuses) its regime's seeded
+demonstrations, pretrains one training seed of one arm, and evaluates it on
+the validation scenes and on the test scenes (``eval.split``, a disjoint
+range: settings are chosen on validation scenes, figures are reported on test
+scenes). Each finished cell writes one small JSON file under
+``<results>/cells/`` (the resolved recipe, its hash, the code's commit, the
+figures and every episode's seed and outcome) and, with ``--commit``, commits
+it at once: only the repository survives from one day to the next, so a
+study may span several sessions. Checkpoints and stores stay under
+``<runs>/`` (out of git); the cell file says what regenerates them.
+
+Running the study again skips finished cells and resumes the one it was in
+(collection and pretraining resume; an evaluation split already written is
+reused). Several runners may share one study (``--jobs 2``, or two commands):
+each takes a cell by locking it, so no cell runs twice at once.
+
+``worldagen study ... --report`` rebuilds the report from the cell files
+alone: success with Wilson 95% intervals per cell and pooled per arm and
+regime, exact McNemar tests pairing the two compared arms on the same
+(training seed, scene), and a plot of test success against the regime per
+arm. A cell file whose recipe or code differs from the study's is flagged
+and left out of every pooled figure, never silently mixed in.
+
+A study file:
+
+.. code-block:: yaml
+
+    study: wm_lift                 # results under docs/results/wm_lift/
+    recipe: ../lift/quickstart.yaml  # the base recipe of every cell (relative to this file)
+    overrides: [train.steps=600]   # over the base, for every cell
+    regimes:                       # in the order of the plot's axis
+      demos_10: [data.episodes=10]
+      demos_25: [data.episodes=25]
+    arms:
+      wm: [model.world_model=true]
+      nowm: [model.world_model=false]
+    seeds: [0, 1, 2]               # training seeds
+    validation_episodes: 30
+    test_episodes: 50
+
+Examples:
+    >>> from worldagen_rl.train.metrics import mcnemar_exact
+    >>> round(mcnemar_exact(3, 5), 3)  # 3 scenes won, 5 lost: no measurable difference
+    0.727
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import hashlib
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from worldagen_rl.recipe import RecipeError, check_env, load_recipe
+from worldagen_rl.train.checkpoint import write_atomic
+from worldagen_rl.train.metrics import SuccessRate, markdown_table, mcnemar_exact
+
+SPLITS = ("validation", "test")
+#: recipe keys that say where a cell runs or how fast, not what it computes: left out of its hash
+_NOT_IDENTITY = (
+    "run_name", "out_dir", "data.store", "data.workers", "train.resume", "train.threads", "train.device",
+    "eval.checkpoint", "eval.split", "eval.seed", "eval.episodes", "eval.workers", "eval.videos", "logger",
+)
+#: the start and end of the table that the runner keeps up to date inside the study's README.md
+TABLE_START, TABLE_END = "<!-- study-table:start -->", "<!-- study-table:end -->"
+
+
+@dataclass
+class StudyConfig:
+    """The schema of a study file (see the module's docstring)."""
+
+    study: str = ""  # the study's name: results under docs/results/<study>/
+    recipe: str = ""  # the base recipe of every cell, relative to the study file (empty: the defaults)
+    overrides: list[str] = field(default_factory=list)  # key=value over the base recipe, for every cell
+    regimes: dict[str, list[str]] = field(default_factory=dict)  # name -> overrides, in the plot's order
+    arms: dict[str, list[str]] = field(default_factory=dict)  # name -> overrides
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2])  # training seeds
+    compare: list[str] = field(default_factory=list)  # the two arms of the paired test (empty: the first two, if any)
+    validation_episodes: int = 30  # episodes on validation scenes per cell
+    test_episodes: int = 50  # episodes on test scenes per cell
+    threads: int = 1  # torch threads per cell (a cell is sized for one core)
+    results: str = ""  # cell files and report (empty: docs/results/<study>)
+    runs: str = ""  # stores and checkpoints, out of git (empty: runs/studies/<study>)
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One training run of the grid and its two evaluations.
+
+    Examples:
+        >>> Cell("demos_10", "nowm", 2).name
+        'demos_10-nowm-s2'
+    """
+
+    regime: str
+    arm: str
+    seed: int
+
+    @property
+    def name(self) -> str:
+        return f"{self.regime}-{self.arm}-s{self.seed}"
+
+
+class Study:
+    """A study file, loaded and checked; builds each cell's recipe and reads its results.
+
+    Args:
+        path: the study YAML.
+        root: the folder that relative ``results`` / ``runs`` and the default
+            ``docs/results/<study>`` live under. Defaults to the current folder.
+
+    Raises:
+        RecipeError: one line naming the file and the key, for a bad study file
+            or a cell recipe that does not load.
+    """
+
+    def __init__(self, path: str | Path, root: str | Path = "."):
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise RecipeError(f"{self.path}: no such study file")
+        try:
+            loaded = OmegaConf.load(self.path)
+            spec = OmegaConf.merge(OmegaConf.structured(StudyConfig), loaded)
+        except OmegaConfBaseException as err:
+            raise RecipeError(f"{self.path}: {err.full_key or '?'}: {(err.msg or str(err)).splitlines()[0]}") from None
+        except Exception as err:  # yaml errors come in many types
+            raise RecipeError(f"{self.path}: not valid YAML ({str(err).splitlines()[0]})") from None
+        self.spec: StudyConfig = OmegaConf.to_object(spec)
+        s = self.spec
+        for key, ok, want in (
+            ("study", bool(s.study) and s.study.replace("_", "").replace("-", "").isalnum(), "a name (letters, digits, _ or -)"),
+            ("regimes", bool(s.regimes), "at least one regime"),
+            ("arms", bool(s.arms), "at least one arm"),
+            ("seeds", bool(s.seeds) and len(set(s.seeds)) == len(s.seeds), "distinct training seeds"),
+            ("validation_episodes", s.validation_episodes >= 0, "a number >= 0"),
+            ("test_episodes", s.test_episodes >= 0, "a number >= 0 (0: a pilot on validation scenes only)"),
+            ("validation_episodes", s.validation_episodes + s.test_episodes > 0, "some episodes on one split at least"),
+            ("threads", s.threads >= 0, "a number >= 0"),
+        ):
+            if not ok:
+                raise RecipeError(f"{self.path}: {key}: expected {want}")
+        self.compare = list(s.compare) or list(s.arms)[:2]
+        if len(self.compare) == 1 and not s.compare:  # one arm: nothing to pair
+            self.compare = []
+        elif len(self.compare) != 2 or any(a not in s.arms for a in self.compare):
+            raise RecipeError(f"{self.path}: compare: expected two of the arms {list(s.arms)}, got {self.compare}")
+        root = Path(root)
+        self.results = root / (s.results or f"docs/results/{s.study}")
+        self.runs = root / (s.runs or f"runs/studies/{s.study}")
+        self.base = (self.path.parent / s.recipe) if s.recipe else None
+        self.cells = [Cell(r, a, seed) for r in s.regimes for a in s.arms for seed in s.seeds]
+        for cell in self.cells:  # every cell's recipe loads before any work
+            self.recipe(cell)
+
+    # -- recipes -------------------------------------------------------------------------------------
+    def overrides(self, cell: Cell) -> list[str]:
+        """The ``key=value`` list that makes ``cell``'s recipe from the base recipe."""
+        s = self.spec
+        run = self.runs / cell.name
+        return [
+            *s.overrides, *s.regimes[cell.regime], *s.arms[cell.arm],
+            f"train.seed={cell.seed}", f"out_dir={run}", "train.resume=true", "eval.workers=1",
+            "eval.videos=0", *([f"train.threads={s.threads}"] if s.threads else []),
+        ]
+
+    def recipe(self, cell: Cell, split: str | None = None) -> DictConfig:
+        """The cell's resolved recipe; with ``split``, the one its evaluation on that split runs."""
+        extra = []
+        if split is not None:
+            episodes = self.spec.validation_episodes if split == "validation" else self.spec.test_episodes
+            extra = [f"eval.split={split}", f"eval.episodes={max(episodes, 1)}", f"out_dir={self.runs / cell.name / split}"]
+        cfg = load_recipe(self.base, self.overrides(cell) + extra)
+        # the store depends on what is collected only: arms and seeds of one regime share it
+        store = self.runs / "stores" / f"{cell.regime}-{_digest(_collection(cfg))}"
+        return OmegaConf.merge(cfg, {"data": {"store": str(store)}})
+
+    def recipe_hash(self, cell: Cell) -> str:
+        """A hash of what the cell computes (its recipe without paths and speed settings, the episode counts)."""
+        data = OmegaConf.to_container(self.recipe(cell), resolve=True)
+        for key in _NOT_IDENTITY:
+            _drop(data, key)
+        data["study_episodes"] = [self.spec.validation_episodes, self.spec.test_episodes]
+        return _digest(data)
+
+    def cell_file(self, cell: Cell) -> Path:
+        return self.results / "cells" / f"{cell.name}.json"
+
+    # -- results -------------------------------------------------------------------------------------
+    def finished(self, cell: Cell) -> dict | None:
+        """The cell's result file if it holds a finished result of this cell's recipe, else ``None``."""
+        path = self.cell_file(cell)
+        if not path.is_file():
+            return None
+        try:
+            result = json.loads(path.read_text())
+        except json.JSONDecodeError:
+            return None
+        return result if result.get("recipe_hash") == self.recipe_hash(cell) else None
+
+    def pending(self) -> list[Cell]:
+        return [c for c in self.cells if self.finished(c) is None]
+
+
+def _digest(data: Any) -> str:
+    return hashlib.sha256(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+
+def _drop(data: dict, dotted: str) -> None:
+    *parents, last = dotted.split(".")
+    for p in parents:
+        data = data.get(p, {})
+    data.pop(last, None)
+
+
+def _collection(cfg: DictConfig) -> dict:
+    """What decides a store's contents: the env group and the collection settings."""
+    data = OmegaConf.to_container(cfg.data, resolve=True)
+    keys = ("episodes", "seed", "action_noise", "missed_grasps", "stop_after_success", "keep_failed")
+    return {"env": OmegaConf.to_container(cfg.env, resolve=True), "data": {k: data[k] for k in keys}}
+
+
+def code_version(root: str | Path = ".") -> dict:
+    """The commit, the package's git tree hash (what the code is) and whether it has uncommitted changes.
+
+    Outside a git checkout every field is ``None`` / ``False``.
+    """
+    package = Path(__file__).resolve().parents[1]
+
+    def git(*args) -> str:
+        try:
+            return subprocess.run(["git", *args], cwd=package, capture_output=True, text=True, check=True).stdout.strip()
+        except (OSError, subprocess.CalledProcessError):
+            return ""
+
+    top = git("rev-parse", "--show-toplevel")
+    if not top:
+        return {"commit": None, "tree": None, "dirty": False}
+    rel = package.relative_to(Path(top).resolve()).as_posix()
+    return {
+        "commit": git("rev-parse", "HEAD") or None,
+        "tree": git("rev-parse", f"HEAD:{rel}") or None,
+        "dirty": bool(git("status", "--porcelain", "--", rel)),
+    }
+
+
+@contextlib.contextmanager
+def _claim(path: Path) -> Iterator[bool]:
+    """Hold an exclusive lock on ``path`` (released by the OS if the process dies); yields whether it was free."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            yield False
+            return
+        try:
+            yield True
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def _split_figures(result: dict) -> dict:
+    """The small part of an ``eval.json`` that a cell keeps: the rate and every episode's seed and outcome."""
+    tasks = result["tasks"]
+    episodes = [[e["seed"], bool(e["success"])] for task in tasks for e in task["per_episode"]]
+    rate = SuccessRate.of(ok for _, ok in episodes)
+    return {
+        "success": rate.rate, "low": rate.low, "high": rate.high, "episodes": rate.episodes,
+        "first_seed": tasks[0]["first_seed"], "episode_length": sum(t["episode_length"] for t in tasks) / len(tasks),
+        "per_episode": episodes,  # [scene seed, success]
+    }
+
+
+def run_cell(study: Study, cell: Cell, *, progress: bool = True) -> dict:
+    """Collect (or reuse), pretrain (or resume) and evaluate one cell; returns its result (not yet written)."""
+    from worldagen_rl.train.evaluate import run_eval
+    from worldagen_rl.train.jobs import run_collect
+    from worldagen_rl.train.pretrain import pretrain
+
+    cfg = study.recipe(cell)
+    if study.spec.threads:
+        torch.set_num_threads(study.spec.threads)
+    seconds = {}
+    t = time.perf_counter()
+    run_collect(cfg, progress=progress)
+    seconds["collect"] = time.perf_counter() - t
+    t = time.perf_counter()
+    train = pretrain(cfg, progress=progress)
+    seconds["pretrain"] = time.perf_counter() - t
+    figures = {}
+    episodes = {"validation": study.spec.validation_episodes, "test": study.spec.test_episodes}
+    splits = [s for s in SPLITS if episodes[s] > 0]
+    for split in splits:
+        t = time.perf_counter()
+        scfg = study.recipe(cell, split)
+        saved = Path(scfg.out_dir) / "eval" / "cell_eval.json"
+        if saved.is_file():  # a killed cell's finished split
+            result = json.loads(saved.read_text())
+        else:
+            result = run_eval(scfg, progress=progress, checkpoint=str(cfg.out_dir))
+            write_atomic(saved, json.dumps(result))
+        figures[split] = _split_figures(result)
+        seconds[split] = time.perf_counter() - t
+    return {
+        "study": study.spec.study,
+        "cell": {"regime": cell.regime, "arm": cell.arm, "seed": cell.seed, "name": cell.name},
+        "recipe_hash": study.recipe_hash(cell),
+        "code": code_version(),
+        "figures": figures,
+        "train": {"steps": train["steps"], "losses": train["losses"], "units_per_s": round(train["units_per_s"], 1)},
+        "seconds": {k: round(v, 1) for k, v in seconds.items()},
+        "host": socket.gethostname(),
+        "finished": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "overrides": study.overrides(cell),
+        "recipe": OmegaConf.to_container(cfg, resolve=True),
+    }
+
+
+def _commit(path: Path, message: str) -> None:
+    """Commit one file (only it: whatever else is staged or changed stays as it is)."""
+    root = path.parent
+    try:
+        subprocess.run(["git", "add", "--", str(path)], cwd=root, check=True, capture_output=True)
+        subprocess.run(["git", "commit", "-q", "-m", message, "--", str(path)], cwd=root, check=True, capture_output=True)
+    except (OSError, subprocess.CalledProcessError) as err:
+        print(f"study: could not commit {path} ({err}); the file is written", file=sys.stderr)
+
+
+def run_study(
+    study: Study,
+    *,
+    commit: bool = False,
+    progress: bool = True,
+    execute: Callable[[Study, Cell], dict] | None = None,
+    limit: int | None = None,
+) -> dict:
+    """Run every pending cell this process can claim, writing (and optionally committing) each cell file.
+
+    Args:
+        commit: ``git commit`` each cell file as it is written.
+        execute: runs one cell (defaults to :func:`run_cell`); tests pass a wrapper.
+        limit: stop after this many cells (``None``: all).
+
+    Returns:
+        the report built from the cell files (:func:`build_report`), also written to ``<results>/``.
+    """
+    execute = execute or (lambda s, c: run_cell(s, c, progress=progress))
+    checked = set()
+    for cell in study.pending():  # the envs exist and have the cameras asked for, before any work
+        cfg = study.recipe(cell)
+        key = json.dumps(OmegaConf.to_container(cfg.env, resolve=True), sort_keys=True)
+        if key not in checked:
+            check_env(cfg, f"{study.path} (cell {cell.name})")
+            checked.add(key)
+    done = 0
+    for cell in study.cells:
+        if limit is not None and done >= limit:
+            break
+        old = study.cell_file(cell)
+        if study.finished(cell) is not None:
+            continue
+        with _claim(study.runs / "locks" / f"{cell.name}.lock") as mine:
+            if not mine or study.finished(cell) is not None:  # another runner has it, or just finished it
+                continue
+            if old.is_file():
+                print(f"study: {cell.name}: its file holds another recipe's result; running it again")
+            print(f"study {study.spec.study}: cell {cell.name} ({study.cells.index(cell) + 1}/{len(study.cells)})")
+            result = execute(study, cell)
+            path = study.cell_file(cell)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            write_atomic(path, json.dumps(result, indent=1))
+            done += 1
+            said = ", ".join(f"{split} {100 * f['success']:.1f}% [{100 * f['low']:.1f}, {100 * f['high']:.1f}] "
+                             f"over {f['episodes']} scenes" for split, f in result["figures"].items())
+            print(f"study: {cell.name}: {said}; wrote {path}")
+            if commit:
+                _commit(path, f"study {study.spec.study}: cell {cell.name}: " + ", ".join(
+                    f"{split} {round(100 * f['success'])}% of {f['episodes']}" for split, f in result["figures"].items()))
+    return write_report(study)
+
+
+def run_jobs(study_path: str, jobs: int, args: list[str]) -> int:
+    """``--jobs N``: N runner processes on one study (each claims cells by lock); the exit code of the worst."""
+    cmd = [sys.executable, "-m", "worldagen_rl", "study", study_path, *args]
+    env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
+    procs = []
+    for i in range(jobs):
+        procs.append(subprocess.Popen(cmd, env=env))
+        time.sleep(2.0)  # let the first claim its cell before the next looks
+    return max(p.wait() for p in procs)
+
+
+# -- the report ----------------------------------------------------------------------------------------
+def _pool(results: list[dict], split: str) -> SuccessRate:
+    return SuccessRate.of(ok for r in results if split in r["figures"] for _, ok in r["figures"][split]["per_episode"])
+
+
+def _paired(a: list[dict], b: list[dict], split: str) -> dict:
+    """Exact McNemar over the (training seed, scene) pairs both arms played."""
+    outcome = {}
+    for r in b:
+        for seed, ok in r["figures"].get(split, {}).get("per_episode", []):
+            outcome[(r["cell"]["seed"], seed)] = ok
+    won = lost = pairs = 0
+    for r in a:
+        for seed, ok in r["figures"].get(split, {}).get("per_episode", []):
+            other = outcome.get((r["cell"]["seed"], seed))
+            if other is None:
+                continue
+            pairs += 1
+            won += ok and not other
+            lost += other and not ok
+    return {"pairs": pairs, "won": won, "lost": lost, "p": mcnemar_exact(won, lost) if pairs else None}
+
+
+def build_report(study: Study) -> dict:
+    """The study's report from its cell files alone (flagging files of another recipe or code)."""
+    files = sorted((study.results / "cells").glob("*.json")) if (study.results / "cells").is_dir() else []
+    by_name = {c.name: c for c in study.cells}
+    loaded, flagged = [], []
+    for path in files:
+        try:
+            result = json.loads(path.read_text())
+            name = result["cell"]["name"]
+        except (json.JSONDecodeError, KeyError, TypeError):
+            flagged.append({"file": path.name, "why": "not a cell result"})
+            continue
+        if name not in by_name or result.get("study") != study.spec.study:
+            flagged.append({"file": path.name, "why": "not a cell of this study's grid"})
+        elif result.get("recipe_hash") != study.recipe_hash(by_name[name]):
+            flagged.append({"file": path.name, "why": "run from another recipe than the study's"})
+        else:
+            loaded.append(result)
+    # the code the cells ran: the version most of them share; the others are flagged, not pooled
+    versions = Counter((r["code"].get("tree"), r["code"].get("dirty", False)) for r in loaded)
+    reference = versions.most_common(1)[0][0] if versions else (None, False)
+    kept = []
+    for r in loaded:
+        if (r["code"].get("tree"), r["code"].get("dirty", False)) != reference:
+            flagged.append({"file": f"{r['cell']['name']}.json", "why": f"run at another code version (commit {r['code'].get('commit')})"})
+        else:
+            kept.append(r)
+    if reference[1]:
+        flagged.append({"file": "*", "why": "the pooled cells ran with uncommitted changes to the package"})
+    order = {c.name: i for i, c in enumerate(study.cells)}
+    kept.sort(key=lambda r: order[r["cell"]["name"]])
+    cells = []
+    for r in kept:
+        row = {"cell": r["cell"]["name"], "regime": r["cell"]["regime"], "arm": r["cell"]["arm"], "seed": r["cell"]["seed"]}
+        for split in SPLITS:
+            if split in r["figures"]:
+                f = r["figures"][split]
+                row[split] = {"success": f["success"], "low": f["low"], "high": f["high"], "episodes": f["episodes"]}
+        cells.append(row)
+    pooled, paired = [], []
+    for regime in study.spec.regimes:
+        for arm in study.spec.arms:
+            group = [r for r in kept if r["cell"]["regime"] == regime and r["cell"]["arm"] == arm]
+            if group:
+                entry = {"regime": regime, "arm": arm, "seeds": sorted(r["cell"]["seed"] for r in group)}
+                for split in SPLITS:
+                    rate = _pool(group, split)
+                    if rate.episodes:
+                        entry[split] = rate.as_dict()
+                pooled.append(entry)
+        if not study.compare:
+            continue
+        a_arm, b_arm = study.compare
+        a = [r for r in kept if r["cell"]["regime"] == regime and r["cell"]["arm"] == a_arm]
+        b = [r for r in kept if r["cell"]["regime"] == regime and r["cell"]["arm"] == b_arm]
+        if a and b:
+            seeds = sorted({r["cell"]["seed"] for r in a} & {r["cell"]["seed"] for r in b})
+            paired.append({
+                "regime": regime, "arms": [a_arm, b_arm], "seeds": seeds,
+                **{split: _paired(a, b, split) for split in SPLITS},
+                "per_seed": {str(s): _paired([r for r in a if r["cell"]["seed"] == s],
+                                             [r for r in b if r["cell"]["seed"] == s], "test") for s in seeds},
+            })
+    missing = [c.name for c in study.cells if c.name not in {r["cell"]["name"] for r in kept}]
+    return {"study": study.spec.study, "cells": cells, "pooled": pooled, "paired": paired,
+            "flagged": flagged, "missing": missing, "code": {"tree": reference[0]}}
+
+
+def _rate(d: dict | None) -> str:
+    if not d:
+        return "-"
+    return f"{100 * d['success'] if 'success' in d else 100 * d['rate']:.1f}% [{100 * d['low']:.1f}, {100 * d['high']:.1f}]"
+
+
+def report_markdown(report: dict) -> str:
+    """The report's tables: pooled per regime and arm, the paired tests, every cell, what was flagged."""
+    parts = []
+    rows = [{"regime": p["regime"], "arm": p["arm"], "training seeds": ",".join(map(str, p["seeds"])),
+             "validation [95% CI]": _rate(p.get("validation")), "test [95% CI]": _rate(p.get("test")),
+             "test episodes": p.get("test", {}).get("episodes", 0)} for p in report["pooled"]]
+    parts.append("Pooled over training seeds (Wilson 95% intervals):\n\n" + (markdown_table(rows) if rows else "(no cells yet)"))
+    if report["paired"]:
+        rows = []
+        for p in report["paired"]:
+            t = p["test"]
+            per_seed = "; ".join(f"s{s}: +{v['won']}/-{v['lost']}" for s, v in p["per_seed"].items())
+            rows.append({"regime": p["regime"], "arms": " vs ".join(p["arms"]), "pairs": t["pairs"],
+                         "won / lost": f"{t['won']} / {t['lost']}",
+                         "exact McNemar p": "-" if t["p"] is None else f"{t['p']:.3g}", "per training seed": per_seed})
+        parts.append("Paired on (training seed, test scene), first arm against the second:\n\n" + markdown_table(rows))
+    if report["cells"]:
+        rows = [{"cell": c["cell"], "validation": _rate(c.get("validation")), "test": _rate(c.get("test"))}
+                for c in report["cells"]]
+        parts.append("Every cell:\n\n" + markdown_table(rows))
+    if report["flagged"]:
+        parts.append("Flagged, left out of every figure above:\n\n" + "\n".join(
+            f"- {f['file']}: {f['why']}" for f in report["flagged"]))
+    if report["missing"]:
+        parts.append(f"Not run yet ({len(report['missing'])}): " + ", ".join(report["missing"]))
+    return "\n\n".join(parts) + "\n"
+
+
+def plot_report(study: Study, report: dict, path: Path) -> None:
+    """Test success (validation, for a pilot) against the regime, one line per arm, with pooled Wilson intervals."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    regimes = list(study.spec.regimes)
+    split = "test" if any("test" in p for p in report["pooled"]) else "validation"  # a pilot has no test split
+    fig, ax = plt.subplots(figsize=(1.6 + 1.3 * len(regimes), 3.2))
+    for i, arm in enumerate(study.spec.arms):
+        xs, ys, lo, hi = [], [], [], []
+        for p in report["pooled"]:
+            if p["arm"] == arm and split in p:
+                x = regimes.index(p["regime"]) + (i - (len(study.spec.arms) - 1) / 2) * 0.08
+                xs.append(x)
+                ys.append(100 * p[split]["rate"])
+                lo.append(100 * (p[split]["rate"] - p[split]["low"]))
+                hi.append(100 * (p[split]["high"] - p[split]["rate"]))
+        if xs:
+            ax.errorbar(xs, ys, yerr=[lo, hi], marker="o", capsize=3, label=arm)
+    ax.set_xticks(range(len(regimes)), regimes)
+    ax.set_ylim(0, 100)
+    ax.set_ylabel(f"{split} success (%)")
+    ax.set_title(study.spec.study)
+    ax.legend()
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def write_report(study: Study) -> dict:
+    """Build the report from the cell files and write ``report.json``, ``report.md``, ``success.png``.
+
+    The study's ``README.md``, when it has the table markers, gets the tables between them.
+    """
+    report = build_report(study)
+    study.results.mkdir(parents=True, exist_ok=True)
+    write_atomic(study.results / "report.json", json.dumps(report, indent=1))
+    table = report_markdown(report)
+    write_atomic(study.results / "report.md", table)
+    plot_report(study, report, study.results / "success.png")
+    readme = study.results / "README.md"
+    if readme.is_file():
+        text = readme.read_text()
+        if TABLE_START in text and TABLE_END in text:
+            head, rest = text.split(TABLE_START, 1)
+            _, tail = rest.split(TABLE_END, 1)
+            write_atomic(readme, f"{head}{TABLE_START}\n{table}{TABLE_END}{tail}")
+    return report
+
+
+def main(argv: list[str]) -> int:
+    """``worldagen study STUDY.yaml [--report] [--commit] [--jobs N] [--limit K] [--cells]``."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="worldagen study", description=__doc__.split("\n\n")[0])
+    parser.add_argument("study")
+    parser.add_argument("--report", action="store_true", help="rebuild the report from the cell files and exit")
+    parser.add_argument("--commit", action="store_true", help="git commit each cell file as it is written")
+    parser.add_argument("--jobs", type=int, default=1, help="runner processes sharing the study (one core each)")
+    parser.add_argument("--limit", type=int, default=None, help="stop after this many cells")
+    parser.add_argument("--cells", action="store_true", help="list the cells and whether each is finished, and exit")
+    args = parser.parse_args(argv)
+    if args.jobs < 1:
+        raise RecipeError(f"--jobs: expected a positive number, got {args.jobs}")
+    study = Study(args.study)
+    if args.cells:
+        for cell in study.cells:
+            print(f"{cell.name:30s} {'done' if study.finished(cell) else 'pending'}")
+        return 0
+    if args.report:
+        report = write_report(study)
+        print(report_markdown(report))
+        return 0
+    if args.jobs > 1:
+        rest = [*(["--commit"] if args.commit else []), *([f"--limit={args.limit}"] if args.limit else [])]
+        code = run_jobs(args.study, args.jobs, rest)
+        print(report_markdown(write_report(study)))
+        return code
+    report = run_study(study, commit=args.commit, limit=args.limit)
+    print(report_markdown(report))
+    return 0
+
+
+__all__ = ["Cell", "Study", "StudyConfig", "build_report", "code_version", "report_markdown", "run_cell",
+           "run_study", "write_report"]
