@@ -165,7 +165,8 @@ class Study:
         self.results = root / (s.results or f"docs/results/{s.study}")
         self.runs = root / (s.runs or f"runs/studies/{s.study}")
         self.base = (self.path.parent / s.recipe) if s.recipe else None
-        self.cells = [Cell(r, a, seed) for r in s.regimes for a in s.arms for seed in s.seeds]
+        # seed by seed: a study cut short has every regime and arm of its first seeds, paired
+        self.cells = [Cell(r, a, seed) for seed in s.seeds for r in s.regimes for a in s.arms]
         for cell in self.cells:  # every cell's recipe loads before any work
             self.recipe(cell)
 
