@@ -28,11 +28,10 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
-from worldagen_rl.recipe import RecipeError, load_recipe
+from worldagen_rl.errors import WorldAgenError
+from worldagen_rl.recipe import load_recipe
 
 RECIPE_VERBS = ("collect", "pretrain", "eval", "ttt", "ttt-ablations", "quickstart")
-#: errors whose message is complete in one line (the file, key or step it is about)
-_ONE_LINE_ERRORS = ("StoreError", "CheckpointError", "AdapterError", "DataFormatError", "NonFiniteLossError")
 
 
 def _split(args: Sequence[str]) -> tuple[str | None, list[str]]:
@@ -141,18 +140,13 @@ def main(argv: Sequence[str] | None = None) -> int:
 
             check_env(cfg, path or "<defaults>")
         return _run_recipe_verb(verb, cfg, path, overrides)
-    except RecipeError as err:
-        print(f"worldagen: {err}")
-        return 2
+    except WorldAgenError as err:
+        # our own errors already name the file, key or step: one line, no traceback
+        print(f"worldagen: {type(err).__name__ + ': ' if err.named else ''}{err}")
+        return err.exit_code
     except FileNotFoundError as err:
         print(f"worldagen: {err}")
         return 2
-    except Exception as err:
-        # our own errors already name the file, key or step: one line, no traceback
-        if type(err).__name__ in _ONE_LINE_ERRORS:
-            print(f"worldagen: {type(err).__name__}: {err}")
-            return 1
-        raise
 
 
 if __name__ == "__main__":  # pragma: no cover

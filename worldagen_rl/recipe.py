@@ -30,9 +30,7 @@ from typing import Any, Optional
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-
-class RecipeError(ValueError):
-    """A recipe that cannot be run; the message is one line."""
+from worldagen_rl.errors import RecipeError
 
 
 @dataclass

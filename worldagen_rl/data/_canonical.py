@@ -31,6 +31,7 @@ import torch
 from tensordict import NonTensorStack, TensorDict
 from torchrl.data.vla import RobotDatasetMetadata
 
+from worldagen_rl.errors import DataFormatError
 from worldagen_rl.keys import (
     ACTION_KEY,
     IMAGE_KEY,
@@ -42,20 +43,6 @@ from worldagen_rl.keys import (
 )
 
 __all__ = ["DataFormatError", "EpisodeReader", "check_array", "make_episode"]
-
-
-class DataFormatError(ValueError):
-    """A source file lacks a field, or holds it with the wrong shape or dtype.
-
-    The message names the file and the field, so a broken download or a file of
-    another layout is found at once.
-
-    Examples:
-        >>> raise DataFormatError("demo.hdf5: data/demo_0/actions has shape (3,), expected (T, 7)")
-        Traceback (most recent call last):
-        ...
-        worldagen_rl.data._canonical.DataFormatError: demo.hdf5: data/demo_0/actions has shape (3,), expected (T, 7)
-    """
 
 
 def check_array(
@@ -83,7 +70,7 @@ def check_array(
         >>> check_array(np.zeros((4, 6)), where="f.npz", field="actions", tail=(7,))
         Traceback (most recent call last):
         ...
-        worldagen_rl.data._canonical.DataFormatError: f.npz: field 'actions' has shape (4, 6), expected (T, 7)
+        worldagen_rl.errors.DataFormatError: f.npz: field 'actions' has shape (4, 6), expected (T, 7)
     """
     array = np.asarray(value)
     expected = "(" + ", ".join(["T", *("*" if d is None else str(d) for d in tail)]) + ")"

@@ -74,6 +74,7 @@ from torchrl.data.replay_buffers.storages import Storage
 from torchrl.data.replay_buffers.writers import ImmutableDatasetWriter
 from torchrl.data.vla import RobotDatasetMetadata
 
+from worldagen_rl.errors import StoreError
 from worldagen_rl.keys import (
     ACTION_KEY,
     CAMERA_KEYS,
@@ -109,22 +110,6 @@ _NOT_STORED = {"next", "index", "is_init", "collector", "_reset", EPISODE_KEY, "
 MAX_OPEN_EPISODES = 1024
 _META = "meta.json"
 _EPISODE_META = "episode.json"
-
-
-class StoreError(RuntimeError):
-    """A store on disk is missing, truncated, altered or of another kind.
-
-    The message is one line and names the file at fault.
-
-    Examples:
-        >>> import tempfile
-        >>> folder = tempfile.mkdtemp()
-        >>> try:
-        ...     TrajectoryStore.open(folder)
-        ... except StoreError as err:
-        ...     print(str(err).replace(folder, "FOLDER"))
-        FOLDER/meta.json: missing; FOLDER is not a trajectory store
-    """
 
 
 # --------------------------------------------------------------------------

@@ -43,9 +43,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-
-class CheckpointError(RuntimeError):
-    """A checkpoint that is missing, truncated or altered; the message names the file."""
+from worldagen_rl.errors import CheckpointError
 
 
 def _flatten(obj: Any, tensors: dict[str, torch.Tensor], prefix: str = "t") -> Any:

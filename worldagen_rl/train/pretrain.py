@@ -20,6 +20,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
+from worldagen_rl.errors import NonFiniteLossError
 from worldagen_rl.recipe import RecipeError, check_store, save_recipe
 from worldagen_rl.train import distributed
 from worldagen_rl.train.checkpoint import (
@@ -29,10 +30,6 @@ from worldagen_rl.train.checkpoint import (
     load_model_state,
     save_checkpoint,
 )
-
-
-class NonFiniteLossError(RuntimeError):
-    """Raised after ``train.max_bad_steps`` steps with a non-finite loss."""
 
 
 def cosine_with_warmup(warmup: int, total: int, min_ratio: float):

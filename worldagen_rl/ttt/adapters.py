@@ -55,6 +55,8 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 from torch import nn
 
+from worldagen_rl.errors import AdapterError
+
 __all__ = [
     "AdapterError",
     "AdapterManager",
@@ -70,10 +72,6 @@ QWEN3_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj",
 GPT2_TARGETS = ("c_attn", "c_proj", "c_fc")
 
 _FORMAT = "worldagen_rl.lora/1"
-
-
-class AdapterError(ValueError):
-    """A bad adapter name, file or state; the message is one line."""
 
 
 def find_backbone(model: nn.Module) -> nn.Module:

@@ -1,0 +1,100 @@
+"""The package's error types: one base class, one line of message each.
+
+Every error the package raises on purpose derives from :class:`WorldAgenError`;
+its message is complete in one line (it names the file, key or step at fault),
+so the ``worldagen`` command prints ``worldagen: ...`` and exits with the
+class's :attr:`~WorldAgenError.exit_code`: 2 for a recipe or an input the user
+can fix before running again, 1 for a fault met while running. Each type is
+also the built-in exception it refines (``ValueError`` for bad values,
+``RuntimeError`` for faults), so code that catches those still catches it.
+
+This module imports nothing of the package; each type is re-exported where it
+is raised (``worldagen_rl.recipe.RecipeError``, ``worldagen_rl.data.store.StoreError``, ...).
+
+Examples:
+    >>> try:
+    ...     raise RecipeError("lift.yaml: model.n: expected n <= m, got n=5, m=3")
+    ... except WorldAgenError as err:
+    ...     print(err.exit_code, err)
+    2 lift.yaml: model.n: expected n <= m, got n=5, m=3
+    >>> NonFiniteLossError.exit_code, isinstance(StoreError("x"), RuntimeError)
+    (1, True)
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "AdapterError",
+    "CheckpointError",
+    "DataFormatError",
+    "NonFiniteLossError",
+    "RecipeError",
+    "StoreError",
+    "WorldAgenError",
+]
+
+
+class WorldAgenError(Exception):
+    """The base of the package's errors; the message is one line.
+
+    Attributes:
+        exit_code: the ``worldagen`` command's exit status for this error:
+            2 for a recipe or input error, 1 for a fault met while running.
+        named: whether the command prints the class name before the message
+            (a recipe error's message starts with its file, which says enough).
+    """
+
+    exit_code: int = 1
+    named: bool = True
+
+
+class RecipeError(WorldAgenError, ValueError):
+    """A recipe that cannot be run; the message is one line naming the file and the key."""
+
+    exit_code = 2
+    named = False
+
+
+class DataFormatError(WorldAgenError, ValueError):
+    """A source file lacks a field, or holds it with the wrong shape or dtype.
+
+    The message names the file and the field, so a broken download or a file of
+    another layout is found at once.
+
+    Examples:
+        >>> raise DataFormatError("demo.hdf5: data/demo_0/actions has shape (3,), expected (T, 7)")
+        Traceback (most recent call last):
+        ...
+        worldagen_rl.errors.DataFormatError: demo.hdf5: data/demo_0/actions has shape (3,), expected (T, 7)
+    """
+
+    exit_code = 2
+
+
+class StoreError(WorldAgenError, RuntimeError):
+    """A store on disk is missing, truncated, altered or of another kind.
+
+    The message is one line and names the file at fault.
+
+    Examples:
+        >>> import tempfile
+        >>> from worldagen_rl.data.store import TrajectoryStore
+        >>> folder = tempfile.mkdtemp()
+        >>> try:
+        ...     TrajectoryStore.open(folder)
+        ... except StoreError as err:
+        ...     print(str(err).replace(folder, "FOLDER"))
+        FOLDER/meta.json: missing; FOLDER is not a trajectory store
+    """
+
+
+class CheckpointError(WorldAgenError, RuntimeError):
+    """A checkpoint that is missing, truncated or altered; the message names the file."""
+
+
+class AdapterError(WorldAgenError, ValueError):
+    """A bad adapter name, file or state; the message is one line."""
+
+
+class NonFiniteLossError(WorldAgenError, RuntimeError):
+    """Raised after ``train.max_bad_steps`` steps with a non-finite loss."""
