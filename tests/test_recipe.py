@@ -43,6 +43,45 @@ BAD = {
     "missed grasps past one": ("data:\n  missed_grasps: 1.5\n", "data.missed_grasps"),
     "missed grasps on a task without them": ("env:\n  name: robosuite/Door\ndata:\n  missed_grasps: 0.5\n",
                                              "data.missed_grasps"),
+    # NaN passes `< 0`; every float of the schema must be finite
+    "nan learning rate": ("optim:\n  lr: .nan\n", "optim.lr: expected a finite number, got nan"),
+    "infinite ttt learning rate": ("ttt:\n  lr: .inf\n", "ttt.lr: expected a finite number, got inf"),
+    "nan loss weight": ("loss:\n  obs_weight: .nan\n", "loss.obs_weight"),
+    "negative threads": ("train:\n  threads: -1\n", "train.threads: expected a non-negative integer, got -1"),
+    "negative stop after success": ("data:\n  stop_after_success: -3\n", "data.stop_after_success"),
+    "zero learning rate": ("optim:\n  lr: 0.0\n", "optim.lr: expected a positive number"),
+    "zero gradient clip": ("optim:\n  clip_grad: 0.0\n", "optim.clip_grad"),
+    "negative weight decay": ("optim:\n  weight_decay: -0.1\n", "optim.weight_decay"),
+    "negative warm-up": ("optim:\n  warmup_steps: -1\n", "optim.warmup_steps"),
+    "min lr ratio past one": ("optim:\n  min_lr_ratio: 2.0\n", "optim.min_lr_ratio"),
+    "negative loss weight": ("loss:\n  gripper_weight: -1.0\n", "loss.gripper_weight"),
+    "negative seed": ("data:\n  seed: -1\n", "data.seed"),
+    "zero horizon": ("env:\n  horizon: 0\n", "env.horizon"),
+    "zero model width": ("model:\n  width: 0\n", "model.width"),
+    "dropout of one": ("model:\n  dropout: 1.0\n", "model.dropout"),
+    "bad encoder kernel": ("model:\n  encoder_kernel: 5\n", "model.encoder_kernel"),
+    "negative history": ("eval:\n  history: -1\n", "eval.history"),
+    "negative videos": ("eval:\n  videos: -2\n", "eval.videos"),
+    "negative max bad steps": ("train:\n  max_bad_steps: -1\n", "train.max_bad_steps"),
+    "zero lora alpha": ("ttt:\n  alpha: 0\n", "ttt.alpha"),
+    "ttt dropout past one": ("ttt:\n  dropout: 1.5\n", "ttt.dropout"),
+    "negative explore noise": ("ttt:\n  explore_noise: -0.3\n", "ttt.explore_noise"),
+    "negative held-out episodes": ("ttt:\n  heldout_episodes: -1\n", "ttt.heldout_episodes"),
+    "no ttt seeds": ("ttt:\n  seeds: []\n", "ttt.seeds"),
+    "negative ttt seed": ("ttt:\n  seeds: [0, -1]\n", "ttt.seeds[1]"),
+    "unknown ablation": ("ttt:\n  ablations: [ranks]\n", "ttt.ablations[0]"),
+    "task given twice": ("env:\n  tasks: [robosuite/Lift, robosuite/Lift]\n", "env.tasks"),
+    "camera given twice": ("env:\n  cameras: [agentview, agentview]\n", "env.cameras"),
+    "empty store path": ("data:\n  store: ''\n", "data.store: expected a path"),
+    "empty out_dir": ("out_dir: ''\n", "out_dir: expected a path"),
+    # shifts are checked at recipe load, not after the model has loaded
+    "unknown shift": ("env:\n  shift: {gravity: 2}\n", "env.shift.gravity: unknown shift 'gravity'"),
+    "shift out of range": ("env:\n  shift: {light: 20}\n", "env.shift.light"),
+    "shift not a number": ("env:\n  shift: {mass: heavy}\n", "env.shift.mass"),
+    "shift range upside down": ("env:\n  shift: {mass: [2.0, 1.0]}\n", "env.shift.mass"),
+    "bad scene mass": ("ttt:\n  scenes: [{mass: 2.0}, {mass: -3}]\n", "ttt.scenes[1].mass"),
+    "unknown scene shift": ("ttt:\n  scenes: [{gravity: 2}]\n", "ttt.scenes[0].gravity"),
+    "unparsable device": ("train:\n  device: gpu\n", "train.device: 'gpu' is not a device torch knows"),
 }
 
 
@@ -103,3 +142,80 @@ def test_every_shipped_recipe_validates(path):
     cfg = load_recipe(path)
     if not cfg.env.name.startswith("calvin/"):  # CALVIN's simulator is not wrapped: its recipes only pretrain
         check_env(cfg, str(path))
+
+
+def test_every_numeric_key_of_the_schema_has_a_range():
+    # "check every value before any work": a new numeric field must be given its range
+    import dataclasses
+    import typing
+
+    from worldagen_rl import recipe
+
+    def numeric(schema, prefix=""):
+        for name, hint in typing.get_type_hints(schema).items():
+            if dataclasses.is_dataclass(hint):
+                yield from numeric(hint, f"{prefix}{name}.")
+            elif hint is not bool and bool({int, float, list[int]} & {hint, *typing.get_args(hint)}):
+                yield prefix + name
+
+    ranged = set(recipe._POSITIVE + recipe._POSITIVE_NUMBERS + recipe._NON_NEGATIVE + recipe._SHARES
+                 + recipe._DROPOUTS + recipe._OTHER_NUMBERS)
+    assert sorted(set(numeric(recipe.Recipe)) - ranged) == []
+    assert sorted(ranged - set(numeric(recipe.Recipe))) == []
+
+
+@pytest.mark.parametrize("device, needle", [
+    ("cuda", "this machine has no cuda device; expected cpu, got 'cuda'"),
+    ("cuda:0", "this machine has no cuda device"),
+    ("mps", "this machine has no mps device"),
+])
+def test_a_device_this_machine_lacks_is_refused_at_load(monkeypatch, capsys, device, needle):
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    monkeypatch.setattr(torch.backends.mps, "is_available", lambda: False)
+    monkeypatch.setattr(torch.mps, "is_available", lambda: False, raising=False)
+    assert main(["pretrain", f"train.device={device}"]) == 2
+    line = capsys.readouterr().out.strip()
+    assert "\n" not in line and "train.device" in line and needle in line
+
+
+def test_a_gpu_index_past_the_count_is_refused(monkeypatch):
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    from worldagen_rl.recipe import check_device
+
+    with pytest.raises(RecipeError, match=r"train.device: this machine has 1 cuda device\(s\) \(0..0\), got 'cuda:3'"):
+        check_device(load_recipe(None, ["train.device=cuda:3"]), "x")
+    check_device(load_recipe(None, ["train.device=cuda:0"]), "x")
+
+
+def test_pretrain_itself_checks_the_device(monkeypatch, tmp_path):
+    import torch
+
+    from worldagen_rl.train.pretrain import pretrain
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    (tmp_path / "meta.json").write_text("{}")  # past the store check; the device is refused before the store opens
+    with pytest.raises(RecipeError, match="train.device: this machine has no cuda device"):
+        pretrain(load_recipe(None, [f"data.store={tmp_path}", "train.device=cuda", f"out_dir={tmp_path}/run"]))
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_gpu_recipe_loads_and_reads_back_on_a_cpu_machine(tmp_path, monkeypatch):
+    # only the verbs that train need the device: eval of a GPU run's recipe works here
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    cfg = load_recipe(None, ["train.device=cuda"])
+    save_recipe(cfg, tmp_path / "recipe.json")
+    assert recipe_from_json(tmp_path / "recipe.json").train.device == "cuda"
+
+
+@pytest.mark.parametrize("verb", ["ttt", "ttt-ablations"])
+def test_ttt_without_scenes_is_refused_before_the_model_loads(tmp_path, capsys, verb):
+    assert main([verb, f"out_dir={tmp_path}/nothing", "logger.backend="]) == 2
+    line = capsys.readouterr().out.strip()
+    assert line == "worldagen: <defaults>: ttt.scenes: expected at least one shift (e.g. [{mass: 2.0}]), got none"

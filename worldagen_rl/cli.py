@@ -28,7 +28,7 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
-from worldagen_rl.errors import WorldAgenError
+from worldagen_rl.errors import RecipeError, WorldAgenError
 from worldagen_rl.recipe import load_recipe
 
 RECIPE_VERBS = ("collect", "pretrain", "eval", "ttt", "ttt-ablations", "quickstart")
@@ -139,6 +139,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             from worldagen_rl.recipe import check_env
 
             check_env(cfg, path or "<defaults>")
+        if verb in ("pretrain", "quickstart"):  # the verbs that train on train.device
+            from worldagen_rl.recipe import check_device
+
+            check_device(cfg, path or "<defaults>")
+        if verb in ("ttt", "ttt-ablations") and not cfg.ttt.scenes:  # before the model loads
+            raise RecipeError(f"{path or '<defaults>'}: ttt.scenes: expected at least one shift (e.g. [{{mass: 2.0}}]), got none")
         return _run_recipe_verb(verb, cfg, path, overrides)
     except WorldAgenError as err:
         # our own errors already name the file, key or step: one line, no traceback

@@ -23,6 +23,7 @@ Examples:
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
@@ -191,6 +192,7 @@ _CHOICES = {
     "model.backbone": ("qwen3", "gpt2", None),
     "model.text_encoder": ("learned", "minilm", "clip"),
     "model.image_encoder": ("conv", "vit", None),
+    "model.encoder_kernel": (2, 3, 4, None),
     "model.mask": ("strict", "reference"),
     "model.attn_implementation": ("sdpa", "eager", "flex_attention", None),
     "loss.obs_norm": ("raw", "patch"),
@@ -200,45 +202,163 @@ _CHOICES = {
     "ttt.mode": ("lora", "full"),
     "logger.backend": ("csv", "tensorboard", "wandb", "", None),
 }
+#: integers >= 1 (None passes where the schema allows it: the preset's or the task's value)
 _POSITIVE = (
-    "env.size", "data.episodes", "data.workers", "data.batch_size", "model.n", "model.m",
-    "model.units", "train.steps", "train.checkpoint_every", "train.log_every", "eval.episodes",
-    "eval.workers", "ttt.frames", "ttt.windows", "ttt.explorations", "ttt.rank", "ttt.steps",
+    "env.size", "env.horizon", "data.episodes", "data.workers", "data.batch_size", "model.n", "model.m",
+    "model.units", "model.depth", "model.width", "model.heads", "model.kv_heads", "model.head_dim",
+    "model.mlp_width", "model.encoder_width", "model.resampler_tokens", "model.decoder_width",
+    "train.steps", "train.checkpoint_every", "train.log_every", "eval.episodes", "eval.workers",
+    "ttt.frames", "ttt.windows", "ttt.explorations", "ttt.rank", "ttt.steps",
 )
+#: numbers > 0 (a zero learning rate or clip leaves the weights unchanged)
+_POSITIVE_NUMBERS = ("optim.lr", "optim.clip_grad", "ttt.lr", "ttt.clip_grad", "ttt.alpha")
+#: integers or numbers >= 0
+_NON_NEGATIVE = (
+    "data.seed", "data.action_noise", "data.stop_after_success", "loss.arm_weight", "loss.gripper_weight",
+    "loss.obs_weight", "optim.weight_decay", "optim.warmup_steps", "train.seed", "train.threads",
+    "train.max_bad_steps", "eval.seed", "eval.temporal_ensemble", "eval.history", "eval.videos",
+    "ttt.explore_noise", "ttt.weight_decay", "ttt.heldout_episodes", "ttt.grid_frames",
+)
+#: shares in [0, 1]
+_SHARES = ("data.missed_grasps", "optim.min_lr_ratio")
+#: dropout probabilities in [0, 1)
+_DROPOUTS = ("model.dropout", "ttt.dropout")
+#: numeric keys checked elsewhere in :func:`_check_values` (``model.encoder_kernel`` is a choice)
+_OTHER_NUMBERS = ("model.encoder_kernel", "eval.replan_interval", "ttt.seeds")
 
 
 def _select(cfg: DictConfig, key: str):
     return OmegaConf.select(cfg, key)
 
 
+def _float_keys(schema=Recipe, prefix: str = "") -> list[str]:
+    """Every key of the schema typed ``float`` (or ``Optional[float]``)."""
+    import dataclasses
+    import typing
+
+    keys = []
+    for name, hint in typing.get_type_hints(schema).items():
+        if dataclasses.is_dataclass(hint):
+            keys += _float_keys(hint, f"{prefix}{name}.")
+        elif hint is float or float in typing.get_args(hint):
+            keys.append(prefix + name)
+    return keys
+
+
+def check_shift(spec, key: str, where: str) -> None:
+    """Check one shift mapping (``env.shift``, ``ttt.scenes[i]``) against the shift registry, name by name.
+
+    Examples:
+        >>> check_shift({"mass": 2.0, "light": [0.2, 0.5]}, "env.shift", "lift.yaml")
+        >>> try:
+        ...     check_shift({"mass": -3}, "ttt.scenes[0]", "lift.yaml")
+        ... except RecipeError as err:
+        ...     print(err)
+        lift.yaml: ttt.scenes[0].mass: shift 'mass': value -3.0 is outside (0.0, 100.0]
+    """
+    if not spec:
+        return
+    from worldagen_rl.envs.shifts import make_shift  # imports mujoco: only for a recipe that shifts
+
+    for name, value in spec.items():
+        try:
+            make_shift({name: value}, seed=0)
+        except (ValueError, TypeError) as err:
+            raise RecipeError(f"{where}: {key}.{name}: {err}") from None
+
+
 def _check_values(cfg: DictConfig, where: str) -> None:
     def fail(key: str, msg: str):
         raise RecipeError(f"{where}: {key}: {msg}")
 
+    for key in _float_keys():  # NaN passes every comparison below: refuse it (and infinities) first
+        value = _select(cfg, key)
+        if value is not None and not math.isfinite(value):
+            fail(key, f"expected a finite number, got {value}")
     for key, choices in _CHOICES.items():
         value = _select(cfg, key)
         if value not in choices:
             fail(key, f"expected one of {[c for c in choices if c is not None]}, got {value!r}")
-    for key in _POSITIVE:
-        value = _select(cfg, key)
-        if value < 1:
-            fail(key, f"expected a positive integer, got {value}")
+    for keys, ok, expected in (
+        (_POSITIVE, lambda v: v >= 1, "a positive integer"),
+        (_POSITIVE_NUMBERS, lambda v: v > 0, "a positive number"),
+        (_NON_NEGATIVE, lambda v: v >= 0, "a non-negative number"),
+        (_SHARES, lambda v: 0 <= v <= 1, "a share in [0, 1]"),
+        (_DROPOUTS, lambda v: 0 <= v < 1, "a probability in [0, 1)"),
+    ):
+        for key in keys:
+            value = _select(cfg, key)
+            if value is not None and not ok(value):
+                kind = expected.replace("number", "integer") if isinstance(value, int) else expected
+                fail(key, f"expected {kind}, got {value}")
     n, m = cfg.model.n, cfg.model.m
     if n > m:
         fail("model.n", f"expected n <= m (observation chunk no longer than the action chunk), got n={n}, m={m}")
-    for key in ("data.action_noise", "optim.lr", "ttt.lr", "optim.clip_grad", "ttt.clip_grad"):
-        if _select(cfg, key) < 0:
-            fail(key, f"expected a non-negative number, got {_select(cfg, key)}")
-    if not 0.0 <= cfg.data.missed_grasps <= 1.0:
-        fail("data.missed_grasps", f"expected a share in [0, 1], got {cfg.data.missed_grasps}")
     interval = cfg.eval.replan_interval
     if interval is not None and not 1 <= interval <= m:
         fail("eval.replan_interval", f"expected null or an integer in [1, m={m}], got {interval}")
-    if cfg.eval.temporal_ensemble is not None:
-        if cfg.eval.temporal_ensemble < 0:
-            fail("eval.temporal_ensemble", f"expected null or a number >= 0, got {cfg.eval.temporal_ensemble}")
-        if interval not in (None, 1):
-            fail("eval.temporal_ensemble", f"re-plans every step: eval.replan_interval must be null or 1, got {interval}")
+    if cfg.eval.temporal_ensemble is not None and interval not in (None, 1):
+        fail("eval.temporal_ensemble", f"re-plans every step: eval.replan_interval must be null or 1, got {interval}")
+    for key in ("out_dir", "data.store"):
+        if not str(_select(cfg, key)).strip():
+            fail(key, "expected a path, got an empty string")
+    for key in ("env.tasks", "env.cameras"):
+        values = list(_select(cfg, key))
+        repeated = sorted({v for v in values if values.count(v) > 1})
+        if repeated:
+            fail(key, f"{repeated[0]!r} is given more than once")
+    if not cfg.ttt.seeds:
+        fail("ttt.seeds", "expected at least one seed, got []")
+    for i, seed in enumerate(cfg.ttt.seeds):
+        if seed < 0:
+            fail(f"ttt.seeds[{i}]", f"expected a non-negative integer, got {seed}")
+    if cfg.ttt.ablations:
+        from worldagen_rl.ttt.ablations import ABLATIONS
+
+        for i, group in enumerate(cfg.ttt.ablations):
+            if group not in ABLATIONS:
+                fail(f"ttt.ablations[{i}]", f"expected one of {list(ABLATIONS)}, got {group!r}")
+    if _parse_device(cfg.train.device) is None:
+        fail("train.device", f"{cfg.train.device!r} is not a device torch knows (e.g. cpu, cuda, cuda:1, mps)")
+    check_shift(cfg.env.shift, "env.shift", where)
+    for i, scene in enumerate(cfg.ttt.scenes):
+        check_shift(scene, f"ttt.scenes[{i}]", where)
+
+
+def _parse_device(text: str):
+    import torch
+
+    try:
+        return torch.device(text)
+    except (RuntimeError, ValueError):
+        return None
+
+
+def check_device(cfg: DictConfig, where: str) -> None:
+    """Check that this machine has ``train.device`` (before training; a recipe read back elsewhere is not).
+
+    Examples:
+        >>> check_device(load_recipe(None), "<defaults>")  # cpu
+        >>> try:
+        ...     check_device(load_recipe(None, ["train.device=cuda:9"]), "<overrides>")
+        ... except RecipeError as err:
+        ...     print(err)  # doctest: +ELLIPSIS
+        <overrides>: train.device: this machine has ...
+    """
+    import torch
+
+    text = cfg.train.device
+    device = _parse_device(text)
+    if device is None or device.type == "cpu":
+        return  # an unreadable name is refused with the recipe's values
+    backend = getattr(torch, device.type, None)
+    if backend is None or not hasattr(backend, "is_available") or not backend.is_available():
+        raise RecipeError(f"{where}: train.device: this machine has no {device.type} device; expected cpu, got {text!r}")
+    count = backend.device_count() if hasattr(backend, "device_count") else 1
+    if device.index is not None and device.index >= count:
+        raise RecipeError(
+            f"{where}: train.device: this machine has {count} {device.type} device(s) (0..{count - 1}), got {text!r}"
+        )
 
 
 def check_env(cfg: DictConfig, where: str) -> None:

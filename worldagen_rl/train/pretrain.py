@@ -21,7 +21,7 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
 from worldagen_rl.errors import NonFiniteLossError
-from worldagen_rl.recipe import RecipeError, check_store, save_recipe
+from worldagen_rl.recipe import RecipeError, check_device, check_store, save_recipe
 from worldagen_rl.train import distributed
 from worldagen_rl.train.checkpoint import (
     CheckpointError,
@@ -120,6 +120,7 @@ def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool =
     from worldagen_rl.train.factory import WORLDAGEN_JSON, acting_state, build_training
 
     check_store(cfg, "recipe")
+    check_device(cfg, "recipe")
     rank, world = distributed.init_distributed()
     out = Path(cfg.out_dir)
     if rank == 0:
