@@ -45,3 +45,15 @@ def test_corrupt_checkpoint_is_one_line(tmp_path, capsys):
     code = main(["eval", f"out_dir={tmp_path}/run", "eval.episodes=1"])
     out = capsys.readouterr().out.strip()
     assert code == 1 and len(out.splitlines()) == 1 and "worldagen.json" in out
+
+
+def test_a_file_system_fault_during_a_run_is_one_line(monkeypatch, capsys):
+    # past the checks before the run (a folder made read-only meanwhile): the OS error, no traceback
+    import worldagen_rl.cli as cli
+
+    def fail(*args, **kwargs):
+        raise PermissionError(13, "Permission denied", "/runs/lift/eval")
+
+    monkeypatch.setattr(cli, "_run_recipe_verb", fail)
+    assert main(["pretrain", "logger.backend="]) == 2
+    assert capsys.readouterr().out.strip() == "worldagen: [Errno 13] Permission denied: '/runs/lift/eval'"

@@ -1,5 +1,6 @@
 """Recipes: the schema, overrides, and the battery of bad recipes (one line, exit code 2)."""
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -218,4 +219,43 @@ def test_a_gpu_recipe_loads_and_reads_back_on_a_cpu_machine(tmp_path, monkeypatc
 def test_ttt_without_scenes_is_refused_before_the_model_loads(tmp_path, capsys, verb):
     assert main([verb, f"out_dir={tmp_path}/nothing", "logger.backend="]) == 2
     line = capsys.readouterr().out.strip()
-    assert line == "worldagen: <defaults>: ttt.scenes: expected at least one shift (e.g. [{mass: 2.0}]), got none"
+    assert line == "worldagen: <overrides>: ttt.scenes: expected at least one shift (e.g. [{mass: 2.0}]), got none"
+
+
+@pytest.mark.parametrize("verb, key", [("pretrain", "out_dir"), ("eval", "out_dir"), ("collect", "data.store"),
+                                       ("quickstart", "data.store")])
+def test_a_path_under_a_file_is_refused_before_any_work(tmp_path, capsys, verb, key):
+    taken = tmp_path / "taken"
+    taken.write_text("")
+    for target in (taken, taken / "run"):  # the file itself, or a folder to be made under it
+        assert main([verb, f"{key}={target}", "logger.backend="]) == 2
+        line = capsys.readouterr().out.strip()
+        assert line == f"worldagen: <overrides>: {key}: {target}: {taken} is a file, expected a folder"
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes through chmod")
+def test_a_read_only_folder_is_refused(tmp_path, capsys):
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o500)
+    try:
+        assert main(["collect", f"data.store={locked}/demos"]) == 2
+        assert f"data.store: {locked}/demos: cannot write in {locked} (permission denied)" in capsys.readouterr().out
+    finally:
+        locked.chmod(0o700)
+
+
+def test_a_read_only_parent_is_refused(tmp_path, capsys, monkeypatch):
+    # as root chmod does not bite: the check asks os.access, so ask it to say no for the folder
+    from worldagen_rl.recipe import check_writable
+
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    real = os.access
+    monkeypatch.setattr(os, "access", lambda p, mode, **kw: False if Path(p) == locked else real(p, mode, **kw))
+    with pytest.raises(RecipeError, match=rf"x.yaml: out_dir: {locked}/a/b: cannot write in {locked} \(permission denied\)"):
+        check_writable(load_recipe(None, [f"out_dir={locked}/a/b"]), ["out_dir"], "x.yaml")
+    check_writable(load_recipe(None, [f"out_dir={tmp_path}/a/b"]), ["out_dir"], "x.yaml")  # a writable parent
+    assert main(["pretrain", f"out_dir={locked}/run", "logger.backend="]) == 2
+    assert capsys.readouterr().out.strip() == (f"worldagen: <overrides>: out_dir: {locked}/run: "
+                                               f"cannot write in {locked} (permission denied)")

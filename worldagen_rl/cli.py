@@ -32,6 +32,15 @@ from worldagen_rl.errors import RecipeError, WorldAgenError
 from worldagen_rl.recipe import load_recipe
 
 RECIPE_VERBS = ("collect", "pretrain", "eval", "ttt", "ttt-ablations", "quickstart")
+#: the recipe's path keys each verb writes under (checked writable before any work)
+_WRITES = {
+    "collect": ("data.store",),
+    "pretrain": ("out_dir",),
+    "eval": ("out_dir",),
+    "ttt": ("out_dir", "ttt.heldout_dir"),
+    "ttt-ablations": ("out_dir",),
+    "quickstart": ("out_dir", "data.store"),
+}
 
 
 def _split(args: Sequence[str]) -> tuple[str | None, list[str]]:
@@ -135,22 +144,27 @@ def main(argv: Sequence[str] | None = None) -> int:
 
             overrides = [*QUICKSTART_OVERRIDES, *overrides]
         cfg = load_recipe(path, overrides)
+        where = path or ("<overrides>" if overrides else "<defaults>")  # as load_recipe names it
         if verb != "pretrain":  # pretraining reads the store, not the env
             from worldagen_rl.recipe import check_env
 
-            check_env(cfg, path or "<defaults>")
+            check_env(cfg, where)
+        from worldagen_rl.recipe import check_writable
+
+        check_writable(cfg, _WRITES[verb], where)
         if verb in ("pretrain", "quickstart"):  # the verbs that train on train.device
             from worldagen_rl.recipe import check_device
 
-            check_device(cfg, path or "<defaults>")
+            check_device(cfg, where)
         if verb in ("ttt", "ttt-ablations") and not cfg.ttt.scenes:  # before the model loads
-            raise RecipeError(f"{path or '<defaults>'}: ttt.scenes: expected at least one shift (e.g. [{{mass: 2.0}}]), got none")
+            raise RecipeError(f"{where}: ttt.scenes: expected at least one shift (e.g. [{{mass: 2.0}}]), got none")
         return _run_recipe_verb(verb, cfg, path, overrides)
     except WorldAgenError as err:
         # our own errors already name the file, key or step: one line, no traceback
         print(f"worldagen: {type(err).__name__ + ': ' if err.named else ''}{err}")
         return err.exit_code
-    except FileNotFoundError as err:
+    except (FileNotFoundError, FileExistsError, NotADirectoryError, IsADirectoryError, PermissionError) as err:
+        # a path the checks before the run could not foresee: the OS names it in one line
         print(f"worldagen: {err}")
         return 2
 

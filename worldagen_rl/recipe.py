@@ -361,6 +361,37 @@ def check_device(cfg: DictConfig, where: str) -> None:
         )
 
 
+def check_writable(cfg: DictConfig, keys, where: str) -> None:
+    """Check that each path key (``out_dir``, ``data.store``...) is, or can be made, a folder this process writes in.
+
+    The path itself, or else its nearest existing parent, must be a writable
+    folder; an empty value is skipped (its default applies).
+
+    Examples:
+        >>> import tempfile, pathlib
+        >>> file = pathlib.Path(tempfile.mkdtemp()) / "taken"
+        >>> _ = file.write_text("")
+        >>> try:
+        ...     check_writable(load_recipe(None, [f"out_dir={file}/run"]), ["out_dir"], "lift.yaml")
+        ... except RecipeError as err:
+        ...     print(str(err).replace(str(file), "FILE"))
+        lift.yaml: out_dir: FILE/run: FILE is a file, expected a folder
+    """
+    import os
+
+    for key in keys:
+        text = _select(cfg, key)
+        if not text:
+            continue
+        path = Path(text).absolute()
+        nearest = next(p for p in (path, *path.parents) if p.exists() or p == p.parent)
+        if not nearest.is_dir():
+            what = "is a file" if nearest.is_file() else "is not a folder"
+            raise RecipeError(f"{where}: {key}: {text}: {nearest} {what}, expected a folder")
+        if not os.access(nearest, os.W_OK | os.X_OK):
+            raise RecipeError(f"{where}: {key}: {text}: cannot write in {nearest} (permission denied)")
+
+
 def check_env(cfg: DictConfig, where: str) -> None:
     """Check the env names and cameras against the registry (imports the env modules)."""
     from worldagen_rl.envs.experts import takes_missed_grasps
