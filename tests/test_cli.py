@@ -57,3 +57,74 @@ def test_a_file_system_fault_during_a_run_is_one_line(monkeypatch, capsys):
     monkeypatch.setattr(cli, "_run_recipe_verb", fail)
     assert main(["pretrain", "logger.backend="]) == 2
     assert capsys.readouterr().out.strip() == "worldagen: [Errno 13] Permission denied: '/runs/lift/eval'"
+
+
+def _fake_run(run, *, action_dim=4, state_dim=4, size=32, drop=None, width=32):
+    """A run folder holding one checkpoint of a tiny model and its worldagen.json (as pretraining writes them)."""
+    import json
+
+    import torch
+
+    from worldagen_rl.models import WorldAgen, tiny
+    from worldagen_rl.train.checkpoint import save_checkpoint
+
+    config = tiny(depth=1, width=width, heads=2, kv_heads=2, head_dim=16, mlp_width=64, image_size=size,
+                  cameras=("image",), action_dim=action_dim, state_dim=state_dim, instruction_dim=8)
+    ckpt = save_checkpoint(run, step=1, model=WorldAgen(config))
+    stats = {k: {s: [0.0] * d for s in ("min", "max", "mean", "std")}
+             for k, d in (("observation/state", state_dim), ("action", action_dim))}
+    meta = {"model": config.to_dict(), "vocabulary": ["reach"], "cameras": ["image"], "stats": stats}
+    if drop:
+        meta.pop(drop)
+    (ckpt / "worldagen.json").write_text(json.dumps(meta))
+    return ckpt
+
+
+def test_a_checkpoint_of_another_action_size_is_refused_before_rolling_out(tmp_path, capsys):
+    ckpt = _fake_run(tmp_path / "run")  # FetchReach's sizes: 4-d actions and states
+    code = main(["eval", f"out_dir={tmp_path}/run", "env.name=robosuite/Lift", "env.size=32", "eval.episodes=1"])
+    line = capsys.readouterr().out.strip()
+    assert code == 2 and "\n" not in line
+    assert line == (f"worldagen: {ckpt}: trained with 4-d actions and 4-d states; "
+                    "env.name robosuite/Lift has 7-d actions and 7-d states")
+
+
+def test_a_checkpoint_of_another_image_size_is_refused(tmp_path, capsys):
+    ckpt = _fake_run(tmp_path / "run", action_dim=7, state_dim=7, size=32)
+    assert main(["eval", f"out_dir={tmp_path}/run", "env.size=64", "eval.episodes=1"]) == 2
+    assert capsys.readouterr().out.strip() == f"worldagen: {ckpt}: trained on 32 px images; env.size is 64"
+
+
+def test_a_worldagen_json_without_a_key_names_the_file_and_the_key(tmp_path, capsys):
+    ckpt = _fake_run(tmp_path / "run", action_dim=7, state_dim=7, drop="stats")
+    assert main(["eval", f"out_dir={tmp_path}/run", "env.size=32", "eval.episodes=1"]) == 1
+    line = capsys.readouterr().out.strip()
+    assert line.startswith(f"worldagen: CheckpointError: {ckpt / 'worldagen.json'}: no 'stats' key")
+
+
+def test_a_truncated_checkpoint_says_so_not_that_it_does_not_match(tmp_path, capsys):
+    ckpt = _fake_run(tmp_path / "run", action_dim=7, state_dim=7)
+    weights = ckpt / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[:500])
+    assert main(["eval", f"out_dir={tmp_path}/run", "env.size=32", "eval.episodes=1"]) == 1
+    line = capsys.readouterr().out.strip()
+    assert line.startswith(f"worldagen: CheckpointError: {weights}: unreadable safetensors file")
+    assert "does not match" not in line and "\n" not in line
+
+
+def test_weights_of_another_model_name_the_tensors(tmp_path, capsys):
+    import json
+
+    ckpt = _fake_run(tmp_path / "run", action_dim=7, state_dim=7, width=64)
+    meta = json.loads((ckpt / "worldagen.json").read_text())
+    meta["model"]["width"] = 32  # the config no longer matches the weights
+    (ckpt / "worldagen.json").write_text(json.dumps(meta))
+    assert main(["eval", f"out_dir={tmp_path}/run", "env.size=32", "eval.episodes=1"]) == 1
+    line = capsys.readouterr().out.strip()
+    assert f"{ckpt / 'model.safetensors'}: does not match the model: " in line
+    assert " of another shape, file vs model (type_embedding [6, 64] vs [6, 32], " in line and "\n" not in line
+
+
+def test_model_info_of_an_unknown_preset_lists_the_presets(capsys):
+    assert main(["model-info", "huge"]) == 2
+    assert capsys.readouterr().out.strip() == "worldagen: model-info: unknown preset 'huge'; expected one of paper, tiny"

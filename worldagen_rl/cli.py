@@ -115,11 +115,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         if verb == "envs":
             return _envs()
         if verb == "model-info":
+            from worldagen_rl.models.config import PRESETS
             from worldagen_rl.models.info import print_model_info
 
             parser = argparse.ArgumentParser(prog="worldagen model-info")
             parser.add_argument("preset", nargs="?", default="tiny")
-            print_model_info(parser.parse_args(rest).preset)
+            preset = parser.parse_args(rest).preset
+            if preset not in PRESETS:
+                raise RecipeError(f"model-info: unknown preset {preset!r}; expected one of {', '.join(sorted(PRESETS))}")
+            print_model_info(preset)
             return 0
         if verb == "convert":
             from worldagen_rl.data.convert import convert

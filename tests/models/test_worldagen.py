@@ -94,6 +94,42 @@ def test_too_many_units(model):
         model2(model.dummy_input(batch=1, units=3))
 
 
+def test_a_plain_dict_says_a_tensordict_was_expected(model):
+    with pytest.raises(TypeError, match="WorldAgen: expected a TensorDict of 'unit' inputs, got a dict"):
+        model(model.dummy_input(batch=1).to_dict())
+
+
+@pytest.mark.parametrize("batch, units", [(0, 3), (2, 0)])
+def test_an_empty_batch_is_a_clear_error(model, batch, units):
+    td = model.dummy_input(batch=batch, units=units)
+    with pytest.raises(ValueError, match=r"WorldAgen: an empty batch \(leading shape \[.*\]\)"):
+        model(td.clone())
+    with pytest.raises(ValueError, match="WorldAgen: an empty batch"):
+        WorldAgenLoss(model)(td.clone())
+
+
+@pytest.mark.parametrize("damage", ["truncated", "missing", "other model"])
+def test_load_of_a_damaged_folder_names_the_file(tmp_path, model, damage):
+    from worldagen_rl.errors import CheckpointError
+
+    model.save(tmp_path / "ckpt")
+    file = tmp_path / "ckpt" / "model.safetensors"
+    if damage == "truncated":
+        file.write_bytes(file.read_bytes()[:1000])
+        match = "model.safetensors: unreadable safetensors file, truncated or corrupt"
+    elif damage == "missing":
+        file.unlink()
+        match = "model.safetensors: no such checkpoint file"
+    else:  # weights of a wider model under this config
+        WorldAgen(small_config(width=64, mlp_width=128)).save(tmp_path / "wide")
+        (tmp_path / "wide" / "config.json").write_text((tmp_path / "ckpt" / "config.json").read_text())
+        file = tmp_path / "wide" / "model.safetensors"
+        match = r"model.safetensors: does not match the model: \d+ of another shape, file vs model \(.* vs .*more\)"
+    with pytest.raises(CheckpointError, match=match) as err:
+        WorldAgen.load(file.parent)
+    assert str(file) in str(err.value) and "\n" not in str(err.value)
+
+
 @pytest.mark.parametrize("backbone", ["qwen3", "gpt2"])
 def test_save_load_identical(tmp_path, backbone):
     torch.manual_seed(1)

@@ -36,7 +36,8 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-from worldagen_rl.keys import unit_key
+from worldagen_rl.errors import CheckpointError
+from worldagen_rl.keys import UNIT, unit_key
 from worldagen_rl.models.backbone import Backbone, KVRecorder
 from worldagen_rl.models.config import WorldAgenConfig
 from worldagen_rl.models.encoders import ArmGripperEncoder, ImageEncoder
@@ -193,6 +194,8 @@ class WorldAgen(TensorDictModuleBase):
             ValueError: a wrong shape or dtype (the key, expected and actual
                 shape and dtype are named).
         """
+        if not isinstance(tensordict, TensorDictBase):
+            raise TypeError(f"WorldAgen: expected a TensorDict of {UNIT!r} inputs, got a {type(tensordict).__name__}")
         spec = self._expected()
         features = bool(self.config.cameras) and self.uses_features(tensordict)
         lead = None
@@ -229,6 +232,8 @@ class WorldAgen(TensorDictModuleBase):
             lead = this_lead if lead is None else lead
             values[key] = value
         *batch, units = lead
+        if 0 in lead:
+            raise ValueError(f"WorldAgen: an empty batch (leading shape {list(lead)}): expected at least one window of one unit")
         if units > self.config.units:
             raise ValueError(
                 f"WorldAgen: {units} units in the input, the config allows at most units={self.config.units}"
@@ -447,10 +452,32 @@ class WorldAgen(TensorDictModuleBase):
 
     @classmethod
     def load(cls, folder: str | Path, map_location: str = "cpu") -> "WorldAgen":
-        """Rebuild a model written by :meth:`save` (weights loaded strictly)."""
+        """Rebuild a model written by :meth:`save` (weights loaded strictly).
+
+        Raises:
+            CheckpointError: a missing, truncated or unreadable file, or weights
+                that do not match the config (the file and the tensors are named).
+        """
+        from safetensors import SafetensorError
         from safetensors.torch import load_model
 
+        from worldagen_rl.train.checkpoint import describe_mismatch, load_model_state
+
         folder = Path(folder)
-        model = cls(WorldAgenConfig.load(folder / "config.json"))
-        load_model(model, str(folder / "model.safetensors"), strict=True, device=map_location)
+        config_file, file = folder / "config.json", folder / "model.safetensors"
+        try:
+            config = WorldAgenConfig.load(config_file)
+        except (OSError, ValueError, TypeError) as err:  # JSONDecodeError is a ValueError
+            raise CheckpointError(f"{config_file}: unreadable model config ({err})") from None
+        model = cls(config)
+        if not file.is_file():
+            raise CheckpointError(f"{file}: no such checkpoint file")
+        try:
+            # safetensors' own loader: it knows the tensors save_model left out as shared
+            load_model(model, str(file), strict=True, device=map_location)
+        except (SafetensorError, OSError) as err:
+            raise CheckpointError(f"{file}: unreadable safetensors file, truncated or corrupt ({err})") from None
+        except RuntimeError as err:
+            what = describe_mismatch(model, load_model_state(file)) or " ".join(str(err).split())
+            raise CheckpointError(f"{file}: does not match the model: {what}") from None
         return model

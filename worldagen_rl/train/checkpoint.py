@@ -238,6 +238,50 @@ def load_model_state(ckpt: str | Path) -> dict[str, torch.Tensor]:
         raise CheckpointError(f"{file}: unreadable safetensors file ({err})") from None
 
 
+def describe_mismatch(model: torch.nn.Module, state_dict: dict[str, torch.Tensor], shown: int = 3) -> str:
+    """What differs between a state dict and a model's: the missing, unexpected and wrong-shape tensors.
+
+    Each kind gives its count and its first ``shown`` names; empty when the names and shapes agree.
+
+    Examples:
+        >>> model = torch.nn.Sequential(torch.nn.Linear(2, 3), torch.nn.Linear(3, 1))
+        >>> state = {"0.weight": torch.zeros(4, 2), "0.bias": torch.zeros(3), "2.weight": torch.zeros(1)}
+        >>> print(describe_mismatch(model, state))
+        2 missing (1.weight, 1.bias); 1 unexpected (2.weight); 1 of another shape, file vs model (0.weight [4, 2] vs [3, 2])
+    """
+    own = model.state_dict()
+    missing = [k for k in own if k not in state_dict]
+    unexpected = [k for k in state_dict if k not in own]
+    shapes = [
+        f"{k} {list(state_dict[k].shape)} vs {list(v.shape)}"
+        for k, v in own.items()
+        if k in state_dict and hasattr(v, "shape") and tuple(state_dict[k].shape) != tuple(v.shape)
+    ]
+    parts = []
+    for label, names in (("missing", missing), ("unexpected", unexpected), ("of another shape, file vs model", shapes)):
+        if names:
+            more = f", ... {len(names) - shown} more" if len(names) > shown else ""
+            parts.append(f"{len(names)} {label} ({', '.join(names[:shown])}{more})")
+    return "; ".join(parts)
+
+
+def load_state_strict(model: torch.nn.Module, state_dict: dict[str, torch.Tensor], file: str | Path) -> None:
+    """``model.load_state_dict(state_dict, strict=True)``, or a :class:`CheckpointError` naming ``file`` and the tensors.
+
+    Examples:
+        >>> try:
+        ...     load_state_strict(torch.nn.Linear(2, 2), {"weight": torch.zeros(2, 2)}, "model.safetensors")
+        ... except CheckpointError as err:
+        ...     print(err)
+        model.safetensors: does not match the model: 1 missing (bias)
+    """
+    try:
+        model.load_state_dict(state_dict, strict=True)
+    except RuntimeError as err:
+        what = describe_mismatch(model, state_dict) or " ".join(str(err).split())
+        raise CheckpointError(f"{file}: does not match the model: {what}") from None
+
+
 def load_checkpoint(
     ckpt: str | Path,
     *,
@@ -254,12 +298,7 @@ def load_checkpoint(
     """
     ckpt = Path(ckpt)
     if model is not None:
-        state_dict = load_model_state(ckpt)
-        try:
-            model.load_state_dict(state_dict, strict=True)
-        except RuntimeError as err:
-            first = str(err).splitlines()[0]
-            raise CheckpointError(f"{ckpt / 'model.safetensors'}: does not match the model ({first})") from None
+        load_state_strict(model, load_model_state(ckpt), ckpt / "model.safetensors")
     state_file = ckpt / "training_state" / "state.json"
     tensor_file = ckpt / "training_state" / "tensors.safetensors"
     try:

@@ -228,12 +228,42 @@ def acting_state(parts: Parts) -> dict:
     }
 
 
+def check_fits(cfg: DictConfig, ckpt: Path, config) -> None:
+    """Refuse a checkpoint whose action / state sizes or image size the recipe's envs do not have.
+
+    A FetchReach checkpoint (4-d actions) evaluated on Lift (7-d) would
+    otherwise fail deep inside the rollout; the message names the checkpoint,
+    the env and both sizes.
+    """
+    from worldagen_rl.envs.registry import env_info
+
+    for i, task in enumerate(task_names(cfg)):
+        key = f"env.tasks[{i}]" if cfg.env.tasks else "env.name"
+        try:
+            info = env_info(task)
+        except ValueError as err:
+            raise RecipeError(f"recipe: {key}: {err}") from None
+        if (info.action_dim, info.state_dim) != (config.action_dim, config.state_dim):
+            raise RecipeError(
+                f"{ckpt}: trained with {config.action_dim}-d actions and {config.state_dim}-d states; "
+                f"{key} {task} has {info.action_dim}-d actions and {info.state_dim}-d states"
+            )
+    if config.image_size != cfg.env.size:
+        raise RecipeError(f"{ckpt}: trained on {config.image_size} px images; env.size is {cfg.env.size}")
+
+
 def load_trained(cfg: DictConfig, checkpoint: str | None = None):
     """The trained model of a run (its ``last`` checkpoint, or the one given) and its parts."""
     from worldagen_rl.models import WorldAgen
     from worldagen_rl.models.config import WorldAgenConfig
     from worldagen_rl.objectives import WorldAgenLoss
-    from worldagen_rl.train.checkpoint import CheckpointError, latest_checkpoint, load_model_state, resolve_checkpoint
+    from worldagen_rl.train.checkpoint import (
+        CheckpointError,
+        latest_checkpoint,
+        load_model_state,
+        load_state_strict,
+        resolve_checkpoint,
+    )
 
     ckpt = resolve_checkpoint(checkpoint) if checkpoint else latest_checkpoint(cfg.out_dir)
     if ckpt is None:
@@ -243,12 +273,16 @@ def load_trained(cfg: DictConfig, checkpoint: str | None = None):
         meta = json.loads(meta_file.read_text())
     except (OSError, json.JSONDecodeError) as err:
         raise CheckpointError(f"{meta_file}: unreadable ({err})") from None
-    config = WorldAgenConfig.from_dict(meta["model"])
-    model = WorldAgen(config)
+    missing = [k for k in ("model", "vocabulary", "cameras", "stats") if not isinstance(meta, dict) or k not in meta]
+    if missing:
+        raise CheckpointError(f"{meta_file}: no {missing[0]!r} key (expected model, vocabulary, cameras and stats)")
     try:
-        model.load_state_dict(load_model_state(ckpt), strict=True)
-    except RuntimeError as err:
-        raise CheckpointError(f"{ckpt / 'model.safetensors'}: does not match the model ({str(err).splitlines()[0]})")
+        config = WorldAgenConfig.from_dict(meta["model"])
+    except (ValueError, TypeError) as err:
+        raise CheckpointError(f"{meta_file}: model: {err}") from None
+    check_fits(cfg, ckpt, config)  # before the weights load or an env is built
+    model = WorldAgen(config)
+    load_state_strict(model, load_model_state(ckpt), ckpt / "model.safetensors")  # names a truncated file itself
     model.eval()
     text_encoder, vocab = text_encoder_for(cfg, meta["vocabulary"])
     stats = {k: {s: torch.tensor(v) for s, v in d.items()} for k, d in meta["stats"].items()}
