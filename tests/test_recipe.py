@@ -82,6 +82,10 @@ BAD = {
     "shift range upside down": ("env:\n  shift: {mass: [2.0, 1.0]}\n", "env.shift.mass"),
     "bad scene mass": ("ttt:\n  scenes: [{mass: 2.0}, {mass: -3}]\n", "ttt.scenes[1].mass"),
     "unknown scene shift": ("ttt:\n  scenes: [{gravity: 2}]\n", "ttt.scenes[0].gravity"),
+    # an empty file used to run the full defaults without a word
+    "empty file": ("", "empty recipe"),
+    "comment-only file": ("# lift, but nothing set yet\n\n", "empty recipe"),
+    "empty mapping": ("{}\n", "empty recipe"),
     "unparsable device": ("train:\n  device: gpu\n", "train.device: 'gpu' is not a device torch knows"),
 }
 
@@ -259,3 +263,12 @@ def test_a_read_only_parent_is_refused(tmp_path, capsys, monkeypatch):
     assert main(["pretrain", f"out_dir={locked}/run", "logger.backend="]) == 2
     assert capsys.readouterr().out.strip() == (f"worldagen: <overrides>: out_dir: {locked}/run: "
                                                f"cannot write in {locked} (permission denied)")
+
+
+def test_a_recipe_that_only_names_its_base_is_not_empty(tmp_path):
+    (tmp_path / "base.yaml").write_text("train:\n  steps: 3\n")
+    (tmp_path / "child.yaml").write_text("base: base.yaml\n")
+    assert load_recipe(tmp_path / "child.yaml").train.steps == 3
+    (tmp_path / "base.yaml").write_text("")
+    with pytest.raises(RecipeError, match=f"{tmp_path / 'base.yaml'}: empty recipe"):
+        load_recipe(tmp_path / "child.yaml")

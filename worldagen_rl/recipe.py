@@ -449,6 +449,8 @@ def _read_layers(path: Path, seen: tuple = ()) -> list[DictConfig]:
         raise RecipeError(f"{path}: not valid YAML ({str(err).splitlines()[0]})") from None
     if not isinstance(loaded, DictConfig):
         raise RecipeError(f"{path}: expected a mapping of groups at the top level")
+    if not loaded:  # an empty (or comment-only) file would silently run the full defaults
+        raise RecipeError(f"{path}: empty recipe; expected groups such as env:, data:, model: (or base: another.yaml)")
     layers = []
     base = loaded.pop("base", None)
     if base is not None:

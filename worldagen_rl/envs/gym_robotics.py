@@ -39,6 +39,7 @@ Examples:
 from __future__ import annotations
 
 import functools
+import numbers
 from dataclasses import dataclass
 from typing import Any, Callable, Mapping, Sequence
 
@@ -188,7 +189,7 @@ class MujocoCameras(Transform):
     ) -> None:
         if not cameras:
             raise ValueError("MujocoCameras needs at least one camera")
-        if int(size) <= 0:
+        if isinstance(size, bool) or not isinstance(size, numbers.Integral) or size < 1:
             raise ValueError(f"image size must be a positive int, got size={size!r}")
         super().__init__(in_keys=[], out_keys=list(cameras))
         self.cameras = dict(cameras)

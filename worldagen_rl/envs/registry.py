@@ -13,6 +13,7 @@ Examples:
 from __future__ import annotations
 
 import importlib
+import numbers
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -98,6 +99,18 @@ def make_env(name: str, **kwargs) -> EnvBase:
             :mod:`worldagen_rl.envs.shifts`). Defaults to ``None``.
         seed (int, optional): seed of the first reset.
         **kwargs: passed on to the env's factory.
+
+    Raises:
+        ValueError: an unknown name, or a ``size`` that is not a positive integer.
+
+    Examples:
+        >>> make_env("robosuite/Lift", size=32.5)
+        Traceback (most recent call last):
+        ...
+        ValueError: make_env: size: expected a positive integer (pixels), got 32.5
     """
+    size = kwargs.get("size")
+    if size is not None and (isinstance(size, bool) or not isinstance(size, numbers.Integral) or size < 1):
+        raise ValueError(f"make_env: size: expected a positive integer (pixels), got {size!r}")
     info = env_info(name)
     return info.factory(**kwargs)

@@ -43,6 +43,7 @@ four objects in their bins at once with ``subtasks_done == 4``.
 from __future__ import annotations
 
 import logging
+import numbers
 import os
 from dataclasses import dataclass
 from functools import partial
@@ -309,8 +310,8 @@ class RobosuiteEnv(EnvBase):
             )
         if len(set(cameras)) != len(cameras):
             raise ValueError(f"cameras={cameras!r} names a camera twice")
-        if int(size) < 1:
-            raise ValueError(f"size={size} must be >= 1 pixel")
+        if isinstance(size, bool) or not isinstance(size, numbers.Integral) or size < 1:
+            raise ValueError(f"size={size!r} must be a whole number of pixels >= 1")
         self.cameras = cameras
         self.primary_camera = primary[0] if primary else None
         self.wrist_camera = WRIST_CAMERA if WRIST_CAMERA in cameras else None
