@@ -1,5 +1,7 @@
 """The worldagen command's verbs that need no recipe."""
 
+import pytest
+
 from worldagen_rl.cli import main
 
 
@@ -128,3 +130,22 @@ def test_weights_of_another_model_name_the_tensors(tmp_path, capsys):
 def test_model_info_of_an_unknown_preset_lists_the_presets(capsys):
     assert main(["model-info", "huge"]) == 2
     assert capsys.readouterr().out.strip() == "worldagen: model-info: unknown preset 'huge'; expected one of paper, tiny"
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["convert", "src"], "worldagen: convert: the following arguments are required: dest, --format"),
+    (["convert", "src", "dest", "--format", "rlds"], "worldagen: convert: argument --format: invalid choice: 'rlds'"),
+    (["convert", "src", "dest", "--format", "calvin", "--image-size", "32.5"], "invalid int value: '32.5'"),
+    (["convert", "src", "dest", "--format", "calvin", "--image-size", "0"], "--image-size: expected a positive number"),
+    (["model-info", "tiny", "paper"], "worldagen: model-info: unrecognized arguments: paper"),
+])
+def test_a_usage_error_is_one_line_exit_2(capsys, argv, needle):
+    assert main(argv) == 2
+    captured = capsys.readouterr()
+    line = captured.out.strip()
+    assert line.startswith("worldagen: ") and needle in line and "\n" not in line and not captured.err
+
+
+def test_a_missing_checkpoint_is_named_before_the_envs_load(tmp_path, capsys):
+    assert main(["eval", f"eval.checkpoint={tmp_path}/nothing"]) == 2
+    assert capsys.readouterr().out.strip() == f"worldagen: <overrides>: eval.checkpoint: no such checkpoint {tmp_path}/nothing"

@@ -272,3 +272,29 @@ def test_a_recipe_that_only_names_its_base_is_not_empty(tmp_path):
     (tmp_path / "base.yaml").write_text("")
     with pytest.raises(RecipeError, match=f"{tmp_path / 'base.yaml'}: empty recipe"):
         load_recipe(tmp_path / "child.yaml")
+
+
+def test_a_folder_given_as_the_recipe_is_named(tmp_path, capsys):
+    assert main(["collect", str(tmp_path)]) == 2
+    assert capsys.readouterr().out.strip() == f"worldagen: {tmp_path}: a folder, expected a recipe file (.yaml)"
+
+
+def test_an_unreadable_recipe_is_not_called_invalid_yaml(tmp_path, monkeypatch):
+    # as root a chmod does not bite: make the read itself fail as it would for another user
+    from omegaconf import OmegaConf
+
+    path = tmp_path / "locked.yaml"
+    path.write_text("train:\n  steps: 3\n")
+
+    def denied(*args, **kwargs):
+        raise PermissionError(13, "Permission denied", str(path))
+
+    monkeypatch.setattr(OmegaConf, "load", denied)
+    with pytest.raises(RecipeError, match=rf"^{path}: cannot read the recipe \(Permission denied\)$"):
+        load_recipe(path)
+
+
+@pytest.mark.parametrize("key", ["model.backbone_path", "model.encoder_path", "model.text_encoder_path"])
+def test_a_model_file_that_does_not_exist_is_named_at_load(tmp_path, key):
+    with pytest.raises(RecipeError, match=rf"<overrides>: {key}: no such file or folder {tmp_path}/nothing"):
+        load_recipe(None, [f"{key}={tmp_path}/nothing"])

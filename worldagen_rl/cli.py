@@ -43,6 +43,13 @@ _WRITES = {
 }
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse whose usage errors are one line (a :class:`RecipeError`), as a bad recipe's are."""
+
+    def error(self, message: str):
+        raise RecipeError(f"{self.prog.removeprefix('worldagen ')}: {message} (see {self.prog} --help)")
+
+
 def _split(args: Sequence[str]) -> tuple[str | None, list[str]]:
     path = None
     overrides = []
@@ -70,6 +77,21 @@ def _envs() -> int:
     for row in rows:
         print("  ".join(c.ljust(w) for c, w in zip(row, widths)) + "  " + row[-1])
     return 0
+
+
+def _check_before_work(verb: str, cfg, where: str) -> None:
+    """What a recipe must hold on this machine for ``verb``, cheapest first; a :class:`RecipeError` names the key."""
+    from worldagen_rl.recipe import check_device, check_env, check_writable
+
+    check_writable(cfg, _WRITES[verb], where)
+    if verb in ("pretrain", "quickstart"):  # the verbs that train on train.device
+        check_device(cfg, where)
+    if verb in ("eval", "ttt", "ttt-ablations") and cfg.eval.checkpoint and not Path(cfg.eval.checkpoint).exists():
+        raise RecipeError(f"{where}: eval.checkpoint: no such checkpoint {cfg.eval.checkpoint}")
+    if verb in ("ttt", "ttt-ablations") and not cfg.ttt.scenes:  # before the model loads
+        raise RecipeError(f"{where}: ttt.scenes: expected at least one shift (e.g. [{{mass: 2.0}}]), got none")
+    if verb != "pretrain":  # pretraining reads the store, not the env (imports the env modules: last)
+        check_env(cfg, where)
 
 
 def _run_recipe_verb(verb: str, cfg, path: str | None = None, overrides: Sequence[str] = ()) -> int:
@@ -118,7 +140,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             from worldagen_rl.models.config import PRESETS
             from worldagen_rl.models.info import print_model_info
 
-            parser = argparse.ArgumentParser(prog="worldagen model-info")
+            parser = _Parser(prog="worldagen model-info")
             parser.add_argument("preset", nargs="?", default="tiny")
             preset = parser.parse_args(rest).preset
             if preset not in PRESETS:
@@ -128,12 +150,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         if verb == "convert":
             from worldagen_rl.data.convert import convert
 
-            parser = argparse.ArgumentParser(prog="worldagen convert")
+            parser = _Parser(prog="worldagen convert")
             parser.add_argument("src")
             parser.add_argument("dest")
             parser.add_argument("--format", required=True, choices=("libero", "lerobot", "calvin"))
             parser.add_argument("--image-size", type=int, default=None)
             args = parser.parse_args(rest)
+            if args.image_size is not None and args.image_size < 1:
+                parser.error(f"argument --image-size: expected a positive number of pixels, got {args.image_size}")
             convert(args.src, args.format, args.dest, image_size=args.image_size)
             return 0
         if verb == "bench":
@@ -149,19 +173,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             overrides = [*QUICKSTART_OVERRIDES, *overrides]
         cfg = load_recipe(path, overrides)
         where = path or ("<overrides>" if overrides else "<defaults>")  # as load_recipe names it
-        if verb != "pretrain":  # pretraining reads the store, not the env
-            from worldagen_rl.recipe import check_env
-
-            check_env(cfg, where)
-        from worldagen_rl.recipe import check_writable
-
-        check_writable(cfg, _WRITES[verb], where)
-        if verb in ("pretrain", "quickstart"):  # the verbs that train on train.device
-            from worldagen_rl.recipe import check_device
-
-            check_device(cfg, where)
-        if verb in ("ttt", "ttt-ablations") and not cfg.ttt.scenes:  # before the model loads
-            raise RecipeError(f"{where}: ttt.scenes: expected at least one shift (e.g. [{{mass: 2.0}}]), got none")
+        _check_before_work(verb, cfg, where)
         return _run_recipe_verb(verb, cfg, path, overrides)
     except WorldAgenError as err:
         # our own errors already name the file, key or step: one line, no traceback

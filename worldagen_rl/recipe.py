@@ -441,10 +441,14 @@ def _read_layers(path: Path, seen: tuple = ()) -> list[DictConfig]:
     """The YAML files of a recipe, its ``base:`` chain first (each tagged with its file)."""
     if path.resolve() in seen:
         raise RecipeError(f"{path}: base: the chain of base recipes loops")
+    if path.is_dir():
+        raise RecipeError(f"{path}: a folder, expected a recipe file (.yaml)")
     if not path.is_file():
         raise RecipeError(f"{path}: no such recipe file")
     try:
         loaded = OmegaConf.load(path)
+    except OSError as err:  # before the YAML errors: a file this process may not read
+        raise RecipeError(f"{path}: cannot read the recipe ({err.strerror or err})") from None
     except Exception as err:  # yaml errors come in many types
         raise RecipeError(f"{path}: not valid YAML ({str(err).splitlines()[0]})") from None
     if not isinstance(loaded, DictConfig):
@@ -492,6 +496,9 @@ def load_recipe(path: str | Path | None, overrides: list[str] = ()) -> DictConfi
         text = err.msg or str(err) or type(err).__name__
         raise RecipeError(f"{where}: {err.full_key or '?'}: {text.splitlines()[0]}") from None
     _check_values(cfg, where)
+    for key in ("model.backbone_path", "model.encoder_path", "model.text_encoder_path"):  # this machine's files
+        if _select(cfg, key) and not Path(_select(cfg, key)).exists():
+            raise RecipeError(f"{where}: {key}: no such file or folder {_select(cfg, key)}")
     OmegaConf.set_readonly(cfg, True)
     return cfg
 
