@@ -1,5 +1,7 @@
 """The worldagen command's verbs that need no recipe."""
 
+from pathlib import Path
+
 import pytest
 
 from worldagen_rl.cli import main
@@ -149,3 +151,42 @@ def test_a_usage_error_is_one_line_exit_2(capsys, argv, needle):
 def test_a_missing_checkpoint_is_named_before_the_envs_load(tmp_path, capsys):
     assert main(["eval", f"eval.checkpoint={tmp_path}/nothing"]) == 2
     assert capsys.readouterr().out.strip() == f"worldagen: <overrides>: eval.checkpoint: no such checkpoint {tmp_path}/nothing"
+
+
+@pytest.mark.parametrize("verb", ["collect", "pretrain", "eval", "ttt", "ttt-ablations", "quickstart"])
+def test_verb_help_lists_its_recipe_keys_with_type_default_and_meaning(capsys, verb):
+    # --help after a verb used to be read as a recipe path ("no such recipe file")
+    assert main([verb, "--help"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"usage: worldagen {verb} [RECIPE.yaml]")
+    rows = {line.split()[0]: line.split(None, 3)[1:] for line in out.splitlines() if line.startswith("  ")}
+    assert rows["env.size"] == ["int", "64", "image height and width"]
+    assert ("optim.lr" in rows) == (verb in ("pretrain", "quickstart"))
+    assert ("ttt.rank" in rows) == verb.startswith("ttt")
+    assert all(len(r) == 3 for r in rows.values()), "every key has a type, a default and one line of help"
+
+
+def test_every_schema_key_has_help():
+    from worldagen_rl.recipe import recipe_keys
+
+    assert [key for key, _, _, text in recipe_keys() if not text] == []
+
+
+def test_print_config_prints_the_resolved_recipe_and_stops(tmp_path, capsys):
+    import yaml
+
+    recipe = tmp_path / "r.yaml"
+    recipe.write_text("run_name: demo\nmodel:\n  m: 4\n")
+    assert main(["pretrain", str(recipe), "train.steps=7", "--print-config"]) == 0
+    printed = yaml.safe_load(capsys.readouterr().out)
+    assert printed["out_dir"] == "runs/demo" and printed["data"]["store"] == "runs/demo/demos"  # resolved
+    assert printed["model"]["m"] == 4 and printed["train"]["steps"] == 7
+    assert not Path("runs/demo").exists(), "nothing is run"
+    # a bad recipe is still refused
+    assert main(["pretrain", "model.n=9", "--print-config"]) == 2
+
+
+def test_an_unknown_option_is_one_line(capsys):
+    assert main(["eval", "--fast"]) == 2
+    assert capsys.readouterr().out.strip() == (
+        "worldagen: eval: unknown option '--fast'; expected a recipe, key=value, --help or --print-config")

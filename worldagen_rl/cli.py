@@ -1,5 +1,8 @@
 """The ``worldagen`` command: ``worldagen VERB [RECIPE.yaml] [key=value ...]``.
 
+``worldagen VERB --help`` lists the recipe keys the verb reads; ``--print-config``
+prints the resolved recipe and stops.
+
 Verbs:
 
 * ``envs``: list the registered environments.
@@ -48,6 +51,39 @@ class _Parser(argparse.ArgumentParser):
 
     def error(self, message: str):
         raise RecipeError(f"{self.prog.removeprefix('worldagen ')}: {message} (see {self.prog} --help)")
+
+
+#: the recipe groups each verb reads ("" for the top-level keys), for ``worldagen VERB --help``
+_GROUPS = {
+    "collect": ("", "env", "data"),
+    "pretrain": ("", "env", "data", "model", "loss", "optim", "train", "logger"),
+    "eval": ("", "env", "model", "eval"),
+    "ttt": ("", "env", "data", "model", "eval", "ttt"),
+    "ttt-ablations": ("", "env", "data", "model", "eval", "ttt"),
+    "quickstart": ("", "env", "data", "model", "loss", "optim", "train", "eval", "logger"),
+}
+_FLAGS = ("-h", "--help", "--print-config")
+
+
+def _verb_help(verb: str) -> str:
+    """``worldagen VERB --help``: what the verb does and the recipe keys it reads, one line each."""
+    import re
+
+    from worldagen_rl.recipe import recipe_keys
+
+    what = re.search(rf"^\* ``{re.escape(verb)}``: (.*)$", __doc__, re.M)
+    rows = [r for r in recipe_keys() if (r[0].split(".")[0] if "." in r[0] else "") in _GROUPS[verb]]
+    widths = [max(len(r[i]) for r in rows) for i in range(3)]
+    lines = [
+        f"usage: worldagen {verb} [RECIPE.yaml] [key=value ...] [--print-config]",
+        "",
+        f"{what.group(1) if what else verb}",
+        "--print-config prints the resolved recipe (YAML) and stops.",
+        "",
+        "recipe keys (key, type, default, meaning):",
+    ]
+    lines += ["  " + "  ".join(c.ljust(w) for c, w in zip(r[:3], widths)) + "  " + r[3] for r in rows]
+    return "\n".join(lines)
 
 
 def _split(args: Sequence[str]) -> tuple[str | None, list[str]]:
@@ -166,6 +202,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             from benchmarks.__main__ import main as bench_main
 
             return bench_main(rest)
+        flags = [a for a in rest if a in _FLAGS]
+        rest = [a for a in rest if a not in _FLAGS]
+        if "-h" in flags or "--help" in flags:
+            print(_verb_help(verb))
+            return 0
+        unknown = [a for a in rest if a.startswith("-") and "=" not in a]
+        if unknown:
+            raise RecipeError(f"{verb}: unknown option {unknown[0]!r}; expected a recipe, key=value, "
+                              f"--help or --print-config")
         path, overrides = _split(rest)
         if verb == "quickstart" and path is None:
             from worldagen_rl.train.jobs import QUICKSTART_OVERRIDES
@@ -173,6 +218,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             overrides = [*QUICKSTART_OVERRIDES, *overrides]
         cfg = load_recipe(path, overrides)
         where = path or ("<overrides>" if overrides else "<defaults>")  # as load_recipe names it
+        if "--print-config" in flags:
+            from omegaconf import OmegaConf
+
+            print(OmegaConf.to_yaml(cfg), end="")
+            return 0
         _check_before_work(verb, cfg, where)
         return _run_recipe_verb(verb, cfg, path, overrides)
     except WorldAgenError as err:

@@ -76,52 +76,52 @@ class ModelConfig:
     causal: bool = False  # DESIGN.md "Decisions": frames never from inside the chunk
     backbone: Optional[str] = None  # "qwen3" or "gpt2"
     backbone_path: Optional[str] = None  # a local folder of pretrained transformers weights
-    depth: Optional[int] = None
-    width: Optional[int] = None
-    heads: Optional[int] = None
-    kv_heads: Optional[int] = None
-    head_dim: Optional[int] = None
-    mlp_width: Optional[int] = None
+    depth: Optional[int] = None  # backbone blocks
+    width: Optional[int] = None  # backbone width (hidden size)
+    heads: Optional[int] = None  # attention heads
+    kv_heads: Optional[int] = None  # key/value heads (grouped-query attention below heads; must divide heads)
+    head_dim: Optional[int] = None  # size of one attention head
+    mlp_width: Optional[int] = None  # hidden size of the backbone MLP
     image_encoder: Optional[str] = None  # "conv" or "vit"
     encoder_path: Optional[str] = None  # a local frozen ViT checkpoint
     freeze_encoder: Optional[bool] = None  # freeze the ViT patch encoder (always so with encoder_path)
     encoder_width: Optional[int] = None  # width of the image encoder's patch tokens
     encoder_kernel: Optional[int] = None  # conv stem kernel: 2 (disjoint patches), 3 or 4 (overlapping)
-    resampler_tokens: Optional[int] = None
+    resampler_tokens: Optional[int] = None  # resampler latents (tokens) per camera and frame
     decoder_width: Optional[int] = None  # width of the world head's ViT decoder
     text_encoder: str = "learned"  # "learned", "minilm" or "clip"
     text_encoder_path: Optional[str] = None  # CLIP: a local folder with the text tower
     world_model: bool = True  # False: the paper's "without world modelling" ablation
     mask: str = "strict"  # "strict" or "reference" (the authors' layout)
-    dropout: Optional[float] = None
+    dropout: Optional[float] = None  # dropout in the backbone attention, in [0, 1)
     attn_implementation: Optional[str] = None  # "sdpa" (the preset's), "eager" or "flex_attention"
 
 
 @dataclass
 class LossConfig:
-    arm_weight: float = 1.0
-    gripper_weight: float = 0.01
-    obs_weight: float = 0.1
+    arm_weight: float = 1.0  # weight of the arm-action loss
+    gripper_weight: float = 0.01  # weight of the gripper-action loss
+    obs_weight: float = 0.1  # weight of the world-model (predicted frames) loss
     obs_norm: str = "raw"  # "raw" or "patch" (per-patch normalised targets)
 
 
 @dataclass
 class OptimConfig:
-    lr: float = 1e-3
-    weight_decay: float = 0.01
-    warmup_steps: int = 50
+    lr: float = 1e-3  # peak AdamW learning rate (after the warm-up)
+    weight_decay: float = 0.01  # AdamW weight decay
+    warmup_steps: int = 50  # linear warm-up steps
     min_lr_ratio: float = 0.1  # cosine decays to lr * min_lr_ratio
-    clip_grad: float = 1.0
+    clip_grad: float = 1.0  # gradient-norm clip (> 0)
 
 
 @dataclass
 class TrainConfig:
     steps: int = 1000  # optimiser steps (a fixed number, never a time budget)
-    seed: int = 0
-    checkpoint_every: int = 250
-    log_every: int = 10
-    resume: bool = False
-    device: str = "cpu"
+    seed: int = 0  # torch seed of the initial weights and the batches (plus the rank)
+    checkpoint_every: int = 250  # optimiser steps between checkpoints
+    log_every: int = 10  # optimiser steps between logged losses
+    resume: bool = False  # go on from out_dir's last checkpoint
+    device: str = "cpu"  # the torch device to train on: "cpu", "cuda", "cuda:1", "mps"
     bf16: bool = False  # autocast on a GPU
     compile: bool = False  # torch.compile the model
     threads: int = 0  # torch threads; 0 keeps torch's default
@@ -131,8 +131,8 @@ class TrainConfig:
 
 @dataclass
 class EvalConfig:
-    episodes: int = 50
-    workers: int = 1
+    episodes: int = 50  # episodes per task
+    workers: int = 1  # parallel env workers while evaluating
     seed: int = 100_000  # never used for demonstrations; episode k uses seed + k, whatever eval.workers
     replan_interval: Optional[int] = None  # 1..m; None: m, open loop over each unit's chunk
     temporal_ensemble: Optional[float] = None  # ACT's k: re-plan every step, average the chunks' predictions
@@ -146,36 +146,36 @@ class EvalConfig:
 class TTTConfig:
     scenes: list[dict[str, Any]] = field(default_factory=list)  # one shift each
     explore: str = "random"  # "random", "noisy_policy" or "policy"
-    explore_noise: float = 0.3
+    explore_noise: float = 0.3  # std of the noise on the policy's actions (explore: noisy_policy)
     frames: int = 60  # frames per exploration
     windows: int = 6  # windows sampled per exploration
     explorations: int = 6  # explorations (seeds) per scene
     mode: str = "lora"  # "lora" or "full"
-    rank: int = 64
-    alpha: int = 32
-    dropout: float = 0.0
-    lr: float = 5e-4
-    weight_decay: float = 0.01
-    clip_grad: float = 0.1
+    rank: int = 64  # LoRA rank
+    alpha: int = 32  # LoRA alpha (the update is scaled by alpha / rank)
+    dropout: float = 0.0  # LoRA dropout, in [0, 1)
+    lr: float = 5e-4  # AdamW learning rate of the adaptation (> 0)
+    weight_decay: float = 0.01  # AdamW weight decay of the adaptation
+    clip_grad: float = 0.1  # gradient-norm clip of the adaptation (> 0)
     steps: int = 1  # "single-epoch single-step"
     heldout_episodes: int = 4  # shifted expert episodes for the world-model loss
     evaluate: bool = True  # roll the policy out before/after; false: the world-model loss alone (ablations)
     heldout_dir: str = ""  # where the held-out episodes are kept (empty: <out_dir>/ttt/heldout); runs may share it
     ablations: list[str] = field(default_factory=list)  # `worldagen ttt-ablations` groups (empty: all)
-    seeds: list[int] = field(default_factory=lambda: [0])
+    seeds: list[int] = field(default_factory=lambda: [0])  # each samples the scene (a range shift) and seeds its exploration
     grid_frames: int = 4  # columns of the predicted-vs-real frame grid
 
 
 @dataclass
 class LoggerConfig:
     backend: Optional[str] = "csv"  # "csv", "tensorboard", "wandb", or empty (`logger.backend=`): off
-    project: str = "worldagen"
+    project: str = "worldagen"  # the wandb project
 
 
 @dataclass
 class Recipe:
-    run_name: str = "lift"
-    out_dir: str = "runs/${run_name}"
+    run_name: str = "lift"  # names the run: out_dir and data.store default to runs/<run_name>
+    out_dir: str = "runs/${run_name}"  # the run folder: checkpoints, logs, eval and ttt results
     env: EnvConfig = field(default_factory=EnvConfig)
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
@@ -517,3 +517,78 @@ def recipe_from_json(path: str | Path) -> DictConfig:
     cfg = OmegaConf.merge(OmegaConf.structured(Recipe), OmegaConf.create(data))
     _check_values(cfg, str(path))
     return cfg
+
+
+def recipe_keys(schema=Recipe, prefix: str = "") -> list[tuple[str, str, str, str]]:
+    """Every key of the recipe schema: ``(key, type, default, help)``, in the schema's order.
+
+    The help is the schema's own comment on the field (the one at the end of
+    its line, else the comment lines just above it, else the group's
+    docstring's first line for a group), so the schema stays the one place
+    that says what a key means.
+
+    Examples:
+        >>> rows = {key: (kind, default, text) for key, kind, default, text in recipe_keys()}
+        >>> rows["env.size"]
+        ('int', '64', 'image height and width')
+        >>> rows["env.horizon"][:2]
+        ('int or null', 'null')
+    """
+    import dataclasses
+    import typing
+
+    comments = _field_comments(schema)
+    hints = typing.get_type_hints(schema)
+    rows = []
+    for f in dataclasses.fields(schema):
+        hint = hints[f.name]
+        if dataclasses.is_dataclass(hint):
+            rows += recipe_keys(hint, f"{prefix}{f.name}.")
+            continue
+        default = f.default if f.default_factory is dataclasses.MISSING else f.default_factory()
+        shown = json.dumps(default) if not isinstance(default, str) else default or "''"  # YAML's spelling
+        rows.append((prefix + f.name, _type_name(hint), shown, comments.get(f.name, "")))
+    return rows
+
+
+def _type_name(hint) -> str:
+    import typing
+
+    args = typing.get_args(hint)
+    if type(None) in args:  # Optional[X]
+        return f"{_type_name(next(a for a in args if a is not type(None)))} or null"
+    if typing.get_origin(hint) is not None:
+        inner = ", ".join(_type_name(a) for a in args)
+        return f"{typing.get_origin(hint).__name__}[{inner}]"
+    return "any" if hint is Any else getattr(hint, "__name__", str(hint))
+
+
+def _field_comments(schema) -> dict[str, str]:
+    """``{field: comment}`` read from a schema dataclass's source (its end-of-line or preceding comments)."""
+    import inspect
+    import io
+    import tokenize
+
+    try:
+        source = inspect.getsource(schema)
+    except (OSError, TypeError):  # no source (a frozen install): no help, the keys still list
+        return {}
+    tokens = list(tokenize.generate_tokens(io.StringIO(source).readline))
+    comments, above, line_start = {}, [], True
+    for i, tok in enumerate(tokens):
+        if tok.type == tokenize.COMMENT and line_start:
+            above.append(tok.string.lstrip("#").strip())
+        elif tok.type == tokenize.NAME and line_start and tok.start[1] == 4 and i + 1 < len(tokens) \
+                and tokens[i + 1].string == ":":
+            trailing = next((t.string for t in tokens[i:] if t.start[0] == tok.start[0] and t.type == tokenize.COMMENT), None)
+            text = trailing.lstrip("#").strip() if trailing else " ".join(above)
+            if text:
+                comments[tok.string] = text
+            above = []
+        if tok.type in (tokenize.NEWLINE, tokenize.NL):
+            line_start = True
+        elif tok.type not in (tokenize.INDENT, tokenize.DEDENT, tokenize.COMMENT):
+            if line_start and tok.type != tokenize.NAME:
+                above = []
+            line_start = False
+    return comments
