@@ -63,7 +63,7 @@ def test_a_file_system_fault_during_a_run_is_one_line(monkeypatch, capsys):
     assert capsys.readouterr().out.strip() == "worldagen: [Errno 13] Permission denied: '/runs/lift/eval'"
 
 
-def _fake_run(run, *, action_dim=4, state_dim=4, size=32, drop=None, width=32):
+def _fake_run(run, *, action_dim=4, state_dim=4, size=32, drop=None, width=32, cameras=("image",), units=3):
     """A run folder holding one checkpoint of a tiny model and its worldagen.json (as pretraining writes them)."""
     import json
 
@@ -72,12 +72,12 @@ def _fake_run(run, *, action_dim=4, state_dim=4, size=32, drop=None, width=32):
     from worldagen_rl.models import WorldAgen, tiny
     from worldagen_rl.train.checkpoint import save_checkpoint
 
-    config = tiny(depth=1, width=width, heads=2, kv_heads=2, head_dim=16, mlp_width=64, image_size=size,
-                  cameras=("image",), action_dim=action_dim, state_dim=state_dim, instruction_dim=8)
+    config = tiny(depth=1, width=width, heads=2, kv_heads=2, head_dim=16, mlp_width=64, image_size=size, units=units,
+                  cameras=tuple(cameras), action_dim=action_dim, state_dim=state_dim, instruction_dim=8)
     ckpt = save_checkpoint(run, step=1, model=WorldAgen(config))
     stats = {k: {s: [0.0] * d for s in ("min", "max", "mean", "std")}
              for k, d in (("observation/state", state_dim), ("action", action_dim))}
-    meta = {"model": config.to_dict(), "vocabulary": ["reach"], "cameras": ["image"], "stats": stats}
+    meta = {"model": config.to_dict(), "vocabulary": ["reach"], "cameras": list(cameras), "stats": stats}
     if drop:
         meta.pop(drop)
     (ckpt / "worldagen.json").write_text(json.dumps(meta))
@@ -190,3 +190,34 @@ def test_an_unknown_option_is_one_line(capsys):
     assert main(["eval", "--fast"]) == 2
     assert capsys.readouterr().out.strip() == (
         "worldagen: eval: unknown option '--fast'; expected a recipe, key=value, --help or --print-config")
+
+
+def test_clip_without_its_folder_is_refused_before_the_store_opens(tmp_path, capsys):
+    assert main(["pretrain", "model.text_encoder=clip", f"data.store={tmp_path}/nothing"]) == 2
+    assert capsys.readouterr().out.strip() == (
+        "worldagen: <overrides>: model.text_encoder_path: the clip text encoder needs a local CLIP folder, got none")
+
+
+@pytest.mark.parametrize("override, needle", [
+    ("model.m=3", "trained with model.m=5; the recipe has model.m=3"),
+    ("model.text_encoder=minilm", "trained with model.text_encoder=learned; the recipe has model.text_encoder=minilm"),
+    ("model.units=4", "trained on windows of 3 units; acting would keep 4 (model.units=4), at most 3"),
+    ("eval.history=5", "trained on windows of 3 units; acting would keep 6 (eval.history=5), at most 3"),
+])
+def test_a_recipe_the_checkpoint_was_not_trained_for_is_refused_before_rolling_out(tmp_path, capsys, override, needle):
+    ckpt = _fake_run(tmp_path / "run", action_dim=7, state_dim=7)
+    assert main(["eval", f"out_dir={tmp_path}/run", "env.size=32", "eval.episodes=1", override]) == 2
+    assert capsys.readouterr().out.strip() == f"worldagen: {ckpt}: {needle}"
+
+
+def test_acting_with_an_observation_chunk_needs_causal(capsys):
+    assert main(["eval", "model.n=2"]) == 2
+    assert "model.causal: acting with model.n=2 > 1 needs model.causal=true" in capsys.readouterr().out
+
+
+def test_an_env_that_renders_fewer_cameras_than_the_model_reads_is_refused(tmp_path, capsys):
+    _fake_run(tmp_path / "run", action_dim=7, state_dim=7, cameras=("image", "wrist_image"))
+    code = main(["eval", f"out_dir={tmp_path}/run", "env.size=32", "eval.episodes=1", "env.cameras=[agentview]"])
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert code == 2 and line == ("worldagen: recipe: env.cameras: the model reads the cameras ['image', 'wrist_image']; "
+                                  "robosuite/Lift with ['agentview'] renders no 'wrist_image'")

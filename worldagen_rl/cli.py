@@ -124,6 +124,11 @@ def _check_before_work(verb: str, cfg, where: str) -> None:
         check_device(cfg, where)
     if verb in ("eval", "ttt", "ttt-ablations") and cfg.eval.checkpoint and not Path(cfg.eval.checkpoint).exists():
         raise RecipeError(f"{where}: eval.checkpoint: no such checkpoint {cfg.eval.checkpoint}")
+    if verb != "collect" and cfg.model.text_encoder == "clip" and not cfg.model.text_encoder_path:
+        raise RecipeError(f"{where}: model.text_encoder_path: the clip text encoder needs a local CLIP folder, got none")
+    if verb in ("eval", "ttt", "ttt-ablations", "quickstart") and cfg.model.n > 1 and not cfg.model.causal:
+        raise RecipeError(f"{where}: model.causal: acting with model.n={cfg.model.n} > 1 needs model.causal=true "
+                          "(the frames of a chunk do not exist yet when it is planned)")
     if verb in ("ttt", "ttt-ablations") and not cfg.ttt.scenes:  # before the model loads
         raise RecipeError(f"{where}: ttt.scenes: expected at least one shift (e.g. [{{mass: 2.0}}]), got none")
     if verb != "pretrain":  # pretraining reads the store, not the env (imports the env modules: last)

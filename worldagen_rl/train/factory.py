@@ -250,6 +250,16 @@ def check_fits(cfg: DictConfig, ckpt: Path, config) -> None:
             )
     if config.image_size != cfg.env.size:
         raise RecipeError(f"{ckpt}: trained on {config.image_size} px images; env.size is {cfg.env.size}")
+    for key in ("n", "m", "text_encoder"):  # the shapes of what the model reads
+        if cfg.model[key] != getattr(config, key):
+            raise RecipeError(f"{ckpt}: trained with model.{key}={getattr(config, key)}; the recipe has "
+                              f"model.{key}={cfg.model[key]}")
+    history = cfg.eval.history if cfg.eval.history is not None else cfg.model.units - 1
+    if history + 1 > config.units:
+        key = "eval.history" if cfg.eval.history is not None else "model.units"
+        raise RecipeError(f"{ckpt}: trained on windows of {config.units} units; acting would keep {history + 1} "
+                          f"({key}={cfg.eval.history if cfg.eval.history is not None else cfg.model.units}), "
+                          f"at most {config.units}")
 
 
 def load_trained(cfg: DictConfig, checkpoint: str | None = None):
@@ -305,7 +315,7 @@ def make_policy_env(cfg: DictConfig, parts: Parts, task: str, *, seed: int, shif
 
     from torchrl.envs import Compose, InitTracker, ParallelEnv, SerialEnv, StepCounter, TransformedEnv
 
-    from worldagen_rl.data.collect import GuardedFactory, seeded_env
+    from worldagen_rl.data.collect import GuardedFactory, close_env, seeded_env
     from worldagen_rl.envs import make_env
     from worldagen_rl.transforms.history import UnitHistory
     from worldagen_rl.transforms.instruction import EncodeInstruction
@@ -325,6 +335,14 @@ def make_policy_env(cfg: DictConfig, parts: Parts, task: str, *, seed: int, shif
         # MuJoCo's warnings are readable only inside a worker: each guards its own physics
         factories = [GuardedFactory(f) for f in factories]
     base = ParallelEnv(workers, factories) if workers > 1 else SerialEnv(1, factories)
+    # the model reads camera slots ("image", "wrist_image"): refuse an env that renders fewer before rolling out
+    rendered = set(base.observation_spec.keys(True, True))
+    lacking = [cam for cam in parts.cameras if CAMERA_KEYS[cam] not in rendered]
+    if lacking:
+        close_env(base)
+        cameras = list(cfg.env.cameras) or "its default cameras"
+        raise RecipeError(f"recipe: env.cameras: the model reads the cameras {list(parts.cameras)}; {task} with "
+                          f"{cameras} renders no {', '.join(map(repr, lacking))}")
     history = cfg.eval.history if cfg.eval.history is not None else cfg.model.units - 1
     interval = cfg.eval.replan_interval or cfg.model.m
     # re-planning inside a unit needs a grid that starts a unit wherever it re-plans
