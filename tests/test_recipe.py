@@ -82,6 +82,10 @@ BAD = {
     "shift range upside down": ("env:\n  shift: {mass: [2.0, 1.0]}\n", "env.shift.mass"),
     "bad scene mass": ("ttt:\n  scenes: [{mass: 2.0}, {mass: -3}]\n", "ttt.scenes[1].mass"),
     "unknown scene shift": ("ttt:\n  scenes: [{gravity: 2}]\n", "ttt.scenes[0].gravity"),
+    # cameras the env cannot render together: refused before an env (or its workers) is built
+    "two primary cameras": ("env:\n  cameras: [frontview, agentview]\n", "env.cameras: cameras=('frontview', 'agentview') names 2 primary"),
+    "two fetch cameras for one slot": ("env:\n  name: gym/FetchReach\n  cameras: [head_camera_rgb, external_camera_0]\n",
+                                       "env.cameras: cameras 'head_camera_rgb' and 'external_camera_0' of gym/FetchReach"),
     # an empty file used to run the full defaults without a word
     "empty file": ("", "empty recipe"),
     "comment-only file": ("# lift, but nothing set yet\n\n", "empty recipe"),

@@ -413,6 +413,11 @@ def check_env(cfg: DictConfig, where: str) -> None:
                 raise RecipeError(
                     f"{where}: env.cameras: {name} has no camera {cam!r}; expected some of {list(info.cameras)}"
                 )
+        if cfg.env.cameras and info.check_cameras is not None:  # e.g. two cameras for one image slot
+            try:
+                info.check_cameras(tuple(cfg.env.cameras))
+            except ValueError as err:
+                raise RecipeError(f"{where}: env.cameras: {err}") from None
 
 
 def task_names(cfg: DictConfig) -> list[str]:

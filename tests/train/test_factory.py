@@ -74,3 +74,22 @@ def test_a_bad_choice_is_a_recipe_error(tmp_path):
 
     with pytest.raises(RecipeError, match=r"data.context_actions: expected one of \['executed', 'labels'\]"):
         load_recipe(None, [f"data.store={tmp_path}", "data.context_actions=clean"])
+
+
+@pytest.mark.parametrize("override, message", [
+    ("model.heads=3", "recipe: model.kv_heads: must divide heads (3), got 4"),
+    ("model.dropout=0.1", None),  # a valid value builds
+    ("env.size=30", "recipe: model: WorldAgenConfig.patch_size: must divide image_size (30), got 16"),
+])
+def test_model_config_errors_name_the_recipe_key(override, message):
+    from worldagen_rl.recipe import RecipeError
+    from worldagen_rl.train.factory import model_config
+
+    cfg = load_recipe(None, [override])
+    build = lambda: model_config(cfg, cameras=["image"], state_dim=7, action_dim=7, instruction_dim=8)  # noqa: E731
+    if message is None:
+        assert build().dropout == 0.1
+    else:
+        with pytest.raises(RecipeError) as err:
+            build()
+        assert str(err.value) == message

@@ -856,6 +856,7 @@ for _task, _spec in FETCH_TASKS.items():
             instruction=_spec.instruction,
             paraphrases=_spec.paraphrases,
             horizon=FETCH_HORIZON,
+            check_cameras=functools.partial(_camera_keys, valid=FETCH_CAMERAS, wrist=FETCH_WRIST_CAMERA, env=f"gym/{_task}"),
         )
     )
 
@@ -964,5 +965,6 @@ register(
         paraphrases=KITCHEN_SUBTASKS[KITCHEN_DEFAULT_CHAIN[0]][1:],
         horizon=KITCHEN_HORIZON,
         subtasks=tuple(KITCHEN_SUBTASKS[t][0] for t in KITCHEN_DEFAULT_CHAIN),
+        check_cameras=functools.partial(_camera_keys, valid=tuple(KITCHEN_CAMERAS), wrist=None, env="gym/FrankaKitchen"),
     )
 )

@@ -15,7 +15,7 @@ from __future__ import annotations
 import importlib
 import numbers
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Any, Callable, Optional
 
 from torchrl.envs import EnvBase
 
@@ -42,6 +42,9 @@ class EnvInfo:
         paraphrases: other wordings of the instruction.
         horizon: the task's standard episode length in env steps.
         subtasks: the sub-task instructions of a chained task, in order.
+        check_cameras: ``check_cameras(cameras)`` raises a ``ValueError`` for
+            cameras the env cannot render together (recipes are checked with
+            it before any env is built); ``None``: names alone are checked.
     """
 
     name: str
@@ -54,6 +57,7 @@ class EnvInfo:
     paraphrases: tuple[str, ...] = ()
     horizon: int = 500
     subtasks: tuple[str, ...] = ()
+    check_cameras: Optional[Callable[[tuple[str, ...]], Any]] = field(default=None, repr=False, compare=False)
 
 
 _REGISTRY: dict[str, EnvInfo] = {}

@@ -293,23 +293,8 @@ class RobosuiteEnv(EnvBase):
         if task not in TASKS:
             raise ValueError(f"unknown robosuite task {task!r}; valid tasks: {', '.join(TASKS)}")
         self.task = TASKS[task]
-        if isinstance(cameras, str):
-            cameras = (cameras,)
-        cameras = _DEFAULT_CAMERAS if cameras is None else tuple(cameras)
-        for camera in cameras:
-            if camera not in self.task.cameras:
-                raise ValueError(
-                    f"unknown camera {camera!r} for robosuite/{task}; valid cameras: "
-                    f"{', '.join(self.task.cameras)}"
-                )
+        cameras = check_cameras(task, cameras)
         primary = [c for c in cameras if c != WRIST_CAMERA]
-        if len(primary) > 1:
-            raise ValueError(
-                f"cameras={cameras!r} names {len(primary)} primary cameras ({', '.join(primary)}); "
-                f"at most one primary camera and {WRIST_CAMERA!r} can be rendered"
-            )
-        if len(set(cameras)) != len(cameras):
-            raise ValueError(f"cameras={cameras!r} names a camera twice")
         if isinstance(size, bool) or not isinstance(size, numbers.Integral) or size < 1:
             raise ValueError(f"size={size!r} must be a whole number of pixels >= 1")
         self.cameras = cameras
@@ -572,6 +557,39 @@ class RobosuiteEnv(EnvBase):
         )
 
 
+def check_cameras(task: str, cameras: Sequence[str] | str | None) -> tuple[str, ...]:
+    """The cameras ``robosuite/<task>`` renders for ``cameras`` (``None``: the defaults).
+
+    Raises:
+        ValueError: an unknown camera, a camera named twice, or more than one
+            primary camera (only one primary and the wrist camera can be rendered).
+
+    Examples:
+        >>> check_cameras("Lift", ["agentview", "robot0_eye_in_hand"])
+        ('agentview', 'robot0_eye_in_hand')
+        >>> check_cameras("Lift", ["frontview", "agentview"])
+        Traceback (most recent call last):
+        ...
+        ValueError: cameras=('frontview', 'agentview') names 2 primary cameras (frontview, agentview); at most one primary camera and 'robot0_eye_in_hand' can be rendered
+    """
+    if isinstance(cameras, str):
+        cameras = (cameras,)
+    cameras = _DEFAULT_CAMERAS if cameras is None else tuple(cameras)
+    valid = TASKS[task].cameras
+    for camera in cameras:
+        if camera not in valid:
+            raise ValueError(f"unknown camera {camera!r} for robosuite/{task}; valid cameras: {', '.join(valid)}")
+    primary = [c for c in cameras if c != WRIST_CAMERA]
+    if len(primary) > 1:
+        raise ValueError(
+            f"cameras={cameras!r} names {len(primary)} primary cameras ({', '.join(primary)}); "
+            f"at most one primary camera and {WRIST_CAMERA!r} can be rendered"
+        )
+    if len(set(cameras)) != len(cameras):
+        raise ValueError(f"cameras={cameras!r} names a camera twice")
+    return cameras
+
+
 def _factory(task: str, cameras=None, size: int = 64, shift=None, seed: int | None = None, **kwargs) -> EnvBase:
     """``make_env`` factory: the env, wrapped with the shift's observation transforms if any."""
     from worldagen_rl.envs.shifts import make_shift, shift_env
@@ -595,5 +613,6 @@ for _task in TASKS.values():
             paraphrases=_task.paraphrases,
             horizon=_task.horizon,
             subtasks=tuple(instruction for _, instruction, _ in _task.subtasks),
+            check_cameras=partial(check_cameras, _task.name),
         )
     )

@@ -128,7 +128,12 @@ def model_config(cfg: DictConfig, *, cameras, state_dim: int, action_dim: int, i
     try:
         return preset(cfg.model.preset, **overrides)
     except ValueError as err:
-        # WorldAgenConfig names its field: point at the recipe key
+        # WorldAgenConfig names its field: point at the recipe key that sets it (a preset's own field: model)
+        name, _, why = str(err).removeprefix("WorldAgenConfig.").partition(": ")
+        recipe_key = {"image_size": "env.size", "arm_weight": "loss.arm_weight", "gripper_weight": "loss.gripper_weight",
+                      "obs_weight": "loss.obs_weight", "obs_norm": "loss.obs_norm"}.get(name, f"model.{name}")
+        if why and (name in _MODEL_FIELDS or recipe_key != f"model.{name}"):
+            raise RecipeError(f"recipe: {recipe_key}: {why}") from None
         raise RecipeError(f"recipe: model: {err}") from None
 
 
