@@ -86,6 +86,8 @@ BAD = {
     "two primary cameras": ("env:\n  cameras: [frontview, agentview]\n", "env.cameras: cameras=('frontview', 'agentview') names 2 primary"),
     "two fetch cameras for one slot": ("env:\n  name: gym/FetchReach\n  cameras: [head_camera_rgb, external_camera_0]\n",
                                        "env.cameras: cameras 'head_camera_rgb' and 'external_camera_0' of gym/FetchReach"),
+    "batch not shared evenly by the tasks": ("env:\n  tasks: [robosuite/Lift, robosuite/Door]\ndata:\n  batch_size: 5\n",
+                                            "data.batch_size: expected a multiple of the 2 tasks"),
     # an empty file used to run the full defaults without a word
     "empty file": ("", "empty recipe"),
     "comment-only file": ("# lift, but nothing set yet\n\n", "empty recipe"),
@@ -302,3 +304,12 @@ def test_an_unreadable_recipe_is_not_called_invalid_yaml(tmp_path, monkeypatch):
 def test_a_model_file_that_does_not_exist_is_named_at_load(tmp_path, key):
     with pytest.raises(RecipeError, match=rf"<overrides>: {key}: no such file or folder {tmp_path}/nothing"):
         load_recipe(None, [f"{key}={tmp_path}/nothing"])
+
+
+@pytest.mark.parametrize("override, key", [("ttt.frames=10", "ttt.frames"), ("env.horizon=12", "env.horizon")])
+def test_ttt_explorations_too_short_for_a_window_are_refused_before_the_model_loads(tmp_path, capsys, override, key):
+    # n=1, m=5, 3 units: a window needs 20 steps of one trajectory
+    assert main(["ttt", f"out_dir={tmp_path}/nothing", "ttt.scenes=[{mass: 2.0}]", override]) == 2
+    line = capsys.readouterr().out.strip()
+    assert line == (f"worldagen: <overrides>: {key}: an exploration window of 3 units (n=1, m=5) needs 20 steps "
+                    f"of one trajectory, got {override}")

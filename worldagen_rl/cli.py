@@ -129,8 +129,17 @@ def _check_before_work(verb: str, cfg, where: str) -> None:
     if verb in ("eval", "ttt", "ttt-ablations", "quickstart") and cfg.model.n > 1 and not cfg.model.causal:
         raise RecipeError(f"{where}: model.causal: acting with model.n={cfg.model.n} > 1 needs model.causal=true "
                           "(the frames of a chunk do not exist yet when it is planned)")
-    if verb in ("ttt", "ttt-ablations") and not cfg.ttt.scenes:  # before the model loads
-        raise RecipeError(f"{where}: ttt.scenes: expected at least one shift (e.g. [{{mass: 2.0}}]), got none")
+    if verb in ("ttt", "ttt-ablations"):  # before the model loads
+        if not cfg.ttt.scenes:
+            raise RecipeError(f"{where}: ttt.scenes: expected at least one shift (e.g. [{{mass: 2.0}}]), got none")
+        from worldagen_rl.transforms.units import window_length
+
+        m = cfg.model
+        need = window_length(m.n, m.m, m.units, causal=m.causal)
+        for key, steps in (("ttt.frames", cfg.ttt.frames), ("env.horizon", cfg.env.horizon)):
+            if steps is not None and steps < need:
+                raise RecipeError(f"{where}: {key}: an exploration window of {m.units} units (n={m.n}, m={m.m}) "
+                                  f"needs {need} steps of one trajectory, got {key}={steps}")
     if verb != "pretrain":  # pretraining reads the store, not the env (imports the env modules: last)
         check_env(cfg, where)
 

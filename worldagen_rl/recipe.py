@@ -307,6 +307,10 @@ def _check_values(cfg: DictConfig, where: str) -> None:
         repeated = sorted({v for v in values if values.count(v) > 1})
         if repeated:
             fail(key, f"{repeated[0]!r} is given more than once")
+    tasks = len(cfg.env.tasks) or 1
+    if cfg.data.batch_size % tasks:  # each task's store gives batch_size / tasks windows
+        fail("data.batch_size", f"expected a multiple of the {tasks} tasks (each gives an equal share), "
+                                f"got {cfg.data.batch_size}")
     if not cfg.ttt.seeds:
         fail("ttt.seeds", "expected at least one seed, got []")
     for i, seed in enumerate(cfg.ttt.seeds):
