@@ -1,5 +1,6 @@
 """Recipes: the schema, overrides, and the battery of bad recipes (one line, exit code 2)."""
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -43,6 +44,55 @@ BAD = {
     "missed grasps past one": ("data:\n  missed_grasps: 1.5\n", "data.missed_grasps"),
     "missed grasps on a task without them": ("env:\n  name: robosuite/Door\ndata:\n  missed_grasps: 0.5\n",
                                              "data.missed_grasps"),
+    # NaN passes `< 0`; every float of the schema must be finite
+    "nan learning rate": ("optim:\n  lr: .nan\n", "optim.lr: expected a finite number, got nan"),
+    "infinite ttt learning rate": ("ttt:\n  lr: .inf\n", "ttt.lr: expected a finite number, got inf"),
+    "nan loss weight": ("loss:\n  obs_weight: .nan\n", "loss.obs_weight"),
+    "negative threads": ("train:\n  threads: -1\n", "train.threads: expected a non-negative integer, got -1"),
+    "negative stop after success": ("data:\n  stop_after_success: -3\n", "data.stop_after_success"),
+    "zero learning rate": ("optim:\n  lr: 0.0\n", "optim.lr: expected a positive number"),
+    "zero gradient clip": ("optim:\n  clip_grad: 0.0\n", "optim.clip_grad"),
+    "negative weight decay": ("optim:\n  weight_decay: -0.1\n", "optim.weight_decay"),
+    "negative warm-up": ("optim:\n  warmup_steps: -1\n", "optim.warmup_steps"),
+    "min lr ratio past one": ("optim:\n  min_lr_ratio: 2.0\n", "optim.min_lr_ratio"),
+    "negative loss weight": ("loss:\n  gripper_weight: -1.0\n", "loss.gripper_weight"),
+    "negative seed": ("data:\n  seed: -1\n", "data.seed"),
+    "zero horizon": ("env:\n  horizon: 0\n", "env.horizon"),
+    "zero model width": ("model:\n  width: 0\n", "model.width"),
+    "dropout of one": ("model:\n  dropout: 1.0\n", "model.dropout"),
+    "bad encoder kernel": ("model:\n  encoder_kernel: 5\n", "model.encoder_kernel"),
+    "negative history": ("eval:\n  history: -1\n", "eval.history"),
+    "negative videos": ("eval:\n  videos: -2\n", "eval.videos"),
+    "negative max bad steps": ("train:\n  max_bad_steps: -1\n", "train.max_bad_steps"),
+    "zero lora alpha": ("ttt:\n  alpha: 0\n", "ttt.alpha"),
+    "ttt dropout past one": ("ttt:\n  dropout: 1.5\n", "ttt.dropout"),
+    "negative explore noise": ("ttt:\n  explore_noise: -0.3\n", "ttt.explore_noise"),
+    "negative held-out episodes": ("ttt:\n  heldout_episodes: -1\n", "ttt.heldout_episodes"),
+    "no ttt seeds": ("ttt:\n  seeds: []\n", "ttt.seeds"),
+    "negative ttt seed": ("ttt:\n  seeds: [0, -1]\n", "ttt.seeds[1]"),
+    "unknown ablation": ("ttt:\n  ablations: [ranks]\n", "ttt.ablations[0]"),
+    "task given twice": ("env:\n  tasks: [robosuite/Lift, robosuite/Lift]\n", "env.tasks"),
+    "camera given twice": ("env:\n  cameras: [agentview, agentview]\n", "env.cameras"),
+    "empty store path": ("data:\n  store: ''\n", "data.store: expected a path"),
+    "empty out_dir": ("out_dir: ''\n", "out_dir: expected a path"),
+    # shifts are checked at recipe load, not after the model has loaded
+    "unknown shift": ("env:\n  shift: {gravity: 2}\n", "env.shift.gravity: unknown shift 'gravity'"),
+    "shift out of range": ("env:\n  shift: {light: 20}\n", "env.shift.light"),
+    "shift not a number": ("env:\n  shift: {mass: heavy}\n", "env.shift.mass"),
+    "shift range upside down": ("env:\n  shift: {mass: [2.0, 1.0]}\n", "env.shift.mass"),
+    "bad scene mass": ("ttt:\n  scenes: [{mass: 2.0}, {mass: -3}]\n", "ttt.scenes[1].mass"),
+    "unknown scene shift": ("ttt:\n  scenes: [{gravity: 2}]\n", "ttt.scenes[0].gravity"),
+    # cameras the env cannot render together: refused before an env (or its workers) is built
+    "two primary cameras": ("env:\n  cameras: [frontview, agentview]\n", "env.cameras: cameras=('frontview', 'agentview') names 2 primary"),
+    "two fetch cameras for one slot": ("env:\n  name: gym/FetchReach\n  cameras: [head_camera_rgb, external_camera_0]\n",
+                                       "env.cameras: cameras 'head_camera_rgb' and 'external_camera_0' of gym/FetchReach"),
+    "batch not shared evenly by the tasks": ("env:\n  tasks: [robosuite/Lift, robosuite/Door]\ndata:\n  batch_size: 5\n",
+                                            "data.batch_size: expected a multiple of the 2 tasks"),
+    # an empty file used to run the full defaults without a word
+    "empty file": ("", "empty recipe"),
+    "comment-only file": ("# lift, but nothing set yet\n\n", "empty recipe"),
+    "empty mapping": ("{}\n", "empty recipe"),
+    "unparsable device": ("train:\n  device: gpu\n", "train.device: 'gpu' is not a device torch knows"),
 }
 
 
@@ -103,3 +153,163 @@ def test_every_shipped_recipe_validates(path):
     cfg = load_recipe(path)
     if not cfg.env.name.startswith("calvin/"):  # CALVIN's simulator is not wrapped: its recipes only pretrain
         check_env(cfg, str(path))
+
+
+def test_every_numeric_key_of_the_schema_has_a_range():
+    # "check every value before any work": a new numeric field must be given its range
+    import dataclasses
+    import typing
+
+    from worldagen_rl import recipe
+
+    def numeric(schema, prefix=""):
+        for name, hint in typing.get_type_hints(schema).items():
+            if dataclasses.is_dataclass(hint):
+                yield from numeric(hint, f"{prefix}{name}.")
+            elif hint is not bool and bool({int, float, list[int]} & {hint, *typing.get_args(hint)}):
+                yield prefix + name
+
+    ranged = set(recipe._POSITIVE + recipe._POSITIVE_NUMBERS + recipe._NON_NEGATIVE + recipe._SHARES
+                 + recipe._DROPOUTS + recipe._OTHER_NUMBERS)
+    assert sorted(set(numeric(recipe.Recipe)) - ranged) == []
+    assert sorted(ranged - set(numeric(recipe.Recipe))) == []
+
+
+@pytest.mark.parametrize("device, needle", [
+    ("cuda", "this machine has no cuda device; expected cpu, got 'cuda'"),
+    ("cuda:0", "this machine has no cuda device"),
+    ("mps", "this machine has no mps device"),
+])
+def test_a_device_this_machine_lacks_is_refused_at_load(monkeypatch, capsys, device, needle):
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    monkeypatch.setattr(torch.backends.mps, "is_available", lambda: False)
+    monkeypatch.setattr(torch.mps, "is_available", lambda: False, raising=False)
+    assert main(["pretrain", f"train.device={device}"]) == 2
+    line = capsys.readouterr().out.strip()
+    assert "\n" not in line and "train.device" in line and needle in line
+
+
+def test_a_gpu_index_past_the_count_is_refused(monkeypatch):
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    from worldagen_rl.recipe import check_device
+
+    with pytest.raises(RecipeError, match=r"train.device: this machine has 1 cuda device\(s\) \(0..0\), got 'cuda:3'"):
+        check_device(load_recipe(None, ["train.device=cuda:3"]), "x")
+    check_device(load_recipe(None, ["train.device=cuda:0"]), "x")
+
+
+def test_pretrain_itself_checks_the_device(monkeypatch, tmp_path):
+    import torch
+
+    from worldagen_rl.train.pretrain import pretrain
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    (tmp_path / "meta.json").write_text("{}")  # past the store check; the device is refused before the store opens
+    with pytest.raises(RecipeError, match="train.device: this machine has no cuda device"):
+        pretrain(load_recipe(None, [f"data.store={tmp_path}", "train.device=cuda", f"out_dir={tmp_path}/run"]))
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_gpu_recipe_loads_and_reads_back_on_a_cpu_machine(tmp_path, monkeypatch):
+    # only the verbs that train need the device: eval of a GPU run's recipe works here
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    cfg = load_recipe(None, ["train.device=cuda"])
+    save_recipe(cfg, tmp_path / "recipe.json")
+    assert recipe_from_json(tmp_path / "recipe.json").train.device == "cuda"
+
+
+@pytest.mark.parametrize("verb", ["ttt", "ttt-ablations"])
+def test_ttt_without_scenes_is_refused_before_the_model_loads(tmp_path, capsys, verb):
+    assert main([verb, f"out_dir={tmp_path}/nothing", "logger.backend="]) == 2
+    line = capsys.readouterr().out.strip()
+    assert line == "worldagen: <overrides>: ttt.scenes: expected at least one shift (e.g. [{mass: 2.0}]), got none"
+
+
+@pytest.mark.parametrize("verb, key", [("pretrain", "out_dir"), ("eval", "out_dir"), ("collect", "data.store"),
+                                       ("quickstart", "data.store")])
+def test_a_path_under_a_file_is_refused_before_any_work(tmp_path, capsys, verb, key):
+    taken = tmp_path / "taken"
+    taken.write_text("")
+    for target in (taken, taken / "run"):  # the file itself, or a folder to be made under it
+        assert main([verb, f"{key}={target}", "logger.backend="]) == 2
+        line = capsys.readouterr().out.strip()
+        assert line == f"worldagen: <overrides>: {key}: {target}: {taken} is a file, expected a folder"
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes through chmod")
+def test_a_read_only_folder_is_refused(tmp_path, capsys):
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o500)
+    try:
+        assert main(["collect", f"data.store={locked}/demos"]) == 2
+        assert f"data.store: {locked}/demos: cannot write in {locked} (permission denied)" in capsys.readouterr().out
+    finally:
+        locked.chmod(0o700)
+
+
+def test_a_read_only_parent_is_refused(tmp_path, capsys, monkeypatch):
+    # as root chmod does not bite: the check asks os.access, so ask it to say no for the folder
+    from worldagen_rl.recipe import check_writable
+
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    real = os.access
+    monkeypatch.setattr(os, "access", lambda p, mode, **kw: False if Path(p) == locked else real(p, mode, **kw))
+    with pytest.raises(RecipeError, match=rf"x.yaml: out_dir: {locked}/a/b: cannot write in {locked} \(permission denied\)"):
+        check_writable(load_recipe(None, [f"out_dir={locked}/a/b"]), ["out_dir"], "x.yaml")
+    check_writable(load_recipe(None, [f"out_dir={tmp_path}/a/b"]), ["out_dir"], "x.yaml")  # a writable parent
+    assert main(["pretrain", f"out_dir={locked}/run", "logger.backend="]) == 2
+    assert capsys.readouterr().out.strip() == (f"worldagen: <overrides>: out_dir: {locked}/run: "
+                                               f"cannot write in {locked} (permission denied)")
+
+
+def test_a_recipe_that_only_names_its_base_is_not_empty(tmp_path):
+    (tmp_path / "base.yaml").write_text("train:\n  steps: 3\n")
+    (tmp_path / "child.yaml").write_text("base: base.yaml\n")
+    assert load_recipe(tmp_path / "child.yaml").train.steps == 3
+    (tmp_path / "base.yaml").write_text("")
+    with pytest.raises(RecipeError, match=f"{tmp_path / 'base.yaml'}: empty recipe"):
+        load_recipe(tmp_path / "child.yaml")
+
+
+def test_a_folder_given_as_the_recipe_is_named(tmp_path, capsys):
+    assert main(["collect", str(tmp_path)]) == 2
+    assert capsys.readouterr().out.strip() == f"worldagen: {tmp_path}: a folder, expected a recipe file (.yaml)"
+
+
+def test_an_unreadable_recipe_is_not_called_invalid_yaml(tmp_path, monkeypatch):
+    # as root a chmod does not bite: make the read itself fail as it would for another user
+    from omegaconf import OmegaConf
+
+    path = tmp_path / "locked.yaml"
+    path.write_text("train:\n  steps: 3\n")
+
+    def denied(*args, **kwargs):
+        raise PermissionError(13, "Permission denied", str(path))
+
+    monkeypatch.setattr(OmegaConf, "load", denied)
+    with pytest.raises(RecipeError, match=rf"^{path}: cannot read the recipe \(Permission denied\)$"):
+        load_recipe(path)
+
+
+@pytest.mark.parametrize("key", ["model.backbone_path", "model.encoder_path", "model.text_encoder_path"])
+def test_a_model_file_that_does_not_exist_is_named_at_load(tmp_path, key):
+    with pytest.raises(RecipeError, match=rf"<overrides>: {key}: no such file or folder {tmp_path}/nothing"):
+        load_recipe(None, [f"{key}={tmp_path}/nothing"])
+
+
+@pytest.mark.parametrize("override, key", [("ttt.frames=10", "ttt.frames"), ("env.horizon=12", "env.horizon")])
+def test_ttt_explorations_too_short_for_a_window_are_refused_before_the_model_loads(tmp_path, capsys, override, key):
+    # n=1, m=5, 3 units: a window needs 20 steps of one trajectory
+    assert main(["ttt", f"out_dir={tmp_path}/nothing", "ttt.scenes=[{mass: 2.0}]", override]) == 2
+    line = capsys.readouterr().out.strip()
+    assert line == (f"worldagen: <overrides>: {key}: an exploration window of 3 units (n=1, m=5) needs 20 steps "
+                    f"of one trajectory, got {override}")

@@ -23,6 +23,7 @@ Examples:
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
@@ -30,9 +31,7 @@ from typing import Any, Optional
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-
-class RecipeError(ValueError):
-    """A recipe that cannot be run; the message is one line."""
+from worldagen_rl.errors import RecipeError
 
 
 @dataclass
@@ -77,52 +76,52 @@ class ModelConfig:
     causal: bool = False  # DESIGN.md "Decisions": frames never from inside the chunk
     backbone: Optional[str] = None  # "qwen3" or "gpt2"
     backbone_path: Optional[str] = None  # a local folder of pretrained transformers weights
-    depth: Optional[int] = None
-    width: Optional[int] = None
-    heads: Optional[int] = None
-    kv_heads: Optional[int] = None
-    head_dim: Optional[int] = None
-    mlp_width: Optional[int] = None
+    depth: Optional[int] = None  # backbone blocks
+    width: Optional[int] = None  # backbone width (hidden size)
+    heads: Optional[int] = None  # attention heads
+    kv_heads: Optional[int] = None  # key/value heads (grouped-query attention below heads; must divide heads)
+    head_dim: Optional[int] = None  # size of one attention head
+    mlp_width: Optional[int] = None  # hidden size of the backbone MLP
     image_encoder: Optional[str] = None  # "conv" or "vit"
     encoder_path: Optional[str] = None  # a local frozen ViT checkpoint
     freeze_encoder: Optional[bool] = None  # freeze the ViT patch encoder (always so with encoder_path)
     encoder_width: Optional[int] = None  # width of the image encoder's patch tokens
     encoder_kernel: Optional[int] = None  # conv stem kernel: 2 (disjoint patches), 3 or 4 (overlapping)
-    resampler_tokens: Optional[int] = None
+    resampler_tokens: Optional[int] = None  # resampler latents (tokens) per camera and frame
     decoder_width: Optional[int] = None  # width of the world head's ViT decoder
     text_encoder: str = "learned"  # "learned", "minilm" or "clip"
     text_encoder_path: Optional[str] = None  # CLIP: a local folder with the text tower
     world_model: bool = True  # False: the paper's "without world modelling" ablation
     mask: str = "strict"  # "strict" or "reference" (the authors' layout)
-    dropout: Optional[float] = None
+    dropout: Optional[float] = None  # dropout in the backbone attention, in [0, 1)
     attn_implementation: Optional[str] = None  # "sdpa" (the preset's), "eager" or "flex_attention"
 
 
 @dataclass
 class LossConfig:
-    arm_weight: float = 1.0
-    gripper_weight: float = 0.01
-    obs_weight: float = 0.1
+    arm_weight: float = 1.0  # weight of the arm-action loss
+    gripper_weight: float = 0.01  # weight of the gripper-action loss
+    obs_weight: float = 0.1  # weight of the world-model (predicted frames) loss
     obs_norm: str = "raw"  # "raw" or "patch" (per-patch normalised targets)
 
 
 @dataclass
 class OptimConfig:
-    lr: float = 1e-3
-    weight_decay: float = 0.01
-    warmup_steps: int = 50
+    lr: float = 1e-3  # peak AdamW learning rate (after the warm-up)
+    weight_decay: float = 0.01  # AdamW weight decay
+    warmup_steps: int = 50  # linear warm-up steps
     min_lr_ratio: float = 0.1  # cosine decays to lr * min_lr_ratio
-    clip_grad: float = 1.0
+    clip_grad: float = 1.0  # gradient-norm clip (> 0)
 
 
 @dataclass
 class TrainConfig:
     steps: int = 1000  # optimiser steps (a fixed number, never a time budget)
-    seed: int = 0
-    checkpoint_every: int = 250
-    log_every: int = 10
-    resume: bool = False
-    device: str = "cpu"
+    seed: int = 0  # torch seed of the initial weights and the batches (plus the rank)
+    checkpoint_every: int = 250  # optimiser steps between checkpoints
+    log_every: int = 10  # optimiser steps between logged losses
+    resume: bool = False  # go on from out_dir's last checkpoint
+    device: str = "cpu"  # the torch device to train on: "cpu", "cuda", "cuda:1", "mps"
     bf16: bool = False  # autocast on a GPU
     compile: bool = False  # torch.compile the model
     threads: int = 0  # torch threads; 0 keeps torch's default
@@ -132,8 +131,8 @@ class TrainConfig:
 
 @dataclass
 class EvalConfig:
-    episodes: int = 50
-    workers: int = 1
+    episodes: int = 50  # episodes per task
+    workers: int = 1  # parallel env workers while evaluating
     # scene seeds: episode k of task (or TTT scene seed) i is seed first + 1000 i + k, whatever eval.workers,
     # where first is the split's seed. Settings are chosen on validation scenes, figures reported on test scenes.
     split: str = "validation"  # "validation" or "test"
@@ -152,36 +151,36 @@ class EvalConfig:
 class TTTConfig:
     scenes: list[dict[str, Any]] = field(default_factory=list)  # one shift each
     explore: str = "random"  # "random", "noisy_policy" or "policy"
-    explore_noise: float = 0.3
+    explore_noise: float = 0.3  # std of the noise on the policy's actions (explore: noisy_policy)
     frames: int = 60  # frames per exploration
     windows: int = 6  # windows sampled per exploration
     explorations: int = 6  # explorations (seeds) per scene
     mode: str = "lora"  # "lora" or "full"
-    rank: int = 64
-    alpha: int = 32
-    dropout: float = 0.0
-    lr: float = 5e-4
-    weight_decay: float = 0.01
-    clip_grad: float = 0.1
+    rank: int = 64  # LoRA rank
+    alpha: int = 32  # LoRA alpha (the update is scaled by alpha / rank)
+    dropout: float = 0.0  # LoRA dropout, in [0, 1)
+    lr: float = 5e-4  # AdamW learning rate of the adaptation (> 0)
+    weight_decay: float = 0.01  # AdamW weight decay of the adaptation
+    clip_grad: float = 0.1  # gradient-norm clip of the adaptation (> 0)
     steps: int = 1  # "single-epoch single-step"
     heldout_episodes: int = 4  # shifted expert episodes for the world-model loss
     evaluate: bool = True  # roll the policy out before/after; false: the world-model loss alone (ablations)
     heldout_dir: str = ""  # where the held-out episodes are kept (empty: <out_dir>/ttt/heldout); runs may share it
     ablations: list[str] = field(default_factory=list)  # `worldagen ttt-ablations` groups (empty: all)
-    seeds: list[int] = field(default_factory=lambda: [0])
+    seeds: list[int] = field(default_factory=lambda: [0])  # each samples the scene (a range shift) and seeds its exploration
     grid_frames: int = 4  # columns of the predicted-vs-real frame grid
 
 
 @dataclass
 class LoggerConfig:
     backend: Optional[str] = "csv"  # "csv", "tensorboard", "wandb", or empty (`logger.backend=`): off
-    project: str = "worldagen"
+    project: str = "worldagen"  # the wandb project
 
 
 @dataclass
 class Recipe:
-    run_name: str = "lift"
-    out_dir: str = "runs/${run_name}"
+    run_name: str = "lift"  # names the run: out_dir and data.store default to runs/<run_name>
+    out_dir: str = "runs/${run_name}"  # the run folder: checkpoints, logs, eval and ttt results
     env: EnvConfig = field(default_factory=EnvConfig)
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
@@ -198,6 +197,7 @@ _CHOICES = {
     "model.backbone": ("qwen3", "gpt2", None),
     "model.text_encoder": ("learned", "minilm", "clip"),
     "model.image_encoder": ("conv", "vit", None),
+    "model.encoder_kernel": (2, 3, 4, None),
     "model.mask": ("strict", "reference"),
     "model.attn_implementation": ("sdpa", "eager", "flex_attention", None),
     "loss.obs_norm": ("raw", "patch"),
@@ -208,45 +208,131 @@ _CHOICES = {
     "logger.backend": ("csv", "tensorboard", "wandb", "", None),
     "eval.split": ("validation", "test"),
 }
+#: integers >= 1 (None passes where the schema allows it: the preset's or the task's value)
 _POSITIVE = (
-    "env.size", "data.episodes", "data.workers", "data.batch_size", "model.n", "model.m",
-    "model.units", "train.steps", "train.checkpoint_every", "train.log_every", "eval.episodes",
-    "eval.workers", "ttt.frames", "ttt.windows", "ttt.explorations", "ttt.rank", "ttt.steps",
+    "env.size", "env.horizon", "data.episodes", "data.workers", "data.batch_size", "model.n", "model.m",
+    "model.units", "model.depth", "model.width", "model.heads", "model.kv_heads", "model.head_dim",
+    "model.mlp_width", "model.encoder_width", "model.resampler_tokens", "model.decoder_width",
+    "train.steps", "train.checkpoint_every", "train.log_every", "eval.episodes", "eval.workers",
+    "ttt.frames", "ttt.windows", "ttt.explorations", "ttt.rank", "ttt.steps",
 )
+#: numbers > 0 (a zero learning rate or clip leaves the weights unchanged)
+_POSITIVE_NUMBERS = ("optim.lr", "optim.clip_grad", "ttt.lr", "ttt.clip_grad", "ttt.alpha")
+#: integers or numbers >= 0
+_NON_NEGATIVE = (
+    "data.seed", "data.action_noise", "data.stop_after_success", "loss.arm_weight", "loss.gripper_weight",
+    "loss.obs_weight", "optim.weight_decay", "optim.warmup_steps", "train.seed", "train.threads",
+    "train.max_bad_steps", "eval.seed", "eval.validation_seed", "eval.test_seed", "eval.temporal_ensemble", "eval.history", "eval.videos",
+    "ttt.explore_noise", "ttt.weight_decay", "ttt.heldout_episodes", "ttt.grid_frames",
+)
+#: shares in [0, 1]
+_SHARES = ("data.missed_grasps", "optim.min_lr_ratio")
+#: dropout probabilities in [0, 1)
+_DROPOUTS = ("model.dropout", "ttt.dropout")
+#: numeric keys checked elsewhere in :func:`_check_values` (``model.encoder_kernel`` is a choice)
+_OTHER_NUMBERS = ("model.encoder_kernel", "eval.replan_interval", "ttt.seeds")
 
 
 def _select(cfg: DictConfig, key: str):
     return OmegaConf.select(cfg, key)
 
 
+def _float_keys(schema=Recipe, prefix: str = "") -> list[str]:
+    """Every key of the schema typed ``float`` (or ``Optional[float]``)."""
+    import dataclasses
+    import typing
+
+    keys = []
+    for name, hint in typing.get_type_hints(schema).items():
+        if dataclasses.is_dataclass(hint):
+            keys += _float_keys(hint, f"{prefix}{name}.")
+        elif hint is float or float in typing.get_args(hint):
+            keys.append(prefix + name)
+    return keys
+
+
+def check_shift(spec, key: str, where: str) -> None:
+    """Check one shift mapping (``env.shift``, ``ttt.scenes[i]``) against the shift registry, name by name.
+
+    Examples:
+        >>> check_shift({"mass": 2.0, "light": [0.2, 0.5]}, "env.shift", "lift.yaml")
+        >>> try:
+        ...     check_shift({"mass": -3}, "ttt.scenes[0]", "lift.yaml")
+        ... except RecipeError as err:
+        ...     print(err)
+        lift.yaml: ttt.scenes[0].mass: shift 'mass': value -3.0 is outside (0.0, 100.0]
+    """
+    if not spec:
+        return
+    from worldagen_rl.envs.shifts import make_shift  # imports mujoco: only for a recipe that shifts
+
+    for name, value in spec.items():
+        try:
+            make_shift({name: value}, seed=0)
+        except (ValueError, TypeError) as err:
+            raise RecipeError(f"{where}: {key}.{name}: {err}") from None
+
+
 def _check_values(cfg: DictConfig, where: str) -> None:
     def fail(key: str, msg: str):
         raise RecipeError(f"{where}: {key}: {msg}")
 
+    for key in _float_keys():  # NaN passes every comparison below: refuse it (and infinities) first
+        value = _select(cfg, key)
+        if value is not None and not math.isfinite(value):
+            fail(key, f"expected a finite number, got {value}")
     for key, choices in _CHOICES.items():
         value = _select(cfg, key)
         if value not in choices:
             fail(key, f"expected one of {[c for c in choices if c is not None]}, got {value!r}")
-    for key in _POSITIVE:
-        value = _select(cfg, key)
-        if value < 1:
-            fail(key, f"expected a positive integer, got {value}")
+    for keys, ok, expected in (
+        (_POSITIVE, lambda v: v >= 1, "a positive integer"),
+        (_POSITIVE_NUMBERS, lambda v: v > 0, "a positive number"),
+        (_NON_NEGATIVE, lambda v: v >= 0, "a non-negative number"),
+        (_SHARES, lambda v: 0 <= v <= 1, "a share in [0, 1]"),
+        (_DROPOUTS, lambda v: 0 <= v < 1, "a probability in [0, 1)"),
+    ):
+        for key in keys:
+            value = _select(cfg, key)
+            if value is not None and not ok(value):
+                kind = expected.replace("number", "integer") if isinstance(value, int) else expected
+                fail(key, f"expected {kind}, got {value}")
     n, m = cfg.model.n, cfg.model.m
     if n > m:
         fail("model.n", f"expected n <= m (observation chunk no longer than the action chunk), got n={n}, m={m}")
-    for key in ("data.action_noise", "optim.lr", "ttt.lr", "optim.clip_grad", "ttt.clip_grad"):
-        if _select(cfg, key) < 0:
-            fail(key, f"expected a non-negative number, got {_select(cfg, key)}")
-    if not 0.0 <= cfg.data.missed_grasps <= 1.0:
-        fail("data.missed_grasps", f"expected a share in [0, 1], got {cfg.data.missed_grasps}")
     interval = cfg.eval.replan_interval
     if interval is not None and not 1 <= interval <= m:
         fail("eval.replan_interval", f"expected null or an integer in [1, m={m}], got {interval}")
-    if cfg.eval.temporal_ensemble is not None:
-        if cfg.eval.temporal_ensemble < 0:
-            fail("eval.temporal_ensemble", f"expected null or a number >= 0, got {cfg.eval.temporal_ensemble}")
-        if interval not in (None, 1):
-            fail("eval.temporal_ensemble", f"re-plans every step: eval.replan_interval must be null or 1, got {interval}")
+    if cfg.eval.temporal_ensemble is not None and interval not in (None, 1):
+        fail("eval.temporal_ensemble", f"re-plans every step: eval.replan_interval must be null or 1, got {interval}")
+    for key in ("out_dir", "data.store"):
+        if not str(_select(cfg, key)).strip():
+            fail(key, "expected a path, got an empty string")
+    for key in ("env.tasks", "env.cameras"):
+        values = list(_select(cfg, key))
+        repeated = sorted({v for v in values if values.count(v) > 1})
+        if repeated:
+            fail(key, f"{repeated[0]!r} is given more than once")
+    tasks = len(cfg.env.tasks) or 1
+    if cfg.data.batch_size % tasks:  # each task's store gives batch_size / tasks windows
+        fail("data.batch_size", f"expected a multiple of the {tasks} tasks (each gives an equal share), "
+                                f"got {cfg.data.batch_size}")
+    if not cfg.ttt.seeds:
+        fail("ttt.seeds", "expected at least one seed, got []")
+    for i, seed in enumerate(cfg.ttt.seeds):
+        if seed < 0:
+            fail(f"ttt.seeds[{i}]", f"expected a non-negative integer, got {seed}")
+    if cfg.ttt.ablations:
+        from worldagen_rl.ttt.ablations import ABLATIONS
+
+        for i, group in enumerate(cfg.ttt.ablations):
+            if group not in ABLATIONS:
+                fail(f"ttt.ablations[{i}]", f"expected one of {list(ABLATIONS)}, got {group!r}")
+    if _parse_device(cfg.train.device) is None:
+        fail("train.device", f"{cfg.train.device!r} is not a device torch knows (e.g. cpu, cuda, cuda:1, mps)")
+    check_shift(cfg.env.shift, "env.shift", where)
+    for i, scene in enumerate(cfg.ttt.scenes):
+        check_shift(scene, f"ttt.scenes[{i}]", where)
     _check_seeds(cfg, fail)
 
 
@@ -279,8 +365,6 @@ def _check_seeds(cfg: DictConfig, fail) -> None:
                               f"got {cfg.eval.episodes}")
     span = _split_span(cfg)
     val, test = cfg.eval.validation_seed, cfg.eval.test_seed
-    if val < 0 or test < 0:
-        fail("eval.validation_seed" if val < 0 else "eval.test_seed", "expected a non-negative seed")
     if val < test + span and test < val + span:
         fail("eval.test_seed", f"the test scenes [{test}, {test + span}) overlap the validation scenes "
                                f"[{val}, {val + span}); expected disjoint ranges")
@@ -292,6 +376,73 @@ def _check_seeds(cfg: DictConfig, fail) -> None:
             if low < first + span and first < low + attempts:
                 fail("data.seed", f"task {i}'s demonstrations [{low}, {low + attempts}) may use the scenes of "
                                   f"{key.split('.')[1].split('_')[0]} [{first}, {first + span}); expected disjoint seeds")
+
+
+def _parse_device(text: str):
+    import torch
+
+    try:
+        return torch.device(text)
+    except (RuntimeError, ValueError):
+        return None
+
+
+def check_device(cfg: DictConfig, where: str) -> None:
+    """Check that this machine has ``train.device`` (before training; a recipe read back elsewhere is not).
+
+    Examples:
+        >>> check_device(load_recipe(None), "<defaults>")  # cpu
+        >>> try:
+        ...     check_device(load_recipe(None, ["train.device=cuda:9"]), "<overrides>")
+        ... except RecipeError as err:
+        ...     print(err)  # doctest: +ELLIPSIS
+        <overrides>: train.device: this machine has ...
+    """
+    import torch
+
+    text = cfg.train.device
+    device = _parse_device(text)
+    if device is None or device.type == "cpu":
+        return  # an unreadable name is refused with the recipe's values
+    backend = getattr(torch, device.type, None)
+    if backend is None or not hasattr(backend, "is_available") or not backend.is_available():
+        raise RecipeError(f"{where}: train.device: this machine has no {device.type} device; expected cpu, got {text!r}")
+    count = backend.device_count() if hasattr(backend, "device_count") else 1
+    if device.index is not None and device.index >= count:
+        raise RecipeError(
+            f"{where}: train.device: this machine has {count} {device.type} device(s) (0..{count - 1}), got {text!r}"
+        )
+
+
+def check_writable(cfg: DictConfig, keys, where: str) -> None:
+    """Check that each path key (``out_dir``, ``data.store``...) is, or can be made, a folder this process writes in.
+
+    The path itself, or else its nearest existing parent, must be a writable
+    folder; an empty value is skipped (its default applies).
+
+    Examples:
+        >>> import tempfile, pathlib
+        >>> file = pathlib.Path(tempfile.mkdtemp()) / "taken"
+        >>> _ = file.write_text("")
+        >>> try:
+        ...     check_writable(load_recipe(None, [f"out_dir={file}/run"]), ["out_dir"], "lift.yaml")
+        ... except RecipeError as err:
+        ...     print(str(err).replace(str(file), "FILE"))
+        lift.yaml: out_dir: FILE/run: FILE is a file, expected a folder
+    """
+    import os
+
+    for key in keys:
+        text = _select(cfg, key)
+        if not text:
+            continue
+        path = Path(text).absolute()
+        nearest = next(p for p in (path, *path.parents) if p.exists() or p == p.parent)
+        if not nearest.is_dir():
+            what = "is a file" if nearest.is_file() else "is not a folder"
+            raise RecipeError(f"{where}: {key}: {text}: {nearest} {what}, expected a folder")
+        if not os.access(nearest, os.W_OK | os.X_OK):
+            raise RecipeError(f"{where}: {key}: {text}: cannot write in {nearest} (permission denied)")
 
 
 def check_env(cfg: DictConfig, where: str) -> None:
@@ -315,6 +466,11 @@ def check_env(cfg: DictConfig, where: str) -> None:
                 raise RecipeError(
                     f"{where}: env.cameras: {name} has no camera {cam!r}; expected some of {list(info.cameras)}"
                 )
+        if cfg.env.cameras and info.check_cameras is not None:  # e.g. two cameras for one image slot
+            try:
+                info.check_cameras(tuple(cfg.env.cameras))
+            except ValueError as err:
+                raise RecipeError(f"{where}: env.cameras: {err}") from None
 
 
 def task_names(cfg: DictConfig) -> list[str]:
@@ -343,14 +499,20 @@ def _read_layers(path: Path, seen: tuple = ()) -> list[DictConfig]:
     """The YAML files of a recipe, its ``base:`` chain first (each tagged with its file)."""
     if path.resolve() in seen:
         raise RecipeError(f"{path}: base: the chain of base recipes loops")
+    if path.is_dir():
+        raise RecipeError(f"{path}: a folder, expected a recipe file (.yaml)")
     if not path.is_file():
         raise RecipeError(f"{path}: no such recipe file")
     try:
         loaded = OmegaConf.load(path)
+    except OSError as err:  # before the YAML errors: a file this process may not read
+        raise RecipeError(f"{path}: cannot read the recipe ({err.strerror or err})") from None
     except Exception as err:  # yaml errors come in many types
         raise RecipeError(f"{path}: not valid YAML ({str(err).splitlines()[0]})") from None
     if not isinstance(loaded, DictConfig):
         raise RecipeError(f"{path}: expected a mapping of groups at the top level")
+    if not loaded:  # an empty (or comment-only) file would silently run the full defaults
+        raise RecipeError(f"{path}: empty recipe; expected groups such as env:, data:, model: (or base: another.yaml)")
     layers = []
     base = loaded.pop("base", None)
     if base is not None:
@@ -392,6 +554,9 @@ def load_recipe(path: str | Path | None, overrides: list[str] = ()) -> DictConfi
         text = err.msg or str(err) or type(err).__name__
         raise RecipeError(f"{where}: {err.full_key or '?'}: {text.splitlines()[0]}") from None
     _check_values(cfg, where)
+    for key in ("model.backbone_path", "model.encoder_path", "model.text_encoder_path"):  # this machine's files
+        if _select(cfg, key) and not Path(_select(cfg, key)).exists():
+            raise RecipeError(f"{where}: {key}: no such file or folder {_select(cfg, key)}")
     OmegaConf.set_readonly(cfg, True)
     return cfg
 
@@ -410,3 +575,78 @@ def recipe_from_json(path: str | Path) -> DictConfig:
     cfg = OmegaConf.merge(OmegaConf.structured(Recipe), OmegaConf.create(data))
     _check_values(cfg, str(path))
     return cfg
+
+
+def recipe_keys(schema=Recipe, prefix: str = "") -> list[tuple[str, str, str, str]]:
+    """Every key of the recipe schema: ``(key, type, default, help)``, in the schema's order.
+
+    The help is the schema's own comment on the field (the one at the end of
+    its line, else the comment lines just above it, else the group's
+    docstring's first line for a group), so the schema stays the one place
+    that says what a key means.
+
+    Examples:
+        >>> rows = {key: (kind, default, text) for key, kind, default, text in recipe_keys()}
+        >>> rows["env.size"]
+        ('int', '64', 'image height and width')
+        >>> rows["env.horizon"][:2]
+        ('int or null', 'null')
+    """
+    import dataclasses
+    import typing
+
+    comments = _field_comments(schema)
+    hints = typing.get_type_hints(schema)
+    rows = []
+    for f in dataclasses.fields(schema):
+        hint = hints[f.name]
+        if dataclasses.is_dataclass(hint):
+            rows += recipe_keys(hint, f"{prefix}{f.name}.")
+            continue
+        default = f.default if f.default_factory is dataclasses.MISSING else f.default_factory()
+        shown = json.dumps(default) if not isinstance(default, str) else default or "''"  # YAML's spelling
+        rows.append((prefix + f.name, _type_name(hint), shown, comments.get(f.name, "")))
+    return rows
+
+
+def _type_name(hint) -> str:
+    import typing
+
+    args = typing.get_args(hint)
+    if type(None) in args:  # Optional[X]
+        return f"{_type_name(next(a for a in args if a is not type(None)))} or null"
+    if typing.get_origin(hint) is not None:
+        inner = ", ".join(_type_name(a) for a in args)
+        return f"{typing.get_origin(hint).__name__}[{inner}]"
+    return "any" if hint is Any else getattr(hint, "__name__", str(hint))
+
+
+def _field_comments(schema) -> dict[str, str]:
+    """``{field: comment}`` read from a schema dataclass's source (its end-of-line or preceding comments)."""
+    import inspect
+    import io
+    import tokenize
+
+    try:
+        source = inspect.getsource(schema)
+    except (OSError, TypeError):  # no source (a frozen install): no help, the keys still list
+        return {}
+    tokens = list(tokenize.generate_tokens(io.StringIO(source).readline))
+    comments, above, line_start = {}, [], True
+    for i, tok in enumerate(tokens):
+        if tok.type == tokenize.COMMENT and line_start:
+            above.append(tok.string.lstrip("#").strip())
+        elif tok.type == tokenize.NAME and line_start and tok.start[1] == 4 and i + 1 < len(tokens) \
+                and tokens[i + 1].string == ":":
+            trailing = next((t.string for t in tokens[i:] if t.start[0] == tok.start[0] and t.type == tokenize.COMMENT), None)
+            text = trailing.lstrip("#").strip() if trailing else " ".join(above)
+            if text:
+                comments[tok.string] = text
+            above = []
+        if tok.type in (tokenize.NEWLINE, tokenize.NL):
+            line_start = True
+        elif tok.type not in (tokenize.INDENT, tokenize.DEDENT, tokenize.COMMENT):
+            if line_start and tok.type != tokenize.NAME:
+                above = []
+            line_start = False
+    return comments

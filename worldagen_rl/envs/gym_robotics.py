@@ -39,6 +39,7 @@ Examples:
 from __future__ import annotations
 
 import functools
+import numbers
 from dataclasses import dataclass
 from typing import Any, Callable, Mapping, Sequence
 
@@ -188,7 +189,7 @@ class MujocoCameras(Transform):
     ) -> None:
         if not cameras:
             raise ValueError("MujocoCameras needs at least one camera")
-        if int(size) <= 0:
+        if isinstance(size, bool) or not isinstance(size, numbers.Integral) or size < 1:
             raise ValueError(f"image size must be a positive int, got size={size!r}")
         super().__init__(in_keys=[], out_keys=list(cameras))
         self.cameras = dict(cameras)
@@ -855,6 +856,7 @@ for _task, _spec in FETCH_TASKS.items():
             instruction=_spec.instruction,
             paraphrases=_spec.paraphrases,
             horizon=FETCH_HORIZON,
+            check_cameras=functools.partial(_camera_keys, valid=FETCH_CAMERAS, wrist=FETCH_WRIST_CAMERA, env=f"gym/{_task}"),
         )
     )
 
@@ -963,5 +965,6 @@ register(
         paraphrases=KITCHEN_SUBTASKS[KITCHEN_DEFAULT_CHAIN[0]][1:],
         horizon=KITCHEN_HORIZON,
         subtasks=tuple(KITCHEN_SUBTASKS[t][0] for t in KITCHEN_DEFAULT_CHAIN),
+        check_cameras=functools.partial(_camera_keys, valid=tuple(KITCHEN_CAMERAS), wrist=None, env="gym/FrankaKitchen"),
     )
 )

@@ -13,8 +13,9 @@ Examples:
 from __future__ import annotations
 
 import importlib
+import numbers
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Any, Callable, Optional
 
 from torchrl.envs import EnvBase
 
@@ -41,6 +42,9 @@ class EnvInfo:
         paraphrases: other wordings of the instruction.
         horizon: the task's standard episode length in env steps.
         subtasks: the sub-task instructions of a chained task, in order.
+        check_cameras: ``check_cameras(cameras)`` raises a ``ValueError`` for
+            cameras the env cannot render together (recipes are checked with
+            it before any env is built); ``None``: names alone are checked.
     """
 
     name: str
@@ -53,6 +57,7 @@ class EnvInfo:
     paraphrases: tuple[str, ...] = ()
     horizon: int = 500
     subtasks: tuple[str, ...] = ()
+    check_cameras: Optional[Callable[[tuple[str, ...]], Any]] = field(default=None, repr=False, compare=False)
 
 
 _REGISTRY: dict[str, EnvInfo] = {}
@@ -98,6 +103,18 @@ def make_env(name: str, **kwargs) -> EnvBase:
             :mod:`worldagen_rl.envs.shifts`). Defaults to ``None``.
         seed (int, optional): seed of the first reset.
         **kwargs: passed on to the env's factory.
+
+    Raises:
+        ValueError: an unknown name, or a ``size`` that is not a positive integer.
+
+    Examples:
+        >>> make_env("robosuite/Lift", size=32.5)
+        Traceback (most recent call last):
+        ...
+        ValueError: make_env: size: expected a positive integer (pixels), got 32.5
     """
+    size = kwargs.get("size")
+    if size is not None and (isinstance(size, bool) or not isinstance(size, numbers.Integral) or size < 1):
+        raise ValueError(f"make_env: size: expected a positive integer (pixels), got {size!r}")
     info = env_info(name)
     return info.factory(**kwargs)

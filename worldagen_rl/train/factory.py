@@ -128,7 +128,12 @@ def model_config(cfg: DictConfig, *, cameras, state_dim: int, action_dim: int, i
     try:
         return preset(cfg.model.preset, **overrides)
     except ValueError as err:
-        # WorldAgenConfig names its field: point at the recipe key
+        # WorldAgenConfig names its field: point at the recipe key that sets it (a preset's own field: model)
+        name, _, why = str(err).removeprefix("WorldAgenConfig.").partition(": ")
+        recipe_key = {"image_size": "env.size", "arm_weight": "loss.arm_weight", "gripper_weight": "loss.gripper_weight",
+                      "obs_weight": "loss.obs_weight", "obs_norm": "loss.obs_norm"}.get(name, f"model.{name}")
+        if why and (name in _MODEL_FIELDS or recipe_key != f"model.{name}"):
+            raise RecipeError(f"recipe: {recipe_key}: {why}") from None
         raise RecipeError(f"recipe: model: {err}") from None
 
 
@@ -228,12 +233,52 @@ def acting_state(parts: Parts) -> dict:
     }
 
 
+def check_fits(cfg: DictConfig, ckpt: Path, config) -> None:
+    """Refuse a checkpoint whose action / state sizes or image size the recipe's envs do not have.
+
+    A FetchReach checkpoint (4-d actions) evaluated on Lift (7-d) would
+    otherwise fail deep inside the rollout; the message names the checkpoint,
+    the env and both sizes.
+    """
+    from worldagen_rl.envs.registry import env_info
+
+    for i, task in enumerate(task_names(cfg)):
+        key = f"env.tasks[{i}]" if cfg.env.tasks else "env.name"
+        try:
+            info = env_info(task)
+        except ValueError as err:
+            raise RecipeError(f"recipe: {key}: {err}") from None
+        if (info.action_dim, info.state_dim) != (config.action_dim, config.state_dim):
+            raise RecipeError(
+                f"{ckpt}: trained with {config.action_dim}-d actions and {config.state_dim}-d states; "
+                f"{key} {task} has {info.action_dim}-d actions and {info.state_dim}-d states"
+            )
+    if config.image_size != cfg.env.size:
+        raise RecipeError(f"{ckpt}: trained on {config.image_size} px images; env.size is {cfg.env.size}")
+    for key in ("n", "m", "text_encoder"):  # the shapes of what the model reads
+        if cfg.model[key] != getattr(config, key):
+            raise RecipeError(f"{ckpt}: trained with model.{key}={getattr(config, key)}; the recipe has "
+                              f"model.{key}={cfg.model[key]}")
+    history = cfg.eval.history if cfg.eval.history is not None else cfg.model.units - 1
+    if history + 1 > config.units:
+        key = "eval.history" if cfg.eval.history is not None else "model.units"
+        raise RecipeError(f"{ckpt}: trained on windows of {config.units} units; acting would keep {history + 1} "
+                          f"({key}={cfg.eval.history if cfg.eval.history is not None else cfg.model.units}), "
+                          f"at most {config.units}")
+
+
 def load_trained(cfg: DictConfig, checkpoint: str | None = None):
     """The trained model of a run (its ``last`` checkpoint, or the one given) and its parts."""
     from worldagen_rl.models import WorldAgen
     from worldagen_rl.models.config import WorldAgenConfig
     from worldagen_rl.objectives import WorldAgenLoss
-    from worldagen_rl.train.checkpoint import CheckpointError, latest_checkpoint, load_model_state, resolve_checkpoint
+    from worldagen_rl.train.checkpoint import (
+        CheckpointError,
+        latest_checkpoint,
+        load_model_state,
+        load_state_strict,
+        resolve_checkpoint,
+    )
 
     ckpt = resolve_checkpoint(checkpoint) if checkpoint else latest_checkpoint(cfg.out_dir)
     if ckpt is None:
@@ -243,12 +288,16 @@ def load_trained(cfg: DictConfig, checkpoint: str | None = None):
         meta = json.loads(meta_file.read_text())
     except (OSError, json.JSONDecodeError) as err:
         raise CheckpointError(f"{meta_file}: unreadable ({err})") from None
-    config = WorldAgenConfig.from_dict(meta["model"])
-    model = WorldAgen(config)
+    missing = [k for k in ("model", "vocabulary", "cameras", "stats") if not isinstance(meta, dict) or k not in meta]
+    if missing:
+        raise CheckpointError(f"{meta_file}: no {missing[0]!r} key (expected model, vocabulary, cameras and stats)")
     try:
-        model.load_state_dict(load_model_state(ckpt), strict=True)
-    except RuntimeError as err:
-        raise CheckpointError(f"{ckpt / 'model.safetensors'}: does not match the model ({str(err).splitlines()[0]})")
+        config = WorldAgenConfig.from_dict(meta["model"])
+    except (ValueError, TypeError) as err:
+        raise CheckpointError(f"{meta_file}: model: {err}") from None
+    check_fits(cfg, ckpt, config)  # before the weights load or an env is built
+    model = WorldAgen(config)
+    load_state_strict(model, load_model_state(ckpt), ckpt / "model.safetensors")  # names a truncated file itself
     model.eval()
     text_encoder, vocab = text_encoder_for(cfg, meta["vocabulary"])
     stats = {k: {s: torch.tensor(v) for s, v in d.items()} for k, d in meta["stats"].items()}
@@ -271,7 +320,7 @@ def make_policy_env(cfg: DictConfig, parts: Parts, task: str, *, seed: int, shif
 
     from torchrl.envs import Compose, InitTracker, ParallelEnv, SerialEnv, StepCounter, TransformedEnv
 
-    from worldagen_rl.data.collect import GuardedFactory, seeded_env
+    from worldagen_rl.data.collect import GuardedFactory, close_env, seeded_env
     from worldagen_rl.envs import make_env
     from worldagen_rl.transforms.history import UnitHistory
     from worldagen_rl.transforms.instruction import EncodeInstruction
@@ -291,6 +340,14 @@ def make_policy_env(cfg: DictConfig, parts: Parts, task: str, *, seed: int, shif
         # MuJoCo's warnings are readable only inside a worker: each guards its own physics
         factories = [GuardedFactory(f) for f in factories]
     base = ParallelEnv(workers, factories) if workers > 1 else SerialEnv(1, factories)
+    # the model reads camera slots ("image", "wrist_image"): refuse an env that renders fewer before rolling out
+    rendered = set(base.observation_spec.keys(True, True))
+    lacking = [cam for cam in parts.cameras if CAMERA_KEYS[cam] not in rendered]
+    if lacking:
+        close_env(base)
+        cameras = list(cfg.env.cameras) or "its default cameras"
+        raise RecipeError(f"recipe: env.cameras: the model reads the cameras {list(parts.cameras)}; {task} with "
+                          f"{cameras} renders no {', '.join(map(repr, lacking))}")
     history = cfg.eval.history if cfg.eval.history is not None else cfg.model.units - 1
     interval = cfg.eval.replan_interval or cfg.model.m
     # re-planning inside a unit needs a grid that starts a unit wherever it re-plans
