@@ -45,3 +45,29 @@ def test_corrupt_checkpoint_is_one_line(tmp_path, capsys):
     code = main(["eval", f"out_dir={tmp_path}/run", "eval.episodes=1"])
     out = capsys.readouterr().out.strip()
     assert code == 1 and len(out.splitlines()) == 1 and "worldagen.json" in out
+
+
+def test_verify_reports_a_good_store_and_names_an_altered_file(tmp_path, capsys):
+    import json
+
+    import torch
+    from tensordict import TensorDict
+
+    from worldagen_rl.data.store import TrajectoryStore
+
+    store = TrajectoryStore.create(tmp_path / "s", env="toy/Reach")
+    for T in (3, 4):
+        store.add_episode(TensorDict({"action": torch.randn(T, 2)}, [T]))
+    store.close()
+    assert main(["verify", str(tmp_path / "s")]) == 0
+    assert capsys.readouterr().out.strip() == f"{tmp_path / 's'}: 2 episodes, 7 steps, 6 files: sizes and crc32 match"
+    record = json.loads((tmp_path / "s" / "episodes" / "ep_000001" / "episode.json").read_text())
+    file = tmp_path / "s" / "episodes" / "ep_000001" / record["files"]["action"]["path"]
+    raw = bytearray(file.read_bytes())
+    raw[3] ^= 0xFF
+    file.write_bytes(bytes(raw))
+    assert main(["verify", str(tmp_path / "s")]) == 2
+    out = capsys.readouterr().out.strip()
+    assert out == f"worldagen: {file}: altered (crc32 mismatch; episode 1 of {tmp_path / 's'})"
+    assert main(["verify", str(tmp_path / "nothing")]) == 2
+    assert "not a trajectory store" in capsys.readouterr().out

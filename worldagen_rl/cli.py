@@ -11,6 +11,7 @@ Verbs:
 * ``quickstart``: collect, pretrain and evaluate in one go (the README's command).
 * ``model-info PRESET``: parameter counts, tokens and FLOPs per unit.
 * ``convert SRC --format libero|lerobot|calvin DEST``: a dataset into our store.
+* ``verify STORE``: check every file of a trajectory store against its checksums.
 * ``bench [--quick]``: the benchmark suite.
 
 A bad recipe stops before any work with a one-line message and exit code 2.
@@ -64,6 +65,22 @@ def _envs() -> int:
     return 0
 
 
+def _verify(rest: Sequence[str]) -> int:
+    from worldagen_rl.data.store import StoreError, TrajectoryStore
+
+    parser = argparse.ArgumentParser(prog="worldagen verify")
+    parser.add_argument("store")
+    path = parser.parse_args(rest).store
+    try:
+        store = TrajectoryStore.open(path)
+        files = store.verify()
+    except StoreError as err:
+        print(f"worldagen: {err}")
+        return 2
+    print(f"{path}: {store.num_episodes} episodes, {store.num_steps} steps, {files} files: sizes and crc32 match")
+    return 0
+
+
 def _run_recipe_verb(verb: str, cfg, path: str | None = None, overrides: Sequence[str] = ()) -> int:
     if verb == "collect":
         from worldagen_rl.train.jobs import run_collect
@@ -95,7 +112,7 @@ def _run_recipe_verb(verb: str, cfg, path: str | None = None, overrides: Sequenc
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; returns the process exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    verbs = RECIPE_VERBS + ("envs", "model-info", "convert", "bench")
+    verbs = RECIPE_VERBS + ("envs", "model-info", "convert", "verify", "bench")
     if not argv or argv[0] in ("-h", "--help") or argv[0] not in verbs:
         print(__doc__.split("Examples:")[0].strip())
         if argv and argv[0] not in ("-h", "--help"):
@@ -124,6 +141,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             args = parser.parse_args(rest)
             convert(args.src, args.format, args.dest, image_size=args.image_size)
             return 0
+        if verb == "verify":
+            return _verify(rest)
         if verb == "bench":
             # the benchmarks live beside the package in a checkout, not inside it
             sys.path.insert(0, str(Path(__file__).resolve().parents[1]))

@@ -363,3 +363,46 @@ def test_only_recent_episodes_stay_memory_mapped(filled, monkeypatch):
         for b in range(0, 50, 7):
             i, t0 = int(w["episode"][b, 0]), int(w["step_count"][b, 0])
             assert torch.equal(w["action"][b], episodes[i]["action"][t0 : t0 + 3])
+
+
+# -- verified once ---------------------------------------------------------------
+
+
+def _flip(file, at=5):
+    with open(file, "r+b") as f:
+        f.seek(at)
+        byte = f.read(1)
+        f.seek(at)
+        f.write(bytes([byte[0] ^ 0xFF]))
+
+
+def test_verify_once_hashes_a_good_store_once(filled, monkeypatch):
+    import worldagen_rl.data.store as store_module
+
+    path, _ = filled
+    calls = []
+    real = store_module._crc32_file
+    monkeypatch.setattr(store_module, "_crc32_file", lambda f, *a: calls.append(f) or real(f, *a))
+    TrajectoryStore.open(path, verify="once")
+    first = len(calls)
+    assert first == sum(len(r["files"]) for r in TrajectoryStore.open(path)._episode_meta) > 0
+    TrajectoryStore.open(path, verify="once")
+    assert len(calls) == first, "an unchanged store was hashed again"
+    # a new episode invalidates the pass
+    with TrajectoryStore.open(path, writable=True) as writer:
+        writer.add_episode(make_episode(4, seed=9), seed=9)
+    TrajectoryStore.open(path, verify="once")
+    assert len(calls) > 2 * first
+
+
+def test_verify_once_catches_flipped_bytes_after_a_pass(filled):
+    path, _ = filled
+    TrajectoryStore.open(path, verify="once")
+    file = path / "episodes" / "ep_000001" / json.loads(
+        (path / "episodes" / "ep_000001" / "episode.json").read_text())["files"]["observation/state"]["path"]
+    import time
+
+    time.sleep(0.01)  # the file's mtime must move past the pass's
+    _flip(file)
+    with pytest.raises(StoreError, match=rf"{file}: altered \(crc32 mismatch; episode 1 of "):
+        TrajectoryStore.open(path, verify="once")

@@ -5,6 +5,7 @@ Layout (one folder per store)::
     STORE/
       meta.json              what the store holds; rewritten atomically (tmp + os.replace)
       .lock                  flock'ed by the one process that may write
+      .verified              the key of the last full checksum pass (``verify="once"``)
       episodes/
         ep_000000/           one finished episode: a ``TensorDict.memmap`` folder
           episode.json       its length and, per file, shape, dtype, bytes and crc32
@@ -55,6 +56,7 @@ Examples:
 from __future__ import annotations
 
 import fcntl
+import hashlib
 import json
 import math
 import os
@@ -109,6 +111,7 @@ _NOT_STORED = {"next", "index", "is_init", "collector", "_reset", EPISODE_KEY, "
 MAX_OPEN_EPISODES = 1024
 _META = "meta.json"
 _EPISODE_META = "episode.json"
+_VERIFIED = ".verified"
 
 
 class StoreError(RuntimeError):
@@ -419,14 +422,16 @@ class TrajectoryStore:
             verify: ``"size"`` checks every file's presence and byte size
                 against the episode's record (cheap, catches truncation),
                 ``"checksum"`` also compares the crc32 of every file (reads
-                the whole store), ``"none"`` trusts the files. Defaults to ``"size"``.
+                the whole store), ``"once"`` does so only if the store changed
+                since its last full pass (see :meth:`verify`), ``"none"`` trusts
+                the files. Defaults to ``"size"``.
 
         Raises:
             StoreError: the store is missing, truncated or altered; the message
                 names the file.
         """
-        if verify not in ("size", "checksum", "none"):
-            raise ValueError(f"verify: expected 'size', 'checksum' or 'none', got {verify!r}")
+        if verify not in ("size", "checksum", "once", "none"):
+            raise ValueError(f"verify: expected 'size', 'checksum', 'once' or 'none', got {verify!r}")
         path = Path(path)
         if not (path / _META).is_file():
             raise StoreError(f"{path / _META}: missing; {path} is not a trajectory store")
@@ -436,7 +441,9 @@ class TrajectoryStore:
             meta = _read_json(path / _META)
             cls._check_meta(meta, path / _META)
             store = cls(path, meta, writable=writable, lock_fd=lock_fd)
-            store._load_episode_records(verify)
+            store._load_episode_records("size" if verify == "once" else verify)
+            if verify == "once":
+                store.verify(force=False)
             if writable:  # only once the store is known good: a damaged one is left as it is
                 store._remove_leftovers()
         except BaseException:
@@ -516,7 +523,7 @@ class TrajectoryStore:
             if child.name not in listed:
                 shutil.rmtree(child, ignore_errors=True) if child.is_dir() else child.unlink()
         for child in self.path.iterdir():
-            if child.name.startswith(f".{_META}.tmp-"):
+            if child.name.startswith((f".{_META}.tmp-", f".{_VERIFIED}.tmp-")):
                 child.unlink()
 
     def _load_episode_records(self, verify: str) -> None:
@@ -552,7 +559,7 @@ class TrajectoryStore:
                     continue
                 check_size(file, spec["bytes"], i)
                 if verify == "checksum" and _crc32_file(file) != spec["crc32"]:
-                    raise StoreError(f"{file}: altered (crc32 mismatch)")
+                    raise StoreError(f"{file}: altered (crc32 mismatch; episode {i} of {self.path})")
             records.append(record)
         self._episode_meta = records
 
@@ -931,9 +938,54 @@ class TrajectoryStore:
         for i in range(self.num_episodes):
             yield self.episode(i)
 
-    def verify(self) -> None:
-        """Compare every file's crc32 with its record; raise :class:`StoreError` naming the first altered file."""
+    def verify(self, *, force: bool = True) -> int:
+        """Compare every file's crc32 with its record; return the number of files checked.
+
+        A pass is remembered in ``STORE/.verified``, keyed on ``meta.json`` and
+        every episode file's size and modification time, so any later write
+        (a new episode, a rewritten file) makes the next check read everything
+        again. A store that cannot be written to is checked each time.
+
+        Keyword Args:
+            force: check even if the store passed before unchanged. With
+                ``False``, returns ``0`` for such a store. Defaults to ``True``.
+
+        Raises:
+            StoreError: naming the first altered file and its episode.
+
+        Examples:
+            >>> import tempfile, torch
+            >>> from tensordict import TensorDict
+            >>> store = TrajectoryStore.create(tempfile.mkdtemp() + "/s", env="toy")
+            >>> _ = store.add_episode(TensorDict({"action": torch.zeros(3, 2)}, [3]))
+            >>> store.verify(), store.verify(force=False)  # action, done, step_count; then remembered
+            (3, 0)
+        """
+        key = self._content_key()
+        marker = self.path / _VERIFIED
+        if not force:
+            try:
+                if json.loads(marker.read_text()).get("key") == key:
+                    return 0
+            except (OSError, ValueError, AttributeError):
+                pass
         self._load_episode_records("checksum")
+        checked = sum(len(record["files"]) for record in self._episode_meta)
+        try:
+            _write_json_atomic(marker, {"key": key, "files": checked})
+        except OSError:  # a read-only store: checked again next time
+            pass
+        return checked
+
+    def _content_key(self) -> str:
+        """A digest of ``meta.json`` and each episode file's size and mtime: changes with any write."""
+        digest = hashlib.sha256((self.path / _META).read_bytes())
+        for entry in self._meta["episodes"]:
+            folder = self.path / "episodes" / entry["dir"]
+            for file in sorted(folder.rglob("*")):
+                st = file.stat()
+                digest.update(f"{file.relative_to(folder)}:{st.st_size}:{st.st_mtime_ns}:{st.st_ino}\n".encode())
+        return digest.hexdigest()
 
     def window_buffer(
         self,

@@ -88,7 +88,8 @@ def open_stores(cfg: DictConfig):
     stores = []
     for path in store_paths(cfg):
         try:
-            stores.append(TrajectoryStore.open(path))
+            # every file's checksum, once per store content (remembered in the store)
+            stores.append(TrajectoryStore.open(path, verify="once"))
         except (StoreError, FileNotFoundError) as err:
             raise RecipeError(f"recipe: data.store: {err}") from None
         if stores[-1].num_episodes == 0:
