@@ -8,7 +8,7 @@ from worldagen_rl.data.store import TrajectoryStore
 
 
 def make_store(path, episodes=6, steps=30, size=32, seed=0, instructions=("lift the red cube",),
-               executed=None, extra=None, env="robosuite/Lift"):
+               executed=None, extra=None, env="robosuite/Lift", action_dim=7):
     """A store whose images move with the actions, so there is something to learn.
 
     ``executed(action) -> tensor``, when given, writes ``"executed_action"`` beside the labels.
@@ -16,7 +16,7 @@ def make_store(path, episodes=6, steps=30, size=32, seed=0, instructions=("lift 
     g = torch.Generator().manual_seed(seed)
     store = TrajectoryStore.create(path, env=env, cameras=["image", "wrist_image"], image_size=size, extra=extra)
     for e in range(episodes):
-        action = torch.rand(steps, 7, generator=g) * 2 - 1
+        action = torch.rand(steps, action_dim, generator=g) * 2 - 1
         state = torch.cumsum(action, 0) * 0.01
         ramp = (torch.arange(steps)[:, None, None, None] * 4 + e * 7) % 255
         image = (ramp + torch.zeros(steps, 3, size, size)).to(torch.uint8)

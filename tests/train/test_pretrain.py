@@ -91,3 +91,54 @@ def test_trains_on_cached_features_of_a_frozen_encoder(tmp_path, synthetic_store
     # the same seed, batches and weights: reading tokens instead of pixels changes no loss
     for term in ("loss_arm", "loss_gripper", "loss_obs"):
         assert cached["losses"][term] == pytest.approx(pixels["losses"][term], rel=1e-4, abs=1e-6), term
+
+
+# -- the store against the recipe, before any work -----------------------------------
+
+
+def _pretrain_cli(tmp_path, store, *extra):
+    from worldagen_rl.cli import main
+
+    return main(["pretrain", f"out_dir={tmp_path}/run", f"data.store={store}", *TINY, "train.steps=1", *extra])
+
+
+def test_a_bit_flipped_episode_is_refused_before_any_work(tmp_path, synthetic_store, capsys):
+    record = json.loads((synthetic_store / "episodes" / "ep_000002" / "episode.json").read_text())
+    file = synthetic_store / "episodes" / "ep_000002" / record["files"]["observation/state"]["path"]
+    raw = bytearray(file.read_bytes())
+    raw[8:12] = b"\xff\xff\x7f\x7f"  # a float32 of 3.4e38, same size
+    file.write_bytes(bytes(raw))
+    assert _pretrain_cli(tmp_path, synthetic_store) == 2
+    out = capsys.readouterr().out.strip()
+    assert out == (f"worldagen: recipe: data.store: {file}: altered (crc32 mismatch; episode 2 of {synthetic_store})")
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("store_kwargs, extra, message", [
+    ({"env": "gym/FetchReach"}, (),
+     "recipe: env.name: 'robosuite/Lift', but the store {store} holds episodes of 'gym/FetchReach'"),
+    ({"size": 16}, (),
+     "recipe: env.size: 32 px, but the store {store} holds 16x16 images (set env.size=16 or make a 32 px store)"),
+    ({"steps": 12}, ("model.units=3", "model.m=5"),
+     "recipe: model.units: 3 units of n=1, m=5 need episodes of 20 steps, but the longest in {store} has 12 "
+     "(lower model.units or model.m)"),
+])
+def test_a_store_that_does_not_fit_the_recipe_is_one_line(tmp_path, store_factory, capsys, store_kwargs, extra,
+                                                           message):
+    store = store_factory(tmp_path / "demos", episodes=2, **store_kwargs)
+    assert _pretrain_cli(tmp_path, store, *extra) == 2
+    assert capsys.readouterr().out.strip() == "worldagen: " + message.format(store=store)
+    assert not (tmp_path / "run").exists()
+
+
+def test_tasks_whose_stores_differ_in_action_size_are_refused(tmp_path, store_factory):
+    from worldagen_rl.recipe import RecipeError
+    from worldagen_rl.train.factory import check_stores
+
+    root = tmp_path / "demos"
+    store_factory(root / "robosuite_Lift", episodes=1)
+    store_factory(root / "robosuite_Stack", episodes=1, env="robosuite/Stack", action_dim=4)
+    cfg = load_recipe(None, [f"data.store={root}", "env.tasks=[robosuite/Lift,robosuite/Stack]", *TINY])
+    with pytest.raises(RecipeError, match=r"env.tasks: the store .*robosuite_Stack has action size 4, but "
+                                          r".*robosuite_Lift has 7; one model trains on one layout"):
+        check_stores(cfg)

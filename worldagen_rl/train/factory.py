@@ -97,6 +97,51 @@ def open_stores(cfg: DictConfig):
     return stores
 
 
+def _size(store, key: str) -> int | None:
+    spec = store.schema.get(key)
+    return int(spec["shape"][-1]) if spec and spec["shape"] else None
+
+
+def check_stores(cfg: DictConfig) -> list:
+    """Open the recipe's stores (checksums verified once) and check them against the recipe; return them.
+
+    Run before any work: a store collected from another env than the recipe's
+    (converted stores are named after their source folder and skip this), of
+    another image size than ``env.size``, whose episodes are all shorter than
+    the window ``model.n``, ``model.m`` and ``model.units`` need, or (several
+    tasks) whose action / state sizes or cameras differ from the first store's,
+    is a :class:`~worldagen_rl.recipe.RecipeError` naming the key and the store.
+    """
+    from worldagen_rl.transforms.units import window_length
+
+    stores = open_stores(cfg)
+    names = task_names(cfg)
+    key = "env.tasks" if cfg.env.tasks else "env.name"
+    need = window_length(cfg.model.n, cfg.model.m, cfg.model.units, causal=cfg.model.causal)
+    first = stores[0]
+    for name, store in zip(names, stores):
+        env = store.info["env"]
+        if env != name and "source" not in (store.info["extra"] or {}):
+            raise RecipeError(f"recipe: {key}: {name!r}, but the store {store.path} holds episodes of {env!r}")
+        size = store.info["image_size"]
+        if size and list(size) != [cfg.env.size, cfg.env.size]:
+            raise RecipeError(f"recipe: env.size: {cfg.env.size} px, but the store {store.path} holds "
+                              f"{size[0]}x{size[1]} images (set env.size={size[0]} or make a {cfg.env.size} px store)")
+        longest = max(store.episode_lengths)
+        if longest < need:
+            raise RecipeError(
+                f"recipe: model.units: {cfg.model.units} units of n={cfg.model.n}, m={cfg.model.m} need episodes of "
+                f"{need} steps, but the longest in {store.path} has {longest} (lower model.units or model.m)"
+            )
+        for what, a, b in (("action size", _size(store, "action"), _size(first, "action")),
+                           ("state size", _size(store, "observation/state"), _size(first, "observation/state")),
+                           ("cameras", store.info["cameras"], first.info["cameras"])):
+            if a != b:
+                raise RecipeError(f"recipe: {key}: the store {store.path} has {what} {a}, but {first.path} has {b}; "
+                                  "one model trains on one layout")
+    return stores
+
+
 def merged_stats(stores) -> dict:
     """Per-dimension min/max/mean/std of state and action over every store."""
     out = {}

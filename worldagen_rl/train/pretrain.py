@@ -120,9 +120,10 @@ def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool =
     Returns:
         a summary: final losses, steps, units/s, peak memory, run folder.
     """
-    from worldagen_rl.train.factory import WORLDAGEN_JSON, acting_state, build_training
+    from worldagen_rl.train.factory import WORLDAGEN_JSON, acting_state, build_training, check_stores
 
     check_store(cfg, "recipe")
+    check_stores(cfg)  # checksums and the stores against the recipe, before any work
     rank, world = distributed.init_distributed()
     out = Path(cfg.out_dir)
     if rank == 0:
