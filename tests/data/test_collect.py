@@ -356,3 +356,65 @@ def test_robosuite_lift_missed_grasps_are_recorded_with_their_recovery(tmp_path)
     assert steered.sum() >= 5, int(steered.sum())
     with pytest.raises(StoreError, match="collected with missed_grasps=1.0, this run asks missed_grasps=0.0"):
         collect_demos("robosuite/Lift", tmp_path / "missed", 2, size=32, cameras=["agentview"], progress=False)
+
+
+# -- `worldagen collect` (run_collect) ----------------------------------------------
+
+
+def _recipe(tmp_path, *extra):
+    from worldagen_rl.recipe import load_recipe
+
+    return load_recipe(None, [f"data.store={tmp_path}/demos", "env.name=toy/Reach", "env.size=8",
+                              "data.workers=1", f"data.stop_after_success={AFTER}", "env.horizon=40", *extra])
+
+
+def _shift_recording_factory(seen):
+    def factory(name, *, shift=None, **kwargs):
+        seen.append(shift)
+        return make_toy_env(name, terminate_on_success=False, **kwargs)
+
+    return factory
+
+
+def test_run_collect_applies_the_shift_and_records_it(tmp_path):
+    from worldagen_rl.train.jobs import run_collect
+
+    seen = []
+    run_collect(_recipe(tmp_path, "data.episodes=1", "env.shift.mass=2.0"), progress=False,
+                env_factory=_shift_recording_factory(seen))
+    assert seen and seen[0].values == {"mass": 2.0}
+    store = TrajectoryStore.open(tmp_path / "demos")
+    assert store.info["extra"]["collect"]["shift"] == {"mass": 2.0}
+    # a resumed collection in another scene would mix two worlds in one store
+    with pytest.raises(StoreError, match=r"collected with shift=\{'mass': 2\.0\}, this run asks shift=\{\}"):
+        run_collect(_recipe(tmp_path, "data.episodes=2"), progress=False, env_factory=_shift_recording_factory([]))
+
+
+def test_run_collect_that_runs_out_of_attempts_fails_in_one_line(tmp_path):
+    from worldagen_rl.recipe import RecipeError
+    from worldagen_rl.train.jobs import run_collect
+
+    def failing(name, **kwargs):
+        return make_toy_env(name, terminate_on_success=False, fail_seeds=list(range(3, 100)), **kwargs)
+
+    with pytest.raises(RecipeError) as err:
+        run_collect(_recipe(tmp_path, "data.episodes=4"), progress=False, env_factory=failing)
+    message = str(err.value)
+    assert "\n" not in message
+    assert message.startswith(f"recipe: data.episodes: {tmp_path}/demos holds 3 of the 4 toy/Reach episodes asked for: "
+                              "this run's 14 attempts added 3 (11 failed, 0 unstable)")
+    # the three kept episodes are described by the recipe that collected them
+    assert (tmp_path / "demos" / "collect_recipe.json").is_file()
+
+
+def test_run_collect_with_nothing_to_do_leaves_the_recipe_as_it_was(tmp_path):
+    from worldagen_rl.train.jobs import run_collect
+
+    factory = _shift_recording_factory([])
+    run_collect(_recipe(tmp_path, "data.episodes=2"), progress=False, env_factory=factory)
+    saved = (tmp_path / "demos" / "collect_recipe.json").read_text()
+    assert json.loads(saved)["data"]["episodes"] == 2
+    with pytest.warns(UserWarning, match=r"holds 2 episodes of toy/Reach, more than the data.episodes=1 asked for"):
+        reports = run_collect(_recipe(tmp_path, "data.episodes=1"), progress=False, env_factory=factory)
+    assert reports[0].kept == 0
+    assert (tmp_path / "demos" / "collect_recipe.json").read_text() == saved

@@ -673,6 +673,10 @@ def collect_demos(
             raise ValueError(f"missed_grasps: the {env_name} expert cannot show a missed grasp; "
                              f"only robosuite/Lift's can (use missed_grasps=0)")
     store_path = Path(store_path)
+    # a shift reaches the env through env_kwargs (a spec or a ComposeShift): recorded, so a resumed
+    # run cannot mix scenes
+    shift = (env_kwargs or {}).get("shift")
+    shift_values = dict(getattr(shift, "values", shift) or {})
     started = time.perf_counter()
     # closing a batched env raises this process's torch threads (TorchRL hands the
     # workers' threads back); the caller's setting must survive a collection.
@@ -688,8 +692,8 @@ def collect_demos(
         recorded = (store.info.get("extra") or {}).get("collect") or {}
         asked = {"seed": seed, "action_noise": action_noise, "stop_after_success": stop_after_success,
                  "size": size, "cameras": list(cameras) if cameras is not None else None,
-                 "missed_grasps": float(missed_grasps)}
-        recorded = {"missed_grasps": 0.0, **recorded}  # stores from before it existed had none
+                 "missed_grasps": float(missed_grasps), "shift": shift_values}
+        recorded = {"missed_grasps": 0.0, "shift": {}, **recorded}  # stores from before they existed had none
         for name, value in asked.items():
             if name in recorded and recorded[name] != value:
                 store.close()
@@ -755,7 +759,7 @@ def collect_demos(
                 # robosuite's default control rate; its envs here never change it.
                 control_frequency_hz=float(kwargs.get("control_freq", 20)) if robosuite else None,
                 extra={"collect": {"seed": seed, "action_noise": action_noise, "missed_grasps": float(missed_grasps),
-                                   "stop_after_success": stop_after_success,
+                                   "stop_after_success": stop_after_success, "shift": shift_values,
                                    "keep_failed": keep_failed, "max_steps": max_steps, "size": size,
                                    "cameras": list(cameras) if cameras is not None else None}},
             )

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
-from worldagen_rl.recipe import save_recipe, store_paths, task_names
+from worldagen_rl.recipe import RecipeError, save_recipe, store_paths, task_names
 from worldagen_rl.train.metrics import markdown_table
 
 
@@ -21,14 +21,36 @@ def env_kwargs(cfg: DictConfig) -> dict:
     return kwargs
 
 
-def run_collect(cfg: DictConfig, *, progress: bool = True) -> list:
+def run_collect(cfg: DictConfig, *, progress: bool = True, env_factory=None) -> list:
     """Collect expert demonstrations for every task of the recipe into ``data.store``.
 
     With several tasks, each task gets a sub-store ``data.store/<task>``, and the
-    window sampler reads them together.
-    """
-    from worldagen_rl.data.collect import collect_demos
+    window sampler reads them together. ``env.shift`` is applied: the experts act in
+    the shifted scene (one scene, drawn from ``data.seed`` where the spec gives a
+    range), which the store records, so a resumed collection keeps it.
+    ``data.store/collect_recipe.json`` is written when episodes were added, and
+    left as it is when the stores already held what was asked.
 
+    Keyword Args:
+        progress: show a bar per task. Defaults to ``True``.
+        env_factory: passed to :func:`~worldagen_rl.data.collect.collect_demos`
+            (tests); ``None``: the registry's envs. Defaults to ``None``.
+
+    Raises:
+        RecipeError: a store could not be filled in its attempts (the message
+            says how many episodes it holds of how many, and why), or ``env.shift``
+            is not a valid shift.
+    """
+    import warnings
+
+    from worldagen_rl.data.collect import collect_demos
+    from worldagen_rl.envs.shifts import make_shift
+
+    spec = OmegaConf.to_container(cfg.env.shift) or None
+    try:
+        scene = make_shift(spec, seed=cfg.data.seed) if spec else None
+    except ValueError as err:
+        raise RecipeError(f"recipe: env.shift: {err}") from None
     reports = []
     for i, (name, store) in enumerate(zip(task_names(cfg), store_paths(cfg))):
         report = collect_demos(
@@ -44,12 +66,33 @@ def run_collect(cfg: DictConfig, *, progress: bool = True) -> list:
             cameras=tuple(cfg.env.cameras) or None,
             size=cfg.env.size,
             max_steps=cfg.env.horizon,
+            env_kwargs={"shift": scene} if scene is not None else None,
+            env_factory=env_factory,
             progress=progress,
         )
         reports.append(report)
+        if report.episodes_before > cfg.data.episodes:
+            warnings.warn(f"{store}: holds {report.episodes_before} episodes of {name}, more than the "
+                          f"data.episodes={cfg.data.episodes} asked for; pretraining reads all of them", stacklevel=2)
+        if report.episodes_in_store < cfg.data.episodes:
+            if report.kept:
+                _save_collect_recipe(cfg)
+            unstable = len(report.unstable)
+            failed = report.attempts - report.successes - unstable
+            raise RecipeError(
+                f"recipe: data.episodes: {store} holds {report.episodes_in_store} of the {cfg.data.episodes} "
+                f"{name} episodes asked for: this run's {report.attempts} attempts added {report.kept} "
+                f"({failed} failed, {unstable} unstable); run it again to go on, or ease the task "
+                "(data.action_noise, env.shift) or set data.keep_failed=true"
+            )
+    if any(r.kept for r in reports) or not (Path(cfg.data.store) / "collect_recipe.json").is_file():
+        _save_collect_recipe(cfg)
+    return reports
+
+
+def _save_collect_recipe(cfg: DictConfig) -> None:
     Path(cfg.data.store).mkdir(parents=True, exist_ok=True)
     save_recipe(cfg, Path(cfg.data.store) / "collect_recipe.json")
-    return reports
 
 
 def peak_memory_mb() -> float:
