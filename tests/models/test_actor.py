@@ -212,3 +212,25 @@ def test_world_predictions_of_ended_episodes_are_dropped():
         td["unit", "is_first"][:] = True
         actor(td)
     assert 1 <= len(actor._world) <= model.config.m + 1
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("inf")])
+def test_a_non_finite_state_is_refused_not_acted_on(model, value):
+    eps = _Episodes(model, 3)
+    for r in range(3):
+        eps.new_unit(r)
+    td = eps.view()
+    td["unit", "observation", "state"][1, -1, 0, 2] = value
+    with pytest.raises(ValueError, match=r"^WorldAgenActor: input \('unit', 'observation', 'state'\) is not finite "
+                                         r"in rows \[1\] \(a broken sensor or simulator\?\); refusing to act on it$"):
+        model.actor()(td)
+
+
+def test_a_non_finite_chunk_is_refused(model):
+    eps = _Episodes(model, 1)
+    eps.new_unit(0)
+    actor = model.actor()
+    with torch.no_grad():
+        model.action_head.arm.bias.fill_(float("nan"))
+    with pytest.raises(ValueError, match=r"the chunk of rows \[0\] is not finite"):
+        actor(eps.view())

@@ -7,6 +7,13 @@ from the tanh head, the gripper thresholded to +1 (close) / -1 (open). The
 episode's first unit executes only its first ``n`` actions; the chunk still
 has ``m`` rows and the executor (``UnitChunkExecutor``) runs the first ``n``.
 
+Non-finite inputs are refused: a NaN or inf in the state, the past actions
+or the instruction embedding (a broken sensor or simulator) raises a
+one-line ``ValueError`` naming the key and the rows, and so does a chunk
+that comes out non-finite. Holding the arm still instead would hide the
+fault and keep a robot acting on garbage; the evaluation's
+``UnstablePhysics`` guard ends such episodes before they reach the actor.
+
 Two-step inference per unit:
 
 1. agent step: the unit's G, S, O tokens and the A_p queries, over the
@@ -46,6 +53,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.modules.vla import VLAWrapperBase
 
+from worldagen_rl.keys import unit_key
 from worldagen_rl.models.backbone import KVRecorder
 from worldagen_rl.models.heads import patchify
 from worldagen_rl.models.mask import Token, attention_mask
@@ -290,6 +298,7 @@ class WorldAgenActor(VLAWrapperBase):
     def _act(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         model, cfg = self.model, self._cfg
         x = model.read(tensordict)
+        self._refuse_non_finite(tensordict)
         b, units = x["state"].shape[:2]
         visible = self._visible(x).tolist()
         shown = [[u for u in range(units) if visible[r][u]] for r in range(b)]
@@ -328,6 +337,10 @@ class WorldAgenActor(VLAWrapperBase):
             chunk = torch.zeros(b, cfg.m, cfg.action_dim, dtype=x["action"].dtype)
             for rows, part, _ in parts:
                 chunk[torch.tensor(rows)] = part
+        bad = ~torch.isfinite(chunk.reshape(b, -1)).all(-1)
+        if bad.any():
+            raise ValueError(f"WorldAgenActor: the chunk of rows {bad.nonzero().squeeze(-1).tolist()} is not finite "
+                             "(the model's weights or inputs); refusing to act on it")
         done = [(rows, entries) for rows, _, entries in parts]
         fresh = {r: e for rows, entries in done for r, e in zip(rows, entries) if e is not None}
 
@@ -353,6 +366,18 @@ class WorldAgenActor(VLAWrapperBase):
         while len(self._entries) > self.max_entries:
             self._entries.pop(next(iter(self._entries)))
         return chunk.reshape(*x["lead"], *chunk.shape[1:]), extras
+
+    def _refuse_non_finite(self, tensordict: TensorDictBase) -> None:
+        """A one-line ``ValueError`` naming the first float input with a NaN or inf, and its rows."""
+        rows = tensordict.get(unit_key("action")).shape[:-3].numel()  # [*B, N, m, A]: every input shares *B
+        for key in self.model.input_keys(optional=True):
+            value = tensordict.get(key, None)
+            if not isinstance(value, torch.Tensor) or not value.is_floating_point():
+                continue
+            bad = ~torch.isfinite(value.reshape(rows, -1)).all(-1)
+            if bad.any():
+                raise ValueError(f"WorldAgenActor: input {key} is not finite in rows {bad.nonzero().squeeze(-1).tolist()} "
+                                 "(a broken sensor or simulator?); refusing to act on it")
 
     def _key(self, x: dict, row: int, units: list[int], hashes: list[bytes]) -> bytes:
         """The cache key of the history ``units`` of ``row``: every unit's content and the
