@@ -142,3 +142,23 @@ def test_tasks_whose_stores_differ_in_action_size_are_refused(tmp_path, store_fa
     with pytest.raises(RecipeError, match=r"env.tasks: the store .*robosuite_Stack has action size 4, but "
                                           r".*robosuite_Lift has 7; one model trains on one layout"):
         check_stores(cfg)
+
+
+def test_a_second_run_on_the_same_folder_is_refused(tmp_path, synthetic_store):
+    import os
+
+    from worldagen_rl.data.store import exclusive_lock
+    from worldagen_rl.train.checkpoint import CheckpointError
+
+    run = tmp_path / "run"
+    run.mkdir()
+    held = exclusive_lock(run, "a run")  # as the first run holds it (an flock: released if it is killed)
+    try:
+        with pytest.raises(CheckpointError, match=rf"^{run}/.lock: the run folder {run} is being written by another "
+                                                  rf"process \(pid {os.getpid()}\)$"):
+            pretrain(_cfg(tmp_path, synthetic_store, "train.steps=1"), progress=False)
+        assert not (run / "recipe.json").exists() and not (run / "losses.jsonl").exists()
+    finally:
+        os.close(held)
+    pretrain(_cfg(tmp_path, synthetic_store, "train.steps=1"), progress=False)
+    assert (run / "losses.jsonl").is_file()

@@ -274,14 +274,33 @@ def check_size(file: Path, expected: int, episode) -> None:
         raise StoreError(f"{file}: {size} bytes, expected {expected} (truncated or altered)")
 
 
-def exclusive_lock(path: Path, what: str) -> int:
-    """Takes ``path/.lock`` for this process (a file descriptor to close), or a StoreError naming ``what``."""
+def exclusive_lock(path: Path, what: str, *, error: type[Exception] = StoreError) -> int:
+    """Takes ``path/.lock`` for this process (a file descriptor to close), or an ``error`` naming ``what``.
+
+    An ``flock``: the OS releases it when the holder exits, killed or not. The
+    holder writes its pid into the file, so the refusal can name it.
+
+    Examples:
+        >>> import tempfile
+        >>> folder = Path(tempfile.mkdtemp())
+        >>> fd = exclusive_lock(folder, "the folder")
+        >>> try:
+        ...     exclusive_lock(folder, "the folder")
+        ... except StoreError as err:
+        ...     print(str(err).replace(str(folder), "F").replace(str(os.getpid()), "PID"))
+        F/.lock: the folder is being written by another process (pid PID)
+        >>> os.close(fd)
+    """
     fd = os.open(path / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
+        holder = os.pread(fd, 32, 0).decode(errors="replace").strip()
         os.close(fd)
-        raise StoreError(f"{path / '.lock'}: {what} is being written by another process") from None
+        pid = f" (pid {holder})" if holder.isdigit() else ""
+        raise error(f"{path / '.lock'}: {what} is being written by another process{pid}") from None
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
     return fd
 
 

@@ -119,16 +119,33 @@ def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool =
 
     Returns:
         a summary: final losses, steps, units/s, peak memory, run folder.
+
+    Raises:
+        CheckpointError: another process is training in ``out_dir`` (its pid named).
     """
-    from worldagen_rl.train.factory import WORLDAGEN_JSON, acting_state, build_training, check_stores
+    from worldagen_rl.data.store import exclusive_lock
+    from worldagen_rl.train.factory import check_stores
 
     check_store(cfg, "recipe")
     check_stores(cfg)  # checksums and the stores against the recipe, before any work
     rank, world = distributed.init_distributed()
     out = Path(cfg.out_dir)
+    lock = None
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
+        # one run per folder: a second would interleave its loss records and checkpoints with ours
+        lock = exclusive_lock(out, f"the run folder {out}", error=CheckpointError)
         save_recipe(cfg, out / "recipe.json")
+    try:
+        return _pretrain(cfg, rank, world, out, stop_after=stop_after, progress=progress)
+    finally:
+        if lock is not None:
+            os.close(lock)
+
+
+def _pretrain(cfg: DictConfig, rank: int, world: int, out: Path, *, stop_after: int | None, progress: bool) -> dict:
+    from worldagen_rl.train.factory import WORLDAGEN_JSON, acting_state, build_training
+
     if cfg.train.threads:
         torch.set_num_threads(cfg.train.threads)
     torch.manual_seed(cfg.train.seed + rank)
