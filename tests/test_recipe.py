@@ -101,5 +101,8 @@ def test_every_shipped_recipe_validates(path):
     from worldagen_rl.recipe import check_env
 
     cfg = load_recipe(path)
-    if not cfg.env.name.startswith("calvin/"):  # CALVIN's simulator is not wrapped: its recipes only pretrain
+    if cfg.env.name.startswith("calvin/"):
+        # CALVIN's simulator is not wrapped (docs/calvin.md): only its pretraining recipe, which reads the store, ships
+        assert path.name == "pretrain.yaml", f"{path}: needs a calvin env, which is not registered here"
+    else:
         check_env(cfg, str(path))
