@@ -109,11 +109,36 @@ def test_folder_of_files_and_demo_order(tmp_path):
     assert reader.read(ids[-1])["language_instruction"][0] == "open the top drawer"
 
 
-def test_opencv_convention_is_not_flipped(tmp_path):
+def test_opencv_and_opengl_files_give_the_same_frames(tmp_path):
+    # robosuite renders opengl frames upside down and saves opencv ones as frame[::-1] (a vertical flip only)
+    opengl, opencv, bare = tmp_path / "a_demo.hdf5", tmp_path / "b_demo.hdf5", tmp_path / "c_demo.hdf5"
+    truth = _write(opengl, [3], convention="opengl")
+    _write(bare, [3], convention=None)
+    _write(opencv, [3], convention="opencv")
+    with h5py.File(opencv, "r+") as f:
+        for key in ("agentview_rgb", "eye_in_hand_rgb"):
+            data = f[f"data/demo_0/obs/{key}"]
+            data[...] = truth[0][f"obs/{key}"][:, ::-1]
+    episodes = [next(iter(LiberoDemoReader(p))) for p in (opengl, opencv, bare)]
+    for key, field in ((("observation", "image"), "agentview_rgb"), (("observation", "wrist_image"), "eye_in_hand_rgb")):
+        # right way up: the 180 degree turn OpenVLA and TorchRL's LiberoEnv apply to opengl renders
+        want = truth[0][f"obs/{field}"][:, ::-1, ::-1].transpose(0, 3, 1, 2)
+        for ep in episodes:
+            assert np.array_equal(ep[key].numpy(), want), key
+    # the reader's argument overrides the file's attribute
+    forced = next(iter(LiberoDemoReader(opengl, convention="opencv")))
+    assert np.array_equal(forced["observation", "image"].numpy(),
+                          truth[0]["obs/agentview_rgb"][:, :, ::-1].transpose(0, 3, 1, 2))
+
+
+def test_an_unknown_image_convention_is_named(tmp_path):
     path = tmp_path / "x_demo.hdf5"
-    truth = _write(path, [2], convention="opencv")
-    ep = next(iter(LiberoDemoReader(path)))
-    assert np.array_equal(ep["observation", "image"].numpy(), truth[0]["obs/agentview_rgb"].transpose(0, 3, 1, 2))
+    _write(path, [2], convention="directx")
+    with pytest.raises(DataFormatError, match=r"x_demo.hdf5: attribute data.macros_image_convention is 'directx', "
+                                              r"expected one of \('opengl', 'opencv'\)"):
+        next(iter(LiberoDemoReader(path)))
+    with pytest.raises(ValueError, match="convention: expected one of"):
+        LiberoDemoReader(path, convention="upside")
 
 
 def test_instruction_from_filename_drops_scene_prefix():

@@ -21,12 +21,17 @@ one negative; ``w`` runs from 0 to 0.08 m): ``clip(1 - 2 w / 0.08, -1, 1)``,
 :class:`~worldagen_rl.envs.robosuite_env.RobosuiteEnv` and of the gripper
 action.
 
-Frames are turned right way up: LIBERO's renders use the OpenGL convention
-(first row at the bottom), so both H and W are flipped (a 180 degree
-rotation), as OpenVLA's ``experiments/robot/libero/libero_utils.py``
-(``get_libero_image``: ``img[::-1, ::-1]``) and TorchRL's ``LiberoWrapper``
-(``flip_image=True``) do. A file whose ``macros_image_convention`` attribute
-says ``"opencv"`` is already right way up and is left as it is.
+Frames are brought to one orientation, the one the toolkit's LIBERO env
+acts in: LIBERO's renders use robosuite's OpenGL convention (first row at
+the bottom), turned by 180 degrees (H and W flipped), as OpenVLA's
+``experiments/robot/libero/libero_utils.py`` (``get_libero_image``:
+``img[::-1, ::-1]``) and TorchRL's ``LiberoEnv`` (``flip_image=True``) do.
+A file saved under robosuite's ``"opencv"`` convention (its
+``data.attrs["macros_image_convention"]``) holds the OpenGL frames flipped
+vertically only (robosuite renders ``[::-1]``), so its frames are flipped
+horizontally only: both conventions give the same images. A file without
+the attribute is taken as ``"opengl"`` (robosuite's default); the reader's
+``convention`` argument overrides the attribute.
 """
 
 from __future__ import annotations
@@ -45,6 +50,8 @@ from worldagen_rl.keys import IMAGE_KEY, WRIST_IMAGE_KEY
 
 __all__ = ["PANDA_FINGER_RANGE", "LiberoDemoReader", "gripper_from_fingers", "instruction_from_filename", "libero_state"]
 
+#: robosuite's image conventions (``robosuite.macros.IMAGE_CONVENTION``)
+CONVENTIONS = ("opengl", "opencv")
 _SCENE_PREFIX = re.compile(r"^(?:[A-Z0-9]+_)*SCENE\d+_")
 
 
@@ -117,9 +124,10 @@ class LiberoDemoReader(EpisodeReader):
         wrist_camera (str, optional): the ``obs`` entry written to
             ``("observation", "wrist_image")``; ``None`` for none. Defaults to
             ``"eye_in_hand_rgb"``.
-        flip (bool, optional): rotate frames by 180 degrees. ``None`` (default)
-            follows the file's ``macros_image_convention`` (flip unless it is
-            ``"opencv"``).
+        convention (str, optional): the image convention the files were saved
+            under, ``"opengl"`` or ``"opencv"`` (see the module docstring).
+            ``None`` (default) reads each file's ``macros_image_convention``
+            (``"opengl"`` where it has none).
 
     Examples:
         >>> import tempfile, os
@@ -147,8 +155,10 @@ class LiberoDemoReader(EpisodeReader):
         *,
         camera: str = "agentview_rgb",
         wrist_camera: str | None = "eye_in_hand_rgb",
-        flip: bool | None = None,
+        convention: str | None = None,
     ) -> None:
+        if convention not in (None, *CONVENTIONS):
+            raise ValueError(f"convention: expected one of {CONVENTIONS} or None, got {convention!r}")
         self.src = Path(src)
         if self.src.is_dir():
             self.files = sorted(p for p in self.src.rglob("*") if p.suffix in (".hdf5", ".h5"))
@@ -162,7 +172,7 @@ class LiberoDemoReader(EpisodeReader):
             raise DataFormatError(f"{self.src}: no LIBERO *.hdf5 demonstration file found")
         self.camera = camera
         self.wrist_camera = wrist_camera
-        self.flip = flip
+        self.convention = convention
         self._ids: list[str] | None = None
 
     def _name(self, path: Path) -> str:
@@ -197,13 +207,16 @@ class LiberoDemoReader(EpisodeReader):
                 return str(text).strip()
         return instruction_from_filename(path)
 
-    def _flip(self, data: h5py.Group) -> bool:
-        if self.flip is not None:
-            return self.flip
+    def _convention(self, path: Path, data: h5py.Group) -> str:
+        if self.convention is not None:
+            return self.convention
         convention = data.attrs.get("macros_image_convention", "opengl")
         if isinstance(convention, bytes):
             convention = convention.decode()
-        return str(convention) != "opencv"
+        if str(convention) not in CONVENTIONS:
+            raise DataFormatError(f"{path}: attribute data.macros_image_convention is {convention!r}, "
+                                  f"expected one of {CONVENTIONS} (or pass convention=)")
+        return str(convention)
 
     def read(self, episode_id: str) -> TensorDict:
         name, _, demo = episode_id.rpartition(":")
@@ -228,9 +241,10 @@ class LiberoDemoReader(EpisodeReader):
                     get(f"obs/{key}"), where=where, field=f"data/{demo}/obs/{key}",
                     tail=(None, None, 3), length=length, dtype=np.uint8,
                 )
-                return array[:, ::-1, ::-1] if flip else array
+                # [T, H, W, 3]: opengl frames turned by 180 degrees; opencv ones are opengl[::-1] already
+                return array[:, ::-1, ::-1] if convention == "opengl" else array[:, :, ::-1]
 
-            flip = self._flip(data)
+            convention = self._convention(path, data)
             ee = check_array(get("obs/ee_states"), where=where,
                              field=f"data/{demo}/obs/ee_states", tail=(6,), length=length)
             gripper = check_array(get("obs/gripper_states"), where=where,
