@@ -138,8 +138,19 @@ def main(argv: Sequence[str] | None = None) -> int:
             parser.add_argument("dest")
             parser.add_argument("--format", required=True, choices=("libero", "lerobot", "calvin"))
             parser.add_argument("--image-size", type=int, default=None)
+            parser.add_argument("--camera-map", default=None, help="SRC=image,SRC2=wrist_image")
+            parser.add_argument("--state-map", default=None, help="columns: i, a:b, fingers(i,j); or 'libero'")
+            parser.add_argument("--action-key", default=None)
             args = parser.parse_args(rest)
-            convert(args.src, args.format, args.dest, image_size=args.image_size)
+            from worldagen_rl.data.convert import reader_options
+
+            try:
+                options = reader_options(args.format, camera_map=args.camera_map, state_map=args.state_map,
+                                         action_key=args.action_key)
+            except ValueError as err:
+                print(f"worldagen: {err}")
+                return 2
+            convert(args.src, args.format, args.dest, image_size=args.image_size, **options)
             return 0
         if verb == "verify":
             return _verify(rest)

@@ -52,8 +52,10 @@ def _mp4(path, frames):
     writer.close()
 
 
-def _write_dataset(root, lengths=(4, 3, 5), files=(0, 0, 1), task_of=(0, 1, 0), drop_column=None, state_dim=7):
-    """Episodes ``lengths``; episode i lives in data/video file ``files[i]``."""
+def _write_dataset(root, lengths=(4, 3, 5), files=(0, 0, 1), task_of=(0, 1, 0), drop_column=None, state_dim=7,
+                   cams=None):
+    """Episodes ``lengths``; episode i lives in data/video file ``files[i]``; ``cams``: {feature: (h, w)}."""
+    CAMS = cams or globals()["CAMS"]  # noqa: N806
     rng = np.random.default_rng(3)
     truth, frames_by_file, rows_by_file, episode_rows = [], {}, {}, []
     index = 0
@@ -299,3 +301,37 @@ def test_state_map_for_a_port_with_its_own_state(tmp_path):
     bad = LeRobotReader(tmp_path, state_map=lambda s: s[0])
     with pytest.raises(DataFormatError, match=r"state_map\(observation.state\)"):
         next(iter(bad))
+
+
+def test_a_lerobot_libero_port_through_the_convert_command(tmp_path, capsys):
+    """LeRobot's LIBERO ports: cameras ``image`` and ``image2`` (the wrist), an 8-d state."""
+    from worldagen_rl.cli import main
+    from worldagen_rl.data.convert import StateMap
+    from worldagen_rl.data.store import TrajectoryStore
+
+    src = tmp_path / "src"
+    cams = {"observation.images.image": (8, 8), "observation.images.image2": (8, 8)}
+    truth = _write_dataset(src, lengths=(4,), files=(0,), task_of=(0,), state_dim=8, cams=cams)
+    info = json.loads((src / "meta/info.json").read_text())
+    info["features"]["observation.state"]["shape"] = [8]
+    (src / "meta/info.json").write_text(json.dumps(info))
+    # by default the second camera (no "wrist" in its name) would be dropped: say so
+    with pytest.warns(UserWarning, match=r"camera\(s\) \['observation.images.image2'\] left out"):
+        LeRobotReader(src)
+    with pytest.warns(UserWarning, match=r"state dimension\(s\) \[7\] of 'observation.state' \(8\) left out"):
+        LeRobotReader(src, camera_map={"image": "image", "image2": "wrist_image"}, state_map=StateMap("0:7"))
+    code = main(["convert", str(src), str(tmp_path / "store"), "--format", "lerobot",
+                 "--camera-map", "image=image,image2=wrist_image", "--state-map", "libero", "--action-key", "action"])
+    assert code == 0
+    store = TrajectoryStore.open(tmp_path / "store")
+    assert store.info["cameras"] == ["image", "wrist_image"] and store.schema["observation/state"]["shape"] == [7]
+    ep = store.episode(0)
+    want = truth[0]["cams"]["observation.images.image2"].transpose(0, 3, 1, 2)
+    assert np.abs(ep["observation", "wrist_image"].numpy().astype(int) - want).max() <= 2  # lossless video, rgb
+    np.testing.assert_allclose(ep["observation", "state"][:, :6].numpy(), truth[0]["state"][:, :6])
+    capsys.readouterr()
+    assert main(["convert", str(src), str(tmp_path / "s2"), "--format", "lerobot", "--camera-map", "image=left"]) == 2
+    assert capsys.readouterr().out.strip() == (
+        "worldagen: --camera-map: 'image=left': expected SOURCE=image or SOURCE=wrist_image, pairs separated by commas")
+    assert main(["convert", str(src), str(tmp_path / "s2"), "--format", "calvin", "--state-map", "libero"]) == 2
+    assert "only lerobot takes a state map" in capsys.readouterr().out

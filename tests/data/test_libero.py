@@ -180,3 +180,21 @@ def test_not_a_libero_file(tmp_path):
         LiberoDemoReader(tmp_path / "y.hdf5").episode_ids()
     with pytest.raises(FileNotFoundError, match="does not exist"):
         LiberoDemoReader(tmp_path / "nope")
+
+
+def test_a_camera_left_out_is_said_and_the_camera_map_picks_it(tmp_path):
+    from worldagen_rl.data.convert import reader_options
+
+    path = tmp_path / "x_demo.hdf5"
+    truth = _write(path, [2, 2])
+    with h5py.File(path, "r+") as f:
+        for i in range(2):
+            f[f"data/demo_{i}/obs/frontview_rgb"] = truth[i]["obs/agentview_rgb"]
+    with pytest.warns(UserWarning, match=r"camera\(s\) \['frontview_rgb'\] left out") as caught:
+        list(LiberoDemoReader(path))
+    assert len(caught) == 1, "said once per reader, not once per episode"
+    options = reader_options("libero", camera_map="frontview_rgb=image")
+    assert options == {"camera": "frontview_rgb", "wrist_camera": None}
+    with pytest.warns(UserWarning, match=r"\['agentview_rgb', 'eye_in_hand_rgb'\] left out"):
+        ep = next(iter(LiberoDemoReader(path, **options)))
+    assert "wrist_image" not in ep["observation"].keys()

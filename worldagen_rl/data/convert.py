@@ -1,7 +1,8 @@
 """Convert LIBERO, LeRobotDataset v3.0 and CALVIN data into our trajectory store, and back out.
 
-``worldagen convert SRC --format libero|lerobot|calvin DEST`` calls
-:func:`convert`: each source episode (read by
+``worldagen convert SRC --format libero|lerobot|calvin DEST [--camera-map ...]
+[--state-map ...] [--action-key ...]`` calls :func:`convert` with the reader
+options :func:`reader_options` makes of those flags: each source episode (read by
 :class:`~worldagen_rl.data.libero.LiberoDemoReader`,
 :class:`~worldagen_rl.data.lerobot.LeRobotReader` or
 :class:`~worldagen_rl.data.calvin.CalvinReader`) is appended atomically to a
@@ -23,6 +24,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import torch
 from tensordict import TensorDict
 from tqdm.auto import tqdm
@@ -31,9 +33,146 @@ from worldagen_rl.data._canonical import EpisodeReader
 from worldagen_rl.data.store import StoreError, TrajectoryStore
 from worldagen_rl.keys import CAMERA_KEYS
 
-__all__ = ["FORMATS", "convert", "export_lerobot", "make_reader", "resize_images"]
+__all__ = ["FORMATS", "StateMap", "convert", "export_lerobot", "make_reader", "parse_camera_map", "reader_options",
+           "resize_images"]
 
 FORMATS = ("libero", "lerobot", "calvin")
+#: named state maps: a LIBERO port's 8-d state (eef position 3, axis-angle 3, the two finger joints)
+STATE_MAP_PRESETS = {"libero": "0:6,fingers(6,7)"}
+_TARGETS = ("image", "wrist_image")
+
+
+class StateMap:
+    """A state map written as text, for readers that take ``state_map`` (``worldagen convert --state-map``).
+
+    Comma-separated pieces, in the order they make our state: ``i`` (column
+    ``i``), ``a:b`` (columns ``a`` to ``b - 1``), ``fingers(i,j)`` (the gripper
+    value from two finger joints, :func:`~worldagen_rl.data.libero.gripper_from_fingers`:
+    +1 closed, -1 open), or a preset name (``libero``: ``0:6,fingers(6,7)``).
+
+    Attributes:
+        columns: the source columns the map reads (the others are left out).
+
+    Examples:
+        >>> m = StateMap("libero")
+        >>> m(np.array([[1, 2, 3, 4, 5, 6, 0.04, -0.04]])).tolist(), sorted(m.columns)
+        ([[1.0, 2.0, 3.0, 4.0, 5.0, 6.0, -1.0]], [0, 1, 2, 3, 4, 5, 6, 7])
+        >>> StateMap("0:3,x")
+        Traceback (most recent call last):
+        ...
+        ValueError: --state-map: piece 'x' of '0:3,x': expected i, a:b, fingers(i,j) or one of ['libero']
+    """
+
+    def __init__(self, spec: str) -> None:
+        self.spec = spec
+        text = STATE_MAP_PRESETS.get(spec.strip(), spec)
+        self._pieces: list[tuple[str, tuple[int, ...]]] = []
+        for piece in _split_pieces(text):
+            try:
+                if piece.startswith("fingers(") and piece.endswith(")"):
+                    i, j = (int(v) for v in piece[len("fingers("):-1].split(","))
+                    self._pieces.append(("fingers", (i, j)))
+                elif ":" in piece:
+                    a, b = (int(v) for v in piece.split(":"))
+                    if not 0 <= a < b:
+                        raise ValueError
+                    self._pieces.append(("columns", tuple(range(a, b))))
+                else:
+                    self._pieces.append(("columns", (int(piece),)))
+            except ValueError:
+                raise ValueError(f"--state-map: piece {piece!r} of {spec!r}: expected i, a:b, fingers(i,j) "
+                                 f"or one of {sorted(STATE_MAP_PRESETS)}") from None
+        if not self._pieces:
+            raise ValueError(f"--state-map: {spec!r} names no column")
+        self.columns = {c for _, cols in self._pieces for c in cols}
+
+    def __call__(self, state: np.ndarray) -> np.ndarray:
+        from worldagen_rl.data.libero import gripper_from_fingers
+
+        width = state.shape[-1]
+        if max(self.columns) >= width:
+            raise ValueError(f"--state-map {self.spec!r} reads column {max(self.columns)}, the state has {width}")
+        parts = [gripper_from_fingers(state[..., list(cols)]) if kind == "fingers" else state[..., list(cols)]
+                 for kind, cols in self._pieces]
+        return np.concatenate(parts, axis=-1).astype(np.float32)
+
+    def __repr__(self) -> str:
+        return f"StateMap({self.spec!r})"
+
+
+def _split_pieces(text: str) -> list[str]:
+    """Split at commas outside parentheses."""
+    pieces, depth, current = [], 0, ""
+    for ch in text:
+        depth += ch == "("
+        depth -= ch == ")"
+        if ch == "," and depth == 0:
+            pieces.append(current.strip())
+            current = ""
+        else:
+            current += ch
+    pieces.append(current.strip())
+    return [p for p in pieces if p]
+
+
+def parse_camera_map(text: str) -> dict[str, str]:
+    """``"SRC=image,SRC2=wrist_image"`` as the ``{source camera: our camera}`` a reader takes.
+
+    Examples:
+        >>> parse_camera_map("image=image,image2=wrist_image")
+        {'image': 'image', 'image2': 'wrist_image'}
+    """
+    out = {}
+    for piece in _split_pieces(text):
+        source, sep, target = (t.strip() for t in piece.partition("="))
+        if not sep or not source or target not in _TARGETS:
+            raise ValueError(f"--camera-map: {piece!r}: expected SOURCE=image or SOURCE=wrist_image, "
+                             "pairs separated by commas")
+        if target in out.values():
+            raise ValueError(f"--camera-map: {text!r} maps two cameras to {target!r}")
+        out[source] = target
+    if "image" not in out.values():
+        raise ValueError(f"--camera-map: {text!r} maps no camera to 'image' (the primary camera)")
+    return out
+
+
+def reader_options(fmt: str, *, camera_map: str | None = None, state_map: str | None = None,
+                   action_key: str | None = None) -> dict:
+    """The reader keyword arguments of ``worldagen convert``'s ``--camera-map``, ``--state-map``, ``--action-key``.
+
+    LeRobot takes all three; LIBERO takes a camera map over its ``obs`` entries
+    (e.g. ``agentview_rgb=image,eye_in_hand_rgb=wrist_image``); CALVIN takes the
+    action key (``rel_actions`` or ``actions``). An option a format cannot use
+    is a ``ValueError`` naming it.
+
+    Examples:
+        >>> reader_options("lerobot", camera_map="image=image,image2=wrist_image", state_map="libero")
+        {'camera_map': {'image': 'image', 'image2': 'wrist_image'}, 'state_map': StateMap('libero')}
+        >>> reader_options("libero", camera_map="agentview_rgb=image")
+        {'camera': 'agentview_rgb', 'wrist_camera': None}
+    """
+    if fmt not in FORMATS:
+        raise ValueError(f"format must be one of {FORMATS}, got {fmt!r}")
+    out: dict = {}
+    if camera_map is not None:
+        cameras = parse_camera_map(camera_map)
+        if fmt == "calvin":
+            raise ValueError("--camera-map: the calvin reader's cameras are fixed (rgb_static -> image, "
+                             "rgb_gripper -> wrist_image)")
+        if fmt == "lerobot":
+            out["camera_map"] = cameras
+        else:
+            by_target = {t: s for s, t in cameras.items()}
+            out.update(camera=by_target["image"], wrist_camera=by_target.get("wrist_image"))
+    if state_map is not None:
+        if fmt != "lerobot":
+            raise ValueError(f"--state-map: the {fmt} reader builds our state itself; only lerobot takes a state map")
+        out["state_map"] = StateMap(state_map)
+    if action_key is not None:
+        if fmt == "libero":
+            raise ValueError("--action-key: LIBERO files have one action field ('actions')")
+        out["action_key"] = action_key
+    return out
 
 
 def make_reader(src: str | Path, fmt: str, **kwargs) -> EpisodeReader:

@@ -40,6 +40,7 @@ import io
 import json
 import math
 import shutil
+import warnings
 from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 
@@ -249,6 +250,9 @@ class LeRobotReader(EpisodeReader):
         self.state_key, self.action_key = state_key, action_key
         self.ends_in_success = ends_in_success
         cameras = [k for k, v in self.features.items() if v.get("dtype") in ("video", "image")]
+        if camera_map is not None:  # "image2" stands for "observation.images.image2"
+            camera_map = {(IMAGE_PREFIX + s if s not in cameras and IMAGE_PREFIX + s in cameras else s): t
+                          for s, t in camera_map.items()}
         if camera_map is None:
             wrist = [c for c in cameras if "wrist" in c]
             other = [c for c in cameras if "wrist" not in c]
@@ -265,6 +269,15 @@ class LeRobotReader(EpisodeReader):
         if "image" not in camera_map.values():
             raise DataFormatError(f"{info_path}: no camera to use as the primary image (cameras: {cameras})")
         self.camera_map = dict(camera_map)
+        left = [c for c in cameras if c not in self.camera_map]
+        if left:
+            warnings.warn(f"{self.root}: camera(s) {left} left out (camera_map {self.camera_map}); keep one with "
+                          "camera_map= / --camera-map SRC=wrist_image", stacklevel=2)
+        used = getattr(state_map, "columns", None)  # a StateMap says which columns it reads
+        width = int(math.prod(self.features[state_key]["shape"]))
+        if used is not None and set(range(width)) - set(used):
+            warnings.warn(f"{self.root}: state dimension(s) {sorted(set(range(width)) - set(used))} of "
+                          f"{state_key!r} ({width}) left out by the state map {state_map!r}", stacklevel=2)
         self.tasks = self._load_tasks()
         self.episodes = self._load_episodes()
         self._rows = {int(row["episode_index"]): row for row in self.episodes}

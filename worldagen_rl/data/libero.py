@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import json
 import re
+import warnings
 from pathlib import Path
 
 import h5py
@@ -173,6 +174,7 @@ class LiberoDemoReader(EpisodeReader):
         self.camera = camera
         self.wrist_camera = wrist_camera
         self.convention = convention
+        self._warned = False  # about cameras left out: once per reader
         self._ids: list[str] | None = None
 
     def _name(self, path: Path) -> str:
@@ -233,6 +235,15 @@ class LiberoDemoReader(EpisodeReader):
                     raise DataFormatError(f"{where}: missing field 'data/{demo}/{key}'")
                 return group[key][()]
 
+            if not self._warned and isinstance(group.get("obs"), h5py.Group):
+                self._warned = True
+                used = {self.camera, self.wrist_camera}
+                left = [k for k, v in group["obs"].items()
+                        if isinstance(v, h5py.Dataset) and v.ndim == 4 and v.dtype == np.uint8 and k not in used]
+                if left:
+                    warnings.warn(f"{path}: camera(s) {left} left out (reading {self.camera!r} as the image, "
+                                  f"{self.wrist_camera!r} as the wrist image); choose with camera= / wrist_camera= "
+                                  "or --camera-map", stacklevel=2)
             action = check_array(get("actions"), where=where, field=f"data/{demo}/actions", tail=(7,))
             length = action.shape[0]
 
