@@ -3,8 +3,10 @@
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -17,12 +19,20 @@ from worldagen_rl.train.pretrain import pretrain
 from test_pretrain import TINY
 
 
-def _torchrun(run, store, *extra):
+def _torchrun(run, store, *extra, program=("-m", "worldagen_rl", "pretrain"), timeout=800):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "-m", "worldagen_rl",
-           "pretrain", f"out_dir={run}", f"data.store={store}", *TINY, "train.steps=3", "logger.backend=", *extra]
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=800)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", *program,
+           f"out_dir={run}", f"data.store={store}", *TINY, "train.steps=3", "logger.backend=", *extra]
+    # its own session: a run that hangs is killed with its workers, not left behind
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            start_new_session=True)
+    try:
+        _, stderr = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        pytest.fail(f"torchrun did not finish in {timeout} s (a rank waiting for the other?)")
+    assert proc.returncode == 0, stderr[-3000:]
     return [json.loads(line) for line in (run / "losses.jsonl").read_text().splitlines()]
 
 
@@ -77,3 +87,35 @@ def test_fsdp_trains_like_ddp_and_its_checkpoints_resume(tmp_path, synthetic_sto
     assert records[2]["loss_arm"] == pytest.approx(fsdp[2]["loss_arm"], rel=1e-6)
     moments = load_checkpoint(single / "checkpoints" / "step-000003")["optimizer"]["state"]
     assert {float(s["step"]) for s in moments.values()} == {3.0}
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_a_nan_on_one_rank_is_skipped_by_both(tmp_path, synthetic_store):
+    # rank 1's second loss is NaN: before the ranks agreed, rank 0 stepped (and waited in the
+    # all-reduce) while rank 1 skipped alone
+    helper = Path(__file__).with_name("_ddp_nan.py")
+    _torchrun(tmp_path / "run", synthetic_store, "train.checkpoint_every=3", program=(str(helper), "1", "2"),
+              timeout=240)
+    ranks = [json.loads((tmp_path / "run" / f"rank{r}.json").read_text()) for r in (0, 1)]
+    assert ranks[0]["said"] == ["step 1: non-finite a loss on another rank; step skipped (1/5)"]
+    assert ranks[1]["said"] == ["step 1: non-finite loss_arm; step skipped (1/5)"]
+    assert ranks[0]["steps"] == ranks[1]["steps"] == [3]
+    assert ranks[0]["weights"] == ranks[1]["weights"], "the replicas drifted apart"
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_a_resumed_two_process_run_matches_the_uninterrupted_one(tmp_path, synthetic_store):
+    full = _torchrun(tmp_path / "full", synthetic_store, "train.steps=4", "train.checkpoint_every=2")
+    back = tmp_path / "resumed"
+    shutil.copytree(tmp_path / "full", back)
+    for name in ("step-000003", "step-000004"):
+        shutil.rmtree(back / "checkpoints" / name, ignore_errors=True)
+    (back / "checkpoints" / "last").write_text("step-000002")
+    resumed = _torchrun(back, synthetic_store, "train.steps=4", "train.checkpoint_every=2", "train.resume=true")
+    assert [r["step"] for r in resumed] == [1, 2, 3, 4]
+    # step 4's loss on rank 0 reads weights that rank 1's step-3 batch moved: rank 1 must draw the same batch
+    for a, b in zip(full[2:], resumed[2:], strict=True):
+        assert a["loss_arm"] == pytest.approx(b["loss_arm"], rel=1e-6), a["step"]
+        assert a["loss_obs"] == pytest.approx(b["loss_obs"], rel=1e-6), a["step"]

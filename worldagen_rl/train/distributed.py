@@ -113,6 +113,37 @@ def optimizer_state_by_index(state: dict, names: list[str]) -> dict:
     }
 
 
+def all_finite(total: torch.Tensor, world: int) -> bool:
+    """Whether ``total`` is finite on every rank (one all-reduce when ``world > 1``).
+
+    Every rank then takes the same decision to step or to skip: a rank that
+    skipped alone would leave the others waiting in the gradient all-reduce.
+
+    Examples:
+        >>> all_finite(torch.tensor(1.0), 1), all_finite(torch.tensor(float("nan")), 1)
+        (True, False)
+    """
+    bad = torch.tensor(0.0 if bool(torch.isfinite(total)) else 1.0, device=total.device)
+    if world > 1:
+        torch.distributed.all_reduce(bad, op=torch.distributed.ReduceOp.MAX)
+    return bool(bad.item() == 0)
+
+
+def gather_rng_states(world: int) -> list | None:
+    """Every rank's python, numpy and torch RNG states, on every rank (a collective); ``None`` alone.
+
+    Saved in the checkpoint, so that a resumed run's rank ``r`` draws on as the
+    uninterrupted run's rank ``r`` would.
+    """
+    if world == 1:
+        return None
+    from worldagen_rl.train.checkpoint import rng_state
+
+    states: list = [None] * world
+    torch.distributed.all_gather_object(states, rng_state())
+    return states
+
+
 def local_value(t: torch.Tensor) -> torch.Tensor:
     """A plain tensor from what ``clip_grad_norm_`` returns (a DTensor when the parameters are sharded)."""
     return t.full_tensor() if hasattr(t, "full_tensor") else t
@@ -120,7 +151,9 @@ def local_value(t: torch.Tensor) -> torch.Tensor:
 
 __all__ = [
     "STRATEGIES",
+    "all_finite",
     "full_state",
+    "gather_rng_states",
     "init_distributed",
     "load_full_state",
     "local_value",

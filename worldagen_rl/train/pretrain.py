@@ -28,6 +28,7 @@ from worldagen_rl.train.checkpoint import (
     load_checkpoint,
     load_model_state,
     save_checkpoint,
+    set_rng_state,
 )
 
 
@@ -180,7 +181,10 @@ def _pretrain(cfg: DictConfig, rank: int, world: int, out: Path, *, stop_after: 
             elif saved_optimizer is not None:  # an FSDP run's is keyed by parameter name
                 optimizer.load_state_dict(distributed.optimizer_state_by_index(saved_optimizer, names))
             start = state["step"]
-            if rank:
+            saved_rng = (state.get("extra") or {}).get("rank_rng")
+            if world > 1 and saved_rng and len(saved_rng) == world:
+                set_rng_state(saved_rng[rank])  # each rank draws on as in the uninterrupted run
+            elif rank:  # a checkpoint of another world size: a stream of its own per rank
                 torch.manual_seed(cfg.train.seed + rank + start)
         if history_file.exists():  # keep only what the checkpoint covers
             records = [r for r in read_records(history_file) if r["step"] <= start]
@@ -215,8 +219,9 @@ def _pretrain(cfg: DictConfig, rank: int, world: int, out: Path, *, stop_after: 
             losses = step_fn(batch)
         terms = {k: v for k, v in losses.items() if k.startswith("loss_")}
         total = sum(terms.values())
-        if not torch.isfinite(total):
-            bad = [k for k, v in terms.items() if not torch.isfinite(v)]
+        # all ranks step or skip together: one skipping alone would hang the others' all-reduce
+        if not distributed.all_finite(total, world):
+            bad = [k for k, v in terms.items() if not torch.isfinite(v)] or ["a loss on another rank"]
             bad_steps += 1
             optimizer.zero_grad(set_to_none=True)
             tqdm.write(f"step {step}: non-finite {', '.join(bad)}; step skipped ({bad_steps}/{cfg.train.max_bad_steps})")
@@ -250,11 +255,13 @@ def _pretrain(cfg: DictConfig, rank: int, world: int, out: Path, *, stop_after: 
         if step % cfg.train.checkpoint_every == 0 or step == cfg.train.steps:
             # under FSDP every rank gathers the full state (a collective); rank 0 writes it
             model_state, optimizer_state = distributed.full_state(model, optimizer) if fsdp else (None, None)
+            rank_rng = distributed.gather_rng_states(world)  # a collective too
             if rank == 0:
                 save_checkpoint(
                     out, step=step, model=model, optimizer=optimizer, scheduler=scheduler,
                     recipe=OmegaConf.to_container(cfg, resolve=True), files={WORLDAGEN_JSON: acting_state(parts)},
                     model_state=model_state, optimizer_state=optimizer_state,
+                    extra={"rank_rng": rank_rng} if rank_rng else None,
                 )
         if stop_after is not None and done_here >= stop_after:
             break
