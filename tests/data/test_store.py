@@ -406,3 +406,13 @@ def test_verify_once_catches_flipped_bytes_after_a_pass(filled):
     _flip(file)
     with pytest.raises(StoreError, match=rf"{file}: altered \(crc32 mismatch; episode 1 of "):
         TrajectoryStore.open(path, verify="once")
+
+
+def test_an_episode_read_from_a_store_can_be_added_to_another(filled, tmp_path):
+    path, _ = filled
+    source = TrajectoryStore.open(path)
+    target = new_store(tmp_path / "copy")
+    target.add_episode(source.episode(1).exclude("episode"), seed=101)
+    target.close()
+    copy = TrajectoryStore.open(tmp_path / "copy", verify="checksum")
+    assert torch.equal(copy.episode(0)[STATE_KEY], source.episode(1)[STATE_KEY])

@@ -769,7 +769,8 @@ class TrajectoryStore:
         if final.exists():  # an unlisted leftover of a killed writer
             shutil.rmtree(final)
         shutil.rmtree(tmp, ignore_errors=True)
-        tensors = tensors.contiguous()
+        # an episode read from a store is memory-mapped already: memmap() would refuse to move its files
+        tensors = tensors.apply(lambda t: t.clone() if isinstance(t, MemoryMappedTensor) else t).contiguous()
         tensors.memmap(tmp, num_threads=0)
         files = {}
         for key, value in tensors.items(True, True):
