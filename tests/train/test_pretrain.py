@@ -162,3 +162,29 @@ def test_a_second_run_on_the_same_folder_is_refused(tmp_path, synthetic_store):
         os.close(held)
     pretrain(_cfg(tmp_path, synthetic_store, "train.steps=1"), progress=False)
     assert (run / "losses.jsonl").is_file()
+
+
+def test_episodes_too_short_for_the_window_are_said(tmp_path, store_factory):
+    from worldagen_rl.train.factory import check_stores
+
+    store = store_factory(tmp_path / "demos", episodes=2, steps=30)
+    store_factory(tmp_path / "short", episodes=1, steps=12)
+    from worldagen_rl.data.store import TrajectoryStore
+
+    with TrajectoryStore.open(store, writable=True) as writer:
+        writer.add_episode(TrajectoryStore.open(tmp_path / "short").episode(0).exclude("episode"), seed=9)
+    cfg = _cfg(tmp_path, store, "model.units=3", "model.m=5")
+    with pytest.warns(UserWarning, match=r"demos: 1 of its 3 episodes are shorter than the 20 steps model.units=3 "
+                                         r"\(n=1, m=5\) needs and are never trained on"):
+        check_stores(cfg)
+
+
+def test_a_store_collected_from_other_cameras_is_refused(tmp_path, store_factory):
+    from worldagen_rl.recipe import RecipeError
+    from worldagen_rl.train.factory import check_stores
+
+    store = store_factory(tmp_path / "demos", episodes=1, extra={"collect": {"cameras": None, "size": 32}})
+    with pytest.raises(RecipeError, match=r"^recipe: env.cameras: \['agentview'\], but the store .*demos was collected "
+                                          r"from the env defaults$"):
+        check_stores(_cfg(tmp_path, store, "env.cameras=[agentview]"))
+    check_stores(_cfg(tmp_path, store))

@@ -106,11 +106,13 @@ def check_stores(cfg: DictConfig) -> list:
     """Open the recipe's stores (checksums verified once) and check them against the recipe; return them.
 
     Run before any work: a store collected from another env than the recipe's
-    (converted stores are named after their source folder and skip this), of
-    another image size than ``env.size``, whose episodes are all shorter than
-    the window ``model.n``, ``model.m`` and ``model.units`` need, or (several
-    tasks) whose action / state sizes or cameras differ from the first store's,
-    is a :class:`~worldagen_rl.recipe.RecipeError` naming the key and the store.
+    (converted stores are named after their source folder and skip this) or
+    from other cameras than ``env.cameras``, of another image size than
+    ``env.size``, without an action or a state, whose episodes are all shorter
+    than the window ``model.n``, ``model.m`` and ``model.units`` need, or
+    (several tasks) whose action / state sizes or cameras differ from the first
+    store's, is a :class:`~worldagen_rl.recipe.RecipeError` naming the key and
+    the store. Episodes shorter than the window (never sampled) are warned about.
     """
     from worldagen_rl.transforms.units import window_length
 
@@ -121,8 +123,19 @@ def check_stores(cfg: DictConfig) -> list:
     first = stores[0]
     for name, store in zip(names, stores):
         env = store.info["env"]
-        if env != name and "source" not in (store.info["extra"] or {}):
+        extra = store.info["extra"] or {}
+        if env != name and "source" not in extra:
             raise RecipeError(f"recipe: {key}: {name!r}, but the store {store.path} holds episodes of {env!r}")
+        for needed in ("action", "observation/state"):
+            if needed not in store.schema:
+                raise RecipeError(f"recipe: data.store: the store {store.path} has no {needed!r}; the model acts "
+                                  f"from a state and predicts actions (stored keys: {sorted(store.schema)})")
+        collected = extra.get("collect") or {}
+        asked = list(cfg.env.cameras) or None
+        if "cameras" in collected and collected["cameras"] != asked:
+            # the policy acts from the cameras it was trained on: evaluation renders env.cameras
+            raise RecipeError(f"recipe: env.cameras: {asked or 'the env defaults'}, but the store {store.path} "
+                              f"was collected from {collected['cameras'] or 'the env defaults'}")
         size = store.info["image_size"]
         if size and list(size) != [cfg.env.size, cfg.env.size]:
             raise RecipeError(f"recipe: env.size: {cfg.env.size} px, but the store {store.path} holds "
@@ -133,6 +146,11 @@ def check_stores(cfg: DictConfig) -> list:
                 f"recipe: model.units: {cfg.model.units} units of n={cfg.model.n}, m={cfg.model.m} need episodes of "
                 f"{need} steps, but the longest in {store.path} has {longest} (lower model.units or model.m)"
             )
+        short = sum(length < need for length in store.episode_lengths)
+        if short:  # the window sampler never draws from them
+            warnings.warn(f"{store.path}: {short} of its {store.num_episodes} episodes are shorter than the {need} "
+                          f"steps model.units={cfg.model.units} (n={cfg.model.n}, m={cfg.model.m}) needs and are "
+                          "never trained on", stacklevel=2)
         for what, a, b in (("action size", _size(store, "action"), _size(first, "action")),
                            ("state size", _size(store, "observation/state"), _size(first, "observation/state")),
                            ("cameras", store.info["cameras"], first.info["cameras"])):
