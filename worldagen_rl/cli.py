@@ -65,6 +65,13 @@ def _envs() -> int:
     return 0
 
 
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
 def _verify(rest: Sequence[str]) -> int:
     from worldagen_rl.data.store import StoreError, TrajectoryStore
 
@@ -137,7 +144,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             parser.add_argument("src")
             parser.add_argument("dest")
             parser.add_argument("--format", required=True, choices=("libero", "lerobot", "calvin"))
-            parser.add_argument("--image-size", type=int, default=None)
+            parser.add_argument("--image-size", type=_positive, default=None)
             parser.add_argument("--camera-map", default=None, help="SRC=image,SRC2=wrist_image")
             parser.add_argument("--state-map", default=None, help="columns: i, a:b, fingers(i,j); or 'libero'")
             parser.add_argument("--action-key", default=None)

@@ -171,6 +171,8 @@ def reader_options(fmt: str, *, camera_map: str | None = None, state_map: str | 
     if action_key is not None:
         if fmt == "libero":
             raise ValueError("--action-key: LIBERO files have one action field ('actions')")
+        if fmt == "calvin" and action_key not in ("rel_actions", "actions"):
+            raise ValueError(f"--action-key: CALVIN's actions are 'rel_actions' or 'actions', got {action_key!r}")
         out["action_key"] = action_key
     return out
 
