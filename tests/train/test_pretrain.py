@@ -188,3 +188,15 @@ def test_a_store_collected_from_other_cameras_is_refused(tmp_path, store_factory
                                           r"from the env defaults$"):
         check_stores(_cfg(tmp_path, store, "env.cameras=[agentview]"))
     check_stores(_cfg(tmp_path, store))
+
+
+def test_resuming_a_run_of_another_layout_is_refused_before_any_work(tmp_path, store_factory, capsys):
+    first = store_factory(tmp_path / "a", episodes=1)
+    pretrain(_cfg(tmp_path, first, "train.steps=1"), progress=False)
+    other = store_factory(tmp_path / "b", episodes=1, action_dim=4)
+    before = (tmp_path / "run" / "losses.jsonl").read_text()
+    assert _pretrain_cli(tmp_path, other, "train.resume=true", "train.steps=2") == 2
+    out = capsys.readouterr().out.strip()
+    assert out.startswith(f"worldagen: recipe: train.resume: the checkpoint {tmp_path}/run/checkpoints/step-000001 "
+                          f"has action_dim 7, the store {other} and recipe give 4; ")
+    assert (tmp_path / "run" / "losses.jsonl").read_text() == before

@@ -157,7 +157,31 @@ def check_stores(cfg: DictConfig) -> list:
             if a != b:
                 raise RecipeError(f"recipe: {key}: the store {store.path} has {what} {a}, but {first.path} has {b}; "
                                   "one model trains on one layout")
+    if cfg.train.resume:
+        _check_resumed_layout(cfg, first)
     return stores
+
+
+def _check_resumed_layout(cfg: DictConfig, store) -> None:
+    """A resumed run's checkpoint must have been trained on the store's layout (else it fails to load mid-run)."""
+    from worldagen_rl.train.checkpoint import CheckpointError, latest_checkpoint
+
+    try:
+        ckpt = latest_checkpoint(cfg.out_dir)
+    except CheckpointError:
+        return  # the loader names the broken pointer
+    if ckpt is None or not (ckpt / WORLDAGEN_JSON).is_file():
+        return
+    try:
+        saved = json.loads((ckpt / WORLDAGEN_JSON).read_text())["model"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return  # the loader names the unreadable file
+    now = {"action_dim": _size(store, "action"), "state_dim": _size(store, "observation/state"),
+           "cameras": list(store.info["cameras"]), "image_size": cfg.env.size}
+    for field, value in now.items():
+        if field in saved and saved[field] != value:
+            raise RecipeError(f"recipe: train.resume: the checkpoint {ckpt} has {field} {saved[field]}, the store "
+                              f"{store.path} and recipe give {value}; use another out_dir or train.resume=false")
 
 
 def merged_stats(stores) -> dict:
