@@ -207,3 +207,23 @@ def test_heldout_windows_are_the_same_whatever_the_rng(toy):
     torch.manual_seed(1)
     b = ExplorationWindows(random_grid, 8, step_transforms=[EncodeInstruction(_encoder())])(steps.clone())
     assert not torch.equal(a["unit", "action"], b["unit", "action"]), "the random grid would have moved them"
+
+
+def test_a_second_ttt_run_on_the_same_folder_is_refused(tmp_path):
+    import os
+
+    from worldagen_rl.data.store import exclusive_lock
+    from worldagen_rl.recipe import load_recipe
+    from worldagen_rl.train.checkpoint import CheckpointError
+    from worldagen_rl.ttt.loop import run_ttt
+
+    folder = tmp_path / "run" / "ttt"
+    folder.mkdir(parents=True)
+    held = exclusive_lock(folder, "a TTT run")
+    try:
+        cfg = load_recipe(None, [f"out_dir={tmp_path}/run", "ttt.scenes=[{mass: 2.0}]"])
+        with pytest.raises(CheckpointError, match=rf"^{folder}/.lock: the TTT folder {folder} is being written by "
+                                                  rf"another process \(pid {os.getpid()}\)$"):
+            run_ttt(cfg, progress=False)
+    finally:
+        os.close(held)

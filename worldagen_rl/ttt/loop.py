@@ -685,10 +685,25 @@ def ttt_parts(cfg, checkpoint: str | None = None) -> TTTParts:
 
 
 def run_ttt(cfg, *, progress: bool = True, checkpoint: str | None = None) -> dict:
-    """``worldagen ttt``: every scene of the recipe; writes ``<out_dir>/ttt/`` and returns its JSON."""
+    """``worldagen ttt``: every scene of the recipe; writes ``<out_dir>/ttt/`` and returns its JSON.
+
+    One run per folder: a second ``worldagen ttt`` on the same ``out_dir`` is a
+    ``CheckpointError`` naming the folder and the first run's pid (an ``flock``,
+    released by the OS if the first run is killed).
+    """
+    import os
+
+    from worldagen_rl.data.store import exclusive_lock
+    from worldagen_rl.train.checkpoint import CheckpointError
+
     settings = TTTSettings.from_recipe(cfg)
-    torch.manual_seed(settings.seeds[0] if settings.seeds else 0)
-    parts = ttt_parts(cfg, checkpoint or cfg.eval.checkpoint or None)
     out = Path(cfg.out_dir) / "ttt"
-    results = run_scenes(parts, settings, out, progress=progress)
-    return write_report(results, out, cfg)
+    out.mkdir(parents=True, exist_ok=True)
+    lock = exclusive_lock(out, f"the TTT folder {out}", error=CheckpointError)
+    try:
+        torch.manual_seed(settings.seeds[0] if settings.seeds else 0)
+        parts = ttt_parts(cfg, checkpoint or cfg.eval.checkpoint or None)
+        results = run_scenes(parts, settings, out, progress=progress)
+        return write_report(results, out, cfg)
+    finally:
+        os.close(lock)
