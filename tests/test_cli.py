@@ -221,3 +221,41 @@ def test_an_env_that_renders_fewer_cameras_than_the_model_reads_is_refused(tmp_p
     line = capsys.readouterr().out.strip().splitlines()[-1]
     assert code == 2 and line == ("worldagen: recipe: env.cameras: the model reads the cameras ['image', 'wrist_image']; "
                                   "robosuite/Lift with ['agentview'] renders no 'wrist_image'")
+
+
+def test_verify_reports_a_good_store_and_names_an_altered_file(tmp_path, capsys):
+    import json
+
+    import torch
+    from tensordict import TensorDict
+
+    from worldagen_rl.data.store import TrajectoryStore
+
+    store = TrajectoryStore.create(tmp_path / "s", env="toy/Reach")
+    for T in (3, 4):
+        store.add_episode(TensorDict({"action": torch.randn(T, 2)}, [T]))
+    store.close()
+    assert main(["verify", str(tmp_path / "s")]) == 0
+    assert capsys.readouterr().out.strip() == f"{tmp_path / 's'}: 2 episodes, 7 steps, 6 files: sizes and crc32 match"
+    record = json.loads((tmp_path / "s" / "episodes" / "ep_000001" / "episode.json").read_text())
+    file = tmp_path / "s" / "episodes" / "ep_000001" / record["files"]["action"]["path"]
+    raw = bytearray(file.read_bytes())
+    raw[3] ^= 0xFF
+    file.write_bytes(bytes(raw))
+    assert main(["verify", str(tmp_path / "s")]) == 2
+    out = capsys.readouterr().out.strip()
+    assert out == f"worldagen: {file}: altered (crc32 mismatch; episode 1 of {tmp_path / 's'})"
+    assert main(["verify", str(tmp_path / "nothing")]) == 2
+    assert "not a trajectory store" in capsys.readouterr().out
+
+
+def test_convert_options_a_format_cannot_use_are_exit_2(tmp_path, capsys):
+    import pytest
+
+    assert main(["convert", str(tmp_path), str(tmp_path / "d"), "--format", "calvin", "--action-key", "foo"]) == 2
+    assert capsys.readouterr().out.strip() == (
+        "worldagen: --action-key: CALVIN's actions are 'rel_actions' or 'actions', got 'foo'")
+    assert main(["convert", str(tmp_path), str(tmp_path / "d"), "--format", "libero", "--action-key", "a"]) == 2
+    with pytest.raises(SystemExit) as err:
+        main(["convert", str(tmp_path), str(tmp_path / "d"), "--format", "calvin", "--image-size", "0"])
+    assert err.value.code == 2 and "expected a positive integer, got 0" in capsys.readouterr().err

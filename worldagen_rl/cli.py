@@ -16,6 +16,7 @@ Verbs:
   each collected, pretrained and evaluated on validation and test scenes; resumable, one JSON per cell.
 * ``model-info PRESET``: parameter counts, tokens and FLOPs per unit.
 * ``convert SRC --format libero|lerobot|calvin DEST``: a dataset into our store.
+* ``verify STORE``: check every file of a trajectory store against its checksums.
 * ``bench [--quick]``: the benchmark suite.
 
 A bad recipe stops before any work with a one-line message and exit code 2.
@@ -146,6 +147,22 @@ def _check_before_work(verb: str, cfg, where: str) -> None:
         check_env(cfg, where)
 
 
+def _verify(rest: Sequence[str]) -> int:
+    from worldagen_rl.data.store import StoreError, TrajectoryStore
+
+    parser = argparse.ArgumentParser(prog="worldagen verify")
+    parser.add_argument("store")
+    path = parser.parse_args(rest).store
+    try:
+        store = TrajectoryStore.open(path)
+        files = store.verify()
+    except StoreError as err:
+        print(f"worldagen: {err}")
+        return 2
+    print(f"{path}: {store.num_episodes} episodes, {store.num_steps} steps, {files} files: sizes and crc32 match")
+    return 0
+
+
 def _run_recipe_verb(verb: str, cfg, path: str | None = None, overrides: Sequence[str] = ()) -> int:
     if verb == "collect":
         from worldagen_rl.train.jobs import run_collect
@@ -177,7 +194,7 @@ def _run_recipe_verb(verb: str, cfg, path: str | None = None, overrides: Sequenc
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; returns the process exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    verbs = RECIPE_VERBS + ("envs", "model-info", "convert", "bench", "study")
+    verbs = RECIPE_VERBS + ("envs", "model-info", "convert", "verify", "bench", "study")
     if not argv or argv[0] in ("-h", "--help") or argv[0] not in verbs:
         print(__doc__.split("Examples:")[0].strip())
         if argv and argv[0] not in ("-h", "--help"):
@@ -207,11 +224,24 @@ def main(argv: Sequence[str] | None = None) -> int:
             parser.add_argument("dest")
             parser.add_argument("--format", required=True, choices=("libero", "lerobot", "calvin"))
             parser.add_argument("--image-size", type=int, default=None)
+            parser.add_argument("--camera-map", default=None, help="SRC=image,SRC2=wrist_image")
+            parser.add_argument("--state-map", default=None, help="columns: i, a:b, fingers(i,j); or 'libero'")
+            parser.add_argument("--action-key", default=None)
             args = parser.parse_args(rest)
             if args.image_size is not None and args.image_size < 1:
                 parser.error(f"argument --image-size: expected a positive number of pixels, got {args.image_size}")
-            convert(args.src, args.format, args.dest, image_size=args.image_size)
+            from worldagen_rl.data.convert import reader_options
+
+            try:
+                options = reader_options(args.format, camera_map=args.camera_map, state_map=args.state_map,
+                                         action_key=args.action_key)
+            except ValueError as err:
+                print(f"worldagen: {err}")
+                return 2
+            convert(args.src, args.format, args.dest, image_size=args.image_size, **options)
             return 0
+        if verb == "verify":
+            return _verify(rest)
         if verb == "study":
             from worldagen_rl.train.study import main as study_main
 

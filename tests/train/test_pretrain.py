@@ -91,3 +91,112 @@ def test_trains_on_cached_features_of_a_frozen_encoder(tmp_path, synthetic_store
     # the same seed, batches and weights: reading tokens instead of pixels changes no loss
     for term in ("loss_arm", "loss_gripper", "loss_obs"):
         assert cached["losses"][term] == pytest.approx(pixels["losses"][term], rel=1e-4, abs=1e-6), term
+
+
+# -- the store against the recipe, before any work -----------------------------------
+
+
+def _pretrain_cli(tmp_path, store, *extra):
+    from worldagen_rl.cli import main
+
+    return main(["pretrain", f"out_dir={tmp_path}/run", f"data.store={store}", *TINY, "train.steps=1", *extra])
+
+
+def test_a_bit_flipped_episode_is_refused_before_any_work(tmp_path, synthetic_store, capsys):
+    record = json.loads((synthetic_store / "episodes" / "ep_000002" / "episode.json").read_text())
+    file = synthetic_store / "episodes" / "ep_000002" / record["files"]["observation/state"]["path"]
+    raw = bytearray(file.read_bytes())
+    raw[8:12] = b"\xff\xff\x7f\x7f"  # a float32 of 3.4e38, same size
+    file.write_bytes(bytes(raw))
+    assert _pretrain_cli(tmp_path, synthetic_store) == 2
+    out = capsys.readouterr().out.strip()
+    assert out == (f"worldagen: recipe: data.store: {file}: altered (crc32 mismatch; episode 2 of {synthetic_store})")
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("store_kwargs, extra, message", [
+    ({"env": "gym/FetchReach"}, (),
+     "recipe: env.name: 'robosuite/Lift', but the store {store} holds episodes of 'gym/FetchReach'"),
+    ({"size": 16}, (),
+     "recipe: env.size: 32 px, but the store {store} holds 16x16 images (set env.size=16 or make a 32 px store)"),
+    ({"steps": 12}, ("model.units=3", "model.m=5"),
+     "recipe: model.units: 3 units of n=1, m=5 need episodes of 20 steps, but the longest in {store} has 12 "
+     "(lower model.units or model.m)"),
+])
+def test_a_store_that_does_not_fit_the_recipe_is_one_line(tmp_path, store_factory, capsys, store_kwargs, extra,
+                                                           message):
+    store = store_factory(tmp_path / "demos", episodes=2, **store_kwargs)
+    assert _pretrain_cli(tmp_path, store, *extra) == 2
+    assert capsys.readouterr().out.strip() == "worldagen: " + message.format(store=store)
+    assert not (tmp_path / "run").exists()
+
+
+def test_tasks_whose_stores_differ_in_action_size_are_refused(tmp_path, store_factory):
+    from worldagen_rl.recipe import RecipeError
+    from worldagen_rl.train.factory import check_stores
+
+    root = tmp_path / "demos"
+    store_factory(root / "robosuite_Lift", episodes=1)
+    store_factory(root / "robosuite_Stack", episodes=1, env="robosuite/Stack", action_dim=4)
+    cfg = load_recipe(None, [f"data.store={root}", "env.tasks=[robosuite/Lift,robosuite/Stack]", *TINY])
+    with pytest.raises(RecipeError, match=r"env.tasks: the store .*robosuite_Stack has action size 4, but "
+                                          r".*robosuite_Lift has 7; one model trains on one layout"):
+        check_stores(cfg)
+
+
+def test_a_second_run_on_the_same_folder_is_refused(tmp_path, synthetic_store):
+    import os
+
+    from worldagen_rl.data.store import exclusive_lock
+    from worldagen_rl.train.checkpoint import CheckpointError
+
+    run = tmp_path / "run"
+    run.mkdir()
+    held = exclusive_lock(run, "a run")  # as the first run holds it (an flock: released if it is killed)
+    try:
+        with pytest.raises(CheckpointError, match=rf"^{run}/.lock: the run folder {run} is being written by another "
+                                                  rf"process \(pid {os.getpid()}\)$"):
+            pretrain(_cfg(tmp_path, synthetic_store, "train.steps=1"), progress=False)
+        assert not (run / "recipe.json").exists() and not (run / "losses.jsonl").exists()
+    finally:
+        os.close(held)
+    pretrain(_cfg(tmp_path, synthetic_store, "train.steps=1"), progress=False)
+    assert (run / "losses.jsonl").is_file()
+
+
+def test_episodes_too_short_for_the_window_are_said(tmp_path, store_factory):
+    from worldagen_rl.train.factory import check_stores
+
+    store = store_factory(tmp_path / "demos", episodes=2, steps=30)
+    store_factory(tmp_path / "short", episodes=1, steps=12)
+    from worldagen_rl.data.store import TrajectoryStore
+
+    with TrajectoryStore.open(store, writable=True) as writer:
+        writer.add_episode(TrajectoryStore.open(tmp_path / "short").episode(0).exclude("episode"), seed=9)
+    cfg = _cfg(tmp_path, store, "model.units=3", "model.m=5")
+    with pytest.warns(UserWarning, match=r"demos: 1 of its 3 episodes are shorter than the 20 steps model.units=3 "
+                                         r"\(n=1, m=5\) needs and are never trained on"):
+        check_stores(cfg)
+
+
+def test_a_store_collected_from_other_cameras_is_refused(tmp_path, store_factory):
+    from worldagen_rl.recipe import RecipeError
+    from worldagen_rl.train.factory import check_stores
+
+    store = store_factory(tmp_path / "demos", episodes=1, extra={"collect": {"cameras": None, "size": 32}})
+    with pytest.raises(RecipeError, match=r"^recipe: env.cameras: \['agentview'\], but the store .*demos was collected "
+                                          r"from the env defaults$"):
+        check_stores(_cfg(tmp_path, store, "env.cameras=[agentview]"))
+    check_stores(_cfg(tmp_path, store))
+
+
+def test_resuming_a_run_of_another_layout_is_refused_before_any_work(tmp_path, store_factory, capsys):
+    first = store_factory(tmp_path / "a", episodes=1)
+    pretrain(_cfg(tmp_path, first, "train.steps=1"), progress=False)
+    other = store_factory(tmp_path / "b", episodes=1, action_dim=4)
+    before = (tmp_path / "run" / "losses.jsonl").read_text()
+    assert _pretrain_cli(tmp_path, other, "train.resume=true", "train.steps=2") == 2
+    out = capsys.readouterr().out.strip()
+    assert out.startswith(f"worldagen: recipe: train.resume: the checkpoint {tmp_path}/run/checkpoints/step-000001 "
+                          f"has action_dim 7, the store {other} and recipe give 4; ")
+    assert (tmp_path / "run" / "losses.jsonl").read_text() == before

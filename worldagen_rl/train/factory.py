@@ -88,12 +88,100 @@ def open_stores(cfg: DictConfig):
     stores = []
     for path in store_paths(cfg):
         try:
-            stores.append(TrajectoryStore.open(path))
+            # every file's checksum, once per store content (remembered in the store)
+            stores.append(TrajectoryStore.open(path, verify="once"))
         except (StoreError, FileNotFoundError) as err:
             raise RecipeError(f"recipe: data.store: {err}") from None
         if stores[-1].num_episodes == 0:
             raise RecipeError(f"recipe: data.store: {path} holds no episodes (did `worldagen collect` succeed?)")
     return stores
+
+
+def _size(store, key: str) -> int | None:
+    spec = store.schema.get(key)
+    return int(spec["shape"][-1]) if spec and spec["shape"] else None
+
+
+def check_stores(cfg: DictConfig) -> list:
+    """Open the recipe's stores (checksums verified once) and check them against the recipe; return them.
+
+    Run before any work: a store collected from another env than the recipe's
+    (converted stores are named after their source folder and skip this) or
+    from other cameras than ``env.cameras``, of another image size than
+    ``env.size``, without an action or a state, whose episodes are all shorter
+    than the window ``model.n``, ``model.m`` and ``model.units`` need, or
+    (several tasks) whose action / state sizes or cameras differ from the first
+    store's, is a :class:`~worldagen_rl.recipe.RecipeError` naming the key and
+    the store. Episodes shorter than the window (never sampled) are warned about.
+    """
+    from worldagen_rl.transforms.units import window_length
+
+    stores = open_stores(cfg)
+    names = task_names(cfg)
+    key = "env.tasks" if cfg.env.tasks else "env.name"
+    need = window_length(cfg.model.n, cfg.model.m, cfg.model.units, causal=cfg.model.causal)
+    first = stores[0]
+    for name, store in zip(names, stores):
+        env = store.info["env"]
+        extra = store.info["extra"] or {}
+        if env != name and "source" not in extra:
+            raise RecipeError(f"recipe: {key}: {name!r}, but the store {store.path} holds episodes of {env!r}")
+        for needed in ("action", "observation/state"):
+            if needed not in store.schema:
+                raise RecipeError(f"recipe: data.store: the store {store.path} has no {needed!r}; the model acts "
+                                  f"from a state and predicts actions (stored keys: {sorted(store.schema)})")
+        collected = extra.get("collect") or {}
+        asked = list(cfg.env.cameras) or None
+        if "cameras" in collected and collected["cameras"] != asked:
+            # the policy acts from the cameras it was trained on: evaluation renders env.cameras
+            raise RecipeError(f"recipe: env.cameras: {asked or 'the env defaults'}, but the store {store.path} "
+                              f"was collected from {collected['cameras'] or 'the env defaults'}")
+        size = store.info["image_size"]
+        if size and list(size) != [cfg.env.size, cfg.env.size]:
+            raise RecipeError(f"recipe: env.size: {cfg.env.size} px, but the store {store.path} holds "
+                              f"{size[0]}x{size[1]} images (set env.size={size[0]} or make a {cfg.env.size} px store)")
+        longest = max(store.episode_lengths)
+        if longest < need:
+            raise RecipeError(
+                f"recipe: model.units: {cfg.model.units} units of n={cfg.model.n}, m={cfg.model.m} need episodes of "
+                f"{need} steps, but the longest in {store.path} has {longest} (lower model.units or model.m)"
+            )
+        short = sum(length < need for length in store.episode_lengths)
+        if short:  # the window sampler never draws from them
+            warnings.warn(f"{store.path}: {short} of its {store.num_episodes} episodes are shorter than the {need} "
+                          f"steps model.units={cfg.model.units} (n={cfg.model.n}, m={cfg.model.m}) needs and are "
+                          "never trained on", stacklevel=2)
+        for what, a, b in (("action size", _size(store, "action"), _size(first, "action")),
+                           ("state size", _size(store, "observation/state"), _size(first, "observation/state")),
+                           ("cameras", store.info["cameras"], first.info["cameras"])):
+            if a != b:
+                raise RecipeError(f"recipe: {key}: the store {store.path} has {what} {a}, but {first.path} has {b}; "
+                                  "one model trains on one layout")
+    if cfg.train.resume:
+        _check_resumed_layout(cfg, first)
+    return stores
+
+
+def _check_resumed_layout(cfg: DictConfig, store) -> None:
+    """A resumed run's checkpoint must have been trained on the store's layout (else it fails to load mid-run)."""
+    from worldagen_rl.train.checkpoint import CheckpointError, latest_checkpoint
+
+    try:
+        ckpt = latest_checkpoint(cfg.out_dir)
+    except CheckpointError:
+        return  # the loader names the broken pointer
+    if ckpt is None or not (ckpt / WORLDAGEN_JSON).is_file():
+        return
+    try:
+        saved = json.loads((ckpt / WORLDAGEN_JSON).read_text())["model"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return  # the loader names the unreadable file
+    now = {"action_dim": _size(store, "action"), "state_dim": _size(store, "observation/state"),
+           "cameras": list(store.info["cameras"]), "image_size": cfg.env.size}
+    for field, value in now.items():
+        if field in saved and saved[field] != value:
+            raise RecipeError(f"recipe: train.resume: the checkpoint {ckpt} has {field} {saved[field]}, the store "
+                              f"{store.path} and recipe give {value}; use another out_dir or train.resume=false")
 
 
 def merged_stats(stores) -> dict:

@@ -29,6 +29,7 @@ from worldagen_rl.train.checkpoint import (
     load_checkpoint,
     load_model_state,
     save_checkpoint,
+    set_rng_state,
 )
 
 
@@ -116,16 +117,34 @@ def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool =
 
     Returns:
         a summary: final losses, steps, units/s, peak memory, run folder.
+
+    Raises:
+        CheckpointError: another process is training in ``out_dir`` (its pid named).
     """
-    from worldagen_rl.train.factory import WORLDAGEN_JSON, acting_state, build_training
+    from worldagen_rl.data.store import exclusive_lock
+    from worldagen_rl.train.factory import check_stores
 
     check_store(cfg, "recipe")
     check_device(cfg, "recipe")
+    check_stores(cfg)  # checksums and the stores against the recipe, before any work
     rank, world = distributed.init_distributed()
     out = Path(cfg.out_dir)
+    lock = None
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
+        # one run per folder: a second would interleave its loss records and checkpoints with ours
+        lock = exclusive_lock(out, f"the run folder {out}", error=CheckpointError)
         save_recipe(cfg, out / "recipe.json")
+    try:
+        return _pretrain(cfg, rank, world, out, stop_after=stop_after, progress=progress)
+    finally:
+        if lock is not None:
+            os.close(lock)
+
+
+def _pretrain(cfg: DictConfig, rank: int, world: int, out: Path, *, stop_after: int | None, progress: bool) -> dict:
+    from worldagen_rl.train.factory import WORLDAGEN_JSON, acting_state, build_training
+
     if cfg.train.threads:
         torch.set_num_threads(cfg.train.threads)
     torch.manual_seed(cfg.train.seed + rank)
@@ -160,7 +179,10 @@ def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool =
             elif saved_optimizer is not None:  # an FSDP run's is keyed by parameter name
                 optimizer.load_state_dict(distributed.optimizer_state_by_index(saved_optimizer, names))
             start = state["step"]
-            if rank:
+            saved_rng = (state.get("extra") or {}).get("rank_rng")
+            if world > 1 and saved_rng and len(saved_rng) == world:
+                set_rng_state(saved_rng[rank])  # each rank draws on as in the uninterrupted run
+            elif rank:  # a checkpoint of another world size: a stream of its own per rank
                 torch.manual_seed(cfg.train.seed + rank + start)
         if history_file.exists():  # keep only what the checkpoint covers
             records = [r for r in read_records(history_file) if r["step"] <= start]
@@ -195,8 +217,9 @@ def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool =
             losses = step_fn(batch)
         terms = {k: v for k, v in losses.items() if k.startswith("loss_")}
         total = sum(terms.values())
-        if not torch.isfinite(total):
-            bad = [k for k, v in terms.items() if not torch.isfinite(v)]
+        # all ranks step or skip together: one skipping alone would hang the others' all-reduce
+        if not distributed.all_finite(total, world):
+            bad = [k for k, v in terms.items() if not torch.isfinite(v)] or ["a loss on another rank"]
             bad_steps += 1
             optimizer.zero_grad(set_to_none=True)
             tqdm.write(f"step {step}: non-finite {', '.join(bad)}; step skipped ({bad_steps}/{cfg.train.max_bad_steps})")
@@ -230,11 +253,13 @@ def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool =
         if step % cfg.train.checkpoint_every == 0 or step == cfg.train.steps:
             # under FSDP every rank gathers the full state (a collective); rank 0 writes it
             model_state, optimizer_state = distributed.full_state(model, optimizer) if fsdp else (None, None)
+            rank_rng = distributed.gather_rng_states(world)  # a collective too
             if rank == 0:
                 save_checkpoint(
                     out, step=step, model=model, optimizer=optimizer, scheduler=scheduler,
                     recipe=OmegaConf.to_container(cfg, resolve=True), files={WORLDAGEN_JSON: acting_state(parts)},
                     model_state=model_state, optimizer_state=optimizer_state,
+                    extra={"rank_rng": rank_rng} if rank_rng else None,
                 )
         if stop_after is not None and done_here >= stop_after:
             break
