@@ -232,3 +232,53 @@ def test_worldagen_backbone_adapter_is_exactly_removable(backbone):
     for key in keys:
         assert torch.equal(again[key], base[key])  # atol 0
     assert all(torch.equal(v, weights[k]) for k, v in model.state_dict().items())
+
+
+def test_peft_loads_the_saved_adapter(backbone_factory, x, tmp_path):
+    """``save`` also writes peft's layout: peft's own loaders give the adapted outputs on a fresh base."""
+    from peft import PeftModel
+
+    net = backbone_factory()
+    manager = AdapterManager(net, rank=4, alpha=8)
+    manager.add("scene", seed=0)
+    _act(manager, "scene")
+    adapted = _out(net, x)
+    manager.save("scene", tmp_path / "scene.safetensors")
+    folder = tmp_path / "scene"
+    assert sorted(p.name for p in folder.iterdir()) == ["adapter_config.json", "adapter_model.safetensors"]
+
+    peft_model = PeftModel.from_pretrained(backbone_factory(), folder).eval()
+    assert torch.equal(_out(peft_model, x), adapted)  # atol 0
+    peft_model.load_adapter(folder, adapter_name="again")
+    peft_model.set_adapter("again")
+    assert torch.equal(_out(peft_model, x), adapted)
+    # the checked file is still the one the manager loads
+    other = AdapterManager(backbone_factory(), rank=2)
+    assert other.load(tmp_path / "scene.safetensors") == "scene"
+    assert torch.equal(_out(other.backbone, x), adapted)
+
+
+def test_peft_loads_a_worldagen_backbone_adapter(tmp_path):
+    from peft import PeftModel
+
+    from worldagen_rl.models.config import tiny
+    from worldagen_rl.models.worldagen import WorldAgen
+
+    def build():
+        torch.manual_seed(0)
+        return WorldAgen(tiny(image_size=32, depth=1)).eval()
+
+    model = build()
+    td = model.dummy_input(batch=2)
+    manager = AdapterManager(model, rank=4)
+    manager.add("scene", seed=0)
+    _act(manager, "scene")
+    with torch.no_grad():
+        adapted = model(td.clone())
+    manager.save("scene", tmp_path / "scene.safetensors")
+    fresh = build()
+    PeftModel.from_pretrained(fresh.backbone, tmp_path / "scene")  # injects LoRA into fresh.backbone in place
+    with torch.no_grad():
+        out = fresh(td.clone())
+    for key in (("unit", "pred", "action"), ("unit", "pred", "image")):
+        assert torch.equal(out[key], adapted[key])

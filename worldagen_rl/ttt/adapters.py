@@ -18,6 +18,12 @@ caller:
   (never pickle) with the LoRA settings and a SHA-256 of the tensors in the
   header; :meth:`AdapterManager.load` refuses a truncated or altered file
   with a one-line :class:`AdapterError` naming it.
+* **peft opens them too.** Beside ``<name>.safetensors``, :meth:`AdapterManager.save`
+  writes the folder ``<name>/`` in the layout of ``PeftModel.save_pretrained``
+  (``adapter_config.json``, ``adapter_model.safetensors``), so
+  ``PeftModel.from_pretrained(backbone, "<name>")`` or
+  ``peft_model.load_adapter("<name>", adapter_name)`` works on the same backbone
+  (:meth:`AdapterManager.save_peft` writes it alone).
 
 The targeted projections are the paper's: q/k/v/o and gate/up/down in a
 Qwen3-style block, ``c_attn``/``c_proj``/``c_fc`` in a GPT-2 block (their
@@ -43,8 +49,10 @@ Examples:
 from __future__ import annotations
 
 import contextlib
+import copy
 import hashlib
 import json
+import shutil
 from pathlib import Path
 from typing import Iterator, Sequence
 
@@ -423,8 +431,18 @@ class AdapterManager:
         self._merged = None
 
     # ------------------------------------------------------------------ files
-    def save(self, name: str, path: str | Path) -> Path:
-        """Write one adapter to a safetensors file (settings and a SHA-256 in the header)."""
+    def save(self, name: str, path: str | Path, *, peft: bool = True) -> Path:
+        """Write one adapter to a safetensors file (settings and a SHA-256 in the header).
+
+        Args:
+            name: the adapter.
+            path: the checked file (``<folder>/<name>.safetensors``), the one :meth:`load` reads.
+            peft: also write peft's layout into the folder ``path`` without its suffix
+                (:meth:`save_peft`). Defaults to ``True``.
+
+        Returns:
+            ``path``.
+        """
         tensors = {k: v.cpu().contiguous() for k, v in self.state_dict(name).items()}
         meta = {
             "format": _FORMAT,
@@ -437,7 +455,44 @@ class AdapterManager:
         tmp = path.with_name(path.name + ".tmp")
         save_file(tensors, str(tmp), metadata=meta)
         tmp.replace(path)
+        if peft:
+            self.save_peft(name, path.with_suffix(""))
         return path
+
+    def save_peft(self, name: str, folder: str | Path) -> Path:
+        """Write one adapter as ``PeftModel.save_pretrained`` does: ``adapter_config.json`` and
+        ``adapter_model.safetensors`` in ``folder`` (replaced whole, through a temporary folder).
+
+        The tensor keys are peft's (``base_model.model.<module path>.lora_A.weight``,
+        the adapter's name left out), relative to the manager's backbone: load the
+        folder with peft on a backbone of the same architecture.
+
+        Examples:
+            >>> import tempfile, torch
+            >>> from peft import PeftModel
+            >>> net = torch.nn.Module(); net.up_proj = torch.nn.Linear(2, 2)
+            >>> adapters = AdapterManager(net, rank=1); adapters.add("s")
+            >>> fresh = torch.nn.Module(); fresh.up_proj = torch.nn.Linear(2, 2)
+            >>> with tempfile.TemporaryDirectory() as d:
+            ...     folder = adapters.save_peft("s", f"{d}/s")
+            ...     type(PeftModel.from_pretrained(fresh, folder)).__name__
+            'PeftModel'
+        """
+        from peft.utils import SAFETENSORS_WEIGHTS_NAME
+
+        cfg = copy.deepcopy(self._config(name))
+        cfg.inference_mode = True  # as save_pretrained writes it
+        tensors = {f"base_model.model.{k}.weight": v.cpu().contiguous() for k, v in self.state_dict(name).items()}
+        folder = Path(folder)
+        tmp = folder.with_name(folder.name + ".tmp")
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        save_file(tensors, str(tmp / SAFETENSORS_WEIGHTS_NAME), metadata={"format": "pt"})
+        cfg.save_pretrained(str(tmp))  # adapter_config.json
+        if folder.exists():
+            shutil.rmtree(folder)
+        tmp.rename(folder)
+        return folder
 
     def load(self, path: str | Path, name: str | None = None, *, activate: bool = True) -> str:
         """Add the adapter stored in ``path`` under ``name`` (default: its saved name).
