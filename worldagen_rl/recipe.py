@@ -128,6 +128,8 @@ class TrainConfig:
     threads: int = 0  # torch threads; 0 keeps torch's default
     max_bad_steps: int = 5  # stop after this many non-finite losses
     distributed: str = "ddp"  # under torchrun: "ddp" (replicas) or "fsdp" (parameters, gradients, moments sharded)
+    eval_every: int = 0  # evaluate the current weights in the env every this many steps (0: never); keeps checkpoints/best
+    eval_episodes: int = 4  # episodes per task of each such evaluation (eval.seed's seeds)
 
 
 @dataclass
@@ -205,7 +207,7 @@ _CHOICES = {
 _POSITIVE = (
     "env.size", "data.episodes", "data.workers", "data.batch_size", "model.n", "model.m",
     "model.units", "train.steps", "train.checkpoint_every", "train.log_every", "eval.episodes",
-    "eval.workers", "ttt.frames", "ttt.windows", "ttt.explorations", "ttt.rank", "ttt.steps",
+    "eval.workers", "train.eval_episodes", "ttt.frames", "ttt.windows", "ttt.explorations", "ttt.rank", "ttt.steps",
 )
 
 
@@ -228,6 +230,8 @@ def _check_values(cfg: DictConfig, where: str) -> None:
     n, m = cfg.model.n, cfg.model.m
     if n > m:
         fail("model.n", f"expected n <= m (observation chunk no longer than the action chunk), got n={n}, m={m}")
+    if cfg.train.eval_every < 0:
+        fail("train.eval_every", f"expected 0 (off) or a positive number of steps, got {cfg.train.eval_every}")
     for key in ("data.action_noise", "optim.lr", "ttt.lr", "optim.clip_grad", "ttt.clip_grad"):
         if _select(cfg, key) < 0:
             fail(key, f"expected a non-negative number, got {_select(cfg, key)}")

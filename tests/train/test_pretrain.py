@@ -91,3 +91,77 @@ def test_trains_on_cached_features_of_a_frozen_encoder(tmp_path, synthetic_store
     # the same seed, batches and weights: reading tokens instead of pixels changes no loss
     for term in ("loss_arm", "loss_gripper", "loss_obs"):
         assert cached["losses"][term] == pytest.approx(pixels["losses"][term], rel=1e-4, abs=1e-6), term
+
+
+# ------------------------------------------------ evaluation during training (train.eval_every)
+EVAL = ["env.horizon=21", "eval.workers=1", "train.eval_episodes=1"]
+
+
+def test_eval_during_training_logs_keeps_best_and_leaves_the_losses_alone(tmp_path, synthetic_store):
+    from worldagen_rl.train.checkpoint import best_checkpoint, resolve_checkpoint
+
+    plain = _cfg(tmp_path / "plain", synthetic_store, *EVAL, "train.steps=4", "train.checkpoint_every=4")
+    pretrain(plain, progress=False)
+    run = tmp_path / "evals" / "run"
+    evals = _cfg(tmp_path / "evals", synthetic_store, *EVAL, "train.steps=4", "train.checkpoint_every=4",
+                 "train.eval_every=2")
+    pretrain(evals, progress=False)
+    # the evaluations draw from no RNG the training reads: the same losses, bit for bit
+    assert _losses(tmp_path / "plain" / "run") == _losses(run)
+    scalars = run / "logs" / "pretrain" / "scalars" / "eval"
+    rows = [line.split(",") for line in (scalars / "success.csv").read_text().splitlines()]
+    assert [int(step) for step, _ in rows] == [2, 4]
+    assert all(0 <= float(v) <= 1 for _, v in rows)
+    assert {p.stem for p in scalars.glob("*.csv")} == {"success", "success_low", "success_high", "episode_length"}
+    # each evaluated step has a checkpoint holding its figures; ties go to the later one
+    figures = json.loads((run / "checkpoints" / "step-000002" / "eval.json").read_text())
+    assert figures["step"] == 2 and figures["episodes"] == 1 and figures["tasks"][0]["task"] == "robosuite/Lift"
+    assert best_checkpoint(run).name == "step-000004"
+    assert resolve_checkpoint(run / "checkpoints" / "best").name == "step-000004"
+    assert best_checkpoint(tmp_path / "plain" / "run") is None
+
+
+def test_best_checkpoint_survives_a_resume(tmp_path, synthetic_store, monkeypatch):
+    from worldagen_rl.train import evaluate
+    from worldagen_rl.train.checkpoint import best_checkpoint
+
+    rates = {2: 0.5, 4: 0.25, 6: 0.0}  # the best is the first evaluation
+
+    def scripted(cfg, parts, episodes):
+        step = scripted.step = scripted.step + 2
+        return {"success": rates[step], "success_low": 0.0, "success_high": 1.0, "episodes": episodes,
+                "episode_length": 1.0, "tasks": []}
+
+    scripted.step = 0
+    monkeypatch.setattr(evaluate, "evaluate_during_training", scripted)
+    args = ["train.steps=6", "train.checkpoint_every=6", "train.eval_every=2", "logger.backend="]
+    pretrain(_cfg(tmp_path, synthetic_store, *args), progress=False, stop_after=3)  # killed after step 3
+    run = tmp_path / "run"
+    assert best_checkpoint(run).name == "step-000002"
+    pretrain(_cfg(tmp_path, synthetic_store, *args, "train.resume=true"), progress=False)
+    assert best_checkpoint(run).name == "step-000002", "the resumed run forgot the best success before it"
+    # a fresh run in the same folder does not inherit the earlier run's best
+    scripted.step = 0
+    rates.update({2: 0.0, 4: 0.0})
+    pretrain(_cfg(tmp_path, synthetic_store, *args), progress=False)
+    assert best_checkpoint(run).name == "step-000006"
+
+
+def test_eval_during_training_is_skipped_once_where_the_env_cannot_be_built(tmp_path, synthetic_store, capsys):
+    cfg = _cfg(tmp_path, synthetic_store, "env.name=calvin/D", "train.steps=2", "train.eval_every=1",
+               "logger.backend=")
+    pretrain(cfg, progress=False)
+    captured = capsys.readouterr()
+    said = [line for line in (captured.out + captured.err).splitlines() if "eval_every" in line]
+    assert said == ["pretrain: train.eval_every=1: no evaluation during training, calvin/D is not a registered env"]
+
+
+def test_eval_during_training_is_refused_under_fsdp(tmp_path, synthetic_store, monkeypatch):
+    from worldagen_rl.recipe import RecipeError
+    from worldagen_rl.train import distributed
+
+    monkeypatch.setattr(distributed, "init_distributed", lambda: (0, 2))
+    cfg = _cfg(tmp_path, synthetic_store, "train.distributed=fsdp", "train.eval_every=1")
+    with pytest.raises(RecipeError, match=r"^recipe: train.eval_every: .*train.distributed=fsdp"):
+        pretrain(cfg, progress=False)
+    assert not (tmp_path / "run").exists(), "refused before any work"

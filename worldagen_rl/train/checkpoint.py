@@ -11,10 +11,12 @@ A run folder holds one folder per checkpoint and a ``last`` pointer::
             tensors.safetensors    optimiser moments, RNG states
             state.json             everything else (step, scheduler, python/numpy RNG)
         last                       text file: the name of the newest complete checkpoint
+        best                       text file: the checkpoint with the best evaluation
+                                   (``train.eval_every``; its ``eval.json`` holds the figures)
 
 A checkpoint is written under a temporary name and renamed when complete,
-and ``last`` is replaced atomically after that, so a run killed at any
-moment leaves the previous checkpoint and pointer intact.
+and ``last`` (and ``best``) are replaced atomically after that, so a run
+killed at any moment leaves the previous checkpoint and pointers intact.
 
 Examples:
     >>> import tempfile, torch
@@ -35,6 +37,7 @@ import json
 import os
 import random
 import shutil
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -185,26 +188,78 @@ def save_checkpoint(
     if final.exists():  # a checkpoint of the same step from a run that resumed before it
         shutil.rmtree(final)
     os.replace(tmp, final)
-    pointer_tmp = root / ".last.tmp"
-    pointer_tmp.write_text(name)
-    os.replace(pointer_tmp, root / "last")
+    _point(root / LAST, name)
     return final
 
 
-def latest_checkpoint(run_dir: str | Path) -> Path | None:
-    """The checkpoint ``last`` points at, or ``None`` if the run has none."""
-    root = Path(run_dir) / "checkpoints"
-    pointer = root / "last"
+#: the pointer files of ``checkpoints/``
+LAST, BEST = "last", "best"
+
+
+def _point(pointer: Path, name: str) -> None:
+    tmp = pointer.with_name(f".{pointer.name}.tmp")
+    tmp.write_text(name)
+    os.replace(tmp, pointer)
+
+
+def _follow(pointer: Path) -> Path | None:
     if not pointer.is_file():
         return None
-    path = root / pointer.read_text().strip()
+    path = pointer.parent / pointer.read_text().strip()
     if not path.is_dir():
         raise CheckpointError(f"{pointer}: points at {path.name}, which does not exist")
     return path
 
 
+def latest_checkpoint(run_dir: str | Path) -> Path | None:
+    """The checkpoint ``last`` points at, or ``None`` if the run has none."""
+    return _follow(Path(run_dir) / "checkpoints" / LAST)
+
+
+def best_checkpoint(run_dir: str | Path) -> Path | None:
+    """The checkpoint ``best`` points at (the best evaluation so far), or ``None``."""
+    return _follow(Path(run_dir) / "checkpoints" / BEST)
+
+
+def mark_best(ckpt: str | Path) -> None:
+    """Point ``best`` (beside ``last``) at the checkpoint folder ``ckpt``, atomically.
+
+    Examples:
+        >>> import tempfile, torch
+        >>> with tempfile.TemporaryDirectory() as run:
+        ...     ckpt = save_checkpoint(run, step=2, model=torch.nn.Linear(1, 1))
+        ...     mark_best(ckpt)
+        ...     best_checkpoint(run).name
+        'step-000002'
+    """
+    ckpt = Path(ckpt)
+    _point(ckpt.parent / BEST, ckpt.name)
+
+
+@contextmanager
+def kept_rng(device: torch.device | str | None = None):
+    """Run a block without moving the python, numpy and torch RNGs (CPU, and ``device``'s when CUDA).
+
+    Examples:
+        >>> _ = torch.manual_seed(0); before = torch.rand(1)
+        >>> _ = torch.manual_seed(0)
+        >>> with kept_rng():
+        ...     _ = torch.rand(3), np.random.rand(), random.random()
+        >>> torch.equal(torch.rand(1), before)
+        True
+    """
+    device = torch.device(device) if device is not None else None
+    cuda = [device] if device is not None and device.type == "cuda" else []
+    state = rng_state()
+    with torch.random.fork_rng(devices=cuda):
+        try:
+            yield
+        finally:
+            set_rng_state(state)
+
+
 def resolve_checkpoint(path: str | Path) -> Path:
-    """The checkpoint folder that ``path`` names: the folder itself, a ``last`` pointer, or a run folder.
+    """The checkpoint folder that ``path`` names: the folder itself, a ``last`` or ``best`` pointer, or a run folder.
 
     Examples:
         >>> import tempfile, torch
@@ -215,8 +270,8 @@ def resolve_checkpoint(path: str | Path) -> Path:
         ['step-000003', 'step-000003']
     """
     path = Path(path)
-    if path.is_file() and path.name == "last":
-        found = latest_checkpoint(path.parent.parent)
+    if path.is_file() and path.name in (LAST, BEST):
+        found = _follow(path)
     elif path.is_dir() and not (path / "model.safetensors").exists() and (path / "checkpoints").is_dir():
         found = latest_checkpoint(path)
     elif path.exists():

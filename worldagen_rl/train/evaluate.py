@@ -316,10 +316,95 @@ def write_results(results: list[dict], folder: Path, cfg: DictConfig | None = No
     print(table)
 
 
+def eval_task(cfg: DictConfig, parts, task_index: int, *, episodes: int | None = None, keep_frames: int = 0,
+              keep_rollouts: int = 0, progress: bool = True) -> tuple[EvalResult, list, list]:
+    """Roll ``parts.model`` out on task ``task_index`` of the recipe, seeds ``eval.seed + 1000 * task_index + k``.
+
+    Args:
+        parts: acting parts (:func:`~worldagen_rl.train.factory.load_trained` or
+            :func:`~worldagen_rl.train.factory.acting_parts`).
+        episodes: episodes to play. Defaults to ``eval.episodes``.
+
+    Returns:
+        the :class:`EvalResult` and :func:`rollout_episodes`' frames and rollouts.
+    """
+    from worldagen_rl.data.collect import close_env
+    from worldagen_rl.train.factory import make_policy_env
+
+    episodes = episodes or cfg.eval.episodes
+    task = parts.tasks[task_index]
+    t0 = time.perf_counter()
+    first = cfg.eval.seed + 1000 * task_index
+    env, policy = make_policy_env(cfg, parts, task, seed=first)
+    try:
+        played, frames, rollouts = rollout_episodes(
+            env, policy, episodes, seeds=range(first, first + episodes), keep_frames=keep_frames,
+            keep_rollouts=keep_rollouts, progress=progress, desc=f"eval {task}",
+        )
+    finally:
+        close_env(env)  # also after a dead worker: the live ones are stopped
+    return EvalResult(task, played, seconds=time.perf_counter() - t0), frames, rollouts
+
+
+def unbuildable_env(cfg: DictConfig) -> str | None:
+    """Why the recipe's envs cannot be built here (an unregistered name, a simulator not installed), or ``None``.
+
+    Builds each env once (and closes it), with the RNGs left as they were.
+
+    Examples:
+        >>> from worldagen_rl.recipe import load_recipe
+        >>> unbuildable_env(load_recipe(None, ["env.name=calvin/D"]))
+        'calvin/D is not a registered env'
+    """
+    from worldagen_rl.data.collect import close_env
+    from worldagen_rl.envs.registry import env_info, make_env
+    from worldagen_rl.recipe import task_names
+    from worldagen_rl.train.checkpoint import kept_rng
+    from worldagen_rl.train.factory import env_kwargs
+
+    for name in task_names(cfg):
+        try:
+            env_info(name)
+        except ValueError:
+            return f"{name} is not a registered env"
+        try:
+            with kept_rng():
+                close_env(make_env(name, **env_kwargs(cfg)))
+        except ImportError as err:
+            return f"{name} cannot be built here ({str(err).splitlines()[0] if str(err) else type(err).__name__})"
+    return None
+
+
+def evaluate_during_training(cfg: DictConfig, parts, episodes: int) -> dict:
+    """Evaluation inside pretraining (``train.eval_every``): the current weights, every task, no file written.
+
+    Acts with a CPU copy of ``parts.model`` (:func:`~worldagen_rl.train.factory.acting_parts`)
+    on ``episodes`` episodes per task from the eval seeds, with the python, numpy and torch
+    RNGs as they were before (:func:`~worldagen_rl.train.checkpoint.kept_rng`): the
+    training stream, hence its losses, is the same as without evaluation.
+
+    Returns:
+        ``success``, ``success_low``, ``success_high`` (Wilson 95%), ``episodes`` and
+        ``episode_length`` pooled over the tasks, and each task's :meth:`EvalResult.summary`
+        (without ``per_episode``) under ``tasks``.
+    """
+    from worldagen_rl.train.checkpoint import kept_rng
+    from worldagen_rl.train.factory import acting_parts
+
+    device = next(parts.model.parameters()).device
+    with kept_rng(device), torch.no_grad():
+        acting = acting_parts(parts)
+        results = [eval_task(cfg, acting, i, episodes=episodes, progress=False)[0] for i in range(len(acting.tasks))]
+    played = [e for r in results for e in r.episodes]
+    rate = SuccessRate.of(e.success for e in played)
+    tasks = [{k: v for k, v in r.summary().items() if k != "per_episode"} for r in results]
+    return {"success": rate.rate, "success_low": rate.low, "success_high": rate.high, "episodes": rate.episodes,
+            "episode_length": float(np.mean([e.length for e in played])) if played else 0.0, "tasks": tasks}
+
+
 def run_eval(cfg: DictConfig, *, progress: bool = True, checkpoint: str | None = None) -> dict:
     """``worldagen eval``: evaluate a checkpoint on every task of the recipe."""
-    from worldagen_rl.data.collect import close_env
-    from worldagen_rl.train.factory import make_policy_env, load_trained
+    from worldagen_rl.train.factory import load_trained
 
     torch.manual_seed(cfg.eval.seed)
     model, parts = load_trained(cfg, checkpoint or cfg.eval.checkpoint or None)
@@ -327,19 +412,9 @@ def run_eval(cfg: DictConfig, *, progress: bool = True, checkpoint: str | None =
     results = []
     outcomes = []  # every episode of every task, for the overall rate
     for task_i, task in enumerate(parts.tasks):
-        t0 = time.perf_counter()
-        first = cfg.eval.seed + 1000 * task_i
-        env, policy = make_policy_env(cfg, parts, task, seed=first)
-        try:
-            episodes, frames, rollouts = rollout_episodes(
-                env, policy, cfg.eval.episodes, seeds=range(first, first + cfg.eval.episodes),
-                keep_frames=cfg.eval.videos,
-                keep_rollouts=4 if cfg.eval.world_step else 0, progress=progress, desc=f"eval {task}",
-            )
-        finally:
-            close_env(env)  # also after a dead worker: the live ones are stopped
-        result = EvalResult(task, episodes, seconds=time.perf_counter() - t0)
-        outcomes += [e.success for e in episodes]
+        result, frames, rollouts = eval_task(cfg, parts, task_i, keep_frames=cfg.eval.videos,
+                                             keep_rollouts=4 if cfg.eval.world_step else 0, progress=progress)
+        outcomes += [e.success for e in result.episodes]
         if cfg.eval.world_step and rollouts:
             from worldagen_rl.train.factory import world_model_error
 
@@ -355,4 +430,7 @@ def run_eval(cfg: DictConfig, *, progress: bool = True, checkpoint: str | None =
                                           "episodes": rate.episodes}}
 
 
-__all__ = ["EpisodeResult", "EvalResult", "rollout_episodes", "run_eval", "save_videos", "write_results"]
+__all__ = [
+    "EpisodeResult", "EvalResult", "eval_task", "evaluate_during_training", "rollout_episodes", "run_eval",
+    "save_videos", "unbuildable_env", "write_results",
+]

@@ -18,7 +18,6 @@ from omegaconf import DictConfig, OmegaConf
 
 from worldagen_rl.keys import ACTION_KEY, CAMERA_KEYS, EXECUTED_ACTION_KEY, NO_LANGUAGE, STATE_KEY, VECTOR_KEY
 from worldagen_rl.recipe import RecipeError, store_paths, task_names
-from worldagen_rl.train.jobs import env_kwargs
 
 #: recipe ``model`` fields that are WorldAgenConfig fields of the same name
 _MODEL_FIELDS = (
@@ -29,6 +28,14 @@ _MODEL_FIELDS = (
 )
 #: what a checkpoint needs besides its weights to act: written beside model.safetensors
 WORLDAGEN_JSON = "worldagen.json"
+
+
+def env_kwargs(cfg: DictConfig) -> dict:
+    """The keyword arguments of ``make_env`` that a recipe's ``env`` group sets."""
+    kwargs = {"size": cfg.env.size}
+    if cfg.env.cameras:
+        kwargs["cameras"] = tuple(cfg.env.cameras)
+    return kwargs
 
 
 @dataclass
@@ -257,6 +264,23 @@ def load_trained(cfg: DictConfig, checkpoint: str | None = None):
     return model, parts
 
 
+def acting_parts(parts: Parts) -> Parts:
+    """The parts of acting with a CPU copy of ``parts.model``'s current weights (evaluation during training).
+
+    What :func:`load_trained` gives from a checkpoint, built from the model in
+    memory instead: a fresh model of the same config in eval mode, so acting
+    never touches the training model's device, mode or graph.
+    """
+    from worldagen_rl.models import WorldAgen
+    from worldagen_rl.objectives import WorldAgenLoss
+
+    model = WorldAgen(parts.model.config)
+    model.load_state_dict({k: v.detach().cpu() for k, v in parts.model.state_dict().items()}, strict=True)
+    model.eval()
+    return Parts(model=model, loss=WorldAgenLoss(model), tasks=parts.tasks, text_encoder=parts.text_encoder,
+                 vocabulary=parts.vocabulary, stats=parts.stats, cameras=parts.cameras)
+
+
 def make_policy_env(cfg: DictConfig, parts: Parts, task: str, *, seed: int, shift=None, workers: int | None = None):
     """The env the actor acts in (batched over ``eval.workers``) and the chunk-executing policy.
 
@@ -394,4 +418,4 @@ def world_model_error(cfg: DictConfig, parts: Parts, rollouts: list, *, return_g
     return error, fig
 
 
-__all__ = ["Parts", "build_training", "load_trained", "make_policy_env", "model_config"]
+__all__ = ["Parts", "acting_parts", "build_training", "env_kwargs", "load_trained", "make_policy_env", "model_config"]

@@ -13,14 +13,6 @@ from worldagen_rl.recipe import save_recipe, store_paths, task_names
 from worldagen_rl.train.metrics import markdown_table
 
 
-def env_kwargs(cfg: DictConfig) -> dict:
-    """The keyword arguments of ``make_env`` that a recipe's ``env`` group sets."""
-    kwargs = {"size": cfg.env.size}
-    if cfg.env.cameras:
-        kwargs["cameras"] = tuple(cfg.env.cameras)
-    return kwargs
-
-
 def run_collect(cfg: DictConfig, *, progress: bool = True) -> list:
     """Collect expert demonstrations for every task of the recipe into ``data.store``.
 

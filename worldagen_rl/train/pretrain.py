@@ -6,6 +6,18 @@ tqdm bar, atomic checkpoints every ``train.checkpoint_every`` steps and at
 the end, exact resume (``train.resume=true``), and a PNG of the loss curves.
 Under ``torchrun`` it trains with DDP (gloo on CPU, NCCL on GPU); only rank 0
 writes.
+
+With ``train.eval_every > 0`` (LeRobot's ``eval_freq``) the current weights
+are evaluated in the recipe's env every that many steps, on
+``train.eval_episodes`` episodes per task from the eval seeds
+(:func:`~worldagen_rl.train.evaluate.evaluate_during_training`, RNGs left
+untouched, so the losses are those of a run without it). The success rate and
+its interval go to the logger (``eval/success``, ``eval/success_low``,
+``eval/success_high``, ``eval/episode_length``); a checkpoint is written at
+that step with its figures in ``eval.json``, and ``checkpoints/best`` points at
+the best one so far (ties: the later step), across resumes. Under DDP rank 0
+evaluates while the others wait; under FSDP it is refused. On a store whose env
+cannot be built here (CALVIN, LIBERO not installed) it is skipped, said once.
 """
 
 from __future__ import annotations
@@ -23,10 +35,13 @@ from tqdm.auto import tqdm
 from worldagen_rl.recipe import RecipeError, check_store, save_recipe
 from worldagen_rl.train import distributed
 from worldagen_rl.train.checkpoint import (
+    BEST,
     CheckpointError,
+    best_checkpoint,
     latest_checkpoint,
     load_checkpoint,
     load_model_state,
+    mark_best,
     save_checkpoint,
 )
 
@@ -108,6 +123,37 @@ def plot_losses(records: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
+#: the figures of an evaluation during training, inside its checkpoint
+EVAL_JSON = "eval.json"
+
+
+def _evaluates(cfg: DictConfig, rank: int) -> bool:
+    """Whether this run evaluates during training (``train.eval_every``); says once why not."""
+    if not cfg.train.eval_every:
+        return False
+    from worldagen_rl.train.evaluate import unbuildable_env
+
+    problem = unbuildable_env(cfg)
+    if problem is not None:
+        if rank == 0:
+            tqdm.write(f"pretrain: train.eval_every={cfg.train.eval_every}: no evaluation during training, {problem}")
+        return False
+    return True
+
+
+def _best_success(out: Path, start: int) -> float | None:
+    """The success rate of ``checkpoints/best`` (a resumed run keeps beating it), or ``None``."""
+    ckpt = best_checkpoint(out)
+    if ckpt is None:
+        return None
+    try:
+        figures = json.loads((ckpt / EVAL_JSON).read_text())
+        step, success = int(figures["step"]), float(figures["success"])
+    except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
+        raise CheckpointError(f"{ckpt / EVAL_JSON}: unreadable evaluation of the best checkpoint ({err})") from None
+    return success if step <= start else None
+
+
 def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool = True) -> dict:
     """Run (or resume) pretraining as the recipe says.
 
@@ -124,6 +170,9 @@ def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool =
 
     check_store(cfg, "recipe")
     rank, world = distributed.init_distributed()
+    if world > 1 and cfg.train.distributed == "fsdp" and cfg.train.eval_every:
+        raise RecipeError("recipe: train.eval_every: evaluation during training needs the whole model on one rank, "
+                          "not under train.distributed=fsdp; set train.eval_every=0 and run `worldagen eval`")
     out = Path(cfg.out_dir)
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
@@ -133,6 +182,8 @@ def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool =
     torch.manual_seed(cfg.train.seed + rank)
     parts = build_training(cfg)
     model, loss_fn = parts.model, parts.loss
+    evaluating = _evaluates(cfg, rank)
+    best = None  # the success rate of checkpoints/best
     device = torch.device(cfg.train.device)
     model.to(device)
     fsdp = world > 1 and cfg.train.distributed == "fsdp"
@@ -166,8 +217,10 @@ def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool =
                 torch.manual_seed(cfg.train.seed + rank + start)
         if history_file.exists():  # keep only what the checkpoint covers
             records = [r for r in read_records(history_file) if r["step"] <= start]
-    elif rank == 0 and history_file.exists():
-        history_file.unlink()
+        best = _best_success(out, start)
+    elif rank == 0:
+        history_file.unlink(missing_ok=True)
+        (out / "checkpoints" / BEST).unlink(missing_ok=True)  # an earlier run's
     if rank == 0:
         # atomically: a kill during this rewrite must not lose the records of a resumed run
         tmp = history_file.with_name(history_file.name + ".tmp")
@@ -229,15 +282,28 @@ def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool =
         elapsed = time.perf_counter() - t0
         bar.set_postfix(loss_arm=f"{last.get('loss_arm', 0):.4f}", units_s=f"{units_seen / elapsed:.0f}")
         bar.update(1)
-        if step % cfg.train.checkpoint_every == 0 or step == cfg.train.steps:
+        eval_step = evaluating and step % cfg.train.eval_every == 0
+        figures = None
+        if eval_step:
+            if rank == 0:
+                figures = _evaluate(cfg, parts, step, logger, best, progress)
+            if world > 1:
+                torch.distributed.barrier()  # the other ranks wait for rank 0's evaluation
+        if step % cfg.train.checkpoint_every == 0 or step == cfg.train.steps or eval_step:
             # under FSDP every rank gathers the full state (a collective); rank 0 writes it
             model_state, optimizer_state = distributed.full_state(model, optimizer) if fsdp else (None, None)
             if rank == 0:
-                save_checkpoint(
+                files = {WORLDAGEN_JSON: acting_state(parts)}
+                if figures is not None:
+                    files[EVAL_JSON] = {"step": step, **figures}
+                ckpt = save_checkpoint(
                     out, step=step, model=model, optimizer=optimizer, scheduler=scheduler,
-                    recipe=OmegaConf.to_container(cfg, resolve=True), files={WORLDAGEN_JSON: acting_state(parts)},
+                    recipe=OmegaConf.to_container(cfg, resolve=True), files=files,
                     model_state=model_state, optimizer_state=optimizer_state,
                 )
+                if figures is not None and (best is None or figures["success"] >= best):
+                    mark_best(ckpt)
+                    best = figures["success"]
         if stop_after is not None and done_here >= stop_after:
             break
     bar.close()
@@ -254,6 +320,22 @@ def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool =
     if world > 1:
         torch.distributed.barrier()
     return summary
+
+
+def _evaluate(cfg: DictConfig, parts, step: int, logger, best: float | None, progress: bool) -> dict:
+    """Evaluate the current weights, log the figures, say them in one line; returns them."""
+    from worldagen_rl.train.evaluate import evaluate_during_training
+
+    figures = evaluate_during_training(cfg, parts, cfg.train.eval_episodes)
+    if logger is not None:
+        for key in ("success", "success_low", "success_high", "episode_length"):
+            logger.log_scalar(f"eval/{key}", figures[key], step=step)
+    if progress:
+        better = best is None or figures["success"] >= best
+        tqdm.write(f"step {step}: eval success {100 * figures['success']:.1f}% [{100 * figures['success_low']:.1f}, "
+                   f"{100 * figures['success_high']:.1f}] over {figures['episodes']} episodes"
+                   + (" (best so far)" if better else ""))
+    return figures
 
 
 __all__ = ["NonFiniteLossError", "RecipeError", "cosine_with_warmup", "plot_losses", "pretrain", "read_records"]
