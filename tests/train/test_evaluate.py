@@ -103,3 +103,39 @@ def test_eval_episodes_are_the_same_scenes_whatever_the_number_of_workers(traine
     for s in (500, 501, 502):
         assert (seen[1][1][s] == seen[2][1][s]).all(), f"seed {s}: a different scene with 2 workers"
     assert not (seen[1][1][500] == seen[1][1][501]).all(), "two seeds, one scene"
+
+
+def test_eval_logs_each_task_and_its_videos_to_the_recipe_logger(trained, tmp_path):
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.merge(trained, {"logger": {"backend": "csv"}, "eval": {"episodes": 1}})
+    result = run_eval(cfg, progress=False)
+    logs = tmp_path / "run" / "logs" / "eval"
+    scalars = logs / "scalars" / "robosuite" / "Lift"
+    figures = {"success", "success_low", "success_high", "episode_length", "world_model_error"}
+    assert {p.stem for p in scalars.glob("*.csv")} == figures
+    for name in figures:
+        step, value = (scalars / f"{name}.csv").read_text().strip().split(",")
+        assert int(step) == 2, "logged at the checkpoint's training step"
+        assert float(value) == pytest.approx(result["tasks"][0][name])
+    assert list((tmp_path / "run" / "eval" / "videos").rglob("*.mp4")), "the mp4 files are written whatever the logger"
+
+
+def test_clips_go_to_the_logger_as_videos(tmp_path, capsys):
+    import importlib.util
+
+    import numpy as np
+    import torch
+    from torchrl.record.loggers import CSVLogger
+
+    from worldagen_rl.train.factory import log_clips
+
+    clips = [np.full((5, 8, 8, 3), i, np.uint8) for i in range(2)]
+    logger = CSVLogger("eval", log_dir=str(tmp_path), video_format="pt")
+    assert log_clips(logger, "toy/Reach", clips, step=3) == 2
+    video = torch.load(tmp_path / "eval" / "videos" / "toy" / "Reach" / "episode_1_3.pt")
+    assert video.shape == (1, 5, 3, 8, 8) and int(video.max()) == 1
+    if importlib.util.find_spec("torchcodec") is None:  # torchrl's csv default (mp4) cannot encode here
+        mp4 = CSVLogger("eval", log_dir=str(tmp_path / "mp4"), video_format="mp4")
+        assert log_clips(mp4, "toy/Reach", clips) == 0 and log_clips(mp4, "toy/Reach", clips) == 0
+        assert capsys.readouterr().out.splitlines() == ["CSVLogger: videos not logged (torchcodec is not installed)"]

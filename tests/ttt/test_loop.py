@@ -207,3 +207,24 @@ def test_heldout_windows_are_the_same_whatever_the_rng(toy):
     torch.manual_seed(1)
     b = ExplorationWindows(random_grid, 8, step_transforms=[EncodeInstruction(_encoder())])(steps.clone())
     assert not torch.equal(a["unit", "action"], b["unit", "action"]), "the random grid would have moved them"
+
+
+def test_scene_figures_and_adaptation_loss_go_to_the_logger(toy, tmp_path):
+    from omegaconf import OmegaConf
+
+    from worldagen_rl.train.factory import make_logger
+
+    model, make_env, heldout = toy
+    logger = make_logger(OmegaConf.create({"backend": "csv", "project": "worldagen"}), tmp_path, "ttt")
+    (result,) = run_scenes(_parts(model, make_env, heldout), _settings(scenes=[{"mass": 2.0}]), tmp_path / "ttt",
+                           progress=False, logger=logger)
+    scalars = tmp_path / "logs" / "ttt" / "scalars" / result["scene"]
+
+    def value(path):
+        return float((scalars / path).read_text().strip().split(",")[1])
+
+    for when in ("before", "after"):
+        assert value(f"{when}/world_model_loss.csv") == pytest.approx(result[when]["world_model_loss"])
+        assert value(f"{when}/success.csv") == result[when]["success"]
+    assert value("adapt/loss_obs.csv") == pytest.approx(result["adaptation"]["loss_obs"][0])
+    assert value("adapt/loss_obs_after.csv") == pytest.approx(result["adaptation"]["loss_obs_after"])

@@ -12,7 +12,10 @@ unit's chunk by default; with ``eval.replan_interval < m`` or
 interval, the chain length of chained tasks, episode length, the world
 model's prediction error on the rollouts, a JSON file and a markdown table,
 mp4 videos of the first episodes and a PNG grid of predicted next frames
-beside the real ones. Seeds are fixed and saved: the same checkpoint and
+beside the real ones. The figures of each task (``<task>/success``,
+``success_low``, ``success_high``, ``episode_length``, ``world_model_error``)
+and its videos also go to the recipe's TorchRL logger (``logger.backend``,
+experiment ``eval``), at the checkpoint's training step. Seeds are fixed and saved: the same checkpoint and
 seed give the same figures.
 
 Faults: every rollout runs behind :class:`~worldagen_rl.data.collect.UnstablePhysics`,
@@ -402,13 +405,21 @@ def evaluate_during_training(cfg: DictConfig, parts, episodes: int) -> dict:
             "episode_length": float(np.mean([e.length for e in played])) if played else 0.0, "tasks": tasks}
 
 
+def _checkpoint_step(ckpt) -> int | None:
+    """The training step of a checkpoint folder ``step-XXXXXX`` (``None`` for another name)."""
+    name = Path(ckpt).name if ckpt is not None else ""
+    return int(name[5:]) if name.startswith("step-") and name[5:].isdigit() else None
+
+
 def run_eval(cfg: DictConfig, *, progress: bool = True, checkpoint: str | None = None) -> dict:
     """``worldagen eval``: evaluate a checkpoint on every task of the recipe."""
-    from worldagen_rl.train.factory import load_trained
+    from worldagen_rl.train.factory import load_trained, log_clips, make_logger
 
     torch.manual_seed(cfg.eval.seed)
     model, parts = load_trained(cfg, checkpoint or cfg.eval.checkpoint or None)
     out = Path(cfg.out_dir) / "eval"
+    logger = make_logger(cfg.logger, Path(cfg.out_dir), "eval")
+    step = _checkpoint_step(parts.checkpoint)
     results = []
     outcomes = []  # every episode of every task, for the overall rate
     for task_i, task in enumerate(parts.tasks):
@@ -424,6 +435,11 @@ def run_eval(cfg: DictConfig, *, progress: bool = True, checkpoint: str | None =
                 grid.savefig(out / f"{task.replace('/', '_')}_world_model.png", dpi=120)
         save_videos(frames, out / "videos" / task.replace("/", "_"))
         results.append(result.summary())
+        if logger is not None:
+            for key in ("success", "success_low", "success_high", "episode_length", "world_model_error"):
+                if results[-1][key] is not None:
+                    logger.log_scalar(f"{task}/{key}", results[-1][key], step=step)
+            log_clips(logger, task, frames, step=step)
     rate = SuccessRate.of(outcomes)
     write_results(results, out, cfg)
     return {"tasks": results, "overall": {"success": rate.rate, "low": rate.low, "high": rate.high,

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import warnings
+import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -54,6 +55,7 @@ class Parts:
     transform: Any = None  # windows -> units
     features: bool = False  # the units carry cached encoder tokens instead of pixels
     cfg_logger: Any = None
+    checkpoint: Any = None  # the checkpoint folder the weights came from (load_trained)
 
     def next_batch(self):
         """A batch of units: windows from every task's store, concatenated, then cut into units.
@@ -79,14 +81,71 @@ class Parts:
         return make_logger(self.cfg_logger, out) if self.cfg_logger is not None else None
 
 
-def make_logger(logger_cfg: DictConfig, out: Path):
-    """A TorchRL logger (csv, tensorboard or wandb) in ``out/logs``, or ``None`` when off."""
+def make_logger(logger_cfg: DictConfig, out: Path, experiment: str = "pretrain"):
+    """A TorchRL logger (``logger.backend``: csv, tensorboard or wandb) in ``out/logs``, or ``None`` when off.
+
+    Pretraining, evaluation and TTT each log to their own experiment
+    (``out/logs/pretrain``, ``out/logs/eval``, ``out/logs/ttt`` for csv and
+    tensorboard; runs of that name in ``logger.project`` for wandb).
+
+    Examples:
+        >>> import tempfile
+        >>> from omegaconf import OmegaConf
+        >>> out = Path(tempfile.mkdtemp())
+        >>> logger = make_logger(OmegaConf.create({"backend": "csv", "project": "p"}), out, "eval")
+        >>> logger.log_scalar("robosuite/Lift/success", 0.5, step=3)
+        >>> (out / "logs" / "eval" / "scalars" / "robosuite" / "Lift" / "success.csv").read_text().strip()
+        '3,0.5'
+    """
     if not logger_cfg.backend:
         return None
     from torchrl.record.loggers import get_logger
 
-    return get_logger(logger_cfg.backend, logger_name=str(out / "logs"), experiment_name="pretrain",
+    return get_logger(logger_cfg.backend, logger_name=str(out / "logs"), experiment_name=experiment,
                       **({"project": logger_cfg.project} if logger_cfg.backend == "wandb" else {}))
+
+
+_SAID = weakref.WeakSet()  # the loggers that said already that they cannot take videos
+
+
+def _video_module(logger) -> str | None:
+    """The package a logger's ``log_video`` needs (``None``: none)."""
+    if type(logger).__name__ == "CSVLogger":
+        return "torchcodec" if getattr(logger, "video_format", None) == "mp4" else None
+    return "moviepy"  # tensorboard and wandb encode with it
+
+
+def log_clips(logger, name: str, clips, step: int | None = None, fps: int = 20) -> int:
+    """Log episode clips (uint8 ``[T, H, W, 3]`` arrays) as videos ``<name>/episode_<i>`` (``Logger.log_video``).
+
+    The csv logger writes them under ``videos/`` (mp4 through torchcodec);
+    tensorboard and wandb need moviepy. Without the package the clips are left
+    out of the logger, said once (the mp4 files of ``save_videos`` do not need it).
+
+    Returns:
+        the number of clips logged.
+
+    Examples:
+        >>> import tempfile, numpy as np
+        >>> from torchrl.record.loggers import CSVLogger
+        >>> logger = CSVLogger("eval", log_dir=tempfile.mkdtemp(), video_format="pt")
+        >>> log_clips(logger, "toy/Reach", [np.zeros((4, 8, 8, 3), np.uint8)], step=2)
+        1
+    """
+    import importlib.util
+
+    if logger is None or not clips:
+        return 0
+    needed = _video_module(logger)
+    if needed is not None and importlib.util.find_spec(needed) is None:
+        if logger not in _SAID:
+            _SAID.add(logger)
+            print(f"{type(logger).__name__}: videos not logged ({needed} is not installed)")
+        return 0
+    for i, clip in enumerate(clips):
+        video = torch.as_tensor(clip).permute(0, 3, 1, 2).unsqueeze(0)  # [1, T, C, H, W]
+        logger.log_video(f"{name}/episode_{i}", video, step=step, fps=fps)
+    return len(clips)
 
 
 def open_stores(cfg: DictConfig):
@@ -260,7 +319,7 @@ def load_trained(cfg: DictConfig, checkpoint: str | None = None):
     text_encoder, vocab = text_encoder_for(cfg, meta["vocabulary"])
     stats = {k: {s: torch.tensor(v) for s, v in d.items()} for k, d in meta["stats"].items()}
     parts = Parts(model=model, loss=WorldAgenLoss(model), tasks=task_names(cfg), text_encoder=text_encoder,
-                  vocabulary=vocab, stats=stats, cameras=meta["cameras"])
+                  vocabulary=vocab, stats=stats, cameras=meta["cameras"], checkpoint=ckpt)
     return model, parts
 
 
@@ -418,4 +477,7 @@ def world_model_error(cfg: DictConfig, parts: Parts, rollouts: list, *, return_g
     return error, fig
 
 
-__all__ = ["Parts", "acting_parts", "build_training", "env_kwargs", "load_trained", "make_policy_env", "model_config"]
+__all__ = [
+    "Parts", "acting_parts", "build_training", "env_kwargs", "load_trained", "log_clips", "make_logger",
+    "make_policy_env", "model_config",
+]

@@ -25,7 +25,11 @@ Written to ``<out_dir>/ttt/``: ``ttt.json`` (per scene and overall;
 ``ttt.md`` (the table), ``ttt_before_after.png`` (a chart per shift),
 ``frames_<scene>.png`` (real next frames beside the predictions before and
 after adaptation), ``scenes/<scene>.json`` (one finished scene each), and
-the resolved recipe.
+the resolved recipe. A tqdm bar runs over the scenes; each finished scene's
+before/after figures (``<scene>/before/success``, ``<scene>/after/world_model_loss``,
+...) and its adaptation loss (``<scene>/adapt/loss_obs`` per optimiser step,
+``<scene>/adapt/loss_obs_after``) go to the recipe's TorchRL logger
+(``logger.backend``, experiment ``ttt``).
 
 Resuming: a scene's result file is written atomically (a temporary file
 renamed into place) after its adapter and frame grid, so it exists exactly
@@ -65,6 +69,7 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torch import nn
+from tqdm.auto import tqdm
 
 from worldagen_rl.data.collect import close_env, guard_physics, worker_died
 from worldagen_rl.recipe import TTTConfig
@@ -83,6 +88,7 @@ __all__ = [
     "plot_frame_grid",
     "predict_frames",
     "read_scene",
+    "log_scene",
     "run_scenes",
     "run_ttt",
     "scene_name",
@@ -457,7 +463,40 @@ def _measure(parts: TTTParts, loss_module, heldout, task, scene, seed, evaluate:
                                          "world_model_loss", "unstable")}
 
 
-def run_scenes(parts: TTTParts, settings: TTTSettings, out: Path, *, progress: bool = True) -> list[dict]:
+def log_scene(logger, result: dict) -> None:
+    """A finished scene's figures to a TorchRL logger: ``<scene>/<before|after>/<figure>`` at step 0,
+    ``<scene>/adapt/loss_obs`` at each optimiser step and ``<scene>/adapt/loss_obs_after`` after the last.
+
+    Examples:
+        >>> class Printer:
+        ...     def log_scalar(self, name, value, step=None): print(name, value, step)
+        >>> side = {"success": 0.5, "world_model_loss": 0.02, "episodes": 2}
+        >>> log_scene(Printer(), {"scene": "s", "before": side, "after": side,
+        ...                       "adaptation": {"loss_obs": [0.03], "loss_obs_after": 0.01}})
+        s/before/success 0.5 0
+        s/before/world_model_loss 0.02 0
+        s/after/success 0.5 0
+        s/after/world_model_loss 0.02 0
+        s/adapt/loss_obs 0.03 0
+        s/adapt/loss_obs_after 0.01 0
+    """
+    if logger is None:
+        return
+    name = result["scene"]
+    for when in ("before", "after"):
+        for key in ("success", "success_low", "success_high", "chain_length", "world_model_loss"):
+            value = result[when].get(key)
+            if value is not None and (key == "world_model_loss" or result[when].get("episodes")):
+                logger.log_scalar(f"{name}/{when}/{key}", value, step=0)
+    adaptation = result["adaptation"]
+    for i, value in enumerate(adaptation.get("loss_obs") or []):
+        logger.log_scalar(f"{name}/adapt/loss_obs", value, step=i)
+    if adaptation.get("loss_obs_after") is not None:
+        logger.log_scalar(f"{name}/adapt/loss_obs_after", adaptation["loss_obs_after"], step=0)
+
+
+def run_scenes(parts: TTTParts, settings: TTTSettings, out: Path, *, progress: bool = True,
+               logger=None) -> list[dict]:
     """Measure, explore, adapt and measure again for every task x scene x seed.
 
     A scene whose result file ``out/scenes/<scene>.json`` exists (a run that
@@ -467,6 +506,9 @@ def run_scenes(parts: TTTParts, settings: TTTSettings, out: Path, *, progress: b
         parts: the model and factories (:class:`TTTParts`).
         settings: the ``ttt`` group (:class:`TTTSettings`).
         out: the folder for adapters, frame grids and scene results.
+        progress: a tqdm bar over the scenes and a line per scene. Defaults to ``True``.
+        logger: a TorchRL logger for each finished scene's figures (:func:`log_scene`).
+            Defaults to ``None``.
 
     Returns:
         one :meth:`SceneResult.to_dict` per scene.
@@ -486,6 +528,8 @@ def run_scenes(parts: TTTParts, settings: TTTSettings, out: Path, *, progress: b
     if settings.mode == "lora":
         manager = AdapterManager(model, rank=settings.rank, alpha=settings.alpha, dropout=settings.dropout)
     results = []
+    total = len(parts.tasks) * len(settings.scenes) * len(settings.seeds)
+    bar = tqdm(total=total, desc="ttt", unit="scene", disable=not progress, dynamic_ncols=True)
     for task in parts.tasks:
         for index, spec in enumerate(settings.scenes):
             for seed in settings.seeds:
@@ -496,9 +540,11 @@ def run_scenes(parts: TTTParts, settings: TTTSettings, out: Path, *, progress: b
                 kept = read_scene(scene_file, settings)
                 if kept is not None:
                     results.append(kept)
+                    bar.update(1)
                     if progress:
-                        print(f"[ttt] {name}: finished by an earlier run, kept ({scene_file})", flush=True)
+                        tqdm.write(f"[ttt] {name}: finished by an earlier run, kept ({scene_file})")
                     continue
+                bar.set_postfix_str(name)
                 t_scene = time.perf_counter()
                 heldout = parts.heldout(task, scene, seed)
                 base_loss = parts.make_loss(model)
@@ -545,8 +591,8 @@ def run_scenes(parts: TTTParts, settings: TTTSettings, out: Path, *, progress: b
                             "command again to resume"
                         ) from err
                     if report.unstable and progress:
-                        print(f"[ttt] {name}: {report.unstable} exploration episode(s) ended by unstable physics, "
-                              "left out of the adaptation", flush=True)
+                        tqdm.write(f"[ttt] {name}: {report.unstable} exploration episode(s) ended by unstable "
+                                   "physics, left out of the adaptation")
                     after = _measure(parts, loss_module, heldout, task, scene, seed, settings.evaluate)
                     if frames:
                         _, pred_after = predict_frames(model, heldout, frames)
@@ -571,13 +617,15 @@ def run_scenes(parts: TTTParts, settings: TTTSettings, out: Path, *, progress: b
                 write_atomic(scene_file, json.dumps({"settings": _result_settings(settings),
                                                       "result": results[-1]}, indent=2))
                 write_atomic(out / "ttt_partial.json", json.dumps({"scenes": results}, indent=2))
+                log_scene(logger, results[-1])
+                bar.update(1)
                 if progress:
-                    print(
+                    tqdm.write(
                         f"[ttt] {name}: loss_obs {before['world_model_loss']} -> {after['world_model_loss']}, "
                         f"success {before['success']} -> {after['success']}, explore {report.explore_s:.1f}s, "
-                        f"adapt {report.adapt_s:.2f}s, scene {time.perf_counter() - t_scene:.1f}s",
-                        flush=True,
+                        f"adapt {report.adapt_s:.2f}s, scene {time.perf_counter() - t_scene:.1f}s"
                     )
+    bar.close()
     return results
 
 
@@ -689,6 +737,9 @@ def run_ttt(cfg, *, progress: bool = True, checkpoint: str | None = None) -> dic
     settings = TTTSettings.from_recipe(cfg)
     torch.manual_seed(settings.seeds[0] if settings.seeds else 0)
     parts = ttt_parts(cfg, checkpoint or cfg.eval.checkpoint or None)
+    from worldagen_rl.train.factory import make_logger
+
     out = Path(cfg.out_dir) / "ttt"
-    results = run_scenes(parts, settings, out, progress=progress)
+    logger = make_logger(cfg.logger, Path(cfg.out_dir), "ttt")
+    results = run_scenes(parts, settings, out, progress=progress, logger=logger)
     return write_report(results, out, cfg)
