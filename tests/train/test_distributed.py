@@ -77,3 +77,17 @@ def test_fsdp_trains_like_ddp_and_its_checkpoints_resume(tmp_path, synthetic_sto
     assert records[2]["loss_arm"] == pytest.approx(fsdp[2]["loss_arm"], rel=1e-6)
     moments = load_checkpoint(single / "checkpoints" / "step-000003")["optimizer"]["state"]
     assert {float(s["step"]) for s in moments.values()} == {3.0}
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_under_ddp_rank_0_evaluates_while_the_other_waits(tmp_path, synthetic_store):
+    from worldagen_rl.train.checkpoint import best_checkpoint
+
+    run = tmp_path / "run"
+    _torchrun(run, synthetic_store, "train.checkpoint_every=3", "train.eval_every=2", "train.eval_episodes=1",
+              "env.horizon=21", "logger.backend=csv")
+    assert best_checkpoint(run).name == "step-000002"
+    assert json.loads((run / "checkpoints" / "step-000002" / "eval.json").read_text())["episodes"] == 1
+    rows = (run / "logs" / "pretrain" / "scalars" / "eval" / "success.csv").read_text().splitlines()
+    assert [r.split(",")[0] for r in rows] == ["2"], "rank 0 alone evaluates and logs"
