@@ -12,11 +12,11 @@ unit's chunk by default; with ``eval.replan_interval < m`` or
 interval, the chain length of chained tasks, episode length, the world
 model's prediction error on the rollouts, a JSON file and a markdown table,
 mp4 videos of the first episodes and a PNG grid of predicted next frames
-beside the real ones. The figures of each task (``<task>/success``,
+beside the real ones. Seeds are fixed and saved: the same checkpoint and
+seed give the same figures. Each task's figures (``<task>/success``,
 ``success_low``, ``success_high``, ``episode_length``, ``world_model_error``)
-and its videos also go to the recipe's TorchRL logger (``logger.backend``,
-experiment ``eval``), at the checkpoint's training step. Seeds are fixed and saved: the same checkpoint and
-seed give the same figures.
+and its clips also go to the recipe's TorchRL logger (``logger.backend``,
+experiment ``eval``), at the checkpoint's training step.
 
 Faults: every rollout runs behind :class:`~worldagen_rl.data.collect.UnstablePhysics`,
 so an episode whose physics goes unstable (NaN or exploding state, MuJoCo
