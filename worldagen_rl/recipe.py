@@ -127,6 +127,8 @@ class TrainConfig:
     threads: int = 0  # torch threads; 0 keeps torch's default
     max_bad_steps: int = 5  # stop after this many non-finite losses
     distributed: str = "ddp"  # under torchrun: "ddp" (replicas) or "fsdp" (parameters, gradients, moments sharded)
+    eval_every: int = 0  # evaluate the current weights in the env every this many steps (0: never); keeps checkpoints/best
+    eval_episodes: int = 4  # episodes per task of each such evaluation (eval.seed's seeds)
 
 
 @dataclass
@@ -214,6 +216,7 @@ _POSITIVE = (
     "model.units", "model.depth", "model.width", "model.heads", "model.kv_heads", "model.head_dim",
     "model.mlp_width", "model.encoder_width", "model.resampler_tokens", "model.decoder_width",
     "train.steps", "train.checkpoint_every", "train.log_every", "eval.episodes", "eval.workers",
+    "train.eval_episodes",
     "ttt.frames", "ttt.windows", "ttt.explorations", "ttt.rank", "ttt.steps",
 )
 #: numbers > 0 (a zero learning rate or clip leaves the weights unchanged)
@@ -300,6 +303,9 @@ def _check_values(cfg: DictConfig, where: str) -> None:
     n, m = cfg.model.n, cfg.model.m
     if n > m:
         fail("model.n", f"expected n <= m (observation chunk no longer than the action chunk), got n={n}, m={m}")
+    if cfg.train.eval_every < 0:
+        fail("train.eval_every", f"expected 0 (off) or a positive number of steps, got {cfg.train.eval_every}")
+    for key in ("data.action_noise", "optim.lr", "ttt.lr", "optim.clip_grad", "ttt.clip_grad"):
     interval = cfg.eval.replan_interval
     if interval is not None and not 1 <= interval <= m:
         fail("eval.replan_interval", f"expected null or an integer in [1, m={m}], got {interval}")

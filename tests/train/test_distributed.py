@@ -119,3 +119,17 @@ def test_a_resumed_two_process_run_matches_the_uninterrupted_one(tmp_path, synth
     for a, b in zip(full[2:], resumed[2:], strict=True):
         assert a["loss_arm"] == pytest.approx(b["loss_arm"], rel=1e-6), a["step"]
         assert a["loss_obs"] == pytest.approx(b["loss_obs"], rel=1e-6), a["step"]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_under_ddp_rank_0_evaluates_while_the_other_waits(tmp_path, synthetic_store):
+    from worldagen_rl.train.checkpoint import best_checkpoint
+
+    run = tmp_path / "run"
+    _torchrun(run, synthetic_store, "train.checkpoint_every=3", "train.eval_every=2", "train.eval_episodes=1",
+              "env.horizon=21", "logger.backend=csv")
+    assert best_checkpoint(run).name == "step-000002"
+    assert json.loads((run / "checkpoints" / "step-000002" / "eval.json").read_text())["episodes"] == 1
+    rows = (run / "logs" / "pretrain" / "scalars" / "eval" / "success.csv").read_text().splitlines()
+    assert [r.split(",")[0] for r in rows] == ["2"], "rank 0 alone evaluates and logs"

@@ -13,7 +13,10 @@ interval, the chain length of chained tasks, episode length, the world
 model's prediction error on the rollouts, a JSON file and a markdown table,
 mp4 videos of the first episodes and a PNG grid of predicted next frames
 beside the real ones. Seeds are fixed and saved: the same checkpoint and
-seed give the same figures.
+seed give the same figures. Each task's figures (``<task>/success``,
+``success_low``, ``success_high``, ``episode_length``, ``world_model_error``)
+and its clips also go to the recipe's TorchRL logger (``logger.backend``,
+experiment ``eval``), at the checkpoint's training step.
 
 Faults: every rollout runs behind :class:`~worldagen_rl.data.collect.UnstablePhysics`,
 so an episode whose physics goes unstable (NaN or exploding state, MuJoCo
@@ -316,6 +319,100 @@ def write_results(results: list[dict], folder: Path, cfg: DictConfig | None = No
     print(table)
 
 
+def eval_task(cfg: DictConfig, parts, task_index: int, *, episodes: int | None = None, keep_frames: int = 0,
+              keep_rollouts: int = 0, progress: bool = True) -> tuple[EvalResult, list, list]:
+    """Roll ``parts.model`` out on task ``task_index`` of the recipe, seeds ``first + 1000 * task_index + k``.
+
+    ``first`` is the split's first scene (:func:`~worldagen_rl.recipe.eval_seed`).
+
+    Args:
+        parts: acting parts (:func:`~worldagen_rl.train.factory.load_trained` or
+            :func:`~worldagen_rl.train.factory.acting_parts`).
+        episodes: episodes to play. Defaults to ``eval.episodes``.
+
+    Returns:
+        the :class:`EvalResult` and :func:`rollout_episodes`' frames and rollouts.
+    """
+    from worldagen_rl.data.collect import close_env
+    from worldagen_rl.train.factory import make_policy_env
+
+    episodes = episodes or cfg.eval.episodes
+    task = parts.tasks[task_index]
+    t0 = time.perf_counter()
+    first = eval_seed(cfg) + 1000 * task_index
+    env, policy = make_policy_env(cfg, parts, task, seed=first)
+    try:
+        played, frames, rollouts = rollout_episodes(
+            env, policy, episodes, seeds=range(first, first + episodes), keep_frames=keep_frames,
+            keep_rollouts=keep_rollouts, progress=progress, desc=f"eval {task}",
+        )
+    finally:
+        close_env(env)  # also after a dead worker: the live ones are stopped
+    return EvalResult(task, played, seconds=time.perf_counter() - t0), frames, rollouts
+
+
+def unbuildable_env(cfg: DictConfig) -> str | None:
+    """Why the recipe's envs cannot be built here (an unregistered name, a simulator not installed), or ``None``.
+
+    Builds each env once (and closes it), with the RNGs left as they were.
+
+    Examples:
+        >>> from worldagen_rl.recipe import load_recipe
+        >>> unbuildable_env(load_recipe(None, ["env.name=calvin/D"]))
+        'calvin/D is not a registered env'
+    """
+    from worldagen_rl.data.collect import close_env
+    from worldagen_rl.envs.registry import env_info, make_env
+    from worldagen_rl.recipe import task_names
+    from worldagen_rl.train.checkpoint import kept_rng
+    from worldagen_rl.train.factory import env_kwargs
+
+    for name in task_names(cfg):
+        try:
+            env_info(name)
+        except ValueError:
+            return f"{name} is not a registered env"
+        try:
+            with kept_rng():
+                close_env(make_env(name, **env_kwargs(cfg)))
+        except ImportError as err:
+            return f"{name} cannot be built here ({str(err).splitlines()[0] if str(err) else type(err).__name__})"
+    return None
+
+
+def evaluate_during_training(cfg: DictConfig, parts, episodes: int) -> dict:
+    """Evaluation inside pretraining (``train.eval_every``): the current weights, every task, no file written.
+
+    Acts with a CPU copy of ``parts.model`` (:func:`~worldagen_rl.train.factory.acting_parts`)
+    on ``episodes`` episodes per task from the eval seeds, with the python, numpy and torch
+    RNGs as they were before (:func:`~worldagen_rl.train.checkpoint.kept_rng`): the
+    training stream, hence its losses, is the same as without evaluation.
+
+    Returns:
+        ``success``, ``success_low``, ``success_high`` (Wilson 95%), ``episodes`` and
+        ``episode_length`` pooled over the tasks, and each task's :meth:`EvalResult.summary`
+        (without ``per_episode``) under ``tasks``.
+    """
+    from worldagen_rl.train.checkpoint import kept_rng
+    from worldagen_rl.train.factory import acting_parts
+
+    device = next(parts.model.parameters()).device
+    with kept_rng(device), torch.no_grad():
+        acting = acting_parts(parts)
+        results = [eval_task(cfg, acting, i, episodes=episodes, progress=False)[0] for i in range(len(acting.tasks))]
+    played = [e for r in results for e in r.episodes]
+    rate = SuccessRate.of(e.success for e in played)
+    tasks = [{k: v for k, v in r.summary().items() if k != "per_episode"} for r in results]
+    return {"success": rate.rate, "success_low": rate.low, "success_high": rate.high, "episodes": rate.episodes,
+            "episode_length": float(np.mean([e.length for e in played])) if played else 0.0, "tasks": tasks}
+
+
+def _checkpoint_step(ckpt) -> int | None:
+    """The training step of a checkpoint folder ``step-XXXXXX`` (``None`` for another name)."""
+    name = Path(ckpt).name if ckpt is not None else ""
+    return int(name[5:]) if name.startswith("step-") and name[5:].isdigit() else None
+
+
 def run_eval(cfg: DictConfig, *, progress: bool = True, checkpoint: str | None = None) -> dict:
     """``worldagen eval``: evaluate a checkpoint on every task of the recipe.
 
@@ -323,30 +420,21 @@ def run_eval(cfg: DictConfig, *, progress: bool = True, checkpoint: str | None =
     for reported figures only), or from ``eval.seed`` when it is set; each task's row
     of ``eval.json`` names its split and first seed.
     """
-    from worldagen_rl.data.collect import close_env
-    from worldagen_rl.train.factory import make_policy_env, load_trained
+    from worldagen_rl.train.factory import load_trained, log_clips, make_logger
 
     seed = eval_seed(cfg)
     split = cfg.eval.split if cfg.eval.seed is None else "custom"
     torch.manual_seed(seed)
     model, parts = load_trained(cfg, checkpoint or cfg.eval.checkpoint or None)
     out = Path(cfg.out_dir) / "eval"
+    logger = make_logger(cfg.logger, Path(cfg.out_dir), "eval")
+    step = _checkpoint_step(parts.checkpoint)
     results = []
     outcomes = []  # every episode of every task, for the overall rate
     for task_i, task in enumerate(parts.tasks):
-        t0 = time.perf_counter()
-        first = seed + 1000 * task_i
-        env, policy = make_policy_env(cfg, parts, task, seed=first)
-        try:
-            episodes, frames, rollouts = rollout_episodes(
-                env, policy, cfg.eval.episodes, seeds=range(first, first + cfg.eval.episodes),
-                keep_frames=cfg.eval.videos,
-                keep_rollouts=4 if cfg.eval.world_step else 0, progress=progress, desc=f"eval {task}",
-            )
-        finally:
-            close_env(env)  # also after a dead worker: the live ones are stopped
-        result = EvalResult(task, episodes, seconds=time.perf_counter() - t0)
-        outcomes += [e.success for e in episodes]
+        result, frames, rollouts = eval_task(cfg, parts, task_i, keep_frames=cfg.eval.videos,
+                                             keep_rollouts=4 if cfg.eval.world_step else 0, progress=progress)
+        outcomes += [e.success for e in result.episodes]
         if cfg.eval.world_step and rollouts:
             from worldagen_rl.train.factory import world_model_error
 
@@ -355,11 +443,19 @@ def run_eval(cfg: DictConfig, *, progress: bool = True, checkpoint: str | None =
                 out.mkdir(parents=True, exist_ok=True)
                 grid.savefig(out / f"{task.replace('/', '_')}_world_model.png", dpi=120)
         save_videos(frames, out / "videos" / task.replace("/", "_"))
-        results.append({**result.summary(), "split": split, "first_seed": first})
+        results.append({**result.summary(), "split": split, "first_seed": seed + 1000 * task_i})
+        if logger is not None:
+            for key in ("success", "success_low", "success_high", "episode_length", "world_model_error"):
+                if results[-1][key] is not None:
+                    logger.log_scalar(f"{task}/{key}", results[-1][key], step=step)
+            log_clips(logger, task, frames, step=step)
     rate = SuccessRate.of(outcomes)
     write_results(results, out, cfg)
     return {"tasks": results, "split": split,
             "overall": {"success": rate.rate, "low": rate.low, "high": rate.high, "episodes": rate.episodes}}
 
 
-__all__ = ["EpisodeResult", "EvalResult", "rollout_episodes", "run_eval", "save_videos", "write_results"]
+__all__ = [
+    "EpisodeResult", "EvalResult", "eval_task", "evaluate_during_training", "rollout_episodes", "run_eval",
+    "save_videos", "unbuildable_env", "write_results",
+]
