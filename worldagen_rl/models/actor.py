@@ -26,7 +26,9 @@ queries ``[A_{i-1}, G_i, S_i, O_i, A_p]`` run together over the cache
 this is exact), and a new unit costs one unit of compute and one pass.
 Rows are matched to their cache entry by the content of their history (a
 digest of each unit's images, state and instruction, and of the executed
-actions whose keys the entry holds), so rows filtered by
+actions whose keys the entry holds, computed on the model's device: one
+small ``[B, N, 5]`` integer tensor is the only thing that goes to the host
+per call, see :meth:`WorldAgenActor._digests`), so rows filtered by
 ``MultiStepActorWrapper``, envs that reset on their own and rows at
 different unit counts all work: rows are grouped by cached length and each
 group runs batched. A row whose history is not cached (the first call
@@ -38,10 +40,8 @@ every layer's keys change, so each later unit is a full recompute
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.modules.vla import VLAWrapperBase
@@ -152,39 +152,49 @@ class WorldAgenActor(VLAWrapperBase):
         self.stats = {"cached": 0, "uncached": 0}
 
     # -- hashing -----------------------------------------------------------
-    @staticmethod
-    def _unit_hashes(x: dict, row: int, units: list[int]) -> list[bytes]:
-        """One digest per unit of ``row``: its images (or features), state and instruction.
+    def _weights(self, length: int, device) -> torch.Tensor:
+        """``[2, length]`` fixed random weights in ``[1, 2**31)`` (the same for every call and device)."""
+        key = ("weights", length, device)
+        if key not in self._memo:
+            g = torch.Generator().manual_seed(length)
+            self._memo[key] = torch.randint(1, 2**31, (2, length), generator=g, dtype=torch.long).to(device)
+        return self._memo[key]
 
-        The arrays are hashed in place (numpy views of the row, no byte copies).
+    def _digest(self, parts: list[torch.Tensor], b: int, units: int) -> torch.Tensor:
+        """``[B, N, 2]`` int64: two weighted sums of the bytes of each unit's ``parts``.
+
+        Each part ``[B, N, ...]`` is read as its bytes (a bit-exact view: two
+        units agree only if their bytes do, up to a chance of about 2**-62);
+        bytes below 256 times weights below 2**31 summed over up to 2**24
+        bytes per unit never overflow int64, so the sums are exact and equal
+        on every device.
         """
+        flat = torch.cat([p.contiguous().view(torch.uint8).reshape(b, units, -1) for p in parts], -1).long()
+        w = self._weights(flat.shape[-1], flat.device)
+        return torch.stack([(flat * w[0]).sum(-1), (flat * w[1]).sum(-1)], -1)
+
+    def _digests(self, x: dict) -> torch.Tensor:
+        """``[B, N, 5]`` int64 on the model's device: per unit, whether the current unit may read
+        it (:meth:`_visible`), the digest of its images (or features), state and instruction,
+        and the digest of its executed actions and their pad flags.
+
+        The cache's dictionaries live on the host, so this one tensor goes
+        there once per call (``.tolist()``); every other step of a call
+        stays on the device.
+        """
+        b, units = x["state"].shape[:2]
         frames = x["images"] if x["images"] is not None else x["features"]
-        arrays = [frames[cam][row].cpu().numpy() for cam in sorted(frames)]
-        arrays += [x["state"][row].cpu().numpy(), x["instruction"][row].cpu().numpy()]
-        out = []
-        for u in units:
-            h = hashlib.sha1(usedforsecurity=False)
-            for a in arrays:
-                h.update(np.ascontiguousarray(a[u]))
-            out.append(h.digest())
-        return out
+        content = [frames[cam] for cam in sorted(frames)] + [x["state"], x["instruction"]]
+        actions = [x["action"]] + ([x["action_is_pad"]] if x["action_is_pad"] is not None else [])
+        return torch.cat([self._visible(x).long().unsqueeze(-1), self._digest(content, b, units),
+                          self._digest(actions, b, units)], -1)
 
     @staticmethod
-    def _chain(hashes: list[bytes], actions: bytes = b"") -> bytes:
-        """The key of a history: its units' digests and the actions its cache entry holds."""
-        return hashlib.sha1(b"".join(hashes) + actions, usedforsecurity=False).digest()
-
-    @staticmethod
-    def _actions_bytes(x: dict, row: int, units: list[int]) -> bytes:
-        """The executed actions (and their pad flags) of ``units`` of ``row``, as bytes."""
-        if not units:
-            return b""
-        # the shown units are contiguous unless a padded slot lies among them: then gather
-        sel = slice(units[0], units[-1] + 1) if units[-1] - units[0] + 1 == len(units) else units
-        out = x["action"][row, sel].cpu().numpy().tobytes()
-        if x["action_is_pad"] is not None:
-            out += x["action_is_pad"][row, sel].cpu().numpy().tobytes()
-        return out
+    def _key(info: list, units: list[int]) -> tuple:
+        """The cache key of the history ``units`` of a row (its :meth:`_digests` rows as lists):
+        every unit's content and the actions its entry holds (all but the last unit's, which
+        the next step embeds)."""
+        return tuple(tuple(info[u][1:3]) for u in units), tuple(tuple(info[u][3:5]) for u in units[:-1])
 
     # -- helpers -----------------------------------------------------------
     def _chunk(self, decoded: dict) -> torch.Tensor:
@@ -197,8 +207,8 @@ class WorldAgenActor(VLAWrapperBase):
 
     def _unit_actions(self, chunk: torch.Tensor, first: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """What fills the A slot: the chunk, cut to n actions (zero padded) in an episode's unit 0."""
-        pad = torch.zeros(chunk.shape[:-1], dtype=torch.bool, device=chunk.device)
-        pad[first, self._cfg.n :] = True
+        late = torch.arange(chunk.shape[-2], device=chunk.device) >= self._cfg.n
+        pad = first.to(chunk.device)[:, None] & late  # no boolean indexing: it would wait for the device
         return chunk.masked_fill(pad.unsqueeze(-1), 0.0), pad
 
     def _visible(self, x: dict) -> torch.Tensor:
@@ -250,7 +260,10 @@ class WorldAgenActor(VLAWrapperBase):
         hidden states, the ok flags ``[B, Lp + t]`` and the recorder (whose
         ``full`` holds every layer's past + new keys/values).
         """
-        allowed, itself = self._layout_mask(units, q_index, kind)
+        self._layout_mask(units, q_index, kind)  # built once on the CPU, then kept on the device
+        allowed, itself = self._on(("mask", kind, units), tokens.device)
+        self._memo.setdefault(("q", kind, units), q_index)
+        q_index = self._on(("q", kind, units), tokens.device)
         ok = torch.cat([key_ok, q_ok], 1)
         mask = (allowed.unsqueeze(0) & ok[:, None, :]) | itself
         rec = _Recorder(past, self._cfg.depth)
@@ -291,10 +304,11 @@ class WorldAgenActor(VLAWrapperBase):
         model, cfg = self.model, self._cfg
         x = model.read(tensordict)
         b, units = x["state"].shape[:2]
-        visible = self._visible(x).tolist()
-        shown = [[u for u in range(units) if visible[r][u]] for r in range(b)]
-        is_first = x["is_first"][:, -1] if x["is_first"] is not None else torch.zeros(b, dtype=torch.bool)
-        hashes = [self._unit_hashes(x, r, shown[r]) for r in range(b)]
+        dev = x["state"].device
+        info = self._digests(x).tolist()  # the one transfer to the host of a call
+        shown = [[u for u in range(units) if info[r][u][0]] for r in range(b)]
+        is_first = x["is_first"][:, -1] if x["is_first"] is not None else torch.zeros(b, dtype=torch.bool, device=dev)
+        hashes = [[tuple(info[r][u][1:3]) for u in shown[r]] for r in range(b)]
         extras = {WORLD_ERROR_KEY: self._world_errors(x, hashes)} if self._world_step else {}
 
         # rows with a cache entry, grouped by cached length; the others take the full forward
@@ -307,7 +321,7 @@ class WorldAgenActor(VLAWrapperBase):
                 groups.setdefault(0, []).append((r, None))  # nothing to read but the unit itself
             elif shown[r][-2] != units - 2:
                 misses.append(r)  # a padded slot before the current unit: the last actions are not beside it
-            elif (entry := self._entries.get(self._key(x, r, shown[r][:-1], hashes[r][:-1]))) is not None:
+            elif (entry := self._entries.get(self._key(info[r], shown[r][:-1]))) is not None:
                 groups.setdefault(entry.units, []).append((r, entry))
             else:
                 misses.append(r)
@@ -315,19 +329,19 @@ class WorldAgenActor(VLAWrapperBase):
         parts: list[tuple[list[int], torch.Tensor, list]] = []
         for members in groups.values():
             rows = [r for r, _ in members]
-            part, entries = self._cached_step(x, self._select(rows, b), [e for _, e in members])
+            part, entries = self._cached_step(x, self._select(rows, b, dev), [e for _, e in members])
             parts.append((rows, part, entries))
             self.stats["cached"] += len(rows)
         if misses:
-            part, entries = self._uncached_step(x, self._select(misses, b), [shown[r] for r in misses])
+            part, entries = self._uncached_step(x, self._select(misses, b, dev), [shown[r] for r in misses])
             parts.append((misses, part, entries))
             self.stats["uncached"] += len(misses)
         if len(parts) == 1 and len(parts[0][0]) == b:
             chunk = parts[0][1]  # one group in row order: no scatter
         else:
-            chunk = torch.zeros(b, cfg.m, cfg.action_dim, dtype=x["action"].dtype)
+            chunk = torch.zeros(b, cfg.m, cfg.action_dim, dtype=x["action"].dtype, device=dev)
             for rows, part, _ in parts:
-                chunk[torch.tensor(rows)] = part
+                chunk[self._index(rows, dev)] = part
         done = [(rows, entries) for rows, _, entries in parts]
         fresh = {r: e for rows, entries in done for r, e in zip(rows, entries) if e is not None}
 
@@ -347,34 +361,42 @@ class WorldAgenActor(VLAWrapperBase):
                 extras[(*WORLD_PRED_KEY, cam)] = value.reshape(*x["lead"], *value.shape[1:])
         for r, entry in fresh.items():
             if len(hashes[r]) > 1:
-                self._entries.pop(self._key(x, r, shown[r][:-1], hashes[r][:-1]), None)
+                self._entries.pop(self._key(info[r], shown[r][:-1]), None)
             if entry.units < cfg.units:  # the next unit still fits; a full context slides
-                self._entries[self._key(x, r, shown[r], hashes[r])] = entry
+                self._entries[self._key(info[r], shown[r])] = entry
         while len(self._entries) > self.max_entries:
             self._entries.pop(next(iter(self._entries)))
         return chunk.reshape(*x["lead"], *chunk.shape[1:]), extras
 
-    def _key(self, x: dict, row: int, units: list[int], hashes: list[bytes]) -> bytes:
-        """The cache key of the history ``units`` of ``row``: every unit's content and the
-        actions its entry holds (all but the last unit's, which the next step embeds)."""
-        return self._chain(hashes, self._actions_bytes(x, row, units[:-1]))
-
     @staticmethod
-    def _select(rows: list[int], b: int) -> torch.Tensor | None:
+    def _index(rows: list[int], device) -> torch.Tensor:
+        """``rows`` as an index tensor on ``device``, copied without waiting for the device."""
+        return torch.tensor(rows).to(device, non_blocking=True)
+
+    def _select(self, rows: list[int], b: int, device) -> torch.Tensor | None:
         """An index tensor for ``rows``, or ``None`` when they are all ``b`` rows in order."""
-        return None if rows == list(range(b)) else torch.tensor(rows)
+        return None if rows == list(range(b)) else self._index(rows, device)
+
+    def _on(self, key, device):
+        """The memo entry ``key`` (built on the CPU) on ``device``: copied there once."""
+        dev_key = ("on", device, key)
+        if dev_key not in self._memo:
+            value = self._memo[key]
+            self._memo[dev_key] = tuple(v.to(device) for v in value) if isinstance(value, tuple) else value.to(device)
+        return self._memo[dev_key]
 
     def _cached_step(self, x: dict, rows: torch.Tensor | None, entries: list):
         """One pass over the cache: the last unit's executed actions, then this unit's agent step."""
         model, lay, cfg = self.model, self.layout, self._cfg
         n_rows = len(entries)
+        dev = x["state"].device
         cur = self._rows(x, rows, slice(-1, None))
         agent = (Token.G, Token.S, Token.O, Token.AP)
         if entries[0] is None:
-            past, key_ok, unit = None, torch.zeros(n_rows, 0, dtype=torch.bool), 0
+            past, key_ok, unit = None, torch.zeros(n_rows, 0, dtype=torch.bool, device=dev), 0
             tokens = model.embed(cur, parts=agent).reshape(n_rows, -1, cfg.width)
             q_index = self._unit_index(0, agent)
-            q_ok = torch.ones(n_rows, len(q_index), dtype=torch.bool)
+            q_ok = torch.ones(n_rows, len(q_index), dtype=torch.bool, device=dev)
         else:
             past, key_ok = self._stack(entries, cfg.depth)
             unit = entries[0].units
@@ -385,8 +407,8 @@ class WorldAgenActor(VLAWrapperBase):
             if ("agent_q", unit) not in self._memo:
                 self._memo["agent_q", unit] = torch.cat([q_index, self._unit_index(unit, agent)])
             q_index = self._memo["agent_q", unit]
-            a_ok = ~prev["action_is_pad"][:, 0] if prev["action_is_pad"] is not None else torch.ones(n_rows, lay.m, dtype=torch.bool)
-            q_ok = torch.cat([a_ok, torch.ones(n_rows, len(q_index) - lay.m, dtype=torch.bool)], 1)
+            a_ok = ~prev["action_is_pad"][:, 0] if prev["action_is_pad"] is not None else torch.ones(n_rows, lay.m, dtype=torch.bool, device=dev)
+            q_ok = torch.cat([a_ok, torch.ones(n_rows, len(q_index) - lay.m, dtype=torch.bool, device=dev)], 1)
         hidden, ok, rec = self._run_tokens(tokens, q_index, past, key_ok, q_ok, unit, "agent")
         chunk = self._chunk(model.decode_actions(hidden[:, -lay.m :]))
         # the new entry: past + [A_{i-1}, G_i, S_i, O_i], i.e. the recorded keys without the A_p queries
@@ -421,13 +443,17 @@ class WorldAgenActor(VLAWrapperBase):
         if not self.use_cache:
             return chunk, [None] * b
         # keep the G, S, A, O keys of the visible history and G, S, O of the current unit
-        key_ok = torch.ones(b, units, lay.size, dtype=torch.bool)
+        dev = sub["state"].device
+        key_ok = torch.ones(b, units, lay.size, dtype=torch.bool, device=dev)
         if sub["action_is_pad"] is not None:
             key_ok[:, :, lay.slice(Token.A)] = ~sub["action_is_pad"]
-        key_ok = key_ok.reshape(b, -1)[:, model.token_index(units, world=False)]
+        if ("tokens", units) not in self._memo:
+            self._memo["tokens", units] = model.token_index(units, world=False)
+        key_ok = key_ok.reshape(b, -1)[:, self._on(("tokens", units), dev)]
         entries = []
         for j in range(b):
-            idx = self._entry_order(tuple(shown[j]))
+            self._entry_order(tuple(shown[j]))
+            idx = self._on(("order", tuple(shown[j])), dev)
             entries.append(
                 _Entry(keys=[k[j][:, idx] for k, _ in rec.new], values=[v[j][:, idx] for _, v in rec.new],
                        key_ok=key_ok[j, idx], units=len(shown[j]))
@@ -437,45 +463,45 @@ class WorldAgenActor(VLAWrapperBase):
     def _world_predictions(self, x: dict, done: list, chunk: torch.Tensor, is_first: torch.Tensor) -> dict:
         """The world step: Â_i in the A_i slot and the O_p queries, per group of equal cache length."""
         model, lay, cfg = self.model, self.layout, self._cfg
-        b = chunk.shape[0]
+        b, dev = chunk.shape[0], chunk.device
         actions, a_pad = self._unit_actions(chunk, is_first)
         world: dict[str, torch.Tensor] = {}
 
         def put(rows, pred):
             for cam, value in pred.items():
-                world.setdefault(cam, torch.zeros(b, *value.shape[1:], dtype=value.dtype))[rows] = value
+                world.setdefault(cam, torch.zeros(b, *value.shape[1:], dtype=value.dtype, device=dev))[rows] = value
 
         if not self.use_cache:
             sub = self._rows(x, None, slice(None))
             sub["action"] = sub["action"].clone()
             sub["action"][:, -1] = actions
             pad = sub["action_is_pad"]
-            sub["action_is_pad"] = torch.zeros(b, sub["state"].shape[1], lay.m, dtype=torch.bool) if pad is None else pad.clone()
+            sub["action_is_pad"] = torch.zeros(b, sub["state"].shape[1], lay.m, dtype=torch.bool, device=dev) if pad is None else pad.clone()
             sub["action_is_pad"][:, -1] = a_pad
             out = model.run(sub)
-            put(torch.arange(b), {cam: out[cam][:, -1] for cam in cfg.cameras})
+            put(torch.arange(b, device=dev), {cam: out[cam][:, -1] for cam in cfg.cameras})
             return world
         by_len: dict[int, list[tuple[int, _Entry]]] = {}
         for rows, entries in done:
             for r, e in zip(rows, entries):
                 by_len.setdefault(e.units, []).append((r, e))
         for units, members in by_len.items():
-            rows = torch.tensor([r for r, _ in members])
+            rows = self._index([r for r, _ in members], dev)
             past, key_ok = self._stack([e for _, e in members], cfg.depth)
             cur = self._rows(x, rows, slice(-1, None))
             cur["action"] = actions[rows].unsqueeze(1)
             tokens = model.embed(cur, parts=(Token.A, Token.OP)).reshape(len(rows), -1, cfg.width)
             q_index = self._unit_index(units - 1, (Token.A, Token.OP))
-            q_ok = torch.cat([~a_pad[rows], torch.ones(len(rows), len(q_index) - lay.m, dtype=torch.bool)], 1)
+            q_ok = torch.cat([~a_pad[rows], torch.ones(len(rows), len(q_index) - lay.m, dtype=torch.bool, device=dev)], 1)
             hidden, _, _ = self._run_tokens(tokens, q_index, past, key_ok, q_ok, units, "world")
             op = hidden[:, lay.m :].reshape(len(rows), 1, -1, cfg.width)
             put(rows, {cam: v[:, 0] for cam, v in model.decode_observations(op).items()})
         return world
 
-    def _world_errors(self, x: dict, hashes: list[list[bytes]]) -> torch.Tensor:
+    def _world_errors(self, x: dict, hashes: list[list[tuple]]) -> torch.Tensor:
         """MSE of the last world prediction against the observation that came (NaN where none)."""
         b = x["state"].shape[0]
-        err = torch.full((b,), float("nan"))
+        err = torch.full((b,), float("nan"), device=x["state"].device)
         for r in range(b):
             if len(hashes[r]) < 2 or hashes[r][-2] not in self._world or x["images"] is None:
                 continue

@@ -191,6 +191,12 @@ def _attention_mask(layout: UnitLayout, units: int, mode: str) -> torch.Tensor:
     return allowed
 
 
+@lru_cache(maxsize=64)
+def _attention_mask_on(layout: UnitLayout, units: int, mode: str, device) -> torch.Tensor:
+    """:func:`_attention_mask` copied to ``device`` once (a copy from the host each step waits for it)."""
+    return _attention_mask(layout, units, mode).to(device)
+
+
 def batch_mask(
     layout: UnitLayout,
     units: int,
@@ -214,7 +220,6 @@ def batch_mask(
         >>> mask.shape, bool(mask[0, 0, 6 + 1, 1])  # S_1 no longer reads S_0
         (torch.Size([1, 1, 12, 12]), False)
     """
-    base = _attention_mask(layout, int(units), mode)
     size = layout.size
     batch = next((t.shape[0] for t in (is_pad, action_is_pad, is_first) if t is not None), 1)
     device = next((t.device for t in (is_pad, action_is_pad, is_first) if t is not None), None)
@@ -223,7 +228,7 @@ def batch_mask(
         key_ok &= ~is_pad.reshape(batch, units, 1)
     if action_is_pad is not None:
         key_ok[:, :, layout.slice(Token.A)] &= ~action_is_pad.reshape(batch, units, layout.m)
-    mask = base.to(device).unsqueeze(0) & key_ok.reshape(batch, 1, -1)
+    mask = _attention_mask_on(layout, int(units), mode, device).unsqueeze(0) & key_ok.reshape(batch, 1, -1)
     if is_first is not None:
         segment = torch.cumsum(is_first.reshape(batch, units).long(), dim=1)
         segment = segment.repeat_interleave(size, dim=1)

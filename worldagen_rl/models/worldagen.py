@@ -348,9 +348,8 @@ class WorldAgen(TensorDictModuleBase):
     # -- forward -------------------------------------------------------------
     def token_index(self, units: int, world: bool = True) -> torch.Tensor:
         """Full-layout indices of the tokens a forward builds (without O_p when ``world=False``)."""
-        types = torch.tensor([int(t) for t in self.layout.types()] * units)
-        keep = torch.ones_like(types, dtype=torch.bool) if world else types != int(Token.OP)
-        return keep.nonzero().squeeze(-1)
+        types = list(self.layout.types()) * units  # built on the host: no tensor is read back
+        return torch.tensor([i for i, t in enumerate(types) if world or t != Token.OP], dtype=torch.long)
 
     def run(self, x: dict, cache: KVRecorder | None = None, world: bool = True) -> dict:
         """The full (uncached) forward on gathered inputs; returns prediction tensors ``[B, N, ...]``.
@@ -371,7 +370,7 @@ class WorldAgen(TensorDictModuleBase):
             mask = mask.expand(b, -1, -1, -1)
         positions = self.positions(x)
         if self.config.world_model and not world:
-            keep = self.token_index(units, world=False)
+            keep = self.token_index(units, world=False).to(mask.device, non_blocking=True)
             mask = mask[:, :, keep][:, :, :, keep]
             positions = positions[:, keep]
         hidden = self.backbone(tokens, mask, positions, cache=cache)
