@@ -140,7 +140,50 @@ def _meta_step_flops(config, batch: int, features: bool = False) -> int:
     return int(counter.get_total_flops())
 
 
-def train_figures(name: str, batch: int, steps: int, warmup: int = 2, features: bool = False, **overrides) -> dict:
+def quickstart_settings() -> tuple[dict, int]:
+    """The model overrides and the batch ``worldagen quickstart`` trains with.
+
+    Read from the recipe schema's defaults and
+    :data:`~worldagen_rl.train.jobs.QUICKSTART_OVERRIDES`, so the benchmarks
+    follow the shipped settings when they change.
+
+    Examples:
+        >>> quickstart_settings()
+        ({'resampler_tokens': 16, 'encoder_kernel': 3}, 64)
+    """
+    from worldagen_rl.recipe import DataConfig, ModelConfig
+    from worldagen_rl.train.jobs import QUICKSTART_OVERRIDES
+
+    overrides, batch = {}, DataConfig.batch_size
+    for item in QUICKSTART_OVERRIDES:
+        key, value = item.split("=", 1)
+        group, _, field = key.partition(".")
+        if group == "model" and field in ModelConfig.__dataclass_fields__:
+            overrides[field] = int(value) if value.lstrip("-").isdigit() else value
+        elif key == "data.batch_size":
+            batch = int(value)
+    return overrides, batch
+
+
+def training_consumption(quick: bool = False) -> dict:
+    """What a real optimiser step at the quickstart's settings consumes: windows/s and units/s.
+
+    The data benchmarks (``store``, ``units``) compare their rates with this,
+    measured in the same run (same machine, same load). ``quick``: batch 8,
+    one timed step (a smoke test, not the figure).
+    """
+    overrides, batch = quickstart_settings()
+    batch = 8 if quick else batch
+    row = train_figures("tiny", batch=batch, steps=1 if quick else 5, warmup=1, mfu=False, **overrides)
+    return {
+        "settings": "quickstart (tiny, " + ", ".join(f"{k}={v}" for k, v in overrides.items()) + ")",
+        "batch_windows": batch, "threads": torch.get_num_threads(),
+        **{k: row[k] for k in ("step_s_median", "windows_per_s", "units_per_s", "units_per_window")},
+    }
+
+
+def train_figures(name: str, batch: int, steps: int, warmup: int = 2, features: bool = False, mfu: bool = True,
+                  **overrides) -> dict:
     config = preset(name, **overrides)
     torch.manual_seed(0)
     model = WorldAgen(config).train()
@@ -161,6 +204,14 @@ def train_figures(name: str, batch: int, steps: int, warmup: int = 2, features: 
         cpu.append(time.process_time() - c0)
     median = statistics.median(times)
     cpu_median = statistics.median(cpu)
+    timing = {
+        "preset": name, "overrides": overrides, "input": "features" if features else "pixels",
+        "batch_windows": batch, "units_per_window": config.units, "step_s_median": median,
+        "units_per_s": batch * config.units / median, "step_cpu_s_median": cpu_median,
+        "units_per_cpu_s": batch * config.units / cpu_median, "windows_per_s": batch / median,
+    }
+    if not mfu:
+        return timing
     recorder = _MatmulRecorder()
     with recorder:
         step()
@@ -168,15 +219,7 @@ def train_figures(name: str, batch: int, steps: int, warmup: int = 2, features: 
     flops = _meta_step_flops(config, batch, features)
     achieved = flops / median
     return {
-        "preset": name,
-        "input": "features" if features else "pixels",
-        "batch_windows": batch,
-        "units_per_window": config.units,
-        "step_s_median": median,
-        "units_per_s": batch * config.units / median,
-        "step_cpu_s_median": cpu_median,
-        "units_per_cpu_s": batch * config.units / cpu_median,
-        "windows_per_s": batch / median,
+        **timing,
         "step_matmul_flops": flops,
         "achieved_flops_per_s": achieved,
         "matmul_rate_at_model_sizes_flops_per_s": rate["rate"],

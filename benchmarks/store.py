@@ -14,8 +14,10 @@ Run as ``python benchmarks/store.py [--quick]``. Prints a table and writes
   action, instruction) read through
   :meth:`~worldagen_rl.data.store.TrajectoryStore.window_buffer` with ``T = 16``
   and 32 windows per batch; the figure is the median over blocks of batches, with
-  and without prefetching threads, against the ~200-300 windows/s the tiny model
-  consumes in training (issue 3: sampling must be far above it).
+  and without prefetching threads, against the windows/s that a real optimiser
+  step at the quickstart's settings consumes, measured in the same run
+  (:func:`benchmarks.model.training_consumption`; issue 3: sampling must be far
+  above it, issue 25: at least 5x).
 """
 
 from __future__ import annotations
@@ -39,8 +41,8 @@ from worldagen_rl.data.store import TrajectoryStore  # noqa: E402
 from worldagen_rl.keys import IMAGE_KEY, INSTRUCTION_KEY, STATE_KEY, WRIST_IMAGE_KEY  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results" / "store.json"
-#: windows per second the tiny model consumes while pretraining (issue 3).
-TRAINING_WINDOWS_PER_S = 300.0
+#: how many times the training step's consumption the plain sampler must deliver (issue 25)
+TARGET_OVER_TRAINING = 5.0
 
 
 def bench_collection(root: Path, workers: int, episodes: int) -> dict:
@@ -128,8 +130,15 @@ def run(quick: bool = False) -> dict:
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # as the training loop reads windows: one thread beside the model
     root = Path(tempfile.mkdtemp(prefix="store_bench_"))
-    results: dict = {"quick": quick, "training_windows_per_s": TRAINING_WINDOWS_PER_S}
+    results: dict = {"quick": quick}
     try:
+        from benchmarks.model import training_consumption
+
+        torch.set_num_threads(threads)  # the training step at the threads pretraining uses
+        training = training_consumption(quick)
+        results["training"] = training
+        training_rate = training["windows_per_s"]
+        torch.set_num_threads(1)
         episodes = 2 if quick else 6
         collection = [bench_collection(root, 1, episodes), bench_collection(root, 2, episodes)]
         results["collection"] = collection
@@ -153,13 +162,15 @@ def run(quick: bool = False) -> dict:
                           keys=[IMAGE_KEY, STATE_KEY, "action"]),
         ]
         for row in windows:
-            row["over_training"] = round(row["windows_per_s"] / TRAINING_WINDOWS_PER_S, 1)
+            row["over_training"] = round(row["windows_per_s"] / training_rate, 1)
         results["windows"] = windows
+        results["over_training"] = windows[0]["over_training"]  # the plain sampler, every key
+        results[f"over_training_ge_{TARGET_OVER_TRAINING:g}"] = windows[0]["over_training"] >= TARGET_OVER_TRAINING
         lift = TrajectoryStore.open(root / "lift_w1")
         if max(lift.episode_lengths) >= 16:
             row = bench_windows(lift, slice_len=16, batch_size=32, prefetch=None, blocks=blocks, per_block=per_block)
             row["store"] = "robosuite/Lift (collected above)"
-            row["over_training"] = round(row["windows_per_s"] / TRAINING_WINDOWS_PER_S, 1)
+            row["over_training"] = round(row["windows_per_s"] / training_rate, 1)
             results["windows_lift"] = row
         results["torch_threads"] = torch.get_num_threads()
     finally:
@@ -178,13 +189,16 @@ def run(quick: bool = False) -> dict:
     s = results["synthetic_store"]
     print(f"\nsynthetic store: {s['episodes']} episodes, {s['steps']} steps, {s['megabytes']} MB, "
           f"add_episode {s['median_add_episode_s']} s ({s['write_mb_per_s']} MB/s)")
-    print(f"\nwindow sampling (T=16, B=32, 64 px), training consumes ~{TRAINING_WINDOWS_PER_S:.0f} windows/s")
+    t = results["training"]
+    print(f"\nwindow sampling (T=16, B=32, 64 px); the training step ({t['settings']}, batch {t['batch_windows']}, "
+          f"{t['threads']} threads) consumes {t['windows_per_s']:.1f} windows/s, measured in this run")
     print(f"{'store':>10} {'prefetch':>9} {'keys':>28} {'windows/s':>10} {'min':>8} {'x training':>11}")
     rows = [("synthetic", r) for r in windows] + ([("lift", results["windows_lift"])] if "windows_lift" in results else [])
     for name, r in rows:
         keys = "all" if r["keys"] == "all" else ",".join(k.split("'")[-2] if "'" in k else k for k in r["keys"])
         print(f"{name:>10} {str(r['prefetch']):>9} {keys:>28} {r['windows_per_s']:>10} {r['min_windows_per_s']:>8} "
               f"{r['over_training']:>11}")
+    print(f"plain sampler / training: {results['over_training']}x (target >= {TARGET_OVER_TRAINING:g}x)")
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(results, indent=2))
     print(f"load average {results['load_average']}, wrote {RESULTS}")

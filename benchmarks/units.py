@@ -25,6 +25,11 @@ then the next block), so every row sees the same machine load:
 * ``python loop``: Algorithm 1 written as loops over rows and units on the
   same batch (checked equal to the transform's output), for the speed-up of
   the gather implementation.
+
+Each row's ``over_training`` is its rate over the units/s that a real
+optimiser step at the quickstart's settings consumes, measured first in the
+same run (:func:`benchmarks.model.training_consumption`); the target is at
+least 5x for the training chain without prefetching.
 """
 
 from __future__ import annotations
@@ -48,8 +53,8 @@ from worldagen_rl.transforms import StateNormalization, TrajectoryUnits, action_
 
 RESULTS = Path(__file__).resolve().parent / "results" / "units.json"
 N_OBS, M_ACT, N_UNITS, BATCH, SIZE = 1, 5, 3, 64, 64
-#: windows/s the tiny model consumes while pretraining (benchmarks/store.py, issue 3), x N units
-TRAINING_UNITS_PER_S = 300.0 * N_UNITS
+#: how many times the training step's consumption the training chain must deliver (issue 25)
+TARGET_OVER_TRAINING = 5.0
 
 
 def synthetic_store(path: Path, episodes: int, length: int, size: int = SIZE) -> TrajectoryStore:
@@ -127,10 +132,14 @@ def run(quick: bool = False) -> dict:
     episodes, length = (20, 40) if quick else (100, 40)
     blocks, batches = (3, 3) if quick else (7, 10)
     units_per_batch = B * N
+    from benchmarks.model import training_consumption
+
+    training = training_consumption(quick)
+    training_rate = training["units_per_s"]
     results: dict = {
         "quick": quick, "n": n, "m": m, "num_units": N, "T": n + N * m, "slice_len": L, "batch_size": B,
         "image_size": SIZE, "cameras": 2, "episodes": episodes, "episode_length": length,
-        "training_units_per_s": TRAINING_UNITS_PER_S,
+        "training": training,
     }
     rows = []
     try:
@@ -171,19 +180,24 @@ def run(quick: bool = False) -> dict:
     finally:
         shutil.rmtree(root, ignore_errors=True)
     for row in rows:
-        row["over_training"] = round(row["units_per_s"] / TRAINING_UNITS_PER_S, 1)
+        row["over_training"] = round(row["units_per_s"] / training_rate, 1)
     results["rows"] = rows
+    chain = next(r for r in rows if r["row"] == "store + training chain" and r["prefetch"] is None)
+    results["over_training"] = chain["over_training"]
+    results[f"over_training_ge_{TARGET_OVER_TRAINING:g}"] = chain["over_training"] >= TARGET_OVER_TRAINING
     results["load_average"] = os.getloadavg()
     results["cpu_count"] = os.cpu_count()
     results["torch_threads"] = torch.get_num_threads()
 
     print(f"\ntrajectory units, n={n} m={m} N={N} (T={n + N * m}, slice {L}), B={B}, two {SIZE} px cameras, "
-          f"{episodes} x {length} steps; training consumes ~{TRAINING_UNITS_PER_S:.0f} units/s")
+          f"{episodes} x {length} steps; the training step ({training['settings']}, batch "
+          f"{training['batch_windows']}) consumes {training_rate:.0f} units/s, measured in this run")
     print(f"{'row':>30} {'prefetch':>9} {'units/s':>10} {'min':>10} {'x training':>11}")
     for r in rows:
         print(f"{r['row']:>30} {str(r['prefetch']):>9} {r['units_per_s']:>10} {r['min_units_per_s']:>10} {r['over_training']:>11}")
     print(f"gather / python loop: {results['gather_over_loop']}x; training chain / sampling only: "
-          f"{results['training_chain_over_sampling']}; load average {results['load_average']}")
+          f"{results['training_chain_over_sampling']}; training chain / training: {results['over_training']}x "
+          f"(target >= {TARGET_OVER_TRAINING:g}x); load average {results['load_average']}")
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(results, indent=2))
     print(json.dumps(results))

@@ -36,6 +36,13 @@ def test_quick_benchmark_writes_figures(tmp_path, name, capsys):
     figures = list(_numbers(entry["figures"]))
     assert figures and all(math.isfinite(v) for v in figures)
     assert "figure" in capsys.readouterr().out
+    if name in ("store", "units"):  # the data rate over the training step's, measured in the same run
+        training = entry["figures"]["training"]
+        assert training["settings"].startswith("quickstart") and training["windows_per_s"] > 0
+        rate, per = (training["units_per_s"], "units_per_s") if name == "units" else (training["windows_per_s"], "windows_per_s")
+        rows = entry["figures"]["rows" if name == "units" else "windows"]
+        assert all(r["over_training"] == round(r[per] / rate, 1) for r in rows)
+        assert isinstance(entry["figures"]["over_training_ge_5"], bool)
     after = published.read_bytes() if published.exists() else None
     assert after == before, "a quick run overwrote the published full-size figures"
 
@@ -167,3 +174,16 @@ def test_a_quick_standalone_run_leaves_the_published_figures_alone(tmp_path, cap
     assert written.name == "figures.json" and written != published and json.loads(written.read_text()) == {"quick": True}
     assert standalone("x", lambda quick: {"quick": quick}, lambda r: None, published, []) == 0
     assert json.loads(published.read_text()) == {"quick": False}
+
+
+def test_the_training_consumption_is_the_quickstart_step(one_thread):
+    from benchmarks.model import quickstart_settings, training_consumption
+    from worldagen_rl.train.jobs import QUICKSTART_OVERRIDES
+
+    overrides, batch = quickstart_settings()
+    assert batch == 64 and {f"model.{k}={v}" for k, v in overrides.items()} <= set(QUICKSTART_OVERRIDES)
+    assert overrides == {"resampler_tokens": 16, "encoder_kernel": 3}
+    row = training_consumption(quick=True)
+    _finite_numbers(row)
+    assert row["units_per_s"] == pytest.approx(row["windows_per_s"] * row["units_per_window"])
+    assert row["windows_per_s"] == pytest.approx(row["batch_windows"] / row["step_s_median"])
