@@ -126,6 +126,7 @@ class TrainConfig:
     bf16: bool = False  # autocast on a GPU
     compile: bool = False  # torch.compile the model
     threads: int = 0  # torch threads; 0 keeps torch's default
+    peak_flops: Optional[float] = None  # FLOP/s that MFU is measured against; None: the card's table or a CPU probe
     max_bad_steps: int = 5  # stop after this many non-finite losses
     distributed: str = "ddp"  # under torchrun: "ddp" (replicas) or "fsdp" (parameters, gradients, moments sharded)
 
@@ -228,6 +229,8 @@ def _check_values(cfg: DictConfig, where: str) -> None:
     n, m = cfg.model.n, cfg.model.m
     if n > m:
         fail("model.n", f"expected n <= m (observation chunk no longer than the action chunk), got n={n}, m={m}")
+    if cfg.train.peak_flops is not None and not cfg.train.peak_flops > 0:
+        fail("train.peak_flops", f"expected null or a positive FLOP/s, got {cfg.train.peak_flops}")
     for key in ("data.action_noise", "optim.lr", "ttt.lr", "optim.clip_grad", "ttt.clip_grad"):
         if _select(cfg, key) < 0:
             fail(key, f"expected a non-negative number, got {_select(cfg, key)}")

@@ -29,6 +29,7 @@ from worldagen_rl.train.checkpoint import (
     load_model_state,
     save_checkpoint,
 )
+from worldagen_rl.train.throughput import Throughput, peak_flops, train_flops_per_unit
 
 
 class NonFiniteLossError(RuntimeError):
@@ -179,6 +180,9 @@ def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool =
     step_fn = torch.compile(train_module) if cfg.train.compile else train_module
     logger = parts.make_logger(out) if rank == 0 else None
     autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.train.bf16)
+    # nanoGPT's MFU: counted training FLOPs per unit x units/s (all ranks) over every rank's peak
+    peak = peak_flops(device, bf16=cfg.train.bf16, override=cfg.train.peak_flops)[0]
+    meter = Throughput(train_flops_per_unit(model.config), peak * world if peak else None)
 
     model.train()
     bad_steps = 0
@@ -216,8 +220,14 @@ def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool =
         step += 1
         done_here += 1
         units_seen += batch.batch_size[0] * cfg.model.units * world
-        last = {k: v.item() for k, v in terms.items()}
-        if rank == 0 and (step % cfg.train.log_every == 0 or step == cfg.train.steps):
+        logging = step % cfg.train.log_every == 0 or step == cfg.train.steps
+        if logging or done_here == stop_after:  # read back only when shown: .item() waits for the device
+            last = {k: v.item() for k, v in terms.items()}
+            rates = meter(units_seen, time.perf_counter() - t0)
+            shown = {"units_s": f"{rates['units_per_s']:.0f}"}
+            shown.update({"mfu": f"{rates['mfu']:.1%}"} if "mfu" in rates else {})
+            bar.set_postfix(loss_arm=f"{last.get('loss_arm', 0):.4f}", **shown)
+        if rank == 0 and logging:
             record = {"step": step, **last, "lr": scheduler.get_last_lr()[0], "grad_norm": grad_norm.item()}
             records.append(record)
             with open(history_file, "a") as f:
@@ -226,8 +236,8 @@ def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool =
                 for key, value in record.items():
                     if key != "step":
                         logger.log_scalar(key, value, step=step)
-        elapsed = time.perf_counter() - t0
-        bar.set_postfix(loss_arm=f"{last.get('loss_arm', 0):.4f}", units_s=f"{units_seen / elapsed:.0f}")
+                for key, value in rates.items():
+                    logger.log_scalar(f"train/{key}", value, step=step)
         bar.update(1)
         if step % cfg.train.checkpoint_every == 0 or step == cfg.train.steps:
             # under FSDP every rank gathers the full state (a collective); rank 0 writes it
@@ -246,6 +256,7 @@ def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool =
         "steps": step,
         "losses": last,
         "units_per_s": units_seen / elapsed if elapsed > 0 else 0.0,
+        **({"mfu": meter(units_seen, elapsed)["mfu"]} if meter.peak else {}),
         "seconds": elapsed,
         "run": str(out),
     }
