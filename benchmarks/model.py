@@ -17,6 +17,14 @@ Run as ``python benchmarks/model.py [--quick]``. Prints a table and writes
   inefficiency that the replay does not share.
 * Feature cache (paper preset, frozen ViT-B): the same step reading the
   frozen encoder's precomputed tokens instead of pixels; the speed-up.
+* Quickstart: the same training step at the settings ``worldagen quickstart``
+  trains (the tiny preset with 16 resampler tokens and the 3x3 conv stem,
+  batch 64: :func:`quickstart_settings`), beside the presets, and its profile
+  (:func:`profile_training_step`): the real pretraining pipeline (window
+  sampler, training transforms, loss, AdamW) on a synthetic store, each step
+  split into data, encoder, backbone, heads, other forward (mask, positions),
+  loss/backward and optimizer, timed with a device sync at each boundary,
+  median over steps; the table names the part that dominates.
 * Agent step: one env (batch 1), history k = 1, 3, 6 (a context of k + 1
   units), the cached step (history already in the cache) and the uncached
   full forward, calls interleaved, median milliseconds; world step off (the
@@ -309,6 +317,137 @@ def agent_step_figures(name: str, ks=(1, 3, 6), repeats: int = 10, batch: int = 
     return rows
 
 
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+class _Regions:
+    """Wall time spent in wrapped methods, with a device sync at both ends (forward only)."""
+
+    def __init__(self, device: torch.device):
+        self.device, self.seconds = device, {}
+
+    def wrap(self, owner, attr: str, region: str) -> None:
+        inner = getattr(owner, attr)
+
+        def timed(*args, **kwargs):
+            _sync(self.device)
+            t0 = time.perf_counter()
+            out = inner(*args, **kwargs)
+            _sync(self.device)
+            self.seconds[region] = self.seconds.get(region, 0.0) + time.perf_counter() - t0
+            return out
+
+        setattr(owner, attr, timed)
+
+
+def synthetic_demos(path: Path, episodes: int, steps: int, size: int = 64) -> Path:
+    """A store shaped like the quickstart's Lift demonstrations (two cameras, state, actions)."""
+    from tensordict import TensorDict
+
+    from worldagen_rl.data.store import TrajectoryStore
+
+    g = torch.Generator().manual_seed(0)
+    store = TrajectoryStore.create(path, env="robosuite/Lift", cameras=["image", "wrist_image"], image_size=size)
+    for e in range(episodes):
+        action = torch.rand(steps, 7, generator=g) * 2 - 1
+        image = torch.randint(0, 256, (steps, 3, size, size), dtype=torch.uint8, generator=g)
+        episode = TensorDict({
+            ("observation", "image"): image, ("observation", "wrist_image"): image.flip(-1),
+            ("observation", "state"): torch.cumsum(action, 0) * 0.01, "action": action,
+            "success": torch.zeros(steps, 1, dtype=torch.bool),
+        }, batch_size=[steps])
+        episode.set_non_tensor("language_instruction", "lift the red cube")
+        store.add_episode(episode, seed=e, success=True)
+    store.close()
+    return path
+
+
+#: the parts of a profiled training step, in the order they run
+PROFILE_PARTS = ("data", "encoder", "backbone", "heads", "other_forward", "loss_backward", "optimizer")
+
+
+def profile_training_step(batch: int | None = None, steps: int = 5, *, device: str = "cpu", bf16: bool = False,
+                          episodes: int = 40, size: int = 64, overrides: tuple[str, ...] = ()) -> dict:
+    """The quickstart's training step split into its parts (seconds, median over ``steps``).
+
+    The step is pretraining's own (``build_training``: window sampler, training
+    transforms, ``WorldAgenLoss``, AdamW) at the quickstart's recipe settings
+    on a synthetic store. ``encoder`` is every token embedding (images, state,
+    actions, instruction), ``heads`` the action and world heads,
+    ``other_forward`` the rest of the model's forward (mask, positions),
+    ``loss_backward`` the loss terms outside the model and the backward pass.
+    """
+    import shutil
+    import tempfile
+
+    from worldagen_rl.recipe import load_recipe
+    from worldagen_rl.train.factory import build_training
+    from worldagen_rl.train.jobs import QUICKSTART_OVERRIDES
+
+    root = Path(tempfile.mkdtemp(prefix="profile_"))
+    try:
+        store = synthetic_demos(root / "demos", episodes, 40, size)
+        args = [f"out_dir={root / 'run'}", f"data.store={store}", *QUICKSTART_OVERRIDES, "logger.backend=", f"env.size={size}",
+                f"train.device={device}", *overrides] + ([f"data.batch_size={batch}"] if batch else [])
+        cfg = load_recipe(None, args)
+        torch.manual_seed(0)
+        parts = build_training(cfg)
+        dev = torch.device(device)
+        model, loss = parts.model.to(dev).train(), parts.loss
+        params = [p for p in model.parameters() if p.requires_grad]
+        optimizer = torch.optim.AdamW(params, lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
+        regions = _Regions(dev)
+        regions.wrap(model, "run", "forward")
+        regions.wrap(model, "embed", "encoder")
+        regions.wrap(model.backbone, "forward", "backbone")
+        for head in ("decode_actions", "decode_observations"):
+            regions.wrap(model, head, "heads")
+        if model.config.vector_dim:
+            regions.wrap(model.vector_head, "forward", "heads")
+        autocast = torch.autocast(dev.type, dtype=torch.bfloat16, enabled=bf16)
+        samples = []
+        for i in range(steps + 1):  # the first step warms up (allocations, lazy inits)
+            regions.seconds = {}
+            _sync(dev)
+            t0 = time.perf_counter()
+            td = parts.next_batch().to(dev)
+            _sync(dev)
+            t1 = time.perf_counter()
+            with autocast:
+                out = loss(td)
+                total = sum(out[k] for k in out.keys() if k.startswith("loss_"))
+            _sync(dev)
+            t2 = time.perf_counter()
+            optimizer.zero_grad(set_to_none=True)
+            total.backward()
+            torch.nn.utils.clip_grad_norm_(params, cfg.optim.clip_grad)
+            _sync(dev)
+            t3 = time.perf_counter()
+            optimizer.step()
+            _sync(dev)
+            t4 = time.perf_counter()
+            r = regions.seconds
+            inner = r.get("encoder", 0.0) + r.get("backbone", 0.0) + r.get("heads", 0.0)
+            sample = {"data": t1 - t0, "encoder": r.get("encoder", 0.0), "backbone": r.get("backbone", 0.0),
+                      "heads": r.get("heads", 0.0), "other_forward": r["forward"] - inner,
+                      "loss_backward": (t2 - t1 - r["forward"]) + (t3 - t2), "optimizer": t4 - t3}
+            if i:
+                samples.append(sample)
+        median = {part: statistics.median(s[part] for s in samples) for part in PROFILE_PARTS}
+        step_s = sum(median.values())
+        dominant = max(median, key=median.get)
+        return {
+            "settings": "quickstart", "device": device, "bf16": bf16, "batch_windows": cfg.data.batch_size,
+            "units_per_window": cfg.model.units, "steps": steps, "threads": torch.get_num_threads(),
+            "seconds": median, "share": {part: v / step_s for part, v in median.items()},
+            "step_s": step_s, "units_per_s": cfg.data.batch_size * cfg.model.units / step_s, "dominant": dominant,
+        }
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
+
+
 def current_unit_alone(td):
     """The last unit of a UnitHistory-like view as its episode's first: one unit of compute."""
     alone = td.clone()
@@ -345,14 +484,27 @@ def run(quick: bool = False) -> dict:
     """
     default_threads = torch.get_num_threads()
     results = {"train": [], "agent_step": []}
+    quickstart, quickstart_batch = quickstart_settings()
     for threads in (1, 2):
         torch.set_num_threads(threads)
         row = train_figures("tiny", batch=16 if quick else 64, steps=3 if quick or threads == 2 else 6)
         row["threads"] = threads
         results["train"].append(row)
         print("train", json.dumps(row), flush=True)
+        # the model users run: the quickstart's settings at its batch
+        row = train_figures("tiny", batch=8 if quick else quickstart_batch, steps=1 if quick else 4,
+                            warmup=1, **quickstart)
+        row.update(threads=threads, settings="quickstart")
+        results["train"].append(row)
+        print("train", json.dumps(row), flush=True)
+    torch.set_num_threads(default_threads)
+    results["quickstart_profile"] = profile_training_step(batch=8 if quick else None, steps=2 if quick else 5,
+                                                          episodes=8 if quick else 40)
+    print("quickstart_profile", json.dumps(results["quickstart_profile"]), flush=True)
     torch.set_num_threads(1)
     results["agent_step"] += agent_step_figures("tiny", repeats=5 if quick else 200)
+    for row in agent_step_figures("tiny", ks=(3,) if quick else (1, 3, 6), repeats=5 if quick else 200, **quickstart):
+        results["agent_step"].append({**row, "settings": "quickstart"})
     if not quick:
         torch.set_num_threads(1)  # one thread: on a shared machine a second one mostly waits
         row = train_figures("paper", batch=1, steps=1, warmup=1, freeze_encoder=True)
@@ -363,8 +515,10 @@ def run(quick: bool = False) -> dict:
         print("feature_cache", json.dumps(results["feature_cache"]), flush=True)
         results["agent_step"] += agent_step_figures("paper", repeats=2, freeze_encoder=True)
     torch.set_num_threads(default_threads)
-    tiny_train = max((r for r in results["train"] if r["preset"] == "tiny"), key=lambda r: r["units_per_s"])
-    k3 = next(r for r in results["agent_step"] if r["preset"] == "tiny" and r["k"] == 3 and r["batch"] == 1)
+    tiny_train = max((r for r in results["train"] if r["preset"] == "tiny" and "settings" not in r),
+                     key=lambda r: r["units_per_s"])
+    k3 = next(r for r in results["agent_step"]
+              if r["preset"] == "tiny" and r["k"] == 3 and r["batch"] == 1 and "settings" not in r)
     results["targets"] = {
         "tiny_mfu_ge_0.15": tiny_train["mfu"] >= 0.15,
         "tiny_cached_k3_le_10ms": k3["cached_ms"] <= 10.0,
@@ -378,16 +532,18 @@ def run(quick: bool = False) -> dict:
 
 
 def print_table(results: dict) -> None:
-    print(f"{'preset':<7}{'input':>9}{'thr':>4}{'batch':>6}{'units/s':>10}{'units/CPU-s':>12}{'GFLOP/s':>10}"
+    print(f"{'model':<11}{'input':>9}{'thr':>4}{'batch':>6}{'units/s':>10}{'units/CPU-s':>12}{'GFLOP/s':>10}"
           f"{'matmul GFLOP/s':>16}{'MFU':>7}")
     for r in results["train"]:
-        print(f"{r['preset']:<7}{r['input']:>9}{r['threads']:>4}{r['batch_windows']:>6}{r['units_per_s']:>10.1f}"
+        print(f"{r.get('settings', r['preset']):<11}{r['input']:>9}{r['threads']:>4}{r['batch_windows']:>6}{r['units_per_s']:>10.1f}"
               f"{r['units_per_cpu_s']:>12.1f}{r['achieved_flops_per_s'] / 1e9:>10.1f}"
               f"{r['matmul_rate_at_model_sizes_flops_per_s'] / 1e9:>16.1f}{r['mfu']:>7.1%}")
-    print(f"\n{'preset':<7}{'k':>3}{'batch':>6}{'cached ms':>11}{'uncached ms':>13}{'speed-up':>10}{'CPU ms c/u':>16}"
+    if "quickstart_profile" in results:
+        print_profile(results["quickstart_profile"])
+    print(f"\n{'model':<11}{'k':>3}{'batch':>6}{'cached ms':>11}{'uncached ms':>13}{'speed-up':>10}{'CPU ms c/u':>16}"
           f"{'CPU speed-up':>14}{'1 unit ms':>11}{'bound':>7}{'max |diff|':>12}")
     for r in results["agent_step"]:
-        print(f"{r['preset']:<7}{r['k']:>3}{r['batch']:>6}{r['cached_ms']:>11.2f}{r['uncached_ms']:>13.2f}{r['speedup']:>10.2f}"
+        print(f"{r.get('settings', r['preset']):<11}{r['k']:>3}{r['batch']:>6}{r['cached_ms']:>11.2f}{r['uncached_ms']:>13.2f}{r['speedup']:>10.2f}"
               f"{r['cached_cpu_ms']:>8.2f}/{r['uncached_cpu_ms']:<7.2f}{r['speedup_cpu']:>14.2f}"
               f"{r['one_unit_ms']:>11.2f}{r['speedup_bound']:>7.2f}{r['max_action_diff']:>12.2e}")
     if "feature_cache" in results:
@@ -395,6 +551,17 @@ def print_table(results: dict) -> None:
         print(f"\npaper training step, cached features vs pixels: {fc['speedup']:.2f}x wall "
               f"({fc['pixels_step_s']:.1f} s -> {fc['features_step_s']:.1f} s), {fc['speedup_cpu']:.2f}x CPU time")
     print("\ntargets:", results["targets"], " load average:", results.get("load_average"))
+
+
+def print_profile(profile: dict) -> None:
+    """The profiled step's parts: median seconds and share, the dominant part named."""
+    print(f"\nquickstart training step profile ({profile['device']}, batch {profile['batch_windows']}, "
+          f"{profile['threads']} threads, median of {profile['steps']} steps: {profile['step_s']:.3f} s, "
+          f"{profile['units_per_s']:.0f} units/s)")
+    print(f"{'part':<15}{'seconds':>10}{'share':>8}")
+    for part in PROFILE_PARTS:
+        mark = "  <- dominates" if part == profile["dominant"] else ""
+        print(f"{part:<15}{profile['seconds'][part]:>10.4f}{profile['share'][part]:>8.1%}{mark}")
 
 
 def main(argv=None) -> int:

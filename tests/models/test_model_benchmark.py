@@ -21,3 +21,17 @@ def test_agent_step_figures_are_well_formed():
         assert r["cached_ms"] > 0 and r["uncached_ms"] > 0 and r["one_unit_ms"] > 0
         assert math.isclose(r["speedup_bound"], r["uncached_ms"] / r["one_unit_ms"])
         assert r["max_action_diff"] < 1e-5
+
+
+def test_the_quickstart_profile_splits_the_step():
+    from benchmarks.model import PROFILE_PARTS, print_profile, profile_training_step
+
+    tiny = ("model.depth=1", "model.width=32", "model.heads=2", "model.kv_heads=2", "model.head_dim=16",
+            "model.mlp_width=64")
+    profile = profile_training_step(batch=2, steps=1, episodes=3, size=32, overrides=tiny)
+    assert set(profile["seconds"]) == set(PROFILE_PARTS) == set(profile["share"])
+    assert all(profile["seconds"][p] > 0 for p in PROFILE_PARTS if p != "other_forward")
+    assert math.isclose(sum(profile["share"].values()), 1.0)
+    assert profile["dominant"] == max(profile["seconds"], key=profile["seconds"].get)
+    assert profile["batch_windows"] == 2 and profile["settings"] == "quickstart"
+    print_profile(profile)
