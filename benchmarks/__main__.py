@@ -6,6 +6,10 @@ this folder with a ``run(quick: bool) -> dict`` function; a benchmark that
 fails is reported as failed and the others still run. ``--quick`` runs the
 :data:`QUICK` subset at quick sizes (a few minutes); ``--quick --only NAME``
 runs any benchmark at its quick size.
+
+``python -m benchmarks --gpu [--device cuda]`` runs the GPU figures instead
+(:mod:`benchmarks.gpu`: at most 8 minutes, written to
+``benchmarks/results/gpu-<device>-<date>.json`` and ``.md``).
 """
 
 from __future__ import annotations
@@ -80,7 +84,15 @@ def main(argv=None) -> int:
     parser.add_argument("--quick", action="store_true", help="small sizes: the whole suite in a few minutes")
     parser.add_argument("--only", nargs="*", default=None, help=f"a subset of {', '.join(BENCHMARKS)}")
     parser.add_argument("--out", default=None, help="the JSON file (default benchmarks/results/<machine>-<date>.json)")
+    parser.add_argument("--gpu", action="store_true", help="the GPU figures (benchmarks/gpu.py) instead of the suite")
+    parser.add_argument("--device", default="cuda", help="with --gpu: the device (default cuda)")
     args = parser.parse_args(argv)
+    if args.gpu:
+        sys.path.insert(0, str(HERE.parent))
+        from benchmarks import gpu
+
+        gpu_argv = ["--device", args.device, *(["--quick"] if args.quick else []), *(["--out", args.out] if args.out else [])]
+        return gpu.main(gpu_argv + (["--only", *args.only] if args.only else []))
     names = selection(args.only, args.quick)
     unknown = [n for n in names if n not in BENCHMARKS]
     if unknown:

@@ -459,7 +459,7 @@ def current_unit_alone(td):
 def _history(model, actor, k: int, batch: int = 1):
     """A [batch, k+1] UnitHistory-like view whose first k units are in ``actor``'s cache."""
     c = model.config
-    td = model.dummy_input(batch=batch, units=k + 1, seed=1)
+    td = model.dummy_input(batch=batch, units=k + 1, seed=1).to(next(model.parameters()).device)
     td["unit", "is_first"][:, 0] = True
     td["unit", "action_is_pad"][:, 0, c.n :] = True
     for j in range(k):

@@ -187,3 +187,62 @@ def test_the_training_consumption_is_the_quickstart_step(one_thread):
     _finite_numbers(row)
     assert row["units_per_s"] == pytest.approx(row["windows_per_s"] * row["units_per_window"])
     assert row["windows_per_s"] == pytest.approx(row["batch_windows"] / row["step_s_median"])
+
+
+def test_a_part_past_its_budget_is_recorded_and_the_enclosing_budget_goes_on():
+    import time
+
+    from benchmarks import gpu
+
+    def sleeper(seconds):
+        time.sleep(seconds)
+        return {"slept": seconds}
+
+    def outer():
+        inner = gpu.guarded(sleeper, 0.01, seconds=5)  # ends well before its budget
+        late = gpu.guarded(sleeper, 5, seconds=0.2)
+        return {"inner": inner, "late": late}
+
+    row = gpu.guarded(outer, seconds=3)
+    assert row["status"] == "ok" and row["figures"]["inner"]["figures"] == {"slept": 0.01}
+    assert row["figures"]["late"]["status"] == "failed"
+    assert row["figures"]["late"]["error"] == "PartTimeout: ran past its budget of 0 s"
+    assert gpu.guarded(sleeper, 5, seconds=0.3)["error"].startswith("PartTimeout")  # the outer limit was restored
+    assert sum(gpu.BUDGET_S.values()) <= 8 * 60 - 20  # the whole run fits in 8 minutes with the start-up
+    assert sum(seconds for _, _, seconds in gpu.TRAIN_VARIANTS) <= gpu.BUDGET_S["train"]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_the_gpu_path_on_the_cpu_writes_every_figure(tmp_path, monkeypatch):
+    from benchmarks import gpu
+
+    monkeypatch.setenv("MUJOCO_GL", "egl")
+    out = tmp_path / "gpu.json"
+    assert main(["--gpu", "--device", "cpu", "--quick", "--out", str(out)]) == 0
+    results = json.loads(out.read_text())
+    assert results["device"] == "cpu" and results["quick"] is True and set(results["parts"]) == set(gpu.PARTS)
+    parts = {name: part["figures"] for name, part in results["parts"].items()}
+    assert all(part["status"] == "ok" for part in results["parts"].values()), results["parts"]
+    train = parts["train"]
+    assert set(train["variants"]) == {"sdpa", "sdpa_compiled", "flex_attention", "flex_attention_compiled"}
+    for name, entry in train["variants"].items():
+        if name.startswith("flex_attention"):  # torch has no FlexAttention backward on the CPU: recorded, one line
+            # (compiled, dynamo may also run past the variant's budget on a loaded CPU first)
+            assert entry["status"] == "failed" and "\n" not in entry["error"]
+            assert "backward" in entry["error"] or "PartTimeout" in entry["error"], entry
+            continue
+        row = entry["figures"]
+        assert {"step_s_median", "units_per_s", "mfu", "peak_memory_mb", "first_step_s"} <= set(row), name
+        _finite_numbers({k: v for k, v in row.items() if k != "peak_memory_mb"})
+    assert train["peak_flops"] > 0 and "probe" in train["peak_source"]
+    assert set(parts["quickstart_profile"]["seconds"]) == set(__import__("benchmarks.model").model.PROFILE_PARTS)
+    assert {"cached_ms", "uncached_ms", "speedup"} <= set(parts["agent_step"])
+    assert parts["agent_step"]["max_action_diff"] < 1e-4
+    ttt = parts["ttt_scene"]
+    assert ttt["scene_s"] >= ttt["explore_s"] + ttt["adapt_s"] and ttt["paper_scene_s"] == 120
+    assert parts["ddp"]["world_size"] == 1 and parts["ddp"]["backend"] == "gloo" and parts["ddp"]["units_per_s"] > 0
+    table = out.with_suffix(".md").read_text()
+    assert table.count("\n| ") == len(train["variants"]) + len(gpu.PARTS) - 1 + 1  # a row per variant and part
+    assert "dominant" in table and "| train flex_attention | failed | NotImplementedError: FlexAttention" in table
+
