@@ -67,6 +67,17 @@ def machine() -> dict:
     return info
 
 
+def one_line(err: BaseException) -> str:
+    """``Type: the message's first line``.
+
+    Examples:
+        >>> one_line(ValueError("bad\\nmore"))
+        'ValueError: bad'
+    """
+    lines = str(err).strip().splitlines()
+    return f"{type(err).__name__}: {lines[0] if lines else ''}".strip()
+
+
 def flatten(prefix: str, value, out: dict) -> None:
     """Nested figures as ``a.b.c: value`` rows (lists of scalars kept as they are)."""
     if isinstance(value, dict):
@@ -98,15 +109,25 @@ def main(argv=None) -> int:
     if unknown:
         parser.error(f"unknown benchmark(s) {unknown}; expected some of {list(BENCHMARKS)}")
     sys.path.insert(0, str(HERE.parent))
-    results = {"machine": machine(), "quick": args.quick, "date": datetime.date.today().isoformat(), "benchmarks": {}}
+    results = {"machine": machine(), "quick": args.quick, "date": datetime.date.today().isoformat(),
+               "complete": False, "benchmarks": {}}
+    out = Path(args.out) if args.out else HERE / "results" / f"{socket.gethostname()}-{results['date']}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
     for name in names:
+        # after every benchmark: a run killed (or crashed) midway keeps the figures it has
+        out.write_text(json.dumps(results, indent=2, default=str))
         try:
             module = importlib.import_module(f"benchmarks.{name}")
         except ModuleNotFoundError as err:
             if err.name == f"benchmarks.{name}":
                 results["benchmarks"][name] = {"status": "absent"}
                 continue
-            raise
+            results["benchmarks"][name] = {"status": "failed", "error": one_line(err)}
+            continue
+        except Exception as err:  # a benchmark that cannot even be imported must not stop the suite
+            traceback.print_exc()
+            results["benchmarks"][name] = {"status": "failed", "error": one_line(err)}
+            continue
         if args.quick and hasattr(module, "RESULTS"):
             # a smoke-test run must not overwrite the module's published full-size figures
             module.RESULTS = Path(tempfile.mkdtemp(prefix="bench-")) / Path(module.RESULTS).name
@@ -117,7 +138,7 @@ def main(argv=None) -> int:
                                            "figures": figures}
         except Exception as err:  # one failing benchmark must not hide the others' figures
             traceback.print_exc()
-            results["benchmarks"][name] = {"status": "failed", "error": f"{type(err).__name__}: {err}"}
+            results["benchmarks"][name] = {"status": "failed", "error": one_line(err)}
     rows = {}
     for name, res in results["benchmarks"].items():
         if res["status"] == "ok":
@@ -129,8 +150,7 @@ def main(argv=None) -> int:
     for key, value in rows.items():
         shown = f"{value:.4g}" if isinstance(value, float) else str(value)
         print(f"{key.ljust(width)}  {shown}")
-    out = Path(args.out) if args.out else HERE / "results" / f"{socket.gethostname()}-{results['date']}.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
+    results["complete"] = True
     out.write_text(json.dumps(results, indent=2, default=str))
     print(f"\nwrote {out}")
     failed = [n for n, r in results["benchmarks"].items() if r["status"] == "failed"]

@@ -246,3 +246,49 @@ def test_the_gpu_path_on_the_cpu_writes_every_figure(tmp_path, monkeypatch):
     assert table.count("\n| ") == len(train["variants"]) + len(gpu.PARTS) - 1 + 1  # a row per variant and part
     assert "dominant" in table and "| train flex_attention | failed | NotImplementedError: FlexAttention" in table
 
+
+def test_a_suite_run_writes_the_host_file_with_every_benchmark(tmp_path, monkeypatch):
+    import importlib
+    import socket
+    import types
+
+    import benchmarks.__main__ as suite
+
+    real = importlib.import_module
+    ran = []
+
+    def fake(name, *args, **kwargs):
+        short = name.rpartition(".")[2]
+        if not name.startswith("benchmarks.") or short not in BENCHMARKS:
+            return real(name, *args, **kwargs)
+        if short == "envs":
+            raise ImportError("no simulator here")  # a benchmark that cannot be imported
+        module = types.ModuleType(name)
+
+        def run(quick):
+            ran.append(short)
+            if short == "soak":
+                raise RuntimeError("soak failed\nwith a traceback")
+            return {"figure": 1.0, "quick": quick}
+
+        module.run = run
+        return module
+
+    monkeypatch.setattr(importlib, "import_module", fake)
+    monkeypatch.setattr(suite, "HERE", tmp_path)
+    assert main([]) == 1  # two failed, every other one ran
+    results = json.loads((tmp_path / "results" / f"{socket.gethostname()}-{results_date()}.json").read_text())
+    assert list(results["benchmarks"]) == list(BENCHMARKS) and results["complete"] is True
+    assert results["benchmarks"]["envs"] == {"status": "failed", "error": "ImportError: no simulator here"}
+    assert results["benchmarks"]["soak"] == {"status": "failed", "error": "RuntimeError: soak failed"}
+    assert all(results["benchmarks"][n]["figures"] == {"figure": 1.0, "quick": False} for n in ran if n != "soak")
+    assert ran == [n for n in BENCHMARKS if n != "envs"]
+    out = tmp_path / "quick.json"
+    assert main(["--quick", "--out", str(out)]) == 1
+    assert list(json.loads(out.read_text())["benchmarks"]) == list(QUICK)
+
+
+def results_date():
+    import datetime
+
+    return datetime.date.today().isoformat()
