@@ -78,3 +78,34 @@ def test_the_training_step_reads_nothing_back(monkeypatch):
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         optimizer.step()
         assert dict(counts) == {}
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA's sync debug mode needs a GPU")
+def test_on_a_gpu_each_call_waits_for_the_device_once():
+    import warnings
+
+    torch.manual_seed(0)
+    model = WorldAgen(small_config(units=3)).cuda().eval()
+    actor = model.actor()
+    eps = _Episodes(model, rows=2)
+    views = []
+    for _ in range(4):  # a first pass: the index tensors of each shape go to the device once
+        for r in range(2):
+            eps.new_unit(r)
+        views.append(eps.view().cuda())
+        chunk = actor(views[-1].clone())["vla_action", "chunk"].cpu()
+        for r in range(2):
+            eps.executed(r, chunk[r])
+    actor.reset()  # the entries go, the device copies stay: the same calls again, counted
+    counts = []
+    for td in views:
+        torch.cuda.synchronize()
+        torch.cuda.set_sync_debug_mode("warn")
+        try:
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
+                actor(td.clone())
+        finally:
+            torch.cuda.set_sync_debug_mode("default")
+        counts.append(sum("synchroniz" in str(w.message) for w in caught))
+    assert counts == [1] * len(views), counts
