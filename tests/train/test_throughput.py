@@ -6,7 +6,13 @@ import torch
 from worldagen_rl.models import tiny
 from worldagen_rl.recipe import RecipeError, load_recipe
 from worldagen_rl.train.pretrain import pretrain
-from worldagen_rl.train.throughput import Throughput, gpu_peak_flops, peak_flops, train_flops_per_unit
+from worldagen_rl.train.throughput import (
+    Throughput,
+    cpu_matmul_peak,
+    gpu_peak_flops,
+    peak_flops,
+    train_flops_per_unit,
+)
 
 TINY = [
     "model.depth=1", "model.width=32", "model.heads=2", "model.kv_heads=2", "model.head_dim=16",
@@ -30,6 +36,16 @@ def test_cpu_peak_is_a_probe_unless_the_recipe_sets_it():
     assert value > 0 and "probe" in source
     assert peak_flops("cpu")[0] == value  # measured once
     assert peak_flops("cpu", override=2e12) == (2e12, "train.peak_flops")
+
+
+def test_measuring_leaves_the_global_generator_alone():
+    # the probe is cached per process: had it drawn from the global generator, a run resumed in the
+    # same process would sample other windows than the run it resumes (tests/train/test_pretrain_kill.py)
+    cpu_matmul_peak.cache_clear()
+    state = torch.random.get_rng_state()
+    cpu_matmul_peak(seconds=0.01)
+    train_flops_per_unit(tiny(depth=1))
+    assert torch.equal(torch.random.get_rng_state(), state)
 
 
 def test_training_flops_count_the_backward():

@@ -56,7 +56,8 @@ def cpu_matmul_peak(dtype: torch.dtype = torch.float32, size: int = 512, seconds
         >>> cpu_matmul_peak(seconds=0.01) > 0
         True
     """
-    a, b = torch.randn(size, size, dtype=dtype), torch.randn(size, size, dtype=dtype)
+    g = torch.Generator().manual_seed(0)  # never the global generator: a run's data and weights must not see the probe
+    a, b = (torch.randn(size, size, generator=g).to(dtype) for _ in range(2))
     a @ b  # warm-up
     reps, start = 0, time.perf_counter()
     while (elapsed := time.perf_counter() - start) < seconds or reps < 2:
@@ -110,13 +111,14 @@ def train_flops_per_unit(config) -> float:
     from worldagen_rl.models.info import _build_meta
     from worldagen_rl.objectives import WorldAgenLoss
 
-    model = _build_meta(config)
-    loss = WorldAgenLoss(model)
-    td = model.dummy_input(batch=1).to("meta")
-    counter = FlopCounterMode(display=False)
-    with counter:
-        out = loss(td)
-        sum(out[k] for k in out.keys() if k.startswith("loss_")).backward()
+    with torch.random.fork_rng(devices=[]):  # the global generator as it was: counting must not move a run's seed
+        model = _build_meta(config)
+        loss = WorldAgenLoss(model)
+        td = model.dummy_input(batch=1).to("meta")
+        counter = FlopCounterMode(display=False)
+        with counter:
+            out = loss(td)
+            sum(out[k] for k in out.keys() if k.startswith("loss_")).backward()
     return counter.get_total_flops() / config.units
 
 
