@@ -125,6 +125,7 @@ class TrainConfig:
     bf16: bool = False  # autocast on a GPU
     compile: bool = False  # torch.compile the model
     threads: int = 0  # torch threads; 0 keeps torch's default
+    peak_flops: Optional[float] = None  # FLOP/s that MFU is measured against; None: the card's table or a CPU probe
     max_bad_steps: int = 5  # stop after this many non-finite losses
     distributed: str = "ddp"  # under torchrun: "ddp" (replicas) or "fsdp" (parameters, gradients, moments sharded)
     eval_every: int = 0  # evaluate the current weights in the env every this many steps (0: never); keeps checkpoints/best
@@ -305,7 +306,8 @@ def _check_values(cfg: DictConfig, where: str) -> None:
         fail("model.n", f"expected n <= m (observation chunk no longer than the action chunk), got n={n}, m={m}")
     if cfg.train.eval_every < 0:
         fail("train.eval_every", f"expected 0 (off) or a positive number of steps, got {cfg.train.eval_every}")
-    for key in ("data.action_noise", "optim.lr", "ttt.lr", "optim.clip_grad", "ttt.clip_grad"):
+    if cfg.train.peak_flops is not None and not cfg.train.peak_flops > 0:
+        fail("train.peak_flops", f"expected null or a positive FLOP/s, got {cfg.train.peak_flops}")
     interval = cfg.eval.replan_interval
     if interval is not None and not 1 <= interval <= m:
         fail("eval.replan_interval", f"expected null or an integer in [1, m={m}], got {interval}")
