@@ -150,6 +150,9 @@ class EvalConfig:
 
 @dataclass
 class TTTConfig:
+    # "paper": the paper's TTT, whatever the fields below say of what it fixes (one AdamW step of
+    # lr 5e-4 over every window into LoRA r64; TTT_PRESETS); empty: the fields as they are set
+    preset: str = ""
     scenes: list[dict[str, Any]] = field(default_factory=list)  # one shift each
     explore: str = "random"  # "random", "noisy_policy" or "policy"
     explore_noise: float = 0.3
@@ -163,7 +166,11 @@ class TTTConfig:
     lr: float = 5e-4
     weight_decay: float = 0.01
     clip_grad: float = 0.1
-    steps: int = 1  # "single-epoch single-step"
+    steps: int = 1  # "single-epoch single-step"; with val_fraction > 0, the most steps early stopping may take
+    optimizer: str = "adamw"  # "adamw" or "sgd"
+    momentum: float = 0.0  # SGD's momentum
+    val_fraction: float = 0.0  # share of the exploration's own windows held out to stop early on (0: off)
+    patience: int = 2  # steps without a lower held-out loss_obs before early stopping stops
     heldout_episodes: int = 4  # shifted expert episodes for the world-model loss
     evaluate: bool = True  # roll the policy out before/after; false: the world-model loss alone (ablations)
     heldout_dir: str = ""  # where the held-out episodes are kept (empty: <out_dir>/ttt/heldout); runs may share it
@@ -205,8 +212,15 @@ _CHOICES = {
     "ttt.explore": ("random", "noisy_policy", "policy"),
     "train.distributed": ("ddp", "fsdp"),
     "ttt.mode": ("lora", "full"),
+    "ttt.preset": ("", "paper"),
+    "ttt.optimizer": ("adamw", "sgd"),
     "logger.backend": ("csv", "tensorboard", "wandb", "", None),
     "eval.split": ("validation", "test"),
+}
+#: what a TTT preset fixes; a recipe that sets one of these keys to another value is refused
+TTT_PRESETS = {
+    "paper": {"steps": 1, "lr": 5e-4, "optimizer": "adamw", "weight_decay": 0.01, "clip_grad": 0.1,
+              "mode": "lora", "rank": 64, "alpha": 32, "dropout": 0.0, "val_fraction": 0.0},
 }
 _POSITIVE = (
     "env.size", "data.episodes", "data.workers", "data.batch_size", "model.n", "model.m",
@@ -248,6 +262,17 @@ def _check_values(cfg: DictConfig, where: str) -> None:
         if interval not in (None, 1):
             fail("eval.temporal_ensemble", f"re-plans every step: eval.replan_interval must be null or 1, got {interval}")
     _check_seeds(cfg, fail)
+    if not 0.0 <= cfg.ttt.val_fraction < 1.0:
+        fail("ttt.val_fraction", f"expected a share in [0, 1), got {cfg.ttt.val_fraction}")
+    if cfg.ttt.patience < 1:
+        fail("ttt.patience", f"expected a positive integer, got {cfg.ttt.patience}")
+    if cfg.ttt.preset:
+        default = TTTConfig()
+        for key, value in TTT_PRESETS[cfg.ttt.preset].items():
+            set_to = cfg.ttt[key]
+            if set_to != value and set_to != getattr(default, key):
+                fail(f"ttt.{key}", f"ttt.preset={cfg.ttt.preset} fixes it to {value!r}, the recipe sets {set_to!r}; "
+                                   "drop one of the two")
 
 
 #: scene seeds a split spans per task (or TTT scene seed): episode k < 1000 of task i is first + 1000 i + k

@@ -158,3 +158,60 @@ def test_full_fine_tuning_scope_and_exact_restore():
             assert torch.equal(value, heads_before[key]), key
     snapshot.restore()
     assert snapshot.matches()
+
+
+def test_sgd_steps_lower_the_training_windows_loss(lora_model):
+    model, adapters = lora_model
+    loss, windows = _Loss(model), _windows(model)
+    start = observation_loss(loss, windows)
+    history = TTTHook(model, adapters=adapters).run_steps(loss, windows, steps=5, lr=0.5, optimizer="sgd", momentum=0.5)
+    assert len(history) == 5 and observation_loss(loss, windows) < start
+
+
+def test_early_stopping_stops_when_the_held_out_windows_stop_improving_and_keeps_the_best_step(lora_model):
+    model, adapters = lora_model
+    loss = _Loss(model)
+    windows = _windows(model, batch=8)
+    before = {k: v.clone() for k, v in adapters.state_dict("scene").items()}
+    hook = TTTHook(model, adapters=adapters, val_fraction=0.25, patience=2)
+    # a rate far too high: every step makes the held-out loss worse than the pretrained start
+    history = hook.run_steps(loss, windows, steps=20, lr=1.0)
+    stopper = hook.stepper.stopper
+    assert stopper.stopped and len(history) < 20
+    assert len(history) - stopper.best_step == 2  # patience steps without a better held-out loss
+    assert len(stopper.history) == len(history) + 1  # before any step, then after each
+    best = stopper.history[stopper.best_step]
+    assert best == min(stopper.history) and all(v > best for v in stopper.history[stopper.best_step + 1:])
+    assert hook.last_batch.shape[0] == 6  # trained on 6 windows, 2 held out
+    # the weights kept are the best step's: its held-out loss again (the start's, bit for bit, if no step helped)
+    assert observation_loss(loss, windows[6:]) == pytest.approx(best, rel=1e-6)
+    if stopper.best_step == 0:
+        after = adapters.state_dict("scene")
+        assert all(torch.equal(before[k], after[k]) for k in before)
+
+
+def test_val_fraction_must_leave_windows_to_train_on(lora_model):
+    model, adapters = lora_model
+    with pytest.raises(ValueError, match="leave none to train on"):
+        TTTHook(model, adapters=adapters, val_fraction=0.9).run_steps(_Loss(model), _windows(model, batch=1), steps=2)
+    with pytest.raises(ValueError, match="ttt.val_fraction"):
+        TTTHook(model, adapters=adapters, val_fraction=1.0)
+
+
+def test_paper_preset_takes_exactly_one_step_at_a_non_zero_rate(lora_model):
+    from worldagen_rl.recipe import RecipeError, load_recipe
+    from worldagen_rl.ttt.loop import TTTSettings
+
+    settings = TTTSettings.from_recipe(load_recipe(None, ["ttt.preset=paper", "ttt.steps=1"]))
+    assert (settings.steps, settings.optimizer, settings.rank, settings.val_fraction) == (1, "adamw", 64, 0.0)
+    assert settings.lr == 5e-4 > 0
+    model, adapters = lora_model
+    before = {k: v.clone() for k, v in adapters.state_dict("scene").items()}
+    hook = TTTHook(model, adapters=adapters, val_fraction=settings.val_fraction)
+    history = hook.run_steps(_Loss(model), _windows(model), steps=settings.steps, lr=settings.lr,
+                             optimizer=settings.optimizer)
+    assert len(history) == 1
+    after = adapters.state_dict("scene")
+    assert any(not torch.equal(before[k], after[k]) for k in before)
+    with pytest.raises(RecipeError, match="ttt.preset=paper fixes it to 1"):
+        load_recipe(None, ["ttt.preset=paper", "ttt.steps=4"])

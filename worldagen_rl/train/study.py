@@ -167,6 +167,8 @@ class Study:
         self.base = (self.path.parent / s.recipe) if s.recipe else None
         # seed by seed: a study cut short has every regime and arm of its first seeds, paired
         self.cells = [Cell(r, a, seed) for seed in s.seeds for r in s.regimes for a in s.arms]
+        # the code this process runs: read now, not when a cell ends (the checkout may move on meanwhile)
+        self.code = code_version()
         for cell in self.cells:  # every cell's recipe loads before any work
             self.recipe(cell)
 
@@ -323,7 +325,7 @@ def run_cell(study: Study, cell: Cell, *, progress: bool = True) -> dict:
         "study": study.spec.study,
         "cell": {"regime": cell.regime, "arm": cell.arm, "seed": cell.seed, "name": cell.name},
         "recipe_hash": study.recipe_hash(cell),
-        "code": code_version(),
+        "code": study.code,
         "figures": figures,
         "train": {"steps": train["steps"], "losses": train["losses"], "units_per_s": round(train["units_per_s"], 1)},
         "seconds": {k: round(v, 1) for k, v in seconds.items()},

@@ -54,6 +54,9 @@ class AdaptationReport:
         explore_s: wall seconds of exploration and window cutting.
         adapt_s: wall seconds of the optimiser steps.
         unstable: exploration episodes ended by unstable physics (left out of the windows).
+        val_loss: with early stopping, ``loss_obs`` on the held-out exploration windows
+            before any step and after each (else empty).
+        best_step: the step whose weights were kept (early stopping; 0: none helped).
 
     Examples:
         >>> AdaptationReport("lora", windows=36, steps=1, loss_obs=[0.02]).to_dict()["windows"]
@@ -70,6 +73,8 @@ class AdaptationReport:
     explore_s: float = 0.0
     adapt_s: float = 0.0
     unstable: int = 0
+    val_loss: list[float] = field(default_factory=list)
+    best_step: int | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -156,6 +161,10 @@ def adapt(
     weight_decay: float = 0.01,
     clip_grad: float = 0.1,
     logger=None,
+    optimizer: str = "adamw",
+    momentum: float = 0.0,
+    val_fraction: float = 0.0,
+    patience: int = 2,
 ) -> tuple[AdaptationReport, TTTHook]:
     """Explore with ``collector`` and adapt ``model`` on the windows cut from it.
 
@@ -171,18 +180,23 @@ def adapt(
         mode: ``"lora"`` (the active adapter of ``adapters`` trains) or
             ``"full"`` (every backbone weight). Defaults to ``"lora"``.
         adapters: the adapter manager (``mode="lora"``).
-        steps: optimiser steps over all windows. Defaults to ``1``.
-        lr, weight_decay, clip_grad: AdamW and clipping (DESIGN.md defaults).
+        steps: optimiser steps over all windows (at most, with early stopping). Defaults to ``1``.
+        lr, weight_decay, clip_grad: the optimiser and clipping (DESIGN.md defaults).
         logger: a TorchRL logger, or ``None``.
+        optimizer, momentum: ``"adamw"`` or ``"sgd"`` (:func:`~worldagen_rl.ttt.hook.ttt_optimizer`)
+            and SGD's momentum. Defaults to ``"adamw"``, ``0.0``.
+        val_fraction, patience: early stopping on a held-out share of the
+            exploration's own windows (:class:`~worldagen_rl.ttt.hook.EarlyStopping`);
+            ``0`` trains every step on every window. Defaults to ``0.0``, ``2``.
 
     Returns:
         the report and the hook (its ``last_batch`` holds the windows used).
     """
-    hook = TTTHook(model, mode=mode, adapters=adapters, windows=windows)
+    hook = TTTHook(model, mode=mode, adapters=adapters, windows=windows, val_fraction=val_fraction, patience=patience)
     trainable = sum(p.numel() for p in hook.trainable())
     trainer = hook.make_trainer(
         collector, loss_module, total_frames=total_frames, steps=steps, lr=lr, weight_decay=weight_decay,
-        clip_grad=clip_grad, logger=logger,
+        clip_grad=clip_grad, logger=logger, optimizer=optimizer, momentum=momentum,
     )
     try:
         trainer.train()
@@ -202,4 +216,7 @@ def adapt(
         adapt_s=hook.timings["adapt_s"],
         unstable=len(getattr(windows, "unstable", ())),
     )
+    stopper = hook.stepper.stopper
+    if stopper is not None:
+        report.val_loss, report.best_step = list(stopper.history), stopper.best_step
     return report, hook

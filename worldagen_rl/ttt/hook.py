@@ -14,7 +14,8 @@ collector, with two pieces from this module:
   units (the exploration's ``windows`` builder) and stops the exploration
   clock; at ``process_optim_batch`` it checks that every unit carries the
   no-language instruction and hands over *all* windows (the paper's
-  "single-epoch single-step": one optimiser step over every window); at
+  "single-epoch single-step": one optimiser step over every window), or
+  all but a held-out share that early stopping watches (``val_fraction``); at
   ``shutdown`` it gives back every ``requires_grad`` flag and leaves the
   model in eval mode.
 * :class:`ObservationLossStepper` (a
@@ -25,7 +26,9 @@ collector, with two pieces from this module:
   0, which makes its single step a no-op), and a record of which parameters
   received a gradient.
 
-:func:`ttt_optimizer` builds the AdamW optimiser with DESIGN.md's defaults.
+:func:`ttt_optimizer` builds the optimiser (AdamW with DESIGN.md's defaults, or SGD);
+:class:`EarlyStopping` stops the steps when ``loss_obs`` on a held-out share of the
+exploration's own windows stops falling, and puts the best step's weights back.
 
 Examples:
     >>> import torch
@@ -66,22 +69,35 @@ from worldagen_rl.keys import INSTRUCTION_KEY, NO_LANGUAGE, UNIT
 from worldagen_rl.train.pretrain import NonFiniteLossError
 from worldagen_rl.ttt.adapters import AdapterManager, find_backbone
 
-__all__ = ["ObservationLossStepper", "TTTHook", "check_no_language", "ttt_optimizer"]
+__all__ = ["EarlyStopping", "ObservationLossStepper", "TTTHook", "check_no_language", "ttt_optimizer"]
 
 MODES = ("lora", "full")
 
 
-def ttt_optimizer(params: Sequence[nn.Parameter], lr: float = 5e-4, weight_decay: float = 0.01) -> torch.optim.AdamW:
-    """AdamW at a constant learning rate (DESIGN.md "TTT defaults": lr 5e-4, weight decay 0.01).
+OPTIMIZERS = ("adamw", "sgd")
+
+
+def ttt_optimizer(
+    params: Sequence[nn.Parameter], lr: float = 5e-4, weight_decay: float = 0.01, *, kind: str = "adamw",
+    momentum: float = 0.0,
+) -> torch.optim.Optimizer:
+    """The TTT optimiser at a constant learning rate: AdamW (DESIGN.md "TTT defaults": lr 5e-4, weight decay 0.01) or SGD.
+
+    AdamW's first step moves every parameter by about ``lr`` whatever its
+    gradient (the update is lr times the gradient's sign); SGD's step is
+    proportional to the gradient, so a few windows move the adapter little.
 
     Raises:
-        ValueError: an empty parameter list or a learning rate that is not positive
-            (a zero rate would make the step change nothing, as in the authors' code).
+        ValueError: an empty parameter list, a learning rate that is not positive
+            (a zero rate would make the step change nothing, as in the authors' code)
+            or an unknown ``kind``.
 
     Examples:
         >>> opt = ttt_optimizer([torch.nn.Parameter(torch.zeros(1))])
         >>> opt.param_groups[0]["lr"], opt.param_groups[0]["weight_decay"]
         (0.0005, 0.01)
+        >>> type(ttt_optimizer([torch.nn.Parameter(torch.zeros(1))], 0.1, kind="sgd", momentum=0.9)).__name__
+        'SGD'
     """
     params = list(params)
     if not params:
@@ -90,7 +106,11 @@ def ttt_optimizer(params: Sequence[nn.Parameter], lr: float = 5e-4, weight_decay
         raise ValueError(f"ttt.lr: expected a positive learning rate, got {lr} (a zero rate changes nothing)")
     if weight_decay < 0:
         raise ValueError(f"ttt.weight_decay: expected a non-negative number, got {weight_decay}")
-    return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
+    if kind == "adamw":
+        return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
+    if kind == "sgd":
+        return torch.optim.SGD(params, lr=lr, weight_decay=weight_decay, momentum=momentum)
+    raise ValueError(f"ttt.optimizer: expected one of {list(OPTIMIZERS)}, got {kind!r}")
 
 
 def check_no_language(batch: TensorDictBase, text: str = NO_LANGUAGE) -> None:
@@ -156,6 +176,7 @@ class ObservationLossStepper(DefaultOptimizationStepper):
         self.grad_names: list[str] = []
         self.history: list[dict[str, float]] = []
         self._named: list[tuple[str, nn.Parameter]] = []
+        self.stopper: EarlyStopping | None = None
 
     def watch(self, model: nn.Module) -> None:
         """Record gradients of ``model``'s parameters (by name) at each step."""
@@ -181,7 +202,81 @@ class ObservationLossStepper(DefaultOptimizationStepper):
         self.history.append({"loss": float(loss.detach()), "grad_norm": float(norm)})
         losses = losses.detach()
         losses["grad_norm"] = torch.as_tensor(float(norm))
+        if self.stopper is not None:
+            self.stopper.after_step(trainer.loss_module, losses)
         return losses
+
+
+class EarlyStopping:
+    """Stops TTT when ``loss_obs`` on held-out exploration windows stops improving, and keeps the best step.
+
+    The validation windows come from the scene's own exploration (no expert data
+    from the shifted scene); the trainable parameters of the best step (lowest
+    validation loss, the pretrained start counted as step 0) are put back at the end.
+
+    Args:
+        params: the trainable parameters.
+        windows: the held-out windows.
+        patience: steps without a lower validation loss before stopping.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> from torchrl.objectives import LossModule
+        >>> class Fit(LossModule):
+        ...     def __init__(self):
+        ...         super().__init__(); self.w = torch.nn.Parameter(torch.zeros(1))
+        ...     def forward(self, td):
+        ...         return TensorDict(loss_obs=(self.w - td["y"]).pow(2).mean())
+        >>> fit = Fit(); val = TensorDict(y=torch.ones(4), batch_size=[4])
+        >>> stop = EarlyStopping([fit.w], val, patience=1); stop.start(fit)
+        >>> for w in (0.5, 2.5):  # better, then worse: stop, and go back to 0.5
+        ...     _ = fit.w.data.fill_(w); stop.after_step(fit, TensorDict())
+        >>> stop.stopped, stop.best_step, float(stop.restore() or fit.w)
+        (True, 1, 0.5)
+    """
+
+    def __init__(self, params: Sequence[nn.Parameter], windows: TensorDictBase, patience: int = 2) -> None:
+        if patience < 1:
+            raise ValueError(f"ttt.patience: expected a positive integer, got {patience}")
+        self.params = list(params)
+        self.windows = windows
+        self.patience = patience
+        self.history: list[float] = []  # validation loss_obs: at the start, then after each step
+        self.best_step = 0
+        self.stopped = False
+        self._best: list[torch.Tensor] = []
+
+    def _measure(self, loss_module) -> float:
+        from worldagen_rl.ttt.adapt import observation_loss
+
+        # observation_loss switches the whole module to eval and back; TTT's modes are per submodule
+        modes = {m: m.training for m in loss_module.modules()}
+        try:
+            return observation_loss(loss_module, self.windows)
+        finally:
+            for m, mode in modes.items():
+                m.training = mode
+
+    def start(self, loss_module) -> None:
+        """The validation loss before any step (the pretrained adapter's)."""
+        self.history = [self._measure(loss_module)]
+        self.best_step, self.stopped = 0, False
+        self._best = [p.detach().clone() for p in self.params]
+
+    def after_step(self, loss_module, losses: TensorDictBase) -> None:
+        value = self._measure(loss_module)
+        self.history.append(value)
+        if value < self.history[self.best_step]:
+            self.best_step = len(self.history) - 1
+            self._best = [p.detach().clone() for p in self.params]
+        elif len(self.history) - 1 - self.best_step >= self.patience:
+            self.stopped = True
+
+    def restore(self) -> None:
+        """Put the best step's values back into the trainable parameters."""
+        with torch.no_grad():
+            for p, best in zip(self.params, self._best):
+                p.copy_(best)
 
 
 class TTTHook(TrainerHookBase):
@@ -204,6 +299,10 @@ class TTTHook(TrainerHookBase):
             collector yields windows already. Defaults to ``None``.
         instruction: the instruction every unit must carry. Defaults to
             :data:`~worldagen_rl.keys.NO_LANGUAGE`; ``None`` skips the check.
+        val_fraction: share of the windows held out (the last ones: the last
+            explorations') to stop early on (:class:`EarlyStopping`); ``0``
+            trains on every window for every step. Defaults to ``0.0``.
+        patience: early stopping's patience, in steps. Defaults to ``2``.
 
     Attributes:
         trainable_names: the names of the parameters that train.
@@ -228,11 +327,16 @@ class TTTHook(TrainerHookBase):
         backbone: nn.Module | None = None,
         windows: Callable[[TensorDictBase], TensorDictBase] | None = None,
         instruction: str | None = NO_LANGUAGE,
+        val_fraction: float = 0.0,
+        patience: int = 2,
     ) -> None:
         if mode not in MODES:
             raise ValueError(f"ttt.mode: expected one of {list(MODES)}, got {mode!r}")
         if mode == "lora" and (adapters is None or adapters.active is None):
             raise ValueError("TTTHook(mode='lora') needs an AdapterManager with an active adapter")
+        if not 0.0 <= val_fraction < 1.0:
+            raise ValueError(f"ttt.val_fraction: expected a share in [0, 1), got {val_fraction}")
+        self.val_fraction, self.patience = val_fraction, patience
         self.model = model
         self.mode = mode
         self.adapters = adapters
@@ -282,13 +386,28 @@ class TTTHook(TrainerHookBase):
 
     def optim_batch(self, batch: TensorDictBase) -> TensorDictBase:
         """``process_optim_batch``: every window, once checked for the no-language instruction."""
+        stopper = self.stepper.stopper
+        if stopper is not None:  # called before every step: the split is made once
+            if stopper.stopped:
+                raise StopIteration  # the Trainer's way to end its optimisation steps early
+            return self.last_batch
         if self.instruction is not None:
             check_no_language(batch, self.instruction)
         self.last_batch = batch
-        return batch
+        if self.val_fraction > 0:
+            held = max(1, round(self.val_fraction * batch.shape[0]))
+            if batch.shape[0] - held < 1:
+                raise ValueError(f"ttt.val_fraction: {batch.shape[0]} windows leave none to train on after holding "
+                                 f"out {held}; collect more (ttt.windows, ttt.explorations) or lower it")
+            self.last_batch = batch[: batch.shape[0] - held]
+            self.stepper.stopper = EarlyStopping(self.trainable(), batch[batch.shape[0] - held :], self.patience)
+            self.stepper.stopper.start(self._loss_module)
+        return self.last_batch
 
     def stop_clock(self) -> None:
-        """``post_steps``: the adaptation clock stops once the optimiser steps are done."""
+        """``post_steps``: the best step's weights back (early stopping); the adaptation clock stops."""
+        if self.stepper.stopper is not None:
+            self.stepper.stopper.restore()
         self.timings["adapt_s"] = time.perf_counter() - self._t1
 
     def teardown(self) -> None:
@@ -325,6 +444,8 @@ class TTTHook(TrainerHookBase):
         weight_decay: float = 0.01,
         clip_grad: float = 0.1,
         logger=None,
+        optimizer: str = "adamw",
+        momentum: float = 0.0,
     ) -> Trainer:
         """A ``Trainer`` over ``collector`` with this hook and an :class:`ObservationLossStepper`.
 
@@ -335,9 +456,11 @@ class TTTHook(TrainerHookBase):
         Keyword Args:
             total_frames: frames the collector yields (one batch: one adaptation).
             steps: optimiser steps over all windows. Defaults to ``1``.
-            lr, weight_decay: AdamW's (constant learning rate). Defaults to ``5e-4``, ``0.01``.
+            lr, weight_decay: the optimiser's (constant learning rate). Defaults to ``5e-4``, ``0.01``.
             clip_grad: gradient-norm clip. Defaults to ``0.1``.
             logger: a TorchRL logger, or ``None``.
+            optimizer, momentum: :func:`ttt_optimizer`'s ``kind`` and SGD's momentum.
+                Defaults to ``"adamw"``, ``0.0``.
         """
         if int(steps) != steps or steps < 1:
             raise ValueError(f"ttt.steps: expected a positive integer, got {steps!r}")
@@ -347,7 +470,8 @@ class TTTHook(TrainerHookBase):
             frame_skip=1,
             optim_steps_per_batch=int(steps),
             loss_module=loss_module,
-            optimizer=ttt_optimizer(self.trainable(), lr=lr, weight_decay=weight_decay),
+            optimizer=ttt_optimizer(self.trainable(), lr=lr, weight_decay=weight_decay, kind=optimizer,
+                                    momentum=momentum),
             optimization_stepper=self.stepper,
             logger=logger,
             clip_grad_norm=True,
@@ -356,6 +480,8 @@ class TTTHook(TrainerHookBase):
             save_trainer_interval=10**12,
             log_interval=10**12,
         )
+        self._loss_module = loss_module
+        self.stepper.stopper = None
         self.register(trainer)
         return trainer
 
@@ -368,6 +494,8 @@ class TTTHook(TrainerHookBase):
         lr: float = 5e-4,
         weight_decay: float = 0.01,
         clip_grad: float = 0.1,
+        optimizer: str = "adamw",
+        momentum: float = 0.0,
     ) -> list[dict[str, float]]:
         """Adapt on ``windows`` already built (a one-batch data source stands in for the collector).
 
@@ -378,7 +506,7 @@ class TTTHook(TrainerHookBase):
         try:
             trainer = self.make_trainer(
                 _OneBatch(windows), loss_module, total_frames=windows.numel(), steps=steps, lr=lr,
-                weight_decay=weight_decay, clip_grad=clip_grad,
+                weight_decay=weight_decay, clip_grad=clip_grad, optimizer=optimizer, momentum=momentum,
             )
             start = len(self.stepper.history)
             try:

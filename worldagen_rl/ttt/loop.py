@@ -67,7 +67,7 @@ from tensordict import TensorDictBase
 from torch import nn
 
 from worldagen_rl.data.collect import close_env, guard_physics, worker_died
-from worldagen_rl.recipe import TTTConfig, eval_seed
+from worldagen_rl.recipe import TTT_PRESETS, TTTConfig, eval_seed
 from worldagen_rl.train.checkpoint import write_atomic
 from worldagen_rl.train.pretrain import NonFiniteLossError
 from worldagen_rl.keys import UNIT
@@ -106,10 +106,13 @@ class TTTSettings(TTTConfig):
 
     @classmethod
     def from_recipe(cls, cfg) -> TTTSettings:
+        """The recipe's ``ttt`` group, with its preset's values (``ttt.preset``) applied."""
         from omegaconf import OmegaConf
 
         values = OmegaConf.to_container(cfg.ttt, resolve=True)
         known = {k: v for k, v in values.items() if k in cls.__dataclass_fields__}
+        if known.get("preset"):
+            known.update(TTT_PRESETS[known["preset"]])
         return cls(**known)
 
 
@@ -530,6 +533,8 @@ def run_scenes(parts: TTTParts, settings: TTTSettings, out: Path, *, progress: b
                             total_frames=settings.frames * settings.explorations, mode=settings.mode,
                             adapters=manager, steps=settings.steps, lr=settings.lr,
                             weight_decay=settings.weight_decay, clip_grad=settings.clip_grad,
+                            optimizer=settings.optimizer, momentum=settings.momentum,
+                            val_fraction=settings.val_fraction, patience=settings.patience,
                         )
                     except NonFiniteLossError as err:
                         raise NonFiniteLossError(
