@@ -171,3 +171,23 @@ def test_bad_study_files_are_one_line(tmp_path, toy_env):
     from worldagen_rl.cli import main
 
     assert main(["study", str(tmp_path / "nope.yaml")]) == 2
+
+
+def test_commit_puts_the_cell_file_alone_in_a_commit(tmp_path, monkeypatch):
+    import subprocess
+
+    repo = tmp_path / "repo"
+    (repo / "docs" / "cells").mkdir(parents=True)
+    git = lambda *a: subprocess.run(["git", *a], cwd=repo, check=True, capture_output=True, text=True).stdout
+    git("init", "-q")
+    git("config", "user.email", "t@t"), git("config", "user.name", "t")
+    (repo / "other.txt").write_text("x")
+    git("add", "other.txt"), git("commit", "-qm", "first")
+    (repo / "other.txt").write_text("changed, not to be committed")
+    cell = repo / "docs" / "cells" / "a.json"
+    cell.write_text("{}")
+    monkeypatch.chdir(repo)  # the runner gives paths relative to where it runs
+    study_mod._commit(Path("docs/cells/a.json"), "cell a")
+    assert git("log", "-1", "--format=%s").strip() == "cell a"
+    assert git("show", "--name-only", "--format=", "HEAD").split() == ["docs/cells/a.json"]
+    assert "other.txt" in git("status", "--porcelain")

@@ -338,12 +338,13 @@ def run_cell(study: Study, cell: Cell, *, progress: bool = True) -> dict:
 
 def _commit(path: Path, message: str) -> None:
     """Commit one file (only it: whatever else is staged or changed stays as it is)."""
-    root = path.parent
+    path = path.resolve()  # git runs in the file's folder: a path relative to elsewhere would not name it
     try:
-        subprocess.run(["git", "add", "--", str(path)], cwd=root, check=True, capture_output=True)
-        subprocess.run(["git", "commit", "-q", "-m", message, "--", str(path)], cwd=root, check=True, capture_output=True)
+        for args in (["add", "--", str(path)], ["commit", "-q", "-m", message, "--", str(path)]):
+            subprocess.run(["git", *args], cwd=path.parent, check=True, capture_output=True, text=True)
     except (OSError, subprocess.CalledProcessError) as err:
-        print(f"study: could not commit {path} ({err}); the file is written", file=sys.stderr)
+        said = (getattr(err, "stderr", "") or str(err)).strip().splitlines()
+        print(f"study: could not commit {path} ({said[0] if said else err}); the file is written", file=sys.stderr)
 
 
 def run_study(
