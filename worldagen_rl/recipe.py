@@ -152,6 +152,9 @@ class EvalConfig:
 
 @dataclass
 class TTTConfig:
+    # "paper": the paper's TTT, whatever the fields below say of what it fixes (one AdamW step of
+    # lr 5e-4 over every window into LoRA r64; TTT_PRESETS); empty: the fields as they are set
+    preset: str = ""
     scenes: list[dict[str, Any]] = field(default_factory=list)  # one shift each
     explore: str = "random"  # "random", "noisy_policy" or "policy"
     explore_noise: float = 0.3  # std of the noise on the policy's actions (explore: noisy_policy)
@@ -162,10 +165,14 @@ class TTTConfig:
     rank: int = 64  # LoRA rank
     alpha: int = 32  # LoRA alpha (the update is scaled by alpha / rank)
     dropout: float = 0.0  # LoRA dropout, in [0, 1)
-    lr: float = 5e-4  # AdamW learning rate of the adaptation (> 0)
-    weight_decay: float = 0.01  # AdamW weight decay of the adaptation
+    lr: float = 5e-4  # learning rate of the adaptation (> 0)
+    weight_decay: float = 0.01  # weight decay of the adaptation
     clip_grad: float = 0.1  # gradient-norm clip of the adaptation (> 0)
-    steps: int = 1  # "single-epoch single-step"
+    steps: int = 1  # "single-epoch single-step"; with val_fraction > 0, the most steps early stopping may take
+    optimizer: str = "adamw"  # "adamw" or "sgd"
+    momentum: float = 0.0  # SGD's momentum
+    val_fraction: float = 0.0  # share of the exploration's own windows held out to stop early on (0: off)
+    patience: int = 2  # steps without a lower held-out loss_obs before early stopping stops
     heldout_episodes: int = 4  # shifted expert episodes for the world-model loss
     evaluate: bool = True  # roll the policy out before/after; false: the world-model loss alone (ablations)
     heldout_dir: str = ""  # where the held-out episodes are kept (empty: <out_dir>/ttt/heldout); runs may share it
@@ -208,8 +215,15 @@ _CHOICES = {
     "ttt.explore": ("random", "noisy_policy", "policy"),
     "train.distributed": ("ddp", "fsdp"),
     "ttt.mode": ("lora", "full"),
+    "ttt.preset": ("", "paper"),
+    "ttt.optimizer": ("adamw", "sgd"),
     "logger.backend": ("csv", "tensorboard", "wandb", "", None),
     "eval.split": ("validation", "test"),
+}
+#: what a TTT preset fixes; a recipe that sets one of these keys to another value is refused
+TTT_PRESETS = {
+    "paper": {"steps": 1, "lr": 5e-4, "optimizer": "adamw", "weight_decay": 0.01, "clip_grad": 0.1,
+              "mode": "lora", "rank": 64, "alpha": 32, "dropout": 0.0, "val_fraction": 0.0},
 }
 #: integers >= 1 (None passes where the schema allows it: the preset's or the task's value)
 _POSITIVE = (
@@ -218,7 +232,7 @@ _POSITIVE = (
     "model.mlp_width", "model.encoder_width", "model.resampler_tokens", "model.decoder_width",
     "train.steps", "train.checkpoint_every", "train.log_every", "eval.episodes", "eval.workers",
     "train.eval_episodes",
-    "ttt.frames", "ttt.windows", "ttt.explorations", "ttt.rank", "ttt.steps",
+    "ttt.frames", "ttt.windows", "ttt.explorations", "ttt.rank", "ttt.steps", "ttt.patience",
 )
 #: numbers > 0 (a zero learning rate or clip leaves the weights unchanged)
 _POSITIVE_NUMBERS = ("optim.lr", "optim.clip_grad", "ttt.lr", "ttt.clip_grad", "ttt.alpha")
@@ -227,14 +241,15 @@ _NON_NEGATIVE = (
     "data.seed", "data.action_noise", "data.stop_after_success", "loss.arm_weight", "loss.gripper_weight",
     "loss.obs_weight", "optim.weight_decay", "optim.warmup_steps", "train.seed", "train.threads",
     "train.max_bad_steps", "eval.seed", "eval.validation_seed", "eval.test_seed", "eval.temporal_ensemble", "eval.history", "eval.videos",
-    "ttt.explore_noise", "ttt.weight_decay", "ttt.heldout_episodes", "ttt.grid_frames",
+    "ttt.explore_noise", "ttt.weight_decay", "ttt.heldout_episodes", "ttt.grid_frames", "ttt.momentum",
 )
 #: shares in [0, 1]
 _SHARES = ("data.missed_grasps", "optim.min_lr_ratio")
 #: dropout probabilities in [0, 1)
 _DROPOUTS = ("model.dropout", "ttt.dropout")
 #: numeric keys checked elsewhere in :func:`_check_values` (``model.encoder_kernel`` is a choice)
-_OTHER_NUMBERS = ("model.encoder_kernel", "eval.replan_interval", "ttt.seeds")
+_OTHER_NUMBERS = ("model.encoder_kernel", "eval.replan_interval", "ttt.seeds", "ttt.val_fraction", "train.eval_every",
+                  "train.peak_flops")
 
 
 def _select(cfg: DictConfig, key: str):
@@ -342,6 +357,17 @@ def _check_values(cfg: DictConfig, where: str) -> None:
     for i, scene in enumerate(cfg.ttt.scenes):
         check_shift(scene, f"ttt.scenes[{i}]", where)
     _check_seeds(cfg, fail)
+    if not 0.0 <= cfg.ttt.val_fraction < 1.0:
+        fail("ttt.val_fraction", f"expected a share in [0, 1), got {cfg.ttt.val_fraction}")
+    if cfg.ttt.patience < 1:
+        fail("ttt.patience", f"expected a positive integer, got {cfg.ttt.patience}")
+    if cfg.ttt.preset:
+        default = TTTConfig()
+        for key, value in TTT_PRESETS[cfg.ttt.preset].items():
+            set_to = cfg.ttt[key]
+            if set_to != value and set_to != getattr(default, key):
+                fail(f"ttt.{key}", f"ttt.preset={cfg.ttt.preset} fixes it to {value!r}, the recipe sets {set_to!r}; "
+                                   "drop one of the two")
 
 
 #: scene seeds a split spans per task (or TTT scene seed): episode k < 1000 of task i is first + 1000 i + k
