@@ -1,0 +1,167 @@
+"""Shift detection from the world model's prediction error on the policy's own live frames.
+
+While the policy acts, the actor's world step predicts the next unit's frames;
+when they arrive, their error is written under
+:data:`~worldagen_rl.models.actor.WORLD_ERROR_KEY` (``("world", "error")``,
+NaN on steps with no new prediction). An episode's score after ``k`` units is
+the mean of its first ``k`` errors. :class:`ShiftDetector` is calibrated on
+the scores of in-distribution rollouts (validation scenes): its threshold is
+the ``1 - false_alarm`` quantile of those scores, so at most ``false_alarm``
+of in-distribution episodes fire. Against a shifted scene's scores it reports
+the AUROC (threshold-free) and the detection rate at that threshold, for each
+``k``: after how many units of acting the detector can decide.
+
+Examples:
+    >>> det = ShiftDetector(false_alarm=0.05).calibrate([0.010, 0.011, 0.012, 0.013, 0.014] * 4)
+    >>> det.threshold, det.fires(0.02), det.fires(0.012)
+    (0.014, True, False)
+    >>> auroc([0.03, 0.02], [0.01, 0.02])  # one tie counts a half
+    0.875
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["ShiftDetector", "auroc", "episode_errors", "scores_after", "detection_report"]
+
+
+def auroc(positives: Sequence[float], negatives: Sequence[float]) -> float:
+    """Area under the ROC curve of scores where a higher score means "shifted".
+
+    The probability that a random positive scores above a random negative,
+    ties counted a half (the Mann-Whitney U statistic over the pairs).
+
+    Raises:
+        ValueError: an empty set of positives or negatives.
+    """
+    pos, neg = np.asarray(positives, float), np.asarray(negatives, float)
+    if pos.size == 0 or neg.size == 0:
+        raise ValueError(f"auroc: needs scores of both kinds, got {pos.size} positives and {neg.size} negatives")
+    ranks = _ranks(np.concatenate([pos, neg]))  # average ranks: ties share theirs
+    u = ranks[: pos.size].sum() - pos.size * (pos.size + 1) / 2
+    return float(u / (pos.size * neg.size))
+
+
+def _ranks(values: np.ndarray) -> np.ndarray:
+    """1-based ranks, tied values given the mean of their ranks (what scipy.stats.rankdata does)."""
+    order = np.argsort(values, kind="mergesort")
+    ranks = np.empty(values.size, float)
+    sorted_values = values[order]
+    i = 0
+    while i < values.size:
+        j = i
+        while j + 1 < values.size and sorted_values[j + 1] == sorted_values[i]:
+            j += 1
+        ranks[order[i : j + 1]] = (i + j) / 2 + 1
+        i = j + 1
+    return ranks
+
+
+@dataclass
+class ShiftDetector:
+    """Fires when an episode's world-model error is above what in-distribution episodes show.
+
+    Args:
+        false_alarm: the share of in-distribution episodes allowed to fire. Defaults to ``0.05``.
+
+    Attributes:
+        threshold: the calibrated score above which the detector fires (``None`` before calibration).
+        calibration: the in-distribution scores it was calibrated on.
+
+    Examples:
+        >>> ShiftDetector(false_alarm=0.5).calibrate([1.0, 2.0, 3.0, 4.0]).threshold
+        2.0
+    """
+
+    false_alarm: float = 0.05
+    threshold: float | None = None
+    calibration: list[float] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.false_alarm < 1.0:
+            raise ValueError(f"ShiftDetector: false_alarm must be in (0, 1), got {self.false_alarm}")
+
+    def calibrate(self, scores: Iterable[float]) -> ShiftDetector:
+        """Set the threshold from in-distribution scores: at most ``false_alarm`` of them lie above it."""
+        values = sorted(float(s) for s in scores if math.isfinite(s))
+        if not values:
+            raise ValueError("ShiftDetector.calibrate: no finite in-distribution scores")
+        # the smallest score that leaves at most floor(false_alarm * n) scores strictly above it
+        allowed = math.floor(self.false_alarm * len(values))
+        self.threshold = values[len(values) - 1 - allowed]
+        self.calibration = values
+        return self
+
+    def fires(self, score: float) -> bool:
+        """Whether ``score`` is above the threshold (a NaN score never fires)."""
+        if self.threshold is None:
+            raise RuntimeError("ShiftDetector: calibrate it on in-distribution scores first")
+        return bool(score > self.threshold)
+
+    def rate(self, scores: Iterable[float]) -> float:
+        """The share of ``scores`` that fire."""
+        values = [float(s) for s in scores]
+        return sum(self.fires(s) for s in values) / len(values) if values else 0.0
+
+
+def episode_errors(rollout) -> list[float]:
+    """The world model's live errors of one rollout (a step TensorDict ``[T]``), in order, NaNs dropped."""
+    from worldagen_rl.models.actor import WORLD_ERROR_KEY
+
+    values = rollout.get(WORLD_ERROR_KEY, None)
+    if values is None:
+        raise KeyError(f"episode_errors: the rollout has no {WORLD_ERROR_KEY}; act with the world step on")
+    flat = values.reshape(-1).tolist()
+    return [v for v in flat if math.isfinite(v)]
+
+
+def scores_after(errors: Sequence[Sequence[float]], units: int) -> list[float]:
+    """Each episode's score after ``units`` units: the mean of its first ``units`` errors (NaN if it has none)."""
+    return [float(np.mean(e[:units])) if len(e) else float("nan") for e in errors]
+
+
+def detection_report(
+    in_distribution: Sequence[Sequence[float]],
+    shifted: dict[str, Sequence[Sequence[float]]],
+    *,
+    units: Sequence[int] = (1, 2, 4, 8),
+    false_alarm: float = 0.05,
+    in_distribution_test: Sequence[Sequence[float]] | None = None,
+) -> dict:
+    """AUROC and detection rate at ``false_alarm`` per shift family, after each number of acting units.
+
+    Args:
+        in_distribution: per calibration episode (validation scenes, no shift), its live errors.
+        shifted: per shift family, per episode, its live errors.
+        in_distribution_test: unshifted episodes of other scenes (test seeds) on which the
+            false-alarm rate is measured; ``None``: on the calibration episodes themselves
+            (at most ``false_alarm`` by construction, so not a measurement).
+
+    Returns:
+        ``{"false_alarm", "rows": [{"family", "units", "auroc", "detection_rate", "threshold",
+        "false_alarm_rate", "episodes"}], "decides_after": {family: units}}``, where
+        ``decides_after`` is the fewest units whose detection rate reaches 0.5 (``None``: never).
+    """
+    rows, decides = [], {}
+    for family, episodes in shifted.items():
+        decides[family] = None
+        for k in units:
+            calm = [s for s in scores_after(in_distribution, k) if math.isfinite(s)]
+            hot = [s for s in scores_after(episodes, k) if math.isfinite(s)]
+            if not calm or not hot:
+                continue
+            det = ShiftDetector(false_alarm).calibrate(calm)
+            rate = det.rate(hot)
+            held = calm if in_distribution_test is None else [
+                s for s in scores_after(in_distribution_test, k) if math.isfinite(s)]
+            rows.append({"family": family, "units": k, "auroc": auroc(hot, held), "detection_rate": rate,
+                         "threshold": det.threshold, "false_alarm_rate": det.rate(held), "episodes": len(hot),
+                         "false_alarm_measured_on": "calibration" if in_distribution_test is None else "held-out"})
+            if decides[family] is None and rate >= 0.5:
+                decides[family] = k
+    return {"false_alarm": false_alarm, "rows": rows, "decides_after": decides}
