@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from omegaconf import OmegaConf
 
 from worldagen_rl.envs import registry
 from worldagen_rl.recipe import RecipeError
@@ -116,9 +117,11 @@ def _fake_result(study, cell, outcomes, **change):
     result = {
         "study": study.spec.study, "cell": {"regime": cell.regime, "arm": cell.arm, "seed": cell.seed, "name": cell.name},
         "recipe_hash": study.recipe_hash(cell), "code": {"commit": "abc", "tree": "t1", "dirty": False},
-        "figures": {split: {"success": sum(outcomes) / len(outcomes), "low": 0.0, "high": 1.0, "episodes": len(outcomes),
-                            "first_seed": first, "per_episode": [[first + k, ok] for k, ok in enumerate(outcomes)]}
-                    for split, first in (("validation", 100_000), ("test", 500_000))},
+        "recipe": OmegaConf.to_container(study.recipe(cell), resolve=True),
+        # the study asks 2 validation and 3 test episodes: validation plays the first two outcomes
+        "figures": {split: {"success": sum(o) / len(o), "low": 0.0, "high": 1.0, "episodes": len(o),
+                            "first_seed": first, "per_episode": [[first + k, ok] for k, ok in enumerate(o)]}
+                    for split, first, o in (("validation", 100_000, outcomes[:2]), ("test", 500_000, outcomes))},
     }
     result.update(change)
     return result
@@ -137,7 +140,8 @@ def test_report_flags_cells_of_another_recipe_or_commit(study_file, tmp_path):
     few = next(p for p in report["paired"] if p["regime"] == "few")
     assert (few["test"]["won"], few["test"]["lost"], few["test"]["p"]) == (2, 0, mcnemar_exact(2, 0))
 
-    other_recipe = _fake_result(study, Cell("few", "wm", 0), [False] * 3, recipe_hash="0123")
+    other_recipe = _fake_result(study, Cell("few", "wm", 0), [False] * 3)
+    other_recipe["recipe"]["optim"]["lr"] = 0.5
     (cells / "few-wm-s0.json").write_text(json.dumps(other_recipe))
     other_code = _fake_result(study, Cell("more", "nowm", 0), nowm, code={"commit": "def", "tree": "t2", "dirty": False})
     (cells / "more-nowm-s0.json").write_text(json.dumps(other_code))
@@ -146,7 +150,7 @@ def test_report_flags_cells_of_another_recipe_or_commit(study_file, tmp_path):
     (cells / "stray.json").write_text(json.dumps(stray))
     report = build_report(study)
     why = {f["file"]: f["why"] for f in report["flagged"]}
-    assert why["few-wm-s0.json"] == "run from another recipe than the study's"
+    assert why["few-wm-s0.json"] == "run from another recipe than the study's (optim.lr: 0.5 in the cell, 0.001 in the study)"
     assert why["more-nowm-s0.json"].startswith("run at another code version")
     assert why["stray.json"] == "not a cell of this study's grid"
     # flagged cells are in no pooled figure and no paired test
@@ -155,6 +159,14 @@ def test_report_flags_cells_of_another_recipe_or_commit(study_file, tmp_path):
     assert "Flagged" in study_mod.report_markdown(report)
     # the flagged file is not taken for a finished cell: a rerun would run it again
     assert study.finished(Cell("few", "wm", 0)) is None
+    # a key the schema gained since a cell ran (at its default) is the same run; another value is not
+    old = _fake_result(study, Cell("more", "wm", 0), wm)
+    del old["recipe"]["train"]["eval_every"]
+    assert study.difference(Cell("more", "wm", 0), old) is None
+    old["recipe"]["train"]["gone"] = 1
+    assert study.difference(Cell("more", "wm", 0), old) == "train.gone: in the cell's recipe, not in today's schema"
+    short = _fake_result(study, Cell("more", "wm", 0), wm[:2])
+    assert study.difference(Cell("more", "wm", 0), short) == "test: 2 episodes in the cell, the study asks 3"
 
 
 def test_bad_study_files_are_one_line(tmp_path, toy_env):

@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import functools
 import hashlib
 import json
 import os
@@ -202,6 +203,32 @@ class Study:
         data["study_episodes"] = [self.spec.validation_episodes, self.spec.test_episodes]
         return _digest(data)
 
+    def difference(self, cell: Cell, result: dict) -> str | None:
+        """How a cell file's run differs from what the study asks of that cell, or ``None``.
+
+        Compares the recorded recipe with today's key by key (paths and speed settings aside):
+        a key the schema gained since is the same run if today's value is its default, so a
+        new option does not void finished cells. The episode counts must match too.
+        """
+        if "recipe" not in result:
+            return "no recipe recorded"
+        current = _flatten(_identity(OmegaConf.to_container(self.recipe(cell), resolve=True)))
+        stored = _flatten(_identity(result["recipe"]))
+        for key in sorted(stored.keys() | current.keys()):
+            if key not in current:
+                return f"{key}: in the cell's recipe, not in today's schema"
+            if key not in stored:
+                if current[key] != _DEFAULTS().get(key):
+                    return f"{key}: {current[key]!r} in the study, absent (the default) in the cell"
+            elif stored[key] != current[key]:
+                return f"{key}: {stored[key]!r} in the cell, {current[key]!r} in the study"
+        asked = {"validation": self.spec.validation_episodes, "test": self.spec.test_episodes}
+        for split, episodes in asked.items():
+            played = result.get("figures", {}).get(split, {}).get("episodes", 0)
+            if played != episodes:
+                return f"{split}: {played} episodes in the cell, the study asks {episodes}"
+        return None
+
     def cell_file(self, cell: Cell) -> Path:
         return self.results / "cells" / f"{cell.name}.json"
 
@@ -215,10 +242,40 @@ class Study:
             result = json.loads(path.read_text())
         except json.JSONDecodeError:
             return None
-        return result if result.get("recipe_hash") == self.recipe_hash(cell) else None
+        return result if self.difference(cell, result) is None else None
 
     def pending(self) -> list[Cell]:
         return [c for c in self.cells if self.finished(c) is None]
+
+
+def _identity(data: dict) -> dict:
+    """A resolved recipe without the keys that say where or how fast a cell runs."""
+    data = json.loads(json.dumps(data))
+    for key in _NOT_IDENTITY:
+        _drop(data, key)
+    return data
+
+
+def _flatten(data: dict, prefix: str = "") -> dict:
+    """``{"a": {"b": 1}}`` -> ``{"a.b": 1}`` (lists and empty groups are values)."""
+    out = {}
+    for key, value in data.items():
+        if isinstance(value, dict) and value:
+            out.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+@functools.lru_cache(maxsize=1)
+def _default_values() -> tuple:
+    from worldagen_rl.recipe import Recipe
+
+    return tuple(_flatten(OmegaConf.to_container(OmegaConf.structured(Recipe), resolve=True)).items())
+
+
+def _DEFAULTS() -> dict:  # noqa: N802 (a constant, computed once)
+    return dict(_default_values())
 
 
 def _digest(data: Any) -> str:
@@ -448,8 +505,8 @@ def build_report(study: Study) -> dict:
             continue
         if name not in by_name or result.get("study") != study.spec.study:
             flagged.append({"file": path.name, "why": "not a cell of this study's grid"})
-        elif result.get("recipe_hash") != study.recipe_hash(by_name[name]):
-            flagged.append({"file": path.name, "why": "run from another recipe than the study's"})
+        elif (why := study.difference(by_name[name], result)) is not None:
+            flagged.append({"file": path.name, "why": f"run from another recipe than the study's ({why})"})
         else:
             loaded.append(result)
     # the code the cells ran: the version most of them share; the others are flagged, not pooled
