@@ -144,6 +144,16 @@ def _timed_steps(step, device: torch.device, steps: int, warmup: int) -> list[fl
 
 
 # -- parts -----------------------------------------------------------------------------------------
+def _train_step(forward, td, optimizer, autocast) -> None:
+    """One optimiser step on every ``loss_*`` of ``forward(td)`` (a loss module, or DDP over one)."""
+    with autocast:
+        out = forward(td.copy())
+        total = sum(out[k] for k in out.keys() if k.startswith("loss_"))
+    optimizer.zero_grad(set_to_none=True)
+    total.backward()
+    optimizer.step()
+
+
 def train_variant(config, *, impl: str, compiled: bool, batch: int, steps: int, device: torch.device, bf16: bool,
                   flops_per_unit: float, peak: float | None, compile_backend: str) -> dict:
     """One variant of the training step: its median, units/s, MFU and peak memory."""
@@ -163,12 +173,7 @@ def train_variant(config, *, impl: str, compiled: bool, batch: int, steps: int, 
     autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16)
 
     def step():
-        with autocast:
-            out = forward(td.copy())
-            total = sum(out[k] for k in out.keys() if k.startswith("loss_"))
-        optimizer.zero_grad(set_to_none=True)
-        total.backward()
-        optimizer.step()
+        _train_step(forward, td, optimizer, autocast)
 
     reset_peak(device)
     t0 = time.perf_counter()
@@ -376,12 +381,7 @@ def ddp_child(payload: dict) -> dict:
         autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=device.type == "cuda")
 
         def step():
-            with autocast:
-                out = ddp(td.copy())
-                total = sum(out[k] for k in out.keys() if k.startswith("loss_"))
-            optimizer.zero_grad(set_to_none=True)
-            total.backward()
-            optimizer.step()
+            _train_step(ddp, td, optimizer, autocast)
 
         times = _timed_steps(step, device, steps, warmup=1)
         median = statistics.median(times)

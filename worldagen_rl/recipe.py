@@ -479,17 +479,25 @@ def check_writable(cfg: DictConfig, keys, where: str) -> None:
             raise RecipeError(f"{where}: {key}: {text}: cannot write in {nearest} (permission denied)")
 
 
-def check_env(cfg: DictConfig, where: str) -> None:
-    """Check the env names and cameras against the registry (imports the env modules)."""
-    from worldagen_rl.envs.experts import takes_missed_grasps
+def task_infos(cfg: DictConfig, where: str) -> list[tuple[str, str, Any]]:
+    """``(recipe key, env name, EnvInfo)`` of every task; an unknown env is a :class:`RecipeError` naming its key."""
     from worldagen_rl.envs.registry import env_info
 
+    out = []
     for i, name in enumerate(task_names(cfg)):
         key = f"env.tasks[{i}]" if cfg.env.tasks else "env.name"
         try:
-            info = env_info(name)
+            out.append((key, name, env_info(name)))
         except ValueError as err:
             raise RecipeError(f"{where}: {key}: {err}") from None
+    return out
+
+
+def check_env(cfg: DictConfig, where: str) -> None:
+    """Check the env names and cameras against the registry (imports the env modules)."""
+    from worldagen_rl.envs.experts import takes_missed_grasps
+
+    for key, name, info in task_infos(cfg, where):
         if cfg.data.missed_grasps > 0 and not takes_missed_grasps(name):
             raise RecipeError(
                 f"{where}: data.missed_grasps: the {name} expert cannot show a missed grasp "

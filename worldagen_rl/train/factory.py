@@ -394,14 +394,9 @@ def check_fits(cfg: DictConfig, ckpt: Path, config) -> None:
     otherwise fail deep inside the rollout; the message names the checkpoint,
     the env and both sizes.
     """
-    from worldagen_rl.envs.registry import env_info
+    from worldagen_rl.recipe import task_infos
 
-    for i, task in enumerate(task_names(cfg)):
-        key = f"env.tasks[{i}]" if cfg.env.tasks else "env.name"
-        try:
-            info = env_info(task)
-        except ValueError as err:
-            raise RecipeError(f"recipe: {key}: {err}") from None
+    for key, task, info in task_infos(cfg, "recipe"):
         if (info.action_dim, info.state_dim) != (config.action_dim, config.state_dim):
             raise RecipeError(
                 f"{ckpt}: trained with {config.action_dim}-d actions and {config.state_dim}-d states; "
