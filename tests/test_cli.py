@@ -250,12 +250,10 @@ def test_verify_reports_a_good_store_and_names_an_altered_file(tmp_path, capsys)
 
 
 def test_convert_options_a_format_cannot_use_are_exit_2(tmp_path, capsys):
-    import pytest
-
     assert main(["convert", str(tmp_path), str(tmp_path / "d"), "--format", "calvin", "--action-key", "foo"]) == 2
     assert capsys.readouterr().out.strip() == (
         "worldagen: --action-key: CALVIN's actions are 'rel_actions' or 'actions', got 'foo'")
     assert main(["convert", str(tmp_path), str(tmp_path / "d"), "--format", "libero", "--action-key", "a"]) == 2
-    with pytest.raises(SystemExit) as err:
-        main(["convert", str(tmp_path), str(tmp_path / "d"), "--format", "calvin", "--image-size", "0"])
-    assert err.value.code == 2 and "expected a positive integer, got 0" in capsys.readouterr().err
+    capsys.readouterr()
+    assert main(["convert", str(tmp_path), str(tmp_path / "d"), "--format", "calvin", "--image-size", "0"]) == 2
+    assert "--image-size: expected a positive number of pixels, got 0" in capsys.readouterr().out

@@ -2,8 +2,9 @@
 
 On a GPU every ``.item()``, ``.cpu()``, ``.numpy()``, ``.tolist()`` or
 ``bool(tensor)`` waits for the device. The CPU cannot see such waits, so these
-tests count the calls themselves: the actor makes exactly one per call (its
-cache digests, :meth:`WorldAgenActor._digests`), the loss and its backward none.
+tests count the calls themselves: the actor makes exactly two per call (its
+cache digests, :meth:`WorldAgenActor._digests`, and one verdict on whether an
+input or the chunk is not finite), the loss and its backward none.
 """
 
 import collections
@@ -56,7 +57,8 @@ def test_the_actor_reads_one_tensor_back_per_call(monkeypatch, world_step):
         for r in range(2):
             eps.executed(r, chunk[r])
     assert actor.stats["cached"] > 0 and actor.stats["uncached"] > 0  # both paths ran
-    assert per_call == [{"tolist": 1}] * calls
+    # two reads a call: the cache keys, then whether an input or the chunk is not finite
+    assert per_call == [{"tolist": 2}] * calls
 
 
 def test_the_training_step_reads_nothing_back(monkeypatch):
@@ -108,4 +110,4 @@ def test_on_a_gpu_each_call_waits_for_the_device_once():
         finally:
             torch.cuda.set_sync_debug_mode("default")
         counts.append(sum("synchroniz" in str(w.message) for w in caught))
-    assert counts == [1] * len(views), counts
+    assert counts == [2] * len(views), counts  # the cache keys, the finiteness verdict

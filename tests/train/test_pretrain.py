@@ -256,9 +256,9 @@ def test_best_checkpoint_survives_a_resume(tmp_path, synthetic_store, monkeypatc
     assert best_checkpoint(run).name == "step-000006"
 
 
-def test_eval_during_training_is_skipped_once_where_the_env_cannot_be_built(tmp_path, synthetic_store, capsys):
-    cfg = _cfg(tmp_path, synthetic_store, "env.name=calvin/D", "train.steps=2", "train.eval_every=1",
-               "logger.backend=")
+def test_eval_during_training_is_skipped_once_where_the_env_cannot_be_built(tmp_path, store_factory, capsys):
+    store = store_factory(tmp_path / "calvin", env="calvin/D")  # a converted dataset: no env to act in here
+    cfg = _cfg(tmp_path, store, "env.name=calvin/D", "train.steps=2", "train.eval_every=1", "logger.backend=")
     pretrain(cfg, progress=False)
     captured = capsys.readouterr()
     said = [line for line in (captured.out + captured.err).splitlines() if "eval_every" in line]

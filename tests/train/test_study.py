@@ -203,3 +203,18 @@ def test_commit_puts_the_cell_file_alone_in_a_commit(tmp_path, monkeypatch):
     assert git("log", "-1", "--format=%s").strip() == "cell a"
     assert git("show", "--name-only", "--format=", "HEAD").split() == ["docs/cells/a.json"]
     assert "other.txt" in git("status", "--porcelain")
+
+
+STUDIES = sorted(Path(__file__).resolve().parents[2].joinpath("recipes", "studies").glob("*.yaml"))
+
+
+@pytest.mark.parametrize("path", STUDIES, ids=[p.name for p in STUDIES])
+def test_every_shipped_study_loads_with_every_cell_recipe(path):
+    from worldagen_rl.recipe import check_env
+
+    study = Study(path)  # loads and checks every cell's recipe
+    assert len(study.cells) == len(study.spec.regimes) * len(study.spec.arms) * len(study.spec.seeds)
+    for cell in study.cells[:: len(study.spec.arms)]:
+        cfg = study.recipe(cell, "test" if study.spec.test_episodes else "validation")
+        check_env(cfg, str(path))
+        assert cfg.eval.split in ("validation", "test") and cfg.eval.seed is None

@@ -311,7 +311,7 @@ class WorldAgenActor(VLAWrapperBase):
     def _act(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         model, cfg = self.model, self._cfg
         x = model.read(tensordict)
-        self._refuse_non_finite(tensordict)
+        bad_inputs = self._non_finite_inputs(tensordict)  # on the device: read back with the chunk's below
         b, units = x["state"].shape[:2]
         dev = x["state"].device
         info = self._digests(x).tolist()  # the one transfer to the host of a call
@@ -351,10 +351,12 @@ class WorldAgenActor(VLAWrapperBase):
             chunk = torch.zeros(b, cfg.m, cfg.action_dim, dtype=x["action"].dtype, device=dev)
             for rows, part, _ in parts:
                 chunk[self._index(rows, dev)] = part
-        bad = ~torch.isfinite(chunk.reshape(b, -1)).all(-1)
-        if bad.any():
-            raise ValueError(f"WorldAgenActor: the chunk of rows {bad.nonzero().squeeze(-1).tolist()} is not finite "
-                             "(the model's weights or inputs); refusing to act on it")
+        # the second (and last) read of a call: whether an input or the chunk is not finite
+        bad_chunk = ~torch.isfinite(chunk.reshape(b, -1)).all(-1)
+        if any(torch.cat([bad_inputs, bad_chunk.any()[None]]).tolist()):
+            self._refuse_non_finite(tensordict)  # names the input (nothing is cached or returned)
+            raise ValueError(f"WorldAgenActor: the chunk of rows {bad_chunk.nonzero().squeeze(-1).tolist()} is not "
+                             "finite (the model's weights or inputs); refusing to act on it")
         done = [(rows, entries) for rows, _, entries in parts]
         fresh = {r: e for rows, entries in done for r, e in zip(rows, entries) if e is not None}
 
@@ -380,6 +382,12 @@ class WorldAgenActor(VLAWrapperBase):
         while len(self._entries) > self.max_entries:
             self._entries.pop(next(iter(self._entries)))
         return chunk.reshape(*x["lead"], *chunk.shape[1:]), extras
+
+    def _non_finite_inputs(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """Per float input, whether it holds a NaN or inf anywhere (a bool tensor on the device, no sync)."""
+        flags = [~torch.isfinite(v).all() for key in self.model.input_keys(optional=True)
+                 if isinstance(v := tensordict.get(key, None), torch.Tensor) and v.is_floating_point()]
+        return torch.stack(flags) if flags else torch.zeros(0, dtype=torch.bool)
 
     def _refuse_non_finite(self, tensordict: TensorDictBase) -> None:
         """A one-line ``ValueError`` naming the first float input with a NaN or inf, and its rows."""

@@ -1,0 +1,33 @@
+# Where world modelling helps the policy (issue 22): the policy trained with and without the world-model
+# head (model.world_model), the same stores and scenes for both arms, 3 training seeds, on Lift at the
+# quickstart's settings. Regimes chosen from the pilot (recipes/studies/wm_pilot.yaml, validation scenes
+# only): those where the arm without world modelling is between 20% and 80%, plus the quickstart itself
+# as the ceiling case. Reported figures are the test scenes' (eval.split=test, seeds 500000+).
+#   worldagen study recipes/studies/wm_lift.yaml --jobs 2 --commit     (runs, resumes, commits each cell)
+#   worldagen study recipes/studies/wm_lift.yaml --report              (the tables and plot from the cell files)
+study: wm_lift
+recipe: ../lift/pretrain.yaml
+overrides:
+  # the quickstart's settings (worldagen_rl/train/jobs.py QUICKSTART_OVERRIDES)
+  - data.random_start=true
+  - model.resampler_tokens=16
+  - model.encoder_kernel=3
+  - data.missed_grasps=0.5
+  - logger.backend=csv
+  # the study's budget: a cell of ~25 min of one core (400 steps of 64 windows)
+  - train.steps=400
+  - train.checkpoint_every=100
+  - data.workers=1
+regimes:
+  # pilot, without world modelling, validation: 70.0% [52.1, 83.3] (30 scenes)
+  lift_10: [data.episodes=10]
+  # pilot: 73.3% [55.6, 85.8]
+  lift_25: [data.episodes=25]
+  # the quickstart as shipped (100 demos, 1,000 steps): the ceiling case, ~45 min of one core a cell
+  quickstart: [data.episodes=100, train.steps=1000, train.checkpoint_every=250]
+arms:
+  wm: [model.world_model=true]
+  nowm: [model.world_model=false]
+seeds: [0, 1, 2]
+validation_episodes: 30
+test_episodes: 50
