@@ -119,6 +119,9 @@ def test_eval_logs_each_task_and_its_videos_to_the_recipe_logger(trained, tmp_pa
         assert int(step) == 2, "logged at the checkpoint's training step"
         assert float(value) == pytest.approx(result["tasks"][0][name])
     assert list((tmp_path / "run" / "eval" / "videos").rglob("*.mp4")), "the mp4 files are written whatever the logger"
+    # and the logger holds the videos too: mp4 with torchcodec, else uint8 tensors
+    logged = list((logs / "videos").rglob("episode_0*"))
+    assert len(logged) == 1 and logged[0].suffix in (".mp4", ".pt")
 
 
 def test_clips_go_to_the_logger_as_videos(tmp_path, capsys):

@@ -84,6 +84,8 @@ class Parts:
 def make_logger(logger_cfg: DictConfig, out: Path, experiment: str = "pretrain"):
     """A TorchRL logger (``logger.backend``: csv, tensorboard or wandb) in ``out/logs``, or ``None`` when off.
 
+    The csv logger keeps videos as mp4 where torchcodec is installed, else as ``.pt`` tensors.
+
     Pretraining, evaluation and TTT each log to their own experiment
     (``out/logs/pretrain``, ``out/logs/eval``, ``out/logs/ttt`` for csv and
     tensorboard; runs of that name in ``logger.project`` for wandb).
@@ -99,8 +101,15 @@ def make_logger(logger_cfg: DictConfig, out: Path, experiment: str = "pretrain")
     """
     if not logger_cfg.backend:
         return None
-    from torchrl.record.loggers import get_logger
+    import importlib.util
 
+    from torchrl.record.loggers import CSVLogger, get_logger
+
+    if logger_cfg.backend == "csv":
+        # TorchRL's get_logger asks for mp4, which needs torchcodec; without it the videos are
+        # kept as uint8 tensors (.pt), so the logger still holds them (eval writes mp4 files too)
+        mp4 = importlib.util.find_spec("torchcodec") is not None
+        return CSVLogger(exp_name=experiment, log_dir=str(out / "logs"), video_format="mp4" if mp4 else "pt")
     return get_logger(logger_cfg.backend, logger_name=str(out / "logs"), experiment_name=experiment,
                       **({"project": logger_cfg.project} if logger_cfg.backend == "wandb" else {}))
 
