@@ -26,6 +26,8 @@ def main() -> None:
 
     def poisoned(self, td):
         out = real_forward(self, td)
+        if out["loss_arm"].device.type == "meta":  # pretraining's FLOP count (train/throughput.py), not a step
+            return out
         calls[0] += 1
         if rank == nan_rank and calls[0] == nan_call:
             out["loss_arm"] = out["loss_arm"] * float("nan")
