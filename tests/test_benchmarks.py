@@ -36,6 +36,13 @@ def test_quick_benchmark_writes_figures(tmp_path, name, capsys):
     figures = list(_numbers(entry["figures"]))
     assert figures and all(math.isfinite(v) for v in figures)
     assert "figure" in capsys.readouterr().out
+    if name in ("store", "units"):  # the data rate over the training step's, measured in the same run
+        training = entry["figures"]["training"]
+        assert training["settings"].startswith("quickstart") and training["windows_per_s"] > 0
+        rate, per = (training["units_per_s"], "units_per_s") if name == "units" else (training["windows_per_s"], "windows_per_s")
+        rows = entry["figures"]["rows" if name == "units" else "windows"]
+        assert all(r["over_training"] == round(r[per] / rate, 1) for r in rows)
+        assert isinstance(entry["figures"]["over_training_ge_5"], bool)
     after = published.read_bytes() if published.exists() else None
     assert after == before, "a quick run overwrote the published full-size figures"
 
@@ -167,3 +174,121 @@ def test_a_quick_standalone_run_leaves_the_published_figures_alone(tmp_path, cap
     assert written.name == "figures.json" and written != published and json.loads(written.read_text()) == {"quick": True}
     assert standalone("x", lambda quick: {"quick": quick}, lambda r: None, published, []) == 0
     assert json.loads(published.read_text()) == {"quick": False}
+
+
+def test_the_training_consumption_is_the_quickstart_step(one_thread):
+    from benchmarks.model import quickstart_settings, training_consumption
+    from worldagen_rl.train.jobs import QUICKSTART_OVERRIDES
+
+    overrides, batch = quickstart_settings()
+    assert batch == 64 and {f"model.{k}={v}" for k, v in overrides.items()} <= set(QUICKSTART_OVERRIDES)
+    assert overrides == {"resampler_tokens": 16, "encoder_kernel": 3}
+    row = training_consumption(quick=True)
+    _finite_numbers(row)
+    assert row["units_per_s"] == pytest.approx(row["windows_per_s"] * row["units_per_window"])
+    assert row["windows_per_s"] == pytest.approx(row["batch_windows"] / row["step_s_median"])
+
+
+def test_a_part_past_its_budget_is_recorded_and_the_enclosing_budget_goes_on():
+    import time
+
+    from benchmarks import gpu
+
+    def sleeper(seconds):
+        time.sleep(seconds)
+        return {"slept": seconds}
+
+    def outer():
+        inner = gpu.guarded(sleeper, 0.01, seconds=5)  # ends well before its budget
+        late = gpu.guarded(sleeper, 5, seconds=0.2)
+        return {"inner": inner, "late": late}
+
+    row = gpu.guarded(outer, seconds=3)
+    assert row["status"] == "ok" and row["figures"]["inner"]["figures"] == {"slept": 0.01}
+    assert row["figures"]["late"]["status"] == "failed"
+    assert row["figures"]["late"]["error"] == "PartTimeout: ran past its budget of 0 s"
+    assert gpu.guarded(sleeper, 5, seconds=0.3)["error"].startswith("PartTimeout")  # the outer limit was restored
+    assert sum(gpu.BUDGET_S.values()) <= 8 * 60 - 20  # the whole run fits in 8 minutes with the start-up
+    assert sum(seconds for _, _, seconds in gpu.TRAIN_VARIANTS) <= gpu.BUDGET_S["train"]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_the_gpu_path_on_the_cpu_writes_every_figure(tmp_path, monkeypatch):
+    from benchmarks import gpu
+
+    monkeypatch.setenv("MUJOCO_GL", "egl")
+    out = tmp_path / "gpu.json"
+    assert main(["--gpu", "--device", "cpu", "--quick", "--out", str(out)]) == 0
+    results = json.loads(out.read_text())
+    assert results["device"] == "cpu" and results["quick"] is True and set(results["parts"]) == set(gpu.PARTS)
+    parts = {name: part["figures"] for name, part in results["parts"].items()}
+    assert all(part["status"] == "ok" for part in results["parts"].values()), results["parts"]
+    train = parts["train"]
+    assert set(train["variants"]) == {"sdpa", "sdpa_compiled", "flex_attention", "flex_attention_compiled"}
+    for name, entry in train["variants"].items():
+        if name.startswith("flex_attention"):  # torch has no FlexAttention backward on the CPU: recorded, one line
+            # (compiled, dynamo may also run past the variant's budget on a loaded CPU first)
+            assert entry["status"] == "failed" and "\n" not in entry["error"]
+            assert "backward" in entry["error"] or "PartTimeout" in entry["error"], entry
+            continue
+        row = entry["figures"]
+        assert {"step_s_median", "units_per_s", "mfu", "peak_memory_mb", "first_step_s"} <= set(row), name
+        _finite_numbers({k: v for k, v in row.items() if k != "peak_memory_mb"})
+    assert train["peak_flops"] > 0 and "probe" in train["peak_source"]
+    assert set(parts["quickstart_profile"]["seconds"]) == set(__import__("benchmarks.model").model.PROFILE_PARTS)
+    assert {"cached_ms", "uncached_ms", "speedup"} <= set(parts["agent_step"])
+    assert parts["agent_step"]["max_action_diff"] < 1e-4
+    ttt = parts["ttt_scene"]
+    assert ttt["scene_s"] >= ttt["explore_s"] + ttt["adapt_s"] and ttt["paper_scene_s"] == 120
+    assert parts["ddp"]["world_size"] == 1 and parts["ddp"]["backend"] == "gloo" and parts["ddp"]["units_per_s"] > 0
+    table = out.with_suffix(".md").read_text()
+    assert table.count("\n| ") == len(train["variants"]) + len(gpu.PARTS) - 1 + 1  # a row per variant and part
+    assert "dominant" in table and "| train flex_attention | failed | NotImplementedError: FlexAttention" in table
+
+
+def test_a_suite_run_writes_the_host_file_with_every_benchmark(tmp_path, monkeypatch):
+    import importlib
+    import socket
+    import types
+
+    import benchmarks.__main__ as suite
+
+    real = importlib.import_module
+    ran = []
+
+    def fake(name, *args, **kwargs):
+        short = name.rpartition(".")[2]
+        if not name.startswith("benchmarks.") or short not in BENCHMARKS:
+            return real(name, *args, **kwargs)
+        if short == "envs":
+            raise ImportError("no simulator here")  # a benchmark that cannot be imported
+        module = types.ModuleType(name)
+
+        def run(quick):
+            ran.append(short)
+            if short == "soak":
+                raise RuntimeError("soak failed\nwith a traceback")
+            return {"figure": 1.0, "quick": quick}
+
+        module.run = run
+        return module
+
+    monkeypatch.setattr(importlib, "import_module", fake)
+    monkeypatch.setattr(suite, "HERE", tmp_path)
+    assert main([]) == 1  # two failed, every other one ran
+    results = json.loads((tmp_path / "results" / f"{socket.gethostname()}-{results_date()}.json").read_text())
+    assert list(results["benchmarks"]) == list(BENCHMARKS) and results["complete"] is True
+    assert results["benchmarks"]["envs"] == {"status": "failed", "error": "ImportError: no simulator here"}
+    assert results["benchmarks"]["soak"] == {"status": "failed", "error": "RuntimeError: soak failed"}
+    assert all(results["benchmarks"][n]["figures"] == {"figure": 1.0, "quick": False} for n in ran if n != "soak")
+    assert ran == [n for n in BENCHMARKS if n != "envs"]
+    out = tmp_path / "quick.json"
+    assert main(["--quick", "--out", str(out)]) == 1
+    assert list(json.loads(out.read_text())["benchmarks"]) == list(QUICK)
+
+
+def results_date():
+    import datetime
+
+    return datetime.date.today().isoformat()

@@ -1,5 +1,9 @@
 """The worldagen command's verbs that need no recipe."""
 
+from pathlib import Path
+
+import pytest
+
 from worldagen_rl.cli import main
 
 
@@ -45,3 +49,211 @@ def test_corrupt_checkpoint_is_one_line(tmp_path, capsys):
     code = main(["eval", f"out_dir={tmp_path}/run", "eval.episodes=1"])
     out = capsys.readouterr().out.strip()
     assert code == 1 and len(out.splitlines()) == 1 and "worldagen.json" in out
+
+
+def test_a_file_system_fault_during_a_run_is_one_line(monkeypatch, capsys):
+    # past the checks before the run (a folder made read-only meanwhile): the OS error, no traceback
+    import worldagen_rl.cli as cli
+
+    def fail(*args, **kwargs):
+        raise PermissionError(13, "Permission denied", "/runs/lift/eval")
+
+    monkeypatch.setattr(cli, "_run_recipe_verb", fail)
+    assert main(["pretrain", "logger.backend="]) == 2
+    assert capsys.readouterr().out.strip() == "worldagen: [Errno 13] Permission denied: '/runs/lift/eval'"
+
+
+def _fake_run(run, *, action_dim=4, state_dim=4, size=32, drop=None, width=32, cameras=("image",), units=3):
+    """A run folder holding one checkpoint of a tiny model and its worldagen.json (as pretraining writes them)."""
+    import json
+
+    import torch
+
+    from worldagen_rl.models import WorldAgen, tiny
+    from worldagen_rl.train.checkpoint import save_checkpoint
+
+    config = tiny(depth=1, width=width, heads=2, kv_heads=2, head_dim=16, mlp_width=64, image_size=size, units=units,
+                  cameras=tuple(cameras), action_dim=action_dim, state_dim=state_dim, instruction_dim=8)
+    ckpt = save_checkpoint(run, step=1, model=WorldAgen(config))
+    stats = {k: {s: [0.0] * d for s in ("min", "max", "mean", "std")}
+             for k, d in (("observation/state", state_dim), ("action", action_dim))}
+    meta = {"model": config.to_dict(), "vocabulary": ["reach"], "cameras": list(cameras), "stats": stats}
+    if drop:
+        meta.pop(drop)
+    (ckpt / "worldagen.json").write_text(json.dumps(meta))
+    return ckpt
+
+
+def test_a_checkpoint_of_another_action_size_is_refused_before_rolling_out(tmp_path, capsys):
+    ckpt = _fake_run(tmp_path / "run")  # FetchReach's sizes: 4-d actions and states
+    code = main(["eval", f"out_dir={tmp_path}/run", "env.name=robosuite/Lift", "env.size=32", "eval.episodes=1"])
+    line = capsys.readouterr().out.strip()
+    assert code == 2 and "\n" not in line
+    assert line == (f"worldagen: {ckpt}: trained with 4-d actions and 4-d states; "
+                    "env.name robosuite/Lift has 7-d actions and 7-d states")
+
+
+def test_a_checkpoint_of_another_image_size_is_refused(tmp_path, capsys):
+    ckpt = _fake_run(tmp_path / "run", action_dim=7, state_dim=7, size=32)
+    assert main(["eval", f"out_dir={tmp_path}/run", "env.size=64", "eval.episodes=1"]) == 2
+    assert capsys.readouterr().out.strip() == f"worldagen: {ckpt}: trained on 32 px images; env.size is 64"
+
+
+def test_a_worldagen_json_without_a_key_names_the_file_and_the_key(tmp_path, capsys):
+    ckpt = _fake_run(tmp_path / "run", action_dim=7, state_dim=7, drop="stats")
+    assert main(["eval", f"out_dir={tmp_path}/run", "env.size=32", "eval.episodes=1"]) == 1
+    line = capsys.readouterr().out.strip()
+    assert line.startswith(f"worldagen: CheckpointError: {ckpt / 'worldagen.json'}: no 'stats' key")
+
+
+def test_a_truncated_checkpoint_says_so_not_that_it_does_not_match(tmp_path, capsys):
+    ckpt = _fake_run(tmp_path / "run", action_dim=7, state_dim=7)
+    weights = ckpt / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[:500])
+    assert main(["eval", f"out_dir={tmp_path}/run", "env.size=32", "eval.episodes=1"]) == 1
+    line = capsys.readouterr().out.strip()
+    assert line.startswith(f"worldagen: CheckpointError: {weights}: unreadable safetensors file")
+    assert "does not match" not in line and "\n" not in line
+
+
+def test_weights_of_another_model_name_the_tensors(tmp_path, capsys):
+    import json
+
+    ckpt = _fake_run(tmp_path / "run", action_dim=7, state_dim=7, width=64)
+    meta = json.loads((ckpt / "worldagen.json").read_text())
+    meta["model"]["width"] = 32  # the config no longer matches the weights
+    (ckpt / "worldagen.json").write_text(json.dumps(meta))
+    assert main(["eval", f"out_dir={tmp_path}/run", "env.size=32", "eval.episodes=1"]) == 1
+    line = capsys.readouterr().out.strip()
+    assert f"{ckpt / 'model.safetensors'}: does not match the model: " in line
+    assert " of another shape, file vs model (type_embedding [6, 64] vs [6, 32], " in line and "\n" not in line
+
+
+def test_model_info_of_an_unknown_preset_lists_the_presets(capsys):
+    assert main(["model-info", "huge"]) == 2
+    assert capsys.readouterr().out.strip() == "worldagen: model-info: unknown preset 'huge'; expected one of paper, tiny"
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["convert", "src"], "worldagen: convert: the following arguments are required: dest, --format"),
+    (["convert", "src", "dest", "--format", "rlds"], "worldagen: convert: argument --format: invalid choice: 'rlds'"),
+    (["convert", "src", "dest", "--format", "calvin", "--image-size", "32.5"], "invalid int value: '32.5'"),
+    (["convert", "src", "dest", "--format", "calvin", "--image-size", "0"], "--image-size: expected a positive number"),
+    (["model-info", "tiny", "paper"], "worldagen: model-info: unrecognized arguments: paper"),
+])
+def test_a_usage_error_is_one_line_exit_2(capsys, argv, needle):
+    assert main(argv) == 2
+    captured = capsys.readouterr()
+    line = captured.out.strip()
+    assert line.startswith("worldagen: ") and needle in line and "\n" not in line and not captured.err
+
+
+def test_a_missing_checkpoint_is_named_before_the_envs_load(tmp_path, capsys):
+    assert main(["eval", f"eval.checkpoint={tmp_path}/nothing"]) == 2
+    assert capsys.readouterr().out.strip() == f"worldagen: <overrides>: eval.checkpoint: no such checkpoint {tmp_path}/nothing"
+
+
+@pytest.mark.parametrize("verb", ["collect", "pretrain", "eval", "ttt", "ttt-ablations", "quickstart"])
+def test_verb_help_lists_its_recipe_keys_with_type_default_and_meaning(capsys, verb):
+    # --help after a verb used to be read as a recipe path ("no such recipe file")
+    assert main([verb, "--help"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"usage: worldagen {verb} [RECIPE.yaml]")
+    rows = {line.split()[0]: line.split(None, 3)[1:] for line in out.splitlines() if line.startswith("  ")}
+    assert rows["env.size"] == ["int", "64", "image height and width"]
+    assert ("optim.lr" in rows) == (verb in ("pretrain", "quickstart"))
+    assert ("ttt.rank" in rows) == verb.startswith("ttt")
+    assert all(len(r) == 3 for r in rows.values()), "every key has a type, a default and one line of help"
+
+
+def test_every_schema_key_has_help():
+    from worldagen_rl.recipe import recipe_keys
+
+    assert [key for key, _, _, text in recipe_keys() if not text] == []
+
+
+def test_print_config_prints_the_resolved_recipe_and_stops(tmp_path, capsys):
+    import yaml
+
+    recipe = tmp_path / "r.yaml"
+    recipe.write_text("run_name: demo\nmodel:\n  m: 4\n")
+    assert main(["pretrain", str(recipe), "train.steps=7", "--print-config"]) == 0
+    printed = yaml.safe_load(capsys.readouterr().out)
+    assert printed["out_dir"] == "runs/demo" and printed["data"]["store"] == "runs/demo/demos"  # resolved
+    assert printed["model"]["m"] == 4 and printed["train"]["steps"] == 7
+    assert not Path("runs/demo").exists(), "nothing is run"
+    # a bad recipe is still refused
+    assert main(["pretrain", "model.n=9", "--print-config"]) == 2
+
+
+def test_an_unknown_option_is_one_line(capsys):
+    assert main(["eval", "--fast"]) == 2
+    assert capsys.readouterr().out.strip() == (
+        "worldagen: eval: unknown option '--fast'; expected a recipe, key=value, --help or --print-config")
+
+
+def test_clip_without_its_folder_is_refused_before_the_store_opens(tmp_path, capsys):
+    assert main(["pretrain", "model.text_encoder=clip", f"data.store={tmp_path}/nothing"]) == 2
+    assert capsys.readouterr().out.strip() == (
+        "worldagen: <overrides>: model.text_encoder_path: the clip text encoder needs a local CLIP folder, got none")
+
+
+@pytest.mark.parametrize("override, needle", [
+    ("model.m=3", "trained with model.m=5; the recipe has model.m=3"),
+    ("model.text_encoder=minilm", "trained with model.text_encoder=learned; the recipe has model.text_encoder=minilm"),
+    ("model.units=4", "trained on windows of 3 units; acting would keep 4 (model.units=4), at most 3"),
+    ("eval.history=5", "trained on windows of 3 units; acting would keep 6 (eval.history=5), at most 3"),
+])
+def test_a_recipe_the_checkpoint_was_not_trained_for_is_refused_before_rolling_out(tmp_path, capsys, override, needle):
+    ckpt = _fake_run(tmp_path / "run", action_dim=7, state_dim=7)
+    assert main(["eval", f"out_dir={tmp_path}/run", "env.size=32", "eval.episodes=1", override]) == 2
+    assert capsys.readouterr().out.strip() == f"worldagen: {ckpt}: {needle}"
+
+
+def test_acting_with_an_observation_chunk_needs_causal(capsys):
+    assert main(["eval", "model.n=2"]) == 2
+    assert "model.causal: acting with model.n=2 > 1 needs model.causal=true" in capsys.readouterr().out
+
+
+def test_an_env_that_renders_fewer_cameras_than_the_model_reads_is_refused(tmp_path, capsys):
+    _fake_run(tmp_path / "run", action_dim=7, state_dim=7, cameras=("image", "wrist_image"))
+    code = main(["eval", f"out_dir={tmp_path}/run", "env.size=32", "eval.episodes=1", "env.cameras=[agentview]"])
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert code == 2 and line == ("worldagen: recipe: env.cameras: the model reads the cameras ['image', 'wrist_image']; "
+                                  "robosuite/Lift with ['agentview'] renders no 'wrist_image'")
+
+
+def test_verify_reports_a_good_store_and_names_an_altered_file(tmp_path, capsys):
+    import json
+
+    import torch
+    from tensordict import TensorDict
+
+    from worldagen_rl.data.store import TrajectoryStore
+
+    store = TrajectoryStore.create(tmp_path / "s", env="toy/Reach")
+    for T in (3, 4):
+        store.add_episode(TensorDict({"action": torch.randn(T, 2)}, [T]))
+    store.close()
+    assert main(["verify", str(tmp_path / "s")]) == 0
+    assert capsys.readouterr().out.strip() == f"{tmp_path / 's'}: 2 episodes, 7 steps, 6 files: sizes and crc32 match"
+    record = json.loads((tmp_path / "s" / "episodes" / "ep_000001" / "episode.json").read_text())
+    file = tmp_path / "s" / "episodes" / "ep_000001" / record["files"]["action"]["path"]
+    raw = bytearray(file.read_bytes())
+    raw[3] ^= 0xFF
+    file.write_bytes(bytes(raw))
+    assert main(["verify", str(tmp_path / "s")]) == 2
+    out = capsys.readouterr().out.strip()
+    assert out == f"worldagen: {file}: altered (crc32 mismatch; episode 1 of {tmp_path / 's'})"
+    assert main(["verify", str(tmp_path / "nothing")]) == 2
+    assert "not a trajectory store" in capsys.readouterr().out
+
+
+def test_convert_options_a_format_cannot_use_are_exit_2(tmp_path, capsys):
+    assert main(["convert", str(tmp_path), str(tmp_path / "d"), "--format", "calvin", "--action-key", "foo"]) == 2
+    assert capsys.readouterr().out.strip() == (
+        "worldagen: --action-key: CALVIN's actions are 'rel_actions' or 'actions', got 'foo'")
+    assert main(["convert", str(tmp_path), str(tmp_path / "d"), "--format", "libero", "--action-key", "a"]) == 2
+    capsys.readouterr()
+    assert main(["convert", str(tmp_path), str(tmp_path / "d"), "--format", "calvin", "--image-size", "0"]) == 2
+    assert "--image-size: expected a positive number of pixels, got 0" in capsys.readouterr().out

@@ -1,5 +1,8 @@
 """The ``worldagen`` command: ``worldagen VERB [RECIPE.yaml] [key=value ...]``.
 
+``worldagen VERB --help`` lists the recipe keys the verb reads; ``--print-config``
+prints the resolved recipe and stops.
+
 Verbs:
 
 * ``envs``: list the registered environments.
@@ -13,6 +16,7 @@ Verbs:
   each collected, pretrained and evaluated on validation and test scenes; resumable, one JSON per cell.
 * ``model-info PRESET``: parameter counts, tokens and FLOPs per unit.
 * ``convert SRC --format libero|lerobot|calvin DEST``: a dataset into our store.
+* ``verify STORE``: check every file of a trajectory store against its checksums.
 * ``bench [--quick]``: the benchmark suite.
 
 A bad recipe stops before any work with a one-line message and exit code 2.
@@ -30,11 +34,59 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
-from worldagen_rl.recipe import RecipeError, load_recipe
+from worldagen_rl.errors import RecipeError, WorldAgenError
+from worldagen_rl.recipe import load_recipe
 
 RECIPE_VERBS = ("collect", "pretrain", "eval", "ttt", "ttt-ablations", "quickstart")
-#: errors whose message is complete in one line (the file, key or step it is about)
-_ONE_LINE_ERRORS = ("StoreError", "CheckpointError", "AdapterError", "DataFormatError", "NonFiniteLossError")
+#: the recipe's path keys each verb writes under (checked writable before any work)
+_WRITES = {
+    "collect": ("data.store",),
+    "pretrain": ("out_dir",),
+    "eval": ("out_dir",),
+    "ttt": ("out_dir", "ttt.heldout_dir"),
+    "ttt-ablations": ("out_dir",),
+    "quickstart": ("out_dir", "data.store"),
+}
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse whose usage errors are one line (a :class:`RecipeError`), as a bad recipe's are."""
+
+    def error(self, message: str):
+        raise RecipeError(f"{self.prog.removeprefix('worldagen ')}: {message} (see {self.prog} --help)")
+
+
+#: the recipe groups each verb reads ("" for the top-level keys), for ``worldagen VERB --help``
+_GROUPS = {
+    "collect": ("", "env", "data"),
+    "pretrain": ("", "env", "data", "model", "loss", "optim", "train", "logger"),
+    "eval": ("", "env", "model", "eval"),
+    "ttt": ("", "env", "data", "model", "eval", "ttt"),
+    "ttt-ablations": ("", "env", "data", "model", "eval", "ttt"),
+    "quickstart": ("", "env", "data", "model", "loss", "optim", "train", "eval", "logger"),
+}
+_FLAGS = ("-h", "--help", "--print-config")
+
+
+def _verb_help(verb: str) -> str:
+    """``worldagen VERB --help``: what the verb does and the recipe keys it reads, one line each."""
+    import re
+
+    from worldagen_rl.recipe import recipe_keys
+
+    what = re.search(rf"^\* ``{re.escape(verb)}``: (.*)$", __doc__, re.M)
+    rows = [r for r in recipe_keys() if (r[0].split(".")[0] if "." in r[0] else "") in _GROUPS[verb]]
+    widths = [max(len(r[i]) for r in rows) for i in range(3)]
+    lines = [
+        f"usage: worldagen {verb} [RECIPE.yaml] [key=value ...] [--print-config]",
+        "",
+        f"{what.group(1) if what else verb}",
+        "--print-config prints the resolved recipe (YAML) and stops.",
+        "",
+        "recipe keys (key, type, default, meaning):",
+    ]
+    lines += ["  " + "  ".join(c.ljust(w) for c, w in zip(r[:3], widths)) + "  " + r[3] for r in rows]
+    return "\n".join(lines)
 
 
 def _split(args: Sequence[str]) -> tuple[str | None, list[str]]:
@@ -63,6 +115,51 @@ def _envs() -> int:
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]) - 1)]
     for row in rows:
         print("  ".join(c.ljust(w) for c, w in zip(row, widths)) + "  " + row[-1])
+    return 0
+
+
+def _check_before_work(verb: str, cfg, where: str) -> None:
+    """What a recipe must hold on this machine for ``verb``, cheapest first; a :class:`RecipeError` names the key."""
+    from worldagen_rl.recipe import check_device, check_env, check_writable
+
+    check_writable(cfg, _WRITES[verb], where)
+    if verb in ("pretrain", "quickstart"):  # the verbs that train on train.device
+        check_device(cfg, where)
+    if verb in ("eval", "ttt", "ttt-ablations") and cfg.eval.checkpoint and not Path(cfg.eval.checkpoint).exists():
+        raise RecipeError(f"{where}: eval.checkpoint: no such checkpoint {cfg.eval.checkpoint}")
+    if verb != "collect" and cfg.model.text_encoder == "clip" and not cfg.model.text_encoder_path:
+        raise RecipeError(f"{where}: model.text_encoder_path: the clip text encoder needs a local CLIP folder, got none")
+    if verb in ("eval", "ttt", "ttt-ablations", "quickstart") and cfg.model.n > 1 and not cfg.model.causal:
+        raise RecipeError(f"{where}: model.causal: acting with model.n={cfg.model.n} > 1 needs model.causal=true "
+                          "(the frames of a chunk do not exist yet when it is planned)")
+    if verb in ("ttt", "ttt-ablations"):  # before the model loads
+        if not cfg.ttt.scenes:
+            raise RecipeError(f"{where}: ttt.scenes: expected at least one shift (e.g. [{{mass: 2.0}}]), got none")
+        from worldagen_rl.transforms.units import window_length
+
+        m = cfg.model
+        need = window_length(m.n, m.m, m.units, causal=m.causal)
+        for key, steps in (("ttt.frames", cfg.ttt.frames), ("env.horizon", cfg.env.horizon)):
+            if steps is not None and steps < need:
+                raise RecipeError(f"{where}: {key}: an exploration window of {m.units} units (n={m.n}, m={m.m}) "
+                                  f"needs {need} steps of one trajectory, got {key}={steps}")
+    if verb != "pretrain":  # pretraining reads the store, not the env (imports the env modules: last)
+        check_env(cfg, where)
+
+
+def _verify(rest: Sequence[str]) -> int:
+    from worldagen_rl.data.store import StoreError, TrajectoryStore
+
+    parser = argparse.ArgumentParser(prog="worldagen verify")
+    parser.add_argument("store")
+    path = parser.parse_args(rest).store
+    try:
+        store = TrajectoryStore.open(path)
+        files = store.verify()
+    except StoreError as err:
+        print(f"worldagen: {err}")
+        return 2
+    print(f"{path}: {store.num_episodes} episodes, {store.num_steps} steps, {files} files: sizes and crc32 match")
     return 0
 
 
@@ -97,7 +194,7 @@ def _run_recipe_verb(verb: str, cfg, path: str | None = None, overrides: Sequenc
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; returns the process exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    verbs = RECIPE_VERBS + ("envs", "model-info", "convert", "bench", "study")
+    verbs = RECIPE_VERBS + ("envs", "model-info", "convert", "verify", "bench", "study")
     if not argv or argv[0] in ("-h", "--help") or argv[0] not in verbs:
         print(__doc__.split("Examples:")[0].strip())
         if argv and argv[0] not in ("-h", "--help"):
@@ -109,23 +206,42 @@ def main(argv: Sequence[str] | None = None) -> int:
         if verb == "envs":
             return _envs()
         if verb == "model-info":
+            from worldagen_rl.models.config import PRESETS
             from worldagen_rl.models.info import print_model_info
 
-            parser = argparse.ArgumentParser(prog="worldagen model-info")
+            parser = _Parser(prog="worldagen model-info")
             parser.add_argument("preset", nargs="?", default="tiny")
-            print_model_info(parser.parse_args(rest).preset)
+            preset = parser.parse_args(rest).preset
+            if preset not in PRESETS:
+                raise RecipeError(f"model-info: unknown preset {preset!r}; expected one of {', '.join(sorted(PRESETS))}")
+            print_model_info(preset)
             return 0
         if verb == "convert":
             from worldagen_rl.data.convert import convert
 
-            parser = argparse.ArgumentParser(prog="worldagen convert")
+            parser = _Parser(prog="worldagen convert")
             parser.add_argument("src")
             parser.add_argument("dest")
             parser.add_argument("--format", required=True, choices=("libero", "lerobot", "calvin"))
             parser.add_argument("--image-size", type=int, default=None)
+            parser.add_argument("--camera-map", default=None, help="SRC=image,SRC2=wrist_image")
+            parser.add_argument("--state-map", default=None, help="columns: i, a:b, fingers(i,j); or 'libero'")
+            parser.add_argument("--action-key", default=None)
             args = parser.parse_args(rest)
-            convert(args.src, args.format, args.dest, image_size=args.image_size)
+            if args.image_size is not None and args.image_size < 1:
+                parser.error(f"argument --image-size: expected a positive number of pixels, got {args.image_size}")
+            from worldagen_rl.data.convert import reader_options
+
+            try:
+                options = reader_options(args.format, camera_map=args.camera_map, state_map=args.state_map,
+                                         action_key=args.action_key)
+            except ValueError as err:
+                print(f"worldagen: {err}")
+                return 2
+            convert(args.src, args.format, args.dest, image_size=args.image_size, **options)
             return 0
+        if verb == "verify":
+            return _verify(rest)
         if verb == "study":
             from worldagen_rl.train.study import main as study_main
 
@@ -136,29 +252,37 @@ def main(argv: Sequence[str] | None = None) -> int:
             from benchmarks.__main__ import main as bench_main
 
             return bench_main(rest)
+        flags = [a for a in rest if a in _FLAGS]
+        rest = [a for a in rest if a not in _FLAGS]
+        if "-h" in flags or "--help" in flags:
+            print(_verb_help(verb))
+            return 0
+        unknown = [a for a in rest if a.startswith("-") and "=" not in a]
+        if unknown:
+            raise RecipeError(f"{verb}: unknown option {unknown[0]!r}; expected a recipe, key=value, "
+                              f"--help or --print-config")
         path, overrides = _split(rest)
         if verb == "quickstart" and path is None:
             from worldagen_rl.train.jobs import QUICKSTART_OVERRIDES
 
             overrides = [*QUICKSTART_OVERRIDES, *overrides]
         cfg = load_recipe(path, overrides)
-        if verb != "pretrain":  # pretraining reads the store, not the env
-            from worldagen_rl.recipe import check_env
+        where = path or ("<overrides>" if overrides else "<defaults>")  # as load_recipe names it
+        if "--print-config" in flags:
+            from omegaconf import OmegaConf
 
-            check_env(cfg, path or "<defaults>")
+            print(OmegaConf.to_yaml(cfg), end="")
+            return 0
+        _check_before_work(verb, cfg, where)
         return _run_recipe_verb(verb, cfg, path, overrides)
-    except RecipeError as err:
-        print(f"worldagen: {err}")
-        return 2
-    except FileNotFoundError as err:
-        print(f"worldagen: {err}")
-        return 2
-    except Exception as err:
+    except WorldAgenError as err:
         # our own errors already name the file, key or step: one line, no traceback
-        if type(err).__name__ in _ONE_LINE_ERRORS:
-            print(f"worldagen: {type(err).__name__}: {err}")
-            return 1
-        raise
+        print(f"worldagen: {type(err).__name__ + ': ' if err.named else ''}{err}")
+        return err.exit_code
+    except (FileNotFoundError, FileExistsError, NotADirectoryError, IsADirectoryError, PermissionError) as err:
+        # a path the checks before the run could not foresee: the OS names it in one line
+        print(f"worldagen: {err}")
+        return 2
 
 
 if __name__ == "__main__":  # pragma: no cover

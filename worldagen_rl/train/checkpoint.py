@@ -11,10 +11,12 @@ A run folder holds one folder per checkpoint and a ``last`` pointer::
             tensors.safetensors    optimiser moments, RNG states
             state.json             everything else (step, scheduler, python/numpy RNG)
         last                       text file: the name of the newest complete checkpoint
+        best                       text file: the checkpoint with the best evaluation
+                                   (``train.eval_every``; its ``eval.json`` holds the figures)
 
 A checkpoint is written under a temporary name and renamed when complete,
-and ``last`` is replaced atomically after that, so a run killed at any
-moment leaves the previous checkpoint and pointer intact.
+and ``last`` (and ``best``) are replaced atomically after that, so a run
+killed at any moment leaves the previous checkpoint and pointers intact.
 
 Examples:
     >>> import tempfile, torch
@@ -35,6 +37,7 @@ import json
 import os
 import random
 import shutil
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -43,9 +46,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-
-class CheckpointError(RuntimeError):
-    """A checkpoint that is missing, truncated or altered; the message names the file."""
+from worldagen_rl.errors import CheckpointError
 
 
 def _flatten(obj: Any, tensors: dict[str, torch.Tensor], prefix: str = "t") -> Any:
@@ -185,26 +186,78 @@ def save_checkpoint(
     if final.exists():  # a checkpoint of the same step from a run that resumed before it
         shutil.rmtree(final)
     os.replace(tmp, final)
-    pointer_tmp = root / ".last.tmp"
-    pointer_tmp.write_text(name)
-    os.replace(pointer_tmp, root / "last")
+    _point(root / LAST, name)
     return final
 
 
-def latest_checkpoint(run_dir: str | Path) -> Path | None:
-    """The checkpoint ``last`` points at, or ``None`` if the run has none."""
-    root = Path(run_dir) / "checkpoints"
-    pointer = root / "last"
+#: the pointer files of ``checkpoints/``
+LAST, BEST = "last", "best"
+
+
+def _point(pointer: Path, name: str) -> None:
+    tmp = pointer.with_name(f".{pointer.name}.tmp")
+    tmp.write_text(name)
+    os.replace(tmp, pointer)
+
+
+def _follow(pointer: Path) -> Path | None:
     if not pointer.is_file():
         return None
-    path = root / pointer.read_text().strip()
+    path = pointer.parent / pointer.read_text().strip()
     if not path.is_dir():
         raise CheckpointError(f"{pointer}: points at {path.name}, which does not exist")
     return path
 
 
+def latest_checkpoint(run_dir: str | Path) -> Path | None:
+    """The checkpoint ``last`` points at, or ``None`` if the run has none."""
+    return _follow(Path(run_dir) / "checkpoints" / LAST)
+
+
+def best_checkpoint(run_dir: str | Path) -> Path | None:
+    """The checkpoint ``best`` points at (the best evaluation so far), or ``None``."""
+    return _follow(Path(run_dir) / "checkpoints" / BEST)
+
+
+def mark_best(ckpt: str | Path) -> None:
+    """Point ``best`` (beside ``last``) at the checkpoint folder ``ckpt``, atomically.
+
+    Examples:
+        >>> import tempfile, torch
+        >>> with tempfile.TemporaryDirectory() as run:
+        ...     ckpt = save_checkpoint(run, step=2, model=torch.nn.Linear(1, 1))
+        ...     mark_best(ckpt)
+        ...     best_checkpoint(run).name
+        'step-000002'
+    """
+    ckpt = Path(ckpt)
+    _point(ckpt.parent / BEST, ckpt.name)
+
+
+@contextmanager
+def kept_rng(device: torch.device | str | None = None):
+    """Run a block without moving the python, numpy and torch RNGs (CPU, and ``device``'s when CUDA).
+
+    Examples:
+        >>> _ = torch.manual_seed(0); before = torch.rand(1)
+        >>> _ = torch.manual_seed(0)
+        >>> with kept_rng():
+        ...     _ = torch.rand(3), np.random.rand(), random.random()
+        >>> torch.equal(torch.rand(1), before)
+        True
+    """
+    device = torch.device(device) if device is not None else None
+    cuda = [device] if device is not None and device.type == "cuda" else []
+    state = rng_state()
+    with torch.random.fork_rng(devices=cuda):
+        try:
+            yield
+        finally:
+            set_rng_state(state)
+
+
 def resolve_checkpoint(path: str | Path) -> Path:
-    """The checkpoint folder that ``path`` names: the folder itself, a ``last`` pointer, or a run folder.
+    """The checkpoint folder that ``path`` names: the folder itself, a ``last`` or ``best`` pointer, or a run folder.
 
     Examples:
         >>> import tempfile, torch
@@ -215,8 +268,8 @@ def resolve_checkpoint(path: str | Path) -> Path:
         ['step-000003', 'step-000003']
     """
     path = Path(path)
-    if path.is_file() and path.name == "last":
-        found = latest_checkpoint(path.parent.parent)
+    if path.is_file() and path.name in (LAST, BEST):
+        found = _follow(path)
     elif path.is_dir() and not (path / "model.safetensors").exists() and (path / "checkpoints").is_dir():
         found = latest_checkpoint(path)
     elif path.exists():
@@ -240,6 +293,50 @@ def load_model_state(ckpt: str | Path) -> dict[str, torch.Tensor]:
         raise CheckpointError(f"{file}: unreadable safetensors file ({err})") from None
 
 
+def describe_mismatch(model: torch.nn.Module, state_dict: dict[str, torch.Tensor], shown: int = 3) -> str:
+    """What differs between a state dict and a model's: the missing, unexpected and wrong-shape tensors.
+
+    Each kind gives its count and its first ``shown`` names; empty when the names and shapes agree.
+
+    Examples:
+        >>> model = torch.nn.Sequential(torch.nn.Linear(2, 3), torch.nn.Linear(3, 1))
+        >>> state = {"0.weight": torch.zeros(4, 2), "0.bias": torch.zeros(3), "2.weight": torch.zeros(1)}
+        >>> print(describe_mismatch(model, state))
+        2 missing (1.weight, 1.bias); 1 unexpected (2.weight); 1 of another shape, file vs model (0.weight [4, 2] vs [3, 2])
+    """
+    own = model.state_dict()
+    missing = [k for k in own if k not in state_dict]
+    unexpected = [k for k in state_dict if k not in own]
+    shapes = [
+        f"{k} {list(state_dict[k].shape)} vs {list(v.shape)}"
+        for k, v in own.items()
+        if k in state_dict and hasattr(v, "shape") and tuple(state_dict[k].shape) != tuple(v.shape)
+    ]
+    parts = []
+    for label, names in (("missing", missing), ("unexpected", unexpected), ("of another shape, file vs model", shapes)):
+        if names:
+            more = f", ... {len(names) - shown} more" if len(names) > shown else ""
+            parts.append(f"{len(names)} {label} ({', '.join(names[:shown])}{more})")
+    return "; ".join(parts)
+
+
+def load_state_strict(model: torch.nn.Module, state_dict: dict[str, torch.Tensor], file: str | Path) -> None:
+    """``model.load_state_dict(state_dict, strict=True)``, or a :class:`CheckpointError` naming ``file`` and the tensors.
+
+    Examples:
+        >>> try:
+        ...     load_state_strict(torch.nn.Linear(2, 2), {"weight": torch.zeros(2, 2)}, "model.safetensors")
+        ... except CheckpointError as err:
+        ...     print(err)
+        model.safetensors: does not match the model: 1 missing (bias)
+    """
+    try:
+        model.load_state_dict(state_dict, strict=True)
+    except RuntimeError as err:
+        what = describe_mismatch(model, state_dict) or " ".join(str(err).split())
+        raise CheckpointError(f"{file}: does not match the model: {what}") from None
+
+
 def load_checkpoint(
     ckpt: str | Path,
     *,
@@ -256,12 +353,7 @@ def load_checkpoint(
     """
     ckpt = Path(ckpt)
     if model is not None:
-        state_dict = load_model_state(ckpt)
-        try:
-            model.load_state_dict(state_dict, strict=True)
-        except RuntimeError as err:
-            first = str(err).splitlines()[0]
-            raise CheckpointError(f"{ckpt / 'model.safetensors'}: does not match the model ({first})") from None
+        load_state_strict(model, load_model_state(ckpt), ckpt / "model.safetensors")
     state_file = ckpt / "training_state" / "state.json"
     tensor_file = ckpt / "training_state" / "tensors.safetensors"
     try:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import warnings
+import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -18,7 +19,6 @@ from omegaconf import DictConfig, OmegaConf
 
 from worldagen_rl.keys import ACTION_KEY, CAMERA_KEYS, EXECUTED_ACTION_KEY, NO_LANGUAGE, STATE_KEY, VECTOR_KEY
 from worldagen_rl.recipe import RecipeError, store_paths, task_names
-from worldagen_rl.train.jobs import env_kwargs
 
 #: recipe ``model`` fields that are WorldAgenConfig fields of the same name
 _MODEL_FIELDS = (
@@ -29,6 +29,14 @@ _MODEL_FIELDS = (
 )
 #: what a checkpoint needs besides its weights to act: written beside model.safetensors
 WORLDAGEN_JSON = "worldagen.json"
+
+
+def env_kwargs(cfg: DictConfig) -> dict:
+    """The keyword arguments of ``make_env`` that a recipe's ``env`` group sets."""
+    kwargs = {"size": cfg.env.size}
+    if cfg.env.cameras:
+        kwargs["cameras"] = tuple(cfg.env.cameras)
+    return kwargs
 
 
 @dataclass
@@ -47,6 +55,7 @@ class Parts:
     transform: Any = None  # windows -> units
     features: bool = False  # the units carry cached encoder tokens instead of pixels
     cfg_logger: Any = None
+    checkpoint: Any = None  # the checkpoint folder the weights came from (load_trained)
 
     def next_batch(self):
         """A batch of units: windows from every task's store, concatenated, then cut into units.
@@ -72,14 +81,80 @@ class Parts:
         return make_logger(self.cfg_logger, out) if self.cfg_logger is not None else None
 
 
-def make_logger(logger_cfg: DictConfig, out: Path):
-    """A TorchRL logger (csv, tensorboard or wandb) in ``out/logs``, or ``None`` when off."""
+def make_logger(logger_cfg: DictConfig, out: Path, experiment: str = "pretrain"):
+    """A TorchRL logger (``logger.backend``: csv, tensorboard or wandb) in ``out/logs``, or ``None`` when off.
+
+    The csv logger keeps videos as mp4 where torchcodec is installed, else as ``.pt`` tensors.
+
+    Pretraining, evaluation and TTT each log to their own experiment
+    (``out/logs/pretrain``, ``out/logs/eval``, ``out/logs/ttt`` for csv and
+    tensorboard; runs of that name in ``logger.project`` for wandb).
+
+    Examples:
+        >>> import tempfile
+        >>> from omegaconf import OmegaConf
+        >>> out = Path(tempfile.mkdtemp())
+        >>> logger = make_logger(OmegaConf.create({"backend": "csv", "project": "p"}), out, "eval")
+        >>> logger.log_scalar("robosuite/Lift/success", 0.5, step=3)
+        >>> (out / "logs" / "eval" / "scalars" / "robosuite" / "Lift" / "success.csv").read_text().strip()
+        '3,0.5'
+    """
     if not logger_cfg.backend:
         return None
-    from torchrl.record.loggers import get_logger
+    import importlib.util
 
-    return get_logger(logger_cfg.backend, logger_name=str(out / "logs"), experiment_name="pretrain",
+    from torchrl.record.loggers import CSVLogger, get_logger
+
+    if logger_cfg.backend == "csv":
+        # TorchRL's get_logger asks for mp4, which needs torchcodec; without it the videos are
+        # kept as uint8 tensors (.pt), so the logger still holds them (eval writes mp4 files too)
+        mp4 = importlib.util.find_spec("torchcodec") is not None
+        return CSVLogger(exp_name=experiment, log_dir=str(out / "logs"), video_format="mp4" if mp4 else "pt")
+    return get_logger(logger_cfg.backend, logger_name=str(out / "logs"), experiment_name=experiment,
                       **({"project": logger_cfg.project} if logger_cfg.backend == "wandb" else {}))
+
+
+_SAID = weakref.WeakSet()  # the loggers that said already that they cannot take videos
+
+
+def _video_module(logger) -> str | None:
+    """The package a logger's ``log_video`` needs (``None``: none)."""
+    if type(logger).__name__ == "CSVLogger":
+        return "torchcodec" if getattr(logger, "video_format", None) == "mp4" else None
+    return "moviepy"  # tensorboard and wandb encode with it
+
+
+def log_clips(logger, name: str, clips, step: int | None = None, fps: int = 20) -> int:
+    """Log episode clips (uint8 ``[T, H, W, 3]`` arrays) as videos ``<name>/episode_<i>`` (``Logger.log_video``).
+
+    The csv logger writes them under ``videos/`` (mp4 through torchcodec);
+    tensorboard and wandb need moviepy. Without the package the clips are left
+    out of the logger, said once (the mp4 files of ``save_videos`` do not need it).
+
+    Returns:
+        the number of clips logged.
+
+    Examples:
+        >>> import tempfile, numpy as np
+        >>> from torchrl.record.loggers import CSVLogger
+        >>> logger = CSVLogger("eval", log_dir=tempfile.mkdtemp(), video_format="pt")
+        >>> log_clips(logger, "toy/Reach", [np.zeros((4, 8, 8, 3), np.uint8)], step=2)
+        1
+    """
+    import importlib.util
+
+    if logger is None or not clips:
+        return 0
+    needed = _video_module(logger)
+    if needed is not None and importlib.util.find_spec(needed) is None:
+        if logger not in _SAID:
+            _SAID.add(logger)
+            print(f"{type(logger).__name__}: videos not logged ({needed} is not installed)")
+        return 0
+    for i, clip in enumerate(clips):
+        video = torch.as_tensor(clip).permute(0, 3, 1, 2).unsqueeze(0)  # [1, T, C, H, W]
+        logger.log_video(f"{name}/episode_{i}", video, step=step, fps=fps)
+    return len(clips)
 
 
 def open_stores(cfg: DictConfig):
@@ -88,12 +163,100 @@ def open_stores(cfg: DictConfig):
     stores = []
     for path in store_paths(cfg):
         try:
-            stores.append(TrajectoryStore.open(path))
+            # every file's checksum, once per store content (remembered in the store)
+            stores.append(TrajectoryStore.open(path, verify="once"))
         except (StoreError, FileNotFoundError) as err:
             raise RecipeError(f"recipe: data.store: {err}") from None
         if stores[-1].num_episodes == 0:
             raise RecipeError(f"recipe: data.store: {path} holds no episodes (did `worldagen collect` succeed?)")
     return stores
+
+
+def _size(store, key: str) -> int | None:
+    spec = store.schema.get(key)
+    return int(spec["shape"][-1]) if spec and spec["shape"] else None
+
+
+def check_stores(cfg: DictConfig) -> list:
+    """Open the recipe's stores (checksums verified once) and check them against the recipe; return them.
+
+    Run before any work: a store collected from another env than the recipe's
+    (converted stores are named after their source folder and skip this) or
+    from other cameras than ``env.cameras``, of another image size than
+    ``env.size``, without an action or a state, whose episodes are all shorter
+    than the window ``model.n``, ``model.m`` and ``model.units`` need, or
+    (several tasks) whose action / state sizes or cameras differ from the first
+    store's, is a :class:`~worldagen_rl.recipe.RecipeError` naming the key and
+    the store. Episodes shorter than the window (never sampled) are warned about.
+    """
+    from worldagen_rl.transforms.units import window_length
+
+    stores = open_stores(cfg)
+    names = task_names(cfg)
+    key = "env.tasks" if cfg.env.tasks else "env.name"
+    need = window_length(cfg.model.n, cfg.model.m, cfg.model.units, causal=cfg.model.causal)
+    first = stores[0]
+    for name, store in zip(names, stores):
+        env = store.info["env"]
+        extra = store.info["extra"] or {}
+        if env != name and "source" not in extra:
+            raise RecipeError(f"recipe: {key}: {name!r}, but the store {store.path} holds episodes of {env!r}")
+        for needed in ("action", "observation/state"):
+            if needed not in store.schema:
+                raise RecipeError(f"recipe: data.store: the store {store.path} has no {needed!r}; the model acts "
+                                  f"from a state and predicts actions (stored keys: {sorted(store.schema)})")
+        collected = extra.get("collect") or {}
+        asked = list(cfg.env.cameras) or None
+        if "cameras" in collected and collected["cameras"] != asked:
+            # the policy acts from the cameras it was trained on: evaluation renders env.cameras
+            raise RecipeError(f"recipe: env.cameras: {asked or 'the env defaults'}, but the store {store.path} "
+                              f"was collected from {collected['cameras'] or 'the env defaults'}")
+        size = store.info["image_size"]
+        if size and list(size) != [cfg.env.size, cfg.env.size]:
+            raise RecipeError(f"recipe: env.size: {cfg.env.size} px, but the store {store.path} holds "
+                              f"{size[0]}x{size[1]} images (set env.size={size[0]} or make a {cfg.env.size} px store)")
+        longest = max(store.episode_lengths)
+        if longest < need:
+            raise RecipeError(
+                f"recipe: model.units: {cfg.model.units} units of n={cfg.model.n}, m={cfg.model.m} need episodes of "
+                f"{need} steps, but the longest in {store.path} has {longest} (lower model.units or model.m)"
+            )
+        short = sum(length < need for length in store.episode_lengths)
+        if short:  # the window sampler never draws from them
+            warnings.warn(f"{store.path}: {short} of its {store.num_episodes} episodes are shorter than the {need} "
+                          f"steps model.units={cfg.model.units} (n={cfg.model.n}, m={cfg.model.m}) needs and are "
+                          "never trained on", stacklevel=2)
+        for what, a, b in (("action size", _size(store, "action"), _size(first, "action")),
+                           ("state size", _size(store, "observation/state"), _size(first, "observation/state")),
+                           ("cameras", store.info["cameras"], first.info["cameras"])):
+            if a != b:
+                raise RecipeError(f"recipe: {key}: the store {store.path} has {what} {a}, but {first.path} has {b}; "
+                                  "one model trains on one layout")
+    if cfg.train.resume:
+        _check_resumed_layout(cfg, first)
+    return stores
+
+
+def _check_resumed_layout(cfg: DictConfig, store) -> None:
+    """A resumed run's checkpoint must have been trained on the store's layout (else it fails to load mid-run)."""
+    from worldagen_rl.train.checkpoint import CheckpointError, latest_checkpoint
+
+    try:
+        ckpt = latest_checkpoint(cfg.out_dir)
+    except CheckpointError:
+        return  # the loader names the broken pointer
+    if ckpt is None or not (ckpt / WORLDAGEN_JSON).is_file():
+        return
+    try:
+        saved = json.loads((ckpt / WORLDAGEN_JSON).read_text())["model"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return  # the loader names the unreadable file
+    now = {"action_dim": _size(store, "action"), "state_dim": _size(store, "observation/state"),
+           "cameras": list(store.info["cameras"]), "image_size": cfg.env.size}
+    for field, value in now.items():
+        if field in saved and saved[field] != value:
+            raise RecipeError(f"recipe: train.resume: the checkpoint {ckpt} has {field} {saved[field]}, the store "
+                              f"{store.path} and recipe give {value}; use another out_dir or train.resume=false")
 
 
 def merged_stats(stores) -> dict:
@@ -128,7 +291,12 @@ def model_config(cfg: DictConfig, *, cameras, state_dim: int, action_dim: int, i
     try:
         return preset(cfg.model.preset, **overrides)
     except ValueError as err:
-        # WorldAgenConfig names its field: point at the recipe key
+        # WorldAgenConfig names its field: point at the recipe key that sets it (a preset's own field: model)
+        name, _, why = str(err).removeprefix("WorldAgenConfig.").partition(": ")
+        recipe_key = {"image_size": "env.size", "arm_weight": "loss.arm_weight", "gripper_weight": "loss.gripper_weight",
+                      "obs_weight": "loss.obs_weight", "obs_norm": "loss.obs_norm"}.get(name, f"model.{name}")
+        if why and (name in _MODEL_FIELDS or recipe_key != f"model.{name}"):
+            raise RecipeError(f"recipe: {recipe_key}: {why}") from None
         raise RecipeError(f"recipe: model: {err}") from None
 
 
@@ -228,12 +396,47 @@ def acting_state(parts: Parts) -> dict:
     }
 
 
+def check_fits(cfg: DictConfig, ckpt: Path, config) -> None:
+    """Refuse a checkpoint whose action / state sizes or image size the recipe's envs do not have.
+
+    A FetchReach checkpoint (4-d actions) evaluated on Lift (7-d) would
+    otherwise fail deep inside the rollout; the message names the checkpoint,
+    the env and both sizes.
+    """
+    from worldagen_rl.recipe import task_infos
+
+    for key, task, info in task_infos(cfg, "recipe"):
+        if (info.action_dim, info.state_dim) != (config.action_dim, config.state_dim):
+            raise RecipeError(
+                f"{ckpt}: trained with {config.action_dim}-d actions and {config.state_dim}-d states; "
+                f"{key} {task} has {info.action_dim}-d actions and {info.state_dim}-d states"
+            )
+    if config.image_size != cfg.env.size:
+        raise RecipeError(f"{ckpt}: trained on {config.image_size} px images; env.size is {cfg.env.size}")
+    for key in ("n", "m", "text_encoder"):  # the shapes of what the model reads
+        if cfg.model[key] != getattr(config, key):
+            raise RecipeError(f"{ckpt}: trained with model.{key}={getattr(config, key)}; the recipe has "
+                              f"model.{key}={cfg.model[key]}")
+    history = cfg.eval.history if cfg.eval.history is not None else cfg.model.units - 1
+    if history + 1 > config.units:
+        key = "eval.history" if cfg.eval.history is not None else "model.units"
+        raise RecipeError(f"{ckpt}: trained on windows of {config.units} units; acting would keep {history + 1} "
+                          f"({key}={cfg.eval.history if cfg.eval.history is not None else cfg.model.units}), "
+                          f"at most {config.units}")
+
+
 def load_trained(cfg: DictConfig, checkpoint: str | None = None):
     """The trained model of a run (its ``last`` checkpoint, or the one given) and its parts."""
     from worldagen_rl.models import WorldAgen
     from worldagen_rl.models.config import WorldAgenConfig
     from worldagen_rl.objectives import WorldAgenLoss
-    from worldagen_rl.train.checkpoint import CheckpointError, latest_checkpoint, load_model_state, resolve_checkpoint
+    from worldagen_rl.train.checkpoint import (
+        CheckpointError,
+        latest_checkpoint,
+        load_model_state,
+        load_state_strict,
+        resolve_checkpoint,
+    )
 
     ckpt = resolve_checkpoint(checkpoint) if checkpoint else latest_checkpoint(cfg.out_dir)
     if ckpt is None:
@@ -243,18 +446,39 @@ def load_trained(cfg: DictConfig, checkpoint: str | None = None):
         meta = json.loads(meta_file.read_text())
     except (OSError, json.JSONDecodeError) as err:
         raise CheckpointError(f"{meta_file}: unreadable ({err})") from None
-    config = WorldAgenConfig.from_dict(meta["model"])
-    model = WorldAgen(config)
+    missing = [k for k in ("model", "vocabulary", "cameras", "stats") if not isinstance(meta, dict) or k not in meta]
+    if missing:
+        raise CheckpointError(f"{meta_file}: no {missing[0]!r} key (expected model, vocabulary, cameras and stats)")
     try:
-        model.load_state_dict(load_model_state(ckpt), strict=True)
-    except RuntimeError as err:
-        raise CheckpointError(f"{ckpt / 'model.safetensors'}: does not match the model ({str(err).splitlines()[0]})")
+        config = WorldAgenConfig.from_dict(meta["model"])
+    except (ValueError, TypeError) as err:
+        raise CheckpointError(f"{meta_file}: model: {err}") from None
+    check_fits(cfg, ckpt, config)  # before the weights load or an env is built
+    model = WorldAgen(config)
+    load_state_strict(model, load_model_state(ckpt), ckpt / "model.safetensors")  # names a truncated file itself
     model.eval()
     text_encoder, vocab = text_encoder_for(cfg, meta["vocabulary"])
     stats = {k: {s: torch.tensor(v) for s, v in d.items()} for k, d in meta["stats"].items()}
     parts = Parts(model=model, loss=WorldAgenLoss(model), tasks=task_names(cfg), text_encoder=text_encoder,
-                  vocabulary=vocab, stats=stats, cameras=meta["cameras"])
+                  vocabulary=vocab, stats=stats, cameras=meta["cameras"], checkpoint=ckpt)
     return model, parts
+
+
+def acting_parts(parts: Parts) -> Parts:
+    """The parts of acting with a CPU copy of ``parts.model``'s current weights (evaluation during training).
+
+    What :func:`load_trained` gives from a checkpoint, built from the model in
+    memory instead: a fresh model of the same config in eval mode, so acting
+    never touches the training model's device, mode or graph.
+    """
+    from worldagen_rl.models import WorldAgen
+    from worldagen_rl.objectives import WorldAgenLoss
+
+    model = WorldAgen(parts.model.config)
+    model.load_state_dict({k: v.detach().cpu() for k, v in parts.model.state_dict().items()}, strict=True)
+    model.eval()
+    return Parts(model=model, loss=WorldAgenLoss(model), tasks=parts.tasks, text_encoder=parts.text_encoder,
+                 vocabulary=parts.vocabulary, stats=parts.stats, cameras=parts.cameras)
 
 
 def make_policy_env(cfg: DictConfig, parts: Parts, task: str, *, seed: int, shift=None, workers: int | None = None):
@@ -271,7 +495,7 @@ def make_policy_env(cfg: DictConfig, parts: Parts, task: str, *, seed: int, shif
 
     from torchrl.envs import Compose, InitTracker, ParallelEnv, SerialEnv, StepCounter, TransformedEnv
 
-    from worldagen_rl.data.collect import GuardedFactory, seeded_env
+    from worldagen_rl.data.collect import GuardedFactory, close_env, seeded_env
     from worldagen_rl.envs import make_env
     from worldagen_rl.transforms.history import UnitHistory
     from worldagen_rl.transforms.instruction import EncodeInstruction
@@ -291,6 +515,14 @@ def make_policy_env(cfg: DictConfig, parts: Parts, task: str, *, seed: int, shif
         # MuJoCo's warnings are readable only inside a worker: each guards its own physics
         factories = [GuardedFactory(f) for f in factories]
     base = ParallelEnv(workers, factories) if workers > 1 else SerialEnv(1, factories)
+    # the model reads camera slots ("image", "wrist_image"): refuse an env that renders fewer before rolling out
+    rendered = set(base.observation_spec.keys(True, True))
+    lacking = [cam for cam in parts.cameras if CAMERA_KEYS[cam] not in rendered]
+    if lacking:
+        close_env(base)
+        cameras = list(cfg.env.cameras) or "its default cameras"
+        raise RecipeError(f"recipe: env.cameras: the model reads the cameras {list(parts.cameras)}; {task} with "
+                          f"{cameras} renders no {', '.join(map(repr, lacking))}")
     history = cfg.eval.history if cfg.eval.history is not None else cfg.model.units - 1
     interval = cfg.eval.replan_interval or cfg.model.m
     # re-planning inside a unit needs a grid that starts a unit wherever it re-plans
@@ -394,4 +626,7 @@ def world_model_error(cfg: DictConfig, parts: Parts, rollouts: list, *, return_g
     return error, fig
 
 
-__all__ = ["Parts", "build_training", "load_trained", "make_policy_env", "model_config"]
+__all__ = [
+    "Parts", "acting_parts", "build_training", "env_kwargs", "load_trained", "log_clips", "make_logger",
+    "make_policy_env", "model_config",
+]

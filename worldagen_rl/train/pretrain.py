@@ -6,6 +6,18 @@ tqdm bar, atomic checkpoints every ``train.checkpoint_every`` steps and at
 the end, exact resume (``train.resume=true``), and a PNG of the loss curves.
 Under ``torchrun`` it trains with DDP (gloo on CPU, NCCL on GPU); only rank 0
 writes.
+
+With ``train.eval_every > 0`` (LeRobot's ``eval_freq``) the current weights
+are evaluated in the recipe's env every that many steps, on
+``train.eval_episodes`` episodes per task from the eval seeds
+(:func:`~worldagen_rl.train.evaluate.evaluate_during_training`, RNGs left
+untouched, so the losses are those of a run without it). The success rate and
+its interval go to the logger (``eval/success``, ``eval/success_low``,
+``eval/success_high``, ``eval/episode_length``); a checkpoint is written at
+that step with its figures in ``eval.json``, and ``checkpoints/best`` points at
+the best one so far (ties: the later step), across resumes. Under DDP rank 0
+evaluates while the others wait; under FSDP it is refused. On a store whose env
+cannot be built here (CALVIN, LIBERO not installed) it is skipped, said once.
 """
 
 from __future__ import annotations
@@ -20,19 +32,21 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
-from worldagen_rl.recipe import RecipeError, check_store, save_recipe
+from worldagen_rl.errors import NonFiniteLossError
+from worldagen_rl.recipe import RecipeError, check_device, check_store, save_recipe
 from worldagen_rl.train import distributed
 from worldagen_rl.train.checkpoint import (
+    BEST,
     CheckpointError,
+    best_checkpoint,
     latest_checkpoint,
     load_checkpoint,
     load_model_state,
+    mark_best,
     save_checkpoint,
+    set_rng_state,
 )
-
-
-class NonFiniteLossError(RuntimeError):
-    """Raised after ``train.max_bad_steps`` steps with a non-finite loss."""
+from worldagen_rl.train.throughput import Throughput, peak_flops, train_flops_per_unit
 
 
 def cosine_with_warmup(warmup: int, total: int, min_ratio: float):
@@ -108,6 +122,37 @@ def plot_losses(records: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
+#: the figures of an evaluation during training, inside its checkpoint
+EVAL_JSON = "eval.json"
+
+
+def _evaluates(cfg: DictConfig, rank: int) -> bool:
+    """Whether this run evaluates during training (``train.eval_every``); says once why not."""
+    if not cfg.train.eval_every:
+        return False
+    from worldagen_rl.train.evaluate import unbuildable_env
+
+    problem = unbuildable_env(cfg)
+    if problem is not None:
+        if rank == 0:
+            tqdm.write(f"pretrain: train.eval_every={cfg.train.eval_every}: no evaluation during training, {problem}")
+        return False
+    return True
+
+
+def _best_success(out: Path, start: int) -> float | None:
+    """The success rate of ``checkpoints/best`` (a resumed run keeps beating it), or ``None``."""
+    ckpt = best_checkpoint(out)
+    if ckpt is None:
+        return None
+    try:
+        figures = json.loads((ckpt / EVAL_JSON).read_text())
+        step, success = int(figures["step"]), float(figures["success"])
+    except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
+        raise CheckpointError(f"{ckpt / EVAL_JSON}: unreadable evaluation of the best checkpoint ({err})") from None
+    return success if step <= start else None
+
+
 def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool = True) -> dict:
     """Run (or resume) pretraining as the recipe says.
 
@@ -119,20 +164,44 @@ def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool =
 
     Returns:
         a summary: final losses, steps, units/s, peak memory, run folder.
+
+    Raises:
+        CheckpointError: another process is training in ``out_dir`` (its pid named).
     """
-    from worldagen_rl.train.factory import WORLDAGEN_JSON, acting_state, build_training
+    from worldagen_rl.data.store import exclusive_lock
+    from worldagen_rl.train.factory import check_stores
 
     check_store(cfg, "recipe")
+    check_device(cfg, "recipe")
+    check_stores(cfg)  # checksums and the stores against the recipe, before any work
     rank, world = distributed.init_distributed()
+    if world > 1 and cfg.train.distributed == "fsdp" and cfg.train.eval_every:
+        raise RecipeError("recipe: train.eval_every: evaluation during training needs the whole model on one rank, "
+                          "not under train.distributed=fsdp; set train.eval_every=0 and run `worldagen eval`")
     out = Path(cfg.out_dir)
+    lock = None
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
+        # one run per folder: a second would interleave its loss records and checkpoints with ours
+        lock = exclusive_lock(out, f"the run folder {out}", error=CheckpointError)
         save_recipe(cfg, out / "recipe.json")
+    try:
+        return _pretrain(cfg, rank, world, out, stop_after=stop_after, progress=progress)
+    finally:
+        if lock is not None:
+            os.close(lock)
+
+
+def _pretrain(cfg: DictConfig, rank: int, world: int, out: Path, *, stop_after: int | None, progress: bool) -> dict:
+    from worldagen_rl.train.factory import WORLDAGEN_JSON, acting_state, build_training
+
     if cfg.train.threads:
         torch.set_num_threads(cfg.train.threads)
     torch.manual_seed(cfg.train.seed + rank)
     parts = build_training(cfg)
     model, loss_fn = parts.model, parts.loss
+    evaluating = _evaluates(cfg, rank)
+    best = None  # the success rate of checkpoints/best
     device = torch.device(cfg.train.device)
     model.to(device)
     fsdp = world > 1 and cfg.train.distributed == "fsdp"
@@ -162,12 +231,17 @@ def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool =
             elif saved_optimizer is not None:  # an FSDP run's is keyed by parameter name
                 optimizer.load_state_dict(distributed.optimizer_state_by_index(saved_optimizer, names))
             start = state["step"]
-            if rank:
+            saved_rng = (state.get("extra") or {}).get("rank_rng")
+            if world > 1 and saved_rng and len(saved_rng) == world:
+                set_rng_state(saved_rng[rank])  # each rank draws on as in the uninterrupted run
+            elif rank:  # a checkpoint of another world size: a stream of its own per rank
                 torch.manual_seed(cfg.train.seed + rank + start)
         if history_file.exists():  # keep only what the checkpoint covers
             records = [r for r in read_records(history_file) if r["step"] <= start]
-    elif rank == 0 and history_file.exists():
-        history_file.unlink()
+        best = _best_success(out, start)
+    elif rank == 0:
+        history_file.unlink(missing_ok=True)
+        (out / "checkpoints" / BEST).unlink(missing_ok=True)  # an earlier run's
     if rank == 0:
         # atomically: a kill during this rewrite must not lose the records of a resumed run
         tmp = history_file.with_name(history_file.name + ".tmp")
@@ -179,6 +253,9 @@ def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool =
     step_fn = torch.compile(train_module) if cfg.train.compile else train_module
     logger = parts.make_logger(out) if rank == 0 else None
     autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.train.bf16)
+    # nanoGPT's MFU: counted training FLOPs per unit x units/s (all ranks) over every rank's peak
+    peak = peak_flops(device, bf16=cfg.train.bf16, override=cfg.train.peak_flops)[0]
+    meter = Throughput(train_flops_per_unit(model.config), peak * world if peak else None)
 
     model.train()
     bad_steps = 0
@@ -197,8 +274,9 @@ def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool =
             losses = step_fn(batch)
         terms = {k: v for k, v in losses.items() if k.startswith("loss_")}
         total = sum(terms.values())
-        if not torch.isfinite(total):
-            bad = [k for k, v in terms.items() if not torch.isfinite(v)]
+        # all ranks step or skip together: one skipping alone would hang the others' all-reduce
+        if not distributed.all_finite(total, world):
+            bad = [k for k, v in terms.items() if not torch.isfinite(v)] or ["a loss on another rank"]
             bad_steps += 1
             optimizer.zero_grad(set_to_none=True)
             tqdm.write(f"step {step}: non-finite {', '.join(bad)}; step skipped ({bad_steps}/{cfg.train.max_bad_steps})")
@@ -216,8 +294,14 @@ def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool =
         step += 1
         done_here += 1
         units_seen += batch.batch_size[0] * cfg.model.units * world
-        last = {k: v.item() for k, v in terms.items()}
-        if rank == 0 and (step % cfg.train.log_every == 0 or step == cfg.train.steps):
+        logging = step % cfg.train.log_every == 0 or step == cfg.train.steps
+        if logging or done_here == stop_after:  # read back only when shown: .item() waits for the device
+            last = {k: v.item() for k, v in terms.items()}
+            rates = meter(units_seen, time.perf_counter() - t0)
+            shown = {"units_s": f"{rates['units_per_s']:.0f}"}
+            shown.update({"mfu": f"{rates['mfu']:.1%}"} if "mfu" in rates else {})
+            bar.set_postfix(loss_arm=f"{last.get('loss_arm', 0):.4f}", **shown)
+        if rank == 0 and logging:
             record = {"step": step, **last, "lr": scheduler.get_last_lr()[0], "grad_norm": grad_norm.item()}
             records.append(record)
             with open(history_file, "a") as f:
@@ -226,18 +310,33 @@ def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool =
                 for key, value in record.items():
                     if key != "step":
                         logger.log_scalar(key, value, step=step)
-        elapsed = time.perf_counter() - t0
-        bar.set_postfix(loss_arm=f"{last.get('loss_arm', 0):.4f}", units_s=f"{units_seen / elapsed:.0f}")
+                for key, value in rates.items():
+                    logger.log_scalar(f"train/{key}", value, step=step)
         bar.update(1)
-        if step % cfg.train.checkpoint_every == 0 or step == cfg.train.steps:
+        eval_step = evaluating and step % cfg.train.eval_every == 0
+        figures = None
+        if eval_step:
+            if rank == 0:
+                figures = _evaluate(cfg, parts, step, logger, best, progress)
+            if world > 1:
+                torch.distributed.barrier()  # the other ranks wait for rank 0's evaluation
+        if step % cfg.train.checkpoint_every == 0 or step == cfg.train.steps or eval_step:
             # under FSDP every rank gathers the full state (a collective); rank 0 writes it
             model_state, optimizer_state = distributed.full_state(model, optimizer) if fsdp else (None, None)
+            rank_rng = distributed.gather_rng_states(world)  # a collective too
             if rank == 0:
-                save_checkpoint(
+                files = {WORLDAGEN_JSON: acting_state(parts)}
+                if figures is not None:
+                    files[EVAL_JSON] = {"step": step, **figures}
+                ckpt = save_checkpoint(
                     out, step=step, model=model, optimizer=optimizer, scheduler=scheduler,
-                    recipe=OmegaConf.to_container(cfg, resolve=True), files={WORLDAGEN_JSON: acting_state(parts)},
+                    recipe=OmegaConf.to_container(cfg, resolve=True), files=files,
                     model_state=model_state, optimizer_state=optimizer_state,
+                    extra={"rank_rng": rank_rng} if rank_rng else None,
                 )
+                if figures is not None and (best is None or figures["success"] >= best):
+                    mark_best(ckpt)
+                    best = figures["success"]
         if stop_after is not None and done_here >= stop_after:
             break
     bar.close()
@@ -246,6 +345,7 @@ def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool =
         "steps": step,
         "losses": last,
         "units_per_s": units_seen / elapsed if elapsed > 0 else 0.0,
+        **({"mfu": meter(units_seen, elapsed)["mfu"]} if meter.peak else {}),
         "seconds": elapsed,
         "run": str(out),
     }
@@ -254,6 +354,22 @@ def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool =
     if world > 1:
         torch.distributed.barrier()
     return summary
+
+
+def _evaluate(cfg: DictConfig, parts, step: int, logger, best: float | None, progress: bool) -> dict:
+    """Evaluate the current weights, log the figures, say them in one line; returns them."""
+    from worldagen_rl.train.evaluate import evaluate_during_training
+
+    figures = evaluate_during_training(cfg, parts, cfg.train.eval_episodes)
+    if logger is not None:
+        for key in ("success", "success_low", "success_high", "episode_length"):
+            logger.log_scalar(f"eval/{key}", figures[key], step=step)
+    if progress:
+        better = best is None or figures["success"] >= best
+        tqdm.write(f"step {step}: eval success {100 * figures['success']:.1f}% [{100 * figures['success_low']:.1f}, "
+                   f"{100 * figures['success_high']:.1f}] over {figures['episodes']} episodes"
+                   + (" (best so far)" if better else ""))
+    return figures
 
 
 __all__ = ["NonFiniteLossError", "RecipeError", "cosine_with_warmup", "plot_losses", "pretrain", "read_records"]
