@@ -220,6 +220,9 @@ _CHOICES = {
     "logger.backend": ("csv", "tensorboard", "wandb", "", None),
     "eval.split": ("validation", "test"),
 }
+#: the groups of ``worldagen ttt-ablations`` (the keys of :data:`worldagen_rl.ttt.ablations.ABLATIONS`,
+#: listed here as every choice key repeats its owner's values: the recipe module imports no runner)
+TTT_ABLATION_GROUPS = ("rank", "samples", "mode", "explore")
 #: what a TTT preset fixes; a recipe that sets one of these keys to another value is refused
 TTT_PRESETS = {
     "paper": {"steps": 1, "lr": 5e-4, "optimizer": "adamw", "weight_decay": 0.01, "clip_grad": 0.1,
@@ -345,12 +348,9 @@ def _check_values(cfg: DictConfig, where: str) -> None:
     for i, seed in enumerate(cfg.ttt.seeds):
         if seed < 0:
             fail(f"ttt.seeds[{i}]", f"expected a non-negative integer, got {seed}")
-    if cfg.ttt.ablations:
-        from worldagen_rl.ttt.ablations import ABLATIONS
-
-        for i, group in enumerate(cfg.ttt.ablations):
-            if group not in ABLATIONS:
-                fail(f"ttt.ablations[{i}]", f"expected one of {list(ABLATIONS)}, got {group!r}")
+    for i, group in enumerate(cfg.ttt.ablations):
+        if group not in TTT_ABLATION_GROUPS:
+            fail(f"ttt.ablations[{i}]", f"expected one of {list(TTT_ABLATION_GROUPS)}, got {group!r}")
     if _parse_device(cfg.train.device) is None:
         fail("train.device", f"{cfg.train.device!r} is not a device torch knows (e.g. cpu, cuda, cuda:1, mps)")
     check_shift(cfg.env.shift, "env.shift", where)

@@ -69,3 +69,11 @@ def test_ablation_verb_reaches_run_ablations(tmp_path, monkeypatch):
         (cfg.out_dir, overrides, recipe_path)))
     assert cli.main(["ttt-ablations", "recipes/lift/ttt_ablations.yaml", f"out_dir={tmp_path}"]) == 0
     assert calls == [(str(tmp_path), [f"out_dir={tmp_path}"], "recipes/lift/ttt_ablations.yaml")]
+
+
+def test_the_recipe_knows_every_ablation_group():
+    # the recipe checks ttt.ablations against its own list (it imports no runner): the two agree
+    from worldagen_rl.recipe import TTT_ABLATION_GROUPS
+    from worldagen_rl.ttt.ablations import ABLATIONS
+
+    assert tuple(ABLATIONS) == TTT_ABLATION_GROUPS

@@ -29,11 +29,10 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 
 import torch
-from tensordict import TensorDictBase
 from torch import nn
 
 from worldagen_rl.ttt.adapters import AdapterManager
-from worldagen_rl.ttt.hook import TTTHook
+from worldagen_rl.ttt.hook import TTTHook, observation_loss  # observation_loss re-exported: it lives beside its user
 
 __all__ = ["AdaptationReport", "WeightSnapshot", "adapt", "observation_loss"]
 
@@ -112,39 +111,6 @@ class WeightSnapshot:
         """True when the module's values equal the snapshot bit for bit."""
         current = self.module.state_dict()
         return set(current) == set(self.state) and all(torch.equal(current[k], v) for k, v in self.state.items())
-
-
-def observation_loss(loss_module, windows: TensorDictBase, *, batch_size: int = 64, key: str = "loss_obs") -> float:
-    """Mean ``loss_obs`` over ``windows`` (in batches, without gradients, model in eval mode).
-
-    Args:
-        loss_module: returns ``key`` for a batch of windows.
-        windows: unit windows ``[W, N]``.
-
-    Keyword Args:
-        batch_size: windows per forward pass. Defaults to ``64``.
-        key: the loss entry. Defaults to ``"loss_obs"``.
-
-    Returns:
-        the window-weighted mean of the per-batch losses.
-    """
-    if windows.shape[0] == 0:
-        raise ValueError("observation_loss: no windows")
-    was_training = loss_module.training
-    loss_module.eval()
-    total, count = 0.0, 0
-    try:
-        with torch.no_grad():
-            for start in range(0, windows.shape[0], batch_size):
-                batch = windows[start : start + batch_size].clone()
-                out = loss_module(batch)
-                if key not in out.keys():
-                    raise KeyError(f"observation_loss: the loss module returned no {key!r}; it returned {sorted(out.keys())}")
-                total += float(out.get(key)) * batch.shape[0]
-                count += batch.shape[0]
-    finally:
-        loss_module.train(was_training)
-    return total / count
 
 
 def adapt(
