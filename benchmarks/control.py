@@ -78,11 +78,12 @@ class _Clock:
 
 
 def policy_env(world_step: bool, size: int = 64, task: str = "robosuite/Lift", seed: int = 0, **model_overrides):
-    """``(env, policy, parts)`` as ``worldagen eval`` builds them, for a random tiny model."""
+    """``(env, actor, policy)`` as ``worldagen eval`` builds them, for a random tiny model."""
     from worldagen_rl.envs.registry import env_info
     from worldagen_rl.models import WorldAgen
     from worldagen_rl.recipe import load_recipe
-    from worldagen_rl.train.factory import Parts, make_policy_env, model_config, text_encoder_for
+    from worldagen_rl.policy import WorldAgenPolicy
+    from worldagen_rl.train.factory import make_policy_env, model_config, text_encoder_for
 
     overrides = [f"env.name={task}", f"env.size={size}", "eval.workers=1", f"eval.world_step={str(world_step).lower()}"]
     cfg = load_recipe(None, overrides)
@@ -103,10 +104,9 @@ def policy_env(world_step: bool, size: int = 64, task: str = "robosuite/Lift", s
         "action": {"min": -torch.ones(info.action_dim), "max": torch.ones(info.action_dim),
                    "mean": torch.zeros(info.action_dim), "std": torch.ones(info.action_dim)},
     }
-    parts = Parts(model=model, loss=None, tasks=[task], text_encoder=text_encoder, vocabulary=vocabulary,
-                  stats=stats, cameras=cameras)
-    env, policy = make_policy_env(cfg, parts, task, seed=seed)
-    return env, policy, parts
+    policy = WorldAgenPolicy(model, stats=stats, vocabulary=vocabulary, text_encoder=text_encoder)
+    env, actor = make_policy_env(cfg, policy, task, seed=seed)
+    return env, actor, policy
 
 
 def control_figures(steps: int, world_step: bool, warmup: int = 25, size: int = 64) -> dict:

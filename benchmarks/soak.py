@@ -2,7 +2,7 @@
 
 A tiny WorldAgen is trained for a few steps on a few FetchReach expert
 episodes (``collect_demos`` and ``worldagen pretrain`` in a temporary
-run folder), then acts through the real evaluation path: ``load_trained`` ->
+run folder), then acts through the real evaluation path: ``load_policy`` ->
 ``make_policy_env`` (state scaling, instruction encoding, unit history, the
 chunk executor, the physics guard) -> one ``rollout_episodes`` collector run
 of all the episodes. Every ``sample_every`` finished episodes the garbage
@@ -83,7 +83,7 @@ def run(quick: bool = False) -> dict:
     os.environ.setdefault("MUJOCO_GL", "egl")
     from worldagen_rl.recipe import eval_seed, load_recipe
     from worldagen_rl.train.evaluate import rollout_episodes
-    from worldagen_rl.train.factory import load_trained, make_policy_env
+    from worldagen_rl.train.factory import load_policy, make_policy_env
     from worldagen_rl.data.collect import collect_demos
     from worldagen_rl.train.pretrain import pretrain
 
@@ -98,8 +98,7 @@ def run(quick: bool = False) -> dict:
         collect_demos(TASK, cfg.data.store, cfg.data.episodes, size=cfg.env.size, max_steps=cfg.env.horizon,
                       stop_after_success=cfg.data.stop_after_success, progress=False)
         pretrain(cfg, progress=False)
-        model, parts = load_trained(cfg)
-        env, policy = make_policy_env(cfg, parts, TASK, seed=eval_seed(cfg))
+        env, policy = make_policy_env(cfg, load_policy(cfg), TASK, seed=eval_seed(cfg))
         setup_s = time.perf_counter() - t0
 
         next_at = [every]

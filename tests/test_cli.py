@@ -45,10 +45,10 @@ def test_corrupt_checkpoint_is_one_line(tmp_path, capsys):
     from worldagen_rl.train.checkpoint import save_checkpoint
 
     ckpt = save_checkpoint(tmp_path / "run", step=1, model=torch.nn.Linear(2, 2))
-    (ckpt / "worldagen.json").write_text("{not json")
+    (ckpt / "config.json").write_text("{not json")
     code = main(["eval", f"out_dir={tmp_path}/run", "eval.episodes=1"])
     out = capsys.readouterr().out.strip()
-    assert code == 1 and len(out.splitlines()) == 1 and "worldagen.json" in out
+    assert code == 1 and len(out.splitlines()) == 1 and str(ckpt / "config.json") in out
 
 
 def test_a_file_system_fault_during_a_run_is_one_line(monkeypatch, capsys):
@@ -64,23 +64,21 @@ def test_a_file_system_fault_during_a_run_is_one_line(monkeypatch, capsys):
 
 
 def _fake_run(run, *, action_dim=4, state_dim=4, size=32, drop=None, width=32, cameras=("image",), units=3):
-    """A run folder holding one checkpoint of a tiny model and its worldagen.json (as pretraining writes them)."""
-    import json
-
+    """A run folder holding one checkpoint of a tiny model, a policy folder (as pretraining writes them)."""
     import torch
 
     from worldagen_rl.models import WorldAgen, tiny
+    from worldagen_rl.policy import WorldAgenPolicy
     from worldagen_rl.train.checkpoint import save_checkpoint
 
     config = tiny(depth=1, width=width, heads=2, kv_heads=2, head_dim=16, mlp_width=64, image_size=size, units=units,
-                  cameras=tuple(cameras), action_dim=action_dim, state_dim=state_dim, instruction_dim=8)
-    ckpt = save_checkpoint(run, step=1, model=WorldAgen(config))
-    stats = {k: {s: [0.0] * d for s in ("min", "max", "mean", "std")}
+                  cameras=tuple(cameras), action_dim=action_dim, state_dim=state_dim, instruction_dim=3)
+    stats = {k: {s: torch.zeros(d) for s in ("min", "max", "mean", "std")}
              for k, d in (("observation/state", state_dim), ("action", action_dim))}
-    meta = {"model": config.to_dict(), "vocabulary": ["reach"], "cameras": list(cameras), "stats": stats}
+    policy = WorldAgenPolicy(WorldAgen(config), stats=stats, vocabulary=["reach"])
+    ckpt = save_checkpoint(run, step=1, model=policy.model, files=policy.metadata_files(step=1))
     if drop:
-        meta.pop(drop)
-    (ckpt / "worldagen.json").write_text(json.dumps(meta))
+        (ckpt / drop).unlink()
     return ckpt
 
 
@@ -99,11 +97,11 @@ def test_a_checkpoint_of_another_image_size_is_refused(tmp_path, capsys):
     assert capsys.readouterr().out.strip() == f"worldagen: {ckpt}: trained on 32 px images; env.size is 64"
 
 
-def test_a_worldagen_json_without_a_key_names_the_file_and_the_key(tmp_path, capsys):
-    ckpt = _fake_run(tmp_path / "run", action_dim=7, state_dim=7, drop="stats")
+def test_a_policy_folder_without_a_file_names_the_file(tmp_path, capsys):
+    ckpt = _fake_run(tmp_path / "run", action_dim=7, state_dim=7, drop="stats.json")
     assert main(["eval", f"out_dir={tmp_path}/run", "env.size=32", "eval.episodes=1"]) == 1
     line = capsys.readouterr().out.strip()
-    assert line.startswith(f"worldagen: CheckpointError: {ckpt / 'worldagen.json'}: no 'stats' key")
+    assert line.startswith(f"worldagen: CheckpointError: {ckpt / 'stats.json'}: no such file")
 
 
 def test_a_truncated_checkpoint_says_so_not_that_it_does_not_match(tmp_path, capsys):
@@ -120,9 +118,9 @@ def test_weights_of_another_model_name_the_tensors(tmp_path, capsys):
     import json
 
     ckpt = _fake_run(tmp_path / "run", action_dim=7, state_dim=7, width=64)
-    meta = json.loads((ckpt / "worldagen.json").read_text())
-    meta["model"]["width"] = 32  # the config no longer matches the weights
-    (ckpt / "worldagen.json").write_text(json.dumps(meta))
+    meta = json.loads((ckpt / "config.json").read_text())
+    meta["width"] = 32  # the config no longer matches the weights
+    (ckpt / "config.json").write_text(json.dumps(meta))
     assert main(["eval", f"out_dir={tmp_path}/run", "env.size=32", "eval.episodes=1"]) == 1
     line = capsys.readouterr().out.strip()
     assert f"{ckpt / 'model.safetensors'}: does not match the model: " in line
@@ -199,15 +197,31 @@ def test_clip_without_its_folder_is_refused_before_the_store_opens(tmp_path, cap
 
 
 @pytest.mark.parametrize("override, needle", [
-    ("model.m=3", "trained with model.m=5; the recipe has model.m=3"),
-    ("model.text_encoder=minilm", "trained with model.text_encoder=learned; the recipe has model.text_encoder=minilm"),
-    ("model.units=4", "trained on windows of 3 units; acting would keep 4 (model.units=4), at most 3"),
-    ("eval.history=5", "trained on windows of 3 units; acting would keep 6 (eval.history=5), at most 3"),
+    ("model.m=3", "recipe: model.m: 3, but the policy {ckpt} has m=5 (leave model.m unset to act with the policy's)"),
+    ("model.text_encoder=minilm", "recipe: model.text_encoder: 'minilm', but the policy {ckpt} has "
+                                  "text_encoder='learned' (leave model.text_encoder unset to act with the policy's)"),
+    ("model.units=4", "recipe: model.units: 4, but the policy {ckpt} has units=3 (leave model.units unset to act "
+                      "with the policy's)"),
+    ("model.causal=true", "recipe: model.causal: True, but the policy {ckpt} has causal=False (leave model.causal "
+                          "unset to act with the policy's)"),
+    ("model.depth=2", "recipe: model.depth: 2, but the policy {ckpt} has depth=1 (leave model.depth unset to act "
+                      "with the policy's)"),
+    ("eval.history=5", "{ckpt}: trained on windows of 3 units; acting would keep 6 (eval.history=5), at most 3"),
 ])
-def test_a_recipe_the_checkpoint_was_not_trained_for_is_refused_before_rolling_out(tmp_path, capsys, override, needle):
+def test_a_recipe_whose_model_keys_disagree_with_the_policy_is_refused_in_one_line(tmp_path, capsys, override, needle):
     ckpt = _fake_run(tmp_path / "run", action_dim=7, state_dim=7)
     assert main(["eval", f"out_dir={tmp_path}/run", "env.size=32", "eval.episodes=1", override]) == 2
-    assert capsys.readouterr().out.strip() == f"worldagen: {ckpt}: {needle}"
+    assert capsys.readouterr().out.strip() == "worldagen: " + needle.format(ckpt=ckpt)
+
+
+def test_a_recipe_at_its_model_defaults_acts_with_the_policys_layout(tmp_path):
+    from worldagen_rl.recipe import load_recipe
+    from worldagen_rl.train.factory import load_policy
+
+    _fake_run(tmp_path / "run", action_dim=7, state_dim=7, units=4)  # not the recipe's default of 3
+    cfg = load_recipe(None, [f"eval.policy={tmp_path}/run", "env.size=32"])
+    policy = load_policy(cfg)
+    assert policy.config.units == 4 and policy.history(cfg.eval.history) == 3
 
 
 def test_acting_with_an_observation_chunk_needs_causal(capsys):

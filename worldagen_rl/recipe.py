@@ -147,7 +147,9 @@ class EvalConfig:
     history: Optional[int] = None  # past units kept when acting; None: units - 1
     videos: int = 2  # mp4 of the first episodes
     world_step: bool = True  # run the world step and report its prediction error
-    checkpoint: str = ""  # empty: the run's last checkpoint
+    checkpoint: str = ""  # a checkpoint folder of the run; empty: the run's last checkpoint
+    policy: str = ""  # a policy folder, or a run folder (its last checkpoint); empty: out_dir's; the model group is then unneeded
+    adapter: str = ""  # a saved LoRA adapter to act with: a name in the policy's adapters/, or a .safetensors file
 
 
 @dataclass

@@ -47,11 +47,10 @@ def test_eval_writes_figures_and_is_deterministic(trained, tmp_path):
 def test_eval_can_re_plan_every_step_on_a_sliding_grid(trained):
     from omegaconf import OmegaConf
 
-    from worldagen_rl.train.factory import load_trained, make_policy_env
+    from worldagen_rl.train.factory import load_policy, make_policy_env
 
     cfg = OmegaConf.merge(trained, {"eval": {"temporal_ensemble": 0.01, "episodes": 1, "videos": 0}})
-    _, parts = load_trained(cfg)
-    env, policy = make_policy_env(cfg, parts, "robosuite/Lift", seed=3)
+    env, policy = make_policy_env(cfg, load_policy(cfg), "robosuite/Lift", seed=3)
     try:
         assert env.transform[-1].anchor == "current" and not policy.actor.use_cache
         assert policy.interval == 1 and policy.temporal_ensemble == 0.01
@@ -83,9 +82,9 @@ def test_eval_episodes_are_the_same_scenes_whatever_the_number_of_workers(traine
     from worldagen_rl.data.collect import SEED_KEY, close_env
     from worldagen_rl.keys import IMAGE_KEY
     from worldagen_rl.train.evaluate import rollout_episodes
-    from worldagen_rl.train.factory import load_trained, make_policy_env
+    from worldagen_rl.train.factory import load_policy, make_policy_env
 
-    _, parts = load_trained(trained)
+    parts = load_policy(trained)
     seen = {}
     for workers in (1, 2):
         cfg = OmegaConf.merge(trained, {"eval": {"workers": workers}})

@@ -49,9 +49,9 @@ def test_run_ttt_end_to_end(tmp_path):
         assert (out / name).is_file(), name
 
     # the saved adapter is a rank-4 LoRA on the pretrained backbone
-    from worldagen_rl.train.factory import load_trained
+    from worldagen_rl.train.factory import load_policy
 
-    model, _ = load_trained(cfg)
+    model = load_policy(cfg).model
     manager = AdapterManager(model, rank=64)
     manager.load(scene["adapter_file"])
     assert manager.config(manager.active)["rank"] == 4

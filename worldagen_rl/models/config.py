@@ -46,6 +46,12 @@ class WorldAgenConfig:
         m: action chunk length. Defaults to ``5``.
         units: N, the most units a context holds (training window and acting
             history + current). Defaults to ``3``.
+        causal: the unit layout's causal rule (DESIGN.md "Decisions"): ``True``
+            builds each unit's observations from frames before its actions
+            only. The model reads units either way; the transforms that cut
+            them (:class:`~worldagen_rl.transforms.TrajectoryUnits`,
+            :class:`~worldagen_rl.transforms.UnitHistory`) follow it, so it is
+            part of the policy. Defaults to ``False``.
         cameras: camera names, as ``worldagen_rl.keys.CAMERA_KEYS`` spells them.
             Defaults to ``("image", "wrist_image")``.
         image_size: square input side in pixels. Defaults to ``64``.
@@ -130,6 +136,7 @@ class WorldAgenConfig:
     n: int = 1
     m: int = 5
     units: int = 3
+    causal: bool = False
     cameras: tuple[str, ...] = ("image", "wrist_image")
     image_size: int = 64
     patch_size: int = 16
@@ -187,6 +194,9 @@ class WorldAgenConfig:
                 self._fail(name, f"must be a positive int, got {value!r}")
         if isinstance(self.vector_dim, bool) or not isinstance(self.vector_dim, int) or self.vector_dim < 0:
             self._fail("vector_dim", f"must be an int >= 0, got {self.vector_dim!r}")
+        for name in ("causal", "world_model", "gripper", "freeze_encoder"):
+            if not isinstance(getattr(self, name), bool):
+                self._fail(name, f"must be a bool, got {getattr(self, name)!r}")
         if self.vector_dim and not self.world_model:
             self._fail("vector_dim", "the vector is a world-model target: needs world_model=True")
         if self.n > self.m:

@@ -28,7 +28,7 @@ from torchrl.objectives import LossModule
 from worldagen_rl.keys import unit_key
 from worldagen_rl.models.heads import patchify
 
-__all__ = ["WorldAgenLoss"]
+__all__ = ["WorldAgenLoss", "observation_loss"]
 
 
 def _masked_mean(values: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -211,3 +211,43 @@ class WorldAgenLoss(LossModule):
             out["loss_obs"] = self.obs_weight * torch.stack(per_camera).mean()
         total = sum(out.values())
         return TensorDict({**out, "total_loss": total.detach()}, batch_size=[])
+
+
+def observation_loss(loss_module, windows: TensorDictBase, *, batch_size: int = 64, key: str = "loss_obs",
+                     scale: float = 1.0) -> float:
+    """Mean ``loss_obs`` over ``windows`` (in batches, without gradients, model in eval mode).
+
+    The one helper of the world model's figures on windows: TTT's held-out
+    loss and early stopping, and evaluation's prediction error
+    (``scale=obs_weight``: the unweighted pixel MSE).
+
+    Args:
+        loss_module: returns ``key`` for a batch of windows.
+        windows: unit windows ``[W, N]``.
+
+    Keyword Args:
+        batch_size: windows per forward pass. Defaults to ``64``.
+        key: the loss entry. Defaults to ``"loss_obs"``.
+        scale: each batch's loss is divided by it (in the loss's dtype) before it is averaged.
+            Defaults to ``1.0``.
+
+    Returns:
+        the window-weighted mean of the per-batch losses.
+    """
+    if windows.shape[0] == 0:
+        raise ValueError("observation_loss: no windows")
+    was_training = loss_module.training
+    loss_module.eval()
+    total, count = 0.0, 0
+    try:
+        with torch.no_grad():
+            for start in range(0, windows.shape[0], batch_size):
+                batch = windows[start : start + batch_size].clone()
+                out = loss_module(batch)
+                if key not in out.keys():
+                    raise KeyError(f"observation_loss: the loss module returned no {key!r}; it returned {sorted(out.keys())}")
+                total += float(out.get(key) / scale) * batch.shape[0]
+                count += batch.shape[0]
+    finally:
+        loss_module.train(was_training)
+    return total / count

@@ -6,7 +6,9 @@ A run folder holds one folder per checkpoint and a ``last`` pointer::
       checkpoints/
         step-000250/
           model.safetensors        the model's state dict
-          config.json              the resolved recipe
+          config.json, stats.json, vocabulary.json, recipe.yaml, README.md
+                                   pretraining's: the folder is a policy folder
+                                   (:class:`~worldagen_rl.policy.WorldAgenPolicy`)
           training_state/
             tensors.safetensors    optimiser moments, RNG states
             state.json             everything else (step, scheduler, python/numpy RNG)
@@ -150,7 +152,9 @@ def save_checkpoint(
     """Write ``run_dir/checkpoints/step-XXXXXX`` atomically and point ``last`` at it.
 
     Args:
-        files: more JSON files to write inside the checkpoint, ``{name: data}``.
+        recipe: the resolved recipe, written as ``recipe.json``.
+        files: more files to write inside the checkpoint, ``{name: data}`` (a ``str`` as
+            text, anything else as JSON): pretraining writes the policy folder's.
         model_state: the state dict to write instead of ``model.state_dict()``
             (a sharded model's, gathered whole).
         optimizer_state: the same for ``optimizer.state_dict()``.
@@ -169,9 +173,12 @@ def save_checkpoint(
     state_dict = {k: v.detach().cpu().contiguous() for k, v in source.items()}
     save_file(state_dict, str(tmp / "model.safetensors"))
     if recipe is not None:
-        _write_json(tmp / "config.json", recipe)
+        _write_json(tmp / "recipe.json", recipe)
     for file_name, data in (files or {}).items():
-        _write_json(tmp / file_name, data)
+        if isinstance(data, str):
+            (tmp / file_name).write_text(data)
+        else:
+            _write_json(tmp / file_name, data)
     tensors: dict[str, torch.Tensor] = {}
     state = {
         "step": step,
@@ -375,12 +382,3 @@ def load_checkpoint(
     if restore_rng:
         set_rng_state(state["rng"])
     return state
-
-
-def read_config(ckpt: str | Path) -> dict:
-    """The resolved recipe saved beside a checkpoint."""
-    file = Path(ckpt) / "config.json"
-    try:
-        return json.loads(file.read_text())
-    except (OSError, json.JSONDecodeError) as err:
-        raise CheckpointError(f"{file}: unreadable recipe ({err})") from None

@@ -319,31 +319,32 @@ def write_results(results: list[dict], folder: Path, cfg: DictConfig | None = No
     print(table)
 
 
-def eval_task(cfg: DictConfig, parts, task_index: int, *, episodes: int | None = None, keep_frames: int = 0,
+def eval_task(cfg: DictConfig, policy, task_index: int, *, episodes: int | None = None, keep_frames: int = 0,
               keep_rollouts: int = 0, progress: bool = True) -> tuple[EvalResult, list, list]:
-    """Roll ``parts.model`` out on task ``task_index`` of the recipe, seeds ``first + 1000 * task_index + k``.
+    """Roll ``policy`` out on task ``task_index`` of the recipe, seeds ``first + 1000 * task_index + k``.
 
     ``first`` is the split's first scene (:func:`~worldagen_rl.recipe.eval_seed`).
 
     Args:
-        parts: acting parts (:func:`~worldagen_rl.train.factory.load_trained` or
-            :func:`~worldagen_rl.train.factory.acting_parts`).
+        policy: the :class:`~worldagen_rl.policy.WorldAgenPolicy` (:func:`~worldagen_rl.train.factory.load_policy`,
+            or :meth:`~worldagen_rl.policy.WorldAgenPolicy.acting_copy` during training).
         episodes: episodes to play. Defaults to ``eval.episodes``.
 
     Returns:
         the :class:`EvalResult` and :func:`rollout_episodes`' frames and rollouts.
     """
     from worldagen_rl.data.collect import close_env
+    from worldagen_rl.recipe import task_names
     from worldagen_rl.train.factory import make_policy_env
 
     episodes = episodes or cfg.eval.episodes
-    task = parts.tasks[task_index]
+    task = task_names(cfg)[task_index]
     t0 = time.perf_counter()
     first = eval_seed(cfg) + 1000 * task_index
-    env, policy = make_policy_env(cfg, parts, task, seed=first)
+    env, actor = make_policy_env(cfg, policy, task, seed=first)
     try:
         played, frames, rollouts = rollout_episodes(
-            env, policy, episodes, seeds=range(first, first + episodes), keep_frames=keep_frames,
+            env, actor, episodes, seeds=range(first, first + episodes), keep_frames=keep_frames,
             keep_rollouts=keep_rollouts, progress=progress, desc=f"eval {task}",
         )
     finally:
@@ -383,7 +384,7 @@ def unbuildable_env(cfg: DictConfig) -> str | None:
 def evaluate_during_training(cfg: DictConfig, parts, episodes: int) -> dict:
     """Evaluation inside pretraining (``train.eval_every``): the current weights, every task, no file written.
 
-    Acts with a CPU copy of ``parts.model`` (:func:`~worldagen_rl.train.factory.acting_parts`)
+    Acts with a CPU copy of the policy's weights (:meth:`~worldagen_rl.policy.WorldAgenPolicy.acting_copy`)
     on ``episodes`` episodes per task from the eval seeds, with the python, numpy and torch
     RNGs as they were before (:func:`~worldagen_rl.train.checkpoint.kept_rng`): the
     training stream, hence its losses, is the same as without evaluation.
@@ -394,12 +395,11 @@ def evaluate_during_training(cfg: DictConfig, parts, episodes: int) -> dict:
         (without ``per_episode``) under ``tasks``.
     """
     from worldagen_rl.train.checkpoint import kept_rng
-    from worldagen_rl.train.factory import acting_parts
 
     device = next(parts.model.parameters()).device
     with kept_rng(device), torch.no_grad():
-        acting = acting_parts(parts)
-        results = [eval_task(cfg, acting, i, episodes=episodes, progress=False)[0] for i in range(len(acting.tasks))]
+        acting = parts.policy.acting_copy()
+        results = [eval_task(cfg, acting, i, episodes=episodes, progress=False)[0] for i in range(len(parts.tasks))]
     played = [e for r in results for e in r.episodes]
     rate = SuccessRate.of(e.success for e in played)
     tasks = [{k: v for k, v in r.summary().items() if k != "per_episode"} for r in results]
@@ -414,36 +414,39 @@ def _checkpoint_step(ckpt) -> int | None:
 
 
 def run_eval(cfg: DictConfig, *, progress: bool = True, checkpoint: str | None = None) -> dict:
-    """``worldagen eval``: evaluate a checkpoint on every task of the recipe.
+    """``worldagen eval``: evaluate a policy on every task of the recipe.
 
-    The scenes are those of ``eval.split`` (validation by default; ``eval.split=test``
-    for reported figures only), or from ``eval.seed`` when it is set; each task's row
-    of ``eval.json`` names its split and first seed.
+    The policy is ``eval.policy`` (a policy folder, or a run folder's last
+    checkpoint), else ``eval.checkpoint`` or ``out_dir``'s last checkpoint; with
+    ``eval.adapter`` it acts with that saved adapter. The scenes are those of
+    ``eval.split`` (validation by default; ``eval.split=test`` for reported
+    figures only), or from ``eval.seed`` when it is set; each task's row of
+    ``eval.json`` names its split and first seed.
     """
-    from worldagen_rl.train.factory import load_trained, log_clips, make_logger
+    from worldagen_rl.recipe import task_names
+    from worldagen_rl.train.factory import load_policy, log_clips, make_logger
 
     seed = eval_seed(cfg)
     split = cfg.eval.split if cfg.eval.seed is None else "custom"
     torch.manual_seed(seed)
-    model, parts = load_trained(cfg, checkpoint or cfg.eval.checkpoint or None)
+    policy = load_policy(cfg, checkpoint)
     out = Path(cfg.out_dir) / "eval"
     logger = make_logger(cfg.logger, Path(cfg.out_dir), "eval")
-    step = _checkpoint_step(parts.checkpoint)
+    step = _checkpoint_step(policy.folder)
     results = []
     outcomes = []  # every episode of every task, for the overall rate
-    for task_i, task in enumerate(parts.tasks):
-        result, frames, rollouts = eval_task(cfg, parts, task_i, keep_frames=cfg.eval.videos,
+    for task_i, task in enumerate(task_names(cfg)):
+        result, frames, rollouts = eval_task(cfg, policy, task_i, keep_frames=cfg.eval.videos,
                                              keep_rollouts=4 if cfg.eval.world_step else 0, progress=progress)
         outcomes += [e.success for e in result.episodes]
         if cfg.eval.world_step and rollouts:
-            from worldagen_rl.train.factory import world_model_error
-
-            result.world_model_error, grid = world_model_error(cfg, parts, rollouts, return_grid=True)
+            result.world_model_error, grid = policy.world_model_error(rollouts, return_grid=True)
             if grid is not None:
                 out.mkdir(parents=True, exist_ok=True)
                 grid.savefig(out / f"{task.replace('/', '_')}_world_model.png", dpi=120)
         save_videos(frames, out / "videos" / task.replace("/", "_"))
-        results.append({**result.summary(), "split": split, "first_seed": seed + 1000 * task_i})
+        results.append({**result.summary(), "split": split, "first_seed": seed + 1000 * task_i,
+                        "policy": str(policy.folder), **({"adapter": cfg.eval.adapter} if cfg.eval.adapter else {})})
         if logger is not None:
             for key in ("success", "success_low", "success_high", "episode_length", "world_model_error"):
                 if results[-1][key] is not None:

@@ -22,13 +22,11 @@ from worldagen_rl.recipe import RecipeError, store_paths, task_names
 
 #: recipe ``model`` fields that are WorldAgenConfig fields of the same name
 _MODEL_FIELDS = (
-    "n", "m", "units", "backbone", "backbone_path", "depth", "width", "heads", "kv_heads", "head_dim",
+    "n", "m", "units", "causal", "backbone", "backbone_path", "depth", "width", "heads", "kv_heads", "head_dim",
     "mlp_width", "image_encoder", "encoder_path", "freeze_encoder", "encoder_width", "encoder_kernel", "resampler_tokens", "decoder_width",
     "text_encoder", "world_model",
     "mask", "dropout", "attn_implementation",
 )
-#: what a checkpoint needs besides its weights to act: written beside model.safetensors
-WORLDAGEN_JSON = "worldagen.json"
 
 
 def env_kwargs(cfg: DictConfig) -> dict:
@@ -41,21 +39,31 @@ def env_kwargs(cfg: DictConfig) -> dict:
 
 @dataclass
 class Parts:
-    """What the loops need, built from one recipe."""
+    """What pretraining needs, built from one recipe: the policy it trains, its loss and its data.
 
-    model: Any
+    The acting side needs the policy alone (:class:`~worldagen_rl.policy.WorldAgenPolicy`).
+    """
+
+    policy: Any  # WorldAgenPolicy: the model, stats, vocabulary, text encoder, cameras
     loss: Any
     tasks: list[str]
-    text_encoder: Callable
-    vocabulary: list[str]
-    stats: dict
-    cameras: list[str]
     buffers: list = field(default_factory=list)  # one window buffer per task's store
-    context: Any = None  # ContextActions: run on each store's windows before they are concatenated
-    transform: Any = None  # windows -> units
+    windows: Any = None  # WindowPipeline: context actions per store, then scaling, instructions, units
     features: bool = False  # the units carry cached encoder tokens instead of pixels
     cfg_logger: Any = None
-    checkpoint: Any = None  # the checkpoint folder the weights came from (load_trained)
+    transform: Any = None  # the pipeline's step transforms and units (or their feature cache), composed
+
+    @property
+    def model(self):
+        return self.policy.model
+
+    @property
+    def stats(self) -> dict:
+        return self.policy.stats
+
+    @property
+    def cameras(self) -> list[str]:
+        return self.policy.cameras
 
     def next_batch(self):
         """A batch of units: windows from every task's store, concatenated, then cut into units.
@@ -66,8 +74,8 @@ class Parts:
         # object poses are read only as a target of a model with vector_dim; their size differs by task
         unread = () if self.model.config.vector_dim else (VECTOR_KEY,)
         windows = [b.sample().exclude("index", *unread) for b in self.buffers]
-        if self.context is not None:
-            windows = [self.context(w) for w in windows]
+        if self.windows is not None and self.windows.context is not None:
+            windows = [self.windows.context(w) for w in windows]
         if self.features:
             from worldagen_rl.data.features import STORE_INDEX_KEY
 
@@ -245,12 +253,14 @@ def _check_resumed_layout(cfg: DictConfig, store) -> None:
         ckpt = latest_checkpoint(cfg.out_dir)
     except CheckpointError:
         return  # the loader names the broken pointer
-    if ckpt is None or not (ckpt / WORLDAGEN_JSON).is_file():
+    if ckpt is None or not (ckpt / "config.json").is_file():
         return
     try:
-        saved = json.loads((ckpt / WORLDAGEN_JSON).read_text())["model"]
-    except (OSError, ValueError, KeyError, TypeError):
+        saved = json.loads((ckpt / "config.json").read_text())  # the policy's model config
+    except (OSError, ValueError):
         return  # the loader names the unreadable file
+    if not isinstance(saved, dict):
+        return
     now = {"action_dim": _size(store, "action"), "state_dim": _size(store, "observation/state"),
            "cameras": list(store.info["cameras"]), "image_size": cfg.env.size}
     for field, value in now.items():
@@ -307,38 +317,6 @@ def text_encoder_for(cfg: DictConfig, vocabulary: list[str]):
     return make_text_encoder(cfg.model.text_encoder, vocabulary=vocab, path=cfg.model.text_encoder_path), vocab
 
 
-def scaling_transforms(stats: dict, *, env: bool, executed: bool = False) -> list:
-    """Arm actions to [-1, 1] from the store's min/max and the state to zero mean, unit std.
-
-    On an env (``env=True``) the action scaling runs in reverse: the policy acts
-    in the scaled space and the env receives its own units. On windows,
-    ``executed=True`` scales ``"executed_action"`` with the labels' statistics too.
-    """
-    from worldagen_rl.transforms.scaling import StateNormalization, action_scaling
-
-    keys = [ACTION_KEY, EXECUTED_ACTION_KEY] if executed else [ACTION_KEY]
-    return [
-        action_scaling(stats) if env else action_scaling(stats, in_keys=keys, in_keys_inv=[]),
-        StateNormalization.from_stats(stats),
-    ]
-
-
-def window_transforms(cfg: DictConfig, stats: dict, text_encoder) -> list:
-    """Window-level transforms, in order: the context's actions, scaling, instruction encoding, units."""
-    from worldagen_rl.transforms.context import ContextActions
-    from worldagen_rl.transforms.instruction import EncodeInstruction
-    from worldagen_rl.transforms.units import TrajectoryUnits
-
-    source = cfg.data.context_actions
-    return [
-        ContextActions(source),
-        *scaling_transforms(stats, env=False, executed=source == "executed"),
-        EncodeInstruction(text_encoder),
-        TrajectoryUnits(cfg.model.n, cfg.model.m, cfg.model.units, causal=cfg.model.causal,
-                        random_start=cfg.data.random_start),
-    ]
-
-
 def build_training(cfg: DictConfig) -> Parts:
     """Store windows -> units -> model -> loss, as the recipe says."""
     from torchrl.data import ReplayBuffer  # noqa: F401  (the buffer type users get)
@@ -346,6 +324,7 @@ def build_training(cfg: DictConfig) -> Parts:
 
     from worldagen_rl.models import WorldAgen
     from worldagen_rl.objectives import WorldAgenLoss
+    from worldagen_rl.policy import WorldAgenPolicy
     from worldagen_rl.transforms.units import window_length
 
     stores = open_stores(cfg)
@@ -358,16 +337,20 @@ def build_training(cfg: DictConfig) -> Parts:
     config = model_config(cfg, cameras=cameras, state_dim=state_dim, action_dim=action_dim,
                           instruction_dim=text_encoder.dim)
     model = WorldAgen(config)
+    policy = WorldAgenPolicy(model, stats=stats, vocabulary=vocab, text_encoder=text_encoder,
+                             text_encoder_path=cfg.model.text_encoder_path,
+                             recipe=OmegaConf.to_container(cfg, resolve=True))
     loss = WorldAgenLoss(model)
-    slice_len = window_length(cfg.model.n, cfg.model.m, cfg.model.units, causal=cfg.model.causal)
-    context, *step_transforms, units = window_transforms(cfg, stats, text_encoder)
-    if context.source == "executed":
+    slice_len = window_length(config.n, config.m, config.units, causal=config.causal)
+    windows = policy.window_transforms(context_actions=cfg.data.context_actions, random_start=cfg.data.random_start)
+    if windows.context.source == "executed":
         for store in stores:
             # our own collections label with the clean action and execute it noisy: a store from
             # before the executed actions were kept trains the context on the labels
             if EXECUTED_ACTION_KEY not in store.schema and "collect" in (store.info["extra"] or {}):
                 warnings.warn(f"{store.path}: no {EXECUTED_ACTION_KEY!r} (collected before it was kept): "
                               "the context's past actions are its labels", stacklevel=2)
+    units = windows.units
     if cfg.data.features:
         from worldagen_rl.data.features import FeatureCache, UnitFeatures, cache_features
 
@@ -378,111 +361,112 @@ def build_training(cfg: DictConfig) -> Parts:
         for store in stores:
             cache_features(store.path, model, progress=True)
         units = UnitFeatures(units, [FeatureCache.open(store.path, model) for store in stores])
-    transform = Compose(*step_transforms, units)
+    # the context runs per store in next_batch (before the stores' windows are concatenated)
+    transform = Compose(*windows.scaling, windows.encode, units)
     buffers = [s.window_buffer(slice_len, cfg.data.batch_size // len(stores) or 1) for s in stores]
-    return Parts(model=model, loss=loss, tasks=task_names(cfg), text_encoder=text_encoder, vocabulary=vocab,
-                 stats=stats, cameras=cameras, buffers=buffers, context=context, transform=transform,
-                 cfg_logger=cfg.logger,
-                 features=bool(cfg.data.features))
+    return Parts(policy=policy, loss=loss, tasks=task_names(cfg), buffers=buffers, windows=windows,
+                 transform=transform, cfg_logger=cfg.logger, features=bool(cfg.data.features))
 
 
-def acting_state(parts: Parts) -> dict:
-    """What acting needs besides the weights (saved as ``worldagen.json`` in each checkpoint)."""
-    return {
-        "model": parts.model.config.to_dict(),
-        "vocabulary": parts.vocabulary,
-        "cameras": parts.cameras,
-        "stats": {k: {s: v.tolist() for s, v in d.items() if torch.is_tensor(v)} for k, d in parts.stats.items()},
-    }
+#: the recipe's model keys that name what the policy is (every other model key only builds a new one)
+_GEOMETRY = ("n", "m", "units", "causal", "text_encoder")
 
 
-def check_fits(cfg: DictConfig, ckpt: Path, config) -> None:
-    """Refuse a checkpoint whose action / state sizes or image size the recipe's envs do not have.
+def _model_defaults() -> dict:
+    from worldagen_rl.recipe import ModelConfig
 
-    A FetchReach checkpoint (4-d actions) evaluated on Lift (7-d) would
-    otherwise fail deep inside the rollout; the message names the checkpoint,
-    the env and both sizes.
+    return {f: getattr(ModelConfig(), f) for f in ModelConfig.__dataclass_fields__}
+
+
+def check_fits(cfg: DictConfig, policy, where: str | Path) -> None:
+    """Refuse a policy that the recipe's envs or model keys disagree with, in one line.
+
+    The policy's own config is its unit layout (``n``, ``m``, ``units``, the
+    causal rule), text encoder and architecture: a recipe that leaves its
+    ``model`` keys at their defaults acts with the policy's; one that sets a
+    key to another value than the policy's is refused, naming the key and both
+    values. An env whose action or state size or image size differs from the
+    policy's is refused too (a FetchReach policy on Lift would otherwise fail
+    deep inside the rollout), and so is an ``eval.history`` longer than the
+    policy's context.
     """
     from worldagen_rl.recipe import task_infos
 
+    config = policy.config
     for key, task, info in task_infos(cfg, "recipe"):
         if (info.action_dim, info.state_dim) != (config.action_dim, config.state_dim):
             raise RecipeError(
-                f"{ckpt}: trained with {config.action_dim}-d actions and {config.state_dim}-d states; "
+                f"{where}: trained with {config.action_dim}-d actions and {config.state_dim}-d states; "
                 f"{key} {task} has {info.action_dim}-d actions and {info.state_dim}-d states"
             )
     if config.image_size != cfg.env.size:
-        raise RecipeError(f"{ckpt}: trained on {config.image_size} px images; env.size is {cfg.env.size}")
-    for key in ("n", "m", "text_encoder"):  # the shapes of what the model reads
-        if cfg.model[key] != getattr(config, key):
-            raise RecipeError(f"{ckpt}: trained with model.{key}={getattr(config, key)}; the recipe has "
-                              f"model.{key}={cfg.model[key]}")
-    history = cfg.eval.history if cfg.eval.history is not None else cfg.model.units - 1
-    if history + 1 > config.units:
-        key = "eval.history" if cfg.eval.history is not None else "model.units"
-        raise RecipeError(f"{ckpt}: trained on windows of {config.units} units; acting would keep {history + 1} "
-                          f"({key}={cfg.eval.history if cfg.eval.history is not None else cfg.model.units}), "
-                          f"at most {config.units}")
+        raise RecipeError(f"{where}: trained on {config.image_size} px images; env.size is {cfg.env.size}")
+    defaults = _model_defaults()
+    for key in (*_GEOMETRY, *(k for k in _MODEL_FIELDS if k not in _GEOMETRY)):
+        asked, default = cfg.model[key], defaults[key]
+        if asked is None or asked == default:
+            continue  # not set by the recipe: the policy's own
+        if asked != getattr(config, key):
+            raise RecipeError(f"recipe: model.{key}: {asked!r}, but the policy {where} has {key}="
+                              f"{getattr(config, key)!r} (leave model.{key} unset to act with the policy's)")
+    if config.n > 1 and not config.causal:
+        raise RecipeError(f"{where}: trained with n={config.n} observations a unit and causal=False: acting with "
+                          "n > 1 needs the causal rule (frames from inside the chunk do not exist yet)")
+    history = cfg.eval.history
+    if history is not None and history + 1 > config.units:
+        raise RecipeError(f"{where}: trained on windows of {config.units} units; acting would keep {history + 1} "
+                          f"(eval.history={history}), at most {config.units}")
 
 
-def load_trained(cfg: DictConfig, checkpoint: str | None = None):
-    """The trained model of a run (its ``last`` checkpoint, or the one given) and its parts."""
-    from worldagen_rl.models import WorldAgen
-    from worldagen_rl.models.config import WorldAgenConfig
-    from worldagen_rl.objectives import WorldAgenLoss
-    from worldagen_rl.train.checkpoint import (
-        CheckpointError,
-        latest_checkpoint,
-        load_model_state,
-        load_state_strict,
-        resolve_checkpoint,
-    )
+def policy_folder(cfg: DictConfig, checkpoint: str | None = None) -> Path:
+    """The policy folder a recipe points at: ``checkpoint``, else ``eval.policy``, ``eval.checkpoint``, ``out_dir``.
 
-    ckpt = resolve_checkpoint(checkpoint) if checkpoint else latest_checkpoint(cfg.out_dir)
-    if ckpt is None:
-        raise RecipeError(f"recipe: eval.checkpoint: no checkpoint in {cfg.out_dir} (run `worldagen pretrain` first)")
-    meta_file = ckpt / WORLDAGEN_JSON
-    try:
-        meta = json.loads(meta_file.read_text())
-    except (OSError, json.JSONDecodeError) as err:
-        raise CheckpointError(f"{meta_file}: unreadable ({err})") from None
-    missing = [k for k in ("model", "vocabulary", "cameras", "stats") if not isinstance(meta, dict) or k not in meta]
-    if missing:
-        raise CheckpointError(f"{meta_file}: no {missing[0]!r} key (expected model, vocabulary, cameras and stats)")
-    try:
-        config = WorldAgenConfig.from_dict(meta["model"])
-    except (ValueError, TypeError) as err:
-        raise CheckpointError(f"{meta_file}: model: {err}") from None
-    check_fits(cfg, ckpt, config)  # before the weights load or an env is built
-    model = WorldAgen(config)
-    load_state_strict(model, load_model_state(ckpt), ckpt / "model.safetensors")  # names a truncated file itself
-    model.eval()
-    text_encoder, vocab = text_encoder_for(cfg, meta["vocabulary"])
-    stats = {k: {s: torch.tensor(v) for s, v in d.items()} for k, d in meta["stats"].items()}
-    parts = Parts(model=model, loss=WorldAgenLoss(model), tasks=task_names(cfg), text_encoder=text_encoder,
-                  vocabulary=vocab, stats=stats, cameras=meta["cameras"], checkpoint=ckpt)
-    return model, parts
-
-
-def acting_parts(parts: Parts) -> Parts:
-    """The parts of acting with a CPU copy of ``parts.model``'s current weights (evaluation during training).
-
-    What :func:`load_trained` gives from a checkpoint, built from the model in
-    memory instead: a fresh model of the same config in eval mode, so acting
-    never touches the training model's device, mode or graph.
+    ``eval.policy`` is a policy folder or a run folder (its ``last`` checkpoint).
     """
-    from worldagen_rl.models import WorldAgen
-    from worldagen_rl.objectives import WorldAgenLoss
+    from worldagen_rl.train.checkpoint import latest_checkpoint, resolve_checkpoint
 
-    model = WorldAgen(parts.model.config)
-    model.load_state_dict({k: v.detach().cpu() for k, v in parts.model.state_dict().items()}, strict=True)
-    model.eval()
-    return Parts(model=model, loss=WorldAgenLoss(model), tasks=parts.tasks, text_encoder=parts.text_encoder,
-                 vocabulary=parts.vocabulary, stats=parts.stats, cameras=parts.cameras)
+    given = checkpoint or cfg.eval.policy or cfg.eval.checkpoint or None
+    key = "eval.policy" if not checkpoint and cfg.eval.policy else "eval.checkpoint"
+    if given:
+        path = Path(given)
+        if not path.exists():
+            raise RecipeError(f"recipe: {key}: {path}: no such policy folder")
+        if (path / "checkpoints").is_dir() and not (path / "model.safetensors").exists():
+            found = latest_checkpoint(path)
+            if found is None:
+                raise RecipeError(f"recipe: {key}: the run {path} has no checkpoint (run `worldagen pretrain` first)")
+            return found
+        return resolve_checkpoint(path)
+    found = latest_checkpoint(cfg.out_dir)
+    if found is None:
+        raise RecipeError(f"recipe: eval.policy: no checkpoint in {cfg.out_dir} (run `worldagen pretrain` first, "
+                          "or give eval.policy=DIR)")
+    return found
 
 
-def make_policy_env(cfg: DictConfig, parts: Parts, task: str, *, seed: int, shift=None, workers: int | None = None):
-    """The env the actor acts in (batched over ``eval.workers``) and the chunk-executing policy.
+def load_policy(cfg: DictConfig, checkpoint: str | None = None):
+    """The trained :class:`~worldagen_rl.policy.WorldAgenPolicy` a recipe evaluates or adapts, checked against it.
+
+    With ``eval.adapter`` (a name in the policy's ``adapters/``, or a file) the
+    adapter is put on the backbone and active.
+    """
+    from worldagen_rl.policy import WorldAgenPolicy
+
+    folder = policy_folder(cfg, checkpoint)
+    policy = WorldAgenPolicy.from_pretrained(folder, text_encoder_path=cfg.model.text_encoder_path)
+    check_fits(cfg, policy, folder)
+    if cfg.eval.adapter:
+        policy.load_adapter(cfg.eval.adapter)
+    return policy
+
+
+def make_policy_env(cfg: DictConfig, policy, task: str, *, seed: int, shift=None, workers: int | None = None):
+    """The env the policy acts in (batched over ``eval.workers``) and its chunk-executing actor.
+
+    The unit layout, scaling and instruction encoding are the policy's
+    (:meth:`~worldagen_rl.policy.WorldAgenPolicy.env_transforms`); the recipe
+    says where it acts (``env``) and how (``eval.replan_interval``,
+    ``eval.temporal_ensemble``, ``eval.history``, ``eval.world_step``).
 
     Episode ``k`` is played from seed ``seed + k`` (worker ``w`` of ``W`` plays
     ``k = w, w + W, ...``, :func:`~worldagen_rl.data.collect.seeded_env`), so the
@@ -497,9 +481,6 @@ def make_policy_env(cfg: DictConfig, parts: Parts, task: str, *, seed: int, shif
 
     from worldagen_rl.data.collect import GuardedFactory, close_env, seeded_env
     from worldagen_rl.envs import make_env
-    from worldagen_rl.transforms.history import UnitHistory
-    from worldagen_rl.transforms.instruction import EncodeInstruction
-    from worldagen_rl.transforms.multistep import UnitChunkExecutor
 
     workers = workers or cfg.eval.workers
     kwargs = env_kwargs(cfg)
@@ -517,116 +498,26 @@ def make_policy_env(cfg: DictConfig, parts: Parts, task: str, *, seed: int, shif
     base = ParallelEnv(workers, factories) if workers > 1 else SerialEnv(1, factories)
     # the model reads camera slots ("image", "wrist_image"): refuse an env that renders fewer before rolling out
     rendered = set(base.observation_spec.keys(True, True))
-    lacking = [cam for cam in parts.cameras if CAMERA_KEYS[cam] not in rendered]
+    lacking = [cam for cam in policy.cameras if CAMERA_KEYS[cam] not in rendered]
     if lacking:
         close_env(base)
         cameras = list(cfg.env.cameras) or "its default cameras"
-        raise RecipeError(f"recipe: env.cameras: the model reads the cameras {list(parts.cameras)}; {task} with "
+        raise RecipeError(f"recipe: env.cameras: the model reads the cameras {list(policy.cameras)}; {task} with "
                           f"{cameras} renders no {', '.join(map(repr, lacking))}")
-    history = cfg.eval.history if cfg.eval.history is not None else cfg.model.units - 1
-    interval = cfg.eval.replan_interval or cfg.model.m
-    # re-planning inside a unit needs a grid that starts a unit wherever it re-plans
-    sliding = interval < cfg.model.m or cfg.eval.temporal_ensemble is not None
+    replan, ensemble = cfg.eval.replan_interval, cfg.eval.temporal_ensemble
     env = TransformedEnv(
         base,
         Compose(
             InitTracker(),
             StepCounter(max_steps=cfg.env.horizon),  # None: the env's own horizon
-            *scaling_transforms(parts.stats, env=True),
-            EncodeInstruction(parts.text_encoder),
-            UnitHistory(cfg.model.n, cfg.model.m, history, causal=cfg.model.causal, cameras=parts.cameras,
-                        anchor="current" if sliding else "episode"),
+            *policy.env_transforms(history=cfg.eval.history, sliding=policy.sliding(replan, ensemble)),
         ),
     )
-    # a sliding grid changes every unit of the context at every step: nothing to cache
-    # a model trained without world modelling (the ablation) has no world step to run
-    world_step = cfg.eval.world_step and parts.model.config.world_model
-    actor = parts.model.actor(world_step=world_step, cache=not sliding)
-    policy = UnitChunkExecutor(actor, n=cfg.model.n, m=cfg.model.m, replan_interval=cfg.eval.replan_interval,
-                               temporal_ensemble=cfg.eval.temporal_ensemble)
-    return env, policy
-
-
-def rollout_windows(rollouts: list, n: int, m: int, units: int, causal: bool = False):
-    """Cut finished rollouts (step TensorDicts ``[T]``) into windows of ``units`` whole units each.
-
-    Windows start at the episode's unit boundaries ``0, N, 2N, ...`` and are
-    as long as :func:`~worldagen_rl.transforms.window_length` says; windows
-    that would run past an episode's end are dropped.
-    """
-    from worldagen_rl.transforms.units import window_length
-    from worldagen_rl.transforms.units import unit_start
-
-    length = window_length(n, m, units, causal=causal)
-    windows = []
-    for rollout in rollouts:
-        first = 0
-        while True:
-            start = int(unit_start(torch.tensor(first), n, m))
-            if start + length > rollout.shape[0]:
-                break
-            windows.append(rollout[start : start + length])
-            first += units
-    return torch.stack(windows) if windows else None
-
-
-@torch.no_grad()
-def world_model_error(cfg: DictConfig, parts: Parts, rollouts: list, *, return_grid: bool = False):
-    """The world model's unweighted pixel MSE on units cut from finished rollouts.
-
-    The rollouts hold the observations the env gave and the actions that were
-    executed, so this is the teacher-forced prediction error of the next
-    observation chunk on the evaluation's own trajectories.
-
-    Returns:
-        ``(error, figure)``: the MSE (``None`` when no whole window fits, or the
-        model has no world head) and, with ``return_grid``, a matplotlib figure of
-        real and predicted next frames of the primary camera (else ``None``).
-    """
-    from worldagen_rl.models.heads import unpatchify
-    from worldagen_rl.transforms.units import TrajectoryUnits
-
-    model = parts.model
-    if not model.config.world_model:
-        return None, None
-    keep = [ACTION_KEY, STATE_KEY, "step_count", "instruction_embedding", "language_instruction",
-            *[CAMERA_KEYS[c] for c in parts.cameras]]
-    batch = rollout_windows([r.select(*keep, strict=False) for r in rollouts], cfg.model.n, cfg.model.m,
-                            cfg.model.units, cfg.model.causal)
-    if batch is None:
-        return None, None
-    units = TrajectoryUnits(cfg.model.n, cfg.model.m, cfg.model.units, causal=cfg.model.causal)(batch)
-    was_training = model.training
-    model.eval()
-    units = model(units)  # the loss reuses predictions already in the batch
-    out = parts.loss(units)
-    model.train(was_training)
-    error = float(out["loss_obs"] / model.config.obs_weight)
-    if not return_grid:
-        return error, None
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    cam = parts.cameras[0]
-    size, patch = model.config.image_size, model.config.patch_size
-    real = units.get(("unit", "target", cam))[:, :, 0].flatten(0, 1)  # [W*N, 3, H, W] uint8
-    pred = unpatchify(units.get(("unit", "pred", cam))[:, :, 0].flatten(0, 1), patch, size).clamp(0, 1)
-    shown = min(6, real.shape[0])
-    fig, axes = plt.subplots(2, shown, figsize=(1.6 * shown, 3.4), squeeze=False)
-    for i in range(shown):
-        axes[0, i].imshow(real[i].permute(1, 2, 0).numpy())
-        axes[1, i].imshow(pred[i].permute(1, 2, 0).numpy())
-        axes[0, i].set_axis_off()
-        axes[1, i].set_axis_off()
-    axes[0, 0].set_title("real next frame", fontsize=8, loc="left")
-    axes[1, 0].set_title(f"predicted (MSE {error:.4f})", fontsize=8, loc="left")
-    fig.tight_layout()
-    return error, fig
+    actor = policy.executor(replan_interval=replan, temporal_ensemble=ensemble, world_step=cfg.eval.world_step)
+    return env, actor
 
 
 __all__ = [
-    "Parts", "acting_parts", "build_training", "env_kwargs", "load_trained", "log_clips", "make_logger",
-    "make_policy_env", "model_config",
+    "Parts", "build_training", "check_fits", "env_kwargs", "load_policy", "log_clips", "make_logger",
+    "make_policy_env", "model_config", "policy_folder",
 ]

@@ -193,7 +193,7 @@ def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool =
 
 
 def _pretrain(cfg: DictConfig, rank: int, world: int, out: Path, *, stop_after: int | None, progress: bool) -> dict:
-    from worldagen_rl.train.factory import WORLDAGEN_JSON, acting_state, build_training
+    from worldagen_rl.train.factory import build_training
 
     if cfg.train.threads:
         torch.set_num_threads(cfg.train.threads)
@@ -325,12 +325,12 @@ def _pretrain(cfg: DictConfig, rank: int, world: int, out: Path, *, stop_after: 
             model_state, optimizer_state = distributed.full_state(model, optimizer) if fsdp else (None, None)
             rank_rng = distributed.gather_rng_states(world)  # a collective too
             if rank == 0:
-                files = {WORLDAGEN_JSON: acting_state(parts)}
+                # every checkpoint is a policy folder (config, stats, vocabulary, recipe, card)
+                files = parts.policy.metadata_files(step=step, figures=figures)
                 if figures is not None:
                     files[EVAL_JSON] = {"step": step, **figures}
                 ckpt = save_checkpoint(
-                    out, step=step, model=model, optimizer=optimizer, scheduler=scheduler,
-                    recipe=OmegaConf.to_container(cfg, resolve=True), files=files,
+                    out, step=step, model=model, optimizer=optimizer, scheduler=scheduler, files=files,
                     model_state=model_state, optimizer_state=optimizer_state,
                     extra={"rank_rng": rank_rng} if rank_rng else None,
                 )

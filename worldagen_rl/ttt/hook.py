@@ -67,6 +67,7 @@ from torchrl.trainers import DefaultOptimizationStepper, Trainer, TrainerHookBas
 
 from worldagen_rl.keys import INSTRUCTION_KEY, NO_LANGUAGE, UNIT
 from worldagen_rl.errors import NonFiniteLossError
+from worldagen_rl.objectives.loss import observation_loss  # noqa: F401  (re-exported: TTT's figure)
 from worldagen_rl.ttt.adapters import AdapterManager, find_backbone
 
 __all__ = ["EarlyStopping", "ObservationLossStepper", "TTTHook", "check_no_language", "observation_loss", "ttt_optimizer"]
@@ -145,39 +146,6 @@ def check_no_language(batch: TensorDictBase, text: str = NO_LANGUAGE) -> None:
             stack.extend(item)
         elif item != text:
             raise ValueError(f"TTT batch: {key} must be {text!r} on every unit, found {item!r}")
-
-
-def observation_loss(loss_module, windows: TensorDictBase, *, batch_size: int = 64, key: str = "loss_obs") -> float:
-    """Mean ``loss_obs`` over ``windows`` (in batches, without gradients, model in eval mode).
-
-    Args:
-        loss_module: returns ``key`` for a batch of windows.
-        windows: unit windows ``[W, N]``.
-
-    Keyword Args:
-        batch_size: windows per forward pass. Defaults to ``64``.
-        key: the loss entry. Defaults to ``"loss_obs"``.
-
-    Returns:
-        the window-weighted mean of the per-batch losses.
-    """
-    if windows.shape[0] == 0:
-        raise ValueError("observation_loss: no windows")
-    was_training = loss_module.training
-    loss_module.eval()
-    total, count = 0.0, 0
-    try:
-        with torch.no_grad():
-            for start in range(0, windows.shape[0], batch_size):
-                batch = windows[start : start + batch_size].clone()
-                out = loss_module(batch)
-                if key not in out.keys():
-                    raise KeyError(f"observation_loss: the loss module returned no {key!r}; it returned {sorted(out.keys())}")
-                total += float(out.get(key)) * batch.shape[0]
-                count += batch.shape[0]
-    finally:
-        loss_module.train(was_training)
-    return total / count
 
 
 class ObservationLossStepper(DefaultOptimizationStepper):

@@ -669,7 +669,8 @@ def heldout_windows(units, step_transforms, count: int = 8) -> ExplorationWindow
 def ttt_parts(cfg, checkpoint: str | None = None) -> TTTParts:
     """The :class:`TTTParts` of a recipe, through the training factory and evaluation.
 
-    * model: the run's pretrained checkpoint (``load_trained``);
+    * model: the policy's (``load_policy``: ``eval.policy``, a policy or run folder, else the run's last
+      checkpoint), whose unit layout, scaling and instruction encoding every stack below uses;
     * exploration env: the acting env of evaluation (``make_policy_env``:
       state and action scaling, instruction encoding, unit history, the chunk
       executor as actor), in the scene, batched over ``ttt.explorations``
@@ -688,19 +689,24 @@ def ttt_parts(cfg, checkpoint: str | None = None) -> TTTParts:
     from worldagen_rl.data.collect import collect_demos
     from worldagen_rl.data.store import TrajectoryStore
     from worldagen_rl.objectives.loss import WorldAgenLoss
+    from worldagen_rl.recipe import RecipeError, task_names
     from worldagen_rl.train import factory
     from worldagen_rl.train.evaluate import EvalResult, rollout_episodes
 
-    model, fparts = factory.load_trained(cfg, checkpoint)
-    *step_transforms, units = factory.window_transforms(cfg, fparts.stats, fparts.text_encoder)
-    encode = step_transforms[-1]  # EncodeInstruction (the scaling transforms come before it)
+    if cfg.eval.adapter:
+        raise RecipeError(f"recipe: eval.adapter: {cfg.eval.adapter!r}; TTT adapts the pretrained policy itself "
+                          "(evaluate a saved adapter with `worldagen eval eval.adapter=...`)")
+    policy = factory.load_policy(cfg, checkpoint)
+    pipeline = policy.window_transforms(context_actions=cfg.data.context_actions, random_start=cfg.data.random_start)
+    units, step_transforms = pipeline.units, pipeline.step_transforms
     out = Path(cfg.out_dir) / "ttt"
 
     def windows(count: int) -> ExplorationWindows:
-        return ExplorationWindows(units, count, step_transforms=[encode])
+        # the exploration env's steps are scaled already: only the relabelled instruction is encoded again
+        return ExplorationWindows(units, count, step_transforms=[pipeline.encode])
 
     def explore_env(task, scene, seed, count):
-        return factory.make_policy_env(cfg, fparts, task, seed=EXPLORE_SEED + 1000 * seed, shift=scene, workers=count)
+        return factory.make_policy_env(cfg, policy, task, seed=EXPLORE_SEED + 1000 * seed, shift=scene, workers=count)
 
     def heldout(task, scene, seed):
         if cfg.ttt.heldout_episodes < 1:
@@ -724,17 +730,17 @@ def ttt_parts(cfg, checkpoint: str | None = None) -> TTTParts:
 
     def evaluate(task, scene, seed):
         first = eval_seed(cfg) + 1000 * seed
-        env, policy = factory.make_policy_env(cfg, fparts, task, seed=first, shift=scene)
+        env, actor = factory.make_policy_env(cfg, policy, task, seed=first, shift=scene)
         try:
-            episodes, _, _ = rollout_episodes(env, policy, cfg.eval.episodes, progress=False,
+            episodes, _, _ = rollout_episodes(env, actor, cfg.eval.episodes, progress=False,
                                               seeds=range(first, first + cfg.eval.episodes), desc=f"ttt eval {task}")
         finally:
             close_env(env)  # also after a dead worker: the live ones are stopped
         return EvalResult(task, episodes).summary()
 
     return TTTParts(
-        model=model, make_loss=WorldAgenLoss, windows=windows, explore_env=explore_env, heldout=heldout,
-        evaluate=evaluate, tasks=list(fparts.tasks),
+        model=policy.model, make_loss=WorldAgenLoss, windows=windows, explore_env=explore_env, heldout=heldout,
+        evaluate=evaluate, tasks=task_names(cfg),
     )
 
 
