@@ -141,3 +141,55 @@ def test_clips_go_to_the_logger_as_videos(tmp_path, capsys):
         mp4 = CSVLogger("eval", log_dir=str(tmp_path / "mp4"), video_format="mp4")
         assert log_clips(mp4, "toy/Reach", clips) == 0 and log_clips(mp4, "toy/Reach", clips) == 0
         assert capsys.readouterr().out.splitlines() == ["CSVLogger: videos not logged (torchcodec is not installed)"]
+
+
+@pytest.mark.slow
+def test_a_policy_folder_copied_away_evaluates_from_a_recipe_without_a_model_section(trained, tmp_path):
+    """``eval.policy``: a policy folder (or a run folder) alone, the recipe's model keys at their defaults."""
+    import shutil
+
+    from worldagen_rl.train.checkpoint import latest_checkpoint
+
+    def figures(result):
+        return [{k: v for k, v in t.items() if k not in ("seconds", "policy")} for t in result["tasks"]]
+
+    from_run = run_eval(trained, progress=False)
+    folder = shutil.copytree(latest_checkpoint(trained.out_dir), tmp_path / "handed_over")
+    shutil.rmtree(folder / "training_state")  # what a user hands on: the policy, not the optimiser
+    # no model.* key: the layout and sizes come from the policy folder
+    bare = load_recipe(None, [f"out_dir={tmp_path}/elsewhere", f"eval.policy={folder}", "env.size=32",
+                              "env.horizon=21", "eval.episodes=2", "eval.videos=0", "logger.backend="])
+    from_folder = run_eval(bare, progress=False)
+    assert figures(from_folder) == figures(from_run)
+    assert from_folder["tasks"][0]["policy"] == str(folder)
+    # a run folder stands for its last checkpoint
+    by_run = load_recipe(None, [f"out_dir={tmp_path}/elsewhere2", f"eval.policy={trained.out_dir}", "env.size=32",
+                                "env.horizon=21", "eval.episodes=2", "eval.videos=0", "logger.backend="])
+    assert figures(run_eval(by_run, progress=False)) == figures(from_run)
+
+
+@pytest.mark.slow
+def test_eval_adapter_acts_with_a_saved_adapter(trained, tmp_path):
+    import torch
+
+    from worldagen_rl.recipe import RecipeError
+    from worldagen_rl.train.checkpoint import latest_checkpoint
+    from worldagen_rl.train.factory import load_policy
+    from worldagen_rl.ttt.adapters import AdapterManager
+
+    ckpt = latest_checkpoint(trained.out_dir)
+    manager = AdapterManager(load_policy(trained).model, rank=4)
+    manager.add("scene")
+    torch.manual_seed(0)
+    for p in manager.parameters("scene"):
+        torch.nn.init.normal_(p, std=0.5)
+    manager.save("scene", ckpt / "adapters" / "scene.safetensors")
+    plain = run_eval(trained, progress=False)["tasks"][0]
+    from omegaconf import OmegaConf
+
+    adapted = run_eval(OmegaConf.merge(trained, {"eval": {"adapter": "scene"}}), progress=False)["tasks"][0]
+    assert adapted["adapter"] == "scene" and adapted["world_model_error"] != plain["world_model_error"]
+    with pytest.raises(RecipeError, match="TTT adapts the pretrained policy"):
+        from worldagen_rl.ttt.loop import ttt_parts
+
+        ttt_parts(OmegaConf.merge(trained, {"eval": {"adapter": "scene"}}))
