@@ -149,28 +149,24 @@ def _meta_step_flops(config, batch: int, features: bool = False) -> int:
 
 
 def quickstart_settings() -> tuple[dict, int]:
-    """The model overrides and the batch ``worldagen quickstart`` trains with.
+    """The model settings and the batch ``worldagen quickstart`` trains with.
 
-    Read from the recipe schema's defaults and
-    :data:`~worldagen_rl.train.jobs.QUICKSTART_OVERRIDES`, so the benchmarks
-    follow the shipped settings when they change.
+    Read from its recipe (``recipes/lift/quickstart.yaml``): the model keys it
+    sets away from the schema's defaults, so the benchmarks follow the shipped
+    settings when they change.
 
     Examples:
         >>> quickstart_settings()
-        ({'resampler_tokens': 16, 'encoder_kernel': 3}, 64)
+        ({'encoder_kernel': 3, 'resampler_tokens': 16}, 64)
     """
-    from worldagen_rl.recipe import DataConfig, ModelConfig
-    from worldagen_rl.train.jobs import QUICKSTART_OVERRIDES
+    from omegaconf import OmegaConf
 
-    overrides, batch = {}, DataConfig.batch_size
-    for item in QUICKSTART_OVERRIDES:
-        key, value = item.split("=", 1)
-        group, _, field = key.partition(".")
-        if group == "model" and field in ModelConfig.__dataclass_fields__:
-            overrides[field] = int(value) if value.lstrip("-").isdigit() else value
-        elif key == "data.batch_size":
-            batch = int(value)
-    return overrides, batch
+    from worldagen_rl.recipe import load_recipe
+    from worldagen_rl.train.jobs import quickstart_recipe
+
+    cfg, default = load_recipe(quickstart_recipe()), load_recipe(None)
+    overrides = {k: v for k, v in OmegaConf.to_container(cfg.model).items() if v != default.model[k]}
+    return overrides, cfg.data.batch_size
 
 
 def training_consumption(quick: bool = False) -> dict:
@@ -384,14 +380,14 @@ def profile_training_step(batch: int | None = None, steps: int = 5, *, device: s
 
     from worldagen_rl.recipe import load_recipe
     from worldagen_rl.train.factory import build_training
-    from worldagen_rl.train.jobs import QUICKSTART_OVERRIDES
+    from worldagen_rl.train.jobs import quickstart_recipe
 
     root = Path(tempfile.mkdtemp(prefix="profile_"))
     try:
         store = synthetic_demos(root / "demos", episodes, 40, size)
-        args = [f"out_dir={root / 'run'}", f"data.store={store}", *QUICKSTART_OVERRIDES, "logger.backend=", f"env.size={size}",
+        args = [f"out_dir={root / 'run'}", f"data.store={store}", "logger.backend=", f"env.size={size}",
                 f"train.device={device}", *overrides] + ([f"data.batch_size={batch}"] if batch else [])
-        cfg = load_recipe(None, args)
+        cfg = load_recipe(quickstart_recipe(), args)
         torch.manual_seed(0)
         parts = build_training(cfg)
         dev = torch.device(device)

@@ -178,10 +178,12 @@ def test_a_quick_standalone_run_leaves_the_published_figures_alone(tmp_path, cap
 
 def test_the_training_consumption_is_the_quickstart_step(one_thread):
     from benchmarks.model import quickstart_settings, training_consumption
-    from worldagen_rl.train.jobs import QUICKSTART_OVERRIDES
+    from worldagen_rl.recipe import load_recipe
+    from worldagen_rl.train.jobs import quickstart_recipe
 
     overrides, batch = quickstart_settings()
-    assert batch == 64 and {f"model.{k}={v}" for k, v in overrides.items()} <= set(QUICKSTART_OVERRIDES)
+    shipped = load_recipe(quickstart_recipe())  # the quickstart's recipe, not a copy of its settings
+    assert batch == shipped.data.batch_size == 64 and all(shipped.model[k] == v for k, v in overrides.items())
     assert overrides == {"resampler_tokens": 16, "encoder_kernel": 3}
     row = training_consumption(quick=True)
     _finite_numbers(row)

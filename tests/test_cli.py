@@ -166,6 +166,54 @@ def test_verb_help_lists_its_recipe_keys_with_type_default_and_meaning(capsys, v
     assert all(len(r) == 3 for r in rows.values()), "every key has a type, a default and one line of help"
 
 
+def test_quickstart_without_a_recipe_runs_recipes_lift_quickstart_yaml(capsys):
+    import yaml
+    from omegaconf import OmegaConf
+
+    from worldagen_rl.recipe import load_recipe
+
+    shipped = OmegaConf.to_container(load_recipe("recipes/lift/quickstart.yaml"))
+    assert main(["quickstart", "--print-config"]) == 0
+    assert yaml.safe_load(capsys.readouterr().out) == shipped
+    assert main(["quickstart", "train.steps=7", "--print-config"]) == 0  # overrides go over it
+    assert yaml.safe_load(capsys.readouterr().out) == {**shipped, "train": {**shipped["train"], "steps": 7}}
+    # a recipe given replaces it, overrides still apply
+    assert main(["quickstart", "recipes/lift/pretrain.yaml", "model.m=4", "--print-config"]) == 0
+    printed = yaml.safe_load(capsys.readouterr().out)
+    assert printed["model"]["resampler_tokens"] is None and printed["model"]["m"] == 4
+
+
+def test_quickstart_reads_its_settings_from_the_file_alone(tmp_path, monkeypatch, capsys):
+    # nothing is added in code: a setting changed in the file is the quickstart's
+    import yaml
+
+    import worldagen_rl.train.jobs as jobs
+
+    edited = tmp_path / "quickstart.yaml"
+    edited.write_text(f"base: {jobs.quickstart_recipe()}\nmodel:\n  resampler_tokens: 8\n")
+    monkeypatch.setattr(jobs, "quickstart_recipe", lambda: edited)
+    assert main(["quickstart", "--print-config"]) == 0
+    assert yaml.safe_load(capsys.readouterr().out)["model"]["resampler_tokens"] == 8
+    assert main(["quickstart", "--help"]) == 0
+    assert f"default (from {edited})" in capsys.readouterr().out
+
+
+def test_quickstart_help_shows_its_recipes_values(capsys):
+    import re
+
+    def rows(verb):
+        assert main([verb, "--help"]) == 0
+        out = capsys.readouterr().out
+        return out, {r[0]: r[1:] for r in (re.split(r"\s{2,}", line.strip()) for line in out.splitlines()
+                                           if line.startswith("  "))}
+
+    out, quickstart = rows("quickstart")
+    assert "recipe keys (key, type, default (from recipes/lift/quickstart.yaml), meaning):" in out
+    assert quickstart["model.resampler_tokens"][:2] == ["int or null", "16"]
+    assert quickstart["data.missed_grasps"][1] == "0.5" and quickstart["env.cameras"][1] == "[]"
+    assert rows("pretrain")[1]["model.resampler_tokens"][:2] == ["int or null", "null"]  # the schema's default
+
+
 def test_every_schema_key_has_help():
     from worldagen_rl.recipe import recipe_keys
 

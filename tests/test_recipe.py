@@ -240,12 +240,15 @@ def test_ttt_without_scenes_is_refused_before_the_model_loads(tmp_path, capsys, 
 @pytest.mark.parametrize("verb, key", [("pretrain", "out_dir"), ("eval", "out_dir"), ("collect", "data.store"),
                                        ("quickstart", "data.store")])
 def test_a_path_under_a_file_is_refused_before_any_work(tmp_path, capsys, verb, key):
+    from worldagen_rl.cli import _quickstart_recipe
+
+    where = _quickstart_recipe() if verb == "quickstart" else "<overrides>"  # the quickstart's own recipe
     taken = tmp_path / "taken"
     taken.write_text("")
     for target in (taken, taken / "run"):  # the file itself, or a folder to be made under it
         assert main([verb, f"{key}={target}", "logger.backend="]) == 2
         line = capsys.readouterr().out.strip()
-        assert line == f"worldagen: <overrides>: {key}: {target}: {taken} is a file, expected a folder"
+        assert line == f"worldagen: {where}: {key}: {target}: {taken} is a file, expected a folder"
 
 
 @pytest.mark.skipif(os.geteuid() == 0, reason="root writes through chmod")
@@ -318,3 +321,24 @@ def test_ttt_explorations_too_short_for_a_window_are_refused_before_the_model_lo
     line = capsys.readouterr().out.strip()
     assert line == (f"worldagen: <overrides>: {key}: an exploration window of 3 units (n=1, m=5) needs 20 steps "
                     f"of one trajectory, got {override}")
+
+
+QUICKSTART = Path(__file__).resolve().parents[1] / "recipes" / "lift" / "quickstart.yaml"
+
+
+def test_the_quickstart_recipe_holds_the_settings_the_readme_reports():
+    # the figures the README reports were trained with these; a change here is a new quickstart
+    cfg = load_recipe(QUICKSTART)
+    assert (cfg.env.name, cfg.data.episodes, cfg.train.steps, cfg.data.batch_size, cfg.eval.episodes) == (
+        "robosuite/Lift", 100, 1000, 64, 50)
+    assert cfg.data.random_start and cfg.data.missed_grasps == 0.5 and cfg.data.context_actions == "executed"
+    assert (cfg.model.preset, cfg.model.resampler_tokens, cfg.model.encoder_kernel) == ("tiny", 16, 3)
+
+
+def test_every_setting_of_the_quickstart_recipe_says_what_it_is_for():
+    import yaml
+
+    lines = QUICKSTART.read_text().splitlines()
+    settings = [line for line in lines if line.startswith("  ") and not line.lstrip().startswith("#")]
+    assert settings and all("  # " in line for line in settings), [l for l in settings if "  # " not in l]
+    assert set(yaml.safe_load(QUICKSTART.read_text())) == {"base", "data", "model", "logger"}

@@ -11,7 +11,7 @@ Verbs:
 * ``eval``: roll the trained actor out and report success.
 * ``ttt``: explore, adapt and evaluate per shifted scene.
 * ``ttt-ablations``: the paper's TTT ablations (LoRA rank, TTT data, LoRA vs full) on the recipe's scenes.
-* ``quickstart``: collect, pretrain and evaluate in one go (the README's command).
+* ``quickstart``: collect, pretrain and evaluate in one go (the README's command; with no recipe, recipes/lift/quickstart.yaml).
 * ``study STUDY.yaml [--report] [--commit] [--jobs N]``: a grid of regime x arm x training seed cells,
   each collected, pretrained and evaluated on validation and test scenes; resumable, one JSON per cell.
 * ``model-info PRESET``: parameter counts, tokens and FLOPs per unit.
@@ -76,6 +76,9 @@ def _verb_help(verb: str) -> str:
 
     what = re.search(rf"^\* ``{re.escape(verb)}``: (.*)$", __doc__, re.M)
     rows = [r for r in recipe_keys() if (r[0].split(".")[0] if "." in r[0] else "") in _GROUPS[verb]]
+    column = "default"
+    if verb == "quickstart":  # its defaults are its recipe's values
+        rows, column = _quickstart_rows(rows)
     widths = [max(len(r[i]) for r in rows) for i in range(3)]
     lines = [
         f"usage: worldagen {verb} [RECIPE.yaml] [key=value ...] [--print-config]",
@@ -83,10 +86,37 @@ def _verb_help(verb: str) -> str:
         f"{what.group(1) if what else verb}",
         "--print-config prints the resolved recipe (YAML) and stops.",
         "",
-        "recipe keys (key, type, default, meaning):",
+        f"recipe keys (key, type, {column}, meaning):",
     ]
     lines += ["  " + "  ".join(c.ljust(w) for c, w in zip(r[:3], widths)) + "  " + r[3] for r in rows]
     return "\n".join(lines)
+
+
+def _quickstart_recipe() -> str:
+    """``recipes/lift/quickstart.yaml``, as a path relative to the current folder where it lies below it."""
+    from worldagen_rl.train.jobs import quickstart_recipe
+
+    path = quickstart_recipe()
+    return str(path.relative_to(Path.cwd().resolve()) if path.is_relative_to(Path.cwd().resolve()) else path)
+
+
+def _quickstart_rows(rows: list) -> tuple[list, str]:
+    """``--help``'s rows with the quickstart recipe's values in the default column (the schema's without a checkout)."""
+    import json
+
+    from omegaconf import Container, OmegaConf
+
+    try:
+        path = _quickstart_recipe()
+    except RecipeError:  # no checkout beside the package: the schema's defaults
+        return rows, "default"
+    cfg = load_recipe(path)
+    shown = []
+    for key, kind, _, text in rows:
+        value = OmegaConf.select(cfg, key)
+        value = OmegaConf.to_container(value) if isinstance(value, Container) else value
+        shown.append((key, kind, (value or "''") if isinstance(value, str) else json.dumps(value), text))
+    return shown, f"default (from {path})"
 
 
 def _split(args: Sequence[str]) -> tuple[str | None, list[str]]:
@@ -262,10 +292,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise RecipeError(f"{verb}: unknown option {unknown[0]!r}; expected a recipe, key=value, "
                               f"--help or --print-config")
         path, overrides = _split(rest)
-        if verb == "quickstart" and path is None:
-            from worldagen_rl.train.jobs import QUICKSTART_OVERRIDES
-
-            overrides = [*QUICKSTART_OVERRIDES, *overrides]
+        if verb == "quickstart" and path is None:  # the shipped recipe
+            path = _quickstart_recipe()
         cfg = load_recipe(path, overrides)
         where = path or ("<overrides>" if overrides else "<defaults>")  # as load_recipe names it
         if "--print-config" in flags:

@@ -567,7 +567,7 @@ def load_recipe(path: str | Path | None, overrides: list[str] = ()) -> DictConfi
     """Load, merge and check a recipe.
 
     Args:
-        path: a YAML file, or ``None`` for the embedded defaults (the quickstart).
+        path: a YAML file, or ``None`` for the schema's defaults.
         overrides: ``key=value`` strings, applied after the file.
 
     Returns:

@@ -6,15 +6,9 @@
 #   worldagen study recipes/studies/wm_lift.yaml --jobs 2 --commit     (runs, resumes, commits each cell)
 #   worldagen study recipes/studies/wm_lift.yaml --report              (the tables and plot from the cell files)
 study: wm_lift
-recipe: ../lift/pretrain.yaml
+recipe: ../lift/quickstart.yaml  # the quickstart's settings ...
 overrides:
-  # the quickstart's settings (worldagen_rl/train/jobs.py QUICKSTART_OVERRIDES)
-  - data.random_start=true
-  - model.resampler_tokens=16
-  - model.encoder_kernel=3
-  - data.missed_grasps=0.5
-  - logger.backend=csv
-  # the study's budget: a cell of ~25 min of one core (400 steps of 64 windows)
+  # ... at the study's budget: a cell of ~25 min of one core (400 steps of 64 windows)
   - train.steps=400
   - train.checkpoint_every=100
   - data.workers=1

@@ -4,14 +4,8 @@
 # here is a reported figure. One training seed, at the study's own budget (a cell ~25 min of one core).
 #   worldagen study recipes/studies/wm_pilot.yaml --jobs 2 --commit
 study: wm_pilot
-recipe: ../lift/pretrain.yaml
+recipe: ../lift/quickstart.yaml  # the quickstart's settings ...
 overrides:
-  # the quickstart's settings (worldagen_rl/train/jobs.py QUICKSTART_OVERRIDES) ...
-  - data.random_start=true
-  - model.resampler_tokens=16
-  - model.encoder_kernel=3
-  - data.missed_grasps=0.5
-  - logger.backend=csv
   # ... at the study's budget: 400 steps of 64 windows (the quickstart trains 1,000)
   - train.steps=400
   - train.checkpoint_every=100

@@ -94,36 +94,33 @@ def peak_memory_mb() -> float:
     return max(own, children) / 1024
 
 
-#: what ``worldagen quickstart`` without a recipe sets over the schema's defaults. Measured on Lift
-#: (100 demos, 1,000 steps, 50 unseen seeds, episode k = seed 100000 + k): 16 resampler tokens per camera
-#: instead of the tiny preset's 4 took success from 46% to 66-76%; 32 tokens and 2,000 steps were worse
-#: (46% each); the conv stem's 3x3 kernels (stride 2, overlapping neighbours) instead of disjoint 2x2
-#: patches took training seed 0 from 76% to 94% (4x4 also 94%), but seeds 1 and 2 gave 50% and 62%
-#: (seed 1 with 2x2: 66%); the fresh quickstart (seed 0, its own demos) gave 100%. Per-step
-#: re-planning with temporal ensembling was no better than open loop, so acting stays open loop (cached).
-#: Every failure was a missed grasp never retried (the expert never missed); half the demonstrations
-#: showing a miss and its recovery (data.missed_grasps=0.5) took seeds 0/1/2 from 94/50/62% to
-#: 74/86/94% (pooled 68.7% [60.9, 75.5] -> 84.7% [78.0, 89.6]; docs/results/wm_ablation_lift); the fresh
-#: quickstart with it (seed 0, its own demos) gave 70%: chosen for the spread over seeds, not for seed 0.
-#: 150 such demos (96/70/90%) and re-planning every step (80/86/94%) left the pooled figure where it was.
-#: The context's past actions from the executed actions instead of the labels (data.context_actions,
-#: "executed" by default since) took seeds 0/1/2 on one 150-demo store from 100/94/82% to 100/100/96%.
-#: The quickstart as shipped then gave 88/98/98% over training seeds 0/1/2, 94/94/100% without world modelling.
-QUICKSTART_OVERRIDES = (
-    "logger.backend=csv",
-    "data.random_start=true",
-    "model.resampler_tokens=16",
-    "model.encoder_kernel=3",
-    "data.missed_grasps=0.5",
-)
+def quickstart_recipe() -> Path:
+    """The quickstart's recipe, ``recipes/lift/quickstart.yaml``: what ``worldagen quickstart`` runs without one.
+
+    Found beside the package (the checkout an editable install or ``PYTHONPATH`` points at), as
+    ``worldagen bench`` finds the benchmarks.
+
+    Raises:
+        RecipeError: the package is not in a checkout (a plain wheel ships no recipes).
+
+    Examples:
+        >>> quickstart_recipe().relative_to(quickstart_recipe().parents[2]).as_posix()
+        'recipes/lift/quickstart.yaml'
+    """
+    path = Path(__file__).resolve().parents[2] / "recipes" / "lift" / "quickstart.yaml"
+    if not path.is_file():
+        raise RecipeError(f"quickstart: no recipe given and no {path} beside the package (an install without the "
+                          "checkout's recipes/); pass a recipe: worldagen quickstart RECIPE.yaml")
+    return path
 
 
 def quickstart(cfg: DictConfig, *, progress: bool = True) -> dict:
     """Collect expert demonstrations, pretrain the tiny model and evaluate it.
 
-    The embedded defaults (``worldagen quickstart`` with no recipe) do Lift from
-    two 64 px cameras and proprioception: 100 demonstrations, 1,000 optimiser
-    steps, 50 evaluation episodes on seeds never used for demonstrations.
+    Its recipe, ``recipes/lift/quickstart.yaml`` (:func:`quickstart_recipe`, what
+    ``worldagen quickstart`` runs without one), does Lift from two 64 px cameras and
+    proprioception: 100 demonstrations, 1,000 optimiser steps, 50 evaluation
+    episodes on seeds never used for demonstrations.
     Every stage resumes if the command is run again after a kill.
     """
     from worldagen_rl.train.evaluate import run_eval
