@@ -447,8 +447,9 @@ def policy_folder(cfg: DictConfig, checkpoint: str | None = None) -> Path:
 def load_policy(cfg: DictConfig, checkpoint: str | None = None):
     """The trained :class:`~worldagen_rl.policy.WorldAgenPolicy` a recipe evaluates or adapts, checked against it.
 
-    With ``eval.adapter`` (a name in the policy's ``adapters/``, or a file) the
-    adapter is put on the backbone and active.
+    With ``eval.adapter`` (a name in the policy's ``adapters/`` or, after
+    ``worldagen ttt``, in ``<out_dir>/ttt/adapters/``; or a file) the adapter is
+    put on the backbone and active.
     """
     from worldagen_rl.policy import WorldAgenPolicy
 
@@ -456,7 +457,12 @@ def load_policy(cfg: DictConfig, checkpoint: str | None = None):
     policy = WorldAgenPolicy.from_pretrained(folder, text_encoder_path=cfg.model.text_encoder_path)
     check_fits(cfg, policy, folder)
     if cfg.eval.adapter:
-        policy.load_adapter(cfg.eval.adapter)
+        adapter = cfg.eval.adapter
+        # a scene's name: the policy's own adapters/, else the one `worldagen ttt` saved in this out_dir
+        saved = Path(cfg.out_dir) / "ttt" / "adapters" / f"{adapter}.safetensors"
+        if not Path(adapter).suffix and not (folder / "adapters" / f"{adapter}.safetensors").is_file() and saved.is_file():
+            adapter = saved
+        policy.load_adapter(adapter)
     return policy
 
 
