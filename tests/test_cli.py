@@ -178,7 +178,7 @@ def test_quickstart_without_a_recipe_runs_recipes_lift_quickstart_yaml(capsys):
     # a recipe given replaces it, overrides still apply
     assert main(["quickstart", "recipes/lift/pretrain.yaml", "model.m=4", "--print-config"]) == 0
     printed = yaml.safe_load(capsys.readouterr().out)
-    assert printed["model"]["resampler_tokens"] is None and printed["model"]["m"] == 4
+    assert printed["model"]["resampler_tokens"] == 4 and printed["model"]["m"] == 4  # the tiny preset's 4, not the file's 16
 
 
 def test_quickstart_reads_its_settings_from_the_file_alone(tmp_path, monkeypatch, capsys):
@@ -207,9 +207,9 @@ def test_quickstart_help_shows_its_recipes_values(capsys):
 
     out, quickstart = rows("quickstart")
     assert "recipe keys (key, type, default (from recipes/lift/quickstart.yaml), meaning):" in out
-    assert quickstart["model.resampler_tokens"][:2] == ["int or null", "16"]
+    assert quickstart["model.resampler_tokens"][:2] == ["int", "16"]
     assert quickstart["data.missed_grasps"][1] == "0.5" and quickstart["env.cameras"][1] == "[]"
-    assert rows("pretrain")[1]["model.resampler_tokens"][:2] == ["int or null", "null"]  # the schema's default
+    assert rows("pretrain")[1]["model.resampler_tokens"][:2] == ["int", "4"]  # the schema's: WorldAgenConfig's
 
 
 def test_every_schema_key_has_help():

@@ -342,3 +342,24 @@ def test_every_setting_of_the_quickstart_recipe_says_what_it_is_for():
     settings = [line for line in lines if line.startswith("  ") and not line.lstrip().startswith("#")]
     assert settings and all("  # " in line for line in settings), [l for l in settings if "  # " not in l]
     assert set(yaml.safe_load(QUICKSTART.read_text())) == {"base", "data", "model", "logger"}
+
+
+def test_the_model_group_is_worldagen_configs_own_fields_and_defaults():
+    """One schema, one place for defaults: every model key is a WorldAgenConfig field with its default."""
+    import dataclasses
+
+    from worldagen_rl.models.config import PRESET_VALUES, WorldAgenConfig, paper, tiny
+    from worldagen_rl.recipe import MODEL_FROM_DATA, ModelConfig
+    from worldagen_rl.train.factory import model_config
+
+    config_fields = {f.name: f.default for f in dataclasses.fields(WorldAgenConfig)}
+    recipe_fields = {f.name: f.default for f in dataclasses.fields(ModelConfig)}
+    assert recipe_fields.keys() - config_fields.keys() == {"preset", "text_encoder_path"}
+    assert config_fields.keys() - recipe_fields.keys() == set(MODEL_FROM_DATA)
+    assert all(recipe_fields[k] == config_fields[k] for k in recipe_fields.keys() & config_fields.keys())
+    sizes = dict(cameras=("image", "wrist_image"), state_dim=7, action_dim=7, instruction_dim=3)
+    assert model_config(load_recipe(None, []), **sizes) == tiny(**sizes)
+    # a preset's values start the recipe; the recipe's own keys win over them
+    cfg = load_recipe(None, ["model.preset=paper", "model.depth=2", "model.text_encoder=learned", "env.size=224"])
+    assert cfg.model.width == PRESET_VALUES["paper"]["width"] and cfg.model.depth == 2
+    assert model_config(cfg, **sizes) == paper(depth=2, text_encoder="learned", image_size=224, **sizes)

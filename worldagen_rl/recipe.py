@@ -32,6 +32,7 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from worldagen_rl.errors import RecipeError
+from worldagen_rl.models.config import PRESET_VALUES
 
 
 @dataclass
@@ -62,39 +63,46 @@ class DataConfig:
     features: bool = False  # train on the frozen image encoder's cached tokens (data/features.py), not pixels
 
 
-@dataclass
-class ModelConfig:
-    """The model group: a preset, and any WorldAgenConfig field to override it (None: the preset's).
+#: WorldAgenConfig fields no recipe sets: the stores and envs give the sizes and cameras, the loss group its weights
+MODEL_FROM_DATA = ("cameras", "image_size", "instruction_dim", "state_dim", "vector_dim", "action_dim", "gripper",
+                   "arm_weight", "gripper_weight", "obs_weight", "obs_norm")
 
-    Cameras, image size, state and action sizes come from the store.
+
+def _model_group():
+    """The recipe's ``model`` group: :class:`~worldagen_rl.models.config.WorldAgenConfig`'s own fields and defaults.
+
+    One schema, one place for defaults: every field a recipe may set is the
+    config's field of the same name, type and default (the tiny preset's), its
+    help the config's docstring; ``preset`` starts from another preset's values
+    (:data:`~worldagen_rl.models.config.PRESET_VALUES`, applied under the
+    recipe's own), ``text_encoder_path`` is where this machine keeps the text
+    encoder's files. Cameras, sizes and the loss weights are not here
+    (:data:`MODEL_FROM_DATA`).
     """
+    import dataclasses
+    import types
+    import typing
 
-    preset: str = "tiny"  # "tiny" or "paper"
-    n: int = 1  # observation chunk length
-    m: int = 5  # action chunk length
-    units: int = 3  # trajectory units per window (N)
-    causal: bool = False  # DESIGN.md "Decisions": frames never from inside the chunk
-    backbone: Optional[str] = None  # "qwen3" or "gpt2"
-    backbone_path: Optional[str] = None  # a local folder of pretrained transformers weights
-    depth: Optional[int] = None  # backbone blocks
-    width: Optional[int] = None  # backbone width (hidden size)
-    heads: Optional[int] = None  # attention heads
-    kv_heads: Optional[int] = None  # key/value heads (grouped-query attention below heads; must divide heads)
-    head_dim: Optional[int] = None  # size of one attention head
-    mlp_width: Optional[int] = None  # hidden size of the backbone MLP
-    image_encoder: Optional[str] = None  # "conv" or "vit"
-    encoder_path: Optional[str] = None  # a local frozen ViT checkpoint
-    freeze_encoder: Optional[bool] = None  # freeze the ViT patch encoder (always so with encoder_path)
-    encoder_width: Optional[int] = None  # width of the image encoder's patch tokens
-    encoder_kernel: Optional[int] = None  # conv stem kernel: 2 (disjoint patches), 3 or 4 (overlapping)
-    resampler_tokens: Optional[int] = None  # resampler latents (tokens) per camera and frame
-    decoder_width: Optional[int] = None  # width of the world head's ViT decoder
-    text_encoder: str = "learned"  # "learned", "minilm" or "clip"
-    text_encoder_path: Optional[str] = None  # CLIP: a local folder with the text tower
-    world_model: bool = True  # False: the paper's "without world modelling" ablation
-    mask: str = "strict"  # "strict" or "reference" (the authors' layout)
-    dropout: Optional[float] = None  # dropout in the backbone attention, in [0, 1)
-    attn_implementation: Optional[str] = None  # "sdpa" (the preset's), "eager" or "flex_attention"
+    from worldagen_rl.models.config import WorldAgenConfig
+
+    hints = typing.get_type_hints(WorldAgenConfig)
+    fields = [("preset", str, field(default="tiny"))]
+    for f in dataclasses.fields(WorldAgenConfig):
+        if f.name.startswith("_") or f.name in MODEL_FROM_DATA:
+            continue
+        hint = hints[f.name]
+        if isinstance(hint, types.UnionType):  # OmegaConf reads Optional[X], not X | None
+            hint = Optional[next(a for a in typing.get_args(hint) if a is not type(None))]
+        fields.append((f.name, hint, field(default=f.default)))
+    fields.append(("text_encoder_path", Optional[str], field(default=None)))
+    return dataclasses.make_dataclass("ModelConfig", fields, namespace={"__doc__": _model_group.__doc__.split("\n\n")[1],
+                                                                       "__module__": __name__})
+
+
+ModelConfig = _model_group()
+#: help of the model keys that are not WorldAgenConfig fields
+_MODEL_HELP = {"preset": '"tiny" or "paper": the preset whose values the recipe starts from (its own keys win)',
+               "text_encoder_path": "CLIP or MiniLM: a local folder with the text encoder on this machine"}
 
 
 @dataclass
@@ -206,12 +214,12 @@ class Recipe:
 
 _CHOICES = {
     "model.preset": ("tiny", "paper"),
-    "model.backbone": ("qwen3", "gpt2", None),
+    "model.backbone": ("qwen3", "gpt2"),
     "model.text_encoder": ("learned", "minilm", "clip"),
-    "model.image_encoder": ("conv", "vit", None),
-    "model.encoder_kernel": (2, 3, 4, None),
+    "model.image_encoder": ("conv", "vit"),
+    "model.encoder_kernel": (2, 3, 4),
     "model.mask": ("strict", "reference"),
-    "model.attn_implementation": ("sdpa", "eager", "flex_attention", None),
+    "model.attn_implementation": ("sdpa", "eager", "flex_attention"),
     "loss.obs_norm": ("raw", "patch"),
     "data.context_actions": ("executed", "labels"),
     "ttt.explore": ("random", "noisy_policy", "policy"),
@@ -234,7 +242,9 @@ TTT_PRESETS = {
 _POSITIVE = (
     "env.size", "env.horizon", "data.episodes", "data.workers", "data.batch_size", "model.n", "model.m",
     "model.units", "model.depth", "model.width", "model.heads", "model.kv_heads", "model.head_dim",
-    "model.mlp_width", "model.encoder_width", "model.resampler_tokens", "model.decoder_width",
+    "model.mlp_width", "model.encoder_width", "model.resampler_tokens", "model.decoder_width", "model.patch_size",
+    "model.encoder_depth", "model.encoder_heads", "model.encoder_patch_size", "model.resampler_depth",
+    "model.decoder_depth", "model.decoder_heads",
     "train.steps", "train.checkpoint_every", "train.log_every", "eval.episodes", "eval.workers",
     "train.eval_episodes",
     "ttt.frames", "ttt.windows", "ttt.explorations", "ttt.rank", "ttt.steps", "ttt.patience",
@@ -580,18 +590,25 @@ def load_recipe(path: str | Path | None, overrides: list[str] = ()) -> DictConfi
     """
     where = str(path) if path is not None else "<defaults>"
     cfg = OmegaConf.structured(Recipe)
+    layers = []
     try:
         if path is not None:
             for layer in _read_layers(Path(path)):
                 where = layer.pop("__file__")
                 cfg = OmegaConf.merge(cfg, layer)
+                layers.append(layer)
             where = str(path)
         if overrides:
             where = "<overrides>" if path is None else f"{where} (with overrides)"
             bad = [o for o in overrides if "=" not in o]
             if bad:
                 raise RecipeError(f"{where}: {bad[0]!r}: expected key=value")
-            cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides)))
+            layers.append(OmegaConf.from_dotlist(list(overrides)))
+            cfg = OmegaConf.merge(cfg, layers[-1])
+        values = PRESET_VALUES.get(cfg.model.preset)
+        if values:  # the preset's values under the recipe's own keys
+            preset_model = {k: v for k, v in values.items() if k in ModelConfig.__dataclass_fields__}
+            cfg = OmegaConf.merge(OmegaConf.structured(Recipe), {"model": preset_model}, *layers)
         OmegaConf.resolve(cfg)
     except OmegaConfBaseException as err:
         # a merge error (e.g. a value where a section belongs) carries its text in str(err), not err.msg
@@ -666,11 +683,23 @@ def _type_name(hint) -> str:
 
 
 def _field_comments(schema) -> dict[str, str]:
-    """``{field: comment}`` read from a schema dataclass's source (its end-of-line or preceding comments)."""
+    """``{field: comment}`` read from a schema dataclass's source (its end-of-line or preceding comments).
+
+    The model group is :class:`~worldagen_rl.models.config.WorldAgenConfig`'s fields: their help is
+    that class's docstring (plain text, without its reST markup).
+    """
     import inspect
     import io
+    import re
     import tokenize
 
+    if schema is ModelConfig:
+        from worldagen_rl.models.config import field_help
+
+        def plain(text: str) -> str:
+            return re.sub(r":\w+:`~?(?:[\w.]+\.)?(\w+)`", r"\1", text).replace("``", "")
+
+        return {**{k: plain(v) for k, v in field_help().items()}, **_MODEL_HELP}
     try:
         source = inspect.getsource(schema)
     except (OSError, TypeError):  # no source (a frozen install): no help, the keys still list

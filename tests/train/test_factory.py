@@ -79,7 +79,7 @@ def test_a_bad_choice_is_a_recipe_error(tmp_path):
 @pytest.mark.parametrize("override, message", [
     ("model.heads=3", "recipe: model.kv_heads: must divide heads (3), got 4"),
     ("model.dropout=0.1", None),  # a valid value builds
-    ("env.size=30", "recipe: model: WorldAgenConfig.patch_size: must divide image_size (30), got 16"),
+    ("env.size=30", "recipe: model.patch_size: must divide image_size (30), got 16"),
 ])
 def test_model_config_errors_name_the_recipe_key(override, message):
     from worldagen_rl.recipe import RecipeError

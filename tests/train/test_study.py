@@ -165,6 +165,14 @@ def test_report_flags_cells_of_another_recipe_or_commit(study_file, tmp_path):
     assert study.difference(Cell("more", "wm", 0), old) is None
     old["recipe"]["train"]["gone"] = 1
     assert study.difference(Cell("more", "wm", 0), old) == "train.gone: in the cell's recipe, not in today's schema"
+    # a model key recorded as None (before the model group held WorldAgenConfig's defaults: "the preset's")
+    # is the same run where today's value is the one that preset gives; another value is not
+    old = _fake_result(study, Cell("more", "wm", 0), wm)
+    old["recipe"]["model"]["mlp_width"] = None  # stood for the preset's 384; the study sets 64
+    old["recipe"]["model"]["decoder_width"] = None  # stood for the preset's 64, the study's too
+    assert study.difference(Cell("more", "wm", 0), old) == "model.mlp_width: None in the cell, 64 in the study"
+    old["recipe"]["model"]["mlp_width"] = 64
+    assert study.difference(Cell("more", "wm", 0), old) is None
     short = _fake_result(study, Cell("more", "wm", 0), wm[:2])
     assert study.difference(Cell("more", "wm", 0), short) == "test: 2 episodes in the cell, the study asks 3"
 

@@ -1,5 +1,9 @@
 """The WorldAgen model: config, encoders, mask, backbone, heads, actor.
 
+The names below load on first use (PEP 562), so that reading the config
+(``worldagen_rl.models.config``, which the recipe schema is built from) does
+not import torch and transformers.
+
 Examples:
     >>> from worldagen_rl.models import WorldAgen, tiny
     >>> model = WorldAgen(tiny(depth=1))
@@ -7,34 +11,28 @@ Examples:
     28
 """
 
-from worldagen_rl.models.actor import WorldAgenActor
-from worldagen_rl.models.config import PRESETS, WorldAgenConfig, paper, preset, tiny
-from worldagen_rl.models.info import model_info, print_model_info
-from worldagen_rl.models.mask import Token, UnitLayout, attention_mask, batch_mask
-from worldagen_rl.models.text import (
-    CLIPTextEncoder,
-    LearnedTextEncoder,
-    MiniLMTextEncoder,
-    make_text_encoder,
-)
-from worldagen_rl.models.worldagen import WorldAgen
+import importlib
 
-__all__ = [
-    "CLIPTextEncoder",
-    "LearnedTextEncoder",
-    "MiniLMTextEncoder",
-    "PRESETS",
-    "Token",
-    "UnitLayout",
-    "WorldAgen",
-    "WorldAgenActor",
-    "WorldAgenConfig",
-    "attention_mask",
-    "batch_mask",
-    "make_text_encoder",
-    "model_info",
-    "paper",
-    "preset",
-    "print_model_info",
-    "tiny",
-]
+#: each exported name and the module that defines it
+_EXPORTS = {
+    "WorldAgenActor": "actor",
+    "PRESETS": "config", "WorldAgenConfig": "config", "paper": "config", "preset": "config", "tiny": "config",
+    "model_info": "info", "print_model_info": "info",
+    "Token": "mask", "UnitLayout": "mask", "attention_mask": "mask", "batch_mask": "mask",
+    "CLIPTextEncoder": "text", "LearnedTextEncoder": "text", "MiniLMTextEncoder": "text", "make_text_encoder": "text",
+    "WorldAgen": "worldagen",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(f"worldagen_rl.models.{_EXPORTS[name]}"), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'worldagen_rl.models' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_EXPORTS))

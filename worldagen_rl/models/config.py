@@ -300,21 +300,25 @@ class WorldAgenConfig:
         return cls.from_dict(json.loads(Path(path).read_text()))
 
 
+#: each preset's fields that differ from :class:`WorldAgenConfig`'s defaults (which are the tiny preset)
+PRESET_VALUES = {
+    "tiny": {},
+    "paper": dict(
+        depth=24, width=384, heads=12, kv_heads=12, head_dim=128, mlp_width=1536, image_size=224,
+        image_encoder="vit", encoder_width=768, encoder_depth=12, encoder_heads=12, encoder_patch_size=16,
+        resampler_tokens=6, decoder_width=384, decoder_heads=12, text_encoder="clip", instruction_dim=512,
+    ),
+}
+
+
 def tiny(**overrides) -> WorldAgenConfig:
-    """The CPU preset: ~1M parameters, 64 px, conv stem, 3 Qwen3 blocks of width 128.
+    """The CPU preset (the config's defaults): ~1M parameters, 64 px, conv stem, 3 Qwen3 blocks of width 128.
 
     Examples:
         >>> tiny().depth, tiny(units=2).units
         (3, 2)
     """
-    base = dict(
-        backbone="qwen3", depth=3, width=128, heads=4, kv_heads=4, head_dim=32, mlp_width=384,
-        n=1, m=5, units=3, image_size=64, patch_size=16, image_encoder="conv",
-        encoder_width=128, encoder_depth=3, encoder_patch_size=8, resampler_tokens=4,
-        resampler_depth=1, decoder_width=64, decoder_depth=2, decoder_heads=4,
-    )
-    base.update(overrides)
-    return WorldAgenConfig(**base)
+    return WorldAgenConfig(**{**PRESET_VALUES["tiny"], **overrides})
 
 
 def paper(**overrides) -> WorldAgenConfig:
@@ -327,18 +331,35 @@ def paper(**overrides) -> WorldAgenConfig:
         >>> cfg.depth, cfg.width, cfg.heads * cfg.head_dim, cfg.tokens_per_unit
         (24, 384, 1536, 36)
     """
-    base = dict(
-        backbone="qwen3", depth=24, width=384, heads=12, kv_heads=12, head_dim=128, mlp_width=1536,
-        n=1, m=5, units=3, image_size=224, patch_size=16, image_encoder="vit",
-        encoder_width=768, encoder_depth=12, encoder_heads=12, encoder_patch_size=16,
-        resampler_tokens=6, resampler_depth=1, decoder_width=384, decoder_depth=2, decoder_heads=12,
-        text_encoder="clip", instruction_dim=512,
-    )
-    base.update(overrides)
-    return WorldAgenConfig(**base)
+    return WorldAgenConfig(**{**PRESET_VALUES["paper"], **overrides})
 
 
 PRESETS = {"tiny": tiny, "paper": paper}
+
+
+def field_help() -> dict[str, str]:
+    """``{field: help}`` from the ``Args:`` section of :class:`WorldAgenConfig`'s docstring (its first sentence).
+
+    Examples:
+        >>> field_help()["units"]
+        'N, the most units a context holds (training window and acting history + current).'
+    """
+    import re
+
+    doc = WorldAgenConfig.__doc__.split("Args:", 1)[1].split("Examples:", 1)[0]
+    out, name, text = {}, None, []
+    for line in doc.splitlines():
+        match = re.match(r"^ {8}(\w+): (.*)", line)
+        if match:
+            if name:
+                out[name] = " ".join(text)
+            name, text = match.group(1), [match.group(2).strip()]
+        elif name and line.strip():
+            text.append(line.strip())
+    if name:
+        out[name] = " ".join(text)
+    # the first sentence, without the "Defaults to" clause
+    return {k: re.split(r"(?<=[.)])\s+Defaults to", v)[0].split(" Defaults to ")[0].strip() for k, v in out.items()}
 
 
 def preset(name: str, **overrides) -> WorldAgenConfig:

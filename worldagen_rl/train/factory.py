@@ -18,15 +18,10 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from worldagen_rl.keys import ACTION_KEY, CAMERA_KEYS, EXECUTED_ACTION_KEY, NO_LANGUAGE, STATE_KEY, VECTOR_KEY
-from worldagen_rl.recipe import RecipeError, store_paths, task_names
+from worldagen_rl.recipe import ModelConfig, RecipeError, store_paths, task_names
 
-#: recipe ``model`` fields that are WorldAgenConfig fields of the same name
-_MODEL_FIELDS = (
-    "n", "m", "units", "causal", "backbone", "backbone_path", "depth", "width", "heads", "kv_heads", "head_dim",
-    "mlp_width", "image_encoder", "encoder_path", "freeze_encoder", "encoder_width", "encoder_kernel", "resampler_tokens", "decoder_width",
-    "text_encoder", "world_model",
-    "mask", "dropout", "attn_implementation",
-)
+#: the recipe's ``model`` keys that are WorldAgenConfig fields (all but where the preset starts and the text files are)
+_MODEL_FIELDS = tuple(k for k in ModelConfig.__dataclass_fields__ if k not in ("preset", "text_encoder_path"))
 
 
 def env_kwargs(cfg: DictConfig) -> dict:
@@ -289,19 +284,19 @@ def merged_stats(stores) -> dict:
 
 
 def model_config(cfg: DictConfig, *, cameras, state_dim: int, action_dim: int, instruction_dim: int):
-    """The :class:`~worldagen_rl.models.config.WorldAgenConfig` a recipe asks for."""
-    from worldagen_rl.models.config import preset
+    """The :class:`~worldagen_rl.models.config.WorldAgenConfig` a recipe asks for (its model group, the store's sizes)."""
+    from worldagen_rl.models.config import WorldAgenConfig
 
-    overrides = {k: cfg.model[k] for k in _MODEL_FIELDS if cfg.model[k] is not None}
-    overrides.update(
+    values = {k: cfg.model[k] for k in _MODEL_FIELDS}
+    values.update(
         cameras=tuple(cameras), image_size=cfg.env.size, state_dim=state_dim, action_dim=action_dim,
         instruction_dim=instruction_dim, arm_weight=cfg.loss.arm_weight,
         gripper_weight=cfg.loss.gripper_weight, obs_weight=cfg.loss.obs_weight, obs_norm=cfg.loss.obs_norm,
     )
     try:
-        return preset(cfg.model.preset, **overrides)
+        return WorldAgenConfig(**values)
     except ValueError as err:
-        # WorldAgenConfig names its field: point at the recipe key that sets it (a preset's own field: model)
+        # WorldAgenConfig names its field: point at the recipe key that sets it
         name, _, why = str(err).removeprefix("WorldAgenConfig.").partition(": ")
         recipe_key = {"image_size": "env.size", "arm_weight": "loss.arm_weight", "gripper_weight": "loss.gripper_weight",
                       "obs_weight": "loss.obs_weight", "obs_norm": "loss.obs_norm"}.get(name, f"model.{name}")
@@ -372,10 +367,12 @@ def build_training(cfg: DictConfig) -> Parts:
 _GEOMETRY = ("n", "m", "units", "causal", "text_encoder")
 
 
-def _model_defaults() -> dict:
-    from worldagen_rl.recipe import ModelConfig
+def _model_defaults(preset: str) -> dict:
+    """The model keys' values a recipe of ``preset`` has when it sets none of them."""
+    from worldagen_rl.models.config import PRESET_VALUES
 
-    return {f: getattr(ModelConfig(), f) for f in ModelConfig.__dataclass_fields__}
+    defaults = {f: getattr(ModelConfig(), f) for f in ModelConfig.__dataclass_fields__}
+    return {**defaults, **{k: v for k, v in PRESET_VALUES.get(preset, {}).items() if k in defaults}}
 
 
 def check_fits(cfg: DictConfig, policy, where: str | Path) -> None:
@@ -401,7 +398,7 @@ def check_fits(cfg: DictConfig, policy, where: str | Path) -> None:
             )
     if config.image_size != cfg.env.size:
         raise RecipeError(f"{where}: trained on {config.image_size} px images; env.size is {cfg.env.size}")
-    defaults = _model_defaults()
+    defaults = _model_defaults(cfg.model.preset)
     for key in (*_GEOMETRY, *(k for k in _MODEL_FIELDS if k not in _GEOMETRY)):
         asked, default = cfg.model[key], defaults[key]
         if asked is None or asked == default:

@@ -220,7 +220,7 @@ class Study:
             if key not in stored:
                 if current[key] != _DEFAULTS().get(key):
                     return f"{key}: {current[key]!r} in the study, absent (the default) in the cell"
-            elif stored[key] != current[key]:
+            elif stored[key] != current[key] and not _preset_value(stored, key, current[key]):
                 return f"{key}: {stored[key]!r} in the cell, {current[key]!r} in the study"
         asked = {"validation": self.spec.validation_episodes, "test": self.spec.test_episodes}
         for split, episodes in asked.items():
@@ -246,6 +246,19 @@ class Study:
 
     def pending(self) -> list[Cell]:
         return [c for c in self.cells if self.finished(c) is None]
+
+
+def _preset_value(stored: dict, key: str, value) -> bool:
+    """Whether a model key recorded as ``None`` (the schema before the model group was WorldAgenConfig's own:
+    "the preset's value") stands for ``value``, the value that preset gives it."""
+    if not key.startswith("model.") or stored.get(key, 0) is not None:
+        return False
+    from worldagen_rl.models.config import PRESET_VALUES, WorldAgenConfig
+
+    name = key.removeprefix("model.")
+    preset = PRESET_VALUES.get(stored.get("model.preset", "tiny"), {})
+    default = WorldAgenConfig.__dataclass_fields__.get(name)
+    return default is not None and preset.get(name, default.default) == value
 
 
 def _identity(data: dict) -> dict:
