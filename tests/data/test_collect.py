@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from _toy_env import INSTRUCTION, ToyReachEnv, make_toy_env
-from worldagen_rl.data.collect import EpisodeSeeds, collect_demos
+from worldagen_rl.data.collect import collect_demos
 from worldagen_rl.data.store import StoreError, TrajectoryStore
 from worldagen_rl.keys import IMAGE_KEY, STATE_KEY, WRIST_IMAGE_KEY
 
@@ -187,19 +187,6 @@ def test_bad_arguments_are_named(tmp_path):
                          ({"missed_grasps": 0.5}, "toy/Reach expert cannot show a missed grasp")]:
         with pytest.raises(ValueError, match=name):
             collect_demos("toy/Reach", tmp_path / "s", 1, env_factory=make_toy_env, progress=False, **kwargs)
-
-
-def test_episode_seeds_schedule_skips_tried_seeds():
-    from torchrl.envs import TransformedEnv
-
-    env = TransformedEnv(ToyReachEnv(), EpisodeSeeds(5, offset=1, stride=3, skip=[9]))
-    resets = [env.reset() for _ in range(3)]
-    assert [int(td["collect", "seed"]) for td in resets] == [6, 12, 15]
-    # each episode starts as a fresh env seeded by hand with its seed does.
-    for td in resets:
-        direct = ToyReachEnv()
-        direct.set_seed(int(td["collect", "seed"]))
-        assert torch.equal(direct.reset()[STATE_KEY], td[STATE_KEY])
 
 
 # -- SIGKILL ------------------------------------------------------------------

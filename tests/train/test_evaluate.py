@@ -80,7 +80,7 @@ def test_eval_of_a_model_without_world_modelling(tmp_path, synthetic_store):
 def test_eval_episodes_are_the_same_scenes_whatever_the_number_of_workers(trained):
     from omegaconf import OmegaConf
 
-    from worldagen_rl.data.collect import SEED_KEY, close_env
+    from worldagen_rl.envs.runtime import SEED_KEY, close_env
     from worldagen_rl.keys import IMAGE_KEY
     from worldagen_rl.train.evaluate import rollout_episodes
     from worldagen_rl.train.factory import load_trained, make_policy_env

@@ -19,7 +19,7 @@ from torchrl.envs.utils import RandomPolicy
 sys.path.insert(0, str(Path(__file__).parents[1] / "ttt"))
 import _toy_ttt  # noqa: E402
 
-from worldagen_rl.data.collect import SEED_KEY, GuardedFactory, close_env, physics_guard, seeded_env  # noqa: E402
+from worldagen_rl.envs.runtime import SEED_KEY, GuardedFactory, close_env, physics_guard, seeded_env  # noqa: E402
 from worldagen_rl.train.evaluate import EvalResult, rollout_episodes  # noqa: E402
 from worldagen_rl.transforms.history import UnitHistory  # noqa: E402
 from worldagen_rl.transforms.instruction import EncodeInstruction  # noqa: E402
@@ -128,7 +128,7 @@ def test_a_dead_worker_is_one_clear_error_not_a_hang():
 
 def seeded_toy(workers, base, **seeds_kwargs):
     """The toy env batched over ``workers`` as ``make_policy_env`` builds it: worker w plays seeds base + w, base + w + W..."""
-    from worldagen_rl.data.collect import EpisodeSeeds
+    from worldagen_rl.envs.runtime import EpisodeSeeds
 
     factories = [functools.partial(seeded_env, functools.partial(_toy_ttt.make_env, seed=base), base,
                                    offset=w, stride=workers) for w in range(workers)]

@@ -40,7 +40,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from tqdm.auto import tqdm
 
-from worldagen_rl.data.collect import PHYSICS_UNSTABLE_KEY, SEED_KEY
+from worldagen_rl.envs.runtime import PHYSICS_UNSTABLE_KEY, SEED_KEY
 from worldagen_rl.keys import IMAGE_KEY, SUBTASKS_DONE_KEY, SUCCESS_KEY
 from worldagen_rl.recipe import eval_seed, save_recipe
 from worldagen_rl.train.checkpoint import write_atomic
@@ -191,7 +191,7 @@ def rollout_episodes(
     """
     from torchrl.collectors import Collector
 
-    from worldagen_rl.data.collect import guard_physics, worker_died
+    from worldagen_rl.envs.runtime import guard_physics, worker_died
 
     if seeds is not None:
         seeds = [int(s) for s in seeds]
@@ -333,7 +333,7 @@ def eval_task(cfg: DictConfig, parts, task_index: int, *, episodes: int | None =
     Returns:
         the :class:`EvalResult` and :func:`rollout_episodes`' frames and rollouts.
     """
-    from worldagen_rl.data.collect import close_env
+    from worldagen_rl.envs.runtime import close_env
     from worldagen_rl.train.factory import make_policy_env
 
     episodes = episodes or cfg.eval.episodes
@@ -361,7 +361,7 @@ def unbuildable_env(cfg: DictConfig) -> str | None:
         >>> unbuildable_env(load_recipe(None, ["env.name=calvin/D"]))
         'calvin/D is not a registered env'
     """
-    from worldagen_rl.data.collect import close_env
+    from worldagen_rl.envs.runtime import close_env
     from worldagen_rl.envs.registry import env_info, make_env
     from worldagen_rl.recipe import task_names
     from worldagen_rl.train.checkpoint import kept_rng

@@ -495,7 +495,7 @@ def make_policy_env(cfg: DictConfig, parts: Parts, task: str, *, seed: int, shif
 
     from torchrl.envs import Compose, InitTracker, ParallelEnv, SerialEnv, StepCounter, TransformedEnv
 
-    from worldagen_rl.data.collect import GuardedFactory, close_env, seeded_env
+    from worldagen_rl.envs.runtime import GuardedFactory, close_env, seeded_env
     from worldagen_rl.envs import make_env
     from worldagen_rl.transforms.history import UnitHistory
     from worldagen_rl.transforms.instruction import EncodeInstruction

@@ -25,7 +25,7 @@ evenly spaced starts inside each trajectory, and the same
 into units. A window never crosses an episode boundary: each carries its
 trajectory's ``step_count``, so units follow the episode's unit grid as in
 pretraining. A trajectory that ended in unstable physics (flagged by
-:class:`~worldagen_rl.data.collect.UnstablePhysics`, which the TTT loop puts
+:class:`~worldagen_rl.envs.runtime.UnstablePhysics`, which the TTT loop puts
 in front of the exploration env) gives no window: it is left out and
 counted in :attr:`ExplorationWindows.unstable`, and the other explorations
 go on.
@@ -65,7 +65,7 @@ from torchrl.envs.transforms import Transform
 from torchrl.envs.utils import RandomPolicy
 from torchrl.modules import AdditiveGaussianModule
 
-from worldagen_rl.data.collect import PHYSICS_UNSTABLE_KEY
+from worldagen_rl.envs.runtime import PHYSICS_UNSTABLE_KEY
 from worldagen_rl.keys import ACTION_KEY, EPISODE_KEY, INSTRUCTION_KEY, NO_LANGUAGE, STEP_COUNT_KEY, UNIT
 from worldagen_rl.transforms.units import TrajectoryUnits
 

@@ -71,7 +71,7 @@ from tensordict import TensorDictBase
 from torch import nn
 from tqdm.auto import tqdm
 
-from worldagen_rl.data.collect import close_env, guard_physics, worker_died
+from worldagen_rl.envs.runtime import close_env, guard_physics, worker_died
 from worldagen_rl.recipe import TTT_PRESETS, TTTConfig, eval_seed
 from worldagen_rl.train.checkpoint import write_atomic
 from worldagen_rl.errors import NonFiniteLossError
