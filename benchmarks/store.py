@@ -65,7 +65,8 @@ def bench_bare_loop(steps: int) -> float:
     from torchrl.envs import SerialEnv
     from torchrl.envs.utils import step_mdp
 
-    from worldagen_rl.data.collect import EXPERT_ACTION_KEY, _WorkerEnv
+    from worldagen_rl.data.collect import _WorkerEnv
+    from worldagen_rl.envs.experts import EXPERT_ACTION_KEY
 
     env = SerialEnv(1, [_WorkerEnv("robosuite/Lift", None, {"size": 64, "terminate_on_success": False},
                                    {"base": 1000})])

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from worldagen_rl.cli import main
-from worldagen_rl.recipe import RecipeError, load_recipe, recipe_from_json, save_recipe
+from worldagen_rl.recipe import RecipeError, load_recipe, save_recipe
 
 # recipes/studies/ holds study files (a grid of recipes: tests/train/test_study.py loads them)
 RECIPES = sorted(p for p in Path(__file__).resolve().parents[1].joinpath("recipes").rglob("*.yaml")
@@ -24,7 +24,7 @@ def test_defaults_and_overrides():
 def test_saved_recipe_reads_back(tmp_path):
     cfg = load_recipe(None, ["run_name=x", "optim.lr=0.002"])
     save_recipe(cfg, tmp_path / "recipe.json")
-    again = recipe_from_json(tmp_path / "recipe.json")
+    again = load_recipe(tmp_path / "recipe.json")  # a saved recipe runs again as it is
     assert again.optim.lr == 0.002 and again.out_dir == "runs/x"
 
 
@@ -227,7 +227,7 @@ def test_a_gpu_recipe_loads_and_reads_back_on_a_cpu_machine(tmp_path, monkeypatc
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     cfg = load_recipe(None, ["train.device=cuda"])
     save_recipe(cfg, tmp_path / "recipe.json")
-    assert recipe_from_json(tmp_path / "recipe.json").train.device == "cuda"
+    assert load_recipe(tmp_path / "recipe.json").train.device == "cuda"
 
 
 @pytest.mark.parametrize("verb", ["ttt", "ttt-ablations"])

@@ -611,14 +611,6 @@ def save_recipe(cfg: DictConfig, path: str | Path) -> None:
     tmp.replace(path)
 
 
-def recipe_from_json(path: str | Path) -> DictConfig:
-    """Read back a recipe saved by :func:`save_recipe` (checked again)."""
-    data = json.loads(Path(path).read_text())
-    cfg = OmegaConf.merge(OmegaConf.structured(Recipe), OmegaConf.create(data))
-    _check_values(cfg, str(path))
-    return cfg
-
-
 def recipe_keys(schema=Recipe, prefix: str = "") -> list[tuple[str, str, str, str]]:
     """Every key of the recipe schema: ``(key, type, default, help)``, in the schema's order.
 

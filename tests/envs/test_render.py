@@ -7,10 +7,8 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import mujoco
-import numpy as np
-from gymnasium.envs.mujoco.mujoco_rendering import MujocoRenderer
 
-from worldagen_rl.envs.render import EXPENSIVE_SCENE_FLAGS, fast_render_gymnasium
+from worldagen_rl.envs.render import EXPENSIVE_SCENE_FLAGS, fast_render_model, fast_render_scene
 from worldagen_rl.envs.robosuite_env import RobosuiteEnv
 
 _XML = """
@@ -45,19 +43,19 @@ def test_robosuite_fast_and_default_render_settings():
         slow.close()
 
 
-def test_fast_render_gymnasium_before_and_after_the_viewer_exists():
-    for viewer_first in (False, True):
-        model = mujoco.MjModel.from_xml_string(_XML)
-        data = mujoco.MjData(model)
-        mujoco.mj_forward(model, data)
-        renderer = MujocoRenderer(model, data, width=32, height=32, camera_name="top")
-        if viewer_first:
-            renderer.render("rgb_array")
-        fast_render_gymnasium(renderer)
-        fast_render_gymnasium(renderer)  # idempotent
-        frame = renderer.render("rgb_array")
-        viewer = renderer._viewers["rgb_array"]
-        assert model.vis.quality.offsamples == 0
-        assert all(viewer.scn.flags[f] == 0 for f in EXPENSIVE_SCENE_FLAGS)
-        red = (frame[..., 0].astype(int) - frame[..., 1]) > 100
-        assert 0.03 < red.mean() < 0.5, "the frame lost the red box"
+def test_fast_model_and_scene_still_show_the_scene():
+    # as gym_robotics' cameras use them: the model before the renderer's GL context, the scene after
+    model = mujoco.MjModel.from_xml_string(_XML)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    assert fast_render_model(model).vis.quality.offsamples == 0
+    renderer = mujoco.Renderer(model, height=32, width=32)
+    try:
+        fast_render_scene(renderer.scene)
+        renderer.update_scene(data, camera="top")
+        frame = renderer.render()
+        assert all(renderer.scene.flags[f] == 0 for f in EXPENSIVE_SCENE_FLAGS)
+    finally:
+        renderer.close()
+    red = (frame[..., 0].astype(int) - frame[..., 1]) > 100
+    assert 0.03 < red.mean() < 0.5, "the frame lost the red box"

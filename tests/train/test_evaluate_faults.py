@@ -19,7 +19,7 @@ from torchrl.envs.utils import RandomPolicy
 sys.path.insert(0, str(Path(__file__).parents[1] / "ttt"))
 import _toy_ttt  # noqa: E402
 
-from worldagen_rl.envs.runtime import SEED_KEY, GuardedFactory, close_env, physics_guard, seeded_env  # noqa: E402
+from worldagen_rl.envs.runtime import SEED_KEY, GuardedFactory, UnstablePhysics, close_env, seeded_env  # noqa: E402
 from worldagen_rl.train.evaluate import EvalResult, rollout_episodes  # noqa: E402
 from worldagen_rl.transforms.history import UnitHistory  # noqa: E402
 from worldagen_rl.transforms.instruction import EncodeInstruction  # noqa: E402
@@ -46,6 +46,13 @@ def finite_inputs_only(model):
 
     model.register_forward_pre_hook(check)
     return seen
+
+
+def physics_guard(env):
+    """The guard ``rollout_episodes`` put first among the env's transforms."""
+    guard = env.transform[0]
+    assert isinstance(guard, UnstablePhysics)
+    return guard
 
 
 @pytest.fixture

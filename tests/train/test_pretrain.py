@@ -5,9 +5,10 @@ import json
 import pytest
 import torch
 
+from worldagen_rl.errors import NonFiniteLossError
 from worldagen_rl.recipe import load_recipe
 from worldagen_rl.train.checkpoint import latest_checkpoint
-from worldagen_rl.train.pretrain import NonFiniteLossError, pretrain
+from worldagen_rl.train.pretrain import pretrain
 
 TINY = [
     "model.depth=1", "model.width=32", "model.heads=2", "model.kv_heads=2", "model.head_dim=16",

@@ -143,7 +143,7 @@ def test_a_result_written_before_a_setting_existed_reads_as_its_default(tmp_path
 
 def test_a_non_finite_loss_stops_the_run_naming_it_and_the_rerun_resumes(tmp_path, monkeypatch, reference):
     from worldagen_rl.objectives.loss import WorldAgenLoss
-    from worldagen_rl.train.pretrain import NonFiniteLossError
+    from worldagen_rl.errors import NonFiniteLossError
 
     real_forward = WorldAgenLoss.forward
     calls = []

@@ -53,12 +53,11 @@ from torchrl.envs import EnvBase, ParallelEnv, SerialEnv, TransformedEnv
 from torchrl.envs.utils import step_mdp
 
 from worldagen_rl.data.store import OUTCOME_KEYS, StoreError, TrajectoryStore
-# where the expert's clean action is written: the label the store keeps.
 from worldagen_rl.envs.experts import EXPERT_ACTION_KEY, EXPERT_EXECUTED_KEY
 from worldagen_rl.envs.runtime import EXPLODED_STATE, SEED_KEY, UNSTABLE_KEY, EpisodeSeeds, close_env, worker_died
 from worldagen_rl.keys import ACTION_KEY, CAMERA_KEYS, EXECUTED_ACTION_KEY, STATE_KEY, SUCCESS_KEY
 
-__all__ = ["CollectReport", "EXPERT_ACTION_KEY", "collect_demos"]
+__all__ = ["CollectReport", "collect_demos"]
 
 
 class _WorkerEnv:

@@ -22,7 +22,6 @@ __all__ = [
     "fast_render_model",
     "fast_render_scene",
     "fast_render_robosuite",
-    "fast_render_gymnasium",
     "make_robosuite_context_current",
 ]
 
@@ -113,47 +112,3 @@ def make_robosuite_context_current(sim) -> None:
     context = getattr(sim, "_render_context_offscreen", None)
     if context is not None:
         context.gl_ctx.make_current()
-
-
-def fast_render_gymnasium(mujoco_renderer) -> None:
-    """Fast-render mode for gymnasium's ``MujocoRenderer`` (``env.unwrapped.mujoco_renderer``).
-
-    Sets ``offsamples = 0`` on its model; if its offscreen viewer already
-    exists, rebuilds the viewer's GL context and turns off the expensive scene
-    flags; otherwise the flags are applied when the viewer is first made (the
-    renderer's ``_get_viewer`` is wrapped once).
-
-    Args:
-        mujoco_renderer: a ``gymnasium.envs.mujoco.mujoco_rendering.MujocoRenderer``.
-    """
-    fast_render_model(mujoco_renderer.model)
-    viewers = getattr(mujoco_renderer, "_viewers", {})
-    for viewer in viewers.values():
-        _fast_gym_viewer(viewer)
-    if getattr(mujoco_renderer, "_worldagen_fast", False):
-        return
-    get_viewer = mujoco_renderer._get_viewer
-
-    def _get_fast_viewer(*args, **kwargs):
-        viewer = get_viewer(*args, **kwargs)
-        if not getattr(viewer, "_worldagen_fast", False):
-            fast_render_scene(viewer.scn)
-            viewer._worldagen_fast = True
-        return viewer
-
-    mujoco_renderer._get_viewer = _get_fast_viewer
-    mujoco_renderer._worldagen_fast = True
-
-
-def _fast_gym_viewer(viewer) -> None:
-    if getattr(viewer, "_worldagen_fast", False):
-        return
-    con = getattr(viewer, "con", None)
-    if con is not None:
-        # the viewer's context was made with the old offsamples: rebuild it.
-        viewer.make_context_current()
-        con.free()
-        viewer.con = mujoco.MjrContext(viewer.model, mujoco.mjtFontScale.mjFONTSCALE_150)
-        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, viewer.con)
-    fast_render_scene(viewer.scn)
-    viewer._worldagen_fast = True

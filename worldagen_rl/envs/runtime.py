@@ -52,7 +52,6 @@ __all__ = [
     "bad_state_warnings",
     "close_env",
     "guard_physics",
-    "physics_guard",
     "seeded_env",
     "worker_died",
 ]
@@ -386,14 +385,6 @@ def guard_physics(env: EnvBase) -> TransformedEnv:
     if not any(isinstance(t, UnstablePhysics) for t in transforms):
         env.insert_transform(0, UnstablePhysics())
     return env
-
-
-def physics_guard(env: EnvBase) -> UnstablePhysics | None:
-    """The :class:`UnstablePhysics` of a guarded env (``None`` if it has none)."""
-    if not isinstance(env, TransformedEnv):
-        return None
-    transforms = list(env.transform) if isinstance(env.transform, Compose) else [env.transform]
-    return next((t for t in transforms if isinstance(t, UnstablePhysics)), None)
 
 
 #: how TorchRL words a dead env worker: ParallelEnv's "Cannot proceed, worker N dead." and
