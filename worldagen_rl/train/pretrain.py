@@ -372,4 +372,4 @@ def _evaluate(cfg: DictConfig, parts, step: int, logger, best: float | None, pro
     return figures
 
 
-__all__ = ["cosine_with_warmup", "plot_losses", "pretrain", "read_records"]
+__all__ = ["NonFiniteLossError", "RecipeError", "cosine_with_warmup", "plot_losses", "pretrain", "read_records"]
