@@ -56,6 +56,50 @@ def test_clip_text_tower_from_a_local_folder(tmp_path):
         CLIPTextEncoder(tmp_path / "nowhere")
 
 
+def _drop(folder, key):
+    from safetensors.torch import load_file, save_file
+
+    state = load_file(str(folder / "model.safetensors"))
+    state.pop(key)
+    save_file(state, str(folder / "model.safetensors"), metadata={"format": "pt"})
+
+
+def test_a_clip_folder_missing_a_tensor_is_refused_naming_it(tmp_path):
+    from worldagen_rl.errors import CheckpointError
+
+    _tiny_clip(tmp_path / "clip")
+    _drop(tmp_path / "clip", "text_model.final_layer_norm.weight")
+    with pytest.raises(CheckpointError, match=r"clip: does not match CLIPTextModelWithProjection: "
+                                              r"1 missing \(text_model.final_layer_norm.weight\)$"):
+        CLIPTextEncoder(tmp_path / "clip")
+
+
+def test_a_whole_clip_folder_gives_its_text_tower(tmp_path):
+    # the usual download (openai/clip-vit-base-patch32) is the whole CLIP model: its image tower is left out
+    from transformers import CLIPConfig, CLIPModel
+
+    _tiny_clip(tmp_path / "clip")  # the tokenizer
+    text = dict(vocab_size=9, hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2,
+                max_position_embeddings=16, pad_token_id=0, bos_token_id=2, eos_token_id=3)
+    vision = dict(hidden_size=16, intermediate_size=32, num_hidden_layers=1, num_attention_heads=2, image_size=8,
+                  patch_size=4)
+    CLIPModel(CLIPConfig(text_config=text, vision_config=vision)).save_pretrained(tmp_path / "clip")
+    enc = CLIPTextEncoder(tmp_path / "clip")
+    assert enc(["lift the cube"]).shape == (1, enc.dim)
+
+
+def test_a_minilm_folder_missing_a_tensor_is_refused_naming_it(tmp_path):
+    from transformers import BertConfig, BertModel
+
+    from worldagen_rl.errors import CheckpointError
+
+    BertModel(BertConfig(vocab_size=8, hidden_size=16, num_hidden_layers=1, num_attention_heads=2,
+                         intermediate_size=32, max_position_embeddings=8)).save_pretrained(tmp_path / "bert")
+    _drop(tmp_path / "bert", "pooler.dense.bias")
+    with pytest.raises(CheckpointError, match=r"1 missing \(pooler.dense.bias\)"):
+        MiniLMTextEncoder(tmp_path / "bert")
+
+
 def test_make_text_encoder_errors():
     with pytest.raises(ValueError, match="vocabulary"):
         make_text_encoder("learned")

@@ -139,8 +139,13 @@ class Backbone(nn.Module):
         self.attn_implementation = config.attn_implementation
         hf._attn_implementation = self.attn_implementation
         if config.backbone_path is not None:
-            self.model = cls.from_pretrained(
-                config.backbone_path, local_files_only=True, attn_implementation=self.attn_implementation
+            from worldagen_rl.models.pretrained import hf_from_pretrained
+
+            # strictly; but the vocabulary table, dropped below, may be absent (a folder this backbone
+            # saved), and a causal LM's folder may hold its lm_head, which the backbone has not
+            self.model = hf_from_pretrained(
+                cls, config.backbone_path, allow_missing=("embed_tokens.", "wte."), allow_unexpected=("lm_head.",),
+                attn_implementation=self.attn_implementation,
             )
             self._check_pretrained(config, max_positions)
         else:

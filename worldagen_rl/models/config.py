@@ -33,7 +33,10 @@ class WorldAgenConfig:
         backbone: ``"qwen3"`` or ``"gpt2"``: transformers' decoder blocks built
             from a config (random init). Defaults to ``"qwen3"``.
         backbone_path: a local folder with pretrained transformers weights for
-            the backbone (its sizes must match this config). Defaults to ``None``.
+            the backbone (its sizes must match this config), loaded strictly: a
+            tensor missing (but the unused vocabulary table), unexpected (but a
+            causal LM's ``lm_head``) or of another shape is an error naming it.
+            Defaults to ``None``.
         depth: number of backbone blocks. Defaults to ``3``.
         width: backbone hidden size; every token has this width. Defaults to ``128``.
         heads: attention heads. Defaults to ``4``.
@@ -65,7 +68,8 @@ class WorldAgenConfig:
             (padding 1) let each token see its neighbours' pixels. Defaults
             to ``2``.
         encoder_path: a local timm checkpoint (``.safetensors`` or ``.pth``) for
-            the ViT; the encoder is then frozen. Defaults to ``None``.
+            the ViT, loaded strictly (a tensor missing, unexpected or of another
+            shape is an error naming it); the encoder is then frozen. Defaults to ``None``.
         freeze_encoder: freeze the patch encoder (the resampler still
             trains). Defaults to ``False``; forced ``True`` with ``encoder_path``.
         resampler_tokens: Perceiver-resampler latents per camera and frame

@@ -82,7 +82,10 @@ class ViTPatchEncoder(nn.Module):
         depth: blocks (12 for ViT-B).
         heads: attention heads.
         path: a local timm checkpoint (e.g. MAE ViT-B/16 as ``.safetensors``)
-            to load; ``None`` keeps the random init. Defaults to ``None``.
+            to load, strictly: a tensor missing from it, unexpected in it or of
+            another shape is a :class:`~worldagen_rl.errors.CheckpointError`
+            naming the file and the tensors; ``None`` keeps the random init.
+            Defaults to ``None``.
 
     Examples:
         >>> enc = ViTPatchEncoder(image_size=32, patch_size=16, width=32, depth=1, heads=2)
@@ -99,9 +102,9 @@ class ViTPatchEncoder(nn.Module):
             num_heads=heads, num_classes=0, global_pool="", class_token=True,
         )
         if path is not None:
-            from timm.models import load_checkpoint
+            from worldagen_rl.models.pretrained import load_timm_weights
 
-            load_checkpoint(self.vit, str(path), strict=False)
+            load_timm_weights(self.vit, path)  # every tensor from the file, or a CheckpointError naming them
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         """``[B, 3, H, W]`` ImageNet-normalised -> ``[B, P, width]`` (class token dropped)."""

@@ -134,7 +134,9 @@ class MiniLMTextEncoder(_FrozenHFEncoder):
         from transformers import AutoModel, AutoTokenizer
 
         path = Path(path) if path is not None else minilm_path()
-        model = AutoModel.from_pretrained(path, local_files_only=True)
+        from worldagen_rl.models.pretrained import hf_from_pretrained
+
+        model = hf_from_pretrained(AutoModel, path)
         tokenizer = AutoTokenizer.from_pretrained(path, local_files_only=True)
         super().__init__(model, tokenizer, max_length=256, device=device)
 
@@ -181,7 +183,10 @@ class CLIPTextEncoder(_FrozenHFEncoder):
             config.model_type == "clip" or "WithProjection" in str(getattr(config, "architectures", ""))
         )
         cls = CLIPTextModelWithProjection if has_projection else CLIPTextModel
-        model = cls.from_pretrained(path, local_files_only=True)
+        from worldagen_rl.models.pretrained import hf_from_pretrained
+
+        # a whole CLIP folder also holds the image tower, which the text tower leaves out
+        model = hf_from_pretrained(cls, path, allow_unexpected=("vision_model.", "visual_projection.", "logit_scale"))
         tokenizer = AutoTokenizer.from_pretrained(path, local_files_only=True)
         self._projected = has_projection
         super().__init__(model, tokenizer, max_length=text_config.max_position_embeddings, device=device)
