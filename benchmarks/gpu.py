@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import contextlib
 import datetime
-import functools
 import json
 import os
 import re
@@ -281,22 +280,18 @@ def ttt_scene_part(device: torch.device, quick: bool, seconds: float) -> dict:
     from torchrl.envs import ParallelEnv, SerialEnv
 
     from benchmarks.model import quickstart_settings
-    from worldagen_rl.envs.registry import make_env
-    from worldagen_rl.envs.shifts import make_shift
+    from benchmarks.ttt import INSTRUCTION, shifted_lift, timed_exploration
     from worldagen_rl.models import WorldAgen, tiny
     from worldagen_rl.models.text import LearnedTextEncoder
     from worldagen_rl.objectives import WorldAgenLoss
     from worldagen_rl.recipe import TTTConfig
-    from worldagen_rl.transforms import EncodeInstruction, TrajectoryUnits
-    from worldagen_rl.ttt import AdapterManager, ExplorationWindows, TTTHook, exploration_collector, exploration_policy
+    from worldagen_rl.ttt import AdapterManager, TTTHook
 
     os.environ.setdefault("MUJOCO_GL", "egl")
     ttt = TTTConfig()
     size, frames, explorations, windows = (32, 24, 2, 2) if quick else (64, ttt.frames, ttt.explorations, ttt.windows)
-    encoder = LearnedTextEncoder(["lift the red cube"])
-    scene = make_shift({"mass": 2.0}, seed=0)
-    makers = [functools.partial(make_env, "robosuite/Lift", size=size, shift=scene, seed=50_000 + k)
-              for k in range(explorations)]
+    encoder = LearnedTextEncoder([INSTRUCTION])
+    makers = shifted_lift(size, explorations)
     workers = "serial"
     env = None
     if not quick:
@@ -311,21 +306,12 @@ def ttt_scene_part(device: torch.device, quick: bool, seconds: float) -> dict:
         env = SerialEnv(explorations, makers)
         env.reset()
     try:
-        torch.manual_seed(0)
-        collector = exploration_collector(env, exploration_policy("random", env.full_action_spec["action"]), frames)
-        t0 = time.perf_counter()
-        batch = next(iter(collector))
-        explore_s = time.perf_counter() - t0
-        collector.shutdown()
+        units, explore_s, cut_s = timed_exploration(env, frames, windows, encoder, device=device)
     finally:
         if not env.is_closed:
             env.close()
     overrides, _ = quickstart_settings()
     model = WorldAgen(tiny(image_size=size, instruction_dim=encoder.dim, **overrides)).to(device).eval()
-    cut = ExplorationWindows(TrajectoryUnits(1, 5, 3), windows, step_transforms=[EncodeInstruction(encoder)])
-    t0 = time.perf_counter()
-    units = cut(batch).to(device)
-    cut_s = time.perf_counter() - t0
     manager = AdapterManager(model, rank=ttt.rank, alpha=ttt.alpha)
     manager.add("scene", seed=0)
     hook = TTTHook(model, mode="lora", adapters=manager)

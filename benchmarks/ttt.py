@@ -5,6 +5,8 @@ Lift, two 64 px cameras), cut into 6 windows each (36 windows of 3 units); adapt
 step of ``loss_obs`` over all of them. Each adaptation figure is the median of 3 repeats.
 
 Run as ``python benchmarks/ttt.py [--quick]``. Prints a table and writes ``benchmarks/results/ttt.json``.
+:func:`shifted_lift` and :func:`timed_exploration` are the scene and the timed exploration that the GPU
+run's ``ttt_scene`` part (``benchmarks/gpu.py``) measures too.
 """
 
 from __future__ import annotations
@@ -15,9 +17,11 @@ import json
 import statistics
 import time
 from pathlib import Path
+from typing import Callable
 
 import torch
-from torchrl.envs import SerialEnv
+from tensordict import TensorDictBase
+from torchrl.envs import EnvBase, SerialEnv
 
 from worldagen_rl.envs.registry import make_env
 from worldagen_rl.envs.shifts import make_shift
@@ -31,18 +35,36 @@ from worldagen_rl.ttt import AdapterManager, ExplorationWindows, TTTHook, Weight
 from worldagen_rl.ttt import exploration_policy
 
 RESULTS = Path(__file__).resolve().parent / "results" / "ttt.json"
+#: the benchmark scene's instruction (Lift's)
+INSTRUCTION = "lift the red cube"
 
 
-def run(quick: bool = False) -> dict:
-    """Measure and save the figures; ``quick`` shrinks the scene (a smoke test)."""
-    size, frames, explorations, windows = (32, 30, 2, 3) if quick else (64, 60, 6, 6)
-    encoder = LearnedTextEncoder(["lift the red cube"])
+def shifted_lift(size: int, explorations: int) -> list[Callable[[], EnvBase]]:
+    """The benchmark's scene: one factory per exploration of Lift with the cube's mass doubled, seeds 50000...."""
     scene = make_shift({"mass": 2.0}, seed=0)
-    env = SerialEnv(
-        explorations,
-        [functools.partial(make_env, "robosuite/Lift", size=size, shift=scene, seed=50_000 + k) for k in range(explorations)],
-    )
-    env.reset()  # build the sub-envs before the clock starts
+    return [functools.partial(make_env, "robosuite/Lift", size=size, shift=scene, seed=50_000 + k)
+            for k in range(explorations)]
+
+
+def timed_exploration(
+    env: EnvBase, frames: int, windows: int, encoder, *, device: torch.device | str = "cpu"
+) -> tuple[TensorDictBase, float, float]:
+    """Explore ``env`` once with uniform random actions and cut the frames into TTT windows, each timed.
+
+    The env should be reset already (its sub-envs built before the clock starts).
+
+    Args:
+        env: the batched env (one sub-env per exploration).
+        frames: frames per exploration.
+        windows: windows of 3 units (n=1, m=5) cut from each exploration.
+        encoder: the text encoder of the instruction (``EncodeInstruction``'s).
+
+    Keyword Args:
+        device: where the windows go (the move is part of the cut's time). Defaults to ``"cpu"``.
+
+    Returns:
+        ``(windows, explore_s, cut_s)``.
+    """
     torch.manual_seed(0)
     collector = exploration_collector(env, exploration_policy("random", env.full_action_spec["action"]), frames)
     t0 = time.perf_counter()
@@ -51,8 +73,18 @@ def run(quick: bool = False) -> dict:
     collector.shutdown()
     cut = ExplorationWindows(TrajectoryUnits(1, 5, 3), windows, step_transforms=[EncodeInstruction(encoder)])
     t0 = time.perf_counter()
-    units = cut(batch)
+    units = cut(batch).to(device)
     cut_s = time.perf_counter() - t0
+    return units, explore_s, cut_s
+
+
+def run(quick: bool = False) -> dict:
+    """Measure and save the figures; ``quick`` shrinks the scene (a smoke test)."""
+    size, frames, explorations, windows = (32, 30, 2, 3) if quick else (64, 60, 6, 6)
+    encoder = LearnedTextEncoder([INSTRUCTION])
+    env = SerialEnv(explorations, shifted_lift(size, explorations))
+    env.reset()  # build the sub-envs before the clock starts
+    units, explore_s, cut_s = timed_exploration(env, frames, windows, encoder)
     model = WorldAgen(tiny(image_size=size, instruction_dim=encoder.dim)).eval()
     adapt = {}
     for mode in ("lora", "full"):

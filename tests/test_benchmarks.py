@@ -212,6 +212,41 @@ def test_a_part_past_its_budget_is_recorded_and_the_enclosing_budget_goes_on():
     assert sum(seconds for _, _, seconds in gpu.TRAIN_VARIANTS) <= gpu.BUDGET_S["train"]
 
 
+def test_ttt_timed_exploration_cuts_every_exploration_into_windows():
+    # the one timed exploration that benchmarks/ttt.py and the GPU run's ttt_scene part both measure
+    import functools
+    import sys
+
+    from torchrl.envs import SerialEnv
+
+    from benchmarks.ttt import timed_exploration
+    from worldagen_rl.envs.runtime import close_env
+
+    sys.path.insert(0, str(Path(__file__).parent / "ttt"))
+    import _toy_ttt
+
+    env = SerialEnv(2, [functools.partial(_toy_ttt.make_env, seed=k) for k in range(2)])
+    try:
+        env.reset()
+        units, explore_s, cut_s = timed_exploration(env, 24, 3, _toy_ttt.encoder())
+    finally:
+        close_env(env)  # the collector closed it already
+    assert units.shape[0] == 2 * 3 and units.device.type == "cpu"
+    assert explore_s > 0 and cut_s > 0
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_the_ttt_scene_part_on_the_cpu():
+    import torch
+
+    from benchmarks import gpu
+
+    row = gpu.ttt_scene_part(torch.device("cpu"), quick=True, seconds=240)
+    assert row["windows"] == 2 * 2 and row["explore_workers"] == "serial"
+    assert row["scene_s"] == pytest.approx(row["explore_s"] + row["cut_s"] + row["adapt_s"])
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_the_gpu_path_on_the_cpu_writes_every_figure(tmp_path, monkeypatch):
