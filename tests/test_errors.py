@@ -64,3 +64,32 @@ def test_cli_catches_the_base_and_takes_the_exit_code_from_the_class(monkeypatch
     monkeypatch.setattr(cli, "_run_recipe_verb", fail)
     assert main(["pretrain", "logger.backend="]) == code
     assert capsys.readouterr().out.strip() == prefix
+
+
+def test_the_cli_reads_the_class_not_the_name(monkeypatch, capsys):
+    # a type the CLI has never heard of prints and exits as its class says; a foreign error that only
+    # bears one of our names is not ours, so it is not turned into a one-line exit
+    import worldagen_rl.cli as cli
+
+    class ShiftError(errors.WorldAgenError):
+        exit_code = 3
+
+    class QuietError(errors.WorldAgenError):
+        exit_code = 2
+        named = False
+
+    foreign = type("RecipeError", (ValueError,), {})
+
+    def raising(cls):
+        def fail(*args, **kwargs):
+            raise cls("boom.yaml: k: bad")
+        return fail
+
+    for cls, code, line in [(ShiftError, 3, "worldagen: ShiftError: boom.yaml: k: bad"),
+                            (QuietError, 2, "worldagen: boom.yaml: k: bad")]:
+        monkeypatch.setattr(cli, "_run_recipe_verb", raising(cls))
+        assert main(["pretrain", "logger.backend="]) == code
+        assert capsys.readouterr().out.strip() == line
+    monkeypatch.setattr(cli, "_run_recipe_verb", raising(foreign))
+    with pytest.raises(foreign):
+        main(["pretrain", "logger.backend="])
