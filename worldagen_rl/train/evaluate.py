@@ -18,7 +18,7 @@ seed give the same figures. Each task's figures (``<task>/success``,
 and its clips also go to the recipe's TorchRL logger (``logger.backend``,
 experiment ``eval``), at the checkpoint's training step.
 
-Faults: every rollout runs behind :class:`~worldagen_rl.data.collect.UnstablePhysics`,
+Faults: every rollout runs behind :class:`~worldagen_rl.envs.runtime.UnstablePhysics`,
 so an episode whose physics goes unstable (NaN or exploding state, MuJoCo
 bad-state warnings) in one env is ended, counted as failed and reported
 (``unstable`` in the figures) while the other envs go on, and no NaN reaches
@@ -40,7 +40,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from tqdm.auto import tqdm
 
-from worldagen_rl.data.collect import PHYSICS_UNSTABLE_KEY, SEED_KEY
+from worldagen_rl.envs.runtime import PHYSICS_UNSTABLE_KEY, SEED_KEY
 from worldagen_rl.keys import IMAGE_KEY, SUBTASKS_DONE_KEY, SUCCESS_KEY
 from worldagen_rl.recipe import eval_seed, save_recipe
 from worldagen_rl.train.checkpoint import write_atomic
@@ -57,7 +57,7 @@ class EpisodeResult:
         subtasks_done: sub-tasks finished (chained tasks; else 0 or 1).
         seed_slot: the episode's index among its env's episodes.
         seed: the seed the episode was played from (``None`` when the env
-            does not say, :data:`~worldagen_rl.data.collect.SEED_KEY`).
+            does not say, :data:`~worldagen_rl.envs.runtime.SEED_KEY`).
         unstable: the episode was ended by unstable physics (counted as failed).
 
     Examples:
@@ -168,8 +168,8 @@ def rollout_episodes(
     from another seed is played but not counted. Without, episodes are taken in
     a fixed order (env index first, then time), so the same seeds give the same
     list whatever the timing of the workers, but not whatever their number. ``env``
-    gets an :class:`~worldagen_rl.data.collect.UnstablePhysics` guard in front
-    of its transforms (:func:`~worldagen_rl.data.collect.guard_physics`, once):
+    gets an :class:`~worldagen_rl.envs.runtime.UnstablePhysics` guard in front
+    of its transforms (:func:`~worldagen_rl.envs.runtime.guard_physics`, once):
     an unstable episode ends as a failure with ``unstable=True`` and is
     neither kept as a rollout nor filmed.
 
@@ -187,11 +187,11 @@ def rollout_episodes(
         RuntimeError: one line naming ``desc`` and the dead worker, when an
             env worker process dies; or naming a seed that no env will play.
         ValueError: ``seeds`` that are not ``episodes`` distinct seeds, or for an env
-            that does not write :data:`~worldagen_rl.data.collect.SEED_KEY`.
+            that does not write :data:`~worldagen_rl.envs.runtime.SEED_KEY`.
     """
     from torchrl.collectors import Collector
 
-    from worldagen_rl.data.collect import guard_physics, worker_died
+    from worldagen_rl.envs.runtime import guard_physics, worker_died
 
     if seeds is not None:
         seeds = [int(s) for s in seeds]
@@ -333,7 +333,7 @@ def eval_task(cfg: DictConfig, policy, task_index: int, *, episodes: int | None 
     Returns:
         the :class:`EvalResult` and :func:`rollout_episodes`' frames and rollouts.
     """
-    from worldagen_rl.data.collect import close_env
+    from worldagen_rl.envs.runtime import close_env
     from worldagen_rl.recipe import task_names
     from worldagen_rl.train.factory import make_policy_env
 
@@ -362,7 +362,7 @@ def unbuildable_env(cfg: DictConfig) -> str | None:
         >>> unbuildable_env(load_recipe(None, ["env.name=calvin/D"]))
         'calvin/D is not a registered env'
     """
-    from worldagen_rl.data.collect import close_env
+    from worldagen_rl.envs.runtime import close_env
     from worldagen_rl.envs.registry import env_info, make_env
     from worldagen_rl.recipe import task_names
     from worldagen_rl.train.checkpoint import kept_rng

@@ -472,17 +472,17 @@ def make_policy_env(cfg: DictConfig, policy, task: str, *, seed: int, shift=None
     ``eval.temporal_ensemble``, ``eval.history``, ``eval.world_step``).
 
     Episode ``k`` is played from seed ``seed + k`` (worker ``w`` of ``W`` plays
-    ``k = w, w + W, ...``, :func:`~worldagen_rl.data.collect.seeded_env`), so the
+    ``k = w, w + W, ...``, :func:`~worldagen_rl.envs.runtime.seeded_env`), so the
     episodes ``seed .. seed + N - 1`` are the same scenes whatever the number of
     workers; each step carries its episode's seed under
-    :data:`~worldagen_rl.data.collect.SEED_KEY` for
+    :data:`~worldagen_rl.envs.runtime.SEED_KEY` for
     :func:`~worldagen_rl.train.evaluate.rollout_episodes` to pick them by.
     """
     from functools import partial
 
     from torchrl.envs import Compose, InitTracker, ParallelEnv, SerialEnv, StepCounter, TransformedEnv
 
-    from worldagen_rl.data.collect import GuardedFactory, close_env, seeded_env
+    from worldagen_rl.envs.runtime import GuardedFactory, close_env, seeded_env
     from worldagen_rl.envs import make_env
 
     workers = workers or cfg.eval.workers

@@ -7,32 +7,33 @@
   ``loss_obs`` alone into the adapter alone;
 * :mod:`~worldagen_rl.ttt.adapt`: one scene's adaptation, held-out loss;
 * :mod:`~worldagen_rl.ttt.loop`: ``worldagen ttt`` over every scene.
+
+The names below load on first use (PEP 562): the policy puts a saved adapter
+on its model through :mod:`~worldagen_rl.ttt.adapters` without importing the
+TTT loop (which imports evaluation, which imports the policy).
 """
 
-from worldagen_rl.ttt.adapt import AdaptationReport, WeightSnapshot, adapt, observation_loss
-from worldagen_rl.ttt.adapters import AdapterError, AdapterManager, find_backbone, lora_targets
-from worldagen_rl.ttt.explore import ExplorationWindows, exploration_collector, exploration_policy
-from worldagen_rl.ttt.hook import ObservationLossStepper, TTTHook, check_no_language, ttt_optimizer
-from worldagen_rl.ttt.loop import TTTParts, TTTSettings, run_scenes, run_ttt
+import importlib
 
-__all__ = [
-    "AdaptationReport",
-    "AdapterError",
-    "AdapterManager",
-    "ExplorationWindows",
-    "ObservationLossStepper",
-    "TTTHook",
-    "TTTParts",
-    "TTTSettings",
-    "WeightSnapshot",
-    "adapt",
-    "check_no_language",
-    "exploration_collector",
-    "exploration_policy",
-    "find_backbone",
-    "lora_targets",
-    "observation_loss",
-    "run_scenes",
-    "run_ttt",
-    "ttt_optimizer",
-]
+#: each exported name and the module that defines it
+_EXPORTS = {
+    "AdaptationReport": "adapt", "WeightSnapshot": "adapt", "adapt": "adapt", "observation_loss": "adapt",
+    "AdapterError": "adapters", "AdapterManager": "adapters", "find_backbone": "adapters", "lora_targets": "adapters",
+    "ExplorationWindows": "explore", "exploration_collector": "explore", "exploration_policy": "explore",
+    "ObservationLossStepper": "hook", "TTTHook": "hook", "check_no_language": "hook", "ttt_optimizer": "hook",
+    "TTTParts": "loop", "TTTSettings": "loop", "run_scenes": "loop", "run_ttt": "loop",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(f"worldagen_rl.ttt.{_EXPORTS[name]}"), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'worldagen_rl.ttt' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_EXPORTS))

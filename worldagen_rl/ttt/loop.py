@@ -40,7 +40,7 @@ alone. A result file written under other ``ttt`` settings (rank, lr,
 frames, ...) is refused with a message naming the file and the setting.
 
 Faults: the exploration env runs behind
-:class:`~worldagen_rl.data.collect.UnstablePhysics`, so an exploration
+:class:`~worldagen_rl.envs.runtime.UnstablePhysics`, so an exploration
 episode whose physics goes unstable is ended, left out of the adaptation
 windows and counted (``adaptation.unstable``), and the other explorations
 go on; an env worker process that dies stops the run with a one-line
@@ -71,7 +71,7 @@ from tensordict import TensorDictBase
 from torch import nn
 from tqdm.auto import tqdm
 
-from worldagen_rl.data.collect import close_env, guard_physics, worker_died
+from worldagen_rl.envs.runtime import close_env, guard_physics, worker_died
 from worldagen_rl.recipe import TTT_PRESETS, TTTConfig, eval_seed
 from worldagen_rl.train.checkpoint import write_atomic
 from worldagen_rl.errors import NonFiniteLossError
