@@ -12,7 +12,8 @@ and evaluation all run in that same scene. Per scene:
    batched collector) and adapt (a fresh LoRA adapter named after the scene,
    or full fine-tuning of the backbone), timed apart;
 3. *after*: the same figures with the adapter active; the adapter is saved
-   (``ttt/adapters/<scene>.safetensors``) and removed (full fine-tuning: the
+   (``adapters/<scene>.safetensors`` of the policy folder with ``worldagen ttt``,
+   :attr:`TTTParts.adapter_dir`) and removed (full fine-tuning: the
    backbone is restored from its exact snapshot), so every scene starts from
    the pretrained model.
 
@@ -144,6 +145,9 @@ class TTTParts:
             the policy's evaluation in the scene, with the model as it is now.
         tasks: the env names to adapt on.
         action_key: where the actor writes the action that the noise perturbs.
+        adapter_dir: the folder of the scenes' adapters: ``worldagen ttt`` saves them in the
+            policy folder's ``adapters/``, so that they travel with the policy
+            (``None``: ``<out>/adapters``).
 
     Examples:
         :func:`ttt_parts` builds them from a recipe; ``tests/ttt/test_loop.py`` builds
@@ -158,6 +162,7 @@ class TTTParts:
     evaluate: Callable[[str, Any, int], dict]
     tasks: list[str]
     action_key: Any = "action"
+    adapter_dir: Path | None = None  # where each scene's adapter is saved (None: <out>/adapters)
 
 
 @dataclass
@@ -603,7 +608,8 @@ def run_scenes(parts: TTTParts, settings: TTTSettings, out: Path, *, progress: b
                         _, pred_after = predict_frames(model, heldout, frames)
                         plot_frame_grid(real, pred_before, pred_after, out / f"frames_{name}.png", title=name)
                     if manager is not None:
-                        adapter_file = str(manager.save(name, out / "adapters" / f"{name}.safetensors"))
+                        folder = parts.adapter_dir or out / "adapters"
+                        adapter_file = str(manager.save(name, folder / f"{name}.safetensors"))
                 finally:
                     # whatever happened, the next scene starts from the pretrained model
                     if collector is not None:
@@ -740,7 +746,7 @@ def ttt_parts(cfg, checkpoint: str | None = None) -> TTTParts:
 
     return TTTParts(
         model=policy.model, make_loss=WorldAgenLoss, windows=windows, explore_env=explore_env, heldout=heldout,
-        evaluate=evaluate, tasks=task_names(cfg),
+        evaluate=evaluate, tasks=task_names(cfg), adapter_dir=policy.folder / "adapters",
     )
 
 
