@@ -121,8 +121,8 @@ def rollout_windows(rollouts: list, n: int, m: int, units: int, causal: bool = F
     Examples:
         >>> from tensordict import TensorDict
         >>> episode = TensorDict({"x": torch.arange(40)}, [40])
-        >>> rollout_windows([episode], n=1, m=5, units=3).shape  # 11 steps a window
-        torch.Size([3, 11])
+        >>> rollout_windows([episode], n=1, m=5, units=3).shape  # windows of 20 steps, from steps 0 and 11
+        torch.Size([2, 20])
     """
     from worldagen_rl.transforms.units import unit_start, window_length
 
