@@ -304,7 +304,7 @@ class WorldAgenPolicy:
         if batch is None:
             return None, None
         units = TrajectoryUnits(c.n, c.m, c.units, causal=c.causal)(batch)
-        error = observation_loss(WorldAgenLoss(model), units, batch_size=max(len(units), 1)) / c.obs_weight
+        error = observation_loss(WorldAgenLoss(model), units, batch_size=max(len(units), 1), scale=c.obs_weight)
         if not return_grid:
             return error, None
         return error, self._frame_grid(units, error)
