@@ -11,7 +11,7 @@ Examples:
     28
 """
 
-import importlib
+from worldagen_rl._lazy import lazy_exports
 
 #: each exported name and the module that defines it
 _EXPORTS = {
@@ -24,15 +24,4 @@ _EXPORTS = {
 }
 
 __all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str):
-    if name in _EXPORTS:
-        value = getattr(importlib.import_module(f"worldagen_rl.models.{_EXPORTS[name]}"), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'worldagen_rl.models' has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

@@ -13,7 +13,7 @@ on its model through :mod:`~worldagen_rl.ttt.adapters` without importing the
 TTT loop (which imports evaluation, which imports the policy).
 """
 
-import importlib
+from worldagen_rl._lazy import lazy_exports
 
 #: each exported name and the module that defines it
 _EXPORTS = {
@@ -25,15 +25,4 @@ _EXPORTS = {
 }
 
 __all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str):
-    if name in _EXPORTS:
-        value = getattr(importlib.import_module(f"worldagen_rl.ttt.{_EXPORTS[name]}"), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'worldagen_rl.ttt' has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
