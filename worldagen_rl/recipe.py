@@ -181,6 +181,12 @@ class TTTConfig:
     ablations: list[str] = field(default_factory=list)  # `worldagen ttt-ablations` groups (empty: all)
     seeds: list[int] = field(default_factory=lambda: [0])  # each samples the scene (a range shift) and seeds its exploration
     grid_frames: int = 4  # columns of the predicted-vs-real frame grid
+    # per scene: "always" explore and adapt; "never" no TTT (after = before); "auto" act ttt.detect_units units
+    # in ttt.explorations episodes and adapt only where the shift detector (calibrated on unshifted validation
+    # episodes) fires
+    trigger: str = "always"
+    detect_units: int = 4  # units of acting the shift detector judges a scene on (ttt.trigger=auto, worldagen detect)
+    online: bool = False  # adapt while acting: one ttt.lr step of loss_obs after each executed unit, on its latest units
 
 
 @dataclass
@@ -219,6 +225,7 @@ _CHOICES = {
     "ttt.mode": ("lora", "full"),
     "ttt.preset": ("", "paper"),
     "ttt.optimizer": ("adamw", "sgd"),
+    "ttt.trigger": ("always", "never", "auto"),
     "logger.backend": ("csv", "tensorboard", "wandb", "", None),
     "eval.split": ("validation", "test"),
 }
@@ -238,6 +245,7 @@ _POSITIVE = (
     "train.steps", "train.checkpoint_every", "train.log_every", "eval.episodes", "eval.workers",
     "train.eval_episodes",
     "ttt.frames", "ttt.windows", "ttt.explorations", "ttt.rank", "ttt.steps", "ttt.patience",
+    "ttt.detect_units",
 )
 #: numbers > 0 (a zero learning rate or clip leaves the weights unchanged)
 _POSITIVE_NUMBERS = ("optim.lr", "optim.clip_grad", "ttt.lr", "ttt.clip_grad", "ttt.alpha")
@@ -363,6 +371,12 @@ def _check_values(cfg: DictConfig, where: str) -> None:
         fail("ttt.val_fraction", f"expected a share in [0, 1), got {cfg.ttt.val_fraction}")
     if cfg.ttt.patience < 1:
         fail("ttt.patience", f"expected a positive integer, got {cfg.ttt.patience}")
+    if cfg.ttt.online and cfg.ttt.trigger == "never":
+        fail("ttt.online", "adapts while acting, and ttt.trigger=never never adapts; drop one of the two")
+    if cfg.ttt.online and cfg.ttt.mode != "lora":
+        fail("ttt.online", f"steps a fresh LoRA adapter per scene; ttt.mode={cfg.ttt.mode} asks for full fine-tuning")
+    if cfg.ttt.online and not cfg.ttt.evaluate:
+        fail("ttt.online", "adapts during the evaluation episodes; ttt.evaluate=false rolls none out")
     if cfg.ttt.preset:
         default = TTTConfig()
         for key, value in TTT_PRESETS[cfg.ttt.preset].items():

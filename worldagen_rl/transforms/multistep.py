@@ -44,7 +44,11 @@ class UnitChunkExecutor(MultiStepActorWrapper):
     after ``n`` executed actions (the end of unit 0), then every ``m``; in
     between, the cached chunk is replayed one action per step. Each env of a
     batch keeps its own clock. The index of the chunk being executed (0 for
-    unit 0) is kept under ``"chunk_index"`` beside ``"counter"``.
+    unit 0) is kept under ``"chunk_index"`` beside ``"counter"``. An actor with
+    a world step (:class:`~worldagen_rl.models.actor.WorldAgenActor`) writes the
+    live error of its last prediction when it plans; the executor carries it
+    into the step under ``("world", "error")`` (NaN on the steps where it did
+    not plan), so that a rollout holds the error of every unit.
 
     Args:
         actor (TensorDictModuleBase): the policy writing the chunk.
@@ -140,7 +144,13 @@ class UnitChunkExecutor(MultiStepActorWrapper):
 
     @property
     def out_keys(self):
-        return [*super().out_keys, self.chunk_index_key]
+        return [*super().out_keys, self.chunk_index_key, *self._passed_keys()]
+
+    def _passed_keys(self) -> list:
+        """The actor's per-row outputs besides its chunk that each step carries (the world step's live error)."""
+        from worldagen_rl.models.actor import WORLD_ERROR_KEY
+
+        return [WORLD_ERROR_KEY] if WORLD_ERROR_KEY in getattr(self.actor, "out_keys", ()) else []
 
     def _init(self, tensordict: TensorDictBase) -> None:
         is_init = tensordict.get(self.init_key, default=None)
@@ -163,9 +173,22 @@ class UnitChunkExecutor(MultiStepActorWrapper):
         proxy = tensordict.clone(False)
         proxy.set(self.init_key, replan)
         proxy.set(self.counter_key, counter)
-        super()._init(proxy)
+        passed = self._passed_keys()
+        outputs = []
+        hook = self.actor.register_forward_hook(lambda module, args, out: outputs.append(out)) if passed else None
+        try:
+            super()._init(proxy)
+        finally:
+            if hook is not None:
+                hook.remove()
         tensordict.update(proxy.exclude(self.init_key))
         tensordict.set(self.chunk_index_key, chunk_index)
+        for key in passed:  # the planning rows' value, NaN on the others
+            rows = replan.reshape(tensordict.shape)
+            value = torch.full(tensordict.shape, float("nan"), device=replan.device)
+            if outputs and outputs[-1].get(key, None) is not None:
+                value[rows] = outputs[-1].get(key).reshape(-1).to(value)
+            tensordict.set(key, value)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict = super().forward(tensordict)

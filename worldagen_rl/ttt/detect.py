@@ -26,8 +26,10 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+import torch
 
-__all__ = ["ShiftDetector", "auroc", "episode_errors", "scores_after", "detection_report"]
+__all__ = ["ShiftDetector", "auroc", "calibrate", "detection_report", "episode_errors", "live_errors", "scene_score",
+           "scores_after"]
 
 
 def auroc(positives: Sequence[float], negatives: Sequence[float]) -> float:
@@ -165,3 +167,71 @@ def detection_report(
             if decides[family] is None and rate >= 0.5:
                 decides[family] = k
     return {"false_alarm": false_alarm, "rows": rows, "decides_after": decides}
+
+
+def calibrate(errors: Sequence[Sequence[float]], units: int, false_alarm: float = 0.05) -> ShiftDetector:
+    """The detector of ``ttt.trigger=auto``: calibrated on each in-distribution episode's score after ``units`` units.
+
+    Args:
+        errors: per in-distribution episode (unshifted validation scenes), its live errors in order.
+        units: the units of acting a score averages (``ttt.detect_units``).
+        false_alarm: the share of in-distribution episodes allowed to fire. Defaults to ``0.05``.
+
+    Examples:
+        >>> calibrate([[0.1, 0.3], [0.2, 0.2], [0.4, 0.0], [0.5, 0.5]], units=2, false_alarm=0.25).threshold
+        0.2
+    """
+    return ShiftDetector(false_alarm).calibrate(s for s in scores_after(errors, units) if math.isfinite(s))
+
+
+def scene_score(errors: Sequence[Sequence[float]], units: int) -> float:
+    """A scene's score: the median over its episodes of each one's score after ``units`` units (NaN: none).
+
+    The median of a few episodes fires on an unshifted scene less often than
+    one episode does, so ``auto`` adapts an unshifted scene at most as often as
+    the detector's false-alarm rate.
+
+    Examples:
+        >>> scene_score([[0.1, 0.3], [0.2, 0.2], [0.9, 0.9]], units=2)
+        0.2
+    """
+    scores = [s for s in scores_after(errors, units) if math.isfinite(s)]
+    return float(np.median(scores)) if scores else float("nan")
+
+
+def live_errors(cfg, policy, task: str, seeds: Sequence[int], *, shift=None, units: int | None = None,
+                progress: bool = False, desc: str = "detect") -> list[list[float]]:
+    """The policy's live world-model errors in the episodes ``seeds`` of ``task`` (one list per episode).
+
+    The policy acts as evaluation makes it act (``make_policy_env``), with its
+    world step on; with ``units``, each episode stops once it has given
+    ``units`` errors (the error of unit ``j`` comes when unit ``j + 1`` starts).
+    Episodes ended by unstable physics are left out.
+
+    Raises:
+        RecipeError: a policy without a world model (nothing to detect with).
+    """
+    from omegaconf import OmegaConf
+
+    from worldagen_rl.data.collect import close_env
+    from worldagen_rl.errors import RecipeError
+    from worldagen_rl.train.factory import make_policy_env
+    from worldagen_rl.train.evaluate import rollout_episodes
+    from worldagen_rl.transforms.units import unit_start
+
+    c = policy.config
+    if not c.world_model:
+        raise RecipeError("recipe: eval.policy: the policy has no world model (model.world_model=false); "
+                          "its live error is what detects a shift")
+    acting = OmegaConf.merge(cfg, {"eval": {"world_step": True}})
+    if units is not None:
+        steps = int(unit_start(torch.tensor(units), c.n, c.m)) + 1  # the step at which the units-th error comes
+        acting.env.horizon = min(steps, cfg.env.horizon) if cfg.env.horizon else steps
+    seeds = [int(s) for s in seeds]
+    env, actor = make_policy_env(acting, policy, task, seed=seeds[0], shift=shift)
+    try:
+        _, _, rollouts = rollout_episodes(env, actor, len(seeds), seeds=seeds, keep_rollouts=len(seeds),
+                                          progress=progress, desc=desc)
+    finally:
+        close_env(env)
+    return [episode_errors(r)[:units] if units is not None else episode_errors(r) for r in rollouts]

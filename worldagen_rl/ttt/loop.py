@@ -20,6 +20,21 @@ The world-model figure is ``loss_obs`` as the loss module returns it
 (weighted by ``loss.obs_weight``, 0.1 by default: divide by it for the
 pixel MSE that evaluation's ``world_model_error`` reports).
 
+``ttt.trigger`` says which scenes adapt: ``always`` (every one, as above),
+``never`` (none: the figures after are the ones before, exactly a run
+without TTT) or ``auto``: the policy first acts ``ttt.detect_units`` units in
+``ttt.explorations`` episodes of the scene with its world step on, and the
+scene adapts only where the median of their live errors is above the
+threshold of a :class:`~worldagen_rl.ttt.detect.ShiftDetector` calibrated on
+unshifted validation episodes (computed once per run and kept in
+``calibration.json``); the scene result says ``triggered`` and, under
+``detection``, the score and the threshold. ``ttt.online`` replaces explore
+then adapt by adaptation while acting
+(:class:`~worldagen_rl.ttt.online.OnlineAdaptation`): the evaluation
+episodes after are played from the same seeds as before, with one step into a
+fresh adapter after each executed unit; the result's ``online`` holds the
+steps and each step's ``loss_obs`` before and after.
+
 Written to ``<out_dir>/ttt/``: ``ttt.json`` (per scene and overall;
 ``ttt_partial.json`` holds the finished scenes while the run goes on),
 ``ttt.md`` (the table), ``ttt_before_after.png`` (a chart per shift),
@@ -94,6 +109,8 @@ __all__ = [
     "scene_name",
     "summarize",
     "ttt_parts",
+    "acting_parts",
+    "calibrated_detector",
     "write_report",
 ]
 
@@ -144,6 +161,15 @@ class TTTParts:
             the policy's evaluation in the scene, with the model as it is now.
         tasks: the env names to adapt on.
         action_key: where the actor writes the action that the noise perturbs.
+        calibration: ``calibration(task, units) -> [[error, ...], ...]``: the policy's live
+            world-model errors (:func:`~worldagen_rl.ttt.detect.live_errors`) over the first
+            ``units`` units of in-distribution episodes (unshifted validation scenes), one list
+            per episode; what ``ttt.trigger=auto`` calibrates its detector on.
+        probe: ``probe(task, scene, seed, units) -> [[error, ...], ...]``: the same in the scene,
+            over ``ttt.explorations`` episodes of its own seeds: what ``auto`` judges the scene on.
+        evaluate_online: ``evaluate_online(task, scene, seed, wrap) -> dict``: ``evaluate``'s
+            episodes (the same seeds) with the acting policy passed through ``wrap`` first
+            (``ttt.online``: :class:`~worldagen_rl.ttt.online.OnlineAdaptation`).
 
     Examples:
         :func:`ttt_parts` builds them from a recipe; ``tests/ttt/test_loop.py`` builds
@@ -158,6 +184,9 @@ class TTTParts:
     evaluate: Callable[[str, Any, int], dict]
     tasks: list[str]
     action_key: Any = "action"
+    calibration: Callable[[str, int], list[list[float]]] | None = None
+    probe: Callable[[str, Any, int, int], list[list[float]]] | None = None
+    evaluate_online: Callable[[str, Any, int, Callable], dict] | None = None
 
 
 @dataclass
@@ -181,6 +210,9 @@ class SceneResult:
     after: dict[str, Any]
     adaptation: AdaptationReport
     adapter_file: str | None = None
+    triggered: bool = True
+    detection: dict | None = None
+    online: dict | None = None
 
     def to_dict(self) -> dict:
         return {
@@ -195,6 +227,9 @@ class SceneResult:
             "adapt_s": round(self.adaptation.adapt_s, 3),
             "adaptation": self.adaptation.to_dict(),
             "adapter_file": self.adapter_file,
+            "triggered": self.triggered,
+            "detection": self.detection,
+            "online": self.online,
         }
 
 
@@ -355,6 +390,7 @@ def summarize(results: list[dict]) -> dict:
                if r["after"]["world_model_loss"] is not None and r["before"]["world_model_loss"] is not None]
     out["loss_obs_change"] = round(float(np.mean(changes)), 6) if changes else None
     out["loss_obs_down"] = sum(c < 0 for c in changes)
+    out["triggered"] = sum(bool(r.get("triggered", True)) for r in results)
     out["explore_s_median"] = float(np.median([r["explore_s"] for r in results])) if results else 0.0
     out["adapt_s_median"] = float(np.median([r["adapt_s"] for r in results])) if results else 0.0
     return out
@@ -384,17 +420,24 @@ def write_report(results: list[dict], folder: Path, cfg=None) -> dict:
     def chain(d):
         return "-" if d.get("chain_length") is None else f"{d['chain_length']:.2f}"
 
-    def row(label, mode, before, after, explore, adapt):
-        return {"scene": label, "mode": mode, "loss_obs before": loss(before), "loss_obs after": loss(after),
+    def row(label, mode, before, after, explore, adapt, adapted="-"):
+        return {"scene": label, "mode": mode, "adapted": adapted, "loss_obs before": loss(before),
+                "loss_obs after": loss(after),
                 "success before": rate(before), "success after": rate(after), "chain before": chain(before),
                 "chain after": chain(after), "explore s": explore, "adapt s": adapt}
 
-    rows = [row(r["scene"], r["mode"], r["before"], r["after"], f"{r['explore_s']:.1f}", f"{r['adapt_s']:.2f}")
-            for r in results]
+    def adapted(r):
+        if not r.get("triggered", True):
+            return "no (not triggered)" if r.get("detection") else "no"
+        return "online" if r.get("online") else "yes"
+
+    rows = [row(r["scene"], r["mode"], r["before"], r["after"], f"{r['explore_s']:.1f}", f"{r['adapt_s']:.2f}",
+                adapted(r)) for r in results]
     pooled = [(f"{f} ({len(families[f])} scenes)", s) for f, s in payload["families"].items()] if len(families) > 1 else []
     for label, summary in pooled + [(f"overall ({payload['overall']['scenes']})", payload["overall"])]:
         rows.append(row(label, results[0]["mode"] if results else "-", summary["before"], summary["after"],
-                        f"{summary['explore_s_median']:.1f} (median)", f"{summary['adapt_s_median']:.2f} (median)"))
+                        f"{summary['explore_s_median']:.1f} (median)", f"{summary['adapt_s_median']:.2f} (median)",
+                        f"{summary['triggered']} of {summary['scenes']}"))
     table = markdown_table(rows)
     write_atomic(folder / "ttt.md", table + "\n")
     if results:
@@ -459,8 +502,10 @@ def read_scene(path: Path, settings: TTTSettings) -> dict | None:
 
 
 # ---------------------------------------------------------------------- loop
-def _measure(parts: TTTParts, loss_module, heldout, task, scene, seed, evaluate: bool = True) -> dict:
-    figures = dict(parts.evaluate(task, scene, seed)) if evaluate else {"episodes": 0}
+def _measure(parts: TTTParts, loss_module, heldout, task, scene, seed, evaluate: bool = True,
+             figures: dict | None = None) -> dict:
+    if figures is None:
+        figures = dict(parts.evaluate(task, scene, seed)) if evaluate else {"episodes": 0}
     figures["world_model_loss"] = observation_loss(loss_module, heldout) if heldout is not None else None
     return {k: figures.get(k) for k in ("success", "success_low", "success_high", "episodes", "chain_length",
                                          "world_model_loss", "unstable")}
@@ -531,6 +576,7 @@ def run_scenes(parts: TTTParts, settings: TTTSettings, out: Path, *, progress: b
     if settings.mode == "lora":
         manager = AdapterManager(model, rank=settings.rank, alpha=settings.alpha, dropout=settings.dropout)
     results = []
+    detectors: dict = {}  # per task, calibrated once (ttt.trigger=auto)
     total = len(parts.tasks) * len(settings.scenes) * len(settings.seeds)
     bar = tqdm(total=total, desc="ttt", unit="scene", disable=not progress, dynamic_ncols=True)
     for task in parts.tasks:
@@ -552,70 +598,22 @@ def run_scenes(parts: TTTParts, settings: TTTSettings, out: Path, *, progress: b
                 heldout = parts.heldout(task, scene, seed)
                 base_loss = parts.make_loss(model)
                 before = _measure(parts, base_loss, heldout, task, scene, seed, settings.evaluate)
-                frames = settings.grid_frames if heldout is not None else 0
-                if frames:
-                    real, pred_before = predict_frames(model, heldout, frames)
-
-                snapshot = None
-                if manager is not None:
-                    manager.add(name, seed=seed)
+                triggered, detection, online = settings.trigger != "never", None, None
+                if settings.trigger == "auto":
+                    detection = _detect(parts, settings, out, task, scene, seed, detectors)
+                    triggered = detection["fires"]
+                if not triggered:  # nothing changes: the figures after are the ones before
+                    after, report, adapter_file = before, AdaptationReport(settings.mode, windows=0, steps=0), None
+                elif settings.online:
+                    after, report, adapter_file, online = _adapt_online(
+                        parts, settings, out, manager, name, task, scene, seed, heldout)
                 else:
-                    snapshot = WeightSnapshot(_backbone(model))
-                adapter_file = None
-                collector = None
-                try:
-                    loss_module = parts.make_loss(model)
-                    env, actor = parts.explore_env(task, scene, seed, settings.explorations)
-                    env = guard_physics(env)
-                    policy = exploration_policy(
-                        settings.explore, env.full_action_spec[parts.action_key], actor,
-                        noise=settings.explore_noise, action_key=parts.action_key,
-                    )
-                    torch.manual_seed(seed)
-                    collector = exploration_collector(env, policy, settings.frames)
-                    try:
-                        report, _ = adapt(
-                            model, loss_module, collector, parts.windows(settings.windows),
-                            total_frames=settings.frames * settings.explorations, mode=settings.mode,
-                            adapters=manager, steps=settings.steps, lr=settings.lr,
-                            weight_decay=settings.weight_decay, clip_grad=settings.clip_grad,
-                            optimizer=settings.optimizer, momentum=settings.momentum,
-                            val_fraction=settings.val_fraction, patience=settings.patience,
-                        )
-                    except NonFiniteLossError as err:
-                        raise NonFiniteLossError(
-                            f"ttt {name}: {err}; the model is left as pretrained and the {len(results)} finished "
-                            f"scenes are kept in {out / 'scenes'}"
-                        ) from None
-                    except (RuntimeError, EOFError, BrokenPipeError, ConnectionResetError) as err:
-                        if not worker_died(err):
-                            raise
-                        raise RuntimeError(
-                            f"ttt {name}: an exploration env worker process died ({type(err).__name__}: {err}); "
-                            f"the {len(results)} finished scenes are kept in {out / 'scenes'}, run the same "
-                            "command again to resume"
-                        ) from err
-                    if report.unstable and progress:
-                        tqdm.write(f"[ttt] {name}: {report.unstable} exploration episode(s) ended by unstable "
-                                   "physics, left out of the adaptation")
-                    after = _measure(parts, loss_module, heldout, task, scene, seed, settings.evaluate)
-                    if frames:
-                        _, pred_after = predict_frames(model, heldout, frames)
-                        plot_frame_grid(real, pred_before, pred_after, out / f"frames_{name}.png", title=name)
-                    if manager is not None:
-                        adapter_file = str(manager.save(name, out / "adapters" / f"{name}.safetensors"))
-                finally:
-                    # whatever happened, the next scene starts from the pretrained model
-                    if collector is not None:
-                        try:
-                            collector.shutdown()
-                        except (RuntimeError, EOFError, BrokenPipeError, ConnectionResetError, ValueError, OSError):
-                            close_env(env)  # a dead worker: stop the live ones, keep the error that matters
-                    if manager is not None and name in manager.names:
-                        manager.remove(name)
-                    if snapshot is not None:
-                        snapshot.restore()
-                result = SceneResult(name, task, shift, seed, settings.mode, before, after, report, adapter_file)
+                    frames = settings.grid_frames if heldout is not None else 0
+                    grid = predict_frames(model, heldout, frames) if frames else None  # real, and before TTT
+                    after, report, adapter_file = _explore_and_adapt(
+                        parts, settings, out, manager, name, task, scene, seed, heldout, len(results), grid, progress)
+                result = SceneResult(name, task, shift, seed, settings.mode, before, after, report, adapter_file,
+                                     triggered=triggered, detection=detection, online=online)
                 results.append(result.to_dict())
                 # the scene's commit point: from here on a stopped run keeps it (written last, atomically)
                 scene_file.parent.mkdir(parents=True, exist_ok=True)
@@ -625,13 +623,165 @@ def run_scenes(parts: TTTParts, settings: TTTSettings, out: Path, *, progress: b
                 log_scene(logger, results[-1])
                 bar.update(1)
                 if progress:
+                    said = "" if triggered else "not triggered: "
                     tqdm.write(
-                        f"[ttt] {name}: loss_obs {before['world_model_loss']} -> {after['world_model_loss']}, "
+                        f"[ttt] {name}: {said}loss_obs {before['world_model_loss']} -> {after['world_model_loss']}, "
                         f"success {before['success']} -> {after['success']}, explore {report.explore_s:.1f}s, "
                         f"adapt {report.adapt_s:.2f}s, scene {time.perf_counter() - t_scene:.1f}s"
                     )
     bar.close()
     return results
+
+
+def _explore_and_adapt(parts: TTTParts, settings: TTTSettings, out: Path, manager, name, task, scene, seed,
+                       heldout, finished: int, grid, progress: bool):
+    """Explore the scene, adapt (a fresh adapter, or the backbone), measure again; the model back as it was.
+
+    Returns:
+        ``(after, report, adapter_file)``.
+    """
+    model = parts.model
+    snapshot = None
+    if manager is not None:
+        manager.add(name, seed=seed)
+    else:
+        snapshot = WeightSnapshot(_backbone(model))
+    adapter_file = None
+    collector = None
+    try:
+        loss_module = parts.make_loss(model)
+        env, actor = parts.explore_env(task, scene, seed, settings.explorations)
+        env = guard_physics(env)
+        policy = exploration_policy(
+            settings.explore, env.full_action_spec[parts.action_key], actor,
+            noise=settings.explore_noise, action_key=parts.action_key,
+        )
+        torch.manual_seed(seed)
+        collector = exploration_collector(env, policy, settings.frames)
+        try:
+            report, _ = adapt(
+                model, loss_module, collector, parts.windows(settings.windows),
+                total_frames=settings.frames * settings.explorations, mode=settings.mode,
+                adapters=manager, steps=settings.steps, lr=settings.lr,
+                weight_decay=settings.weight_decay, clip_grad=settings.clip_grad,
+                optimizer=settings.optimizer, momentum=settings.momentum,
+                val_fraction=settings.val_fraction, patience=settings.patience,
+            )
+        except NonFiniteLossError as err:
+            raise NonFiniteLossError(
+                f"ttt {name}: {err}; the model is left as pretrained and the {finished} finished "
+                f"scenes are kept in {out / 'scenes'}"
+            ) from None
+        except (RuntimeError, EOFError, BrokenPipeError, ConnectionResetError) as err:
+            if not worker_died(err):
+                raise
+            raise RuntimeError(
+                f"ttt {name}: an exploration env worker process died ({type(err).__name__}: {err}); "
+                f"the {finished} finished scenes are kept in {out / 'scenes'}, run the same "
+                "command again to resume"
+            ) from err
+        if report.unstable and progress:
+            tqdm.write(f"[ttt] {name}: {report.unstable} exploration episode(s) ended by unstable "
+                       "physics, left out of the adaptation")
+        after = _measure(parts, loss_module, heldout, task, scene, seed, settings.evaluate)
+        if grid is not None:
+            real, pred_before = grid
+            _, pred_after = predict_frames(model, heldout, len(real))
+            plot_frame_grid(real, pred_before, pred_after, out / f"frames_{name}.png", title=name)
+        if manager is not None:
+            adapter_file = str(manager.save(name, out / "adapters" / f"{name}.safetensors"))
+    finally:
+        # whatever happened, the next scene starts from the pretrained model
+        if collector is not None:
+            try:
+                collector.shutdown()
+            except (RuntimeError, EOFError, BrokenPipeError, ConnectionResetError, ValueError, OSError):
+                close_env(env)  # a dead worker: stop the live ones, keep the error that matters
+        if manager is not None and name in manager.names:
+            manager.remove(name)
+        if snapshot is not None:
+            snapshot.restore()
+    return after, report, adapter_file
+
+
+def _adapt_online(parts: TTTParts, settings: TTTSettings, out: Path, manager, name, task, scene, seed, heldout):
+    """``ttt.online``: the evaluation episodes with one step per executed unit into a fresh adapter, removed after.
+
+    Returns:
+        ``(after, report, adapter_file, online)``: the figures of those episodes and the held-out loss with
+        the adapter as they left it, an :class:`AdaptationReport` of the steps, the saved adapter and the
+        :class:`~worldagen_rl.ttt.online.OnlineReport` as a dict.
+    """
+    from worldagen_rl.ttt.online import OnlineAdaptation
+
+    if parts.evaluate_online is None:
+        raise ValueError("ttt.online: these TTT parts cannot act with a wrapped policy (TTTParts.evaluate_online)")
+    model = parts.model
+    manager.add(name, seed=seed)
+    made: list[OnlineAdaptation] = []
+    try:
+        loss_module = parts.make_loss(model)
+
+        def wrap(policy):
+            made.append(OnlineAdaptation(
+                policy, loss_module, manager.parameters(name), parts.windows(1), lr=settings.lr,
+                weight_decay=settings.weight_decay, optimizer=settings.optimizer, momentum=settings.momentum,
+                clip_grad=settings.clip_grad,
+            ))
+            return made[-1]
+
+        figures = dict(parts.evaluate_online(task, scene, seed, wrap))
+        after = _measure(parts, loss_module, heldout, task, scene, seed, figures=figures)
+        adapter_file = str(manager.save(name, out / "adapters" / f"{name}.safetensors"))
+    finally:
+        if name in manager.names:
+            manager.remove(name)  # the next scene starts from the pretrained model
+    online = made[-1].report if made else None
+    steps = online.steps if online else 0
+    report = AdaptationReport(
+        "lora", windows=steps, steps=steps, loss_obs=list(online.loss_obs) if online else [],
+        loss_obs_after=online.loss_obs_after[-1] if online and online.loss_obs_after else None,
+        trainable=sum(p.numel() for p in made[-1].params) if made else 0, adapt_s=online.adapt_s if online else 0.0,
+    )
+    return after, report, adapter_file, online.to_dict() if online else None
+
+
+def _detect(parts: TTTParts, settings: TTTSettings, out: Path, task, scene, seed, detectors: dict) -> dict:
+    """``ttt.trigger=auto``: the scene's score after ``ttt.detect_units`` units of acting, against the threshold."""
+    from worldagen_rl.ttt.detect import scene_score
+
+    if parts.probe is None or parts.calibration is None:
+        raise ValueError("ttt.trigger=auto: these TTT parts cannot act with the world step (TTTParts.probe, "
+                         "TTTParts.calibration)")
+    if task not in detectors:
+        detectors[task] = calibrated_detector(parts, settings, out, task)
+    detector = detectors[task]
+    errors = parts.probe(task, scene, seed, settings.detect_units)
+    score = scene_score(errors, settings.detect_units)
+    return {"fires": detector.fires(score), "score": score, "threshold": detector.threshold,
+            "units": settings.detect_units, "episodes": len(errors), "false_alarm": detector.false_alarm}
+
+
+def calibrated_detector(parts: TTTParts, settings: TTTSettings, out: Path, task: str):
+    """The task's :class:`~worldagen_rl.ttt.detect.ShiftDetector`, calibrated once per run.
+
+    The in-distribution errors (``parts.calibration``) are kept in
+    ``out/calibration.json`` (per task: the units, the errors per episode and
+    the threshold), so a resumed run judges its scenes on the same threshold;
+    an entry for other ``ttt.detect_units`` is computed again.
+    """
+    from worldagen_rl.ttt.detect import calibrate
+
+    path = out / "calibration.json"
+    saved = json.loads(path.read_text()) if path.is_file() else {}
+    entry = saved.get(task)
+    if entry is None or entry.get("units") != settings.detect_units:
+        entry = {"units": settings.detect_units, "errors": parts.calibration(task, settings.detect_units)}
+    detector = calibrate(entry["errors"], settings.detect_units)
+    if saved.get(task) != {**entry, "threshold": detector.threshold}:
+        saved[task] = {**entry, "threshold": detector.threshold}
+        write_atomic(path, json.dumps(saved, indent=2))
+    return detector
 
 
 def _backbone(model: nn.Module) -> nn.Module:
@@ -644,6 +794,7 @@ def _backbone(model: nn.Module) -> nn.Module:
 #: seed offsets of a scene's data, so that exploration, held-out demonstrations,
 #: evaluation and the pretraining demonstrations (``data.seed + k``) never share an episode
 EXPLORE_SEED = 50_000
+DETECT_SEED = 60_000
 HELDOUT_SEED = 70_000
 
 
@@ -740,8 +891,47 @@ def ttt_parts(cfg, checkpoint: str | None = None) -> TTTParts:
 
     return TTTParts(
         model=policy.model, make_loss=WorldAgenLoss, windows=windows, explore_env=explore_env, heldout=heldout,
-        evaluate=evaluate, tasks=task_names(cfg),
+        evaluate=evaluate, tasks=task_names(cfg), **acting_parts(cfg, policy),
     )
+
+
+def acting_parts(cfg, policy) -> dict:
+    """The :class:`TTTParts` that act with the policy beyond evaluation: ``ttt.trigger=auto``, ``ttt.online``.
+
+    * calibration: ``eval.episodes`` unshifted episodes of task ``i`` from the validation
+      seeds ``eval.validation_seed + 1000 i + k`` (the episodes of ``worldagen eval`` on
+      the validation split), each acting ``units`` units;
+    * probe: ``ttt.explorations`` episodes in the scene, seeds ``60000 + 1000 * seed + k``;
+    * evaluate_online: evaluation's episodes (the same seeds as ``evaluate``) with the
+      acting policy wrapped (the key/value cache off: the weights change as it acts).
+    """
+    from worldagen_rl.data.collect import close_env
+    from worldagen_rl.recipe import task_names
+    from worldagen_rl.train import factory
+    from worldagen_rl.train.evaluate import EvalResult, rollout_episodes
+    from worldagen_rl.ttt.detect import live_errors
+
+    def calibration(task, units):
+        first = cfg.eval.validation_seed + 1000 * task_names(cfg).index(task)
+        return live_errors(cfg, policy, task, range(first, first + cfg.eval.episodes), units=units,
+                           desc=f"ttt calibration {task}")
+
+    def probe(task, scene, seed, units):
+        first = DETECT_SEED + 1000 * seed
+        return live_errors(cfg, policy, task, range(first, first + cfg.ttt.explorations), shift=scene, units=units,
+                           desc=f"ttt detect {task}")
+
+    def evaluate_online(task, scene, seed, wrap):
+        first = eval_seed(cfg) + 1000 * seed
+        env, actor = factory.make_policy_env(cfg, policy, task, seed=first, shift=scene)
+        try:
+            episodes, _, _ = rollout_episodes(env, wrap(actor), cfg.eval.episodes, progress=False,
+                                              seeds=range(first, first + cfg.eval.episodes), desc=f"ttt online {task}")
+        finally:
+            close_env(env)
+        return EvalResult(task, episodes).summary()
+
+    return {"calibration": calibration, "probe": probe, "evaluate_online": evaluate_online}
 
 
 def run_ttt(cfg, *, progress: bool = True, checkpoint: str | None = None) -> dict:
