@@ -10,6 +10,7 @@ Verbs:
 * ``pretrain``: train WorldAgen on the store.
 * ``eval``: roll the trained actor out and report success.
 * ``ttt``: explore, adapt and evaluate per shifted scene.
+* ``detect``: how well the policy's live world-model error detects each shift of ttt.scenes (AUROC, detection at 5% false alarm, units to decide).
 * ``ttt-ablations``: the paper's TTT ablations (LoRA rank, TTT data, LoRA vs full) on the recipe's scenes.
 * ``quickstart``: collect, pretrain and evaluate in one go (the README's command; with no recipe, recipes/lift/quickstart.yaml).
 * ``study STUDY.yaml [--report] [--commit] [--jobs N]``: a grid of regime x arm x training seed cells,
@@ -37,7 +38,7 @@ from typing import Sequence
 from worldagen_rl.errors import RecipeError, WorldAgenError
 from worldagen_rl.recipe import load_recipe
 
-RECIPE_VERBS = ("collect", "pretrain", "eval", "ttt", "ttt-ablations", "quickstart")
+RECIPE_VERBS = ("collect", "pretrain", "eval", "ttt", "ttt-ablations", "detect", "quickstart")
 #: the recipe's path keys each verb writes under (checked writable before any work)
 _WRITES = {
     "collect": ("data.store",),
@@ -45,6 +46,7 @@ _WRITES = {
     "eval": ("out_dir",),
     "ttt": ("out_dir", "ttt.heldout_dir"),
     "ttt-ablations": ("out_dir",),
+    "detect": ("out_dir",),
     "quickstart": ("out_dir", "data.store"),
 }
 
@@ -63,6 +65,7 @@ _GROUPS = {
     "eval": ("", "env", "model", "eval"),
     "ttt": ("", "env", "data", "model", "eval", "ttt"),
     "ttt-ablations": ("", "env", "data", "model", "eval", "ttt"),
+    "detect": ("", "env", "model", "eval", "ttt"),
     "quickstart": ("", "env", "data", "model", "loss", "optim", "train", "eval", "logger"),
 }
 _FLAGS = ("-h", "--help", "--print-config")
@@ -155,16 +158,17 @@ def _check_before_work(verb: str, cfg, where: str) -> None:
     check_writable(cfg, _WRITES[verb], where)
     if verb in ("pretrain", "quickstart"):  # the verbs that train on train.device
         check_device(cfg, where)
-    if verb in ("eval", "ttt", "ttt-ablations") and cfg.eval.checkpoint and not Path(cfg.eval.checkpoint).exists():
+    if verb in ("eval", "ttt", "ttt-ablations", "detect") and cfg.eval.checkpoint and not Path(cfg.eval.checkpoint).exists():
         raise RecipeError(f"{where}: eval.checkpoint: no such checkpoint {cfg.eval.checkpoint}")
     if verb != "collect" and cfg.model.text_encoder == "clip" and not cfg.model.text_encoder_path:
         raise RecipeError(f"{where}: model.text_encoder_path: the clip text encoder needs a local CLIP folder, got none")
-    if verb in ("eval", "ttt", "ttt-ablations", "quickstart") and cfg.model.n > 1 and not cfg.model.causal:
+    if verb in ("eval", "ttt", "ttt-ablations", "detect", "quickstart") and cfg.model.n > 1 and not cfg.model.causal:
         raise RecipeError(f"{where}: model.causal: acting with model.n={cfg.model.n} > 1 needs model.causal=true "
                           "(the frames of a chunk do not exist yet when it is planned)")
-    if verb in ("ttt", "ttt-ablations"):  # before the model loads
+    if verb in ("ttt", "ttt-ablations", "detect"):  # before the model loads
         if not cfg.ttt.scenes:
             raise RecipeError(f"{where}: ttt.scenes: expected at least one shift (e.g. [{{mass: 2.0}}]), got none")
+    if verb in ("ttt", "ttt-ablations"):
         from worldagen_rl.transforms.units import window_length
 
         m = cfg.model
@@ -214,6 +218,10 @@ def _run_recipe_verb(verb: str, cfg, path: str | None = None, overrides: Sequenc
         from worldagen_rl.ttt.ablations import run_ablations
 
         run_ablations(cfg, list(overrides), recipe_path=path)
+    elif verb == "detect":
+        from worldagen_rl.ttt.detect import run_detect
+
+        run_detect(cfg)
     elif verb == "quickstart":
         from worldagen_rl.train.jobs import quickstart
 

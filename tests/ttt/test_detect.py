@@ -57,3 +57,69 @@ def test_bad_settings_are_refused():
         ShiftDetector().fires(0.1)
     with pytest.raises(ValueError, match="no finite"):
         ShiftDetector().calibrate([math.nan])
+
+
+def test_calibrate_and_scene_score_read_the_first_units():
+    from worldagen_rl.ttt.detect import calibrate, scene_score
+
+    calm = [[0.01 * (e % 20 + 1), 5.0] for e in range(20)]  # the second unit must not count for units=1
+    det = calibrate(calm, units=1)
+    assert det.threshold == 0.19 and det.rate(s[0] for s in calm) <= 0.05  # one of 20 lies above it
+    assert scene_score([[0.5], [0.1], [0.2, 9.0]], units=1) == 0.2
+    assert math.isnan(scene_score([[]], units=1))
+
+
+def test_a_rollout_of_the_acting_policy_carries_its_live_error():
+    # the executor copies the world step's error into the step at which it plans, NaN elsewhere
+    from _toy_ttt import SIZE, SMALL, encoder, make_env
+    from torchrl.envs import Compose, InitTracker, SerialEnv, TransformedEnv
+
+    from worldagen_rl.models.config import tiny
+    from worldagen_rl.models.worldagen import WorldAgen
+    from worldagen_rl.transforms.history import UnitHistory
+    from worldagen_rl.transforms.instruction import EncodeInstruction
+    from worldagen_rl.transforms.multistep import UnitChunkExecutor
+
+    torch.manual_seed(0)
+    model = WorldAgen(tiny(image_size=SIZE, instruction_dim=encoder().dim, **SMALL)).eval()
+    env = TransformedEnv(SerialEnv(1, [lambda: make_env(seed=1)]),
+                         Compose(InitTracker(), EncodeInstruction(encoder()), UnitHistory(1, 5, 2)))
+    with torch.no_grad():
+        rollout = env.rollout(12, policy=UnitChunkExecutor(model.actor(world_step=True), n=1, m=5),
+                              break_when_any_done=False)
+    finite = torch.isfinite(rollout["world", "error"][0]).nonzero().flatten().tolist()
+    assert finite == [1, 6, 11]  # units 1, 2, 3 start: the predictions of units 0, 1, 2 meet their frames
+    assert len(episode_errors(rollout[0])) == 3
+
+
+def test_detect_verb_help_and_bad_keys_are_one_line(capsys, tmp_path):
+    from worldagen_rl.cli import main
+
+    assert main(["detect", "--help"]) == 0
+    text = capsys.readouterr().out
+    assert text.startswith("usage: worldagen detect") and "ttt.detect_units" in text and "ttt.scenes" in text
+    for args, needle in (
+        (["ttt.detect_unitz=3"], "ttt.detect_unitz"),
+        (["ttt.detect_units=0", "ttt.scenes=[{mass: 2.0}]"], "ttt.detect_units: expected a positive integer, got 0"),
+        ([], "ttt.scenes: expected at least one shift"),
+        (["ttt.trigger=sometimes"], "ttt.trigger: expected one of ['always', 'never', 'auto'], got 'sometimes'"),
+        (["ttt.online=true", "ttt.trigger=never"], "ttt.online: adapts while acting"),
+    ):
+        assert main(["detect", f"out_dir={tmp_path}/run", *args]) == 2, args
+        line = capsys.readouterr().out.strip()
+        assert "\n" not in line and needle in line, line
+
+
+def test_detect_report_files(tmp_path):
+    import json
+
+    from worldagen_rl.ttt.detect import write_detect_report
+
+    calm = [[0.010, 0.011, 0.009, 0.010]] * 20
+    shifted = {"light": [[0.011, 0.030, 0.030, 0.030]] * 8, "mass": [[0.010, 0.010, 0.011, 0.010]] * 8}
+    report = detection_report(calm, shifted, units=(1, 2, 4))
+    table = write_detect_report({"tasks": {"toy/Reach": report}}, tmp_path / "detect")
+    assert json.loads((tmp_path / "detect" / "detect.json").read_text())["tasks"]["toy/Reach"] == report
+    assert (tmp_path / "detect" / "detect.md").read_text() == table + "\n"
+    light = [line for line in table.splitlines() if "| light | 2 |" in line]
+    assert light and "100.0%" in light[0] and light[0].endswith("| 8 | 1 |")  # 0.011 > 0.010 already after one unit

@@ -235,3 +235,116 @@ def live_errors(cfg, policy, task: str, seeds: Sequence[int], *, shift=None, uni
     finally:
         close_env(env)
     return [episode_errors(r)[:units] if units is not None else episode_errors(r) for r in rollouts]
+
+
+def report_units(detect_units: int) -> list[int]:
+    """The units of acting after which ``worldagen detect`` reports: 1, 2, 4, 8 and ``ttt.detect_units``.
+
+    Examples:
+        >>> report_units(4), report_units(12)
+        ([1, 2, 4, 8], [1, 2, 4, 8, 12])
+    """
+    return sorted({1, 2, 4, 8, int(detect_units)})
+
+
+def run_detect(cfg, *, progress: bool = True) -> dict:
+    """``worldagen detect``: how well the policy's live world-model error detects each shift of ``ttt.scenes``.
+
+    Per task, the policy (``load_policy``) acts with its world step on in
+
+    * ``eval.episodes`` unshifted validation episodes (seeds ``eval.validation_seed + 1000 i + k``
+      for task ``i``): the calibration, as ``ttt.trigger=auto`` calibrates;
+    * every scene of ``ttt.scenes`` x ``ttt.seeds``: ``eval.episodes`` episodes each, from the
+      seeds TTT evaluates the scene on (``eval_seed + 1000 * seed + k``), pooled per shift family;
+    * with ``eval.split=test``, the same test episodes unshifted: the false-alarm rate is measured
+      on them (else on the calibration episodes, which the table says).
+
+    Each episode acts for the largest of :func:`report_units`. Written to
+    ``<out_dir>/detect/``: ``detect.json`` (per task, :func:`detection_report`
+    and the errors of every episode), ``detect.md`` (the table) and the
+    resolved recipe.
+    """
+    from pathlib import Path
+
+    from tqdm.auto import tqdm
+
+    from worldagen_rl.envs.shifts import make_shift
+    from worldagen_rl.recipe import eval_seed, task_names
+    from worldagen_rl.train.factory import load_policy
+
+    settings_units = report_units(cfg.ttt.detect_units)
+    most = max(settings_units)
+    policy = load_policy(cfg)
+    episodes = cfg.eval.episodes
+    tasks = task_names(cfg)
+    scenes = [(i, seed, make_shift(dict(spec), seed=seed)) for i, spec in enumerate(cfg.ttt.scenes)
+              for seed in cfg.ttt.seeds]
+    groups = len(tasks) * (1 + len(scenes) * (2 if cfg.eval.split == "test" else 1))
+    bar = tqdm(total=groups, desc="detect", unit="group", disable=not progress, dynamic_ncols=True)
+    payload = {"units": settings_units, "false_alarm": 0.05, "episodes": episodes, "tasks": {}}
+    try:
+        for t, task in enumerate(tasks):
+            first = cfg.eval.validation_seed + 1000 * t
+            bar.set_postfix_str(f"{task} calibration")
+            calm = live_errors(cfg, policy, task, range(first, first + episodes), units=most, progress=False,
+                               desc=f"detect calibration {task}")
+            bar.update(1)
+            shifted: dict[str, list] = {}
+            held: list | None = [] if cfg.eval.split == "test" else None
+            for index, seed, scene in scenes:
+                family = "+".join(scene.values) if scene is not None else "none"
+                start = eval_seed(cfg) + 1000 * seed
+                bar.set_postfix_str(f"{task} {family} seed {seed}")
+                shifted.setdefault(family, []).extend(live_errors(
+                    cfg, policy, task, range(start, start + episodes), shift=scene, units=most, progress=False,
+                    desc=f"detect {family} {task}"))
+                bar.update(1)
+                if held is not None:
+                    held.extend(live_errors(cfg, policy, task, range(start, start + episodes), units=most,
+                                            progress=False, desc=f"detect unshifted {task}"))
+                    bar.update(1)
+            report = detection_report(calm, shifted, units=settings_units, in_distribution_test=held)
+            payload["tasks"][task] = {**report, "errors": {"calibration": calm, "shifted": shifted,
+                                                           "unshifted_test": held}}
+    finally:
+        bar.close()
+    print(write_detect_report(payload, Path(cfg.out_dir) / "detect", cfg))
+    return payload
+
+
+def write_detect_report(payload: dict, folder, cfg=None) -> str:
+    """``detect.json`` (``payload``) and ``detect.md`` (a row per task, family and units) in ``folder``; returns the table.
+
+    Examples:
+        >>> import tempfile
+        >>> calm = [[0.01, 0.01]] * 20
+        >>> report = detection_report(calm, {"light": [[0.03, 0.03]] * 4}, units=(1, 2))
+        >>> table = write_detect_report({"tasks": {"toy/Reach": report}}, tempfile.mkdtemp())
+        >>> table.splitlines()[2]
+        '| toy/Reach | light | 1 | 1.000 | 100.0% | 0.01 | 0.0% (calibration) | 4 | 1 |'
+    """
+    import json
+    from pathlib import Path
+
+    from worldagen_rl.train.checkpoint import write_atomic
+    from worldagen_rl.train.metrics import markdown_table
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    write_atomic(folder / "detect.json", json.dumps(payload, indent=2))
+    rows = []
+    for task, report in payload["tasks"].items():
+        for r in report["rows"]:
+            decides = report["decides_after"].get(r["family"])
+            rows.append({"task": task, "family": r["family"], "units": r["units"], "AUROC": f"{r['auroc']:.3f}",
+                         "detected at 5% false alarm": f"{100 * r['detection_rate']:.1f}%",
+                         "threshold": f"{r['threshold']:.4g}",
+                         "false alarm": f"{100 * r['false_alarm_rate']:.1f}% ({r['false_alarm_measured_on']})",
+                         "episodes": r["episodes"], "decides after (units)": "never" if decides is None else decides})
+    table = markdown_table(rows) if rows else "no episode gave a live error (episodes shorter than two units?)"
+    write_atomic(folder / "detect.md", table + "\n")
+    if cfg is not None:
+        from worldagen_rl.recipe import save_recipe
+
+        save_recipe(cfg, folder / "recipe.json")
+    return table
