@@ -89,6 +89,11 @@ def test_auto_adapts_the_shifted_scene_and_leaves_the_unshifted_one(toy, tmp_pat
     assert [c[3] for c in parts.probe.calls] == [UNITS, UNITS]
     table = (tmp_path / "calibration.json").read_text()
     assert json.loads(table)["toy/Reach"]["threshold"] == threshold
+    # a scene that fires adapts exactly as trigger=always adapts it
+    (always,) = run_scenes(_parts(model, make_env, heldout), _settings(scenes=[{"mass": 2.0}]), tmp_path / "always",
+                           progress=False)
+    assert json.dumps(always["after"]) == json.dumps(shifted["after"])
+    assert always["adaptation"]["loss_obs"] == shifted["adaptation"]["loss_obs"]
 
 
 def test_calibration_threshold_is_the_direct_computation_and_is_kept_for_the_run(toy, tmp_path):

@@ -56,3 +56,36 @@ def test_run_ttt_end_to_end(tmp_path):
     manager.load(scene["adapter_file"])
     assert manager.config(manager.active)["rank"] == 4
     assert any(bool(p.abs().sum() > 0) for k, p in manager.state_dict().items() if k.endswith("lora_B"))
+
+
+@pytest.mark.slow
+def test_detect_auto_trigger_and_online_ttt_end_to_end(tmp_path):
+    from omegaconf import OmegaConf
+
+    from worldagen_rl.ttt.detect import run_detect
+
+    store = _store.make_store(tmp_path / "demos", size=32)
+    cfg = load_recipe(None, [f"out_dir={tmp_path}/run", f"data.store={store}", *TINY, "eval.episodes=2",
+                             "ttt.detect_units=2"])
+    pretrain(cfg, progress=False)
+
+    payload = run_detect(cfg, progress=False)
+    out = tmp_path / "run" / "detect"
+    assert json.loads((out / "detect.json").read_text()) == json.loads(json.dumps(payload))
+    report = payload["tasks"]["robosuite/Lift"]
+    assert [len(e) for e in report["errors"]["calibration"]] == [5, 5]  # 30 steps: units 1..5 start, 8 asked
+    assert {r["family"] for r in report["rows"]} == {"mass"} and (out / "detect.md").is_file()
+
+    auto = OmegaConf.merge(cfg, {"ttt": {"trigger": "auto"}})
+    (scene,) = run_ttt(auto, progress=False)["scenes"]
+    detection = scene["detection"]
+    assert detection["units"] == 2 and detection["episodes"] == 1
+    assert scene["triggered"] == (detection["score"] > detection["threshold"])
+    calibration = json.loads((tmp_path / "run" / "ttt" / "calibration.json").read_text())["robosuite/Lift"]
+    assert calibration["threshold"] == detection["threshold"] and len(calibration["errors"]) == 2
+
+    online = OmegaConf.merge(cfg, {"out_dir": f"{tmp_path}/online", "eval": {"policy": f"{tmp_path}/run"},
+                                   "ttt": {"online": True}})
+    (scene,) = run_ttt(online, progress=False)["scenes"]
+    assert scene["online"]["steps"] == scene["online"]["units"] > 0 and scene["after"]["episodes"] == 2
+    assert scene["after"]["world_model_loss"] != scene["before"]["world_model_loss"]

@@ -11,6 +11,11 @@ of in-distribution episodes fire. Against a shifted scene's scores it reports
 the AUROC (threshold-free) and the detection rate at that threshold, for each
 ``k``: after how many units of acting the detector can decide.
 
+:func:`live_errors` rolls a policy out with its world step on and returns
+each episode's errors (the chunk executor carries them into every step);
+:func:`calibrate` and :func:`scene_score` are what ``ttt.trigger=auto``
+decides with; :func:`run_detect` is ``worldagen detect``.
+
 Examples:
     >>> det = ShiftDetector(false_alarm=0.05).calibrate([0.010, 0.011, 0.012, 0.013, 0.014] * 4)
     >>> det.threshold, det.fires(0.02), det.fires(0.012)
@@ -223,10 +228,11 @@ def live_errors(cfg, policy, task: str, seeds: Sequence[int], *, shift=None, uni
     if not c.world_model:
         raise RecipeError("recipe: eval.policy: the policy has no world model (model.world_model=false); "
                           "its live error is what detects a shift")
-    acting = OmegaConf.merge(cfg, {"eval": {"world_step": True}})
+    override = {"eval": {"world_step": True}}
     if units is not None:
         steps = int(unit_start(torch.tensor(units), c.n, c.m)) + 1  # the step at which the units-th error comes
-        acting.env.horizon = min(steps, cfg.env.horizon) if cfg.env.horizon else steps
+        override["env"] = {"horizon": min(steps, cfg.env.horizon) if cfg.env.horizon else steps}
+    acting = OmegaConf.merge(cfg, override)
     seeds = [int(s) for s in seeds]
     env, actor = make_policy_env(acting, policy, task, seed=seeds[0], shift=shift)
     try:

@@ -102,6 +102,21 @@ class OnlineAdaptation(TensorDictModuleBase):
 
     Attributes:
         report: the :class:`OnlineReport` so far.
+
+    Examples:
+        >>> from worldagen_rl.models import WorldAgen, tiny
+        >>> from worldagen_rl.objectives import WorldAgenLoss
+        >>> from worldagen_rl.transforms import TrajectoryUnits
+        >>> from worldagen_rl.transforms.multistep import UnitChunkExecutor
+        >>> from worldagen_rl.ttt.adapters import AdapterManager
+        >>> model = WorldAgen(tiny(depth=1)).eval()
+        >>> adapters = AdapterManager(model, rank=4); adapters.add("scene", seed=0)
+        >>> executor = UnitChunkExecutor(model.actor(world_step=True), n=1, m=5)
+        >>> online = OnlineAdaptation(executor, WorldAgenLoss(model), adapters.parameters("scene"),
+        ...                           ExplorationWindows(TrajectoryUnits(1, 5, 3), 1), lr=1e-3)
+        >>> (online.n, online.m, online.units), online.report.steps, executor.actor.use_cache
+        ((1, 5, 3), 0, False)
+        >>> adapters.remove("scene")
     """
 
     def __init__(
