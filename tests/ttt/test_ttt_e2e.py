@@ -73,7 +73,7 @@ def test_detect_auto_trigger_and_online_ttt_end_to_end(tmp_path):
     out = tmp_path / "run" / "detect"
     assert json.loads((out / "detect.json").read_text()) == json.loads(json.dumps(payload))
     report = payload["tasks"]["robosuite/Lift"]
-    assert [len(e) for e in report["errors"]["calibration"]] == [5, 5]  # 30 steps: units 1..5 start, 8 asked
+    assert [len(e) for e in report["errors"]["calibration"]] == [6, 6]  # 30 steps: units 1..6 start (steps 1, 6, .., 26), 8 asked
     assert {r["family"] for r in report["rows"]} == {"mass"} and (out / "detect.md").is_file()
 
     auto = OmegaConf.merge(cfg, {"ttt": {"trigger": "auto"}})
