@@ -12,6 +12,7 @@ from worldagen_rl.transforms.history import UnitHistory
 from worldagen_rl.transforms.instruction import EncodeInstruction
 from worldagen_rl.transforms.multistep import UnitChunkExecutor
 from worldagen_rl.ttt.adapters import AdapterManager
+from worldagen_rl.ttt.hook import check_no_language
 from worldagen_rl.ttt.loop import run_scenes
 from worldagen_rl.ttt.online import OnlineAdaptation, unit_ends
 
@@ -44,6 +45,28 @@ def test_one_step_per_executed_unit_lowers_loss_obs_on_its_own_units():
     # only the adapter trained; removing it gives back the pretrained model
     adapters.remove("scene")
     assert all(torch.equal(v, weights[k]) for k, v in model.state_dict().items())
+
+
+def test_each_step_trains_on_the_latest_units_and_the_frame_that_came_after_them():
+    torch.manual_seed(0)
+    model = WorldAgen(tiny(image_size=SIZE, instruction_dim=encoder().dim, **SMALL)).eval()
+    adapters = AdapterManager(model, rank=8)
+    adapters.add("scene", seed=0)
+    env, policy = acting(model)
+    online = OnlineAdaptation(policy, WorldAgenLoss(model), adapters.parameters("scene"), windows(1), lr=5e-3)
+    cut = []
+    original = online.latest_window
+    online.latest_window = lambda *args: cut.append(original(*args)) or cut[-1]
+    with torch.no_grad():
+        rollout = env.rollout(22, policy=online, break_when_any_done=False)  # past the 17 steps it keeps
+    adapters.remove("scene")
+    image = rollout["observation", "image"][0]
+    assert [w["unit"].shape[1] for w in cut] == [1, 2, 3, 3, 3]  # units 0..4 end at steps 1, 6, 11, 16, 21
+    last = cut[-1]["unit"]  # units 2, 3, 4 (steps 6..20) and the frame of step 21
+    assert torch.equal(last["observation", "image"][0, :, 0], image[[6, 11, 16]])
+    assert torch.equal(last["target", "image"][0, -1, 0], image[21])
+    assert torch.equal(last["action"][0, -1], rollout["action"][0, 16:21])  # the actions it executed
+    check_no_language(cut[-1])  # relabelled as TTT's exploration windows are
 
 
 def test_an_online_scene_steps_while_evaluating_and_leaves_no_adapter(toy, tmp_path):

@@ -146,7 +146,8 @@ class OnlineAdaptation(TensorDictModuleBase):
         self.template = windows
         self.n, self.m, self.units = windows.units.n, windows.units.m, windows.units.num_units
         self.report = OnlineReport()
-        self._episodes: list[list[TensorDictBase]] = []
+        self._episodes: list[list[TensorDictBase]] = []  # per env, its latest steps
+        self._first: list[int] = []  # per env, the episode step of its first kept step
         self._units: dict[int, object] = {}  # TrajectoryUnits per unit count
         for module in policy.modules() if isinstance(policy, nn.Module) else ():
             if isinstance(module, WorldAgenActor):
@@ -159,14 +160,19 @@ class OnlineAdaptation(TensorDictModuleBase):
         is_init = is_init.reshape(-1).tolist() if is_init is not None else [False] * rows.shape[0]
         while len(self._episodes) < rows.shape[0]:
             self._episodes.append([])
+            self._first.append(0)
+        keep = self.n + self.units * self.m + 1  # the longest window: N units and the target frame
         for r in range(rows.shape[0]):
             if is_init[r]:
-                self._episodes[r] = []
+                self._episodes[r], self._first[r] = [], 0
             steps = self._episodes[r]
             steps.append(rows[r].exclude(UNIT, "next", "collector", "vla_action", "world").clone())
-            unit = unit_ends(len(steps) - 1, self.n, self.m)
+            if len(steps) > keep:  # older steps are never read again
+                del steps[0]
+                self._first[r] += 1
+            unit = unit_ends(self._first[r] + len(steps) - 1, self.n, self.m)
             if unit is not None:
-                self._step(steps, unit)
+                self._step(steps, self._first[r], unit)
         out = self.policy(tensordict)
         actions = out.get(ACTION_KEY).reshape(rows.shape[0], -1)
         for r in range(rows.shape[0]):
@@ -174,15 +180,22 @@ class OnlineAdaptation(TensorDictModuleBase):
         return out
 
     # ---------------------------------------------------------------- adapting
-    def latest_window(self, steps: list[TensorDictBase], unit: int) -> TensorDictBase:
-        """The window of the latest ``min(unit + 1, N)`` units ending with ``unit``, and its target frame."""
+    def latest_window(self, steps: list[TensorDictBase], offset: int, unit: int) -> TensorDictBase:
+        """The window of the latest ``min(unit + 1, N)`` units ending with ``unit``, and its target frame.
+
+        Args:
+            steps: the env's latest steps, the current one last (no action yet).
+            offset: the episode step of ``steps[0]``.
+            unit: the unit of the episode's grid that has just been executed.
+        """
         from worldagen_rl.transforms.units import TrajectoryUnits, unit_start
 
         count = min(unit + 1, self.units)
         first = int(unit_start(torch.tensor(unit + 1 - count), self.n, self.m))
-        common = set.intersection(*(set(s.keys(True, True)) for s in steps[first:])) - {ACTION_KEY}
-        piece = torch.stack([s.select(*common) for s in steps[first:]], 0)  # the policy's own keys come later
-        actions = [s.get(ACTION_KEY, None) for s in steps[first:]]
+        steps = steps[first - offset :]
+        common = set.intersection(*(set(s.keys(True, True)) for s in steps)) - {ACTION_KEY}
+        piece = torch.stack([s.select(*common) for s in steps], 0)  # the policy's own keys come later
+        actions = [s.get(ACTION_KEY, None) for s in steps]
         zero = torch.zeros_like(actions[0])
         piece.set(ACTION_KEY, torch.stack([a if a is not None else zero for a in actions], 0))  # the last: not yet
         real = piece.shape[0]
@@ -201,9 +214,9 @@ class OnlineAdaptation(TensorDictModuleBase):
             window = transform(window)
         return self._units[count](window)
 
-    def _step(self, steps: list[TensorDictBase], unit: int) -> None:
+    def _step(self, steps: list[TensorDictBase], offset: int, unit: int) -> None:
         t0 = time.perf_counter()
-        window = self.latest_window(steps, unit)
+        window = self.latest_window(steps, offset, unit)
         flags = {p: p.requires_grad for p in self.loss_module.parameters()}
         keep = {id(p) for p in self.params}
         try:
@@ -228,6 +241,6 @@ class OnlineAdaptation(TensorDictModuleBase):
 
     def reset(self) -> None:
         """Forget the episodes kept so far (the report stays)."""
-        self._episodes = []
+        self._episodes, self._first = [], []
         if hasattr(self.policy, "reset"):
             self.policy.reset()
