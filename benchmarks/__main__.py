@@ -131,11 +131,18 @@ def main(argv=None) -> int:
         if args.quick and hasattr(module, "RESULTS"):
             # a smoke-test run must not overwrite the module's published full-size figures
             module.RESULTS = Path(tempfile.mkdtemp(prefix="bench-")) / Path(module.RESULTS).name
+        published = Path(module.RESULTS) if hasattr(module, "RESULTS") else None
+        written = published.stat().st_mtime_ns if published is not None and published.exists() else None
         t0 = time.perf_counter()
         try:
             figures = module.run(quick=args.quick)
             results["benchmarks"][name] = {"status": "ok", "seconds": round(time.perf_counter() - t0, 1),
                                            "figures": figures}
+            # the modules that write their published JSON only when run alone: the suite re-measures it too
+            if published is not None and not args.quick and (
+                    not published.exists() or published.stat().st_mtime_ns == written):
+                published.parent.mkdir(parents=True, exist_ok=True)
+                published.write_text(json.dumps(figures, indent=2, default=str))
         except Exception as err:  # one failing benchmark must not hide the others' figures
             traceback.print_exc()
             results["benchmarks"][name] = {"status": "failed", "error": one_line(err)}

@@ -309,6 +309,8 @@ def test_a_suite_run_writes_the_host_file_with_every_benchmark(tmp_path, monkeyp
             return {"figure": 1.0, "quick": quick}
 
         module.run = run
+        if short == "model":  # a module that writes its published JSON only when run alone
+            module.RESULTS = tmp_path / "published" / "model.json"
         return module
 
     monkeypatch.setattr(importlib, "import_module", fake)
@@ -320,9 +322,13 @@ def test_a_suite_run_writes_the_host_file_with_every_benchmark(tmp_path, monkeyp
     assert results["benchmarks"]["soak"] == {"status": "failed", "error": "RuntimeError: soak failed"}
     assert all(results["benchmarks"][n]["figures"] == {"figure": 1.0, "quick": False} for n in ran if n != "soak")
     assert ran == [n for n in BENCHMARKS if n != "envs"]
+    # the full-size run re-measures the published figures of every module that has them
+    assert json.loads((tmp_path / "published" / "model.json").read_text()) == {"figure": 1.0, "quick": False}
+    (tmp_path / "published" / "model.json").write_text("{}")
     out = tmp_path / "quick.json"
     assert main(["--quick", "--out", str(out)]) == 1
     assert list(json.loads(out.read_text())["benchmarks"]) == list(QUICK)
+    assert (tmp_path / "published" / "model.json").read_text() == "{}"  # a quick run leaves them alone
 
 
 def results_date():
