@@ -319,6 +319,34 @@ def write_results(results: list[dict], folder: Path, cfg: DictConfig | None = No
     print(table)
 
 
+def play_episodes(cfg: DictConfig, policy, task: str, seeds, *, shift=None, wrap=None, keep_frames: int = 0,
+                  keep_rollouts: int = 0, progress: bool = True, desc: str | None = None):
+    """Play ``policy`` in ``task`` from the episode ``seeds`` (consecutive), in the env evaluation builds.
+
+    The one path by which evaluation, TTT's scenes, online TTT and shift
+    detection act: :func:`~worldagen_rl.train.factory.make_policy_env`, then
+    :func:`rollout_episodes`; the env is closed after, also after a dead worker.
+
+    Args:
+        shift: the scene's shift (``None``: the recipe's ``env.shift``).
+        wrap: ``wrap(actor) -> policy`` acts instead of the actor (online TTT).
+
+    Returns:
+        :func:`rollout_episodes`' episodes, frames and rollouts.
+    """
+    from worldagen_rl.envs.runtime import close_env
+    from worldagen_rl.train.factory import make_policy_env
+
+    seeds = [int(s) for s in seeds]
+    env, actor = make_policy_env(cfg, policy, task, seed=seeds[0], shift=shift)
+    try:
+        return rollout_episodes(env, wrap(actor) if wrap is not None else actor, len(seeds), seeds=seeds,
+                                keep_frames=keep_frames, keep_rollouts=keep_rollouts, progress=progress,
+                                desc=desc or f"eval {task}")
+    finally:
+        close_env(env)  # also after a dead worker: the live ones are stopped
+
+
 def eval_task(cfg: DictConfig, policy, task_index: int, *, episodes: int | None = None, keep_frames: int = 0,
               keep_rollouts: int = 0, progress: bool = True) -> tuple[EvalResult, list, list]:
     """Roll ``policy`` out on task ``task_index`` of the recipe, seeds ``first + 1000 * task_index + k``.
@@ -333,22 +361,14 @@ def eval_task(cfg: DictConfig, policy, task_index: int, *, episodes: int | None 
     Returns:
         the :class:`EvalResult` and :func:`rollout_episodes`' frames and rollouts.
     """
-    from worldagen_rl.envs.runtime import close_env
     from worldagen_rl.recipe import task_names
-    from worldagen_rl.train.factory import make_policy_env
 
     episodes = episodes or cfg.eval.episodes
     task = task_names(cfg)[task_index]
     t0 = time.perf_counter()
     first = eval_seed(cfg) + 1000 * task_index
-    env, actor = make_policy_env(cfg, policy, task, seed=first)
-    try:
-        played, frames, rollouts = rollout_episodes(
-            env, actor, episodes, seeds=range(first, first + episodes), keep_frames=keep_frames,
-            keep_rollouts=keep_rollouts, progress=progress, desc=f"eval {task}",
-        )
-    finally:
-        close_env(env)  # also after a dead worker: the live ones are stopped
+    played, frames, rollouts = play_episodes(cfg, policy, task, range(first, first + episodes), keep_frames=keep_frames,
+                                             keep_rollouts=keep_rollouts, progress=progress, desc=f"eval {task}")
     return EvalResult(task, played, seconds=time.perf_counter() - t0), frames, rollouts
 
 
@@ -459,6 +479,6 @@ def run_eval(cfg: DictConfig, *, progress: bool = True, checkpoint: str | None =
 
 
 __all__ = [
-    "EpisodeResult", "EvalResult", "eval_task", "evaluate_during_training", "rollout_episodes", "run_eval",
-    "save_videos", "unbuildable_env", "write_results",
+    "EpisodeResult", "EvalResult", "eval_task", "evaluate_during_training", "play_episodes", "rollout_episodes",
+    "run_eval", "save_videos", "unbuildable_env", "write_results",
 ]

@@ -208,7 +208,7 @@ def live_errors(cfg, policy, task: str, seeds: Sequence[int], *, shift=None, uni
                 progress: bool = False, desc: str = "detect") -> list[list[float]]:
     """The policy's live world-model errors in the episodes ``seeds`` of ``task`` (one list per episode).
 
-    The policy acts as evaluation makes it act (``make_policy_env``), with its
+    The policy acts as evaluation makes it act (:func:`~worldagen_rl.train.evaluate.play_episodes`), with its
     world step on; with ``units``, each episode stops once it has given
     ``units`` errors (the error of unit ``j`` comes when unit ``j + 1`` starts).
     Episodes ended by unstable physics are left out.
@@ -218,10 +218,8 @@ def live_errors(cfg, policy, task: str, seeds: Sequence[int], *, shift=None, uni
     """
     from omegaconf import OmegaConf
 
-    from worldagen_rl.data.collect import close_env
     from worldagen_rl.errors import RecipeError
-    from worldagen_rl.train.factory import make_policy_env
-    from worldagen_rl.train.evaluate import rollout_episodes
+    from worldagen_rl.train.evaluate import play_episodes
     from worldagen_rl.transforms.units import unit_start
 
     c = policy.config
@@ -234,12 +232,8 @@ def live_errors(cfg, policy, task: str, seeds: Sequence[int], *, shift=None, uni
         override["env"] = {"horizon": min(steps, cfg.env.horizon) if cfg.env.horizon else steps}
     acting = OmegaConf.merge(cfg, override)
     seeds = [int(s) for s in seeds]
-    env, actor = make_policy_env(acting, policy, task, seed=seeds[0], shift=shift)
-    try:
-        _, _, rollouts = rollout_episodes(env, actor, len(seeds), seeds=seeds, keep_rollouts=len(seeds),
-                                          progress=progress, desc=desc)
-    finally:
-        close_env(env)
+    _, _, rollouts = play_episodes(acting, policy, task, seeds, shift=shift, keep_rollouts=len(seeds),
+                                   progress=progress, desc=desc)
     return [episode_errors(r)[:units] if units is not None else episode_errors(r) for r in rollouts]
 
 

@@ -839,7 +839,7 @@ def ttt_parts(cfg, checkpoint: str | None = None) -> TTTParts:
       pretraining's full window transforms;
     * evaluation: ``eval.episodes`` episodes in the scene, seeds
       ``first + 1000 * seed + k`` for ``k < eval.episodes`` (``first`` the split's seed,
-      :func:`~worldagen_rl.recipe.eval_seed`; ``rollout_episodes``),
+      :func:`~worldagen_rl.recipe.eval_seed`; :func:`~worldagen_rl.train.evaluate.play_episodes`),
       the same episodes whatever ``eval.workers``.
     """
     from worldagen_rl.data.collect import collect_demos
@@ -847,7 +847,7 @@ def ttt_parts(cfg, checkpoint: str | None = None) -> TTTParts:
     from worldagen_rl.objectives.loss import WorldAgenLoss
     from worldagen_rl.recipe import RecipeError, task_names
     from worldagen_rl.train import factory
-    from worldagen_rl.train.evaluate import EvalResult, rollout_episodes
+    from worldagen_rl.train.evaluate import EvalResult, play_episodes
 
     if cfg.eval.adapter:
         raise RecipeError(f"recipe: eval.adapter: {cfg.eval.adapter!r}; TTT adapts the pretrained policy itself "
@@ -884,36 +884,31 @@ def ttt_parts(cfg, checkpoint: str | None = None) -> TTTParts:
             store.close()
         return torch.cat(pieces, 0) if pieces else None
 
-    def evaluate(task, scene, seed):
+    def evaluate(task, scene, seed, wrap=None):
         first = eval_seed(cfg) + 1000 * seed
-        env, actor = factory.make_policy_env(cfg, policy, task, seed=first, shift=scene)
-        try:
-            episodes, _, _ = rollout_episodes(env, actor, cfg.eval.episodes, progress=False,
-                                              seeds=range(first, first + cfg.eval.episodes), desc=f"ttt eval {task}")
-        finally:
-            close_env(env)  # also after a dead worker: the live ones are stopped
+        episodes, _, _ = play_episodes(cfg, policy, task, range(first, first + cfg.eval.episodes), shift=scene,
+                                       wrap=wrap, progress=False, desc=f"ttt {'online' if wrap else 'eval'} {task}")
         return EvalResult(task, episodes).summary()
 
     return TTTParts(
         model=policy.model, make_loss=WorldAgenLoss, windows=windows, explore_env=explore_env, heldout=heldout,
-        evaluate=evaluate, tasks=task_names(cfg), adapter_dir=policy.folder / "adapters", **acting_parts(cfg, policy),
+        evaluate=evaluate, evaluate_online=evaluate, tasks=task_names(cfg), adapter_dir=policy.folder / "adapters",
+        **acting_parts(cfg, policy),
     )
 
 
 def acting_parts(cfg, policy) -> dict:
-    """The :class:`TTTParts` that act with the policy beyond evaluation: ``ttt.trigger=auto``, ``ttt.online``.
+    """The :class:`TTTParts` that act with the policy to detect a shift (``ttt.trigger=auto``).
 
     * calibration: ``eval.episodes`` unshifted episodes of task ``i`` from the validation
       seeds ``eval.validation_seed + 1000 i + k`` (the episodes of ``worldagen eval`` on
       the validation split), each acting ``units`` units;
-    * probe: ``ttt.explorations`` episodes in the scene, seeds ``60000 + 1000 * seed + k``;
-    * evaluate_online: evaluation's episodes (the same seeds as ``evaluate``) with the
-      acting policy wrapped (the key/value cache off: the weights change as it acts).
+    * probe: ``ttt.explorations`` episodes in the scene, seeds ``60000 + 1000 * seed + k``.
+
+    (``evaluate_online`` is :func:`ttt_parts`' ``evaluate`` itself, with the acting
+    policy wrapped: evaluation's episodes, the same seeds.)
     """
-    from worldagen_rl.data.collect import close_env
     from worldagen_rl.recipe import task_names
-    from worldagen_rl.train import factory
-    from worldagen_rl.train.evaluate import EvalResult, rollout_episodes
     from worldagen_rl.ttt.detect import live_errors
 
     def calibration(task, units):
@@ -926,17 +921,7 @@ def acting_parts(cfg, policy) -> dict:
         return live_errors(cfg, policy, task, range(first, first + cfg.ttt.explorations), shift=scene, units=units,
                            desc=f"ttt detect {task}")
 
-    def evaluate_online(task, scene, seed, wrap):
-        first = eval_seed(cfg) + 1000 * seed
-        env, actor = factory.make_policy_env(cfg, policy, task, seed=first, shift=scene)
-        try:
-            episodes, _, _ = rollout_episodes(env, wrap(actor), cfg.eval.episodes, progress=False,
-                                              seeds=range(first, first + cfg.eval.episodes), desc=f"ttt online {task}")
-        finally:
-            close_env(env)
-        return EvalResult(task, episodes).summary()
-
-    return {"calibration": calibration, "probe": probe, "evaluate_online": evaluate_online}
+    return {"calibration": calibration, "probe": probe}
 
 
 def run_ttt(cfg, *, progress: bool = True, checkpoint: str | None = None) -> dict:
