@@ -193,6 +193,10 @@ class TTTParts:
     probe: Callable[[str, Any, int, int], list[list[float]]] | None = None
     evaluate_online: Callable[[str, Any, int, Callable], dict] | None = None
 
+    def adapter_path(self, out: Path, name: str) -> Path:
+        """Where scene ``name``'s adapter is saved: :attr:`adapter_dir`, else ``<out>/adapters``."""
+        return (self.adapter_dir or out / "adapters") / f"{name}.safetensors"
+
 
 @dataclass
 class SceneResult:
@@ -694,7 +698,7 @@ def _explore_and_adapt(parts: TTTParts, settings: TTTSettings, out: Path, manage
             _, pred_after = predict_frames(model, heldout, len(real))
             plot_frame_grid(real, pred_before, pred_after, out / f"frames_{name}.png", title=name)
         if manager is not None:
-            adapter_file = str(manager.save(name, (parts.adapter_dir or out / "adapters") / f"{name}.safetensors"))
+            adapter_file = str(manager.save(name, parts.adapter_path(out, name)))
     finally:
         # whatever happened, the next scene starts from the pretrained model
         if collector is not None:
@@ -737,7 +741,7 @@ def _adapt_online(parts: TTTParts, settings: TTTSettings, out: Path, manager, na
 
         figures = dict(parts.evaluate_online(task, scene, seed, wrap))
         after = _measure(parts, loss_module, heldout, task, scene, seed, figures=figures)
-        adapter_file = str(manager.save(name, (parts.adapter_dir or out / "adapters") / f"{name}.safetensors"))
+        adapter_file = str(manager.save(name, parts.adapter_path(out, name)))
     finally:
         if name in manager.names:
             manager.remove(name)  # the next scene starts from the pretrained model
