@@ -94,6 +94,16 @@ class WindowPipeline:
         return self.units(windows)
 
 
+def instruction_vocabulary(instructions) -> list[str]:
+    """The instructions a policy encodes: the training ones and TTT's relabel ``"no lang"``, sorted.
+
+    Examples:
+        >>> instruction_vocabulary(["stack", "lift", "stack"])
+        ['lift', 'no lang', 'stack']
+    """
+    return sorted(set(instructions) | {NO_LANGUAGE})
+
+
 def _stats_to_json(stats: dict) -> dict:
     return {k: {s: v.tolist() for s, v in d.items() if torch.is_tensor(v)} for k, d in stats.items()}
 
@@ -167,7 +177,7 @@ class WorldAgenPolicy:
 
         self.model = model
         self.stats = {k: {s: torch.as_tensor(v) for s, v in d.items()} for k, d in stats.items()}
-        self.vocabulary = sorted(set(vocabulary) | {NO_LANGUAGE})
+        self.vocabulary = instruction_vocabulary(vocabulary)
         self.text_encoder_path = text_encoder_path
         self.text_encoder = text_encoder if text_encoder is not None else make_text_encoder(
             self.config.text_encoder, vocabulary=self.vocabulary, path=text_encoder_path)
@@ -481,4 +491,4 @@ class WorldAgenPolicy:
                    text_encoder_path=text_encoder_path or vocab.get("text_encoder_path"), recipe=recipe, folder=folder)
 
 
-__all__ = ["POLICY_FILES", "WindowPipeline", "WorldAgenPolicy", "rollout_windows"]
+__all__ = ["POLICY_FILES", "WindowPipeline", "WorldAgenPolicy", "instruction_vocabulary", "rollout_windows"]

@@ -12,12 +12,12 @@ import warnings
 import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from worldagen_rl.keys import ACTION_KEY, CAMERA_KEYS, EXECUTED_ACTION_KEY, NO_LANGUAGE, STATE_KEY, VECTOR_KEY
+from worldagen_rl.keys import CAMERA_KEYS, EXECUTED_ACTION_KEY, VECTOR_KEY
 from worldagen_rl.recipe import ModelConfig, RecipeError, store_paths, task_names
 
 #: the recipe's ``model`` keys that are WorldAgenConfig fields (all but where the preset starts and the text files are)
@@ -307,8 +307,9 @@ def model_config(cfg: DictConfig, *, cameras, state_dim: int, action_dim: int, i
 
 def text_encoder_for(cfg: DictConfig, vocabulary: list[str]):
     from worldagen_rl.models.text import make_text_encoder
+    from worldagen_rl.policy import instruction_vocabulary
 
-    vocab = sorted(set(vocabulary) | {NO_LANGUAGE})
+    vocab = instruction_vocabulary(vocabulary)
     return make_text_encoder(cfg.model.text_encoder, vocabulary=vocab, path=cfg.model.text_encoder_path), vocab
 
 
