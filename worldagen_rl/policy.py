@@ -314,13 +314,18 @@ class WorldAgenPolicy:
         if batch is None:
             return None, None
         units = TrajectoryUnits(c.n, c.m, c.units, causal=c.causal)(batch)
+        was_training = model.training
+        model.eval()
+        with torch.no_grad():
+            units = model(units)  # once: the loss reuses these predictions, the grid shows them
+        model.train(was_training)
         error = observation_loss(WorldAgenLoss(model), units, batch_size=max(len(units), 1), scale=c.obs_weight)
         if not return_grid:
             return error, None
         return error, self._frame_grid(units, error)
 
-    @torch.no_grad()
     def _frame_grid(self, units, error: float):
+        """Real and predicted next frames of the primary camera (``units`` hold the model's predictions)."""
         import matplotlib
 
         matplotlib.use("Agg")
@@ -328,10 +333,6 @@ class WorldAgenPolicy:
 
         from worldagen_rl.models.heads import unpatchify
 
-        was_training = self.model.training
-        self.model.eval()
-        units = self.model(units.clone())
-        self.model.train(was_training)
         cam, c = self.cameras[0], self.config
         real = units.get(("unit", "target", cam))[:, :, 0].flatten(0, 1)  # [W*N, 3, H, W] uint8
         pred = unpatchify(units.get(("unit", "pred", cam))[:, :, 0].flatten(0, 1), c.patch_size, c.image_size).clamp(0, 1)
