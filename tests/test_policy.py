@@ -1,6 +1,7 @@
 """WorldAgenPolicy: the folder, its checks, its stacks, and acting the same in a fresh process."""
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -67,8 +68,10 @@ def test_a_saved_folder_copied_elsewhere_acts_identically_in_a_fresh_process(tmp
     copy = shutil.copytree(saved, tmp_path / "elsewhere" / "policy")
     shutil.rmtree(saved)  # nothing of the original is left to read
     here = _act(policy)
+    # the fresh process imports this checkout's package, as the other subprocess tests do
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
     run = subprocess.run([sys.executable, "-c", ACT, str(copy), str(Path(__file__).parent)],
-                         capture_output=True, text=True, cwd=tmp_path, timeout=300)
+                         capture_output=True, text=True, cwd=tmp_path, timeout=300, env=env)
     assert run.returncode == 0, run.stderr
     assert json.loads(run.stdout.strip().splitlines()[-1]) == here  # atol 0: every bit
 
