@@ -272,6 +272,37 @@ def test_a_recipe_at_its_model_defaults_acts_with_the_policys_layout(tmp_path):
     assert policy.config.units == 4 and policy.history(cfg.eval.history) == 3
 
 
+@pytest.mark.parametrize("verb", ["eval", "ttt", "detect"])
+def test_a_recipe_naming_two_policies_is_refused_in_one_line(tmp_path, capsys, verb):
+    a, b = _fake_run(tmp_path / "a"), _fake_run(tmp_path / "b")
+    assert main([verb, f"eval.policy={a}", f"eval.checkpoint={b}", "ttt.scenes=[{mass: 2.0}]"]) == 2
+    assert capsys.readouterr().out.strip() == (
+        f"worldagen: <overrides>: eval.policy={a} and eval.checkpoint={b} both name a policy: give one")
+
+
+def test_ttt_adapts_the_policy_eval_acts_with(tmp_path, monkeypatch):
+    """``worldagen ttt`` resolves eval.policy as ``worldagen eval`` does (it used to take eval.checkpoint only)."""
+    from worldagen_rl.recipe import RecipeError, load_recipe
+    from worldagen_rl.train import factory
+    from worldagen_rl.ttt import loop
+
+    policy, other = _fake_run(tmp_path / "policy"), _fake_run(tmp_path / "other")
+    loaded = []
+
+    def record(cfg, checkpoint=None):  # the folder TTT would load, then stop before any env
+        loaded.append(factory.policy_folder(cfg, checkpoint))
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(loop, "ttt_parts", record)
+    cfg = load_recipe(None, [f"out_dir={tmp_path}/out", f"eval.policy={tmp_path}/policy", "ttt.scenes=[{mass: 2.0}]"])
+    with pytest.raises(KeyboardInterrupt):
+        loop.run_ttt(cfg, progress=False)
+    assert loaded == [factory.policy_folder(cfg)] == [policy.resolve()]
+    both = load_recipe(None, [f"eval.policy={policy}", f"eval.checkpoint={other}"])
+    with pytest.raises(RecipeError, match="both name a policy"):
+        factory.policy_folder(both)
+
+
 def test_acting_with_an_observation_chunk_needs_causal(capsys):
     assert main(["eval", "model.n=2"]) == 2
     assert "model.causal: acting with model.n=2 > 1 needs model.causal=true" in capsys.readouterr().out

@@ -158,8 +158,12 @@ def _check_before_work(verb: str, cfg, where: str) -> None:
     check_writable(cfg, _WRITES[verb], where)
     if verb in ("pretrain", "quickstart"):  # the verbs that train on train.device
         check_device(cfg, where)
-    if verb in ("eval", "ttt", "ttt-ablations", "detect") and cfg.eval.checkpoint and not Path(cfg.eval.checkpoint).exists():
-        raise RecipeError(f"{where}: eval.checkpoint: no such checkpoint {cfg.eval.checkpoint}")
+    if verb in ("eval", "ttt", "ttt-ablations", "detect"):
+        if cfg.eval.checkpoint and not Path(cfg.eval.checkpoint).exists():
+            raise RecipeError(f"{where}: eval.checkpoint: no such checkpoint {cfg.eval.checkpoint}")
+        if cfg.eval.policy and cfg.eval.checkpoint:
+            raise RecipeError(f"{where}: eval.policy={cfg.eval.policy} and eval.checkpoint={cfg.eval.checkpoint} "
+                              "both name a policy: give one")
     if verb != "collect" and cfg.model.text_encoder == "clip" and not cfg.model.text_encoder_path:
         raise RecipeError(f"{where}: model.text_encoder_path: the clip text encoder needs a local CLIP folder, got none")
     if verb in ("eval", "ttt", "ttt-ablations", "detect", "quickstart") and cfg.model.n > 1 and not cfg.model.causal:

@@ -77,3 +77,10 @@ def test_the_recipe_knows_every_ablation_group():
     from worldagen_rl.ttt.ablations import ABLATIONS
 
     assert tuple(ABLATIONS) == TTT_ABLATION_GROUPS
+
+
+def test_a_recipes_policy_folder_is_the_one_every_variant_adapts(tmp_path):
+    cfg = load_recipe(None, [f"out_dir={tmp_path}", f"eval.policy={tmp_path}/shipped"])
+    for name in ABLATIONS["rank"]:
+        variant = load_recipe(None, ablations.variant_overrides(cfg, "rank", name))
+        assert variant.eval.policy == f"{tmp_path}/shipped" and not variant.eval.checkpoint

@@ -423,6 +423,10 @@ def policy_folder(cfg: DictConfig, checkpoint: str | None = None) -> Path:
     """
     from worldagen_rl.train.checkpoint import latest_checkpoint, resolve_checkpoint
 
+    if not checkpoint and cfg.eval.policy and cfg.eval.checkpoint:
+        # eval and TTT each read the recipe: one of the two must say which policy, or they could act on different ones
+        raise RecipeError(f"recipe: eval.policy={cfg.eval.policy} and eval.checkpoint={cfg.eval.checkpoint} "
+                          "both name a policy: give one")
     given = checkpoint or cfg.eval.policy or cfg.eval.checkpoint or None
     key = "eval.policy" if not checkpoint and cfg.eval.policy else "eval.checkpoint"
     if given:

@@ -948,7 +948,7 @@ def run_ttt(cfg, *, progress: bool = True, checkpoint: str | None = None) -> dic
         from worldagen_rl.train.factory import make_logger
 
         torch.manual_seed(settings.seeds[0] if settings.seeds else 0)
-        parts = ttt_parts(cfg, checkpoint or cfg.eval.checkpoint or None)
+        parts = ttt_parts(cfg, checkpoint)  # else the recipe's policy, as `worldagen eval` resolves it
         logger = make_logger(cfg.logger, Path(cfg.out_dir), "ttt")
         results = run_scenes(parts, settings, out, progress=progress, logger=logger)
         return write_report(results, out, cfg)
