@@ -8,7 +8,6 @@ Same host: bit-identical; another host's float kernels may differ in the last
 bits, so floats are compared at rel 1e-5 and counts exactly.
 """
 
-import importlib.util
 import json
 import os
 from pathlib import Path
@@ -19,9 +18,6 @@ import torch
 from worldagen_rl.recipe import load_recipe
 
 RECORD = Path(__file__).with_name("policy_regression.json")
-_spec = importlib.util.spec_from_file_location("_regression_store", Path(__file__).parent / "train" / "conftest.py")
-_store = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(_store)
 
 TINY = [
     "model.depth=1", "model.width=32", "model.heads=2", "model.kv_heads=2", "model.head_dim=16",
@@ -32,14 +28,14 @@ TINY = [
 ]
 
 
-def figures(tmp_path: Path) -> dict:
+def figures(tmp_path: Path, make_store) -> dict:
     """Pretrain, evaluate and adapt the tiny policy; the figures that must not move."""
     from worldagen_rl.train.evaluate import run_eval
     from worldagen_rl.train.pretrain import pretrain
     from worldagen_rl.ttt.loop import run_ttt
 
     torch.set_num_threads(1)
-    store = _store.make_store(tmp_path / "demos", size=32)
+    store = make_store(tmp_path / "demos", size=32)
     cfg = load_recipe(None, [f"out_dir={tmp_path}/run", f"data.store={store}", *TINY])
     trained = pretrain(cfg, progress=False)
     evaluated = run_eval(cfg, progress=False)
@@ -74,8 +70,8 @@ def _close(a, b, path="") -> None:
 
 
 @pytest.mark.slow
-def test_tiny_policy_figures_equal_those_recorded_before_the_redesign(tmp_path):
-    got = json.loads(json.dumps(figures(tmp_path)))
+def test_tiny_policy_figures_equal_those_recorded_before_the_redesign(tmp_path, store_factory):
+    got = json.loads(json.dumps(figures(tmp_path, store_factory)))
     if os.environ.get("WORLDAGEN_RECORD"):
         import subprocess
 

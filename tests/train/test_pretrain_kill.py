@@ -7,7 +7,6 @@ weights of that step; the resumed run must end with the uninterrupted run's
 losses and weights, bit for bit, and leave nothing temporary behind.
 """
 
-import importlib.util
 import json
 import os
 import signal
@@ -25,9 +24,6 @@ from worldagen_rl.train.pretrain import pretrain, read_records
 
 HERE = Path(__file__).parent
 ROOT = HERE.parents[1]
-_spec = importlib.util.spec_from_file_location("_pretrain_kill_store", HERE / "conftest.py")
-_store = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(_store)
 
 STEPS, EVERY = 6, 3
 ARGS = [
@@ -47,8 +43,8 @@ KILL_POINTS = {
 
 
 @pytest.fixture(scope="module")
-def store(tmp_path_factory):
-    return _store.make_store(tmp_path_factory.mktemp("kill") / "demos")
+def store(tmp_path_factory, store_factory):
+    return store_factory(tmp_path_factory.mktemp("kill") / "demos")
 
 
 @pytest.fixture(scope="module")

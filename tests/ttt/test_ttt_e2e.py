@@ -1,8 +1,6 @@
 """``run_ttt`` from a recipe: pretrain a tiny model, then explore, adapt and evaluate in a shifted Lift."""
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 import torch
@@ -12,9 +10,6 @@ from worldagen_rl.train.pretrain import pretrain
 from worldagen_rl.ttt.adapters import AdapterManager
 from worldagen_rl.ttt.loop import run_ttt
 
-_spec = importlib.util.spec_from_file_location("_ttt_store", Path(__file__).parents[1] / "train" / "conftest.py")
-_store = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(_store)
 
 TINY = [
     "model.depth=1", "model.width=32", "model.heads=2", "model.kv_heads=2", "model.head_dim=16",
@@ -26,8 +21,8 @@ TINY = [
 
 
 @pytest.mark.slow
-def test_run_ttt_end_to_end(tmp_path):
-    store = _store.make_store(tmp_path / "demos", size=32)
+def test_run_ttt_end_to_end(tmp_path, store_factory):
+    store = store_factory(tmp_path / "demos", size=32)
     cfg = load_recipe(None, [f"out_dir={tmp_path}/run", f"data.store={store}", *TINY])
     pretrain(cfg, progress=False)
     payload = run_ttt(cfg, progress=False)
@@ -59,12 +54,12 @@ def test_run_ttt_end_to_end(tmp_path):
 
 
 @pytest.mark.slow
-def test_detect_auto_trigger_and_online_ttt_end_to_end(tmp_path):
+def test_detect_auto_trigger_and_online_ttt_end_to_end(tmp_path, store_factory):
     from omegaconf import OmegaConf
 
     from worldagen_rl.ttt.detect import run_detect
 
-    store = _store.make_store(tmp_path / "demos", size=32)
+    store = store_factory(tmp_path / "demos", size=32)
     cfg = load_recipe(None, [f"out_dir={tmp_path}/run", f"data.store={store}", *TINY, "eval.episodes=2",
                              "ttt.detect_units=2"])
     pretrain(cfg, progress=False)

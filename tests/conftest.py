@@ -1,4 +1,4 @@
-"""A small synthetic trajectory store for the training and evaluation loops (no simulator)."""
+"""A small synthetic trajectory store (no simulator), for the training, evaluation, TTT and regression tests."""
 
 import pytest
 import torch
@@ -43,7 +43,7 @@ def synthetic_store(tmp_path):
     return make_store(tmp_path / "demos")
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def store_factory():
     """:func:`make_store` itself, for tests that build stores of their own."""
     return make_store
