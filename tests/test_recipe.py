@@ -41,6 +41,8 @@ BAD = {
     "replan past the chunk": ("model:\n  m: 5\neval:\n  replan_interval: 6\n", "eval.replan_interval"),
     "replan zero": ("eval:\n  replan_interval: 0\n", "eval.replan_interval"),
     "ensemble without every step": ("eval:\n  replan_interval: 2\n  temporal_ensemble: 0.1\n", "eval.temporal_ensemble"),
+    "approximate slide while re-planning": ("eval:\n  replan_interval: 2\n  approximate_slide: true\n",
+                                            "eval.approximate_slide"),
     "bad attention": ("model:\n  attn_implementation: flash\n", "model.attn_implementation"),
     "negative ensemble": ("eval:\n  temporal_ensemble: -0.5\n", "eval.temporal_ensemble"),
     "missed grasps past one": ("data:\n  missed_grasps: 1.5\n", "data.missed_grasps"),

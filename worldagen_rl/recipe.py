@@ -155,6 +155,9 @@ class EvalConfig:
     history: Optional[int] = None  # past units kept when acting; None: units - 1
     videos: int = 2  # mp4 of the first episodes
     world_step: bool = True  # run the world step and report its prediction error
+    # keep the key/value cache when the context slides (oldest unit dropped, positions re-based): one unit's
+    # compute per step instead of a full recompute, but approximate (benchmarks/sliding_cache.py); qwen3 only
+    approximate_slide: bool = False
     checkpoint: str = ""  # a checkpoint folder of the run; empty: the run's last checkpoint
     policy: str = ""  # a policy folder, or a run folder (its last checkpoint); empty: out_dir's; the model group is then unneeded
     adapter: str = ""  # a saved LoRA adapter to act with: a name in the policy's adapters/, or a .safetensors file
@@ -351,6 +354,9 @@ def _check_values(cfg: DictConfig, where: str) -> None:
         fail("eval.replan_interval", f"expected null or an integer in [1, m={m}], got {interval}")
     if cfg.eval.temporal_ensemble is not None and interval not in (None, 1):
         fail("eval.temporal_ensemble", f"re-plans every step: eval.replan_interval must be null or 1, got {interval}")
+    if cfg.eval.approximate_slide and ((interval or m) < m or cfg.eval.temporal_ensemble is not None):
+        fail("eval.approximate_slide", "keeps the cache of a full context, but re-planning inside a unit "
+             "(eval.replan_interval < m or eval.temporal_ensemble) acts without a cache")
     for key in ("out_dir", "data.store"):
         if not str(_select(cfg, key)).strip():
             fail(key, "expected a path, got an empty string")

@@ -107,6 +107,50 @@ def test_cached_and_uncached_agree_while_the_context_grows_and_slides(backbone):
     assert cached.stats["uncached"] >= 3
 
 
+def _play(actors, model, steps=7, rows=2):
+    """Per step, each actor's chunks on the same histories (the first actor's chunks are executed)."""
+    eps = _Episodes(model, rows=rows)
+    out = []
+    for _ in range(steps):
+        for r in range(rows):
+            eps.new_unit(r)
+        td = eps.view()
+        chunks = [a(td.clone())["vla_action", "chunk"] for a in actors]
+        out.append(chunks)
+        for r in range(rows):
+            eps.executed(r, chunks[0][r])
+    return out
+
+
+def test_an_approximate_slide_is_exact_with_one_layer_and_serves_slid_contexts_from_the_cache():
+    # one layer: a token's key is its own embedding at its position, so dropping a unit and
+    # rotating the kept keys back one unit is the full recompute, up to rounding
+    torch.manual_seed(0)
+    model = WorldAgen(small_config(depth=1, units=3)).eval()
+    exact, slid = model.actor(), model.actor(approximate_slide=True)
+    steps = _play([exact, slid], model)
+    assert max((a - b).abs().max().item() for a, b in steps) < 1e-5
+    # 2 rows x 7 units; the context is full from the fourth on: the exact cache recomputes it, the sliding one does not
+    assert exact.stats == {"cached": 2 * 3, "uncached": 2 * 4} and slid.stats == {"cached": 2 * 7, "uncached": 0}
+
+
+def test_an_approximate_slide_equals_the_exact_cache_until_the_context_slides():
+    torch.manual_seed(0)
+    model = WorldAgen(small_config(depth=2, units=3)).eval()
+    exact, slid = model.actor(), model.actor(approximate_slide=True)
+    steps = _play([exact, slid], model)
+    assert max((a - b).abs().max().item() for a, b in steps[:3]) == 0  # the same cached path, bit for bit
+    assert slid.stats == {"cached": 2 * 7, "uncached": 0}
+    assert max((a - b).abs().max().item() for a, b in steps[3:]) > 0  # above the first layer the slide is approximate
+
+
+@pytest.mark.parametrize("kwargs", [{"cache": False}, {"backbone": "gpt2"}])
+def test_an_approximate_slide_needs_the_cache_and_rotary_positions(kwargs):
+    model = WorldAgen(small_config(depth=1, backbone=kwargs.get("backbone", "qwen3"))).eval()
+    with pytest.raises(ValueError, match="approximate_slide=True needs cache=True and a qwen3 backbone"):
+        model.actor(approximate_slide=True, cache=kwargs.get("cache", True))
+
+
 def test_cache_serves_rows_filtered_by_the_executor(model):
     cached, uncached = model.actor(cache=True), model.actor(cache=False)
     eps = _Episodes(model, rows=3, seed=1)

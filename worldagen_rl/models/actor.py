@@ -43,6 +43,13 @@ after :meth:`WorldAgenActor.reset`) runs the full forward once and is
 cached from there. Once the context holds N units it slides: positions and
 every layer's keys change, so each later unit is a full recompute
 (DESIGN.md: drop the oldest unit and recompute); nothing approximate is kept.
+``approximate_slide=True`` (off by default; Qwen3 backbones) keeps the
+cache instead: the oldest unit's keys and values are dropped and the
+others' positions re-based one unit back (a RoPE rotation of the keys), so
+a slid context costs one unit as a growing one does. It is approximate:
+the kept keys and values of every layer above the first were computed
+while attending to the dropped unit (with one layer it is exact up to
+rounding).
 """
 
 from __future__ import annotations
@@ -108,6 +115,10 @@ class WorldAgenActor(VLAWrapperBase):
             the last prediction's error). Defaults to ``False``.
         max_entries (int): cache entries kept (oldest dropped first).
             Defaults to ``4096``.
+        approximate_slide (bool): once the context is full, keep the cache
+            (the oldest unit dropped, positions re-based) instead of a full
+            recompute per unit; approximate, see the module's docstring.
+            Defaults to ``False``.
 
     Examples:
         >>> import torch
@@ -120,10 +131,16 @@ class WorldAgenActor(VLAWrapperBase):
         torch.Size([2, 5, 7])
     """
 
-    def __init__(self, model, *, cache: bool = True, world_step: bool = False, max_entries: int = 4096):
+    def __init__(self, model, *, cache: bool = True, world_step: bool = False, max_entries: int = 4096,
+                 approximate_slide: bool = False):
         cfg = model.config
         if world_step and not cfg.world_model:
             raise ValueError("world_step=True needs a model with world_model=True")
+        if approximate_slide and (not cache or cfg.backbone != "qwen3"):
+            # GPT-2's learned positions are added to the input: no rotation of the kept keys can move them
+            raise ValueError("approximate_slide=True needs cache=True and a qwen3 backbone (rotary positions), "
+                             f"got cache={cache}, backbone={cfg.backbone!r}")
+        self.approximate_slide = bool(approximate_slide)
         self._world_step = bool(world_step)
         self._cfg = cfg
         super().__init__(
@@ -379,6 +396,8 @@ class WorldAgenActor(VLAWrapperBase):
                 self._entries.pop(self._key(info[r], shown[r][:-1]), None)
             if entry.units < cfg.units:  # the next unit still fits; a full context slides
                 self._entries[self._key(info[r], shown[r])] = entry
+            elif self.approximate_slide:  # the next call's history is this one's without its oldest unit
+                self._entries[self._key(info[r], shown[r][1:])] = self._slide(entry)
         while len(self._entries) > self.max_entries:
             self._entries.pop(next(iter(self._entries)))
         return chunk.reshape(*x["lead"], *chunk.shape[1:]), extras
@@ -452,6 +471,24 @@ class WorldAgenActor(VLAWrapperBase):
             for j in range(n_rows)
         ]
         return chunk, entries
+
+    def _slide(self, entry: _Entry) -> _Entry:
+        """``entry`` without its oldest unit, the others' keys rotated one unit back (``approximate_slide``)."""
+        drop = len(self._cache_index(entry.units)) - len(self._cache_index(entry.units - 1))
+        key = entry.keys[0]
+        if ("slide", key.device, key.dtype) not in self._memo:
+            rope = self.model.backbone.model.rotary_emb
+            back = torch.full((1, 1), -self.layout.size, dtype=torch.long, device=key.device)
+            cos, sin = rope(key.new_zeros(1, 1, key.shape[-1]), back)  # R(-size): R(p - size) = R(-size) R(p)
+            self._memo["slide", key.device, key.dtype] = (cos[0] / rope.attention_scaling, sin[0] / rope.attention_scaling)
+        cos, sin = self._memo["slide", key.device, key.dtype]
+        half = key.shape[-1] // 2
+
+        def rotate(k):
+            return k * cos + torch.cat((-k[..., half:], k[..., :half]), -1) * sin
+
+        return _Entry(keys=[rotate(k[:, drop:]) for k in entry.keys], values=[v[:, drop:] for v in entry.values],
+                      key_ok=entry.key_ok[drop:], units=entry.units - 1)
 
     def _entry_order(self, shown: tuple[int, ...]) -> torch.Tensor:
         """Where the tokens of an entry over the units ``shown`` lie in a full agent-step forward."""

@@ -521,7 +521,8 @@ def make_policy_env(cfg: DictConfig, policy, task: str, *, seed: int, shift=None
             *policy.env_transforms(history=cfg.eval.history, sliding=policy.sliding(replan, ensemble)),
         ),
     )
-    actor = policy.executor(replan_interval=replan, temporal_ensemble=ensemble, world_step=cfg.eval.world_step)
+    actor = policy.executor(replan_interval=replan, temporal_ensemble=ensemble, world_step=cfg.eval.world_step,
+                            approximate_slide=cfg.eval.approximate_slide)
     return env, actor
 
 
