@@ -176,3 +176,31 @@ def test_an_adapter_is_found_by_name_or_file_and_a_missing_one_is_named(tmp_path
     # a copy of the folder takes its adapters along
     copy = by_name.save_pretrained(tmp_path / "copy")
     assert (copy / "adapters" / "mass_3.safetensors").is_file()
+
+
+def _legacy_checkpoint(policy: WorldAgenPolicy, folder: Path) -> Path:
+    """``policy`` as a checkpoint of the layout before policy folders: worldagen.json, the recipe as config.json."""
+    folder.mkdir(parents=True)
+    save_file({k: v.contiguous() for k, v in policy.model.state_dict().items()}, str(folder / "model.safetensors"))
+    model = {k: v for k, v in policy.config.to_dict().items() if k != "causal"}  # that file had no causal rule
+    stats = {k: {s: v.tolist() for s, v in d.items()} for k, d in policy.stats.items()}
+    (folder / "worldagen.json").write_text(json.dumps(
+        {"model": model, "vocabulary": policy.vocabulary, "cameras": list(policy.cameras), "stats": stats}))
+    recipe = {**policy.recipe, "model": {"causal": policy.config.causal, "m": None, "text_encoder_path": None}}
+    (folder / "config.json").write_text(json.dumps(recipe))
+    return folder
+
+
+def test_a_checkpoint_of_the_layout_before_policy_folders_converts_and_acts_the_same(tmp_path):
+    policy = make_policy(causal=True)
+    legacy = _legacy_checkpoint(policy, tmp_path / "old")
+    with pytest.raises(CheckpointError, match="convert it: WorldAgenPolicy.from_legacy_checkpoint"):
+        WorldAgenPolicy.from_pretrained(legacy)
+    converted = WorldAgenPolicy.from_legacy_checkpoint(legacy).save_pretrained(tmp_path / "new")
+    loaded = WorldAgenPolicy.from_pretrained(converted)
+    assert loaded.config == policy.config and loaded.vocabulary == policy.vocabulary
+    assert loaded.recipe["model"]["m"] == policy.config.m  # that schema's null: the model's own value
+    assert rollout_actions(loaded) == rollout_actions(policy)
+    (legacy / "worldagen.json").write_text(json.dumps({"model": {}}))
+    with pytest.raises(CheckpointError, match="not a checkpoint of the layout before policy folders"):
+        WorldAgenPolicy.from_legacy_checkpoint(legacy)

@@ -249,21 +249,24 @@ class WorldAgenPolicy:
                         anchor="current" if sliding else "episode"),
         )
 
-    def actor(self, *, world_step: bool = True, cache: bool = True):
+    def actor(self, *, world_step: bool = True, cache: bool = True, approximate_slide: bool = False):
         """The acting :class:`~worldagen_rl.models.actor.WorldAgenActor` (no world step without a world head)."""
-        return self.model.actor(world_step=world_step and self.config.world_model, cache=cache)
+        return self.model.actor(world_step=world_step and self.config.world_model, cache=cache,
+                                approximate_slide=approximate_slide)
 
     def executor(self, *, replan_interval: int | None = None, temporal_ensemble: float | None = None,
-                 world_step: bool = True):
+                 world_step: bool = True, approximate_slide: bool = False):
         """The actor wrapped to play its chunks (:class:`~worldagen_rl.transforms.UnitChunkExecutor`).
 
         Re-planning inside a unit (``replan_interval < m`` or a temporal ensemble)
-        slides the unit grid every step, so nothing of the context can be cached.
+        slides the unit grid every step, so nothing of the context can be cached
+        (and ``approximate_slide``, which keeps the cache of a full context, is refused).
         """
         from worldagen_rl.transforms.multistep import UnitChunkExecutor
 
         c = self.config
-        return UnitChunkExecutor(self.actor(world_step=world_step, cache=not self.sliding(replan_interval, temporal_ensemble)),
+        cache = not self.sliding(replan_interval, temporal_ensemble)
+        return UnitChunkExecutor(self.actor(world_step=world_step, cache=cache, approximate_slide=approximate_slide),
                                  n=c.n, m=c.m, replan_interval=replan_interval, temporal_ensemble=temporal_ensemble)
 
     def sliding(self, replan_interval: int | None = None, temporal_ensemble: float | None = None) -> bool:
@@ -463,9 +466,9 @@ class WorldAgenPolicy:
         folder = Path(folder)
         if not folder.is_dir():
             raise CheckpointError(f"{folder}: no such policy folder")
-        if not (folder / "config.json").is_file() and (folder / "worldagen.json").is_file():
-            raise CheckpointError(f"{folder}: a checkpoint of the layout before policy folders (worldagen.json); "
-                                  "train it again with this version")
+        if (folder / LEGACY_FILE).is_file():
+            raise CheckpointError(f"{folder}: a checkpoint of the layout before policy folders ({LEGACY_FILE}); "
+                                  "convert it: WorldAgenPolicy.from_legacy_checkpoint(folder).save_pretrained(new_folder)")
         try:
             config = WorldAgenConfig.from_dict(_read_json(folder / "config.json"))
         except (ValueError, TypeError) as err:
@@ -491,5 +494,39 @@ class WorldAgenPolicy:
         return cls(model, stats=_stats_from_json(stats_data), vocabulary=vocab["instructions"],
                    text_encoder_path=text_encoder_path or vocab.get("text_encoder_path"), recipe=recipe, folder=folder)
 
+    @classmethod
+    def from_legacy_checkpoint(cls, folder: str | Path, *, text_encoder_path: str | None = None) -> WorldAgenPolicy:
+        """A checkpoint written before policy folders existed (``worldagen.json`` beside the weights, the recipe
+        as ``config.json``), as a policy: its model config, stats, vocabulary and recipe, the weights strictly.
+
+        ``save_pretrained`` it to act with it from today's ``eval.policy``; the
+        unit layout's causal rule, not in that file, comes from its recipe.
+        """
+        from worldagen_rl.models import WorldAgen
+        from worldagen_rl.models.config import WorldAgenConfig
+        from worldagen_rl.train.checkpoint import load_model_state, load_state_strict
+
+        folder = Path(folder)
+        meta, recipe = _read_json(folder / LEGACY_FILE), _read_json(folder / "config.json")
+        lacking = [k for k in ("model", "vocabulary", "stats") if not isinstance(meta, dict) or k not in meta]
+        if lacking or not isinstance(recipe, dict) or "model" not in recipe:
+            raise CheckpointError(f"{folder}: not a checkpoint of the layout before policy folders "
+                                  f"({LEGACY_FILE} with model, vocabulary and stats, the recipe as config.json)")
+        fields = dict(meta["model"])
+        fields.setdefault("causal", recipe["model"].get("causal", WorldAgenConfig.causal))
+        try:
+            config = WorldAgenConfig.from_dict(fields)
+        except (ValueError, TypeError) as err:
+            raise CheckpointError(f"{folder / LEGACY_FILE}: model: {err}") from None
+        model = WorldAgen(config)
+        load_state_strict(model, load_model_state(folder), folder / "model.safetensors")
+        # that schema's null model keys meant "the preset's value": the model's own, which today's recipe names
+        recipe["model"] = {k: fields.get(k) if v is None and k in fields else v for k, v in recipe["model"].items()}
+        return cls(model.eval(), stats=_stats_from_json(meta["stats"]), vocabulary=meta["vocabulary"],
+                   text_encoder_path=text_encoder_path or recipe["model"].get("text_encoder_path"), recipe=recipe)
+
+
+#: what a checkpoint of the layout before policy folders holds beside its weights
+LEGACY_FILE = "worldagen.json"
 
 __all__ = ["POLICY_FILES", "WindowPipeline", "WorldAgenPolicy", "instruction_vocabulary", "rollout_windows"]
