@@ -31,7 +31,7 @@ import torch
 
 HERE = Path(__file__).resolve().parent
 #: in the order they run; the quick suite runs every one at its quick size
-BENCHMARKS = ("envs", "store", "units", "model", "cache_bound", "growth", "attention", "control", "memory", "experts",
+BENCHMARKS = ("envs", "store", "units", "model", "cache_bound", "sliding_cache", "growth", "attention", "control", "memory", "experts",
               "ttt", "convert", "soak")
 #: what a bare ``--quick`` runs. Measured at quick sizes on the shared 2-core machine (load 3-5): envs 199 s and
 #: experts 122 s, the other ten 282 s together; both are left out so that the quick suite stays under 5 minutes

@@ -6,6 +6,7 @@ import numbers
 from pathlib import Path
 
 import pytest
+import torch
 
 from benchmarks.__main__ import BENCHMARKS, QUICK, main, selection
 
@@ -23,7 +24,8 @@ def _numbers(value):
 
 @pytest.mark.slow
 @pytest.mark.timeout(1800)
-@pytest.mark.parametrize("name", ["units", "model", "cache_bound", "store", "growth", "attention", "control", "memory"])
+@pytest.mark.parametrize("name", ["units", "model", "cache_bound", "sliding_cache", "store", "growth", "attention",
+                                  "control", "memory"])
 def test_quick_benchmark_writes_figures(tmp_path, name, capsys):
     out = tmp_path / "results.json"
     published = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / f"{name}.json"
@@ -335,3 +337,27 @@ def results_date():
     import datetime
 
     return datetime.date.today().isoformat()
+
+
+@pytest.mark.slow
+def test_sliding_cache_plays_both_arms_on_the_same_scenes_and_compares_every_plan(tmp_path):
+    from omegaconf import OmegaConf
+
+    from benchmarks.sliding_cache import policy_figures
+    from worldagen_rl.models import WorldAgen, tiny
+    from worldagen_rl.policy import WorldAgenPolicy
+    from worldagen_rl.recipe import load_recipe
+
+    torch.manual_seed(0)
+    config = tiny(depth=1, width=32, heads=2, kv_heads=2, head_dim=16, mlp_width=64, image_size=32,
+                  action_dim=7, state_dim=7, instruction_dim=3)
+    stats = {k: {s: torch.zeros(7) for s in ("min", "max", "mean", "std")} for k in ("observation/state", "action")}
+    recipe = OmegaConf.to_container(load_recipe(None, ["env.size=32", "env.horizon=20"]), resolve=True)
+    folder = WorldAgenPolicy(WorldAgen(config), stats=stats, vocabulary=["reach"], recipe=recipe).save_pretrained(tmp_path / "p")
+    split = policy_figures(folder, {"validation": 2}, progress=False)["splits"]["validation"]
+    assert [len(v) for v in split["outcomes"].values()] == [2, 2] and split["first_seed"] == 100_000
+    # 20 steps of 5-action units, each planned by both actors (the collector's last batch may run on past them)
+    assert split["planning_steps"] >= 2 * 4
+    assert 0 <= split["arm_action_diff_median"] <= split["arm_action_diff_max"] < 2
+    won = sum(a and not e for e, a in zip(split["outcomes"]["exact"], split["outcomes"]["approximate"]))
+    assert split["approximate_won"] == won and 0 <= split["mcnemar_p"] <= 1
