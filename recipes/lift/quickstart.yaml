@@ -19,7 +19,8 @@
 # The context's past actions from the executed actions instead of the labels (data.context_actions,
 # "executed" by default since) took seeds 0/1/2 on one 150-demo store from 100/94/82% to 100/100/96%.
 # The quickstart as shipped then gave 88/98/98% over training seeds 0/1/2, 94/94/100% without world
-# modelling.
+# modelling. Those are the scenes the settings were chosen on; on 50 test scenes never used to choose
+# anything (seeds 500000+, docs/results/wm_lift) it gave 98/96/100% = 147/150 (146/150 without).
 base: pretrain.yaml
 data:
   random_start: true  # each window's unit grid starts at a random step below m: any demo step can start a unit
