@@ -201,9 +201,10 @@ def main(argv=None) -> int:
     parser.add_argument("--policy", action="append", default=[], help="a trained policy folder (repeatable)")
     parser.add_argument("--episodes", action="append", default=[], metavar="SPLIT=N",
                         help="episodes of a split (repeatable; default validation=30 and test=50)")
+    parser.add_argument("--out", type=Path, default=RESULTS, help=f"where the JSON goes (default {RESULTS})")
     known, rest = parser.parse_known_args(argv)
     episodes = {s.split("=")[0]: int(s.split("=")[1]) for s in known.episodes} or None
-    return standalone(__doc__, lambda quick: run(quick, known.policy, episodes), print_table, RESULTS, rest)
+    return standalone(__doc__, lambda quick: run(quick, known.policy, episodes), print_table, known.out, rest)
 
 
 if __name__ == "__main__":
