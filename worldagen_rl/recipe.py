@@ -156,7 +156,8 @@ class EvalConfig:
     videos: int = 2  # mp4 of the first episodes
     world_step: bool = True  # run the world step and report its prediction error
     # keep the key/value cache when the context slides (oldest unit dropped, positions re-based): one unit's
-    # compute per step instead of a full recompute, but approximate (benchmarks/sliding_cache.py); qwen3 only
+    # compute per step instead of a full recompute, but approximate: on 150 Lift test scenes of three quickstart
+    # policies 145 solved against 147 exact, 0 won, 2 lost (benchmarks/sliding_cache.py); qwen3 only
     approximate_slide: bool = False
     checkpoint: str = ""  # a checkpoint folder of the run; empty: the run's last checkpoint
     policy: str = ""  # a policy folder, or a run folder (its last checkpoint); empty: out_dir's; the model group is then unneeded
