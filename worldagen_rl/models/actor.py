@@ -61,7 +61,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.modules.vla import VLAWrapperBase
 
 from worldagen_rl.keys import unit_key
-from worldagen_rl.models.backbone import KVRecorder
+from worldagen_rl.models.backbone import KVRecorder, rotate
 from worldagen_rl.models.heads import patchify
 from worldagen_rl.models.mask import Token, attention_mask
 
@@ -482,12 +482,7 @@ class WorldAgenActor(VLAWrapperBase):
             cos, sin = rope(key.new_zeros(1, 1, key.shape[-1]), back)  # R(-size): R(p - size) = R(-size) R(p)
             self._memo["slide", key.device, key.dtype] = (cos[0] / rope.attention_scaling, sin[0] / rope.attention_scaling)
         cos, sin = self._memo["slide", key.device, key.dtype]
-        half = key.shape[-1] // 2
-
-        def rotate(k):
-            return k * cos + torch.cat((-k[..., half:], k[..., :half]), -1) * sin
-
-        return _Entry(keys=[rotate(k[:, drop:]) for k in entry.keys], values=[v[:, drop:] for v in entry.values],
+        return _Entry(keys=[rotate(k[:, drop:], cos, sin) for k in entry.keys], values=[v[:, drop:] for v in entry.values],
                       key_ok=entry.key_ok[drop:], units=entry.units - 1)
 
     def _entry_order(self, shown: tuple[int, ...]) -> torch.Tensor:

@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["Backbone", "KVRecorder", "attention_inputs"]
+__all__ = ["Backbone", "KVRecorder", "attention_inputs", "rotate"]
 
 
 def attention_inputs(mask: torch.Tensor, implementation: str, dtype: torch.dtype = torch.float32):
@@ -52,6 +52,18 @@ def attention_inputs(mask: torch.Tensor, implementation: str, dtype: torch.dtype
 
         return create_block_mask(mask_mod, batch, None, lq, lk, device=mask.device)
     raise ValueError(f"attention implementation must be 'sdpa', 'eager' or 'flex_attention', got {implementation!r}")
+
+
+def rotate(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+    """RoPE: ``x`` rotated by the angles whose ``cos``/``sin`` are given (Qwen3's ``rotate_half`` form).
+
+    Examples:
+        >>> x = torch.tensor([[1.0, 0.0]])
+        >>> rotate(x, torch.zeros(2), torch.ones(2))  # a quarter turn
+        tensor([[0., 1.]])
+    """
+    half = x.shape[-1] // 2
+    return x * cos + torch.cat((-x[..., half:], x[..., :half]), -1) * sin
 
 
 class KVRecorder:
@@ -233,17 +245,13 @@ class Backbone(nn.Module):
         def norm(module, x):
             return F.rms_norm(x, module.weight.shape, module.weight, module.variance_epsilon)
 
-        def rotate(x):
-            half = x.shape[-1] // 2
-            return x * cos + torch.cat((-x[..., half:], x[..., :half]), -1) * sin
-
         for i, block in enumerate(self.model.layers):
             attn, mlp = block.self_attn, block.mlp
             x = norm(block.input_layernorm, hidden)
             q = norm(attn.q_norm, attn.q_proj(x).view(b, length, -1, attn.head_dim)).transpose(1, 2)
             k = norm(attn.k_norm, attn.k_proj(x).view(b, length, -1, attn.head_dim)).transpose(1, 2)
             v = attn.v_proj(x).view(b, length, -1, attn.head_dim).transpose(1, 2)
-            q, k = rotate(q), rotate(k)
+            q, k = rotate(q, cos, sin), rotate(k, cos, sin)
             if cache is not None:
                 k, v = cache.update(k, v, i)
             out = F.scaled_dot_product_attention(
