@@ -291,6 +291,7 @@ def run_detect(cfg, *, progress: bool = True) -> dict:
             bar.update(1)
             shifted: dict[str, list] = {}
             held: list | None = [] if cfg.eval.split == "test" else None
+            unshifted: dict[int, list] = {}  # a seed's unshifted test episodes: the same for every scene of that seed
             for index, seed, scene in scenes:
                 family = "+".join(scene.values) if scene is not None else "none"
                 start = eval_seed(cfg) + 1000 * seed
@@ -300,8 +301,10 @@ def run_detect(cfg, *, progress: bool = True) -> dict:
                     desc=f"detect {family} {task}"))
                 bar.update(1)
                 if held is not None:
-                    held.extend(live_errors(cfg, policy, task, range(start, start + episodes), units=most,
-                                            progress=False, desc=f"detect unshifted {task}"))
+                    if seed not in unshifted:
+                        unshifted[seed] = live_errors(cfg, policy, task, range(start, start + episodes), units=most,
+                                                      progress=False, desc=f"detect unshifted {task}")
+                    held.extend(unshifted[seed])
                     bar.update(1)
             report = detection_report(calm, shifted, units=settings_units, in_distribution_test=held)
             payload["tasks"][task] = {**report, "errors": {"calibration": calm, "shifted": shifted,
