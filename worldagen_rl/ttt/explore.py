@@ -306,12 +306,17 @@ class ExplorationWindows(Transform):
         if STEP_COUNT_KEY not in win.keys():
             win.set(STEP_COUNT_KEY, steps[rows.view(-1, 1), cols].unsqueeze(-1))
         win.set(EPISODE_KEY, ids[rows.view(-1, 1), cols])
+        return self.finish(win)
+
+    def finish(self, win: TensorDictBase, units=None) -> TensorDictBase:
+        """What a picked window of steps ``[W, L]`` becomes: relabelled, through the step transforms, cut
+        into ``units`` (default :attr:`units`). Online TTT finishes its own windows with it."""
         if INSTRUCTION_KEY not in win.keys():  # an env without instructions: the relabel still applies
             win.set(INSTRUCTION_KEY, NonTensorData(self.instruction, batch_size=win.batch_size))
         win = self.relabel(win)
         for transform in self.step_transforms:
             win = transform(win)
-        return self.units(win)
+        return (units or self.units)(win)
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         raise RuntimeError("ExplorationWindows cuts collected batches (a Trainer hook or a collector postproc), not env steps")

@@ -33,12 +33,12 @@ import time
 from dataclasses import asdict, dataclass, field
 
 import torch
-from tensordict import NonTensorData, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from worldagen_rl.errors import NonFiniteLossError
-from worldagen_rl.keys import ACTION_KEY, EPISODE_KEY, INSTRUCTION_KEY, STEP_COUNT_KEY, UNIT
+from worldagen_rl.keys import ACTION_KEY, EPISODE_KEY, STEP_COUNT_KEY, UNIT
 from worldagen_rl.ttt.explore import ExplorationWindows
 from worldagen_rl.ttt.hook import observation_loss, ttt_optimizer
 
@@ -206,13 +206,7 @@ class OnlineAdaptation(TensorDictModuleBase):
         piece.set(EPISODE_KEY, (torch.arange(length) >= real).long())
         if count not in self._units:
             self._units[count] = TrajectoryUnits(self.n, self.m, count, causal=self.template.units.causal)
-        # what ExplorationWindows does to a window it has picked: relabel, the step transforms, the units
-        window = piece.unsqueeze(0)
-        window.set(INSTRUCTION_KEY, NonTensorData(self.template.instruction, batch_size=window.batch_size))
-        window = self.template.relabel(window)
-        for transform in self.template.step_transforms:
-            window = transform(window)
-        return self._units[count](window)
+        return self.template.finish(piece.unsqueeze(0), self._units[count])
 
     def _step(self, steps: list[TensorDictBase], offset: int, unit: int) -> None:
         t0 = time.perf_counter()
