@@ -188,6 +188,7 @@ class TTTConfig:
     val_fraction: float = 0.0  # share of the exploration's own windows held out to stop early on (0: off)
     patience: int = 2  # steps without a lower held-out loss_obs before early stopping stops
     heldout_episodes: int = 4  # shifted expert episodes for the world-model loss
+    rollout_episodes: int = 4  # the pretrained policy's own episodes in the scene (ttt.frames steps each), the second world-model loss (0: off)
     evaluate: bool = True  # roll the policy out before/after; false: the world-model loss alone (ablations)
     heldout_dir: str = ""  # where the held-out episodes are kept (empty: <out_dir>/ttt/heldout); runs may share it
     ablations: list[str] = field(default_factory=list)  # `worldagen ttt-ablations` groups (empty: all)
@@ -243,7 +244,7 @@ _CHOICES = {
 }
 #: the groups of ``worldagen ttt-ablations`` (the keys of :data:`worldagen_rl.ttt.ablations.ABLATIONS`,
 #: listed here as every choice key repeats its owner's values: the recipe module imports no runner)
-TTT_ABLATION_GROUPS = ("rank", "samples", "mode", "explore")
+TTT_ABLATION_GROUPS = ("rank", "samples", "mode", "explore", "adaptation", "trigger", "online")
 #: what a TTT preset fixes; a recipe that sets one of these keys to another value is refused
 TTT_PRESETS = {
     "paper": {"steps": 1, "lr": 5e-4, "optimizer": "adamw", "weight_decay": 0.01, "clip_grad": 0.1,
@@ -268,7 +269,8 @@ _NON_NEGATIVE = (
     "data.seed", "data.action_noise", "data.stop_after_success", "loss.arm_weight", "loss.gripper_weight",
     "loss.obs_weight", "optim.weight_decay", "optim.warmup_steps", "train.seed", "train.threads",
     "train.max_bad_steps", "eval.seed", "eval.validation_seed", "eval.test_seed", "eval.temporal_ensemble", "eval.history", "eval.videos",
-    "ttt.explore_noise", "ttt.weight_decay", "ttt.heldout_episodes", "ttt.grid_frames", "ttt.momentum",
+    "ttt.explore_noise", "ttt.weight_decay", "ttt.heldout_episodes", "ttt.rollout_episodes", "ttt.grid_frames",
+    "ttt.momentum",
 )
 #: shares in [0, 1]
 _SHARES = ("data.missed_grasps", "optim.min_lr_ratio")

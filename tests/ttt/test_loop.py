@@ -248,3 +248,51 @@ def test_scene_figures_and_adaptation_loss_go_to_the_logger(toy, tmp_path):
         assert value(f"{when}/success.csv") == result[when]["success"]
     assert value("adapt/loss_obs.csv") == pytest.approx(result["adaptation"]["loss_obs"][0])
     assert value("adapt/loss_obs_after.csv") == pytest.approx(result["adaptation"]["loss_obs_after"])
+
+
+class Rollouts:
+    """The policy's own frames in the scene: records whether the model was adapted when they were taken."""
+
+    def __init__(self, model, windows):
+        self.model, self.windows, self.calls = model, windows, []
+
+    def __call__(self, task, scene, seed):
+        self.calls.append(any("lora_A" in n for n, _ in self.model.named_parameters()))
+        return self.windows
+
+
+def test_the_rollouts_figure_is_taken_once_before_adapting_and_measured_on_both_sides(toy, tmp_path):
+    model, make_env, heldout = toy
+    parts = _parts(model, make_env, heldout)
+    rollouts = _heldout_windows(lambda seed: make_env(seed + 7))
+    parts.rollouts = Rollouts(model, rollouts)
+    (result,) = run_scenes(parts, _settings(scenes=[{"mass": 2.0}]), tmp_path, progress=False)
+    assert parts.rollouts.calls == [False]  # one collection, by the pretrained model
+    before, after = result["before"]["world_model_loss_rollouts"], result["after"]["world_model_loss_rollouts"]
+    assert before != after and before != result["before"]["world_model_loss"]
+    manager = AdapterManager(model, rank=8)
+    manager.load(result["adapter_file"], name="again")
+    assert observation_loss(WorldAgenLoss(model), rollouts) == after
+
+
+def test_figures_before_ttt_are_shared_by_runs_of_the_same_policy_and_scenes(toy, tmp_path):
+    model, make_env, heldout = toy
+    first = _parts(model, make_env, heldout)
+    first.before_dir, first.before_key = tmp_path / "before", "k1"
+    (a,) = run_scenes(first, _settings(scenes=[{"mass": 2.0}]), tmp_path / "a", progress=False)
+    assert [c[3] for c in first.evaluate.calls] == [False, True]
+    # another run (other TTT settings) of the same key reads them and evaluates only after adapting
+    second = _parts(model, make_env, heldout)
+    second.before_dir, second.before_key = tmp_path / "before", "k1"
+    second.rollouts = Rollouts(model, heldout)
+    (b,) = run_scenes(second, _settings(scenes=[{"mass": 2.0}], lr=1e-3, trigger="never"), tmp_path / "b",
+                      progress=False)
+    assert second.evaluate.calls == [] and second.rollouts.calls == []  # nothing measured: never adapts
+    assert json.dumps(b["before"]) == json.dumps(b["after"]) == json.dumps(a["before"])
+    # another key (other evaluation settings) measures again
+    third = _parts(model, make_env, heldout)
+    third.before_dir, third.before_key = tmp_path / "before", "k2"
+    run_scenes(third, _settings(scenes=[{"mass": 2.0}], trigger="never"), tmp_path / "c", progress=False)
+    assert [c[3] for c in third.evaluate.calls] == [False]
+    assert sorted(p.name for p in (tmp_path / "before").iterdir()) == [
+        "Reach-0-mass2-seed0-k1.json", "Reach-0-mass2-seed0-k2.json"]

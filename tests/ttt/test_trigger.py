@@ -57,7 +57,8 @@ def test_never_leaves_every_figure_as_a_run_without_ttt(toy, tmp_path):
                           progress=False)
     # a run without TTT: the evaluation and the held-out loss of the pretrained model
     plain = {"success": None, "success_low": None, "success_high": None, "episodes": None, "chain_length": None,
-             "world_model_loss": observation_loss(WorldAgenLoss(model), heldout), "unstable": None}
+             "world_model_loss": observation_loss(WorldAgenLoss(model), heldout), "world_model_loss_rollouts": None,
+             "unstable": None, "per_episode": None}
     plain.update(parts.evaluate("toy/Reach", make_shift({"mass": 2.0}, seed=0), 0))
     assert json.dumps(never["after"]) == json.dumps(never["before"]) == json.dumps(plain)
     assert never["triggered"] is False and never["adaptation"]["steps"] == 0 and never["adapter_file"] is None

@@ -37,6 +37,19 @@ ABLATIONS: dict[str, dict[str, dict]] = {
     "mode": {"lora": {"mode": "lora"}, "full": {"mode": "full"}},
     # not in the paper's tables: what the exploration policy's data does to the adaptation
     "explore": {e: {"explore": e} for e in ("random", "noisy_policy", "policy")},
+    # how the adapter is stepped: the paper's one AdamW step against several steps chosen by early stopping
+    # on a quarter of the exploration's own windows (the best step's weights kept, none if no step helped)
+    "adaptation": {
+        "paper": {"preset": "paper"},
+        "adamw5e-4_es": {"lr": 5e-4, "steps": 10, "val_fraction": 0.25},
+        "adamw1e-4_es": {"lr": 1e-4, "steps": 20, "val_fraction": 0.25},
+        "adamw3e-5_es": {"lr": 3e-5, "steps": 30, "val_fraction": 0.25},
+        "sgd30_es": {"optimizer": "sgd", "lr": 30.0, "momentum": 0.9, "steps": 20, "val_fraction": 0.25},
+    },
+    # TTT on demand: never (the figures before), always, or where the shift detector fires
+    "trigger": {t: {"trigger": t} for t in ("always", "never", "auto")},
+    # explore then adapt (the paper) against adapting while acting, on the episodes themselves
+    "online": {"explore_then_adapt": {"online": False}, "online": {"online": True}},
 }
 
 

@@ -108,6 +108,7 @@ __all__ = [
     "run_scenes",
     "run_ttt",
     "scene_name",
+    "paired_success",
     "summarize",
     "ttt_parts",
     "acting_parts",
@@ -157,6 +158,10 @@ class TTTParts:
             and the pretrained actor acting in it (for the policy kinds).
         heldout: ``heldout(task, scene, seed) -> TensorDict | None``: unit windows
             of shifted expert trajectories, for the world-model loss and the frame grid.
+        rollouts: ``rollouts(task, scene, seed) -> TensorDict | None``: unit windows of the
+            pretrained policy's own frames in the scene (what it sees when it acts), cut before
+            any adaptation: the second held-out world-model figure (``world_model_loss_rollouts``).
+            ``None``: not measured.
         evaluate: ``evaluate(task, scene, seed) -> dict`` with ``success``,
             ``success_low``, ``success_high``, ``episodes``, ``chain_length``:
             the policy's evaluation in the scene, with the model as it is now.
@@ -192,6 +197,11 @@ class TTTParts:
     calibration: Callable[[str, int], list[list[float]]] | None = None
     probe: Callable[[str, Any, int, int], list[list[float]]] | None = None
     evaluate_online: Callable[[str, Any, int, Callable], dict] | None = None
+    rollouts: Callable[[str, Any, int], TensorDictBase | None] | None = None
+    #: where each scene's figures before TTT are kept for other runs of the same policy and scenes (the TTT
+    #: ablations' variants, never / always / auto, online): ``<before_dir>/<scene>-<before_key>.json``; ``None``: not kept
+    before_dir: Path | None = None
+    before_key: str = ""
 
     def adapter_path(self, out: Path, name: str) -> Path:
         """Where scene ``name``'s adapter is saved: :attr:`adapter_dir`, else ``<out>/adapters``."""
@@ -374,19 +384,46 @@ def _mean(values) -> float | None:
     return float(np.mean(values)) if values else None
 
 
+def paired_success(results: list[dict]) -> dict | None:
+    """Episodes solved after TTT and not before (``won``) and the reverse (``lost``), paired by seed, with the
+    exact McNemar p-value; ``None`` where a side has no per-episode outcomes.
+
+    Examples:
+        >>> side = lambda *ok: {"per_episode": [{"seed": i, "success": v} for i, v in enumerate(ok)]}
+        >>> paired_success([{"before": side(1, 0, 0), "after": side(1, 1, 0)}])
+        {'pairs': 3, 'won': 1, 'lost': 0, 'p': 1.0}
+    """
+    from worldagen_rl.train.metrics import mcnemar_exact
+
+    won = lost = pairs = 0
+    for r in results:
+        before, after = r["before"].get("per_episode"), r["after"].get("per_episode")
+        if not before or not after:
+            return None
+        outcome = {e["seed"]: bool(e["success"]) for e in before}
+        for e in after:
+            if e["seed"] in outcome:
+                pairs += 1
+                won += bool(e["success"]) and not outcome[e["seed"]]
+                lost += outcome[e["seed"]] and not bool(e["success"])
+    return {"pairs": pairs, "won": won, "lost": lost, "p": round(mcnemar_exact(won, lost), 4)}
+
+
 def summarize(results: list[dict]) -> dict:
     """Pooled figures over ``results``: success (Wilson interval), mean chain length, losses and times.
 
     ``loss_obs_change`` is the mean over scenes of each scene's after - before
     held-out loss (paired: the same windows before and after), with how many
-    scenes it went down in.
+    scenes it went down in; ``rollouts_change`` and ``rollouts_down`` say the
+    same of the loss on the policy's own rollouts, and ``paired`` compares the
+    episodes before and after (:func:`paired_success`).
 
     Examples:
         >>> side = lambda s, l: {"success": s, "episodes": 10, "chain_length": s, "world_model_loss": l}
         >>> rs = [{"before": side(0.5, 0.2), "after": side(0.7, 0.1), "explore_s": 1.0, "adapt_s": 2.0}]
         >>> o = summarize(rs)
-        >>> o["after"]["success"], o["loss_obs_change"], o["loss_obs_down"]
-        (0.7, -0.1, 1)
+        >>> o["after"]["success"], o["loss_obs_change"], o["loss_obs_down"], o["rollouts_change"]
+        (0.7, -0.1, 1, None)
     """
     out = {"scenes": len(results)}
     for when in ("before", "after"):
@@ -394,11 +431,14 @@ def summarize(results: list[dict]) -> dict:
             **_pooled_success(results, when),
             "chain_length": _mean(r[when].get("chain_length") for r in results),
             "world_model_loss": _mean(r[when]["world_model_loss"] for r in results),
+            "world_model_loss_rollouts": _mean(r[when].get("world_model_loss_rollouts") for r in results),
         }
-    changes = [r["after"]["world_model_loss"] - r["before"]["world_model_loss"] for r in results
-               if r["after"]["world_model_loss"] is not None and r["before"]["world_model_loss"] is not None]
-    out["loss_obs_change"] = round(float(np.mean(changes)), 6) if changes else None
-    out["loss_obs_down"] = sum(c < 0 for c in changes)
+    for figure, name in (("world_model_loss", "loss_obs"), ("world_model_loss_rollouts", "rollouts")):
+        changes = [r["after"][figure] - r["before"][figure] for r in results
+                   if r["after"].get(figure) is not None and r["before"].get(figure) is not None]
+        out[f"{name}_change"] = round(float(np.mean(changes)), 6) if changes else None
+        out[f"{name}_down"] = sum(c < 0 for c in changes)
+    out["paired"] = paired_success(results) if results else None
     out["triggered"] = sum(bool(r.get("triggered", True)) for r in results)
     out["explore_s_median"] = float(np.median([r["explore_s"] for r in results])) if results else 0.0
     out["adapt_s_median"] = float(np.median([r["adapt_s"] for r in results])) if results else 0.0
@@ -423,17 +463,22 @@ def write_report(results: list[dict], folder: Path, cfg=None) -> dict:
             return f"{100 * d['success']:.1f}%"
         return f"{100 * d['success']:.1f}% [{100 * d['success_low']:.1f}, {100 * d['success_high']:.1f}]"
 
-    def loss(d):
-        return "-" if d["world_model_loss"] is None else f"{d['world_model_loss']:.5f}"
+    def loss(d, figure="world_model_loss"):
+        return "-" if d.get(figure) is None else f"{d[figure]:.5f}"
 
     def chain(d):
         return "-" if d.get("chain_length") is None else f"{d['chain_length']:.2f}"
 
-    def row(label, mode, before, after, explore, adapt, adapted="-"):
+    def paired(results):
+        p = paired_success(results) if results else None
+        return "-" if p is None else f"+{p['won']}/-{p['lost']} (p={p['p']:.3g})"
+
+    def row(label, mode, before, after, explore, adapt, adapted="-", scenes=()):
         return {"scene": label, "mode": mode, "adapted": adapted, "loss_obs before": loss(before),
-                "loss_obs after": loss(after),
-                "success before": rate(before), "success after": rate(after), "chain before": chain(before),
-                "chain after": chain(after), "explore s": explore, "adapt s": adapt}
+                "loss_obs after": loss(after), "rollouts before": loss(before, "world_model_loss_rollouts"),
+                "rollouts after": loss(after, "world_model_loss_rollouts"),
+                "success before": rate(before), "success after": rate(after), "paired": paired(list(scenes)),
+                "chain before": chain(before), "chain after": chain(after), "explore s": explore, "adapt s": adapt}
 
     def adapted(r):
         if not r.get("triggered", True):
@@ -441,12 +486,13 @@ def write_report(results: list[dict], folder: Path, cfg=None) -> dict:
         return "online" if r.get("online") else "yes"
 
     rows = [row(r["scene"], r["mode"], r["before"], r["after"], f"{r['explore_s']:.1f}", f"{r['adapt_s']:.2f}",
-                adapted(r)) for r in results]
-    pooled = [(f"{f} ({len(families[f])} scenes)", s) for f, s in payload["families"].items()] if len(families) > 1 else []
-    for label, summary in pooled + [(f"overall ({payload['overall']['scenes']})", payload["overall"])]:
+                adapted(r), [r]) for r in results]
+    pooled = [(f"{f} ({len(families[f])} scenes)", s, families[f]) for f, s in payload["families"].items()] \
+        if len(families) > 1 else []
+    for label, summary, scenes in pooled + [(f"overall ({payload['overall']['scenes']})", payload["overall"], results)]:
         rows.append(row(label, results[0]["mode"] if results else "-", summary["before"], summary["after"],
                         f"{summary['explore_s_median']:.1f} (median)", f"{summary['adapt_s_median']:.2f} (median)",
-                        f"{summary['triggered']} of {summary['scenes']}"))
+                        f"{summary['triggered']} of {summary['scenes']}", scenes))
     table = markdown_table(rows)
     write_atomic(folder / "ttt.md", table + "\n")
     if results:
@@ -511,13 +557,70 @@ def read_scene(path: Path, settings: TTTSettings) -> dict | None:
 
 
 # ---------------------------------------------------------------------- loop
+#: what a scene keeps of each side's figures; ``per_episode`` (seed and success of each episode) pairs the sides
+_SIDE_KEYS = ("success", "success_low", "success_high", "episodes", "chain_length", "world_model_loss",
+              "world_model_loss_rollouts", "unstable", "per_episode")
+
+
 def _measure(parts: TTTParts, loss_module, heldout, task, scene, seed, evaluate: bool = True,
-             figures: dict | None = None) -> dict:
+             figures: dict | None = None, rollouts=None) -> dict:
     if figures is None:
         figures = dict(parts.evaluate(task, scene, seed)) if evaluate else {"episodes": 0}
     figures["world_model_loss"] = observation_loss(loss_module, heldout) if heldout is not None else None
-    return {k: figures.get(k) for k in ("success", "success_low", "success_high", "episodes", "chain_length",
-                                         "world_model_loss", "unstable")}
+    figures["world_model_loss_rollouts"] = observation_loss(loss_module, rollouts) if rollouts is not None else None
+    side = {k: figures.get(k) for k in _SIDE_KEYS}
+    if side["per_episode"] is not None:
+        side["per_episode"] = [{"seed": e["seed"], "success": bool(e["success"])} for e in side["per_episode"]]
+    return side
+
+
+class _Once:
+    """A value computed on first call and kept."""
+
+    def __init__(self, make: Callable[[], Any]) -> None:
+        self.make, self.done, self.value = make, False, None
+
+    def __call__(self):
+        if not self.done:
+            self.value, self.done = self.make(), True
+        return self.value
+
+
+def _shared_before(parts: TTTParts, scene: str, measure: Callable[[], dict]) -> dict:
+    """The scene's figures before TTT: read from :attr:`TTTParts.before_dir` where another run of the same
+    policy, scene and measurement settings left them, else measured (and left there)."""
+    if parts.before_dir is None:
+        return measure()
+    path = Path(parts.before_dir) / f"{scene}-{parts.before_key}.json"
+    if path.is_file():
+        return json.loads(path.read_text())
+    before = measure()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(path, json.dumps(before, indent=2))
+    return before
+
+
+def before_key(cfg, policy_folder) -> str:
+    """What a scene's figures before TTT depend on, hashed: the policy, the env, evaluation and the held-out data.
+
+    Examples:
+        >>> from worldagen_rl.recipe import load_recipe
+        >>> a, b = load_recipe(None), load_recipe(None, ["ttt.lr=0.1", "ttt.trigger=never"])
+        >>> before_key(a, "p") == before_key(b, "p"), before_key(a, "p") == before_key(load_recipe(None, ["eval.episodes=3"]), "p")
+        (True, False)
+    """
+    import hashlib
+
+    from omegaconf import OmegaConf
+
+    settings = {
+        "policy": str(Path(policy_folder).resolve()),
+        "env": OmegaConf.to_container(cfg.env, resolve=True),
+        "eval": {k: v for k, v in OmegaConf.to_container(cfg.eval, resolve=True).items() if k not in ("workers", "videos")},
+        "ttt": {k: cfg.ttt[k] for k in ("evaluate", "frames", "heldout_episodes", "rollout_episodes")},
+        "data": {k: cfg.data[k] for k in ("context_actions", "action_noise", "stop_after_success")},
+    }
+    return hashlib.sha1(json.dumps(settings, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 
 def log_scene(logger, result: dict) -> None:
@@ -605,22 +708,28 @@ def run_scenes(parts: TTTParts, settings: TTTSettings, out: Path, *, progress: b
                 bar.set_postfix_str(name)
                 t_scene = time.perf_counter()
                 heldout = parts.heldout(task, scene, seed)
+                # the policy's own frames, collected once and while the model is still as pretrained
+                rollouts = _Once(lambda: parts.rollouts(task, scene, seed) if parts.rollouts is not None else None)
                 base_loss = parts.make_loss(model)
-                before = _measure(parts, base_loss, heldout, task, scene, seed, settings.evaluate)
+                before = _shared_before(parts, scene_name(task, 0, shift, seed), lambda: _measure(
+                    parts, base_loss, heldout, task, scene, seed, settings.evaluate, rollouts=rollouts()))
                 triggered, detection, online = settings.trigger != "never", None, None
                 if settings.trigger == "auto":
                     detection = _detect(parts, settings, out, task, scene, seed, detectors)
                     triggered = detection["fires"]
+                if triggered:
+                    rollouts = rollouts()
                 if not triggered:  # nothing changes: the figures after are the ones before
                     after, report, adapter_file = before, AdaptationReport(settings.mode, windows=0, steps=0), None
                 elif settings.online:
                     after, report, adapter_file, online = _adapt_online(
-                        parts, settings, out, manager, name, task, scene, seed, heldout)
+                        parts, settings, out, manager, name, task, scene, seed, heldout, rollouts)
                 else:
                     frames = settings.grid_frames if heldout is not None else 0
                     grid = predict_frames(model, heldout, frames) if frames else None  # real, and before TTT
                     after, report, adapter_file = _explore_and_adapt(
-                        parts, settings, out, manager, name, task, scene, seed, heldout, len(results), grid, progress)
+                        parts, settings, out, manager, name, task, scene, seed, heldout, len(results), grid, progress,
+                        rollouts)
                 result = SceneResult(name, task, shift, seed, settings.mode, before, after, report, adapter_file,
                                      triggered=triggered, detection=detection, online=online)
                 results.append(result.to_dict())
@@ -643,7 +752,7 @@ def run_scenes(parts: TTTParts, settings: TTTSettings, out: Path, *, progress: b
 
 
 def _explore_and_adapt(parts: TTTParts, settings: TTTSettings, out: Path, manager, name, task, scene, seed,
-                       heldout, finished: int, grid, progress: bool):
+                       heldout, finished: int, grid, progress: bool, rollouts=None):
     """Explore the scene, adapt (a fresh adapter, or the backbone), measure again; the model back as it was.
 
     Returns:
@@ -692,7 +801,7 @@ def _explore_and_adapt(parts: TTTParts, settings: TTTSettings, out: Path, manage
         if report.unstable and progress:
             tqdm.write(f"[ttt] {name}: {report.unstable} exploration episode(s) ended by unstable "
                        "physics, left out of the adaptation")
-        after = _measure(parts, loss_module, heldout, task, scene, seed, settings.evaluate)
+        after = _measure(parts, loss_module, heldout, task, scene, seed, settings.evaluate, rollouts=rollouts)
         if grid is not None:
             real, pred_before = grid
             _, pred_after = predict_frames(model, heldout, len(real))
@@ -713,7 +822,8 @@ def _explore_and_adapt(parts: TTTParts, settings: TTTSettings, out: Path, manage
     return after, report, adapter_file
 
 
-def _adapt_online(parts: TTTParts, settings: TTTSettings, out: Path, manager, name, task, scene, seed, heldout):
+def _adapt_online(parts: TTTParts, settings: TTTSettings, out: Path, manager, name, task, scene, seed, heldout,
+                  rollouts=None):
     """``ttt.online``: the evaluation episodes with one step per executed unit into a fresh adapter, removed after.
 
     Returns:
@@ -740,7 +850,7 @@ def _adapt_online(parts: TTTParts, settings: TTTSettings, out: Path, manager, na
             return made[-1]
 
         figures = dict(parts.evaluate_online(task, scene, seed, wrap))
-        after = _measure(parts, loss_module, heldout, task, scene, seed, figures=figures)
+        after = _measure(parts, loss_module, heldout, task, scene, seed, figures=figures, rollouts=rollouts)
         adapter_file = str(manager.save(name, parts.adapter_path(out, name)))
     finally:
         if name in manager.names:
@@ -805,6 +915,7 @@ def _backbone(model: nn.Module) -> nn.Module:
 EXPLORE_SEED = 50_000
 DETECT_SEED = 60_000
 HELDOUT_SEED = 70_000
+ROLLOUT_SEED = 80_000
 
 
 def heldout_windows(units, step_transforms, count: int = 8) -> ExplorationWindows:
@@ -841,6 +952,10 @@ def ttt_parts(cfg, checkpoint: str | None = None) -> TTTParts:
       scene (``collect_demos``, seeds from ``70000 + 1000 * seed``, stored under
       ``ttt.heldout_dir``, by default ``<out_dir>/ttt/heldout/``), cut with
       pretraining's full window transforms;
+    * held-out rollouts: ``ttt.rollout_episodes`` episodes of ``ttt.frames`` steps of the pretrained
+      policy acting in the scene (the exploration env with the actor alone, seeds from
+      ``80000 + 1000 * seed``), collected before any adaptation and cut on a fixed unit grid as the
+      held-out expert episodes are;
     * evaluation: ``eval.episodes`` episodes in the scene, seeds
       ``first + 1000 * seed + k`` for ``k < eval.episodes`` (``first`` the split's seed,
       :func:`~worldagen_rl.recipe.eval_seed`; :func:`~worldagen_rl.train.evaluate.play_episodes`),
@@ -888,6 +1003,25 @@ def ttt_parts(cfg, checkpoint: str | None = None) -> TTTParts:
             store.close()
         return torch.cat(pieces, 0) if pieces else None
 
+    def rollouts(task, scene, seed):
+        count = cfg.ttt.rollout_episodes
+        if count < 1:
+            return None
+        env, actor = factory.make_policy_env(cfg, policy, task, seed=ROLLOUT_SEED + 1000 * seed, shift=scene,
+                                             workers=count)
+        env = guard_physics(env)
+        acting = exploration_policy("policy", env.full_action_spec["action"], actor)
+        collector = exploration_collector(env, acting, cfg.ttt.frames)
+        try:
+            batch = next(iter(collector))
+        finally:
+            try:
+                collector.shutdown()
+            except (RuntimeError, EOFError, BrokenPipeError, ConnectionResetError, ValueError, OSError):
+                close_env(env)
+        # the steps are scaled already (the acting env's): only the relabelled instruction is encoded again
+        return heldout_windows(units, [pipeline.encode])(batch)
+
     def evaluate(task, scene, seed, wrap=None):
         first = eval_seed(cfg) + 1000 * seed
         episodes, _, _ = play_episodes(cfg, policy, task, range(first, first + cfg.eval.episodes), shift=scene,
@@ -896,7 +1030,8 @@ def ttt_parts(cfg, checkpoint: str | None = None) -> TTTParts:
 
     return TTTParts(
         model=policy.model, make_loss=WorldAgenLoss, windows=windows, explore_env=explore_env, heldout=heldout,
-        evaluate=evaluate, evaluate_online=evaluate, tasks=task_names(cfg), adapter_dir=policy.folder / "adapters",
+        rollouts=rollouts, evaluate=evaluate,
+        before_dir=Path(cfg.ttt.heldout_dir or out / "heldout") / "before", before_key=before_key(cfg, policy.folder), evaluate_online=evaluate, tasks=task_names(cfg), adapter_dir=policy.folder / "adapters",
         **acting_parts(cfg, policy),
     )
 
