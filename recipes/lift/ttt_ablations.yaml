@@ -5,6 +5,7 @@
 # ttt.ablations=[rank,mode] runs some of the groups (rank, samples, mode, explore); 'ttt.scenes=[{light: 0.4}]' another family.
 base: ttt.yaml
 ttt:
+  windows: 6  # the paper's 36 windows a scene (6 explorations x 6), what the samples group varies
   evaluate: false
   scenes:
     - {mass: 3.0}

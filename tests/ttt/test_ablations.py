@@ -84,3 +84,14 @@ def test_a_recipes_policy_folder_is_the_one_every_variant_adapts(tmp_path):
     for name in ABLATIONS["rank"]:
         variant = load_recipe(None, ablations.variant_overrides(cfg, "rank", name))
         assert variant.eval.policy == f"{tmp_path}/shipped" and not variant.eval.checkpoint
+
+
+def test_trigger_and_online_variants_share_the_always_explore_then_adapt_run(tmp_path):
+    cfg = load_recipe("recipes/lift/ttt_quickstart.yaml", [f"out_dir={tmp_path}", "eval.policy=somewhere"])
+    root = tmp_path / "ttt_ablations"
+    folder = lambda group, name: load_recipe(None, ablations.variant_overrides(cfg, group, name)).out_dir
+    assert folder("trigger", "always") == folder("online", "explore_then_adapt") == str(root / "baseline")
+    assert folder("trigger", "auto") == str(root / "trigger" / "auto")
+    online = load_recipe("recipes/lift/ttt_quickstart.yaml", ablations.variant_overrides(cfg, "online", "online"))
+    assert online.ttt.online and online.eval.policy == "somewhere" and online.ttt.heldout_dir == str(root / "heldout")
+    assert cfg.eval.split == "test" and {} in list(cfg.ttt.scenes)  # test scenes, and the unshifted one

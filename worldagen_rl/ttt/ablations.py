@@ -43,7 +43,6 @@ ABLATIONS: dict[str, dict[str, dict]] = {
         "paper": {"preset": "paper"},
         "adamw5e-4_es": {"lr": 5e-4, "steps": 10, "val_fraction": 0.25},
         "adamw1e-4_es": {"lr": 1e-4, "steps": 20, "val_fraction": 0.25},
-        "adamw3e-5_es": {"lr": 3e-5, "steps": 30, "val_fraction": 0.25},
         "sgd30_es": {"optimizer": "sgd", "lr": 30.0, "momentum": 0.9, "steps": 20, "val_fraction": 0.25},
     },
     # TTT on demand: never (the figures before), always, or where the shift detector fires
@@ -78,6 +77,26 @@ def variant_overrides(cfg, group: str, name: str) -> list[str]:
     ]
 
 
+def family_rows(results: dict[str, dict[str, dict]]) -> list[dict]:
+    """One table row per variant and shift family (each variant's ``families``), as :func:`ablation_rows` pools them.
+
+    Examples:
+        >>> side = lambda l: {"world_model_loss": l, "success": None, "success_low": None, "episodes": 0}
+        >>> o = {"scenes": 3, "before": side(0.2), "after": side(0.1), "loss_obs_change": -0.1,
+        ...      "loss_obs_down": 3, "explore_s_median": 14.0, "adapt_s_median": 1.2}
+        >>> [r["family"] for r in family_rows({"rank": {"rank16": {"families": {"mass": o, "light": o}}}})]
+        ['mass', 'light']
+    """
+    rows = []
+    for group, variants in results.items():
+        for name, payload in variants.items():
+            for family, summary in payload.get("families", {}).items():
+                (row,) = ablation_rows({group: {name: {"overall": summary}}})
+                rows.append({"ablation": group, "variant": name, "family": family,
+                             **{k: v for k, v in row.items() if k not in ("ablation", "variant")}})
+    return rows
+
+
 def ablation_rows(results: dict[str, dict[str, dict]]) -> list[dict]:
     """One table row per variant from each variant's ``ttt.json`` payload.
 
@@ -98,6 +117,9 @@ def ablation_rows(results: dict[str, dict[str, dict]]) -> list[dict]:
             o = payload["overall"]
             rel = (o["loss_obs_change"] / o["before"]["world_model_loss"]
                    if o["loss_obs_change"] is not None and o["before"]["world_model_loss"] else None)
+            roll = (o["rollouts_change"] / o["before"]["world_model_loss_rollouts"]
+                    if o.get("rollouts_change") is not None and o["before"].get("world_model_loss_rollouts") else None)
+            paired = o.get("paired")
             rows.append({
                 "ablation": group,
                 "variant": name,
@@ -106,8 +128,11 @@ def ablation_rows(results: dict[str, dict[str, dict]]) -> list[dict]:
                 "loss_obs after": f"{o['after']['world_model_loss']:.6f}",
                 "change": "-" if rel is None else f"{100 * rel:+.2f}%",
                 "down in": f"{o['loss_obs_down']}/{o['scenes']}",
+                "rollouts change": "-" if roll is None else f"{100 * roll:+.2f}%",
+                "rollouts down in": "-" if roll is None else f"{o['rollouts_down']}/{o['scenes']}",
                 "success before": rate(o["before"]),
                 "success after": rate(o["after"]),
+                "paired": "-" if paired is None else f"+{paired['won']}/-{paired['lost']} (p={paired['p']:.3g})",
                 "explore s": f"{o['explore_s_median']:.1f}",
                 "adapt s": f"{o['adapt_s_median']:.2f}",
             })
@@ -150,5 +175,6 @@ def run_ablations(cfg, overrides: list[str] | None = None, *, recipe_path: str |
             write_atomic(root / "ablations.json", json.dumps(results, indent=2))
     table = markdown_table(ablation_rows(results))
     write_atomic(root / "ablations.md", table + "\n")
+    write_atomic(root / "ablations_families.md", markdown_table(family_rows(results)) + "\n")
     print(table)
     return results
