@@ -94,4 +94,4 @@ def test_trigger_and_online_variants_share_the_always_explore_then_adapt_run(tmp
     assert folder("trigger", "auto") == str(root / "trigger" / "auto")
     online = load_recipe("recipes/lift/ttt_quickstart.yaml", ablations.variant_overrides(cfg, "online", "online"))
     assert online.ttt.online and online.eval.policy == "somewhere" and online.ttt.heldout_dir == str(root / "heldout")
-    assert cfg.eval.split == "test" and {} in list(cfg.ttt.scenes)  # test scenes, and the unshifted one
+    assert cfg.eval.split == "test" and len(cfg.ttt.scenes) == 5 and list(cfg.ttt.seeds) == [0, 1, 2]  # test scenes

@@ -43,7 +43,6 @@ ABLATIONS: dict[str, dict[str, dict]] = {
         "paper": {"preset": "paper"},
         "adamw5e-4_es": {"lr": 5e-4, "steps": 10, "val_fraction": 0.25},
         "adamw1e-4_es": {"lr": 1e-4, "steps": 20, "val_fraction": 0.25},
-        "sgd30_es": {"optimizer": "sgd", "lr": 30.0, "momentum": 0.9, "steps": 20, "val_fraction": 0.25},
     },
     # TTT on demand: never (the figures before), always, or where the shift detector fires
     "trigger": {t: {"trigger": t} for t in ("always", "never", "auto")},
