@@ -173,7 +173,7 @@ class TTTConfig:
     explore: str = "random"  # "random", "noisy_policy" or "policy"
     explore_noise: float = 0.3  # std of the noise on the policy's actions (explore: noisy_policy)
     frames: int = 60  # frames per exploration
-    windows: int = 6  # windows sampled per exploration
+    windows: int = 10  # windows sampled per exploration (the paper: 6)
     explorations: int = 6  # explorations (seeds) per scene
     mode: str = "lora"  # "lora" or "full"
     rank: int = 64  # LoRA rank
@@ -182,10 +182,12 @@ class TTTConfig:
     lr: float = 5e-4  # learning rate of the adaptation (> 0)
     weight_decay: float = 0.01  # weight decay of the adaptation
     clip_grad: float = 0.1  # gradient-norm clip of the adaptation (> 0)
-    steps: int = 1  # "single-epoch single-step"; with val_fraction > 0, the most steps early stopping may take
+    # up to 10 steps, stopped early on a quarter of the exploration's windows (chosen on Lift validation scenes,
+    # docs/results/ttt_lift; ttt.preset=paper is the paper's "single-epoch single-step")
+    steps: int = 10  # with val_fraction > 0, the most steps early stopping may take
     optimizer: str = "adamw"  # "adamw" or "sgd"
     momentum: float = 0.0  # SGD's momentum
-    val_fraction: float = 0.0  # share of the exploration's own windows held out to stop early on (0: off)
+    val_fraction: float = 0.25  # share of the exploration's own windows held out to stop early on (0: off)
     patience: int = 2  # steps without a lower held-out loss_obs before early stopping stops
     heldout_episodes: int = 4  # shifted expert episodes for the world-model loss
     rollout_episodes: int = 4  # the pretrained policy's own episodes in the scene (ttt.frames steps each), the second world-model loss (0: off)

@@ -16,7 +16,11 @@ ttt:
   lr: 0.0005
   weight_decay: 0.01
   clip_grad: 0.1
-  steps: 1
+  # chosen on the validation scenes (ttt_adaptation.yaml, docs/results/ttt_lift): up to 10 AdamW steps, stopped
+  # early on a quarter of the exploration's own windows and the best step kept (ttt.preset=paper: one step)
+  steps: 10
+  val_fraction: 0.25
+  patience: 2
   seeds: [0, 1, 2]
   scenes:
     - {light: [0.3, 0.5]}  # visual: dimmer light

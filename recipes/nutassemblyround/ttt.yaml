@@ -2,6 +2,7 @@
 # worldagen ttt recipes/nutassemblyround/ttt.yaml [key=value ...]
 base: eval.yaml
 ttt:
+  preset: paper  # the paper's one AdamW step: the early-stopped default was chosen on Lift scenes only
   explore: random
   frames: 60
   windows: 6

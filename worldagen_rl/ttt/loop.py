@@ -125,8 +125,8 @@ class TTTSettings(TTTConfig):
     Examples:
         >>> from worldagen_rl.recipe import load_recipe
         >>> s = TTTSettings.from_recipe(load_recipe(None, ["ttt.rank=16"]))
-        >>> s.rank, s.lr, s.steps, s.frames, s.windows
-        (16, 0.0005, 1, 60, 6)
+        >>> s.rank, s.lr, s.steps, s.val_fraction, s.windows
+        (16, 0.0005, 10, 0.25, 10)
     """
 
     @classmethod
@@ -918,6 +918,22 @@ HELDOUT_SEED = 70_000
 ROLLOUT_SEED = 80_000
 
 
+def _episodes_in(folder: Path) -> int:
+    """Episodes of the store in ``folder`` (0 where there is none yet, or it cannot be read now)."""
+    from worldagen_rl.data.store import StoreError, TrajectoryStore
+
+    if not (folder / "meta.json").is_file():
+        return 0
+    try:
+        store = TrajectoryStore.open(folder)
+    except (StoreError, OSError, ValueError):
+        return 0
+    try:
+        return store.num_episodes
+    finally:
+        store.close()
+
+
 def heldout_windows(units, step_transforms, count: int = 8) -> ExplorationWindows:
     """The cutter of held-out episodes: ``count`` windows each, on the episode's own unit grid.
 
@@ -962,7 +978,7 @@ def ttt_parts(cfg, checkpoint: str | None = None) -> TTTParts:
       the same episodes whatever ``eval.workers``.
     """
     from worldagen_rl.data.collect import collect_demos
-    from worldagen_rl.data.store import TrajectoryStore
+    from worldagen_rl.data.store import StoreError, TrajectoryStore
     from worldagen_rl.objectives.loss import WorldAgenLoss
     from worldagen_rl.recipe import RecipeError, task_names
     from worldagen_rl.train import factory
@@ -988,13 +1004,22 @@ def ttt_parts(cfg, checkpoint: str | None = None) -> TTTParts:
             return None
         shift = scene.values if scene is not None else {}
         folder = Path(cfg.ttt.heldout_dir or out / "heldout") / scene_name(task, 0, shift, seed)
-        collect_demos(
-            task, folder, cfg.ttt.heldout_episodes, seed=HELDOUT_SEED + 1000 * seed,
-            action_noise=cfg.data.action_noise, stop_after_success=cfg.data.stop_after_success,
-            keep_failed=True,  # the world model's data: an unsolved episode is as good as a solved one
-            cameras=list(cfg.env.cameras) or None, size=cfg.env.size, max_steps=cfg.env.horizon,
-            env_kwargs={"shift": scene} if scene is not None else None, progress=False,
-        )
+        # runs sharing ttt.heldout_dir (the ablations' variants) read a finished store without the writer's
+        # lock, and wait while another run writes it
+        while _episodes_in(folder) < cfg.ttt.heldout_episodes:
+            try:
+                collect_demos(
+                    task, folder, cfg.ttt.heldout_episodes, seed=HELDOUT_SEED + 1000 * seed,
+                    action_noise=cfg.data.action_noise, stop_after_success=cfg.data.stop_after_success,
+                    keep_failed=True,  # the world model's data: an unsolved episode is as good as a solved one
+                    cameras=list(cfg.env.cameras) or None, size=cfg.env.size, max_steps=cfg.env.horizon,
+                    env_kwargs={"shift": scene} if scene is not None else None, progress=False,
+                )
+                break
+            except StoreError as err:
+                if "being written by another process" not in str(err):
+                    raise
+                time.sleep(5.0)
         store = TrajectoryStore.open(folder)
         try:
             cutter = heldout_windows(units, step_transforms)
