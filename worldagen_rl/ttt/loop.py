@@ -75,6 +75,7 @@ a pretrained checkpoint through the toolkit's training factory
 from __future__ import annotations
 
 import json
+import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -768,15 +769,16 @@ def _explore_and_adapt(parts: TTTParts, settings: TTTSettings, out: Path, manage
     collector = None
     try:
         loss_module = parts.make_loss(model)
-        env, actor = parts.explore_env(task, scene, seed, settings.explorations)
-        env = guard_physics(env)
-        policy = exploration_policy(
-            settings.explore, env.full_action_spec[parts.action_key], actor,
-            noise=settings.explore_noise, action_key=parts.action_key,
-        )
-        torch.manual_seed(seed)
-        collector = exploration_collector(env, policy, settings.frames)
+        lock = _exploration_lock(settings.heldout_dir)
         try:
+            env, actor = parts.explore_env(task, scene, seed, settings.explorations)
+            env = guard_physics(env)
+            policy = exploration_policy(
+                settings.explore, env.full_action_spec[parts.action_key], actor,
+                noise=settings.explore_noise, action_key=parts.action_key,
+            )
+            torch.manual_seed(seed)
+            collector = exploration_collector(env, policy, settings.frames)
             report, _ = adapt(
                 model, loss_module, collector, parts.windows(settings.windows),
                 total_frames=settings.frames * settings.explorations, mode=settings.mode,
@@ -798,6 +800,13 @@ def _explore_and_adapt(parts: TTTParts, settings: TTTSettings, out: Path, manage
                 f"the {finished} finished scenes are kept in {out / 'scenes'}, run the same "
                 "command again to resume"
             ) from err
+        finally:
+            # the exploration's worker processes (about 1.5 GB each) end before the evaluation after
+            if collector is not None:
+                shutdown, collector = collector, None
+                _shutdown(shutdown, env)
+            if lock is not None:
+                os.close(lock)
         if report.unstable and progress:
             tqdm.write(f"[ttt] {name}: {report.unstable} exploration episode(s) ended by unstable "
                        "physics, left out of the adaptation")
@@ -811,15 +820,33 @@ def _explore_and_adapt(parts: TTTParts, settings: TTTSettings, out: Path, manage
     finally:
         # whatever happened, the next scene starts from the pretrained model
         if collector is not None:
-            try:
-                collector.shutdown()
-            except (RuntimeError, EOFError, BrokenPipeError, ConnectionResetError, ValueError, OSError):
-                close_env(env)  # a dead worker: stop the live ones, keep the error that matters
+            _shutdown(collector, env)
         if manager is not None and name in manager.names:
             manager.remove(name)
         if snapshot is not None:
             snapshot.restore()
     return after, report, adapter_file
+
+
+def _shutdown(collector, env) -> None:
+    try:
+        collector.shutdown()
+    except (RuntimeError, EOFError, BrokenPipeError, ConnectionResetError, ValueError, OSError):
+        close_env(env)  # a dead worker: stop the live ones, keep the error that matters
+
+
+def _exploration_lock(heldout_dir: str) -> int | None:
+    """Runs sharing ``ttt.heldout_dir`` (the ablations' variants, run side by side) explore one at a time:
+    an exploration's worker processes take about 1.5 GB each. Blocks until the lock is free; ``None``: no
+    shared folder."""
+    import fcntl
+
+    if not heldout_dir:
+        return None
+    Path(heldout_dir).mkdir(parents=True, exist_ok=True)
+    fd = os.open(Path(heldout_dir) / ".explore.lock", os.O_RDWR | os.O_CREAT, 0o644)
+    fcntl.flock(fd, fcntl.LOCK_EX)
+    return fd
 
 
 def _adapt_online(parts: TTTParts, settings: TTTSettings, out: Path, manager, name, task, scene, seed, heldout,
@@ -1032,18 +1059,20 @@ def ttt_parts(cfg, checkpoint: str | None = None) -> TTTParts:
         count = cfg.ttt.rollout_episodes
         if count < 1:
             return None
-        env, actor = factory.make_policy_env(cfg, policy, task, seed=ROLLOUT_SEED + 1000 * seed, shift=scene,
-                                             workers=count)
-        env = guard_physics(env)
-        acting = exploration_policy("policy", env.full_action_spec["action"], actor)
-        collector = exploration_collector(env, acting, cfg.ttt.frames)
+        lock = _exploration_lock(cfg.ttt.heldout_dir)  # its workers, as an exploration's, one run at a time
         try:
-            batch = next(iter(collector))
-        finally:
+            env, actor = factory.make_policy_env(cfg, policy, task, seed=ROLLOUT_SEED + 1000 * seed, shift=scene,
+                                                 workers=count)
+            env = guard_physics(env)
+            acting = exploration_policy("policy", env.full_action_spec["action"], actor)
+            collector = exploration_collector(env, acting, cfg.ttt.frames)
             try:
-                collector.shutdown()
-            except (RuntimeError, EOFError, BrokenPipeError, ConnectionResetError, ValueError, OSError):
-                close_env(env)
+                batch = next(iter(collector))
+            finally:
+                _shutdown(collector, env)
+        finally:
+            if lock is not None:
+                os.close(lock)
         # the steps are scaled already (the acting env's): only the relabelled instruction is encoded again
         return heldout_windows(units, [pipeline.encode])(batch)
 
