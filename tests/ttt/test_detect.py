@@ -123,3 +123,13 @@ def test_detect_report_files(tmp_path):
     assert (tmp_path / "detect" / "detect.md").read_text() == table + "\n"
     light = [line for line in table.splitlines() if "| light | 2 |" in line]
     assert light and "100.0%" in light[0] and light[0].endswith("| 8 | 1 |")  # 0.011 > 0.010 already after one unit
+
+
+def test_finished_groups_are_kept_for_a_rerun_and_other_settings_play_again(tmp_path):
+    from worldagen_rl.ttt.detect import _Played
+
+    path = tmp_path / "detect" / "played.json"
+    played = _Played(path, {"units": 8, "episodes": 2})
+    played.add("robosuite/Lift calibration", [[0.01, 0.02], [0.03]])
+    assert _Played(path, {"units": 8, "episodes": 2}).groups == {"robosuite/Lift calibration": [[0.01, 0.02], [0.03]]}
+    assert _Played(path, {"units": 4, "episodes": 2}).groups == {}  # other settings: every group again

@@ -262,7 +262,8 @@ def run_detect(cfg, *, progress: bool = True) -> dict:
     Each episode acts for the largest of :func:`report_units`. Written to
     ``<out_dir>/detect/``: ``detect.json`` (per task, :func:`detection_report`
     and the errors of every episode), ``detect.md`` (the table) and the
-    resolved recipe.
+    resolved recipe; ``played.json`` keeps every finished group's errors, so that a rerun after a kill
+    plays only the others.
     """
     from pathlib import Path
 
@@ -282,12 +283,20 @@ def run_detect(cfg, *, progress: bool = True) -> dict:
     groups = len(tasks) * (1 + len(scenes) * (2 if cfg.eval.split == "test" else 1))
     bar = tqdm(total=groups, desc="detect", unit="group", disable=not progress, dynamic_ncols=True)
     payload = {"units": settings_units, "false_alarm": 0.05, "episodes": episodes, "tasks": {}}
+    folder = Path(cfg.out_dir) / "detect"
+    played = _Played(folder / "played.json", {"units": most, "episodes": episodes, "policy": str(policy.folder)})
+
+    def errors(key: str, *args, **kwargs) -> list:
+        if key not in played.groups:
+            played.add(key, live_errors(*args, **kwargs))
+        return played.groups[key]
+
     try:
         for t, task in enumerate(tasks):
             first = cfg.eval.validation_seed + 1000 * t
             bar.set_postfix_str(f"{task} calibration")
-            calm = live_errors(cfg, policy, task, range(first, first + episodes), units=most, progress=False,
-                               desc=f"detect calibration {task}")
+            calm = errors(f"{task} calibration", cfg, policy, task, range(first, first + episodes), units=most,
+                          progress=False, desc=f"detect calibration {task}")
             bar.update(1)
             shifted: dict[str, list] = {}
             held: list | None = [] if cfg.eval.split == "test" else None
@@ -296,14 +305,15 @@ def run_detect(cfg, *, progress: bool = True) -> dict:
                 family = "+".join(scene.values) if scene is not None else "none"
                 start = eval_seed(cfg) + 1000 * seed
                 bar.set_postfix_str(f"{task} {family} seed {seed}")
-                shifted.setdefault(family, []).extend(live_errors(
-                    cfg, policy, task, range(start, start + episodes), shift=scene, units=most, progress=False,
-                    desc=f"detect {family} {task}"))
+                shifted.setdefault(family, []).extend(errors(
+                    f"{task} {index} {family} seed {seed}", cfg, policy, task, range(start, start + episodes),
+                    shift=scene, units=most, progress=False, desc=f"detect {family} {task}"))
                 bar.update(1)
                 if held is not None:
                     if seed not in unshifted:
-                        unshifted[seed] = live_errors(cfg, policy, task, range(start, start + episodes), units=most,
-                                                      progress=False, desc=f"detect unshifted {task}")
+                        unshifted[seed] = errors(f"{task} unshifted {cfg.eval.split} seed {seed}", cfg, policy, task,
+                                                 range(start, start + episodes), units=most, progress=False,
+                                                 desc=f"detect unshifted {task}")
                     held.extend(unshifted[seed])
                     bar.update(1)
             report = detection_report(calm, shifted, units=settings_units, in_distribution_test=held)
@@ -311,8 +321,33 @@ def run_detect(cfg, *, progress: bool = True) -> dict:
                                                            "unshifted_test": held}}
     finally:
         bar.close()
-    print(write_detect_report(payload, Path(cfg.out_dir) / "detect", cfg))
+    print(write_detect_report(payload, folder, cfg))
     return payload
+
+
+class _Played:
+    """The live errors of each finished group of episodes, kept in ``path`` so that a stopped ``worldagen detect``
+    plays only the groups it had not finished (each group's episodes depend on their seeds alone). A file kept
+    under other settings (units, episodes, policy) is set aside and the groups are played again."""
+
+    def __init__(self, path, settings: dict) -> None:
+        import json
+        from pathlib import Path
+
+        self.path, self.settings, self.groups = Path(path), settings, {}
+        if self.path.is_file():
+            saved = json.loads(self.path.read_text())
+            if saved.get("settings") == settings:
+                self.groups = saved["groups"]
+
+    def add(self, key: str, errors: list) -> None:
+        import json
+
+        from worldagen_rl.train.checkpoint import write_atomic
+
+        self.groups[key] = errors
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        write_atomic(self.path, json.dumps({"settings": self.settings, "groups": self.groups}))
 
 
 def write_detect_report(payload: dict, folder, cfg=None) -> str:
