@@ -6,7 +6,9 @@ same evaluation episodes: measured identical on Lift-0-light0p493-seed0); where 
 the ones before TTT. This script measures the decision alone, for scenes whose always run exists.
 
     MUJOCO_GL=egl python docs/results/ttt_lift/auto_decisions.py recipes/lift/ttt_quickstart.yaml \
-        eval.policy=POLICY out_dir=OUT/ttt_ablations/trigger/auto ttt.trigger=auto > decisions.json
+        eval.policy=POLICY out_dir=OUT/ttt_ablations/trigger/auto ttt.trigger=auto
+
+writes ``OUT/ttt_ablations/trigger/auto/ttt/auto_decisions.json`` (a row per scene).
 """
 
 import json
@@ -34,8 +36,9 @@ def main(recipe: str, overrides: list[str]) -> list[dict]:
                 detection = _detect(parts, settings, out, task, scene, seed, detectors)
                 rows.append({"scene": scene_name(task, index, shift, seed), "shift": shift, "seed": seed, **detection})
                 print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+                (out / "auto_decisions.json").write_text(json.dumps(rows, indent=2))
     return rows
 
 
 if __name__ == "__main__":
-    print(json.dumps(main(sys.argv[1], sys.argv[2:]), indent=2))
+    main(sys.argv[1], sys.argv[2:])
