@@ -1,7 +1,10 @@
 """The paper's TTT ablations on one shift family: LoRA rank, amount of TTT data, LoRA vs full fine-tuning.
 
 Also the exploration policy (random actions, the actor with Gaussian noise, the actor alone), which the
-paper does not ablate.
+paper does not ablate; how the adapter is stepped (``adaptation``: the paper's one step against early-stopped
+steps, what the default was chosen from: ``recipes/lift/ttt_adaptation.yaml``); and TTT on demand
+(``trigger``: never / always / auto) and online adaptation (``online``), the figures of
+``recipes/lift/ttt_quickstart.yaml``.
 
 ``worldagen ttt-ablations RECIPE.yaml [key=value ...]`` runs ``worldagen ttt``
 once per variant of :data:`ABLATIONS` on the recipe's scenes (give it one
