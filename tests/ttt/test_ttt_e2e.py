@@ -16,7 +16,7 @@ TINY = [
     "model.mlp_width=64", "env.size=32", "data.batch_size=4", "train.threads=1", "logger.backend=",
     "env.horizon=30", "eval.episodes=1", "eval.videos=0", "eval.workers=1", "train.steps=2",
     "ttt.frames=24", "ttt.windows=2", "ttt.explorations=1", "ttt.heldout_episodes=1", "ttt.seeds=[0]",
-    "ttt.scenes=[{mass: 3.0}]", "ttt.rank=4", "ttt.preset=paper",
+    "ttt.scenes=[{mass: 3.0}]", "ttt.rank=4", "ttt.steps=1", "ttt.val_fraction=0",
 ]
 
 
