@@ -1,0 +1,86 @@
+"""The tables of docs/results/ttt_lift/README.md from the scene files: python docs/results/ttt_lift/make_tables.py [OUT/ttt_ablations]
+
+always against never per family, auto (its measured decisions with the always run's episodes where it fired), online."""
+import json, glob, sys
+from pathlib import Path
+sys.path.insert(0, str(Path(__file__).resolve().parents[3]))
+from worldagen_rl.ttt.loop import by_family, summarize, paired_success
+from worldagen_rl.train.metrics import wilson_interval, markdown_table, mcnemar_exact
+
+F = Path(sys.argv[1] if len(sys.argv) > 1 else Path(__file__).parent / "test" / "ttt_ablations")
+scenes = [json.loads(p.read_text())["result"] for p in sorted((F / "baseline/ttt/scenes").glob("*.json"))]
+order = ["light", "table_color", "noise", "layout", "mass"]
+fam = by_family(scenes)
+
+def rate(k, n):
+    lo, hi = wilson_interval(k, n)
+    return f"{k}/{n} = {100*k/n:.1f}% [{100*lo:.1f}, {100*hi:.1f}]"
+
+def wins(results, side="after"):
+    return sum(e["success"] for r in results for e in r[side]["per_episode"]), sum(len(r[side]["per_episode"]) for r in results)
+
+rows = []
+for f in order + ["all"]:
+    rs = scenes if f == "all" else fam.get(f, [])
+    if not rs: continue
+    s = summarize(rs)
+    rel = lambda a, b: f"{100*(a-b)/b:+.1f}%"
+    down = s["loss_obs_down"]; rdown = s["rollouts_down"]
+    kb, n = wins(rs, "before"); ka, _ = wins(rs, "after"); p = paired_success(rs)
+    rows.append({"family": f, "scenes": len(rs),
+                 "expert loss before -> after": f"{s['before']['world_model_loss']:.5f} -> {s['after']['world_model_loss']:.5f} ({rel(s['after']['world_model_loss'], s['before']['world_model_loss'])}, down in {down}/{len(rs)})",
+                 "rollouts loss before -> after": f"{s['before']['world_model_loss_rollouts']:.5f} -> {s['after']['world_model_loss_rollouts']:.5f} ({rel(s['after']['world_model_loss_rollouts'], s['before']['world_model_loss_rollouts'])}, down in {rdown}/{len(rs)})",
+                 "success before (never)": rate(kb, n), "success after (always)": rate(ka, n),
+                 "paired won/lost": f"{p['won']}/{p['lost']}", "McNemar p": f"{p['p']:.3g}",
+                 "steps kept (median)": sorted(r['adaptation']['best_step'] or 0 for r in rs)[len(rs)//2]})
+print(markdown_table(rows))
+json.dump({"rows": rows}, open(Path(__file__).parent / "test" / "tables.json", "w"), indent=1)
+
+# auto, composed: the measured decision per scene; where it fired, the always run's episodes (an auto run
+# adapts exactly as always does), where not, the episodes before
+dec = {d["scene"]: d for d in json.load(open(Path(__file__).parent / "auto_decisions.json"))}
+arows = []
+for f in order:
+    rs = fam.get(f, [])
+    names = [d for d in dec.values() if "+".join(d["shift"]) == f]
+    fired = sum(d["fires"] for d in names)
+    done = {r["scene"]: r for r in rs}
+    if len(done) < len(names):
+        arows.append({"family": f, "fired": f"{fired}/{len(names)}", "success never": "-", "success auto": "-",
+                      "success always": "-", "auto vs never won/lost": f"always run finished {len(done)}/{len(names)} scenes"})
+        continue
+    composed = [{"before": r["before"], "after": r["after"] if dec[r["scene"]]["fires"] else r["before"]} for r in rs]
+    kb, n = wins(rs, "before"); ka, _ = wins(composed, "after"); kw, _ = wins(rs, "after"); p = paired_success(composed)
+    arows.append({"family": f, "fired": f"{fired}/{len(names)}", "success never": rate(kb, n), "success auto": rate(ka, n),
+                  "success always": rate(kw, n), "auto vs never won/lost": f"{p['won']}/{p['lost']} (p={p['p']:.3g})"})
+un = [json.loads(p.read_text())["result"] for p in sorted((F / "unshifted/ttt/scenes").glob("*.json"))]
+if un:
+    kb, n = wins(un, "before"); ka, _ = wins(un, "after"); p = paired_success(un)
+    arows.append({"family": "unshifted", "fired": f"{sum(r['triggered'] for r in un)}/{len(un)}", "success never": rate(kb, n),
+                  "success auto": rate(ka, n), "success always": "-", "auto vs never won/lost": f"{p['won']}/{p['lost']} (p={p['p']:.3g})"})
+print()
+print(markdown_table(arows))
+json.dump({"always": rows, "auto": arows}, open(Path(__file__).parent / "test" / "tables.json", "w"), indent=1)
+
+# online against explore then adapt, on the scenes online finished
+on = {json.loads(p.read_text())["result"]["scene"]: json.loads(p.read_text())["result"] for p in sorted((F / "online/online/ttt/scenes").glob("*.json"))}
+orows = []
+for name, r in on.items():
+    a = next((s for s in scenes if s["scene"] == name), None)
+    rel = lambda side, fig: f"{100*(side[fig]-r['before'][fig])/r['before'][fig]:+.1f}%"
+    orows.append({"scene": name, "success before": f"{sum(e['success'] for e in r['before']['per_episode'])}/17",
+                  "explore then adapt": f"{sum(e['success'] for e in a['after']['per_episode'])}/17" if a else "-",
+                  "online": f"{sum(e['success'] for e in r['after']['per_episode'])}/17",
+                  "expert loss: explore then adapt / online": f"{rel(a['after'], 'world_model_loss') if a else '-'} / {rel(r['after'], 'world_model_loss')}",
+                  "rollouts loss: explore then adapt / online": f"{rel(a['after'], 'world_model_loss_rollouts') if a else '-'} / {rel(r['after'], 'world_model_loss_rollouts')}",
+                  "online steps": r["adaptation"]["steps"]})
+if on:
+    rs = list(on.values()); p = paired_success(rs)
+    ka, n = wins(rs, "after"); kb, _ = wins(rs, "before")
+    ea = [s for s in scenes if s["scene"] in on]; ke, _ = wins(ea, "after")
+    orows.append({"scene": f"pooled ({len(rs)} scenes)", "success before": f"{kb}/{n}", "explore then adapt": f"{ke}/{n}",
+                  "online": f"{ka}/{n} (vs before: {p['won']}/{p['lost']}, p={p['p']:.3g})", "expert loss: explore then adapt / online": "",
+                  "rollouts loss: explore then adapt / online": "", "online steps": ""})
+print()
+print(markdown_table(orows))
+json.dump({"always": rows, "auto": arows, "online": orows}, open(Path(__file__).parent / "test" / "tables.json", "w"), indent=1)
