@@ -74,6 +74,7 @@ a pretrained checkpoint through the toolkit's training factory
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import time
@@ -470,15 +471,14 @@ def write_report(results: list[dict], folder: Path, cfg=None) -> dict:
     def chain(d):
         return "-" if d.get("chain_length") is None else f"{d['chain_length']:.2f}"
 
-    def paired(results):
-        p = paired_success(results) if results else None
+    def paired(p):
         return "-" if p is None else f"+{p['won']}/-{p['lost']} (p={p['p']:.3g})"
 
-    def row(label, mode, before, after, explore, adapt, adapted="-", scenes=()):
+    def row(label, mode, before, after, explore, adapt, adapted="-", pairs=None):
         return {"scene": label, "mode": mode, "adapted": adapted, "loss_obs before": loss(before),
                 "loss_obs after": loss(after), "rollouts before": loss(before, "world_model_loss_rollouts"),
                 "rollouts after": loss(after, "world_model_loss_rollouts"),
-                "success before": rate(before), "success after": rate(after), "paired": paired(list(scenes)),
+                "success before": rate(before), "success after": rate(after), "paired": paired(pairs),
                 "chain before": chain(before), "chain after": chain(after), "explore s": explore, "adapt s": adapt}
 
     def adapted(r):
@@ -487,13 +487,12 @@ def write_report(results: list[dict], folder: Path, cfg=None) -> dict:
         return "online" if r.get("online") else "yes"
 
     rows = [row(r["scene"], r["mode"], r["before"], r["after"], f"{r['explore_s']:.1f}", f"{r['adapt_s']:.2f}",
-                adapted(r), [r]) for r in results]
-    pooled = [(f"{f} ({len(families[f])} scenes)", s, families[f]) for f, s in payload["families"].items()] \
-        if len(families) > 1 else []
-    for label, summary, scenes in pooled + [(f"overall ({payload['overall']['scenes']})", payload["overall"], results)]:
+                adapted(r), paired_success([r])) for r in results]
+    pooled = [(f"{f} ({len(families[f])} scenes)", s) for f, s in payload["families"].items()] if len(families) > 1 else []
+    for label, summary in pooled + [(f"overall ({payload['overall']['scenes']})", payload["overall"])]:
         rows.append(row(label, results[0]["mode"] if results else "-", summary["before"], summary["after"],
                         f"{summary['explore_s_median']:.1f} (median)", f"{summary['adapt_s_median']:.2f} (median)",
-                        f"{summary['triggered']} of {summary['scenes']}", scenes))
+                        f"{summary['triggered']} of {summary['scenes']}", summary["paired"]))
     table = markdown_table(rows)
     write_atomic(folder / "ttt.md", table + "\n")
     if results:
@@ -573,18 +572,6 @@ def _measure(parts: TTTParts, loss_module, heldout, task, scene, seed, evaluate:
     if side["per_episode"] is not None:
         side["per_episode"] = [{"seed": e["seed"], "success": bool(e["success"])} for e in side["per_episode"]]
     return side
-
-
-class _Once:
-    """A value computed on first call and kept."""
-
-    def __init__(self, make: Callable[[], Any]) -> None:
-        self.make, self.done, self.value = make, False, None
-
-    def __call__(self):
-        if not self.done:
-            self.value, self.done = self.make(), True
-        return self.value
 
 
 def _shared_before(parts: TTTParts, scene: str, measure: Callable[[], dict]) -> dict:
@@ -710,16 +697,16 @@ def run_scenes(parts: TTTParts, settings: TTTSettings, out: Path, *, progress: b
                 t_scene = time.perf_counter()
                 heldout = parts.heldout(task, scene, seed)
                 # the policy's own frames, collected once and while the model is still as pretrained
-                rollouts = _Once(lambda: parts.rollouts(task, scene, seed) if parts.rollouts is not None else None)
+                collect_rollouts = functools.cache(
+                    lambda: parts.rollouts(task, scene, seed) if parts.rollouts is not None else None)
                 base_loss = parts.make_loss(model)
                 before = _shared_before(parts, scene_name(task, 0, shift, seed), lambda: _measure(
-                    parts, base_loss, heldout, task, scene, seed, settings.evaluate, rollouts=rollouts()))
+                    parts, base_loss, heldout, task, scene, seed, settings.evaluate, rollouts=collect_rollouts()))
                 triggered, detection, online = settings.trigger != "never", None, None
                 if settings.trigger == "auto":
                     detection = _detect(parts, settings, out, task, scene, seed, detectors)
                     triggered = detection["fires"]
-                if triggered:
-                    rollouts = rollouts()
+                rollouts = collect_rollouts() if triggered else None
                 if not triggered:  # nothing changes: the figures after are the ones before
                     after, report, adapter_file = before, AdaptationReport(settings.mode, windows=0, steps=0), None
                 elif settings.online:
