@@ -25,6 +25,8 @@ TINY = [
     "env.horizon=30", "eval.episodes=2", "eval.videos=0", "eval.workers=1", "train.steps=3",
     "train.checkpoint_every=3", "ttt.frames=24", "ttt.windows=2", "ttt.explorations=1",
     "ttt.heldout_episodes=1", "ttt.seeds=[0]", "ttt.scenes=[{mass: 3.0}]", "ttt.rank=4",
+    # recorded with the paper's one step, before the shipped default became ten early-stopped steps
+    "ttt.steps=1", "ttt.val_fraction=0", "ttt.rollout_episodes=0",
 ]
 
 
