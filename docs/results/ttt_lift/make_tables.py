@@ -1,6 +1,7 @@
 """The tables of docs/results/ttt_lift/README.md from the scene files: python docs/results/ttt_lift/make_tables.py [OUT/ttt_ablations]
 
-always against never per family, auto (its measured decisions with the always run's episodes where it fired), online."""
+always against never per family, auto (the ttt.trigger=auto run, checked against the decisions measured alone
+and the always run), online."""
 import json, glob, sys
 from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[3]))
@@ -36,23 +37,34 @@ for f in order + ["all"]:
 print(markdown_table(rows))
 json.dump({"rows": rows}, open(Path(__file__).parent / "test" / "tables.json", "w"), indent=1)
 
-# auto, composed: the measured decision per scene; where it fired, the always run's episodes (an auto run
-# adapts exactly as always does), where not, the episodes before
+# auto: the ttt.trigger=auto run's own scene files; its decisions are checked against those measured alone
+# (auto_decisions.json) and, where it fired, its figures after against the always run's
 dec = {d["scene"]: d for d in json.load(open(Path(__file__).parent / "auto_decisions.json"))}
+auto = {r["scene"]: r for r in (json.loads(p.read_text())["result"]
+                                for p in sorted((F / "trigger/auto/ttt/scenes").glob("*.json")))}
+always = {r["scene"]: r for r in scenes}
+for name, r in auto.items():
+    assert r["triggered"] == dec[name]["fires"], f"{name}: the auto run decided otherwise than auto_decisions.json"
+    assert r["after"] == (always[name]["after"] if r["triggered"] else r["before"]), name
 arows = []
 for f in order:
-    rs = fam.get(f, [])
+    rs = [r for r in auto.values() if "+".join(r["shift"]) == f]
     names = [d for d in dec.values() if "+".join(d["shift"]) == f]
-    fired = sum(d["fires"] for d in names)
-    done = {r["scene"]: r for r in rs}
-    if len(done) < len(names):
-        arows.append({"family": f, "fired": f"{fired}/{len(names)}", "success never": "-", "success auto": "-",
-                      "success always": "-", "auto vs never won/lost": f"always run finished {len(done)}/{len(names)} scenes"})
+    if len(rs) < len(names):
+        arows.append({"family": f, "fired": "-", "success never": "-", "success auto": "-", "success always": "-",
+                      "auto vs never won/lost": f"auto run finished {len(rs)}/{len(names)} scenes"})
         continue
-    composed = [{"before": r["before"], "after": r["after"] if dec[r["scene"]]["fires"] else r["before"]} for r in rs]
-    kb, n = wins(rs, "before"); ka, _ = wins(composed, "after"); kw, _ = wins(rs, "after"); p = paired_success(composed)
-    arows.append({"family": f, "fired": f"{fired}/{len(names)}", "success never": rate(kb, n), "success auto": rate(ka, n),
-                  "success always": rate(kw, n), "auto vs never won/lost": f"{p['won']}/{p['lost']} (p={p['p']:.3g})"})
+    kb, n = wins(rs, "before"); ka, _ = wins(rs, "after"); kw, _ = wins([always[r["scene"]] for r in rs], "after")
+    p = paired_success(rs)
+    arows.append({"family": f, "fired": f"{sum(r['triggered'] for r in rs)}/{len(rs)}", "success never": rate(kb, n),
+                  "success auto": rate(ka, n), "success always": rate(kw, n),
+                  "auto vs never won/lost": f"{p['won']}/{p['lost']} (p={p['p']:.3g})"})
+if len(auto) == len(scenes):
+    rs = list(auto.values()); kb, n = wins(rs, "before"); ka, _ = wins(rs, "after"); kw, _ = wins(scenes, "after")
+    p = paired_success(rs)
+    arows.append({"family": "all shifted", "fired": f"{sum(r['triggered'] for r in rs)}/{len(rs)}", "success never": rate(kb, n),
+                  "success auto": rate(ka, n), "success always": rate(kw, n),
+                  "auto vs never won/lost": f"{p['won']}/{p['lost']} (p={p['p']:.3g})"})
 un = [json.loads(p.read_text())["result"] for p in sorted((F / "unshifted/ttt/scenes").glob("*.json"))]
 if un:
     kb, n = wins(un, "before"); ka, _ = wins(un, "after"); p = paired_success(un)
