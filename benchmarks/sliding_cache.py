@@ -166,8 +166,12 @@ def _compared(policy, diffs: list):
     return wrap
 
 
-def run(quick: bool = False, policies: list[str] | None = None, episodes: dict[str, int] | None = None) -> dict:
-    """The timing at the quickstart's model, then each policy's Lift figures (``episodes`` per split)."""
+def run(quick: bool = False, policies: list[str] | None = None, episodes: dict[str, int] | None = None,
+        results_file: Path = RESULTS) -> dict:
+    """The timing at the quickstart's model, then each policy's Lift figures (``episodes`` per split).
+
+    Given no policies at full size (the suite's run), the policies' figures of ``results_file`` are kept.
+    """
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
@@ -178,7 +182,24 @@ def run(quick: bool = False, policies: list[str] | None = None, episodes: dict[s
     finally:
         torch.set_num_threads(threads)
     results["load_average"] = list(os.getloadavg())
+    if not policies and not quick:
+        results.update(_published_policies(results_file))
     return results
+
+
+def _published_policies(path: Path) -> dict:
+    """The policies' figures of the published file, for a run given no policy folders (``python -m benchmarks``).
+
+    They take trained policy folders, which no checkout holds; a suite run re-measures the timing and keeps
+    them as measured, with the commands that measured them (``runs``), instead of writing none.
+    """
+    if not path.is_file():
+        return {}
+    published = json.loads(path.read_text())
+    if not published.get("policies"):
+        return {}
+    return {"policies": published["policies"], "runs": published.get("runs", []),
+            "policies_kept_from": f"{path.name}: measured by the runs listed there, not by this one"}
 
 
 def print_table(results: dict) -> None:

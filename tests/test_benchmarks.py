@@ -361,3 +361,20 @@ def test_sliding_cache_plays_both_arms_on_the_same_scenes_and_compares_every_pla
     assert 0 <= split["arm_action_diff_median"] <= split["arm_action_diff_max"] < 2
     won = sum(a and not e for e, a in zip(split["outcomes"]["exact"], split["outcomes"]["approximate"]))
     assert split["approximate_won"] == won and 0 <= split["mcnemar_p"] <= 1
+
+
+def test_a_sliding_cache_run_without_policies_keeps_the_published_policy_figures(tmp_path, monkeypatch):
+    import benchmarks.sliding_cache as sliding
+
+    published = tmp_path / "sliding_cache.json"
+    published.write_text(json.dumps({"timing": {"exact_ms": 1.0}, "policies": [{"policy": "p", "splits": {}}],
+                                     "runs": [{"command": "python benchmarks/sliding_cache.py --policy p"}]}))
+    monkeypatch.setattr(sliding, "timing_figures", lambda **kw: {"exact_ms": 2.0})
+    monkeypatch.setattr(sliding, "quickstart_settings", lambda: ({}, 64))
+    got = sliding.run(quick=False, results_file=published)
+    assert got["timing"] == {"exact_ms": 2.0}  # re-measured
+    assert got["policies"] == [{"policy": "p", "splits": {}}] and got["runs"][0]["command"].endswith("--policy p")
+    assert "not by this one" in got["policies_kept_from"]
+    # given policies, or at the quick size, nothing is carried over
+    assert "policies_kept_from" not in sliding.run(quick=True, results_file=published)
+    assert sliding.run(quick=False, results_file=tmp_path / "none.json")["policies"] == []
