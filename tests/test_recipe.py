@@ -332,7 +332,7 @@ def test_the_quickstart_recipe_holds_the_settings_the_readme_reports():
     # the figures the README reports were trained with these; a change here is a new quickstart
     cfg = load_recipe(QUICKSTART)
     assert (cfg.env.name, cfg.data.episodes, cfg.train.steps, cfg.data.batch_size, cfg.eval.episodes) == (
-        "robosuite/Lift", 100, 1000, 64, 50)
+        "robosuite/Lift", 100, 600, 64, 50)
     assert cfg.data.random_start and cfg.data.missed_grasps == 0.5 and cfg.data.context_actions == "executed"
     assert (cfg.model.preset, cfg.model.resampler_tokens, cfg.model.encoder_kernel) == ("tiny", 16, 3)
 
@@ -343,7 +343,7 @@ def test_every_setting_of_the_quickstart_recipe_says_what_it_is_for():
     lines = QUICKSTART.read_text().splitlines()
     settings = [line for line in lines if line.startswith("  ") and not line.lstrip().startswith("#")]
     assert settings and all("  # " in line for line in settings), [l for l in settings if "  # " not in l]
-    assert set(yaml.safe_load(QUICKSTART.read_text())) == {"base", "data", "model", "logger"}
+    assert set(yaml.safe_load(QUICKSTART.read_text())) == {"base", "data", "model", "train", "logger"}
 
 
 def test_the_model_group_is_worldagen_configs_own_fields_and_defaults():

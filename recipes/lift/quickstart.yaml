@@ -1,7 +1,7 @@
 # The quickstart (`worldagen quickstart` with no recipe runs this file): collect 100 scripted-expert
-# demonstrations of robosuite/Lift, pretrain the tiny WorldAgen for 1,000 steps of 64 windows and
+# demonstrations of robosuite/Lift, pretrain the tiny WorldAgen for 600 steps of 64 windows and
 # evaluate it on 50 scenes never used for demonstrations. Lift, the tiny preset, the two 64 px cameras
-# and the step counts come from pretrain.yaml (and its base, collect.yaml); this file holds what the
+# and the batch come from pretrain.yaml (and its base, collect.yaml); this file holds what the
 # quickstart sets over them.
 #   worldagen quickstart [recipes/lift/quickstart.yaml] [key=value ...]
 #
@@ -21,6 +21,10 @@
 # The quickstart as shipped then gave 88/98/98% over training seeds 0/1/2, 94/94/100% without world
 # modelling. Those are the scenes the settings were chosen on; on 50 test scenes never used to choose
 # anything (seeds 500000+, docs/results/wm_lift) it gave 98/96/100% = 147/150 (146/150 without).
+# 600 steps instead of 1,000 (issue 25: the whole quickstart in at most 25 minutes on an idle 2-core machine):
+# 600 fit it on both hosts measured (1.2 and 1.4 s a step), 800 would not on the slower one. Training seeds
+# 0/1/2 at 600 steps gave 45/50, 50/50 and 50/50 on the validation scenes (145/150) (the rule, fixed before: keep 600
+# if the pooled validation figure is at least 90%); their test figures: docs/results/quickstart_steps.
 base: pretrain.yaml
 data:
   random_start: true  # each window's unit grid starts at a random step below m: any demo step can start a unit
@@ -28,5 +32,7 @@ data:
 model:
   resampler_tokens: 16  # tokens per camera (the tiny preset has 4): enough to place the cube and gripper
   encoder_kernel: 3  # 3x3 conv-stem kernels at stride 2 (overlapping), not disjoint 2x2 patches
+train:
+  steps: 600  # 19.5 minutes end to end on the idle machine; with pretrain.yaml's 1,000, 32 on the slower host
 logger:
   backend: csv  # the schema's default, named so the quickstart's logs stay plain files if it changes

@@ -17,7 +17,8 @@ regimes:
   lift_10: [data.episodes=10]
   # pilot: 73.3% [55.6, 85.8]
   lift_25: [data.episodes=25]
-  # the quickstart as shipped (100 demos, 1,000 steps): the ceiling case, ~45 min of one core a cell
+  # the quickstart as shipped when the study ran (100 demos, 1,000 steps; 600 since issue 25): the ceiling
+  # case, ~45 min of one core a cell
   quickstart: [data.episodes=100, train.steps=1000, train.checkpoint_every=250]
 arms:
   wm: [model.world_model=true]

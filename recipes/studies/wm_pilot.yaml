@@ -6,7 +6,7 @@
 study: wm_pilot
 recipe: ../lift/quickstart.yaml  # the quickstart's settings ...
 overrides:
-  # ... at the study's budget: 400 steps of 64 windows (the quickstart trains 1,000)
+  # ... at the study's budget: 400 steps of 64 windows (the quickstart then trained 1,000; 600 since issue 25)
   - train.steps=400
   - train.checkpoint_every=100
   - data.workers=1

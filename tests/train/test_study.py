@@ -237,6 +237,8 @@ def test_the_wm_lift_quickstart_regime_is_the_quickstart():
     study = Study(root / "recipes" / "studies" / "wm_lift.yaml")
     cell = next(c for c in study.cells if c.name == "quickstart-wm-s0")
     cell_recipe = study_mod._flatten(study_mod._identity(OmegaConf.to_container(study.recipe(cell), resolve=True)))
-    shipped = study_mod._flatten(study_mod._identity(OmegaConf.to_container(load_recipe(quickstart_recipe()))))
+    # the quickstart as it was shipped when the study ran: 1,000 steps (600 since issue 25), which the regime names
+    shipped = study_mod._flatten(study_mod._identity(OmegaConf.to_container(
+        load_recipe(quickstart_recipe(), ["train.steps=1000"]))))
     assert {"eval.split", "eval.episodes", "eval.seed"} <= set(study_mod._NOT_IDENTITY)  # left out with the paths
     assert cell_recipe == shipped

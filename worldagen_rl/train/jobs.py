@@ -119,7 +119,7 @@ def quickstart(cfg: DictConfig, *, progress: bool = True) -> dict:
 
     Its recipe, ``recipes/lift/quickstart.yaml`` (:func:`quickstart_recipe`, what
     ``worldagen quickstart`` runs without one), does Lift from two 64 px cameras and
-    proprioception: 100 demonstrations, 1,000 optimiser steps, 50 evaluation
+    proprioception: 100 demonstrations, 600 optimiser steps, 50 evaluation
     episodes on seeds never used for demonstrations.
     Every stage resumes if the command is run again after a kill.
     """
