@@ -23,8 +23,8 @@
 # anything (seeds 500000+, docs/results/wm_lift) it gave 98/96/100% = 147/150 (146/150 without).
 # 600 steps instead of 1,000 (issue 25: the whole quickstart in at most 25 minutes on an idle 2-core machine):
 # 600 fit it on both hosts measured (1.2 and 1.4 s a step), 800 would not on the slower one. Training seeds
-# 0/1/2 at 600 steps gave 45/50, 50/50 and 50/50 on the validation scenes (145/150) (the rule, fixed before: keep 600
-# if the pooled validation figure is at least 90%); their test figures: docs/results/quickstart_steps.
+# 0/1/2 at 600 steps gave 45/50, 50/50 and 50/50 on the validation scenes (145/150; the rule, fixed before
+# seeds 1 and 2 ran: keep 600 if the pooled figure is at least 90%). Test figures: docs/results/quickstart_steps.
 base: pretrain.yaml
 data:
   random_start: true  # each window's unit grid starts at a random step below m: any demo step can start a unit
