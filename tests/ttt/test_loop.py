@@ -297,3 +297,35 @@ def test_figures_before_ttt_are_shared_by_runs_of_the_same_policy_and_scenes(toy
     assert [c[3] for c in third.evaluate.calls] == [False]
     assert sorted(p.name for p in (tmp_path / "before").iterdir()) == [
         "Reach-0-mass2-seed0-k1.json", "Reach-0-mass2-seed0-k2.json"]
+
+
+def test_a_scene_adapted_by_one_run_is_shared_with_runs_of_the_same_adaptation_settings(toy, tmp_path):
+    # ttt.trigger=auto where always already adapted: the same policy, scene and adaptation settings
+    model, make_env, heldout = toy
+    explored = []
+
+    def counting(parts):
+        explore_env = parts.explore_env
+        parts.explore_env = lambda *a: (explored.append(a[1]), explore_env(*a))[1]
+        parts.before_dir, parts.before_key = tmp_path / "heldout" / "before", "k1"
+        return parts
+
+    first = counting(_parts(model, make_env, heldout))
+    (a,) = run_scenes(first, _settings(scenes=[{"mass": 2.0}]), tmp_path / "a", progress=False)
+    assert len(explored) == 1
+    # settings that do not change the adaptation (its grid, which seeds run after it): read, not explored again
+    second = counting(_parts(model, make_env, heldout))
+    (b,) = run_scenes(second, _settings(scenes=[{"mass": 2.0}], grid_frames=3, detect_units=2), tmp_path / "b",
+                      progress=False)
+    assert len(explored) == 1 and [c[3] for c in second.evaluate.calls] == []
+    assert json.dumps(b["after"]) == json.dumps(a["after"]) and b["adaptation"] == a["adaptation"]
+    assert b["adapter_file"] == a["adapter_file"]
+    # another learning rate adapts again, and so does another key of the figures before
+    third = counting(_parts(model, make_env, heldout))
+    (c,) = run_scenes(third, _settings(scenes=[{"mass": 2.0}], lr=1e-3), tmp_path / "c", progress=False)
+    assert len(explored) == 2 and c["after"]["world_model_loss"] != a["after"]["world_model_loss"]
+    fourth = counting(_parts(model, make_env, heldout))
+    fourth.before_key = "k2"
+    run_scenes(fourth, _settings(scenes=[{"mass": 2.0}]), tmp_path / "d", progress=False)
+    assert len(explored) == 3
+    assert len(list((tmp_path / "heldout" / "adapted").iterdir())) == 3

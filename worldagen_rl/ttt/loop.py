@@ -588,6 +588,51 @@ def _shared_before(parts: TTTParts, scene: str, measure: Callable[[], dict]) -> 
     return before
 
 
+#: ``ttt`` keys that do not change what exploring and adapting a scene gives (which scenes run, whether they
+#: adapt, where files go): runs that differ only in these share a scene's adaptation (:func:`adaptation_key`)
+_NOT_ADAPTATION = ("scenes", "seeds", "trigger", "detect_units", "online", "heldout_dir", "ablations", "grid_frames")
+
+
+def adaptation_key(settings: TTTSettings, before: str) -> str:
+    """What explore-then-adapt's figures after TTT depend on, hashed: the figures' own key (:func:`before_key`)
+    and every ``ttt`` setting but those of :data:`_NOT_ADAPTATION` (a new setting splits the key by default).
+
+    Examples:
+        >>> from worldagen_rl.recipe import load_recipe
+        >>> s = lambda *o: TTTSettings.from_recipe(load_recipe(None, list(o)))
+        >>> adaptation_key(s(), "k") == adaptation_key(s("ttt.trigger=auto", "ttt.seeds=[0,1]"), "k")
+        True
+        >>> adaptation_key(s(), "k") == adaptation_key(s("ttt.lr=0.001"), "k"), adaptation_key(s(), "k") == adaptation_key(s(), "j")
+        (False, False)
+    """
+    import dataclasses
+    import hashlib
+
+    values = {k: v for k, v in dataclasses.asdict(settings).items() if k not in _NOT_ADAPTATION}
+    return hashlib.sha1(json.dumps([before, values], sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+
+def _shared_adaptation(parts: TTTParts, settings: TTTSettings, scene: str, compute: Callable[[], tuple],
+                       progress: bool = False) -> tuple:
+    """A scene's ``(after, report, adapter_file)``: read from ``<before_dir>/../adapted`` where another run of the
+    same policy, scene and adaptation settings left them (``ttt.trigger=auto`` where ``always`` already adapted),
+    else explored, adapted and measured (and left there). Exploring and adapting a scene is seeded by the scene
+    alone, so both runs would give the same figures; the adapter file and frame grid are the first run's."""
+    if parts.before_dir is None:
+        return compute()
+    path = Path(parts.before_dir).parent / "adapted" / f"{scene}-{adaptation_key(settings, parts.before_key)}.json"
+    if path.is_file():
+        kept = json.loads(path.read_text())
+        if progress:
+            tqdm.write(f"[ttt] {scene}: explored and adapted by an earlier run with the same settings, kept ({path})")
+        return kept["after"], AdaptationReport(**kept["adaptation"]), kept["adapter_file"]
+    after, report, adapter_file = compute()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(path, json.dumps({"after": after, "adaptation": report.to_dict(), "adapter_file": adapter_file},
+                                  indent=2))
+    return after, report, adapter_file
+
+
 def before_key(cfg, policy_folder) -> str:
     """What a scene's figures before TTT depend on, hashed: the policy, the env, evaluation and the held-out data.
 
@@ -713,11 +758,14 @@ def run_scenes(parts: TTTParts, settings: TTTSettings, out: Path, *, progress: b
                     after, report, adapter_file, online = _adapt_online(
                         parts, settings, out, manager, name, task, scene, seed, heldout, rollouts)
                 else:
-                    frames = settings.grid_frames if heldout is not None else 0
-                    grid = predict_frames(model, heldout, frames) if frames else None  # real, and before TTT
-                    after, report, adapter_file = _explore_and_adapt(
-                        parts, settings, out, manager, name, task, scene, seed, heldout, len(results), grid, progress,
-                        rollouts)
+                    def explore_and_adapt():
+                        frames = settings.grid_frames if heldout is not None else 0
+                        grid = predict_frames(model, heldout, frames) if frames else None  # real, and before TTT
+                        return _explore_and_adapt(parts, settings, out, manager, name, task, scene, seed, heldout,
+                                                  len(results), grid, progress, rollouts)
+
+                    after, report, adapter_file = _shared_adaptation(
+                        parts, settings, scene_name(task, 0, shift, seed), explore_and_adapt, progress)
                 result = SceneResult(name, task, shift, seed, settings.mode, before, after, report, adapter_file,
                                      triggered=triggered, detection=detection, online=online)
                 results.append(result.to_dict())
