@@ -1,7 +1,8 @@
 # The TTT figures of a quickstart policy, on test scenes: ttt.yaml's five shift families, 3 scene seeds
 # each, 17 test episodes per scene seed (51 a family and side, paired by seed before and after).
 # Variants: TTT never / always / auto (the shift detector decides), and explore then adapt against online
-# adaptation while acting. Every variant reads the same figures before TTT (ttt_ablations/heldout/before).
+# adaptation while acting. Every variant reads the same figures before TTT (ttt_ablations/heldout/before);
+# auto reads always's explored and adapted scenes where it fires (ttt_ablations/heldout/adapted).
 #   worldagen ttt-ablations recipes/lift/ttt_quickstart.yaml eval.policy=POLICY_FOLDER out_dir=OUT
 # The unshifted scenes, where auto must not cost success (never is the figure before):
 #   worldagen ttt recipes/lift/ttt_quickstart.yaml eval.policy=POLICY_FOLDER 'ttt.scenes=[{}]' ttt.trigger=auto \

@@ -36,6 +36,12 @@ episodes after are played from the same seeds as before, with one step into a
 fresh adapter after each executed unit; the result's ``online`` holds the
 steps and each step's ``loss_obs`` before and after.
 
+Runs of one policy and scenes share work through ``ttt.heldout_dir``: the
+held-out episodes, each scene's figures before TTT (``before/``, keyed by
+:func:`before_key`) and each scene's exploration, adaptation and figures after
+(``adapted/``, keyed by :func:`adaptation_key`), so that ``never`` plays
+nothing and ``auto`` only probes where ``always`` has already adapted.
+
 Written to ``<out_dir>/ttt/``: ``ttt.json`` (per scene and overall;
 ``ttt_partial.json`` holds the finished scenes while the run goes on),
 ``ttt.md`` (the table), ``ttt_before_after.png`` (a chart per shift),
