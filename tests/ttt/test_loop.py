@@ -315,9 +315,10 @@ def test_a_scene_adapted_by_one_run_is_shared_with_runs_of_the_same_adaptation_s
     assert len(explored) == 1
     # settings that do not change the adaptation (its grid, which seeds run after it): read, not explored again
     second = counting(_parts(model, make_env, heldout))
+    second.rollouts = Rollouts(model, heldout)
     (b,) = run_scenes(second, _settings(scenes=[{"mass": 2.0}], grid_frames=3, detect_units=2), tmp_path / "b",
                       progress=False)
-    assert len(explored) == 1 and [c[3] for c in second.evaluate.calls] == []
+    assert len(explored) == 1 and [c[3] for c in second.evaluate.calls] == [] and second.rollouts.calls == []
     assert json.dumps(b["after"]) == json.dumps(a["after"]) and b["adaptation"] == a["adaptation"]
     assert b["adapter_file"] == a["adapter_file"]
     # another learning rate adapts again, and so does another key of the figures before

@@ -580,18 +580,24 @@ def _measure(parts: TTTParts, loss_module, heldout, task, scene, seed, evaluate:
     return side
 
 
+def _kept(path: Path | None, compute: Callable[[], dict]) -> dict:
+    """``compute()``'s JSON figures, read from ``path`` where another run left them, else computed and left
+    there (atomically); ``path=None``: computed, not kept."""
+    if path is None:
+        return compute()
+    if path.is_file():
+        return json.loads(path.read_text())
+    value = compute()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(path, json.dumps(value, indent=2))
+    return value
+
+
 def _shared_before(parts: TTTParts, scene: str, measure: Callable[[], dict]) -> dict:
     """The scene's figures before TTT: read from :attr:`TTTParts.before_dir` where another run of the same
     policy, scene and measurement settings left them, else measured (and left there)."""
-    if parts.before_dir is None:
-        return measure()
-    path = Path(parts.before_dir) / f"{scene}-{parts.before_key}.json"
-    if path.is_file():
-        return json.loads(path.read_text())
-    before = measure()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_atomic(path, json.dumps(before, indent=2))
-    return before
+    path = None if parts.before_dir is None else Path(parts.before_dir) / f"{scene}-{parts.before_key}.json"
+    return _kept(path, measure)
 
 
 #: ``ttt`` keys that do not change what exploring and adapting a scene gives (which scenes run, whether they
@@ -624,19 +630,17 @@ def _shared_adaptation(parts: TTTParts, settings: TTTSettings, scene: str, compu
     same policy, scene and adaptation settings left them (``ttt.trigger=auto`` where ``always`` already adapted),
     else explored, adapted and measured (and left there). Exploring and adapting a scene is seeded by the scene
     alone, so both runs would give the same figures; the adapter file and frame grid are the first run's."""
-    if parts.before_dir is None:
-        return compute()
-    path = Path(parts.before_dir).parent / "adapted" / f"{scene}-{adaptation_key(settings, parts.before_key)}.json"
-    if path.is_file():
-        kept = json.loads(path.read_text())
-        if progress:
-            tqdm.write(f"[ttt] {scene}: explored and adapted by an earlier run with the same settings, kept ({path})")
-        return kept["after"], AdaptationReport(**kept["adaptation"]), kept["adapter_file"]
-    after, report, adapter_file = compute()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_atomic(path, json.dumps({"after": after, "adaptation": report.to_dict(), "adapter_file": adapter_file},
-                                  indent=2))
-    return after, report, adapter_file
+    path = None if parts.before_dir is None else (
+        Path(parts.before_dir).parent / "adapted" / f"{scene}-{adaptation_key(settings, parts.before_key)}.json")
+    if progress and path is not None and path.is_file():
+        tqdm.write(f"[ttt] {scene}: explored and adapted by an earlier run with the same settings, kept ({path})")
+
+    def computed() -> dict:
+        after, report, adapter_file = compute()
+        return {"after": after, "adaptation": report.to_dict(), "adapter_file": adapter_file}
+
+    kept = _kept(path, computed)
+    return kept["after"], AdaptationReport(**kept["adaptation"]), kept["adapter_file"]
 
 
 def before_key(cfg, policy_folder) -> str:
@@ -757,14 +761,14 @@ def run_scenes(parts: TTTParts, settings: TTTSettings, out: Path, *, progress: b
                 if settings.trigger == "auto":
                     detection = _detect(parts, settings, out, task, scene, seed, detectors)
                     triggered = detection["fires"]
-                rollouts = collect_rollouts() if triggered else None
                 if not triggered:  # nothing changes: the figures after are the ones before
                     after, report, adapter_file = before, AdaptationReport(settings.mode, windows=0, steps=0), None
                 elif settings.online:
                     after, report, adapter_file, online = _adapt_online(
-                        parts, settings, out, manager, name, task, scene, seed, heldout, rollouts)
+                        parts, settings, out, manager, name, task, scene, seed, heldout, collect_rollouts())
                 else:
-                    def explore_and_adapt():
+                    def explore_and_adapt():  # not called where another run adapted the scene already
+                        rollouts = collect_rollouts()  # before the adapter exists
                         frames = settings.grid_frames if heldout is not None else 0
                         grid = predict_frames(model, heldout, frames) if frames else None  # real, and before TTT
                         return _explore_and_adapt(parts, settings, out, manager, name, task, scene, seed, heldout,
