@@ -2,11 +2,11 @@
 
 always against never per family, auto (the ttt.trigger=auto run, checked against the decisions measured alone
 and the always run), online."""
-import json, glob, sys
+import json, sys
 from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[3]))
 from worldagen_rl.ttt.loop import by_family, summarize, paired_success
-from worldagen_rl.train.metrics import wilson_interval, markdown_table, mcnemar_exact
+from worldagen_rl.train.metrics import wilson_interval, markdown_table
 
 F = Path(sys.argv[1] if len(sys.argv) > 1 else Path(__file__).parent / "test" / "ttt_ablations")
 scenes = [json.loads(p.read_text())["result"] for p in sorted((F / "baseline/ttt/scenes").glob("*.json"))]
@@ -35,7 +35,6 @@ for f in order + ["all"]:
                  "paired won/lost": f"{p['won']}/{p['lost']}", "McNemar p": f"{p['p']:.3g}",
                  "steps kept (median)": sorted(r['adaptation']['best_step'] or 0 for r in rs)[len(rs)//2]})
 print(markdown_table(rows))
-json.dump({"rows": rows}, open(Path(__file__).parent / "test" / "tables.json", "w"), indent=1)
 
 # auto: the ttt.trigger=auto run's own scene files; its decisions are checked against those measured alone
 # (auto_decisions.json) and, where it fired, its figures after against the always run's
@@ -72,10 +71,10 @@ if un:
                   "success auto": rate(ka, n), "success always": "-", "auto vs never won/lost": f"{p['won']}/{p['lost']} (p={p['p']:.3g})"})
 print()
 print(markdown_table(arows))
-json.dump({"always": rows, "auto": arows}, open(Path(__file__).parent / "test" / "tables.json", "w"), indent=1)
 
 # online against explore then adapt, on the scenes online finished
-on = {json.loads(p.read_text())["result"]["scene"]: json.loads(p.read_text())["result"] for p in sorted((F / "online/online/ttt/scenes").glob("*.json"))}
+on = {r["scene"]: r for r in (json.loads(p.read_text())["result"]
+                           for p in sorted((F / "online/online/ttt/scenes").glob("*.json")))}
 orows = []
 for name, r in on.items():
     a = next((s for s in scenes if s["scene"] == name), None)
