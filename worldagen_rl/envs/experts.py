@@ -1266,7 +1266,7 @@ class ExpertPolicy(TensorDictModuleBase):
         >>> from worldagen_rl.envs.gym_robotics import GymRoboticsEnv
         >>> env = GymRoboticsEnv("FetchReach-v4")
         >>> policy = ExpertPolicy(env, "gym/FetchReach", noise_std=0.1)
-        >>> td = env.rollout(3, policy)
+        >>> td = env.rollout(3, policy, break_when_any_done=False)
         >>> td["expert", "action"].shape
         torch.Size([3, 4])
     """
@@ -1426,7 +1426,7 @@ class ExpertEnvFactory:
     Examples:
         >>> factory = ExpertEnvFactory("gym/FetchReach", cameras=())
         >>> env = factory()
-        >>> env.rollout(2, CopyExpertAction())["expert", "action"].shape
+        >>> env.rollout(2, CopyExpertAction(), break_when_any_done=False)["expert", "action"].shape
         torch.Size([2, 4])
         >>> env.close()
     """
