@@ -246,7 +246,7 @@ _CHOICES = {
 }
 #: the groups of ``worldagen ttt-ablations`` (the keys of :data:`worldagen_rl.ttt.ablations.ABLATIONS`,
 #: listed here as every choice key repeats its owner's values: the recipe module imports no runner)
-TTT_ABLATION_GROUPS = ("rank", "samples", "mode", "explore", "adaptation", "trigger", "online")
+TTT_ABLATION_GROUPS = ("rank", "samples", "mode", "explore", "adaptation", "optimizer", "trigger", "online")
 #: what a TTT preset fixes; a recipe that sets one of these keys to another value is refused
 TTT_PRESETS = {
     "paper": {"steps": 1, "lr": 5e-4, "optimizer": "adamw", "weight_decay": 0.01, "clip_grad": 0.1,

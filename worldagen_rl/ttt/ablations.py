@@ -47,6 +47,14 @@ ABLATIONS: dict[str, dict[str, dict]] = {
         "adamw5e-4_es": {"lr": 5e-4, "steps": 10, "val_fraction": 0.25},
         "adamw1e-4_es": {"lr": 1e-4, "steps": 20, "val_fraction": 0.25},
     },
+    # the optimiser at the default's 10 early-stopped steps: AdamW's step is lr x the gradient's sign; SGD's is lr x the
+    # (clipped, norm <= ttt.clip_grad) gradient, so its rates are far larger (the first AdamW step moves LoRA r64's
+    # 245,760 B weights by 5e-4 x sqrt(245,760) = 0.25 in norm, SGD at lr 1 by at most 0.1)
+    "optimizer": {
+        "adamw": {"optimizer": "adamw"},
+        "sgd_lr1": {"optimizer": "sgd", "lr": 1.0, "momentum": 0.9},
+        "sgd_lr10": {"optimizer": "sgd", "lr": 10.0, "momentum": 0.9},
+    },
     # TTT on demand: never (the figures before), always, or where the shift detector fires
     "trigger": {t: {"trigger": t} for t in ("always", "never", "auto")},
     # explore then adapt (the paper) against adapting while acting, on the episodes themselves

@@ -38,17 +38,20 @@ print(markdown_table(rows))
 
 # auto: the ttt.trigger=auto run's own scene files; its decisions are checked against those measured alone
 # (auto_decisions.json) and, where it fired, its figures after against the always run's
-dec = {d["scene"]: d for d in json.load(open(Path(__file__).parent / "auto_decisions.json"))}
+# (the 1,000-step policy's auto_decisions.json, where one lies beside the results)
+decisions = F.parents[1] / "auto_decisions.json"
+dec = {d["scene"]: d for d in json.loads(decisions.read_text())} if decisions.is_file() else {}
 auto = {r["scene"]: r for r in (json.loads(p.read_text())["result"]
                                 for p in sorted((F / "trigger/auto/ttt/scenes").glob("*.json")))}
 always = {r["scene"]: r for r in scenes}
 for name, r in auto.items():
-    assert r["triggered"] == dec[name]["fires"], f"{name}: the auto run decided otherwise than auto_decisions.json"
+    if dec:
+        assert r["triggered"] == dec[name]["fires"], f"{name}: the auto run decided otherwise than auto_decisions.json"
     assert r["after"] == (always[name]["after"] if r["triggered"] else r["before"]), name
 arows = []
 for f in order:
     rs = [r for r in auto.values() if "+".join(r["shift"]) == f]
-    names = [d for d in dec.values() if "+".join(d["shift"]) == f]
+    names = [r for r in scenes if "+".join(r["shift"]) == f]
     if len(rs) < len(names):
         arows.append({"family": f, "fired": "-", "success never": "-", "success auto": "-", "success always": "-",
                       "auto vs never won/lost": f"auto run finished {len(rs)}/{len(names)} scenes"})
@@ -89,9 +92,12 @@ if on:
     rs = list(on.values()); p = paired_success(rs)
     ka, n = wins(rs, "after"); kb, _ = wins(rs, "before")
     ea = [s for s in scenes if s["scene"] in on]; ke, _ = wins(ea, "after")
+    # online against explore then adapt, paired by the same test episodes
+    q = paired_success([{"before": s["after"], "after": on[s["scene"]]["after"]} for s in ea])
     orows.append({"scene": f"pooled ({len(rs)} scenes)", "success before": f"{kb}/{n}", "explore then adapt": f"{ke}/{n}",
-                  "online": f"{ka}/{n} (vs before: {p['won']}/{p['lost']}, p={p['p']:.3g})", "expert loss: explore then adapt / online": "",
+                  "online": f"{ka}/{n} (vs before: {p['won']}/{p['lost']}, p={p['p']:.3g}; vs explore then adapt: "
+                            f"{q['won']}/{q['lost']}, p={q['p']:.3g})", "expert loss: explore then adapt / online": "",
                   "rollouts loss: explore then adapt / online": "", "online steps": ""})
 print()
 print(markdown_table(orows))
-json.dump({"always": rows, "auto": arows, "online": orows}, open(Path(__file__).parent / "test" / "tables.json", "w"), indent=1)
+json.dump({"always": rows, "auto": arows, "online": orows}, open(F.parent / "tables.json", "w"), indent=1)
