@@ -5,7 +5,7 @@ Where auto fires, an auto run adapts exactly as an ``always`` run does (same exp
 same evaluation episodes: measured identical on Lift-0-light0p493-seed0); where it does not, its figures are
 the ones before TTT. This script measures the decision alone, for scenes whose always run exists.
 
-    MUJOCO_GL=egl python docs/results/ttt_lift/auto_decisions.py recipes/lift/ttt_quickstart.yaml \
+    MUJOCO_GL=egl python docs/results/ttt_lift_1000/auto_decisions.py recipes/lift/ttt_quickstart.yaml \
         eval.policy=POLICY out_dir=OUT/ttt_ablations/trigger/auto ttt.trigger=auto
 
 writes ``OUT/ttt_ablations/trigger/auto/ttt/auto_decisions.json`` (a row per scene).
