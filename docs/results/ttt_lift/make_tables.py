@@ -52,7 +52,7 @@ arows = []
 for f in order:
     rs = [r for r in auto.values() if "+".join(r["shift"]) == f]
     names = [r for r in scenes if "+".join(r["shift"]) == f]
-    if len(rs) < len(names):
+    if not rs or len(rs) < len(names):
         arows.append({"family": f, "fired": "-", "success never": "-", "success auto": "-", "success always": "-",
                       "auto vs never won/lost": f"auto run finished {len(rs)}/{len(names)} scenes"})
         continue
@@ -91,10 +91,10 @@ for name, r in on.items():
 if on:
     rs = list(on.values()); p = paired_success(rs)
     ka, n = wins(rs, "after"); kb, _ = wins(rs, "before")
-    ea = [s for s in scenes if s["scene"] in on]; ke, _ = wins(ea, "after")
+    ea = [s for s in scenes if s["scene"] in on]; ke, ne = wins(ea, "after")
     # online against explore then adapt, paired by the same test episodes
     q = paired_success([{"before": s["after"], "after": on[s["scene"]]["after"]} for s in ea])
-    orows.append({"scene": f"pooled ({len(rs)} scenes)", "success before": f"{kb}/{n}", "explore then adapt": f"{ke}/{n}",
+    orows.append({"scene": f"pooled ({len(rs)} scenes)", "success before": f"{kb}/{n}", "explore then adapt": f"{ke}/{ne}",
                   "online": f"{ka}/{n} (vs before: {p['won']}/{p['lost']}, p={p['p']:.3g}; vs explore then adapt: "
                             f"{q['won']}/{q['lost']}, p={q['p']:.3g})", "expert loss: explore then adapt / online": "",
                   "rollouts loss: explore then adapt / online": "", "online steps": ""})
