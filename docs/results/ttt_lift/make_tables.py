@@ -51,10 +51,10 @@ for name, r in auto.items():
 arows = []
 for f in order:
     rs = [r for r in auto.values() if "+".join(r["shift"]) == f]
-    names = [r for r in scenes if "+".join(r["shift"]) == f]
-    if not rs or len(rs) < len(names):
+    planned = [r for r in scenes if "+".join(r["shift"]) == f]  # the family's scenes, as the always run has them
+    if not rs or len(rs) < len(planned):
         arows.append({"family": f, "fired": "-", "success never": "-", "success auto": "-", "success always": "-",
-                      "auto vs never won/lost": f"auto run finished {len(rs)}/{len(names)} scenes"})
+                      "auto vs never won/lost": f"auto run finished {len(rs)}/{len(planned)} scenes"})
         continue
     kb, n = wins(rs, "before"); ka, _ = wins(rs, "after"); kw, _ = wins([always[r["scene"]] for r in rs], "after")
     p = paired_success(rs)
@@ -80,18 +80,18 @@ on = {r["scene"]: r for r in (json.loads(p.read_text())["result"]
                            for p in sorted((F / "online/online/ttt/scenes").glob("*.json")))}
 orows = []
 for name, r in on.items():
-    a = next((s for s in scenes if s["scene"] == name), None)
+    a = always.get(name)
     rel = lambda side, fig: f"{100*(side[fig]-r['before'][fig])/r['before'][fig]:+.1f}%"
-    orows.append({"scene": name, "success before": f"{sum(e['success'] for e in r['before']['per_episode'])}/17",
-                  "explore then adapt": f"{sum(e['success'] for e in a['after']['per_episode'])}/17" if a else "-",
-                  "online": f"{sum(e['success'] for e in r['after']['per_episode'])}/17",
+    solved = lambda result, side: "{}/{}".format(*wins([result], side))
+    orows.append({"scene": name, "success before": solved(r, "before"),
+                  "explore then adapt": solved(a, "after") if a else "-", "online": solved(r, "after"),
                   "expert loss: explore then adapt / online": f"{rel(a['after'], 'world_model_loss') if a else '-'} / {rel(r['after'], 'world_model_loss')}",
                   "rollouts loss: explore then adapt / online": f"{rel(a['after'], 'world_model_loss_rollouts') if a else '-'} / {rel(r['after'], 'world_model_loss_rollouts')}",
                   "online steps": r["adaptation"]["steps"]})
 if on:
     rs = list(on.values()); p = paired_success(rs)
     ka, n = wins(rs, "after"); kb, _ = wins(rs, "before")
-    ea = [s for s in scenes if s["scene"] in on]; ke, ne = wins(ea, "after")
+    ea = [always[name] for name in on if name in always]; ke, ne = wins(ea, "after")
     # online against explore then adapt, paired by the same test episodes
     q = paired_success([{"before": s["after"], "after": on[s["scene"]]["after"]} for s in ea])
     orows.append({"scene": f"pooled ({len(rs)} scenes)", "success before": f"{kb}/{n}", "explore then adapt": f"{ke}/{ne}",
