@@ -166,11 +166,13 @@ class EvalConfig:
 
 @dataclass
 class TTTConfig:
-    # "paper": the paper's TTT, whatever the fields below say of what it fixes (one AdamW step of
-    # lr 5e-4 over every window into LoRA r64; TTT_PRESETS); empty: the fields as they are set
+    # "paper": the paper's TTT, whatever the fields below say of what it fixes (random exploration, one AdamW
+    # step of lr 5e-4 over every window into LoRA r64; TTT_PRESETS); empty: the fields as they are set
     preset: str = ""
     scenes: list[dict[str, Any]] = field(default_factory=list)  # one shift each
-    explore: str = "random"  # "random", "noisy_policy" or "policy"
+    # how a scene is explored: "policy" (the pretrained actor itself, chosen on Lift validation scenes,
+    # docs/results/ttt_lift), "noisy_policy" (its actions plus Gaussian noise) or "random" (the paper's)
+    explore: str = "policy"
     explore_noise: float = 0.3  # std of the noise on the policy's actions (explore: noisy_policy)
     frames: int = 60  # frames per exploration
     windows: int = 10  # windows sampled per exploration (the paper: 6)
@@ -249,7 +251,7 @@ _CHOICES = {
 TTT_ABLATION_GROUPS = ("rank", "samples", "mode", "explore", "adaptation", "optimizer", "trigger", "online")
 #: what a TTT preset fixes; a recipe that sets one of these keys to another value is refused
 TTT_PRESETS = {
-    "paper": {"steps": 1, "lr": 5e-4, "optimizer": "adamw", "weight_decay": 0.01, "clip_grad": 0.1,
+    "paper": {"explore": "random", "steps": 1, "lr": 5e-4, "optimizer": "adamw", "weight_decay": 0.01, "clip_grad": 0.1,
               "mode": "lora", "rank": 64, "alpha": 32, "dropout": 0.0, "val_fraction": 0.0},
 }
 #: integers >= 1 (None passes where the schema allows it: the preset's or the task's value)

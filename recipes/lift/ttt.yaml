@@ -6,7 +6,9 @@
 # never overlap (seeds 50000 / 70000 / 60000 + 1000 x scene seed).
 base: eval.yaml
 ttt:
-  explore: random
+  # chosen on the validation scenes (ttt_validation.yaml, docs/results/ttt_lift): exploring with the pretrained
+  # policy itself lowers the held-out loss where random actions raised it (noise, layout, mass)
+  explore: policy
   frames: 60
   windows: 10
   explorations: 6

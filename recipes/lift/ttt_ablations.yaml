@@ -5,6 +5,7 @@
 # ttt.ablations=[rank,mode] runs some of the groups (rank, samples, mode, explore); 'ttt.scenes=[{light: 0.4}]' another family.
 base: ttt.yaml
 ttt:
+  explore: random  # the paper's exploration
   steps: 1  # the paper's ablations are of its one step over every window
   val_fraction: 0.0
   windows: 6  # the paper's 36 windows a scene (6 explorations x 6), what the samples group varies

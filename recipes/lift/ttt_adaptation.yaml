@@ -6,6 +6,7 @@
 # worldagen ttt-ablations recipes/lift/ttt_adaptation.yaml eval.policy=POLICY_FOLDER [key=value ...]
 base: ttt.yaml
 ttt:
+  explore: random  # the default when this sweep ran (docs/results/ttt_lift/validation)
   steps: 1  # the sweep's own settings are the paper's: every variant of the group sets what it changes
   val_fraction: 0.0
   evaluate: false

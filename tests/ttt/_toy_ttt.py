@@ -97,7 +97,8 @@ def make_parts(fault: str | None = None, parallel: bool = False) -> TTTParts:
 
 
 def settings(**kw) -> TTTSettings:
-    base = dict(scenes=SCENES, frames=24, windows=2, explorations=2, rank=8, lr=5e-3, heldout_episodes=1,
-                seeds=[0], grid_frames=2, steps=1, val_fraction=0.0)  # one step on every window: the mechanics
+    # random actions: the toy env comes with no actor; one step on every window: the mechanics
+    base = dict(scenes=SCENES, explore="random", frames=24, windows=2, explorations=2, rank=8, lr=5e-3,
+                heldout_episodes=1, seeds=[0], grid_frames=2, steps=1, val_fraction=0.0)
     base.update(kw)
     return TTTSettings(**base)

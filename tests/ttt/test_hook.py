@@ -215,3 +215,16 @@ def test_paper_preset_takes_exactly_one_step_at_a_non_zero_rate(lora_model):
     assert any(not torch.equal(before[k], after[k]) for k in before)
     with pytest.raises(RecipeError, match="ttt.preset=paper fixes it to 1"):
         load_recipe(None, ["ttt.preset=paper", "ttt.steps=4"])
+
+
+def test_the_shipped_default_explores_with_the_policy_and_the_paper_preset_at_random():
+    from worldagen_rl.recipe import load_recipe
+    from worldagen_rl.ttt.loop import TTTSettings
+
+    shipped = TTTSettings.from_recipe(load_recipe("recipes/lift/ttt.yaml"))
+    paper = TTTSettings.from_recipe(load_recipe("recipes/lift/ttt.yaml", ["ttt.preset=paper"]))
+    assert (shipped.explore, paper.explore) == ("policy", "random")
+    assert TTTSettings.from_recipe(load_recipe(None)).explore == "policy"
+    # the paper's sweeps keep the exploration they were measured with
+    for sweep in ("ttt_ablations", "ttt_adaptation", "ttt_validation"):
+        assert TTTSettings.from_recipe(load_recipe(f"recipes/lift/{sweep}.yaml")).explore == "random"

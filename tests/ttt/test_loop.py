@@ -86,7 +86,7 @@ def toy():
 
 
 def _settings(**kw):
-    base = dict(scenes=[{"mass": 2.0}, {"light": [0.2, 0.5]}], frames=24, windows=2, explorations=2, rank=8,
+    base = dict(scenes=[{"mass": 2.0}, {"light": [0.2, 0.5]}], explore="random", frames=24, windows=2, explorations=2, rank=8,
                 lr=5e-3, heldout_episodes=1, seeds=[0], grid_frames=2,
                 steps=1, val_fraction=0.0)  # one step on every window: the loop's mechanics, not the default
     base.update(kw)

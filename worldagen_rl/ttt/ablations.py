@@ -78,7 +78,7 @@ def variant_overrides(cfg, group: str, name: str) -> list[str]:
     # the recipe's policy (a run folder resolves to its last checkpoint), under the key that named it
     key, checkpoint = ("eval.policy", cfg.eval.policy) if cfg.eval.policy else (
         "eval.checkpoint", cfg.eval.checkpoint or str(Path(cfg.out_dir)))
-    # the recipe's own settings (rank 64, LoRA, random exploration...) are one run, shared by every group
+    # the recipe's own settings (rank 64, LoRA, the exploration policy...) are one run, shared by every group
     folder = root / "baseline" if all(cfg.ttt[k] == v for k, v in values.items()) else root / group / name
     return [f"ttt.{k}={v}" for k, v in values.items()] + [
         f"out_dir={folder}",
