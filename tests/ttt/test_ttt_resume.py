@@ -141,6 +141,23 @@ def test_a_result_written_before_a_setting_existed_reads_as_its_default(tmp_path
         read_scene(file, _toy_ttt.settings(scenes=[{"mass": 2.0}], evaluate=False))
 
 
+def test_a_run_that_never_explores_keeps_its_scenes_whatever_the_exploration_was(tmp_path):
+    parts = _toy_ttt.make_parts()
+    never = _toy_ttt.settings(scenes=[{"mass": 2.0}], trigger="never")
+    (result,) = run_scenes(parts, never, tmp_path / "never", progress=False)
+    file = tmp_path / "never" / "scenes" / f"{result['scene']}.json"
+    assert read_scene(file, _toy_ttt.settings(scenes=[{"mass": 2.0}], trigger="never", explore="policy")) == result
+    (adapted,) = run_scenes(parts, _toy_ttt.settings(scenes=[{"mass": 2.0}]), tmp_path / "always", progress=False)
+    file = tmp_path / "always" / "scenes" / f"{adapted['scene']}.json"
+    with pytest.raises(RecipeError, match="ttt.explore='random', this run asks ttt.explore='policy'"):
+        read_scene(file, _toy_ttt.settings(scenes=[{"mass": 2.0}], explore="policy"))
+    # online adapts on the episodes themselves and reads no exploration either
+    saved = json.loads(file.read_text())
+    saved["settings"]["online"] = True  # as an online run over random exploration's settings wrote it
+    file.write_text(json.dumps(saved))
+    assert read_scene(file, _toy_ttt.settings(scenes=[{"mass": 2.0}], explore="policy", online=True)) == adapted
+
+
 def test_a_non_finite_loss_stops_the_run_naming_it_and_the_rerun_resumes(tmp_path, monkeypatch, reference):
     from worldagen_rl.objectives.loss import WorldAgenLoss
     from worldagen_rl.errors import NonFiniteLossError

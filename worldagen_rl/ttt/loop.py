@@ -516,6 +516,10 @@ def write_report(results: list[dict], folder: Path, cfg=None) -> dict:
 _NOT_IN_RESULT = ("scenes", "seeds", "grid_frames", "heldout_dir", "ablations")
 
 
+#: settings only exploring reads: a run that never explores (``trigger=never``, ``online``) keeps a scene whatever they were
+_EXPLORATION_ONLY = ("explore", "explore_noise")
+
+
 def _result_settings(settings: TTTSettings) -> dict:
     from dataclasses import asdict
 
@@ -554,9 +558,10 @@ def read_scene(path: Path, settings: TTTSettings) -> dict | None:
         raise CheckpointError(f"{path}: not a TTT scene result ({type(err).__name__}: {err}); "
                               "delete it to run the scene again") from None
     defaults = _result_settings(TTTSettings())
+    unread = _EXPLORATION_ONLY if settings.online or settings.trigger == "never" else ()
     for key, value in _result_settings(settings).items():
         # a setting newer than the file was at its default when the file was written
-        if recorded.get(key, defaults[key]) != value:
+        if key not in unread and recorded.get(key, defaults[key]) != value:
             raise RecipeError(f"{path}: finished with ttt.{key}={recorded.get(key, defaults[key])!r}, this run asks "
                               f"ttt.{key}={value!r}; use another out_dir or the same settings")
     return result
