@@ -100,4 +100,22 @@ if on:
                   "rollouts loss: explore then adapt / online": "", "online steps": ""})
 print()
 print(markdown_table(orows))
-json.dump({"always": rows, "auto": arows, "online": orows}, open(F.parent / "tables.json", "w"), indent=1)
+# the shipped exploration (the policy, the baseline run) against random actions (the previous default, explore/random)
+rnd = {r["scene"]: r for r in (json.loads(p.read_text())["result"]
+                            for p in sorted((F / "explore/random/ttt/scenes").glob("*.json")))}
+erows = []
+for f in order + ["all"]:
+    rs = [r for r in (scenes if f == "all" else fam.get(f, [])) if r["scene"] in rnd]
+    if not rs: continue
+    rr = [rnd[r["scene"]] for r in rs]
+    change = lambda group: 100 * (summarize(group)["after"]["world_model_loss"] / summarize(group)["before"]["world_model_loss"] - 1)
+    kr, n = wins(rr, "after"); kp, _ = wins(rs, "after")
+    # the policy's exploration against random's, paired by the same test episodes after TTT
+    q = paired_success([{"before": a["after"], "after": b["after"]} for a, b in zip(rr, rs)])
+    erows.append({"family": f, "scenes": len(rs), "expert loss change: random / policy": f"{change(rr):+.1f}% / {change(rs):+.1f}%",
+                  "down in: random / policy": f"{summarize(rr)['loss_obs_down']} / {summarize(rs)['loss_obs_down']} of {len(rs)}",
+                  "success after: random": rate(kr, n), "success after: policy": rate(kp, n),
+                  "policy vs random won/lost": f"{q['won']}/{q['lost']} (p={q['p']:.3g})"})
+print()
+print(markdown_table(erows))
+json.dump({"always": rows, "auto": arows, "online": orows, "explore": erows}, open(F.parent / "tables.json", "w"), indent=1)
