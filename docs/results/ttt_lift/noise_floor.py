@@ -1,0 +1,48 @@
+"""How much of the noise family's world-model loss no model can remove: python docs/results/ttt_lift/noise_floor.py HELDOUT
+
+The sensor-noise shift perturbs every camera frame, the world model's targets included. A model that predicted
+each clean next frame exactly would still pay the noise itself: ``obs_weight x E[(noisy - clean)^2]``, with the
+noise applied as the scene applies it (ObservationNoise: [0, 1] intensities, clipped, re-quantised to uint8).
+This measures that floor on the clean frames of the unshifted held-out test episodes (HELDOUT: a run's
+``ttt_ablations/heldout``, whose ``Lift-0-none-seed*`` stores the TTT runs left there), for each noise test
+scene's std, and sets it beside the scene's measured loss in excess of the unshifted scenes' mean. Writes
+``noise_floor.json`` beside this file.
+"""
+import json
+import sys
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[3]))
+from worldagen_rl.data.store import TrajectoryStore  # noqa: E402
+from worldagen_rl.train.metrics import markdown_table  # noqa: E402
+from worldagen_rl.transforms.noise import ObservationNoise  # noqa: E402
+
+HERE = Path(__file__).parent
+OBS_WEIGHT = 0.1  # the policy's loss.obs_weight (steps600-s0's recipe.yaml)
+CAMERAS = [("observation", "image"), ("observation", "wrist_image")]
+
+heldout = Path(sys.argv[1])
+before = {p.name.rsplit("-", 1)[0]: json.loads(p.read_text())
+          for p in sorted((HERE / "test/ttt_ablations/heldout/before").glob("*.json"))}
+clean = [ep.select(*CAMERAS) for store in sorted(heldout.glob("Lift-0-none-seed*"))
+         for ep in TrajectoryStore.open(store).episodes()]
+unshifted = [v["world_model_loss"] for k, v in before.items() if "-none-" in k]
+reference = sum(unshifted) / len(unshifted)
+rows = []
+for name, figures in before.items():
+    if "-noise" not in name:
+        continue
+    std = float(name.split("noise")[1].split("-")[0].replace("p", "."))
+    noise = ObservationNoise(std, in_keys=CAMERAS, seed=0)
+    squared = [((noise(ep.clone())[key].float() - ep[key].float()) / 255).pow(2).mean() for ep in clean for key in CAMERAS]
+    floor = OBS_WEIGHT * float(torch.stack(squared).mean())
+    excess = figures["world_model_loss"] - reference
+    rows.append({"scene": name, "noise std": std, "loss before": round(figures["world_model_loss"], 6),
+                 "excess over unshifted": round(excess, 6), "noise floor": round(floor, 6),
+                 "excess beyond the floor": round(excess - floor, 6)})
+print(f"unshifted test scenes' mean held-out loss: {reference:.6f} ({len(unshifted)} scenes, {len(clean)} clean episodes)")
+print(markdown_table(rows))
+(HERE / "noise_floor.json").write_text(json.dumps({"unshifted_loss": reference, "episodes": len(clean),
+                                                   "scenes": rows}, indent=1) + "\n")
