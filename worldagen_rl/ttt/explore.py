@@ -12,7 +12,8 @@ one of three policies (:func:`exploration_policy`):
   (:class:`~torchrl.modules.AdditiveGaussianModule`, projected back into the
   spec), the authors' TODO;
 * ``"policy"``: the pretrained actor as it is, driven by the training
-  instructions, which is what the authors' released code does.
+  instructions, which is what the authors' released code does, and the
+  default (``ttt.explore``; chosen on Lift validation scenes, docs/results/ttt_lift).
 
 :class:`ExplorationWindows` turns that batch into what adaptation reads:
 the instruction of every step is replaced by the no-language token
