@@ -118,4 +118,22 @@ for f in order + ["all"]:
                   "policy vs random won/lost": f"{q['won']}/{q['lost']} (p={q['p']:.3g})"})
 print()
 print(markdown_table(erows))
-json.dump({"always": rows, "auto": arows, "online": orows, "explore": erows}, open(F.parent / "tables.json", "w"), indent=1)
+# the table-colour test scenes on the quickstart's other training seeds (training_seeds/<policy>/), beside seed 0's
+T = F.parents[1] / "training_seeds"
+policies = {"steps600-s0": fam.get("table_color", [])} | {
+    d.name: [json.loads(p.read_text())["result"] for p in sorted((d / "ttt_ablations/baseline/ttt/scenes").glob("*.json"))]
+    for d in sorted(T.glob("steps600-s*"))} if T.is_dir() else {}
+srows = []
+for name, rs in list(policies.items()) + ([("pooled", [r for rs in policies.values() for r in rs])] if len(policies) > 1 else []):
+    if not rs: continue
+    s = summarize(rs); kb, n = wins(rs, "before"); ka, _ = wins(rs, "after"); p = paired_success(rs)
+    srows.append({"policy": name, "scenes": len(rs),
+                  "expert loss change": f"{100 * (s['after']['world_model_loss'] / s['before']['world_model_loss'] - 1):+.1f}% (down in {s['loss_obs_down']}/{len(rs)})",
+                  "success before": rate(kb, n), "success after": rate(ka, n),
+                  "paired won/lost": f"{p['won']}/{p['lost']} (p={p['p']:.3g})",
+                  "per scene": ", ".join("{}->{}".format(wins([r], "before")[0], wins([r], "after")[0]) for r in rs)})
+if srows:
+    print()
+    print(markdown_table(srows))
+json.dump({"always": rows, "auto": arows, "online": orows, "explore": erows, "training_seeds": srows},
+          open(F.parent / "tables.json", "w"), indent=1)
