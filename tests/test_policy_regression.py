@@ -27,6 +27,8 @@ TINY = [
     "ttt.heldout_episodes=1", "ttt.seeds=[0]", "ttt.scenes=[{mass: 3.0}]", "ttt.rank=4",
     # recorded with the paper's one step, before the shipped default became ten early-stopped steps
     "ttt.steps=1", "ttt.val_fraction=0", "ttt.rollout_episodes=0",
+    # and with random exploration, before the shipped default became exploring with the policy
+    "ttt.explore=random",
 ]
 
 
