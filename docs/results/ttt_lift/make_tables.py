@@ -6,7 +6,7 @@ import json, sys
 from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[3]))
 from worldagen_rl.ttt.loop import by_family, summarize, paired_success
-from worldagen_rl.train.metrics import wilson_interval, markdown_table
+from worldagen_rl.train.metrics import mcnemar_exact, wilson_interval, markdown_table
 
 F = Path(sys.argv[1] if len(sys.argv) > 1 else Path(__file__).parent / "test" / "ttt_ablations")
 scenes = [json.loads(p.read_text())["result"] for p in sorted((F / "baseline/ttt/scenes").glob("*.json"))]
@@ -16,6 +16,9 @@ fam = by_family(scenes)
 def rate(k, n):
     lo, hi = wilson_interval(k, n)
     return f"{k}/{n} = {100*k/n:.1f}% [{100*lo:.1f}, {100*hi:.1f}]"
+
+def exact(pair):  # the p-value unrounded (paired_success keeps 4 decimals, which reads 0 below 5e-5)
+    return f"{mcnemar_exact(pair['won'], pair['lost']):.2g}"
 
 def wins(results, side="after"):
     return sum(e["success"] for r in results for e in r[side]["per_episode"]), sum(len(r[side]["per_episode"]) for r in results)
@@ -95,8 +98,8 @@ if on:
     # online against explore then adapt, paired by the same test episodes
     q = paired_success([{"before": s["after"], "after": on[s["scene"]]["after"]} for s in ea])
     orows.append({"scene": f"pooled ({len(rs)} scenes)", "success before": f"{kb}/{n}", "explore then adapt": f"{ke}/{ne}",
-                  "online": f"{ka}/{n} (vs before: {p['won']}/{p['lost']}, p={p['p']:.3g}; vs explore then adapt: "
-                            f"{q['won']}/{q['lost']}, p={q['p']:.3g})", "expert loss: explore then adapt / online": "",
+                  "online": f"{ka}/{n} (vs before: {p['won']}/{p['lost']}, p={exact(p)}; vs explore then adapt: "
+                            f"{q['won']}/{q['lost']}, p={exact(q)})", "expert loss: explore then adapt / online": "",
                   "rollouts loss: explore then adapt / online": "", "online steps": ""})
 print()
 print(markdown_table(orows))
