@@ -20,6 +20,9 @@ def rate(k, n):
 def exact(pair):  # the p-value unrounded (paired_success keeps 4 decimals, which reads 0 below 5e-5)
     return f"{mcnemar_exact(pair['won'], pair['lost']):.2g}"
 
+def change(summary, key="world_model_loss"):  # a summary's relative change of a held-out loss, in %
+    return 100 * (summary["after"][key] / summary["before"][key] - 1)
+
 def wins(results, side="after"):
     return sum(e["success"] for r in results for e in r[side]["per_episode"]), sum(len(r[side]["per_episode"]) for r in results)
 
@@ -28,12 +31,11 @@ for f in order + ["all"]:
     rs = scenes if f == "all" else fam.get(f, [])
     if not rs: continue
     s = summarize(rs)
-    rel = lambda a, b: f"{100*(a-b)/b:+.1f}%"
     down = s["loss_obs_down"]; rdown = s["rollouts_down"]
     kb, n = wins(rs, "before"); ka, _ = wins(rs, "after"); p = paired_success(rs)
     rows.append({"family": f, "scenes": len(rs),
-                 "expert loss before -> after": f"{s['before']['world_model_loss']:.5f} -> {s['after']['world_model_loss']:.5f} ({rel(s['after']['world_model_loss'], s['before']['world_model_loss'])}, down in {down}/{len(rs)})",
-                 "rollouts loss before -> after": f"{s['before']['world_model_loss_rollouts']:.5f} -> {s['after']['world_model_loss_rollouts']:.5f} ({rel(s['after']['world_model_loss_rollouts'], s['before']['world_model_loss_rollouts'])}, down in {rdown}/{len(rs)})",
+                 "expert loss before -> after": f"{s['before']['world_model_loss']:.5f} -> {s['after']['world_model_loss']:.5f} ({change(s):+.1f}%, down in {down}/{len(rs)})",
+                 "rollouts loss before -> after": f"{s['before']['world_model_loss_rollouts']:.5f} -> {s['after']['world_model_loss_rollouts']:.5f} ({change(s, 'world_model_loss_rollouts'):+.1f}%, down in {rdown}/{len(rs)})",
                  "success before (never)": rate(kb, n), "success after (always)": rate(ka, n),
                  "paired won/lost": f"{p['won']}/{p['lost']}", "McNemar p": f"{p['p']:.3g}",
                  "steps kept (median)": sorted(r['adaptation']['best_step'] or 0 for r in rs)[len(rs)//2]})
@@ -111,27 +113,27 @@ for f in order + ["all"]:
     rs = [r for r in (scenes if f == "all" else fam.get(f, [])) if r["scene"] in rnd]
     if not rs: continue
     rr = [rnd[r["scene"]] for r in rs]
-    change = lambda group: 100 * (summarize(group)["after"]["world_model_loss"] / summarize(group)["before"]["world_model_loss"] - 1)
+    sr, sp = summarize(rr), summarize(rs)
     kr, n = wins(rr, "after"); kp, _ = wins(rs, "after")
     # the policy's exploration against random's, paired by the same test episodes after TTT
     q = paired_success([{"before": a["after"], "after": b["after"]} for a, b in zip(rr, rs)])
-    erows.append({"family": f, "scenes": len(rs), "expert loss change: random / policy": f"{change(rr):+.1f}% / {change(rs):+.1f}%",
-                  "down in: random / policy": f"{summarize(rr)['loss_obs_down']} / {summarize(rs)['loss_obs_down']} of {len(rs)}",
+    erows.append({"family": f, "scenes": len(rs), "expert loss change: random / policy": f"{change(sr):+.1f}% / {change(sp):+.1f}%",
+                  "down in: random / policy": f"{sr['loss_obs_down']} / {sp['loss_obs_down']} of {len(rs)}",
                   "success after: random": rate(kr, n), "success after: policy": rate(kp, n),
                   "policy vs random won/lost": f"{q['won']}/{q['lost']} (p={q['p']:.3g})"})
 print()
 print(markdown_table(erows))
 # the table-colour test scenes on the quickstart's other training seeds (training_seeds/<policy>/), beside seed 0's
 T = F.parents[1] / "training_seeds"
-policies = {"steps600-s0": fam.get("table_color", [])} | {
+policies = ({"steps600-s0": fam.get("table_color", [])} | {
     d.name: [json.loads(p.read_text())["result"] for p in sorted((d / "ttt_ablations/baseline/ttt/scenes").glob("*.json"))]
-    for d in sorted(T.glob("steps600-s*"))} if T.is_dir() else {}
+    for d in sorted(T.glob("steps600-s*"))}) if T.is_dir() else {}
 srows = []
 for name, rs in list(policies.items()) + ([("pooled", [r for rs in policies.values() for r in rs])] if len(policies) > 1 else []):
     if not rs: continue
     s = summarize(rs); kb, n = wins(rs, "before"); ka, _ = wins(rs, "after"); p = paired_success(rs)
     srows.append({"policy": name, "scenes": len(rs),
-                  "expert loss change": f"{100 * (s['after']['world_model_loss'] / s['before']['world_model_loss'] - 1):+.1f}% (down in {s['loss_obs_down']}/{len(rs)})",
+                  "expert loss change": f"{change(s):+.1f}% (down in {s['loss_obs_down']}/{len(rs)})",
                   "success before": rate(kb, n), "success after": rate(ka, n),
                   "paired won/lost": f"{p['won']}/{p['lost']} (p={p['p']:.3g})",
                   "per scene": ", ".join("{}->{}".format(wins([r], "before")[0], wins([r], "after")[0]) for r in rs)})
