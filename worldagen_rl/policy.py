@@ -434,7 +434,7 @@ class WorldAgenPolicy:
         """Write the policy folder (replacing the files it names; adapters loaded from a folder are copied)."""
         from safetensors.torch import save_file
 
-        from worldagen_rl.train.checkpoint import write_atomic
+        from worldagen_rl.io import write_atomic
 
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)

@@ -68,7 +68,7 @@ def install(point: str, k: int) -> None:
             if point == "after_scene" and is_scene and counts["scene"] == k:
                 die()
 
-        os.replace = replace  # the loop writes its files through worldagen_rl.train.checkpoint.write_atomic
+        os.replace = replace  # the loop writes its files through worldagen_rl.io.write_atomic
     else:
         raise SystemExit(f"unknown kill point {point!r}")
 

@@ -96,28 +96,6 @@ def _write_json(path: Path, data: Any) -> None:
     os.replace(tmp, path)
 
 
-def write_atomic(path: str | Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file renamed into place.
-
-    A process killed at any moment leaves the old file or the new one, never
-    a torn one (the temporary ``.<name>.tmp`` may be left beside it).
-
-    Examples:
-        >>> import tempfile
-        >>> path = Path(tempfile.mkdtemp()) / "figures.json"
-        >>> write_atomic(path, "{}")
-        >>> path.read_text()
-        '{}'
-    """
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def rng_state() -> dict[str, Any]:
     """The python, numpy and torch RNG states (torch's as a tensor)."""
     return {

@@ -43,7 +43,7 @@ from tqdm.auto import tqdm
 from worldagen_rl.envs.runtime import PHYSICS_UNSTABLE_KEY, SEED_KEY
 from worldagen_rl.keys import IMAGE_KEY, SUBTASKS_DONE_KEY, SUCCESS_KEY
 from worldagen_rl.recipe import eval_seed, save_recipe
-from worldagen_rl.train.checkpoint import write_atomic
+from worldagen_rl.io import write_atomic
 from worldagen_rl.train.metrics import SuccessRate, average_chain_length, markdown_table
 
 

@@ -70,7 +70,7 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from worldagen_rl.recipe import RecipeError, check_env, load_recipe
-from worldagen_rl.train.checkpoint import write_atomic
+from worldagen_rl.io import write_atomic
 from worldagen_rl.train.metrics import SuccessRate, markdown_table, mcnemar_exact
 
 SPLITS = ("validation", "test")

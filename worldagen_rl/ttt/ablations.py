@@ -28,7 +28,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from worldagen_rl.train.checkpoint import write_atomic
+from worldagen_rl.io import write_atomic
 
 #: variant name -> ``ttt`` overrides; the first of each group is shared with the others' defaults
 ABLATIONS: dict[str, dict[str, dict]] = {

@@ -343,7 +343,7 @@ class _Played:
     def add(self, key: str, errors: list) -> None:
         import json
 
-        from worldagen_rl.train.checkpoint import write_atomic
+        from worldagen_rl.io import write_atomic
 
         self.groups[key] = errors
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -364,7 +364,7 @@ def write_detect_report(payload: dict, folder, cfg=None) -> str:
     import json
     from pathlib import Path
 
-    from worldagen_rl.train.checkpoint import write_atomic
+    from worldagen_rl.io import write_atomic
     from worldagen_rl.train.metrics import markdown_table
 
     folder = Path(folder)

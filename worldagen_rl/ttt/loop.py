@@ -97,7 +97,7 @@ from tqdm.auto import tqdm
 
 from worldagen_rl.envs.runtime import close_env, guard_physics, worker_died
 from worldagen_rl.recipe import TTT_PRESETS, TTTConfig, eval_seed
-from worldagen_rl.train.checkpoint import write_atomic
+from worldagen_rl.io import write_atomic
 from worldagen_rl.errors import NonFiniteLossError
 from worldagen_rl.keys import UNIT
 from worldagen_rl.ttt.adapt import AdaptationReport, WeightSnapshot, adapt, observation_loss

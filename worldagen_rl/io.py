@@ -1,0 +1,79 @@
+"""Files that are whole or absent, and the digests that say which file is which.
+
+A leaf module (it imports nothing of the package): every layer that writes a
+result, a checkpoint or a cache writes it through :func:`write_atomic`, and
+every layer that reads an artifact back checks it against a digest made by
+:func:`sha256_file` or :func:`json_digest`.
+
+Examples:
+    >>> import tempfile
+    >>> path = Path(tempfile.mkdtemp()) / "figures.json"
+    >>> write_atomic(path, '{"success": 1}')
+    >>> sha256_file(path)[:12]
+    '89427b81c7dc'
+    >>> json_digest({"b": 1, "a": 2}) == json_digest({"a": 2, "b": 1})
+    True
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+__all__ = ["json_digest", "sha256_file", "write_atomic"]
+
+
+def write_atomic(path: str | Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file renamed into place.
+
+    A process killed at any moment leaves the old file or the new one, never
+    a torn one (the temporary ``.<name>.tmp`` may be left beside it).
+
+    Examples:
+        >>> import tempfile
+        >>> path = Path(tempfile.mkdtemp()) / "figures.json"
+        >>> write_atomic(path, "{}")
+        >>> path.read_text()
+        '{}'
+    """
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def sha256_file(path: str | Path, *, chunk: int = 1 << 20) -> str:
+    """The hex sha256 of a file's bytes, read in chunks (weights can be large).
+
+    Examples:
+        >>> import tempfile
+        >>> path = Path(tempfile.mkdtemp()) / "w.bin"
+        >>> _ = path.write_bytes(b"")
+        >>> sha256_file(path)
+        'e3b0c44298fc1c149afbf4c8996fb92427ae41e4649b934ca495991b7852b855'
+    """
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def json_digest(data: Any) -> str:
+    """The hex sha256 of ``data`` as canonical JSON (sorted keys, no spaces).
+
+    The same figures give the same digest whatever the order they were written
+    in, so a cell or a cached result can carry the digest of its own figures.
+
+    Examples:
+        >>> json_digest([1, 2]) == json_digest([1, 2]), json_digest([1, 2]) == json_digest([2, 1])
+        (True, False)
+    """
+    text = json.dumps(data, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(text.encode()).hexdigest()
