@@ -23,7 +23,9 @@ import os
 from pathlib import Path
 from typing import Any
 
-__all__ = ["json_digest", "sha256_file", "write_atomic"]
+import torch
+
+__all__ = ["json_digest", "sha256_file", "tensor_digest", "write_atomic"]
 
 
 def write_atomic(path: str | Path, text: str) -> None:
@@ -77,3 +79,24 @@ def json_digest(data: Any) -> str:
     """
     text = json.dumps(data, sort_keys=True, separators=(",", ":"), default=str)
     return hashlib.sha256(text.encode()).hexdigest()
+
+
+def tensor_digest(tensors: dict[str, torch.Tensor]) -> str:
+    """The hex sha256 of a ``{name: tensor}`` dict: names, dtypes, shapes and bytes, in sorted order.
+
+    The digest of weights held in memory (a file's is :func:`sha256_file`).
+
+    Examples:
+        >>> tensor_digest({"w": torch.zeros(2)}) == tensor_digest({"w": torch.zeros(2)})
+        True
+        >>> tensor_digest({"w": torch.zeros(2)}) == tensor_digest({"w": torch.zeros(2, dtype=torch.float64)})
+        False
+    """
+    digest = hashlib.sha256()
+    for key in sorted(tensors):
+        t = tensors[key].detach().cpu().contiguous()
+        digest.update(key.encode())
+        digest.update(str(t.dtype).encode())
+        digest.update(str(tuple(t.shape)).encode())
+        digest.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return digest.hexdigest()

@@ -55,6 +55,7 @@ from typing import Any
 import torch
 
 from worldagen_rl.errors import CheckpointError
+from worldagen_rl.io import sha256_file, tensor_digest
 from worldagen_rl.keys import ACTION_KEY, CAMERA_KEYS, EXECUTED_ACTION_KEY, NO_LANGUAGE, STATE_KEY
 
 #: the files every policy folder has (the others are optional)
@@ -187,12 +188,26 @@ class WorldAgenPolicy:
                                   f"instruction_dim={self.config.instruction_dim}")
         self.recipe = recipe
         self.folder = Path(folder) if folder is not None else None
+        self._weights_digest: str | None = None
 
     # -- what the policy is ------------------------------------------------------
     @property
     def config(self):
         """The model's :class:`~worldagen_rl.models.config.WorldAgenConfig`."""
         return self.model.config
+
+    @property
+    def weights_digest(self) -> str:
+        """The sha256 of the weights: of ``model.safetensors`` as loaded, or of the tensors held in memory.
+
+        What every cached result and adapter is keyed on: retrain a folder in
+        place and its old figures no longer match. A policy loaded from a
+        folder gives its file's digest, fixed at load (adapters put on top do
+        not change it); one built in memory gives that of its current state dict.
+        """
+        if self._weights_digest is None:
+            return tensor_digest(self.model.state_dict())
+        return self._weights_digest
 
     @property
     def cameras(self) -> list[str]:
@@ -491,8 +506,10 @@ class WorldAgenPolicy:
             from omegaconf import OmegaConf
 
             recipe = OmegaConf.to_container(OmegaConf.load(folder / "recipe.yaml"))
-        return cls(model, stats=_stats_from_json(stats_data), vocabulary=vocab["instructions"],
-                   text_encoder_path=text_encoder_path or vocab.get("text_encoder_path"), recipe=recipe, folder=folder)
+        policy = cls(model, stats=_stats_from_json(stats_data), vocabulary=vocab["instructions"],
+                     text_encoder_path=text_encoder_path or vocab.get("text_encoder_path"), recipe=recipe, folder=folder)
+        policy._weights_digest = sha256_file(folder / "model.safetensors")
+        return policy
 
     @classmethod
     def from_legacy_checkpoint(cls, folder: str | Path, *, text_encoder_path: str | None = None) -> WorldAgenPolicy:

@@ -50,7 +50,6 @@ from __future__ import annotations
 
 import contextlib
 import copy
-import hashlib
 import json
 import shutil
 from pathlib import Path
@@ -64,6 +63,7 @@ from safetensors.torch import save_file
 from torch import nn
 
 from worldagen_rl.errors import AdapterError
+from worldagen_rl.io import tensor_digest
 
 __all__ = [
     "AdapterError",
@@ -124,17 +124,6 @@ def lora_targets(backbone: nn.Module) -> tuple[str, ...]:
         f"{type(backbone).__name__}: no LoRA target module found; expected some of "
         f"{list(QWEN3_TARGETS)} (Qwen3) or {list(GPT2_TARGETS)} (GPT-2)"
     )
-
-
-def _tensor_digest(tensors: dict[str, torch.Tensor]) -> str:
-    digest = hashlib.sha256()
-    for key in sorted(tensors):
-        t = tensors[key].detach().cpu().contiguous()
-        digest.update(key.encode())
-        digest.update(str(t.dtype).encode())
-        digest.update(str(tuple(t.shape)).encode())
-        digest.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
-    return digest.hexdigest()
 
 
 class AdapterManager:
@@ -446,7 +435,7 @@ class AdapterManager:
             "format": _FORMAT,
             "name": name,
             "config": json.dumps(self.config(name)),
-            "sha256": _tensor_digest(tensors),
+            "sha256": tensor_digest(tensors),
         }
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -514,7 +503,7 @@ class AdapterManager:
             raise AdapterError(f"{path}: unreadable adapter file ({first})") from None
         if meta.get("format") != _FORMAT:
             raise AdapterError(f"{path}: not a worldagen_rl adapter file (format {meta.get('format')!r})")
-        if _tensor_digest(tensors) != meta.get("sha256"):
+        if tensor_digest(tensors) != meta.get("sha256"):
             raise AdapterError(f"{path}: adapter tensors do not match their SHA-256 (altered or corrupt file)")
         try:
             cfg = json.loads(meta["config"])
