@@ -177,6 +177,17 @@ def test_altered_tensor_bytes_are_detected(tmp_path, tiny_qwen3):
     assert manager.names == []
 
 
+def test_an_adapter_bound_to_another_policy_is_refused(tmp_path, tiny_qwen3):
+    model = tiny_qwen3()
+    manager = AdapterManager(model, rank=4)
+    manager.add("s")
+    path = manager.save("s", tmp_path / "s.safetensors", base_digest="a" * 64, peft=False)
+    with pytest.raises(AdapterError, match="another|not this one") as err:
+        AdapterManager(model, rank=4).load(path, base_digest="b" * 64)
+    assert str(path) in str(err.value) and "\n" not in str(err.value)
+    assert AdapterManager(model, rank=4).load(path, base_digest="a" * 64) == "s"
+
+
 def test_missing_file_and_foreign_backbone(tmp_path, tiny_qwen3):
     manager, path = _saved(tmp_path, tiny_qwen3)
     with pytest.raises(AdapterError, match="no such adapter file"):

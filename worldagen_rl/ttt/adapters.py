@@ -126,6 +126,10 @@ def lora_targets(backbone: nn.Module) -> tuple[str, ...]:
     )
 
 
+#: the adapter file's header key holding its base policy's weights digest
+BASE_DIGEST = "base_policy_sha256"
+
+
 class AdapterManager:
     """Named LoRA adapters on a model's backbone.
 
@@ -418,7 +422,7 @@ class AdapterManager:
         self._merged = None
 
     # ------------------------------------------------------------------ files
-    def save(self, name: str, path: str | Path, *, peft: bool = True) -> Path:
+    def save(self, name: str, path: str | Path, *, peft: bool = True, base_digest: str | None = None) -> Path:
         """Write one adapter to a safetensors file (settings and a SHA-256 in the header).
 
         Args:
@@ -426,6 +430,9 @@ class AdapterManager:
             path: the checked file (``<folder>/<name>.safetensors``), the one :meth:`load` reads.
             peft: also write peft's layout into the folder ``path`` without its suffix
                 (:meth:`save_peft`). Defaults to ``True``.
+            base_digest: the base policy's :attr:`~worldagen_rl.policy.WorldAgenPolicy.weights_digest`,
+                written as ``base_policy_sha256`` so that :meth:`load` can refuse the adapter on
+                another policy. Defaults to ``None`` (an adapter bound to no policy).
 
         Returns:
             ``path``.
@@ -437,6 +444,8 @@ class AdapterManager:
             "config": json.dumps(self.config(name)),
             "sha256": tensor_digest(tensors),
         }
+        if base_digest is not None:
+            meta[BASE_DIGEST] = base_digest
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(path.name + ".tmp")
@@ -481,15 +490,20 @@ class AdapterManager:
         tmp.rename(folder)
         return folder
 
-    def load(self, path: str | Path, name: str | None = None, *, activate: bool = True) -> str:
+    def load(self, path: str | Path, name: str | None = None, *, activate: bool = True,
+             base_digest: str | None = None) -> str:
         """Add the adapter stored in ``path`` under ``name`` (default: its saved name).
+
+        Args:
+            base_digest: the weights digest of the policy it goes on: an adapter bound to
+                another policy is refused. Defaults to ``None`` (no check).
 
         Returns:
             the adapter's name.
 
         Raises:
             AdapterError: one line naming the file, if it is missing, truncated,
-                altered, or made for another backbone.
+                altered, made for another backbone, or bound to another policy.
         """
         path = Path(path)
         if not path.is_file():
@@ -505,6 +519,10 @@ class AdapterManager:
             raise AdapterError(f"{path}: not a worldagen_rl adapter file (format {meta.get('format')!r})")
         if tensor_digest(tensors) != meta.get("sha256"):
             raise AdapterError(f"{path}: adapter tensors do not match their SHA-256 (altered or corrupt file)")
+        bound = meta.get(BASE_DIGEST)
+        if base_digest is not None and bound is not None and bound != base_digest:
+            raise AdapterError(f"{path}: made on the policy with weights sha256 {bound[:12]}, not this one "
+                               f"({base_digest[:12]}); an adapter only fits the policy it was trained on")
         try:
             cfg = json.loads(meta["config"])
             rank, alpha, dropout = cfg["rank"], cfg["alpha"], cfg["dropout"]
