@@ -22,7 +22,22 @@ alone: success with Wilson 95% intervals per cell and pooled per arm and
 regime, exact McNemar tests pairing the two compared arms on the same
 (training seed, scene), and a plot of test success against the regime per
 arm. A cell file whose recipe or code differs from the study's is flagged
-and left out of every pooled figure, never silently mixed in.
+and left out of every pooled figure, never silently mixed in. With no
+finished cell it refuses, leaving the tables there as they are.
+
+A cell's identity is what it reads of its recipe (:data:`CELL_READS`, less
+where and how fast it runs): a changed default of a setting no cell uses
+(``ttt.*``, ``logger.*``) leaves every finished cell finished. Each cell file
+carries a digest of its own figures (``figures_sha256``), checked on every
+read: a file whose figures were edited is flagged, never run over nor
+pooled. ``--seal`` adds the digest to the files written before cells had
+one; ``--cells`` lists every cell (done, pending, flagged, dropped) and
+``--check`` exits 1 where any is pending or flagged (CI runs it on every
+committed study). Regime and arm names are letters, digits and ``_``, so the
+``-`` that joins them into a cell's name, file and folder occurs nowhere
+else. With ``logger`` keys (those of a recipe: ``backend``, ``project``) the
+study logs each finished cell's figures through TorchRL's logger, in
+``<runs>/logs/study``.
 
 A study file:
 
@@ -40,6 +55,9 @@ A study file:
     seeds: [0, 1, 2]               # training seeds
     validation_episodes: 30
     test_episodes: 50
+    dropped:                       # cells not to run, and why (optional)
+      demos_25-nowm-s2: the machine was needed elsewhere
+    logger: {backend: csv}         # log each finished cell's figures (optional)
 
 Examples:
     >>> from worldagen_rl.train.metrics import mcnemar_exact
@@ -55,10 +73,12 @@ import functools
 import hashlib
 import json
 import os
+import re
 import socket
 import subprocess
 import sys
 import time
+import warnings
 from collections import Counter
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -69,16 +89,32 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from worldagen_rl.recipe import RecipeError, check_env, load_recipe
-from worldagen_rl.io import write_atomic
+from worldagen_rl.io import json_digest, write_atomic
+from worldagen_rl.models.config import PRESET_VALUES, WorldAgenConfig
+from worldagen_rl.recipe import Recipe, RecipeError, check_env, load_recipe, task_names
+from worldagen_rl.train.checkpoint import latest_checkpoint
+from worldagen_rl.train.evaluate import run_eval
+from worldagen_rl.train.factory import make_logger
+from worldagen_rl.train.jobs import run_collect
 from worldagen_rl.train.metrics import SuccessRate, markdown_table, mcnemar_exact
+from worldagen_rl.train.pretrain import pretrain, read_records
 
 SPLITS = ("validation", "test")
-#: recipe keys that say where a cell runs or how fast, not what it computes: left out of its hash
+#: the recipe groups a cell reads: collection reads env and data, pretraining data, model, loss, optim and
+#: train, the evaluations env, model and eval (never ttt, logger or the run's name). A cell's identity (its
+#: hash, and what a cell file is compared on) is these groups less :data:`_NOT_IDENTITY`.
+CELL_READS = ("env", "data", "model", "loss", "optim", "train", "eval")
+#: keys of those groups that say where a cell runs, how fast, or what it shows, not what it computes
 _NOT_IDENTITY = (
-    "run_name", "out_dir", "data.store", "data.workers", "train.resume", "train.threads", "train.device",
-    "eval.checkpoint", "eval.split", "eval.seed", "eval.episodes", "eval.workers", "eval.videos", "logger",
+    "data.store", "data.workers", "train.resume", "train.threads", "train.device", "train.log_every",
+    "train.peak_flops", "eval.checkpoint", "eval.split", "eval.seed", "eval.episodes", "eval.workers", "eval.videos",
 )
+#: the key of a cell file that holds the digest (io.json_digest) of its figures
+FIGURES_DIGEST = "figures_sha256"
+#: what a regime or arm name may hold: never the "-" that joins them into a cell's name, nor a path's "/" or "."
+_NAME = re.compile(r"[A-Za-z0-9_]+")
+#: per training run, the wall-clock time each pretraining call started and the step it started from
+_JOURNAL = "study_pretrain.jsonl"
 #: the start and end of the table that the runner keeps up to date inside the study's README.md
 TABLE_START, TABLE_END = "<!-- study-table:start -->", "<!-- study-table:end -->"
 
@@ -99,6 +135,25 @@ class StudyConfig:
     threads: int = 1  # torch threads per cell (a cell is sized for one core)
     results: str = ""  # cell files and report (empty: docs/results/<study>)
     runs: str = ""  # stores and checkpoints, out of git (empty: runs/studies/<study>)
+    dropped: dict[str, str] = field(default_factory=dict)  # cell name -> why it is not run (never pending)
+    logger: dict[str, Any] = field(default_factory=dict)  # a recipe's logger keys (empty: the study does not log)
+
+
+@dataclass(frozen=True)
+class CellState:
+    """Where a cell stands: ``done``, ``pending``, ``flagged`` (a file not to trust) or ``dropped``.
+
+    Examples:
+        >>> CellState("flagged", "test: 100.0% stated, 0.0% in its episodes").line("r-a-s0")
+        'r-a-s0                         flagged: test: 100.0% stated, 0.0% in its episodes'
+    """
+
+    state: str
+    why: str = ""
+    result: dict | None = None
+
+    def line(self, name: str) -> str:
+        return f"{name:30s} {self.state}{': ' + self.why if self.why else ''}"
 
 
 @dataclass(frozen=True)
@@ -157,6 +212,11 @@ class Study:
         ):
             if not ok:
                 raise RecipeError(f"{self.path}: {key}: expected {want}")
+        for key, names in (("regimes", s.regimes), ("arms", s.arms)):
+            for name in names:
+                if not isinstance(name, str) or not _NAME.fullmatch(name):
+                    raise RecipeError(f"{self.path}: {key}: {name!r}: expected a name of letters, digits and _ "
+                                      f"(a cell's name joins regime, arm and seed with -)")
         self.compare = list(s.compare) or list(s.arms)[:2]
         if len(self.compare) == 1 and not s.compare:  # one arm: nothing to pair
             self.compare = []
@@ -168,10 +228,30 @@ class Study:
         self.base = (self.path.parent / s.recipe) if s.recipe else None
         # seed by seed: a study cut short has every regime and arm of its first seeds, paired
         self.cells = [Cell(r, a, seed) for seed in s.seeds for r in s.regimes for a in s.arms]
+        self._check_distinct()
+        for name, why in s.dropped.items():
+            if name not in {c.name for c in self.cells} or not str(why).strip():
+                raise RecipeError(f"{self.path}: dropped: {name!r}: expected a cell of the grid and why it is dropped")
+        try:  # checked as a recipe's logger keys are
+            keys = [f"logger.{k}={'' if v is None else v}" for k, v in s.logger.items()]
+            self.logger = load_recipe(None, keys).logger if s.logger else None
+        except RecipeError as err:
+            raise RecipeError(f"{self.path}: {str(err).removeprefix('<overrides>: ')}") from None
+        self._unsealed_said = False
         # the code this process runs: read now, not when a cell ends (the checkout may move on meanwhile)
         self.code = code_version()
         for cell in self.cells:  # every cell's recipe loads before any work
             self.recipe(cell)
+
+    def _check_distinct(self) -> None:
+        """Refuse a grid two of whose cells would share a file or folder (on a filesystem that ignores case too)."""
+        seen: dict[str, Cell] = {}
+        for cell in self.cells:
+            for where in (self.cell_file(cell), self.runs / cell.name):
+                key = str(where).casefold()
+                if key in seen:
+                    raise RecipeError(f"{self.path}: cells {seen[key].name} and {cell.name} would share {where}")
+                seen[key] = cell
 
     # -- recipes -------------------------------------------------------------------------------------
     def overrides(self, cell: Cell) -> list[str]:
@@ -197,18 +277,18 @@ class Study:
 
     def recipe_hash(self, cell: Cell) -> str:
         """A hash of what the cell computes (its recipe without paths and speed settings, the episode counts)."""
-        data = OmegaConf.to_container(self.recipe(cell), resolve=True)
-        for key in _NOT_IDENTITY:
-            _drop(data, key)
+        data = _identity(OmegaConf.to_container(self.recipe(cell), resolve=True))
         data["study_episodes"] = [self.spec.validation_episodes, self.spec.test_episodes]
         return _digest(data)
 
     def difference(self, cell: Cell, result: dict) -> str | None:
         """How a cell file's run differs from what the study asks of that cell, or ``None``.
 
-        Compares the recorded recipe with today's key by key (paths and speed settings aside):
-        a key the schema gained since is the same run if today's value is its default, so a
-        new option does not void finished cells. The episode counts must match too.
+        Compares the recorded recipe with today's key by key, on what the cell reads
+        (:data:`CELL_READS`; paths and speed settings aside): a key the schema gained since is
+        the same run if today's value is its default, so a new option does not void finished
+        cells, and a setting no cell reads (``ttt.*``) is not compared. The episode counts
+        must match too.
         """
         if "recipe" not in result:
             return "no recipe recorded"
@@ -233,19 +313,83 @@ class Study:
         return self.results / "cells" / f"{cell.name}.json"
 
     # -- results -------------------------------------------------------------------------------------
-    def finished(self, cell: Cell) -> dict | None:
-        """The cell's result file if it holds a finished result of this cell's recipe, else ``None``."""
+    def status(self, cell: Cell) -> CellState:
+        """Where ``cell`` stands, from its file: done, pending (no file, or another recipe's result),
+        flagged (a file not to trust: its figures edited, another cell's result) or dropped.
+
+        A file from before cells carried a digest of their figures is read with a one-line notice.
+        """
         path = self.cell_file(cell)
         if not path.is_file():
-            return None
+            if cell.name in self.spec.dropped:
+                return CellState("dropped", self.spec.dropped[cell.name])
+            return CellState("pending", "no result yet")
         try:
             result = json.loads(path.read_text())
-        except json.JSONDecodeError:
-            return None
-        return result if self.difference(cell, result) is None else None
+            named = result["cell"]["name"]
+        except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError):
+            return CellState("flagged", "not a cell result")
+        if named != cell.name or result.get("study") != self.spec.study:
+            return CellState("flagged", f"holds the result of cell {named} of study {result.get('study')}")
+        if (fault := figures_fault(result)) is not None:
+            return CellState("flagged", fault, result)
+        if (why := self.difference(cell, result)) is not None:
+            return CellState("pending", f"its file holds another recipe's result ({why})", result)
+        if FIGURES_DIGEST not in result:
+            if not self._unsealed_said:
+                self._unsealed_said = True
+                warnings.warn(f"{path}: no digest of its figures (written before cells had one), read as it is; "
+                              f"`worldagen study {self.path} --seal` adds it", stacklevel=2)
+            return CellState("done", "unsealed: no digest of its figures", result)
+        return CellState("done", "", result)
+
+    def finished(self, cell: Cell) -> dict | None:
+        """The cell's result if its file holds a trusted, finished result of this cell's recipe, else ``None``."""
+        state = self.status(cell)
+        return state.result if state.state == "done" else None
 
     def pending(self) -> list[Cell]:
-        return [c for c in self.cells if self.finished(c) is None]
+        return [c for c in self.cells if self.status(c).state == "pending"]
+
+
+def figures_fault(result: dict) -> str | None:
+    """What is wrong with a cell result's figures, or ``None``: each split's rate and interval must be
+    those of its own episodes, and the figures those their digest was made from (where the file has one).
+
+    Examples:
+        >>> figures = {"test": {"success": 1.0, "low": 0.0, "high": 1.0, "episodes": 1, "per_episode": [[5, False]]}}
+        >>> figures_fault({"figures": figures})
+        'test: 100.0% stated, 0.0% in its episodes'
+        >>> figures["test"].update(success=0.0, low=0.0, high=0.793)
+        >>> figures_fault({"figures": figures, FIGURES_DIGEST: json_digest(figures)}) is None
+        True
+    """
+    figures = result.get("figures")
+    if not isinstance(figures, dict):
+        return "no figures"
+    try:
+        for split, f in figures.items():
+            rate = SuccessRate.of(ok for _, ok in f["per_episode"])
+            stated = (f["episodes"], f["success"], f["low"], f["high"])
+            if stated[0] != rate.episodes or any(abs(a - b) > 1e-3 for a, b in zip(stated[1:], (rate.rate, rate.low, rate.high))):
+                return f"{split}: {100 * f['success']:.1f}% stated, {100 * rate.rate:.1f}% in its episodes"
+    except (KeyError, TypeError, ValueError):
+        return "figures not in a cell result's form"
+    digest = result.get(FIGURES_DIGEST)
+    if digest is not None and digest != json_digest(figures):
+        return f"its figures are not those its {FIGURES_DIGEST} was made from (edited since it was written)"
+    return None
+
+
+def seal(result: dict) -> dict:
+    """``result`` with the digest of its figures (the figures themselves untouched).
+
+    Examples:
+        >>> sealed = seal({"figures": {"test": {"success": 0.5}}})
+        >>> sealed[FIGURES_DIGEST] == json_digest({"test": {"success": 0.5}})
+        True
+    """
+    return {**result, FIGURES_DIGEST: json_digest(result["figures"])}
 
 
 def _preset_value(stored: dict, key: str, value) -> bool:
@@ -253,8 +397,6 @@ def _preset_value(stored: dict, key: str, value) -> bool:
     "the preset's value") stands for ``value``, the value that preset gives it."""
     if not key.startswith("model.") or stored.get(key, 0) is not None:
         return False
-    from worldagen_rl.models.config import PRESET_VALUES, WorldAgenConfig
-
     name = key.removeprefix("model.")
     preset = PRESET_VALUES.get(stored.get("model.preset", "tiny"), {})
     default = WorldAgenConfig.__dataclass_fields__.get(name)
@@ -262,8 +404,13 @@ def _preset_value(stored: dict, key: str, value) -> bool:
 
 
 def _identity(data: dict) -> dict:
-    """A resolved recipe without the keys that say where or how fast a cell runs."""
-    data = json.loads(json.dumps(data))
+    """What a cell reads of a resolved recipe (:data:`CELL_READS`), without where or how fast it runs.
+
+    Examples:
+        >>> sorted(_identity({"run_name": "x", "ttt": {"steps": 1}, "train": {"steps": 2, "threads": 1}}))
+        ['train']
+    """
+    data = json.loads(json.dumps({k: v for k, v in data.items() if k in CELL_READS}))
     for key in _NOT_IDENTITY:
         _drop(data, key)
     return data
@@ -282,8 +429,6 @@ def _flatten(data: dict, prefix: str = "") -> dict:
 
 @functools.lru_cache(maxsize=1)
 def _default_values() -> tuple:
-    from worldagen_rl.recipe import Recipe
-
     return tuple(_flatten(OmegaConf.to_container(OmegaConf.structured(Recipe), resolve=True)).items())
 
 
@@ -361,12 +506,51 @@ def _split_figures(result: dict) -> dict:
     }
 
 
-def run_cell(study: Study, cell: Cell, *, progress: bool = True) -> dict:
-    """Collect (or reuse), pretrain (or resume) and evaluate one cell; returns its result (not yet written)."""
-    from worldagen_rl.train.evaluate import run_eval
-    from worldagen_rl.train.jobs import run_collect
-    from worldagen_rl.train.pretrain import pretrain
+def _checkpoint_step(ckpt: Path | None) -> int:
+    return int(ckpt.name.removeprefix("step-")) if ckpt is not None else 0
 
+
+def _note_start(run: Path) -> None:
+    """Append to the run's journal the step a pretraining call starts from and the wall-clock time."""
+    run.mkdir(parents=True, exist_ok=True)
+    with open(run / _JOURNAL, "a") as f:
+        f.write(json.dumps({"step": _checkpoint_step(latest_checkpoint(run)), "time": time.time()}) + "\n")
+
+
+def _run_throughput(run: Path, units_per_step: int) -> float | None:
+    """Units per second of the whole run, killed and resumed or not: over each pretraining call of the
+    journal, the steps from where it started to the checkpoint the next call started from (the last
+    one, for the last call), over the wall time until that checkpoint was written. Steps a kill lost
+    count neither way. ``None`` without a journal (a run from before it)."""
+    journal = run / _JOURNAL
+    if not journal.is_file():
+        return None
+    starts = read_records(journal)
+    ends = [e["step"] for e in starts[1:]] + [_checkpoint_step(latest_checkpoint(run))]
+    steps = seconds = 0.0
+    for start, end in zip(starts, ends):
+        ckpt = run / "checkpoints" / f"step-{end:06d}"
+        if end <= start["step"] or not ckpt.is_dir():
+            continue
+        written = max(f.stat().st_mtime for f in ckpt.rglob("*") if f.is_file())
+        if written > start["time"]:
+            steps += end - start["step"]
+            seconds += written - start["time"]
+    return steps * units_per_step / seconds if seconds else None
+
+
+def _run_losses(run: Path) -> dict:
+    """The loss terms of the run's last record in ``losses.jsonl`` (the last step's, whichever call trained it)."""
+    records = read_records(run / "losses.jsonl") if (run / "losses.jsonl").is_file() else []
+    return {k: v for k, v in records[-1].items() if k.startswith("loss_")} if records else {}
+
+
+def run_cell(study: Study, cell: Cell, *, progress: bool = True) -> dict:
+    """Collect (or reuse), pretrain (or resume) and evaluate one cell; returns its result (not yet written).
+
+    The training figures (last losses, units per second) are the whole run's, read back from the run
+    folder: a cell resumed after a kill records those of the run it finished, not of its last call alone.
+    """
     cfg = study.recipe(cell)
     if study.spec.threads:
         torch.set_num_threads(study.spec.threads)
@@ -375,8 +559,11 @@ def run_cell(study: Study, cell: Cell, *, progress: bool = True) -> dict:
     run_collect(cfg, progress=progress)
     seconds["collect"] = time.perf_counter() - t
     t = time.perf_counter()
+    run = Path(cfg.out_dir)
+    _note_start(run)
     train = pretrain(cfg, progress=progress)
     seconds["pretrain"] = time.perf_counter() - t
+    units_per_s = _run_throughput(run, cfg.data.batch_size * cfg.model.units * len(task_names(cfg)))
     figures = {}
     episodes = {"validation": study.spec.validation_episodes, "test": study.spec.test_episodes}
     splits = [s for s in SPLITS if episodes[s] > 0]
@@ -397,7 +584,8 @@ def run_cell(study: Study, cell: Cell, *, progress: bool = True) -> dict:
         "recipe_hash": study.recipe_hash(cell),
         "code": study.code,
         "figures": figures,
-        "train": {"steps": train["steps"], "losses": train["losses"], "units_per_s": round(train["units_per_s"], 1)},
+        "train": {"steps": train["steps"], "losses": _run_losses(run) or train["losses"],
+                  "units_per_s": round(train["units_per_s"] if units_per_s is None else units_per_s, 1)},
         "seconds": {k: round(v, 1) for k, v in seconds.items()},
         "host": socket.gethostname(),
         "finished": datetime.now(timezone.utc).isoformat(timespec="seconds"),
@@ -444,19 +632,23 @@ def run_study(
             check_env(cfg, f"{study.path} (cell {cell.name})")
             checked.add(key)
     done = 0
+    logger = None
     for cell in study.cells:
         if limit is not None and done >= limit:
             break
-        old = study.cell_file(cell)
-        if study.finished(cell) is not None:
+        state = study.status(cell)
+        if state.state == "flagged":  # evidence to look at, never run over
+            print(f"study: {cell.name}: flagged ({state.why}); its file is left as it is: restore it from git, "
+                  f"or remove it to run the cell again")
+        if state.state != "pending":
             continue
         with _claim(study.runs / "locks" / f"{cell.name}.lock") as mine:
-            if not mine or study.finished(cell) is not None:  # another runner has it, or just finished it
+            if not mine or study.status(cell).state != "pending":  # another runner has it, or just finished it
                 continue
-            if old.is_file():
-                print(f"study: {cell.name}: its file holds another recipe's result; running it again")
+            if state.result is not None:
+                print(f"study: {cell.name}: {state.why}; running it again")
             print(f"study {study.spec.study}: cell {cell.name} ({study.cells.index(cell) + 1}/{len(study.cells)})")
-            result = execute(study, cell)
+            result = seal(execute(study, cell))
             path = study.cell_file(cell)
             path.parent.mkdir(parents=True, exist_ok=True)
             write_atomic(path, json.dumps(result, indent=1))
@@ -464,10 +656,38 @@ def run_study(
             said = ", ".join(f"{split} {100 * f['success']:.1f}% [{100 * f['low']:.1f}, {100 * f['high']:.1f}] "
                              f"over {f['episodes']} scenes" for split, f in result["figures"].items())
             print(f"study: {cell.name}: {said}; wrote {path}")
+            if study.logger is not None:
+                logger = logger or make_logger(study.logger, study.runs, "study")
+                log_cell(logger, cell, result)
             if commit:
                 _commit(path, f"study {study.spec.study}: cell {cell.name}: " + ", ".join(
                     f"{split} {round(100 * f['success'])}% of {f['episodes']}" for split, f in result["figures"].items()))
-    return write_report(study)
+    report = build_report(study)
+    return write_report(study) if report["cells"] else report
+
+
+def log_cell(logger, cell: Cell, result: dict) -> None:
+    """Log a finished cell's figures: ``<split>/<regime>/<arm>/success`` (and ``_low``, ``_high``) and its
+    training's ``train/<regime>/<arm>/units_per_s`` and last losses, each at the cell's training seed as step.
+
+    Examples:
+        >>> import tempfile
+        >>> from omegaconf import OmegaConf
+        >>> out = Path(tempfile.mkdtemp())
+        >>> logger = make_logger(OmegaConf.create({"backend": "csv", "project": "p"}), out, "study")
+        >>> figures = {"test": {"success": 0.5, "low": 0.1, "high": 0.9}}
+        >>> log_cell(logger, Cell("r", "a", 2), {"figures": figures, "train": {"units_per_s": 9.0, "losses": {}}})
+        >>> (out / "logs" / "study" / "scalars" / "test" / "r" / "a" / "success.csv").read_text().strip()
+        '2,0.5'
+    """
+    group = f"{cell.regime}/{cell.arm}"
+    for split, f in result["figures"].items():
+        for key, name in (("success", "success"), ("low", "success_low"), ("high", "success_high")):
+            logger.log_scalar(f"{split}/{group}/{name}", f[key], step=cell.seed)
+    train = result.get("train", {})
+    for key, value in {"units_per_s": train.get("units_per_s"), **train.get("losses", {})}.items():
+        if value is not None:
+            logger.log_scalar(f"train/{group}/{key}", value, step=cell.seed)
 
 
 def run_jobs(study_path: str, jobs: int, args: list[str]) -> int:
@@ -507,21 +727,20 @@ def _paired(a: list[dict], b: list[dict], split: str) -> dict:
 def build_report(study: Study) -> dict:
     """The study's report from its cell files alone (flagging files of another recipe or code)."""
     files = sorted((study.results / "cells").glob("*.json")) if (study.results / "cells").is_dir() else []
-    by_name = {c.name: c for c in study.cells}
+    by_file = {study.cell_file(c).name: c for c in study.cells}
     loaded, flagged = [], []
     for path in files:
-        try:
-            result = json.loads(path.read_text())
-            name = result["cell"]["name"]
-        except (json.JSONDecodeError, KeyError, TypeError):
-            flagged.append({"file": path.name, "why": "not a cell result"})
-            continue
-        if name not in by_name or result.get("study") != study.spec.study:
+        cell = by_file.get(path.name)
+        state = study.status(cell) if cell is not None else None
+        if cell is None:
             flagged.append({"file": path.name, "why": "not a cell of this study's grid"})
-        elif (why := study.difference(by_name[name], result)) is not None:
-            flagged.append({"file": path.name, "why": f"run from another recipe than the study's ({why})"})
+        elif state.state == "flagged":
+            flagged.append({"file": path.name, "why": state.why})
+        elif state.state == "pending":
+            flagged.append({"file": path.name,
+                            "why": f"run from another recipe than the study's ({study.difference(cell, state.result)})"})
         else:
-            loaded.append(result)
+            loaded.append(state.result)
     # the code the cells ran: the version most of them share; the others are flagged, not pooled
     versions = Counter((r["code"].get("tree"), r["code"].get("dirty", False)) for r in loaded)
     reference = versions.most_common(1)[0][0] if versions else (None, False)
@@ -568,8 +787,10 @@ def build_report(study: Study) -> dict:
                                              [r for r in b if r["cell"]["seed"] == s], "test") for s in seeds},
             })
     missing = [c.name for c in study.cells if c.name not in {r["cell"]["name"] for r in kept}]
-    return {"study": study.spec.study, "cells": cells, "pooled": pooled, "paired": paired,
-            "flagged": flagged, "missing": missing, "code": {"tree": reference[0]}}
+    dropped = {name: why for name, why in study.spec.dropped.items() if name in missing}
+    return {"study": study.spec.study, "cells": cells, "pooled": pooled, "paired": paired, "flagged": flagged,
+            "missing": [name for name in missing if name not in dropped], **({"dropped": dropped} if dropped else {}),
+            "code": {"tree": reference[0]}}
 
 
 def _rate(d: dict | None) -> str:
@@ -603,6 +824,9 @@ def report_markdown(report: dict) -> str:
             f"- {f['file']}: {f['why']}" for f in report["flagged"]))
     if report["missing"]:
         parts.append(f"Not run yet ({len(report['missing'])}): " + ", ".join(report["missing"]))
+    if report.get("dropped"):
+        parts.append(f"Dropped, not to be run ({len(report['dropped'])}):\n\n" + "\n".join(
+            f"- {name}: {why}" for name, why in report["dropped"].items()))
     return "\n\n".join(parts) + "\n"
 
 
@@ -642,8 +866,16 @@ def write_report(study: Study) -> dict:
     """Build the report from the cell files and write ``report.json``, ``report.md``, ``success.png``.
 
     The study's ``README.md``, when it has the table markers, gets the tables between them.
+
+    Raises:
+        RecipeError: no cell is finished (every one pending, flagged or dropped): empty tables are
+            never written over the ones there.
     """
     report = build_report(study)
+    if not report["cells"]:
+        said = Counter(study.status(c).state for c in study.cells)
+        raise RecipeError(f"{study.path}: no finished cell to report ({', '.join(f'{n} {k}' for k, n in said.items())}); "
+                          f"the report and the README's tables are left as they are")
     study.results.mkdir(parents=True, exist_ok=True)
     write_atomic(study.results / "report.json", json.dumps(report, indent=1))
     table = report_markdown(report)
@@ -659,8 +891,33 @@ def write_report(study: Study) -> dict:
     return report
 
 
+def seal_cells(study: Study) -> list[str]:
+    """Write the digest of their figures into the grid's cell files that have none (``--seal``); the
+    figures and every other field stay as they are. A file whose figures disagree with its own
+    episodes is not sealed (it stays flagged). Returns the names of the cells sealed.
+    """
+    sealed = []
+    for cell in study.cells:
+        path = study.cell_file(cell)
+        state = study.status(cell)
+        if state.result is not None and state.state != "flagged" and FIGURES_DIGEST not in state.result:
+            write_atomic(path, json.dumps(seal(state.result), indent=1))
+            sealed.append(cell.name)
+    return sealed
+
+
+def check_cells(study: Study) -> int:
+    """``--cells`` / ``--check``: one line per cell; the number of cells pending, flagged or unsealed."""
+    bad = 0
+    for cell in study.cells:
+        state = study.status(cell)
+        print(state.line(cell.name))
+        bad += state.state in ("pending", "flagged") or (state.state == "done" and FIGURES_DIGEST not in state.result)
+    return bad
+
+
 def main(argv: list[str]) -> int:
-    """``worldagen study STUDY.yaml [--report] [--commit] [--jobs N] [--limit K] [--cells]``."""
+    """``worldagen study STUDY.yaml [--report] [--commit] [--jobs N] [--limit K] [--cells] [--check] [--seal]``."""
     import argparse
 
     parser = argparse.ArgumentParser(prog="worldagen study", description=__doc__.split("\n\n")[0])
@@ -670,13 +927,27 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--jobs", type=int, default=1, help="runner processes sharing the study (one core each)")
     parser.add_argument("--limit", type=int, default=None, help="stop after this many cells")
     parser.add_argument("--cells", action="store_true", help="list the cells and whether each is finished, and exit")
+    parser.add_argument("--check", action="store_true",
+                        help="--cells, exiting 1 where a cell is pending, flagged or unsealed (a study with no "
+                             "results folder: nothing to check)")
+    parser.add_argument("--seal", action="store_true",
+                        help="write the digest of their figures into the cell files that have none, and exit")
     args = parser.parse_args(argv)
     if args.jobs < 1:
         raise RecipeError(f"--jobs: expected a positive number, got {args.jobs}")
     study = Study(args.study)
-    if args.cells:
-        for cell in study.cells:
-            print(f"{cell.name:30s} {'done' if study.finished(cell) else 'pending'}")
+    if args.seal:
+        sealed = seal_cells(study)
+        print(f"study: sealed {len(sealed)} cell files" + (f": {', '.join(sealed)}" if sealed else ""))
+        return 0
+    if args.check and not study.results.is_dir():
+        print(f"study: {study.results}: no results folder, nothing to check")
+        return 0
+    if args.cells or args.check:
+        bad = check_cells(study)
+        if args.check and bad:
+            print(f"study: {args.study}: {bad} of {len(study.cells)} cells pending, flagged or unsealed", file=sys.stderr)
+            return 1
         return 0
     if args.report:
         report = write_report(study)
@@ -685,12 +956,14 @@ def main(argv: list[str]) -> int:
     if args.jobs > 1:
         rest = [*(["--commit"] if args.commit else []), *([f"--limit={args.limit}"] if args.limit else [])]
         code = run_jobs(args.study, args.jobs, rest)
-        print(report_markdown(write_report(study)))
+        report = build_report(study)
+        print(report_markdown(write_report(study) if report["cells"] else report))
         return code
     report = run_study(study, commit=args.commit, limit=args.limit)
     print(report_markdown(report))
     return 0
 
 
-__all__ = ["Cell", "Study", "StudyConfig", "build_report", "code_version", "report_markdown", "run_cell",
-           "run_study", "write_report"]
+__all__ = ["CELL_READS", "FIGURES_DIGEST", "Cell", "CellState", "Study", "StudyConfig", "build_report", "check_cells",
+           "code_version", "figures_fault", "log_cell", "report_markdown", "run_cell", "run_study", "seal", "seal_cells",
+           "write_report"]
