@@ -22,3 +22,7 @@ arms:
 seeds: [0]
 validation_episodes: 30
 test_episodes: 0
+# not run (docs/results/wm_pilot/README.md): the pilot had chosen its regimes without them
+dropped:
+  can_50-nowm-s0: stopped at step 185 of 400 to give the cores to the merged test suite
+  lift_100-nowm-s0: left out to leave the machine to the study (the quickstart regime covers 100 demonstrations)
