@@ -85,7 +85,7 @@ def test_grid_runs_resumes_after_a_kill_and_reports_from_files(study_file, tmp_p
     ran.clear()
     report = run_study(study, execute=lambda s, c: ran.append(c.name) or run_cell(s, c, progress=False))
     assert ran == ["few-nowm-s0", "more-wm-s0", "more-nowm-s0"]  # the finished cell skipped
-    steps = [json.loads(line)["step"] for line in (tmp_path / "runs" / "few-nowm-s0" / "losses.jsonl").read_text().splitlines()]
+    steps = [json.loads(line)["step"] for line in (study.run_dir(Cell("few", "nowm", 0)) / "losses.jsonl").read_text().splitlines()]
     assert steps == [1, 2], "the killed cell's training resumed where it stopped"
     cell = json.loads((tmp_path / "results" / "cells" / "few-nowm-s0.json").read_text())
     assert cell["figures"]["validation"]["first_seed"] == 100_000 and cell["figures"]["test"]["first_seed"] == 500_000
@@ -290,6 +290,12 @@ def test_a_cell_is_what_it_reads_not_the_defaults_of_settings_it_never_uses(stud
     other = tmp_path / "other.yaml"
     other.write_text(json.dumps(spec))
     assert Study(other).recipe_hash(cell) == study.recipe_hash(cell)
+    assert Study(other).run_dir(cell) == study.run_dir(cell), "the same run: resumed, its evaluations reused"
+    # another learning rate is another run: its own folder, never the old run's checkpoints or evaluations
+    spec["overrides"] += ["optim.lr=0.5"]
+    other.write_text(json.dumps(spec))
+    assert Study(other).run_dir(cell) != study.run_dir(cell)
+    assert Study(other).recipe(cell, "test").out_dir == str(Study(other).run_dir(cell) / "test")
     # what it reads still counts
     result["recipe"]["train"]["steps"] = 3
     assert study.difference(cell, result) == "train.steps: 3 in the cell, 2 in the study"
@@ -458,11 +464,25 @@ def test_a_cell_killed_then_rerun_records_the_whole_runs_losses_and_throughput(s
     assert study.status(cell).state == "pending"
     run_study(study, progress=False)
     result = json.loads(study.cell_file(cell).read_text())
-    records = read_records(tmp_path / "runs" / cell.name / "losses.jsonl")
+    records = read_records(study.run_dir(cell) / "losses.jsonl")
     assert [r["step"] for r in records] == [1, 2]
     assert result["train"]["losses"] == {k: v for k, v in records[-1].items() if k.startswith("loss_")}
     assert set(result["train"]["losses"]) >= {"loss_arm", "loss_obs"}
     assert result["train"]["steps"] == 2 and result["train"]["units_per_s"] > 0
     # the killed call's start and the rerun's are both in the run's journal
-    journal = read_records(tmp_path / "runs" / cell.name / study_mod._JOURNAL)
+    journal = read_records(study.run_dir(cell) / study_mod._JOURNAL)
     assert [e["step"] for e in journal] == [0, 2]
+
+
+def test_a_cell_of_another_recipe_is_run_again_and_its_old_file_kept(study_file, tmp_path):
+    study = Study(study_file)
+    cells = _grid_files(study, tmp_path)
+    old = json.loads((cells / "few-wm-s0.json").read_text())
+    old["recipe"]["optim"]["lr"] = 0.5
+    old["finished"] = "2026-01-02T03:04:05+00:00"
+    (cells / "few-wm-s0.json").write_text(json.dumps(old))
+    ran = []
+    run_study(study, execute=lambda s, c: ran.append(c.name) or _fake_result(s, c, [True] * 3))
+    assert ran == ["few-wm-s0"]
+    assert json.loads((cells / "superseded" / "few-wm-s0-2026-01-02T030405+0000.json").read_text()) == old
+    assert study.status(Cell("few", "wm", 0)).state == "done" and not build_report(study)["flagged"]

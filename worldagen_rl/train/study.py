@@ -10,11 +10,14 @@ scenes). Each finished cell writes one small JSON file under
 figures and every episode's seed and outcome) and, with ``--commit``, commits
 it at once: only the repository survives from one day to the next, so a
 study may span several sessions. Checkpoints and stores stay under
-``<runs>/`` (out of git); the cell file says what regenerates them.
+``<runs>/`` (out of git; a cell's run folder is named by the cell and the hash
+of what it computes, so a changed recipe never resumes an older run); the
+cell file says what regenerates them.
 
 Running the study again skips finished cells and resumes the one it was in
 (collection and pretraining resume; an evaluation split already written is
-reused). Several runners may share one study (``--jobs 2``, or two commands):
+reused); a cell whose file holds another recipe's run is run again, the old file moved to
+``cells/superseded/``, never overwritten. Several runners may share one study (``--jobs 2``, or two commands):
 each takes a cell by locking it, so no cell runs twice at once.
 
 ``worldagen study ... --report`` rebuilds the report from the cell files
@@ -228,6 +231,7 @@ class Study:
         self.base = (self.path.parent / s.recipe) if s.recipe else None
         # seed by seed: a study cut short has every regime and arm of its first seeds, paired
         self.cells = [Cell(r, a, seed) for seed in s.seeds for r in s.regimes for a in s.arms]
+        self._hashes: dict[Cell, str] = {}
         self._check_distinct()
         for name, why in s.dropped.items():
             if name not in {c.name for c in self.cells} or not str(why).strip():
@@ -247,7 +251,7 @@ class Study:
         """Refuse a grid two of whose cells would share a file or folder (on a filesystem that ignores case too)."""
         seen: dict[str, Cell] = {}
         for cell in self.cells:
-            for where in (self.cell_file(cell), self.runs / cell.name):
+            for where in (self.cell_file(cell), self.run_dir(cell)):
                 key = str(where).casefold()
                 if key in seen:
                     raise RecipeError(f"{self.path}: cells {seen[key].name} and {cell.name} would share {where}")
@@ -256,8 +260,10 @@ class Study:
     # -- recipes -------------------------------------------------------------------------------------
     def overrides(self, cell: Cell) -> list[str]:
         """The ``key=value`` list that makes ``cell``'s recipe from the base recipe."""
+        return self._overrides(cell, self.run_dir(cell))
+
+    def _overrides(self, cell: Cell, run: Path) -> list[str]:
         s = self.spec
-        run = self.runs / cell.name
         return [
             *s.overrides, *s.regimes[cell.regime], *s.arms[cell.arm],
             f"train.seed={cell.seed}", f"out_dir={run}", "train.resume=true", "eval.workers=1",
@@ -269,7 +275,7 @@ class Study:
         extra = []
         if split is not None:
             episodes = self.spec.validation_episodes if split == "validation" else self.spec.test_episodes
-            extra = [f"eval.split={split}", f"eval.episodes={max(episodes, 1)}", f"out_dir={self.runs / cell.name / split}"]
+            extra = [f"eval.split={split}", f"eval.episodes={max(episodes, 1)}", f"out_dir={self.run_dir(cell) / split}"]
         cfg = load_recipe(self.base, self.overrides(cell) + extra)
         # the store depends on what is collected only: arms and seeds of one regime share it
         store = self.runs / "stores" / f"{cell.regime}-{_digest(_collection(cfg))}"
@@ -277,9 +283,17 @@ class Study:
 
     def recipe_hash(self, cell: Cell) -> str:
         """A hash of what the cell computes (its recipe without paths and speed settings, the episode counts)."""
-        data = _identity(OmegaConf.to_container(self.recipe(cell), resolve=True))
-        data["study_episodes"] = [self.spec.validation_episodes, self.spec.test_episodes]
-        return _digest(data)
+        if cell not in self._hashes:  # out_dir is no part of it: any folder will do here
+            cfg = load_recipe(self.base, self._overrides(cell, self.runs / cell.name))
+            data = _identity(OmegaConf.to_container(cfg, resolve=True))
+            data["study_episodes"] = [self.spec.validation_episodes, self.spec.test_episodes]
+            self._hashes[cell] = _digest(data)
+        return self._hashes[cell]
+
+    def run_dir(self, cell: Cell) -> Path:
+        """The cell's run folder (checkpoints, losses, its evaluations), named by the cell and the hash of what
+        it computes: a cell whose recipe changed never resumes the run before it nor reuses its evaluations."""
+        return self.runs / f"{cell.name}-{self.recipe_hash(cell)}"
 
     def difference(self, cell: Cell, result: dict) -> str | None:
         """How a cell file's run differs from what the study asks of that cell, or ``None``.
@@ -645,8 +659,12 @@ def run_study(
         with _claim(study.runs / "locks" / f"{cell.name}.lock") as mine:
             if not mine or study.status(cell).state != "pending":  # another runner has it, or just finished it
                 continue
-            if state.result is not None:
-                print(f"study: {cell.name}: {state.why}; running it again")
+            if state.result is not None:  # kept, not overwritten: cells/superseded/ is outside the report's files
+                old = study.cell_file(cell)
+                kept = old.parent / "superseded" / f"{cell.name}-{state.result.get('finished', 'unknown').replace(':', '')}.json"
+                kept.parent.mkdir(exist_ok=True)
+                os.replace(old, kept)
+                print(f"study: {cell.name}: {state.why}; running it again (the old file kept as {kept})")
             print(f"study {study.spec.study}: cell {cell.name} ({study.cells.index(cell) + 1}/{len(study.cells)})")
             result = seal(execute(study, cell))
             path = study.cell_file(cell)
