@@ -330,3 +330,121 @@ def test_a_scene_adapted_by_one_run_is_shared_with_runs_of_the_same_adaptation_s
     run_scenes(fourth, _settings(scenes=[{"mass": 2.0}]), tmp_path / "d", progress=False)
     assert len(explored) == 3
     assert len(list((tmp_path / "heldout" / "adapted").iterdir())) == 3
+
+
+# ------------------------------------------------------- identity: what made each kept result
+def _header(path):
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as f:
+        return f.metadata()
+
+
+def test_adapters_are_named_by_scene_and_settings_bound_to_the_policy_and_never_overwritten(toy, tmp_path):
+    from worldagen_rl.errors import AdapterError
+    from worldagen_rl.io import sha256_file, tensor_digest
+
+    model, make_env, heldout = toy
+    digest = tensor_digest(model.state_dict())
+
+    def run(out, **kw):
+        parts = _parts(model, make_env, heldout)
+        parts.adapter_dir = tmp_path / "policy" / "adapters"  # as `worldagen ttt` does: the policy's own folder
+        (result,) = run_scenes(parts, _settings(scenes=[{"mass": 2.0}], **kw), tmp_path / out, progress=False)
+        return result
+
+    first = run("a")
+    kept = Path(first["adapter_file"]).read_bytes()
+    second = run("b", lr=1e-3)  # another run, other settings, the same policy and scene
+    files = sorted((tmp_path / "policy" / "adapters").glob("*.safetensors"))
+    assert [p.name for p in files] == sorted(Path(r["adapter_file"]).name for r in (first, second))
+    for r in (first, second):
+        name = Path(r["adapter_file"]).stem
+        scene, key = name.split("--")
+        assert scene == r["scene"] and len(key) == 12 and int(key, 16) >= 0
+        assert sha256_file(r["adapter_file"]) == r["adapter_sha256"]
+        assert _header(r["adapter_file"])["base_policy_sha256"] == digest and _header(r["adapter_file"])["name"] == name
+        # the scene file and ttt.json record the adapter the scene made
+        saved = json.loads((tmp_path / ("a" if r is first else "b") / "scenes" / f"{r['scene']}.json").read_text())
+        assert saved["result"]["adapter_file"] == r["adapter_file"] and saved["result"]["adapter_sha256"] == r["adapter_sha256"]
+    assert Path(first["adapter_file"]).read_bytes() == kept, "the first run's adapter is left as it was"
+
+    # the same settings again (another out_dir): the same adapter, kept as it is
+    again = run("c")
+    assert again["adapter_file"] == first["adapter_file"] and Path(first["adapter_file"]).read_bytes() == kept
+    # a file of that name holding another adapter is a different run's: refused in one line, left alone
+    Path(first["adapter_file"]).write_bytes(Path(second["adapter_file"]).read_bytes())
+    with pytest.raises(AdapterError, match=r"a finished adapter of other weights .* never overwritten") as info:
+        run("d")
+    assert "\n" not in str(info.value) and Path(first["adapter_file"]).name in str(info.value)
+    assert Path(first["adapter_file"]).read_bytes() == Path(second["adapter_file"]).read_bytes()
+    assert not list((tmp_path / "policy" / "adapters").glob(".*")) and not (tmp_path / "d" / "scenes").exists()
+
+
+def _retrained(model):
+    """The same architecture with other weights: the policy folder retrained in place."""
+    other = WorldAgen(model.config).eval()
+    with torch.no_grad():
+        for p, q in zip(other.parameters(), model.parameters()):
+            p.copy_(q + 1e-3)
+    return other
+
+
+def test_a_scene_finished_by_another_policy_is_refused_and_kept_figures_are_keyed_on_the_weights(toy, tmp_path):
+    from worldagen_rl.recipe import RecipeError
+
+    model, make_env, heldout = toy
+    parts = _parts(model, make_env, heldout)
+    parts.before_dir = tmp_path / "heldout" / "before"  # as ttt_parts: before/ and adapted/ of a shared heldout_dir
+    settings = _settings(scenes=[{"mass": 2.0}])
+    (a,) = run_scenes(parts, settings, tmp_path / "a", progress=False)
+
+    other = _retrained(model)
+    b_parts = _parts(other, make_env, heldout)
+    b_parts.before_dir = tmp_path / "heldout" / "before"
+    with pytest.raises(RecipeError, match=r"finished by the policy with weights sha256 [0-9a-f]{12}, this run's "
+                                          r"policy is [0-9a-f]{12}; use another out_dir"):
+        run_scenes(b_parts, settings, tmp_path / "a", progress=False)
+    assert b_parts.evaluate.calls == []
+    # in another out_dir, policy B's figures are its own: nothing of A's adaptation is reused
+    explored = []
+    explore_env = b_parts.explore_env
+    b_parts.explore_env = lambda *args: (explored.append(args), explore_env(*args))[1]
+    (b,) = run_scenes(b_parts, settings, tmp_path / "b", progress=False)
+    assert len(explored) == 1 and b["after"]["world_model_loss"] != a["after"]["world_model_loss"]
+    assert len(list((tmp_path / "heldout" / "adapted").iterdir())) == 2
+    assert b["adapter_file"] != a["adapter_file"]
+
+
+def test_a_kept_scene_depends_on_what_it_reads_and_nothing_more(toy, tmp_path):
+    from worldagen_rl.recipe import RecipeError, load_recipe
+    from worldagen_rl.ttt.loop import read_scene, recipe_values
+
+    model, make_env, heldout = toy
+    parts = _parts(model, make_env, heldout)
+    parts.recipe = recipe_values(load_recipe(None, ["eval.episodes=3"]))
+    settings = _settings(scenes=[{"mass": 2.0}])
+    (result,) = run_scenes(parts, settings, tmp_path, progress=False)
+    file = tmp_path / "scenes" / f"{result['scene']}.json"
+    identity = json.loads(file.read_text())["identity"]
+    assert identity["recipe"]["eval.episodes"] == 3 and "eval.workers" not in identity["recipe"]
+
+    def read(*overrides, **ttt):
+        return read_scene(file, _settings(scenes=[{"mass": 2.0}], **ttt), policy=identity["policy"],
+                          recipe=recipe_values(load_recipe(None, ["eval.episodes=3", *overrides])))
+
+    # settings the scene never reads: kept
+    assert read("eval.workers=4", "eval.videos=0", "eval.policy=elsewhere", grid_frames=3, seeds=[0, 1]) == result
+    assert read("train.steps=7", "optim.lr=0.5", "data.batch_size=2") == result
+    # settings it does read: refused, naming the setting
+    with pytest.raises(RecipeError, match=r"finished with eval\.episodes=3, this run asks eval\.episodes=5"):
+        read("eval.episodes=5")
+    with pytest.raises(RecipeError, match=r"finished with env\.size=64, this run asks env\.size=32"):
+        read("env.size=32")
+    with pytest.raises(RecipeError, match=r"finished with ttt\.rank=8, this run asks ttt\.rank=4"):
+        read(rank=4)
+    # a run that never adapts reads nothing of the adaptation's settings
+    (never,) = run_scenes(parts, _settings(scenes=[{"mass": 2.0}], trigger="never"), tmp_path / "never",
+                          progress=False)
+    file = tmp_path / "never" / "scenes" / f"{never['scene']}.json"
+    assert read(trigger="never", lr=0.1, rank=4, explorations=9) == never

@@ -84,7 +84,8 @@ def test_auto_adapts_the_shifted_scene_and_leaves_the_unshifted_one(toy, tmp_pat
     assert shifted["adaptation"]["steps"] == 1 and shifted["after"] != shifted["before"]
     # exploration ran for the shifted scene alone; only its adapter was saved
     assert [c[1] is not None for c in parts.explore_env.calls] == [True]
-    assert sorted(p.name for p in (tmp_path / "adapters").glob("*.safetensors")) == [f"{shifted['scene']}.safetensors"]
+    (saved,) = (tmp_path / "adapters").glob("*.safetensors")
+    assert str(saved) == shifted["adapter_file"] and saved.name.startswith(f"{shifted['scene']}--")
     # calibrated once for the run, on the units the trigger judges
     assert parts.calibration.calls == [("toy/Reach", UNITS)]
     assert [c[3] for c in parts.probe.calls] == [UNITS, UNITS]

@@ -17,6 +17,7 @@ import pytest
 import torch
 
 import _toy_ttt
+from worldagen_rl.io import sha256_file
 from worldagen_rl.recipe import RecipeError
 from worldagen_rl.train.checkpoint import CheckpointError
 from worldagen_rl.ttt.loop import read_scene, run_scenes, write_report
@@ -39,6 +40,8 @@ def _figures(scene: dict) -> dict:
     """A scene's result without its wall times and folder (everything else must repeat exactly)."""
     out = {k: v for k, v in scene.items() if k not in TIMES}
     out["adapter_file"] = Path(scene["adapter_file"]).name  # the run folders differ
+    # the file's own digest: its header's key order varies from one write to the next (checked against the file)
+    out["adapter_sha256"] = scene["adapter_sha256"] is not None
     out["adaptation"] = {k: v for k, v in scene["adaptation"].items() if k not in TIMES}
     return out
 
@@ -101,6 +104,7 @@ def test_sigkill_then_rerun_keeps_finished_scenes(name, reference, tmp_path):
     assert [p.name for p in out.rglob(".*.tmp")] == []
     for scene in payload["scenes"]:
         assert Path(scene["adapter_file"]).is_file() and (out / f"frames_{scene['scene']}.png").is_file()
+        assert sha256_file(scene["adapter_file"]) == scene["adapter_sha256"]
 
 
 def test_a_finished_run_run_again_recomputes_nothing(tmp_path):
@@ -183,7 +187,7 @@ def test_a_non_finite_loss_stops_the_run_naming_it_and_the_rerun_resumes(tmp_pat
                                f"left as pretrained and the 1 finished scenes are kept in {tmp_path / 'scenes'}")
     assert all(torch.equal(v, weights[k]) for k, v in parts.model.state_dict().items())
     assert [p.stem for p in (tmp_path / "scenes").glob("*.json")] == [reference[0]["scene"]]
-    assert not (tmp_path / "adapters" / f"{second}.safetensors").exists()
+    assert not list((tmp_path / "adapters").glob(f"{second}--*")) and not list((tmp_path / "adapters").glob(".*"))
 
     monkeypatch.setattr(WorldAgenLoss, "forward", real_forward)
     parts, payload = _run(tmp_path, scenes=_toy_ttt.SCENES[:2])

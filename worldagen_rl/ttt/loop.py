@@ -84,25 +84,30 @@ import functools
 import json
 import os
 import time
+import warnings
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+from safetensors import SafetensorError, safe_open
 from tensordict import TensorDictBase
 from torch import nn
 from tqdm.auto import tqdm
 
+from omegaconf import OmegaConf
+
 from worldagen_rl.envs.runtime import close_env, guard_physics, worker_died
-from worldagen_rl.recipe import TTT_PRESETS, TTTConfig, eval_seed
-from worldagen_rl.io import write_atomic
-from worldagen_rl.errors import NonFiniteLossError
+from worldagen_rl.recipe import TTT_PRESETS, TTTConfig, check_writable, eval_seed, load_recipe
+from worldagen_rl.io import json_digest, sha256_file, tensor_digest, write_atomic
+from worldagen_rl.errors import AdapterError, NonFiniteLossError, RecipeError
 from worldagen_rl.keys import UNIT
 from worldagen_rl.ttt.adapt import AdaptationReport, WeightSnapshot, adapt, observation_loss
 from worldagen_rl.ttt.adapters import AdapterManager
 from worldagen_rl.ttt.explore import ExplorationWindows, exploration_collector, exploration_policy
+from worldagen_rl.train.factory import make_logger, policy_folder
 
 __all__ = [
     "SceneResult",
@@ -115,12 +120,18 @@ __all__ = [
     "log_scene",
     "run_scenes",
     "run_ttt",
+    "save_adapter",
     "scene_name",
     "paired_success",
     "summarize",
     "ttt_parts",
     "acting_parts",
+    "adapter_name",
     "calibrated_detector",
+    "check_folder_writable",
+    "DEPENDS_ON",
+    "depends",
+    "recipe_values",
     "write_report",
 ]
 
@@ -140,8 +151,6 @@ class TTTSettings(TTTConfig):
     @classmethod
     def from_recipe(cls, cfg) -> TTTSettings:
         """The recipe's ``ttt`` group, with its preset's values (``ttt.preset``) applied."""
-        from omegaconf import OmegaConf
-
         values = OmegaConf.to_container(cfg.ttt, resolve=True)
         known = {k: v for k, v in values.items() if k in cls.__dataclass_fields__}
         if known.get("preset"):
@@ -210,6 +219,11 @@ class TTTParts:
     #: ablations' variants, never / always / auto, online): ``<before_dir>/<scene>-<before_key>.json``; ``None``: not kept
     before_dir: Path | None = None
     before_key: str = ""
+    #: the policy's :attr:`~worldagen_rl.policy.WorldAgenPolicy.weights_digest`, which every kept result and saved
+    #: adapter is bound to; empty: the digest of :attr:`model`'s state dict as the run starts
+    policy_digest: str = ""
+    #: the recipe's values outside ``ttt`` that kept results may depend on (:func:`recipe_values`), flat
+    recipe: dict[str, Any] = field(default_factory=dict)
 
     def adapter_path(self, out: Path, name: str) -> Path:
         """Where scene ``name``'s adapter is saved: :attr:`adapter_dir`, else ``<out>/adapters``."""
@@ -240,6 +254,7 @@ class SceneResult:
     triggered: bool = True
     detection: dict | None = None
     online: dict | None = None
+    adapter_sha256: str | None = None  # io.sha256_file of adapter_file, as saved
 
     def to_dict(self) -> dict:
         return {
@@ -254,6 +269,7 @@ class SceneResult:
             "adapt_s": round(self.adaptation.adapt_s, 3),
             "adaptation": self.adaptation.to_dict(),
             "adapter_file": self.adapter_file,
+            "adapter_sha256": self.adapter_sha256,
             "triggered": self.triggered,
             "detection": self.detection,
             "online": self.online,
@@ -512,37 +528,126 @@ def write_report(results: list[dict], folder: Path, cfg=None) -> dict:
 
 
 # ------------------------------------------------------------------- resuming
-#: ``ttt`` settings that do not change a scene's figures (the scene list may grow between runs)
-_NOT_IN_RESULT = ("scenes", "seeds", "grid_frames", "heldout_dir", "ablations")
+#: The recipe settings each kept TTT result is computed from, declared once: the scene results
+#: (``scenes/``), the figures before TTT shared between runs (``<heldout_dir>/before``), a scene's
+#: exploration, adaptation and figures after (``<heldout_dir>/adapted``), the adapters' names, a run's
+#: calibration (``calibration.json``). A group's name (``env``, ``eval``) stands for all its keys but those
+#: of :data:`_NOT_READ`. Every kept result is also keyed on its scene (its file's name) and on the policy's
+#: weights digest; a setting in none of its lists never invalidates it.
+DEPENDS_ON: dict[str, tuple[str, ...]] = {
+    # the policy in the scene: evaluated, and measured on held-out expert windows and its own rollouts
+    "before": ("env", "eval", "data.context_actions", "data.action_noise", "data.stop_after_success",
+               "ttt.evaluate", "ttt.frames", "ttt.heldout_episodes", "ttt.rollout_episodes"),
+    # explore the scene, then step a fresh adapter (or the backbone) on its windows
+    "adaptation": ("ttt.explore", "ttt.explore_noise", "ttt.frames", "ttt.explorations", "ttt.windows", "ttt.mode",
+                   "ttt.rank", "ttt.alpha", "ttt.dropout", "ttt.lr", "ttt.weight_decay", "ttt.clip_grad",
+                   "ttt.steps", "ttt.optimizer", "ttt.momentum", "ttt.val_fraction", "ttt.patience"),
+    # adapt while acting: one step into a fresh adapter per executed unit of the evaluation episodes
+    "online": ("ttt.online", "ttt.mode", "ttt.rank", "ttt.alpha", "ttt.dropout", "ttt.lr", "ttt.weight_decay",
+               "ttt.clip_grad", "ttt.optimizer", "ttt.momentum"),
+    # whether the scene adapts at all, and (auto) what it is judged on
+    "trigger": ("ttt.trigger",),
+    "detection": ("ttt.detect_units",),
+    # the in-distribution errors a run calibrates its shift detector on
+    "calibration": ("env", "eval", "ttt.detect_units"),
+}
+
+#: keys of a group that no kept result reads: how many workers play the episodes, videos, and which policy
+#: (the policy is the weights digest, wherever its folder is)
+_NOT_READ = ("eval.workers", "eval.videos", "eval.policy", "eval.checkpoint", "eval.adapter")
 
 
-#: settings only exploring reads: a run that never explores (``trigger=never``, ``online``) keeps a scene whatever they were
-_EXPLORATION_ONLY = ("explore", "explore_noise")
+def recipe_values(cfg) -> dict[str, Any]:
+    """The recipe's values outside ``ttt`` that :data:`DEPENDS_ON` names, flat (``{"eval.episodes": 50, ...}``).
+
+    Examples:
+        >>> values = recipe_values(load_recipe(None, ["eval.episodes=3", "eval.workers=4"]))
+        >>> values["eval.episodes"], "eval.workers" in values, "data.store" in values
+        (3, False, False)
+    """
+    out = {}
+    for key in sorted({k for keys in DEPENDS_ON.values() for k in keys if not k.startswith("ttt.")}):
+        group, _, name = key.partition(".")
+        values = OmegaConf.to_container(cfg[group], resolve=True)
+        out.update({f"{group}.{k}": v for k, v in values.items() if (not name or k == name)})
+    return {k: v for k, v in out.items() if k not in _NOT_READ}
 
 
-def _result_settings(settings: TTTSettings) -> dict:
-    from dataclasses import asdict
+def depends(kinds: Sequence[str], settings: TTTSettings, recipe: dict[str, Any]) -> dict[str, Any]:
+    """The settings a kept result of ``kinds`` (keys of :data:`DEPENDS_ON`) is computed from, by dotted key.
 
-    return {k: v for k, v in asdict(settings).items() if k not in _NOT_IN_RESULT}
+    ``ttt`` values are read from ``settings``, the others from ``recipe`` (:func:`recipe_values`; a key it does
+    not hold, as in the loop's tests, is left out).
+
+    Examples:
+        >>> depends(["trigger", "detection"], TTTSettings(trigger="auto"), {})
+        {'ttt.trigger': 'auto', 'ttt.detect_units': 4}
+        >>> depends(["calibration"], TTTSettings(), {"eval.episodes": 3, "data.store": "x"})
+        {'eval.episodes': 3, 'ttt.detect_units': 4}
+    """
+    out: dict[str, Any] = {}
+    for kind in kinds:
+        for key in DEPENDS_ON[kind]:
+            group, _, name = key.partition(".")
+            if group == "ttt":
+                out[key] = getattr(settings, name)
+            else:
+                out.update({k: v for k, v in recipe.items() if k == key or (not name and k.startswith(f"{group}."))})
+    return out
 
 
-def read_scene(path: Path, settings: TTTSettings) -> dict | None:
+def scene_kinds(settings: TTTSettings) -> tuple[str, ...]:
+    """What a scene result of this run depends on (keys of :data:`DEPENDS_ON`): ``never`` neither explores nor
+    adapts, ``online`` adapts on the evaluation episodes, ``auto`` also judges the scene first.
+
+    Examples:
+        >>> scene_kinds(TTTSettings(trigger="never")), scene_kinds(TTTSettings(online=True))
+        (('before', 'trigger'), ('before', 'trigger', 'online'))
+    """
+    if settings.trigger == "never":
+        return ("before", "trigger")
+    kinds = ("before", "trigger", "online" if settings.online else "adaptation")
+    return kinds + (("detection",) if settings.trigger == "auto" else ())
+
+
+@functools.cache
+def _defaults() -> dict[str, Any]:
+    """Every dependency at its default: what a setting newer than a kept file was when the file was written."""
+    return depends(list(DEPENDS_ON), TTTSettings(), recipe_values(load_recipe(None)))
+
+
+def _record(settings: TTTSettings, policy: str, recipe: dict[str, Any]) -> dict:
+    """What a scene file records of what made it: the ``ttt`` settings it depends on and its identity (the
+    policy's weights digest and the other recipe values it depends on)."""
+    values = depends(scene_kinds(settings), settings, recipe)
+    return {"settings": {k.removeprefix("ttt."): v for k, v in values.items() if k.startswith("ttt.")},
+            "identity": {"policy": policy, "recipe": {k: v for k, v in values.items() if not k.startswith("ttt.")}}}
+
+
+def read_scene(path: Path, settings: TTTSettings, *, policy: str | None = None,
+               recipe: dict[str, Any] | None = None) -> dict | None:
     """The finished scene stored at ``path`` (``None`` if it is not there).
 
     Args:
         path: ``<out>/scenes/<scene>.json``.
-        settings: this run's settings; the file must have been written under the same ones.
+        settings: this run's settings; the file must have been written under the same ones, where the
+            scene depends on them (:func:`scene_kinds`).
+        policy: this run's policy's weights digest; the file must have been written by the same policy.
+            ``None``: not checked.
+        recipe: this run's :func:`recipe_values`, checked as ``settings`` are. ``None``: not checked.
+
+    A file written before scene results recorded their policy (``docs/results/ttt_lift``) is read with a
+    one-line warning, on its ``ttt`` settings alone.
 
     Raises:
         CheckpointError: the file is not a scene result (truncated or altered); names the file.
-        RecipeError: the file was written with other ``ttt`` settings; names the file and the setting.
+        RecipeError: the file was written by another policy, or with other settings; names the file and the setting.
 
     Examples:
         >>> import tempfile
         >>> read_scene(Path(tempfile.mkdtemp()) / "Lift-0-mass2-seed0.json", TTTSettings()) is None
         True
     """
-    from worldagen_rl.recipe import RecipeError
     from worldagen_rl.train.checkpoint import CheckpointError
 
     if not path.is_file():
@@ -550,6 +655,9 @@ def read_scene(path: Path, settings: TTTSettings) -> dict | None:
     try:
         saved = json.loads(path.read_text())
         recorded, result = dict(saved["settings"]), dict(saved["result"])
+        identity = saved.get("identity")
+        if identity is not None:
+            identity = {"policy": str(identity["policy"]), "recipe": dict(identity["recipe"])}
         missing = sorted({"scene", "task", "shift", "seed", "mode", "before", "after", "explore_s", "adapt_s"}
                          - set(result))
         if missing:
@@ -557,13 +665,22 @@ def read_scene(path: Path, settings: TTTSettings) -> dict | None:
     except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
         raise CheckpointError(f"{path}: not a TTT scene result ({type(err).__name__}: {err}); "
                               "delete it to run the scene again") from None
-    defaults = _result_settings(TTTSettings())
-    unread = _EXPLORATION_ONLY if settings.online or settings.trigger == "never" else ()
-    for key, value in _result_settings(settings).items():
+    if identity is None:
+        warnings.warn(f"{path}: a scene result from before they recorded their policy; kept on its ttt settings "
+                      "alone (its policy and env/eval settings cannot be checked)", stacklevel=2)
+    elif policy is not None and identity["policy"] != policy:
+        raise RecipeError(f"{path}: finished by the policy with weights sha256 {identity['policy'][:12]}, this run's "
+                          f"policy is {policy[:12]}; use another out_dir")
+    values = {f"ttt.{k}": v for k, v in recorded.items()} | (identity["recipe"] if identity else {})
+    defaults = _defaults()
+    for key, value in depends(scene_kinds(settings), settings, recipe or {}).items():
+        if identity is None and not key.startswith("ttt."):
+            continue  # not recorded
         # a setting newer than the file was at its default when the file was written
-        if key not in unread and recorded.get(key, defaults[key]) != value:
-            raise RecipeError(f"{path}: finished with ttt.{key}={recorded.get(key, defaults[key])!r}, this run asks "
-                              f"ttt.{key}={value!r}; use another out_dir or the same settings")
+        was = values.get(key, defaults.get(key))
+        if was != value:
+            raise RecipeError(f"{path}: finished with {key}={was!r}, this run asks {key}={value!r}; use another "
+                              "out_dir or the same settings")
     return result
 
 
@@ -605,70 +722,124 @@ def _shared_before(parts: TTTParts, scene: str, measure: Callable[[], dict]) -> 
     return _kept(path, measure)
 
 
-#: ``ttt`` keys that do not change what exploring and adapting a scene gives (which scenes run, whether they
-#: adapt, where files go): runs that differ only in these share a scene's adaptation (:func:`adaptation_key`)
-_NOT_ADAPTATION = ("scenes", "seeds", "trigger", "detect_units", "online", "heldout_dir", "ablations", "grid_frames")
-
-
-def adaptation_key(settings: TTTSettings, before: str) -> str:
-    """What explore-then-adapt's figures after TTT depend on, hashed: the figures' own key (:func:`before_key`)
-    and every ``ttt`` setting but those of :data:`_NOT_ADAPTATION` (a new setting splits the key by default).
+def adaptation_key(settings: TTTSettings, before: str, kind: str = "adaptation") -> str:
+    """What a scene's adaptation gives depends on, hashed: the figures' own key (:func:`before_key`: the policy,
+    the env, evaluation, the held-out data) and the ``ttt`` settings of ``DEPENDS_ON[kind]`` (``"adaptation"``:
+    explore then adapt; ``"online"``). It keys the shared ``adapted/`` figures and names the scene's adapter.
 
     Examples:
-        >>> from worldagen_rl.recipe import load_recipe
         >>> s = lambda *o: TTTSettings.from_recipe(load_recipe(None, list(o)))
         >>> adaptation_key(s(), "k") == adaptation_key(s("ttt.trigger=auto", "ttt.seeds=[0,1]"), "k")
         True
         >>> adaptation_key(s(), "k") == adaptation_key(s("ttt.lr=0.001"), "k"), adaptation_key(s(), "k") == adaptation_key(s(), "j")
         (False, False)
     """
-    import dataclasses
-    import hashlib
-
-    values = {k: v for k, v in dataclasses.asdict(settings).items() if k not in _NOT_ADAPTATION}
-    return hashlib.sha1(json.dumps([before, values], sort_keys=True, default=str).encode()).hexdigest()[:12]
+    return json_digest([before, depends([kind], settings, {})])[:12]
 
 
-def _shared_adaptation(parts: TTTParts, settings: TTTSettings, scene: str, compute: Callable[[], tuple],
+def adapter_name(scene: str, key: str) -> str:
+    """A scene's adapter (its file ``adapters/<name>.safetensors``): the scene and the 12-hex key of what made it
+    (:func:`adaptation_key`), so that runs with other settings or another policy never share a file.
+
+    Examples:
+        >>> adapter_name("Lift-0-mass2-seed0", "0123456789ab")
+        'Lift-0-mass2-seed0--0123456789ab'
+    """
+    return f"{scene}--{key}"
+
+
+def save_adapter(manager: AdapterManager, name: str, path: Path, base_digest: str) -> tuple[str, str]:
+    """Save adapter ``name`` to ``path``, bound to the policy ``base_digest``; a finished adapter is never replaced.
+
+    The file is written beside ``path`` and linked into place only where ``path`` does not exist, so two runs
+    never tear or replace one another's file. An existing ``path`` holding the same tensors, settings and binding
+    is the same adapter (the same scene, policy and settings give the same weights) and is kept; with others it
+    is another run's, and the run stops without touching it.
+
+    Returns:
+        ``(path, sha256)``: the file (as a string, what the scene result records) and its
+        :func:`~worldagen_rl.io.sha256_file`.
+
+    Raises:
+        AdapterError: ``path`` holds another adapter; names the file and both digests.
+
+    Examples:
+        >>> import tempfile
+        >>> net = torch.nn.Module(); net.up_proj = torch.nn.Linear(2, 2)
+        >>> adapters = AdapterManager(net, rank=1); adapters.add("s--k", seed=0)
+        >>> path = Path(tempfile.mkdtemp()) / "adapters" / "s--k.safetensors"
+        >>> file, digest = save_adapter(adapters, "s--k", path, "ab" * 32)
+        >>> save_adapter(adapters, "s--k", path, "ab" * 32) == (file, digest)  # the same adapter: kept
+        True
+        >>> adapters.load(path, name="again", base_digest="cd" * 32)
+        Traceback (most recent call last):
+        ...
+        worldagen_rl.errors.AdapterError: ...made on the policy with weights sha256 abababababab, not this one...
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    new = path.with_name(f".{path.name}.new")
+    manager.save(name, new, peft=False, base_digest=base_digest)
+    try:
+        os.link(new, path)  # fails where path exists: the check and the write are one step
+    except FileExistsError:
+        # the header holds the tensors' digest, the settings and the binding (its key order varies from one
+        # write to the next, so the files' bytes are compared through it)
+        kept, made = _adapter_header(path), _adapter_header(new)
+        if kept != made:
+            raise AdapterError(
+                f"{path}: a finished adapter of other weights (tensors sha256 {str(kept.get('sha256'))[:12]}, this "
+                f"run's {made['sha256'][:12]}); an adapter is never overwritten: move the file away to adapt this "
+                "scene again") from None
+    finally:
+        new.unlink(missing_ok=True)
+    digest = sha256_file(path)
+    manager.save_peft(name, path.with_suffix(""))
+    return str(path), digest
+
+
+def _adapter_header(path: Path) -> dict:
+    """An adapter file's header (``{}`` where it is not a safetensors file)."""
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            return dict(f.metadata() or {})
+    except (SafetensorError, OSError):
+        return {}
+
+
+def _shared_adaptation(parts: TTTParts, settings: TTTSettings, scene: str, key: str, compute: Callable[[], tuple],
                        progress: bool = False) -> tuple:
-    """A scene's ``(after, report, adapter_file)``: read from ``<before_dir>/../adapted`` where another run of the
-    same policy, scene and adaptation settings left them (``ttt.trigger=auto`` where ``always`` already adapted),
-    else explored, adapted and measured (and left there). Exploring and adapting a scene is seeded by the scene
-    alone, so both runs would give the same figures; the adapter file and frame grid are the first run's."""
-    path = None if parts.before_dir is None else (
-        Path(parts.before_dir).parent / "adapted" / f"{scene}-{adaptation_key(settings, parts.before_key)}.json")
+    """A scene's ``(after, report, adapter_file, adapter_sha256)``: read from ``<before_dir>/../adapted`` where
+    another run of the same policy, scene and adaptation settings (``key``) left them (``ttt.trigger=auto`` where
+    ``always`` already adapted), else explored, adapted and measured (and left there). Exploring and adapting a
+    scene is seeded by the scene alone, so both runs would give the same figures; the adapter file and frame grid
+    are the first run's."""
+    path = None if parts.before_dir is None else Path(parts.before_dir).parent / "adapted" / f"{scene}-{key}.json"
     if progress and path is not None and path.is_file():
         tqdm.write(f"[ttt] {scene}: explored and adapted by an earlier run with the same settings, kept ({path})")
 
     def computed() -> dict:
-        after, report, adapter_file = compute()
-        return {"after": after, "adaptation": report.to_dict(), "adapter_file": adapter_file}
+        after, report, adapter_file, adapter_sha256 = compute()
+        return {"after": after, "adaptation": report.to_dict(), "adapter_file": adapter_file,
+                "adapter_sha256": adapter_sha256}
 
     kept = _kept(path, computed)
-    return kept["after"], AdaptationReport(**kept["adaptation"]), kept["adapter_file"]
+    return kept["after"], AdaptationReport(**kept["adaptation"]), kept["adapter_file"], kept.get("adapter_sha256")
 
 
-def before_key(cfg, policy_folder) -> str:
-    """What a scene's figures before TTT depend on, hashed: the policy, the env, evaluation and the held-out data.
+def before_key(cfg, policy_digest: str) -> str:
+    """What a scene's figures before TTT depend on (``DEPENDS_ON["before"]``) and the policy's weights digest,
+    hashed: runs of the same policy, wherever its folder, share them; a policy retrained in place does not.
 
     Examples:
-        >>> from worldagen_rl.recipe import load_recipe
-        >>> a, b = load_recipe(None), load_recipe(None, ["ttt.lr=0.1", "ttt.trigger=never"])
+        >>> a, b = load_recipe(None), load_recipe(None, ["ttt.lr=0.1", "ttt.trigger=never", "eval.workers=4"])
         >>> before_key(a, "p") == before_key(b, "p"), before_key(a, "p") == before_key(load_recipe(None, ["eval.episodes=3"]), "p")
         (True, False)
+        >>> before_key(a, "p") == before_key(a, "q")
+        False
     """
-    import hashlib
-
-    from omegaconf import OmegaConf
-
-    settings = {
-        "policy": str(Path(policy_folder).resolve()),
-        "env": OmegaConf.to_container(cfg.env, resolve=True),
-        "eval": {k: v for k, v in OmegaConf.to_container(cfg.eval, resolve=True).items() if k not in ("workers", "videos")},
-        "ttt": {k: cfg.ttt[k] for k in ("evaluate", "frames", "heldout_episodes", "rollout_episodes")},
-        "data": {k: cfg.data[k] for k in ("context_actions", "action_noise", "stop_after_success")},
-    }
-    return hashlib.sha1(json.dumps(settings, sort_keys=True, default=str).encode()).hexdigest()[:12]
+    values = depends(["before"], TTTSettings.from_recipe(cfg), recipe_values(cfg))
+    return json_digest({"policy": policy_digest, **values})[:12]
 
 
 def log_scene(logger, result: dict) -> None:
@@ -732,6 +903,7 @@ def run_scenes(parts: TTTParts, settings: TTTSettings, out: Path, *, progress: b
             raise ValueError(f"ttt.scenes[{index}]: {err}") from None
     out.mkdir(parents=True, exist_ok=True)
     model = parts.model
+    digest = parts.policy_digest or tensor_digest(model.state_dict())  # before any adapter is added
     manager = None
     if settings.mode == "lora":
         manager = AdapterManager(model, rank=settings.rank, alpha=settings.alpha, dropout=settings.dropout)
@@ -746,7 +918,7 @@ def run_scenes(parts: TTTParts, settings: TTTSettings, out: Path, *, progress: b
                 shift = scene.values if scene is not None else {}
                 name = scene_name(task, index, shift, seed)
                 scene_file = out / "scenes" / f"{name}.json"
-                kept = read_scene(scene_file, settings)
+                kept = read_scene(scene_file, settings, policy=digest, recipe=parts.recipe)
                 if kept is not None:
                     results.append(kept)
                     bar.update(1)
@@ -762,31 +934,38 @@ def run_scenes(parts: TTTParts, settings: TTTSettings, out: Path, *, progress: b
                 base_loss = parts.make_loss(model)
                 before = _shared_before(parts, scene_name(task, 0, shift, seed), lambda: _measure(
                     parts, base_loss, heldout, task, scene, seed, settings.evaluate, rollouts=collect_rollouts()))
+                # what made the scene's adaptation: the policy, the figures' settings and the adaptation's
+                base = json_digest({"policy": digest, "before": parts.before_key,
+                                    **depends(["before"], settings, parts.recipe)})[:12]
+                key = adaptation_key(settings, base, "online" if settings.online else "adaptation")
+                adapter = adapter_name(name, key)
                 triggered, detection, online = settings.trigger != "never", None, None
+                adapter_sha256 = None
                 if settings.trigger == "auto":
-                    detection = _detect(parts, settings, out, task, scene, seed, detectors)
+                    detection = _detect(parts, settings, out, task, scene, seed, detectors, digest)
                     triggered = detection["fires"]
                 if not triggered:  # nothing changes: the figures after are the ones before
                     after, report, adapter_file = before, AdaptationReport(settings.mode, windows=0, steps=0), None
                 elif settings.online:
-                    after, report, adapter_file, online = _adapt_online(
-                        parts, settings, out, manager, name, task, scene, seed, heldout, collect_rollouts())
+                    after, report, (adapter_file, adapter_sha256), online = _adapt_online(
+                        parts, settings, out, manager, adapter, digest, task, scene, seed, heldout, collect_rollouts())
                 else:
                     def explore_and_adapt():  # not called where another run adapted the scene already
                         rollouts = collect_rollouts()  # before the adapter exists
                         frames = settings.grid_frames if heldout is not None else 0
                         grid = predict_frames(model, heldout, frames) if frames else None  # real, and before TTT
-                        return _explore_and_adapt(parts, settings, out, manager, name, task, scene, seed, heldout,
-                                                  len(results), grid, progress, rollouts)
+                        return _explore_and_adapt(parts, settings, out, manager, name, adapter, digest, task, scene,
+                                                  seed, heldout, len(results), grid, progress, rollouts)
 
-                    after, report, adapter_file = _shared_adaptation(
-                        parts, settings, scene_name(task, 0, shift, seed), explore_and_adapt, progress)
+                    after, report, adapter_file, adapter_sha256 = _shared_adaptation(
+                        parts, settings, scene_name(task, 0, shift, seed), key, explore_and_adapt, progress)
                 result = SceneResult(name, task, shift, seed, settings.mode, before, after, report, adapter_file,
-                                     triggered=triggered, detection=detection, online=online)
+                                     triggered=triggered, detection=detection, online=online,
+                                     adapter_sha256=adapter_sha256)
                 results.append(result.to_dict())
                 # the scene's commit point: from here on a stopped run keeps it (written last, atomically)
                 scene_file.parent.mkdir(parents=True, exist_ok=True)
-                write_atomic(scene_file, json.dumps({"settings": _result_settings(settings),
+                write_atomic(scene_file, json.dumps({**_record(settings, digest, parts.recipe),
                                                       "result": results[-1]}, indent=2))
                 write_atomic(out / "ttt_partial.json", json.dumps({"scenes": results}, indent=2))
                 log_scene(logger, results[-1])
@@ -802,17 +981,19 @@ def run_scenes(parts: TTTParts, settings: TTTSettings, out: Path, *, progress: b
     return results
 
 
-def _explore_and_adapt(parts: TTTParts, settings: TTTSettings, out: Path, manager, name, task, scene, seed,
-                       heldout, finished: int, grid, progress: bool, rollouts=None):
-    """Explore the scene, adapt (a fresh adapter, or the backbone), measure again; the model back as it was.
+def _explore_and_adapt(parts: TTTParts, settings: TTTSettings, out: Path, manager, name, adapter, digest, task, scene,
+                       seed, heldout, finished: int, grid, progress: bool, rollouts=None):
+    """Explore the scene, adapt (a fresh adapter named ``adapter``, or the backbone), measure again; the model back
+    as it was.
 
     Returns:
-        ``(after, report, adapter_file)``.
+        ``(after, report, adapter_file, adapter_sha256)`` (``None`` for the two last with full fine-tuning).
     """
     model = parts.model
     snapshot = None
+    adapter_sha256 = None
     if manager is not None:
-        manager.add(name, seed=seed)
+        manager.add(adapter, seed=seed)
     else:
         snapshot = WeightSnapshot(_backbone(model))
     adapter_file = None
@@ -866,16 +1047,16 @@ def _explore_and_adapt(parts: TTTParts, settings: TTTSettings, out: Path, manage
             _, pred_after = predict_frames(model, heldout, len(real))
             plot_frame_grid(real, pred_before, pred_after, out / f"frames_{name}.png", title=name)
         if manager is not None:
-            adapter_file = str(manager.save(name, parts.adapter_path(out, name)))
+            adapter_file, adapter_sha256 = save_adapter(manager, adapter, parts.adapter_path(out, adapter), digest)
     finally:
         # whatever happened, the next scene starts from the pretrained model
         if collector is not None:
             _shutdown(collector, env)
-        if manager is not None and name in manager.names:
-            manager.remove(name)
+        if manager is not None and adapter in manager.names:
+            manager.remove(adapter)
         if snapshot is not None:
             snapshot.restore()
-    return after, report, adapter_file
+    return after, report, adapter_file, adapter_sha256
 
 
 def _shutdown(collector, env) -> None:
@@ -899,14 +1080,15 @@ def _exploration_lock(heldout_dir: str) -> int | None:
     return fd
 
 
-def _adapt_online(parts: TTTParts, settings: TTTSettings, out: Path, manager, name, task, scene, seed, heldout,
-                  rollouts=None):
-    """``ttt.online``: the evaluation episodes with one step per executed unit into a fresh adapter, removed after.
+def _adapt_online(parts: TTTParts, settings: TTTSettings, out: Path, manager, name, digest, task, scene, seed,
+                  heldout, rollouts=None):
+    """``ttt.online``: the evaluation episodes with one step per executed unit into a fresh adapter (``name``),
+    removed after.
 
     Returns:
-        ``(after, report, adapter_file, online)``: the figures of those episodes and the held-out loss with
-        the adapter as they left it, an :class:`AdaptationReport` of the steps, the saved adapter and the
-        :class:`~worldagen_rl.ttt.online.OnlineReport` as a dict.
+        ``(after, report, (adapter_file, adapter_sha256), online)``: the figures of those episodes and the
+        held-out loss with the adapter as they left it, an :class:`AdaptationReport` of the steps, the saved
+        adapter and its digest, and the :class:`~worldagen_rl.ttt.online.OnlineReport` as a dict.
     """
     from worldagen_rl.ttt.online import OnlineAdaptation
 
@@ -928,7 +1110,7 @@ def _adapt_online(parts: TTTParts, settings: TTTSettings, out: Path, manager, na
 
         figures = dict(parts.evaluate_online(task, scene, seed, wrap))
         after = _measure(parts, loss_module, heldout, task, scene, seed, figures=figures, rollouts=rollouts)
-        adapter_file = str(manager.save(name, parts.adapter_path(out, name)))
+        saved = save_adapter(manager, name, parts.adapter_path(out, name), digest)
     finally:
         if name in manager.names:
             manager.remove(name)  # the next scene starts from the pretrained model
@@ -939,10 +1121,11 @@ def _adapt_online(parts: TTTParts, settings: TTTSettings, out: Path, manager, na
         loss_obs_after=online.loss_obs_after[-1] if online and online.loss_obs_after else None,
         trainable=sum(p.numel() for p in made[-1].params) if made else 0, adapt_s=online.adapt_s if online else 0.0,
     )
-    return after, report, adapter_file, online.to_dict() if online else None
+    return after, report, saved, online.to_dict() if online else None
 
 
-def _detect(parts: TTTParts, settings: TTTSettings, out: Path, task, scene, seed, detectors: dict) -> dict:
+def _detect(parts: TTTParts, settings: TTTSettings, out: Path, task, scene, seed, detectors: dict,
+            digest: str = "") -> dict:
     """``ttt.trigger=auto``: the scene's score after ``ttt.detect_units`` units of acting, against the threshold."""
     from worldagen_rl.ttt.detect import scene_score
 
@@ -950,7 +1133,7 @@ def _detect(parts: TTTParts, settings: TTTSettings, out: Path, task, scene, seed
         raise ValueError("ttt.trigger=auto: these TTT parts cannot act with the world step (TTTParts.probe, "
                          "TTTParts.calibration)")
     if task not in detectors:
-        detectors[task] = calibrated_detector(parts, settings, out, task)
+        detectors[task] = calibrated_detector(parts, settings, out, task, digest)
     detector = detectors[task]
     errors = parts.probe(task, scene, seed, settings.detect_units)
     score = scene_score(errors, settings.detect_units)
@@ -958,21 +1141,29 @@ def _detect(parts: TTTParts, settings: TTTSettings, out: Path, task, scene, seed
             "units": settings.detect_units, "episodes": len(errors), "false_alarm": detector.false_alarm}
 
 
-def calibrated_detector(parts: TTTParts, settings: TTTSettings, out: Path, task: str):
+def calibrated_detector(parts: TTTParts, settings: TTTSettings, out: Path, task: str, digest: str = ""):
     """The task's :class:`~worldagen_rl.ttt.detect.ShiftDetector`, calibrated once per run.
 
     The in-distribution errors (``parts.calibration``) are kept in
-    ``out/calibration.json`` (per task: the units, the errors per episode and
-    the threshold), so a resumed run judges its scenes on the same threshold;
-    an entry for other ``ttt.detect_units`` is computed again.
+    ``out/calibration.json`` (per task: the units, the key of what they were played with
+    (the policy ``digest``, else :attr:`TTTParts.policy_digest`, and ``DEPENDS_ON["calibration"]``),
+    the errors per episode and the threshold), so a resumed run judges its scenes on the same
+    threshold; an entry of another key is computed again, one written before entries had a key
+    is read with a one-line warning where its units are this run's.
     """
     from worldagen_rl.ttt.detect import calibrate
 
     path = out / "calibration.json"
+    key = json_digest({"policy": digest or parts.policy_digest,
+                       **depends(["calibration"], settings, parts.recipe)})[:12]
     saved = json.loads(path.read_text()) if path.is_file() else {}
     entry = saved.get(task)
-    if entry is None or entry.get("units") != settings.detect_units:
-        entry = {"units": settings.detect_units, "errors": parts.calibration(task, settings.detect_units)}
+    if entry is not None and "key" not in entry and entry.get("units") == settings.detect_units:
+        warnings.warn(f"{path}: {task}'s calibration is from before calibrations recorded their policy; kept on "
+                      "its units alone", stacklevel=2)
+    elif entry is None or entry.get("units") != settings.detect_units or entry.get("key") != key:
+        entry = {"units": settings.detect_units, "key": key,
+                 "errors": parts.calibration(task, settings.detect_units)}
     detector = calibrate(entry["errors"], settings.detect_units)
     if saved.get(task) != {**entry, "threshold": detector.threshold}:
         saved[task] = {**entry, "threshold": detector.threshold}
@@ -1100,7 +1291,9 @@ def ttt_parts(cfg, checkpoint: str | None = None) -> TTTParts:
         store = TrajectoryStore.open(folder)
         try:
             cutter = heldout_windows(units, step_transforms)
-            pieces = [cutter(ep.unsqueeze(0)) for ep in store.episodes() if ep.shape[0] >= cutter.window_length]
+            # the first ttt.heldout_episodes: a store shared with a run that asked for more holds more
+            episodes = (ep for _, ep in zip(range(cfg.ttt.heldout_episodes), store.episodes()))
+            pieces = [cutter(ep.unsqueeze(0)) for ep in episodes if ep.shape[0] >= cutter.window_length]
         finally:
             store.close()
         return torch.cat(pieces, 0) if pieces else None
@@ -1135,7 +1328,10 @@ def ttt_parts(cfg, checkpoint: str | None = None) -> TTTParts:
     return TTTParts(
         model=policy.model, make_loss=WorldAgenLoss, windows=windows, explore_env=explore_env, heldout=heldout,
         rollouts=rollouts, evaluate=evaluate,
-        before_dir=Path(cfg.ttt.heldout_dir or out / "heldout") / "before", before_key=before_key(cfg, policy.folder), evaluate_online=evaluate, tasks=task_names(cfg), adapter_dir=policy.folder / "adapters",
+        before_dir=Path(cfg.ttt.heldout_dir or out / "heldout") / "before",
+        before_key=before_key(cfg, policy.weights_digest), policy_digest=policy.weights_digest,
+        recipe=recipe_values(cfg), evaluate_online=evaluate, tasks=task_names(cfg),
+        adapter_dir=policy.folder / "adapters",
         **acting_parts(cfg, policy),
     )
 
@@ -1167,6 +1363,32 @@ def acting_parts(cfg, policy) -> dict:
     return {"calibration": calibration, "probe": probe}
 
 
+def check_folder_writable(folder: Path, what: str) -> None:
+    """Check that ``folder`` is, or can be made, a folder this process writes in (its nearest existing parent is).
+
+    Raises:
+        RecipeError: it cannot be; one line naming ``what`` and the folder.
+
+    Examples:
+        >>> import tempfile
+        >>> file = Path(tempfile.mkdtemp()) / "taken"
+        >>> _ = file.write_text("")
+        >>> try:
+        ...     check_folder_writable(file / "adapters", "the policy's adapters")
+        ... except RecipeError as err:
+        ...     print(str(err).replace(str(file), "FILE"))
+        the policy's adapters: FILE/adapters: FILE is a file, expected a folder
+    """
+    path = Path(folder).absolute()
+    nearest = next(p for p in (path, *path.parents) if p.exists() or p == p.parent)
+    if not nearest.is_dir():
+        raise RecipeError(f"{what}: {folder}: {nearest} is {'a file' if nearest.is_file() else 'not a folder'}, "
+                          "expected a folder")
+    if not os.access(nearest, os.W_OK | os.X_OK):
+        raise RecipeError(f"{what}: {folder}: cannot write in {nearest} (permission denied); copy the policy "
+                          "folder somewhere writable, or give ttt.mode=full, which saves no adapter")
+
+
 def run_ttt(cfg, *, progress: bool = True, checkpoint: str | None = None) -> dict:
     """``worldagen ttt``: every scene of the recipe; writes ``<out_dir>/ttt/`` and returns its JSON.
 
@@ -1180,12 +1402,18 @@ def run_ttt(cfg, *, progress: bool = True, checkpoint: str | None = None) -> dic
     from worldagen_rl.train.checkpoint import CheckpointError
 
     settings = TTTSettings.from_recipe(cfg)
+    # what the run writes in, before any work: out_dir, the shared held-out folder, and the policy's adapters/
+    check_writable(cfg, ["out_dir", "ttt.heldout_dir"], "recipe")
+    try:
+        folder = policy_folder(cfg, checkpoint)
+    except RecipeError:
+        folder = None  # no such policy: said where the policy is loaded, once this run holds out_dir
+    if folder is not None and settings.mode == "lora":
+        check_folder_writable(folder / "adapters", "the policy's adapters")
     out = Path(cfg.out_dir) / "ttt"
     out.mkdir(parents=True, exist_ok=True)
     lock = exclusive_lock(out, f"the TTT folder {out}", error=CheckpointError)
     try:
-        from worldagen_rl.train.factory import make_logger
-
         torch.manual_seed(settings.seeds[0] if settings.seeds else 0)
         parts = ttt_parts(cfg, checkpoint)  # else the recipe's policy, as `worldagen eval` resolves it
         logger = make_logger(cfg.logger, Path(cfg.out_dir), "ttt")
