@@ -133,3 +133,46 @@ def test_finished_groups_are_kept_for_a_rerun_and_other_settings_play_again(tmp_
     played.add("robosuite/Lift calibration", [[0.01, 0.02], [0.03]])
     assert _Played(path, {"units": 8, "episodes": 2}).groups == {"robosuite/Lift calibration": [[0.01, 0.02], [0.03]]}
     assert _Played(path, {"units": 4, "episodes": 2}).groups == {}  # other settings: every group again
+
+
+class _Policy:
+    folder = "policy"
+    weights_digest = "ab" * 32
+
+
+def _fake_errors(cfg, policy, task, seeds, *, shift=None, units=None, **kwargs):
+    """Live errors that depend on the shift alone: a shifted scene's are higher from the second unit on."""
+    high = 0.0 if shift is None else 0.02
+    return [[0.01 + 0.0001 * (s % 7), 0.01 + high + 0.0001 * (s % 5)] + [0.01] * (units - 2) for s in seeds]
+
+
+def test_detect_logs_its_auroc_figures_to_the_recipes_logger(tmp_path, monkeypatch):
+    from worldagen_rl.recipe import load_recipe
+    from worldagen_rl.ttt import detect
+
+    monkeypatch.setattr(detect, "load_policy", lambda cfg: _Policy())
+    monkeypatch.setattr(detect, "live_errors", _fake_errors)
+    cfg = load_recipe(None, [f"out_dir={tmp_path}", "ttt.scenes=[{light: 0.4}]", "eval.episodes=20",
+                             "logger.backend=csv"])
+    payload = detect.run_detect(cfg, progress=False)
+    scalars = tmp_path / "logs" / "detect" / "scalars" / "robosuite" / "Lift" / "light"
+    logged = {int(s): float(v) for s, v in (line.split(",") for line in (scalars / "auroc.csv").read_text().split())}
+    rows = payload["tasks"]["robosuite/Lift"]["rows"]
+    assert logged == {r["units"]: pytest.approx(r["auroc"]) for r in rows} and logged[2] == 1.0
+    assert (scalars / "detection_rate.csv").is_file()
+    # the finished groups are keyed on the policy's weights, not its folder
+    played = __import__("json").loads((tmp_path / "detect" / "played.json").read_text())["settings"]
+    assert played["policy"] == _Policy.weights_digest and played["recipe"]["eval.episodes"] == 20
+
+
+def test_played_groups_of_another_policy_are_played_again_and_old_files_are_read_with_a_notice(tmp_path):
+    from worldagen_rl.ttt.detect import _Played
+
+    path = tmp_path / "played.json"
+    old = {"units": 8, "episodes": 2, "policy": "runs/a/checkpoints/step-000600"}  # as files were written before
+    _Played(path, old).add("robosuite/Lift calibration", [[0.01]])
+    new = {"units": 8, "episodes": 2, "policy": "ab" * 32, "recipe": {}}
+    with pytest.warns(UserWarning, match="played before detect keyed its episodes on the policy's weights"):
+        assert _Played(path, new, legacy=old).groups == {"robosuite/Lift calibration": [[0.01]]}
+    _Played(path, new).add("robosuite/Lift calibration", [[0.02]])
+    assert _Played(path, {**new, "policy": "cd" * 32}, legacy=old).groups == {}  # another policy: played again

@@ -26,15 +26,22 @@ Examples:
 
 from __future__ import annotations
 
+import json
 import math
+import warnings
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import torch
+from omegaconf import OmegaConf
 
-__all__ = ["ShiftDetector", "auroc", "calibrate", "detection_report", "episode_errors", "live_errors", "scene_score",
-           "scores_after"]
+from worldagen_rl.io import write_atomic
+from worldagen_rl.train.factory import load_policy, make_logger
+
+__all__ = ["ShiftDetector", "auroc", "calibrate", "detection_report", "episode_errors", "live_errors", "log_detection",
+           "scene_score", "scores_after"]
 
 
 def auroc(positives: Sequence[float], negatives: Sequence[float]) -> float:
@@ -263,15 +270,14 @@ def run_detect(cfg, *, progress: bool = True) -> dict:
     ``<out_dir>/detect/``: ``detect.json`` (per task, :func:`detection_report`
     and the errors of every episode), ``detect.md`` (the table) and the
     resolved recipe; ``played.json`` keeps every finished group's errors, so that a rerun after a kill
-    plays only the others.
+    plays only the others (keyed on the policy's weights digest and the env and eval settings the episodes are
+    played with). Each row's AUROC and detection rate go to the recipe's TorchRL logger
+    (``logger.backend``, experiment ``detect``: :func:`log_detection`).
     """
-    from pathlib import Path
-
     from tqdm.auto import tqdm
 
     from worldagen_rl.envs.shifts import make_shift
     from worldagen_rl.recipe import eval_seed, task_names
-    from worldagen_rl.train.factory import load_policy
 
     settings_units = report_units(cfg.ttt.detect_units)
     most = max(settings_units)
@@ -284,7 +290,14 @@ def run_detect(cfg, *, progress: bool = True) -> dict:
     bar = tqdm(total=groups, desc="detect", unit="group", disable=not progress, dynamic_ncols=True)
     payload = {"units": settings_units, "false_alarm": 0.05, "episodes": episodes, "tasks": {}}
     folder = Path(cfg.out_dir) / "detect"
-    played = _Played(folder / "played.json", {"units": most, "episodes": episodes, "policy": str(policy.folder)})
+    # what the played episodes depend on: the policy's weights, where and how it acts, which seeds
+    acting = {f"{group}.{k}": v for group in ("env", "eval")
+              for k, v in OmegaConf.to_container(cfg[group], resolve=True).items()
+              if f"{group}.{k}" not in ("eval.workers", "eval.videos", "eval.policy", "eval.checkpoint")}
+    played = _Played(folder / "played.json", {"units": most, "episodes": episodes, "policy": policy.weights_digest,
+                                              "recipe": acting},
+                     legacy={"units": most, "episodes": episodes, "policy": str(policy.folder)})
+    logger = make_logger(cfg.logger, Path(cfg.out_dir), "detect")
 
     def errors(key: str, *args, **kwargs) -> list:
         if key not in played.groups:
@@ -322,29 +335,49 @@ def run_detect(cfg, *, progress: bool = True) -> dict:
     finally:
         bar.close()
     print(write_detect_report(payload, folder, cfg))
+    log_detection(logger, payload)
     return payload
+
+
+def log_detection(logger, payload: dict) -> None:
+    """A detect report's figures to a TorchRL logger: ``<task>/<family>/auroc`` and ``.../detection_rate``, each at
+    the step of its units of acting (``None``: nothing logged).
+
+    Examples:
+        >>> class Printer:
+        ...     def log_scalar(self, name, value, step=None): print(name, value, step)
+        >>> row = {"family": "light", "units": 2, "auroc": 0.75, "detection_rate": 0.5}
+        >>> log_detection(Printer(), {"tasks": {"robosuite/Lift": {"rows": [row]}}})
+        robosuite/Lift/light/auroc 0.75 2
+        robosuite/Lift/light/detection_rate 0.5 2
+    """
+    if logger is None:
+        return
+    for task, report in payload["tasks"].items():
+        for row in report["rows"]:
+            for figure in ("auroc", "detection_rate"):
+                logger.log_scalar(f"{task}/{row['family']}/{figure}", row[figure], step=row["units"])
 
 
 class _Played:
     """The live errors of each finished group of episodes, kept in ``path`` so that a stopped ``worldagen detect``
     plays only the groups it had not finished (each group's episodes depend on their seeds alone). A file kept
-    under other settings (units, episodes, policy) is set aside and the groups are played again."""
+    under other settings (units, episodes, policy) is set aside and the groups are played again; one kept under
+    ``legacy`` (what files recorded before they named the policy by its weights digest) is read with a one-line
+    warning."""
 
-    def __init__(self, path, settings: dict) -> None:
-        import json
-        from pathlib import Path
-
+    def __init__(self, path, settings: dict, legacy: dict | None = None) -> None:
         self.path, self.settings, self.groups = Path(path), settings, {}
         if self.path.is_file():
             saved = json.loads(self.path.read_text())
             if saved.get("settings") == settings:
                 self.groups = saved["groups"]
+            elif legacy is not None and saved.get("settings") == legacy:
+                warnings.warn(f"{self.path}: played before detect keyed its episodes on the policy's weights; kept on "
+                              "the policy's folder", stacklevel=2)
+                self.groups = saved["groups"]
 
     def add(self, key: str, errors: list) -> None:
-        import json
-
-        from worldagen_rl.io import write_atomic
-
         self.groups[key] = errors
         self.path.parent.mkdir(parents=True, exist_ok=True)
         write_atomic(self.path, json.dumps({"settings": self.settings, "groups": self.groups}))
@@ -361,10 +394,6 @@ def write_detect_report(payload: dict, folder, cfg=None) -> str:
         >>> table.splitlines()[2]
         '| toy/Reach | light | 1 | 1.000 | 100.0% | 0.01 | 0.0% (calibration) | 4 | 1 |'
     """
-    import json
-    from pathlib import Path
-
-    from worldagen_rl.io import write_atomic
     from worldagen_rl.train.metrics import markdown_table
 
     folder = Path(folder)
