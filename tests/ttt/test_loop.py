@@ -448,3 +448,45 @@ def test_a_kept_scene_depends_on_what_it_reads_and_nothing_more(toy, tmp_path):
                           progress=False)
     file = tmp_path / "never" / "scenes" / f"{never['scene']}.json"
     assert read(trigger="never", lr=0.1, rank=4, explorations=9) == never
+
+
+def _policy_folder(tmp_path):
+    folder = tmp_path / "policy"
+    folder.mkdir()
+    (folder / "model.safetensors").write_bytes(b"")  # never read: the checks come before the policy loads
+    return folder
+
+
+def test_ttt_checks_it_can_write_the_policys_adapters_before_any_work(tmp_path):
+    from worldagen_rl.recipe import RecipeError, load_recipe
+    from worldagen_rl.ttt.loop import run_ttt
+
+    policy = _policy_folder(tmp_path)
+    (policy / "adapters").write_text("")  # a file where the adapters go
+    cfg = load_recipe(None, [f"out_dir={tmp_path}/run", f"eval.policy={policy}", "ttt.scenes=[{mass: 2.0}]"])
+    with pytest.raises(RecipeError) as info:
+        run_ttt(cfg, progress=False)
+    assert str(info.value) == f"the policy's adapters: {policy}/adapters: {policy}/adapters is a file, expected a folder"
+    assert info.value.exit_code == 2 and not (tmp_path / "run").exists(), "nothing written"
+    # out_dir is checked as well
+    (tmp_path / "taken").write_text("")
+    cfg = load_recipe(None, [f"out_dir={tmp_path}/taken/run", f"eval.policy={policy}", "ttt.scenes=[{mass: 2.0}]"])
+    with pytest.raises(RecipeError, match=r"out_dir: .*taken is a file, expected a folder"):
+        run_ttt(cfg, progress=False)
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "geteuid") or __import__("os").geteuid() == 0,
+                    reason="root writes in any folder")
+def test_ttt_refuses_a_read_only_policy_folder_before_any_work(tmp_path):
+    from worldagen_rl.recipe import RecipeError, load_recipe
+    from worldagen_rl.ttt.loop import run_ttt
+
+    policy = _policy_folder(tmp_path)
+    policy.chmod(0o555)
+    try:
+        cfg = load_recipe(None, [f"out_dir={tmp_path}/run", f"eval.policy={policy}", "ttt.scenes=[{mass: 2.0}]"])
+        with pytest.raises(RecipeError, match=r"cannot write in .*policy \(permission denied\)"):
+            run_ttt(cfg, progress=False)
+        assert not (tmp_path / "run").exists()
+    finally:
+        policy.chmod(0o755)

@@ -115,3 +115,32 @@ def test_calibration_threshold_is_the_direct_computation_and_is_kept_for_the_run
     assert first.threshold == again.threshold == direct and len(parts.calibration.calls) == 1
     calibrated_detector(parts, _settings(trigger="auto", detect_units=3), tmp_path, "toy/Reach")
     assert len(parts.calibration.calls) == 2  # other units: calibrated again
+
+
+def test_the_calibration_is_keyed_on_the_policy_and_an_old_one_is_read_with_a_notice(tmp_path):
+    from types import SimpleNamespace
+
+    calls = []
+
+    def calibration(task, units):
+        calls.append(task)
+        return CALM
+
+    settings = _settings(trigger="auto", detect_units=UNITS)
+    parts = SimpleNamespace(calibration=calibration, policy_digest="ab" * 32, recipe={"eval.episodes": 40})
+    threshold = calibrated_detector(parts, settings, tmp_path, "toy/Reach").threshold
+    assert calls == ["toy/Reach"]
+    assert calibrated_detector(parts, settings, tmp_path, "toy/Reach").threshold == threshold and len(calls) == 1
+    # another policy (the folder retrained in place), or other episodes: calibrated again
+    calibrated_detector(SimpleNamespace(**{**vars(parts), "policy_digest": "cd" * 32}), settings, tmp_path, "toy/Reach")
+    calibrated_detector(SimpleNamespace(**{**vars(parts), "recipe": {"eval.episodes": 4}}), settings, tmp_path,
+                        "toy/Reach")
+    assert len(calls) == 3
+    # an entry written before entries had a key (docs/results/ttt_lift): kept on its units, with one line
+    path = tmp_path / "calibration.json"
+    saved = json.loads(path.read_text())
+    del saved["toy/Reach"]["key"]
+    path.write_text(json.dumps(saved))
+    with pytest.warns(UserWarning, match="from before calibrations recorded their policy") as said:
+        calibrated_detector(parts, settings, tmp_path, "toy/Reach")
+    assert len(calls) == 3 and len(said) == 1

@@ -192,3 +192,60 @@ def test_a_non_finite_loss_stops_the_run_naming_it_and_the_rerun_resumes(tmp_pat
     monkeypatch.setattr(WorldAgenLoss, "forward", real_forward)
     parts, payload = _run(tmp_path, scenes=_toy_ttt.SCENES[:2])
     assert len(parts.evaluate.calls) == 2 and _close([_figures(s) for s in payload["scenes"]], reference[:2])
+
+
+#: the committed TTT folders and the README commands that made them (each a resume of its committed files):
+#: (results folder, the recipe's overrides of that folder's runs); ttt_lift_1000 explored at random, the default then
+COMMITTED = {
+    "ttt_lift": [],
+    "ttt_lift_1000": ["ttt.explore=random"],
+}
+
+
+def _committed_runs(extra):
+    """``(settings, scenes folder, scene names)`` of every run the README commands make: the ablations' trigger and
+    online variants, random exploration, the unshifted scenes, and auto over random exploration."""
+    from worldagen_rl.envs.shifts import make_shift
+    from worldagen_rl.recipe import load_recipe, task_names
+    from worldagen_rl.ttt.ablations import ABLATIONS, variant_overrides
+    from worldagen_rl.ttt.loop import TTTSettings, scene_name
+
+    recipe = ROOT / "recipes" / "lift" / "ttt_quickstart.yaml"
+    base = load_recipe(recipe, ["eval.policy=POLICY", "out_dir=OUT", *extra])
+    runs = [variant_overrides(base, group, name) for group in ("trigger", "online") for name in ABLATIONS[group]]
+    runs += [["ttt.explore=random", "out_dir=OUT/ttt_ablations/explore/random"],
+             ["ttt.scenes=[{}]", "ttt.trigger=auto", "out_dir=OUT/ttt_ablations/unshifted"],
+             # auto over random exploration (README section 4)
+             ["ttt.explore=random", "ttt.trigger=auto", "out_dir=OUT/ttt_ablations/random_exploration/auto"],
+             ["ttt.explore=random", "ttt.scenes=[{}]", "ttt.trigger=auto",
+              "out_dir=OUT/ttt_ablations/random_exploration/unshifted"]]
+    for overrides in runs:
+        cfg = load_recipe(recipe, ["eval.policy=POLICY", *extra, *overrides])
+        settings = TTTSettings.from_recipe(cfg)
+        names = []
+        for task in task_names(cfg):
+            for index, spec in enumerate(settings.scenes):
+                for seed in settings.seeds:
+                    scene = make_shift(dict(spec), seed=seed)
+                    names.append(scene_name(task, index, scene.values if scene is not None else {}, seed))
+        yield settings, cfg.out_dir.removeprefix("OUT/"), names
+
+
+@pytest.mark.parametrize("folder", sorted(COMMITTED))
+def test_committed_scene_files_without_digests_are_finished_for_their_recipe(folder):
+    """A rerun of the README's commands against the committed files plays nothing: every committed scene file is
+    read as finished for its run's settings (with a one-line notice: it predates the policy's digest)."""
+    root = ROOT / "docs" / "results" / folder / "test"
+    found = set()
+    for settings, out, names in _committed_runs(COMMITTED[folder]):
+        scenes = root / out / "ttt" / "scenes"
+        for name in names:
+            file = scenes / f"{name}.json"
+            if not file.is_file():
+                continue  # not committed for this policy (ttt_lift_1000 has no random-exploration run)
+            with pytest.warns(UserWarning, match="before they recorded their policy") as said:
+                result = read_scene(file, settings, policy="0" * 64, recipe={"eval.episodes": 1})
+            assert result is not None and result["scene"] == name and len(said) == 1
+            assert "\n" not in str(said[0].message)
+            found.add(file)
+    assert found == set(root.rglob("scenes/*.json")) and len(found) >= 30  # 96 and 37
