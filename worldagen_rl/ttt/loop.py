@@ -9,11 +9,14 @@ and evaluation all run in that same scene. Per scene:
    trajectories, and the policy's success rate (Wilson 95% interval) and
    chain length;
 2. explore (``ttt.explorations`` seeds x ``ttt.frames`` frames, one
-   batched collector) and adapt (a fresh LoRA adapter named after the scene,
-   or full fine-tuning of the backbone), timed apart;
+   batched collector) and adapt (a fresh LoRA adapter, or full fine-tuning
+   of the backbone), timed apart;
 3. *after*: the same figures with the adapter active; the adapter is saved
-   (``adapters/<scene>.safetensors`` of the policy folder with ``worldagen ttt``,
-   :attr:`TTTParts.adapter_dir`) and removed (full fine-tuning: the
+   (``adapters/<scene>--<key12>.safetensors`` of the policy folder with ``worldagen ttt``,
+   :attr:`TTTParts.adapter_dir`; ``key12`` the :func:`adaptation_key` of what made it,
+   :func:`adapter_name`), bound to the policy's weights digest, never over another
+   adapter (:func:`save_adapter`), its file and sha256 recorded in the scene result,
+   and removed (full fine-tuning: the
    backbone is restored from its exact snapshot), so every scene starts from
    the pretrained model.
 
@@ -58,8 +61,13 @@ renamed into place) after its adapter and frame grid, so it exists exactly
 when the scene is finished. A run that is killed and started again keeps
 every finished scene as it is and recomputes only the others, which then
 come out as in an uninterrupted run: each scene depends on its own seed
-alone. A result file written under other ``ttt`` settings (rank, lr,
-frames, ...) is refused with a message naming the file and the setting.
+alone. Every kept result is keyed on the policy's weights digest and on
+the settings it reads, declared once in :data:`DEPENDS_ON`: a scene file
+of another policy, or written under other settings that it depends on (rank,
+lr, eval.episodes, ...), is refused with a message naming the file and the
+setting, and one of settings it never reads is kept. A scene file from before
+results recorded their policy (``docs/results/ttt_lift``) is kept on its
+``ttt`` settings with a one-line warning.
 
 Faults: the exploration env runs behind
 :class:`~worldagen_rl.envs.runtime.UnstablePhysics`, so an exploration
@@ -226,7 +234,7 @@ class TTTParts:
     recipe: dict[str, Any] = field(default_factory=dict)
 
     def adapter_path(self, out: Path, name: str) -> Path:
-        """Where scene ``name``'s adapter is saved: :attr:`adapter_dir`, else ``<out>/adapters``."""
+        """Where adapter ``name`` (:func:`adapter_name`) is saved: :attr:`adapter_dir`, else ``<out>/adapters``."""
         return (self.adapter_dir or out / "adapters") / f"{name}.safetensors"
 
 
