@@ -17,6 +17,7 @@ import pytest
 import torch
 
 import _toy_ttt
+from worldagen_rl.io import sha256_file
 from worldagen_rl.recipe import RecipeError
 from worldagen_rl.train.checkpoint import CheckpointError
 from worldagen_rl.ttt.loop import read_scene, run_scenes, write_report
@@ -39,6 +40,8 @@ def _figures(scene: dict) -> dict:
     """A scene's result without its wall times and folder (everything else must repeat exactly)."""
     out = {k: v for k, v in scene.items() if k not in TIMES}
     out["adapter_file"] = Path(scene["adapter_file"]).name  # the run folders differ
+    # the file's own digest: its header's key order varies from one write to the next (checked against the file)
+    out["adapter_sha256"] = scene["adapter_sha256"] is not None
     out["adaptation"] = {k: v for k, v in scene["adaptation"].items() if k not in TIMES}
     return out
 
@@ -101,6 +104,7 @@ def test_sigkill_then_rerun_keeps_finished_scenes(name, reference, tmp_path):
     assert [p.name for p in out.rglob(".*.tmp")] == []
     for scene in payload["scenes"]:
         assert Path(scene["adapter_file"]).is_file() and (out / f"frames_{scene['scene']}.png").is_file()
+        assert sha256_file(scene["adapter_file"]) == scene["adapter_sha256"]
 
 
 def test_a_finished_run_run_again_recomputes_nothing(tmp_path):
@@ -183,8 +187,65 @@ def test_a_non_finite_loss_stops_the_run_naming_it_and_the_rerun_resumes(tmp_pat
                                f"left as pretrained and the 1 finished scenes are kept in {tmp_path / 'scenes'}")
     assert all(torch.equal(v, weights[k]) for k, v in parts.model.state_dict().items())
     assert [p.stem for p in (tmp_path / "scenes").glob("*.json")] == [reference[0]["scene"]]
-    assert not (tmp_path / "adapters" / f"{second}.safetensors").exists()
+    assert not list((tmp_path / "adapters").glob(f"{second}--*")) and not list((tmp_path / "adapters").glob(".*"))
 
     monkeypatch.setattr(WorldAgenLoss, "forward", real_forward)
     parts, payload = _run(tmp_path, scenes=_toy_ttt.SCENES[:2])
     assert len(parts.evaluate.calls) == 2 and _close([_figures(s) for s in payload["scenes"]], reference[:2])
+
+
+#: the committed TTT folders and the README commands that made them (each a resume of its committed files):
+#: (results folder, the recipe's overrides of that folder's runs); ttt_lift_1000 explored at random, the default then
+COMMITTED = {
+    "ttt_lift": [],
+    "ttt_lift_1000": ["ttt.explore=random"],
+}
+
+
+def _committed_runs(extra):
+    """``(settings, scenes folder, scene names)`` of every run the README commands make: the ablations' trigger and
+    online variants, random exploration, the unshifted scenes, and auto over random exploration."""
+    from worldagen_rl.envs.shifts import make_shift
+    from worldagen_rl.recipe import load_recipe, task_names
+    from worldagen_rl.ttt.ablations import ABLATIONS, variant_overrides
+    from worldagen_rl.ttt.loop import TTTSettings, scene_name
+
+    recipe = ROOT / "recipes" / "lift" / "ttt_quickstart.yaml"
+    base = load_recipe(recipe, ["eval.policy=POLICY", "out_dir=OUT", *extra])
+    runs = [variant_overrides(base, group, name) for group in ("trigger", "online") for name in ABLATIONS[group]]
+    runs += [["ttt.explore=random", "out_dir=OUT/ttt_ablations/explore/random"],
+             ["ttt.scenes=[{}]", "ttt.trigger=auto", "out_dir=OUT/ttt_ablations/unshifted"],
+             # auto over random exploration (README section 4)
+             ["ttt.explore=random", "ttt.trigger=auto", "out_dir=OUT/ttt_ablations/random_exploration/auto"],
+             ["ttt.explore=random", "ttt.scenes=[{}]", "ttt.trigger=auto",
+              "out_dir=OUT/ttt_ablations/random_exploration/unshifted"]]
+    for overrides in runs:
+        cfg = load_recipe(recipe, ["eval.policy=POLICY", *extra, *overrides])
+        settings = TTTSettings.from_recipe(cfg)
+        names = []
+        for task in task_names(cfg):
+            for index, spec in enumerate(settings.scenes):
+                for seed in settings.seeds:
+                    scene = make_shift(dict(spec), seed=seed)
+                    names.append(scene_name(task, index, scene.values if scene is not None else {}, seed))
+        yield settings, cfg.out_dir.removeprefix("OUT/"), names
+
+
+@pytest.mark.parametrize("folder", sorted(COMMITTED))
+def test_committed_scene_files_without_digests_are_finished_for_their_recipe(folder):
+    """A rerun of the README's commands against the committed files plays nothing: every committed scene file is
+    read as finished for its run's settings (with a one-line notice: it predates the policy's digest)."""
+    root = ROOT / "docs" / "results" / folder / "test"
+    found = set()
+    for settings, out, names in _committed_runs(COMMITTED[folder]):
+        scenes = root / out / "ttt" / "scenes"
+        for name in names:
+            file = scenes / f"{name}.json"
+            if not file.is_file():
+                continue  # not committed for this policy (ttt_lift_1000 has no random-exploration run)
+            with pytest.warns(UserWarning, match="before they recorded their policy") as said:
+                result = read_scene(file, settings, policy="0" * 64, recipe={"eval.episodes": 1})
+            assert result is not None and result["scene"] == name and len(said) == 1
+            assert "\n" not in str(said[0].message)
+            found.add(file)
+    assert found == set(root.rglob("scenes/*.json")) and len(found) >= 30  # 96 and 37
