@@ -13,6 +13,8 @@ Field list and shapes, from CALVIN's ``dataset/README.md`` (mees/calvin, "Data S
                                          "language": {"ann": [...], "task": [...], "emb": ...}}
 """
 
+import pickle
+
 import numpy as np
 import pytest
 import torch
@@ -138,3 +140,74 @@ def test_scene_obs_as_vector(tmp_path):
     assert vector.dtype == torch.float32 and vector.shape == (2, 24)
     np.testing.assert_array_equal(vector.numpy(), np.stack([truth[i]["scene_obs"] for i in (3, 4)]))
     assert ("observation", "vector") not in next(iter(CalvinReader(tmp_path))).keys(True)
+
+
+class _RunsACommand:
+    """A pickle payload: unpickling it calls ``os.system``, which would write the marker file."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        import os
+
+        return os.system, (f"touch {self.marker}",)
+
+
+class _WritesAFile:
+    """A payload through ``builtins.exec``: no os import in the pickle, still code."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return exec, (f"open({self.marker!r}, 'w').write('ran')",)
+
+
+@pytest.mark.parametrize("payload", [_RunsACommand, _WritesAFile])
+@pytest.mark.parametrize("where", ["top", "nested"])
+def test_a_malicious_annotation_file_is_refused_and_does_not_run(tmp_path, capsys, payload, where):
+    from worldagen_rl.cli import main
+
+    src = tmp_path / "split"
+    src.mkdir()
+    _write_split(src)
+    marker = tmp_path / "ran"
+    bomb = payload(marker)
+    annotations = bomb if where == "top" else {
+        "info": {"indx": WINDOWS}, "language": {"ann": ANN, "task": [TASKS[0], bomb, TASKS[2]]}}
+    path = src / "lang_annotations" / "auto_lang_ann.npy"
+    np.save(path, np.array(annotations, dtype=object) if where == "top" else annotations, allow_pickle=True)
+    with pytest.raises(DataFormatError, match=r"auto_lang_ann.npy: refused: the pickle asks for (posix.system|builtins.exec)"):
+        CalvinReader(src)
+    assert not marker.exists()
+    capsys.readouterr()
+    assert main(["convert", str(src), str(tmp_path / "store"), "--format", "calvin"]) == 2
+    out = capsys.readouterr().out.strip()
+    assert len(out.splitlines()) == 1 and str(path) in out and "refused" in out, out
+    assert not marker.exists() and not (tmp_path / "store").exists()
+
+
+@pytest.mark.parametrize("protocol", [2, 3, 4, 5])
+def test_a_genuine_annotation_file_loads_whatever_its_pickle_protocol(tmp_path, protocol):
+    """CALVIN's layout (numpy ints in the windows, a float32 embedding, numpy strings) under every pickle protocol."""
+    _write_split(tmp_path)
+    annotations = {
+        "info": {"indx": [(np.int64(s), np.int64(e)) for s, e in WINDOWS], "episodes": []},
+        "language": {"ann": [np.str_(a) for a in ANN], "task": TASKS,
+                     "emb": np.arange(3 * 384, dtype=np.float32).reshape(3, 1, 384)},
+    }
+    array = np.array(annotations, dtype=object)
+    with open(tmp_path / "lang_annotations" / "auto_lang_ann.npy", "wb") as f:  # np.save's layout, any protocol
+        np.lib.format.write_array_header_1_0(f, np.lib.format.header_data_from_array_1_0(array))
+        pickle.dump(array, f, protocol=protocol)
+    reader = CalvinReader(tmp_path)
+    assert reader.windows == WINDOWS and reader.instructions == ANN and reader.tasks == TASKS
+
+
+def test_a_truncated_annotation_file_is_named(tmp_path):
+    _write_split(tmp_path)
+    path = tmp_path / "lang_annotations" / "auto_lang_ann.npy"
+    path.write_bytes(path.read_bytes()[:-40])
+    with pytest.raises(DataFormatError, match=r"auto_lang_ann.npy: not a readable .npy file"):
+        CalvinReader(tmp_path)

@@ -13,7 +13,10 @@ its ``dataset/README.md`` (mees/calvin) lays out:
   play episode;
 - ``lang_annotations/auto_lang_ann.npy``: a dict
   ``{"info": {"indx": [(start, end), ...]}, "language": {"ann": [...], "task": [...], "emb": ...}}``
-  saved with ``np.save`` (a pickle).
+  saved with ``np.save`` (a pickle). It is read by a restricted unpickler
+  (:func:`load_calvin_annotations`) that builds only dicts, lists, tuples,
+  strings, numbers and numpy arrays: a file that asks for anything else
+  (``os.system``, any other callable) is refused before anything runs.
 
 Each annotated window ``start..end`` becomes one episode with instruction
 ``ann[i]``. Both ends are inclusive: CALVIN's own loader
@@ -30,6 +33,7 @@ toolkit's (+1 close), so the gripper entry of both is negated.
 
 from __future__ import annotations
 
+import pickle
 from pathlib import Path
 
 import numpy as np
@@ -40,7 +44,18 @@ from torchrl.data.vla import RobotDatasetMetadata
 from worldagen_rl.data._canonical import DataFormatError, EpisodeReader, check_array, make_episode
 from worldagen_rl.keys import IMAGE_KEY, VECTOR_KEY, WRIST_IMAGE_KEY
 
-__all__ = ["CalvinReader", "calvin_state", "load_calvin_annotations"]
+__all__ = ["CalvinReader", "calvin_state", "load_calvin_annotations", "load_pickled_npy"]
+
+# numpy 1 pickles its helpers as numpy.core.*, numpy 2 as numpy._core.*: either is read with the installed one's
+_CORE = "numpy._core" if int(np.__version__.split(".")[0]) >= 2 else "numpy.core"
+#: the only globals an annotation pickle may name: what numpy needs to rebuild its arrays, scalars and dtypes
+#: (``_codecs.encode``: the bytes of an array pickled with protocol 2); dicts, lists, tuples, strings and
+#: numbers need none
+_ALLOWED_GLOBALS = frozenset({
+    ("numpy", "ndarray"), ("numpy", "dtype"),
+    (f"{_CORE}.multiarray", "_reconstruct"), (f"{_CORE}.multiarray", "scalar"), (f"{_CORE}.numeric", "_frombuffer"),
+    ("_codecs", "encode"),
+})
 
 #: per-step fields of a CALVIN ``episode_XXXXXXX.npz`` that the reader uses, with their shapes
 STEP_FIELDS = {
@@ -68,13 +83,69 @@ def calvin_state(robot_obs: np.ndarray) -> np.ndarray:
     return np.concatenate([robot_obs[..., 0:6], -robot_obs[..., 14:15]], axis=-1).astype(np.float32)
 
 
+class _RestrictedUnpickler(pickle.Unpickler):
+    """An unpickler that resolves only :data:`_ALLOWED_GLOBALS` and refuses any other name, unresolved."""
+
+    def __init__(self, file, where: str) -> None:
+        super().__init__(file)
+        self.where = where
+
+    def find_class(self, module: str, name: str):
+        spelled = module.replace("numpy._core", _CORE).replace("numpy.core", _CORE)
+        if (spelled, name) not in _ALLOWED_GLOBALS:
+            raise DataFormatError(
+                f"{self.where}: refused: the pickle asks for {module}.{name}, which no CALVIN annotation file holds "
+                "(only dicts, lists, tuples, strings, numbers and numpy arrays are read); nothing of it was run"
+            )
+        return super().find_class(spelled, name)
+
+
+def load_pickled_npy(path: str | Path):
+    """Read a ``.npy`` file, unpickling an object array with :class:`_RestrictedUnpickler` (never plain pickle).
+
+    A numeric array is read as ``np.load`` reads it; an object array (what
+    ``np.save`` makes of a dict) may hold only dicts, lists, tuples, strings,
+    numbers and numpy arrays. Anything else, or a file that is not a whole
+    ``.npy``, is a :class:`DataFormatError` naming the file.
+
+    Examples:
+        >>> import tempfile, os
+        >>> path = os.path.join(tempfile.mkdtemp(), "a.npy")
+        >>> np.save(path, {"ann": ["lift"], "emb": np.ones(2, np.float32)})
+        >>> load_pickled_npy(path).item()  # as np.load gives it: a 0-d object array
+        {'ann': ['lift'], 'emb': array([1., 1.], dtype=float32)}
+        >>> np.save(path, {"run": os.getcwd})  # a callable: refused unresolved
+        >>> try:
+        ...     load_pickled_npy(path)
+        ... except DataFormatError as err:
+        ...     print(str(err).replace(path, "a.npy").split(",")[0])
+        a.npy: refused: the pickle asks for posix.getcwd
+    """
+    path = Path(path)
+    with open(path, "rb") as f:
+        try:
+            version = np.lib.format.read_magic(f)
+            if version not in ((1, 0), (2, 0)):
+                raise ValueError(f"npy format version {version}")
+            read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+            shape, _, dtype = read_header(f)
+            if not dtype.hasobject:
+                return np.load(path, allow_pickle=False)
+            value = _RestrictedUnpickler(f, str(path)).load()
+        except DataFormatError:
+            raise
+        except Exception as err:  # a torn or foreign file: whatever the parser met, in one line
+            raise DataFormatError(f"{path}: not a readable .npy file ({type(err).__name__}: {err})") from None
+    return value
+
+
 def load_calvin_annotations(path: str | Path) -> tuple[list[tuple[int, int]], list[str], list[str]]:
     """Read ``auto_lang_ann.npy``: the windows, their instructions and task names.
 
-    The file is a Python dict pickled by ``np.save``, so it is loaded with
-    ``allow_pickle=True``: unpickling runs code from the file. Do this only for
-    CALVIN's published annotation files from a source you trust; none of this
-    toolkit's own files is ever a pickle.
+    The file is a Python dict pickled by ``np.save``; it is read by
+    :func:`load_pickled_npy`, which builds only dicts, lists, tuples, strings,
+    numbers and numpy arrays and refuses a file naming anything else (a
+    pickle's way to run code) before any of it runs.
 
     Returns:
         ``(windows, instructions, tasks)``: ``windows[i] = (start, end)``
@@ -91,8 +162,8 @@ def load_calvin_annotations(path: str | Path) -> tuple[list[tuple[int, int]], li
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"CALVIN language annotations {str(path)!r} not found")
-    raw = np.load(path, allow_pickle=True)
-    annotations = raw.item() if isinstance(raw, np.ndarray) and raw.dtype == object else raw
+    raw = load_pickled_npy(path)
+    annotations = raw.item() if isinstance(raw, np.ndarray) and raw.dtype == object and raw.size == 1 else raw
     if not isinstance(annotations, dict):
         raise DataFormatError(f"{path}: expected a pickled dict, got {type(annotations).__name__}")
     for outer, inner in (("info", "indx"), ("language", "ann"), ("language", "task")):
