@@ -18,6 +18,8 @@ HOMES = {
     "AdapterError": "worldagen_rl.ttt.adapters",
     "DataFormatError": "worldagen_rl.data._canonical",
     "NonFiniteLossError": "worldagen_rl.train.pretrain",
+    "SetupError": "worldagen_rl.data.lerobot",
+    "StoreMismatchError": "worldagen_rl.data.convert",
 }
 
 
@@ -54,6 +56,8 @@ def test_errors_module_imports_nothing_of_the_package():
     (errors.DataFormatError, 2, "worldagen: DataFormatError: boom.yaml: k: bad"),
     (errors.NonFiniteLossError, 1, "worldagen: NonFiniteLossError: boom.yaml: k: bad"),
     (errors.CheckpointError, 1, "worldagen: CheckpointError: boom.yaml: k: bad"),
+    (errors.SetupError, 2, "worldagen: boom.yaml: k: bad"),
+    (errors.StoreMismatchError, 2, "worldagen: StoreMismatchError: boom.yaml: k: bad"),
 ])
 def test_cli_catches_the_base_and_takes_the_exit_code_from_the_class(monkeypatch, capsys, cls, code, prefix):
     import worldagen_rl.cli as cli

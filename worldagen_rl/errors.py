@@ -29,7 +29,9 @@ __all__ = [
     "DataFormatError",
     "NonFiniteLossError",
     "RecipeError",
+    "SetupError",
     "StoreError",
+    "StoreMismatchError",
     "WorldAgenError",
 ]
 
@@ -50,6 +52,19 @@ class WorldAgenError(Exception):
 
 class RecipeError(WorldAgenError, ValueError):
     """A recipe that cannot be run; the message is one line naming the file and the key."""
+
+    exit_code = 2
+    named = False
+
+
+class SetupError(WorldAgenError, RuntimeError):
+    """This machine cannot run the command as it is set up: an optional package is missing, or an
+    environment variable holds a value its reader refuses. The message says what to install or set.
+
+    Examples:
+        >>> SetupError.exit_code, isinstance(SetupError("x"), RuntimeError)
+        (2, True)
+    """
 
     exit_code = 2
     named = False
@@ -86,6 +101,18 @@ class StoreError(WorldAgenError, RuntimeError):
         ...     print(str(err).replace(folder, "FOLDER"))
         FOLDER/meta.json: missing; FOLDER is not a trajectory store
     """
+
+
+class StoreMismatchError(StoreError):
+    """A store that holds other episodes than a command asks to add to it (another source, another reader
+    mapping, another image size): the user's input to change, so exit 2.
+
+    Examples:
+        >>> StoreMismatchError.exit_code, issubclass(StoreMismatchError, StoreError)
+        (2, True)
+    """
+
+    exit_code = 2
 
 
 class CheckpointError(WorldAgenError, RuntimeError):

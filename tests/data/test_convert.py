@@ -248,3 +248,130 @@ def test_convert_then_pretrain_one_step(tmp_path):
     assert {"loss_arm", "loss_gripper", "loss_obs"} <= set(summary["losses"])
     assert all(np.isfinite(v) for v in summary["losses"].values())
     assert latest_checkpoint(tmp_path / "run").name == "step-000001"
+
+
+def test_a_resume_with_another_action_key_is_refused_and_the_same_goes_on(tmp_path, capsys, monkeypatch):
+    from worldagen_rl.cli import main
+    from worldagen_rl.data.calvin import CalvinReader
+
+    src = tmp_path / "task_D_D" / "training"
+    src.mkdir(parents=True)
+    _calvin(src)
+    original = CalvinReader.read
+    calls = []
+
+    def interrupted(self, episode_id):
+        calls.append(episode_id)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return original(self, episode_id)
+
+    monkeypatch.setattr(CalvinReader, "read", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        convert(src, "calvin", tmp_path / "store", progress=False, action_key="actions")
+    monkeypatch.setattr(CalvinReader, "read", original)
+    assert TrajectoryStore.open(tmp_path / "store").info["extra"]["source"]["mapping"] == {
+        "action_key": "actions", "annotations": "lang_annotations/auto_lang_ann.npy", "vector": False}
+    capsys.readouterr()
+    assert main(["convert", str(src), str(tmp_path / "store"), "--format", "calvin"]) == 2
+    out = capsys.readouterr().out.strip()
+    assert out.endswith("holds 1 episodes converted with another mapping (--action-key: stored 'actions', asked "
+                        "'rel_actions'); resume with the stored options, or convert into another folder"), out
+    assert main(["convert", str(src), str(tmp_path / "store"), "--format", "calvin", "--action-key", "actions"]) == 0
+    fresh = convert(src, "calvin", tmp_path / "fresh", progress=False, action_key="actions")
+    for a, b in zip(TrajectoryStore.open(tmp_path / "store").episodes(), fresh.episodes()):
+        _same(a, b)
+
+
+def test_a_store_converted_before_mappings_were_recorded_resumes_with_a_notice(libero_dir, tmp_path, monkeypatch):
+    reads = []
+    original = LiberoDemoReader.read
+
+    def interrupted(self, episode_id):
+        reads.append(episode_id)
+        if len(reads) == 3:
+            raise KeyboardInterrupt
+        return original(self, episode_id)
+
+    monkeypatch.setattr(LiberoDemoReader, "read", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        convert(libero_dir, "libero", tmp_path / "store", progress=False)
+    monkeypatch.setattr(LiberoDemoReader, "read", original)
+    meta_path = tmp_path / "store" / "meta.json"
+    meta = json.loads(meta_path.read_text())
+    del meta["extra"]["source"]["mapping"]  # as the toolkit wrote it before
+    meta_path.write_text(json.dumps(meta))
+    with pytest.warns(UserWarning, match="records no reader mapping") as said:
+        store = convert(libero_dir, "libero", tmp_path / "store", progress=False)
+    assert len(said) == 1 and len(str(said[0].message).splitlines()) == 1
+    assert store.num_episodes == 5 and "mapping" not in store.info["extra"]["source"]
+
+
+@pytest.mark.parametrize("where", ["first", "later"])
+def test_a_nan_in_a_libero_state_is_one_line_and_leaves_no_empty_store(tmp_path, capsys, where):
+    from worldagen_rl.cli import main
+
+    src = tmp_path / "libero_goal"
+    src.mkdir()
+    _libero(src / "a_open_demo.hdf5", [4, 5])
+    with h5py.File(src / "a_open_demo.hdf5", "a") as f:
+        f[f"data/demo_{0 if where == 'first' else 1}/obs/ee_states"][2, 4] = np.inf
+    capsys.readouterr()
+    assert main(["convert", str(src), str(tmp_path / "store"), "--format", "libero"]) == 2
+    out = capsys.readouterr().out.strip()
+    demo = "demo_0" if where == "first" else "demo_1"
+    assert out == (f"worldagen: DataFormatError: {src}: episode 'a_open_demo.hdf5:{demo}': observation/state is not "
+                   "finite at step 2 (column 4: inf); refused before it was stored")
+    if where == "first":
+        assert not (tmp_path / "store").exists()
+    else:
+        assert TrajectoryStore.open(tmp_path / "store").num_episodes == 1
+
+
+def test_resume_refusals_are_exit_2(libero_dir, tmp_path, capsys):
+    from worldagen_rl.cli import main
+
+    convert(libero_dir, "libero", tmp_path / "store", progress=False, image_size=8)
+    other = tmp_path / "other"
+    other.mkdir()
+    _libero(other / "stack_the_cups_demo.hdf5", [4])
+    for argv in (["convert", str(other), str(tmp_path / "store"), "--format", "libero"],
+                 ["convert", str(libero_dir), str(tmp_path / "store"), "--format", "libero", "--image-size", "16"],
+                 ["convert", str(libero_dir), str(tmp_path / "store"), "--format", "libero",
+                  "--camera-map", "eye_in_hand_rgb=image"]):
+        capsys.readouterr()
+        assert main(argv) == 2
+        assert len(capsys.readouterr().out.strip().splitlines()) == 1
+
+
+def test_without_pyarrow_a_lerobot_conversion_says_which_extra_to_install(tmp_path, capsys, monkeypatch):
+    import sys
+
+    from worldagen_rl.cli import main
+
+    src = tmp_path / "lerobot"
+    (src / "meta").mkdir(parents=True)
+    (src / "meta" / "info.json").write_text(json.dumps({
+        "codebase_version": "v3.0", "fps": 10, "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+        "features": {"observation.images.image": {"dtype": "video", "shape": [8, 8, 3]},
+                     "observation.state": {"dtype": "float32", "shape": [7]},
+                     "action": {"dtype": "float32", "shape": [7]}}}))
+    for name in ("pyarrow", "pyarrow.compute", "pyarrow.parquet"):
+        monkeypatch.setitem(sys.modules, name, None)  # as after a plain `pip install -e .`
+    assert main(["convert", str(src), str(tmp_path / "store"), "--format", "lerobot"]) == 2
+    out = capsys.readouterr().out.strip()
+    assert len(out.splitlines()) == 1 and 'pip install -e ".[lerobot]"' in out and out.startswith("worldagen: "), out
+    assert not (tmp_path / "store").exists()
+
+
+def test_a_source_without_episodes_is_one_line(tmp_path, capsys):
+    from worldagen_rl.cli import main
+
+    src = tmp_path / "split"
+    src.mkdir()
+    np.save(src / "ep_start_end_ids.npy", np.array([[0, 5]]))
+    (src / "lang_annotations").mkdir()
+    np.save(src / "lang_annotations" / "auto_lang_ann.npy",
+            {"info": {"indx": []}, "language": {"ann": [], "task": []}}, allow_pickle=True)
+    assert main(["convert", str(src), str(tmp_path / "store"), "--format", "calvin"]) == 2
+    assert capsys.readouterr().out.strip() == f"worldagen: DataFormatError: {src}: the calvin source holds no episode"

@@ -335,3 +335,140 @@ def test_a_lerobot_libero_port_through_the_convert_command(tmp_path, capsys):
         "worldagen: --camera-map: 'image=left': expected SOURCE=image or SOURCE=wrist_image, pairs separated by commas")
     assert main(["convert", str(src), str(tmp_path / "s2"), "--format", "calvin", "--state-map", "libero"]) == 2
     assert "only lerobot takes a state map" in capsys.readouterr().out
+
+
+def _torn(path, keep=0.5):
+    data = path.read_bytes()
+    path.write_bytes(data[: int(len(data) * keep)])
+
+
+def _convert(src, dest, *extra):
+    from worldagen_rl.cli import main
+
+    return main(["convert", str(src), str(dest), "--format", "lerobot", *extra])
+
+
+@pytest.mark.parametrize("torn, stored", [
+    ("meta/info.json", 0),
+    ("meta/tasks.parquet", 0),
+    ("meta/episodes/chunk-000/file-000.parquet", 0),
+    ("data/chunk-000/file-000.parquet", 0),
+    ("videos/observation.images.image/chunk-000/file-000.mp4", 0),
+    # episodes 0 and 1 lie in file 0: they are stored whole, as after a kill, for a rerun to go on from
+    ("data/chunk-000/file-001.parquet", 2),
+    ("videos/observation.images.wrist_image/chunk-000/file-001.mp4", 2),
+])
+def test_a_truncated_file_is_one_line_exit_2_naming_it(tmp_path, capsys, torn, stored):
+    from worldagen_rl.data.store import TrajectoryStore
+
+    src = tmp_path / "src"
+    _write_dataset(src)
+    _torn(src / torn, keep=0.5 if torn.endswith((".json", ".parquet")) else 0.05)
+    capsys.readouterr()
+    assert _convert(src, tmp_path / "store") == 2
+    out = capsys.readouterr().out.strip()
+    assert len(out.splitlines()) == 1 and out.startswith("worldagen: DataFormatError: ") and str(src / torn) in out, out
+    if stored:
+        assert TrajectoryStore.open(tmp_path / "store").num_episodes == stored
+    else:
+        assert not (tmp_path / "store").exists(), "no half-made store is left behind"
+
+
+@pytest.mark.parametrize("info, needle", [
+    ([1, 2], "expected a JSON object"),
+    ({"codebase_version": "v3.0", "fps": "ten", "features": {}, "data_path": "x"}, "'fps' must be a positive number"),
+    ({"codebase_version": "v3.0", "fps": 10, "features": [], "data_path": "x"}, "'features' must map"),
+])
+def test_an_info_json_of_another_shape_names_the_field(tmp_path, info, needle):
+    _write_dataset(tmp_path)
+    (tmp_path / "meta/info.json").write_text(json.dumps(info))
+    with pytest.raises(DataFormatError, match=needle):
+        LeRobotReader(tmp_path)
+
+
+@pytest.mark.parametrize("spec", ["0:9", "7", "fingers(3,12)"])
+def test_a_state_map_beyond_the_state_is_refused_before_any_store(tmp_path, capsys, spec):
+    _write_dataset(tmp_path / "src")
+    capsys.readouterr()
+    assert _convert(tmp_path / "src", tmp_path / "store", "--state-map", spec) == 2
+    out = capsys.readouterr().out.strip()
+    assert len(out.splitlines()) == 1 and "meta/info.json: --state-map" in out and "'observation.state' has 7" in out, out
+    assert not (tmp_path / "store").exists()
+
+
+def _nan_state(src, file_index, row, column=1):
+    path = src / f"data/chunk-000/file-{file_index:03d}.parquet"
+    table = pq.read_table(path)
+    state = np.array(table.column("observation.state").to_pylist(), np.float32)
+    state[row, column] = np.nan
+    pq.write_table(table.set_column(0, "observation.state", pa.FixedSizeListArray.from_arrays(
+        pa.array(state.reshape(-1)), 7)), path)
+
+
+@pytest.mark.parametrize("dest", ["new", "empty folder"])
+def test_a_nan_state_in_the_first_episode_leaves_no_store(tmp_path, capsys, dest):
+    src = tmp_path / "src"
+    _write_dataset(src)
+    _nan_state(src, 0, row=2)
+    store = tmp_path / "store"
+    if dest == "empty folder":
+        store.mkdir()
+    capsys.readouterr()
+    assert _convert(src, store) == 2
+    out = capsys.readouterr().out.strip()
+    assert out == f"worldagen: DataFormatError: {src}: episode '000000': observation/state is not finite at step 2 " \
+                  "(column 1: nan); refused before it was stored"
+    assert (dest == "empty folder") == store.exists() and not (store.exists() and any(store.iterdir()))
+
+
+def test_a_nan_state_in_a_later_episode_keeps_the_earlier_ones_whole(tmp_path, capsys):
+    from worldagen_rl.data.store import TrajectoryStore
+
+    src = tmp_path / "src"
+    _write_dataset(src)
+    _nan_state(src, 1, row=3)  # episode 2, the only one of file 1
+    capsys.readouterr()
+    assert _convert(src, tmp_path / "store") == 2
+    out = capsys.readouterr().out.strip()
+    assert len(out.splitlines()) == 1 and "episode '000002': observation/state is not finite at step 3" in out, out
+    store = TrajectoryStore.open(tmp_path / "store")
+    assert store.num_episodes == 2 and store.verify()
+
+
+def test_a_resume_with_another_mapping_is_refused(tmp_path, capsys, monkeypatch):
+    """One store, one mapping: a resume with another --state-map (or camera map) would mix two."""
+    from worldagen_rl.data.convert import StateMap, convert
+    from worldagen_rl.data.store import TrajectoryStore
+
+    src = tmp_path / "src"
+    _write_dataset(src, state_dim=8)
+    info = json.loads((src / "meta/info.json").read_text())
+    info["features"]["observation.state"]["shape"] = [8]
+    (src / "meta/info.json").write_text(json.dumps(info))
+    reads = []
+    original = LeRobotReader.read
+
+    def interrupted(self, episode_id):
+        reads.append(episode_id)
+        if len(reads) == 2:
+            raise KeyboardInterrupt
+        return original(self, episode_id)
+
+    monkeypatch.setattr(LeRobotReader, "read", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        _convert(src, tmp_path / "store", "--state-map", "libero")
+    monkeypatch.setattr(LeRobotReader, "read", original)
+    store = TrajectoryStore.open(tmp_path / "store")
+    assert store.num_episodes == 1
+    assert store.info["extra"]["source"]["mapping"]["state_map"] == "0:6,fingers(6,7)"
+    for extra, said in ((["--state-map", "0:7"], "--state-map: stored '0:6,fingers(6,7)', asked '0:7'"),
+                        ([], "--state-map: stored '0:6,fingers(6,7)', asked None"),
+                        (["--state-map", "libero", "--camera-map", "wrist_image=image"], "--camera-map: stored")):
+        capsys.readouterr()
+        assert _convert(src, tmp_path / "store", *extra) == 2
+        out = capsys.readouterr().out.strip()
+        assert len(out.splitlines()) == 1 and "converted with another mapping" in out and said in out, out
+        assert TrajectoryStore.open(tmp_path / "store").num_episodes == 1, "nothing added"
+    # the same map spelled otherwise is the same map
+    assert _convert(src, tmp_path / "store", "--state-map", "0:3,3:6,fingers(6,7)") == 0
+    assert convert(src, "lerobot", tmp_path / "store", progress=False, state_map=StateMap("libero")).num_episodes == 3

@@ -222,6 +222,15 @@ class EpisodeReader:
         """Describe the dataset (ids, action convention, cameras); statistics are the store's."""
         raise NotImplementedError
 
+    def mapping(self) -> dict[str, Any]:
+        """The reader's options that decide how source fields become ours (cameras, state, action), as JSON.
+
+        A conversion records it in the store and refuses to resume with
+        another, so that one store never holds episodes of two mappings.
+        Defaults to ``{}`` (a reader without such options).
+        """
+        return {}
+
     def __len__(self) -> int:
         return len(self.episode_ids())
 

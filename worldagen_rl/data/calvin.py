@@ -239,6 +239,7 @@ class CalvinReader(EpisodeReader):
             raise ValueError(f"action_key must be 'rel_actions' or 'actions', got {action_key!r}")
         self.action_key = action_key
         self.vector = vector
+        self.annotations = annotations
         ids_path = self.src / "ep_start_end_ids.npy"
         if not ids_path.is_file():
             raise DataFormatError(f"{self.src}: missing file 'ep_start_end_ids.npy' (CALVIN split layout)")
@@ -256,6 +257,10 @@ class CalvinReader(EpisodeReader):
 
     def episode_ids(self) -> list[str]:
         return [f"{i:06d}:{s:07d}-{e:07d}" for i, (s, e) in enumerate(self.windows)]
+
+    def mapping(self) -> dict:
+        """The action field, the annotation file and whether ``scene_obs`` is kept."""
+        return {"action_key": self.action_key, "annotations": self.annotations, "vector": self.vector}
 
     def _step(self, index: int) -> dict[str, np.ndarray]:
         path = self.src / f"episode_{index:07d}.npz"

@@ -10,10 +10,18 @@ options :func:`reader_options` makes of those flags: each source episode (read b
 the statistics (state and action min / max / mean / std) as episodes land.
 
 Resuming: the store records, at creation, the ordered list of the source's
-episode ids (``extra["source"]["episode_ids"]``). Episodes are always added in
-that order and each one atomically, so a store with ``k`` episodes holds
-exactly the first ``k``; a second run skips them and goes on. A source whose
-ids no longer start with the stored ones is refused (it is another dataset).
+episode ids (``extra["source"]["episode_ids"]``) and the reader's mapping
+(``extra["source"]["mapping"]``: cameras, state map, action key, ...).
+Episodes are always added in that order and each one atomically, so a store
+with ``k`` episodes holds exactly the first ``k``; a second run skips them and
+goes on. A source whose ids no longer start with the stored ones is refused
+(it is another dataset), and so is a run whose mapping differs (one store, one
+mapping).
+
+Bad input: an episode with a non-finite value, or one the store cannot take,
+is refused in one line naming it before it is stored; episodes stored before
+it stay, whole, for a rerun to go on from, and a store this run created that
+holds no episode yet is removed.
 
 :func:`export_lerobot` writes a store as a LeRobotDataset v3.0 folder, so
 that LeRobot's tools (and :class:`~worldagen_rl.data.lerobot.LeRobotReader`)
@@ -22,6 +30,9 @@ read our data.
 
 from __future__ import annotations
 
+import json
+import shutil
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -29,14 +40,18 @@ import torch
 from tensordict import TensorDict
 from tqdm.auto import tqdm
 
-from worldagen_rl.data._canonical import EpisodeReader
-from worldagen_rl.data.store import StoreError, TrajectoryStore
+from worldagen_rl.data._canonical import DataFormatError, EpisodeReader
+from worldagen_rl.data.store import TrajectoryStore
+from worldagen_rl.errors import StoreMismatchError
 from worldagen_rl.keys import CAMERA_KEYS
 
-__all__ = ["FORMATS", "StateMap", "convert", "export_lerobot", "make_reader", "parse_camera_map", "reader_options",
-           "resize_images"]
+__all__ = ["FORMATS", "StateMap", "StoreMismatchError", "convert", "export_lerobot", "make_reader", "parse_camera_map",
+           "reader_options", "resize_images"]
 
 FORMATS = ("libero", "lerobot", "calvin")
+#: the ``worldagen convert`` flag behind each reader option of a recorded mapping
+_OPTION_FLAGS = {"camera_map": "--camera-map", "camera": "--camera-map", "wrist_camera": "--camera-map",
+                 "state_map": "--state-map", "action_key": "--action-key"}
 #: named state maps: a LIBERO port's 8-d state (eef position 3, axis-angle 3, the two finger joints)
 STATE_MAP_PRESETS = {"libero": "0:6,fingers(6,7)"}
 _TARGETS = ("image", "wrist_image")
@@ -52,11 +67,15 @@ class StateMap:
 
     Attributes:
         columns: the source columns the map reads (the others are left out).
+        canonical: the map in one spelling (runs of columns as ``a:b``, presets
+            expanded): two specs that map alike have the same one.
 
     Examples:
         >>> m = StateMap("libero")
         >>> m(np.array([[1, 2, 3, 4, 5, 6, 0.04, -0.04]])).tolist(), sorted(m.columns)
         ([[1.0, 2.0, 3.0, 4.0, 5.0, 6.0, -1.0]], [0, 1, 2, 3, 4, 5, 6, 7])
+        >>> m.canonical == StateMap("0:3, 3,4:6, fingers(6,7)").canonical
+        True
         >>> StateMap("0:3,x")
         Traceback (most recent call last):
         ...
@@ -85,19 +104,39 @@ class StateMap:
         if not self._pieces:
             raise ValueError(f"--state-map: {spec!r} names no column")
         self.columns = {c for _, cols in self._pieces for c in cols}
+        self.canonical = _canonical_pieces(self._pieces)
 
     def __call__(self, state: np.ndarray) -> np.ndarray:
         from worldagen_rl.data.libero import gripper_from_fingers
 
         width = state.shape[-1]
         if max(self.columns) >= width:
-            raise ValueError(f"--state-map {self.spec!r} reads column {max(self.columns)}, the state has {width}")
+            raise DataFormatError(f"--state-map {self.spec!r} reads column {max(self.columns)}, the state has {width}")
         parts = [gripper_from_fingers(state[..., list(cols)]) if kind == "fingers" else state[..., list(cols)]
                  for kind, cols in self._pieces]
         return np.concatenate(parts, axis=-1).astype(np.float32)
 
     def __repr__(self) -> str:
         return f"StateMap({self.spec!r})"
+
+
+def _canonical_pieces(pieces: list[tuple[str, tuple[int, ...]]]) -> str:
+    """``[("columns", (0, 1, 2)), ("columns", (3,)), ("fingers", (6, 7))]`` -> ``"0:4,fingers(6,7)"``."""
+    out, run = [], []
+    for kind, cols in pieces + [("end", ())]:
+        if kind == "columns":
+            for c in cols:
+                if run and c != run[-1] + 1:
+                    out.append(f"{run[0]}:{run[-1] + 1}" if len(run) > 1 else str(run[0]))
+                    run = []
+                run.append(c)
+            continue
+        if run:
+            out.append(f"{run[0]}:{run[-1] + 1}" if len(run) > 1 else str(run[0]))
+            run = []
+        if kind == "fingers":
+            out.append(f"fingers({cols[0]},{cols[1]})")
+    return ",".join(out)
 
 
 def _split_pieces(text: str) -> list[str]:
@@ -243,6 +282,68 @@ def _default_env(src: Path, fmt: str) -> str:
     return f"{fmt}/{name}"
 
 
+def _resume_point(store: TrajectoryStore, dest: Path, fmt: str, ids: list[str], image_size: int | None,
+                  mapping: dict) -> tuple[int, int | None]:
+    """How many episodes a store to resume into holds, and its image size; a store of another source,
+    mapping or image size is a :class:`~worldagen_rl.errors.StoreMismatchError` (exit 2) in one line."""
+    recorded = (store.info.get("extra") or {}).get("source")
+    if not recorded or recorded.get("format") != fmt:
+        raise StoreMismatchError(f"{dest}: not a store converted from {fmt} data; cannot resume into it")
+    done = recorded["episode_ids"][: store.num_episodes]
+    if ids[: len(done)] != done:
+        first = next(i for i, (a, b) in enumerate(zip(ids, done)) if a != b) if len(ids) >= len(done) else len(ids)
+        raise StoreMismatchError(
+            f"{dest}: holds {len(done)} episodes of another source ({recorded['path']}); "
+            f"episode {first} differs (stored {done[first] if first < len(done) else None!r}, "
+            f"source {ids[first] if first < len(ids) else None!r})"
+        )
+    if "mapping" not in recorded:
+        warnings.warn(f"{dest}: records no reader mapping (converted before mappings were recorded); resuming "
+                      f"with {mapping} unchecked", stacklevel=3)
+    elif recorded["mapping"] != mapping:
+        keys = sorted(k for k in set(mapping) | set(recorded["mapping"]) if mapping.get(k) != recorded["mapping"].get(k))
+        said = "; ".join(f"{_OPTION_FLAGS.get(k, k)}: stored {recorded['mapping'].get(k)!r}, asked {mapping.get(k)!r}"
+                         for k in keys)
+        raise StoreMismatchError(f"{dest}: holds {store.num_episodes} episodes converted with another mapping ({said}); "
+                         "resume with the stored options, or convert into another folder")
+    stored_size = store.info.get("image_size")
+    if image_size is not None and stored_size and list(stored_size) != [image_size, image_size]:
+        raise StoreMismatchError(f"{dest}: holds images of size {stored_size}, not the image_size={image_size} asked for")
+    return store.num_episodes, stored_size[0] if stored_size else image_size
+
+
+def _check_finite(episode: TensorDict, where: str) -> None:
+    """Refuse an episode with a NaN or an infinity in a float key, naming the key and the step."""
+    for key, value in episode.items(True, True):
+        if isinstance(value, torch.Tensor) and value.is_floating_point():
+            bad = ~torch.isfinite(value.reshape(value.shape[0], -1)).all(-1)
+            if bad.any():
+                step = int(bad.nonzero()[0])
+                row = value[step].flatten()
+                column = int((~torch.isfinite(row)).nonzero()[0])
+                name = "/".join(key) if isinstance(key, tuple) else key
+                raise DataFormatError(f"{where}: {name} is not finite at step {step} (column {column}: "
+                                      f"{float(row[column])}); refused before it was stored")
+
+
+def _children(folder: Path) -> set[str] | None:
+    """The names in ``folder`` (``None``: there is no such folder)."""
+    return {p.name for p in folder.iterdir()} if folder.is_dir() else None
+
+
+def _remove_new(folder: Path, before: set[str] | None) -> None:
+    """Remove ``folder`` if it did not exist before (``before is None``), else only the entries it did not hold."""
+    if before is None:
+        shutil.rmtree(folder, ignore_errors=True)
+        return
+    for child in folder.iterdir():
+        if child.name not in before:
+            if child.is_dir() and not child.is_symlink():
+                shutil.rmtree(child)
+            else:
+                child.unlink()
+
+
 def convert(
     src: str | Path,
     fmt: str,
@@ -299,39 +400,33 @@ def convert(
     reader = make_reader(src, fmt, **reader_kwargs)
     ids = reader.episode_ids()
     if not ids:
-        raise ValueError(f"{src}: the {fmt} source holds no episode")
-    source = {"format": fmt, "path": str(src.resolve()), "episode_ids": ids}
+        raise DataFormatError(f"{src}: the {fmt} source holds no episode")
+    # JSON's own form (tuples as lists), so that it compares equal to what a store read back records
+    mapping = json.loads(json.dumps(reader.mapping()))
+    source = {"format": fmt, "path": str(src.resolve()), "episode_ids": ids, "mapping": mapping}
     store = None
     if (dest / "meta.json").is_file():
         if not resume:
-            raise StoreError(f"{dest}: already a store; pass resume=True to add the missing episodes")
+            raise StoreMismatchError(f"{dest}: already a store; pass resume=True to add the missing episodes")
         store = TrajectoryStore.open(dest, writable=True)
-        recorded = (store.info.get("extra") or {}).get("source")
-        if not recorded or recorded.get("format") != fmt:
-            raise StoreError(f"{dest}: not a store converted from {fmt} data; cannot resume into it")
-        done = recorded["episode_ids"][: store.num_episodes]
-        if ids[: len(done)] != done:
-            first = next(i for i, (a, b) in enumerate(zip(ids, done)) if a != b) if len(ids) >= len(done) else len(ids)
+        try:
+            skip, size = _resume_point(store, dest, fmt, ids, image_size, mapping)
+        except BaseException:
             store.close()
-            raise StoreError(
-                f"{dest}: holds {len(done)} episodes of another source ({recorded['path']}); "
-                f"episode {first} differs (stored {done[first] if first < len(done) else None!r}, "
-                f"source {ids[first] if first < len(ids) else None!r})"
-            )
+            raise
+        recorded = store.info["extra"]["source"]
         if recorded["episode_ids"] != ids:
-            store.update_extra(source=source)
-        skip = store.num_episodes
-        stored_size = store.info.get("image_size")
-        if image_size is not None and stored_size and list(stored_size) != [image_size, image_size]:
-            store.close()
-            raise StoreError(f"{dest}: holds images of size {stored_size}, not the image_size={image_size} asked for")
-        size = stored_size[0] if stored_size else image_size
+            # an older store's unrecorded mapping stays unrecorded: its first episodes' mapping is not known
+            store.update_extra(source={k: v for k, v in source.items() if k != "mapping" or k in recorded})
+        fresh, before = False, None
     else:
         skip, size = 0, image_size
+        fresh, before = True, _children(dest)
     bar = tqdm(total=len(ids), initial=skip, desc=f"convert {fmt}", unit="ep", disable=not progress)
     try:
         for episode_id in ids[skip:]:
             episode = reader.read(episode_id)
+            _check_finite(episode, f"{src}: episode {episode_id!r}")
             cameras = _cameras(episode)
             if size is None:
                 # the first episode fixes the size: its own where its cameras agree on a square one
@@ -353,8 +448,16 @@ def convert(
                     action_names=meta.action_names,
                     extra={"source": source},
                 )
-            store.add_episode(episode, info={"source_id": episode_id})
+            try:
+                store.add_episode(episode, info={"source_id": episode_id})
+            except ValueError as err:  # keys, shapes or dtypes the store cannot take: nothing of it was written
+                raise DataFormatError(f"{src}: episode {episode_id!r}: {err}") from None
             bar.update(1)
+    except BaseException:
+        if fresh and store is not None and store.num_episodes == 0:
+            store.close()
+            _remove_new(dest, before)  # a store this run made and filled with nothing: not left behind
+        raise
     finally:
         bar.close()
         if store is not None:

@@ -50,6 +50,7 @@ from tensordict import TensorDict
 from torchrl.data.vla import RobotDatasetMetadata
 
 from worldagen_rl.data._canonical import DataFormatError, EpisodeReader, check_array, make_episode
+from worldagen_rl.errors import SetupError
 from worldagen_rl.keys import (
     ACTION_KEY,
     IMAGE_KEY,
@@ -59,7 +60,7 @@ from worldagen_rl.keys import (
     WRIST_IMAGE_KEY,
 )
 
-__all__ = ["CODEBASE_VERSION", "LeRobotReader", "write_lerobot"]
+__all__ = ["CODEBASE_VERSION", "LeRobotReader", "SetupError", "write_lerobot"]
 
 CODEBASE_VERSION = "v3.0"
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
@@ -72,18 +73,64 @@ _CAMERA_KEYS = {"image": IMAGE_KEY, "wrist_image": WRIST_IMAGE_KEY}
 _FLAG_COLUMNS = {"next.done": "done", "next.success": "success", "next.truncated": "truncated"}
 
 
+#: what a plain ``pip install -e .`` lacks for LeRobot data, and the extra that brings it
+INSTALL_HINT = 'pip install -e ".[lerobot]"'
+
+
 def _arrow():
-    """pyarrow, imported on first use so that this module imports without it."""
+    """pyarrow, imported on first use so that this module imports without it.
+
+    Raises:
+        SetupError: pyarrow does not import (it comes with the ``lerobot`` and
+            ``test`` extras, not with the package itself).
+    """
     try:
         import pyarrow
         import pyarrow.compute
         import pyarrow.parquet
     except ImportError as err:
-        raise ImportError(
-            f"LeRobotDataset frames are parquet files, and pyarrow failed to import ({err}); "
-            "with this toolkit's numpy<2, install pyarrow>=15,<26"
+        raise SetupError(
+            f"LeRobotDataset files are parquet, and pyarrow does not import ({err}): {INSTALL_HINT} "
+            "(pyarrow>=15,<26, as this toolkit's numpy<2 needs)"
         ) from None
     return pyarrow, pyarrow.compute, pyarrow.parquet
+
+
+def _read_parquet(path: Path):
+    """``pq.read_table(path)``; a torn or foreign file is a :class:`DataFormatError` naming it."""
+    pa, _, pq = _arrow()
+    try:
+        return pq.read_table(path)
+    except (pa.ArrowException, OSError) as err:
+        raise DataFormatError(f"{path}: not a readable parquet file ({_first_line(err)})") from None
+
+
+def _read_info(path: Path) -> dict:
+    """``meta/info.json``, checked for what the reader reads of it; each fault names the file and the field."""
+    try:
+        info = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise DataFormatError(f"{path}: not readable JSON ({err})") from None
+    if not isinstance(info, dict):
+        raise DataFormatError(f"{path}: expected a JSON object, got {type(info).__name__}")
+    for field in ("codebase_version", "fps", "features", "data_path"):
+        if field not in info:
+            raise DataFormatError(f"{path}: missing field {field!r}")
+    fps = info["fps"]
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not math.isfinite(fps) or fps <= 0:
+        raise DataFormatError(f"{path}: field 'fps' must be a positive number, got {fps!r}")
+    features = info["features"]
+    if not isinstance(features, dict) or not all(isinstance(v, dict) for v in features.values()):
+        raise DataFormatError(f"{path}: field 'features' must map each feature to its description")
+    for field in ("data_path", "video_path"):
+        if info.get(field) is not None and not isinstance(info[field], str):
+            raise DataFormatError(f"{path}: field {field!r} must be a path template, got {info[field]!r}")
+    return info
+
+
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip()
+    return text.splitlines()[0] if text else type(err).__name__
 
 
 def _ffmpeg():
@@ -117,7 +164,11 @@ class _VideoStream:
         # ffmpeg's accurate input seek drops frames before -ss; half a frame early keeps the first one
         seek = max(0.0, frame / self.fps - 0.5 / self.fps)
         reader = _ffmpeg().read_frames(str(self.path), input_params=["-ss", f"{seek:.6f}"], pix_fmt="rgb24")
-        width, height = next(reader)["size"]
+        try:
+            width, height = next(reader)["size"]
+        except (OSError, RuntimeError, StopIteration, KeyError) as err:  # ffmpeg could not read its header
+            reader.close()
+            raise DataFormatError(f"{self.path}: not a readable video ({_first_line(err)})") from None
         if (height, width) != self.size:
             reader.close()
             raise DataFormatError(
@@ -132,10 +183,14 @@ class _VideoStream:
             self._open(frame)
         height, width = self.size
         frames = []
-        for raw in self._reader:
-            frames.append(np.frombuffer(raw, np.uint8).reshape(height, width, 3))
-            if len(frames) == count:
-                break
+        try:
+            for raw in self._reader:
+                frames.append(np.frombuffer(raw, np.uint8).reshape(height, width, 3))
+                if len(frames) == count:
+                    break
+        except (OSError, RuntimeError, ValueError) as err:  # ffmpeg stopped inside the file: a torn video
+            self.close()
+            raise DataFormatError(f"{self.path}: not a readable video from {start_s:.3f}s ({_first_line(err)})") from None
         self._next += len(frames)
         if len(frames) != count:
             self.close()
@@ -227,15 +282,13 @@ class LeRobotReader(EpisodeReader):
         ends_in_success: bool = True,
         state_map: Callable[[np.ndarray], np.ndarray] | None = None,
     ) -> None:
+        _arrow()  # the first thing a reader needs: a plain `pip install -e .` lacks it
         self.root = Path(root)
         self.state_map = state_map
         info_path = self.root / "meta" / "info.json"
         if not info_path.is_file():
             raise DataFormatError(f"{self.root}: missing 'meta/info.json' (not a LeRobotDataset folder)")
-        self.info = json.loads(info_path.read_text())
-        for field in ("codebase_version", "fps", "features", "data_path"):
-            if field not in self.info:
-                raise DataFormatError(f"{info_path}: missing field {field!r}")
+        self.info = _read_info(info_path)
         version = str(self.info["codebase_version"])
         if not version.startswith("v3"):
             raise DataFormatError(
@@ -247,6 +300,9 @@ class LeRobotReader(EpisodeReader):
         for key in (state_key, action_key):
             if key not in self.features:
                 raise DataFormatError(f"{info_path}: features lack {key!r}")
+            shape = self.features[key].get("shape")
+            if not isinstance(shape, list) or not all(isinstance(d, int) and d > 0 for d in shape):
+                raise DataFormatError(f"{info_path}: features[{key!r}]['shape'] must be a list of sizes, got {shape!r}")
         self.state_key, self.action_key = state_key, action_key
         self.ends_in_success = ends_in_success
         cameras = [k for k, v in self.features.items() if v.get("dtype") in ("video", "image")]
@@ -275,6 +331,9 @@ class LeRobotReader(EpisodeReader):
                           "camera_map= / --camera-map SRC=wrist_image", stacklevel=2)
         used = getattr(state_map, "columns", None)  # a StateMap says which columns it reads
         width = int(math.prod(self.features[state_key]["shape"]))
+        if used and max(used) >= width:  # before any episode is read, so before a store exists
+            raise DataFormatError(f"{info_path}: --state-map {getattr(state_map, 'spec', state_map)!r} reads column "
+                                  f"{max(used)}, but {state_key!r} has {width} (columns 0..{width - 1})")
         if used is not None and set(range(width)) - set(used):
             warnings.warn(f"{self.root}: state dimension(s) {sorted(set(range(width)) - set(used))} of "
                           f"{state_key!r} ({width}) left out by the state map {state_map!r}", stacklevel=2)
@@ -295,11 +354,10 @@ class LeRobotReader(EpisodeReader):
         self.close()
 
     def _load_tasks(self) -> dict[int, str]:
-        _, _, pq = _arrow()
         path = self.root / "meta" / "tasks.parquet"
         if not path.is_file():
             raise DataFormatError(f"{self.root}: missing 'meta/tasks.parquet'")
-        table = pq.read_table(path)
+        table = _read_parquet(path)
         # pandas writes the "task" index as a column of that name (or __index_level_0__)
         text_column = "task" if "task" in table.column_names else "__index_level_0__"
         if "task_index" not in table.column_names or text_column not in table.column_names:
@@ -307,13 +365,12 @@ class LeRobotReader(EpisodeReader):
         return dict(zip(table.column("task_index").to_pylist(), table.column(text_column).to_pylist()))
 
     def _load_episodes(self) -> list[dict]:
-        _, _, pq = _arrow()
         files = sorted((self.root / "meta" / "episodes").glob("*/*.parquet"))
         if not files:
             raise DataFormatError(f"{self.root}: no 'meta/episodes/chunk-*/file-*.parquet'")
         rows = []
         for file in files:
-            table = pq.read_table(file)
+            table = _read_parquet(file)
             keep = [c for c in table.column_names if not c.startswith("stats/")]
             rows.extend(table.select(keep).to_pylist())
         required = ["episode_index", "length", "data/chunk_index", "data/file_index"]
@@ -329,12 +386,25 @@ class LeRobotReader(EpisodeReader):
     def episode_ids(self) -> list[str]:
         return [f"{int(row['episode_index']):06d}" for row in self.episodes]
 
+    def mapping(self) -> dict:
+        """The cameras, the state and action columns, the state map and the success rule the episodes are read with.
+
+        A :class:`~worldagen_rl.data.convert.StateMap` is recorded by its
+        canonical text (``"libero"`` and ``"0:6,fingers(6,7)"`` are one map);
+        any other callable by its qualified name.
+        """
+        state_map = self.state_map
+        if state_map is not None:
+            state_map = getattr(state_map, "canonical", None) or (
+                f"{getattr(state_map, '__module__', '?')}.{getattr(state_map, '__qualname__', type(state_map).__name__)}")
+        return {"camera_map": dict(self.camera_map), "state_key": self.state_key, "action_key": self.action_key,
+                "state_map": state_map, "ends_in_success": self.ends_in_success}
+
     def _table(self, path: Path) -> pa.Table:
-        _, _, pq = _arrow()
         if self._table_cache is None or self._table_cache[0] != path:
             if not path.is_file():
                 raise DataFormatError(f"missing data file {str(path)!r}")
-            self._table_cache = (path, pq.read_table(path))
+            self._table_cache = (path, _read_parquet(path))
         return self._table_cache[1]
 
     def _camera(self, row: dict, source: str, frames: pa.Table, where: str) -> np.ndarray:

@@ -177,6 +177,10 @@ class LiberoDemoReader(EpisodeReader):
         self._warned = False  # about cameras left out: once per reader
         self._ids: list[str] | None = None
 
+    def mapping(self) -> dict:
+        """The cameras read and the image convention asked (``None``: read from each file)."""
+        return {"camera": self.camera, "wrist_camera": self.wrist_camera, "convention": self.convention}
+
     def _name(self, path: Path) -> str:
         return path.relative_to(self.root).as_posix()
 
