@@ -211,3 +211,18 @@ def test_a_truncated_annotation_file_is_named(tmp_path):
     path.write_bytes(path.read_bytes()[:-40])
     with pytest.raises(DataFormatError, match=r"auto_lang_ann.npy: not a readable .npy file"):
         CalvinReader(tmp_path)
+
+
+@pytest.mark.parametrize("torn", ["episode_0000003.npz", "ep_start_end_ids.npy"])
+def test_a_truncated_split_file_is_one_line_exit_2_naming_it(tmp_path, capsys, torn):
+    from worldagen_rl.cli import main
+
+    src = tmp_path / "split"
+    src.mkdir()
+    _write_split(src)
+    path = src / torn
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 3])
+    assert main(["convert", str(src), str(tmp_path / "store"), "--format", "calvin"]) == 2
+    out = capsys.readouterr().out.strip()
+    assert len(out.splitlines()) == 1 and out.startswith(f"worldagen: DataFormatError: {path}: not a readable"), out
+    assert not (tmp_path / "store").exists()

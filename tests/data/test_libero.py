@@ -198,3 +198,18 @@ def test_a_camera_left_out_is_said_and_the_camera_map_picks_it(tmp_path):
     with pytest.warns(UserWarning, match=r"\['agentview_rgb', 'eye_in_hand_rgb'\] left out"):
         ep = next(iter(LiberoDemoReader(path, **options)))
     assert "wrist_image" not in ep["observation"].keys()
+
+
+@pytest.mark.parametrize("keep", [0.1, 0.8])
+def test_a_truncated_file_is_one_line_exit_2_naming_it(tmp_path, capsys, keep):
+    from worldagen_rl.cli import main
+
+    src = tmp_path / "libero_goal"
+    src.mkdir()
+    _write(src / "open_the_drawer_demo.hdf5", [40, 40], hw=(64, 64))
+    path = src / "open_the_drawer_demo.hdf5"
+    path.write_bytes(path.read_bytes()[: int(path.stat().st_size * keep)])
+    assert main(["convert", str(src), str(tmp_path / "store"), "--format", "libero"]) == 2
+    out = capsys.readouterr().out.strip()
+    assert len(out.splitlines()) == 1 and out.startswith(f"worldagen: DataFormatError: {path}: "), out
+    assert not (tmp_path / "store").exists()

@@ -34,6 +34,7 @@ toolkit's (+1 close), so the gripper entry of both is negated.
 from __future__ import annotations
 
 import pickle
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -244,7 +245,7 @@ class CalvinReader(EpisodeReader):
         if not ids_path.is_file():
             raise DataFormatError(f"{self.src}: missing file 'ep_start_end_ids.npy' (CALVIN split layout)")
         self.play_episodes = check_array(
-            np.load(ids_path), where=str(ids_path), field="ep_start_end_ids", tail=(2,)
+            load_pickled_npy(ids_path), where=str(ids_path), field="ep_start_end_ids", tail=(2,)
         ).astype(np.int64)
         self.windows, self.instructions, self.tasks = load_calvin_annotations(self.src / annotations)
         for start, end in self.windows:
@@ -266,18 +267,23 @@ class CalvinReader(EpisodeReader):
         path = self.src / f"episode_{index:07d}.npz"
         if not path.is_file():
             raise DataFormatError(f"{self.src}: missing step file {path.name!r}")
-        with np.load(path) as step:
-            out = {}
-            keys = ["rgb_static", "rgb_gripper", "robot_obs", self.action_key] + (["scene_obs"] if self.vector else [])
-            for key in keys:
-                if key not in step.files:
-                    raise DataFormatError(f"{path}: missing field {key!r}")
-                value = step[key]
-                if value.shape != STEP_FIELDS[key]:
-                    raise DataFormatError(
-                        f"{path}: field {key!r} has shape {tuple(value.shape)}, expected {STEP_FIELDS[key]}"
-                    )
-                out[key] = value
+        try:
+            with np.load(path, allow_pickle=False) as step:
+                out = {}
+                keys = ["rgb_static", "rgb_gripper", "robot_obs", self.action_key] + (["scene_obs"] if self.vector else [])
+                for key in keys:
+                    if key not in step.files:
+                        raise DataFormatError(f"{path}: missing field {key!r}")
+                    value = step[key]
+                    if value.shape != STEP_FIELDS[key]:
+                        raise DataFormatError(
+                            f"{path}: field {key!r} has shape {tuple(value.shape)}, expected {STEP_FIELDS[key]}"
+                        )
+                    out[key] = value
+        except DataFormatError:
+            raise
+        except (zipfile.BadZipFile, OSError, ValueError, EOFError) as err:  # a torn file, or a pickle inside it
+            raise DataFormatError(f"{path}: not a readable .npz file ({type(err).__name__}: {err})") from None
         return out
 
     def read(self, episode_id: str) -> TensorDict:

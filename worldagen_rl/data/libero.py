@@ -109,6 +109,14 @@ def _demo_order(name: str) -> tuple[int, str]:
     return (int(match.group(1)) if match else 1 << 62, name)
 
 
+def _open_hdf5(path: Path) -> h5py.File:
+    """``h5py.File(path, "r")``; a torn or foreign file is a :class:`DataFormatError` naming it."""
+    try:
+        return h5py.File(path, "r")
+    except OSError as err:
+        raise DataFormatError(f"{path}: not a readable HDF5 file ({err})") from None
+
+
 class LiberoDemoReader(EpisodeReader):
     """Read LIBERO demonstration files (one file, or every ``*.hdf5`` under a folder).
 
@@ -188,7 +196,7 @@ class LiberoDemoReader(EpisodeReader):
         if self._ids is None:
             ids = []
             for path in self.files:
-                with h5py.File(path, "r") as f:
+                with _open_hdf5(path) as f:
                     if "data" not in f:
                         raise DataFormatError(f"{path}: missing group 'data' (robomimic layout)")
                     demos = sorted(f["data"].keys(), key=_demo_order)
@@ -227,7 +235,7 @@ class LiberoDemoReader(EpisodeReader):
     def read(self, episode_id: str) -> TensorDict:
         name, _, demo = episode_id.rpartition(":")
         path = self.root / name
-        with h5py.File(path, "r") as f:
+        with _open_hdf5(path) as f:
             data = f["data"]
             if demo not in data:
                 raise KeyError(f"{path}: no demonstration {demo!r} in group 'data'")
@@ -237,7 +245,10 @@ class LiberoDemoReader(EpisodeReader):
             def get(key: str):
                 if key not in group:
                     raise DataFormatError(f"{where}: missing field 'data/{demo}/{key}'")
-                return group[key][()]
+                try:
+                    return group[key][()]
+                except OSError as err:  # the file ends before the field's data does
+                    raise DataFormatError(f"{where}: field 'data/{demo}/{key}' is not readable ({err})") from None
 
             if not self._warned and isinstance(group.get("obs"), h5py.Group):
                 self._warned = True
