@@ -350,3 +350,36 @@ def test_convert_options_a_format_cannot_use_are_exit_2(tmp_path, capsys):
     capsys.readouterr()
     assert main(["convert", str(tmp_path), str(tmp_path / "d"), "--format", "calvin", "--image-size", "0"]) == 2
     assert "--image-size: expected a positive number of pixels, got 0" in capsys.readouterr().out
+
+
+def test_a_nonsense_mujoco_gl_is_one_line_exit_2_naming_the_accepted_values(tmp_path):
+    """In a fresh process, where ``import mujoco`` would raise on it with a traceback."""
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "MUJOCO_GL": "foo"}
+    for argv in (["eval", f"out_dir={tmp_path}/run"], ["collect", f"data.store={tmp_path}/store"], ["envs"]):
+        proc = subprocess.run([sys.executable, "-m", "worldagen_rl", *argv], env=env, capture_output=True, text=True,
+                              cwd=Path(__file__).resolve().parents[1], timeout=300)
+        assert proc.returncode == 2, (argv, proc.stderr[-2000:])
+        assert proc.stdout.strip() == ("worldagen: MUJOCO_GL='foo': not a renderer mujoco knows; expected egl, osmesa "
+                                       "or glfw (e.g. MUJOCO_GL=egl, which renders offscreen without a display)"), argv
+        assert "Traceback" not in proc.stderr
+    assert not any(tmp_path.iterdir()), "nothing written"
+
+
+@pytest.mark.parametrize("value", ["egl", "EGL ", "osmesa", "glfw", "glx", "", "disable", "off"])
+def test_every_mujoco_gl_that_mujoco_takes_passes(monkeypatch, value):
+    import worldagen_rl.cli as cli
+
+    monkeypatch.setattr(cli.platform, "system", lambda: "Linux")
+    monkeypatch.setenv("MUJOCO_GL", value)
+    cli._check_mujoco_gl()
+
+
+def test_verbs_without_a_simulator_do_not_read_mujoco_gl(monkeypatch, capsys):
+    monkeypatch.setenv("MUJOCO_GL", "foo")
+    assert main(["model-info", "tiny"]) == 0
+    capsys.readouterr()
+    assert main(["eval", "--help"]) == 0

@@ -20,7 +20,8 @@ Verbs:
 * ``verify STORE``: check every file of a trajectory store against its checksums.
 * ``bench [--quick]``: the benchmark suite.
 
-A bad recipe stops before any work with a one-line message and exit code 2.
+A bad recipe stops before any work with a one-line message and exit code 2, and so does a
+``MUJOCO_GL`` that mujoco would refuse on import (every verb that may start a simulator checks it).
 
 Examples:
     >>> main(["pretrain", "model.n=4", "model.m=2"])
@@ -31,11 +32,13 @@ Examples:
 from __future__ import annotations
 
 import argparse
+import os
+import platform
 import sys
 from pathlib import Path
 from typing import Sequence
 
-from worldagen_rl.errors import RecipeError, WorldAgenError
+from worldagen_rl.errors import RecipeError, SetupError, WorldAgenError
 from worldagen_rl.recipe import load_recipe
 
 RECIPE_VERBS = ("collect", "pretrain", "eval", "ttt", "ttt-ablations", "detect", "quickstart")
@@ -49,6 +52,27 @@ _WRITES = {
     "detect": ("out_dir",),
     "quickstart": ("out_dir", "data.store"),
 }
+
+
+#: the MUJOCO_GL renderers to name, per system, and every value mujoco accepts there
+#: (mujoco/rendering/classic/gl_context.py: it raises on import for any other)
+_GL_RENDERERS = {"Linux": ("egl", "osmesa", "glfw"), "Darwin": ("cgl", "glfw"), "Windows": ("wgl", "glfw")}
+_GL_ACCEPTED = {"Linux": ("glx",), "": ("", "enable", "enabled", "on", "true", "1", "disable", "disabled", "off",
+                                        "false", "0")}
+#: the verbs that never start a simulator, so never read MUJOCO_GL
+_NO_SIMULATOR = ("model-info", "convert", "verify")
+
+
+def _check_mujoco_gl() -> None:
+    """Refuse, in one line, a ``MUJOCO_GL`` that ``import mujoco`` would meet with a traceback."""
+    value = os.environ.get("MUJOCO_GL")
+    if value is None:
+        return
+    system = platform.system()
+    named = _GL_RENDERERS.get(system, ("glfw",))
+    if value.lower().strip() not in (*named, *_GL_ACCEPTED.get(system, ()), *_GL_ACCEPTED[""]):
+        raise SetupError(f"MUJOCO_GL={value!r}: not a renderer mujoco knows; expected {', '.join(named[:-1])} or "
+                         f"{named[-1]} (e.g. MUJOCO_GL={named[0]}, which renders offscreen without a display)")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -245,6 +269,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     verb, rest = argv[0], argv[1:]
     try:
+        if verb not in _NO_SIMULATOR and not {"-h", "--help"} & set(rest):
+            _check_mujoco_gl()  # before anything imports mujoco, which raises on a value it does not know
         if verb == "envs":
             return _envs()
         if verb == "model-info":
