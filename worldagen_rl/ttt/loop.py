@@ -414,7 +414,7 @@ def paired_success(results: list[dict]) -> dict | None:
                 pairs += 1
                 won += bool(e["success"]) and not outcome[e["seed"]]
                 lost += outcome[e["seed"]] and not bool(e["success"])
-    return {"pairs": pairs, "won": won, "lost": lost, "p": round(mcnemar_exact(won, lost), 4)}
+    return {"pairs": pairs, "won": won, "lost": lost, "p": mcnemar_exact(won, lost)}  # unrounded: tables round it
 
 
 def summarize(results: list[dict]) -> dict:

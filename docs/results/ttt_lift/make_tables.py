@@ -17,7 +17,7 @@ def rate(k, n):
     lo, hi = wilson_interval(k, n)
     return f"{k}/{n} = {100*k/n:.1f}% [{100*lo:.1f}, {100*hi:.1f}]"
 
-def exact(pair):  # the p-value unrounded (paired_success keeps 4 decimals, which reads 0 below 5e-5)
+def exact(pair):  # the online row's p-values, to two significant digits (the other tables print three)
     return f"{mcnemar_exact(pair['won'], pair['lost']):.2g}"
 
 def change(summary, key="world_model_loss"):  # a summary's relative change of a held-out loss, in %
