@@ -164,6 +164,46 @@ def test_verb_help_lists_its_recipe_keys_with_type_default_and_meaning(capsys, v
     assert all(len(r) == 3 for r in rows.values()), "every key has a type, a default and one line of help"
 
 
+@pytest.mark.parametrize("verb, logs", [("collect", False), ("pretrain", True), ("eval", True), ("ttt", True),
+                                        ("ttt-ablations", True), ("detect", False), ("quickstart", True)])
+def test_verb_help_lists_the_logger_keys_of_the_verbs_that_log(capsys, verb, logs):
+    """eval, ttt and ttt-ablations log to logger.backend (make_logger) and did not say so; detect does not log."""
+    lines = _help_lines(verb, capsys)
+    rows = {line.split()[0] for line in lines if line.startswith("  ")}
+    if logs:
+        assert {"logger.backend", "logger.project"} <= rows
+        assert "mlflow" in next(line for line in lines if line.startswith("  logger.backend"))
+    else:
+        assert not {k for k in rows if k.startswith("logger.")}
+
+
+def _help_lines(verb, capsys):
+    capsys.readouterr()
+    assert main([verb, "--help"]) == 0
+    return capsys.readouterr().out.splitlines()
+
+
+def test_pretrain_help_lists_the_eval_keys_its_evaluation_while_training_reads(capsys):
+    rows = {line.split()[0] for line in _help_lines("pretrain", capsys) if line.startswith("  ")}
+    assert {"eval.split", "eval.seed", "eval.workers", "eval.replan_interval", "train.eval_every"} <= rows
+    assert not {"eval.policy", "eval.adapter", "eval.episodes", "eval.videos"} & rows
+
+
+@pytest.mark.parametrize("verb", ["pretrain", "eval", "ttt"])
+def test_a_logger_backend_whose_package_is_missing_stops_before_any_work(tmp_path, capsys, monkeypatch, verb):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "mlflow" else real(name, *a))
+    argv = [verb, "logger.backend=mlflow", f"out_dir={tmp_path}/run", f"data.store={tmp_path}/store",
+            f"ttt.heldout_dir={tmp_path}/heldout", "ttt.scenes=[{mass: 2.0}]"]
+    assert main(argv) == 2
+    assert capsys.readouterr().out.strip() == (
+        "worldagen: <overrides>: logger.backend: mlflow needs the mlflow package, which is not installed here: "
+        "pip install mlflow (or logger.backend=csv, or logger.backend= for no logger)")
+    assert not any(tmp_path.iterdir()), "nothing written"
+
+
 def test_quickstart_without_a_recipe_runs_recipes_lift_quickstart_yaml(capsys):
     import yaml
     from omegaconf import OmegaConf

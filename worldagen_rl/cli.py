@@ -82,13 +82,18 @@ class _Parser(argparse.ArgumentParser):
         raise RecipeError(f"{self.prog.removeprefix('worldagen ')}: {message} (see {self.prog} --help)")
 
 
-#: the recipe groups each verb reads ("" for the top-level keys), for ``worldagen VERB --help``
+#: the eval keys pretraining reads when it evaluates as it trains (``train.eval_every``)
+_EVAL_WHILE_TRAINING = ("eval.split", "eval.seed", "eval.validation_seed", "eval.test_seed", "eval.workers",
+                        "eval.replan_interval", "eval.temporal_ensemble", "eval.history", "eval.world_step",
+                        "eval.approximate_slide")
+#: the recipe groups (or single keys) each verb reads ("" for the top-level keys), for ``worldagen VERB --help``;
+#: a verb with "logger" logs to ``logger.backend``, whose package is checked before any work
 _GROUPS = {
     "collect": ("", "env", "data"),
-    "pretrain": ("", "env", "data", "model", "loss", "optim", "train", "logger"),
-    "eval": ("", "env", "model", "eval"),
-    "ttt": ("", "env", "data", "model", "eval", "ttt"),
-    "ttt-ablations": ("", "env", "data", "model", "eval", "ttt"),
+    "pretrain": ("", "env", "data", "model", "loss", "optim", "train", "logger", *_EVAL_WHILE_TRAINING),
+    "eval": ("", "env", "model", "eval", "logger"),
+    "ttt": ("", "env", "data", "model", "eval", "ttt", "logger"),
+    "ttt-ablations": ("", "env", "data", "model", "eval", "ttt", "logger"),
     "detect": ("", "env", "model", "eval", "ttt"),
     "quickstart": ("", "env", "data", "model", "loss", "optim", "train", "eval", "logger"),
 }
@@ -102,7 +107,8 @@ def _verb_help(verb: str) -> str:
     from worldagen_rl.recipe import recipe_keys
 
     what = re.search(rf"^\* ``{re.escape(verb)}``: (.*)$", __doc__, re.M)
-    rows = [r for r in recipe_keys() if (r[0].split(".")[0] if "." in r[0] else "") in _GROUPS[verb]]
+    rows = [r for r in recipe_keys() if (r[0].split(".")[0] if "." in r[0] else "") in _GROUPS[verb]
+            or r[0] in _GROUPS[verb]]
     column = "default"
     if verb == "quickstart":  # its defaults are its recipe's values
         rows, column = _quickstart_rows(rows)
@@ -177,9 +183,11 @@ def _envs() -> int:
 
 def _check_before_work(verb: str, cfg, where: str) -> None:
     """What a recipe must hold on this machine for ``verb``, cheapest first; a :class:`RecipeError` names the key."""
-    from worldagen_rl.recipe import check_device, check_env, check_writable
+    from worldagen_rl.recipe import check_device, check_env, check_logger, check_writable
 
     check_writable(cfg, _WRITES[verb], where)
+    if "logger" in _GROUPS[verb]:
+        check_logger(cfg.logger, where)
     if verb in ("pretrain", "quickstart"):  # the verbs that train on train.device
         check_device(cfg, where)
     if verb in ("eval", "ttt", "ttt-ablations", "detect"):

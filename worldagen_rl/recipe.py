@@ -208,7 +208,7 @@ class TTTConfig:
 
 @dataclass
 class LoggerConfig:
-    backend: Optional[str] = "csv"  # "csv", "tensorboard", "wandb", or empty (`logger.backend=`): off
+    backend: Optional[str] = "csv"  # "csv", "tensorboard", "wandb", "mlflow" (TorchRL's loggers), or empty (`logger.backend=`): off
     project: str = "worldagen"  # the wandb project
 
 
@@ -243,7 +243,7 @@ _CHOICES = {
     "ttt.preset": ("", "paper"),
     "ttt.optimizer": ("adamw", "sgd"),
     "ttt.trigger": ("always", "never", "auto"),
-    "logger.backend": ("csv", "tensorboard", "wandb", "", None),
+    "logger.backend": ("csv", "tensorboard", "wandb", "mlflow", "", None),
     "eval.split": ("validation", "test"),
 }
 #: the groups of ``worldagen ttt-ablations`` (the keys of :data:`worldagen_rl.ttt.ablations.ABLATIONS`,
@@ -485,6 +485,30 @@ def check_device(cfg: DictConfig, where: str) -> None:
         raise RecipeError(
             f"{where}: train.device: this machine has {count} {device.type} device(s) (0..{count - 1}), got {text!r}"
         )
+
+
+#: the package each ``logger.backend`` needs beyond TorchRL (csv needs none)
+LOGGER_PACKAGES = {"tensorboard": "tensorboard", "wandb": "wandb", "mlflow": "mlflow"}
+
+
+def check_logger(logger_cfg: DictConfig, where: str) -> None:
+    """Check that this machine has the package ``logger.backend`` needs (before any work), naming what to install.
+
+    Args:
+        logger_cfg: the recipe's ``logger`` group.
+
+    Examples:
+        >>> check_logger(load_recipe(None).logger, "<defaults>")  # csv: TorchRL's own
+        >>> LOGGER_PACKAGES["mlflow"]
+        'mlflow'
+    """
+    import importlib.util
+
+    backend = logger_cfg.backend
+    package = LOGGER_PACKAGES.get(backend or "")
+    if package is not None and importlib.util.find_spec(package) is None:
+        raise RecipeError(f"{where}: logger.backend: {backend} needs the {package} package, which is not installed "
+                          f"here: pip install {package} (or logger.backend=csv, or logger.backend= for no logger)")
 
 
 def check_writable(cfg: DictConfig, keys, where: str) -> None:

@@ -18,7 +18,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from worldagen_rl.keys import CAMERA_KEYS, EXECUTED_ACTION_KEY, VECTOR_KEY
-from worldagen_rl.recipe import ModelConfig, RecipeError, store_paths, task_names
+from worldagen_rl.recipe import ModelConfig, RecipeError, check_logger, store_paths, task_names
 
 #: the recipe's ``model`` keys that are WorldAgenConfig fields (all but where the preset starts and the text files are)
 _MODEL_FIELDS = tuple(k for k in ModelConfig.__dataclass_fields__ if k not in ("preset", "text_encoder_path"))
@@ -85,9 +85,13 @@ class Parts:
 
 
 def make_logger(logger_cfg: DictConfig, out: Path, experiment: str = "pretrain"):
-    """A TorchRL logger (``logger.backend``: csv, tensorboard or wandb) in ``out/logs``, or ``None`` when off.
+    """A TorchRL logger (``logger.backend``: csv, tensorboard, wandb or mlflow) in ``out/logs``, or ``None`` when off.
 
     The csv logger keeps videos as mp4 where torchcodec is installed, else as ``.pt`` tensors.
+    mlflow tracks into the SQLite database ``out/logs/mlflow.db`` (mlflow 3.10 takes no
+    file store any more), its artifacts under ``out/logs/mlflow``. A backend whose
+    package is not installed is a :class:`~worldagen_rl.recipe.RecipeError` naming it
+    (:func:`~worldagen_rl.recipe.check_logger`).
 
     Pretraining, evaluation and TTT each log to their own experiment
     (``out/logs/pretrain``, ``out/logs/eval``, ``out/logs/ttt`` for csv and
@@ -106,13 +110,20 @@ def make_logger(logger_cfg: DictConfig, out: Path, experiment: str = "pretrain")
         return None
     import importlib.util
 
-    from torchrl.record.loggers import CSVLogger, get_logger
+    from torchrl.record.loggers import CSVLogger, MLFlowLogger, get_logger
+
+    check_logger(logger_cfg, "recipe")
 
     if logger_cfg.backend == "csv":
         # TorchRL's get_logger asks for mp4, which needs torchcodec; without it the videos are
         # kept as uint8 tensors (.pt), so the logger still holds them (eval writes mp4 files too)
         mp4 = importlib.util.find_spec("torchcodec") is not None
         return CSVLogger(exp_name=experiment, log_dir=str(out / "logs"), video_format="mp4" if mp4 else "pt")
+    if logger_cfg.backend == "mlflow":
+        logs = (out / "logs").resolve()
+        logs.mkdir(parents=True, exist_ok=True)
+        return MLFlowLogger(exp_name=experiment, tracking_uri=f"sqlite:///{logs / 'mlflow.db'}",
+                            artifact_location=(logs / "mlflow").as_uri())
     return get_logger(logger_cfg.backend, logger_name=str(out / "logs"), experiment_name=experiment,
                       **({"project": logger_cfg.project} if logger_cfg.backend == "wandb" else {}))
 
@@ -124,6 +135,8 @@ def _video_module(logger) -> str | None:
     """The package a logger's ``log_video`` needs (``None``: none)."""
     if type(logger).__name__ == "CSVLogger":
         return "torchcodec" if getattr(logger, "video_format", None) == "mp4" else None
+    if type(logger).__name__ == "MLFlowLogger":
+        return "torchcodec"
     return "moviepy"  # tensorboard and wandb encode with it
 
 
