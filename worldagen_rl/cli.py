@@ -20,7 +20,8 @@ Verbs:
 * ``verify STORE``: check every file of a trajectory store against its checksums.
 * ``bench [--quick]``: the benchmark suite.
 
-A bad recipe stops before any work with a one-line message and exit code 2.
+A bad recipe stops before any work with a one-line message and exit code 2, and so does a
+``MUJOCO_GL`` that mujoco would refuse on import (every verb that may start a simulator checks it).
 
 Examples:
     >>> main(["pretrain", "model.n=4", "model.m=2"])
@@ -31,11 +32,13 @@ Examples:
 from __future__ import annotations
 
 import argparse
+import os
+import platform
 import sys
 from pathlib import Path
 from typing import Sequence
 
-from worldagen_rl.errors import RecipeError, WorldAgenError
+from worldagen_rl.errors import RecipeError, SetupError, WorldAgenError
 from worldagen_rl.recipe import load_recipe
 
 RECIPE_VERBS = ("collect", "pretrain", "eval", "ttt", "ttt-ablations", "detect", "quickstart")
@@ -51,6 +54,27 @@ _WRITES = {
 }
 
 
+#: the MUJOCO_GL renderers to name, per system, and every value mujoco accepts there
+#: (mujoco/rendering/classic/gl_context.py: it raises on import for any other)
+_GL_RENDERERS = {"Linux": ("egl", "osmesa", "glfw"), "Darwin": ("cgl", "glfw"), "Windows": ("wgl", "glfw")}
+_GL_ACCEPTED = {"Linux": ("glx",), "": ("", "enable", "enabled", "on", "true", "1", "disable", "disabled", "off",
+                                        "false", "0")}
+#: the verbs that never start a simulator, so never read MUJOCO_GL
+_NO_SIMULATOR = ("model-info", "convert", "verify")
+
+
+def _check_mujoco_gl() -> None:
+    """Refuse, in one line, a ``MUJOCO_GL`` that ``import mujoco`` would meet with a traceback."""
+    value = os.environ.get("MUJOCO_GL")
+    if value is None:
+        return
+    system = platform.system()
+    named = _GL_RENDERERS.get(system, ("glfw",))
+    if value.lower().strip() not in (*named, *_GL_ACCEPTED.get(system, ()), *_GL_ACCEPTED[""]):
+        raise SetupError(f"MUJOCO_GL={value!r}: not a renderer mujoco knows; expected {', '.join(named[:-1])} or "
+                         f"{named[-1]} (e.g. MUJOCO_GL={named[0]}, which renders offscreen without a display)")
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse whose usage errors are one line (a :class:`RecipeError`), as a bad recipe's are."""
 
@@ -58,13 +82,18 @@ class _Parser(argparse.ArgumentParser):
         raise RecipeError(f"{self.prog.removeprefix('worldagen ')}: {message} (see {self.prog} --help)")
 
 
-#: the recipe groups each verb reads ("" for the top-level keys), for ``worldagen VERB --help``
+#: the eval keys pretraining reads when it evaluates as it trains (``train.eval_every``)
+_EVAL_WHILE_TRAINING = ("eval.split", "eval.seed", "eval.validation_seed", "eval.test_seed", "eval.workers",
+                        "eval.replan_interval", "eval.temporal_ensemble", "eval.history", "eval.world_step",
+                        "eval.approximate_slide")
+#: the recipe groups (or single keys) each verb reads ("" for the top-level keys), for ``worldagen VERB --help``;
+#: a verb with "logger" logs to ``logger.backend``, whose package is checked before any work
 _GROUPS = {
     "collect": ("", "env", "data"),
-    "pretrain": ("", "env", "data", "model", "loss", "optim", "train", "logger"),
-    "eval": ("", "env", "model", "eval"),
-    "ttt": ("", "env", "data", "model", "eval", "ttt"),
-    "ttt-ablations": ("", "env", "data", "model", "eval", "ttt"),
+    "pretrain": ("", "env", "data", "model", "loss", "optim", "train", "logger", *_EVAL_WHILE_TRAINING),
+    "eval": ("", "env", "model", "eval", "logger"),
+    "ttt": ("", "env", "data", "model", "eval", "ttt", "logger"),
+    "ttt-ablations": ("", "env", "data", "model", "eval", "ttt", "logger"),
     "detect": ("", "env", "model", "eval", "ttt"),
     "quickstart": ("", "env", "data", "model", "loss", "optim", "train", "eval", "logger"),
 }
@@ -78,7 +107,8 @@ def _verb_help(verb: str) -> str:
     from worldagen_rl.recipe import recipe_keys
 
     what = re.search(rf"^\* ``{re.escape(verb)}``: (.*)$", __doc__, re.M)
-    rows = [r for r in recipe_keys() if (r[0].split(".")[0] if "." in r[0] else "") in _GROUPS[verb]]
+    rows = [r for r in recipe_keys() if (r[0].split(".")[0] if "." in r[0] else "") in _GROUPS[verb]
+            or r[0] in _GROUPS[verb]]
     column = "default"
     if verb == "quickstart":  # its defaults are its recipe's values
         rows, column = _quickstart_rows(rows)
@@ -153,9 +183,11 @@ def _envs() -> int:
 
 def _check_before_work(verb: str, cfg, where: str) -> None:
     """What a recipe must hold on this machine for ``verb``, cheapest first; a :class:`RecipeError` names the key."""
-    from worldagen_rl.recipe import check_device, check_env, check_writable
+    from worldagen_rl.recipe import check_device, check_env, check_logger, check_writable
 
     check_writable(cfg, _WRITES[verb], where)
+    if "logger" in _GROUPS[verb]:
+        check_logger(cfg.logger, where)
     if verb in ("pretrain", "quickstart"):  # the verbs that train on train.device
         check_device(cfg, where)
     if verb in ("eval", "ttt", "ttt-ablations", "detect"):
@@ -245,6 +277,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     verb, rest = argv[0], argv[1:]
     try:
+        if verb not in _NO_SIMULATOR and not {"-h", "--help"} & set(rest):
+            _check_mujoco_gl()  # before anything imports mujoco, which raises on a value it does not know
         if verb == "envs":
             return _envs()
         if verb == "model-info":
