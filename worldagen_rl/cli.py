@@ -94,7 +94,7 @@ _GROUPS = {
     "eval": ("", "env", "model", "eval", "logger"),
     "ttt": ("", "env", "data", "model", "eval", "ttt", "logger"),
     "ttt-ablations": ("", "env", "data", "model", "eval", "ttt", "logger"),
-    "detect": ("", "env", "model", "eval", "ttt"),
+    "detect": ("", "env", "model", "eval", "ttt", "logger"),
     "quickstart": ("", "env", "data", "model", "loss", "optim", "train", "eval", "logger"),
 }
 _FLAGS = ("-h", "--help", "--print-config")
