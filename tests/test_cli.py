@@ -165,9 +165,9 @@ def test_verb_help_lists_its_recipe_keys_with_type_default_and_meaning(capsys, v
 
 
 @pytest.mark.parametrize("verb, logs", [("collect", False), ("pretrain", True), ("eval", True), ("ttt", True),
-                                        ("ttt-ablations", True), ("detect", False), ("quickstart", True)])
+                                        ("ttt-ablations", True), ("detect", True), ("quickstart", True)])
 def test_verb_help_lists_the_logger_keys_of_the_verbs_that_log(capsys, verb, logs):
-    """eval, ttt and ttt-ablations log to logger.backend (make_logger) and did not say so; detect does not log."""
+    """eval, ttt, ttt-ablations and detect log to logger.backend (make_logger) and did not say so; collect does not log."""
     lines = _help_lines(verb, capsys)
     rows = {line.split()[0] for line in lines if line.startswith("  ")}
     if logs:
