@@ -204,3 +204,205 @@ def test_a_checkpoint_of_the_layout_before_policy_folders_converts_and_acts_the_
     (legacy / "worldagen.json").write_text(json.dumps({"model": {}}))
     with pytest.raises(CheckpointError, match="not a checkpoint of the layout before policy folders"):
         WorldAgenPolicy.from_legacy_checkpoint(legacy)
+
+
+# -- identity: the manifest, the statistics, the adapters' binding, the envs it was trained on -----------------------
+def _flip_last_byte(path: Path) -> None:
+    data = bytearray(path.read_bytes())
+    data[-1] ^= 0x01  # inside the last tensor's bytes: shapes and header still check
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("fault, file", [
+    ("flipped_bit", "model.safetensors"),
+    ("vocabulary_from_elsewhere", "vocabulary.json"),
+    ("stats_from_elsewhere", "stats.json"),
+    ("trained_on_edited", "trained_on.json"),
+])
+def test_a_file_that_does_not_match_the_manifest_is_one_error_naming_it(tmp_path, fault, file):
+    from worldagen_rl.errors import PolicyFolderError
+
+    folder = make_policy().save_pretrained(tmp_path / "p")
+    manifest = json.loads((folder / "manifest.json").read_text())["files"]
+    assert set(manifest) == {*POLICY_FILES, "trained_on.json"}  # neither the card nor the recipe
+    elsewhere = WorldAgenPolicy(make_policy().model, stats={k: {s: v + 0.5 for s, v in d.items()}
+                                                            for k, d in make_policy().stats.items()},
+                                vocabulary=["open the door", "stack"]).save_pretrained(tmp_path / "other")
+    if fault == "flipped_bit":
+        _flip_last_byte(folder / file)
+    elif fault == "trained_on_edited":
+        (folder / file).write_text(json.dumps({"envs": ["gym/FetchPush"]}))
+    else:
+        shutil.copy(elsewhere / file, folder / file)
+    with pytest.raises(PolicyFolderError) as err:
+        WorldAgenPolicy.from_pretrained(folder)
+    assert str(folder / file) in str(err.value) and "manifest.json" in str(err.value)
+    assert "\n" not in str(err.value) and err.value.exit_code == 2
+
+
+def test_the_card_the_recipe_and_adapters_may_change_and_a_saved_folder_loads_without_a_notice(tmp_path):
+    import warnings
+
+    folder = make_policy().save_pretrained(tmp_path / "p")
+    (folder / "README.md").write_text("# edited card")
+    (folder / "recipe.yaml").write_text((folder / "recipe.yaml").read_text() + "# a note\n")
+    (folder / "adapters").mkdir()
+    (folder / "notes.txt").write_text("not the policy's: unlisted, unread")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        loaded = WorldAgenPolicy.from_pretrained(folder)
+    assert loaded.trained_on == ["robosuite/Lift"]
+    assert loaded.weights_digest == json.loads((folder / "manifest.json").read_text())["files"]["model.safetensors"]
+
+
+def test_a_folder_without_a_manifest_loads_with_one_notice_and_worldagen_manifest_migrates_it(tmp_path, capsys):
+    import warnings
+
+    from worldagen_rl.cli import main
+    from worldagen_rl.errors import PolicyFolderError
+
+    folder = make_policy().save_pretrained(tmp_path / "p")
+    (folder / "manifest.json").unlink()
+    (folder / "trained_on.json").unlink()  # as every folder written before manifests
+    with pytest.warns(UserWarning) as notices:
+        legacy = WorldAgenPolicy.from_pretrained(folder)
+    assert len(notices) == 1 and "\n" not in str(notices[0].message)
+    assert "no manifest.json" in str(notices[0].message) and "worldagen manifest" in str(notices[0].message)
+    assert legacy.trained_on == ["robosuite/Lift"]  # from recipe.yaml
+    assert main(["manifest", str(folder)]) == 0
+    assert "manifest.json written" in capsys.readouterr().out
+    assert json.loads((folder / "trained_on.json").read_text()) == {"envs": ["robosuite/Lift"]}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert WorldAgenPolicy.from_pretrained(folder).trained_on == ["robosuite/Lift"]
+    sealed = (folder / "manifest.json").read_bytes()
+    assert main(["manifest", str(folder)]) == 0 and (folder / "manifest.json").read_bytes() == sealed
+    assert "left as it is" in capsys.readouterr().out
+    _flip_last_byte(folder / "model.safetensors")
+    with pytest.raises(PolicyFolderError, match="model.safetensors"):
+        WorldAgenPolicy.from_pretrained(folder)
+    assert main(["manifest", str(folder)]) == 2  # a migration never seals a folder that does not check
+    assert "model.safetensors" in capsys.readouterr().out
+
+
+def test_a_checkpoint_carries_the_manifest_of_its_policy_files(tmp_path):
+    """Pretraining writes each checkpoint through save_checkpoint(files=policy.metadata_files(...))."""
+    import warnings
+
+    from worldagen_rl.errors import PolicyFolderError
+    from worldagen_rl.train.checkpoint import save_checkpoint
+
+    policy = make_policy()
+    ckpt = save_checkpoint(tmp_path / "run", step=3, model=policy.model, recipe={"env": {"name": "robosuite/Lift"}},
+                           files={**policy.metadata_files(step=3), "eval.json": {"step": 3, "success": 0.5}})
+    listed = json.loads((ckpt / "manifest.json").read_text())["files"]
+    assert set(listed) == {*POLICY_FILES, "trained_on.json", "recipe.json", "eval.json"}  # not training_state/
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert WorldAgenPolicy.from_pretrained(ckpt).trained_on == ["robosuite/Lift"]
+    shutil.rmtree(ckpt / "training_state")  # handed on without the optimiser: still the whole policy
+    WorldAgenPolicy.from_pretrained(ckpt)
+    (ckpt / "stats.json").write_text((ckpt / "stats.json").read_text().replace("0.1", "0.2", 1))
+    with pytest.raises(PolicyFolderError, match="stats.json"):
+        WorldAgenPolicy.from_pretrained(ckpt)
+
+
+@pytest.mark.parametrize("key, stat, value, needle", [
+    ("action", "std", float("nan"), "action.std[2]: nan; expected finite numbers"),
+    ("observation/state", "mean", float("inf"), "observation/state.mean[2]: inf; expected finite numbers"),
+    ("action", "min", None, "action.min: 6 values, but config.json has action_dim=7"),
+    ("observation/state", "max", None, "observation/state.max: 6 values, but config.json has state_dim=7"),
+    ("action", "mean", "x", "action.mean: expected a list of numbers"),
+])
+def test_stats_that_are_not_finite_or_not_the_models_sizes_are_one_line_naming_file_and_key(tmp_path, key, stat,
+                                                                                           value, needle):
+    from worldagen_rl.errors import PolicyFolderError
+    from worldagen_rl.policy import folder_manifest
+
+    folder = make_policy().save_pretrained(tmp_path / "p")
+    stats = json.loads((folder / "stats.json").read_text())
+    if value is None:
+        stats[key][stat] = stats[key][stat][:6]
+    elif isinstance(value, str):
+        stats[key][stat] = [value] * 7
+    else:
+        stats[key][stat][2] = value
+    (folder / "stats.json").write_text(json.dumps(stats))  # json writes NaN and Infinity, and reads them back
+    (folder / "manifest.json").write_text(json.dumps(folder_manifest(folder)))  # as a folder saved so
+    with pytest.raises(PolicyFolderError) as err:
+        WorldAgenPolicy.from_pretrained(folder)
+    assert str(err.value) == f"{folder / 'stats.json'}: {needle}" and err.value.exit_code == 2
+
+
+def test_an_adapter_made_on_another_policy_of_the_same_shapes_is_refused(tmp_path):
+    from worldagen_rl.errors import AdapterError
+    from worldagen_rl.ttt.adapters import AdapterManager
+
+    mine = WorldAgenPolicy.from_pretrained(make_policy(seed=0).save_pretrained(tmp_path / "mine"))
+    other = WorldAgenPolicy.from_pretrained(make_policy(seed=1).save_pretrained(tmp_path / "other"))
+    manager = AdapterManager(other.model, rank=4)
+    manager.add("mass_3", seed=0)
+    manager.save("mass_3", other.folder / "adapters" / "mass_3--0123456789ab.safetensors",
+                 base_digest=other.weights_digest)
+    manager.remove_all()
+    other.load_adapter("mass_3")  # on its own policy it fits
+    foreign = tmp_path / "mine" / "adapters"
+    shutil.copytree(other.folder / "adapters", foreign)  # a whole adapters/ folder from the other policy
+    with pytest.raises(AdapterError) as err:
+        mine.load_adapter("mass_3")
+    assert str(foreign / "mass_3--0123456789ab.safetensors") in str(err.value) and "\n" not in str(err.value)
+    assert f"sha256 {other.weights_digest[:12]}, not this one ({mine.weights_digest[:12]})" in str(err.value)
+
+
+def test_an_adapter_from_before_bindings_loads_with_one_notice(tmp_path):
+    from worldagen_rl.ttt.adapters import AdapterManager
+
+    policy = WorldAgenPolicy.from_pretrained(make_policy().save_pretrained(tmp_path / "p"))
+    manager = AdapterManager(policy.model, rank=4)
+    manager.add("mass_3", seed=0)
+    manager.save("mass_3", policy.folder / "adapters" / "mass_3.safetensors")  # no base_digest: as before
+    manager.remove_all()
+    with pytest.warns(UserWarning, match="from before bindings") as notices:
+        policy.load_adapter("mass_3")
+    assert len(notices) == 1 and "\n" not in str(notices[0].message)
+
+
+def test_an_adapter_name_is_a_full_stem_or_a_scene_with_one_adapter(tmp_path):
+    policy = WorldAgenPolicy.from_pretrained(make_policy().save_pretrained(tmp_path / "p"))
+    adapters = policy.folder / "adapters"
+    adapters.mkdir()
+    names = ["lift_mass2--0123456789ab", "lift_mass2--ba9876543210", "stack--aaaaaaaaaaaa", "door", "door--bbbbbbbbbbbb"]
+    for name in names:
+        (adapters / f"{name}.safetensors").write_bytes(b"")
+    assert policy.adapter_file("stack") == adapters / "stack--aaaaaaaaaaaa.safetensors"  # the scene's only one
+    assert policy.adapter_file("lift_mass2--ba9876543210") == adapters / "lift_mass2--ba9876543210.safetensors"
+    assert policy.adapter_file("door") == adapters / "door.safetensors"  # an exact stem wins over its scene
+    with pytest.raises(CheckpointError) as err:
+        policy.adapter_file("lift_mass2")
+    message = str(err.value)
+    assert "2 adapters of the scene 'lift_mass2'" in message and "give the full name" in message
+    assert "lift_mass2--0123456789ab, lift_mass2--ba9876543210" in message and "\n" not in message
+    with pytest.raises(CheckpointError, match=r"no adapter 'push' in the policy \(it has: door, door--bbbbbbbbbbbb"):
+        policy.adapter_file("push")
+    # the out_dir's adapters are looked in after the policy's own
+    extra = tmp_path / "out" / "ttt" / "adapters"
+    extra.mkdir(parents=True)
+    (extra / "push--cccccccccccc.safetensors").write_bytes(b"")
+    assert policy.adapter_file("push", also=[extra]) == extra / "push--cccccccccccc.safetensors"
+
+
+def test_an_unbatched_env_is_played_as_a_batch_of_one():
+    """``env.rollout(T, policy.executor())`` on a plain env, as TorchRL users write it (the README's snippet)."""
+    from torchrl.envs import Compose, InitTracker, StepCounter, TransformedEnv
+
+    sys.path.insert(0, str(Path(__file__).parent / "data"))
+    from _toy_env import ToyReachEnv
+
+    policy = make_policy()
+    env = ToyReachEnv(size=32, horizon=40, terminate_on_success=False)
+    env.set_seed(7)
+    env = TransformedEnv(env, Compose(InitTracker(), StepCounter(), *policy.env_transforms()))
+    with torch.no_grad():
+        rollout = env.rollout(12, policy.executor(), break_when_any_done=False)
+    assert rollout.batch_size == (12,) and rollout.get("action").shape == (12, 7)
+    assert [v.hex() for v in rollout.get("action").flatten().tolist()] == rollout_actions(policy)  # as batched

@@ -18,6 +18,8 @@ Verbs:
 * ``model-info PRESET``: parameter counts, tokens and FLOPs per unit.
 * ``convert SRC --format libero|lerobot|calvin DEST``: a dataset into our store.
 * ``verify STORE``: check every file of a trajectory store against its checksums.
+* ``manifest DIR``: check a policy folder and, if it has none (written before manifests), write its
+  ``manifest.json`` and ``trained_on.json`` (``WorldAgenPolicy.add_manifest``).
 * ``bench [--quick]``: the benchmark suite.
 
 A bad recipe stops before any work with a one-line message and exit code 2.
@@ -201,6 +203,17 @@ def _verify(rest: Sequence[str]) -> int:
     return 0
 
 
+def _manifest(rest: Sequence[str]) -> int:
+    from worldagen_rl.policy import WorldAgenPolicy
+
+    parser = _Parser(prog="worldagen manifest")
+    parser.add_argument("folder")
+    folder = parser.parse_args(rest).folder
+    written = WorldAgenPolicy.add_manifest(folder)
+    print(f"{folder}: {'manifest.json written' if written else 'every file matches its manifest.json (left as it is)'}")
+    return 0
+
+
 def _run_recipe_verb(verb: str, cfg, path: str | None = None, overrides: Sequence[str] = ()) -> int:
     if verb == "collect":
         from worldagen_rl.train.jobs import run_collect
@@ -236,7 +249,7 @@ def _run_recipe_verb(verb: str, cfg, path: str | None = None, overrides: Sequenc
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; returns the process exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    verbs = RECIPE_VERBS + ("envs", "model-info", "convert", "verify", "bench", "study")
+    verbs = RECIPE_VERBS + ("envs", "model-info", "convert", "verify", "manifest", "bench", "study")
     if not argv or argv[0] in ("-h", "--help") or argv[0] not in verbs:
         print(__doc__.split("Examples:")[0].strip())
         if argv and argv[0] not in ("-h", "--help"):
@@ -284,6 +297,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 0
         if verb == "verify":
             return _verify(rest)
+        if verb == "manifest":
+            return _manifest(rest)
         if verb == "study":
             from worldagen_rl.train.study import main as study_main
 

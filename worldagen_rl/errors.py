@@ -28,6 +28,7 @@ __all__ = [
     "CheckpointError",
     "DataFormatError",
     "NonFiniteLossError",
+    "PolicyFolderError",
     "RecipeError",
     "StoreError",
     "WorldAgenError",
@@ -90,6 +91,17 @@ class StoreError(WorldAgenError, RuntimeError):
 
 class CheckpointError(WorldAgenError, RuntimeError):
     """A checkpoint that is missing, truncated or altered; the message names the file."""
+
+
+class PolicyFolderError(CheckpointError):
+    """A policy folder whose files do not check: one altered or from another folder (against its
+    ``manifest.json``), or statistics that are not finite or not the model's sizes.
+
+    The folder was given by the user, who can fix it or give another: exit code 2.
+    The message is one line naming the file (and the key).
+    """
+
+    exit_code = 2
 
 
 class AdapterError(WorldAgenError, ValueError):

@@ -21,13 +21,24 @@ of a run is one)::
     model.safetensors    the weights
     stats.json           state and action statistics (min, max, mean, std)
     vocabulary.json      the instructions and the text encoder's local path
+    trained_on.json      the envs (tasks) it was trained on: {"envs": [...]}
+    manifest.json        the sha256 of every file above (written last)
     recipe.yaml          the training recipe, for provenance only
     README.md            a generated model card
-    adapters/<scene>.safetensors   LoRA adapters (TTT), optional
+    adapters/<scene>--<settings12>.safetensors   LoRA adapters (TTT), optional
 
 :meth:`~WorldAgenPolicy.from_pretrained` never unpickles (JSON and
 safetensors only) and checks every file: a missing file, a wrong, missing or
-extra tensor is one :class:`~worldagen_rl.errors.CheckpointError` naming it.
+extra tensor is one :class:`~worldagen_rl.errors.CheckpointError` naming it;
+a file that does not match its digest in ``manifest.json`` (flipped bits, a
+``vocabulary.json`` from another folder) and statistics that are not finite or
+not the model's sizes are one :class:`~worldagen_rl.errors.PolicyFolderError`
+(exit 2) naming the file. The manifest covers every top-level file but the
+card and the recipe, which people edit; ``adapters/`` carry their own digest
+and are bound to the weights (:attr:`~WorldAgenPolicy.weights_digest`), and a
+checkpoint's ``training_state/`` is the run's, not the policy's. A folder from
+before manifests loads with a one-line notice;
+:meth:`~WorldAgenPolicy.add_manifest` (``worldagen manifest DIR``) migrates it.
 
 Examples:
     >>> import tempfile
@@ -47,20 +58,34 @@ Examples:
 from __future__ import annotations
 
 import json
+import math
+import os
+import re
 import shutil
+import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from worldagen_rl.errors import CheckpointError
-from worldagen_rl.io import sha256_file, tensor_digest
+from worldagen_rl.errors import CheckpointError, PolicyFolderError
+from worldagen_rl.io import sha256_file, tensor_digest, write_atomic
 from worldagen_rl.keys import ACTION_KEY, CAMERA_KEYS, EXECUTED_ACTION_KEY, NO_LANGUAGE, STATE_KEY
 
 #: the files every policy folder has (the others are optional)
 POLICY_FILES = ("config.json", "model.safetensors", "stats.json", "vocabulary.json")
 ADAPTERS = "adapters"
+#: the sha256 of every other top-level file of the folder, written after them
+MANIFEST = "manifest.json"
+#: the envs (tasks) the policy was trained on
+TRAINED_ON = "trained_on.json"
+#: the files the manifest leaves out: the card and the recipe are edited by people (and itself)
+UNSEALED = ("README.md", "recipe.yaml", MANIFEST)
+_MANIFEST_FORMAT = "worldagen_rl.policy-manifest/1"
+#: a TTT adapter's file stem: ``<scene>--<settings12>``, the 12-hex digest of the settings that made it
+_ADAPTER_STEM = re.compile(r"(?P<scene>.+)--[0-9a-f]{12}")
 
 
 @dataclass
@@ -122,6 +147,117 @@ def _read_json(path: Path) -> Any:
         raise CheckpointError(f"{path}: unreadable ({err})") from None
 
 
+def folder_manifest(folder: str | Path) -> dict:
+    """The manifest of a policy folder as it is on disk: the sha256 of each top-level file but :data:`UNSEALED`.
+
+    Subfolders are left out: ``adapters/`` carry their own digest and binding,
+    a checkpoint's ``training_state/`` is the run's. :meth:`WorldAgenPolicy.save_pretrained`
+    (and every checkpoint, through :meth:`WorldAgenPolicy.metadata_files`) writes it after the other files.
+
+    Examples:
+        >>> import tempfile
+        >>> folder = Path(tempfile.mkdtemp())
+        >>> _ = (folder / "stats.json").write_text("{}"); _ = (folder / "README.md").write_text("# card")
+        >>> folder_manifest(folder)["files"]
+        {'stats.json': '44136fa355b3678a1146ad16f7e8649e94fb4fc21fe77e8310c060f61caaff8a'}
+    """
+    folder = Path(folder)
+    files = {p.name: sha256_file(p) for p in sorted(folder.iterdir())
+             if p.is_file() and p.name not in UNSEALED and not p.name.startswith(".")}
+    return {"format": _MANIFEST_FORMAT, "files": files}
+
+
+def check_manifest(folder: str | Path) -> dict[str, str] | None:
+    """Check every file ``manifest.json`` lists against its sha256; returns ``{file: sha256}``, ``None`` without one.
+
+    The files the policy is read from (:data:`POLICY_FILES`, and ``trained_on.json``
+    where it exists) must be listed.
+
+    Raises:
+        PolicyFolderError: one line naming the file that is missing, unlisted or altered
+            (or the manifest, when it is not one).
+    """
+    folder = Path(folder)
+    path = folder / MANIFEST
+    if not path.is_file():
+        return None
+    data = _read_json(path)
+    files = data.get("files") if isinstance(data, dict) else None
+    if not isinstance(files, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in files.items()):
+        raise PolicyFolderError(f"{path}: not a policy manifest (expected {{\"files\": {{name: sha256}}}})")
+    for name in (*POLICY_FILES, TRAINED_ON):
+        if name not in files and (name in POLICY_FILES or (folder / name).is_file()):
+            raise PolicyFolderError(f"{folder / name}: not listed in {MANIFEST}, so it cannot be checked "
+                                    "(the folder was changed after it was written)")
+    for name, digest in files.items():
+        file = folder / name
+        if Path(name).name != name or name in UNSEALED:
+            raise PolicyFolderError(f"{path}: lists {name!r}, which is not a file of the folder it seals")
+        if not file.is_file():
+            raise PolicyFolderError(f"{file}: no such file (listed in {MANIFEST})")
+        actual = sha256_file(file)
+        if actual != digest:
+            raise PolicyFolderError(f"{file}: sha256 {actual[:12]}, but {MANIFEST} records {digest[:12]}: the file "
+                                    "was altered or comes from another policy folder")
+    return files
+
+
+#: the statistics the policy's scaling reads, and the config field each one's length must match
+_STATS_SIZES = {"observation/state": "state_dim", "action": "action_dim"}
+
+
+def _check_stats(file: Path, data: dict, config) -> None:
+    """Statistics the scaling can use: finite numbers, one per state or action dimension."""
+    for key, field in _STATS_SIZES.items():
+        stats, size = data[key], getattr(config, field)
+        if not isinstance(stats, dict):
+            raise PolicyFolderError(f"{file}: {key}: expected min, max, mean and std lists, got {type(stats).__name__}")
+        for stat in ("min", "max", "mean", "std"):
+            values = stats.get(stat)
+            if values is None:
+                raise PolicyFolderError(f"{file}: {key}.{stat}: missing")
+            if not isinstance(values, list) or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                       for v in values):
+                raise PolicyFolderError(f"{file}: {key}.{stat}: expected a list of numbers")
+            bad = next((i for i, v in enumerate(values) if not math.isfinite(v)), None)
+            if bad is not None:
+                raise PolicyFolderError(f"{file}: {key}.{stat}[{bad}]: {values[bad]}; expected finite numbers")
+            if len(values) != size:
+                raise PolicyFolderError(f"{file}: {key}.{stat}: {len(values)} values, but config.json has "
+                                        f"{field}={size}")
+
+
+def recipe_envs(recipe: dict | None) -> list[str] | None:
+    """The envs a training recipe names (``env.tasks``, else ``[env.name]``), ``None`` when it names none.
+
+    Examples:
+        >>> recipe_envs({"env": {"name": "gym/FetchReach", "tasks": []}}), recipe_envs({"train": {}})
+        (['gym/FetchReach'], None)
+    """
+    env = (recipe or {}).get("env") or {}
+    envs = list(env.get("tasks") or ([env["name"]] if env.get("name") else []))
+    return envs or None
+
+
+def _read_trained_on(file: Path) -> list[str]:
+    data = _read_json(file)
+    envs = data.get("envs") if isinstance(data, dict) else None
+    if not isinstance(envs, list) or not envs or not all(isinstance(e, str) and e for e in envs):
+        raise PolicyFolderError(f"{file}: envs: expected a non-empty list of env names")
+    return envs
+
+
+def adapter_scene(stem: str) -> str:
+    """The scene an adapter's file stem names: ``<scene>`` of ``<scene>--<settings12>``, else the stem (legacy).
+
+    Examples:
+        >>> adapter_scene("lift_mass2--0123456789ab"), adapter_scene("lift_mass2")
+        ('lift_mass2', 'lift_mass2')
+    """
+    match = _ADAPTER_STEM.fullmatch(stem)
+    return match["scene"] if match else stem
+
+
 def rollout_windows(rollouts: list, n: int, m: int, units: int, causal: bool = False):
     """Cut finished rollouts (step TensorDicts ``[T]``) into windows of ``units`` whole units each.
 
@@ -166,6 +302,8 @@ class WorldAgenPolicy:
         text_encoder_path: the local folder of a CLIP or MiniLM text encoder.
         recipe: the training recipe (provenance: written to ``recipe.yaml``, never read to act).
         folder: where it was loaded from (``None``: built in memory).
+        trained_on: the envs (tasks) it was trained on (``None``: the recipe's ``env.tasks``
+            or ``env.name``, if it has a recipe).
 
     Examples:
         See the module's docstring; ``policy.executor()`` is what acts in
@@ -173,7 +311,7 @@ class WorldAgenPolicy:
     """
 
     def __init__(self, model, *, stats: dict, vocabulary, text_encoder=None, text_encoder_path: str | None = None,
-                 recipe: dict | None = None, folder: str | Path | None = None):
+                 recipe: dict | None = None, folder: str | Path | None = None, trained_on: Sequence[str] | None = None):
         from worldagen_rl.models.text import make_text_encoder
 
         self.model = model
@@ -188,7 +326,11 @@ class WorldAgenPolicy:
                                   f"instruction_dim={self.config.instruction_dim}")
         self.recipe = recipe
         self.folder = Path(folder) if folder is not None else None
+        #: the envs (tasks) it was trained on; ``None``: not recorded
+        self.trained_on = list(trained_on) if trained_on is not None else recipe_envs(recipe)
         self._weights_digest: str | None = None
+        #: the file of the adapter :meth:`load_adapter` put on last (``None``: none)
+        self.adapter_path: Path | None = None
 
     # -- what the policy is ------------------------------------------------------
     @property
@@ -377,30 +519,65 @@ class WorldAgenPolicy:
         model.load_state_dict({k: v.detach().cpu() for k, v in self.model.state_dict().items()}, strict=True)
         model.eval()
         return WorldAgenPolicy(model, stats=self.stats, vocabulary=self.vocabulary, text_encoder=self.text_encoder,
-                               text_encoder_path=self.text_encoder_path, recipe=self.recipe, folder=self.folder)
+                               text_encoder_path=self.text_encoder_path, recipe=self.recipe, folder=self.folder,
+                               trained_on=self.trained_on)
 
     # -- adapters -------------------------------------------------------------------------
-    def adapter_file(self, adapter: str | Path) -> Path:
-        """The file of an adapter: a path to a ``.safetensors`` file, or a name in ``adapters/``."""
+    def adapter_file(self, adapter: str | Path, *, also: Sequence[str | Path] = ()) -> Path:
+        """The file of an adapter: a path to a ``.safetensors`` file, or a name in ``adapters/`` (then in ``also``).
+
+        TTT saves each scene's adapter as ``<scene>--<settings12>.safetensors`` (the
+        12-hex digest of the settings that made it; before that, ``<scene>.safetensors``),
+        so one scene may have several. A name is looked up in the policy's
+        ``adapters/``, then in each folder of ``also``, the first folder with a match winning:
+
+        * a file whose stem is the name exactly is the adapter;
+        * else the adapters whose scene (the stem before ``--<settings12>``) is the name:
+          exactly one is the adapter; several are refused in one line listing them
+          (give the full name, e.g. ``eval.adapter=lift_mass2--0123456789ab``);
+        * none, in any folder: one line listing the adapters that exist.
+
+        Raises:
+            CheckpointError: the file or name is not there, or the name is ambiguous.
+        """
         path = Path(adapter)
         if path.suffix == ".safetensors" or path.is_file():
             if not path.is_file():
                 raise CheckpointError(f"{path}: no such adapter file")
             return path
-        if self.folder is None:
+        if self.folder is None and not also:
             raise CheckpointError(f"adapter {adapter!r}: a policy built in memory has no adapters/ folder; give a file")
-        file = self.folder / ADAPTERS / f"{adapter}.safetensors"
-        if not file.is_file():
-            names = sorted(p.stem for p in (self.folder / ADAPTERS).glob("*.safetensors"))
-            raise CheckpointError(f"{file}: no adapter {adapter!r} in the policy (it has: {', '.join(names) or 'none'})")
-        return file
+        name = str(adapter)
+        folders = ([self.folder / ADAPTERS] if self.folder is not None else []) + [Path(f) for f in also]
+        for folder in folders:
+            exact = folder / f"{name}.safetensors"
+            if exact.is_file():
+                return exact
+            scene = sorted(p for p in folder.glob("*.safetensors") if adapter_scene(p.stem) == name)
+            if len(scene) == 1:
+                return scene[0]
+            if scene:
+                raise CheckpointError(f"{folder}: {len(scene)} adapters of the scene {name!r} "
+                                      f"({', '.join(p.stem for p in scene)}); give the full name of one, "
+                                      f"e.g. {scene[0].stem}")
+        names = sorted({p.stem for folder in folders for p in folder.glob("*.safetensors")})
+        raise CheckpointError(f"{folders[0] / (name + '.safetensors')}: no adapter {name!r} in the policy "
+                              f"(it has: {', '.join(names) or 'none'})")
 
     def load_adapter(self, adapter: str | Path):
-        """Put a saved LoRA adapter on the backbone and activate it; returns the ``AdapterManager``."""
+        """Put a saved LoRA adapter on the backbone and activate it; returns the ``AdapterManager``.
+
+        ``adapter`` is resolved by :meth:`adapter_file`. The adapter must be bound to
+        this policy's weights (:attr:`weights_digest`): one made on another policy,
+        even of the same shapes, is refused in one line; one from before bindings
+        loads with a one-line notice.
+        """
         from worldagen_rl.ttt.adapters import AdapterManager
 
         manager = AdapterManager(self.model)
-        manager.load(self.adapter_file(adapter))
+        file = self.adapter_file(adapter)
+        manager.load(file, base_digest=self.weights_digest)
+        self.adapter_path = file
         return manager
 
     # -- the folder ------------------------------------------------------------------
@@ -431,7 +608,13 @@ class WorldAgenPolicy:
         return "\n".join(lines)
 
     def metadata_files(self, *, step: int | None = None, figures: dict | None = None) -> dict[str, Any]:
-        """The folder's files besides the weights: ``{name: JSON data or text}``."""
+        """The folder's files besides the weights: ``{name: JSON data or text}``.
+
+        ``manifest.json``'s value is :func:`folder_manifest`, a callable of the
+        folder: whoever writes the folder (:meth:`save_pretrained`, a checkpoint's
+        :func:`~worldagen_rl.train.checkpoint.save_checkpoint`) calls it once every
+        other file is written, and writes what it returns.
+        """
         files: dict[str, Any] = {
             "config.json": self.config.to_dict(),
             "stats.json": _stats_to_json(self.stats),
@@ -439,27 +622,74 @@ class WorldAgenPolicy:
                                 "text_encoder_path": self.text_encoder_path},
             "README.md": self.card(step=step, figures=figures),
         }
+        if self.trained_on is not None:
+            files[TRAINED_ON] = {"envs": self.trained_on}
         if self.recipe is not None:
             from omegaconf import OmegaConf
 
             files["recipe.yaml"] = OmegaConf.to_yaml(OmegaConf.create(self.recipe))
+        files[MANIFEST] = folder_manifest
         return files
 
     def save_pretrained(self, folder: str | Path, *, step: int | None = None, figures: dict | None = None) -> Path:
-        """Write the policy folder (replacing the files it names; adapters loaded from a folder are copied)."""
-        from safetensors.torch import save_file
+        """Write the policy folder (replacing the files it names; adapters loaded from a folder are copied).
 
-        from worldagen_rl.io import write_atomic
+        Every file is written whole (through a temporary file), ``manifest.json`` last.
+        """
+        from safetensors.torch import save_file
 
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
         state = {k: v.detach().cpu().contiguous() for k, v in self.model.state_dict().items()}
-        save_file(state, str(folder / "model.safetensors"))
-        for name, data in self.metadata_files(step=step, figures=figures).items():
+        tmp = folder / ".model.safetensors.tmp"
+        save_file(state, str(tmp))
+        os.replace(tmp, folder / "model.safetensors")
+        files = self.metadata_files(step=step, figures=figures)
+        for name, data in sorted(files.items(), key=lambda item: callable(item[1])):  # the manifest last
+            data = data(folder) if callable(data) else data
             write_atomic(folder / name, data if isinstance(data, str) else json.dumps(data, indent=1))
         if self.folder is not None and (self.folder / ADAPTERS).is_dir() and self.folder.resolve() != folder.resolve():
             shutil.copytree(self.folder / ADAPTERS, folder / ADAPTERS, dirs_exist_ok=True)
         return folder
+
+    @classmethod
+    def add_manifest(cls, folder: str | Path) -> bool:
+        """Migrate a policy folder written before manifests: record what it is, so that every later load checks it.
+
+        The folder is loaded first (every check of :meth:`from_pretrained`); then the
+        envs it was trained on are written to ``trained_on.json`` (from ``recipe.yaml``,
+        when it names them and the file is not there), and ``manifest.json`` last. A
+        folder that has a manifest is verified against it and left as it is.
+        ``worldagen manifest DIR`` runs this.
+
+        Returns:
+            whether a manifest was written (``False``: the folder had one, and it checks).
+
+        Examples:
+            >>> import tempfile
+            >>> from worldagen_rl.models import WorldAgen
+            >>> from worldagen_rl.models.config import tiny
+            >>> stats = {k: {"min": -torch.ones(7), "max": torch.ones(7), "mean": torch.zeros(7), "std": torch.ones(7)}
+            ...          for k in ("observation/state", "action")}
+            >>> model = WorldAgen(tiny(instruction_dim=3, depth=1, width=32, heads=2, kv_heads=2, head_dim=16))
+            >>> policy = WorldAgenPolicy(model, stats=stats, vocabulary=["lift"], recipe={"env": {"name": "robosuite/Lift"}})
+            >>> folder = policy.save_pretrained(tempfile.mkdtemp())
+            >>> WorldAgenPolicy.add_manifest(folder)  # save_pretrained wrote one already
+            False
+            >>> (folder / "manifest.json").unlink(); (folder / "trained_on.json").unlink()  # as an old folder
+            >>> WorldAgenPolicy.add_manifest(folder), json.loads((folder / "trained_on.json").read_text())
+            (True, {'envs': ['robosuite/Lift']})
+        """
+        folder = Path(folder)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the notice of a folder without a manifest: this writes one
+            policy = cls.from_pretrained(folder)
+        if (folder / MANIFEST).is_file():
+            return False
+        if policy.trained_on is not None and not (folder / TRAINED_ON).is_file():
+            write_atomic(folder / TRAINED_ON, json.dumps({"envs": policy.trained_on}, indent=1))
+        write_atomic(folder / MANIFEST, json.dumps(folder_manifest(folder), indent=1))
+        return True
 
     @classmethod
     def from_pretrained(cls, folder: str | Path, *, text_encoder_path: str | None = None,
@@ -470,9 +700,15 @@ class WorldAgenPolicy:
             text_encoder_path: the text encoder's local folder on this machine
                 (``None``: the one saved in ``vocabulary.json``).
 
+        A folder without ``manifest.json`` (written before manifests) loads with a
+        one-line notice, its files unchecked, and the envs it was trained on read
+        from ``recipe.yaml``; :meth:`add_manifest` migrates it.
+
         Raises:
             CheckpointError: a missing or unreadable file, a config that does not
                 check, weights that do not match it (the file and tensors named).
+            PolicyFolderError: a file that does not match ``manifest.json``, statistics
+                that are not finite or not the model's sizes (the file and key named).
         """
         from worldagen_rl.models import WorldAgen
         from worldagen_rl.models.config import WorldAgenConfig
@@ -498,17 +734,31 @@ class WorldAgenPolicy:
         if vocab.get("text_encoder", config.text_encoder) != config.text_encoder:
             raise CheckpointError(f"{folder / 'vocabulary.json'}: text encoder {vocab['text_encoder']!r}, but "
                                   f"config.json has {config.text_encoder!r}")
+        _check_stats(folder / "stats.json", stats_data, config)
         model = WorldAgen(config)
         load_state_strict(model, load_model_state(folder), folder / "model.safetensors")
+        # after the structural checks, which name the tensor or key at fault: the digests catch the rest
+        digests = check_manifest(folder)
         model.to(map_location).eval()
         recipe = None
         if (folder / "recipe.yaml").is_file():
             from omegaconf import OmegaConf
 
             recipe = OmegaConf.to_container(OmegaConf.load(folder / "recipe.yaml"))
+        trained_on = _read_trained_on(folder / TRAINED_ON) if (folder / TRAINED_ON).is_file() else None
+        notices = [] if digests is not None else ["no manifest.json (a folder from before manifests): its files "
+                                                   "are not checked"]
+        if trained_on is None:
+            trained_on = recipe_envs(recipe)
+            notices.append(f"the envs it was trained on are read from recipe.yaml ({', '.join(trained_on)})"
+                           if trained_on else "the envs it was trained on are not recorded, so none is refused")
+        if notices:
+            fix = f"; `worldagen manifest {folder}` records them" if digests is None else ""
+            warnings.warn(f"{folder}: {'; '.join(notices)}{fix}", stacklevel=2)
         policy = cls(model, stats=_stats_from_json(stats_data), vocabulary=vocab["instructions"],
-                     text_encoder_path=text_encoder_path or vocab.get("text_encoder_path"), recipe=recipe, folder=folder)
-        policy._weights_digest = sha256_file(folder / "model.safetensors")
+                     text_encoder_path=text_encoder_path or vocab.get("text_encoder_path"), recipe=recipe,
+                     folder=folder, trained_on=trained_on)
+        policy._weights_digest = (digests or {}).get("model.safetensors") or sha256_file(folder / "model.safetensors")
         return policy
 
     @classmethod
@@ -546,4 +796,7 @@ class WorldAgenPolicy:
 #: what a checkpoint of the layout before policy folders holds beside its weights
 LEGACY_FILE = "worldagen.json"
 
-__all__ = ["POLICY_FILES", "WindowPipeline", "WorldAgenPolicy", "instruction_vocabulary", "rollout_windows"]
+__all__ = [
+    "MANIFEST", "POLICY_FILES", "TRAINED_ON", "WindowPipeline", "WorldAgenPolicy", "adapter_scene", "check_manifest",
+    "folder_manifest", "instruction_vocabulary", "recipe_envs", "rollout_windows",
+]

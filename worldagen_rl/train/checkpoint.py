@@ -132,7 +132,9 @@ def save_checkpoint(
     Args:
         recipe: the resolved recipe, written as ``recipe.json``.
         files: more files to write inside the checkpoint, ``{name: data}`` (a ``str`` as
-            text, anything else as JSON): pretraining writes the policy folder's.
+            text, anything else as JSON): pretraining writes the policy folder's. A callable
+            ``data(folder)`` is called once every other file is written, and what it returns
+            is written (the policy's manifest of the files' digests).
         model_state: the state dict to write instead of ``model.state_dict()``
             (a sharded model's, gathered whole).
         optimizer_state: the same for ``optimizer.state_dict()``.
@@ -153,6 +155,8 @@ def save_checkpoint(
     if recipe is not None:
         _write_json(tmp / "recipe.json", recipe)
     for file_name, data in (files or {}).items():
+        if callable(data):
+            continue
         if isinstance(data, str):
             (tmp / file_name).write_text(data)
         else:
@@ -168,6 +172,9 @@ def save_checkpoint(
     }
     save_file(tensors, str(tmp / "training_state" / "tensors.safetensors"))
     _write_json(tmp / "training_state" / "state.json", state)
+    for file_name, data in (files or {}).items():
+        if callable(data):  # after every other file: a digest of them
+            _write_json(tmp / file_name, data(tmp))
     if final.exists():  # a checkpoint of the same step from a run that resumed before it
         shutil.rmtree(final)
     os.replace(tmp, final)

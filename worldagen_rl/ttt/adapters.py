@@ -52,6 +52,7 @@ import contextlib
 import copy
 import json
 import shutil
+import warnings
 from pathlib import Path
 from typing import Iterator, Sequence
 
@@ -496,7 +497,8 @@ class AdapterManager:
 
         Args:
             base_digest: the weights digest of the policy it goes on: an adapter bound to
-                another policy is refused. Defaults to ``None`` (no check).
+                another policy is refused; one bound to none (saved before bindings) loads
+                with a one-line warning. Defaults to ``None`` (no check).
 
         Returns:
             the adapter's name.
@@ -523,6 +525,9 @@ class AdapterManager:
         if base_digest is not None and bound is not None and bound != base_digest:
             raise AdapterError(f"{path}: made on the policy with weights sha256 {bound[:12]}, not this one "
                                f"({base_digest[:12]}); an adapter only fits the policy it was trained on")
+        if base_digest is not None and bound is None:
+            warnings.warn(f"{path}: an adapter from before bindings (no {BASE_DIGEST} in its header): not checked "
+                          "against the policy it goes on", stacklevel=2)
         try:
             cfg = json.loads(meta["config"])
             rank, alpha, dropout = cfg["rank"], cfg["alpha"], cfg["dropout"]
