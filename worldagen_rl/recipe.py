@@ -161,7 +161,12 @@ class EvalConfig:
     approximate_slide: bool = False
     checkpoint: str = ""  # a checkpoint folder of the run; empty: the run's last checkpoint
     policy: str = ""  # a policy folder, or a run folder (its last checkpoint); empty: out_dir's; the model group is then unneeded
-    adapter: str = ""  # a saved LoRA adapter to act with: a name in the policy's adapters/, or a .safetensors file
+    # a saved LoRA adapter to act with: a .safetensors file, or a name in the policy's adapters/: the full
+    # <scene>--<settings12> stem, or a scene's name where that scene has exactly one adapter
+    adapter: str = ""
+    # act in an env the policy was not trained on (its trained_on.json); a shift of a trained env (env.shift,
+    # a LIBERO-PRO perturbation libero/<suite>_<perturbation> of a trained libero/<suite>) is not another env
+    allow_other_env: bool = False
 
 
 @dataclass

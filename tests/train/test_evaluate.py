@@ -193,3 +193,50 @@ def test_eval_adapter_acts_with_a_saved_adapter(trained, tmp_path):
         from worldagen_rl.ttt.loop import ttt_parts
 
         ttt_parts(OmegaConf.merge(trained, {"eval": {"adapter": "scene"}}))
+
+
+def test_eval_json_says_which_policy_and_envs_and_another_env_is_refused_before_any_work(trained, tmp_path, capsys):
+    import warnings
+
+    from worldagen_rl.cli import main
+    from worldagen_rl.io import sha256_file
+    from worldagen_rl.train.checkpoint import latest_checkpoint
+
+    ckpt = latest_checkpoint(trained.out_dir)
+    assert (ckpt / "manifest.json").is_file()  # pretraining's checkpoints are sealed too
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)  # no notice: the checkpoint has its manifest and envs
+        row = run_eval(trained, progress=False)["tasks"][0]
+    assert row["policy_sha256"] == sha256_file(ckpt / "model.safetensors")
+    assert row["trained_on"] == ["robosuite/Lift"] and row["allow_other_env"] is False and row["other_env"] is False
+    assert json.loads((tmp_path / "run" / "eval" / "eval.json").read_text())[0]["trained_on"] == ["robosuite/Lift"]
+
+    out = tmp_path / "stack"
+    capsys.readouterr()  # the table the eval above printed
+    code = main(["eval", f"eval.policy={ckpt}", f"out_dir={out}", "env.name=robosuite/Stack", "env.size=32",
+                 "logger.backend="])
+    printed = capsys.readouterr().out.strip().splitlines()
+    assert code == 2 and len(printed) == 1 and "robosuite/Stack, but the policy" in printed[0]
+    assert not out.exists()
+
+
+def test_a_policy_with_nan_statistics_is_one_line_exit_2_and_nothing_written(tmp_path, capsys):
+    import torch
+
+    from worldagen_rl.cli import main
+    from worldagen_rl.models import WorldAgen
+    from worldagen_rl.models.config import tiny
+    from worldagen_rl.policy import WorldAgenPolicy
+
+    stats = {k: {"min": -torch.ones(7), "max": torch.ones(7), "mean": torch.zeros(7), "std": torch.ones(7)}
+             for k in ("observation/state", "action")}
+    stats["action"]["std"][3] = float("nan")  # a store with a NaN in it gives such statistics
+    model = WorldAgen(tiny(image_size=32, instruction_dim=4, depth=1, width=32, heads=2, kv_heads=2, head_dim=16))
+    folder = WorldAgenPolicy(model, stats=stats, vocabulary=["lift", "stack"],
+                             recipe={"env": {"name": "robosuite/Lift"}}).save_pretrained(tmp_path / "p")
+    out = tmp_path / "out"
+    code = main(["eval", f"eval.policy={folder}", f"out_dir={out}", "env.size=32", "logger.backend="])
+    printed = capsys.readouterr().out.strip().splitlines()
+    assert code == 2 and printed == [f"worldagen: PolicyFolderError: {folder / 'stats.json'}: action.std[3]: nan; "
+                                     "expected finite numbers"]
+    assert not out.exists()

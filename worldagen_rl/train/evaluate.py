@@ -43,7 +43,7 @@ from tqdm.auto import tqdm
 from worldagen_rl.envs.runtime import PHYSICS_UNSTABLE_KEY, SEED_KEY
 from worldagen_rl.keys import IMAGE_KEY, SUBTASKS_DONE_KEY, SUCCESS_KEY
 from worldagen_rl.recipe import eval_seed, save_recipe
-from worldagen_rl.io import write_atomic
+from worldagen_rl.io import sha256_file, write_atomic
 from worldagen_rl.train.metrics import SuccessRate, average_chain_length, markdown_table
 
 
@@ -442,14 +442,27 @@ def run_eval(cfg: DictConfig, *, progress: bool = True, checkpoint: str | None =
     ``eval.split`` (validation by default; ``eval.split=test`` for reported
     figures only), or from ``eval.seed`` when it is set; each task's row of
     ``eval.json`` names its split and first seed.
+
+    An env the policy was not trained on (its ``trained_on``; a shift of a trained
+    env is not another env) is refused before any work unless ``eval.allow_other_env=true``.
+    Each row records what made it: the policy folder and its weights' sha256
+    (``policy_sha256``), the envs it was trained on (``trained_on``), whether
+    another env was allowed (``allow_other_env``) and whether this task is one
+    (``other_env``), and with an adapter its name, file and sha256.
     """
     from worldagen_rl.recipe import task_names
-    from worldagen_rl.train.factory import load_policy, log_clips, make_logger
+    from worldagen_rl.train.factory import check_trained_envs, load_policy, log_clips, make_logger
 
     seed = eval_seed(cfg)
     split = cfg.eval.split if cfg.eval.seed is None else "custom"
     torch.manual_seed(seed)
-    policy = load_policy(cfg, checkpoint)
+    policy = load_policy(cfg, checkpoint)  # refuses an env it was not trained on (unless eval.allow_other_env)
+    envs = check_trained_envs(cfg, policy, policy.folder)
+    identity = {"policy": str(policy.folder), "policy_sha256": policy.weights_digest,
+                "trained_on": envs["trained_on"], "allow_other_env": envs["allow_other_env"]}
+    if cfg.eval.adapter:
+        identity.update(adapter=cfg.eval.adapter, adapter_file=str(policy.adapter_path),
+                        adapter_sha256=sha256_file(policy.adapter_path))
     out = Path(cfg.out_dir) / "eval"
     logger = make_logger(cfg.logger, Path(cfg.out_dir), "eval")
     step = _checkpoint_step(policy.folder)
@@ -465,8 +478,8 @@ def run_eval(cfg: DictConfig, *, progress: bool = True, checkpoint: str | None =
                 out.mkdir(parents=True, exist_ok=True)
                 grid.savefig(out / f"{task.replace('/', '_')}_world_model.png", dpi=120)
         save_videos(frames, out / "videos" / task.replace("/", "_"))
-        results.append({**result.summary(), "split": split, "first_seed": seed + 1000 * task_i,
-                        "policy": str(policy.folder), **({"adapter": cfg.eval.adapter} if cfg.eval.adapter else {})})
+        results.append({**result.summary(), "split": split, "first_seed": seed + 1000 * task_i, **identity,
+                        "other_env": task in envs["other_envs"]})
         if logger is not None:
             for key in ("success", "success_low", "success_high", "episode_length", "world_model_error"):
                 if results[-1][key] is not None:

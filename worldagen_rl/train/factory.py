@@ -17,6 +17,7 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from worldagen_rl.errors import CheckpointError
 from worldagen_rl.keys import CAMERA_KEYS, EXECUTED_ACTION_KEY, VECTOR_KEY
 from worldagen_rl.recipe import ModelConfig, RecipeError, store_paths, task_names
 
@@ -414,6 +415,56 @@ def check_fits(cfg: DictConfig, policy, where: str | Path) -> None:
     if history is not None and history + 1 > config.units:
         raise RecipeError(f"{where}: trained on windows of {config.units} units; acting would keep {history + 1} "
                           f"(eval.history={history}), at most {config.units}")
+    check_trained_envs(cfg, policy, where)
+
+
+#: LIBERO-PRO's perturbed suites are named after the suite they perturb: ``libero/<suite>_<perturbation>``
+_LIBERO = "libero/"
+
+
+def trained_env_of(name: str, trained_on) -> str | None:
+    """The trained env that ``name`` is, or is a shift of; ``None`` when it is another env.
+
+    A shift of a trained env keeps its name (``env.shift``, ``ttt.scenes``); a
+    LIBERO-PRO perturbation of a trained suite is ``libero/<suite>_<perturbation>``.
+
+    Examples:
+        >>> trained_env_of("robosuite/Lift", ["robosuite/Lift"]), trained_env_of("gym/FetchPush", ["gym/FetchReach"])
+        ('robosuite/Lift', None)
+        >>> trained_env_of("libero/libero_goal_swap", ["libero/libero_goal"]), trained_env_of("libero/libero_10", ["libero/libero_1"])
+        ('libero/libero_goal', None)
+    """
+    if name in trained_on:
+        return name
+    if name.startswith(_LIBERO):
+        return next((t for t in trained_on if t.startswith(_LIBERO) and name.startswith(t + "_")), None)
+    return None
+
+
+def check_trained_envs(cfg: DictConfig, policy, where: str | Path) -> dict:
+    """Refuse an env the policy was not trained on, unless ``eval.allow_other_env``; returns what to record.
+
+    The one check of ``worldagen eval``, ``ttt`` and ``detect`` (:func:`check_fits`, through
+    :func:`load_policy`): each of the recipe's envs must be one of the policy's
+    ``trained_on`` or a shift of one (:func:`trained_env_of`). A policy that does not
+    record them (a folder from before ``trained_on.json`` without a recipe naming
+    them) is not refused.
+
+    Returns:
+        ``{"trained_on": [...] or None, "allow_other_env": bool, "other_envs": [...]}``,
+        the fields each result row records.
+
+    Raises:
+        RecipeError: one line naming the key, the env and the envs the policy was trained on.
+    """
+    trained = policy.trained_on
+    other = [] if trained is None else [name for name in task_names(cfg) if trained_env_of(name, trained) is None]
+    if other and not cfg.eval.allow_other_env:
+        names = task_names(cfg)
+        key = f"env.tasks[{names.index(other[0])}]" if cfg.env.tasks else "env.name"
+        raise RecipeError(f"recipe: {key}: {other[0]}, but the policy {where} was trained on {', '.join(trained)} "
+                          "(a shift of those is not another env); set eval.allow_other_env=true to act there anyway")
+    return {"trained_on": trained, "allow_other_env": bool(cfg.eval.allow_other_env), "other_envs": other}
 
 
 def policy_folder(cfg: DictConfig, checkpoint: str | None = None) -> Path:
@@ -449,9 +500,11 @@ def policy_folder(cfg: DictConfig, checkpoint: str | None = None) -> Path:
 def load_policy(cfg: DictConfig, checkpoint: str | None = None):
     """The trained :class:`~worldagen_rl.policy.WorldAgenPolicy` a recipe evaluates or adapts, checked against it.
 
-    With ``eval.adapter`` (a name in the policy's ``adapters/`` or, after
-    ``worldagen ttt``, in ``<out_dir>/ttt/adapters/``; or a file) the adapter is
-    put on the backbone and active.
+    With ``eval.adapter`` (a file, or a name in the policy's ``adapters/``, else in
+    ``<out_dir>/ttt/adapters/``, resolved as
+    :meth:`~worldagen_rl.policy.WorldAgenPolicy.adapter_file` says: the full
+    ``<scene>--<settings12>`` stem, or a scene with one adapter) the adapter is put on
+    the backbone and active; it must be bound to this policy's weights.
     """
     from worldagen_rl.policy import WorldAgenPolicy
 
@@ -459,11 +512,10 @@ def load_policy(cfg: DictConfig, checkpoint: str | None = None):
     policy = WorldAgenPolicy.from_pretrained(folder, text_encoder_path=cfg.model.text_encoder_path)
     check_fits(cfg, policy, folder)
     if cfg.eval.adapter:
-        adapter = cfg.eval.adapter
-        # a scene's name: the policy's own adapters/, else the one `worldagen ttt` saved in this out_dir
-        saved = Path(cfg.out_dir) / "ttt" / "adapters" / f"{adapter}.safetensors"
-        if not Path(adapter).suffix and not (folder / "adapters" / f"{adapter}.safetensors").is_file() and saved.is_file():
-            adapter = saved
+        try:
+            adapter = policy.adapter_file(cfg.eval.adapter, also=[Path(cfg.out_dir) / "ttt" / "adapters"])
+        except CheckpointError as err:
+            raise RecipeError(f"recipe: eval.adapter: {err}") from None
         policy.load_adapter(adapter)
     return policy
 
@@ -527,6 +579,6 @@ def make_policy_env(cfg: DictConfig, policy, task: str, *, seed: int, shift=None
 
 
 __all__ = [
-    "Parts", "build_training", "check_fits", "env_kwargs", "load_policy", "log_clips", "make_logger",
-    "make_policy_env", "model_config", "policy_folder",
+    "Parts", "build_training", "check_fits", "check_trained_envs", "env_kwargs", "load_policy", "log_clips",
+    "make_logger", "make_policy_env", "model_config", "policy_folder", "trained_env_of",
 ]
