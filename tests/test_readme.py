@@ -27,3 +27,19 @@ def test_python_example_runs(capsys):
                 if line.startswith("print(") and "torch.Size" in line]
     shapes = [line for line in printed if line.startswith("torch.Size")]
     assert shapes == expected
+
+
+@pytest.mark.timeout(900)
+def test_the_use_a_trained_policy_snippet_runs_on_robosuite_lift(tmp_path, capsys):
+    """The README's "Use a trained policy" code as written, on a small saved policy instead of the quickstart's."""
+    import sys
+
+    section = README.split("## Use a trained policy", 1)[1]
+    code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    assert "#" not in code.split("env.rollout")[0], "the snippet runs as written, nothing commented out"
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_policy import make_policy
+
+    folder = make_policy().save_pretrained(tmp_path / "step-000600")  # a 32 px policy for robosuite/Lift
+    exec(compile(code.replace("runs/lift/checkpoints/step-000600", str(folder)), "README.md", "exec"), {})
+    assert capsys.readouterr().out.strip().splitlines()[-1] in ("tensor(False)", "tensor(True)")

@@ -48,7 +48,9 @@ class UnitChunkExecutor(MultiStepActorWrapper):
     a world step (:class:`~worldagen_rl.models.actor.WorldAgenActor`) writes the
     live error of its last prediction when it plans; the executor carries it
     into the step under ``("world", "error")`` (NaN on the steps where it did
-    not plan), so that a rollout holds the error of every unit.
+    not plan), so that a rollout holds the error of every unit. An unbatched
+    env's step (``env.rollout(T, executor)`` on a plain env) is played as a
+    batch of one: the actor always reads ``[B, units]``.
 
     Args:
         actor (TensorDictModuleBase): the policy writing the chunk.
@@ -191,6 +193,9 @@ class UnitChunkExecutor(MultiStepActorWrapper):
             tensordict.set(key, value)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if not tensordict.batch_dims:
+            # an unbatched env: its unit history [units] would read as a batch of units
+            return tensordict.update(self.forward(tensordict.unsqueeze(0)).squeeze(0))
         tensordict = super().forward(tensordict)
         if self.temporal_ensemble is not None:
             self._ensemble(tensordict)
