@@ -345,11 +345,11 @@ def test_an_adapter_made_on_another_policy_of_the_same_shapes_is_refused(tmp_pat
     manager.save("mass_3", other.folder / "adapters" / "mass_3--0123456789ab.safetensors",
                  base_digest=other.weights_digest)
     manager.remove_all()
-    other.load_adapter("mass_3")  # on its own policy it fits
+    other.load_adapter("mass_3--0123456789ab")  # on its own policy it fits
     foreign = tmp_path / "mine" / "adapters"
     shutil.copytree(other.folder / "adapters", foreign)  # a whole adapters/ folder from the other policy
     with pytest.raises(AdapterError) as err:
-        mine.load_adapter("mass_3")
+        mine.load_adapter("mass_3--0123456789ab")
     assert str(foreign / "mass_3--0123456789ab.safetensors") in str(err.value) and "\n" not in str(err.value)
     assert f"sha256 {other.weights_digest[:12]}, not this one ({mine.weights_digest[:12]})" in str(err.value)
 

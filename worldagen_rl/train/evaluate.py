@@ -44,6 +44,7 @@ from worldagen_rl.envs.runtime import PHYSICS_UNSTABLE_KEY, SEED_KEY
 from worldagen_rl.keys import IMAGE_KEY, SUBTASKS_DONE_KEY, SUCCESS_KEY
 from worldagen_rl.recipe import eval_seed, save_recipe
 from worldagen_rl.io import sha256_file, write_atomic
+from worldagen_rl.train.factory import check_trained_envs
 from worldagen_rl.train.metrics import SuccessRate, average_chain_length, markdown_table
 
 
@@ -451,7 +452,7 @@ def run_eval(cfg: DictConfig, *, progress: bool = True, checkpoint: str | None =
     (``other_env``), and with an adapter its name, file and sha256.
     """
     from worldagen_rl.recipe import task_names
-    from worldagen_rl.train.factory import check_trained_envs, load_policy, log_clips, make_logger
+    from worldagen_rl.train.factory import load_policy, log_clips, make_logger
 
     seed = eval_seed(cfg)
     split = cfg.eval.split if cfg.eval.seed is None else "custom"
