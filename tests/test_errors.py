@@ -18,6 +18,7 @@ HOMES = {
     "AdapterError": "worldagen_rl.ttt.adapters",
     "DataFormatError": "worldagen_rl.data._canonical",
     "NonFiniteLossError": "worldagen_rl.train.pretrain",
+    "WriteError": "worldagen_rl.data.store",
 }
 
 
@@ -54,6 +55,7 @@ def test_errors_module_imports_nothing_of_the_package():
     (errors.DataFormatError, 2, "worldagen: DataFormatError: boom.yaml: k: bad"),
     (errors.NonFiniteLossError, 1, "worldagen: NonFiniteLossError: boom.yaml: k: bad"),
     (errors.CheckpointError, 1, "worldagen: CheckpointError: boom.yaml: k: bad"),
+    (errors.WriteError, 2, "worldagen: boom.yaml: k: bad"),
 ])
 def test_cli_catches_the_base_and_takes_the_exit_code_from_the_class(monkeypatch, capsys, cls, code, prefix):
     import worldagen_rl.cli as cli

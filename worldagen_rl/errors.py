@@ -23,6 +23,9 @@ Examples:
 
 from __future__ import annotations
 
+import errno
+import re
+
 __all__ = [
     "AdapterError",
     "CheckpointError",
@@ -31,6 +34,7 @@ __all__ = [
     "RecipeError",
     "StoreError",
     "WorldAgenError",
+    "WriteError",
 ]
 
 
@@ -98,3 +102,46 @@ class AdapterError(WorldAgenError, ValueError):
 
 class NonFiniteLossError(WorldAgenError, RuntimeError):
     """Raised after ``train.max_bad_steps`` steps with a non-finite loss."""
+
+
+class WriteError(WorldAgenError, OSError):
+    """A file the disk refused to take (full, a file-size limit, a quota); the message names the file.
+
+    Raised instead of the bare error where a command writes its results, once
+    it has removed its half-written file: what was written before is left
+    whole, and the user can make room and run the command again.
+
+    Examples:
+        >>> import errno
+        >>> WriteError.no_room(OSError(errno.EFBIG, "File too large")), WriteError.exit_code
+        (27, 2)
+        >>> WriteError.no_room(OSError(errno.ENOENT, "No such file or directory")) is None
+        True
+    """
+
+    exit_code = 2
+    named = False  # the message starts with the file
+    #: the errno values of a write refused for want of room
+    NO_ROOM = frozenset({errno.ENOSPC, errno.EFBIG, errno.EDQUOT})
+
+    @classmethod
+    def no_room(cls, err: BaseException) -> int | None:
+        """The errno of a write refused for want of room, else ``None``.
+
+        Read from an ``OSError``, or from the text of a library's own error:
+        ``TensorDict.memmap`` raises ``RuntimeError('unable to resize file <f> ...: File too large (27)')``
+        and safetensors ``SafetensorError('... File too large (os error 27)')``.
+
+        Examples:
+            >>> WriteError.no_room(RuntimeError("unable to resize file <x> to the right size: File too large (27)"))
+            27
+            >>> WriteError.no_room(ValueError("bad value (3)")) is None
+            True
+        """
+        if isinstance(err, WorldAgenError):
+            return None
+        if isinstance(err, OSError):
+            return err.errno if err.errno in cls.NO_ROOM else None
+        found = re.search(r"\((\d+)\)\s*$|os error (\d+)", str(err))
+        number = int(found.group(1) or found.group(2)) if found else None
+        return number if number in cls.NO_ROOM else None
