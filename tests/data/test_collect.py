@@ -405,3 +405,71 @@ def test_run_collect_with_nothing_to_do_leaves_the_recipe_as_it_was(tmp_path):
         reports = run_collect(_recipe(tmp_path, "data.episodes=1"), progress=False, env_factory=factory)
     assert reports[0].kept == 0
     assert (tmp_path / "demos" / "collect_recipe.json").read_text() == saved
+
+
+# -- a disk that refuses a write (issue 32) ------------------------------------
+
+
+def test_a_full_disk_during_collect_is_one_line_and_keeps_the_episodes(tmp_path, monkeypatch):
+    import errno
+
+    from tensordict import TensorDict
+
+    from worldagen_rl.errors import WriteError
+
+    path = tmp_path / "s"
+    collect(path, 2)
+    before = {p: p.read_bytes() for p in path.rglob("*") if p.is_file() and p.name != ".lock"}
+
+    def full(self, prefix, **kwargs):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), f"{prefix}/observation/image.memmap")
+
+    monkeypatch.setattr(TensorDict, "memmap", full)
+    with pytest.raises(WriteError) as caught:
+        collect(path, 4)
+    message = str(caught.value)
+    assert caught.value.exit_code == 2 and "\n" not in message
+    assert message.startswith(f"{path}/episodes/.tmp-ep_000002-") and message.endswith(
+        f"/observation/image.memmap: cannot be written (No space left on device); episode 2 was not added, {path} "
+        "keeps its 2 episodes")
+    monkeypatch.undo()
+    after = {p: p.read_bytes() for p in path.rglob("*") if p.is_file() and p.name != ".lock"}
+    assert {p: after[p] for p in before if p.name != "meta.json"} == {p: v for p, v in before.items()
+                                                                        if p.name != "meta.json"}
+    assert TrajectoryStore.open(path, verify="checksum").num_episodes == 2
+    assert collect(path, 4).episodes_in_store == 4, "with room again, the same command goes on"
+
+
+LIMITED = textwrap.dedent(
+    """
+    import resource, sys
+    sys.path.insert(0, {here!r})
+    import torch
+    torch.set_num_threads(1)
+    from _toy_env import make_toy_env
+    from worldagen_rl.data.collect import collect_demos
+    from worldagen_rl.errors import WorldAgenError
+    resource.setrlimit(resource.RLIMIT_FSIZE, ({limit}, resource.RLIM_INFINITY))
+    try:
+        collect_demos("toy/Reach", {path!r}, 4, env_factory=make_toy_env, size=8, max_steps=40,
+                      action_noise={noise}, stop_after_success={after}, progress=False,
+                      env_kwargs={{"terminate_on_success": False}})
+    except WorldAgenError as err:  # as the worldagen command reports it
+        print(f"worldagen: {{err}}")
+        sys.exit(err.exit_code)
+    """
+)
+
+
+def test_a_file_size_limit_during_collect_is_one_line(tmp_path):
+    path = tmp_path / "s"
+    collect(path, 2)
+    largest = max(p.stat().st_size for p in path.rglob("*") if p.is_file())
+    script = LIMITED.format(here=str(HERE), path=str(path), noise=NOISE, after=AFTER, limit=largest + 16)
+    done = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "PYTHONDONTWRITEBYTECODE": "1"})
+    assert done.returncode == 2, done.stderr[-2000:]
+    assert "Traceback" not in done.stderr
+    line = done.stdout.strip().splitlines()[-1]
+    assert line.startswith(f"worldagen: {path}/") and "cannot be written (File too large)" in line, line
+    assert TrajectoryStore.open(path, verify="checksum").num_episodes >= 2

@@ -416,3 +416,94 @@ def test_an_episode_read_from_a_store_can_be_added_to_another(filled, tmp_path):
     target.close()
     copy = TrajectoryStore.open(tmp_path / "copy", verify="checksum")
     assert torch.equal(copy.episode(0)[STATE_KEY], source.episode(1)[STATE_KEY])
+
+
+# -- what a run read, and reads (issue 32) -------------------------------------------------
+
+
+def test_changes_since_names_what_moved(filled, tmp_path):
+    path, _ = filled
+    record = TrajectoryStore.open(path).content_record()
+    assert TrajectoryStore.open(path).changes_since(record) is None
+    with TrajectoryStore.open(path, writable=True) as writer:
+        writer.add_episode(make_episode(4, seed=9), seed=9)
+    assert TrajectoryStore.open(path).changes_since(record) == (
+        f"{path}: 1 episode added since (3 then, 4 now), which moves the normalisation statistics")
+    grown = TrajectoryStore.open(path).content_record()
+    assert TrajectoryStore.open(path).changes_since({**grown, "episodes": grown["episodes"] + [["ep_000009", 2, 1]]}) \
+        == f"{path}: 1 episode removed since (5 then, 4 now)"
+    other = [list(e) for e in grown["episodes"]]
+    other[1][2] += 1  # another episode.json under the same folder name
+    assert TrajectoryStore.open(path).changes_since({**grown, "episodes": other}) == (
+        f"{path}: episode 1 (ep_000001) is another than the one read then (its record differs)")
+
+
+def test_a_non_finite_value_on_disk_is_refused_when_sampled(filled):
+    path, _ = filled
+    file = first_file(path, "observation/state")  # episode 0's states
+    torch.from_file(str(file), shared=True, size=5 * 7, dtype=torch.float32)[2 * 7 + 3] = float("inf")
+    store = TrajectoryStore.open(path)  # sizes only: the pass that would see the crc32 is not asked for
+    rb = store.window_buffer(slice_len=3, batch_size=64)
+    with pytest.raises(StoreError, match=rf"^{file}: a non-finite observation/state at step 2 \(episode 0 of "
+                                         rf"{path}\); refused, not trained on$"):
+        for _ in range(20):  # episode 0's step 2 lies in most windows of episode 0
+            rb.sample()
+
+
+def test_a_full_disk_while_adding_an_episode_keeps_the_store_as_it_was(filled, monkeypatch):
+    import errno
+
+    from worldagen_rl.errors import WriteError
+
+    path, _ = filled
+    before = {p: p.read_bytes() for p in path.rglob("*") if p.is_file() and p.name != ".lock"}
+
+    def full(self, prefix, **kwargs):
+        raise RuntimeError(f"unable to resize file <{prefix}/observation/image.memmap> to the right size: "
+                           f"No space left on device ({errno.ENOSPC})")
+
+    monkeypatch.setattr(TensorDict, "memmap", full)
+    with TrajectoryStore.open(path, writable=True) as writer:
+        with pytest.raises(WriteError, match=rf"^{path}/episodes/\.tmp-ep_000003-\d+: cannot be written \(No space "
+                                             rf"left on device\); episode 3 was not added, {path} keeps its 3 "
+                                             r"episodes$"):
+            writer.add_episode(make_episode(4, seed=9), seed=9)
+        assert writer.num_episodes == 3
+    after = {p: p.read_bytes() for p in path.rglob("*") if p.is_file() and p.name != ".lock"}
+    assert after == before
+    assert TrajectoryStore.open(path, verify="checksum").num_episodes == 3
+
+
+def test_a_full_disk_while_listing_an_episode_leaves_it_out(filled, monkeypatch):
+    import errno
+
+    import worldagen_rl.data.store as store_module
+    from worldagen_rl.errors import WriteError
+
+    path, _ = filled
+    meta = (path / "meta.json").read_bytes()
+    real_dump = json.dump
+
+    def full(payload, f, **kwargs):
+        real_dump(payload, f, **kwargs)
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    writer = TrajectoryStore.open(path, writable=True)
+    monkeypatch.setattr(store_module.json, "dump", full)
+    with pytest.raises(WriteError, match=rf"^{path}/meta.json: cannot be written \(No space left on device\); it is "
+                                         "left as it was$"):
+        writer.add_episode(make_episode(4, seed=9), seed=9)
+    monkeypatch.undo()
+    assert (path / "meta.json").read_bytes() == meta
+    assert writer.num_episodes == 3 and not (path / "episodes" / "ep_000003").exists()
+    assert [p.name for p in path.iterdir() if ".tmp" in p.name] == []
+    writer.add_episode(make_episode(4, seed=9), seed=9)  # room again: the same episode goes in
+    writer.close()
+    assert TrajectoryStore.open(path, verify="checksum").num_episodes == 4
+
+
+def test_a_store_under_a_symlink_loop_is_one_line(tmp_path):
+    loop = tmp_path / "loop"
+    loop.symlink_to(loop)
+    with pytest.raises(StoreError, match=rf"^{loop}/s: cannot create the store \(Too many levels of symbolic links\)$"):
+        new_store(loop / "s")

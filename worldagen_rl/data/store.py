@@ -76,7 +76,8 @@ from torchrl.data.replay_buffers.storages import Storage
 from torchrl.data.replay_buffers.writers import ImmutableDatasetWriter
 from torchrl.data.vla import RobotDatasetMetadata
 
-from worldagen_rl.errors import StoreError
+from worldagen_rl.errors import StoreError, WriteError
+from worldagen_rl.io import json_digest
 from worldagen_rl.keys import (
     ACTION_KEY,
     CAMERA_KEYS,
@@ -95,6 +96,7 @@ __all__ = [
     "StoreError",
     "TrajectoryStore",
     "WindowSliceSampler",
+    "WriteError",
     "flatten_rollout",
 ]
 
@@ -156,12 +158,22 @@ def _fsync_dir(path: Path) -> None:
 
 
 def _write_json_atomic(path: Path, payload: dict) -> None:
-    """Write ``payload`` to ``path`` so that a reader sees the old or the new file, never half."""
+    """Write ``payload`` to ``path`` so that a reader sees the old or the new file, never half.
+
+    A disk that refuses the write (full, a file-size limit) leaves the old file
+    and no temporary one, and raises a :class:`~worldagen_rl.errors.WriteError` naming ``path``.
+    """
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "w") as f:
-        json.dump(payload, f, indent=1)
-        f.flush()
-        os.fsync(f.fileno())
+    try:
+        with open(tmp, "w") as f:
+            json.dump(payload, f, indent=1)
+            f.flush()
+            os.fsync(f.fileno())
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        if WriteError.no_room(err):
+            raise WriteError(f"{path}: cannot be written ({err.strerror}); it is left as it was") from None
+        raise
     os.replace(tmp, path)
     _fsync_dir(path.parent)
 
@@ -406,7 +418,10 @@ class TrajectoryStore:
             "stats": {},
             "extra": dict(extra or {}),
         }
-        (path / "episodes").mkdir(parents=True, exist_ok=True)
+        try:
+            (path / "episodes").mkdir(parents=True, exist_ok=True)
+        except OSError as err:  # a symlink loop, a dangling link, a file on the way: the OS says which
+            raise StoreError(f"{path}: cannot create the store ({err.strerror or err})") from None
         lock_fd = cls._lock(path)
         _write_json_atomic(path / _META, meta)
         return cls(path, meta, writable=True, lock_fd=lock_fd)
@@ -729,6 +744,7 @@ class TrajectoryStore:
             raise StoreError(f"{self.path}: opened read-only; use TrajectoryStore.open(path, writable=True)")
         episode = self._prepare(episode)
         T = episode.shape[0]
+        before = json.loads(json.dumps(self._meta))  # what the store is if this episode cannot be written
         instructions = _instructions_of(episode)
         tensors = episode.exclude(INSTRUCTION_KEY, *_NOT_STORED)
         if instructions is not None:
@@ -743,7 +759,11 @@ class TrajectoryStore:
             _key_str(k): {"shape": list(v.shape[1:]), "dtype": _dtype_str(v.dtype)}
             for k, v in tensors.items(True, True)
         }
-        self._check_schema(schema)
+        try:
+            self._check_schema(schema)
+        except ValueError:
+            self._meta = before
+            raise
         if success is None and SUCCESS_KEY in tensors.keys():
             success = bool(tensors.get(SUCCESS_KEY)[-1].any())
 
@@ -756,6 +776,38 @@ class TrajectoryStore:
         shutil.rmtree(tmp, ignore_errors=True)
         # an episode read from a store is memory-mapped already: memmap() would refuse to move its files
         tensors = tensors.apply(lambda t: t.clone() if isinstance(t, MemoryMappedTensor) else t).contiguous()
+        try:
+            record, raw = self._write_episode(tensors, tmp, seed=seed, success=success, info=info)
+            os.rename(tmp, final)
+            _fsync_dir(final.parent)
+            # commit: the episode exists once meta.json lists it.
+            meta = self._meta
+            if meta["schema"] is None:
+                meta["schema"] = schema
+            meta["episodes"].append({"dir": name, "length": T, "seed": seed, "success": success,
+                                     "crc32": zlib.crc32(raw)})
+            meta["attempts"].append({"seed": seed, "success": success, "length": T, "kept": True, "reason": None})
+            self._update_stats(tensors)
+            _write_json_atomic(self.path / _META, meta)
+        except (OSError, RuntimeError) as err:
+            number = WriteError.no_room(err)
+            if number is None and not isinstance(err, WriteError):
+                raise
+            # a write refused before meta.json was replaced: not committed, the store is as it was
+            self._meta = before
+            shutil.rmtree(tmp, ignore_errors=True)
+            shutil.rmtree(final, ignore_errors=True)
+            if isinstance(err, WriteError):  # meta.json's, named already
+                raise
+            where = getattr(err, "filename", None) or tmp
+            raise WriteError(f"{where}: cannot be written ({os.strerror(number)}); episode {index} was not added, "
+                             f"{self.path} keeps its {index} episodes") from None
+        self._episode_meta.append(record)
+        return index
+
+    @staticmethod
+    def _write_episode(tensors: TensorDictBase, tmp: Path, **facts) -> tuple[dict, bytes]:
+        """Write an episode's files and its ``episode.json`` into ``tmp``, flushed; ``(record, its bytes)``."""
         tensors.memmap(tmp, num_threads=0)
         files = {}
         for key, value in tensors.items(True, True):
@@ -773,7 +825,8 @@ class TrajectoryStore:
                 "bytes": file.stat().st_size,
                 "crc32": zlib.crc32(memoryview(np.ascontiguousarray(array)).cast("B")),
             }
-        record = {"length": T, "seed": seed, "success": success, "files": files, "info": dict(info or {})}
+        record = {"length": tensors.shape[0], "seed": facts["seed"], "success": facts["success"], "files": files,
+                  "info": dict(facts["info"] or {})}
         raw = json.dumps(record, indent=1).encode()
         with open(tmp / _EPISODE_META, "wb") as f:
             f.write(raw)
@@ -781,19 +834,7 @@ class TrajectoryStore:
             os.fsync(f.fileno())
         for sub in [p for p in tmp.rglob("*") if p.is_dir()] + [tmp]:
             _fsync_dir(sub)
-        os.rename(tmp, final)
-        _fsync_dir(final.parent)
-
-        # commit: the episode exists once meta.json lists it.
-        meta = self._meta
-        if meta["schema"] is None:
-            meta["schema"] = schema
-        meta["episodes"].append({"dir": name, "length": T, "seed": seed, "success": success, "crc32": zlib.crc32(raw)})
-        meta["attempts"].append({"seed": seed, "success": success, "length": T, "kept": True, "reason": None})
-        self._update_stats(tensors)
-        _write_json_atomic(self.path / _META, meta)
-        self._episode_meta.append(record)
-        return index
+        return record, raw
 
     def record_attempt(
         self, *, seed: int | None, success: bool, length: int, reason: str | None = None
@@ -812,7 +853,11 @@ class TrajectoryStore:
         self._meta["attempts"].append(
             {"seed": seed, "success": bool(success), "length": int(length), "kept": False, "reason": reason}
         )
-        _write_json_atomic(self.path / _META, self._meta)
+        try:
+            _write_json_atomic(self.path / _META, self._meta)
+        except WriteError:
+            self._meta["attempts"].pop()  # as it is on disk
+            raise
 
     def update_extra(self, **facts: Any) -> None:
         """Merge JSON-serialisable ``facts`` into the store's ``extra`` record."""
@@ -981,6 +1026,52 @@ class TrajectoryStore:
         except OSError:  # a read-only store: checked again next time
             pass
         return checked
+
+    def content_record(self) -> dict:
+        """What a training run reads of the store, kept by the run to check its resume against (:meth:`changes_since`).
+
+        The episodes (folder, length and the crc32 of each ``episode.json``, which
+        holds every file's crc32) and a digest of the statistics the normalisers
+        come from. Cheap: read from ``meta.json`` alone.
+        """
+        return {
+            "path": str(self.path),
+            "episodes": [[e["dir"], e["length"], e["crc32"]] for e in self._meta["episodes"]],
+            "stats": json_digest(self._meta["stats"]),
+        }
+
+    def changes_since(self, record: dict) -> str | None:
+        """What differs from an earlier :meth:`content_record`, in one line naming the store; ``None``: nothing.
+
+        Examples:
+            >>> import tempfile, torch
+            >>> from tensordict import TensorDict
+            >>> store = TrajectoryStore.create(tempfile.mkdtemp() + "/s", env="toy")
+            >>> _ = store.add_episode(TensorDict({"action": torch.zeros(3, 2)}, [3]))
+            >>> then = store.content_record()
+            >>> store.changes_since(then) is None
+            True
+            >>> _ = store.add_episode(TensorDict({"action": torch.ones(3, 2)}, [3]))
+            >>> print(store.changes_since(then).replace(str(store.path), "STORE"))
+            STORE: 1 episode added since (1 then, 2 now), which moves the normalisation statistics
+        """
+        now = self.content_record()
+        then = [tuple(e) for e in record.get("episodes") or []]
+        episodes = [tuple(e) for e in now["episodes"]]
+        counts = f"({len(then)} then, {len(episodes)} now)"
+        if episodes != then:
+            if len(episodes) > len(then) and episodes[: len(then)] == then:
+                added = len(episodes) - len(then)
+                return (f"{self.path}: {added} episode{'s' * (added > 1)} added since {counts}, which moves the "
+                        "normalisation statistics")
+            if len(episodes) < len(then) and then[: len(episodes)] == episodes:
+                removed = len(then) - len(episodes)
+                return f"{self.path}: {removed} episode{'s' * (removed > 1)} removed since {counts}"
+            i = next(i for i, (a, b) in enumerate(zip(episodes, then)) if a != b)
+            return f"{self.path}: episode {i} ({then[i][0]}) is another than the one read then (its record differs)"
+        if now["stats"] != record.get("stats"):
+            return f"{self.path / _META}: its statistics differ from those read then"
+        return None
 
     def _content_key(self) -> str:
         """A digest of ``meta.json`` and each episode file's size and mtime: changes with any write."""
@@ -1155,6 +1246,9 @@ class EpisodeStorage(Storage):
         self._names = names
         self._keys = [_key_tuple(n) for n in names]
         self._has_instruction = INSTRUCTION_ID_KEY in schema
+        # what a sample is checked for: a stored float that is not finite (a file changed after it was verified)
+        self._floating = [name in schema and _dtype(schema[name]["dtype"], store.path).is_floating_point
+                          for name in names]
         self.offsets = torch.cat([torch.zeros(1, dtype=torch.int64), lengths.cumsum(0)])
         self.episode_ids = torch.repeat_interleave(torch.arange(len(lengths)), lengths)
         self.ends = torch.zeros(self.max_size, dtype=torch.bool)
@@ -1204,12 +1298,29 @@ class EpisodeStorage(Storage):
         out = TensorDict(batch_size=[flat.numel()])
         for j, key in enumerate(self._keys):
             pieces = [views[j][lo:hi] for views, lo, hi in runs]
-            out.set(key, torch.cat(pieces) if len(pieces) > 1 else pieces[0].clone())
+            value = torch.cat(pieces) if len(pieces) > 1 else pieces[0].clone()
+            if self._floating[j]:
+                self._check_finite(value, j, flat, episodes)
+            out.set(key, value)
         out.set(EPISODE_KEY, episodes)
         out = out.reshape(shape)
         if self._has_instruction:
             out.set(INSTRUCTION_KEY, self._instructions(self._instruction_table()[flat].reshape(shape)))
         return out
+
+    def _check_finite(self, value: torch.Tensor, j: int, flat: torch.Tensor, episodes: torch.Tensor) -> None:
+        """A :class:`StoreError` naming the file, step and episode of the first non-finite row of ``value``."""
+        finite = torch.isfinite(value.reshape(value.shape[0], -1)).all(-1)
+        if bool(finite.all()):
+            return
+        row = int((~finite).nonzero()[0])
+        episode = int(episodes[row])
+        step = int(flat[row] - self.offsets[episode])
+        name = self._names[j]
+        entry = self.store._meta["episodes"][episode]
+        file = self.store.path / "episodes" / entry["dir"] / self.store._episode_meta[episode]["files"][name]["path"]
+        raise StoreError(f"{file}: a non-finite {name} at step {step} (episode {episode} of {self.store.path}); "
+                         "refused, not trained on")
 
     def _instructions(self, ids: torch.Tensor):
         """The NonTensor instructions of ``ids`` (any shape), built from few objects.
