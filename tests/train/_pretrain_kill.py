@@ -51,14 +51,14 @@ def install(point: str, step: int) -> None:
 
         pretrain.save_checkpoint = save_then_die
     elif point == "mid_checkpoint":
-        real_save_file = checkpoint.save_file
+        real_write = checkpoint._write_bytes
 
-        def save_file(tensors, filename, *args, **kwargs):
-            if filename.endswith("tensors.safetensors") and f".step-{step:06d}.tmp" in filename:
+        def write_bytes(path, data):
+            if path.name == "tensors.safetensors" and f".step-{step:06d}.tmp" in str(path):
                 die()
-            return real_save_file(tensors, filename, *args, **kwargs)
+            return real_write(path, data)
 
-        checkpoint.save_file = save_file
+        checkpoint._write_bytes = write_bytes
     elif point == "before_pointer":
         real_replace = os.replace
 

@@ -46,9 +46,9 @@ from typing import Any
 import numpy as np
 import torch
 from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file, save
 
-from worldagen_rl.errors import CheckpointError
+from worldagen_rl.errors import CheckpointError, WriteError
 
 
 def _flatten(obj: Any, tensors: dict[str, torch.Tensor], prefix: str = "t") -> Any:
@@ -87,12 +87,20 @@ def _unflatten(obj: Any, tensors: dict[str, torch.Tensor]) -> Any:
     return obj
 
 
+def _write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path``, flushed; an ``OSError`` from the disk names ``path`` (a failed write() does not)."""
+    try:
+        with open(path, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+    except OSError as err:
+        raise OSError(err.errno, err.strerror, str(path)) from None
+
+
 def _write_json(path: Path, data: Any) -> None:
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        json.dump(data, f, indent=1)
-        f.flush()
-        os.fsync(f.fileno())
+    _write_bytes(tmp, json.dumps(data, indent=1).encode())
     os.replace(tmp, path)
 
 
@@ -141,20 +149,51 @@ def save_checkpoint(
         the checkpoint folder.
     """
     root = Path(run_dir) / "checkpoints"
-    root.mkdir(parents=True, exist_ok=True)
     name = f"step-{step:06d}"
     final = root / name
     tmp = root / f".{name}.tmp"
-    shutil.rmtree(tmp, ignore_errors=True)
-    (tmp / "training_state").mkdir(parents=True)
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        shutil.rmtree(tmp, ignore_errors=True)
+        (tmp / "training_state").mkdir(parents=True)
+        _write_folder(tmp, model=model, optimizer=optimizer, scheduler=scheduler, recipe=recipe, extra=extra,
+                      files=files, model_state=model_state, optimizer_state=optimizer_state, step=step)
+    except OSError as err:
+        # a disk that is full or a file-size limit: the checkpoints before this one are left as they were
+        shutil.rmtree(tmp, ignore_errors=True)
+        number = WriteError.no_room(err)
+        if number is None:
+            raise
+        try:
+            kept = latest_checkpoint(run_dir)
+        except CheckpointError:
+            kept = None
+        raise WriteError(f"{err.filename or tmp}: cannot be written ({os.strerror(number)}); the checkpoint of step "
+                         f"{step} is not kept, {f'the last is {kept.name}' if kept else 'the run has none'}") from None
+    if final.exists():  # a checkpoint of the same step from a run that resumed before it
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    try:
+        _point(root / LAST, name)
+    except OSError as err:
+        if WriteError.no_room(err) is None:
+            raise
+        raise WriteError(f"{root / LAST}: cannot be written ({err.strerror}); it still points at the checkpoint "
+                         f"before {name}") from None
+    return final
+
+
+def _write_folder(tmp: Path, *, model, optimizer, scheduler, recipe, extra, files, model_state, optimizer_state,
+                  step: int) -> None:
+    """The files of one checkpoint, written into its temporary folder ``tmp``."""
     source = model_state if model_state is not None else model.state_dict()
     state_dict = {k: v.detach().cpu().contiguous() for k, v in source.items()}
-    save_file(state_dict, str(tmp / "model.safetensors"))
+    _write_bytes(tmp / "model.safetensors", save(state_dict))
     if recipe is not None:
         _write_json(tmp / "recipe.json", recipe)
     for file_name, data in (files or {}).items():
         if isinstance(data, str):
-            (tmp / file_name).write_text(data)
+            _write_bytes(tmp / file_name, data.encode())
         else:
             _write_json(tmp / file_name, data)
     tensors: dict[str, torch.Tensor] = {}
@@ -166,13 +205,8 @@ def save_checkpoint(
         "rng": _flatten(rng_state(), tensors),
         "extra": _flatten(extra or {}, tensors),
     }
-    save_file(tensors, str(tmp / "training_state" / "tensors.safetensors"))
+    _write_bytes(tmp / "training_state" / "tensors.safetensors", save(tensors))
     _write_json(tmp / "training_state" / "state.json", state)
-    if final.exists():  # a checkpoint of the same step from a run that resumed before it
-        shutil.rmtree(final)
-    os.replace(tmp, final)
-    _point(root / LAST, name)
-    return final
 
 
 #: the pointer files of ``checkpoints/``
@@ -181,7 +215,11 @@ LAST, BEST = "last", "best"
 
 def _point(pointer: Path, name: str) -> None:
     tmp = pointer.with_name(f".{pointer.name}.tmp")
-    tmp.write_text(name)
+    try:
+        _write_bytes(tmp, name.encode())
+    except OSError:
+        tmp.unlink(missing_ok=True)
+        raise
     os.replace(tmp, pointer)
 
 
