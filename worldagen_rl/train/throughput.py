@@ -8,7 +8,10 @@ as :mod:`worldagen_rl.models.info`'s forward FLOPs per unit, with the
 backward; a frozen image encoder costs no backward). The peak
 (:func:`peak_flops`) is the recipe's ``train.peak_flops`` if set, else the
 card's published dense bf16 rate (:data:`GPU_PEAK_BF16`; an unknown card has
-none and MFU is left out), else on the CPU a matmul probe measured once.
+none and MFU is left out), else on the CPU a matmul probe on the training's
+threads and dtype, the best of several (:func:`cpu_matmul_peak`). A run
+faster than its peak raises the peak to its own rate (:class:`Throughput`), so
+MFU is never above 100%.
 """
 
 from __future__ import annotations
@@ -48,22 +51,39 @@ def gpu_peak_flops(name: str) -> tuple[str, float] | None:
     return None
 
 
-@lru_cache(maxsize=4)
-def cpu_matmul_peak(dtype: torch.dtype = torch.float32, size: int = 512, seconds: float = 0.2) -> float:
-    """FLOP/s of a ``size x size`` matmul on this CPU at torch's thread count: measured once per process.
+def cpu_matmul_peak(dtype: torch.dtype = torch.float32, size: int = 512, seconds: float = 0.2,
+                    trials: int = 5) -> float:
+    """FLOP/s of a ``size x size`` matmul on this CPU, as training runs: torch's thread count now, ``dtype``.
+
+    The best of ``trials`` timings of ``seconds / trials`` each: a probe slowed
+    by a moment of load elsewhere on the machine is outvoted by the others.
+    Measured once per process for each dtype, size and thread count (a run
+    that sets ``train.threads`` is measured on its own threads, not on those
+    of an earlier call).
 
     Examples:
         >>> cpu_matmul_peak(seconds=0.01) > 0
         True
     """
+    return _matmul_peak(dtype, size, seconds, trials, torch.get_num_threads())
+
+
+@lru_cache(maxsize=16)
+def _matmul_peak(dtype: torch.dtype, size: int, seconds: float, trials: int, threads: int) -> float:
     g = torch.Generator().manual_seed(0)  # never the global generator: a run's data and weights must not see the probe
     a, b = (torch.randn(size, size, generator=g).to(dtype) for _ in range(2))
     a @ b  # warm-up
-    reps, start = 0, time.perf_counter()
-    while (elapsed := time.perf_counter() - start) < seconds or reps < 2:
-        a @ b
-        reps += 1
-    return 2 * size**3 * reps / elapsed
+    best = 0.0
+    for _ in range(max(1, trials)):
+        reps, start = 0, time.perf_counter()
+        while (elapsed := time.perf_counter() - start) < seconds / max(1, trials) or reps < 2:
+            a @ b
+            reps += 1
+        best = max(best, 2 * size**3 * reps / elapsed)
+    return best
+
+
+cpu_matmul_peak.cache_clear = _matmul_peak.cache_clear
 
 
 def peak_flops(device: torch.device | str, *, bf16: bool = False, override: float | None = None) -> tuple[float | None, str]:
@@ -125,9 +145,16 @@ def train_flops_per_unit(config) -> float:
 class Throughput:
     """Units/s and MFU of a training run from the units it has seen and the time it took.
 
+    MFU never exceeds 1: a run that computes faster than the peak proves the
+    peak too low (a CPU probe slowed by load the training did not meet), so
+    the peak is raised to the rate observed, and stays there for the run.
+
     Args:
         flops_per_unit: training FLOPs per unit (:func:`train_flops_per_unit`).
         peak: the peak FLOP/s (:func:`peak_flops`); ``None``: no MFU.
+
+    Attributes:
+        raised: whether the peak was raised to an observed rate.
 
     Examples:
         >>> meter = Throughput(flops_per_unit=1e9, peak=1e12)
@@ -135,15 +162,22 @@ class Throughput:
         {'units_per_s': 200.0, 'mfu': 0.2}
         >>> Throughput(1e9, None)(300, 1.5)
         {'units_per_s': 200.0}
+        >>> slow = Throughput(flops_per_unit=1e9, peak=1e11)  # the run computes 2e11 FLOP/s
+        >>> slow(units=300, seconds=1.5)["mfu"], slow.peak, slow.raised
+        (1.0, 200000000000.0, True)
     """
 
     def __init__(self, flops_per_unit: float, peak: float | None):
         self.flops_per_unit = float(flops_per_unit)
         self.peak = peak
+        self.raised = False
 
     def __call__(self, units: float, seconds: float) -> dict:
         rate = units / seconds if seconds > 0 else 0.0
         out = {"units_per_s": rate}
         if self.peak:
-            out["mfu"] = rate * self.flops_per_unit / self.peak
+            achieved = rate * self.flops_per_unit
+            if achieved > self.peak:
+                self.peak, self.raised = achieved, True
+            out["mfu"] = achieved / self.peak
         return out
