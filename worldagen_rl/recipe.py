@@ -491,7 +491,8 @@ def check_writable(cfg: DictConfig, keys, where: str) -> None:
     """Check that each path key (``out_dir``, ``data.store``...) is, or can be made, a folder this process writes in.
 
     The path itself, or else its nearest existing parent, must be a writable
-    folder; an empty value is skipped (its default applies).
+    folder (a symbolic link loop or a link to nothing is not one); an empty
+    value is skipped (its default applies).
 
     Examples:
         >>> import tempfile, pathlib
@@ -503,6 +504,7 @@ def check_writable(cfg: DictConfig, keys, where: str) -> None:
         ...     print(str(err).replace(str(file), "FILE"))
         lift.yaml: out_dir: FILE/run: FILE is a file, expected a folder
     """
+    import errno
     import os
 
     for key in keys:
@@ -510,7 +512,15 @@ def check_writable(cfg: DictConfig, keys, where: str) -> None:
         if not text:
             continue
         path = Path(text).absolute()
-        nearest = next(p for p in (path, *path.parents) if p.exists() or p == p.parent)
+        # lexists: a symlink loop or a dangling link "does not exist" for exists(), and mkdir then fails on it
+        nearest = next(p for p in (path, *path.parents) if os.path.lexists(p) or p == p.parent)
+        try:
+            os.stat(nearest)
+        except OSError as err:
+            what = ("is a symbolic link loop" if err.errno == errno.ELOOP else
+                    f"is a symbolic link to {os.readlink(nearest)}, which does not exist" if err.errno == errno.ENOENT
+                    else f"cannot be read ({err.strerror})")
+            raise RecipeError(f"{where}: {key}: {text}: {nearest} {what}, expected a folder") from None
         if not nearest.is_dir():
             what = "is a file" if nearest.is_file() else "is not a folder"
             raise RecipeError(f"{where}: {key}: {text}: {nearest} {what}, expected a folder")
