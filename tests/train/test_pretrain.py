@@ -250,11 +250,12 @@ def test_best_checkpoint_survives_a_resume(tmp_path, synthetic_store, monkeypatc
     assert best_checkpoint(run).name == "step-000002"
     pretrain(_cfg(tmp_path, synthetic_store, *args, "train.resume=true"), progress=False)
     assert best_checkpoint(run).name == "step-000002", "the resumed run forgot the best success before it"
-    # a fresh run in the same folder does not inherit the earlier run's best
-    scripted.step = 0
-    rates.update({2: 0.0, 4: 0.0})
-    pretrain(_cfg(tmp_path, synthetic_store, *args), progress=False)
-    assert best_checkpoint(run).name == "step-000006"
+    # a fresh run in the same folder would overwrite this one's checkpoints and best: refused
+    from worldagen_rl.recipe import RecipeError
+
+    with pytest.raises(RecipeError, match="train.resume=true"):
+        pretrain(_cfg(tmp_path, synthetic_store, *args), progress=False)
+    assert best_checkpoint(run).name == "step-000002"
 
 
 def test_eval_during_training_is_skipped_once_where_the_env_cannot_be_built(tmp_path, store_factory, capsys):

@@ -25,15 +25,20 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
+import threading
 import time
+import warnings
 from pathlib import Path
 
 import torch
 from omegaconf import DictConfig
 from tqdm.auto import tqdm
 
-from worldagen_rl.errors import NonFiniteLossError
-from worldagen_rl.recipe import RecipeError, check_device, check_store, save_recipe
+from worldagen_rl.data.store import StoreError, TrajectoryStore, exclusive_lock
+from worldagen_rl.errors import NonFiniteLossError, WriteError
+from worldagen_rl.io import write_atomic
+from worldagen_rl.recipe import RecipeError, check_device, check_store, check_writable, save_recipe, store_paths
 from worldagen_rl.train import distributed
 from worldagen_rl.train.checkpoint import (
     BEST,
@@ -153,8 +158,108 @@ def _best_success(out: Path, start: int) -> float | None:
     return success if step <= start else None
 
 
+#: the run folder's record of the data it trains on (:func:`check_same_data`)
+DATA_JSON = "data.json"
+
+
+def refuse_rerun(out: Path) -> None:
+    """A :class:`RecipeError` if ``out`` holds a run's checkpoints: a new run there would overwrite them.
+
+    A plain run (``train.resume=false``) starts from step 0, so in a folder
+    that holds a run it would replace that run's ``losses.jsonl`` and, one by
+    one, its checkpoints, leaving two runs mixed. It is refused rather than
+    given a new numbered folder, because ``out_dir`` names the run for every
+    later command (``eval``, ``ttt``, ``checkpoints/best``): a run moved to
+    ``out_dir-2`` would be one those commands never read. A folder where a run
+    died before its first checkpoint holds nothing finished and is started over.
+
+    Examples:
+        >>> import tempfile
+        >>> run = Path(tempfile.mkdtemp())
+        >>> refuse_rerun(run)  # nothing there yet
+        >>> (run / "checkpoints" / "step-000004").mkdir(parents=True)
+        >>> try:
+        ...     refuse_rerun(run)
+        ... except RecipeError as err:
+        ...     print(str(err).replace(str(run), "RUN"))  # doctest: +NORMALIZE_WHITESPACE
+        recipe: out_dir: RUN holds a run already (checkpoints up to step-000004), which a new run would overwrite;
+        set train.resume=true to go on with it, or give another out_dir
+    """
+    folder = out / "checkpoints"
+    steps = sorted(p.name for p in folder.glob("step-*") if p.is_dir()) if folder.is_dir() else []
+    if steps:
+        raise RecipeError(f"recipe: out_dir: {out} holds a run already (checkpoints up to {steps[-1]}), which a new "
+                          "run would overwrite; set train.resume=true to go on with it, or give another out_dir")
+
+
+def open_run_stores(cfg: DictConfig) -> list[TrajectoryStore]:
+    """The recipe's stores with every file's checksum verified now, at the run's start (or resume).
+
+    A store's ``.verified`` mark is not trusted here: bit rot moves no
+    modification time, so a store verified once would never be read again.
+    One pass over the bytes per run is the price; the training itself reads
+    only windows, checked for finite values as they are sampled.
+    """
+    stores = []
+    for path in store_paths(cfg):
+        try:
+            store = TrajectoryStore.open(path)
+            store.verify(force=True)  # remembered: the checks that open it next skip the pass
+        except StoreError as err:
+            raise RecipeError(f"recipe: data.store: {err}") from None
+        stores.append(store)
+    return stores
+
+
+def check_same_data(out: Path, stores: list[TrajectoryStore]) -> None:
+    """A resumed run reads the data it started from: each store's episodes and statistics as ``data.json`` has them.
+
+    A store that grew since would move the normalisation statistics under a
+    half-trained model; one whose episodes changed would mix two datasets in
+    one run. A run from before the runs kept ``data.json`` is resumed with a
+    one-line notice (its record is written now).
+
+    Raises:
+        RecipeError: naming the store and what changed.
+    """
+    file = out / DATA_JSON
+    if not file.is_file():
+        warnings.warn(f"{file}: missing (a run from before runs recorded their data): resuming without checking "
+                      "that the stores are those it started from, and recording them now", stacklevel=2)
+        return
+    try:
+        recorded = json.loads(file.read_text())["stores"]
+        recorded = [r for r in recorded if isinstance(r, dict)]
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise CheckpointError(f"{file}: unreadable record of the run's data ({err})") from None
+    fix = "put the store back as it was, or train a new run in another out_dir"
+    if len(recorded) != len(stores):
+        raise RecipeError(f"recipe: train.resume: the run {out} started from {len(recorded)} stores, the recipe "
+                          f"gives {len(stores)}; {fix}")
+    for record, store in zip(recorded, stores):
+        changed = store.changes_since(record)
+        if changed:
+            raise RecipeError(f"recipe: train.resume: {changed}, since the run {out} started from it; {fix}")
+
+
+def _ignore_file_size_signal() -> None:
+    """Let a file-size limit (``ulimit -f``) fail the write with EFBIG instead of killing the process (SIGXFSZ).
+
+    CPython ignores SIGXFSZ at start; an embedding program may not have.
+    """
+    if hasattr(signal, "SIGXFSZ") and threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+
+
 def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool = True) -> dict:
     """Run (or resume) pretraining as the recipe says.
+
+    Every check comes before any file is written: the stores (every file's
+    checksum, and for a resume the episodes and statistics the run started
+    from), the folder (a plain run into one that holds a run is refused, see
+    :func:`refuse_rerun`), and for a resume its checkpoint, loaded into the
+    model. Only then are ``recipe.json``, ``data.json`` and ``losses.jsonl``
+    written.
 
     Args:
         cfg: a recipe from :func:`worldagen_rl.recipe.load_recipe`.
@@ -167,32 +272,58 @@ def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool =
 
     Raises:
         CheckpointError: another process is training in ``out_dir`` (its pid named).
+        RecipeError: a bad recipe, store or folder (one line, before any work), or
+            a non-finite value sampled from a store.
+        WriteError: the disk refused a file (full, a file-size limit); the
+            files written before it are left whole.
     """
-    from worldagen_rl.data.store import exclusive_lock
     from worldagen_rl.train.factory import check_stores
 
+    _ignore_file_size_signal()
     check_store(cfg, "recipe")
     check_device(cfg, "recipe")
-    check_stores(cfg)  # checksums and the stores against the recipe, before any work
+    check_writable(cfg, ["out_dir"], "recipe")
+    out = Path(cfg.out_dir)
+    if not cfg.train.resume:
+        refuse_rerun(out)  # before the checksums: cheap
+    stores = open_run_stores(cfg)
+    check_stores(cfg)  # the stores against the recipe, before any work
+    if cfg.train.resume and _resumes(out):
+        check_same_data(out, stores)
     rank, world = distributed.init_distributed()
     if world > 1 and cfg.train.distributed == "fsdp" and cfg.train.eval_every:
         raise RecipeError("recipe: train.eval_every: evaluation during training needs the whole model on one rank, "
                           "not under train.distributed=fsdp; set train.eval_every=0 and run `worldagen eval`")
-    out = Path(cfg.out_dir)
     lock = None
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
         # one run per folder: a second would interleave its loss records and checkpoints with ours
         lock = exclusive_lock(out, f"the run folder {out}", error=CheckpointError)
-        save_recipe(cfg, out / "recipe.json")
     try:
-        return _pretrain(cfg, rank, world, out, stop_after=stop_after, progress=progress)
+        if rank == 0 and not cfg.train.resume:
+            refuse_rerun(out)  # again under the lock: a run may have finished there since
+        return _pretrain(cfg, rank, world, out, stores, stop_after=stop_after, progress=progress)
+    except (OSError, RuntimeError) as err:
+        number = WriteError.no_room(err)
+        if number is None:
+            raise
+        raise WriteError(f"{getattr(err, 'filename', None) or out}: cannot be written ({os.strerror(number)}); "
+                         f"what {out} held before is left as it was") from None
     finally:
         if lock is not None:
             os.close(lock)
 
 
-def _pretrain(cfg: DictConfig, rank: int, world: int, out: Path, *, stop_after: int | None, progress: bool) -> dict:
+def _resumes(out: Path) -> bool:
+    """Whether a resume in ``out`` goes on from a checkpoint (a broken pointer is the loader's to name)."""
+    try:
+        return latest_checkpoint(out) is not None
+    except CheckpointError:
+        return False
+
+
+def _pretrain(cfg: DictConfig, rank: int, world: int, out: Path, stores: list, *, stop_after: int | None,
+              progress: bool) -> dict:
     from worldagen_rl.train.factory import build_training
 
     if cfg.train.threads:
@@ -217,6 +348,7 @@ def _pretrain(cfg: DictConfig, rank: int, world: int, out: Path, *, stop_after: 
     start = 0
     records: list[dict] = []
     history_file = out / "losses.jsonl"
+    data_file = out / DATA_JSON
     if cfg.train.resume:
         ckpt = latest_checkpoint(out)
         if ckpt is not None:
@@ -239,14 +371,15 @@ def _pretrain(cfg: DictConfig, rank: int, world: int, out: Path, *, stop_after: 
         if history_file.exists():  # keep only what the checkpoint covers
             records = [r for r in read_records(history_file) if r["step"] <= start]
         best = _best_success(out, start)
-    elif rank == 0:
-        history_file.unlink(missing_ok=True)
-        (out / "checkpoints" / BEST).unlink(missing_ok=True)  # an earlier run's
     if rank == 0:
+        # every check has passed: only now does the run folder change
+        if not cfg.train.resume:
+            (out / "checkpoints" / BEST).unlink(missing_ok=True)  # a pointer left by a run without checkpoints
+        save_recipe(cfg, out / "recipe.json")
+        if start == 0 or not data_file.is_file():  # what the run reads, for its resumes to be checked against
+            write_atomic(data_file, json.dumps({"stores": [s.content_record() for s in stores]}, indent=1))
         # atomically: a kill during this rewrite must not lose the records of a resumed run
-        tmp = history_file.with_name(history_file.name + ".tmp")
-        tmp.write_text("".join(json.dumps(r) + "\n" for r in records))
-        os.replace(tmp, history_file)
+        write_atomic(history_file, "".join(json.dumps(r) + "\n" for r in records))
     train_module = loss_fn
     if world > 1 and not fsdp:
         train_module = torch.nn.parallel.DistributedDataParallel(loss_fn)
@@ -254,8 +387,10 @@ def _pretrain(cfg: DictConfig, rank: int, world: int, out: Path, *, stop_after: 
     logger = parts.make_logger(out) if rank == 0 else None
     autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.train.bf16)
     # nanoGPT's MFU: counted training FLOPs per unit x units/s (all ranks) over every rank's peak
-    peak = peak_flops(device, bf16=cfg.train.bf16, override=cfg.train.peak_flops)[0]
+    # measured here, on the threads and in the dtype the steps below run with
+    peak, peak_source = peak_flops(device, bf16=cfg.train.bf16, override=cfg.train.peak_flops)
     meter = Throughput(train_flops_per_unit(model.config), peak * world if peak else None)
+    said_raised = False
 
     model.train()
     bad_steps = 0
@@ -269,7 +404,10 @@ def _pretrain(cfg: DictConfig, rank: int, world: int, out: Path, *, stop_after: 
     step = start
     done_here = 0
     while step < cfg.train.steps:
-        batch = parts.next_batch().to(device)
+        try:
+            batch = parts.next_batch().to(device)
+        except StoreError as err:  # a value that went bad on disk after the run's checksums
+            raise RecipeError(f"recipe: data.store: {err}") from None
         with autocast:
             losses = step_fn(batch)
         terms = {k: v for k, v in losses.items() if k.startswith("loss_")}
@@ -298,14 +436,21 @@ def _pretrain(cfg: DictConfig, rank: int, world: int, out: Path, *, stop_after: 
         if logging or done_here == stop_after:  # read back only when shown: .item() waits for the device
             last = {k: v.item() for k, v in terms.items()}
             rates = meter(units_seen, time.perf_counter() - t0)
+            if meter.raised and not said_raised and progress and rank == 0:
+                said_raised = True
+                tqdm.write(f"pretrain: this run computes faster than its peak ({peak_source}, {peak:.3g} FLOP/s), "
+                           "so MFU is measured against the run's own best rate")
             shown = {"units_s": f"{rates['units_per_s']:.0f}"}
             shown.update({"mfu": f"{rates['mfu']:.1%}"} if "mfu" in rates else {})
             bar.set_postfix(loss_arm=f"{last.get('loss_arm', 0):.4f}", **shown)
         if rank == 0 and logging:
             record = {"step": step, **last, "lr": scheduler.get_last_lr()[0], "grad_norm": grad_norm.item()}
             records.append(record)
-            with open(history_file, "a") as f:
-                f.write(json.dumps(record) + "\n")
+            try:
+                with open(history_file, "a") as f:
+                    f.write(json.dumps(record) + "\n")
+            except OSError as err:  # a failed write() names no file: this one (a torn line is dropped on resume)
+                raise OSError(err.errno, err.strerror, str(history_file)) from None
             if logger is not None:
                 for key, value in record.items():
                     if key != "step":
@@ -360,7 +505,14 @@ def _evaluate(cfg: DictConfig, parts, step: int, logger, best: float | None, pro
     """Evaluate the current weights, log the figures, say them in one line; returns them."""
     from worldagen_rl.train.evaluate import evaluate_during_training
 
-    figures = evaluate_during_training(cfg, parts, cfg.train.eval_episodes)
+    threads = torch.get_num_threads()
+    try:
+        figures = evaluate_during_training(cfg, parts, cfg.train.eval_episodes)
+    finally:
+        # closing the evaluation's env hands its workers' threads to this process (TorchRL's
+        # BatchedEnvBase.close: train.threads=1 became 2); the steps after it must run on the same
+        # threads, since a reduction split over more threads rounds differently
+        torch.set_num_threads(threads)
     if logger is not None:
         for key in ("success", "success_low", "success_high", "episode_length"):
             logger.log_scalar(f"eval/{key}", figures[key], step=step)
