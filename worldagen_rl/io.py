@@ -20,12 +20,14 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import signal
+import threading
 from pathlib import Path
 from typing import Any
 
 import torch
 
-__all__ = ["json_digest", "sha256_file", "tensor_digest", "write_atomic"]
+__all__ = ["ignore_file_size_signal", "json_digest", "sha256_file", "tensor_digest", "write_atomic"]
 
 
 def write_atomic(path: str | Path, text: str) -> None:
@@ -48,6 +50,24 @@ def write_atomic(path: str | Path, text: str) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+def ignore_file_size_signal() -> None:
+    """Let a file-size limit (``ulimit -f``, RLIMIT_FSIZE) fail a write with EFBIG instead of killing the process.
+
+    The kernel sends SIGXFSZ to a process that writes past the limit, and its
+    default action ends the process with no word; ignored, the write raises
+    ``OSError(EFBIG)``, which a command reports in one line. CPython ignores it
+    at start already; a program embedding the package may not have. Only the
+    main thread may set it (elsewhere this does nothing).
+
+    Examples:
+        >>> ignore_file_size_signal()
+        >>> signal.getsignal(signal.SIGXFSZ) == signal.SIG_IGN
+        True
+    """
+    if hasattr(signal, "SIGXFSZ") and threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
 
 
 def sha256_file(path: str | Path, *, chunk: int = 1 << 20) -> str:

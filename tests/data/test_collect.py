@@ -449,6 +449,8 @@ LIMITED = textwrap.dedent(
     from _toy_env import make_toy_env
     from worldagen_rl.data.collect import collect_demos
     from worldagen_rl.errors import WorldAgenError
+    import signal
+    signal.signal(signal.SIGXFSZ, signal.SIG_DFL)  # as a host program may leave it: the write would kill us
     resource.setrlimit(resource.RLIMIT_FSIZE, ({limit}, resource.RLIM_INFINITY))
     try:
         collect_demos("toy/Reach", {path!r}, 4, env_factory=make_toy_env, size=8, max_steps=40,

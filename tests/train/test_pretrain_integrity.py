@@ -298,8 +298,9 @@ def test_a_full_disk_while_writing_a_checkpoint_is_one_line_and_keeps_the_last(t
 def test_a_file_size_limit_while_writing_a_checkpoint_is_one_line(tmp_path, synthetic_store):
     # model.safetensors is ~1.5 MB, every other file of the run far below the limit
     script = textwrap.dedent(f"""
-        import resource, sys
+        import resource, signal, sys
         sys.path.insert(0, {str(ROOT)!r})
+        signal.signal(signal.SIGXFSZ, signal.SIG_DFL)  # as a host program may leave it: the write would kill us
         resource.setrlimit(resource.RLIMIT_FSIZE, (512 * 1024, resource.RLIM_INFINITY))
         from worldagen_rl.cli import main
         sys.exit(main(["pretrain", *{_args(tmp_path, synthetic_store, "train.steps=2")!r}]))

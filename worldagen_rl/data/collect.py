@@ -55,6 +55,7 @@ from torchrl.envs.utils import step_mdp
 from worldagen_rl.data.store import OUTCOME_KEYS, StoreError, TrajectoryStore
 from worldagen_rl.envs.experts import EXPERT_ACTION_KEY, EXPERT_EXECUTED_KEY
 from worldagen_rl.envs.runtime import EXPLODED_STATE, SEED_KEY, UNSTABLE_KEY, EpisodeSeeds, close_env, worker_died
+from worldagen_rl.io import ignore_file_size_signal
 from worldagen_rl.keys import ACTION_KEY, CAMERA_KEYS, EXECUTED_ACTION_KEY, STATE_KEY, SUCCESS_KEY
 
 __all__ = ["CollectReport", "collect_demos"]
@@ -265,6 +266,8 @@ def collect_demos(
 
     Raises:
         StoreError: ``store_path`` is a store of another env or of other settings, or damaged.
+        WriteError: the disk refused a file (full, a file-size limit): named, the store keeps
+            its finished episodes, and the same command goes on once there is room.
         ValueError: a bad argument (named).
     """
     if num_episodes < 0:
@@ -285,6 +288,7 @@ def collect_demos(
             raise ValueError(f"missed_grasps: the {env_name} expert cannot show a missed grasp; "
                              f"only robosuite/Lift's can (use missed_grasps=0)")
     store_path = Path(store_path)
+    ignore_file_size_signal()  # a file-size limit then fails the write, and the store says which in one line
     # a shift reaches the env through env_kwargs (a spec or a ComposeShift): recorded, so a resumed
     # run cannot mix scenes
     shift = (env_kwargs or {}).get("shift")

@@ -25,8 +25,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import signal
-import threading
 import time
 import warnings
 from pathlib import Path
@@ -37,7 +35,7 @@ from tqdm.auto import tqdm
 
 from worldagen_rl.data.store import StoreError, TrajectoryStore, exclusive_lock
 from worldagen_rl.errors import NonFiniteLossError, WriteError
-from worldagen_rl.io import write_atomic
+from worldagen_rl.io import ignore_file_size_signal, write_atomic
 from worldagen_rl.recipe import RecipeError, check_device, check_store, check_writable, save_recipe, store_paths
 from worldagen_rl.train import distributed
 from worldagen_rl.train.checkpoint import (
@@ -242,15 +240,6 @@ def check_same_data(out: Path, stores: list[TrajectoryStore]) -> None:
             raise RecipeError(f"recipe: train.resume: {changed}, since the run {out} started from it; {fix}")
 
 
-def _ignore_file_size_signal() -> None:
-    """Let a file-size limit (``ulimit -f``) fail the write with EFBIG instead of killing the process (SIGXFSZ).
-
-    CPython ignores SIGXFSZ at start; an embedding program may not have.
-    """
-    if hasattr(signal, "SIGXFSZ") and threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
-
-
 def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool = True) -> dict:
     """Run (or resume) pretraining as the recipe says.
 
@@ -279,7 +268,7 @@ def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool =
     """
     from worldagen_rl.train.factory import check_stores
 
-    _ignore_file_size_signal()
+    ignore_file_size_signal()  # a file-size limit then fails the write, which is said in one line
     check_store(cfg, "recipe")
     check_device(cfg, "recipe")
     check_writable(cfg, ["out_dir"], "recipe")
