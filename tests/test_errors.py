@@ -20,6 +20,7 @@ HOMES = {
     "NonFiniteLossError": "worldagen_rl.train.pretrain",
     "SetupError": "worldagen_rl.data.lerobot",
     "StoreMismatchError": "worldagen_rl.data.convert",
+    "WriteError": "worldagen_rl.data.store",
 }
 
 
@@ -58,6 +59,7 @@ def test_errors_module_imports_nothing_of_the_package():
     (errors.CheckpointError, 1, "worldagen: CheckpointError: boom.yaml: k: bad"),
     (errors.SetupError, 2, "worldagen: boom.yaml: k: bad"),
     (errors.StoreMismatchError, 2, "worldagen: StoreMismatchError: boom.yaml: k: bad"),
+    (errors.WriteError, 2, "worldagen: boom.yaml: k: bad"),
 ])
 def test_cli_catches_the_base_and_takes_the_exit_code_from_the_class(monkeypatch, capsys, cls, code, prefix):
     import worldagen_rl.cli as cli
