@@ -182,6 +182,16 @@ def test_ttt_gets_the_same_check_before_any_work(tmp_path):
     assert not (tmp_path / "out").exists()
 
 
+def test_worldagen_ttt_refused_for_another_env_leaves_no_folder_behind(tmp_path):
+    from worldagen_rl.recipe import RecipeError
+    from worldagen_rl.ttt.loop import run_ttt
+
+    folder = _policy_folder(tmp_path / "lift")
+    with pytest.raises(RecipeError, match="env.name: robosuite/Stack, but the policy"):
+        run_ttt(_recipe(folder, "env.name=robosuite/Stack", "ttt.scenes=[{mass: 2.0}]"), progress=False)
+    assert not (tmp_path / "out").exists()
+
+
 def test_eval_adapter_names_a_scene_and_an_ambiguous_one_is_one_line(tmp_path):
     from worldagen_rl.policy import WorldAgenPolicy
     from worldagen_rl.recipe import RecipeError

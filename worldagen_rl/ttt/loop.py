@@ -110,7 +110,8 @@ from omegaconf import OmegaConf
 from worldagen_rl.envs.runtime import close_env, guard_physics, worker_died
 from worldagen_rl.recipe import TTT_PRESETS, TTTConfig, check_writable, eval_seed, load_recipe
 from worldagen_rl.io import json_digest, sha256_file, tensor_digest, write_atomic
-from worldagen_rl.errors import AdapterError, NonFiniteLossError, RecipeError
+from worldagen_rl.data.store import exclusive_lock
+from worldagen_rl.errors import AdapterError, CheckpointError, NonFiniteLossError, RecipeError, WorldAgenError
 from worldagen_rl.keys import UNIT
 from worldagen_rl.ttt.adapt import AdaptationReport, WeightSnapshot, adapt, observation_loss
 from worldagen_rl.ttt.adapters import AdapterManager
@@ -656,8 +657,6 @@ def read_scene(path: Path, settings: TTTSettings, *, policy: str | None = None,
         >>> read_scene(Path(tempfile.mkdtemp()) / "Lift-0-mass2-seed0.json", TTTSettings()) is None
         True
     """
-    from worldagen_rl.train.checkpoint import CheckpointError
-
     if not path.is_file():
         return None
     try:
@@ -1404,11 +1403,6 @@ def run_ttt(cfg, *, progress: bool = True, checkpoint: str | None = None) -> dic
     ``CheckpointError`` naming the folder and the first run's pid (an ``flock``,
     released by the OS if the first run is killed).
     """
-    import os
-
-    from worldagen_rl.data.store import exclusive_lock
-    from worldagen_rl.train.checkpoint import CheckpointError
-
     settings = TTTSettings.from_recipe(cfg)
     # what the run writes in, before any work: out_dir, the shared held-out folder, and the policy's adapters/
     check_writable(cfg, ["out_dir", "ttt.heldout_dir"], "recipe")
@@ -1419,11 +1413,20 @@ def run_ttt(cfg, *, progress: bool = True, checkpoint: str | None = None) -> dic
     if folder is not None and settings.mode == "lora":
         check_folder_writable(folder / "adapters", "the policy's adapters")
     out = Path(cfg.out_dir) / "ttt"
+    made = [p for p in (out, *out.parents) if not p.exists()]  # the folders this run creates, deepest first
     out.mkdir(parents=True, exist_ok=True)
     lock = exclusive_lock(out, f"the TTT folder {out}", error=CheckpointError)
     try:
         torch.manual_seed(settings.seeds[0] if settings.seeds else 0)
-        parts = ttt_parts(cfg, checkpoint)  # else the recipe's policy, as `worldagen eval` resolves it
+        try:
+            parts = ttt_parts(cfg, checkpoint)  # else the recipe's policy, as `worldagen eval` resolves it
+        except WorldAgenError as err:
+            if err.exit_code == 2:  # a policy or recipe refused before any work: leave nothing behind
+                (out / ".lock").unlink(missing_ok=True)
+                for folder in made:
+                    if not any(folder.iterdir()):
+                        folder.rmdir()
+            raise
         logger = make_logger(cfg.logger, Path(cfg.out_dir), "ttt")
         results = run_scenes(parts, settings, out, progress=progress, logger=logger)
         return write_report(results, out, cfg)
