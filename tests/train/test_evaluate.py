@@ -3,6 +3,7 @@
 import json
 
 import pytest
+from omegaconf import OmegaConf
 
 from worldagen_rl.recipe import load_recipe
 from worldagen_rl.train.evaluate import run_eval
@@ -37,7 +38,9 @@ def test_eval_writes_figures_and_is_deterministic(trained, tmp_path):
     assert "success [95% CI]" in (out / "eval.md").read_text()
     assert list((out / "videos").rglob("*.mp4"))
     assert (out / "recipe.json").is_file()
-    second = run_eval(trained, progress=False)
+    # played again into another folder (into this one it would be kept: test_a_finished_evaluation_is_kept...)
+    again = OmegaConf.merge(trained, {"eval": {"policy": str(tmp_path / "run")}, "out_dir": str(tmp_path / "again")})
+    second = run_eval(again, progress=False)
     for result in (first, second):
         for task in result["tasks"]:
             task.pop("seconds")
@@ -59,11 +62,53 @@ def test_eval_can_re_plan_every_step_on_a_sliding_grid(trained):
         env.close()
     # every step is the start of the unit the actor read
     assert rollout["unit", "step_count"][0, :, -1, 0].tolist() == list(range(7))
-    first, second = run_eval(cfg, progress=False), run_eval(cfg, progress=False)
+    again = OmegaConf.merge(cfg, {"eval": {"policy": str(cfg.out_dir)}, "out_dir": f"{cfg.out_dir}-again"})
+    first, second = run_eval(cfg, progress=False), run_eval(again, progress=False)
     for result in (first, second):
         for task in result["tasks"]:
             task.pop("seconds")
     assert first == second
+
+
+def test_a_finished_evaluation_is_kept_and_another_is_never_written_over_it(trained, tmp_path, monkeypatch, capsys):
+    import worldagen_rl.train.evaluate as evaluate
+
+    first = run_eval(trained, progress=False)
+    out = tmp_path / "run" / "eval"
+    written = (out / "eval.json").read_text()
+    assert json.loads(written)[0]["measured_with"]["eval.episodes"] == 2
+
+    def no_episodes(*args, **kwargs):
+        raise AssertionError("a finished evaluation was played again")
+
+    with monkeypatch.context() as m:  # the same policy, scenes and settings: 0 episodes played
+        m.setattr(evaluate, "eval_task", no_episodes)
+        again = run_eval(OmegaConf.merge(trained, {"eval": {"workers": 2, "videos": 0}}), progress=False)
+    assert again == json.loads(json.dumps(first)) and (out / "eval.json").read_text() == written
+    assert "0 episodes played" in capsys.readouterr().out
+    # other settings: the new figures are written, the old ones moved aside whole
+    other = run_eval(OmegaConf.merge(trained, {"eval": {"episodes": 1}}), progress=False)
+    assert other["tasks"][0]["episodes"] == 1
+    moved = list((out / "superseded").glob("eval-*/eval.json"))
+    assert len(moved) == 1 and moved[0].read_text() == written
+    assert "eval.episodes differ" in capsys.readouterr().out
+
+
+def test_an_evaluation_from_before_measured_with_is_kept_when_it_says_it_is_this_one(trained, tmp_path):
+    import warnings
+
+    run_eval(trained, progress=False)
+    file = tmp_path / "run" / "eval" / "eval.json"
+    rows = json.loads(file.read_text())
+    for row in rows:
+        del row["measured_with"]
+    file.write_text(json.dumps(rows))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        kept = run_eval(trained, progress=False)
+    assert kept["tasks"] == rows and any("written before evaluations recorded" in str(w.message) for w in caught)
+    run_eval(OmegaConf.merge(trained, {"eval": {"split": "test"}}), progress=False)  # another: moved aside
+    assert json.loads(next((file.parent / "superseded").glob("eval-*/eval.json")).read_text()) == rows
 
 
 def test_eval_of_a_model_without_world_modelling(tmp_path, synthetic_store):

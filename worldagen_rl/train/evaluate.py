@@ -29,7 +29,9 @@ one-line ``RuntimeError`` naming it, never a hang.
 from __future__ import annotations
 
 import json
+import shutil
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,8 +44,8 @@ from tqdm.auto import tqdm
 
 from worldagen_rl.envs.runtime import PHYSICS_UNSTABLE_KEY, SEED_KEY
 from worldagen_rl.keys import IMAGE_KEY, SUBTASKS_DONE_KEY, SUCCESS_KEY
-from worldagen_rl.recipe import eval_seed, save_recipe
-from worldagen_rl.io import sha256_file, write_atomic
+from worldagen_rl.recipe import eval_seed, load_recipe, save_recipe, task_names
+from worldagen_rl.io import json_digest, sha256_file, write_atomic
 from worldagen_rl.train.factory import check_trained_envs
 from worldagen_rl.train.metrics import SuccessRate, average_chain_length, markdown_table
 
@@ -362,8 +364,6 @@ def eval_task(cfg: DictConfig, policy, task_index: int, *, episodes: int | None 
     Returns:
         the :class:`EvalResult` and :func:`rollout_episodes`' frames and rollouts.
     """
-    from worldagen_rl.recipe import task_names
-
     episodes = episodes or cfg.eval.episodes
     task = task_names(cfg)[task_index]
     t0 = time.perf_counter()
@@ -385,7 +385,6 @@ def unbuildable_env(cfg: DictConfig) -> str | None:
     """
     from worldagen_rl.envs.runtime import close_env
     from worldagen_rl.envs.registry import env_info, make_env
-    from worldagen_rl.recipe import task_names
     from worldagen_rl.train.checkpoint import kept_rng
     from worldagen_rl.train.factory import env_kwargs
 
@@ -434,6 +433,102 @@ def _checkpoint_step(ckpt) -> int | None:
     return int(name[5:]) if name.startswith("step-") and name[5:].isdigit() else None
 
 
+#: eval settings that say how an evaluation runs or what it shows, not what it measures (the policy's path and
+#: adapter name are replaced by their digests)
+_NOT_MEASURED = ("eval.workers", "eval.videos", "eval.checkpoint", "eval.policy", "eval.adapter")
+
+
+def _flat(data: dict, prefix: str) -> dict:
+    out = {}
+    for key, value in data.items():
+        if isinstance(value, dict) and value:
+            out.update(_flat(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def measured_with(cfg: DictConfig, identity: dict) -> dict:
+    """What an evaluation's figures depend on: the policy's weights (and adapter), the env and eval settings.
+
+    Flat ``{"env.size": 64, ..., "policy_sha256": ...}``, without what only says how it runs
+    (``eval.workers``: the episodes are the same scenes whatever the workers) or what it shows.
+
+    Examples:
+        >>> cfg = load_recipe(None, ["eval.workers=2"])
+        >>> with_ = measured_with(cfg, {"policy_sha256": "ab"})
+        >>> with_["eval.episodes"], "eval.workers" in with_, with_["policy_sha256"]
+        (50, False, 'ab')
+    """
+    settings = {**_flat(OmegaConf.to_container(cfg.env, resolve=True), "env."),
+                **_flat(OmegaConf.to_container(cfg.eval, resolve=True), "eval.")}
+    settings = {k: v for k, v in settings.items() if k not in _NOT_MEASURED}
+    settings["policy_sha256"] = identity["policy_sha256"]
+    settings["adapter_sha256"] = identity.get("adapter_sha256")
+    return settings
+
+
+def _differs(stored: dict, today: dict, defaults: dict) -> list[str]:
+    """The settings where a stored evaluation and today's differ; a setting the schema gained since counts
+    as the same where today's value is its default (so a new option does not void finished evaluations)."""
+    keys = sorted(set(stored) | set(today))
+    return [k for k in keys
+            if (k in stored and k in today and stored[k] != today[k])
+            or (k not in stored and today.get(k) != defaults.get(k, today.get(k)))
+            or (k in stored and k not in today)]
+
+
+def _legacy_differs(rows: list, cfg: DictConfig, identity: dict, seed: int, tasks: list[str]) -> list[str]:
+    """What an ``eval.json`` from before ``measured_with`` says of itself that differs from today's run."""
+    want = [(task, cfg.eval.episodes, seed + 1000 * i, identity["policy"], cfg.eval.adapter or None)
+            for i, task in enumerate(tasks)]
+    have = [(r.get("task"), r.get("episodes"), r.get("first_seed"), r.get("policy", identity["policy"]),
+             r.get("adapter")) for r in rows]
+    names = ("task", "eval.episodes", "first seed", "policy", "eval.adapter")
+    return sorted({n for w, h in zip(want, have) for n, a, b in zip(names, w, h) if a != b}
+                  | ({"tasks"} if len(want) != len(have) else set()))
+
+
+def _summary(rows: list[dict], split: str) -> dict:
+    outcomes = [e["success"] for r in rows for e in r.get("per_episode", [])]
+    rate = SuccessRate.of(outcomes)
+    return {"tasks": rows, "split": split,
+            "overall": {"success": rate.rate, "low": rate.low, "high": rate.high, "episodes": rate.episodes}}
+
+
+def _finished(out: Path, today: dict, legacy: Callable[[list], list[str]]) -> list[dict] | None:
+    """The rows of ``out/eval.json`` if it measured what this run would, else ``None``; an ``eval.json`` of
+    another evaluation is moved to ``out/superseded/`` first (a finished result is never written over)."""
+    file = out / "eval.json"
+    if not file.is_file():
+        return None
+    try:
+        rows = json.loads(file.read_text())
+        stored = [r.get("measured_with") for r in rows]
+    except (json.JSONDecodeError, UnicodeDecodeError, AttributeError, TypeError):
+        rows, stored = None, [None]
+    if rows is not None and all(s is not None for s in stored):
+        defaults = measured_with(load_recipe(None, []), {"policy_sha256": None})
+        differs = sorted({k for s in stored for k in _differs(s, today, defaults)})
+    elif rows is not None:
+        differs = legacy(rows)
+        if not differs:
+            warnings.warn(f"{file}: written before evaluations recorded what they measured; kept, as its policy, "
+                          "tasks, episodes and seeds are this run's", stacklevel=3)
+    else:
+        differs = ["an unreadable file"]
+    if not differs:
+        return rows
+    kept = out / "superseded" / f"eval-{json_digest(rows)[:12]}"
+    kept.mkdir(parents=True, exist_ok=True)
+    for name in ("eval.json", "eval.md", "recipe.json"):
+        if (out / name).is_file():
+            shutil.move(str(out / name), str(kept / name))
+    print(f"{file}: another evaluation ({', '.join(differs[:4])}{', ...' if len(differs) > 4 else ''} differ); "
+          f"moved to {kept}, not written over")
+    return None
+
+
 def run_eval(cfg: DictConfig, *, progress: bool = True, checkpoint: str | None = None) -> dict:
     """``worldagen eval``: evaluate a policy on every task of the recipe.
 
@@ -449,9 +544,15 @@ def run_eval(cfg: DictConfig, *, progress: bool = True, checkpoint: str | None =
     Each row records what made it: the policy folder and its weights' sha256
     (``policy_sha256``), the envs it was trained on (``trained_on``), whether
     another env was allowed (``allow_other_env``) and whether this task is one
-    (``other_env``), and with an adapter its name, file and sha256.
+    (``other_env``), and with an adapter its name, file and sha256, and under
+    ``measured_with`` what its figures depend on (:func:`measured_with`).
+
+    A finished ``eval.json`` is never written over: where it measured what this
+    run would (the same weights, adapter, scenes and settings) its figures are
+    returned and 0 episodes played; else it is moved to ``eval/superseded/``
+    first. One from before ``measured_with`` counts as this run's where its
+    policy, tasks, episodes and seeds are (with a one-line notice).
     """
-    from worldagen_rl.recipe import task_names
     from worldagen_rl.train.factory import load_policy, log_clips, make_logger
 
     seed = eval_seed(cfg)
@@ -465,14 +566,19 @@ def run_eval(cfg: DictConfig, *, progress: bool = True, checkpoint: str | None =
         identity.update(adapter=cfg.eval.adapter, adapter_file=str(policy.adapter_path),
                         adapter_sha256=sha256_file(policy.adapter_path))
     out = Path(cfg.out_dir) / "eval"
+    today = measured_with(cfg, identity)
+    tasks = task_names(cfg)
+    kept = _finished(out, today, lambda rows: _legacy_differs(rows, cfg, identity, seed, tasks))
+    if kept is not None:  # the same policy, scenes and settings: the figures are those already measured
+        print(f"{out / 'eval.json'}: this evaluation is finished (the same policy, scenes and settings); 0 episodes played")
+        return _summary(kept, split)
+    identity["measured_with"] = today
     logger = make_logger(cfg.logger, Path(cfg.out_dir), "eval")
     step = _checkpoint_step(policy.folder)
     results = []
-    outcomes = []  # every episode of every task, for the overall rate
-    for task_i, task in enumerate(task_names(cfg)):
+    for task_i, task in enumerate(tasks):
         result, frames, rollouts = eval_task(cfg, policy, task_i, keep_frames=cfg.eval.videos,
                                              keep_rollouts=4 if cfg.eval.world_step else 0, progress=progress)
-        outcomes += [e.success for e in result.episodes]
         if cfg.eval.world_step and rollouts:
             result.world_model_error, grid = policy.world_model_error(rollouts, return_grid=True)
             if grid is not None:
@@ -486,10 +592,8 @@ def run_eval(cfg: DictConfig, *, progress: bool = True, checkpoint: str | None =
                 if results[-1][key] is not None:
                     logger.log_scalar(f"{task}/{key}", results[-1][key], step=step)
             log_clips(logger, task, frames, step=step)
-    rate = SuccessRate.of(outcomes)
     write_results(results, out, cfg)
-    return {"tasks": results, "split": split,
-            "overall": {"success": rate.rate, "low": rate.low, "high": rate.high, "episodes": rate.episodes}}
+    return _summary(results, split)
 
 
 __all__ = [
