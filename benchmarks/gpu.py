@@ -285,7 +285,8 @@ def ttt_scene_part(device: torch.device, quick: bool, seconds: float) -> dict:
     from worldagen_rl.models.text import LearnedTextEncoder
     from worldagen_rl.objectives import WorldAgenLoss
     from worldagen_rl.recipe import TTTConfig
-    from worldagen_rl.ttt import AdapterManager, TTTHook
+    from worldagen_rl.models import AdapterManager
+    from worldagen_rl.ttt import TTTHook
 
     os.environ.setdefault("MUJOCO_GL", "egl")
     ttt = TTTConfig()

@@ -31,7 +31,8 @@ from worldagen_rl.models.worldagen import WorldAgen
 from worldagen_rl.objectives.loss import WorldAgenLoss
 from worldagen_rl.train.metrics import markdown_table
 from worldagen_rl.transforms import EncodeInstruction, TrajectoryUnits
-from worldagen_rl.ttt import AdapterManager, ExplorationWindows, TTTHook, WeightSnapshot, exploration_collector
+from worldagen_rl.models import AdapterManager
+from worldagen_rl.ttt import ExplorationWindows, TTTHook, WeightSnapshot, exploration_collector
 from worldagen_rl.ttt import exploration_policy
 
 RESULTS = Path(__file__).resolve().parent / "results" / "ttt.json"

@@ -1,8 +1,9 @@
-"""A small synthetic trajectory store (no simulator), for the training, evaluation, TTT and regression tests."""
+"""Shared fixtures: a small synthetic trajectory store (no simulator) and tiny transformers backbones."""
 
 import pytest
 import torch
 from tensordict import TensorDict
+from transformers import GPT2Config, GPT2Model, Qwen3Config, Qwen3Model
 
 from worldagen_rl.data.store import TrajectoryStore
 
@@ -47,3 +48,33 @@ def synthetic_store(tmp_path):
 def store_factory():
     """:func:`make_store` itself, for tests that build stores of their own."""
     return make_store
+
+
+# -- tiny random-init transformers backbones, for the adapter (tests/models) and TTT hook (tests/ttt) tests
+def make_qwen3(seed: int = 0, width: int = 32) -> Qwen3Model:
+    torch.manual_seed(seed)
+    cfg = Qwen3Config(
+        hidden_size=width, intermediate_size=2 * width, num_hidden_layers=2, num_attention_heads=4,
+        num_key_value_heads=2, head_dim=8, vocab_size=8,
+    )
+    return Qwen3Model(cfg).eval()
+
+
+def make_gpt2(seed: int = 0, width: int = 32) -> GPT2Model:
+    torch.manual_seed(seed)
+    cfg = GPT2Config(n_embd=width, n_layer=2, n_head=4, n_positions=16, vocab_size=8, bos_token_id=0, eos_token_id=0)
+    return GPT2Model(cfg).eval()
+
+
+BACKBONES = {"qwen3": make_qwen3, "gpt2": make_gpt2}
+
+
+@pytest.fixture
+def tiny_qwen3():
+    """A factory: ``tiny_qwen3(seed=0, width=32)``."""
+    return make_qwen3
+
+
+@pytest.fixture(params=sorted(BACKBONES))
+def backbone_factory(request):
+    return BACKBONES[request.param]

@@ -15,7 +15,7 @@ HOMES = {
     "RecipeError": "worldagen_rl.recipe",
     "StoreError": "worldagen_rl.data.store",
     "CheckpointError": "worldagen_rl.train.checkpoint",
-    "AdapterError": "worldagen_rl.ttt.adapters",
+    "AdapterError": "worldagen_rl.models.adapters",
     "DataFormatError": "worldagen_rl.data._canonical",
     "NonFiniteLossError": "worldagen_rl.train.pretrain",
     "SetupError": "worldagen_rl.data.lerobot",

@@ -153,7 +153,7 @@ def test_history_longer_than_the_context_is_refused():
 
 
 def test_an_adapter_is_found_by_name_or_file_and_a_missing_one_is_named(tmp_path):
-    from worldagen_rl.ttt.adapters import AdapterManager
+    from worldagen_rl.models.adapters import AdapterManager
 
     policy = make_policy()
     folder = policy.save_pretrained(tmp_path / "p")
@@ -336,7 +336,7 @@ def test_stats_that_are_not_finite_or_not_the_models_sizes_are_one_line_naming_f
 
 def test_an_adapter_made_on_another_policy_of_the_same_shapes_is_refused(tmp_path):
     from worldagen_rl.errors import AdapterError
-    from worldagen_rl.ttt.adapters import AdapterManager
+    from worldagen_rl.models.adapters import AdapterManager
 
     mine = WorldAgenPolicy.from_pretrained(make_policy(seed=0).save_pretrained(tmp_path / "mine"))
     other = WorldAgenPolicy.from_pretrained(make_policy(seed=1).save_pretrained(tmp_path / "other"))
@@ -355,7 +355,7 @@ def test_an_adapter_made_on_another_policy_of_the_same_shapes_is_refused(tmp_pat
 
 
 def test_an_adapter_from_before_bindings_loads_with_one_notice(tmp_path):
-    from worldagen_rl.ttt.adapters import AdapterManager
+    from worldagen_rl.models.adapters import AdapterManager
 
     policy = WorldAgenPolicy.from_pretrained(make_policy().save_pretrained(tmp_path / "p"))
     manager = AdapterManager(policy.model, rank=4)

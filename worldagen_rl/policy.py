@@ -71,7 +71,7 @@ from typing import Any
 import torch
 
 from worldagen_rl.errors import CheckpointError, PolicyFolderError
-from worldagen_rl.io import sha256_file, tensor_digest, write_atomic
+from worldagen_rl.io import load_model_state, load_state_strict, sha256_file, tensor_digest, write_atomic
 from worldagen_rl.keys import ACTION_KEY, CAMERA_KEYS, EXECUTED_ACTION_KEY, NO_LANGUAGE, STATE_KEY
 
 #: the files every policy folder has (the others are optional)
@@ -572,7 +572,7 @@ class WorldAgenPolicy:
         even of the same shapes, is refused in one line; one from before bindings
         loads with a one-line notice.
         """
-        from worldagen_rl.ttt.adapters import AdapterManager
+        from worldagen_rl.models.adapters import AdapterManager
 
         manager = AdapterManager(self.model)
         file = self.adapter_file(adapter)
@@ -712,7 +712,6 @@ class WorldAgenPolicy:
         """
         from worldagen_rl.models import WorldAgen
         from worldagen_rl.models.config import WorldAgenConfig
-        from worldagen_rl.train.checkpoint import load_model_state, load_state_strict
 
         folder = Path(folder)
         if not folder.is_dir():
@@ -771,7 +770,6 @@ class WorldAgenPolicy:
         """
         from worldagen_rl.models import WorldAgen
         from worldagen_rl.models.config import WorldAgenConfig
-        from worldagen_rl.train.checkpoint import load_model_state, load_state_strict
 
         folder = Path(folder)
         meta, recipe = _read_json(folder / LEGACY_FILE), _read_json(folder / "config.json")

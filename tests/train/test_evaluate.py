@@ -175,7 +175,7 @@ def test_eval_adapter_acts_with_a_saved_adapter(trained, tmp_path):
     from worldagen_rl.recipe import RecipeError
     from worldagen_rl.train.checkpoint import latest_checkpoint
     from worldagen_rl.train.factory import load_policy
-    from worldagen_rl.ttt.adapters import AdapterManager
+    from worldagen_rl.models.adapters import AdapterManager
 
     ckpt = latest_checkpoint(trained.out_dir)
     manager = AdapterManager(load_policy(trained).model, rank=4)

@@ -196,7 +196,7 @@ def test_eval_adapter_names_a_scene_and_an_ambiguous_one_is_one_line(tmp_path):
     from worldagen_rl.policy import WorldAgenPolicy
     from worldagen_rl.recipe import RecipeError
     from worldagen_rl.train.factory import load_policy
-    from worldagen_rl.ttt.adapters import AdapterManager
+    from worldagen_rl.models.adapters import AdapterManager
 
     folder = _policy_folder(tmp_path / "lift")
     policy = WorldAgenPolicy.from_pretrained(folder)

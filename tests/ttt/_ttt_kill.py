@@ -21,7 +21,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 import _toy_ttt  # noqa: E402
 
 from worldagen_rl.ttt import loop  # noqa: E402
-from worldagen_rl.ttt.adapters import AdapterManager  # noqa: E402
+from worldagen_rl.models.adapters import AdapterManager  # noqa: E402
 
 
 def die() -> None:

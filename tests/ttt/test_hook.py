@@ -9,7 +9,7 @@ from worldagen_rl.models.config import tiny
 from worldagen_rl.models.worldagen import WorldAgen
 from worldagen_rl.objectives.loss import WorldAgenLoss
 from worldagen_rl.ttt.adapt import WeightSnapshot, observation_loss
-from worldagen_rl.ttt.adapters import AdapterManager
+from worldagen_rl.models.adapters import AdapterManager
 from worldagen_rl.ttt.hook import TTTHook, check_no_language, ttt_optimizer
 
 

@@ -16,7 +16,7 @@ from worldagen_rl.models.worldagen import WorldAgen
 from worldagen_rl.objectives.loss import WorldAgenLoss
 from worldagen_rl.transforms import EncodeInstruction, TrajectoryUnits
 from worldagen_rl.ttt.adapt import observation_loss
-from worldagen_rl.ttt.adapters import AdapterManager
+from worldagen_rl.models.adapters import AdapterManager
 from worldagen_rl.ttt.explore import ExplorationWindows
 from worldagen_rl.ttt.hook import TTTHook, check_no_language
 from worldagen_rl.ttt.loop import TTTParts, TTTSettings, heldout_windows, run_scenes, write_report

@@ -11,7 +11,7 @@ from worldagen_rl.objectives.loss import WorldAgenLoss
 from worldagen_rl.transforms.history import UnitHistory
 from worldagen_rl.transforms.instruction import EncodeInstruction
 from worldagen_rl.transforms.multistep import UnitChunkExecutor
-from worldagen_rl.ttt.adapters import AdapterManager
+from worldagen_rl.models.adapters import AdapterManager
 from worldagen_rl.ttt.hook import check_no_language
 from worldagen_rl.ttt.loop import run_scenes
 from worldagen_rl.ttt.online import OnlineAdaptation, unit_ends

@@ -7,7 +7,7 @@ import torch
 
 from worldagen_rl.recipe import load_recipe
 from worldagen_rl.train.pretrain import pretrain
-from worldagen_rl.ttt.adapters import AdapterManager
+from worldagen_rl.models.adapters import AdapterManager
 from worldagen_rl.ttt.loop import run_ttt
 
 

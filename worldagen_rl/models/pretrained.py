@@ -33,6 +33,7 @@ from typing import Sequence
 import torch
 
 from worldagen_rl.errors import CheckpointError
+from worldagen_rl.io import load_state_strict
 
 __all__ = ["hf_from_pretrained", "load_timm_weights"]
 
@@ -73,7 +74,6 @@ def load_timm_weights(module: torch.nn.Module, path: str | Path) -> torch.nn.Mod
     from safetensors import SafetensorError
     from timm.models import load_state_dict
 
-    from worldagen_rl.train.checkpoint import load_state_strict
 
     path = Path(path)
     if not path.is_file():

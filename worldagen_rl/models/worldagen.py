@@ -37,6 +37,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from worldagen_rl.errors import CheckpointError
+from worldagen_rl.io import describe_mismatch, load_model_state
 from worldagen_rl.keys import UNIT, unit_key
 from worldagen_rl.models.backbone import Backbone, KVRecorder
 from worldagen_rl.models.config import WorldAgenConfig
@@ -460,7 +461,6 @@ class WorldAgen(TensorDictModuleBase):
         from safetensors import SafetensorError
         from safetensors.torch import load_model
 
-        from worldagen_rl.train.checkpoint import describe_mismatch, load_model_state
 
         folder = Path(folder)
         config_file, file = folder / "config.json", folder / "model.safetensors"

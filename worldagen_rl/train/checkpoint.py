@@ -48,7 +48,8 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save
 
-from worldagen_rl.errors import CheckpointError, WriteError
+from worldagen_rl.errors import CheckpointError
+from worldagen_rl.io import load_model_state, load_state_strict, WriteError
 
 
 def _flatten(obj: Any, tensors: dict[str, torch.Tensor], prefix: str = "t") -> Any:
@@ -309,62 +310,6 @@ def resolve_checkpoint(path: str | Path) -> Path:
     if found is None:
         raise CheckpointError(f"{path}: the run has no complete checkpoint")
     return found
-
-
-def load_model_state(ckpt: str | Path) -> dict[str, torch.Tensor]:
-    """The model state dict of a checkpoint folder (or a ``.safetensors`` file)."""
-    ckpt = Path(ckpt)
-    file = ckpt if ckpt.suffix == ".safetensors" else ckpt / "model.safetensors"
-    if not file.is_file():
-        raise CheckpointError(f"{file}: no such checkpoint file")
-    try:
-        return load_file(str(file))
-    except (SafetensorError, OSError, ValueError) as err:
-        raise CheckpointError(f"{file}: unreadable safetensors file ({err})") from None
-
-
-def describe_mismatch(model: torch.nn.Module, state_dict: dict[str, torch.Tensor], shown: int = 3) -> str:
-    """What differs between a state dict and a model's: the missing, unexpected and wrong-shape tensors.
-
-    Each kind gives its count and its first ``shown`` names; empty when the names and shapes agree.
-
-    Examples:
-        >>> model = torch.nn.Sequential(torch.nn.Linear(2, 3), torch.nn.Linear(3, 1))
-        >>> state = {"0.weight": torch.zeros(4, 2), "0.bias": torch.zeros(3), "2.weight": torch.zeros(1)}
-        >>> print(describe_mismatch(model, state))
-        2 missing (1.weight, 1.bias); 1 unexpected (2.weight); 1 of another shape, file vs model (0.weight [4, 2] vs [3, 2])
-    """
-    own = model.state_dict()
-    missing = [k for k in own if k not in state_dict]
-    unexpected = [k for k in state_dict if k not in own]
-    shapes = [
-        f"{k} {list(state_dict[k].shape)} vs {list(v.shape)}"
-        for k, v in own.items()
-        if k in state_dict and hasattr(v, "shape") and tuple(state_dict[k].shape) != tuple(v.shape)
-    ]
-    parts = []
-    for label, names in (("missing", missing), ("unexpected", unexpected), ("of another shape, file vs model", shapes)):
-        if names:
-            more = f", ... {len(names) - shown} more" if len(names) > shown else ""
-            parts.append(f"{len(names)} {label} ({', '.join(names[:shown])}{more})")
-    return "; ".join(parts)
-
-
-def load_state_strict(model: torch.nn.Module, state_dict: dict[str, torch.Tensor], file: str | Path) -> None:
-    """``model.load_state_dict(state_dict, strict=True)``, or a :class:`CheckpointError` naming ``file`` and the tensors.
-
-    Examples:
-        >>> try:
-        ...     load_state_strict(torch.nn.Linear(2, 2), {"weight": torch.zeros(2, 2)}, "model.safetensors")
-        ... except CheckpointError as err:
-        ...     print(err)
-        model.safetensors: does not match the model: 1 missing (bias)
-    """
-    try:
-        model.load_state_dict(state_dict, strict=True)
-    except RuntimeError as err:
-        what = describe_mismatch(model, state_dict) or " ".join(str(err).split())
-        raise CheckpointError(f"{file}: does not match the model: {what}") from None
 
 
 def load_checkpoint(

@@ -31,7 +31,7 @@ from dataclasses import asdict, dataclass, field
 import torch
 from torch import nn
 
-from worldagen_rl.ttt.adapters import AdapterManager
+from worldagen_rl.models.adapters import AdapterManager
 from worldagen_rl.ttt.hook import TTTHook, observation_loss  # observation_loss re-exported: it lives beside its user
 
 __all__ = ["AdaptationReport", "WeightSnapshot", "adapt", "observation_loss"]

@@ -43,7 +43,7 @@ Examples:
     ...         h = self.backbone.c_fc(td["x"])
     ...         return TensorDict(loss_obs=(h - td["y"]).pow(2).mean(), loss_arm=self.actor_head(h).pow(2).mean())
     >>> loss = Toy()
-    >>> from worldagen_rl.ttt.adapters import AdapterManager
+    >>> from worldagen_rl.models.adapters import AdapterManager
     >>> adapters = AdapterManager(loss, rank=2); adapters.add("scene", seed=0)
     >>> hook = TTTHook(loss, adapters=adapters, instruction=None)  # toy data: no instruction
     >>> data = TensorDict(x=torch.randn(8, 4), y=torch.randn(8, 4), batch_size=[8])
@@ -68,7 +68,7 @@ from torchrl.trainers import DefaultOptimizationStepper, Trainer, TrainerHookBas
 from worldagen_rl.keys import INSTRUCTION_KEY, NO_LANGUAGE, UNIT
 from worldagen_rl.errors import NonFiniteLossError
 from worldagen_rl.objectives.loss import observation_loss  # noqa: F401  (re-exported: TTT's figure)
-from worldagen_rl.ttt.adapters import AdapterManager, find_backbone
+from worldagen_rl.models.adapters import AdapterManager, find_backbone
 
 __all__ = ["EarlyStopping", "ObservationLossStepper", "TTTHook", "check_no_language", "observation_loss", "ttt_optimizer"]
 
@@ -289,7 +289,7 @@ class TTTHook(TrainerHookBase):
         mode: ``"lora"`` (train the active adapter of ``adapters``) or
             ``"full"`` (every backbone weight: the paper's full fine-tuning
             comparison). Defaults to ``"lora"``.
-        adapters: the :class:`~worldagen_rl.ttt.adapters.AdapterManager`
+        adapters: the :class:`~worldagen_rl.models.adapters.AdapterManager`
             whose active adapter trains (``mode="lora"``).
         backbone: the module whose weights train in ``mode="full"``.
             Defaults to ``find_backbone(model)`` (or ``adapters.backbone``).

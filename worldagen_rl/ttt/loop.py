@@ -114,7 +114,7 @@ from worldagen_rl.data.store import exclusive_lock
 from worldagen_rl.errors import AdapterError, CheckpointError, NonFiniteLossError, RecipeError, WorldAgenError
 from worldagen_rl.keys import UNIT
 from worldagen_rl.ttt.adapt import AdaptationReport, WeightSnapshot, adapt, observation_loss
-from worldagen_rl.ttt.adapters import AdapterManager
+from worldagen_rl.models.adapters import AdapterManager
 from worldagen_rl.ttt.explore import ExplorationWindows, exploration_collector, exploration_policy
 from worldagen_rl.train.factory import make_logger, policy_folder
 
@@ -1179,7 +1179,7 @@ def calibrated_detector(parts: TTTParts, settings: TTTSettings, out: Path, task:
 
 
 def _backbone(model: nn.Module) -> nn.Module:
-    from worldagen_rl.ttt.adapters import find_backbone
+    from worldagen_rl.models.adapters import find_backbone
 
     return find_backbone(model)
 

@@ -108,7 +108,7 @@ class OnlineAdaptation(TensorDictModuleBase):
         >>> from worldagen_rl.objectives import WorldAgenLoss
         >>> from worldagen_rl.transforms import TrajectoryUnits
         >>> from worldagen_rl.transforms.multistep import UnitChunkExecutor
-        >>> from worldagen_rl.ttt.adapters import AdapterManager
+        >>> from worldagen_rl.models.adapters import AdapterManager
         >>> model = WorldAgen(tiny(depth=1)).eval()
         >>> adapters = AdapterManager(model, rank=4); adapters.add("scene", seed=0)
         >>> executor = UnitChunkExecutor(model.actor(world_step=True), n=1, m=5)

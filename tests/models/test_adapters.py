@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from worldagen_rl.ttt.adapters import GPT2_TARGETS, QWEN3_TARGETS, AdapterError, AdapterManager, lora_targets
+from worldagen_rl.models.adapters import GPT2_TARGETS, QWEN3_TARGETS, AdapterError, AdapterManager, lora_targets
 
 
 def _out(net, x):
