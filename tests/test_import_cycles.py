@@ -10,7 +10,10 @@ are already being imported when it runs). A cycle is a strongly connected
 component of more than one module.
 
 A cycle inside functions does not fail at import, but it is the same knot in
-the design: the two modules cannot be understood, tested or moved apart.
+the design: the two modules cannot be understood, tested or moved apart. The
+same holds one level up: the package's top-level parts (``envs``, ``models``,
+``policy``, ``train``...) must not import each other in a loop either, even
+where no two modules do.
 """
 
 from __future__ import annotations
@@ -75,9 +78,31 @@ def import_graph(root: Path) -> dict[str, set[str]]:
     return {name: imported_modules(path, name, modules) for name, path in modules.items()}
 
 
+def part_graph(root: Path) -> dict[str, set[str]]:
+    """The imports between the package's top-level parts (``envs``, ``models``, ``policy``, ``io``...).
+
+    A module stands for the part it lies in (``pkg.envs.shifts`` is ``envs``); an
+    import inside one part is no edge. Parts that import each other, at module
+    level or inside a function, are one knot even where no two modules are.
+    """
+    def part(name: str) -> str:
+        return name.split(".")[1] if "." in name else name
+
+    parts: dict[str, set[str]] = {}
+    for name, imported in import_graph(root).items():
+        if "." not in name:  # the package's own __init__
+            continue
+        parts.setdefault(part(name), set()).update(part(m) for m in imported if "." in m and part(m) != part(name))
+    return parts
+
+
 def import_cycles(root: Path) -> list[list[str]]:
     """The strongly connected components of more than one module (Tarjan's algorithm, iterative), sorted."""
-    graph = import_graph(root)
+    return strongly_connected(import_graph(root))
+
+
+def strongly_connected(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one node of ``graph`` (Tarjan's algorithm, iterative), sorted."""
     index: dict[str, int] = {}
     low: dict[str, int] = {}
     stack: list[str] = []
@@ -137,6 +162,16 @@ def test_the_package_has_no_import_cycle():
     assert not cycles, "import cycles in worldagen_rl:\n" + describe(cycles, PACKAGE)
 
 
+def test_the_packages_parts_form_no_loop():
+    """Floors that only point down: no two top-level parts import each other, even through functions."""
+    parts = part_graph(PACKAGE)
+    assert {"envs", "models", "data", "transforms", "policy", "train", "ttt", "io"} <= set(parts)
+    assert "envs" in parts["data"]  # the collection's experts: the edges were read
+    loops = strongly_connected(parts)
+    assert not loops, "the package's parts form loops: " + "; ".join(
+        ", ".join(f"{p} -> {sorted(parts[p] & set(loop))}" for p in loop) for loop in loops)
+
+
 def _write(root: Path, files: dict[str, str]) -> Path:
     for rel, text in files.items():
         file = root / rel
@@ -174,3 +209,19 @@ def test_the_checker_follows_a_package_init_to_its_imports(tmp_path):
         "pkg/sub/y.py": "Y = 1\n",
     })
     assert import_cycles(root) == [["pkg.sub", "pkg.x"]]
+
+
+def test_parts_that_import_each_other_through_functions_are_one_loop(tmp_path):
+    # no two modules import each other, but part a imports part b and part b imports part a inside a function
+    root = _write(tmp_path, {
+        "pkg/__init__.py": "",
+        "pkg/a/__init__.py": "",
+        "pkg/a/x.py": "from pkg.b.y import Y\n",
+        "pkg/a/w.py": "W = 1\n",
+        "pkg/b/__init__.py": "",
+        "pkg/b/y.py": "Y = 1\n",
+        "pkg/b/z.py": "def f():\n    from pkg.a.w import W\n    return W\n",
+        "pkg/c.py": "from pkg.a.w import W\n",
+    })
+    assert import_cycles(root) == []
+    assert strongly_connected(part_graph(root)) == [["a", "b"]]

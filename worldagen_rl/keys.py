@@ -74,6 +74,9 @@ CAMERA_KEYS = {"image": IMAGE_KEY, "wrist_image": WRIST_IMAGE_KEY}
 
 UNIT = "unit"
 NO_LANGUAGE = "no lang"
+#: the Panda's finger opening range in metres (two prismatic joints of 0.04 m each): the state's gripper value is
+#: ``clip(1 - 2 w / PANDA_FINGER_RANGE, -1, 1)`` of the finger opening ``w`` (+1 closed, -1 open), envs and stores alike
+PANDA_FINGER_RANGE = 0.08
 
 
 def unit_key(*parts: str) -> tuple:
@@ -97,6 +100,7 @@ __all__ = [
     "INSTRUCTION_EMBEDDING_KEY",
     "INSTRUCTION_KEY",
     "NO_LANGUAGE",
+    "PANDA_FINGER_RANGE",
     "STATE_KEY",
     "STEP_COUNT_KEY",
     "SUBTASKS_DONE_KEY",

@@ -24,7 +24,7 @@ from worldagen_rl.envs.shifts import (
     shift_env,
 )
 from worldagen_rl.keys import IMAGE_KEY, WRIST_IMAGE_KEY
-from worldagen_rl.transforms.noise import ObservationNoise
+from worldagen_rl.envs.noise import ObservationNoise
 
 SIZE = 32
 

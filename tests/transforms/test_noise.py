@@ -13,7 +13,7 @@ from torchrl.envs import Compose, SerialEnv, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 from worldagen_rl.keys import IMAGE_KEY, STATE_KEY, WRIST_IMAGE_KEY
-from worldagen_rl.transforms.noise import ObservationNoise
+from worldagen_rl.envs.noise import ObservationNoise
 
 
 def _images(value=128, batch=64, size=16):

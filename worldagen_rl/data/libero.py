@@ -47,9 +47,9 @@ from tensordict import TensorDict
 from torchrl.data.vla import RobotDatasetMetadata
 
 from worldagen_rl.data._canonical import DataFormatError, EpisodeReader, check_array, make_episode
-from worldagen_rl.keys import IMAGE_KEY, WRIST_IMAGE_KEY
+from worldagen_rl.keys import IMAGE_KEY, PANDA_FINGER_RANGE, WRIST_IMAGE_KEY
 
-__all__ = ["PANDA_FINGER_RANGE", "LiberoDemoReader", "gripper_from_fingers", "instruction_from_filename", "libero_state"]
+__all__ = ["LiberoDemoReader", "gripper_from_fingers", "instruction_from_filename", "libero_state"]
 
 #: robosuite's image conventions (``robosuite.macros.IMAGE_CONVENTION``)
 CONVENTIONS = ("opengl", "opencv")
@@ -74,10 +74,6 @@ def instruction_from_filename(path: str | Path) -> str:
     stem = stem.removesuffix("_demo")
     stem = _SCENE_PREFIX.sub("", stem)
     return stem.replace("_", " ").strip()
-
-
-#: the Panda's finger opening range in metres (two prismatic joints of 0.04 m each)
-PANDA_FINGER_RANGE = 0.08
 
 
 def gripper_from_fingers(gripper_states: np.ndarray) -> np.ndarray:

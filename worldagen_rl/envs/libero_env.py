@@ -41,9 +41,8 @@ from torchrl.data import Unbounded
 from torchrl.envs import EnvBase, Transform, TransformedEnv
 from torchrl.envs.transforms.transforms import _apply_to_composite
 
-from worldagen_rl.data.libero import PANDA_FINGER_RANGE
 from worldagen_rl.envs.registry import EnvInfo, register
-from worldagen_rl.keys import STATE_KEY
+from worldagen_rl.keys import PANDA_FINGER_RANGE, STATE_KEY
 
 __all__ = [
     "EPISODES_PER_TASK",

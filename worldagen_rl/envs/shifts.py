@@ -6,7 +6,7 @@ then held fixed: a *scene* (DESIGN.md) is one sampled shift. Shifts act on
 the raw ``mujoco.MjModel`` (robosuite: ``env.sim.model._model``;
 gymnasium-robotics: ``env.unwrapped.model``), on the env's object placement
 (``layout``) or on the observations (``noise``, through
-:class:`~worldagen_rl.transforms.noise.ObservationNoise`).
+:class:`~worldagen_rl.envs.noise.ObservationNoise`).
 
 ========================  =============  ==================================================
 name                      value          effect
@@ -61,6 +61,8 @@ from typing import ClassVar
 
 import mujoco
 import numpy as np
+
+from worldagen_rl.envs.noise import ObservationNoise
 
 __all__ = [
     "SHIFTS",
@@ -512,7 +514,7 @@ class CameraRotShift(Shift):
 class NoiseShift(Shift):
     """Gaussian observation noise on the cameras, std in pixel intensity scaled to [0, 1].
 
-    Acts on observations, through :class:`~worldagen_rl.transforms.noise.ObservationNoise`
+    Acts on observations, through :class:`~worldagen_rl.envs.noise.ObservationNoise`
     (see :func:`shift_env`), not on the model.
 
     Examples:
@@ -530,8 +532,6 @@ class NoiseShift(Shift):
 
     def transform(self, seed: int | None = None):
         """The ``ObservationNoise`` transform of this (sampled) std."""
-        from worldagen_rl.transforms.noise import ObservationNoise
-
         if self.is_range:
             raise ValueError(f"shift {self.name!r}: sample the range {self.value} before making its transform")
         return ObservationNoise(float(self.value), seed=seed)

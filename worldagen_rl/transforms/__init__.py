@@ -1,5 +1,6 @@
 """TorchRL transforms: trajectory units (Algorithm 1), the online unit history, the acting clock,
-instruction relabelling and encoding, action and state scaling, observation noise.
+instruction relabelling and encoding, action and state scaling (and, from
+:mod:`~worldagen_rl.envs.noise`, the sensor-noise shift ``ObservationNoise``).
 
 Offline (replay buffer), on step-level windows ``[B, L]``::
 
@@ -16,7 +17,7 @@ from worldagen_rl.transforms.context import ContextActions
 from worldagen_rl.transforms.history import UnitHistory
 from worldagen_rl.transforms.instruction import EncodeInstruction, RelabelInstruction
 from worldagen_rl.transforms.multistep import UnitChunkExecutor
-from worldagen_rl.transforms.noise import ObservationNoise
+from worldagen_rl.envs.noise import ObservationNoise
 from worldagen_rl.transforms.scaling import StateNormalization, action_scaling, load_stats
 from worldagen_rl.transforms.units import (
     TrajectoryUnits,
