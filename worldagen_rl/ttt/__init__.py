@@ -8,21 +8,15 @@ The LoRA adapters it trains are a model concern: :mod:`~worldagen_rl.models.adap
   ``loss_obs`` alone into the adapter alone;
 * :mod:`~worldagen_rl.ttt.adapt`: one scene's adaptation, held-out loss;
 * :mod:`~worldagen_rl.ttt.loop`: ``worldagen ttt`` over every scene.
-
-The names below load on first use (PEP 562): the policy puts a saved adapter
-on its model through :mod:`~worldagen_rl.models.adapters` without importing the
-TTT loop (which imports evaluation, which imports the policy).
 """
 
-from worldagen_rl._lazy import lazy_exports
+from worldagen_rl.ttt.adapt import AdaptationReport, WeightSnapshot, adapt, observation_loss
+from worldagen_rl.ttt.explore import ExplorationWindows, exploration_collector, exploration_policy
+from worldagen_rl.ttt.hook import ObservationLossStepper, TTTHook, check_no_language, ttt_optimizer
+from worldagen_rl.ttt.loop import TTTParts, TTTSettings, run_scenes, run_ttt
 
-#: each exported name and the module that defines it
-_EXPORTS = {
-    "AdaptationReport": "adapt", "WeightSnapshot": "adapt", "adapt": "adapt", "observation_loss": "adapt",
-    "ExplorationWindows": "explore", "exploration_collector": "explore", "exploration_policy": "explore",
-    "ObservationLossStepper": "hook", "TTTHook": "hook", "check_no_language": "hook", "ttt_optimizer": "hook",
-    "TTTParts": "loop", "TTTSettings": "loop", "run_scenes": "loop", "run_ttt": "loop",
-}
-
-__all__ = sorted(_EXPORTS)
-__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
+__all__ = [
+    "AdaptationReport", "ExplorationWindows", "ObservationLossStepper", "TTTHook", "TTTParts", "TTTSettings",
+    "WeightSnapshot", "adapt", "check_no_language", "exploration_collector", "exploration_policy",
+    "observation_loss", "run_scenes", "run_ttt", "ttt_optimizer",
+]
