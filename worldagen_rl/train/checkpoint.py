@@ -48,8 +48,8 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save
 
-from worldagen_rl.errors import CheckpointError
-from worldagen_rl.io import load_model_state, load_state_strict, WriteError
+from worldagen_rl.errors import CheckpointError, WriteError
+from worldagen_rl.io import load_model_state, load_state_strict
 
 
 def _flatten(obj: Any, tensors: dict[str, torch.Tensor], prefix: str = "t") -> Any:
