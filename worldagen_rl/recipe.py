@@ -688,6 +688,25 @@ def load_recipe(path: str | Path | None, overrides: list[str] = ()) -> DictConfi
     return cfg
 
 
+def flat_keys(data: dict, prefix: str = "") -> dict:
+    """A recipe's nested groups as dotted keys; lists and empty groups are values.
+
+    What a result compares a recipe on, key by key (an evaluation's
+    ``measured_with``, a study cell's identity).
+
+    Examples:
+        >>> flat_keys({"eval": {"episodes": 50, "shift": {}}, "seeds": [0, 1]})
+        {'eval.episodes': 50, 'eval.shift': {}, 'seeds': [0, 1]}
+    """
+    out = {}
+    for key, value in data.items():
+        if isinstance(value, dict) and value:
+            out.update(flat_keys(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
 def save_recipe(cfg: DictConfig, path: str | Path) -> None:
     """Write the resolved recipe as JSON (atomically) beside a checkpoint or result."""
     path = Path(path)

@@ -44,7 +44,7 @@ from tqdm.auto import tqdm
 
 from worldagen_rl.envs.runtime import PHYSICS_UNSTABLE_KEY, SEED_KEY
 from worldagen_rl.keys import IMAGE_KEY, SUBTASKS_DONE_KEY, SUCCESS_KEY
-from worldagen_rl.recipe import eval_seed, load_recipe, save_recipe, task_names
+from worldagen_rl.recipe import eval_seed, flat_keys, load_recipe, save_recipe, task_names
 from worldagen_rl.io import json_digest, sha256_file, write_atomic
 from worldagen_rl.train.factory import check_trained_envs
 from worldagen_rl.train.metrics import SuccessRate, average_chain_length, markdown_table
@@ -438,16 +438,6 @@ def _checkpoint_step(ckpt) -> int | None:
 _NOT_MEASURED = ("eval.workers", "eval.videos", "eval.checkpoint", "eval.policy", "eval.adapter")
 
 
-def _flat(data: dict, prefix: str) -> dict:
-    out = {}
-    for key, value in data.items():
-        if isinstance(value, dict) and value:
-            out.update(_flat(value, f"{prefix}{key}."))
-        else:
-            out[f"{prefix}{key}"] = value
-    return out
-
-
 def measured_with(cfg: DictConfig, identity: dict) -> dict:
     """What an evaluation's figures depend on: the policy's weights (and adapter), the env and eval settings.
 
@@ -460,8 +450,8 @@ def measured_with(cfg: DictConfig, identity: dict) -> dict:
         >>> with_["eval.episodes"], "eval.workers" in with_, with_["policy_sha256"]
         (50, False, 'ab')
     """
-    settings = {**_flat(OmegaConf.to_container(cfg.env, resolve=True), "env."),
-                **_flat(OmegaConf.to_container(cfg.eval, resolve=True), "eval.")}
+    settings = {**flat_keys(OmegaConf.to_container(cfg.env, resolve=True), "env."),
+                **flat_keys(OmegaConf.to_container(cfg.eval, resolve=True), "eval.")}
     settings = {k: v for k, v in settings.items() if k not in _NOT_MEASURED}
     settings["policy_sha256"] = identity["policy_sha256"]
     settings["adapter_sha256"] = identity.get("adapter_sha256")

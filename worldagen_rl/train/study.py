@@ -94,7 +94,7 @@ from omegaconf.errors import OmegaConfBaseException
 
 from worldagen_rl.io import json_digest, write_atomic
 from worldagen_rl.models.config import PRESET_VALUES, WorldAgenConfig
-from worldagen_rl.recipe import Recipe, RecipeError, check_env, load_recipe, task_names
+from worldagen_rl.recipe import Recipe, RecipeError, check_env, flat_keys, load_recipe, task_names
 from worldagen_rl.train.checkpoint import latest_checkpoint
 from worldagen_rl.train.evaluate import run_eval
 from worldagen_rl.train.factory import make_logger
@@ -306,8 +306,8 @@ class Study:
         """
         if "recipe" not in result:
             return "no recipe recorded"
-        current = _flatten(_identity(OmegaConf.to_container(self.recipe(cell), resolve=True)))
-        stored = _flatten(_identity(result["recipe"]))
+        current = flat_keys(_identity(OmegaConf.to_container(self.recipe(cell), resolve=True)))
+        stored = flat_keys(_identity(result["recipe"]))
         for key in sorted(stored.keys() | current.keys()):
             if key not in current:
                 return f"{key}: in the cell's recipe, not in today's schema"
@@ -430,20 +430,9 @@ def _identity(data: dict) -> dict:
     return data
 
 
-def _flatten(data: dict, prefix: str = "") -> dict:
-    """``{"a": {"b": 1}}`` -> ``{"a.b": 1}`` (lists and empty groups are values)."""
-    out = {}
-    for key, value in data.items():
-        if isinstance(value, dict) and value:
-            out.update(_flatten(value, f"{prefix}{key}."))
-        else:
-            out[f"{prefix}{key}"] = value
-    return out
-
-
 @functools.lru_cache(maxsize=1)
 def _default_values() -> tuple:
-    return tuple(_flatten(OmegaConf.to_container(OmegaConf.structured(Recipe), resolve=True)).items())
+    return tuple(flat_keys(OmegaConf.to_container(OmegaConf.structured(Recipe), resolve=True)).items())
 
 
 def _DEFAULTS() -> dict:  # noqa: N802 (a constant, computed once)
