@@ -227,15 +227,15 @@ def test_every_shipped_study_loads_with_every_cell_recipe(path):
 
 def test_the_wm_lift_quickstart_regime_is_the_quickstart():
     # the study's ceiling case is the shipped quickstart: the same recipe but where and how fast it runs
-    from worldagen_rl.recipe import load_recipe
+    from worldagen_rl.recipe import flat_keys, load_recipe
     from worldagen_rl.train.jobs import quickstart_recipe
 
     root = Path(__file__).resolve().parents[2]
     study = Study(root / "recipes" / "studies" / "wm_lift.yaml")
     cell = next(c for c in study.cells if c.name == "quickstart-wm-s0")
-    cell_recipe = study_mod._flatten(study_mod._identity(OmegaConf.to_container(study.recipe(cell), resolve=True)))
+    cell_recipe = flat_keys(study_mod._identity(OmegaConf.to_container(study.recipe(cell), resolve=True)))
     # the quickstart as it was shipped when the study ran: 1,000 steps (600 since issue 25), which the regime names
-    shipped = study_mod._flatten(study_mod._identity(OmegaConf.to_container(
+    shipped = flat_keys(study_mod._identity(OmegaConf.to_container(
         load_recipe(quickstart_recipe(), ["train.steps=1000"]))))
     assert {"eval.split", "eval.episodes", "eval.seed"} <= set(study_mod._NOT_IDENTITY)  # left out with the paths
     assert cell_recipe == shipped
