@@ -174,14 +174,17 @@ def log_clips(logger, name: str, clips, step: int | None = None, fps: int = 20) 
     return len(clips)
 
 
-def open_stores(cfg: DictConfig):
+def open_stores(cfg: DictConfig, *, fresh: bool = False):
+    """The recipe's stores, every file's checksum verified: once per store content (remembered in the store),
+    or with ``fresh`` now whatever the store remembers (a run's start: bit rot moves no modification time)."""
     from worldagen_rl.data.store import StoreError, TrajectoryStore
 
     stores = []
     for path in store_paths(cfg):
         try:
-            # every file's checksum, once per store content (remembered in the store)
-            stores.append(TrajectoryStore.open(path, verify="once"))
+            store = TrajectoryStore.open(path)
+            store.verify(force=fresh)  # a pass is remembered, so the next opening skips it
+            stores.append(store)
         except (StoreError, FileNotFoundError) as err:
             raise RecipeError(f"recipe: data.store: {err}") from None
         if stores[-1].num_episodes == 0:
@@ -194,8 +197,9 @@ def _size(store, key: str) -> int | None:
     return int(spec["shape"][-1]) if spec and spec["shape"] else None
 
 
-def check_stores(cfg: DictConfig) -> list:
-    """Open the recipe's stores (checksums verified once) and check them against the recipe; return them.
+def check_stores(cfg: DictConfig, *, fresh: bool = False) -> list:
+    """Open the recipe's stores (checksums verified as :func:`open_stores` does) and check them against the
+    recipe; return them.
 
     Run before any work: a store collected from another env than the recipe's
     (converted stores are named after their source folder and skip this) or
@@ -208,7 +212,7 @@ def check_stores(cfg: DictConfig) -> list:
     """
     from worldagen_rl.transforms.units import window_length
 
-    stores = open_stores(cfg)
+    stores = open_stores(cfg, fresh=fresh)
     names = task_names(cfg)
     key = "env.tasks" if cfg.env.tasks else "env.name"
     need = window_length(cfg.model.n, cfg.model.m, cfg.model.units, causal=cfg.model.causal)

@@ -190,25 +190,6 @@ def refuse_rerun(out: Path) -> None:
                           "run would overwrite; set train.resume=true to go on with it, or give another out_dir")
 
 
-def open_run_stores(cfg: DictConfig) -> list[TrajectoryStore]:
-    """The recipe's stores with every file's checksum verified now, at the run's start (or resume).
-
-    A store's ``.verified`` mark is not trusted here: bit rot moves no
-    modification time, so a store verified once would never be read again.
-    One pass over the bytes per run is the price; the training itself reads
-    only windows, checked for finite values as they are sampled.
-    """
-    stores = []
-    for path in store_paths(cfg):
-        try:
-            store = TrajectoryStore.open(path)
-            store.verify(force=True)  # remembered: the checks that open it next skip the pass
-        except StoreError as err:
-            raise RecipeError(f"recipe: data.store: {err}") from None
-        stores.append(store)
-    return stores
-
-
 def check_same_data(out: Path, stores: list[TrajectoryStore]) -> None:
     """A resumed run reads the data it started from: each store's episodes and statistics as ``data.json`` has them.
 
@@ -275,8 +256,9 @@ def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool =
     out = Path(cfg.out_dir)
     if not cfg.train.resume:
         refuse_rerun(out)  # before the checksums: cheap
-    stores = open_run_stores(cfg)
-    check_stores(cfg)  # the stores against the recipe, before any work
+    # every file's checksum now, whatever the store remembers (a run reads only sampled windows after this,
+    # checked for finite values), then the stores against the recipe: before any work
+    stores = check_stores(cfg, fresh=True)
     if cfg.train.resume and _resumes(out):
         check_same_data(out, stores)
     rank, world = distributed.init_distributed()
