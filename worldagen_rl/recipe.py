@@ -22,6 +22,7 @@ Examples:
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from dataclasses import dataclass, field
@@ -705,6 +706,31 @@ def flat_keys(data: dict, prefix: str = "") -> dict:
         else:
             out[f"{prefix}{key}"] = value
     return out
+
+
+@functools.lru_cache(maxsize=1)
+def _schema_defaults() -> tuple:
+    return tuple(flat_keys(OmegaConf.to_container(OmegaConf.structured(Recipe), resolve=True)).items())
+
+
+def changed_keys(stored: dict, current: dict) -> list[str]:
+    """The dotted keys where a recorded recipe (:func:`flat_keys`) and today's differ, sorted.
+
+    A key the schema gained since the record was written is unchanged where
+    today's value is the schema's default, so a new option does not void the
+    results written before it; a key today's recipe no longer has is changed.
+
+    Examples:
+        >>> changed_keys({"eval.episodes": 50}, {"eval.episodes": 50, "eval.world_step": True})
+        []
+        >>> changed_keys({"eval.episodes": 50}, {"eval.episodes": 3, "eval.world_step": False})
+        ['eval.episodes', 'eval.world_step']
+    """
+    defaults = dict(_schema_defaults())
+    return [key for key in sorted(stored.keys() | current.keys())
+            if key not in current
+            or (key not in stored and current[key] != defaults.get(key))
+            or (key in stored and stored[key] != current[key])]
 
 
 def save_recipe(cfg: DictConfig, path: str | Path) -> None:

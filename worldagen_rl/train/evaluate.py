@@ -44,7 +44,7 @@ from tqdm.auto import tqdm
 
 from worldagen_rl.envs.runtime import PHYSICS_UNSTABLE_KEY, SEED_KEY
 from worldagen_rl.keys import IMAGE_KEY, SUBTASKS_DONE_KEY, SUCCESS_KEY
-from worldagen_rl.recipe import eval_seed, flat_keys, load_recipe, save_recipe, task_names
+from worldagen_rl.recipe import changed_keys, eval_seed, flat_keys, load_recipe, save_recipe, task_names
 from worldagen_rl.io import json_digest, sha256_file, write_atomic
 from worldagen_rl.train.factory import check_trained_envs
 from worldagen_rl.train.metrics import SuccessRate, average_chain_length, markdown_table
@@ -458,16 +458,6 @@ def measured_with(cfg: DictConfig, identity: dict) -> dict:
     return settings
 
 
-def _differs(stored: dict, today: dict, defaults: dict) -> list[str]:
-    """The settings where a stored evaluation and today's differ; a setting the schema gained since counts
-    as the same where today's value is its default (so a new option does not void finished evaluations)."""
-    keys = sorted(set(stored) | set(today))
-    return [k for k in keys
-            if (k in stored and k in today and stored[k] != today[k])
-            or (k not in stored and today.get(k) != defaults.get(k, today.get(k)))
-            or (k in stored and k not in today)]
-
-
 def _legacy_differs(rows: list, cfg: DictConfig, identity: dict, seed: int, tasks: list[str]) -> list[str]:
     """What an ``eval.json`` from before ``measured_with`` says of itself that differs from today's run."""
     want = [(task, cfg.eval.episodes, seed + 1000 * i, identity["policy"], cfg.eval.adapter or None)
@@ -498,8 +488,7 @@ def _finished(out: Path, today: dict, legacy: Callable[[list], list[str]]) -> li
     except (json.JSONDecodeError, UnicodeDecodeError, AttributeError, TypeError):
         rows, stored = None, [None]
     if rows is not None and all(s is not None for s in stored):
-        defaults = measured_with(load_recipe(None, []), {"policy_sha256": None})
-        differs = sorted({k for s in stored for k in _differs(s, today, defaults)})
+        differs = sorted({k for s in stored for k in changed_keys(s, today)})
     elif rows is not None:
         differs = legacy(rows)
         if not differs:

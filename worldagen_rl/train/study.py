@@ -72,7 +72,6 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
-import functools
 import hashlib
 import json
 import os
@@ -94,7 +93,7 @@ from omegaconf.errors import OmegaConfBaseException
 
 from worldagen_rl.io import json_digest, write_atomic
 from worldagen_rl.models.config import PRESET_VALUES, WorldAgenConfig
-from worldagen_rl.recipe import Recipe, RecipeError, check_env, flat_keys, load_recipe, task_names
+from worldagen_rl.recipe import RecipeError, changed_keys, check_env, flat_keys, load_recipe, task_names
 from worldagen_rl.train.checkpoint import latest_checkpoint
 from worldagen_rl.train.evaluate import run_eval
 from worldagen_rl.train.factory import make_logger
@@ -308,13 +307,12 @@ class Study:
             return "no recipe recorded"
         current = flat_keys(_identity(OmegaConf.to_container(self.recipe(cell), resolve=True)))
         stored = flat_keys(_identity(result["recipe"]))
-        for key in sorted(stored.keys() | current.keys()):
+        for key in changed_keys(stored, current):
             if key not in current:
                 return f"{key}: in the cell's recipe, not in today's schema"
             if key not in stored:
-                if current[key] != _DEFAULTS().get(key):
-                    return f"{key}: {current[key]!r} in the study, absent (the default) in the cell"
-            elif stored[key] != current[key] and not _preset_value(stored, key, current[key]):
+                return f"{key}: {current[key]!r} in the study, absent (the default) in the cell"
+            if not _preset_value(stored, key, current[key]):
                 return f"{key}: {stored[key]!r} in the cell, {current[key]!r} in the study"
         asked = {"validation": self.spec.validation_episodes, "test": self.spec.test_episodes}
         for split, episodes in asked.items():
@@ -428,15 +426,6 @@ def _identity(data: dict) -> dict:
     for key in _NOT_IDENTITY:
         _drop(data, key)
     return data
-
-
-@functools.lru_cache(maxsize=1)
-def _default_values() -> tuple:
-    return tuple(flat_keys(OmegaConf.to_container(OmegaConf.structured(Recipe), resolve=True)).items())
-
-
-def _DEFAULTS() -> dict:  # noqa: N802 (a constant, computed once)
-    return dict(_default_values())
 
 
 def _digest(data: Any) -> str:
