@@ -38,7 +38,7 @@ from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import Compose, EnvBase, ParallelEnv, SerialEnv, TransformedEnv
 from torchrl.envs.transforms import Transform
 
-from worldagen_rl.envs.experts import EXPERT_ACTION_KEY, EXPERT_EXECUTED_KEY
+from worldagen_rl.envs.experts import EXPERT_ACTION_KEY, EXPERT_EXECUTED_KEY, make_expert
 from worldagen_rl.keys import ACTION_KEY, STATE_KEY, SUCCESS_KEY
 
 __all__ = [
@@ -191,8 +191,6 @@ class EpisodeSeeds(Transform):
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         self._warnings_at_reset = self._mujoco_warnings()
         if self.env_name is not None:
-            from worldagen_rl.envs.experts import make_expert
-
             self.expert = make_expert(self.env_name, seed=self.seed, **self.expert_kwargs)
             self.expert.reset()
         return self._write(tensordict_reset)
