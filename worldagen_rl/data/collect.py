@@ -43,7 +43,7 @@ from __future__ import annotations
 import os
 import time
 import warnings
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -51,9 +51,11 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import EnvBase, ParallelEnv, SerialEnv, TransformedEnv
 from torchrl.envs.utils import step_mdp
+from tqdm.auto import tqdm
 
 from worldagen_rl.data.store import OUTCOME_KEYS, StoreError, TrajectoryStore
-from worldagen_rl.envs.experts import EXPERT_ACTION_KEY, EXPERT_EXECUTED_KEY
+from worldagen_rl.envs import env_info, make_env
+from worldagen_rl.envs.experts import EXPERT_ACTION_KEY, EXPERT_EXECUTED_KEY, takes_missed_grasps
 from worldagen_rl.envs.runtime import EXPLODED_STATE, SEED_KEY, UNSTABLE_KEY, EpisodeSeeds, close_env, worker_died
 from worldagen_rl.io import ignore_file_size_signal
 from worldagen_rl.keys import ACTION_KEY, CAMERA_KEYS, EXECUTED_ACTION_KEY, STATE_KEY, SUCCESS_KEY
@@ -71,9 +73,7 @@ class _WorkerEnv:
         self.seeds_kwargs = seeds_kwargs
 
     def __call__(self) -> EnvBase:
-        factory = self.env_factory
-        if factory is None:
-            from worldagen_rl.envs import make_env as factory
+        factory = make_env if self.env_factory is None else self.env_factory
         env = factory(self.env_name, **self.env_kwargs)
         labelled = EXPERT_ACTION_KEY in env.observation_spec.keys(True, True)
         if labelled and self.seeds_kwargs.get("expert_kwargs"):
@@ -151,7 +151,185 @@ class CollectReport:
 
 
 # --------------------------------------------------------------------------
-# the loop
+# the run's settings, and the store they belong to
+# --------------------------------------------------------------------------
+
+#: the settings a resumed run must share with the run that began its store, in the order they are checked
+_RESUME_KEYS = ("seed", "action_noise", "stop_after_success", "size", "cameras", "missed_grasps", "shift")
+
+
+@dataclass(frozen=True)
+class _Settings:
+    """One run's checked settings; the ones that depend on the store or the env are filled in as they are known."""
+
+    env_name: str
+    num_episodes: int
+    workers: int
+    seed: int
+    action_noise: float
+    missed_grasps: float
+    keep_failed: bool
+    stop_after_success: int
+    size: int
+    cameras: list[str] | None
+    shift: dict
+    keep_executed: bool = True
+    max_steps: int | None = None
+    max_attempts: int | None = None
+
+    @property
+    def expert_kwargs(self) -> dict[str, float]:
+        return {"missed_grasps": self.missed_grasps} if self.missed_grasps else {}
+
+    def record(self) -> dict[str, Any]:
+        """What the store records of the run that begins it (its ``extra["collect"]``)."""
+        return {"seed": self.seed, "action_noise": self.action_noise, "missed_grasps": self.missed_grasps,
+                "stop_after_success": self.stop_after_success, "shift": self.shift,
+                "keep_failed": self.keep_failed, "max_steps": self.max_steps, "size": self.size,
+                "cameras": None if self.cameras is None else list(self.cameras)}
+
+
+def _checked_settings(env_name: str, num_episodes: int, *, workers: int, seed: int, action_noise: float,
+                      missed_grasps: float, keep_failed: bool, stop_after_success: int, size: int,
+                      cameras: Sequence[str] | None, env_kwargs: dict | None) -> _Settings:
+    """The run's settings, each argument checked (a ``ValueError`` names the first bad one)."""
+    if num_episodes < 0:
+        raise ValueError(f"num_episodes must be >= 0, got {num_episodes}")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    if action_noise < 0:
+        raise ValueError(f"action_noise must be >= 0, got {action_noise}")
+    if stop_after_success < 0:
+        raise ValueError(f"stop_after_success must be >= 0, got {stop_after_success}")
+    if not 0.0 <= missed_grasps <= 1.0:
+        raise ValueError(f"missed_grasps must be in [0, 1], got {missed_grasps}")
+    if missed_grasps and not takes_missed_grasps(env_name):
+        raise ValueError(f"missed_grasps: the {env_name} expert cannot show a missed grasp; "
+                         f"only robosuite/Lift's can (use missed_grasps=0)")
+    # a shift reaches the env through env_kwargs (a spec or a ComposeShift): recorded, so a resumed
+    # run cannot mix scenes
+    shift = (env_kwargs or {}).get("shift")
+    return _Settings(
+        env_name=env_name, num_episodes=num_episodes, workers=workers, seed=seed, action_noise=action_noise,
+        missed_grasps=float(missed_grasps), keep_failed=keep_failed, stop_after_success=stop_after_success,
+        size=size, cameras=list(cameras) if cameras is not None else None,
+        shift=dict(getattr(shift, "values", shift) or {}),
+    )
+
+
+def _open_to_resume(store_path: Path, settings: _Settings) -> TrajectoryStore | None:
+    """The store at ``store_path``, opened to go on (``None``: there is none yet).
+
+    Raises:
+        StoreError: it is a store of another env, or was begun with other settings
+            (a resumed run must make the episodes the first run would have made).
+    """
+    if not (store_path / "meta.json").exists():
+        return None
+    store = TrajectoryStore.open(store_path, writable=True)
+    if store.info["env"] != settings.env_name:
+        store.close()
+        raise StoreError(f"{store_path / 'meta.json'}: a store of {store.info['env']!r}, not of {settings.env_name!r}")
+    recorded = (store.info.get("extra") or {}).get("collect") or {}
+    recorded = {"missed_grasps": 0.0, "shift": {}, **recorded}  # stores from before they existed had none
+    asked = settings.record()
+    for name in _RESUME_KEYS:
+        if name in recorded and recorded[name] != asked[name]:
+            store.close()
+            raise StoreError(
+                f"{store_path / 'meta.json'}: collected with {name}={recorded[name]!r}, this run asks "
+                f"{name}={asked[name]!r}; use another store or the same settings"
+            )
+    return store
+
+
+def _keeps_executed_actions(store: TrajectoryStore | None, store_path: Path) -> bool:
+    """Whether the run stores the executed actions: a store begun without them goes on without them
+    (one schema per store), with a warning to the caller of :func:`collect_demos`."""
+    if store is None or store.num_episodes == 0 or EXECUTED_ACTION_KEY in store.schema:
+        return True
+    warnings.warn(
+        f"{store_path}: its episodes lack {EXECUTED_ACTION_KEY!r} (collected before it was stored); "
+        "resuming without it, so training reads the labels in the context's past actions "
+        "(collect a new store to have the executed ones)",
+        stacklevel=3,
+    )
+    return False
+
+
+def _with_limits(settings: _Settings, max_steps: int | None, max_attempts: int | None, registered: bool) -> _Settings:
+    """``settings`` with the longest episode (the registered env's horizon, else 500) and the attempts allowed."""
+    if max_steps is None:
+        max_steps = env_info(settings.env_name).horizon if registered else 500
+    if max_attempts is None:
+        max_attempts = 3 * settings.num_episodes + 2 * settings.workers
+    return replace(settings, max_steps=max_steps, max_attempts=max_attempts)
+
+
+def _create_store(store_path: Path, env: EnvBase, settings: _Settings, env_kwargs: dict,
+                  registered: bool) -> TrajectoryStore:
+    """A new store for the episodes of ``env`` (its cameras and image size as the env renders them)."""
+    robosuite = settings.env_name.startswith("robosuite/")
+    return TrajectoryStore.create(
+        store_path,
+        env=settings.env_name,
+        **_store_settings(env, settings.env_name, registered),
+        embodiment_id="panda" if robosuite else None,
+        # robosuite's default control rate; its envs here never change it.
+        control_frequency_hz=float(env_kwargs.get("control_freq", 20)) if robosuite else None,
+        extra={"collect": settings.record()},
+    )
+
+
+def _store_settings(env: EnvBase, env_name: str, registered: bool) -> dict[str, Any]:
+    spec = env.observation_spec
+    keys = set(spec.keys(True, True))
+    store_cameras = [name for name, key in CAMERA_KEYS.items() if key in keys]
+    image_size = None
+    if store_cameras:
+        image_size = list(spec[CAMERA_KEYS[store_cameras[0]]].shape[-2:])
+    instruction = env_info(env_name).instruction if registered else None
+    return {"cameras": store_cameras, "image_size": image_size, "instruction": instruction}
+
+
+# --------------------------------------------------------------------------
+# the env and its workers
+# --------------------------------------------------------------------------
+
+
+def _env_kwargs(settings: _Settings, env_kwargs: dict | None, registered: bool) -> dict[str, Any]:
+    """The keyword arguments of the env factory: the caller's, the image size and cameras, and no end at success."""
+    kwargs = dict(env_kwargs or {})
+    if registered and settings.env_name.startswith(("robosuite/", "gym/")):  # their factories all take it
+        kwargs.setdefault("terminate_on_success", False)
+    kwargs.update(size=settings.size)
+    if settings.cameras is not None:
+        kwargs.update(cameras=list(settings.cameras))
+    return kwargs
+
+
+def _seeds_tried(store: TrajectoryStore | None) -> list[int]:
+    """The seeds a resumed run skips: every one an earlier run of the store rolled out."""
+    return sorted({a["seed"] for a in store.attempts if a["seed"] is not None}) if store is not None else []
+
+
+def _worker_envs(settings: _Settings, env_factory: Callable[..., EnvBase] | None, env_kwargs: dict,
+                 skip: list[int]) -> EnvBase:
+    """``workers`` copies of the env, each seeding its share of the episodes and labelling them with the expert."""
+    factories = [
+        _WorkerEnv(settings.env_name, env_factory, env_kwargs,
+                   dict(base=settings.seed, offset=w, stride=settings.workers, skip=skip,
+                        expert_kwargs=settings.expert_kwargs))
+        for w in range(settings.workers)
+    ]
+    if settings.workers == 1:
+        return SerialEnv(1, factories)
+    # each worker builds its own env and reports its specs: no throwaway envs in this process.
+    return ParallelEnv(settings.workers, factories, metadata_from_workers=True, use_buffers=False)
+
+
+# --------------------------------------------------------------------------
+# the loop: play the episodes, keep or drop each as it ends
 # --------------------------------------------------------------------------
 
 
@@ -188,19 +366,138 @@ def _unstable_workers(nxt: TensorDictBase, clean: torch.Tensor) -> list[str | No
     return reasons
 
 
-def _store_settings(env: EnvBase, env_name: str, registered: bool) -> dict[str, Any]:
-    spec = env.observation_spec
-    keys = set(spec.keys(True, True))
-    store_cameras = [name for name, key in CAMERA_KEYS.items() if key in keys]
-    image_size = None
-    if store_cameras:
-        image_size = list(spec[CAMERA_KEYS[store_cameras[0]]].shape[-2:])
-    instruction = None
-    if registered:
-        from worldagen_rl.envs import env_info
+def _action_bounds(env: EnvBase) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """The low and high bounds of the env's action (``None``: unbounded)."""
+    spec = env.full_action_spec[ACTION_KEY]
+    low = getattr(spec.space, "low", None) if hasattr(spec, "space") else None
+    high = getattr(spec.space, "high", None) if hasattr(spec, "space") else None
+    return low, high
 
-        instruction = env_info(env_name).instruction
-    return {"cameras": store_cameras, "image_size": image_size, "instruction": instruction}
+
+def _executed_actions(td: TensorDictBase, current: list[_Episode], action_noise: float, low, high
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The experts' clean labels, and what to execute: the executed action plus each episode's noise, in bounds."""
+    clean = td.get(EXPERT_ACTION_KEY).clone()
+    noise = torch.stack([torch.randn(clean.shape[1:], generator=ep.noise) for ep in current])
+    executed = td.get(EXPERT_EXECUTED_KEY, clean) + action_noise * noise
+    if low is not None:
+        executed = torch.maximum(torch.minimum(executed, high), low)
+    # a NaN label (expert on a broken sim) must not be sent to the simulator.
+    return clean, torch.nan_to_num(executed, nan=0.0)
+
+
+def _record_step(td: TensorDictBase, clean: torch.Tensor, executed: torch.Tensor, current: list[_Episode],
+                 store: TrajectoryStore, report: CollectReport, settings: _Settings, bar) -> torch.Tensor:
+    """Add the step just taken to each worker's episode; end the episodes it ends. Returns which ended."""
+    workers = settings.workers
+    nxt = td.get("next")
+    reasons = _unstable_workers(nxt, clean)
+    rows = td.exclude("next", "collect", "expert")
+    if settings.keep_executed:
+        rows.set(EXECUTED_ACTION_KEY, executed)
+    rows.set(ACTION_KEY, clean)
+    outcomes = nxt.select(*OUTCOME_KEYS, strict=False)
+    rows.update(outcomes)
+    successes = outcomes.get(SUCCESS_KEY, torch.zeros(workers, 1, dtype=torch.bool)).reshape(workers, -1).any(-1)
+    dones = outcomes.get("done").reshape(workers, -1).any(-1)
+    ended = torch.zeros(workers, dtype=torch.bool)
+    for w, ep in enumerate(current):
+        if reasons[w] is not None:
+            _drop_unstable(ep, reasons[w], store, report)
+            ended[w] = True
+            continue
+        t = len(ep.steps)
+        ep.steps.append(rows[w].clone())
+        if successes[w] and ep.success_at is None:
+            ep.success_at = t
+        done = bool(dones[w])
+        solved_long_ago = ep.success_at is not None and t - ep.success_at >= settings.stop_after_success
+        cut = solved_long_ago or t + 1 >= settings.max_steps
+        if done or cut:
+            ended[w] = True
+            _end_episode(ep, cut and not done, store, report, settings, bar)
+    return ended
+
+
+def _drop_unstable(ep: _Episode, reason: str, store: TrajectoryStore, report: CollectReport) -> None:
+    """End an episode whose physics went unstable: a failed attempt, none of its steps stored."""
+    t = len(ep.steps)
+    report.unstable.append({"seed": ep.seed, "step": t, "key": reason})
+    report.attempts += 1
+    report.failed_seeds.append(ep.seed)
+    store.record_attempt(seed=ep.seed, success=False, length=t + 1, reason=f"unstable {reason}")
+
+
+def _end_episode(ep: _Episode, truncated: bool, store: TrajectoryStore, report: CollectReport,
+                 settings: _Settings, bar) -> None:
+    """Count a finished episode, and store it (while the store needs episodes) if it succeeded or failures are kept."""
+    solved = ep.success_at is not None
+    report.attempts += 1
+    report.successes += int(solved)
+    if not solved:
+        report.failed_seeds.append(ep.seed)
+    need = store.num_episodes < settings.num_episodes
+    if need and (solved or settings.keep_failed):
+        _write_episode(ep, truncated, store)
+        report.kept += 1
+        if bar is not None:
+            bar.update(1)
+    elif need:
+        store.record_attempt(seed=ep.seed, success=solved, length=len(ep.steps), reason="failed")
+
+
+def _write_episode(ep: _Episode, truncated: bool, store: TrajectoryStore) -> None:
+    """Add ``ep`` to the store; one cut short (``truncated``) ends done on its last step."""
+    episode = torch.stack(ep.steps)
+    if truncated:
+        episode["done"][-1] = True
+        if "truncated" in episode.keys():
+            episode["truncated"][-1] = True
+    store.add_episode(episode, seed=ep.seed, success=ep.success_at is not None, info={"success_step": ep.success_at})
+
+
+def _show_progress(bar, report: CollectReport, started: float) -> None:
+    if bar is not None:
+        rolling = time.perf_counter() - started - report.startup_seconds
+        bar.set_postfix(steps_s=f"{report.steps / max(rolling, 1e-9):.1f}",
+                        ok=f"{report.successes}/{report.attempts}", refresh=False)
+
+
+def _start_next_episodes(env: EnvBase, td: TensorDictBase, ended: torch.Tensor, current: list[_Episode],
+                         action_noise: float) -> TensorDictBase:
+    """Reset the workers whose episode ended; each begins the next episode of its share of the seeds."""
+    td.set("_reset", ended.unsqueeze(-1))
+    td = env.reset(td)
+    for w in ended.nonzero().squeeze(-1).tolist():
+        current[w] = _Episode(int(td[SEED_KEY][w]), action_noise)
+    return td
+
+
+def _roll_out(env: EnvBase, td: TensorDictBase, store: TrajectoryStore, report: CollectReport,
+              settings: _Settings, bar, started: float) -> None:
+    """Step the workers from their first reset ``td`` until the store is full or the attempts run out."""
+    low, high = _action_bounds(env)
+    current = [_Episode(int(td[SEED_KEY][w]), settings.action_noise) for w in range(settings.workers)]
+    while True:
+        clean, executed = _executed_actions(td, current, settings.action_noise, low, high)
+        td.set(ACTION_KEY, executed)
+        td = env.step(td)
+        report.steps += settings.workers
+        ended = _record_step(td, clean, executed, current, store, report, settings, bar)
+        _show_progress(bar, report, started)
+        if store.num_episodes >= settings.num_episodes:
+            return
+        if report.attempts >= settings.max_attempts:
+            report.finished = False
+            return
+        td = step_mdp(td, exclude_action=False)
+        if ended.any():
+            td = _start_next_episodes(env, td, ended, current, settings.action_noise)
+
+
+# --------------------------------------------------------------------------
+# the run
+# --------------------------------------------------------------------------
 
 
 
@@ -270,198 +567,40 @@ def collect_demos(
             its finished episodes, and the same command goes on once there is room.
         ValueError: a bad argument (named).
     """
-    if num_episodes < 0:
-        raise ValueError(f"num_episodes must be >= 0, got {num_episodes}")
-    if workers < 1:
-        raise ValueError(f"workers must be >= 1, got {workers}")
-    if action_noise < 0:
-        raise ValueError(f"action_noise must be >= 0, got {action_noise}")
-    if stop_after_success < 0:
-        raise ValueError(f"stop_after_success must be >= 0, got {stop_after_success}")
-    if not 0.0 <= missed_grasps <= 1.0:
-        raise ValueError(f"missed_grasps must be in [0, 1], got {missed_grasps}")
-    expert_kwargs = {"missed_grasps": float(missed_grasps)} if missed_grasps else {}
-    if expert_kwargs:
-        from worldagen_rl.envs.experts import takes_missed_grasps
-
-        if not takes_missed_grasps(env_name):
-            raise ValueError(f"missed_grasps: the {env_name} expert cannot show a missed grasp; "
-                             f"only robosuite/Lift's can (use missed_grasps=0)")
+    settings = _checked_settings(
+        env_name, num_episodes, workers=workers, seed=seed, action_noise=action_noise, missed_grasps=missed_grasps,
+        keep_failed=keep_failed, stop_after_success=stop_after_success, size=size, cameras=cameras,
+        env_kwargs=env_kwargs,
+    )
     store_path = Path(store_path)
     ignore_file_size_signal()  # a file-size limit then fails the write, and the store says which in one line
-    # a shift reaches the env through env_kwargs (a spec or a ComposeShift): recorded, so a resumed
-    # run cannot mix scenes
-    shift = (env_kwargs or {}).get("shift")
-    shift_values = dict(getattr(shift, "values", shift) or {})
     started = time.perf_counter()
     # closing a batched env raises this process's torch threads (TorchRL hands the
     # workers' threads back); the caller's setting must survive a collection.
     threads = torch.get_num_threads()
 
-    store = None
-    if (store_path / "meta.json").exists():
-        store = TrajectoryStore.open(store_path, writable=True)
-        if store.info["env"] != env_name:
-            store.close()
-            raise StoreError(f"{store_path / 'meta.json'}: a store of {store.info['env']!r}, not of {env_name!r}")
-        # a resumed run must make the episodes the first run would have made.
-        recorded = (store.info.get("extra") or {}).get("collect") or {}
-        asked = {"seed": seed, "action_noise": action_noise, "stop_after_success": stop_after_success,
-                 "size": size, "cameras": list(cameras) if cameras is not None else None,
-                 "missed_grasps": float(missed_grasps), "shift": shift_values}
-        recorded = {"missed_grasps": 0.0, "shift": {}, **recorded}  # stores from before they existed had none
-        for name, value in asked.items():
-            if name in recorded and recorded[name] != value:
-                store.close()
-                raise StoreError(
-                    f"{store_path / 'meta.json'}: collected with {name}={recorded[name]!r}, this run asks "
-                    f"{name}={value!r}; use another store or the same settings"
-                )
+    store = _open_to_resume(store_path, settings)
     before = store.num_episodes if store is not None else 0
-    # a store begun before the executed actions were kept goes on without them (one schema per store)
-    keep_executed = store is None or before == 0 or EXECUTED_ACTION_KEY in store.schema
-    if not keep_executed:
-        warnings.warn(
-            f"{store_path}: its episodes lack {EXECUTED_ACTION_KEY!r} (collected before it was stored); "
-            "resuming without it, so training reads the labels in the context's past actions "
-            "(collect a new store to have the executed ones)",
-            stacklevel=2,
-        )
+    settings = replace(settings, keep_executed=_keeps_executed_actions(store, store_path))
     report = CollectReport(str(store_path), env_name, episodes_in_store=before, episodes_before=before)
     if before >= num_episodes:
         if store is not None:
             store.close()
         return report
 
-    if max_steps is None:
-        if env_factory is None:
-            from worldagen_rl.envs import env_info
-
-            max_steps = env_info(env_name).horizon
-        else:
-            max_steps = 500
-    if max_attempts is None:
-        max_attempts = 3 * num_episodes + 2 * workers
-    kwargs = dict(env_kwargs or {})
-    robosuite = env_name.startswith("robosuite/")
-    if env_factory is None and env_name.startswith(("robosuite/", "gym/")):  # their factories all take it
-        kwargs.setdefault("terminate_on_success", False)
-    kwargs.update(size=size)
-    if cameras is not None:
-        kwargs.update(cameras=list(cameras))
-    skip = sorted({a["seed"] for a in store.attempts if a["seed"] is not None}) if store is not None else []
-    factories = [
-        _WorkerEnv(env_name, env_factory, kwargs,
-                   dict(base=seed, offset=w, stride=workers, skip=skip, expert_kwargs=expert_kwargs))
-        for w in range(workers)
-    ]
-    if workers == 1:
-        env = SerialEnv(1, factories)
-    else:
-        # each worker builds its own env and reports its specs: no throwaway envs in this process.
-        env = ParallelEnv(workers, factories, metadata_from_workers=True, use_buffers=False)
-
+    registered = env_factory is None
+    settings = _with_limits(settings, max_steps, max_attempts, registered)
+    kwargs = _env_kwargs(settings, env_kwargs, registered)
+    env = _worker_envs(settings, env_factory, kwargs, skip=_seeds_tried(store))
     bar = None
     try:
         td = env.reset()
         report.startup_seconds = time.perf_counter() - started
         if store is None:
-            settings = _store_settings(env, env_name, registered=env_factory is None)
-            store = TrajectoryStore.create(
-                store_path,
-                env=env_name,
-                **settings,
-                embodiment_id="panda" if robosuite else None,
-                # robosuite's default control rate; its envs here never change it.
-                control_frequency_hz=float(kwargs.get("control_freq", 20)) if robosuite else None,
-                extra={"collect": {"seed": seed, "action_noise": action_noise, "missed_grasps": float(missed_grasps),
-                                   "stop_after_success": stop_after_success, "shift": shift_values,
-                                   "keep_failed": keep_failed, "max_steps": max_steps, "size": size,
-                                   "cameras": list(cameras) if cameras is not None else None}},
-            )
+            store = _create_store(store_path, env, settings, kwargs, registered)
         if progress:
-            from tqdm.auto import tqdm
-
             bar = tqdm(total=num_episodes, initial=before, unit="ep", desc=f"collect {env_name}", dynamic_ncols=True)
-        spec = env.full_action_spec[ACTION_KEY]
-        low = getattr(spec.space, "low", None) if hasattr(spec, "space") else None
-        high = getattr(spec.space, "high", None) if hasattr(spec, "space") else None
-        current = [_Episode(int(td[SEED_KEY][w]), action_noise) for w in range(workers)]
-        finished = False
-
-        while not finished:
-            clean = td.get(EXPERT_ACTION_KEY).clone()
-            noise = torch.stack([torch.randn(clean.shape[1:], generator=ep.noise) for ep in current])
-            executed = td.get(EXPERT_EXECUTED_KEY, clean) + action_noise * noise
-            if low is not None:
-                executed = torch.maximum(torch.minimum(executed, high), low)
-            # a NaN label (expert on a broken sim) must not be sent to the simulator.
-            executed = torch.nan_to_num(executed, nan=0.0)
-            td.set(ACTION_KEY, executed)
-            td = env.step(td)
-            report.steps += workers
-            nxt = td.get("next")
-            reasons = _unstable_workers(nxt, clean)
-            rows = td.exclude("next", "collect", "expert")
-            if keep_executed:
-                rows.set(EXECUTED_ACTION_KEY, executed)
-            rows.set(ACTION_KEY, clean)
-            outcomes = nxt.select(*OUTCOME_KEYS, strict=False)
-            rows.update(outcomes)
-            successes = outcomes.get(SUCCESS_KEY, torch.zeros(workers, 1, dtype=torch.bool)).reshape(workers, -1).any(-1)
-            dones = outcomes.get("done").reshape(workers, -1).any(-1)
-            ended = torch.zeros(workers, dtype=torch.bool)
-            for w, ep in enumerate(current):
-                t = len(ep.steps)
-                bad = reasons[w]
-                if bad is not None:
-                    report.unstable.append({"seed": ep.seed, "step": t, "key": bad})
-                    report.attempts += 1
-                    report.failed_seeds.append(ep.seed)
-                    store.record_attempt(seed=ep.seed, success=False, length=t + 1, reason=f"unstable {bad}")
-                    ended[w] = True
-                    continue
-                ep.steps.append(rows[w].clone())
-                if successes[w] and ep.success_at is None:
-                    ep.success_at = t
-                done = bool(dones[w])
-                cut = (ep.success_at is not None and t - ep.success_at >= stop_after_success) or t + 1 >= max_steps
-                if done or cut:
-                    ended[w] = True
-                    solved = ep.success_at is not None
-                    report.attempts += 1
-                    report.successes += int(solved)
-                    if not solved:
-                        report.failed_seeds.append(ep.seed)
-                    need = store.num_episodes < num_episodes
-                    if need and (solved or keep_failed):
-                        episode = torch.stack(ep.steps)
-                        if cut and not done:
-                            episode["done"][-1] = True
-                            if "truncated" in episode.keys():
-                                episode["truncated"][-1] = True
-                        store.add_episode(episode, seed=ep.seed, success=solved,
-                                          info={"success_step": ep.success_at})
-                        report.kept += 1
-                        if bar is not None:
-                            bar.update(1)
-                    elif need:
-                        store.record_attempt(seed=ep.seed, success=solved, length=len(ep.steps), reason="failed")
-            if bar is not None:
-                rolling = time.perf_counter() - started - report.startup_seconds
-                bar.set_postfix(steps_s=f"{report.steps / max(rolling, 1e-9):.1f}",
-                                ok=f"{report.successes}/{report.attempts}", refresh=False)
-            if store.num_episodes >= num_episodes:
-                break
-            if report.attempts >= max_attempts:
-                report.finished = False
-                break
-            td = step_mdp(td, exclude_action=False)
-            if ended.any():
-                td.set("_reset", ended.unsqueeze(-1))
-                td = env.reset(td)
-                for w in ended.nonzero().squeeze(-1).tolist():
-                    current[w] = _Episode(int(td[SEED_KEY][w]), action_noise)
+        _roll_out(env, td, store, report, settings, bar, started)
     except (RuntimeError, EOFError, BrokenPipeError, ConnectionResetError) as err:
         if not worker_died(err):
             raise
