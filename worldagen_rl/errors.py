@@ -34,6 +34,7 @@ __all__ = [
     "PolicyFolderError",
     "RecipeError",
     "SetupError",
+    "ShiftError",
     "StoreError",
     "StoreMismatchError",
     "WorldAgenError",
@@ -68,6 +69,19 @@ class SetupError(WorldAgenError, RuntimeError):
 
     Examples:
         >>> SetupError.exit_code, isinstance(SetupError("x"), RuntimeError)
+        (2, True)
+    """
+
+    exit_code = 2
+    named = False
+
+
+class ShiftError(WorldAgenError, ValueError):
+    """A distribution shift that the scene cannot take (a table colour where there is no table); the
+    message names the shift and the scene.
+
+    Examples:
+        >>> ShiftError.exit_code, isinstance(ShiftError("x"), ValueError)
         (2, True)
     """
 

@@ -154,8 +154,14 @@ def test_serial_env_and_registry():
     assert info.horizon == 520 and info.state_dim == 7
     registered = make_env("libero/libero_10", task_id=3, base_env=_base()[0])
     assert registered.reset()["observation", "state"].shape == (7,)
+    # a model shift needs the simulator built here; a hand-given base env can take observation noise only
     with pytest.raises(ValueError, match="no built-in shift"):
-        make_env("libero/libero_10", shift="mass", base_env=_base()[0])
+        make_env("libero/libero_10", shift="mass:2.0", base_env=_base()[0])
+    noisy = make_env("libero/libero_10", shift="noise:0.2", seed=0, base_env=_base()[0])
+    assert type(noisy.transform[-1]).__name__ == "ObservationNoise"
+    assert noisy.reset()["observation", "wrist_image"].float().std() > 0  # the stand-in's wrist frame is flat 7s
+    # LIBERO-PRO suites are registered under their suite's step limit
+    assert env_info("libero/libero_object_swap").horizon == 280
 
 
 def test_errors_are_clear():

@@ -63,6 +63,7 @@ import mujoco
 import numpy as np
 
 from worldagen_rl.envs.noise import ObservationNoise
+from worldagen_rl.errors import ShiftError
 
 __all__ = [
     "SHIFTS",
@@ -78,6 +79,7 @@ __all__ = [
     "NoiseShift",
     "ObjectColorShift",
     "Shift",
+    "ShiftError",
     "ShiftTargets",
     "ShiftUndo",
     "TableColorShift",
@@ -713,6 +715,49 @@ class ComposeShift:
         targets = ShiftTargets.from_model(model, object_bodies=roots or None)
         undo = self.apply(model, targets, env=sim_env)
         sim_env.sim.forward()
+        return undo
+
+    def apply_libero(self, task_env, *, scene: str) -> ShiftUndo:
+        """Applies the scene to a LIBERO task: the robosuite env inside LIBERO's ``OffScreenRenderEnv`` (``.env``).
+
+        The targets are the task's movable objects (``objects_dict``), the
+        table's geoms (a geom or its body named with ``table``; LIBERO's
+        objects and fixtures are left out, so a cabinet is not a table) and the
+        world-fixed cameras; the data is re-forwarded. Resets must be soft
+        (``hard_reset=False``) for the shift to last past the first episode.
+
+        Args:
+            task_env: ``OffScreenRenderEnv(...).env`` (a LIBERO ``BDDLBaseDomain``).
+
+        Keyword Args:
+            scene: the scene's name for messages (suite, task, arena).
+
+        Raises:
+            ShiftError: ``table_color`` on a scene without a table (LIBERO-Object's
+                floor scenes), or ``layout`` (LIBERO episodes start from fixed
+                initial states, or from the BDDL's own placement regions).
+        """
+        for shift in self.shifts:
+            if isinstance(shift, LayoutShift):
+                raise ShiftError(
+                    f"shift 'layout' does not apply to the LIBERO scene {scene}: its objects start from the task's "
+                    "fixed initial states or its BDDL placement regions"
+                )
+        model = task_env.sim.model._model
+        movable = [obj.root_body for obj in task_env.objects_dict.values()]
+        fixed = [obj.root_body for obj in getattr(task_env, "fixtures_dict", {}).values()]
+        objects = ShiftTargets.from_model(model, object_bodies=movable or None)
+        not_table = set(ShiftTargets.from_model(model, object_bodies=movable + fixed).object_bodies)
+        tables = tuple(
+            g for g in range(model.ngeom)
+            if int(model.geom_bodyid[g]) not in not_table
+            and any("table" in n.lower() for n in (model.geom(g).name, model.body(model.geom_bodyid[g]).name))
+        )
+        if not tables and any(isinstance(s, TableColorShift) for s in self.shifts):
+            raise ShiftError(f"shift 'table_color': the LIBERO scene {scene} has no table geom")
+        targets = ShiftTargets(objects.object_bodies, tables, objects.cameras)
+        undo = self.apply(model, targets)
+        task_env.sim.forward()
         return undo
 
     def __repr__(self) -> str:
