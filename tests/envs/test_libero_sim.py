@@ -13,9 +13,8 @@ import os
 import numpy as np
 import pytest
 import torch
-from torchrl.envs.utils import check_env_specs
+from torchrl.envs.utils import check_env_specs  # torchrl before LIBERO: robosuite first crashes when triton loads
 
-import worldagen_rl  # noqa: F401  (before LIBERO: robosuite first crashes the interpreter when triton loads)
 from worldagen_rl.envs.libero_env import LIBERO_PRO_SUITES, MAX_STEPS, libero_available, make_libero_env
 from worldagen_rl.envs.registry import make_env
 from worldagen_rl.envs.shifts import make_shift

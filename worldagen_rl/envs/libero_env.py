@@ -73,9 +73,10 @@ robosuite 1.5.2: it runs in a separate virtual environment
 (``scripts/libero_venv.sh``, ``docs/libero.md``). This module imports
 nothing from LIBERO until an env is built, and :func:`make_libero_env` takes
 any env that writes LiberoWrapper's keys (``base_env=``), which is how it is
-tested in the main environment. Import ``worldagen_rl`` (or ``torchrl``)
-before anything from LIBERO or robosuite: the other order crashes the
-interpreter when triton loads (measured, ``docs/libero.md``).
+tested in the main environment. Import ``torchrl`` (or this module, which
+imports it) before anything from LIBERO or robosuite: robosuite first, then
+tensordict's import of triton, crashes the interpreter (a segmentation fault;
+``import torch`` or ``import worldagen_rl`` first is not enough, measured).
 """
 
 from __future__ import annotations
