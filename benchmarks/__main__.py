@@ -3,7 +3,9 @@
 Prints one table of every figure and writes
 ``benchmarks/results/<machine>-<date>.json``. Each benchmark is a module of
 this folder with a ``run(quick: bool) -> dict`` function; a benchmark that
-fails is reported as failed and the others still run. ``--quick`` runs the
+fails is reported as failed and the others still run; one whose
+``skip_reason()`` returns a reason (``libero`` outside the LIBERO venv) is
+reported as skipped with it. ``--quick`` runs the
 :data:`QUICK` subset at quick sizes (a few minutes); ``--quick --only NAME``
 runs any benchmark at its quick size.
 
@@ -32,11 +34,12 @@ import torch
 HERE = Path(__file__).resolve().parent
 #: in the order they run; the quick suite runs every one at its quick size
 BENCHMARKS = ("envs", "store", "units", "model", "cache_bound", "sliding_cache", "growth", "attention", "control", "memory", "experts",
-              "ttt", "convert", "soak")
+              "ttt", "convert", "soak", "libero")
 #: what a bare ``--quick`` runs. Measured at quick sizes on the shared 2-core machine (load 3-5): envs 199 s and
 #: experts 122 s, the other ten 282 s together; both are left out so that the quick suite stays under 5 minutes
 #: (``--quick --only envs experts`` runs them at their quick sizes)
-QUICK = tuple(n for n in BENCHMARKS if n not in ("envs", "experts"))
+#: (``libero`` runs only in the LIBERO venv, elsewhere it is skipped with the reason; it builds four LIBERO envs)
+QUICK = tuple(n for n in BENCHMARKS if n not in ("envs", "experts", "libero"))
 
 
 def selection(only: list[str] | None, quick: bool) -> list[str]:
@@ -128,6 +131,10 @@ def main(argv=None) -> int:
             traceback.print_exc()
             results["benchmarks"][name] = {"status": "failed", "error": one_line(err)}
             continue
+        reason = module.skip_reason() if hasattr(module, "skip_reason") else None
+        if reason is not None:  # a section this environment cannot run (LIBERO outside its venv)
+            results["benchmarks"][name] = {"status": "skipped", "reason": reason}
+            continue
         if args.quick and hasattr(module, "RESULTS"):
             # a smoke-test run must not overwrite the module's published full-size figures
             module.RESULTS = Path(tempfile.mkdtemp(prefix="bench-")) / Path(module.RESULTS).name
@@ -151,7 +158,8 @@ def main(argv=None) -> int:
         if res["status"] == "ok":
             flatten(name, res["figures"], rows)
         else:
-            rows[name] = res["status"] + (f" ({res['error']})" if "error" in res else "")
+            detail = res.get("error", res.get("reason"))
+            rows[name] = res["status"] + (f" ({detail})" if detail else "")
     width = max(len(k) for k in rows) if rows else 10
     print(f"\n{'figure'.ljust(width)}  value")
     for key, value in rows.items():

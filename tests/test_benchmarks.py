@@ -333,6 +333,19 @@ def test_a_suite_run_writes_the_host_file_with_every_benchmark(tmp_path, monkeyp
     assert (tmp_path / "published" / "model.json").read_text() == "{}"  # a quick run leaves them alone
 
 
+def test_the_libero_section_is_skipped_with_its_reason_outside_the_libero_venv(tmp_path, capsys):
+    from worldagen_rl.envs.libero_env import libero_available
+
+    if libero_available():
+        pytest.skip("LIBERO is importable here: the section runs (benchmarks/libero.py)")
+    out = tmp_path / "results.json"
+    assert main(["--only", "libero", "--out", str(out)]) == 0
+    entry = json.loads(out.read_text())["benchmarks"]["libero"]
+    assert entry["status"] == "skipped" and "LIBERO venv" in entry["reason"]
+    assert "libero  skipped (LIBERO is not importable here" in capsys.readouterr().out
+    assert "libero" not in QUICK
+
+
 def results_date():
     import datetime
 
