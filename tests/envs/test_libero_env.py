@@ -21,7 +21,7 @@ from torchrl.envs import SerialEnv
 from torchrl.envs.libs.libero import LiberoWrapper
 from torchrl.envs.utils import check_env_specs
 
-from worldagen_rl.envs.libero_env import MAX_STEPS, make_libero_env, protocol
+from worldagen_rl.envs.libero_env import MAX_STEPS, libero_available, make_libero_env, protocol
 from worldagen_rl.envs.registry import env_info, make_env
 
 H = W = 16
@@ -168,8 +168,10 @@ def test_errors_are_clear():
     with pytest.raises(ValueError, match="unknown LIBERO suite 'libero_100'"):
         make_libero_env("libero_100", 0, base_env=_base()[0])
     # LIBERO is never installed beside robosuite 1.5.2, so building the real one names the way out
-    with pytest.raises(ImportError, match="docs/libero.md"):
-        make_libero_env("libero_10", 0)
+    # (in the LIBERO venv it builds: tests/envs/test_libero_sim.py)
+    if not libero_available():
+        with pytest.raises(ImportError, match="docs/libero.md"):
+            make_libero_env("libero_10", 0)
 
 
 def _make_adapted():
