@@ -21,7 +21,7 @@ from torchrl.envs import SerialEnv
 from torchrl.envs.libs.libero import LiberoWrapper
 from torchrl.envs.utils import check_env_specs
 
-from worldagen_rl.envs.libero_env import MAX_STEPS, make_libero_env, protocol
+from worldagen_rl.envs.libero_env import MAX_STEPS, libero_available, make_libero_env, protocol
 from worldagen_rl.envs.registry import env_info, make_env
 
 H = W = 16
@@ -154,16 +154,24 @@ def test_serial_env_and_registry():
     assert info.horizon == 520 and info.state_dim == 7
     registered = make_env("libero/libero_10", task_id=3, base_env=_base()[0])
     assert registered.reset()["observation", "state"].shape == (7,)
+    # a model shift needs the simulator built here; a hand-given base env can take observation noise only
     with pytest.raises(ValueError, match="no built-in shift"):
-        make_env("libero/libero_10", shift="mass", base_env=_base()[0])
+        make_env("libero/libero_10", shift="mass:2.0", base_env=_base()[0])
+    noisy = make_env("libero/libero_10", shift="noise:0.2", seed=0, base_env=_base()[0])
+    assert type(noisy.transform[-1]).__name__ == "ObservationNoise"
+    assert noisy.reset()["observation", "wrist_image"].float().std() > 0  # the stand-in's wrist frame is flat 7s
+    # LIBERO-PRO suites are registered under their suite's step limit
+    assert env_info("libero/libero_object_swap").horizon == 280
 
 
 def test_errors_are_clear():
     with pytest.raises(ValueError, match="unknown LIBERO suite 'libero_100'"):
         make_libero_env("libero_100", 0, base_env=_base()[0])
     # LIBERO is never installed beside robosuite 1.5.2, so building the real one names the way out
-    with pytest.raises(ImportError, match="docs/libero.md"):
-        make_libero_env("libero_10", 0)
+    # (in the LIBERO venv it builds: tests/envs/test_libero_sim.py)
+    if not libero_available():
+        with pytest.raises(ImportError, match="docs/libero.md"):
+            make_libero_env("libero_10", 0)
 
 
 def _make_adapted():
