@@ -290,6 +290,41 @@ def test_a_recipe_that_only_names_its_base_is_not_empty(tmp_path):
         load_recipe(tmp_path / "child.yaml")
 
 
+def test_a_list_of_bases_merges_in_order_each_relative_to_the_file_naming_it(tmp_path):
+    (tmp_path / "shared").mkdir()
+    (tmp_path / "shared" / "train.yaml").write_text("train:\n  steps: 3\n  checkpoint_every: 3\n")
+    (tmp_path / "shared" / "more.yaml").write_text("base: train.yaml\ntrain:\n  steps: 5\n")  # shared/train.yaml
+    (tmp_path / "task.yaml").write_text("run_name: task\ntrain:\n  steps: 4\n")
+    (tmp_path / "child.yaml").write_text("base: [task.yaml, shared/more.yaml]\ndata:\n  episodes: 7\n")
+    cfg = load_recipe(tmp_path / "child.yaml")
+    # the later base wins over the earlier, the file itself over both
+    assert (cfg.run_name, cfg.train.steps, cfg.train.checkpoint_every, cfg.data.episodes) == ("task", 5, 3, 7)
+    (tmp_path / "child.yaml").write_text("base: [shared/more.yaml, task.yaml]\n")
+    assert load_recipe(tmp_path / "child.yaml").train.steps == 4
+
+
+@pytest.mark.parametrize("base, message", [
+    ("[task.yaml, nothing.yaml]", "base: no such recipe file {tmp}/nothing.yaml"),
+    ("nothing.yaml", "base: no such recipe file {tmp}/nothing.yaml"),
+    ("[task.yaml, 3]", "base: expected a recipe file or a list of them, got ['task.yaml', 3]"),
+    ("[]", "base: expected a recipe file or a list of them, got []"),
+    ("{a: b}", "base: expected a recipe file or a list of them, got {'a': 'b'}"),
+])
+def test_a_bad_base_is_one_line_naming_the_file_and_key(tmp_path, capsys, base, message):
+    (tmp_path / "task.yaml").write_text("run_name: task\n")
+    (tmp_path / "child.yaml").write_text(f"base: {base}\n")
+    assert main(["collect", str(tmp_path / "child.yaml")]) == 2
+    assert capsys.readouterr().out.strip() == f"worldagen: {tmp_path}/child.yaml: " + message.replace("{tmp}", str(tmp_path))
+
+
+def test_a_loop_through_a_list_of_bases_is_named(tmp_path):
+    (tmp_path / "a.yaml").write_text("base: [b.yaml]\n")
+    (tmp_path / "b.yaml").write_text("base: [c.yaml, a.yaml]\n")
+    (tmp_path / "c.yaml").write_text("run_name: c\n")
+    with pytest.raises(RecipeError, match=f"^{tmp_path / 'a.yaml'}: base: the chain of base recipes loops$"):
+        load_recipe(tmp_path / "a.yaml")
+
+
 def test_a_folder_given_as_the_recipe_is_named(tmp_path, capsys):
     assert main(["collect", str(tmp_path)]) == 2
     assert capsys.readouterr().out.strip() == f"worldagen: {tmp_path}: a folder, expected a recipe file (.yaml)"

@@ -2,7 +2,8 @@
 
 A recipe has groups (``env``, ``data``, ``model``, ``loss``, ``optim``,
 ``train``, ``eval``, ``ttt``, ``logger``); ``base: other.yaml`` at its top
-merges another recipe (relative to this file) underneath it. It is merged onto the typed schema
+merges another recipe (relative to this file) underneath it, and ``base: [a.yaml, b.yaml]``
+several, each over the ones before it (each relative to the file naming it). It is merged onto the typed schema
 below (OmegaConf structured configs), then ``key=value`` overrides are merged
 on top, then the values that no type can check (``n <= m``, a camera the env
 lacks, a store that must exist) are checked. Any problem raises a
@@ -29,7 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
 
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from worldagen_rl.errors import RecipeError
@@ -636,8 +637,14 @@ def _read_layers(path: Path, seen: tuple = ()) -> list[DictConfig]:
         raise RecipeError(f"{path}: empty recipe; expected groups such as env:, data:, model: (or base: another.yaml)")
     layers = []
     base = loaded.pop("base", None)
-    if base is not None:
-        layers = _read_layers(path.parent / str(base), seen + (path.resolve(),))
+    names = list(base) if isinstance(base, ListConfig) else [] if base is None else [base]
+    if base is not None and not names or not all(isinstance(name, str) and name for name in names):
+        shown = OmegaConf.to_container(base) if isinstance(base, (DictConfig, ListConfig)) else base
+        raise RecipeError(f"{path}: base: expected a recipe file or a list of them, got {shown!r}")
+    for name in names:  # each under the ones before it, all under this file
+        if not (path.parent / name).is_file() and not (path.parent / name).is_dir():
+            raise RecipeError(f"{path}: base: no such recipe file {path.parent / name}")
+        layers += _read_layers(path.parent / name, seen + (path.resolve(),))
     loaded["__file__"] = str(path)
     return layers + [loaded]
 
