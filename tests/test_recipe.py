@@ -162,6 +162,29 @@ def test_every_shipped_recipe_validates(path):
         check_env(cfg, str(path))
 
 
+def _settings(path: Path) -> list[str]:
+    """A recipe file's lines without comments and blank lines."""
+    import re
+
+    lines = (re.sub(r"\s+#.*$", "", line).rstrip() for line in path.read_text().splitlines()
+             if not line.lstrip().startswith("#"))
+    return [line for line in lines if line.strip()]
+
+
+def test_no_recipe_that_sets_a_value_equals_another_but_for_comments():
+    # a value shared by several tasks lives once, in recipes/_base/; a file left with nothing but its
+    # base: list (a task's stage that adds nothing to the shared one) names no value, so repeats none
+    # two tasks that happen to train the same number of steps (train.steps: 1000, each its own figure)
+    alike = {("fetch_reach", "lift")}
+    seen = {}
+    for path in RECIPES:
+        settings = _settings(path)
+        if all(line.startswith("base:") for line in settings):
+            continue
+        other = seen.setdefault(tuple(settings), path)
+        assert other == path or (other.parent.name, path.parent.name) in alike, f"{path} equals {other} but for comments"
+
+
 def test_every_numeric_key_of_the_schema_has_a_range():
     # "check every value before any work": a new numeric field must be given its range
     import dataclasses

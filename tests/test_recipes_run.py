@@ -12,7 +12,8 @@ RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 # the papers' datasets, not made here: their recipes are validated in test_recipe.py and their readers tested on
 # small files in the real layouts (tests/data)
 DATASET_RECIPES = ("libero_10", "calvin")
-PRETRAIN = sorted(p for p in RECIPES.glob("*/pretrain.yaml") if p.parent.name not in DATASET_RECIPES)
+# recipes/_base/ holds what the tasks' recipes share: each task's own pretrain.yaml runs it
+PRETRAIN = sorted(p for p in RECIPES.glob("*/pretrain.yaml") if p.parent.name not in DATASET_RECIPES + ("_base",))
 TINY = [
     "model.depth=1", "model.width=32", "model.heads=2", "model.kv_heads=2", "model.head_dim=16",
     "model.mlp_width=64", "env.size=32", "data.batch_size=4", "data.workers=1", "train.threads=1",
@@ -23,7 +24,7 @@ TINY = [
 
 
 def test_every_recipe_folder_is_run_or_named_as_a_dataset_recipe():
-    folders = {d.name for d in RECIPES.iterdir() if (d / "pretrain.yaml").is_file()}
+    folders = {d.name for d in RECIPES.iterdir() if (d / "pretrain.yaml").is_file()} - {"_base"}
     assert {p.parent.name for p in PRETRAIN} == folders - set(DATASET_RECIPES)
     assert set(DATASET_RECIPES) <= folders and len(PRETRAIN) >= 10
 

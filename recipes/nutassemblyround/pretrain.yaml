@@ -1,16 +1,5 @@
 # Pretrain the tiny WorldAgen on the robosuite/NutAssemblyRound demonstrations.
 # worldagen pretrain recipes/nutassemblyround/pretrain.yaml [key=value ...]
-base: collect.yaml
-model:
-  preset: tiny
-  n: 1
-  m: 5
-  units: 3
-data:
-  batch_size: 64
-optim:
-  lr: 0.001
-  warmup_steps: 50
+base: [collect.yaml, ../_base/pretrain.yaml]
 train:
-  steps: 4000
-  checkpoint_every: 250
+  steps: 4000  # training steps on this task
