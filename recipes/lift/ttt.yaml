@@ -6,9 +6,7 @@
 # never overlap (seeds 50000 / 70000 / 60000 + 1000 x scene seed).
 base: eval.yaml
 ttt:
-  # chosen on the validation scenes (ttt_validation.yaml, docs/results/ttt_lift): exploring with the pretrained
-  # policy itself lowers the held-out loss where random actions raised it (noise, layout, mass)
-  explore: policy
+  explore: policy  # the pretrained policy explores the scene (chosen on validation scenes: docs/results/recipe_notes.md)
   frames: 60
   windows: 10
   explorations: 6
@@ -18,8 +16,8 @@ ttt:
   lr: 0.0005
   weight_decay: 0.01
   clip_grad: 0.1
-  # chosen on the validation scenes (ttt_adaptation.yaml, docs/results/ttt_lift): up to 10 AdamW steps, stopped
-  # early on a quarter of the exploration's own windows and the best step kept (ttt.preset=paper: one step)
+  # up to 10 AdamW steps, stopped early on a quarter of the exploration's own windows, the best step kept
+  # (chosen on validation scenes: docs/results/recipe_notes.md; ttt.preset=paper: one step)
   steps: 10
   val_fraction: 0.25
   patience: 2

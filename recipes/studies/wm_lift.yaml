@@ -12,13 +12,10 @@ overrides:
   - train.steps=400
   - train.checkpoint_every=100
   - data.workers=1
-regimes:
-  # pilot, without world modelling, validation: 70.0% [52.1, 83.3] (30 scenes)
-  lift_10: [data.episodes=10]
-  # pilot: 73.3% [55.6, 85.8]
-  lift_25: [data.episodes=25]
-  # the quickstart as shipped when the study ran (100 demos, 1,000 steps; 600 since issue 25): the ceiling
-  # case, ~45 min of one core a cell
+regimes:  # chosen from the pilot's figures: docs/results/recipe_notes.md
+  lift_10: [data.episodes=10]  # 10 Lift demonstrations
+  lift_25: [data.episodes=25]  # 25 Lift demonstrations
+  # the quickstart as shipped when the study ran (100 demos, 1,000 steps; 600 since issue 25): the ceiling case
   quickstart: [data.episodes=100, train.steps=1000, train.checkpoint_every=250]
 arms:
   wm: [model.world_model=true]
