@@ -121,8 +121,9 @@ for f in order + ["all"]:
                   "down in: random / policy": f"{sr['loss_obs_down']} / {sp['loss_obs_down']} of {len(rs)}",
                   "success after: random": rate(kr, n), "success after: policy": rate(kp, n),
                   "policy vs random won/lost": f"{q['won']}/{q['lost']} (p={q['p']:.3g})"})
-print()
-print(markdown_table(erows))
+if erows:  # a run without the explore/random variant (ttt_lift_1000) has no such table
+    print()
+    print(markdown_table(erows))
 # the table-colour test scenes on the quickstart's other training seeds (training_seeds/<policy>/), beside seed 0's
 T = F.parents[1] / "training_seeds"
 policies = ({"steps600-s0": fam.get("table_color", [])} | {

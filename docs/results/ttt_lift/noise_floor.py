@@ -19,7 +19,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[3]))
 from worldagen_rl.data.store import TrajectoryStore  # noqa: E402
 from worldagen_rl.recipe import load_recipe  # noqa: E402
 from worldagen_rl.train.metrics import markdown_table  # noqa: E402
-from worldagen_rl.transforms.noise import ObservationNoise  # noqa: E402
+from worldagen_rl.transforms import ObservationNoise  # noqa: E402
 
 HERE = Path(__file__).parent
 RUNS = HERE / "test/ttt_ablations"
