@@ -58,3 +58,10 @@ def test_scripts_that_need_uncommitted_inputs_still_import(script):
     code = f"import sys; sys.path.insert(0, {str(ROOT)!r})\n" + "\n".join(imports)
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
+
+
+def test_the_results_index_names_every_result():
+    index = (RESULTS / "README.md").read_text()
+    results = [p.name + "/" for p in RESULTS.iterdir() if p.is_dir()] + [
+        p.name for p in RESULTS.glob("*.md") if p.name not in ("README.md", "recipe_notes.md")]
+    assert results and [name for name in results if f"]({name}" not in index] == []
