@@ -293,3 +293,51 @@ def test_peft_loads_a_worldagen_backbone_adapter(tmp_path):
         out = fresh(td.clone())
     for key in (("unit", "pred", "action"), ("unit", "pred", "image")):
         assert torch.equal(out[key], adapted[key])
+
+
+def test_the_adapter_repository_opens_in_peft_and_names_its_base(backbone_factory, x, tmp_path):
+    """``adapter_repo``: the checked file as it is, peft's layout (written from it) naming the base, and a card."""
+    import json
+
+    from huggingface_hub import ModelCard
+    from peft import PeftModel
+    from safetensors.torch import load_file
+
+    from worldagen_rl.models.adapters import adapter_repo
+
+    net = backbone_factory()
+    manager = AdapterManager(net, rank=4, alpha=8)
+    manager.add("scene", seed=0)
+    _act(manager, "scene")
+    adapted = _out(net, x)
+    file = manager.save("scene", tmp_path / "adapters" / "scene.safetensors", base_digest="ab" * 32,
+                        base_model="runs/lift/best")
+    saved = json.loads((tmp_path / "adapters" / "scene" / "adapter_config.json").read_text())
+    assert saved["base_model_name_or_path"] == "runs/lift/best"  # save_peft's, today null without base_model
+
+    repo = adapter_repo(file, tmp_path / "repo", base="user/lift", base_digest="ab" * 32)
+    assert (repo / "scene.safetensors").read_bytes() == file.read_bytes()
+    pushed = json.loads((repo / "adapter_config.json").read_text())
+    same = {**saved, "base_model_name_or_path": "user/lift", "target_modules": sorted(saved["target_modules"])}
+    assert {**pushed, "target_modules": sorted(pushed["target_modules"])} == same  # the manager's settings, from the file
+    assert load_file(repo / "adapter_model.safetensors").keys() == load_file(
+        tmp_path / "adapters" / "scene" / "adapter_model.safetensors").keys()
+    assert torch.equal(_out(PeftModel.from_pretrained(backbone_factory(), repo).eval(), x), adapted)  # atol 0
+    card = ModelCard.load(repo / "README.md")
+    assert (card.data.base_model, card.data.base_policy_sha256) == ("user/lift", "ab" * 32)
+    assert "base policy: user/lift; its weights' sha256 " + "ab" * 32 in card.text
+
+
+def test_an_adapter_repository_is_only_made_from_a_checked_file_of_its_base(tiny_qwen3, tmp_path):
+    from worldagen_rl.models.adapters import adapter_repo
+
+    manager = AdapterManager(tiny_qwen3(), rank=2)
+    manager.add("s", seed=0)
+    file = manager.save("s", tmp_path / "s.safetensors", peft=False, base_digest="ab" * 32)
+    with pytest.raises(AdapterError, match="made on the policy with weights sha256 abababababab, not user/other"):
+        adapter_repo(file, tmp_path / "repo", base="user/other", base_digest="cd" * 32)
+    data = bytearray(file.read_bytes())
+    data[-1] ^= 1
+    file.write_bytes(bytes(data))
+    with pytest.raises(AdapterError, match="do not match their SHA-256"):
+        adapter_repo(file, tmp_path / "repo2", base="user/lift", base_digest="ab" * 32)

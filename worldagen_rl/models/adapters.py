@@ -23,7 +23,11 @@ caller:
   (``adapter_config.json``, ``adapter_model.safetensors``), so
   ``PeftModel.from_pretrained(backbone, "<name>")`` or
   ``peft_model.load_adapter("<name>", adapter_name)`` works on the same backbone
-  (:meth:`AdapterManager.save_peft` writes it alone).
+  (:meth:`AdapterManager.save_peft` writes it alone; ``base_model=`` names the base
+  policy in its ``base_model_name_or_path``).
+* **Each adapter is shared alone.** :func:`adapter_repo` lays out an adapter file's
+  repository (the checked file, peft's layout, a card naming the base policy and the
+  ``base_policy_sha256`` it is bound to); :func:`push_adapter` uploads it to the Hub.
 
 The targeted projections are the paper's: q/k/v/o and gate/up/down in a
 Qwen3-style block, ``c_attn``/``c_proj``/``c_fc`` in a GPT-2 block (their
@@ -52,6 +56,7 @@ import contextlib
 import copy
 import json
 import shutil
+import tempfile
 import warnings
 from pathlib import Path
 from typing import Iterator, Sequence
@@ -59,10 +64,12 @@ from typing import Iterator, Sequence
 import torch
 from peft import LoraConfig, LoraModel
 from peft.tuners.lora import LoraLayer
+from peft.utils import SAFETENSORS_WEIGHTS_NAME
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 from torch import nn
 
+from worldagen_rl import hub
 from worldagen_rl.errors import AdapterError
 from worldagen_rl.io import tensor_digest
 
@@ -71,8 +78,12 @@ __all__ = [
     "AdapterManager",
     "GPT2_TARGETS",
     "QWEN3_TARGETS",
+    "adapter_card",
+    "adapter_repo",
     "find_backbone",
     "lora_targets",
+    "push_adapter",
+    "read_adapter",
 ]
 
 #: the projections of a Qwen3-style block that carry LoRA (the paper's list)
@@ -423,7 +434,8 @@ class AdapterManager:
         self._merged = None
 
     # ------------------------------------------------------------------ files
-    def save(self, name: str, path: str | Path, *, peft: bool = True, base_digest: str | None = None) -> Path:
+    def save(self, name: str, path: str | Path, *, peft: bool = True, base_digest: str | None = None,
+             base_model: str | None = None) -> Path:
         """Write one adapter to a safetensors file (settings and a SHA-256 in the header).
 
         Args:
@@ -434,6 +446,7 @@ class AdapterManager:
             base_digest: the base policy's :attr:`~worldagen_rl.policy.WorldAgenPolicy.weights_digest`,
                 written as ``base_policy_sha256`` so that :meth:`load` can refuse the adapter on
                 another policy. Defaults to ``None`` (an adapter bound to no policy).
+            base_model: the peft copy's ``base_model_name_or_path`` (:meth:`save_peft`).
 
         Returns:
             ``path``.
@@ -453,12 +466,15 @@ class AdapterManager:
         save_file(tensors, str(tmp), metadata=meta)
         tmp.replace(path)
         if peft:
-            self.save_peft(name, path.with_suffix(""))
+            self.save_peft(name, path.with_suffix(""), base_model=base_model)
         return path
 
-    def save_peft(self, name: str, folder: str | Path) -> Path:
+    def save_peft(self, name: str, folder: str | Path, *, base_model: str | None = None) -> Path:
         """Write one adapter as ``PeftModel.save_pretrained`` does: ``adapter_config.json`` and
         ``adapter_model.safetensors`` in ``folder`` (replaced whole, through a temporary folder).
+
+        ``base_model`` is written as ``base_model_name_or_path``: the base policy's Hub id
+        or folder (peft's field for the model the adapter goes on). Defaults to ``None``.
 
         The tensor keys are peft's (``base_model.model.<module path>.lora_A.weight``,
         the adapter's name left out), relative to the manager's backbone: load the
@@ -475,21 +491,8 @@ class AdapterManager:
             ...     type(PeftModel.from_pretrained(fresh, folder)).__name__
             'PeftModel'
         """
-        from peft.utils import SAFETENSORS_WEIGHTS_NAME
-
         cfg = copy.deepcopy(self._config(name))
-        cfg.inference_mode = True  # as save_pretrained writes it
-        tensors = {f"base_model.model.{k}.weight": v.cpu().contiguous() for k, v in self.state_dict(name).items()}
-        folder = Path(folder)
-        tmp = folder.with_name(folder.name + ".tmp")
-        shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir(parents=True)
-        save_file(tensors, str(tmp / SAFETENSORS_WEIGHTS_NAME), metadata={"format": "pt"})
-        cfg.save_pretrained(str(tmp))  # adapter_config.json
-        if folder.exists():
-            shutil.rmtree(folder)
-        tmp.rename(folder)
-        return folder
+        return _write_peft(cfg, self.state_dict(name), folder, base_model)
 
     def load(self, path: str | Path, name: str | None = None, *, activate: bool = True,
              base_digest: str | None = None) -> str:
@@ -508,19 +511,8 @@ class AdapterManager:
                 altered, made for another backbone, or bound to another policy.
         """
         path = Path(path)
-        if not path.is_file():
-            raise AdapterError(f"{path}: no such adapter file")
-        try:
-            with safe_open(str(path), framework="pt") as f:
-                meta = f.metadata() or {}
-                tensors = {k: f.get_tensor(k) for k in f.keys()}
-        except (SafetensorError, OSError, ValueError, RuntimeError) as err:
-            first = str(err).splitlines()[0] if str(err) else type(err).__name__
-            raise AdapterError(f"{path}: unreadable adapter file ({first})") from None
-        if meta.get("format") != _FORMAT:
-            raise AdapterError(f"{path}: not a worldagen_rl adapter file (format {meta.get('format')!r})")
-        if tensor_digest(tensors) != meta.get("sha256"):
-            raise AdapterError(f"{path}: adapter tensors do not match their SHA-256 (altered or corrupt file)")
+        meta, tensors, cfg = read_adapter(path)
+        rank, alpha, dropout = cfg["rank"], cfg["alpha"], cfg["dropout"]
         bound = meta.get(BASE_DIGEST)
         if base_digest is not None and bound is not None and bound != base_digest:
             raise AdapterError(f"{path}: made on the policy with weights sha256 {bound[:12]}, not this one "
@@ -528,11 +520,6 @@ class AdapterManager:
         if base_digest is not None and bound is None:
             warnings.warn(f"{path}: an adapter from before bindings (no {BASE_DIGEST} in its header): not checked "
                           "against the policy it goes on", stacklevel=2)
-        try:
-            cfg = json.loads(meta["config"])
-            rank, alpha, dropout = cfg["rank"], cfg["alpha"], cfg["dropout"]
-        except (KeyError, TypeError, json.JSONDecodeError) as err:
-            raise AdapterError(f"{path}: bad adapter settings in the header ({err})") from None
         if sorted(cfg.get("target_modules", [])) != sorted(self.target_modules):
             raise AdapterError(
                 f"{path}: adapter targets {cfg.get('target_modules')}, this backbone {sorted(self.target_modules)}"
@@ -564,3 +551,150 @@ class AdapterManager:
             f"{type(self).__name__}(backbone={type(self.backbone).__name__}, targets={list(self.target_modules)}, "
             f"adapters={self.names}, active={self._active!r}, merged={self._merged!r})"
         )
+
+
+def _write_peft(cfg: LoraConfig, tensors: dict[str, torch.Tensor], folder: str | Path, base_model: str | None) -> Path:
+    """peft's layout of one adapter (``tensors`` keyed as :meth:`AdapterManager.state_dict` keys them) in ``folder``."""
+    cfg.inference_mode = True  # as save_pretrained writes it
+    cfg.base_model_name_or_path = base_model
+    tensors = {f"base_model.model.{k}.weight": v.cpu().contiguous() for k, v in tensors.items()}
+    folder = Path(folder)
+    tmp = folder.with_name(folder.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    save_file(tensors, str(tmp / SAFETENSORS_WEIGHTS_NAME), metadata={"format": "pt"})
+    cfg.save_pretrained(str(tmp))  # adapter_config.json
+    if folder.exists():
+        shutil.rmtree(folder)
+    tmp.rename(folder)
+    return folder
+
+
+def read_adapter(path: str | Path) -> tuple[dict, dict[str, torch.Tensor], dict]:
+    """An adapter file checked: ``(header, tensors, settings)``, the tensors matching the header's SHA-256.
+
+    Raises:
+        AdapterError: one line naming the file, if it is missing, truncated, altered, not
+            an adapter file, or its settings are unreadable.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise AdapterError(f"{path}: no such adapter file")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
+    except (SafetensorError, OSError, ValueError, RuntimeError) as err:
+        first = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise AdapterError(f"{path}: unreadable adapter file ({first})") from None
+    if meta.get("format") != _FORMAT:
+        raise AdapterError(f"{path}: not a worldagen_rl adapter file (format {meta.get('format')!r})")
+    if tensor_digest(tensors) != meta.get("sha256"):
+        raise AdapterError(f"{path}: adapter tensors do not match their SHA-256 (altered or corrupt file)")
+    try:
+        cfg = json.loads(meta["config"])
+    except (KeyError, TypeError, json.JSONDecodeError) as err:
+        raise AdapterError(f"{path}: bad adapter settings in the header ({err})") from None
+    lacking = [k for k in ("rank", "alpha", "dropout") if not isinstance(cfg, dict) or k not in cfg]
+    if lacking:
+        raise AdapterError(f"{path}: bad adapter settings in the header (no {lacking[0]!r})")
+    return meta, tensors, cfg
+
+
+def adapter_card(name: str, settings: dict, *, base: str, base_digest: str | None, base_revision: str | None = None,
+                 license: str | None = None) -> str:
+    """An adapter's card (``README.md``): front matter and a body naming its base policy and the digest it is bound to.
+
+    ``base`` is the base policy's Hub id (then also the front matter's ``base_model``) or folder.
+
+    Examples:
+        >>> from huggingface_hub import ModelCard
+        >>> card = ModelCard(adapter_card("lift_mass2--0123456789ab", {"rank": 8, "alpha": 32, "dropout": 0.0,
+        ...                  "target_modules": ["q_proj"]}, base="user/lift", base_digest="ab" * 32))
+        >>> card.data.base_model, card.data.base_policy_sha256[:6], card.data.library_name
+        ('user/lift', 'ababab', 'peft')
+    """
+    meta = {"library_name": "peft", "license": license or hub.DEFAULT_LICENSE, "pipeline_tag": "robotics",
+            "tags": ["lora", "robotics", "world-model", "worldagen", "test-time-training"]}
+    if hub.is_repo_id(base):
+        meta["base_model"] = base
+    if base_digest is not None:
+        meta[BASE_DIGEST] = base_digest
+    at = f" at commit {base_revision}" if base_revision else ""
+    load = (f'policy = WorldAgenPolicy.from_pretrained("{base}"{f", revision={base_revision!r}" if base_revision else ""})'
+            if hub.is_repo_id(base) else f'policy = WorldAgenPolicy.from_pretrained("{base}")')
+    body = "\n".join([
+        f"# WorldAgen LoRA adapter: {name}", "",
+        f"- base policy: {base}{at}; its weights' sha256 {base_digest or 'not recorded (an adapter from before bindings)'}",
+        f"- LoRA: rank {settings['rank']}, alpha {settings['alpha']:g}, dropout {settings['dropout']:g}, on "
+        f"{', '.join(settings.get('target_modules', []))}",
+        "- made by test-time training (world-model loss only) in one scene; it only fits the base policy above", "",
+        "```python", "from huggingface_hub import hf_hub_download", "from worldagen_rl.policy import WorldAgenPolicy", "",
+        load, f'policy.load_adapter(hf_hub_download("REPO", "{name}.safetensors"))  # REPO: this repository', "```", "",
+        "`adapter_config.json` and `adapter_model.safetensors` are the same adapter in peft's layout, for "
+        "`PeftModel.from_pretrained(backbone, REPO)` on the base policy's backbone.", ""])
+    return hub.front_matter(meta, body)
+
+
+def adapter_repo(file: str | Path, folder: str | Path, *, base: str, base_digest: str | None = None,
+                 base_revision: str | None = None, license: str | None = None) -> Path:
+    """Lay out in ``folder`` what :func:`push_adapter` uploads for the adapter ``file``, and return it.
+
+    The repository holds the checked file as it is (``<name>.safetensors``, what
+    :meth:`~worldagen_rl.policy.WorldAgenPolicy.load_adapter` reads), peft's layout at its
+    root (``adapter_config.json`` with ``base_model_name_or_path`` = ``base``,
+    ``adapter_model.safetensors``), written from the checked file, and its card
+    (:func:`adapter_card`).
+
+    Args:
+        base: the base policy's Hub id or folder.
+        base_digest: the base policy's weights digest: the file must be bound to it
+            (``None``: not checked, the card gives the file's own binding).
+
+    Raises:
+        AdapterError: the file does not check, or is bound to another policy.
+
+    Examples:
+        >>> net = torch.nn.Module(); net.up_proj = torch.nn.Linear(2, 2)
+        >>> adapters = AdapterManager(net, rank=1); adapters.add("s--0123456789ab", seed=0)
+        >>> d = Path(tempfile.mkdtemp())
+        >>> file = adapters.save("s--0123456789ab", d / "adapters" / "s--0123456789ab.safetensors", base_digest="ab" * 32)
+        >>> repo = adapter_repo(file, d / "repo", base="user/lift", base_digest="ab" * 32)
+        >>> sorted(p.name for p in repo.iterdir())
+        ['README.md', 'adapter_config.json', 'adapter_model.safetensors', 's--0123456789ab.safetensors']
+        >>> json.loads((repo / "adapter_config.json").read_text())["base_model_name_or_path"]
+        'user/lift'
+    """
+    file, folder = Path(file), Path(folder)
+    meta, tensors, settings = read_adapter(file)
+    bound = meta.get(BASE_DIGEST)
+    if base_digest is not None and bound is not None and bound != base_digest:
+        raise AdapterError(f"{file}: made on the policy with weights sha256 {bound[:12]}, not {base} "
+                           f"({base_digest[:12]}); an adapter is shared with the policy it was trained on")
+    targets = settings.get("target_modules") or []
+    # GPT-2's Conv1D stores its weight as (in, out), as AdapterManager tells peft
+    cfg = LoraConfig(r=int(settings["rank"]), lora_alpha=float(settings["alpha"]), lora_dropout=float(settings["dropout"]),
+                     target_modules=list(targets), fan_in_fan_out=bool(targets) and set(targets) <= set(GPT2_TARGETS),
+                     bias="none")
+    peft_dir = _write_peft(cfg, {k.removesuffix(".weight"): v for k, v in tensors.items()}, folder / ".peft", base)
+    hub.stage({file.name: file, **{p.name: p for p in peft_dir.iterdir()}}, folder)
+    shutil.rmtree(peft_dir)
+    (folder / "README.md").write_text(adapter_card(file.stem, settings, base=base, base_digest=bound or base_digest,
+                                                   base_revision=base_revision, license=license))
+    return folder
+
+
+def push_adapter(file: str | Path, repo_id: str, *, base: str, base_digest: str | None = None,
+                 base_revision: str | None = None, license: str | None = None, branch: str | None = None,
+                 commit_message: str | None = None, private: bool | None = None, token: str | None = None,
+                 create_pr: bool = False):
+    """Upload one adapter file alone to the Hub repository ``repo_id``: :func:`adapter_repo`'s folder, one commit.
+
+    Returns:
+        ``huggingface_hub``'s ``CommitInfo`` (``.oid``: the commit's sha).
+    """
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = adapter_repo(file, Path(tmp) / "adapter", base=base, base_digest=base_digest,
+                              base_revision=base_revision, license=license)
+        return hub.upload(folder, repo_id, branch=branch, commit_message=commit_message, private=private, token=token,
+                          create_pr=create_pr)
