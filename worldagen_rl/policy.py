@@ -62,6 +62,7 @@ import math
 import os
 import re
 import shutil
+import tempfile
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -69,10 +70,16 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from huggingface_hub import ModelCard, ModelCardData
 
+from worldagen_rl import hub
+from worldagen_rl.data.lerobot import CAMERA_FEATURES
 from worldagen_rl.errors import CheckpointError, PolicyFolderError
 from worldagen_rl.io import load_model_state, load_state_strict, sha256_file, tensor_digest, write_atomic
 from worldagen_rl.keys import ACTION_KEY, CAMERA_KEYS, EXECUTED_ACTION_KEY, NO_LANGUAGE, STATE_KEY
+from worldagen_rl.models import WorldAgen
+from worldagen_rl.models.adapters import push_adapter
+from worldagen_rl.models.config import WorldAgenConfig
 
 #: the files every policy folder has (the others are optional)
 POLICY_FILES = ("config.json", "model.safetensors", "stats.json", "vocabulary.json")
@@ -86,6 +93,51 @@ UNSEALED = ("README.md", "recipe.yaml", MANIFEST)
 _MANIFEST_FORMAT = "worldagen_rl.policy-manifest/1"
 #: a TTT adapter's file stem: ``<scene>--<settings12>``, the 12-hex digest of the settings that made it
 _ADAPTER_STEM = re.compile(r"(?P<scene>.+)--[0-9a-f]{12}")
+#: ``config.json``'s ``type``, as LeRobot's ``PreTrainedConfig`` writes a policy's (its choice name)
+LEROBOT_TYPE = "worldagen"
+#: the keys of ``config.json`` that are LeRobot's layout, not :class:`~worldagen_rl.models.config.WorldAgenConfig` fields
+LEROBOT_KEYS = ("type", "input_features", "output_features")
+
+
+def lerobot_layout(config) -> dict:
+    """LeRobot's view of a model config: its ``type`` and the ``input_features`` / ``output_features`` it reads and writes.
+
+    Each feature is ``{"type": FeatureType, "shape": [...]}`` under LeRobot's key
+    (``lerobot/configs/policies.py``, ``PreTrainedConfig``; the keys are
+    ``lerobot/utils/constants.py``'s, the cameras those our LeRobot datasets use).
+    ``config.json`` holds it beside the model's fields; :meth:`WorldAgenPolicy.from_pretrained`
+    checks that it agrees with them.
+
+    Examples:
+        >>> from worldagen_rl.models.config import tiny
+        >>> layout = lerobot_layout(tiny(cameras=("image",), image_size=32))
+        >>> layout["type"], layout["input_features"]["observation.images.image"], layout["output_features"]
+        ('worldagen', {'type': 'VISUAL', 'shape': [3, 32, 32]}, {'action': {'type': 'ACTION', 'shape': [7]}})
+    """
+    inputs = {"observation.state": {"type": "STATE", "shape": [config.state_dim]}}
+    if config.vector_dim:
+        inputs["observation.environment_state"] = {"type": "ENV", "shape": [config.vector_dim]}
+    for cam in config.cameras:
+        inputs[CAMERA_FEATURES[cam]] = {"type": "VISUAL", "shape": [3, config.image_size, config.image_size]}
+    return {"type": LEROBOT_TYPE, "input_features": inputs,
+            "output_features": {"action": {"type": "ACTION", "shape": [config.action_dim]}}}
+
+
+def _read_config(file: Path) -> WorldAgenConfig:
+    """``config.json``: the model's fields, and LeRobot's layout where the folder has it (older ones do not)."""
+    data = _read_json(file)
+    if not isinstance(data, dict):
+        raise CheckpointError(f"{file}: expected a JSON object of WorldAgenConfig fields")
+    layout = {k: data.pop(k) for k in LEROBOT_KEYS if k in data}
+    try:
+        config = WorldAgenConfig.from_dict(data)
+    except (ValueError, TypeError) as err:
+        raise CheckpointError(f"{file}: {err}") from None
+    for key, expected in lerobot_layout(config).items():
+        if key in layout and layout[key] != expected:
+            raise CheckpointError(f"{file}: {key}: {json.dumps(layout[key])}, but the model's fields give "
+                                  f"{json.dumps(expected)}")
+    return config
 
 
 @dataclass
@@ -331,6 +383,8 @@ class WorldAgenPolicy:
         self._weights_digest: str | None = None
         #: the file of the adapter :meth:`load_adapter` put on last (``None``: none)
         self.adapter_path: Path | None = None
+        #: the Hub repository and commit :meth:`from_pretrained` read the folder at (``None``: a local folder)
+        self.hub_source: hub.HubSource | None = None
 
     # -- what the policy is ------------------------------------------------------
     @property
@@ -513,8 +567,6 @@ class WorldAgenPolicy:
 
         Acting never touches the training model's device, mode or graph.
         """
-        from worldagen_rl.models import WorldAgen
-
         model = WorldAgen(self.config)
         model.load_state_dict({k: v.detach().cpu() for k, v in self.model.state_dict().items()}, strict=True)
         model.eval()
@@ -581,8 +633,40 @@ class WorldAgenPolicy:
         return manager
 
     # -- the folder ------------------------------------------------------------------
-    def card(self, *, step: int | None = None, figures: dict | None = None) -> str:
-        """A short model card (``README.md``): the task, the data, the steps, the measured success if known."""
+    def card_metadata(self, *, figures: dict | None = None, license: str | None = None) -> dict:
+        """The card's front matter, as the Hub reads it: library, license, ``pipeline_tag``, tags, datasets, figures.
+
+        Tags are ``robotics``, ``world-model``, ``worldagen`` and the envs it was
+        trained on (:func:`~worldagen_rl.hub.tag`); ``datasets`` the trajectory
+        stores of its recipe (``data.store``); the measured success (``figures``, as
+        :meth:`card` takes them) is a ``model-index`` entry.
+
+        Args:
+            license: the card's license. Defaults to :data:`~worldagen_rl.hub.DEFAULT_LICENSE`
+                (``"mit"``, the toolkit's own).
+        """
+        envs = self.trained_on or []
+        store = ((self.recipe or {}).get("data") or {}).get("store")
+        meta: dict[str, Any] = {
+            "library_name": hub.LIBRARY_NAME, "license": license or hub.DEFAULT_LICENSE, "pipeline_tag": "robotics",
+            "tags": ["robotics", "world-model", "worldagen", *dict.fromkeys(hub.tag(e) for e in envs)],
+        }
+        if store:
+            meta["datasets"] = [str(store)]
+        if figures and figures.get("episodes"):
+            scenes = ", ".join(envs) or "not recorded"
+            meta["model-index"] = [{"name": f"WorldAgen policy ({scenes})", "results": [{
+                "task": {"type": "robotics", "name": "manipulation"},
+                "dataset": {"type": "+".join(envs) or "unknown", "name": f"validation scenes of {scenes}"},
+                "metrics": [{"type": "success_rate", "value": round(float(figures["success"]), 4),
+                             "name": f"success (Wilson 95% [{figures['success_low']:.3f}, "
+                                     f"{figures['success_high']:.3f}], {figures['episodes']} episodes)"}],
+            }]}]
+        return meta
+
+    def card(self, *, step: int | None = None, figures: dict | None = None, license: str | None = None) -> str:
+        """A short model card (``README.md``): the Hub's front matter (:meth:`card_metadata`), then the task,
+        the data, the steps, the measured success if known."""
         c, r = self.config, self.recipe or {}
         env = r.get("env", {})
         tasks = env.get("tasks") or ([env["name"]] if env.get("name") else [])
@@ -603,12 +687,16 @@ class WorldAgenPolicy:
                          "episodes, measured during training on validation scenes")
         else:
             lines.append("- success: not measured when this folder was written (run `worldagen eval eval.policy=DIR`)")
-        lines += ["", "Load it with `WorldAgenPolicy.from_pretrained(DIR)`; `recipe.yaml` is the training recipe, "
-                      "kept for provenance only.", ""]
-        return "\n".join(lines)
+        lines += ["", "Load it with `WorldAgenPolicy.from_pretrained(DIR)` (from the Hub: `from_pretrained(\"user/repo\", "
+                      "revision=COMMIT)`); `recipe.yaml` is the training recipe, kept for provenance only.", ""]
+        return hub.front_matter(self.card_metadata(figures=figures, license=license), "\n".join(lines))
 
-    def metadata_files(self, *, step: int | None = None, figures: dict | None = None) -> dict[str, Any]:
+    def metadata_files(self, *, step: int | None = None, figures: dict | None = None,
+                       license: str | None = None) -> dict[str, Any]:
         """The folder's files besides the weights: ``{name: JSON data or text}``.
+
+        ``config.json`` is the model's config with LeRobot's layout beside it
+        (:func:`lerobot_layout`); ``README.md`` the card of :meth:`card`.
 
         ``manifest.json``'s value is :func:`folder_manifest`, a callable of the
         folder: whoever writes the folder (:meth:`save_pretrained`, a checkpoint's
@@ -616,11 +704,12 @@ class WorldAgenPolicy:
         other file is written, and writes what it returns.
         """
         files: dict[str, Any] = {
-            "config.json": self.config.to_dict(),
+            "config.json": {"type": LEROBOT_TYPE, **self.config.to_dict(),
+                            **{k: v for k, v in lerobot_layout(self.config).items() if k != "type"}},
             "stats.json": _stats_to_json(self.stats),
             "vocabulary.json": {"instructions": self.vocabulary, "text_encoder": self.config.text_encoder,
                                 "text_encoder_path": self.text_encoder_path},
-            "README.md": self.card(step=step, figures=figures),
+            "README.md": self.card(step=step, figures=figures, license=license),
         }
         if self.trained_on is not None:
             files[TRAINED_ON] = {"envs": self.trained_on}
@@ -631,10 +720,12 @@ class WorldAgenPolicy:
         files[MANIFEST] = folder_manifest
         return files
 
-    def save_pretrained(self, folder: str | Path, *, step: int | None = None, figures: dict | None = None) -> Path:
+    def save_pretrained(self, folder: str | Path, *, step: int | None = None, figures: dict | None = None,
+                        license: str | None = None) -> Path:
         """Write the policy folder (replacing the files it names; adapters loaded from a folder are copied).
 
         Every file is written whole (through a temporary file), ``manifest.json`` last.
+        ``license`` is the card's (:meth:`card_metadata`).
         """
         from safetensors.torch import save_file
 
@@ -644,13 +735,95 @@ class WorldAgenPolicy:
         tmp = folder / ".model.safetensors.tmp"
         save_file(state, str(tmp))
         os.replace(tmp, folder / "model.safetensors")
-        files = self.metadata_files(step=step, figures=figures)
+        files = self.metadata_files(step=step, figures=figures, license=license)
         for name, data in sorted(files.items(), key=lambda item: callable(item[1])):  # the manifest last
             data = data(folder) if callable(data) else data
             write_atomic(folder / name, data if isinstance(data, str) else json.dumps(data, indent=1))
         if self.folder is not None and (self.folder / ADAPTERS).is_dir() and self.folder.resolve() != folder.resolve():
             shutil.copytree(self.folder / ADAPTERS, folder / ADAPTERS, dirs_exist_ok=True)
         return folder
+
+    def hub_folder(self, folder: str | Path, *, license: str | None = None, step: int | None = None,
+                   figures: dict | None = None) -> Path:
+        """Lay out in ``folder`` (new or empty) what :meth:`push_to_hub` uploads, and return it.
+
+        A policy built in memory is :meth:`save_pretrained` there (``license``, ``step``
+        and ``figures`` go to its card). One loaded from a folder is that folder as it is
+        on disk, checked against its manifest first: the files the manifest lists, the
+        card and the recipe, ``adapters/``; not a checkpoint's ``training_state/`` nor
+        files the manifest does not seal. Its card is uploaded as it is, but for the
+        front matter: ``license`` replaces the card's, and a card written before front
+        matter gets :meth:`card_metadata`'s.
+
+        Raises:
+            PolicyFolderError: the folder has no manifest (``worldagen manifest DIR`` writes
+                one), or a file does not match it.
+        """
+        folder = Path(folder)
+        if folder.exists() and any(folder.iterdir()):
+            raise CheckpointError(f"{folder}: not empty; the folder a push uploads is laid out in a new one")
+        if self.folder is None:
+            return self.save_pretrained(folder, step=step, figures=figures, license=license)
+        digests = check_manifest(self.folder)
+        if digests is None:
+            raise PolicyFolderError(f"{self.folder}: no {MANIFEST}, so its files could not be checked after a "
+                                    f"download; `worldagen manifest {self.folder}` writes one")
+        names = [*digests, MANIFEST, *(n for n in UNSEALED if n != MANIFEST and (self.folder / n).is_file())]
+        files = {name: self.folder / name for name in names}
+        adapters = self.folder / ADAPTERS
+        if adapters.is_dir():
+            files |= {p.relative_to(self.folder).as_posix(): p for p in sorted(adapters.rglob("*"))
+                      if p.is_file() and not any(part.startswith(".") for part in p.relative_to(adapters).parts)}
+        folder.mkdir(parents=True, exist_ok=True)
+        card = ModelCard(files["README.md"].read_text()) if "README.md" in files else None
+        if card is not None and (not card.data.to_dict() or license not in (None, card.data.license)):
+            del files["README.md"]
+            if not card.data.to_dict():
+                card.data = ModelCardData(**self.card_metadata(license=license))
+            card.data.license = license or card.data.license
+            write_atomic(folder / "README.md", str(card))
+        hub.stage(files, folder)
+        return folder
+
+    def push_to_hub(self, repo_id: str, *, license: str | None = None, branch: str | None = None,
+                    commit_message: str | None = None, private: bool | None = None, token: str | None = None,
+                    create_pr: bool = False, step: int | None = None, figures: dict | None = None):
+        """Upload the policy to the Hub repository ``repo_id`` (created if need be), as one commit.
+
+        The repository then holds exactly :meth:`hub_folder`'s files: the policy folder
+        as :meth:`save_pretrained` wrote it (one built in memory is written first).
+        ``WorldAgenPolicy.from_pretrained(repo_id, revision=info.oid)`` loads it back,
+        every file checked against the manifest.
+
+        Returns:
+            ``huggingface_hub``'s ``CommitInfo`` (``.oid``: the commit's sha; ``.commit_url``).
+        """
+        with tempfile.TemporaryDirectory() as tmp:
+            folder = self.hub_folder(Path(tmp) / "policy", license=license, step=step, figures=figures)
+            return hub.upload(folder, repo_id, branch=branch, commit_message=commit_message, private=private,
+                              token=token, create_pr=create_pr)
+
+    def push_adapter_to_hub(self, adapter: str | Path, repo_id: str, *, base: str | None = None,
+                            license: str | None = None, branch: str | None = None, commit_message: str | None = None,
+                            private: bool | None = None, token: str | None = None, create_pr: bool = False):
+        """Upload one of the policy's adapters alone, with a card naming this policy as its base.
+
+        Args:
+            adapter: an adapter file, or a name in ``adapters/`` (:meth:`adapter_file`).
+            repo_id: the adapter's repository.
+            base: how the card and the peft copy's ``base_model_name_or_path`` name the base
+                policy. Defaults to ``None``: the repository (and commit) it was loaded from,
+                else its folder.
+
+        The adapter must be bound to this policy's weights (:attr:`weights_digest`).
+        See :func:`~worldagen_rl.models.adapters.push_adapter` for what is uploaded.
+        """
+        src = self.hub_source
+        name = base or (src.repo_id if src is not None else str(self.folder or "a policy built in memory"))
+        revision = src.revision if src is not None and base in (None, src.repo_id) else None
+        return push_adapter(self.adapter_file(adapter), repo_id, base=name, base_revision=revision,
+                            base_digest=self.weights_digest, license=license, branch=branch,
+                            commit_message=commit_message, private=private, token=token, create_pr=create_pr)
 
     @classmethod
     def add_manifest(cls, folder: str | Path) -> bool:
@@ -692,13 +865,24 @@ class WorldAgenPolicy:
         return True
 
     @classmethod
-    def from_pretrained(cls, folder: str | Path, *, text_encoder_path: str | None = None,
+    def from_pretrained(cls, folder: str | Path, *, revision: str | None = None, cache_dir: str | Path | None = None,
+                        token: str | None = None, text_encoder_path: str | None = None,
                         map_location: str = "cpu") -> WorldAgenPolicy:
-        """Load a policy folder (a checkpoint of a run is one), every file checked.
+        """Load a policy folder (a checkpoint of a run is one), or a Hub repository's, every file checked.
 
         Args:
+            folder: a policy folder, or a Hub repository id ``"user/repo"`` (where no
+                folder of that name exists, or ``revision`` is given).
+            revision: the Hub commit to load (a branch or tag is resolved, and the commit
+                it gave logged). Defaults to ``None`` (``main``).
+            cache_dir: the Hub cache. Defaults to ``None`` (``HF_HUB_CACHE``).
+            token: a Hub token for a private repository. Defaults to ``None`` (the saved login).
             text_encoder_path: the text encoder's local folder on this machine
                 (``None``: the one saved in ``vocabulary.json``).
+
+        A repository is fetched into the Hub cache (``HF_HUB_OFFLINE=1``: read from
+        it) and its snapshot checked exactly as a local folder; :attr:`hub_source`
+        records the repository and the commit it was read at.
 
         A folder without ``manifest.json`` (written before manifests) loads with a
         one-line notice, its files unchecked, and the envs it was trained on read
@@ -706,23 +890,24 @@ class WorldAgenPolicy:
 
         Raises:
             CheckpointError: a missing or unreadable file, a config that does not
-                check, weights that do not match it (the file and tensors named).
+                check, weights that do not match it (the file and tensors named),
+                a repository or revision not on the Hub or in its cache.
             PolicyFolderError: a file that does not match ``manifest.json``, statistics
                 that are not finite or not the model's sizes (the file and key named).
         """
-        from worldagen_rl.models import WorldAgen
-        from worldagen_rl.models.config import WorldAgenConfig
-
+        source = None
+        if hub.is_repo_id(folder) and (revision is not None or not Path(folder).is_dir()):
+            folder, source = hub.download(str(folder), revision=revision, cache_dir=cache_dir, token=token)
+        elif revision is not None:
+            raise CheckpointError(f"{folder}: revision={revision!r} is for a Hub repository id (user/repo), "
+                                  "not a folder")
         folder = Path(folder)
         if not folder.is_dir():
             raise CheckpointError(f"{folder}: no such policy folder")
         if (folder / LEGACY_FILE).is_file():
             raise CheckpointError(f"{folder}: a checkpoint of the layout before policy folders ({LEGACY_FILE}); "
                                   "convert it: WorldAgenPolicy.from_legacy_checkpoint(folder).save_pretrained(new_folder)")
-        try:
-            config = WorldAgenConfig.from_dict(_read_json(folder / "config.json"))
-        except (ValueError, TypeError) as err:
-            raise CheckpointError(f"{folder / 'config.json'}: {err}") from None
+        config = _read_config(folder / "config.json")
         stats_data = _read_json(folder / "stats.json")
         vocab = _read_json(folder / "vocabulary.json")
         for file, data, keys in ((folder / "stats.json", stats_data, ("observation/state", "action")),
@@ -758,6 +943,7 @@ class WorldAgenPolicy:
                      text_encoder_path=text_encoder_path or vocab.get("text_encoder_path"), recipe=recipe,
                      folder=folder, trained_on=trained_on)
         policy._weights_digest = (digests or {}).get("model.safetensors") or sha256_file(folder / "model.safetensors")
+        policy.hub_source = source
         return policy
 
     @classmethod
@@ -768,9 +954,6 @@ class WorldAgenPolicy:
         ``save_pretrained`` it to act with it from today's ``eval.policy``; the
         unit layout's causal rule, not in that file, comes from its recipe.
         """
-        from worldagen_rl.models import WorldAgen
-        from worldagen_rl.models.config import WorldAgenConfig
-
         folder = Path(folder)
         meta, recipe = _read_json(folder / LEGACY_FILE), _read_json(folder / "config.json")
         lacking = [k for k in ("model", "vocabulary", "stats") if not isinstance(meta, dict) or k not in meta]
