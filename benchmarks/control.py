@@ -4,7 +4,7 @@ Run as ``python benchmarks/control.py [--quick]``. Prints a table and writes
 ``benchmarks/results/control.json``.
 
 The env and policy are what ``worldagen eval`` runs
-(:func:`worldagen_rl.train.factory.make_policy_env` on the default recipe:
+(:func:`worldagen_rl.acting.policy_env.make_policy_env` on the default recipe:
 robosuite/Lift, its two default cameras at 64 px, one env): the env step
 renders both cameras, the transforms build the unit history, and the
 :class:`~worldagen_rl.transforms.multistep.UnitChunkExecutor` queries the
@@ -83,7 +83,8 @@ def policy_env(world_step: bool, size: int = 64, task: str = "robosuite/Lift", s
     from worldagen_rl.models import WorldAgen
     from worldagen_rl.recipe import load_recipe
     from worldagen_rl.policy import WorldAgenPolicy
-    from worldagen_rl.train.factory import make_policy_env, model_config, text_encoder_for
+    from worldagen_rl.acting.policy_env import make_policy_env
+    from worldagen_rl.train.factory import model_config, text_encoder_for
 
     overrides = [f"env.name={task}", f"env.size={size}", "eval.workers=1", f"eval.world_step={str(world_step).lower()}"]
     cfg = load_recipe(None, overrides)

@@ -109,8 +109,8 @@ def policy_figures(folder: str | Path, episodes: dict[str, int] | None = None, p
     """The trained policy ``folder`` in Lift, exact and approximate, on its recipe's validation and test scenes."""
     from worldagen_rl.policy import WorldAgenPolicy
     from worldagen_rl.recipe import eval_seed, load_recipe, task_names
-    from worldagen_rl.train.evaluate import play_episodes
-    from worldagen_rl.train.metrics import mcnemar_exact, wilson_interval
+    from worldagen_rl.acting.rollout import play_episodes
+    from worldagen_rl.acting.metrics import mcnemar_exact, wilson_interval
 
     episodes = episodes or {"validation": 30, "test": 50}
     folder = Path(folder)

@@ -82,8 +82,8 @@ def run(quick: bool = False) -> dict:
     """Run the soak; ``quick``: 60 episodes sampled every 10 (a smoke test)."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     from worldagen_rl.recipe import eval_seed, load_recipe
-    from worldagen_rl.train.evaluate import rollout_episodes
-    from worldagen_rl.train.factory import load_policy, make_policy_env
+    from worldagen_rl.acting.rollout import rollout_episodes
+    from worldagen_rl.acting.policy_env import load_policy, make_policy_env
     from worldagen_rl.data.collect import collect_demos
     from worldagen_rl.train.pretrain import pretrain
 
@@ -134,7 +134,7 @@ def run(quick: bool = False) -> dict:
         "setup_s": round(setup_s, 1),
         "load_average": [round(x, 2) for x in os.getloadavg()] if hasattr(os, "getloadavg") else None,
     }
-    from worldagen_rl.train.metrics import markdown_table
+    from worldagen_rl.acting.metrics import markdown_table
 
     print(markdown_table([{"episodes": e, "RSS MB": f"{m:.1f}", "vs first": f"{m - samples[0][1]:+.1f}"}
                           for e, m in samples]))

@@ -29,7 +29,7 @@ from worldagen_rl.models.config import tiny
 from worldagen_rl.models.text import LearnedTextEncoder
 from worldagen_rl.models.worldagen import WorldAgen
 from worldagen_rl.objectives.loss import WorldAgenLoss
-from worldagen_rl.train.metrics import markdown_table
+from worldagen_rl.acting.metrics import markdown_table
 from worldagen_rl.transforms import EncodeInstruction, TrajectoryUnits
 from worldagen_rl.models import AdapterManager
 from worldagen_rl.ttt import ExplorationWindows, TTTHook, WeightSnapshot, exploration_collector

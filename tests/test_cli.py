@@ -304,7 +304,7 @@ def test_a_recipe_whose_model_keys_disagree_with_the_policy_is_refused_in_one_li
 
 def test_a_recipe_at_its_model_defaults_acts_with_the_policys_layout(tmp_path):
     from worldagen_rl.recipe import load_recipe
-    from worldagen_rl.train.factory import load_policy
+    from worldagen_rl.acting.policy_env import load_policy
 
     _fake_run(tmp_path / "run", action_dim=7, state_dim=7, units=4)  # not the recipe's default of 3
     cfg = load_recipe(None, [f"eval.policy={tmp_path}/run", "env.size=32"])
@@ -323,24 +323,24 @@ def test_a_recipe_naming_two_policies_is_refused_in_one_line(tmp_path, capsys, v
 def test_ttt_adapts_the_policy_eval_acts_with(tmp_path, monkeypatch):
     """``worldagen ttt`` resolves eval.policy as ``worldagen eval`` does (it used to take eval.checkpoint only)."""
     from worldagen_rl.recipe import RecipeError, load_recipe
-    from worldagen_rl.train import factory
+    from worldagen_rl.acting import policy_env
     from worldagen_rl.ttt import loop
 
     policy, other = _fake_run(tmp_path / "policy"), _fake_run(tmp_path / "other")
     loaded = []
 
     def record(cfg, checkpoint=None):  # the folder TTT would load, then stop before any env
-        loaded.append(factory.policy_folder(cfg, checkpoint))
+        loaded.append(policy_env.policy_folder(cfg, checkpoint))
         raise KeyboardInterrupt
 
     monkeypatch.setattr(loop, "ttt_parts", record)
     cfg = load_recipe(None, [f"out_dir={tmp_path}/out", f"eval.policy={tmp_path}/policy", "ttt.scenes=[{mass: 2.0}]"])
     with pytest.raises(KeyboardInterrupt):
         loop.run_ttt(cfg, progress=False)
-    assert loaded == [factory.policy_folder(cfg)] == [policy.resolve()]
+    assert loaded == [policy_env.policy_folder(cfg)] == [policy.resolve()]
     both = load_recipe(None, [f"eval.policy={policy}", f"eval.checkpoint={other}"])
     with pytest.raises(RecipeError, match="both name a policy"):
-        factory.policy_folder(both)
+        policy_env.policy_folder(both)
 
 
 def test_acting_with_an_observation_chunk_needs_causal(capsys):

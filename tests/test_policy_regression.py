@@ -34,7 +34,7 @@ TINY = [
 
 def figures(tmp_path: Path, make_store) -> dict:
     """Pretrain, evaluate and adapt the tiny policy; the figures that must not move."""
-    from worldagen_rl.train.evaluate import run_eval
+    from worldagen_rl.acting.evaluate import run_eval
     from worldagen_rl.train.pretrain import pretrain
     from worldagen_rl.ttt.loop import run_ttt
 

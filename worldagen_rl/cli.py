@@ -256,7 +256,7 @@ def _run_recipe_verb(verb: str, cfg, path: str | None = None, overrides: Sequenc
 
         pretrain(cfg)
     elif verb == "eval":
-        from worldagen_rl.train.evaluate import run_eval
+        from worldagen_rl.acting.evaluate import run_eval
 
         run_eval(cfg)
     elif verb == "ttt":

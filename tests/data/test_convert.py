@@ -232,7 +232,7 @@ def test_convert_then_train_one_step_with_the_tiny_preset(tmp_path):
 def test_convert_then_pretrain_one_step(tmp_path):
     """The same through `worldagen pretrain`'s own loop (recipe defaults, tiny preset, one step)."""
     from worldagen_rl.recipe import load_recipe
-    from worldagen_rl.train.checkpoint import latest_checkpoint
+    from worldagen_rl.acting.run_folder import latest_checkpoint
     from worldagen_rl.train.pretrain import pretrain
 
     src = tmp_path / "libero_object"

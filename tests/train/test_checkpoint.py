@@ -3,14 +3,8 @@
 import pytest
 import torch
 
-from worldagen_rl.train.checkpoint import (
-    CheckpointError,
-    latest_checkpoint,
-    load_checkpoint,
-    resolve_checkpoint,
-    rng_state,
-    save_checkpoint,
-)
+from worldagen_rl.acting.run_folder import latest_checkpoint, resolve_checkpoint
+from worldagen_rl.train.checkpoint import CheckpointError, load_checkpoint, rng_state, save_checkpoint
 
 
 def _trained(seed=0):

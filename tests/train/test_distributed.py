@@ -13,7 +13,8 @@ import torch
 from safetensors.torch import load_file
 
 from worldagen_rl.recipe import load_recipe
-from worldagen_rl.train.checkpoint import latest_checkpoint, load_checkpoint
+from worldagen_rl.acting.run_folder import latest_checkpoint
+from worldagen_rl.train.checkpoint import load_checkpoint
 from worldagen_rl.train.pretrain import pretrain
 
 from test_pretrain import TINY
@@ -124,7 +125,7 @@ def test_a_resumed_two_process_run_matches_the_uninterrupted_one(tmp_path, synth
 @pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_under_ddp_rank_0_evaluates_while_the_other_waits(tmp_path, synthetic_store):
-    from worldagen_rl.train.checkpoint import best_checkpoint
+    from worldagen_rl.acting.run_folder import best_checkpoint
 
     run = tmp_path / "run"
     _torchrun(run, synthetic_store, "train.checkpoint_every=3", "train.eval_every=2", "train.eval_episodes=1",

@@ -7,7 +7,7 @@ import torch
 
 from worldagen_rl.errors import NonFiniteLossError
 from worldagen_rl.recipe import load_recipe
-from worldagen_rl.train.checkpoint import latest_checkpoint
+from worldagen_rl.acting.run_folder import latest_checkpoint
 from worldagen_rl.train.pretrain import pretrain
 
 TINY = [
@@ -208,7 +208,7 @@ EVAL = ["env.horizon=21", "eval.workers=1", "train.eval_episodes=1"]
 
 
 def test_eval_during_training_logs_keeps_best_and_leaves_the_losses_alone(tmp_path, synthetic_store):
-    from worldagen_rl.train.checkpoint import best_checkpoint, resolve_checkpoint
+    from worldagen_rl.acting.run_folder import best_checkpoint, resolve_checkpoint
 
     plain = _cfg(tmp_path / "plain", synthetic_store, *EVAL, "train.steps=4", "train.checkpoint_every=4")
     pretrain(plain, progress=False)
@@ -233,7 +233,7 @@ def test_eval_during_training_logs_keeps_best_and_leaves_the_losses_alone(tmp_pa
 
 def test_best_checkpoint_survives_a_resume(tmp_path, synthetic_store, monkeypatch):
     from worldagen_rl.train import evaluate
-    from worldagen_rl.train.checkpoint import best_checkpoint
+    from worldagen_rl.acting.run_folder import best_checkpoint
 
     rates = {2: 0.5, 4: 0.25, 6: 0.0}  # the best is the first evaluation
 

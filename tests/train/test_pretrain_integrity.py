@@ -21,7 +21,7 @@ import torch
 from worldagen_rl.cli import main
 from worldagen_rl.data.store import TrajectoryStore
 from worldagen_rl.recipe import RecipeError, load_recipe
-from worldagen_rl.train.checkpoint import latest_checkpoint
+from worldagen_rl.acting.run_folder import latest_checkpoint
 from worldagen_rl.train.pretrain import DATA_JSON, pretrain
 
 TINY = [

@@ -20,7 +20,8 @@ import torch
 from worldagen_rl.cli import main
 from worldagen_rl.recipe import load_recipe
 from worldagen_rl.io import load_model_state
-from worldagen_rl.train.checkpoint import latest_checkpoint, load_checkpoint
+from worldagen_rl.acting.run_folder import latest_checkpoint
+from worldagen_rl.train.checkpoint import load_checkpoint
 from worldagen_rl.train.pretrain import pretrain, read_records
 
 HERE = Path(__file__).parent

@@ -14,7 +14,7 @@ from omegaconf import OmegaConf
 from worldagen_rl.envs import registry
 from worldagen_rl.recipe import RecipeError
 from worldagen_rl.train import study as study_mod
-from worldagen_rl.train.metrics import SuccessRate, mcnemar_exact
+from worldagen_rl.acting.metrics import SuccessRate, mcnemar_exact
 from worldagen_rl.train.pretrain import read_records
 from worldagen_rl.train.study import FIGURES_DIGEST, Cell, Study, build_report, run_cell, run_study
 

@@ -233,7 +233,7 @@ def test_a_second_ttt_run_on_the_same_folder_is_refused(tmp_path):
 def test_scene_figures_and_adaptation_loss_go_to_the_logger(toy, tmp_path):
     from omegaconf import OmegaConf
 
-    from worldagen_rl.train.factory import make_logger
+    from worldagen_rl.acting.loggers import make_logger
 
     model, make_env, heldout = toy
     logger = make_logger(OmegaConf.create({"backend": "csv", "project": "worldagen"}), tmp_path, "ttt")

@@ -44,7 +44,7 @@ def test_run_ttt_end_to_end(tmp_path, store_factory):
         assert (out / name).is_file(), name
 
     # the saved adapter is a rank-4 LoRA on the pretrained backbone
-    from worldagen_rl.train.factory import load_policy
+    from worldagen_rl.acting.policy_env import load_policy
 
     model = load_policy(cfg).model
     manager = AdapterManager(model, rank=64)

@@ -19,6 +19,8 @@ A run folder holds one folder per checkpoint and a ``last`` pointer::
 A checkpoint is written under a temporary name and renamed when complete,
 and ``last`` (and ``best``) are replaced atomically after that, so a run
 killed at any moment leaves the previous checkpoint and pointers intact.
+The pointers are read by :mod:`worldagen_rl.acting.run_folder` (``latest_checkpoint``,
+``best_checkpoint``, ``resolve_checkpoint``), where acting finds the policy it acts with.
 
 Examples:
     >>> import tempfile, torch
@@ -48,6 +50,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save
 
+from worldagen_rl.acting.run_folder import BEST, LAST, latest_checkpoint
 from worldagen_rl.errors import CheckpointError, WriteError
 from worldagen_rl.io import load_model_state, load_state_strict
 
@@ -217,10 +220,6 @@ def _write_folder(tmp: Path, *, model, optimizer, scheduler, recipe, extra, file
             _write_json(tmp / file_name, data(tmp))
 
 
-#: the pointer files of ``checkpoints/``
-LAST, BEST = "last", "best"
-
-
 def _point(pointer: Path, name: str) -> None:
     tmp = pointer.with_name(f".{pointer.name}.tmp")
     try:
@@ -231,30 +230,12 @@ def _point(pointer: Path, name: str) -> None:
     os.replace(tmp, pointer)
 
 
-def _follow(pointer: Path) -> Path | None:
-    if not pointer.is_file():
-        return None
-    path = pointer.parent / pointer.read_text().strip()
-    if not path.is_dir():
-        raise CheckpointError(f"{pointer}: points at {path.name}, which does not exist")
-    return path
-
-
-def latest_checkpoint(run_dir: str | Path) -> Path | None:
-    """The checkpoint ``last`` points at, or ``None`` if the run has none."""
-    return _follow(Path(run_dir) / "checkpoints" / LAST)
-
-
-def best_checkpoint(run_dir: str | Path) -> Path | None:
-    """The checkpoint ``best`` points at (the best evaluation so far), or ``None``."""
-    return _follow(Path(run_dir) / "checkpoints" / BEST)
-
-
 def mark_best(ckpt: str | Path) -> None:
     """Point ``best`` (beside ``last``) at the checkpoint folder ``ckpt``, atomically.
 
     Examples:
         >>> import tempfile, torch
+        >>> from worldagen_rl.acting.run_folder import best_checkpoint
         >>> with tempfile.TemporaryDirectory() as run:
         ...     ckpt = save_checkpoint(run, step=2, model=torch.nn.Linear(1, 1))
         ...     mark_best(ckpt)
@@ -285,31 +266,6 @@ def kept_rng(device: torch.device | str | None = None):
             yield
         finally:
             set_rng_state(state)
-
-
-def resolve_checkpoint(path: str | Path) -> Path:
-    """The checkpoint folder that ``path`` names: the folder itself, a ``last`` or ``best`` pointer, or a run folder.
-
-    Examples:
-        >>> import tempfile, torch
-        >>> with tempfile.TemporaryDirectory() as run:
-        ...     _ = save_checkpoint(run, step=3, model=torch.nn.Linear(1, 1))
-        ...     names = [resolve_checkpoint(p).name for p in (run, f"{run}/checkpoints/last")]
-        >>> names
-        ['step-000003', 'step-000003']
-    """
-    path = Path(path)
-    if path.is_file() and path.name in (LAST, BEST):
-        found = _follow(path)
-    elif path.is_dir() and not (path / "model.safetensors").exists() and (path / "checkpoints").is_dir():
-        found = latest_checkpoint(path)
-    elif path.exists():
-        return path
-    else:
-        raise CheckpointError(f"{path}: no such checkpoint")
-    if found is None:
-        raise CheckpointError(f"{path}: the run has no complete checkpoint")
-    return found
 
 
 def load_checkpoint(

@@ -10,7 +10,7 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 
 from worldagen_rl.recipe import RecipeError, save_recipe, store_paths, task_names
-from worldagen_rl.train.metrics import markdown_table
+from worldagen_rl.acting.metrics import markdown_table
 
 
 def run_collect(cfg: DictConfig, *, progress: bool = True, env_factory=None) -> list:
@@ -123,7 +123,7 @@ def quickstart(cfg: DictConfig, *, progress: bool = True) -> dict:
     episodes on seeds never used for demonstrations.
     Every stage resumes if the command is run again after a kill.
     """
-    from worldagen_rl.train.evaluate import run_eval
+    from worldagen_rl.acting.evaluate import run_eval
     from worldagen_rl.train.pretrain import pretrain
 
     out = Path(cfg.out_dir)

@@ -63,7 +63,7 @@ A study file:
     logger: {backend: csv}         # log each finished cell's figures (optional)
 
 Examples:
-    >>> from worldagen_rl.train.metrics import mcnemar_exact
+    >>> from worldagen_rl.acting.metrics import mcnemar_exact
     >>> round(mcnemar_exact(3, 5), 3)  # 3 scenes won, 5 lost: no measurable difference
     0.727
 """
@@ -94,11 +94,11 @@ from omegaconf.errors import OmegaConfBaseException
 from worldagen_rl.io import json_digest, write_atomic
 from worldagen_rl.models.config import PRESET_VALUES, WorldAgenConfig
 from worldagen_rl.recipe import RecipeError, changed_keys, check_env, flat_keys, load_recipe, task_names
-from worldagen_rl.train.checkpoint import latest_checkpoint
-from worldagen_rl.train.evaluate import run_eval
-from worldagen_rl.train.factory import make_logger
+from worldagen_rl.acting.run_folder import latest_checkpoint
+from worldagen_rl.acting.evaluate import run_eval
+from worldagen_rl.acting.loggers import make_logger
 from worldagen_rl.train.jobs import run_collect
-from worldagen_rl.train.metrics import SuccessRate, markdown_table, mcnemar_exact
+from worldagen_rl.acting.metrics import SuccessRate, markdown_table, mcnemar_exact
 from worldagen_rl.train.pretrain import pretrain, read_records
 
 SPLITS = ("validation", "test")

@@ -28,6 +28,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from worldagen_rl.acting.metrics import markdown_table
 from worldagen_rl.io import write_atomic
 
 #: variant name -> ``ttt`` overrides; the first of each group is shared with the others' defaults
@@ -164,7 +165,6 @@ def run_ablations(cfg, overrides: list[str] | None = None, *, recipe_path: str |
         ``<out_dir>/ttt_ablations/ablations.json`` beside ``ablations.md``.
     """
     from worldagen_rl.recipe import load_recipe
-    from worldagen_rl.train.metrics import markdown_table
     from worldagen_rl.ttt import loop
 
     groups = list(groups or cfg.ttt.ablations or ABLATIONS)

@@ -37,8 +37,13 @@ import numpy as np
 import torch
 from omegaconf import OmegaConf
 
+from worldagen_rl.acting.loggers import make_logger
+from worldagen_rl.acting.metrics import markdown_table
+from worldagen_rl.acting.policy_env import load_policy
+from worldagen_rl.acting.rollout import play_episodes
+from worldagen_rl.errors import RecipeError
 from worldagen_rl.io import write_atomic
-from worldagen_rl.train.factory import load_policy, make_logger
+from worldagen_rl.transforms.units import unit_start
 
 __all__ = ["ShiftDetector", "auroc", "calibrate", "detection_report", "episode_errors", "live_errors", "log_detection",
            "scene_score", "scores_after"]
@@ -215,7 +220,7 @@ def live_errors(cfg, policy, task: str, seeds: Sequence[int], *, shift=None, uni
                 progress: bool = False, desc: str = "detect") -> list[list[float]]:
     """The policy's live world-model errors in the episodes ``seeds`` of ``task`` (one list per episode).
 
-    The policy acts as evaluation makes it act (:func:`~worldagen_rl.train.evaluate.play_episodes`), with its
+    The policy acts as evaluation makes it act (:func:`~worldagen_rl.acting.rollout.play_episodes`), with its
     world step on; with ``units``, each episode stops once it has given
     ``units`` errors (the error of unit ``j`` comes when unit ``j + 1`` starts).
     Episodes ended by unstable physics are left out.
@@ -223,12 +228,6 @@ def live_errors(cfg, policy, task: str, seeds: Sequence[int], *, shift=None, uni
     Raises:
         RecipeError: a policy without a world model (nothing to detect with).
     """
-    from omegaconf import OmegaConf
-
-    from worldagen_rl.errors import RecipeError
-    from worldagen_rl.train.evaluate import play_episodes
-    from worldagen_rl.transforms.units import unit_start
-
     c = policy.config
     if not c.world_model:
         raise RecipeError("recipe: eval.policy: the policy has no world model (model.world_model=false); "
@@ -394,8 +393,6 @@ def write_detect_report(payload: dict, folder, cfg=None) -> str:
         >>> table.splitlines()[2]
         '| toy/Reach | light | 1 | 1.000 | 100.0% | 0.01 | 0.0% (calibration) | 4 | 1 |'
     """
-    from worldagen_rl.train.metrics import markdown_table
-
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     write_atomic(folder / "detect.json", json.dumps(payload, indent=2))

@@ -76,14 +76,14 @@ windows and counted (``adaptation.unstable``), and the other explorations
 go on; an env worker process that dies stops the run with a one-line
 ``RuntimeError`` naming the scene (the finished scenes are kept for the rerun);
 a non-finite ``loss_obs`` is never stepped: the run stops with a
-:class:`~worldagen_rl.train.pretrain.NonFiniteLossError` naming the scene, the
+:class:`~worldagen_rl.errors.NonFiniteLossError` naming the scene, the
 step and the loss term, the model back as pretrained.
 
 The loop itself (:func:`run_scenes`) takes a :class:`TTTParts`: the model
 and the factories it needs. :func:`ttt_parts` builds them from a recipe and
-a pretrained checkpoint through the toolkit's training factory
-(``worldagen_rl.train.factory``) and evaluation
-(``worldagen_rl.train.evaluate``); tests build small ones by hand.
+a pretrained checkpoint through acting: the policy in its env
+(``worldagen_rl.acting.policy_env``) and its rollouts
+(``worldagen_rl.acting.rollout``); tests build small ones by hand.
 """
 
 from __future__ import annotations
@@ -108,15 +108,20 @@ from tqdm.auto import tqdm
 from omegaconf import OmegaConf
 
 from worldagen_rl.envs.runtime import close_env, guard_physics, worker_died
-from worldagen_rl.recipe import TTT_PRESETS, TTTConfig, check_writable, eval_seed, load_recipe
+from worldagen_rl.recipe import TTT_PRESETS, TTTConfig, check_writable, eval_seed, load_recipe, save_recipe, task_names
 from worldagen_rl.io import json_digest, sha256_file, tensor_digest, write_atomic
-from worldagen_rl.data.store import exclusive_lock
+from worldagen_rl.data.collect import collect_demos
+from worldagen_rl.data.store import StoreError, TrajectoryStore, exclusive_lock
 from worldagen_rl.errors import AdapterError, CheckpointError, NonFiniteLossError, RecipeError, WorldAgenError
 from worldagen_rl.keys import UNIT
+from worldagen_rl.objectives.loss import WorldAgenLoss
 from worldagen_rl.ttt.adapt import AdaptationReport, WeightSnapshot, adapt, observation_loss
 from worldagen_rl.models.adapters import AdapterManager
 from worldagen_rl.ttt.explore import ExplorationWindows, exploration_collector, exploration_policy
-from worldagen_rl.train.factory import make_logger, policy_folder
+from worldagen_rl.acting.loggers import make_logger
+from worldagen_rl.acting.metrics import markdown_table, mcnemar_exact, wilson_interval
+from worldagen_rl.acting.policy_env import load_policy, make_policy_env, policy_folder
+from worldagen_rl.acting.rollout import EvalResult, play_episodes
 
 __all__ = [
     "SceneResult",
@@ -401,8 +406,6 @@ def plot_before_after(results: list[dict], path: Path) -> Path:
 
 def _pooled_success(results: list[dict], when: str) -> dict:
     """Success pooled over scenes (episodes summed, Wilson 95% interval); ``None`` where none was rolled out."""
-    from worldagen_rl.train.metrics import wilson_interval
-
     rolled = [r[when] for r in results if r[when].get("episodes")]
     n = sum(d["episodes"] for d in rolled)
     if not n:
@@ -426,8 +429,6 @@ def paired_success(results: list[dict]) -> dict | None:
         >>> paired_success([{"before": side(1, 0, 0), "after": side(1, 1, 0)}])
         {'pairs': 3, 'won': 1, 'lost': 0, 'p': 1.0}
     """
-    from worldagen_rl.train.metrics import mcnemar_exact
-
     won = lost = pairs = 0
     for r in results:
         before, after = r["before"].get("per_episode"), r["after"].get("per_episode")
@@ -480,8 +481,6 @@ def summarize(results: list[dict]) -> dict:
 
 def write_report(results: list[dict], folder: Path, cfg=None) -> dict:
     """``ttt.json``, ``ttt.md`` and ``ttt_before_after.png`` in ``folder``; returns the JSON payload."""
-    from worldagen_rl.train.metrics import markdown_table
-
     folder.mkdir(parents=True, exist_ok=True)
     families = by_family(results)
     payload = {"scenes": results, "families": {f: summarize(rs) for f, rs in families.items()},
@@ -529,8 +528,6 @@ def write_report(results: list[dict], folder: Path, cfg=None) -> dict:
     if results:
         plot_before_after(results, folder / "ttt_before_after.png")
     if cfg is not None:
-        from worldagen_rl.recipe import save_recipe
-
         save_recipe(cfg, folder / "recipe.json")
     print(table)
     return payload
@@ -1249,20 +1246,13 @@ def ttt_parts(cfg, checkpoint: str | None = None) -> TTTParts:
       held-out expert episodes are;
     * evaluation: ``eval.episodes`` episodes in the scene, seeds
       ``first + 1000 * seed + k`` for ``k < eval.episodes`` (``first`` the split's seed,
-      :func:`~worldagen_rl.recipe.eval_seed`; :func:`~worldagen_rl.train.evaluate.play_episodes`),
+      :func:`~worldagen_rl.recipe.eval_seed`; :func:`~worldagen_rl.acting.rollout.play_episodes`),
       the same episodes whatever ``eval.workers``.
     """
-    from worldagen_rl.data.collect import collect_demos
-    from worldagen_rl.data.store import StoreError, TrajectoryStore
-    from worldagen_rl.objectives.loss import WorldAgenLoss
-    from worldagen_rl.recipe import RecipeError, task_names
-    from worldagen_rl.train import factory
-    from worldagen_rl.train.evaluate import EvalResult, play_episodes
-
     if cfg.eval.adapter:
         raise RecipeError(f"recipe: eval.adapter: {cfg.eval.adapter!r}; TTT adapts the pretrained policy itself "
                           "(evaluate a saved adapter with `worldagen eval eval.adapter=...`)")
-    policy = factory.load_policy(cfg, checkpoint)
+    policy = load_policy(cfg, checkpoint)
     pipeline = policy.window_transforms(context_actions=cfg.data.context_actions, random_start=cfg.data.random_start)
     units, step_transforms = pipeline.units, pipeline.step_transforms
     out = Path(cfg.out_dir) / "ttt"
@@ -1272,7 +1262,7 @@ def ttt_parts(cfg, checkpoint: str | None = None) -> TTTParts:
         return ExplorationWindows(units, count, step_transforms=[pipeline.encode])
 
     def explore_env(task, scene, seed, count):
-        return factory.make_policy_env(cfg, policy, task, seed=EXPLORE_SEED + 1000 * seed, shift=scene, workers=count)
+        return make_policy_env(cfg, policy, task, seed=EXPLORE_SEED + 1000 * seed, shift=scene, workers=count)
 
     def heldout(task, scene, seed):
         if cfg.ttt.heldout_episodes < 1:
@@ -1311,7 +1301,7 @@ def ttt_parts(cfg, checkpoint: str | None = None) -> TTTParts:
             return None
         lock = _exploration_lock(cfg.ttt.heldout_dir)  # its workers, as an exploration's, one run at a time
         try:
-            env, actor = factory.make_policy_env(cfg, policy, task, seed=ROLLOUT_SEED + 1000 * seed, shift=scene,
+            env, actor = make_policy_env(cfg, policy, task, seed=ROLLOUT_SEED + 1000 * seed, shift=scene,
                                                  workers=count)
             env = guard_physics(env)
             acting = exploration_policy("policy", env.full_action_spec["action"], actor)

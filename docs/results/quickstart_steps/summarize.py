@@ -10,7 +10,7 @@ its validation episodes (the quickstart's own evaluation) and, once measured, it
 import json
 from pathlib import Path
 
-from worldagen_rl.train.metrics import wilson_interval
+from worldagen_rl.acting.metrics import wilson_interval
 
 HERE = Path(__file__).resolve().parent
 

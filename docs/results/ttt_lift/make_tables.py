@@ -6,7 +6,7 @@ import json, sys
 from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[3]))
 from worldagen_rl.ttt.loop import by_family, summarize, paired_success
-from worldagen_rl.train.metrics import mcnemar_exact, wilson_interval, markdown_table
+from worldagen_rl.acting.metrics import mcnemar_exact, wilson_interval, markdown_table
 
 F = Path(sys.argv[1] if len(sys.argv) > 1 else Path(__file__).parent / "test" / "ttt_ablations")
 scenes = [json.loads(p.read_text())["result"] for p in sorted((F / "baseline/ttt/scenes").glob("*.json"))]

@@ -18,7 +18,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[3]))
 from worldagen_rl.data.store import TrajectoryStore  # noqa: E402
 from worldagen_rl.recipe import load_recipe  # noqa: E402
-from worldagen_rl.train.metrics import markdown_table  # noqa: E402
+from worldagen_rl.acting.metrics import markdown_table  # noqa: E402
 from worldagen_rl.transforms.noise import ObservationNoise  # noqa: E402
 
 HERE = Path(__file__).parent

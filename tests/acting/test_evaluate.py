@@ -6,7 +6,7 @@ import pytest
 from omegaconf import OmegaConf
 
 from worldagen_rl.recipe import load_recipe
-from worldagen_rl.train.evaluate import run_eval
+from worldagen_rl.acting.evaluate import run_eval
 from worldagen_rl.train.pretrain import pretrain
 
 TINY = [
@@ -50,7 +50,7 @@ def test_eval_writes_figures_and_is_deterministic(trained, tmp_path):
 def test_eval_can_re_plan_every_step_on_a_sliding_grid(trained):
     from omegaconf import OmegaConf
 
-    from worldagen_rl.train.factory import load_policy, make_policy_env
+    from worldagen_rl.acting.policy_env import load_policy, make_policy_env
 
     cfg = OmegaConf.merge(trained, {"eval": {"temporal_ensemble": 0.01, "episodes": 1, "videos": 0}})
     env, policy = make_policy_env(cfg, load_policy(cfg), "robosuite/Lift", seed=3)
@@ -71,7 +71,7 @@ def test_eval_can_re_plan_every_step_on_a_sliding_grid(trained):
 
 
 def test_a_finished_evaluation_is_kept_and_another_is_never_written_over_it(trained, tmp_path, monkeypatch, capsys):
-    import worldagen_rl.train.evaluate as evaluate
+    import worldagen_rl.acting.evaluate as evaluate
 
     first = run_eval(trained, progress=False)
     out = tmp_path / "run" / "eval"
@@ -126,8 +126,8 @@ def test_eval_episodes_are_the_same_scenes_whatever_the_number_of_workers(traine
 
     from worldagen_rl.envs.runtime import SEED_KEY, close_env
     from worldagen_rl.keys import IMAGE_KEY
-    from worldagen_rl.train.evaluate import rollout_episodes
-    from worldagen_rl.train.factory import load_policy, make_policy_env
+    from worldagen_rl.acting.rollout import rollout_episodes
+    from worldagen_rl.acting.policy_env import load_policy, make_policy_env
 
     parts = load_policy(trained)
     seen = {}
@@ -175,7 +175,7 @@ def test_clips_go_to_the_logger_as_videos(tmp_path, capsys):
     import torch
     from torchrl.record.loggers import CSVLogger
 
-    from worldagen_rl.train.factory import log_clips
+    from worldagen_rl.acting.loggers import log_clips
 
     clips = [np.full((5, 8, 8, 3), i, np.uint8) for i in range(2)]
     logger = CSVLogger("eval", log_dir=str(tmp_path), video_format="pt")
@@ -193,7 +193,7 @@ def test_a_policy_folder_copied_away_evaluates_from_a_recipe_without_a_model_sec
     """``eval.policy``: a policy folder (or a run folder) alone, the recipe's model keys at their defaults."""
     import shutil
 
-    from worldagen_rl.train.checkpoint import latest_checkpoint
+    from worldagen_rl.acting.run_folder import latest_checkpoint
 
     def figures(result):
         return [{k: v for k, v in t.items() if k not in ("seconds", "policy")} for t in result["tasks"]]
@@ -218,8 +218,8 @@ def test_eval_adapter_acts_with_a_saved_adapter(trained, tmp_path):
     import torch
 
     from worldagen_rl.recipe import RecipeError
-    from worldagen_rl.train.checkpoint import latest_checkpoint
-    from worldagen_rl.train.factory import load_policy
+    from worldagen_rl.acting.run_folder import latest_checkpoint
+    from worldagen_rl.acting.policy_env import load_policy
     from worldagen_rl.models.adapters import AdapterManager
 
     ckpt = latest_checkpoint(trained.out_dir)
@@ -245,7 +245,7 @@ def test_eval_json_says_which_policy_and_envs_and_another_env_is_refused_before_
 
     from worldagen_rl.cli import main
     from worldagen_rl.io import sha256_file
-    from worldagen_rl.train.checkpoint import latest_checkpoint
+    from worldagen_rl.acting.run_folder import latest_checkpoint
 
     ckpt = latest_checkpoint(trained.out_dir)
     assert (ckpt / "manifest.json").is_file()  # pretraining's checkpoints are sealed too

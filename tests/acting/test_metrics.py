@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from worldagen_rl.train.metrics import SuccessRate, mcnemar_exact, wilson_interval
+from worldagen_rl.acting.metrics import SuccessRate, mcnemar_exact, wilson_interval
 
 
 def _side(outcomes, loss=0.1):

@@ -9,7 +9,7 @@ import pytest
 from omegaconf import OmegaConf
 
 from worldagen_rl.recipe import RecipeError, check_logger, load_recipe
-from worldagen_rl.train.factory import make_logger
+from worldagen_rl.acting.loggers import make_logger
 
 
 @pytest.fixture

@@ -20,7 +20,7 @@ sys.path.insert(0, str(Path(__file__).parents[1] / "ttt"))
 import _toy_ttt  # noqa: E402
 
 from worldagen_rl.envs.runtime import SEED_KEY, GuardedFactory, UnstablePhysics, close_env, seeded_env  # noqa: E402
-from worldagen_rl.train.evaluate import EvalResult, rollout_episodes  # noqa: E402
+from worldagen_rl.acting.rollout import EvalResult, rollout_episodes  # noqa: E402
 from worldagen_rl.transforms.history import UnitHistory  # noqa: E402
 from worldagen_rl.transforms.instruction import EncodeInstruction  # noqa: E402
 from worldagen_rl.transforms.multistep import UnitChunkExecutor  # noqa: E402
