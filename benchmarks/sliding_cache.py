@@ -110,14 +110,14 @@ def policy_figures(folder: str | Path, episodes: dict[str, int] | None = None, p
     from worldagen_rl.policy import WorldAgenPolicy
     from worldagen_rl.recipe import eval_seed, load_recipe, task_names
     from worldagen_rl.acting.rollout import play_episodes
-    from worldagen_rl.acting.metrics import mcnemar_exact, wilson_interval
+    from worldagen_rl.acting.metrics import paired_comparison, wilson_interval
 
     episodes = episodes or {"validation": 30, "test": 50}
     folder = Path(folder)
     policy = WorldAgenPolicy.from_pretrained(folder)
     out = {"policy": str(folder), "splits": {}}
     for split, count in episodes.items():
-        arms, diffs = {}, []
+        arms, rows, diffs = {}, {}, []
         for arm in ("exact", "approximate"):
             # the recipe the policy was trained and evaluated with (its env, its eval settings), one worker
             cfg = load_recipe(folder / "recipe.yaml", [f"eval.split={split}", "eval.workers=1", "eval.videos=0",
@@ -128,15 +128,15 @@ def policy_figures(folder: str | Path, episodes: dict[str, int] | None = None, p
             played, _, _ = play_episodes(cfg, policy, task, seeds, wrap=wrap, progress=progress,
                                          desc=f"{split} {arm}")
             arms[arm] = [bool(e.success) for e in played]
-        won = sum(a and not e for e, a in zip(arms["exact"], arms["approximate"]))
-        lost = sum(e and not a for e, a in zip(arms["exact"], arms["approximate"]))
+            rows[arm] = [{"seed": e.seed, "success": e.success} for e in played]
+        paired = paired_comparison(rows["approximate"], rows["exact"], key="seed")
         arm_steps = torch.stack([d[0] for d in diffs]) if diffs else torch.zeros(0)
         grip = torch.stack([d[1] for d in diffs]) if diffs else torch.zeros(0)
         out["splits"][split] = {
             "first_seed": int(seeds[0]), "episodes": count,
             **{f"{arm}_success": sum(v) for arm, v in arms.items()},
             **{f"{arm}_interval": list(wilson_interval(sum(v), count)) for arm, v in arms.items()},
-            "approximate_won": won, "approximate_lost": lost, "mcnemar_p": mcnemar_exact(won, lost),
+            "approximate_won": paired.won, "approximate_lost": paired.lost, "mcnemar_p": paired.p,
             "planning_steps": len(diffs),
             "arm_action_diff_max": float(arm_steps.max()) if len(diffs) else None,
             "arm_action_diff_median": float(arm_steps.median()) if len(diffs) else None,

@@ -20,6 +20,7 @@ HOMES = {
     "NonFiniteLossError": "worldagen_rl.train.pretrain",
     "SetupError": "worldagen_rl.data.lerobot",
     "StoreMismatchError": "worldagen_rl.data.convert",
+    "UnmatchedEpisodesError": "worldagen_rl.acting.metrics",
     "WriteError": "worldagen_rl.data.store",
 }
 

@@ -36,6 +36,7 @@ __all__ = [
     "SetupError",
     "StoreError",
     "StoreMismatchError",
+    "UnmatchedEpisodesError",
     "WorldAgenError",
     "WriteError",
 ]
@@ -137,6 +138,17 @@ class PolicyFolderError(CheckpointError):
 
 class AdapterError(WorldAgenError, ValueError):
     """A bad adapter name, file or state; the message is one line."""
+
+
+class UnmatchedEpisodesError(WorldAgenError, ValueError):
+    """Two arms compared episode by episode whose episodes are not the same ones; the message names them.
+
+    Examples:
+        >>> UnmatchedEpisodesError.exit_code, isinstance(UnmatchedEpisodesError("x"), ValueError)
+        (2, True)
+    """
+
+    exit_code = 2
 
 
 class NonFiniteLossError(WorldAgenError, RuntimeError):

@@ -98,7 +98,7 @@ from worldagen_rl.acting.run_folder import latest_checkpoint
 from worldagen_rl.acting.evaluate import run_eval
 from worldagen_rl.acting.loggers import make_logger
 from worldagen_rl.train.jobs import run_collect
-from worldagen_rl.acting.metrics import SuccessRate, markdown_table, mcnemar_exact
+from worldagen_rl.acting.metrics import SuccessRate, markdown_table, paired_comparison
 from worldagen_rl.train.pretrain import pretrain, read_records
 
 SPLITS = ("validation", "test")
@@ -703,21 +703,17 @@ def _pool(results: list[dict], split: str) -> SuccessRate:
 
 
 def _paired(a: list[dict], b: list[dict], split: str) -> dict:
-    """Exact McNemar over the (training seed, scene) pairs both arms played."""
-    outcome = {}
-    for r in b:
-        for seed, ok in r["figures"].get(split, {}).get("per_episode", []):
-            outcome[(r["cell"]["seed"], seed)] = ok
-    won = lost = pairs = 0
-    for r in a:
-        for seed, ok in r["figures"].get(split, {}).get("per_episode", []):
-            other = outcome.get((r["cell"]["seed"], seed))
-            if other is None:
-                continue
-            pairs += 1
-            won += ok and not other
-            lost += other and not ok
-    return {"pairs": pairs, "won": won, "lost": lost, "p": mcnemar_exact(won, lost) if pairs else None}
+    """Exact McNemar over the (training seed, scene) pairs of the training seeds both arms have
+    (:func:`~worldagen_rl.acting.metrics.paired_comparison`); a cell's scenes that the other arm's cell of its
+    seed did not play are an :class:`~worldagen_rl.errors.UnmatchedEpisodesError`."""
+    both = {r["cell"]["seed"] for r in a} & {r["cell"]["seed"] for r in b}
+
+    def rows(arm):
+        return [{"training seed": r["cell"]["seed"], "scene": seed, "success": ok} for r in arm
+                if r["cell"]["seed"] in both for seed, ok in r["figures"].get(split, {}).get("per_episode", [])]
+
+    test = paired_comparison(rows(a), rows(b), key=("training seed", "scene")).counts()
+    return {**test, "p": test["p"] if test["pairs"] else None}
 
 
 def build_report(study: Study) -> dict:

@@ -119,7 +119,7 @@ from worldagen_rl.ttt.adapt import AdaptationReport, WeightSnapshot, adapt, obse
 from worldagen_rl.models.adapters import AdapterManager
 from worldagen_rl.ttt.explore import ExplorationWindows, exploration_collector, exploration_policy
 from worldagen_rl.acting.loggers import make_logger
-from worldagen_rl.acting.metrics import markdown_table, mcnemar_exact, wilson_interval
+from worldagen_rl.acting.metrics import markdown_table, paired_comparison, wilson_interval
 from worldagen_rl.acting.policy_env import load_policy, make_policy_env, policy_folder
 from worldagen_rl.acting.rollout import EvalResult, play_episodes
 
@@ -421,26 +421,24 @@ def _mean(values) -> float | None:
 
 
 def paired_success(results: list[dict]) -> dict | None:
-    """Episodes solved after TTT and not before (``won``) and the reverse (``lost``), paired by seed, with the
-    exact McNemar p-value; ``None`` where a side has no per-episode outcomes.
+    """Episodes solved after TTT and not before (``won``) and the reverse (``lost``), paired by scene and seed, with
+    the exact McNemar p-value (:func:`~worldagen_rl.acting.metrics.paired_comparison`, after against before);
+    ``None`` where a side has no per-episode outcomes.
+
+    Raises:
+        UnmatchedEpisodesError: a scene whose episodes after are not those before, naming them.
 
     Examples:
         >>> side = lambda *ok: {"per_episode": [{"seed": i, "success": v} for i, v in enumerate(ok)]}
         >>> paired_success([{"before": side(1, 0, 0), "after": side(1, 1, 0)}])
         {'pairs': 3, 'won': 1, 'lost': 0, 'p': 1.0}
     """
-    won = lost = pairs = 0
-    for r in results:
-        before, after = r["before"].get("per_episode"), r["after"].get("per_episode")
-        if not before or not after:
-            return None
-        outcome = {e["seed"]: bool(e["success"]) for e in before}
-        for e in after:
-            if e["seed"] in outcome:
-                pairs += 1
-                won += bool(e["success"]) and not outcome[e["seed"]]
-                lost += outcome[e["seed"]] and not bool(e["success"])
-    return {"pairs": pairs, "won": won, "lost": lost, "p": mcnemar_exact(won, lost)}  # unrounded: tables round it
+    if any(not r["before"].get("per_episode") or not r["after"].get("per_episode") for r in results):
+        return None
+    # a scene is named by its place in results (two scenes of one seed play the same seeds)
+    after, before = ([{"scene": r.get("scene", i), "index": i, **e} for i, r in enumerate(results)
+                      for e in r[when]["per_episode"]] for when in ("after", "before"))
+    return paired_comparison(after, before, key=("index", "scene", "seed")).counts()
 
 
 def summarize(results: list[dict]) -> dict:

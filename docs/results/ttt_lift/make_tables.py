@@ -6,7 +6,7 @@ import json, sys
 from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[3]))
 from worldagen_rl.ttt.loop import by_family, summarize, paired_success
-from worldagen_rl.acting.metrics import mcnemar_exact, wilson_interval, markdown_table
+from worldagen_rl.acting.metrics import wilson_interval, markdown_table
 
 F = Path(sys.argv[1] if len(sys.argv) > 1 else Path(__file__).parent / "test" / "ttt_ablations")
 scenes = [json.loads(p.read_text())["result"] for p in sorted((F / "baseline/ttt/scenes").glob("*.json"))]
@@ -18,7 +18,7 @@ def rate(k, n):
     return f"{k}/{n} = {100*k/n:.1f}% [{100*lo:.1f}, {100*hi:.1f}]"
 
 def exact(pair):  # the online row's p-values, to two significant digits (the other tables print three)
-    return f"{mcnemar_exact(pair['won'], pair['lost']):.2g}"
+    return f"{pair['p']:.2g}"
 
 def change(summary, key="world_model_loss"):  # a summary's relative change of a held-out loss, in %
     return 100 * (summary["after"][key] / summary["before"][key] - 1)
