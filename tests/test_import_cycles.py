@@ -172,6 +172,62 @@ def test_the_packages_parts_form_no_loop():
         ", ".join(f"{p} -> {sorted(parts[p] & set(loop))}" for p in loop) for loop in loops)
 
 
+#: the package's floors, bottom up: a part imports only its own floor and those under it
+FLOORS: list[set[str]] = [
+    # the leaves; _lazy is the lazy loader of models/__init__.py, which goes with it (issue 33)
+    {"keys", "errors", "io", "_lazy"},
+    {"envs", "models"},
+    {"data", "objectives", "recipe"},
+    {"transforms"},  # reads data's statistics and models' actor
+    {"policy"},
+    {"acting"},
+    {"train", "ttt"},
+    {"cli", "__main__"},
+]
+#: parts of one floor that must not import each other
+SIBLINGS: list[set[str]] = [{"train", "ttt"}]
+#: today's arrows that break the floors, each with the issue that removes it: none is left
+ALLOWED: set[tuple[str, str]] = set()
+
+
+def _part(name: str) -> str:
+    return name.split(".")[1] if "." in name else name
+
+
+def floor_violations(root: Path, floors: list[set[str]], siblings: list[set[str]] = (),
+                     allowed: set[tuple[str, str]] = frozenset()) -> list[str]:
+    """Each import (module level or inside a function) from a part to a part on a higher floor, or to its sibling,
+    as ``"module -> module (part, floor i -> part, floor j)"``; and each part that is on no floor."""
+    floor_of = {part: i for i, floor in enumerate(floors) for part in floor}
+    graph = import_graph(root)
+    out = sorted({f"{_part(m)}: on no floor of FLOORS" for m in graph if "." in m and _part(m) not in floor_of})
+    for name, imported in sorted(graph.items()):
+        if "." not in name or _part(name) not in floor_of:
+            continue
+        here = _part(name)
+        for target in sorted(t for t in imported if "." in t):
+            there = _part(target)
+            if there == here or there not in floor_of or (here, there) in allowed:
+                continue
+            up = floor_of[there] > floor_of[here]
+            across = any({here, there} <= group for group in siblings)
+            if up or across:
+                out.append(f"{name} -> {target} ({here}, floor {floor_of[here]} -> {there}, floor {floor_of[there]}"
+                           f"{', its sibling' if across else ''})")
+    return out
+
+
+def test_the_packages_parts_import_only_their_floor_and_those_under_it():
+    """Floors: no import points up, train and ttt (siblings) never import each other."""
+    parts = part_graph(PACKAGE)
+    assert {"acting", "train", "ttt", "policy", "cli"} <= set(parts)
+    assert "acting" in parts["ttt"] and "acting" in parts["train"]  # the edges were read
+    bad = floor_violations(PACKAGE, FLOORS, SIBLINGS, ALLOWED)
+    assert not bad, "imports that break the floors (docs/architecture.md):\n" + "\n".join(bad)
+    stale = {(a, b) for a, b in ALLOWED if b not in parts.get(a, set())}
+    assert not stale, f"allowed arrows that no import makes any more (drop them from ALLOWED): {sorted(stale)}"
+
+
 def _write(root: Path, files: dict[str, str]) -> Path:
     for rel, text in files.items():
         file = root / rel
@@ -225,3 +281,30 @@ def test_parts_that_import_each_other_through_functions_are_one_loop(tmp_path):
     })
     assert import_cycles(root) == []
     assert strongly_connected(part_graph(root)) == [["a", "b"]]
+
+
+def test_the_floor_check_finds_an_upward_import_inside_a_function_a_sibling_and_a_part_on_no_floor(tmp_path):
+    root = _write(tmp_path, {
+        "pkg/__init__.py": "",
+        "pkg/low.py": "def f():\n    from pkg.high.x import X\n    return X\n",  # up, inside a function
+        "pkg/high/__init__.py": "",
+        "pkg/high/x.py": "from pkg import low\nX = 1\n",  # down: fine
+        "pkg/left/__init__.py": "",
+        "pkg/left/a.py": "from pkg.right.b import B\n",  # to its sibling
+        "pkg/right/__init__.py": "",
+        "pkg/right/b.py": "from pkg.low import f\nB = 1\n",
+        "pkg/stray.py": "",
+    })
+    floors = [{"low"}, {"left", "right"}, {"high"}]
+    assert floor_violations(root, floors, [{"left", "right"}]) == [
+        "stray: on no floor of FLOORS",
+        "pkg.left.a -> pkg.right (left, floor 1 -> right, floor 1, its sibling)",
+        "pkg.left.a -> pkg.right.b (left, floor 1 -> right, floor 1, its sibling)",
+        "pkg.low -> pkg.high (low, floor 0 -> high, floor 2)",
+        "pkg.low -> pkg.high.x (low, floor 0 -> high, floor 2)",
+    ]
+    # an allowed arrow is left out, and only that one
+    assert floor_violations(root, floors + [{"stray"}], [{"left", "right"}], {("low", "high")}) == [
+        "pkg.left.a -> pkg.right (left, floor 1 -> right, floor 1, its sibling)",
+        "pkg.left.a -> pkg.right.b (left, floor 1 -> right, floor 1, its sibling)",
+    ]
