@@ -7,8 +7,9 @@ The package is laid out by domain (see ``shared/DESIGN.md``):
 * :mod:`worldagen_rl.data`: the on-disk trajectory store and dataset readers.
 * :mod:`worldagen_rl.models`: the WorldAgen model and its mask.
 * :mod:`worldagen_rl.objectives`: ``WorldAgenLoss``.
+* :mod:`worldagen_rl.acting`: the policy in an env, rollouts, evaluation, metrics.
 * :mod:`worldagen_rl.ttt`: test-time training.
-* :mod:`worldagen_rl.train`: pretraining, evaluation, checkpoints.
+* :mod:`worldagen_rl.train`: pretraining, checkpoints, studies.
 """
 
 __version__ = "0.1.0"
