@@ -1,9 +1,10 @@
 """The ``worldagen`` command: ``worldagen VERB [RECIPE.yaml] [key=value ...]``.
 
-``worldagen VERB --help`` lists the recipe keys the verb reads; ``--print-config``
-prints the resolved recipe and stops.
+``worldagen VERB --help`` lists the recipe keys the verb reads (or, for a verb with
+arguments of its own, its arguments); ``--print-config`` prints the resolved recipe
+and stops.
 
-Verbs:
+Verbs (each one record of :data:`VERBS`, which ``worldagen --help`` lists):
 
 * ``envs``: list the registered environments.
 * ``collect``: roll scripted experts out into a trajectory store.
@@ -13,17 +14,31 @@ Verbs:
 * ``detect``: how well the policy's live world-model error detects each shift of ttt.scenes (AUROC, detection at 5% false alarm, units to decide).
 * ``ttt-ablations``: the paper's TTT ablations (LoRA rank, TTT data, LoRA vs full) on the recipe's scenes.
 * ``quickstart``: collect, pretrain and evaluate in one go (the README's command; with no recipe, recipes/lift/quickstart.yaml).
-* ``study STUDY.yaml [--report] [--commit] [--jobs N] [--cells] [--check] [--seal]``: a grid of regime x arm x training seed cells,
-  each collected, pretrained and evaluated on validation and test scenes; resumable, one JSON per cell.
+* ``study STUDY.yaml [--report] [--commit] [--jobs N] [--cells] [--check] [--seal]``: a grid of regime x arm x
+  training seed cells, each collected, pretrained and evaluated on validation and test scenes; resumable, one JSON per cell.
 * ``model-info PRESET``: parameter counts, tokens and FLOPs per unit.
 * ``convert SRC --format libero|lerobot|calvin DEST``: a dataset into our store.
 * ``verify STORE``: check every file of a trajectory store against its checksums.
-* ``manifest DIR``: check a policy folder and, if it has none (written before manifests), write its
-  ``manifest.json`` and ``trained_on.json`` (``WorldAgenPolicy.add_manifest``).
+* ``manifest DIR``: check a policy folder and, if it has none (written before manifests), write its manifest.json and trained_on.json (WorldAgenPolicy.add_manifest).
 * ``bench [--quick]``: the benchmark suite.
 
 A bad recipe stops before any work with a one-line message and exit code 2, and so does a
-``MUJOCO_GL`` that mujoco would refuse on import (every verb that may start a simulator checks it).
+``MUJOCO_GL`` that mujoco would refuse (every verb that may start a simulator checks it).
+
+The acting verbs (``eval``, ``ttt``, ``ttt-ablations``, ``detect``) act with a policy folder
+(``eval.policy``, else ``eval.checkpoint``, else ``out_dir``'s last checkpoint), and its own
+``config.json`` decides the unit layout (n, m, units, the causal rule) and the text encoder: the
+checks before work read that file (not the model, which loads later) wherever the folder exists,
+and the recipe's ``model`` group only where it does not yet. Their loss settings are the policy's
+too (``WorldAgenLoss`` weighs with ``policy.config``'s), so ``loss.*`` is refused rather than ignored:
+
+* a ``loss.*`` override on the command line is always refused: it asks for something the verb
+  does not do, whatever its value;
+* a recipe file holds every group, so its ``loss`` values are refused only where they say
+  something: a value at the schema's default counts as unset (a file shared with ``pretrain``
+  that never mentions ``loss``), and a value the policy was trained with is what the policy does;
+  one that differs from both is refused, naming the policy's. This is the rule
+  :func:`~worldagen_rl.train.factory.check_fits` applies to the ``model`` keys.
 
 Examples:
     >>> main(["pretrain", "model.n=4", "model.m=2"])
@@ -34,40 +49,32 @@ Examples:
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import functools
+import json
 import os
 import platform
+import re
 import sys
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Callable, Sequence
+
+from omegaconf import Container, DictConfig, OmegaConf
 
 from worldagen_rl.errors import RecipeError, SetupError, WorldAgenError
-from worldagen_rl.recipe import load_recipe
-
-RECIPE_VERBS = ("collect", "pretrain", "eval", "ttt", "ttt-ablations", "detect", "quickstart")
-#: the recipe's path keys each verb writes under (checked writable before any work)
-_WRITES = {
-    "collect": ("data.store",),
-    "pretrain": ("out_dir",),
-    "eval": ("out_dir",),
-    "ttt": ("out_dir", "ttt.heldout_dir"),
-    "ttt-ablations": ("out_dir",),
-    "detect": ("out_dir",),
-    "quickstart": ("out_dir", "data.store"),
-}
-
 
 #: the MUJOCO_GL renderers to name, per system, and every value mujoco accepts there
 #: (mujoco/rendering/classic/gl_context.py: it raises on import for any other)
 _GL_RENDERERS = {"Linux": ("egl", "osmesa", "glfw"), "Darwin": ("cgl", "glfw"), "Windows": ("wgl", "glfw")}
 _GL_ACCEPTED = {"Linux": ("glx",), "": ("", "enable", "enabled", "on", "true", "1", "disable", "disabled", "off",
                                         "false", "0")}
-#: the verbs that never start a simulator, so never read MUJOCO_GL
-_NO_SIMULATOR = ("model-info", "convert", "verify")
 
 
-def _check_mujoco_gl() -> None:
-    """Refuse, in one line, a ``MUJOCO_GL`` that ``import mujoco`` would meet with a traceback."""
-    value = os.environ.get("MUJOCO_GL")
+def _check_mujoco_gl(value: str | None = None) -> None:
+    """Refuse, in one line, a ``MUJOCO_GL`` (``value``, else the environment's) that ``import mujoco`` would meet
+    with a traceback."""
+    value = os.environ.get("MUJOCO_GL") if value is None else value
     if value is None:
         return
     system = platform.system()
@@ -77,6 +84,36 @@ def _check_mujoco_gl() -> None:
                          f"{named[-1]} (e.g. MUJOCO_GL={named[0]}, which renders offscreen without a display)")
 
 
+def _set_aside_refused_gl() -> str | None:
+    """Take a ``MUJOCO_GL`` that mujoco would refuse out of the environment; returns it (``None``: none such)."""
+    try:
+        _check_mujoco_gl()
+    except SetupError:
+        return os.environ.pop("MUJOCO_GL")
+    return None
+
+
+#: ``import mujoco`` reads MUJOCO_GL once and raises on a value it does not know, and the verbs' modules imported
+#: below import it (through torchrl.envs): such a value is set aside first, so that the verbs that never start a
+#: simulator run, and every other verb refuses it in one line (:func:`main`)
+_REFUSED_GL = _set_aside_refused_gl()
+
+# the verbs' modules: after the MUJOCO_GL guard above
+from worldagen_rl.data.convert import convert, reader_options  # noqa: E402
+from worldagen_rl.data.store import StoreError, TrajectoryStore  # noqa: E402
+from worldagen_rl.envs.registry import list_envs  # noqa: E402
+from worldagen_rl.models.config import PRESETS, WorldAgenConfig  # noqa: E402
+from worldagen_rl.models.info import print_model_info  # noqa: E402
+from worldagen_rl.policy import WorldAgenPolicy  # noqa: E402
+from worldagen_rl.recipe import (  # noqa: E402
+    LossConfig, check_device, check_env, check_logger, check_writable, load_recipe, recipe_keys,
+)
+from worldagen_rl.train import evaluate, jobs, pretrain, study  # noqa: E402
+from worldagen_rl.train.factory import policy_folder  # noqa: E402
+from worldagen_rl.transforms.units import window_length  # noqa: E402
+from worldagen_rl.ttt import ablations, detect, loop  # noqa: E402
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse whose usage errors are one line (a :class:`RecipeError`), as a bad recipe's are."""
 
@@ -84,90 +121,199 @@ class _Parser(argparse.ArgumentParser):
         raise RecipeError(f"{self.prog.removeprefix('worldagen ')}: {message} (see {self.prog} --help)")
 
 
-#: the eval keys pretraining reads when it evaluates as it trains (``train.eval_every``)
-_EVAL_WHILE_TRAINING = ("eval.split", "eval.seed", "eval.validation_seed", "eval.test_seed", "eval.workers",
-                        "eval.replan_interval", "eval.temporal_ensemble", "eval.history", "eval.world_step",
-                        "eval.approximate_slide")
-#: the recipe groups (or single keys) each verb reads ("" for the top-level keys), for ``worldagen VERB --help``;
-#: a verb with "logger" logs to ``logger.backend``, whose package is checked before any work
-_GROUPS = {
-    "collect": ("", "env", "data"),
-    "pretrain": ("", "env", "data", "model", "loss", "optim", "train", "logger", *_EVAL_WHILE_TRAINING),
-    "eval": ("", "env", "model", "eval", "logger"),
-    "ttt": ("", "env", "data", "model", "eval", "ttt", "logger"),
-    "ttt-ablations": ("", "env", "data", "model", "eval", "ttt", "logger"),
-    "detect": ("", "env", "model", "eval", "ttt", "logger"),
-    "quickstart": ("", "env", "data", "model", "loss", "optim", "train", "eval", "logger"),
-}
-_FLAGS = ("-h", "--help", "--print-config")
+@dataclass(frozen=True)
+class Verb:
+    """One verb of the ``worldagen`` command, declared once: what it does, reads, writes and checks, and what runs it.
+
+    A verb with recipe groups in ``reads`` takes a recipe (``worldagen VERB [RECIPE.yaml] [key=value ...]``),
+    checked before any work: the paths of ``writes`` writable, ``logger.backend``'s package where it reads
+    ``logger``, ``train.device`` where it ``trains``, then each of ``checks`` in order. Any other verb
+    has arguments of its own: those of ``parser()``, or, with no parser, of the command it hands them to.
+
+    Args:
+        name: the verb as typed after ``worldagen``.
+        help: one line: what it does (the verb list, ``worldagen VERB --help``).
+        run: ``run(job)`` for a recipe verb (a :class:`Job`; exit code 0 once it returns), ``run(args)``
+            with ``parser``'s namespace, else ``run(argv)``; the latter two return the exit code.
+        reads: the recipe groups (``""``: the top-level keys) or single keys it reads. Defaults to ``()``.
+        writes: the recipe's path keys it writes under. Defaults to ``()``.
+        simulator: whether it may start a simulator (then a bad ``MUJOCO_GL`` is refused). Defaults to ``True``.
+        trains: whether it trains a model (on ``train.device``, with ``loss.*``). Defaults to ``False``.
+        acts: whether it acts with a trained policy folder, whose config decides its geometry and loss
+            settings. Defaults to ``False``.
+        checks: ``check(job)`` functions run before any work, cheapest first. Defaults to ``()``.
+        parser: builds the argparse parser of a verb with arguments of its own. Defaults to ``None``.
+
+    Examples:
+        >>> VERBS["eval"].acts, VERBS["eval"].trains, "loss" in VERBS["eval"].reads, VERBS["pretrain"].writes
+        (True, False, False, ('out_dir',))
+        >>> [v.name for v in VERBS.values() if not v.simulator]
+        ['model-info', 'convert', 'verify', 'manifest']
+    """
+
+    name: str
+    help: str
+    run: Callable[[Any], Any]
+    reads: tuple[str, ...] = ()
+    writes: tuple[str, ...] = ()
+    simulator: bool = True
+    trains: bool = False
+    acts: bool = False
+    checks: tuple[Callable[[Job], None], ...] = ()
+    parser: Callable[[], argparse.ArgumentParser] | None = None
+
+    @property
+    def takes_recipe(self) -> bool:
+        return bool(self.reads)
 
 
-def _verb_help(verb: str) -> str:
-    """``worldagen VERB --help``: what the verb does and the recipe keys it reads, one line each."""
-    import re
+@dataclass(frozen=True)
+class ActingPolicy:
+    """What the checks before work read of a policy folder: its ``config.json`` and ``vocabulary.json``, not the weights.
 
-    from worldagen_rl.recipe import recipe_keys
+    Args:
+        folder: the policy folder (:func:`~worldagen_rl.train.factory.policy_folder`).
+        config: its :class:`~worldagen_rl.models.config.WorldAgenConfig`.
+        text_encoder_path: the text encoder's local folder saved in ``vocabulary.json`` (``None``: none saved).
+    """
 
-    what = re.search(rf"^\* ``{re.escape(verb)}``: (.*)$", __doc__, re.M)
-    rows = [r for r in recipe_keys() if (r[0].split(".")[0] if "." in r[0] else "") in _GROUPS[verb]
-            or r[0] in _GROUPS[verb]]
-    column = "default"
-    if verb == "quickstart":  # its defaults are its recipe's values
-        rows, column = _quickstart_rows(rows)
-    widths = [max(len(r[i]) for r in rows) for i in range(3)]
-    lines = [
-        f"usage: worldagen {verb} [RECIPE.yaml] [key=value ...] [--print-config]",
-        "",
-        f"{what.group(1) if what else verb}",
-        "--print-config prints the resolved recipe (YAML) and stops.",
-        "",
-        f"recipe keys (key, type, {column}, meaning):",
-    ]
-    lines += ["  " + "  ".join(c.ljust(w) for c, w in zip(r[:3], widths)) + "  " + r[3] for r in rows]
-    return "\n".join(lines)
+    folder: Path
+    config: WorldAgenConfig
+    text_encoder_path: str | None
 
+    @classmethod
+    def read(cls, cfg: DictConfig) -> ActingPolicy | None:
+        """The policy folder the recipe points at, ``None`` where there is none yet or it cannot be read.
 
-def _quickstart_recipe() -> str:
-    """``recipes/lift/quickstart.yaml``, as a path relative to the current folder where it lies below it."""
-    from worldagen_rl.train.jobs import quickstart_recipe
-
-    path = quickstart_recipe()
-    return str(path.relative_to(Path.cwd().resolve()) if path.is_relative_to(Path.cwd().resolve()) else path)
+        ``None`` leaves the verdict to the loader (:func:`~worldagen_rl.train.factory.load_policy`), which
+        names the missing policy or the unreadable file in one line.
+        """
+        try:
+            folder = policy_folder(cfg)
+            config = WorldAgenConfig.load(folder / "config.json")
+            vocabulary = json.loads((folder / "vocabulary.json").read_text())
+        except (RecipeError, OSError, ValueError, TypeError):
+            return None
+        saved = vocabulary.get("text_encoder_path") if isinstance(vocabulary, dict) else None
+        return cls(folder=folder, config=config, text_encoder_path=saved)
 
 
-def _quickstart_rows(rows: list) -> tuple[list, str]:
-    """``--help``'s rows with the quickstart recipe's values in the default column (the schema's without a checkout)."""
-    import json
+@dataclass
+class Job:
+    """A recipe verb's work: the verb, the resolved recipe, where it came from and the command line's overrides."""
 
-    from omegaconf import Container, OmegaConf
+    verb: Verb
+    cfg: DictConfig
+    where: str
+    path: str | None = None
+    overrides: tuple[str, ...] = ()
 
-    try:
-        path = _quickstart_recipe()
-    except RecipeError:  # no checkout beside the package: the schema's defaults
-        return rows, "default"
-    cfg = load_recipe(path)
-    shown = []
-    for key, kind, _, text in rows:
-        value = OmegaConf.select(cfg, key)
-        value = OmegaConf.to_container(value) if isinstance(value, Container) else value
-        shown.append((key, kind, (value or "''") if isinstance(value, str) else json.dumps(value), text))
-    return shown, f"default (from {path})"
+    @functools.cached_property
+    def policy(self) -> ActingPolicy | None:
+        """The policy folder an acting verb acts with (read once), ``None`` for the others or where none exists yet."""
+        return ActingPolicy.read(self.cfg) if self.verb.acts else None
 
-
-def _split(args: Sequence[str]) -> tuple[str | None, list[str]]:
-    path = None
-    overrides = []
-    for arg in args:
-        if "=" not in arg and path is None and (arg.endswith((".yaml", ".yml")) or not overrides):
-            path = arg
-        else:
-            overrides.append(arg)
-    return path, overrides
+    @property
+    def model(self):
+        """The unit layout and text encoder the verb works with: the policy folder's config, else the recipe's."""
+        return self.policy.config if self.policy is not None else self.cfg.model
 
 
-def _envs() -> int:
-    from worldagen_rl.envs.registry import list_envs
+# -- the checks before work (each ``check(job)``, a RecipeError naming the key) ------------------------------------
 
+
+def _check_policy_named(job: Job) -> None:
+    cfg, where = job.cfg, job.where
+    if cfg.eval.checkpoint and not Path(cfg.eval.checkpoint).exists():
+        raise RecipeError(f"{where}: eval.checkpoint: no such checkpoint {cfg.eval.checkpoint}")
+    if cfg.eval.policy and cfg.eval.checkpoint:
+        raise RecipeError(f"{where}: eval.policy={cfg.eval.policy} and eval.checkpoint={cfg.eval.checkpoint} "
+                          "both name a policy: give one")
+
+
+def _check_no_ignored_loss(job: Job) -> None:
+    """Refuse the ``loss.*`` settings an acting verb would ignore (see the module docstring for which)."""
+    name = job.verb.name
+    given = [o for o in job.overrides if o.partition("=")[0].strip().split(".")[0] == "loss"]
+    if given:
+        trainers = ", ".join(v.name for v in VERBS.values() if "loss" in v.reads)
+        raise RecipeError(f"{name}: {given[0]}: {name} acts with the policy's own loss settings and would ignore it "
+                          f"(loss.* weighs the losses of training: {trainers})")
+    if job.policy is None:
+        return
+    defaults = LossConfig()
+    for key in (f.name for f in dataclasses.fields(LossConfig)):
+        value, default, own = job.cfg.loss[key], getattr(defaults, key), getattr(job.policy.config, key)
+        if value != default and value != own:
+            raise RecipeError(f"{job.where}: loss.{key}: {value!r}, but the policy {job.policy.folder} was trained "
+                              f"with {key}={own!r}; {name} acts with the policy's (leave loss.{key} at its default "
+                              f"{default!r})")
+
+
+def _check_text_encoder(job: Job) -> None:
+    if job.model.text_encoder != "clip" or job.cfg.model.text_encoder_path:
+        return
+    if job.policy is None:
+        raise RecipeError(f"{job.where}: model.text_encoder_path: the clip text encoder needs a local CLIP folder, "
+                          "got none")
+    if not job.policy.text_encoder_path:
+        raise RecipeError(f"{job.where}: model.text_encoder_path: the policy {job.policy.folder} reads instructions "
+                          "with the clip text encoder, which needs a local CLIP folder: got none, and its "
+                          "vocabulary.json saves none")
+
+
+def _check_causal(job: Job) -> None:
+    model = job.model
+    if model.n == 1 or model.causal:
+        return
+    if job.policy is None:
+        raise RecipeError(f"{job.where}: model.causal: acting with model.n={model.n} > 1 needs model.causal=true "
+                          "(the frames of a chunk do not exist yet when it is planned)")
+    # the words of check_fits, which says it once the model has loaded
+    raise RecipeError(f"{job.policy.folder}: trained with n={model.n} observations a unit and causal=False: acting "
+                      "with n > 1 needs the causal rule (frames from inside the chunk do not exist yet)")
+
+
+def _check_scenes(job: Job) -> None:
+    if not job.cfg.ttt.scenes:
+        raise RecipeError(f"{job.where}: ttt.scenes: expected at least one shift (e.g. [{{mass: 2.0}}]), got none")
+
+
+def _check_exploration_window(job: Job) -> None:
+    m, cfg = job.model, job.cfg
+    need = window_length(m.n, m.m, m.units, causal=m.causal)
+    whose = f", the policy {job.policy.folder}'s" if job.policy is not None else ""
+    for key, steps in (("ttt.frames", cfg.ttt.frames), ("env.horizon", cfg.env.horizon)):
+        if steps is not None and steps < need:
+            raise RecipeError(f"{job.where}: {key}: an exploration window of {m.units} units (n={m.n}, m={m.m}"
+                              f"{whose}) needs {need} steps of one trajectory, got {key}={steps}")
+
+
+def _check_env(job: Job) -> None:
+    check_env(job.cfg, job.where)  # imports the env modules: last
+
+
+def _check_before_work(job: Job) -> None:
+    """What a recipe must hold on this machine for the job's verb, cheapest first; a :class:`RecipeError` names the key."""
+    verb = job.verb
+    check_writable(job.cfg, verb.writes, job.where)
+    if "logger" in verb.reads:
+        check_logger(job.cfg.logger, job.where)
+    if verb.trains:
+        check_device(job.cfg, job.where)
+    for check in verb.checks:
+        check(job)
+
+
+def _run_recipe_verb(job: Job) -> int:
+    job.verb.run(job)  # what it returns is its result (written where the recipe says), not an exit code
+    return 0
+
+
+# -- the verbs' runners ------------------------------------------------------------------------------------------
+
+
+def _envs(args: argparse.Namespace) -> int:
     rows = [("name", "cameras (default first)", "action", "state", "horizon", "instruction")]
     for info in list_envs():
         cams = ", ".join(info.default_cameras) + (
@@ -183,187 +329,261 @@ def _envs() -> int:
     return 0
 
 
-def _check_before_work(verb: str, cfg, where: str) -> None:
-    """What a recipe must hold on this machine for ``verb``, cheapest first; a :class:`RecipeError` names the key."""
-    from worldagen_rl.recipe import check_device, check_env, check_logger, check_writable
-
-    check_writable(cfg, _WRITES[verb], where)
-    if "logger" in _GROUPS[verb]:
-        check_logger(cfg.logger, where)
-    if verb in ("pretrain", "quickstart"):  # the verbs that train on train.device
-        check_device(cfg, where)
-    if verb in ("eval", "ttt", "ttt-ablations", "detect"):
-        if cfg.eval.checkpoint and not Path(cfg.eval.checkpoint).exists():
-            raise RecipeError(f"{where}: eval.checkpoint: no such checkpoint {cfg.eval.checkpoint}")
-        if cfg.eval.policy and cfg.eval.checkpoint:
-            raise RecipeError(f"{where}: eval.policy={cfg.eval.policy} and eval.checkpoint={cfg.eval.checkpoint} "
-                              "both name a policy: give one")
-    if verb != "collect" and cfg.model.text_encoder == "clip" and not cfg.model.text_encoder_path:
-        raise RecipeError(f"{where}: model.text_encoder_path: the clip text encoder needs a local CLIP folder, got none")
-    if verb in ("eval", "ttt", "ttt-ablations", "detect", "quickstart") and cfg.model.n > 1 and not cfg.model.causal:
-        raise RecipeError(f"{where}: model.causal: acting with model.n={cfg.model.n} > 1 needs model.causal=true "
-                          "(the frames of a chunk do not exist yet when it is planned)")
-    if verb in ("ttt", "ttt-ablations", "detect"):  # before the model loads
-        if not cfg.ttt.scenes:
-            raise RecipeError(f"{where}: ttt.scenes: expected at least one shift (e.g. [{{mass: 2.0}}]), got none")
-    if verb in ("ttt", "ttt-ablations"):
-        from worldagen_rl.transforms.units import window_length
-
-        m = cfg.model
-        need = window_length(m.n, m.m, m.units, causal=m.causal)
-        for key, steps in (("ttt.frames", cfg.ttt.frames), ("env.horizon", cfg.env.horizon)):
-            if steps is not None and steps < need:
-                raise RecipeError(f"{where}: {key}: an exploration window of {m.units} units (n={m.n}, m={m.m}) "
-                                  f"needs {need} steps of one trajectory, got {key}={steps}")
-    if verb != "pretrain":  # pretraining reads the store, not the env (imports the env modules: last)
-        check_env(cfg, where)
+def _model_info_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="worldagen model-info", description=VERBS["model-info"].help)
+    parser.add_argument("preset", nargs="?", default="tiny", help=f"one of {', '.join(sorted(PRESETS))} (default tiny)")
+    return parser
 
 
-def _verify(rest: Sequence[str]) -> int:
-    from worldagen_rl.data.store import StoreError, TrajectoryStore
+def _model_info(args: argparse.Namespace) -> int:
+    if args.preset not in PRESETS:
+        raise RecipeError(f"model-info: unknown preset {args.preset!r}; expected one of {', '.join(sorted(PRESETS))}")
+    print_model_info(args.preset)
+    return 0
 
-    parser = argparse.ArgumentParser(prog="worldagen verify")
-    parser.add_argument("store")
-    path = parser.parse_args(rest).store
+
+def _convert_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="worldagen convert", description=VERBS["convert"].help)
+    parser.add_argument("src", help="the dataset's folder or file")
+    parser.add_argument("dest", help="the trajectory store to write")
+    parser.add_argument("--format", required=True, choices=("libero", "lerobot", "calvin"))
+    parser.add_argument("--image-size", type=int, default=None, help="resize the frames to this many pixels a side")
+    parser.add_argument("--camera-map", default=None, help="SRC=image,SRC2=wrist_image")
+    parser.add_argument("--state-map", default=None, help="columns: i, a:b, fingers(i,j); or 'libero'")
+    parser.add_argument("--action-key", default=None, help="the dataset's action column")
+    return parser
+
+
+def _convert(args: argparse.Namespace) -> int:
+    if args.image_size is not None and args.image_size < 1:
+        raise RecipeError(f"convert: argument --image-size: expected a positive number of pixels, got "
+                          f"{args.image_size} (see worldagen convert --help)")
     try:
-        store = TrajectoryStore.open(path)
+        options = reader_options(args.format, camera_map=args.camera_map, state_map=args.state_map,
+                                 action_key=args.action_key)
+    except ValueError as err:
+        print(f"worldagen: {err}")
+        return 2
+    convert(args.src, args.format, args.dest, image_size=args.image_size, **options)
+    return 0
+
+
+def _verify_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="worldagen verify", description=VERBS["verify"].help)
+    parser.add_argument("store", help="the trajectory store's folder")
+    return parser
+
+
+def _verify(args: argparse.Namespace) -> int:
+    try:
+        store = TrajectoryStore.open(args.store)
         files = store.verify()
     except StoreError as err:
         print(f"worldagen: {err}")
         return 2
-    print(f"{path}: {store.num_episodes} episodes, {store.num_steps} steps, {files} files: sizes and crc32 match")
+    print(f"{args.store}: {store.num_episodes} episodes, {store.num_steps} steps, {files} files: sizes and crc32 match")
     return 0
 
 
-def _manifest(rest: Sequence[str]) -> int:
-    from worldagen_rl.policy import WorldAgenPolicy
+def _manifest_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="worldagen manifest", description=VERBS["manifest"].help)
+    parser.add_argument("folder", help="the policy folder")
+    return parser
 
-    parser = _Parser(prog="worldagen manifest")
-    parser.add_argument("folder")
-    folder = parser.parse_args(rest).folder
-    written = WorldAgenPolicy.add_manifest(folder)
-    print(f"{folder}: {'manifest.json written' if written else 'every file matches its manifest.json (left as it is)'}")
+
+def _manifest(args: argparse.Namespace) -> int:
+    written = WorldAgenPolicy.add_manifest(args.folder)
+    print(f"{args.folder}: "
+          f"{'manifest.json written' if written else 'every file matches its manifest.json (left as it is)'}")
     return 0
 
 
-def _run_recipe_verb(verb: str, cfg, path: str | None = None, overrides: Sequence[str] = ()) -> int:
-    if verb == "collect":
-        from worldagen_rl.train.jobs import run_collect
+def _envs_parser() -> argparse.ArgumentParser:
+    return _Parser(prog="worldagen envs", description=VERBS["envs"].help)
 
-        run_collect(cfg)
-    elif verb == "pretrain":
-        from worldagen_rl.train.pretrain import pretrain
 
-        pretrain(cfg)
-    elif verb == "eval":
-        from worldagen_rl.train.evaluate import run_eval
+def _bench(argv: list[str]) -> int:
+    # the benchmarks live beside the package in a checkout, not inside it: imported only when asked for
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from benchmarks.__main__ import main as bench_main
 
-        run_eval(cfg)
-    elif verb == "ttt":
-        from worldagen_rl.ttt.loop import run_ttt
+    return bench_main(argv)
 
-        run_ttt(cfg)
-    elif verb == "ttt-ablations":
-        from worldagen_rl.ttt.ablations import run_ablations
 
-        run_ablations(cfg, list(overrides), recipe_path=path)
-    elif verb == "detect":
-        from worldagen_rl.ttt.detect import run_detect
+def _ablate(job: Job) -> None:
+    ablations.run_ablations(job.cfg, list(job.overrides), recipe_path=job.path)
 
-        run_detect(cfg)
-    elif verb == "quickstart":
-        from worldagen_rl.train.jobs import quickstart
 
-        quickstart(cfg)
-    return 0
+#: the eval keys pretraining reads when it evaluates as it trains (``train.eval_every``)
+_EVAL_WHILE_TRAINING = ("eval.split", "eval.seed", "eval.validation_seed", "eval.test_seed", "eval.workers",
+                        "eval.replan_interval", "eval.temporal_ensemble", "eval.history", "eval.world_step",
+                        "eval.approximate_slide")
+#: the checks of every verb that acts with a trained policy, before its own
+_ACTING = (_check_policy_named, _check_no_ignored_loss, _check_text_encoder, _check_causal)
+_ACTING_READS = ("", "env", "model", "eval", "logger")
+_TTT_READS = ("", "env", "data", "model", "eval", "ttt", "logger")
+
+#: every verb, in the order ``worldagen --help`` lists them
+VERBS: dict[str, Verb] = {v.name: v for v in (
+    Verb("envs", "list the registered environments.", _envs, parser=_envs_parser),
+    Verb("collect", "roll scripted experts out into a trajectory store.", lambda job: jobs.run_collect(job.cfg),
+         reads=("", "env", "data"), writes=("data.store",), checks=(_check_env,)),
+    # pretraining reads the store, not the env (its evaluation while training builds envs as eval's)
+    Verb("pretrain", "train WorldAgen on the store.", lambda job: pretrain.pretrain(job.cfg),
+         reads=("", "env", "data", "model", "loss", "optim", "train", "logger", *_EVAL_WHILE_TRAINING),
+         writes=("out_dir",), trains=True, checks=(_check_text_encoder,)),
+    Verb("eval", "roll the trained actor out and report success.", lambda job: evaluate.run_eval(job.cfg),
+         reads=_ACTING_READS, writes=("out_dir",), acts=True, checks=(*_ACTING, _check_env)),
+    Verb("ttt", "explore, adapt and evaluate per shifted scene.", lambda job: loop.run_ttt(job.cfg),
+         reads=_TTT_READS, writes=("out_dir", "ttt.heldout_dir"), acts=True,
+         checks=(*_ACTING, _check_scenes, _check_exploration_window, _check_env)),
+    Verb("detect", "how well the policy's live world-model error detects each shift of ttt.scenes (AUROC, "
+         "detection at 5% false alarm, units to decide).", lambda job: detect.run_detect(job.cfg),
+         reads=("", "env", "model", "eval", "ttt", "logger"), writes=("out_dir",), acts=True,
+         checks=(*_ACTING, _check_scenes, _check_env)),
+    Verb("ttt-ablations", "the paper's TTT ablations (LoRA rank, TTT data, LoRA vs full) on the recipe's scenes.",
+         _ablate, reads=_TTT_READS, writes=("out_dir",), acts=True,
+         checks=(*_ACTING, _check_scenes, _check_exploration_window, _check_env)),
+    # trains the policy it then evaluates: the recipe's model group is its geometry
+    Verb("quickstart", "collect, pretrain and evaluate in one go (the README's command; with no recipe, "
+         "recipes/lift/quickstart.yaml).", lambda job: jobs.quickstart(job.cfg),
+         reads=("", "env", "data", "model", "loss", "optim", "train", "eval", "logger"),
+         writes=("out_dir", "data.store"), trains=True, checks=(_check_text_encoder, _check_causal, _check_env)),
+    Verb("study", "a grid of regime x arm x training seed cells, each collected, pretrained and evaluated on "
+         "validation and test scenes; resumable, one JSON per cell.", study.main),
+    Verb("model-info", "parameter counts, tokens and FLOPs per unit.", _model_info, simulator=False,
+         parser=_model_info_parser),
+    Verb("convert", "a dataset into our store.", _convert, simulator=False, parser=_convert_parser),
+    Verb("verify", "check every file of a trajectory store against its checksums.", _verify, simulator=False,
+         parser=_verify_parser),
+    Verb("manifest", "check a policy folder and, if it has none (written before manifests), write its "
+         "manifest.json and trained_on.json (WorldAgenPolicy.add_manifest).", _manifest, simulator=False,
+         parser=_manifest_parser),
+    Verb("bench", "the benchmark suite.", _bench),
+)}
+
+
+# -- help -------------------------------------------------------------------------------------------------------
+
+_FLAGS = ("-h", "--help", "--print-config")
+_USAGE = "usage: worldagen VERB [RECIPE.yaml] [key=value ...] [--print-config]   (worldagen VERB --help: its keys)"
+
+
+def _command_help() -> str:
+    """``worldagen --help``: the usage, then every verb of :data:`VERBS` with its line of help."""
+    width = max(len(name) for name in VERBS)
+    lines = [_USAGE, "", "verbs:"] + [f"  {v.name.ljust(width)}  {v.help}" for v in VERBS.values()]
+    closing = next(p for p in __doc__.split("\n\n") if p.startswith("A bad recipe"))
+    return "\n".join([*lines, "", closing])
+
+
+def _verb_help(verb: Verb) -> str:
+    """``worldagen VERB --help``: what the verb does and the recipe keys it reads, one line each."""
+    rows = [r for r in recipe_keys() if (r[0].split(".")[0] if "." in r[0] else "") in verb.reads or r[0] in verb.reads]
+    column = "default"
+    if verb.name == "quickstart":  # its defaults are its recipe's values
+        rows, column = _quickstart_rows(rows)
+    widths = [max(len(r[i]) for r in rows) for i in range(3)]
+    lines = [
+        f"usage: worldagen {verb.name} [RECIPE.yaml] [key=value ...] [--print-config]",
+        "",
+        verb.help,
+        "--print-config prints the resolved recipe (YAML) and stops.",
+    ]
+    if verb.writes:
+        lines.append(f"writes under {', '.join(verb.writes)} (checked writable before any work).")
+    if verb.acts:
+        lines.append("acts with a policy folder (eval.policy, else eval.checkpoint, else out_dir's last checkpoint): "
+                     "its config.json decides the model keys, and loss.* is refused (the policy's own is used).")
+    lines += ["", f"recipe keys (key, type, {column}, meaning):"]
+    lines += ["  " + "  ".join(c.ljust(w) for c, w in zip(r[:3], widths)) + "  " + r[3] for r in rows]
+    return "\n".join(lines)
+
+
+def _quickstart_recipe() -> str:
+    """``recipes/lift/quickstart.yaml``, as a path relative to the current folder where it lies below it."""
+    path = jobs.quickstart_recipe()
+    return str(path.relative_to(Path.cwd().resolve()) if path.is_relative_to(Path.cwd().resolve()) else path)
+
+
+def _quickstart_rows(rows: list) -> tuple[list, str]:
+    """``--help``'s rows with the quickstart recipe's values in the default column (the schema's without a checkout)."""
+    try:
+        path = _quickstart_recipe()
+    except RecipeError:  # no checkout beside the package: the schema's defaults
+        return rows, "default"
+    cfg = load_recipe(path)
+    shown = []
+    for key, kind, _, text in rows:
+        value = OmegaConf.select(cfg, key)
+        value = OmegaConf.to_container(value) if isinstance(value, Container) else value
+        shown.append((key, kind, (value or "''") if isinstance(value, str) else json.dumps(value), text))
+    return shown, f"default (from {path})"
+
+
+# -- the command ------------------------------------------------------------------------------------------------
+
+
+def _split(args: Sequence[str]) -> tuple[str | None, list[str]]:
+    path = None
+    overrides = []
+    for arg in args:
+        if "=" not in arg and path is None and (arg.endswith((".yaml", ".yml")) or not overrides):
+            path = arg
+        else:
+            overrides.append(arg)
+    return path, overrides
+
+
+def _run_recipe(verb: Verb, rest: list[str]) -> int:
+    flags = [a for a in rest if a in _FLAGS]
+    rest = [a for a in rest if a not in _FLAGS]
+    if "-h" in flags or "--help" in flags:
+        print(_verb_help(verb))
+        return 0
+    unknown = [a for a in rest if a.startswith("-") and "=" not in a]
+    if unknown:
+        raise RecipeError(f"{verb.name}: unknown option {unknown[0]!r}; expected a recipe, key=value, "
+                          f"--help or --print-config")
+    path, overrides = _split(rest)
+    if verb.name == "quickstart" and path is None:  # the shipped recipe
+        path = _quickstart_recipe()
+    cfg = load_recipe(path, overrides)
+    if "--print-config" in flags:
+        print(OmegaConf.to_yaml(cfg), end="")
+        return 0
+    where = path or ("<overrides>" if overrides else "<defaults>")  # as load_recipe names it
+    job = Job(verb, cfg, where, path, tuple(overrides))
+    _check_before_work(job)
+    return _run_recipe_verb(job)
+
+
+def _run_own_arguments(verb: Verb, rest: list[str]) -> int:
+    if verb.parser is None:  # the command it hands them to parses them (and prints its --help)
+        return verb.run(rest)
+    parser = verb.parser()
+    if {"-h", "--help"} & set(rest):
+        print(parser.format_help(), end="")
+        return 0
+    return verb.run(parser.parse_args(rest))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; returns the process exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    verbs = RECIPE_VERBS + ("envs", "model-info", "convert", "verify", "manifest", "bench", "study")
-    if not argv or argv[0] in ("-h", "--help") or argv[0] not in verbs:
-        print(__doc__.split("Examples:")[0].strip())
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in VERBS:
+        print(_command_help())
         if argv and argv[0] not in ("-h", "--help"):
-            print(f"\nworldagen: unknown verb {argv[0]!r}; expected one of {', '.join(verbs)}")
+            print(f"\nworldagen: unknown verb {argv[0]!r}; expected one of {', '.join(VERBS)}")
             return 2
         return 0
-    verb, rest = argv[0], argv[1:]
+    verb, rest = VERBS[argv[0]], argv[1:]
     try:
-        if verb not in _NO_SIMULATOR and not {"-h", "--help"} & set(rest):
-            _check_mujoco_gl()  # before anything imports mujoco, which raises on a value it does not know
-        if verb == "envs":
-            return _envs()
-        if verb == "model-info":
-            from worldagen_rl.models.config import PRESETS
-            from worldagen_rl.models.info import print_model_info
-
-            parser = _Parser(prog="worldagen model-info")
-            parser.add_argument("preset", nargs="?", default="tiny")
-            preset = parser.parse_args(rest).preset
-            if preset not in PRESETS:
-                raise RecipeError(f"model-info: unknown preset {preset!r}; expected one of {', '.join(sorted(PRESETS))}")
-            print_model_info(preset)
-            return 0
-        if verb == "convert":
-            from worldagen_rl.data.convert import convert
-
-            parser = _Parser(prog="worldagen convert")
-            parser.add_argument("src")
-            parser.add_argument("dest")
-            parser.add_argument("--format", required=True, choices=("libero", "lerobot", "calvin"))
-            parser.add_argument("--image-size", type=int, default=None)
-            parser.add_argument("--camera-map", default=None, help="SRC=image,SRC2=wrist_image")
-            parser.add_argument("--state-map", default=None, help="columns: i, a:b, fingers(i,j); or 'libero'")
-            parser.add_argument("--action-key", default=None)
-            args = parser.parse_args(rest)
-            if args.image_size is not None and args.image_size < 1:
-                parser.error(f"argument --image-size: expected a positive number of pixels, got {args.image_size}")
-            from worldagen_rl.data.convert import reader_options
-
-            try:
-                options = reader_options(args.format, camera_map=args.camera_map, state_map=args.state_map,
-                                         action_key=args.action_key)
-            except ValueError as err:
-                print(f"worldagen: {err}")
-                return 2
-            convert(args.src, args.format, args.dest, image_size=args.image_size, **options)
-            return 0
-        if verb == "verify":
-            return _verify(rest)
-        if verb == "manifest":
-            return _manifest(rest)
-        if verb == "study":
-            from worldagen_rl.train.study import main as study_main
-
-            return study_main(rest)
-        if verb == "bench":
-            # the benchmarks live beside the package in a checkout, not inside it
-            sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-            from benchmarks.__main__ import main as bench_main
-
-            return bench_main(rest)
-        flags = [a for a in rest if a in _FLAGS]
-        rest = [a for a in rest if a not in _FLAGS]
-        if "-h" in flags or "--help" in flags:
-            print(_verb_help(verb))
-            return 0
-        unknown = [a for a in rest if a.startswith("-") and "=" not in a]
-        if unknown:
-            raise RecipeError(f"{verb}: unknown option {unknown[0]!r}; expected a recipe, key=value, "
-                              f"--help or --print-config")
-        path, overrides = _split(rest)
-        if verb == "quickstart" and path is None:  # the shipped recipe
-            path = _quickstart_recipe()
-        cfg = load_recipe(path, overrides)
-        where = path or ("<overrides>" if overrides else "<defaults>")  # as load_recipe names it
-        if "--print-config" in flags:
-            from omegaconf import OmegaConf
-
-            print(OmegaConf.to_yaml(cfg), end="")
-            return 0
-        _check_before_work(verb, cfg, where)
-        return _run_recipe_verb(verb, cfg, path, overrides)
+        if verb.simulator and not {"-h", "--help"} & set(rest):
+            if _REFUSED_GL is not None:  # set aside before mujoco was imported
+                _check_mujoco_gl(_REFUSED_GL)
+            _check_mujoco_gl()
+        return _run_recipe(verb, rest) if verb.takes_recipe else _run_own_arguments(verb, rest)
     except WorldAgenError as err:
         # our own errors already name the file, key or step: one line, no traceback
         print(f"worldagen: {type(err).__name__ + ': ' if err.named else ''}{err}")
@@ -372,6 +592,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         # a path the checks before the run could not foresee: the OS names it in one line
         print(f"worldagen: {err}")
         return 2
+    except SystemExit as stop:  # a command the verb hands its arguments to (study, bench) exits on --help or misuse
+        return stop.code if isinstance(stop.code, int) else (0 if stop.code is None else 1)
 
 
 if __name__ == "__main__":  # pragma: no cover
