@@ -1,10 +1,13 @@
 """The worldagen command's verbs that need no recipe."""
 
+import json
+import re
 from pathlib import Path
 
 import pytest
 
-from worldagen_rl.cli import main
+from worldagen_rl import cli
+from worldagen_rl.cli import VERBS, main
 
 
 def test_envs_lists_every_registered_env(capsys):
@@ -63,8 +66,12 @@ def test_a_file_system_fault_during_a_run_is_one_line(monkeypatch, capsys):
     assert capsys.readouterr().out.strip() == "worldagen: [Errno 13] Permission denied: '/runs/lift/eval'"
 
 
-def _fake_run(run, *, action_dim=4, state_dim=4, size=32, drop=None, width=32, cameras=("image",), units=3):
-    """A run folder holding one checkpoint of a tiny model, a policy folder (as pretraining writes them)."""
+def _fake_run(run, *, action_dim=4, state_dim=4, size=32, drop=None, width=32, cameras=("image",), units=3,
+              **config_fields):
+    """A run folder holding one checkpoint of a tiny model, a policy folder (as pretraining writes them).
+
+    ``config_fields`` go to its WorldAgenConfig (``n=2``, ``obs_weight=0.2``...).
+    """
     import torch
 
     from worldagen_rl.models import WorldAgen, tiny
@@ -72,7 +79,8 @@ def _fake_run(run, *, action_dim=4, state_dim=4, size=32, drop=None, width=32, c
     from worldagen_rl.train.checkpoint import save_checkpoint
 
     config = tiny(depth=1, width=width, heads=2, kv_heads=2, head_dim=16, mlp_width=64, image_size=size, units=units,
-                  cameras=tuple(cameras), action_dim=action_dim, state_dim=state_dim, instruction_dim=3)
+                  cameras=tuple(cameras), action_dim=action_dim, state_dim=state_dim, instruction_dim=3,
+                  **config_fields)
     stats = {k: {s: torch.zeros(d) for s in ("min", "max", "mean", "std")}
              for k, d in (("observation/state", state_dim), ("action", action_dim))}
     policy = WorldAgenPolicy(WorldAgen(config), stats=stats, vocabulary=["reach"])
@@ -423,3 +431,186 @@ def test_verbs_without_a_simulator_do_not_read_mujoco_gl(monkeypatch, capsys):
     assert main(["model-info", "tiny"]) == 0
     capsys.readouterr()
     assert main(["eval", "--help"]) == 0
+
+
+# -- the registry of verbs
+
+
+@pytest.mark.parametrize("name", list(VERBS))
+def test_every_verb_has_one_line_of_help_and_answers_help(capsys, name):
+    verb = VERBS[name]
+    assert verb.name == name and verb.help and "\n" not in verb.help
+    assert main([name, "--help"]) == 0
+    out = capsys.readouterr().out
+    assert out.strip(), f"worldagen {name} --help printed nothing"
+    if verb.takes_recipe or verb.parser is not None:  # ours: it says what the verb does
+        assert verb.help in " ".join(out.split())
+
+
+def test_the_command_help_and_the_module_docstring_list_every_registered_verb_with_its_help(capsys):
+    assert main(["--help"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    doc = " ".join(cli.__doc__.split())
+    for verb in VERBS.values():
+        assert any(line.split() == [verb.name, *verb.help.split()] for line in lines), verb.name
+        # the docstring's list is written by hand: "* ``name [its arguments]``: its help"
+        assert re.search(rf"\* ``{re.escape(verb.name)}( [^`]*)?``: {re.escape(verb.help)}", doc), verb.name
+    assert len(re.findall(r"^\* ``", cli.__doc__, re.M)) == len(VERBS), "a verb in the docstring that is not registered"
+
+
+@pytest.mark.parametrize("name", [v.name for v in VERBS.values() if v.takes_recipe])
+def test_recipe_verb_help_names_the_keys_of_every_group_it_reads_and_no_other(capsys, name):
+    from worldagen_rl.recipe import recipe_keys
+
+    verb = VERBS[name]
+    rows = {line.split()[0] for line in _help_lines(name, capsys) if line.startswith("  ")}
+
+    def read(key):
+        return key in verb.reads or (key.split(".")[0] if "." in key else "") in verb.reads
+
+    assert rows == {key for key, *_ in recipe_keys() if read(key)}
+    for group in verb.reads:
+        assert any(read(key) and (key == group or key.startswith(f"{group}.") or "." not in key) for key in rows)
+
+
+@pytest.mark.parametrize("name, arguments", [
+    ("convert", ["src", "dest", "--format", "--image-size", "--camera-map", "--state-map", "--action-key"]),
+    ("verify", ["store"]),
+    ("model-info", ["preset"]),
+    ("manifest", ["folder"]),
+    ("study", ["study", "--report", "--cells", "--check", "--seal", "--jobs"]),
+])
+def test_a_verb_with_arguments_of_its_own_names_them_in_its_help(capsys, name, arguments):
+    assert main([name, "--help"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"usage: worldagen {name}")
+    for argument in arguments:
+        assert argument in out
+
+
+def test_a_verb_with_arguments_of_its_own_refuses_others_in_one_line(capsys):
+    assert main(["envs", "robosuite/Lift"]) == 2
+    assert capsys.readouterr().out.strip() == (
+        "worldagen: envs: unrecognized arguments: robosuite/Lift (see worldagen envs --help)")
+    assert main(["verify"]) == 2  # was argparse's own exit, its usage on stderr
+    assert capsys.readouterr().out.strip().startswith("worldagen: verify: the following arguments are required: store")
+
+
+def test_the_verbs_without_a_simulator_run_in_a_fresh_process_whatever_mujoco_gl(tmp_path):
+    """Their modules import mujoco (through torchrl.envs), which raised on MUJOCO_GL=foo before any of our code ran."""
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "MUJOCO_GL": "foo"}
+    proc = subprocess.run([sys.executable, "-m", "worldagen_rl", "model-info", "tiny"], env=env, capture_output=True,
+                          text=True, cwd=Path(__file__).resolve().parents[1], timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "param" in proc.stdout.lower() and "Traceback" not in proc.stderr
+
+
+# -- acting verbs: the geometry of the policy folder, not the recipe's
+
+
+def test_ttt_checks_the_exploration_window_of_the_policy_it_adapts_not_the_recipes(tmp_path, capsys):
+    from worldagen_rl.transforms.units import window_length
+
+    ckpt = _fake_run(tmp_path / "run", action_dim=7, state_dim=7, units=4)  # the recipe's default is 3 units
+    need = window_length(1, 5, 4)
+    assert window_length(1, 5, 3) < need - 1, "a frame count the recipe's layout would take"
+    assert main(["ttt", f"out_dir={tmp_path}/run", "ttt.scenes=[{mass: 2.0}]", f"ttt.frames={need - 1}"]) == 2
+    assert capsys.readouterr().out.strip() == (
+        f"worldagen: <overrides>: ttt.frames: an exploration window of 4 units (n=1, m=5, the policy {ckpt}'s) "
+        f"needs {need} steps of one trajectory, got ttt.frames={need - 1}")
+
+
+def test_a_policy_that_cannot_act_is_refused_before_its_model_loads(tmp_path, capsys, monkeypatch):
+    from worldagen_rl.policy import WorldAgenPolicy
+
+    ckpt = _fake_run(tmp_path / "run", action_dim=7, state_dim=7, n=2)  # n > 1 without the causal rule
+
+    def loaded(*args, **kwargs):
+        raise AssertionError("the model loaded")
+
+    monkeypatch.setattr(WorldAgenPolicy, "from_pretrained", loaded)
+    assert main(["eval", f"eval.policy={tmp_path}/run", f"out_dir={tmp_path}/out", "env.size=32"]) == 2
+    assert capsys.readouterr().out.strip() == (
+        f"worldagen: {ckpt}: trained with n=2 observations a unit and causal=False: acting with n > 1 needs the "
+        "causal rule (frames from inside the chunk do not exist yet)")
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_recipes_model_keys_do_not_decide_where_a_policy_exists(tmp_path, capsys):
+    # model.n=2 without causal would be refused for the recipe; the policy (n=1) decides, and refuses the disagreement
+    ckpt = _fake_run(tmp_path / "run", action_dim=7, state_dim=7)
+    assert main(["eval", f"out_dir={tmp_path}/run", "env.size=32", "model.n=2"]) == 2
+    assert capsys.readouterr().out.strip() == (
+        f"worldagen: recipe: model.n: 2, but the policy {ckpt} has n=1 (leave model.n unset to act with the policy's)")
+
+
+def _as_clip(ckpt, text_encoder_path=None):
+    """The folder's config and vocabulary say the clip text encoder (the weights are not read before the refusal)."""
+    for name, extra in (("config.json", {}), ("vocabulary.json", {"text_encoder_path": text_encoder_path})):
+        data = json.loads((ckpt / name).read_text())
+        (ckpt / name).write_text(json.dumps({**data, "text_encoder": "clip", **extra}))
+
+
+def test_a_clip_policy_needs_a_clip_folder_whatever_the_recipe_says(tmp_path, capsys, monkeypatch):
+    ckpt = _fake_run(tmp_path / "run", action_dim=7, state_dim=7)
+    _as_clip(ckpt)
+    argv = ["eval", f"out_dir={tmp_path}/run", "env.size=32"]  # the recipe's text encoder: the learned one
+    assert main(argv) == 2
+    assert capsys.readouterr().out.strip() == (
+        f"worldagen: <overrides>: model.text_encoder_path: the policy {ckpt} reads instructions with the clip text "
+        "encoder, which needs a local CLIP folder: got none, and its vocabulary.json saves none")
+    ran = []
+    monkeypatch.setattr(cli, "_run_recipe_verb", lambda job: ran.append(job.policy.folder) or 0)
+    (tmp_path / "clip").mkdir()  # the recipe's path, which it checks exists
+    assert main([*argv, f"model.text_encoder_path={tmp_path}/clip"]) == 0 and ran == [ckpt]
+    _as_clip(ckpt, text_encoder_path=str(tmp_path / "clip"))  # the folder it was trained with: the loader's to open
+    assert main(argv) == 0 and ran == [ckpt, ckpt]
+
+
+# -- acting verbs: no loss setting they would ignore
+
+_TRAINERS = "pretrain, quickstart"
+
+
+@pytest.mark.parametrize("verb", ["eval", "ttt", "ttt-ablations", "detect"])
+def test_a_loss_override_to_an_acting_verb_is_refused_in_one_line(tmp_path, capsys, verb):
+    argv = [verb, f"out_dir={tmp_path}/out", "ttt.scenes=[{mass: 2.0}]", "loss.obs_weight=0.5"]
+    assert main(argv) == 2
+    assert capsys.readouterr().out.strip() == (
+        f"worldagen: {verb}: loss.obs_weight=0.5: {verb} acts with the policy's own loss settings and would ignore "
+        f"it (loss.* weighs the losses of training: {_TRAINERS})")
+    assert not any(tmp_path.iterdir()), "nothing written"
+
+
+def test_the_verbs_that_train_read_the_loss_overrides(tmp_path, monkeypatch):
+    ran = []
+    monkeypatch.setattr(cli, "_run_recipe_verb", lambda job: ran.append((job.verb.name, job.cfg.loss.obs_weight)) or 0)
+    for verb in ("pretrain", "quickstart"):
+        assert main([verb, "loss.obs_weight=0.5", "logger.backend=", f"out_dir={tmp_path}/run",
+                     f"data.store={tmp_path}/store"]) == 0
+    assert ran == [("pretrain", 0.5), ("quickstart", 0.5)]
+    assert {v.name for v in VERBS.values() if "loss" in v.reads} == set(_TRAINERS.split(", "))
+
+
+def test_a_recipe_files_loss_value_is_refused_only_where_it_differs_from_the_policys(tmp_path, capsys, monkeypatch):
+    ran = []
+    monkeypatch.setattr(cli, "_run_recipe_verb", lambda job: ran.append(job.policy.folder) or 0)
+    recipe = tmp_path / "lift.yaml"
+    recipe.write_text("loss:\n  obs_weight: 0.2\n")
+    plain = tmp_path / "plain.yaml"
+    plain.write_text("run_name: plain\n")  # its loss group: the schema's defaults
+    trained_at_default = _fake_run(tmp_path / "a", action_dim=7, state_dim=7)
+    trained_at_02 = _fake_run(tmp_path / "b", action_dim=7, state_dim=7, obs_weight=0.2)
+    for file, run, refused in ((recipe, "a", True), (recipe, "b", False), (plain, "a", False), (plain, "b", False)):
+        capsys.readouterr()
+        code = main(["eval", str(file), f"eval.policy={tmp_path / run}", f"out_dir={tmp_path}/out"])
+        assert code == (2 if refused else 0), (file, run)
+    assert ran == [trained_at_02, trained_at_default, trained_at_02]
+    main(["eval", str(recipe), f"eval.policy={tmp_path}/a", f"out_dir={tmp_path}/out"])
+    assert capsys.readouterr().out.strip() == (
+        f"worldagen: {recipe}: loss.obs_weight: 0.2, but the policy {trained_at_default} was trained with "
+        "obs_weight=0.1; eval acts with the policy's (leave loss.obs_weight at its default 0.1)")

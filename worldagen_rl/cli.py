@@ -450,7 +450,7 @@ VERBS: dict[str, Verb] = {v.name: v for v in (
          reads=("", "env", "data", "model", "loss", "optim", "train", "eval", "logger"),
          writes=("out_dir", "data.store"), trains=True, checks=(_check_text_encoder, _check_causal, _check_env)),
     Verb("study", "a grid of regime x arm x training seed cells, each collected, pretrained and evaluated on "
-         "validation and test scenes; resumable, one JSON per cell.", study.main),
+         "validation and test scenes; resumable, one JSON per cell.", lambda argv: study.main(argv)),
     Verb("model-info", "parameter counts, tokens and FLOPs per unit.", _model_info, simulator=False,
          parser=_model_info_parser),
     Verb("convert", "a dataset into our store.", _convert, simulator=False, parser=_convert_parser),
