@@ -123,7 +123,7 @@ def lerobot_layout(config) -> dict:
             "output_features": {"action": {"type": "ACTION", "shape": [config.action_dim]}}}
 
 
-def _read_config(file: Path) -> WorldAgenConfig:
+def read_config(file: Path) -> WorldAgenConfig:
     """``config.json``: the model's fields, and LeRobot's layout where the folder has it (older ones do not)."""
     data = _read_json(file)
     if not isinstance(data, dict):
@@ -907,7 +907,7 @@ class WorldAgenPolicy:
         if (folder / LEGACY_FILE).is_file():
             raise CheckpointError(f"{folder}: a checkpoint of the layout before policy folders ({LEGACY_FILE}); "
                                   "convert it: WorldAgenPolicy.from_legacy_checkpoint(folder).save_pretrained(new_folder)")
-        config = _read_config(folder / "config.json")
+        config = read_config(folder / "config.json")
         stats_data = _read_json(folder / "stats.json")
         vocab = _read_json(folder / "vocabulary.json")
         for file, data, keys in ((folder / "stats.json", stats_data, ("observation/state", "action")),
@@ -979,5 +979,5 @@ LEGACY_FILE = "worldagen.json"
 
 __all__ = [
     "MANIFEST", "POLICY_FILES", "TRAINED_ON", "WindowPipeline", "WorldAgenPolicy", "adapter_scene", "check_manifest",
-    "folder_manifest", "instruction_vocabulary", "recipe_envs", "rollout_windows",
+    "folder_manifest", "instruction_vocabulary", "read_config", "recipe_envs", "rollout_windows",
 ]
