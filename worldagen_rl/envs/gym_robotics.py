@@ -741,7 +741,7 @@ def _apply_shift(shift, seed: int | None, base: GymRoboticsEnv, cameras: Sequenc
     found = ShiftTargets.from_model(model)
     camera_ids = tuple(model.camera(c).id for c in cameras if not isinstance(c, FreeCamera))
     targets = ShiftTargets(found.object_bodies, found.table_geoms, camera_ids)
-    undo = scene.apply(model, targets, env=base.sim_env)
+    undo = scene.apply(model, targets, env=base.sim_env, scene=env)
     obj_range = getattr(base.sim_env, "obj_range", None)
     if getattr(base.sim_env, "has_object", False) and obj_range < _FETCH_MIN_OBJ_RANGE:
         undo.restore(model)
