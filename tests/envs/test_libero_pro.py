@@ -137,6 +137,9 @@ def test_a_non_libero_env_refuses_a_family_in_one_line_naming_it():
     assert env is None
     _one_line_exit_2(err, "shift 'pro_swap'", "swap perturbation", "robosuite/Lift is not a LIBERO env")
     with pytest.raises(ShiftError) as err:
+        make_env("gym/FetchReach", cameras=(), shift="pro_task:1", seed=0)
+    _one_line_exit_2(err, "shift 'pro_task'", "gym/FetchReach is not a LIBERO env")
+    with pytest.raises(ShiftError) as err:
         shift_env(GymEnv("Pendulum-v1"), "pro_lan:1")
     _one_line_exit_2(err, "shift 'pro_lan'", "GymEnv is not a LIBERO env")
     model = mujoco.MjModel.from_xml_string("<mujoco><worldbody><body><freejoint/><geom size='.1'/></body></worldbody></mujoco>")

@@ -86,7 +86,7 @@ def test_impossible_values_are_value_errors_naming_them(spec, match):
 def test_every_shift_has_a_distinct_name_and_its_identity_is_valid():
     assert sorted(SHIFTS) == sorted(
         ["mass", "friction", "damping", "light", "light_dir", "table_color", "object_color",
-         "camera_pos", "camera_rot", "noise", "layout"]
+         "camera_pos", "camera_rot", "noise", "layout", "pro_swap", "pro_object", "pro_lan", "pro_task", "pro_env"]
     )
     for name, cls in SHIFTS.items():
         assert cls.name == name

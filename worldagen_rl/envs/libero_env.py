@@ -49,6 +49,18 @@ its render context are kept, and ``set_init_state`` then writes the whole
 simulator state, so an episode starts where the benchmark's hard-reset
 evaluation starts (``tests/envs/test_libero_sim.py`` checks it).
 
+LIBERO-PRO's perturbations are shift families (``pro_swap``, ``pro_object``,
+``pro_lan``, ``pro_task``, ``pro_env``:
+:class:`~worldagen_rl.envs.shifts.LiberoProShift`): a shift
+``{"pro_swap": 1}`` builds the task from the perturbed suite
+``libero_object_swap``, its BDDL file and that suite's own 50 initial states
+(:func:`libero_scene`); ``libero/<suite>_<perturbation>`` is registered as
+``libero/<suite>`` with that shift. The ``*_env`` suites ship no files: the
+task's BDDL file is rewritten by the package's own
+``EnvironmentReplacePerturbator`` and its 50 initial states drawn from the
+rewritten file's placement regions, seeded (:data:`PRO_ENV_SEED`), both kept
+in a cache folder under the system's temporary directory.
+
 Scripted experts read the raw simulator through the base env
 (``env.base_env`` of what :func:`make_libero_env` returns, a
 :class:`LiberoSimEnv`)::
