@@ -10,6 +10,8 @@ imports the other):
 * :mod:`~worldagen_rl.acting.rollout`: episodes through a TorchRL collector, from fixed seeds;
 * :mod:`~worldagen_rl.acting.metrics`: success rates with Wilson intervals, the paired comparison
   of two arms on matched episodes, tables;
+* :mod:`~worldagen_rl.acting.outcomes`: evaluation results of ours and LeRobot's as one outcome record per
+  episode, and two of them compared on the same scenes (``worldagen compare``);
 * :mod:`~worldagen_rl.acting.loggers`: the run's TorchRL logger and its video clips;
 * :mod:`~worldagen_rl.acting.evaluate`: ``worldagen eval``.
 """
