@@ -614,3 +614,54 @@ def test_a_recipe_files_loss_value_is_refused_only_where_it_differs_from_the_pol
     assert capsys.readouterr().out.strip() == (
         f"worldagen: {recipe}: loss.obs_weight: 0.2, but the policy {trained_at_default} was trained with "
         "obs_weight=0.1; eval acts with the policy's (leave loss.obs_weight at its default 0.1)")
+
+
+def _eval_json(path: Path, outcomes, first=100000) -> Path:
+    """A small eval.json as `worldagen eval` writes it (one task row, per-episode seeds and outcomes)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps([{
+        "task": "robosuite/Lift", "success": sum(outcomes) / len(outcomes), "episodes": len(outcomes),
+        "split": "validation", "first_seed": first,
+        "per_episode": [{"seed": first + k, "success": ok, "length": 40, "subtasks_done": int(ok), "unstable": False}
+                        for k, ok in enumerate(outcomes)]}]))
+    return path
+
+
+def test_compare_prints_the_table_and_writes_the_json(tmp_path, capsys):
+    a = _eval_json(tmp_path / "a" / "eval" / "eval.json", [True] * 12 + [False] * 3)
+    b = _eval_json(tmp_path / "b.json", [False] * 10 + [True] * 5)
+    out = tmp_path / "compare.json"
+    assert main(["compare", str(tmp_path / "a"), str(b), "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "| robosuite/Lift | 80.0% [54.8, 93.0] (12/15) | 33.3% [15.2, 58.3] (5/15) | 15 | 10 / 3 / 2 |" in printed
+    figures = json.loads(out.read_text())
+    assert (figures["pooled"]["won"], figures["pooled"]["lost"], figures["pooled"]["ties"]) == (10, 3, 2)
+    assert figures["pooled"]["p"] == pytest.approx(0.0923, abs=1e-4) and figures["pooled"]["measurable"] is False
+    assert "no measurable difference" in printed  # 10 / 3 is p = 0.092: said plainly
+
+
+def test_compare_refuses_other_scenes_in_one_line_and_writes_nothing(tmp_path, capsys):
+    a = _eval_json(tmp_path / "a.json", [True, False, True])
+    b = _eval_json(tmp_path / "b.json", [True, False, True], first=200000)
+    out = tmp_path / "compare.json"
+    assert main(["compare", str(a), str(b), "--json", str(out)]) == 2
+    printed = capsys.readouterr().out.strip()
+    assert len(printed.splitlines()) == 1 and "seed=100000" in printed and "seed=200000" in printed
+    assert not out.exists()
+
+
+def test_compare_refuses_a_file_of_neither_format_in_one_line(tmp_path, capsys):
+    a = _eval_json(tmp_path / "a.json", [True])
+    other = tmp_path / "report.json"
+    other.write_text(json.dumps({"study": "x"}))
+    assert main(["compare", str(a), str(other)]) == 2
+    printed = capsys.readouterr().out.strip()
+    assert len(printed.splitlines()) == 1 and str(other) in printed and "eval_info.json" in printed
+    assert main(["compare", str(a), str(a), "--key", " , "]) == 2
+    assert "--key: expected fields" in capsys.readouterr().out
+
+
+def test_compare_is_a_verb_without_a_simulator(capsys):
+    assert "compare" in VERBS and not VERBS["compare"].simulator
+    assert main(["compare", "--help"]) == 0
+    assert "--json OUT" in capsys.readouterr().out

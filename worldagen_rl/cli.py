@@ -21,6 +21,9 @@ Verbs (each one record of :data:`VERBS`, which ``worldagen --help`` lists):
 * ``verify STORE``: check every file of a trajectory store against its checksums.
 * ``manifest DIR``: check a policy folder and, if it has none (written before manifests), write its manifest.json and trained_on.json (WorldAgenPolicy.add_manifest).
 * ``bench [--quick]``: the benchmark suite.
+* ``compare A B [--key ...] [--split ...] [--json OUT]``: two evaluation results of the same scenes (our eval.json,
+  a study cell or LeRobot's eval_info.json), matched episode by episode: success with Wilson intervals per task and
+  pooled, won / lost / ties and the exact McNemar p.
 
 A bad recipe stops before any work with a one-line message and exit code 2, and so does a
 ``MUJOCO_GL`` that mujoco would refuse (every verb that may start a simulator checks it).
@@ -141,7 +144,7 @@ class Verb:
         >>> VERBS["eval"].acts, VERBS["eval"].trains, "loss" in VERBS["eval"].reads, VERBS["pretrain"].writes
         (True, False, False, ('out_dir',))
         >>> [v.name for v in VERBS.values() if not v.simulator]
-        ['model-info', 'convert', 'verify', 'manifest']
+        ['model-info', 'convert', 'verify', 'manifest', 'compare']
     """
 
     name: str
@@ -406,6 +409,33 @@ def _manifest(args: argparse.Namespace) -> int:
     return 0
 
 
+def _compare_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="worldagen compare", description=VERBS["compare"].help)
+    parser.add_argument("a", help="the first result: an eval.json (or a run or eval folder holding one), a study "
+                        "cell or a LeRobot eval_info.json")
+    parser.add_argument("b", help="the second result, of the same scenes")
+    parser.add_argument("--key", default=None, help="the comma-separated fields an episode is matched on, among "
+                        "env, task, seed, episode, init_state (default env,task,seed: task where a side names "
+                        "tasks within its envs, episode in place of seed where a side keeps no seeds)")
+    parser.add_argument("--split", default=None, help="the scenes of a study cell (validation or test)")
+    parser.add_argument("--json", default=None, metavar="OUT", help="also write the figures to this JSON file")
+    return parser
+
+
+def _compare(args: argparse.Namespace) -> int:
+    from worldagen_rl.acting.outcomes import compare_results, read_outcomes
+
+    key = [f.strip() for f in args.key.split(",") if f.strip()] if args.key is not None else None
+    if key is not None and not key:
+        raise RecipeError("compare: argument --key: expected fields, got none (see worldagen compare --help)")
+    comparison = compare_results(read_outcomes(args.a, args.split), read_outcomes(args.b, args.split), key)
+    print(comparison.report())
+    if args.json:
+        comparison.write(args.json)
+        print(f"figures written to {args.json}")
+    return 0
+
+
 def _envs_parser() -> argparse.ArgumentParser:
     return _Parser(prog="worldagen envs", description=VERBS["envs"].help)
 
@@ -512,6 +542,9 @@ VERBS: dict[str, Verb] = {v.name: v for v in (
          "manifest.json and trained_on.json (WorldAgenPolicy.add_manifest).", _manifest, simulator=False,
          parser=_manifest_parser),
     Verb("bench", "the benchmark suite.", _bench),
+    Verb("compare", "two evaluation results of the same scenes (our eval.json, a study cell or LeRobot's "
+         "eval_info.json), matched episode by episode: success with Wilson intervals per task and pooled, "
+         "won / lost / ties and the exact McNemar p.", _compare, simulator=False, parser=_compare_parser),
 )}
 
 
