@@ -73,7 +73,9 @@ def run_cell(suite: str, task_id: int, states: list[int], *, missed_grasps: floa
     from worldagen_rl.envs.libero_experts import make_libero_expert, make_task_env, run_episode
 
     start = time.perf_counter()
-    env, bench = make_task_env(suite, task_id)
+    # a soft reset between episodes (the model is not rebuilt: 0.1 s instead of about 7 here); its
+    # episodes are the hard reset's, bit for bit (tests/envs/test_libero_experts.py)
+    env, bench = make_task_env(suite, task_id, hard_reset=False)
     build_seconds = time.perf_counter() - start
     init = bench.get_task_init_states(task_id)
     language = bench.get_task(task_id).language
@@ -102,7 +104,7 @@ def run_cell(suite: str, task_id: int, states: list[int], *, missed_grasps: floa
         "success_rate": sum(success) / len(success),
         "env_build_seconds": round(build_seconds, 2),
         "env_steps_per_second": round(sum(steps) / max(sum(seconds), 1e-9), 1),
-        "protocol": {"settle_steps": SETTLE_STEPS, "max_steps": max_steps, "cameras": False,
+        "protocol": {"settle_steps": SETTLE_STEPS, "max_steps": max_steps, "cameras": False, "hard_reset": False,
                      "init_states": "official (suite.get_task_init_states)"},
         "expert": {"class": type(expert).__name__, "seed": "the state's index", "randomize": True,
                    "missed_grasps": missed_grasps, "noise_std": noise_std},

@@ -32,14 +32,14 @@ needs_libero = pytest.mark.skipif(
 
 @pytest.fixture(scope="module")
 def object_env():
-    env, bench = make_task_env("libero_object", 0)
+    env, bench = make_task_env("libero_object", 0, hard_reset=False)
     yield env, bench.get_task_init_states(0)
     env.close()
 
 
 @pytest.fixture(scope="module")
 def spatial_env():
-    env, bench = make_task_env("libero_spatial", 0)
+    env, bench = make_task_env("libero_spatial", 0, hard_reset=False)
     yield env, bench.get_task_init_states(0)
     env.close()
 
@@ -135,6 +135,24 @@ def test_same_seed_same_actions_and_noise_is_honoured(object_env):
     noise = a["executed"] - a["labels"]
     inside = np.abs(a["executed"]) < 0.99  # away from the clip at +-1
     assert 0.07 < noise[inside].std() < 0.13
+
+
+@needs_libero
+def test_soft_reset_episode_is_the_hard_reset_one(object_env):
+    # the measurement resets softly between episodes (fast); its episodes must be the standard hard reset's
+    soft_env, init = object_env
+    hard_env, _ = make_task_env("libero_object", 0)  # LIBERO's default: hard_reset=True
+    try:
+        def run(env, state):
+            return run_episode(env, LiberoObjectExpert(3), max_steps=25, init_state=init[state], noise_std=0.1)["executed"]
+
+        hard = [run(hard_env, s) for s in (3, 4, 3)]
+        soft = [run(soft_env, s) for s in (3, 4, 3)]
+    finally:
+        hard_env.close()
+    for h, s in zip(hard, soft):
+        np.testing.assert_array_equal(h, s)
+    np.testing.assert_array_equal(soft[0], soft[2])
 
 
 @needs_libero

@@ -536,6 +536,22 @@ def make_task_env(suite: str, task_id: int, *, cameras: bool = False, **kwargs):
     return env, bench
 
 
+def _reset(env):
+    """``env.reset()``; after a soft one (``hard_reset=False``) the gripper's command memory starts afresh too.
+
+    A hard reset rebuilds the model and with it the gripper (whose ``current_action``
+    integrates the open/close commands); a soft one keeps that memory from the last
+    episode, which would make an episode depend on the one before. Zeroed, a soft
+    reset's episode is the hard reset's (tests/envs/test_libero_experts.py).
+    """
+    obs = env.reset()
+    inner = unwrap_libero(env)
+    if not getattr(inner, "hard_reset", True):
+        for robot in inner.robots:
+            robot.gripper.current_action = np.zeros_like(robot.gripper.current_action)
+    return obs
+
+
 def demonstration_start(env, seed: int, *, settle_steps: int = 10):
     """A demonstration's first observation: a seeded draw of LIBERO's BDDL placement sampler.
 
@@ -549,7 +565,7 @@ def demonstration_start(env, seed: int, *, settle_steps: int = 10):
         the observation dict after settling.
     """
     env.seed(int(seed))
-    obs = env.reset()
+    obs = _reset(env)
     for _ in range(settle_steps):
         obs, _, _, _ = env.step(list(SETTLE_ACTION))
     return obs
@@ -570,7 +586,7 @@ def run_episode(
     """One episode of ``expert`` on LIBERO's ``env``, ended at success or after ``max_steps`` steps.
 
     The episode starts at ``init_state`` (an official initial state: the
-    measurement) or, when it is ``None``, at :func:`demonstration_start`
+    measurement; set after ``env.reset()``, as LIBERO's evaluation does) or, when it is ``None``, at :func:`demonstration_start`
     with ``seed``; then ``settle_steps`` no-op steps, as LIBERO's evaluation
     does, which do not count against ``max_steps``. The env executes the
     expert's :attr:`~worldagen_rl.envs.experts.ScriptedExpert.executed`
@@ -585,7 +601,13 @@ def run_episode(
             raise ValueError("run_episode: give an official init_state or a seed for a sampled placement")
         demonstration_start(env, seed, settle_steps=settle_steps)
     else:
+        # as LIBERO's evaluation does: a reset first (robot, controller, gripper and the episode's
+        # clock start afresh, so an episode does not depend on the one before), then the state
+        _reset(env)
         env.set_init_state(init_state)
+        # the solver's warm start is not part of the state: left from the reset's random placement
+        # it would make two episodes from one state differ
+        unwrap_libero(env).sim.data.qacc_warmstart[:] = 0.0
         for _ in range(settle_steps):
             env.step(list(SETTLE_ACTION))
     expert.reset()
