@@ -6,9 +6,11 @@ from each of the task's 50 official initial states (``set_init_state``),
 (:data:`worldagen_rl.envs.libero_env.MAX_STEPS`: 280 object, 220 spatial),
 cameras off, and writes ``docs/results/libero_experts/<suite>-task<k>.json``:
 the per-episode success and steps, seconds, the command, the git commit and
-the expert's settings. Episode ``i`` uses expert seed ``i``. A cell already
-holding all its states is skipped, so a killed run resumes where it
-stopped; ``--commit`` commits each finished cell at once. ``--table``
+the expert's settings. Episode ``i`` uses expert seed ``i``. A cell is
+rewritten after every episode and a state it holds is not run again, so a
+killed run resumes where it stopped, and ``--states 10`` then ``--states 50``
+measures every task on a few states first and completes them later;
+``--commit`` commits each cell once it holds the states asked for. ``--table``
 writes the per-task table (``README.md`` beside the cells) from the cells
 there are.
 
@@ -57,62 +59,79 @@ def _git_commit() -> str:
         return "unknown"
 
 
-def _finished(path: Path, states: list[int]) -> bool:
-    if not path.exists():
-        return False
-    cell = json.loads(path.read_text())
-    return cell.get("states") == states
+def _load(path: Path) -> dict | None:
+    return json.loads(path.read_text()) if path.exists() else None
 
 
-def run_cell(suite: str, task_id: int, states: list[int], *, missed_grasps: float = 0.0,
+def run_cell(suite: str, task_id: int, states: list[int], *, path: Path | None = None, missed_grasps: float = 0.0,
              noise_std: float = 0.0, commit: str | None = None, verbose: bool = True) -> dict:
-    """Run the expert of ``suite`` from ``states`` (official initial states) of ``task_id``; the cell's dict."""
+    """Run the expert of ``suite`` from ``states`` (official initial states) of ``task_id``; the cell's dict.
+
+    With ``path``, the states the cell there already holds are kept and not run again, and the cell is
+    rewritten after every episode (a killed run loses one episode at most).
+    """
     import libero  # noqa: F401 - the LIBERO venv only (after torch, which worldagen_rl imported)
     import mujoco
 
     from worldagen_rl.envs.libero_experts import make_libero_expert, make_task_env, run_episode
 
+    old = _load(path) if path is not None else None
+    expert_settings = {"class": None, "seed": "the state's index", "randomize": True,
+                       "missed_grasps": missed_grasps, "noise_std": noise_std}
+    if old is not None and old["expert"] | {"class": None} != expert_settings:
+        raise ValueError(f"{path}: its expert settings {old['expert']} are not this run's {expert_settings}")
+    done = {} if old is None else {i: (ok, n, sec) for i, ok, n, sec in
+                                   zip(old["states"], old["success"], old["steps"], old["seconds"])}
+    commits = [] if old is None else list(old["git_commit"].split(", "))
+    commit = commit if commit is not None else _git_commit()
+    if commit not in commits and any(i not in done for i in states):
+        commits.append(commit)
     start = time.perf_counter()
     # a soft reset between episodes (the model is not rebuilt: 0.1 s instead of about 7 here); its
     # episodes are the hard reset's, bit for bit (tests/envs/test_libero_experts.py)
     env, bench = make_task_env(suite, task_id, hard_reset=False)
     build_seconds = time.perf_counter() - start
     init = bench.get_task_init_states(task_id)
-    language = bench.get_task(task_id).language
-    success, steps, seconds = [], [], []
     max_steps = MAX_STEPS[suite]
+    cell = None
     for i in states:
         expert = make_libero_expert(f"libero/{suite}", seed=i, missed_grasps=missed_grasps)
-        t0 = time.perf_counter()
-        out = run_episode(env, expert, max_steps=max_steps, init_state=init[i], settle_steps=SETTLE_STEPS,
-                          noise_std=noise_std, noise_seed=i)
-        seconds.append(round(time.perf_counter() - t0, 3))
-        success.append(bool(out["success"]))
-        steps.append(int(out["steps"]))
-        if verbose:
-            print(f"{suite} task {task_id} state {i}: {'ok' if out['success'] else 'FAILED'} in {out['steps']} steps "
-                  f"({seconds[-1]:.1f} s)", flush=True)
+        expert_settings["class"] = type(expert).__name__
+        if i not in done:
+            t0 = time.perf_counter()
+            out = run_episode(env, expert, max_steps=max_steps, init_state=init[i], settle_steps=SETTLE_STEPS,
+                              noise_std=noise_std, noise_seed=i)
+            done[i] = (bool(out["success"]), int(out["steps"]), round(time.perf_counter() - t0, 3))
+            if verbose:
+                print(f"{suite} task {task_id} state {i}: {'ok' if out['success'] else 'FAILED'} in "
+                      f"{out['steps']} steps ({done[i][2]:.1f} s)", flush=True)
+        order = sorted(done)
+        success = [done[k][0] for k in order]
+        steps = [done[k][1] for k in order]
+        seconds = [done[k][2] for k in order]
+        cell = {
+            "suite": suite,
+            "task_id": task_id,
+            "language": bench.get_task(task_id).language,
+            "states": order,
+            "success": success,
+            "steps": steps,
+            "seconds": seconds,
+            "success_rate": sum(success) / len(success),
+            "env_build_seconds": round(build_seconds, 2),
+            "env_steps_per_second": round(sum(steps) / max(sum(seconds), 1e-9), 1),
+            "protocol": {"settle_steps": SETTLE_STEPS, "max_steps": max_steps, "cameras": False, "hard_reset": False,
+                         "init_states": "official (suite.get_task_init_states)"},
+            "expert": dict(expert_settings),
+            "command": " ".join(shlex.quote(a) for a in [Path(sys.executable).name, "-m", "benchmarks.libero_experts",
+                                                          *sys.argv[1:]]),
+            "git_commit": ", ".join(commits),
+            "versions": {"mujoco": mujoco.__version__, "python": sys.version.split()[0]},
+        }
+        if path is not None:
+            write_atomic(path, json.dumps(cell, indent=1) + "\n")
     env.close()
-    return {
-        "suite": suite,
-        "task_id": task_id,
-        "language": language,
-        "states": list(states),
-        "success": success,
-        "steps": steps,
-        "seconds": seconds,
-        "success_rate": sum(success) / len(success),
-        "env_build_seconds": round(build_seconds, 2),
-        "env_steps_per_second": round(sum(steps) / max(sum(seconds), 1e-9), 1),
-        "protocol": {"settle_steps": SETTLE_STEPS, "max_steps": max_steps, "cameras": False, "hard_reset": False,
-                     "init_states": "official (suite.get_task_init_states)"},
-        "expert": {"class": type(expert).__name__, "seed": "the state's index", "randomize": True,
-                   "missed_grasps": missed_grasps, "noise_std": noise_std},
-        "command": " ".join(shlex.quote(a) for a in [Path(sys.executable).name, "-m", "benchmarks.libero_experts",
-                                                      *sys.argv[1:]]),
-        "git_commit": commit if commit is not None else _git_commit(),
-        "versions": {"mujoco": mujoco.__version__, "python": sys.version.split()[0]},
-    }
+    return cell
 
 
 def _wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -183,17 +202,17 @@ def main(argv: list[str] | None = None) -> int:
     for task_id in args.tasks:  # the suites side by side, so that a cut-short run has some of each
         for suite in args.suites:
             path = cell_path(args.results, suite, task_id)
-            if _finished(path, states):
-                print(f"{path.name}: finished, skipped", flush=True)
+            old = _load(path)
+            if old is not None and set(states) <= set(old["states"]):
+                print(f"{path.name}: {len(old['states'])} states measured, skipped", flush=True)
                 continue
-            cell = run_cell(suite, task_id, states, commit=commit)
-            write_atomic(path, json.dumps(cell, indent=1) + "\n")
-            print(f"{path.name}: {sum(cell['success'])}/{len(states)}", flush=True)
+            cell = run_cell(suite, task_id, states, path=path, commit=commit)
+            print(f"{path.name}: {sum(cell['success'])}/{len(cell['states'])}", flush=True)
             if args.commit:
                 subprocess.run(["git", "add", str(path)], cwd=ROOT, check=True)
                 subprocess.run(["git", "commit", "-q", "-m",
-                                f"libero experts: {suite} task {task_id} on {len(states)} official states, "
-                                f"{sum(cell['success'])}/{len(states)} solved", "--", str(path)],
+                                f"libero experts: {suite} task {task_id} on official states 0-{max(cell['states'])}, "
+                                f"{sum(cell['success'])}/{len(cell['states'])} solved", "--", str(path)],
                                cwd=ROOT, check=True)
     return 0
 
