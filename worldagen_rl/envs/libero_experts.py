@@ -421,14 +421,14 @@ class LiberoPickPlaceExpert(_PandaPickPlace):
         self.carry_top = max(top, float(lo[2]))
 
     def _dest_xy(self, env) -> np.ndarray:
-        pred, _, place = libero_goal(env)
+        _, _, place = libero_goal(env)
         if place in env.obj_body_id:
             return np.asarray(env.sim.data.body_xpos[env.obj_body_id[place]][:2]).copy()
         return np.asarray(env.sim.data.get_site_xpos(place)[:2]).copy()
 
     def _place_top(self, env) -> float:
         """Height of what the object is set on or dropped into: the place's object top, or its container's rim."""
-        pred, _, place = libero_goal(env)
+        _, _, place = libero_goal(env)
         scene = self._scene_of(env)
         if place in env.obj_body_id:
             return float(scene.aabb(place)[1][2])
