@@ -446,7 +446,9 @@ class LiberoPickPlaceExpert(_PandaPickPlace):
 
     def _safe_z(self, env) -> float:
         top = max(self._place_top(env), self.carry_top if self.carry_top is not None else -math.inf)
-        return float(top + self.carry_clearance + self.bottom_below_hand)
+        # a bowl held by its rim tilts, and its far side hangs lower than its bottom was at the grasp
+        droop = 0.05 if self.plan is not None and self.plan["rim"] else 0.0
+        return float(top + self.carry_clearance + droop + self.bottom_below_hand)
 
     def _in_hand(self, env, obj_pos: np.ndarray, pos: np.ndarray) -> bool:
         if self.miss_margin is not None:
