@@ -14,7 +14,7 @@ import pytest
 from benchmarks.libero_experts import main as bench_main
 from benchmarks.libero_experts import render_table
 from worldagen_rl.envs.libero_env import MAX_STEPS
-from worldagen_rl.envs.libero_experts import (
+from worldagen_rl.envs.experts.libero import (
     LiberoObjectExpert,
     LiberoSpatialExpert,
     demonstration_start,
@@ -25,9 +25,14 @@ from worldagen_rl.envs.libero_experts import (
 )
 
 HAS_LIBERO = importlib.util.find_spec("libero") is not None
-needs_libero = pytest.mark.skipif(
+_skip_without_libero = pytest.mark.skipif(
     not HAS_LIBERO, reason="LIBERO is not installed here: it runs in its own venv (docs/libero.md)"
 )
+
+
+def needs_libero(test):
+    """A test on LIBERO's simulator: marked ``libero`` (``-m libero`` in the LIBERO venv), skipped without it."""
+    return pytest.mark.libero(_skip_without_libero(test))
 
 
 @pytest.fixture(scope="module")
