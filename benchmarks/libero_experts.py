@@ -1,6 +1,6 @@
 """The LIBERO scripted experts on every official initial state: one JSON cell per (suite, task).
 
-Each cell runs the suite's expert (:mod:`worldagen_rl.envs.libero_experts`)
+Each cell runs the suite's expert (:mod:`worldagen_rl.envs.experts.libero`)
 from each of the task's 50 official initial states (``set_init_state``),
 10 settle no-op steps, then at most the suite's max steps
 (:data:`worldagen_rl.envs.libero_env.MAX_STEPS`: 280 object, 220 spatial),
@@ -73,7 +73,7 @@ def run_cell(suite: str, task_id: int, states: list[int], *, path: Path | None =
     import libero  # noqa: F401 - the LIBERO venv only (after torch, which worldagen_rl imported)
     import mujoco
 
-    from worldagen_rl.envs.libero_experts import make_libero_expert, make_task_env, run_episode
+    from worldagen_rl.envs.experts.libero import make_libero_expert, make_task_env, run_episode
 
     old = _load(path) if path is not None else None
     expert_settings = {"class": None, "seed": "the state's index", "randomize": True,
@@ -88,7 +88,7 @@ def run_cell(suite: str, task_id: int, states: list[int], *, path: Path | None =
         commits.append(commit)
     start = time.perf_counter()
     # a soft reset between episodes (the model is not rebuilt: 0.1 s instead of about 7 here); its
-    # episodes are the hard reset's, bit for bit (tests/envs/test_libero_experts.py)
+    # episodes are the hard reset's, bit for bit (tests/envs/experts/test_libero.py)
     env, bench = make_task_env(suite, task_id, hard_reset=False)
     build_seconds = time.perf_counter() - start
     init = bench.get_task_init_states(task_id)

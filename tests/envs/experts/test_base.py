@@ -25,8 +25,12 @@ def registry(monkeypatch):
     return base._EXPERTS
 
 
+#: the LIBERO suites with an expert (their simulator lives in the LIBERO venv; the experts import without it)
+LIBERO_SUITES = ("libero/libero_object", "libero/libero_spatial")
+
+
 def test_every_task_has_an_expert():
-    assert sorted(ALL_TASKS) == list_experts()
+    assert sorted(ALL_TASKS + LIBERO_SUITES) == list_experts()
 
 
 def test_unknown_env_names_the_env():
@@ -76,8 +80,8 @@ def test_register_expert_refuses_a_second_expert_and_a_nameless_one(registry):
     assert registry["robosuite/Lift"].__name__ == "LiftExpert"
 
 
-def test_only_the_lift_expert_takes_missed_grasps():
-    assert [name for name in list_experts() if takes_missed_grasps(name)] == ["robosuite/Lift"]
+def test_only_the_lift_and_libero_experts_take_missed_grasps():
+    assert [name for name in list_experts() if takes_missed_grasps(name)] == [*LIBERO_SUITES, "robosuite/Lift"]
     assert not takes_missed_grasps("robosuite/Nope")
 
 

@@ -30,6 +30,8 @@ The package, one module per family:
   PickPlaceCan, PickPlace), :mod:`~worldagen_rl.envs.experts.door`,
   :mod:`~worldagen_rl.envs.experts.nut_assembly`;
 * :mod:`~worldagen_rl.envs.experts.fetch`: gymnasium-robotics Fetch;
+* :mod:`~worldagen_rl.envs.experts.libero`: LIBERO-Object and LIBERO-Spatial
+  (one pick-and-place expert reading the task's BDDL goal);
 * :mod:`~worldagen_rl.envs.experts.policies`: an expert as a TorchRL policy,
   :class:`ExpertPolicy` in-process, or :class:`ExpertAction` (a transform
   inside each env worker) with :class:`CopyExpertAction`.
@@ -59,6 +61,7 @@ from worldagen_rl.envs.experts.base import (
 )
 from worldagen_rl.envs.experts.door import DoorExpert
 from worldagen_rl.envs.experts.fetch import FetchPickAndPlaceExpert, FetchPushExpert, FetchReachExpert
+from worldagen_rl.envs.experts.libero import LiberoObjectExpert, LiberoSpatialExpert
 from worldagen_rl.envs.experts.lift import LiftExpert
 from worldagen_rl.envs.experts.nut_assembly import NutAssemblyRoundExpert
 from worldagen_rl.envs.experts.pick_place import PickPlaceCanExpert, PickPlaceChainExpert, StackExpert
@@ -81,6 +84,8 @@ __all__ = [
     "FetchPickAndPlaceExpert",
     "FetchPushExpert",
     "FetchReachExpert",
+    "LiberoObjectExpert",
+    "LiberoSpatialExpert",
     "LiftExpert",
     "NutAssemblyRoundExpert",
     "PickPlaceCanExpert",

@@ -50,9 +50,10 @@ import os
 import mujoco
 import numpy as np
 
-# _PandaPickPlace, _down_frame, _nearest_yaw, _wrap and LiftExpert's _steer are
-# private to experts.py; imported (not copied) until the experts package exposes them.
-from worldagen_rl.envs.experts import LiftExpert, _down_frame, _nearest_yaw, _PandaPickPlace, _wrap
+from worldagen_rl.envs.experts.base import register_expert
+from worldagen_rl.envs.experts.lift import LiftExpert
+from worldagen_rl.envs.experts.panda import down_frame, nearest_yaw, wrap_angle
+from worldagen_rl.envs.experts.pick_place import _PandaPickPlace
 
 __all__ = [
     "LIBERO_EXPERTS",
@@ -235,6 +236,8 @@ class LiberoPickPlaceExpert(_PandaPickPlace):
     #: the suite whose max steps apply (see :data:`worldagen_rl.envs.libero_env.MAX_STEPS`)
     suite = ""
 
+    shows_missed_grasps = True
+
     def __init__(self, seed: int = 0, *, randomize: bool = True, missed_grasps: float = 0.0) -> None:
         if not 0.0 <= missed_grasps <= 1.0:
             raise ValueError(f"{type(self).__name__}: missed_grasps={missed_grasps} must be in [0, 1]")
@@ -309,7 +312,7 @@ class LiberoPickPlaceExpert(_PandaPickPlace):
             v = np.array([-u[1], u[0]])
             pu, pv = xy @ u, xy @ v
             width = pu.max() - pu.min()
-            turn = abs(_wrap(2 * (theta - current_yaw))) / 2  # closing axis: modulo pi
+            turn = abs(wrap_angle(2 * (theta - current_yaw))) / 2  # closing axis: modulo pi
             score = width + 0.01 * turn
             if best is None or score < best[0]:
                 centre = u * (pu.max() + pu.min()) / 2 + v * (pv.max() + pv.min()) / 2
@@ -317,7 +320,7 @@ class LiberoPickPlaceExpert(_PandaPickPlace):
         _, theta, width, centre, half_across = best
         height = hi[2] - lo[2]
         if width <= _HAND_OPEN - 0.015:
-            yaw = _nearest_yaw(theta, current_yaw, math.pi)
+            yaw = nearest_yaw(theta, current_yaw, math.pi)
             z = max(lo[2] + height / 2, hi[2] - self.depth)
             grasp = np.array([centre[0], centre[1], z])
             return {"name": name, "yaw": yaw, "grasp": grasp, "half_across": half_across, "rim": False}
@@ -332,12 +335,12 @@ class LiberoPickPlaceExpert(_PandaPickPlace):
             point = middle + u * (radius - 0.008)
             room = self._room(scene, point, name)
             reach = np.linalg.norm(point - base)
-            score = min(room, 0.08) - 0.3 * max(reach - 0.55, 0.0) - 0.005 * abs(_wrap(2 * (phi - current_yaw))) / 2
+            score = min(room, 0.08) - 0.3 * max(reach - 0.55, 0.0) - 0.005 * abs(wrap_angle(2 * (phi - current_yaw))) / 2
             if best is None or score > best[0]:
                 best = (score, phi, point)
         _, phi, point = best
         grasp = np.array([point[0], point[1], hi[2] - self.rim_depth])
-        return {"name": name, "yaw": _nearest_yaw(phi, current_yaw, math.pi), "grasp": grasp,
+        return {"name": name, "yaw": nearest_yaw(phi, current_yaw, math.pi), "grasp": grasp,
                 "half_across": radius, "rim": True}
 
     @staticmethod
@@ -377,7 +380,7 @@ class LiberoPickPlaceExpert(_PandaPickPlace):
         if self.miss_margin is not None:
             along, across = self.miss_margin
             across = math.copysign(self.plan["half_across"] + 0.01 + abs(across), across)
-            point = point + _down_frame(self.yaw)[:, :2] @ np.array([along, across])
+            point = point + down_frame(self.yaw)[:, :2] @ np.array([along, across])
         return point
 
     def _act(self, env) -> np.ndarray:
@@ -458,6 +461,7 @@ class LiberoPickPlaceExpert(_PandaPickPlace):
         return np.linalg.norm(obj_pos - pos - self.hand_offset) < reach and self._finger_gap(env) > 0.002
 
 
+@register_expert
 class LiberoObjectExpert(LiberoPickPlaceExpert):
     """LIBERO-Object: put the named grocery item into the basket (``In(item, basket_1_contain_region)``).
 
@@ -470,6 +474,7 @@ class LiberoObjectExpert(LiberoPickPlaceExpert):
     suite = "libero_object"
 
 
+@register_expert
 class LiberoSpatialExpert(LiberoPickPlaceExpert):
     """LIBERO-Spatial: put the named black bowl on the plate (``On(akita_black_bowl_1, plate_1)``).
 
@@ -544,7 +549,7 @@ def _reset(env):
     A hard reset rebuilds the model and with it the gripper (whose ``current_action``
     integrates the open/close commands); a soft one keeps that memory from the last
     episode, which would make an episode depend on the one before. Zeroed, a soft
-    reset's episode is the hard reset's (tests/envs/test_libero_experts.py).
+    reset's episode is the hard reset's (tests/envs/experts/test_libero.py).
     """
     obs = env.reset()
     inner = unwrap_libero(env)
