@@ -21,6 +21,10 @@ Step level (batch ``[*B]`` for an env, ``[*B, T]`` for a window)::
     subtasks_done             int64  [1]         chained tasks only
     step_count                int64  [1]         step index inside the episode
     episode                   int64  []          episode index (the store's trajectory key)
+    render                    bool   [1]         in an action tensordict: whether the observation this
+                                                 step returns will be read (absent: True); an env may
+                                                 skip its camera render where False, giving its last
+                                                 frame again (envs/render.py)
 
 Unit level (batch ``[*B, N]``: N units per window, written by TrajectoryUnits
 offline and by UnitHistory online)::
@@ -68,6 +72,8 @@ STEP_COUNT_KEY = "step_count"
 EPISODE_KEY = "episode"
 #: what the env executed at a collected step; ``"action"`` keeps the label (the target)
 EXECUTED_ACTION_KEY = "executed_action"
+#: written beside ``"action"``: whether the observation this step returns will be read (absent: it will)
+RENDER_KEY = "render"
 
 #: camera name (as the model and the units call it) -> step-level key
 CAMERA_KEYS = {"image": IMAGE_KEY, "wrist_image": WRIST_IMAGE_KEY}
@@ -101,6 +107,7 @@ __all__ = [
     "INSTRUCTION_KEY",
     "NO_LANGUAGE",
     "PANDA_FINGER_RANGE",
+    "RENDER_KEY",
     "STATE_KEY",
     "STEP_COUNT_KEY",
     "SUBTASKS_DONE_KEY",

@@ -55,7 +55,7 @@ from torchrl.envs import GymEnv, StepCounter, TerminateTransform, Transform, Tra
 from torchrl.envs.gym_like import BaseInfoDictReader
 
 from worldagen_rl.envs.registry import EnvInfo, register
-from worldagen_rl.envs.render import fast_render_model, fast_render_scene
+from worldagen_rl.envs.render import fast_render_model, fast_render_scene, render_requested
 from worldagen_rl.keys import (
     ACTION_KEY,
     IMAGE_KEY,
@@ -160,7 +160,11 @@ class MujocoCameras(Transform):
     there), it is called before each frame. Images are uint8, 3 x H x W, the
     right way up. The GL context is made at the first frame, in the process
     that steps the env (so that :class:`~torchrl.envs.ParallelEnv` workers
-    each make their own).
+    each make their own). A step whose action tensordict says ``"render"``
+    False (its observation will not be read, :mod:`worldagen_rl.envs.render`)
+    gives the last frames again without rendering; the render callback still
+    runs, since Fetch's ``mj_forward`` there refreshes the positions that its
+    next action's mocap target is read from. Resets always render.
 
     Args:
         cameras: ``{out_key: camera}``, a camera being the name of a camera
@@ -198,6 +202,9 @@ class MujocoCameras(Transform):
         self._renderer: mujoco.Renderer | None = None
         self._mjv_cameras: dict[NestedKey, str | mujoco.MjvCamera] | None = None
         self._sim = None
+        self._last: dict[NestedKey, torch.Tensor] | None = None
+        #: camera frames rendered so far
+        self.frames_rendered = 0
 
     def _sim_env(self):
         if self._sim is not None:
@@ -226,25 +233,37 @@ class MujocoCameras(Transform):
         self._mjv_cameras = resolved
         self._renderer = _make_renderer(model, self.size, self.fast)
 
-    def render(self) -> dict[NestedKey, torch.Tensor]:
-        """One frame per camera, as ``{out_key: uint8 tensor [3, H, W]}``."""
+    def render(self, *, skip: bool = False) -> dict[NestedKey, torch.Tensor]:
+        """One frame per camera, as ``{out_key: uint8 tensor [3, H, W]}``.
+
+        Keyword Args:
+            skip (bool): give the last frames again instead (after the render
+                callback, whose side effects on the simulation stay). Defaults to ``False``.
+        """
         sim_env = self._sim_env()
         if self._renderer is None:
             self._setup(sim_env.model)
         callback = getattr(sim_env, "_render_callback", None)
         if callback is not None:
             callback()
+        if skip and self._last is not None:
+            return {key: frame.clone() for key, frame in self._last.items()}
         frames = {}
         for key, cam in self._mjv_cameras.items():
             self._renderer.update_scene(sim_env.data, camera=cam)
             frame = self._renderer.render()
             frames[key] = torch.from_numpy(frame).permute(2, 0, 1).contiguous()
+        self.frames_rendered += len(frames)
+        self._last = {key: frame.clone() for key, frame in frames.items()}
         return frames
 
-    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        for key, frame in self.render().items():
+    def _call(self, next_tensordict: TensorDictBase, *, skip: bool = False) -> TensorDictBase:
+        for key, frame in self.render(skip=skip).items():
             next_tensordict.set(key, frame)
         return next_tensordict
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return self._call(next_tensordict, skip=not render_requested(tensordict))
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         return self._call(tensordict_reset)
@@ -265,6 +284,7 @@ class MujocoCameras(Transform):
             self._renderer.close()
             self._renderer = None
         self._sim = None
+        self._last = None
 
     def __getstate__(self):
         # a GL context cannot travel between processes; the copy makes its own.
@@ -273,6 +293,7 @@ class MujocoCameras(Transform):
         state["_renderer"] = None
         state["_mjv_cameras"] = None
         state["_sim"] = None
+        state["_last"] = None
         return state
 
 

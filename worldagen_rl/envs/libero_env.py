@@ -95,7 +95,7 @@ from torchrl.envs.libs.libero import LiberoWrapper
 from torchrl.envs.transforms.transforms import _apply_to_composite
 
 from worldagen_rl.envs.registry import EnvInfo, register
-from worldagen_rl.envs.render import fast_render_robosuite, make_robosuite_context_current
+from worldagen_rl.envs.render import CameraGate, fast_render_robosuite, make_robosuite_context_current, render_requested
 from worldagen_rl.envs.shifts import ComposeShift, ShiftError, make_shift
 from worldagen_rl.errors import SetupError
 from worldagen_rl.keys import PANDA_FINGER_RANGE, STATE_KEY
@@ -420,6 +420,9 @@ class LiberoSimEnv(LiberoWrapper):
         self.raw_obs: dict | None = None
         if render and fast_render:
             fast_render_robosuite(sim_env.sim)
+        make_robosuite_context_current(sim_env.sim)
+        #: skips the camera renders of steps whose observation is not read (``"render"`` False in the action)
+        self.camera_gate = CameraGate(sim_env.env, camera_names) if render else None
         self.shift: ComposeShift | None = None
         if scene is not None:
             scene.apply_libero(sim_env.env, scene=self.scene)
@@ -521,6 +524,8 @@ class LiberoSimEnv(LiberoWrapper):
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         # robosuite renders into whatever GL context is current (another env's, after several were built)
         make_robosuite_context_current(self._env.sim)
+        if self.camera_gate is not None:
+            self.camera_gate.render = True  # resets always render
         # robosuite's grippers integrate their command (current_action); a hard reset rebuilds them at zero,
         # a soft one keeps the last episode's: zero it, so every episode starts as the benchmark's does
         for robot in self._env.env.robots:
@@ -531,6 +536,8 @@ class LiberoSimEnv(LiberoWrapper):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         make_robosuite_context_current(self._env.sim)
+        if self.camera_gate is not None:  # where the policy will not read this step's frames, the last ones again
+            self.camera_gate.render = render_requested(tensordict)
         return super()._step(tensordict)
 
     def __repr__(self) -> str:

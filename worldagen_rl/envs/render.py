@@ -11,18 +11,45 @@ the geometry, lights, materials and cameras are untouched.
 it must be set before the context exists, or the context must be rebuilt
 (robosuite builds its context inside ``robosuite.make``). The scene flags are
 read at every render.
+
+Rendering only what is read: a policy that reads frames only at some steps
+(the chunk executor, :class:`~worldagen_rl.transforms.multistep.UnitChunkExecutor`,
+plans once per unit) writes :data:`~worldagen_rl.keys.RENDER_KEY` beside each
+action, False where the observation that step returns will not be read. Each
+env reads it in its step (:func:`render_requested`; absent means render, so
+every other caller is unchanged) and, where False, skips its camera render and
+gives the last rendered frame again, so that specs and shapes stay fixed and
+the physics is untouched: robosuite and LIBERO through :class:`CameraGate`,
+gymnasium-robotics in :class:`~worldagen_rl.envs.gym_robotics.MujocoCameras`.
+Resets always render. :class:`RenderFlag` declares the key as an input of an
+env, which is what carries it into the workers of a
+:class:`~torchrl.envs.ParallelEnv` (a :class:`~torchrl.envs.SerialEnv` hands
+its sub-envs the whole action tensordict; a ParallelEnv only the keys its
+workers' specs declare).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
+
 import mujoco
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import Categorical, Composite
+from torchrl.envs import EnvBase, Transform, TransformedEnv
+
+from worldagen_rl.keys import RENDER_KEY
 
 __all__ = [
+    "CameraGate",
     "EXPENSIVE_SCENE_FLAGS",
+    "RenderFlag",
     "fast_render_model",
     "fast_render_scene",
     "fast_render_robosuite",
     "make_robosuite_context_current",
+    "render_on_request",
+    "render_requested",
 ]
 
 #: scene flags turned off by the fast mode: they cost most of a CPU frame.
@@ -112,3 +139,137 @@ def make_robosuite_context_current(sim) -> None:
     context = getattr(sim, "_render_context_offscreen", None)
     if context is not None:
         context.gl_ctx.make_current()
+
+
+# --------------------------------------------------------------------------- rendering only what is read
+
+
+def render_requested(tensordict: TensorDictBase | None) -> bool:
+    """Whether the step of ``tensordict`` (an unbatched env's input) must render: its
+    :data:`~worldagen_rl.keys.RENDER_KEY`, True where absent.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> render_requested(TensorDict({"action": torch.zeros(2)})), render_requested(None)
+        (True, True)
+        >>> render_requested(TensorDict({"render": torch.tensor([False])}))
+        False
+    """
+    value = None if tensordict is None else tensordict.get(RENDER_KEY, None)
+    return True if value is None else bool(value.all())
+
+
+class CameraGate:
+    """Lets a robosuite (or LIBERO) env skip its camera renders, giving the last frame again.
+
+    Wraps the sensor of each camera's ``<camera>_image`` observable. While
+    :attr:`render` is True the sensor renders as before; while False it
+    returns the frame it rendered last. Nothing else changes: the observable
+    keeps its own sampling clock (robosuite samples a camera at a fixed
+    sub-step of each control step), so a frame rendered after skipped steps is
+    the frame that rendering every step gives (disabling the observable
+    instead, ``set_enabled(False)``, would restart that clock when enabled
+    again and drop the image from the observation dict meanwhile). RGB only:
+    a depth sensor that reads the render's cache is not gated.
+
+    Args:
+        robosuite_env: the robosuite environment (``RobosuiteEnv.sim_env``,
+            LIBERO's ``OffScreenRenderEnv.env``), built with ``hard_reset=False``
+            (a hard reset rebuilds the sensors).
+        cameras: the cameras whose renders may be skipped.
+
+    Attributes:
+        render (bool): render at the next sensor update. Defaults to ``True``.
+        frames_rendered (int): camera frames rendered so far.
+    """
+
+    def __init__(self, robosuite_env, cameras: Sequence[str]) -> None:
+        self.render = True
+        self.frames_rendered = 0
+        for camera in cameras:
+            name = f"{camera}_image"
+            # robosuite has no public getter for an observable's sensor; modify_observable sets it (and calls
+            # it once to read its shape, a render while self.render is True)
+            sensor = robosuite_env._observables[name]._sensor
+            robosuite_env.modify_observable(name, "sensor", self._gated(sensor))
+
+    def _gated(self, sensor: Callable) -> Callable:
+        last = None
+
+        def gated(obs_cache):
+            nonlocal last
+            if self.render or last is None:
+                last = sensor(obs_cache)
+                self.frames_rendered += 1
+            return last
+
+        gated.__modality__ = sensor.__modality__  # what robosuite's @sensor decorator sets
+        return gated
+
+
+class RenderFlag(Transform):
+    """Declares :data:`~worldagen_rl.keys.RENDER_KEY` as an input of the env it wraps.
+
+    The key goes into the env's state spec (so that a
+    :class:`~torchrl.envs.ParallelEnv` of such envs copies it into its
+    workers with the action) and its observation spec: it is written True at
+    every reset and after every step, so that what a policy does not set
+    again the next step means "render", also in a ParallelEnv's buffers,
+    which keep a key's last value. Put it in each worker
+    (:func:`render_on_request`), not around the batched env.
+
+    Examples:
+        >>> from torchrl.envs.utils import check_env_specs
+        >>> from torchrl.testing.mocking_classes import ContinuousActionVecMockEnv
+        >>> env = TransformedEnv(ContinuousActionVecMockEnv(), RenderFlag())
+        >>> check_env_specs(env)
+        >>> td = env.reset()
+        >>> td["render"]
+        tensor([True])
+        >>> td["action"], td["render"] = env.action_spec.rand(), torch.tensor([False])
+        >>> env.step(td)["next", "render"]  # the next step renders unless the policy says otherwise
+        tensor([True])
+    """
+
+    def __init__(self) -> None:
+        super().__init__(in_keys=[], out_keys=[RENDER_KEY])
+
+    def _flag_spec(self, spec: Composite) -> Categorical:
+        return Categorical(2, shape=(*spec.shape, 1), dtype=torch.bool, device=spec.device)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        observation_spec[RENDER_KEY] = self._flag_spec(observation_spec)
+        return observation_spec
+
+    def transform_state_spec(self, state_spec: Composite) -> Composite:
+        state_spec[RENDER_KEY] = self._flag_spec(state_spec)
+        return state_spec
+
+    def _set(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict.set(RENDER_KEY, torch.ones(*tensordict.shape, 1, dtype=torch.bool, device=tensordict.device))
+        return tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._set(tensordict_reset)
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return self._set(next_tensordict)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return tensordict
+
+
+def render_on_request(factory: Callable[[], EnvBase]) -> TransformedEnv:
+    """``factory()`` behind a :class:`RenderFlag`: a (picklable, with ``functools.partial``) worker of a batched
+    env whose policy writes :data:`~worldagen_rl.keys.RENDER_KEY`.
+
+    Examples:
+        >>> from functools import partial
+        >>> from torchrl.envs import SerialEnv
+        >>> from torchrl.testing.mocking_classes import ContinuousActionVecMockEnv
+        >>> env = SerialEnv(2, partial(render_on_request, ContinuousActionVecMockEnv))
+        >>> "render" in env.full_state_spec.keys()
+        True
+        >>> env.close(raise_if_closed=False)
+    """
+    return TransformedEnv(factory(), RenderFlag())

@@ -26,6 +26,11 @@ Actions (7, in [-1, 1], clipped): position delta (3), axis-angle delta (3)
 (at most 0.05 m and 0.5 rad per step, world frame), gripper (+1 close,
 -1 open).
 
+A step whose action tensordict says ``"render"`` False (the chunk executor's
+"this observation will not be read") skips the camera renders and gives the
+last frames again (:class:`~worldagen_rl.envs.render.CameraGate`); resets
+always render.
+
 Episodes end on success (``terminate_on_success=True``) or are truncated at
 the task's horizon (:data:`TASKS`): Lift 200, Stack 400, PickPlaceCan 400,
 NutAssemblyRound 400, Door 400 and the four-object PickPlace chain 1500 env
@@ -60,7 +65,12 @@ from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded  
 from torchrl.envs import EnvBase  # noqa: E402
 
 from worldagen_rl.envs.registry import EnvInfo, register  # noqa: E402
-from worldagen_rl.envs.render import fast_render_robosuite, make_robosuite_context_current  # noqa: E402
+from worldagen_rl.envs.render import (  # noqa: E402
+    CameraGate,
+    fast_render_robosuite,
+    make_robosuite_context_current,
+    render_requested,
+)
 from worldagen_rl.keys import (  # noqa: E402
     ACTION_KEY,
     IMAGE_KEY,
@@ -345,6 +355,9 @@ class RobosuiteEnv(EnvBase):
             )
         if self.fast_render and cameras:
             fast_render_robosuite(self.sim_env.sim)
+        make_robosuite_context_current(self.sim_env.sim)
+        #: skips the camera renders of steps whose observation is not read (``"render"`` False in the action)
+        self.camera_gate = CameraGate(self.sim_env, cameras) if cameras else None
         self.shift = None
         self._shift_undo = None
         self.set_shift(scene)
@@ -510,6 +523,8 @@ class RobosuiteEnv(EnvBase):
     # ------------------------------------------------------------------ EnvBase
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         make_robosuite_context_current(self.sim_env.sim)
+        if self.camera_gate is not None:
+            self.camera_gate.render = True  # resets always render
         obs = self.sim_env.reset()
         self._elapsed = 0
         self._subtasks_done = 0
@@ -523,6 +538,8 @@ class RobosuiteEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get(ACTION_KEY).detach().cpu().numpy().astype(np.float64)
         make_robosuite_context_current(self.sim_env.sim)
+        if self.camera_gate is not None:  # where the policy will not read this step's frames, the last ones again
+            self.camera_gate.render = render_requested(tensordict)
         obs, _, _, _ = self.sim_env.step(np.clip(action, -1.0, 1.0))
         self._elapsed += 1
         success, newly_done = self._update_progress()

@@ -42,11 +42,11 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from tqdm.auto import tqdm
 
-from worldagen_rl.envs.runtime import PHYSICS_UNSTABLE_KEY, SEED_KEY
+from worldagen_rl.envs.runtime import PHYSICS_UNSTABLE_KEY, SEED_KEY, close_env
 from worldagen_rl.keys import IMAGE_KEY, SUBTASKS_DONE_KEY, SUCCESS_KEY
 from worldagen_rl.recipe import changed_keys, eval_seed, flat_keys, load_recipe, save_recipe, task_names
 from worldagen_rl.io import json_digest, sha256_file, write_atomic
-from worldagen_rl.train.factory import check_trained_envs
+from worldagen_rl.train.factory import check_trained_envs, make_policy_env
 from worldagen_rl.train.metrics import SuccessRate, average_chain_length, markdown_table
 
 
@@ -330,6 +330,11 @@ def play_episodes(cfg: DictConfig, policy, task: str, seeds, *, shift=None, wrap
     detection act: :func:`~worldagen_rl.train.factory.make_policy_env`, then
     :func:`rollout_episodes`; the env is closed after, also after a dead worker.
 
+    The env renders only the frames the policy reads (and those of the
+    episodes' unit grid, which the world-model error of kept rollouts reads),
+    every frame where videos are kept (``keep_frames``) or online TTT learns
+    from the live frames (``wrap``).
+
     Args:
         shift: the scene's shift (``None``: the recipe's ``env.shift``).
         wrap: ``wrap(actor) -> policy`` acts instead of the actor (online TTT).
@@ -337,11 +342,9 @@ def play_episodes(cfg: DictConfig, policy, task: str, seeds, *, shift=None, wrap
     Returns:
         :func:`rollout_episodes`' episodes, frames and rollouts.
     """
-    from worldagen_rl.envs.runtime import close_env
-    from worldagen_rl.train.factory import make_policy_env
-
     seeds = [int(s) for s in seeds]
-    env, actor = make_policy_env(cfg, policy, task, seed=seeds[0], shift=shift)
+    env, actor = make_policy_env(cfg, policy, task, seed=seeds[0], shift=shift,
+                                 render_all=bool(keep_frames) or wrap is not None)
     try:
         return rollout_episodes(env, wrap(actor) if wrap is not None else actor, len(seeds), seeds=seeds,
                                 keep_frames=keep_frames, keep_rollouts=keep_rollouts, progress=progress,

@@ -17,6 +17,9 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from worldagen_rl.envs import make_env
+from worldagen_rl.envs.render import render_on_request
+from worldagen_rl.envs.runtime import GuardedFactory, close_env, seeded_env
 from worldagen_rl.errors import CheckpointError
 from worldagen_rl.keys import CAMERA_KEYS, EXECUTED_ACTION_KEY, VECTOR_KEY
 from worldagen_rl.recipe import ModelConfig, RecipeError, check_logger, store_paths, task_names
@@ -537,7 +540,8 @@ def load_policy(cfg: DictConfig, checkpoint: str | None = None):
     return policy
 
 
-def make_policy_env(cfg: DictConfig, policy, task: str, *, seed: int, shift=None, workers: int | None = None):
+def make_policy_env(cfg: DictConfig, policy, task: str, *, seed: int, shift=None, workers: int | None = None,
+                    render_all: bool = True):
     """The env the policy acts in (batched over ``eval.workers``) and its chunk-executing actor.
 
     The unit layout, scaling and instruction encoding are the policy's
@@ -551,13 +555,14 @@ def make_policy_env(cfg: DictConfig, policy, task: str, *, seed: int, shift=None
     workers; each step carries its episode's seed under
     :data:`~worldagen_rl.envs.runtime.SEED_KEY` for
     :func:`~worldagen_rl.train.evaluate.rollout_episodes` to pick them by.
+
+    With ``render_all=False`` the env renders only the frames the policy reads
+    (the executor's ``"render"`` flag, :mod:`worldagen_rl.envs.render`); keep
+    the default wherever every frame is kept (videos, exploration, online TTT).
     """
     from functools import partial
 
     from torchrl.envs import Compose, InitTracker, ParallelEnv, SerialEnv, StepCounter, TransformedEnv
-
-    from worldagen_rl.envs.runtime import GuardedFactory, close_env, seeded_env
-    from worldagen_rl.envs import make_env
 
     workers = workers or cfg.eval.workers
     kwargs = env_kwargs(cfg)
@@ -569,6 +574,8 @@ def make_policy_env(cfg: DictConfig, policy, task: str, *, seed: int, shift=None
         partial(seeded_env, partial(make_env, task, seed=seed, **kwargs), seed, offset=w, stride=workers)
         for w in range(workers)
     ]
+    if not render_all:  # each worker declares the flag: a ParallelEnv hands its workers only the keys they declare
+        factories = [partial(render_on_request, f) for f in factories]
     if workers > 1:
         # MuJoCo's warnings are readable only inside a worker: each guards its own physics
         factories = [GuardedFactory(f) for f in factories]
@@ -592,6 +599,8 @@ def make_policy_env(cfg: DictConfig, policy, task: str, *, seed: int, shift=None
     )
     actor = policy.executor(replan_interval=replan, temporal_ensemble=ensemble, world_step=cfg.eval.world_step,
                             approximate_slide=cfg.eval.approximate_slide)
+    if not render_all:  # the executor flags the steps whose observation the policy's unit history will read
+        actor.set_reads(env.transform[-1])
     return env, actor
 
 

@@ -45,7 +45,13 @@ from worldagen_rl.keys import (
     UNIT,
     VECTOR_KEY,
 )
-from worldagen_rl.transforms.units import check_unit_sizes, gather_units, unit_containing, unit_start
+from worldagen_rl.transforms.units import (
+    check_unit_sizes,
+    gather_units,
+    observation_indices,
+    unit_containing,
+    unit_start,
+)
 
 __all__ = ["UnitHistory"]
 
@@ -218,14 +224,39 @@ class UnitHistory(Transform):
 
     # ---------------------------------------------------------------- the view
 
-    def _view(self, batch_shape: torch.Size) -> TensorDict:
-        k, C = self.history, self.capacity
-        t = self._t
+    def _grid(self, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(unit_ids [..., k + 1], shift [...])``: the units of the view at episode step ``t``
+        (negative where the episode has not reached them) and where their grid starts."""
         shift = torch.zeros_like(t)
         if self.anchor == "current":
             shift = torch.where(t < self.n, t, (t - self.n) % self.m)
         j = unit_containing(t - shift, self.n, self.m)
-        unit_ids = j.unsqueeze(-1) + torch.arange(-k, 1, device=j.device)
+        return j.unsqueeze(-1) + torch.arange(-self.history, 1, device=j.device), shift
+
+    def read_steps(self, t: torch.Tensor) -> torch.Tensor:
+        """The episode steps whose frames the view at episode step ``t`` holds, ``[..., (k + 1) n]``.
+
+        Each unit's observation chunk (the causal rule where set), on the
+        episode's grid or, with ``anchor="current"``, on the grid that starts
+        at ``t``; ``-1`` for history slots the episode has not reached. A
+        policy that reads the view only where it plans reads these frames
+        alone (:class:`~worldagen_rl.transforms.multistep.UnitChunkExecutor`
+        renders only them).
+
+        Examples:
+            >>> UnitHistory(n=1, m=3, history=2).read_steps(torch.tensor([4, 7])).tolist()
+            [[0, 1, 4], [1, 4, 7]]
+            >>> UnitHistory(n=1, m=3, history=1, anchor="current").read_steps(torch.tensor([5])).tolist()
+            [[2, 5]]
+        """
+        unit_ids, shift = self._grid(t)
+        steps = observation_indices(unit_ids.clamp_min(0), self.n, self.m, self.causal) + shift[..., None, None]
+        steps = steps.masked_fill((unit_ids < 0).unsqueeze(-1), -1)
+        return steps.flatten(-2)
+
+    def _view(self, batch_shape: torch.Size) -> TensorDict:
+        k, C = self.history, self.capacity
+        unit_ids, shift = self._grid(self._t)
         empty = unit_ids < 0
 
         def to_position(grid_steps: torch.Tensor) -> torch.Tensor:
@@ -254,7 +285,7 @@ class UnitHistory(Transform):
         content.set("is_pad", empty)
         content.set(ACTION_IS_PAD_KEY, content.get(ACTION_IS_PAD_KEY) | empty.unsqueeze(-1))
         if self._strings:
-            rows = torch.arange(unit_ids.shape[0], device=j.device).unsqueeze(-1)
+            rows = torch.arange(unit_ids.shape[0], device=unit_ids.device).unsqueeze(-1)
             ids = self._ring.get(_INSTRUCTION_ID)[rows, first_pos].masked_fill(empty, -1)
             table = self._strings + [""]
             strings = [[table[i] for i in row] for row in ids.tolist()]

@@ -16,6 +16,17 @@ grid slides so that every step starts a unit (and a model trained with
 every step and executes, for each step, the average of every chunk's
 prediction for it, weighted ``exp(-k i)`` from the oldest (``i = 0``) to the
 newest, as ACT does (Zhao et al., 2023); TorchRL has no such executor.
+
+Rendering only what is read: given the :class:`~worldagen_rl.transforms.history.UnitHistory`
+its actor reads (``reads=``), the executor writes
+:data:`~worldagen_rl.keys.RENDER_KEY` beside each action, True exactly where
+the observation that step returns will be read: by the history's view at a
+step where the actor plans (the frames it holds, which the actor's cache and
+world step read too), or as a unit of the episode's own grid (what a
+teacher-forced world-model error cuts from kept rollouts; with the default
+clock these are the same frames). The env skips its camera render elsewhere
+(:mod:`worldagen_rl.envs.render`): with ``n = 1`` and ``m`` steps a unit, one
+step in ``m`` renders; with ``replan_interval=1`` or a temporal ensemble, every step.
 """
 
 from __future__ import annotations
@@ -26,7 +37,9 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.modules.tensordict_module.actors import MultiStepActorWrapper
 
-from worldagen_rl.transforms.units import check_unit_sizes
+from worldagen_rl.keys import RENDER_KEY
+from worldagen_rl.transforms.history import UnitHistory
+from worldagen_rl.transforms.units import check_unit_sizes, observation_indices
 
 __all__ = ["UnitChunkExecutor"]
 
@@ -68,6 +81,10 @@ class UnitChunkExecutor(MultiStepActorWrapper):
         binary_dims (sequence of int): action dimensions that are a sign
             (the gripper, +1 / -1): their ensembled average is thresholded
             back to +1 / -1. Defaults to ``(-1,)``.
+        reads (UnitHistory, optional): the history the actor reads: write
+            :data:`~worldagen_rl.keys.RENDER_KEY` (bool ``[*B, 1]``) at each
+            step, whether the observation it returns will be read (or later,
+            :meth:`set_reads`). Defaults to ``None`` (no flag: every step renders).
         action_keys, chunk_keys, init_key: as in
             :class:`~torchrl.modules.tensordict_module.actors.MultiStepActorWrapper`.
 
@@ -98,6 +115,17 @@ class UnitChunkExecutor(MultiStepActorWrapper):
         ...     td["is_init"] = torch.zeros(1, 1, dtype=torch.bool)
         >>> executed  # the mean over the chunks planned at t - 2, t - 1, t (unit 0's only for step 0)
         [0.0, 1.0, 1.5, 2.0, 3.0]
+        >>> from worldagen_rl.transforms.history import UnitHistory
+        >>> policy = UnitChunkExecutor(actor, n=1, m=3, reads=UnitHistory(n=1, m=3, history=2))
+        >>> td = TensorDict({"is_init": torch.ones(1, 1, dtype=torch.bool)}, batch_size=[1])
+        >>> read = []
+        >>> for t in range(7):
+        ...     td["step"] = torch.tensor([[t]])
+        ...     td = policy(td)
+        ...     read.append(int(td["render"]))  # will the observation of step t + 1 be read?
+        ...     td["is_init"] = torch.zeros(1, 1, dtype=torch.bool)
+        >>> read  # the frames of steps 1, 4, 7: where the next plans read
+        [1, 0, 0, 1, 0, 0, 1]
     """
 
     def __init__(
@@ -112,6 +140,7 @@ class UnitChunkExecutor(MultiStepActorWrapper):
         action_keys: list[NestedKey] | None = None,
         chunk_keys: list[NestedKey] | None = None,
         init_key: NestedKey | None = None,
+        reads: UnitHistory | None = None,
     ) -> None:
         check_unit_sizes(n, m)
         if replan_interval is not None and not (1 <= int(replan_interval) <= m and int(replan_interval) == replan_interval):
@@ -138,6 +167,7 @@ class UnitChunkExecutor(MultiStepActorWrapper):
         self.binary_dims = tuple(binary_dims)
         self._chunks: torch.Tensor | None = None  # [B, m (age), m, A]: the chunk planned `age` steps ago
         self._valid: torch.Tensor | None = None  # [B, m (age), m]
+        self.set_reads(reads)
 
     @property
     def chunk_index_key(self) -> NestedKey:
@@ -145,8 +175,51 @@ class UnitChunkExecutor(MultiStepActorWrapper):
         return _replace_last(self.init_key, "chunk_index")
 
     @property
+    def reads(self) -> UnitHistory | None:
+        """The history the actor reads (``None``: no render flag is written); set with :meth:`set_reads`."""
+        return self._reads
+
+    def set_reads(self, history: UnitHistory | None) -> UnitChunkExecutor:
+        """Writes :data:`~worldagen_rl.keys.RENDER_KEY` from now on, for the frames ``history`` holds
+        where the actor plans (``None``: stop writing it). Returns the executor."""
+        if history is not None and not isinstance(history, UnitHistory):
+            raise TypeError(f"UnitChunkExecutor.set_reads: a UnitHistory or None, got {type(history).__name__}")
+        if history is not None and (history.n, history.m) != (self.n, self.m):
+            raise ValueError(f"UnitChunkExecutor(n={self.n}, m={self.m}): reads a history of other units "
+                             f"(n={history.n}, m={history.m})")
+        # the env's transform, not a part of this module (no submodule: not in its state, not moved with it)
+        object.__setattr__(self, "_reads", history)
+        self._read = None  # [S] bool: whether the frame of episode step s is read
+        return self
+
+    @property
     def out_keys(self):
-        return [*super().out_keys, self.chunk_index_key, *self._passed_keys()]
+        return [*super().out_keys, self.chunk_index_key, *self._passed_keys(),
+                *([RENDER_KEY] if self._reads is not None else [])]
+
+    def _read_table(self, size: int) -> torch.Tensor:
+        """``[>= size]`` bool: whether the frame of each episode step is read (see the module's docstring)."""
+        if self._read is None or self._read.numel() < size:
+            size = max(size, 2 * self._read.numel() if self._read is not None else 256)
+            # a plan reads frames at most `capacity` steps back: the plans up to there decide every step < size
+            span = size + self._reads.capacity
+            first = min(self.n, self.interval)
+            plans = torch.cat([torch.zeros(1, dtype=torch.long), torch.arange(first, span, self.interval)])
+            grid = observation_indices(torch.arange(span), self.n, self.m, self._reads.causal)
+            steps = torch.cat([self._reads.read_steps(plans).flatten(), grid.flatten()])
+            read = torch.zeros(size, dtype=torch.bool)
+            read[steps[(steps >= 0) & (steps < size)]] = True
+            self._read = read
+        return self._read
+
+    def _write_render(self, tensordict: TensorDictBase) -> None:
+        """Writes whether the observation each row's step returns (that of step t + 1) will be read."""
+        counter = tensordict.get(self.counter_key).long()  # actions of the current chunk run, this one included
+        chunk_index = tensordict.get(self.chunk_index_key)
+        start = torch.where(chunk_index == 0, 0, min(self.n, self.interval) + (chunk_index - 1) * self.interval)
+        following = start + counter  # t + 1
+        read = self._read_table(int(following.max()) + 1).to(following.device)
+        tensordict.set(RENDER_KEY, read[following].reshape(*tensordict.shape, 1))
 
     def _passed_keys(self) -> list:
         """The actor's per-row outputs besides its chunk that each step carries (the world step's live error)."""
@@ -199,6 +272,8 @@ class UnitChunkExecutor(MultiStepActorWrapper):
         tensordict = super().forward(tensordict)
         if self.temporal_ensemble is not None:
             self._ensemble(tensordict)
+        if self._reads is not None:
+            self._write_render(tensordict)
         return tensordict
 
     def _ensemble(self, tensordict: TensorDictBase) -> None:
