@@ -1,4 +1,4 @@
-"""LIBERO env steps per second on its real simulator: two cameras at 64 and 128 px, and the cameras off.
+"""LIBERO env steps per second on its real simulator: two cameras at 64 and 128 px, the cameras off, and evaluation.
 
 Run from the LIBERO venv (``scripts/libero_venv.sh``)::
 
@@ -11,7 +11,13 @@ each figure is the median over the blocks, after a warm-up, with
 ``steps_per_cpu_s`` (steps per CPU-second of this process, its render
 threads included) beside the wall-clock rate, as ``benchmarks/envs.py``
 does. Two cameras at 128 px are measured with the default render (MSAA,
-shadows, reflections, skybox) too, for the fast render's ratio. Writes
+shadows, reflections, skybox) too, for the fast render's ratio.
+
+``eval``: env steps per second while a policy acts, evaluation's path, at
+``recipes/libero_10``'s units (n=1, m=3) and 128 px with both cameras,
+rendering every step vs only the frames the policy reads (one step in m),
+with their ratio measured in the same run (:func:`benchmarks.render.eval_rates`;
+target: at least 25 steps/s rendering only what is read). Writes
 ``benchmarks/results/libero.json``.
 """
 
@@ -29,8 +35,13 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch  # noqa: E402
 
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
 # imports torchrl, which must come before LIBERO: robosuite first crashes when tensordict loads triton
 from worldagen_rl.envs.libero_env import libero_available, make_libero_env  # noqa: E402
+
+from benchmarks.render import RECIPES, eval_rates, recipe_units  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results" / "libero.json"
 SUITE, TASK = "libero_object", 0
@@ -99,6 +110,18 @@ def run(quick: bool = False) -> dict:
         results["cases"].append(row)
         print(f"{label:36s} {row['steps_per_s']:7.1f} steps/s ({row['steps_per_cpu_s']:.1f}/cpu-s), "
               f"blocks {row['blocks']}, built in {build_s:.1f} s", flush=True)
+    units = recipe_units(RECIPES / "libero_10" / "pretrain.yaml")
+    horizon, repeats = (30, 2) if quick else (90, 3)
+    results["eval"] = eval_rates(units["task"], size=units["size"], cameras=["image", "wrist_image"], n=units["n"],
+                                 m=units["m"], units=units["units"], horizon=horizon, episodes=1, repeats=repeats,
+                                 env_only_steps=horizon)
+    results["eval"]["recipe"] = units["recipe"]
+    results["eval"]["target_25_steps_per_s"] = results["eval"]["only_read"]["steps_per_s"] >= 25
+    row = results["eval"]
+    for mode in ("every_step", "only_read"):
+        print(f"eval, m={row['m']}, 128 px, {mode:10s} {row[mode]['steps_per_s']:7.1f} steps/s "
+              f"(env only {row[mode]['env_only_steps_per_s']:.1f}), blocks {row[mode]['blocks']}", flush=True)
+    print(f"eval, only what is read / every step: {row['ratio']:.2f} (env only {row['env_only_ratio']:.2f})")
     by = {r["case"]: r for r in results["cases"]}
     if "two cameras 128 px, default render" in by:
         fast, default = by["two cameras 128 px"], by["two cameras 128 px, default render"]

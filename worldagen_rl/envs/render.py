@@ -272,4 +272,4 @@ def render_on_request(factory: Callable[[], EnvBase]) -> TransformedEnv:
         True
         >>> env.close(raise_if_closed=False)
     """
-    return TransformedEnv(factory(), RenderFlag())
+    return TransformedEnv(factory(), RenderFlag(), auto_unwrap=True)  # one TransformedEnv, as seeded_env's
