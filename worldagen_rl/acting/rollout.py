@@ -295,6 +295,11 @@ def play_episodes(cfg: DictConfig, policy, task: str, seeds, *, shift=None, wrap
     detection act: :func:`~worldagen_rl.acting.policy_env.make_policy_env`, then
     :func:`rollout_episodes`; the env is closed after, also after a dead worker.
 
+    The env renders only the frames the policy reads (and those of the
+    episodes' unit grid, which the world-model error of kept rollouts reads),
+    every frame where videos are kept (``keep_frames``) or online TTT learns
+    from the live frames (``wrap``).
+
     Args:
         shift: the scene's shift (``None``: the recipe's ``env.shift``).
         wrap: ``wrap(actor) -> policy`` acts instead of the actor (online TTT).
@@ -303,7 +308,8 @@ def play_episodes(cfg: DictConfig, policy, task: str, seeds, *, shift=None, wrap
         :func:`rollout_episodes`' episodes, frames and rollouts.
     """
     seeds = [int(s) for s in seeds]
-    env, actor = make_policy_env(cfg, policy, task, seed=seeds[0], shift=shift)
+    env, actor = make_policy_env(cfg, policy, task, seed=seeds[0], shift=shift,
+                                 render_all=bool(keep_frames) or wrap is not None)
     try:
         return rollout_episodes(env, wrap(actor) if wrap is not None else actor, len(seeds), seeds=seeds,
                                 keep_frames=keep_frames, keep_rollouts=keep_rollouts, progress=progress,
