@@ -88,7 +88,7 @@ def run_cell(suite: str, task_id: int, states: list[int], *, path: Path | None =
         commits.append(commit)
     start = time.perf_counter()
     # a soft reset between episodes (the model is not rebuilt: 0.1 s instead of about 7 here); its
-    # episodes are the hard reset's, bit for bit (tests/envs/experts/test_libero.py)
+    # episodes are the hard reset's, bit for bit (tests/envs/experts/test_libero_experts.py)
     env, bench = make_task_env(suite, task_id, hard_reset=False)
     build_seconds = time.perf_counter() - start
     init = bench.get_task_init_states(task_id)

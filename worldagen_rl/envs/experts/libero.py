@@ -549,7 +549,7 @@ def _reset(env):
     A hard reset rebuilds the model and with it the gripper (whose ``current_action``
     integrates the open/close commands); a soft one keeps that memory from the last
     episode, which would make an episode depend on the one before. Zeroed, a soft
-    reset's episode is the hard reset's (tests/envs/experts/test_libero.py).
+    reset's episode is the hard reset's (tests/envs/experts/test_libero_experts.py).
     """
     obs = env.reset()
     inner = unwrap_libero(env)
