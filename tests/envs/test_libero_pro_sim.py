@@ -19,13 +19,14 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs  # torchrl before LIBERO: robosuite first crashes when triton loads
 
+from _libero_util import ON_LIBERO_SIM
+
 from worldagen_rl.envs.libero_env import (
     EPISODES_PER_TASK,
     LIBERO_PRO_BASE_SUITES,
     MAX_STEPS,
     PRO_ENV_SEED,
     _environment_states,
-    libero_available,
     make_libero_env,
 )
 from worldagen_rl.envs.registry import make_env
@@ -33,14 +34,7 @@ from worldagen_rl.envs.render import make_robosuite_context_current
 from worldagen_rl.envs.shifts import make_shift
 from worldagen_rl.errors import ShiftError
 
-pytestmark = [
-    pytest.mark.libero,
-    pytest.mark.skipif(
-        not libero_available(),
-        reason="LIBERO is not installed here: it lives in its own venv (scripts/libero_venv.sh, docs/libero.md)",
-    ),
-]
-os.environ.setdefault("MUJOCO_GL", "egl")
+pytestmark = ON_LIBERO_SIM
 SIZE = 64
 OPEN = torch.tensor([0.0] * 6 + [-1.0])
 SUITE = "libero_object"

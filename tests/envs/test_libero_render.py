@@ -14,16 +14,12 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs  # torchrl before LIBERO: robosuite first crashes when triton loads
 
-from worldagen_rl.envs.libero_env import libero_available, make_libero_env
+from _libero_util import ON_LIBERO_SIM
+
+from worldagen_rl.envs.libero_env import make_libero_env
 from worldagen_rl.envs.render import render_on_request
 
-pytestmark = [
-    pytest.mark.libero,
-    pytest.mark.skipif(
-        not libero_available(),
-        reason="LIBERO is not installed here: it lives in its own venv (scripts/libero_venv.sh, docs/libero.md)",
-    ),
-]
+pytestmark = ON_LIBERO_SIM
 
 
 def test_libero_acts_the_same_rendering_only_what_the_policy_reads():

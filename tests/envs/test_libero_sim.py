@@ -8,26 +8,19 @@ Elsewhere the module is skipped with the reason. Envs are few and shared
 (module-scoped fixtures): building one takes 4-25 s on the shared 2-core machine.
 """
 
-import os
-
 import numpy as np
 import pytest
 import torch
 from torchrl.envs.utils import check_env_specs  # torchrl before LIBERO: robosuite first crashes when triton loads
 
-from worldagen_rl.envs.libero_env import LIBERO_PRO_SUITES, MAX_STEPS, libero_available, make_libero_env
+from _libero_util import ON_LIBERO_SIM
+
+from worldagen_rl.envs.libero_env import LIBERO_PRO_SUITES, MAX_STEPS, make_libero_env
 from worldagen_rl.envs.registry import make_env
 from worldagen_rl.envs.shifts import make_shift
 from worldagen_rl.errors import ShiftError
 
-pytestmark = [
-    pytest.mark.libero,
-    pytest.mark.skipif(
-        not libero_available(),
-        reason="LIBERO is not installed here: it lives in its own venv (scripts/libero_venv.sh, docs/libero.md)",
-    ),
-]
-os.environ.setdefault("MUJOCO_GL", "egl")
+pytestmark = ON_LIBERO_SIM
 SIZE = 64
 OPEN = torch.tensor([0.0] * 6 + [-1.0])
 
