@@ -23,6 +23,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import secrets
 import signal
 import threading
 from pathlib import Path
@@ -40,26 +41,63 @@ __all__ = [
 ]
 
 
-def write_atomic(path: str | Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file renamed into place.
+def write_atomic(path: str | Path, data: str | bytes) -> None:
+    """Write ``data`` (text as UTF-8, or bytes) to ``path`` through a temporary file renamed into place.
 
     A process killed at any moment leaves the old file or the new one, never
-    a torn one (the temporary ``.<name>.tmp`` may be left beside it).
+    a torn one (its temporary ``.<name>.tmp-<pid>-<hex>`` may be left beside
+    it). Each writer has a temporary file of its own, so processes writing
+    the same path at once each replace it whole, the last rename winning.
+    The file's mode is the one ``open(path, "w")`` gives (``0o666`` less the
+    umask), and the rename is flushed to the folder.
+
+    Raises:
+        OSError: the write failed (a full disk, a file-size limit): ``path`` is left
+            as it was, the temporary file removed, and the error's filename is ``path``.
 
     Examples:
         >>> import tempfile
         >>> path = Path(tempfile.mkdtemp()) / "figures.json"
         >>> write_atomic(path, "{}")
-        >>> path.read_text()
-        '{}'
+        >>> write_atomic(path, b"[]")
+        >>> path.read_text(), [p.name for p in path.parent.iterdir()]
+        ('[]', ['figures.json'])
     """
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    payload = data.encode() if isinstance(data, str) else data
+    fd, tmp = _temporary(path)
+    try:
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(payload)
+                f.flush()
+                os.fsync(f.fileno())
+        except OSError as err:
+            raise OSError(err.errno, err.strerror, str(path)) from None
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    folder = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(folder)
+    finally:
+        os.close(folder)
+
+
+def _temporary(path: Path) -> tuple[int, Path]:
+    """A new file beside ``path`` that only this call holds, open for writing: ``(fd, its path)``.
+
+    Created as ``open()`` creates a file (``O_CREAT`` with mode ``0o666``, the kernel applying the
+    umask and the folder's default ACL), where ``tempfile.mkstemp`` would make it ``0o600``; ``O_EXCL``
+    makes the name this writer's own.
+    """
+    while True:
+        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
+        try:
+            return os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), 0o666), tmp
+        except FileExistsError:
+            continue
 
 
 def ignore_file_size_signal() -> None:

@@ -59,7 +59,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import re
 import shutil
 import tempfile
@@ -71,6 +70,7 @@ from typing import Any
 
 import torch
 from huggingface_hub import ModelCard, ModelCardData
+from safetensors.torch import save
 
 from worldagen_rl import hub
 from worldagen_rl.data.lerobot import CAMERA_FEATURES
@@ -727,14 +727,10 @@ class WorldAgenPolicy:
         Every file is written whole (through a temporary file), ``manifest.json`` last.
         ``license`` is the card's (:meth:`card_metadata`).
         """
-        from safetensors.torch import save_file
-
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
         state = {k: v.detach().cpu().contiguous() for k, v in self.model.state_dict().items()}
-        tmp = folder / ".model.safetensors.tmp"
-        save_file(state, str(tmp))
-        os.replace(tmp, folder / "model.safetensors")
+        write_atomic(folder / "model.safetensors", save(state))
         files = self.metadata_files(step=step, figures=figures, license=license)
         for name, data in sorted(files.items(), key=lambda item: callable(item[1])):  # the manifest last
             data = data(folder) if callable(data) else data

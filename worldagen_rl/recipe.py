@@ -34,6 +34,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from worldagen_rl.errors import RecipeError
+from worldagen_rl.io import write_atomic
 from worldagen_rl.models.config import PRESET_VALUES
 
 
@@ -742,10 +743,7 @@ def changed_keys(stored: dict, current: dict) -> list[str]:
 
 def save_recipe(cfg: DictConfig, path: str | Path) -> None:
     """Write the resolved recipe as JSON (atomically) beside a checkpoint or result."""
-    path = Path(path)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(OmegaConf.to_container(cfg, resolve=True), indent=2))
-    tmp.replace(path)
+    write_atomic(path, json.dumps(OmegaConf.to_container(cfg, resolve=True), indent=2))
 
 
 def recipe_keys(schema=Recipe, prefix: str = "") -> list[tuple[str, str, str, str]]:

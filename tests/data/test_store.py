@@ -482,14 +482,15 @@ def test_a_full_disk_while_listing_an_episode_leaves_it_out(filled, monkeypatch)
 
     path, _ = filled
     meta = (path / "meta.json").read_bytes()
-    real_dump = json.dump
+    real_fsync = os.fsync
 
-    def full(payload, f, **kwargs):
-        real_dump(payload, f, **kwargs)
-        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+    def full(fd):  # the disk fills as meta.json's new bytes reach it (io.write_atomic's temporary file)
+        if os.readlink(f"/proc/self/fd/{fd}").startswith(str(path / ".meta.json.tmp-")):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        real_fsync(fd)
 
     writer = TrajectoryStore.open(path, writable=True)
-    monkeypatch.setattr(store_module.json, "dump", full)
+    monkeypatch.setattr(store_module.os, "fsync", full)
     with pytest.raises(WriteError, match=rf"^{path}/meta.json: cannot be written \(No space left on device\); it is "
                                          "left as it was$"):
         writer.add_episode(make_episode(4, seed=9), seed=9)

@@ -101,7 +101,7 @@ def test_sigkill_then_rerun_keeps_finished_scenes(name, reference, tmp_path):
         assert (out / "scenes" / file).read_bytes() == data and (out / "scenes" / file).stat().st_mtime_ns == mtime
     assert json.loads((out / "ttt.json").read_text()) == json.loads(json.dumps(payload))
     assert not (out / "ttt_partial.json").exists()
-    assert [p.name for p in out.rglob(".*.tmp")] == []
+    assert [p.name for p in out.rglob(".*.tmp*")] == []
     for scene in payload["scenes"]:
         assert Path(scene["adapter_file"]).is_file() and (out / f"frames_{scene['scene']}.png").is_file()
         assert sha256_file(scene["adapter_file"]) == scene["adapter_sha256"]

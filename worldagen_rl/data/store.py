@@ -3,7 +3,7 @@
 Layout (one folder per store)::
 
     STORE/
-      meta.json              what the store holds; rewritten atomically (tmp + os.replace)
+      meta.json              what the store holds; rewritten atomically (io.write_atomic)
       .lock                  flock'ed by the one process that may write
       .verified              the key of the last full checksum pass (``verify="once"``)
       episodes/
@@ -77,7 +77,7 @@ from torchrl.data.replay_buffers.writers import ImmutableDatasetWriter
 from torchrl.data.vla import RobotDatasetMetadata
 
 from worldagen_rl.errors import StoreError, WriteError
-from worldagen_rl.io import json_digest
+from worldagen_rl.io import json_digest, write_atomic
 from worldagen_rl.keys import (
     ACTION_KEY,
     CAMERA_KEYS,
@@ -163,19 +163,12 @@ def _write_json_atomic(path: Path, payload: dict) -> None:
     A disk that refuses the write (full, a file-size limit) leaves the old file
     and no temporary one, and raises a :class:`~worldagen_rl.errors.WriteError` naming ``path``.
     """
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
-        with open(tmp, "w") as f:
-            json.dump(payload, f, indent=1)
-            f.flush()
-            os.fsync(f.fileno())
+        write_atomic(path, json.dumps(payload, indent=1))
     except OSError as err:
-        tmp.unlink(missing_ok=True)
         if WriteError.no_room(err):
             raise WriteError(f"{path}: cannot be written ({err.strerror}); it is left as it was") from None
         raise
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
 
 
 def _read_json(path: Path) -> dict:

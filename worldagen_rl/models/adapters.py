@@ -66,12 +66,12 @@ from peft import LoraConfig, LoraModel
 from peft.tuners.lora import LoraLayer
 from peft.utils import SAFETENSORS_WEIGHTS_NAME
 from safetensors import SafetensorError, safe_open
-from safetensors.torch import save_file
+from safetensors.torch import save, save_file
 from torch import nn
 
 from worldagen_rl import hub
 from worldagen_rl.errors import AdapterError
-from worldagen_rl.io import tensor_digest
+from worldagen_rl.io import tensor_digest, write_atomic
 
 __all__ = [
     "AdapterError",
@@ -462,9 +462,7 @@ class AdapterManager:
             meta[BASE_DIGEST] = base_digest
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        save_file(tensors, str(tmp), metadata=meta)
-        tmp.replace(path)
+        write_atomic(path, save(tensors, metadata=meta))
         if peft:
             self.save_peft(name, path.with_suffix(""), base_model=base_model)
         return path

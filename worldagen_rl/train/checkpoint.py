@@ -52,7 +52,7 @@ from safetensors.torch import load_file, save
 
 from worldagen_rl.acting.run_folder import BEST, LAST, latest_checkpoint
 from worldagen_rl.errors import CheckpointError, WriteError
-from worldagen_rl.io import load_model_state, load_state_strict
+from worldagen_rl.io import load_model_state, load_state_strict, write_atomic
 
 
 def _flatten(obj: Any, tensors: dict[str, torch.Tensor], prefix: str = "t") -> Any:
@@ -103,9 +103,7 @@ def _write_bytes(path: Path, data: bytes) -> None:
 
 
 def _write_json(path: Path, data: Any) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    _write_bytes(tmp, json.dumps(data, indent=1).encode())
-    os.replace(tmp, path)
+    write_atomic(path, json.dumps(data, indent=1))
 
 
 def rng_state() -> dict[str, Any]:
@@ -221,13 +219,7 @@ def _write_folder(tmp: Path, *, model, optimizer, scheduler, recipe, extra, file
 
 
 def _point(pointer: Path, name: str) -> None:
-    tmp = pointer.with_name(f".{pointer.name}.tmp")
-    try:
-        _write_bytes(tmp, name.encode())
-    except OSError:
-        tmp.unlink(missing_ok=True)
-        raise
-    os.replace(tmp, pointer)
+    write_atomic(pointer, name)
 
 
 def mark_best(ckpt: str | Path) -> None:
