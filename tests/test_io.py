@@ -68,3 +68,21 @@ def test_a_failed_write_leaves_the_old_file_and_no_temporary_one(tmp_path, monke
     assert caught.value.errno == 28 and caught.value.filename == str(path)
     assert path.read_text() == "old"
     assert [p.name for p in tmp_path.iterdir()] == ["state.json"]
+
+
+def test_a_temporary_file_left_by_a_killed_writer_is_removed_by_the_next_write(tmp_path):
+    import socket
+    import subprocess
+    import sys
+
+    ended = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead = int(ended.stdout)
+    host = socket.gethostname()
+    path = tmp_path / "ttt.json"
+    left = [f".ttt.json.tmp-{host}-{dead}-0badc0de", f".ttt.json.tmp-{host}-{os.getpid()}-0badc0de",
+            ".ttt.json.tmp-another-host-1-0badc0de", f".other.json.tmp-{host}-{dead}-0badc0de"]
+    for name in left:
+        (tmp_path / name).write_text("half")
+    write_atomic(path, "{}")
+    # the dead writer's is gone; a live writer's (this process, another thread), another machine's, another file's stay
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["ttt.json", *left[1:]])

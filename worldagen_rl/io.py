@@ -25,6 +25,7 @@ import json
 import os
 import secrets
 import signal
+import socket
 import threading
 from pathlib import Path
 from typing import Any
@@ -45,11 +46,12 @@ def write_atomic(path: str | Path, data: str | bytes) -> None:
     """Write ``data`` (text as UTF-8, or bytes) to ``path`` through a temporary file renamed into place.
 
     A process killed at any moment leaves the old file or the new one, never
-    a torn one (its temporary ``.<name>.tmp-<pid>-<hex>`` may be left beside
-    it). Each writer has a temporary file of its own, so processes writing
-    the same path at once each replace it whole, the last rename winning.
-    The file's mode is the one ``open(path, "w")`` gives (``0o666`` less the
-    umask), and the rename is flushed to the folder.
+    a torn one. Each writer has a temporary file of its own
+    (``.<name>.tmp-<host>-<pid>-<hex>``), so processes writing the same path
+    at once each replace it whole, the last rename winning; one left by a
+    writer that was killed is removed by the next write of the path on the
+    same machine. The file's mode is the one ``open(path, "w")`` gives
+    (``0o666`` less the umask), and the rename is flushed to the folder.
 
     Raises:
         OSError: the write failed (a full disk, a file-size limit): ``path`` is left
@@ -83,6 +85,34 @@ def write_atomic(path: str | Path, data: str | bytes) -> None:
         os.fsync(folder)
     finally:
         os.close(folder)
+    _remove_stale(path)
+
+
+def _temporary_prefix(path: Path) -> str:
+    """The start of the names of this machine's temporary files of ``path`` (the writer's pid follows)."""
+    return f".{path.name}.tmp-{socket.gethostname()}-"
+
+
+def _remove_stale(path: Path) -> None:
+    """Remove the temporary files of ``path`` whose writer, a process of this machine, has ended (killed while it
+    wrote); another machine's (a shared folder) are its own to remove."""
+    prefix = _temporary_prefix(path)
+    with os.scandir(path.parent) as entries:
+        stale = [e.name for e in entries if e.name.startswith(prefix)]
+    for name in stale:
+        pid = name[len(prefix):].partition("-")[0]
+        if pid.isdigit() and not _running(int(pid)):
+            (path.parent / name).unlink(missing_ok=True)
+
+
+def _running(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
 
 
 def _temporary(path: Path) -> tuple[int, Path]:
@@ -93,7 +123,7 @@ def _temporary(path: Path) -> tuple[int, Path]:
     makes the name this writer's own.
     """
     while True:
-        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
+        tmp = path.with_name(f"{_temporary_prefix(path)}{os.getpid()}-{secrets.token_hex(4)}")
         try:
             return os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), 0o666), tmp
         except FileExistsError:
