@@ -38,6 +38,28 @@ from worldagen_rl.io import write_atomic
 from worldagen_rl.models.config import PRESET_VALUES
 
 
+#: the results a TTT run keeps and reuses (:mod:`worldagen_rl.ttt.identity`): a scene's figures before TTT, its
+#: exploration and adaptation, its online adaptation, whether it adapts, its shift detection, a run's calibration
+KEPT_RESULTS = ("before", "adaptation", "online", "trigger", "detection", "calibration")
+
+
+def read_by(*kinds: str) -> dict[str, tuple[str, ...]]:
+    """The metadata of a recipe field that kept TTT results read: which of :data:`KEPT_RESULTS` (none: ``()``).
+
+    A result kept under other values of a setting it reads is refused, one of settings it never reads is kept
+    (:func:`worldagen_rl.ttt.identity.depends`). On a group's field (``Recipe.env``) the kinds stand for every
+    key of the group that declares none of its own.
+
+    Examples:
+        >>> read_by("before", "calibration")
+        {'read_by': ('before', 'calibration')}
+    """
+    unknown = [k for k in kinds if k not in KEPT_RESULTS]
+    if unknown:
+        raise ValueError(f"read_by: {unknown[0]!r} is not a kept TTT result; expected some of {', '.join(KEPT_RESULTS)}")
+    return {"read_by": kinds}
+
+
 @dataclass
 class EnvConfig:
     name: str = "robosuite/Lift"  # a registry name (`worldagen envs` lists them)
@@ -54,15 +76,16 @@ class DataConfig:
     episodes: int = 100  # expert episodes to collect (per task)
     workers: int = 2  # parallel env workers while collecting
     seed: int = 0  # seed of the first collected episode; episode k uses seed + k
-    action_noise: float = 0.1  # std of the noise added to executed expert actions
+    # std of the noise added to executed expert actions
+    action_noise: float = field(default=0.1, metadata=read_by("before"))
     missed_grasps: float = 0.0  # share of episodes that first miss the grasp and recover (Lift's expert)
-    stop_after_success: int = 8  # steps recorded after the task is solved
+    stop_after_success: int = field(default=8, metadata=read_by("before"))  # steps recorded after the task is solved
     keep_failed: bool = False  # keep unsuccessful expert episodes
     batch_size: int = 64  # windows per training batch
     random_start: bool = False  # each window's unit grid starts at a random step below m (any step starts a unit)
     # the context's past actions in training: "executed" (what the frames followed, where the store
     # has them; else the labels) or "labels" (the targets, as before stores kept executed actions)
-    context_actions: str = "executed"
+    context_actions: str = field(default="executed", metadata=read_by("before"))
     features: bool = False  # train on the frozen image encoder's cached tokens (data/features.py), not pixels
 
 
@@ -146,7 +169,7 @@ class TrainConfig:
 @dataclass
 class EvalConfig:
     episodes: int = 50  # episodes per task
-    workers: int = 1  # parallel env workers while evaluating
+    workers: int = field(default=1, metadata=read_by())  # parallel env workers while evaluating
     # scene seeds: episode k of task (or TTT scene seed) i is seed first + 1000 i + k, whatever eval.workers,
     # where first is the split's seed. Settings are chosen on validation scenes, figures reported on test scenes.
     split: str = "validation"  # "validation" or "test"
@@ -156,17 +179,19 @@ class EvalConfig:
     replan_interval: Optional[int] = None  # 1..m; None: m, open loop over each unit's chunk
     temporal_ensemble: Optional[float] = None  # ACT's k: re-plan every step, average the chunks' predictions
     history: Optional[int] = None  # past units kept when acting; None: units - 1
-    videos: int = 2  # mp4 of the first episodes
+    videos: int = field(default=2, metadata=read_by())  # mp4 of the first episodes
     world_step: bool = True  # run the world step and report its prediction error
     # keep the key/value cache when the context slides (oldest unit dropped, positions re-based): one unit's
     # compute per step instead of a full recompute, but approximate: on 150 Lift test scenes of three quickstart
     # policies 145 solved against 147 exact, 0 won, 2 lost (benchmarks/sliding_cache.py); qwen3 only
     approximate_slide: bool = False
-    checkpoint: str = ""  # a checkpoint folder of the run; empty: the run's last checkpoint
-    policy: str = ""  # a policy folder, or a run folder (its last checkpoint); empty: out_dir's; the model group is then unneeded
+    # a checkpoint folder of the run; empty: the run's last checkpoint
+    checkpoint: str = field(default="", metadata=read_by())
+    # a policy folder, or a run folder (its last checkpoint); empty: out_dir's; the model group is then unneeded
+    policy: str = field(default="", metadata=read_by())
     # a saved LoRA adapter to act with: a .safetensors file, or a name in the policy's adapters/: the full
     # <scene>--<settings12> stem, or a scene's name where that scene has exactly one adapter
-    adapter: str = ""
+    adapter: str = field(default="", metadata=read_by())
     # act in an env the policy was not trained on (its trained_on.json); a shift of a trained env (env.shift,
     # a LIBERO-PRO perturbation libero/<suite>_<perturbation> of a trained libero/<suite>) is not another env
     allow_other_env: bool = False
@@ -176,42 +201,57 @@ class EvalConfig:
 class TTTConfig:
     # "paper": the paper's TTT, whatever the fields below say of what it fixes (random exploration, one AdamW
     # step of lr 5e-4 over every window into LoRA r64; TTT_PRESETS); empty: the fields as they are set
-    preset: str = ""
-    scenes: list[dict[str, Any]] = field(default_factory=list)  # one shift each
+    preset: str = field(default="", metadata=read_by())
+    scenes: list[dict[str, Any]] = field(default_factory=list, metadata=read_by())  # one shift each
     # how a scene is explored: "policy" (the pretrained actor itself, chosen on Lift validation scenes,
     # docs/results/ttt_lift), "noisy_policy" (its actions plus Gaussian noise) or "random" (the paper's)
-    explore: str = "policy"
-    explore_noise: float = 0.3  # std of the noise on the policy's actions (explore: noisy_policy)
-    frames: int = 60  # frames per exploration
-    windows: int = 10  # windows sampled per exploration (the paper: 6)
-    explorations: int = 6  # explorations (seeds) per scene
-    mode: str = "lora"  # "lora" or "full"
-    rank: int = 64  # LoRA rank
-    alpha: int = 32  # LoRA alpha (the update is scaled by alpha / rank)
-    dropout: float = 0.0  # LoRA dropout, in [0, 1)
-    lr: float = 5e-4  # learning rate of the adaptation (> 0)
-    weight_decay: float = 0.01  # weight decay of the adaptation
-    clip_grad: float = 0.1  # gradient-norm clip of the adaptation (> 0)
+    explore: str = field(default="policy", metadata=read_by("adaptation"))
+    # std of the noise on the policy's actions (explore: noisy_policy)
+    explore_noise: float = field(default=0.3, metadata=read_by("adaptation"))
+    frames: int = field(default=60, metadata=read_by("before", "adaptation"))  # frames per exploration
+    windows: int = field(default=10, metadata=read_by("adaptation"))  # windows sampled per exploration (the paper: 6)
+    explorations: int = field(default=6, metadata=read_by("adaptation"))  # explorations (seeds) per scene
+    mode: str = field(default="lora", metadata=read_by("adaptation", "online"))  # "lora" or "full"
+    rank: int = field(default=64, metadata=read_by("adaptation", "online"))  # LoRA rank
+    # LoRA alpha (the update is scaled by alpha / rank)
+    alpha: int = field(default=32, metadata=read_by("adaptation", "online"))
+    dropout: float = field(default=0.0, metadata=read_by("adaptation", "online"))  # LoRA dropout, in [0, 1)
+    lr: float = field(default=5e-4, metadata=read_by("adaptation", "online"))  # learning rate of the adaptation (> 0)
+    # weight decay of the adaptation
+    weight_decay: float = field(default=0.01, metadata=read_by("adaptation", "online"))
+    # gradient-norm clip of the adaptation (> 0)
+    clip_grad: float = field(default=0.1, metadata=read_by("adaptation", "online"))
     # up to 10 steps, stopped early on a quarter of the exploration's windows (chosen on Lift validation scenes,
     # docs/results/ttt_lift; ttt.preset=paper is the paper's "single-epoch single-step")
-    steps: int = 10  # with val_fraction > 0, the most steps early stopping may take
-    optimizer: str = "adamw"  # "adamw" or "sgd"
-    momentum: float = 0.0  # SGD's momentum
-    val_fraction: float = 0.25  # share of the exploration's own windows held out to stop early on (0: off)
-    patience: int = 2  # steps without a lower held-out loss_obs before early stopping stops
-    heldout_episodes: int = 4  # shifted expert episodes for the world-model loss
-    rollout_episodes: int = 4  # the pretrained policy's own episodes in the scene (ttt.frames steps each), the second world-model loss (0: off)
-    evaluate: bool = True  # roll the policy out before/after; false: the world-model loss alone (ablations)
-    heldout_dir: str = ""  # where the held-out episodes are kept (empty: <out_dir>/ttt/heldout); runs may share it
-    ablations: list[str] = field(default_factory=list)  # `worldagen ttt-ablations` groups (empty: all)
-    seeds: list[int] = field(default_factory=lambda: [0])  # each samples the scene (a range shift) and seeds its exploration
-    grid_frames: int = 4  # columns of the predicted-vs-real frame grid
+    steps: int = field(  # with val_fraction > 0, the most steps early stopping may take
+        default=10, metadata=read_by("adaptation"))
+    optimizer: str = field(default="adamw", metadata=read_by("adaptation", "online"))  # "adamw" or "sgd"
+    momentum: float = field(default=0.0, metadata=read_by("adaptation", "online"))  # SGD's momentum
+    # share of the exploration's own windows held out to stop early on (0: off)
+    val_fraction: float = field(default=0.25, metadata=read_by("adaptation"))
+    # steps without a lower held-out loss_obs before early stopping stops
+    patience: int = field(default=2, metadata=read_by("adaptation"))
+    # shifted expert episodes for the world-model loss
+    heldout_episodes: int = field(default=4, metadata=read_by("before"))
+    # the pretrained policy's own episodes in the scene (ttt.frames steps each), the second world-model loss (0: off)
+    rollout_episodes: int = field(default=4, metadata=read_by("before"))
+    # roll the policy out before/after; false: the world-model loss alone (ablations)
+    evaluate: bool = field(default=True, metadata=read_by("before"))
+    # where the held-out episodes are kept (empty: <out_dir>/ttt/heldout); runs may share it
+    heldout_dir: str = field(default="", metadata=read_by())
+    # `worldagen ttt-ablations` groups (empty: all)
+    ablations: list[str] = field(default_factory=list, metadata=read_by())
+    # each samples the scene (a range shift) and seeds its exploration
+    seeds: list[int] = field(default_factory=lambda: [0], metadata=read_by())
+    grid_frames: int = field(default=4, metadata=read_by())  # columns of the predicted-vs-real frame grid
     # per scene: "always" explore and adapt; "never" no TTT (after = before); "auto" act ttt.detect_units units
     # in ttt.explorations episodes and adapt only where the shift detector (calibrated on unshifted validation
     # episodes) fires
-    trigger: str = "always"
-    detect_units: int = 4  # units of acting the shift detector judges a scene on (ttt.trigger=auto, worldagen detect)
-    online: bool = False  # adapt while acting: one ttt.lr step of loss_obs after each executed unit, on its latest units
+    trigger: str = field(default="always", metadata=read_by("trigger"))
+    # units of acting the shift detector judges a scene on (ttt.trigger=auto, worldagen detect)
+    detect_units: int = field(default=4, metadata=read_by("detection", "calibration"))
+    # adapt while acting: one ttt.lr step of loss_obs after each executed unit, on its latest units
+    online: bool = field(default=False, metadata=read_by("online"))
 
 
 @dataclass
@@ -224,13 +264,13 @@ class LoggerConfig:
 class Recipe:
     run_name: str = "lift"  # names the run: out_dir and data.store default to runs/<run_name>
     out_dir: str = "runs/${run_name}"  # the run folder: checkpoints, logs, eval and ttt results
-    env: EnvConfig = field(default_factory=EnvConfig)
+    env: EnvConfig = field(default_factory=EnvConfig, metadata=read_by("before", "calibration"))
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
-    eval: EvalConfig = field(default_factory=EvalConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig, metadata=read_by("before", "calibration"))
     ttt: TTTConfig = field(default_factory=TTTConfig)
     logger: LoggerConfig = field(default_factory=LoggerConfig)
 

@@ -235,7 +235,7 @@ def test_eval_adapter_acts_with_a_saved_adapter(trained, tmp_path):
     adapted = run_eval(OmegaConf.merge(trained, {"eval": {"adapter": "scene"}}), progress=False)["tasks"][0]
     assert adapted["adapter"] == "scene" and adapted["world_model_error"] != plain["world_model_error"]
     with pytest.raises(RecipeError, match="TTT adapts the pretrained policy"):
-        from worldagen_rl.ttt.loop import ttt_parts
+        from worldagen_rl.ttt.parts import ttt_parts
 
         ttt_parts(OmegaConf.merge(trained, {"eval": {"adapter": "scene"}}))
 

@@ -35,7 +35,7 @@ def test_mcnemar_p_is_exact_however_small(won, lost):
 
 def test_paired_success_keeps_p_unrounded():
     """18 episodes won and none lost: p = 2 / 2**18 = 7.6e-06, which 4 decimals turned into 0."""
-    from worldagen_rl.ttt.loop import paired_success, summarize
+    from worldagen_rl.ttt.report import paired_success, summarize
 
     results = [_scene("mass-a", [0] * 9, [1] * 9), _scene("mass-b", [1, 0, 0, 0, 0, 0, 0, 0, 0, 0], [1] * 10)]
     paired = paired_success(results)
@@ -45,7 +45,7 @@ def test_paired_success_keeps_p_unrounded():
 
 
 def test_the_ttt_report_prints_a_small_p_in_scientific_notation(tmp_path, capsys):
-    from worldagen_rl.ttt.loop import write_report
+    from worldagen_rl.ttt.report import write_report
 
     results = [_scene("mass-a", [0] * 18, [1] * 18)]
     payload = write_report(results, tmp_path)
@@ -109,7 +109,7 @@ def test_paired_comparison_of_no_episodes_is_no_evidence():
 
 
 def test_ttt_refuses_a_scene_whose_episodes_after_are_not_those_before():
-    from worldagen_rl.ttt.loop import paired_success
+    from worldagen_rl.ttt.report import paired_success
 
     shorter = {**_scene("mass-b", [1, 0, 0], [1, 1, 1]), "after": _side([1, 1])}
     with pytest.raises(UnmatchedEpisodesError, match="scene=mass-b seed=2"):

@@ -86,7 +86,7 @@ def test_a_libero_pro_perturbation_of_a_trained_suite_is_not_another_env():
 
 def test_ttt_gets_the_same_check_before_any_work(tmp_path):
     from worldagen_rl.recipe import RecipeError
-    from worldagen_rl.ttt.loop import ttt_parts
+    from worldagen_rl.ttt.parts import ttt_parts
 
     folder = _policy_folder(tmp_path / "lift")
     with pytest.raises(RecipeError, match="env.name: robosuite/Stack, but the policy"):

@@ -20,7 +20,7 @@ from worldagen_rl.envs.registry import env_info, make_env
 from worldagen_rl.envs.shifts import SHIFTS, LiberoProShift, make_shift, shift_env
 from worldagen_rl.errors import RecipeError, ShiftError
 from worldagen_rl.recipe import check_shift
-from worldagen_rl.ttt.loop import scene_name
+from worldagen_rl.ttt.settings import scene_name
 
 FAMILIES = {f"pro_{p}": p for p in ("swap", "object", "lan", "task", "env")}
 

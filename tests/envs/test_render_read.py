@@ -17,8 +17,8 @@ import worldagen_rl.envs.robosuite_env as robosuite_env
 from worldagen_rl.data.collect import collect_demos
 from worldagen_rl.keys import IMAGE_KEY
 from worldagen_rl.acting.rollout import play_episodes
-from worldagen_rl.ttt import loop as ttt_loop
-from worldagen_rl.ttt.loop import ttt_parts
+from worldagen_rl.ttt import parts as ttt_parts_module
+from worldagen_rl.ttt.parts import ttt_parts
 
 
 @pytest.fixture
@@ -81,7 +81,7 @@ def test_collecting_demonstrations_renders_every_step(requests, tmp_path):
 def test_ttt_exploration_renders_every_step(requests, monkeypatch, tmp_path):
     policy = tiny_policy(m=3)
     policy.folder = tmp_path / "policy"  # where TTT's adapters would go
-    monkeypatch.setattr(ttt_loop, "load_policy", lambda cfg, checkpoint=None: policy)
+    monkeypatch.setattr(ttt_parts_module, "load_policy", lambda cfg, checkpoint=None: policy)
     cfg = recipe("robosuite/Lift", 12, f"out_dir={tmp_path}")
     env, actor = ttt_parts(cfg).explore_env("robosuite/Lift", None, 0, 1)
     try:

@@ -24,7 +24,7 @@ from worldagen_rl.objectives.loss import WorldAgenLoss  # noqa: E402
 from worldagen_rl.transforms import EncodeInstruction, TrajectoryUnits  # noqa: E402
 from worldagen_rl.ttt.adapt import observation_loss  # noqa: E402
 from worldagen_rl.ttt.explore import ExplorationWindows  # noqa: E402
-from worldagen_rl.ttt.loop import TTTParts, TTTSettings  # noqa: E402
+from worldagen_rl.ttt.settings import TTTParts, TTTSettings  # noqa: E402
 
 SIZE = 32
 SMALL = dict(depth=1, width=32, heads=2, kv_heads=2, head_dim=16, mlp_width=64, encoder_width=32, decoder_width=32)

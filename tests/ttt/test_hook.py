@@ -200,7 +200,7 @@ def test_val_fraction_must_leave_windows_to_train_on(lora_model):
 
 def test_paper_preset_takes_exactly_one_step_at_a_non_zero_rate(lora_model):
     from worldagen_rl.recipe import RecipeError, load_recipe
-    from worldagen_rl.ttt.loop import TTTSettings
+    from worldagen_rl.ttt.settings import TTTSettings
 
     settings = TTTSettings.from_recipe(load_recipe(None, ["ttt.preset=paper", "ttt.steps=1"]))
     assert (settings.steps, settings.optimizer, settings.rank, settings.val_fraction) == (1, "adamw", 64, 0.0)
@@ -219,7 +219,7 @@ def test_paper_preset_takes_exactly_one_step_at_a_non_zero_rate(lora_model):
 
 def test_the_shipped_default_explores_with_the_policy_and_the_paper_preset_at_random():
     from worldagen_rl.recipe import load_recipe
-    from worldagen_rl.ttt.loop import TTTSettings
+    from worldagen_rl.ttt.settings import TTTSettings
 
     shipped = TTTSettings.from_recipe(load_recipe("recipes/lift/ttt.yaml"))
     paper = TTTSettings.from_recipe(load_recipe("recipes/lift/ttt.yaml", ["ttt.preset=paper"]))

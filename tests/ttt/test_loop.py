@@ -19,7 +19,10 @@ from worldagen_rl.ttt.adapt import observation_loss
 from worldagen_rl.models.adapters import AdapterManager
 from worldagen_rl.ttt.explore import ExplorationWindows
 from worldagen_rl.ttt.hook import TTTHook, check_no_language
-from worldagen_rl.ttt.loop import TTTParts, TTTSettings, heldout_windows, run_scenes, write_report
+from worldagen_rl.ttt.loop import run_scenes
+from worldagen_rl.ttt.parts import heldout_windows
+from worldagen_rl.ttt.report import write_report
+from worldagen_rl.ttt.settings import TTTParts, TTTSettings
 
 _spec = importlib.util.spec_from_file_location("_ttt_toy_env", Path(__file__).parents[1] / "data" / "_toy_env.py")
 _toy = importlib.util.module_from_spec(_spec)
@@ -418,7 +421,7 @@ def test_a_scene_finished_by_another_policy_is_refused_and_kept_figures_are_keye
 
 def test_a_kept_scene_depends_on_what_it_reads_and_nothing_more(toy, tmp_path):
     from worldagen_rl.recipe import RecipeError, load_recipe
-    from worldagen_rl.ttt.loop import read_scene, recipe_values
+    from worldagen_rl.ttt.identity import read_scene, recipe_values
 
     model, make_env, heldout = toy
     parts = _parts(model, make_env, heldout)

@@ -20,7 +20,9 @@ import _toy_ttt
 from worldagen_rl.io import sha256_file
 from worldagen_rl.recipe import RecipeError
 from worldagen_rl.train.checkpoint import CheckpointError
-from worldagen_rl.ttt.loop import read_scene, run_scenes, write_report
+from worldagen_rl.ttt.identity import read_scene
+from worldagen_rl.ttt.loop import run_scenes
+from worldagen_rl.ttt.report import write_report
 
 HERE = Path(__file__).parent
 ROOT = HERE.parents[1]
@@ -208,7 +210,7 @@ def _committed_runs(extra):
     from worldagen_rl.envs.shifts import make_shift
     from worldagen_rl.recipe import load_recipe, task_names
     from worldagen_rl.ttt.ablations import ABLATIONS, variant_overrides
-    from worldagen_rl.ttt.loop import TTTSettings, scene_name
+    from worldagen_rl.ttt.settings import TTTSettings, scene_name
 
     recipe = ROOT / "recipes" / "lift" / "ttt_quickstart.yaml"
     base = load_recipe(recipe, ["eval.policy=POLICY", "out_dir=OUT", *extra])

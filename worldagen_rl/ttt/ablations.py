@@ -30,6 +30,8 @@ from pathlib import Path
 
 from worldagen_rl.acting.metrics import markdown_table
 from worldagen_rl.io import write_atomic
+from worldagen_rl.recipe import load_recipe
+from worldagen_rl.ttt import loop
 
 #: variant name -> ``ttt`` overrides; the first of each group is shared with the others' defaults
 ABLATIONS: dict[str, dict[str, dict]] = {
@@ -164,9 +166,6 @@ def run_ablations(cfg, overrides: list[str] | None = None, *, recipe_path: str |
         ``{group: {variant: ttt.json payload}}``, also written to
         ``<out_dir>/ttt_ablations/ablations.json`` beside ``ablations.md``.
     """
-    from worldagen_rl.recipe import load_recipe
-    from worldagen_rl.ttt import loop
-
     groups = list(groups or cfg.ttt.ablations or ABLATIONS)
     unknown = [g for g in groups if g not in ABLATIONS]
     if unknown:

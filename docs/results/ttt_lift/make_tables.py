@@ -5,7 +5,7 @@ and the always run), online."""
 import json, sys
 from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[3]))
-from worldagen_rl.ttt.loop import by_family, summarize, paired_success
+from worldagen_rl.ttt.report import by_family, summarize, paired_success
 from worldagen_rl.acting.metrics import wilson_interval, markdown_table
 
 F = Path(sys.argv[1] if len(sys.argv) > 1 else Path(__file__).parent / "test" / "ttt_ablations")

@@ -16,7 +16,9 @@ import sys
 
 from worldagen_rl.envs.shifts import make_shift
 from worldagen_rl.recipe import load_recipe
-from worldagen_rl.ttt.loop import TTTSettings, _detect, scene_name, ttt_parts
+from worldagen_rl.ttt.loop import detect_scene
+from worldagen_rl.ttt.parts import ttt_parts
+from worldagen_rl.ttt.settings import TTTSettings, scene_name
 
 
 def main(recipe: str, overrides: list[str]) -> list[dict]:
@@ -33,7 +35,7 @@ def main(recipe: str, overrides: list[str]) -> list[dict]:
             for seed in settings.seeds:
                 scene = make_shift(dict(spec), seed=seed)
                 shift = scene.values if scene is not None else {}
-                detection = _detect(parts, settings, out, task, scene, seed, detectors)
+                detection = detect_scene(parts, settings, out, task, scene, seed, detectors)
                 rows.append({"scene": scene_name(task, index, shift, seed), "shift": shift, "seed": seed, **detection})
                 print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
                 (out / "auto_decisions.json").write_text(json.dumps(rows, indent=2))
