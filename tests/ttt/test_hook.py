@@ -10,7 +10,7 @@ from worldagen_rl.models.worldagen import WorldAgen
 from worldagen_rl.objectives.loss import WorldAgenLoss
 from worldagen_rl.ttt.adapt import WeightSnapshot, observation_loss
 from worldagen_rl.models.adapters import AdapterManager
-from worldagen_rl.ttt.hook import TTTHook, check_no_language, ttt_optimizer
+from worldagen_rl.ttt.hook import OptimizerSettings, TTTHook, check_no_language, ttt_optimizer
 
 
 class _Loss(WorldAgenLoss):
@@ -120,7 +120,7 @@ def test_batch_with_an_instruction_is_refused(lora_model):
 
 def test_zero_learning_rate_is_refused():
     with pytest.raises(ValueError, match="ttt.lr"):
-        ttt_optimizer([torch.nn.Parameter(torch.zeros(1))], lr=0.0)
+        ttt_optimizer([torch.nn.Parameter(torch.zeros(1))], OptimizerSettings(lr=0.0))
 
 
 def test_lora_mode_needs_an_active_adapter():
@@ -164,7 +164,8 @@ def test_sgd_steps_lower_the_training_windows_loss(lora_model):
     model, adapters = lora_model
     loss, windows = _Loss(model), _windows(model)
     start = observation_loss(loss, windows)
-    history = TTTHook(model, adapters=adapters).run_steps(loss, windows, steps=5, lr=0.5, optimizer="sgd", momentum=0.5)
+    sgd = OptimizerSettings(lr=0.5, optimizer="sgd", momentum=0.5)
+    history = TTTHook(model, adapters=adapters).run_steps(loss, windows, steps=5, optim=sgd)
     assert len(history) == 5 and observation_loss(loss, windows) < start
 
 
@@ -175,7 +176,7 @@ def test_early_stopping_stops_when_the_held_out_windows_stop_improving_and_keeps
     before = {k: v.clone() for k, v in adapters.state_dict("scene").items()}
     hook = TTTHook(model, adapters=adapters, val_fraction=0.25, patience=2)
     # a rate far too high: every step makes the held-out loss worse than the pretrained start
-    history = hook.run_steps(loss, windows, steps=20, lr=1.0)
+    history = hook.run_steps(loss, windows, steps=20, optim=OptimizerSettings(lr=1.0))
     stopper = hook.stepper.stopper
     assert stopper.stopped and len(history) < 20
     assert len(history) - stopper.best_step == 2  # patience steps without a better held-out loss
@@ -208,8 +209,7 @@ def test_paper_preset_takes_exactly_one_step_at_a_non_zero_rate(lora_model):
     model, adapters = lora_model
     before = {k: v.clone() for k, v in adapters.state_dict("scene").items()}
     hook = TTTHook(model, adapters=adapters, val_fraction=settings.val_fraction)
-    history = hook.run_steps(_Loss(model), _windows(model), steps=settings.steps, lr=settings.lr,
-                             optimizer=settings.optimizer)
+    history = hook.run_steps(_Loss(model), _windows(model), steps=settings.steps, optim=settings.optim)
     assert len(history) == 1
     after = adapters.state_dict("scene")
     assert any(not torch.equal(before[k], after[k]) for k in before)
@@ -228,3 +228,20 @@ def test_the_shipped_default_explores_with_the_policy_and_the_paper_preset_at_ra
     # the paper's sweeps keep the exploration they were measured with
     for sweep in ("ttt_ablations", "ttt_adaptation", "ttt_validation"):
         assert TTTSettings.from_recipe(load_recipe(f"recipes/lift/{sweep}.yaml")).explore == "random"
+
+
+def test_the_optimiser_is_one_record_whose_defaults_are_the_recipes():
+    import dataclasses
+
+    from worldagen_rl.recipe import TTTConfig, load_recipe
+    from worldagen_rl.ttt.settings import TTTSettings
+
+    default = TTTConfig()
+    assert {f.name: getattr(OptimizerSettings(), f.name) for f in dataclasses.fields(OptimizerSettings)} == {
+        f.name: getattr(default, f.name) for f in dataclasses.fields(OptimizerSettings)}
+    settings = TTTSettings.from_recipe(load_recipe(None, ["ttt.lr=0.002", "ttt.optimizer=sgd", "ttt.momentum=0.9",
+                                                          "ttt.clip_grad=0.5", "ttt.weight_decay=0.0"]))
+    assert settings.optim == OptimizerSettings(lr=0.002, weight_decay=0.0, clip_grad=0.5, optimizer="sgd",
+                                               momentum=0.9)
+    opt = ttt_optimizer([torch.nn.Parameter(torch.zeros(1))], settings.optim)
+    assert type(opt).__name__ == "SGD" and opt.param_groups[0]["lr"] == 0.002 and opt.param_groups[0]["momentum"] == 0.9

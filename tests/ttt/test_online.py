@@ -12,7 +12,7 @@ from worldagen_rl.transforms.history import UnitHistory
 from worldagen_rl.transforms.instruction import EncodeInstruction
 from worldagen_rl.transforms.multistep import UnitChunkExecutor
 from worldagen_rl.models.adapters import AdapterManager
-from worldagen_rl.ttt.hook import check_no_language
+from worldagen_rl.ttt.hook import OptimizerSettings, check_no_language
 from worldagen_rl.ttt.loop import run_scenes
 from worldagen_rl.ttt.online import OnlineAdaptation, unit_ends
 
@@ -32,7 +32,8 @@ def test_one_step_per_executed_unit_lowers_loss_obs_on_its_own_units():
     adapters = AdapterManager(model, rank=8)
     adapters.add("scene", seed=0)
     env, policy = acting(model)
-    online = OnlineAdaptation(policy, WorldAgenLoss(model), adapters.parameters("scene"), windows(1), lr=5e-3)
+    online = OnlineAdaptation(policy, WorldAgenLoss(model), adapters.parameters("scene"), windows(1),
+                              optim=OptimizerSettings(lr=5e-3))
     with torch.no_grad():
         rollout = env.rollout(12, policy=online, break_when_any_done=False)
     # units end before steps 1, 6 and 11 of the episode: three executed units, three steps
@@ -53,7 +54,8 @@ def test_each_step_trains_on_the_latest_units_and_the_frame_that_came_after_them
     adapters = AdapterManager(model, rank=8)
     adapters.add("scene", seed=0)
     env, policy = acting(model)
-    online = OnlineAdaptation(policy, WorldAgenLoss(model), adapters.parameters("scene"), windows(1), lr=5e-3)
+    online = OnlineAdaptation(policy, WorldAgenLoss(model), adapters.parameters("scene"), windows(1),
+                              optim=OptimizerSettings(lr=5e-3))
     cut = []
     original = online.latest_window
     online.latest_window = lambda *args: cut.append(original(*args)) or cut[-1]

@@ -14,12 +14,12 @@ The LoRA adapters it trains are a model concern: :mod:`~worldagen_rl.models.adap
 
 from worldagen_rl.ttt.adapt import AdaptationReport, WeightSnapshot, adapt, observation_loss
 from worldagen_rl.ttt.explore import ExplorationWindows, exploration_collector, exploration_policy
-from worldagen_rl.ttt.hook import ObservationLossStepper, TTTHook, check_no_language, ttt_optimizer
+from worldagen_rl.ttt.hook import ObservationLossStepper, OptimizerSettings, TTTHook, check_no_language, ttt_optimizer
 from worldagen_rl.ttt.loop import run_scenes, run_ttt
 from worldagen_rl.ttt.settings import TTTParts, TTTSettings
 
 __all__ = [
-    "AdaptationReport", "ExplorationWindows", "ObservationLossStepper", "TTTHook", "TTTParts", "TTTSettings",
-    "WeightSnapshot", "adapt", "check_no_language", "exploration_collector", "exploration_policy",
+    "AdaptationReport", "ExplorationWindows", "ObservationLossStepper", "OptimizerSettings", "TTTHook", "TTTParts",
+    "TTTSettings", "WeightSnapshot", "adapt", "check_no_language", "exploration_collector", "exploration_policy",
     "observation_loss", "run_scenes", "run_ttt", "ttt_optimizer",
 ]

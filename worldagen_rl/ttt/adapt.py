@@ -32,7 +32,8 @@ import torch
 from torch import nn
 
 from worldagen_rl.models.adapters import AdapterManager
-from worldagen_rl.ttt.hook import TTTHook, observation_loss  # observation_loss re-exported: it lives beside its user
+# observation_loss re-exported: it lives beside its user
+from worldagen_rl.ttt.hook import OptimizerSettings, TTTHook, observation_loss
 
 __all__ = ["AdaptationReport", "WeightSnapshot", "adapt", "observation_loss"]
 
@@ -123,12 +124,8 @@ def adapt(
     mode: str = "lora",
     adapters: AdapterManager | None = None,
     steps: int = 1,
-    lr: float = 5e-4,
-    weight_decay: float = 0.01,
-    clip_grad: float = 0.1,
+    optim: OptimizerSettings = OptimizerSettings(),
     logger=None,
-    optimizer: str = "adamw",
-    momentum: float = 0.0,
     val_fraction: float = 0.0,
     patience: int = 2,
 ) -> tuple[AdaptationReport, TTTHook]:
@@ -147,10 +144,9 @@ def adapt(
             ``"full"`` (every backbone weight). Defaults to ``"lora"``.
         adapters: the adapter manager (``mode="lora"``).
         steps: optimiser steps over all windows (at most, with early stopping). Defaults to ``1``.
-        lr, weight_decay, clip_grad: the optimiser and clipping (DESIGN.md defaults).
+        optim: the optimiser and clipping (:class:`~worldagen_rl.ttt.hook.OptimizerSettings`). Defaults to
+            the recipe's (DESIGN.md defaults).
         logger: a TorchRL logger, or ``None``.
-        optimizer, momentum: ``"adamw"`` or ``"sgd"`` (:func:`~worldagen_rl.ttt.hook.ttt_optimizer`)
-            and SGD's momentum. Defaults to ``"adamw"``, ``0.0``.
         val_fraction, patience: early stopping on a held-out share of the
             exploration's own windows (:class:`~worldagen_rl.ttt.hook.EarlyStopping`);
             ``0`` trains every step on every window. Defaults to ``0.0``, ``2``.
@@ -161,8 +157,7 @@ def adapt(
     hook = TTTHook(model, mode=mode, adapters=adapters, windows=windows, val_fraction=val_fraction, patience=patience)
     trainable = sum(p.numel() for p in hook.trainable())
     trainer = hook.make_trainer(
-        collector, loss_module, total_frames=total_frames, steps=steps, lr=lr, weight_decay=weight_decay,
-        clip_grad=clip_grad, logger=logger, optimizer=optimizer, momentum=momentum,
+        collector, loss_module, total_frames=total_frames, steps=steps, optim=optim, logger=logger,
     )
     try:
         trainer.train()

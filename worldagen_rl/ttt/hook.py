@@ -58,6 +58,7 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import dataclass
 from typing import Callable, Sequence
 
 import torch
@@ -69,8 +70,12 @@ from worldagen_rl.keys import INSTRUCTION_KEY, NO_LANGUAGE, UNIT
 from worldagen_rl.errors import NonFiniteLossError
 from worldagen_rl.objectives.loss import observation_loss  # noqa: F401  (re-exported: TTT's figure)
 from worldagen_rl.models.adapters import AdapterManager, find_backbone
+from worldagen_rl.recipe import TTTConfig
 
-__all__ = ["EarlyStopping", "ObservationLossStepper", "TTTHook", "check_no_language", "observation_loss", "ttt_optimizer"]
+__all__ = [
+    "EarlyStopping", "ObservationLossStepper", "OptimizerSettings", "TTTHook", "check_no_language", "observation_loss",
+    "ttt_optimizer",
+]
 
 MODES = ("lora", "full")
 
@@ -78,11 +83,37 @@ MODES = ("lora", "full")
 OPTIMIZERS = ("adamw", "sgd")
 
 
-def ttt_optimizer(
-    params: Sequence[nn.Parameter], lr: float = 5e-4, weight_decay: float = 0.01, *, kind: str = "adamw",
-    momentum: float = 0.0,
-) -> torch.optim.Optimizer:
-    """The TTT optimiser at a constant learning rate: AdamW (DESIGN.md "TTT defaults": lr 5e-4, weight decay 0.01) or SGD.
+@dataclass(frozen=True)
+class OptimizerSettings:
+    """How a TTT step moves the weights: the optimiser, its learning rate and the gradient clip, in one record.
+
+    Its defaults are the recipe's ``ttt`` defaults (:class:`~worldagen_rl.recipe.TTTConfig`, DESIGN.md "TTT
+    defaults"), declared there once;
+    :attr:`worldagen_rl.ttt.settings.TTTSettings.optim` is a run's. The adaptation (:meth:`TTTHook.make_trainer`,
+    :func:`~worldagen_rl.ttt.adapt.adapt`) and online TTT (:class:`~worldagen_rl.ttt.online.OnlineAdaptation`) take it.
+
+    Attributes:
+        lr: the constant learning rate (> 0).
+        weight_decay: the optimiser's weight decay (>= 0).
+        clip_grad: the gradient-norm clip of each step (> 0).
+        optimizer: ``"adamw"`` or ``"sgd"``.
+        momentum: SGD's momentum.
+
+    Examples:
+        >>> OptimizerSettings()
+        OptimizerSettings(lr=0.0005, weight_decay=0.01, clip_grad=0.1, optimizer='adamw', momentum=0.0)
+    """
+
+    lr: float = TTTConfig.lr
+    weight_decay: float = TTTConfig.weight_decay
+    clip_grad: float = TTTConfig.clip_grad
+    optimizer: str = TTTConfig.optimizer
+    momentum: float = TTTConfig.momentum
+
+
+def ttt_optimizer(params: Sequence[nn.Parameter],
+                  optim: OptimizerSettings = OptimizerSettings()) -> torch.optim.Optimizer:
+    """The TTT optimiser at a constant learning rate: AdamW or SGD (``optim.optimizer``).
 
     AdamW's first step moves every parameter by about ``lr`` whatever its
     gradient (the update is lr times the gradient's sign); SGD's step is
@@ -91,27 +122,29 @@ def ttt_optimizer(
     Raises:
         ValueError: an empty parameter list, a learning rate that is not positive
             (a zero rate would make the step change nothing, as in the authors' code)
-            or an unknown ``kind``.
+            or an unknown optimiser.
 
     Examples:
         >>> opt = ttt_optimizer([torch.nn.Parameter(torch.zeros(1))])
         >>> opt.param_groups[0]["lr"], opt.param_groups[0]["weight_decay"]
         (0.0005, 0.01)
-        >>> type(ttt_optimizer([torch.nn.Parameter(torch.zeros(1))], 0.1, kind="sgd", momentum=0.9)).__name__
+        >>> sgd = OptimizerSettings(lr=0.1, optimizer="sgd", momentum=0.9)
+        >>> type(ttt_optimizer([torch.nn.Parameter(torch.zeros(1))], sgd)).__name__
         'SGD'
     """
     params = list(params)
+    lr, weight_decay = optim.lr, optim.weight_decay
     if not params:
         raise ValueError("ttt_optimizer: no trainable parameters (was the adapter added and activated?)")
     if not lr > 0:
         raise ValueError(f"ttt.lr: expected a positive learning rate, got {lr} (a zero rate changes nothing)")
     if weight_decay < 0:
         raise ValueError(f"ttt.weight_decay: expected a non-negative number, got {weight_decay}")
-    if kind == "adamw":
+    if optim.optimizer == "adamw":
         return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
-    if kind == "sgd":
-        return torch.optim.SGD(params, lr=lr, weight_decay=weight_decay, momentum=momentum)
-    raise ValueError(f"ttt.optimizer: expected one of {list(OPTIMIZERS)}, got {kind!r}")
+    if optim.optimizer == "sgd":
+        return torch.optim.SGD(params, lr=lr, weight_decay=weight_decay, momentum=optim.momentum)
+    raise ValueError(f"ttt.optimizer: expected one of {list(OPTIMIZERS)}, got {optim.optimizer!r}")
 
 
 def check_no_language(batch: TensorDictBase, text: str = NO_LANGUAGE) -> None:
@@ -439,12 +472,8 @@ class TTTHook(TrainerHookBase):
         *,
         total_frames: int,
         steps: int = 1,
-        lr: float = 5e-4,
-        weight_decay: float = 0.01,
-        clip_grad: float = 0.1,
+        optim: OptimizerSettings = OptimizerSettings(),
         logger=None,
-        optimizer: str = "adamw",
-        momentum: float = 0.0,
     ) -> Trainer:
         """A ``Trainer`` over ``collector`` with this hook and an :class:`ObservationLossStepper`.
 
@@ -455,11 +484,9 @@ class TTTHook(TrainerHookBase):
         Keyword Args:
             total_frames: frames the collector yields (one batch: one adaptation).
             steps: optimiser steps over all windows. Defaults to ``1``.
-            lr, weight_decay: the optimiser's (constant learning rate). Defaults to ``5e-4``, ``0.01``.
-            clip_grad: gradient-norm clip. Defaults to ``0.1``.
+            optim: the optimiser and the gradient-norm clip (:func:`ttt_optimizer`). Defaults to
+                ``OptimizerSettings()``, the recipe's.
             logger: a TorchRL logger, or ``None``.
-            optimizer, momentum: :func:`ttt_optimizer`'s ``kind`` and SGD's momentum.
-                Defaults to ``"adamw"``, ``0.0``.
         """
         if int(steps) != steps or steps < 1:
             raise ValueError(f"ttt.steps: expected a positive integer, got {steps!r}")
@@ -469,12 +496,11 @@ class TTTHook(TrainerHookBase):
             frame_skip=1,
             optim_steps_per_batch=int(steps),
             loss_module=loss_module,
-            optimizer=ttt_optimizer(self.trainable(), lr=lr, weight_decay=weight_decay, kind=optimizer,
-                                    momentum=momentum),
+            optimizer=ttt_optimizer(self.trainable(), optim),
             optimization_stepper=self.stepper,
             logger=logger,
             clip_grad_norm=True,
-            clip_norm=clip_grad,
+            clip_norm=optim.clip_grad,
             progress_bar=False,
             save_trainer_interval=10**12,
             log_interval=10**12,
@@ -490,11 +516,7 @@ class TTTHook(TrainerHookBase):
         windows: TensorDictBase,
         *,
         steps: int = 1,
-        lr: float = 5e-4,
-        weight_decay: float = 0.01,
-        clip_grad: float = 0.1,
-        optimizer: str = "adamw",
-        momentum: float = 0.0,
+        optim: OptimizerSettings = OptimizerSettings(),
     ) -> list[dict[str, float]]:
         """Adapt on ``windows`` already built (a one-batch data source stands in for the collector).
 
@@ -504,8 +526,7 @@ class TTTHook(TrainerHookBase):
         saved, self.windows = self.windows, None
         try:
             trainer = self.make_trainer(
-                _OneBatch(windows), loss_module, total_frames=windows.numel(), steps=steps, lr=lr,
-                weight_decay=weight_decay, clip_grad=clip_grad, optimizer=optimizer, momentum=momentum,
+                _OneBatch(windows), loss_module, total_frames=windows.numel(), steps=steps, optim=optim,
             )
             start = len(self.stepper.history)
             try:

@@ -238,9 +238,7 @@ def _explore_and_adapt(parts: TTTParts, settings: TTTSettings, out: Path, manage
             report, _ = adapt(
                 model, loss_module, collector, parts.windows(settings.windows),
                 total_frames=settings.frames * settings.explorations, mode=settings.mode,
-                adapters=manager, steps=settings.steps, lr=settings.lr,
-                weight_decay=settings.weight_decay, clip_grad=settings.clip_grad,
-                optimizer=settings.optimizer, momentum=settings.momentum,
+                adapters=manager, steps=settings.steps, optim=settings.optim,
                 val_fraction=settings.val_fraction, patience=settings.patience,
             )
         except NonFiniteLossError as err:
@@ -304,10 +302,7 @@ def _adapt_online(parts: TTTParts, settings: TTTSettings, out: Path, manager, na
 
         def wrap(policy):
             made.append(OnlineAdaptation(
-                policy, loss_module, manager.parameters(name), parts.windows(1), lr=settings.lr,
-                weight_decay=settings.weight_decay, optimizer=settings.optimizer, momentum=settings.momentum,
-                clip_grad=settings.clip_grad,
-            ))
+                policy, loss_module, manager.parameters(name), parts.windows(1), optim=settings.optim))
             return made[-1]
 
         figures = dict(parts.evaluate_online(task, scene, seed, wrap))

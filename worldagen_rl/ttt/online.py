@@ -39,8 +39,9 @@ from torch import nn
 
 from worldagen_rl.errors import NonFiniteLossError
 from worldagen_rl.keys import ACTION_KEY, EPISODE_KEY, STEP_COUNT_KEY, UNIT
+from worldagen_rl.models.actor import WorldAgenActor
 from worldagen_rl.ttt.explore import ExplorationWindows
-from worldagen_rl.ttt.hook import observation_loss, ttt_optimizer
+from worldagen_rl.ttt.hook import OptimizerSettings, observation_loss, ttt_optimizer
 
 __all__ = ["OnlineAdaptation", "OnlineReport", "unit_ends"]
 
@@ -96,9 +97,8 @@ class OnlineAdaptation(TensorDictModuleBase):
             relabel and step transforms cut the window.
 
     Keyword Args:
-        lr, weight_decay, optimizer, momentum: the optimiser (:func:`~worldagen_rl.ttt.hook.ttt_optimizer`).
-            Defaults to ``5e-4``, ``0.01``, ``"adamw"``, ``0.0``.
-        clip_grad: gradient-norm clip. Defaults to ``0.1``.
+        optim: the optimiser and its gradient-norm clip (:class:`~worldagen_rl.ttt.hook.OptimizerSettings`).
+            Defaults to the recipe's.
 
     Attributes:
         report: the :class:`OnlineReport` so far.
@@ -113,7 +113,8 @@ class OnlineAdaptation(TensorDictModuleBase):
         >>> adapters = AdapterManager(model, rank=4); adapters.add("scene", seed=0)
         >>> executor = UnitChunkExecutor(model.actor(world_step=True), n=1, m=5)
         >>> online = OnlineAdaptation(executor, WorldAgenLoss(model), adapters.parameters("scene"),
-        ...                           ExplorationWindows(TrajectoryUnits(1, 5, 3), 1), lr=1e-3)
+        ...                           ExplorationWindows(TrajectoryUnits(1, 5, 3), 1),
+        ...                           optim=OptimizerSettings(lr=1e-3))
         >>> (online.n, online.m, online.units), online.report.steps, executor.actor.use_cache
         ((1, 5, 3), 0, False)
         >>> adapters.remove("scene")
@@ -126,23 +127,16 @@ class OnlineAdaptation(TensorDictModuleBase):
         params,
         windows: ExplorationWindows,
         *,
-        lr: float = 5e-4,
-        weight_decay: float = 0.01,
-        optimizer: str = "adamw",
-        momentum: float = 0.0,
-        clip_grad: float = 0.1,
+        optim: OptimizerSettings = OptimizerSettings(),
     ) -> None:
         super().__init__()
-        from worldagen_rl.models.actor import WorldAgenActor
-
         self.policy = policy
         self.in_keys = list(getattr(policy, "in_keys", []))
         self.out_keys = list(getattr(policy, "out_keys", [ACTION_KEY]))
         self.loss_module = loss_module
         self.params = list(params)
-        self.optimizer = ttt_optimizer(self.params, lr=lr, weight_decay=weight_decay, kind=optimizer,
-                                       momentum=momentum)
-        self.clip_grad = clip_grad
+        self.optimizer = ttt_optimizer(self.params, optim)
+        self.clip_grad = optim.clip_grad
         self.template = windows
         self.n, self.m, self.units = windows.units.n, windows.units.m, windows.units.num_units
         self.report = OnlineReport()

@@ -1,6 +1,7 @@
 """What a TTT run is given and what it gives back: its settings, its parts, one scene's result.
 
-* :class:`TTTSettings`: the recipe's ``ttt`` group as plain values (its preset applied);
+* :class:`TTTSettings`: the recipe's ``ttt`` group as plain values (its preset applied), its optimiser as one
+  record (:attr:`TTTSettings.optim`, a :class:`~worldagen_rl.ttt.hook.OptimizerSettings`);
 * :class:`TTTParts`: the model and the factories the loop (:func:`~worldagen_rl.ttt.loop.run_scenes`) needs from
   the rest of the toolkit: :func:`~worldagen_rl.ttt.parts.ttt_parts` builds them from a recipe, tests build
   small ones by hand;
@@ -9,6 +10,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,6 +23,7 @@ from torch import nn
 from worldagen_rl.recipe import TTT_PRESETS, TTTConfig
 from worldagen_rl.ttt.adapt import AdaptationReport
 from worldagen_rl.ttt.explore import ExplorationWindows
+from worldagen_rl.ttt.hook import OptimizerSettings
 
 __all__ = ["SceneResult", "TTTParts", "TTTSettings", "scene_name"]
 
@@ -35,7 +38,15 @@ class TTTSettings(TTTConfig):
         >>> s = TTTSettings.from_recipe(load_recipe(None, ["ttt.rank=16"]))
         >>> s.rank, s.lr, s.steps, s.val_fraction, s.windows
         (16, 0.0005, 10, 0.25, 10)
+        >>> s.optim == OptimizerSettings()
+        True
     """
+
+    @property
+    def optim(self) -> OptimizerSettings:
+        """The optimiser settings of the run (its ``lr``, ``weight_decay``, ``clip_grad``, ``optimizer``,
+        ``momentum``), as one record."""
+        return OptimizerSettings(**{f.name: getattr(self, f.name) for f in dataclasses.fields(OptimizerSettings)})
 
     @classmethod
     def from_recipe(cls, cfg) -> TTTSettings:
