@@ -152,6 +152,9 @@ class EvalConfig:
     validation_seed: int = 100_000  # first validation scene (never used for demonstrations)
     test_seed: int = 500_000  # first test scene: a disjoint range, for reported figures only
     seed: Optional[int] = None  # an explicit first scene, overriding the split's (None: the split's seed)
+    # a benchmark with official initial states (LIBERO's 50 per task): the test split plays these, in order
+    # (empty: the first eval.episodes of them); the validation split plays seeded placements, never these
+    init_states: list[int] = field(default_factory=list)
     replan_interval: Optional[int] = None  # 1..m; None: m, open loop over each unit's chunk
     temporal_ensemble: Optional[float] = None  # ACT's k: re-plan every step, average the chunks' predictions
     history: Optional[int] = None  # past units kept when acting; None: units - 1
@@ -363,6 +366,9 @@ def _check_values(cfg: DictConfig, where: str) -> None:
         fail("train.eval_every", f"expected 0 (off) or a positive number of steps, got {cfg.train.eval_every}")
     if cfg.train.peak_flops is not None and not cfg.train.peak_flops > 0:
         fail("train.peak_flops", f"expected null or a positive FLOP/s, got {cfg.train.peak_flops}")
+    states = list(cfg.eval.init_states)
+    if any(isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in states) or len(set(states)) < len(states):
+        fail("eval.init_states", f"expected distinct official initial-state indices (0, 1, ...), got {states}")
     interval = cfg.eval.replan_interval
     if interval is not None and not 1 <= interval <= m:
         fail("eval.replan_interval", f"expected null or an integer in [1, m={m}], got {interval}")

@@ -17,6 +17,7 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl.envs import Compose, InitTracker, ParallelEnv, SerialEnv, StepCounter, TransformedEnv
 
 from worldagen_rl.acting.run_folder import latest_checkpoint, resolve_checkpoint
+from worldagen_rl.envs.registry import start_kwargs
 from worldagen_rl.envs import make_env
 from worldagen_rl.envs.render import render_on_request
 from worldagen_rl.envs.runtime import GuardedFactory, close_env, seeded_env
@@ -186,7 +187,7 @@ def load_policy(cfg: DictConfig, checkpoint: str | None = None):
 
 
 def make_policy_env(cfg: DictConfig, policy, task: str, *, seed: int, shift=None, workers: int | None = None,
-                    render_all: bool = True):
+                    render_all: bool = True, starts: dict | None = None):
     """The env the policy acts in (batched over ``eval.workers``) and its chunk-executing actor.
 
     The unit layout, scaling and instruction encoding are the policy's
@@ -204,9 +205,13 @@ def make_policy_env(cfg: DictConfig, policy, task: str, *, seed: int, shift=None
     With ``render_all=False`` the env renders only the frames the policy reads
     (the executor's ``"render"`` flag, :mod:`worldagen_rl.envs.render`); keep
     the default wherever every frame is kept (videos, exploration, online TTT).
+
+    ``starts`` says how a benchmark with official initial states starts its
+    episodes (:func:`~worldagen_rl.envs.registry.start_kwargs`); by default
+    from seeded draws, never an official state.
     """
     workers = workers or cfg.eval.workers
-    kwargs = env_kwargs(cfg)
+    kwargs = {**env_kwargs(cfg), **(starts if starts is not None else start_kwargs(task))}
     shift = shift if shift is not None else (OmegaConf.to_container(cfg.env.shift) or None)
     if shift:
         kwargs["shift"] = shift

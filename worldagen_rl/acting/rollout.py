@@ -36,6 +36,7 @@ from tqdm.auto import tqdm
 
 from worldagen_rl.acting.metrics import SuccessRate, average_chain_length
 from worldagen_rl.acting.policy_env import make_policy_env
+from worldagen_rl.acting.protocol import episode_starts
 from worldagen_rl.envs.runtime import PHYSICS_UNSTABLE_KEY, SEED_KEY, close_env, guard_physics, worker_died
 from worldagen_rl.keys import IMAGE_KEY, SUBTASKS_DONE_KEY, SUCCESS_KEY
 from worldagen_rl.recipe import eval_seed, task_names
@@ -53,6 +54,8 @@ class EpisodeResult:
         seed: the seed the episode was played from (``None`` when the env
             does not say, :data:`~worldagen_rl.envs.runtime.SEED_KEY`).
         unstable: the episode was ended by unstable physics (counted as failed).
+        init_state: the benchmark's official initial state it started from
+            (:mod:`worldagen_rl.acting.protocol`); ``None`` for a scene drawn from its seed.
 
     Examples:
         >>> EpisodeResult(success=False, length=3, unstable=True).unstable
@@ -65,6 +68,7 @@ class EpisodeResult:
     seed_slot: int = 0
     seed: int | None = None
     unstable: bool = False
+    init_state: int | None = None
 
 
 @dataclass
@@ -106,7 +110,8 @@ class EvalResult:
             # which scenes fail, not only how many (LeRobot's eval_info keeps the same per episode)
             "per_episode": [
                 {"seed": e.seed, "success": e.success, "length": e.length,
-                 "subtasks_done": e.subtasks_done, "unstable": e.unstable}
+                 "subtasks_done": e.subtasks_done, "unstable": e.unstable,
+                 **({"init_state": e.init_state} if e.init_state is not None else {})}
                 for e in self.episodes
             ],
         }
@@ -288,7 +293,8 @@ def save_videos(frames: list[np.ndarray], folder: Path, fps: int = 20, scale: in
 
 
 def play_episodes(cfg: DictConfig, policy, task: str, seeds, *, shift=None, wrap=None, keep_frames: int = 0,
-                  keep_rollouts: int = 0, progress: bool = True, desc: str | None = None):
+                  keep_rollouts: int = 0, progress: bool = True, desc: str | None = None,
+                  starts: dict | None = None):
     """Play ``policy`` in ``task`` from the episode ``seeds`` (consecutive), in the env evaluation builds.
 
     The one path by which evaluation, TTT's scenes, online TTT and shift
@@ -303,13 +309,15 @@ def play_episodes(cfg: DictConfig, policy, task: str, seeds, *, shift=None, wrap
     Args:
         shift: the scene's shift (``None``: the recipe's ``env.shift``).
         wrap: ``wrap(actor) -> policy`` acts instead of the actor (online TTT).
+        starts: how a benchmark with official initial states starts the episodes
+            (:func:`~worldagen_rl.envs.registry.start_kwargs`; default: seeded draws).
 
     Returns:
         :func:`rollout_episodes`' episodes, frames and rollouts.
     """
     seeds = [int(s) for s in seeds]
     env, actor = make_policy_env(cfg, policy, task, seed=seeds[0], shift=shift,
-                                 render_all=bool(keep_frames) or wrap is not None)
+                                 render_all=bool(keep_frames) or wrap is not None, starts=starts)
     try:
         return rollout_episodes(env, wrap(actor) if wrap is not None else actor, len(seeds), seeds=seeds,
                                 keep_frames=keep_frames, keep_rollouts=keep_rollouts, progress=progress,
@@ -322,7 +330,9 @@ def eval_task(cfg: DictConfig, policy, task_index: int, *, episodes: int | None 
               keep_rollouts: int = 0, progress: bool = True) -> tuple[EvalResult, list, list]:
     """Roll ``policy`` out on task ``task_index`` of the recipe, seeds ``first + 1000 * task_index + k``.
 
-    ``first`` is the split's first scene (:func:`~worldagen_rl.recipe.eval_seed`).
+    ``first`` is the split's first scene (:func:`~worldagen_rl.recipe.eval_seed`). On the
+    test split of a benchmark with official initial states, episode ``k`` plays the
+    ``k``-th of ``eval.init_states`` (:func:`~worldagen_rl.acting.protocol.episode_starts`).
 
     Args:
         policy: the :class:`~worldagen_rl.policy.WorldAgenPolicy` (:func:`~worldagen_rl.acting.policy_env.load_policy`,
@@ -335,9 +345,12 @@ def eval_task(cfg: DictConfig, policy, task_index: int, *, episodes: int | None 
     episodes = episodes or cfg.eval.episodes
     task = task_names(cfg)[task_index]
     t0 = time.perf_counter()
-    first = eval_seed(cfg) + 1000 * task_index
-    played, frames, rollouts = play_episodes(cfg, policy, task, range(first, first + episodes), keep_frames=keep_frames,
-                                             keep_rollouts=keep_rollouts, progress=progress, desc=f"eval {task}")
+    starts = episode_starts(cfg, task, eval_seed(cfg) + 1000 * task_index, episodes)
+    played, frames, rollouts = play_episodes(cfg, policy, task, starts.seeds, keep_frames=keep_frames,
+                                             keep_rollouts=keep_rollouts, progress=progress, desc=f"eval {task}",
+                                             starts=starts.env_kwargs)
+    for episode in played:
+        episode.init_state = starts.state_of(episode.seed)
     return EvalResult(task, played, seconds=time.perf_counter() - t0), frames, rollouts
 
 

@@ -55,6 +55,7 @@ from tqdm.auto import tqdm
 
 from worldagen_rl.data.store import OUTCOME_KEYS, StoreError, TrajectoryStore
 from worldagen_rl.envs import env_info, make_env
+from worldagen_rl.envs.registry import start_kwargs
 from worldagen_rl.envs.experts import EXPERT_ACTION_KEY, EXPERT_EXECUTED_KEY, takes_missed_grasps
 from worldagen_rl.envs.runtime import EXPLODED_STATE, SEED_KEY, UNSTABLE_KEY, EpisodeSeeds, close_env, worker_died
 from worldagen_rl.io import ignore_file_size_signal
@@ -298,8 +299,12 @@ def _store_settings(env: EnvBase, env_name: str, registered: bool) -> dict[str, 
 
 
 def _env_kwargs(settings: _Settings, env_kwargs: dict | None, registered: bool) -> dict[str, Any]:
-    """The keyword arguments of the env factory: the caller's, the image size and cameras, and no end at success."""
-    kwargs = dict(env_kwargs or {})
+    """The keyword arguments of the env factory: the caller's, the image size and cameras, and no end at success.
+
+    A benchmark with official initial states starts every demonstration from a
+    seeded draw of its placement sampler, never from one of those states (:func:`start_kwargs`).
+    """
+    kwargs = {**(start_kwargs(settings.env_name) if registered else {}), **(env_kwargs or {})}
     if registered and settings.env_name.startswith(("robosuite/", "gym/")):  # their factories all take it
         kwargs.setdefault("terminate_on_success", False)
     kwargs.update(size=settings.size)

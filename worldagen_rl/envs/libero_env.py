@@ -100,7 +100,7 @@ import importlib.util
 import io
 import os
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -176,8 +176,11 @@ CAMERAS = {"image": "agentview", "wrist_image": "robot0_eye_in_hand"}
 DEFAULT_CAMERAS = ("image", "wrist_image")
 #: LiberoEnv's wrist camera name
 WRIST_CAMERA = CAMERAS["wrist_image"]
-#: init_state_mode values: TorchRL's three, and "placement" (no initial state set)
-INIT_STATE_MODES = ("cycle", "fixed", "random", "placement")
+#: init_state_mode values: TorchRL's three, "placement" (no initial state set) and "seeded" (the episode's
+#: seed names its official state: ``seed_states``)
+INIT_STATE_MODES = ("cycle", "fixed", "random", "placement", "seeded")
+#: tasks per suite (LIBERO-PRO's perturbed suites have their suite's)
+TASKS_PER_SUITE = {"libero_spatial": 10, "libero_object": 10, "libero_goal": 10, "libero_10": 10, "libero_90": 90}
 
 
 def libero_available() -> bool:
@@ -538,8 +541,11 @@ class LiberoSimEnv(LiberoWrapper):
             task from its perturbed suite (:func:`libero_scene`).
         shift_seed (int, optional): the shift's scene seed.
         init_state_mode (str): ``"cycle"`` (the protocol, default), ``"fixed"``,
-            ``"random"`` (TorchRL's modes over the 50 official states) or
-            ``"placement"`` (no initial state: the BDDL placement sampler).
+            ``"random"`` (TorchRL's modes over the 50 official states),
+            ``"placement"`` (no initial state: the BDDL placement sampler, seeded by
+            ``set_seed``) or ``"seeded"`` (the official state ``seed_states[seed]`` of the
+            seed the episode was last seeded with: how evaluation plays a named subset).
+        seed_states (mapping of int to int, optional): with ``"seeded"``, episode seed -> official state index.
         max_episode_steps (int, optional): truncation horizon. Defaults to the suite's :data:`MAX_STEPS`.
         settle_steps (int): no-op steps after a reset. Defaults to ``10``.
         env_kwargs (dict, optional): passed to LIBERO's env (``render_gpu_device_id``, ``control_freq``, ...).
@@ -557,6 +563,7 @@ class LiberoSimEnv(LiberoWrapper):
         shift=None,
         shift_seed: int | None = None,
         init_state_mode: str = "cycle",
+        seed_states: Mapping[int, int] | None = None,
         max_episode_steps: int | None = None,
         settle_steps: int = SETTLE_STEPS,
         env_kwargs: dict | None = None,
@@ -567,6 +574,12 @@ class LiberoSimEnv(LiberoWrapper):
         cameras = _check_cameras(cameras)
         if init_state_mode not in INIT_STATE_MODES:
             raise ValueError(f"init_state_mode must be one of {INIT_STATE_MODES}, got {init_state_mode!r}")
+        if (init_state_mode == "seeded") != (seed_states is not None):
+            raise ValueError("init_state_mode='seeded' and seed_states (episode seed -> official state) go together")
+        seed_states = {int(k): int(v) for k, v in (seed_states or {}).items()}
+        if any(not 0 <= v < EPISODES_PER_TASK for v in seed_states.values()):
+            raise ValueError(f"seed_states: official initial states are 0..{EPISODES_PER_TASK - 1}, "
+                             f"got {sorted(set(seed_states.values()))}")
         env_kwargs = dict(env_kwargs or {})
         if env_kwargs.pop("hard_reset", False):
             raise ValueError(
@@ -611,11 +624,13 @@ class LiberoSimEnv(LiberoWrapper):
             scene.apply_libero(sim_env.env, scene=self.scene)
             self.shift = scene
         placement = init_state_mode == "placement"
+        self.seed_states = seed_states
+        self._episode_seed: int | None = None
         super().__init__(
             sim_env,
             instruction=kwargs.pop("instruction", None),  # None: the BDDL's :language (LiberoWrapper's default)
             init_states=None if placement else init_states,
-            init_state_mode="random" if placement else init_state_mode,
+            init_state_mode={"placement": "random", "seeded": "fixed"}.get(init_state_mode, init_state_mode),
             camera=CAMERAS["image"] if "image" in cameras else None,
             wrist_camera=CAMERAS["wrist_image"] if "wrist_image" in cameras else None,
             max_episode_steps=max_episode_steps if max_episode_steps is not None else settings.max_steps,
@@ -623,6 +638,16 @@ class LiberoSimEnv(LiberoWrapper):
             **kwargs,
         )
         self.init_state_mode = init_state_mode
+        # the solver's warm start is not part of a state: left from the last step it would make two episodes
+        # from one official state differ (LiberoWrapper calls set_init_state inside its reset)
+        set_state = sim_env.set_init_state
+
+        def set_init_state(state):
+            obs = set_state(state)
+            sim_env.env.sim.data.qacc_warmstart[:] = 0.0
+            return obs
+
+        sim_env.set_init_state = set_init_state
 
     # ---------------------------------------------------------------- for experts
     @property
@@ -646,6 +671,20 @@ class LiberoSimEnv(LiberoWrapper):
         return self._current_init_state_index
 
     # ---------------------------------------------------------------- LiberoWrapper
+    def _set_seed(self, seed: int | None) -> None:
+        super()._set_seed(seed)
+        if seed is not None:
+            self._episode_seed = int(seed)
+
+    def _select_init_state(self) -> np.ndarray | None:
+        if self.init_state_mode == "seeded":
+            if self._episode_seed not in self.seed_states:
+                raise ValueError(f"{self.scene}: episode seed {self._episode_seed} names no official initial state "
+                                 f"(seed_states has seeds {sorted(self.seed_states)[:3]}...)")
+            self._current_init_state_index = self.seed_states[self._episode_seed]
+            return self.init_states[self._current_init_state_index]
+        return super()._select_init_state()
+
     def _camera_items(self):
         return [(key, cam) for key, cam in (("image", self.camera), ("wrist_image", self.wrist_camera)) if cam]
 
@@ -764,8 +803,9 @@ def make_libero_env(
         max_steps (int, optional): truncation horizon. Defaults to the suite's
             :data:`MAX_STEPS`.
         init_state_mode (str): ``"cycle"`` (default, the protocol),
-            ``"random"`` or ``"fixed"`` (LiberoWrapper's modes), or
-            ``"placement"`` (no official state: seeded BDDL placements).
+            ``"random"`` or ``"fixed"`` (LiberoWrapper's modes),
+            ``"placement"`` (no official state: seeded BDDL placements) or ``"seeded"``
+            (``seed_states=`` maps each episode's seed to its official state).
         seed (int, optional): seeds the env.
         shift: a distribution shift (:func:`~worldagen_rl.envs.shifts.make_shift`):
             model shifts are applied to the task's model (table colour only
@@ -850,5 +890,7 @@ for _suite in LIBERO_SUITES + LIBERO_PRO_SUITES:
             # one instruction per task (task_id): read from the task's BDDL file when the env is built
             instruction="",
             horizon=MAX_STEPS[base_suite(_suite)],
+            task_count=TASKS_PER_SUITE[base_suite(_suite)],
+            official_states=EPISODES_PER_TASK,
         )
     )

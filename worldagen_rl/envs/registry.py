@@ -14,7 +14,8 @@ from __future__ import annotations
 
 import importlib
 import numbers
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from functools import partial
 from typing import Any, Callable, Optional
 
 from torchrl.envs import EnvBase
@@ -45,6 +46,12 @@ class EnvInfo:
         check_cameras: ``check_cameras(cameras)`` raises a ``ValueError`` for
             cameras the env cannot render together (recipes are checked with
             it before any env is built); ``None``: names alone are checked.
+        task_count: the tasks of a suite (LIBERO's 10): task ``k`` is the env
+            ``<name>/<k>``, resolved on first use (:func:`env_info`). ``0``: the env is one task.
+        official_states: the initial states the benchmark fixes per task for
+            testing (LIBERO's 50); the factory then takes ``init_state_mode`` and
+            ``seed_states`` (:func:`start_kwargs`). ``0``: none, every
+            episode is drawn from its seed.
     """
 
     name: str
@@ -58,9 +65,13 @@ class EnvInfo:
     horizon: int = 500
     subtasks: tuple[str, ...] = ()
     check_cameras: Optional[Callable[[tuple[str, ...]], Any]] = field(default=None, repr=False, compare=False)
+    task_count: int = 0
+    official_states: int = 0
 
 
 _REGISTRY: dict[str, EnvInfo] = {}
+#: the tasks of suites resolved so far (``<suite>/<k>``); not listed by :func:`list_envs`
+_TASKS: dict[str, EnvInfo] = {}
 
 
 def register(info: EnvInfo) -> EnvInfo:
@@ -82,14 +93,59 @@ def list_envs() -> list[EnvInfo]:
     return [_REGISTRY[name] for name in sorted(_REGISTRY)]
 
 
-def env_info(name: str) -> EnvInfo:
-    """The :class:`EnvInfo` of ``name``; a ``ValueError`` naming it if unknown."""
+def suite_task(name: str) -> tuple[str, int] | None:
+    """``(suite, k)`` where ``name`` is task ``k`` of a registered suite (``"libero/libero_object/3"``), else ``None``.
+
+    Examples:
+        >>> suite_task("libero/libero_object/3"), suite_task("robosuite/Lift")
+        (('libero/libero_object', 3), None)
+    """
     _load_all()
+    suite, _, k = name.rpartition("/")
+    info = _REGISTRY.get(suite)
+    if info is None or not k.isdigit() or not 0 <= int(k) < info.task_count:
+        return None
+    return suite, int(k)
+
+
+def env_info(name: str) -> EnvInfo:
+    """The :class:`EnvInfo` of ``name``; a ``ValueError`` naming it if unknown.
+
+    Task ``k`` of a suite (``"<suite>/<k>"``, :attr:`EnvInfo.task_count`) is
+    resolved on first use: the suite's info, its factory bound to ``task_id=k``.
+
+    Examples:
+        >>> info = env_info("libero/libero_object/3")
+        >>> info.name, info.task_count, info.official_states
+        ('libero/libero_object/3', 0, 50)
+    """
+    _load_all()
+    if name not in _REGISTRY and name not in _TASKS and (task := suite_task(name)) is not None:
+        suite = _REGISTRY[task[0]]
+        _TASKS[name] = replace(suite, name=name, factory=partial(suite.factory, task_id=task[1]), task_count=0)
     try:
-        return _REGISTRY[name]
+        return _REGISTRY[name] if name in _REGISTRY else _TASKS[name]
     except KeyError:
         known = ", ".join(sorted(_REGISTRY))
-        raise ValueError(f"unknown env {name!r}; registered envs: {known}") from None
+        raise ValueError(f"unknown env {name!r}; registered envs: {known} (a suite's task k: <suite>/<k>)") from None
+
+
+def start_kwargs(task: str, seed_states: dict[int, int] | None = None) -> dict:
+    """The env keyword arguments that start ``task``'s episodes: official states by seed, else seeded draws.
+
+    Examples:
+        >>> start_kwargs("libero/libero_object/0", {500000: 7}), start_kwargs("robosuite/Lift")
+        ({'init_state_mode': 'seeded', 'seed_states': {500000: 7}}, {})
+
+    ``{}`` for an env without official states (its seed draws the scene);
+    else ``init_state_mode="seeded"`` with ``seed_states`` (episode seed ->
+    official state) or, without them, ``init_state_mode="placement"``.
+    """
+    if not env_info(task).official_states:
+        return {}
+    if seed_states is None:
+        return {"init_state_mode": "placement"}
+    return {"init_state_mode": "seeded", "seed_states": dict(seed_states)}
 
 
 def make_env(name: str, **kwargs) -> EnvBase:

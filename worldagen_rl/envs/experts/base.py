@@ -25,6 +25,8 @@ from typing import ClassVar
 
 import numpy as np
 
+from worldagen_rl.envs.registry import suite_task
+
 #: where the expert's clean action is written (by the expert policies,
 #: :mod:`worldagen_rl.envs.experts.policies`): the label a behaviour-cloning loss should learn.
 EXPERT_ACTION_KEY = ("expert", "action")
@@ -160,6 +162,14 @@ def register_expert(cls: type[ScriptedExpert]) -> type[ScriptedExpert]:
     return cls
 
 
+def _expert_name(env_name: str) -> str:
+    """The name an expert is registered under: a suite's task (``libero/libero_object/3``) takes its suite's."""
+    if env_name in _EXPERTS:
+        return env_name
+    task = suite_task(env_name)
+    return task[0] if task is not None else env_name
+
+
 def list_experts() -> list[str]:
     """Env names that have a scripted expert, sorted."""
     return sorted(_EXPERTS)
@@ -172,7 +182,7 @@ def takes_missed_grasps(env_name: str) -> bool:
         >>> takes_missed_grasps("robosuite/Lift"), takes_missed_grasps("robosuite/Door")
         (True, False)
     """
-    return _EXPERTS.get(env_name, ScriptedExpert).shows_missed_grasps
+    return _EXPERTS.get(_expert_name(env_name), ScriptedExpert).shows_missed_grasps
 
 
 def make_expert(env_name: str, seed: int = 0, **kwargs) -> ScriptedExpert:
@@ -191,7 +201,7 @@ def make_expert(env_name: str, seed: int = 0, **kwargs) -> ScriptedExpert:
         'robosuite/Lift'
     """
     try:
-        cls = _EXPERTS[env_name]
+        cls = _EXPERTS[_expert_name(env_name)]
     except KeyError:
         raise ValueError(
             f"no scripted expert for env {env_name!r}; experts exist for: {', '.join(list_experts())}"
