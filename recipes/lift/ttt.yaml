@@ -4,23 +4,8 @@
 # draws its own value. Scene seeds 0-2 are the test scenes (figures); 5-6 are the validation scenes that
 # TTT's settings are chosen on (ttt_adaptation.yaml). Their exploration, held-out and detection episodes
 # never overlap (seeds 50000 / 70000 / 60000 + 1000 x scene seed).
-base: eval.yaml
+base: [eval.yaml, ../_base/ttt_shipped.yaml]  # the shipped TTT default
 ttt:
-  explore: policy  # the pretrained policy explores the scene (chosen on validation scenes: docs/results/recipe_notes.md)
-  frames: 60
-  windows: 10
-  explorations: 6
-  mode: lora
-  rank: 64
-  alpha: 32
-  lr: 0.0005
-  weight_decay: 0.01
-  clip_grad: 0.1
-  # up to 10 AdamW steps, stopped early on a quarter of the exploration's own windows, the best step kept
-  # (chosen on validation scenes: docs/results/recipe_notes.md; ttt.preset=paper: one step)
-  steps: 10
-  val_fraction: 0.25
-  patience: 2
   seeds: [0, 1, 2]
   scenes:
     - {light: [0.3, 0.5]}  # visual: dimmer light

@@ -193,6 +193,50 @@ def test_placement_mode_is_seeded_and_off_the_official_states():
         env.close()
 
 
+def test_seeded_mode_plays_the_official_state_each_seed_names_in_any_order():
+    # how the test split plays eval.init_states: seed -> state, whatever the order or the worker
+    env = make_env("libero/libero_object/1", cameras=(), init_state_mode="seeded", seed_states={900: 7, 901: 2})
+    try:
+        sim = env.base_env
+        nq = sim.sim_env.sim.model.nq
+        played = {}
+        for seed in (901, 900, 901):
+            env.set_seed(seed)
+            env.reset()
+            played.setdefault(seed, []).append((sim.init_state_index, sim.sim_env.get_sim_state()[1 : 1 + nq].copy()))
+        assert [i for i, _ in played[900]] == [7] and [i for i, _ in played[901]] == [2, 2]
+        # the same state after the settle steps, whatever episode came before (the solver starts cold)
+        np.testing.assert_array_equal(played[901][0][1], played[901][1][1])
+        env.set_seed(902)
+        with pytest.raises(ValueError, match="episode seed 902 names no official initial state"):
+            env.reset()
+    finally:
+        env.close()
+
+
+def test_no_demonstration_starts_at_an_official_state(monkeypatch, tmp_path):
+    # collect_demos on a LIBERO task, in-process: record where each episode's reset put the scene
+    from worldagen_rl.data.collect import collect_demos
+    from worldagen_rl.envs.libero_env import LiberoSimEnv
+
+    starts = []
+    reset = LiberoSimEnv._reset
+
+    def spy(self, *args, **kwargs):
+        out = reset(self, *args, **kwargs)
+        starts.append((self.init_state_mode, self.init_state_index, self.task_init_states,
+                       self.sim_env.get_sim_state()[1 : 1 + self.sim_env.sim.model.nq].copy()))
+        return out
+
+    monkeypatch.setattr(LiberoSimEnv, "_reset", spy)
+    collect_demos("libero/libero_object/2", tmp_path / "store", 2, size=32, cameras=["image"], max_steps=4,
+                  keep_failed=True, progress=False)
+    assert len(starts) >= 2
+    for mode, index, official, start in starts:
+        assert (mode, index) == ("placement", None)
+        assert np.abs(official[:, 1 : 1 + len(start)] - start).max(axis=1).min() > 1e-3
+
+
 def test_shifts_on_a_table_scene(spatial_env):
     shifted = make_env(
         "libero/libero_spatial", task_id=0, size=SIZE, seed=0,
