@@ -73,7 +73,10 @@ def test_first_commands_install_and_run():
 def test_the_libero_commands_are_the_ones_ci_runs():
     section = dict(blocks("bash"))["LIBERO"]
     setup, tests = section.strip().splitlines()
-    assert setup == "scripts/libero_venv.sh" and f"\n{setup}\n" in CI
+    venv, quickstart = setup.split(" && ")
+    assert venv == "scripts/libero_venv.sh" and f"\n{venv}\n" in CI
+    assert quickstart == ("MUJOCO_GL=egl .venv-libero/bin/python -m worldagen_rl quickstart "
+                          "recipes/libero_object/quickstart.yaml")  # resolved with the other lines below
     assert tests.startswith("MUJOCO_GL=egl ") and "export MUJOCO_GL=egl" in CI  # .ci/run exports it
     assert f"\n{tests.removeprefix('MUJOCO_GL=egl ')}\n" in CI
 
