@@ -207,9 +207,10 @@ def test_seeded_mode_plays_the_official_state_each_seed_names_in_any_order():
         assert [i for i, _ in played[900]] == [7] and [i for i, _ in played[901]] == [2, 2]
         # the same state after the settle steps, whatever episode came before (the solver starts cold)
         np.testing.assert_array_equal(played[901][0][1], played[901][1][1])
+        # a seed the map does not name (a collector's reset after the last episode) draws a placement
         env.set_seed(902)
-        with pytest.raises(ValueError, match="episode seed 902 names no official initial state"):
-            env.reset()
+        env.reset()
+        assert sim.init_state_index is None
     finally:
         env.close()
 

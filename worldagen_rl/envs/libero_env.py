@@ -544,7 +544,8 @@ class LiberoSimEnv(LiberoWrapper):
             ``"random"`` (TorchRL's modes over the 50 official states),
             ``"placement"`` (no initial state: the BDDL placement sampler, seeded by
             ``set_seed``) or ``"seeded"`` (the official state ``seed_states[seed]`` of the
-            seed the episode was last seeded with: how evaluation plays a named subset).
+            seed the episode was last seeded with: how evaluation plays a named subset; a
+            seed it does not name draws a placement, as a collector's reset after the last episode does).
         seed_states (mapping of int to int, optional): with ``"seeded"``, episode seed -> official state index.
         max_episode_steps (int, optional): truncation horizon. Defaults to the suite's :data:`MAX_STEPS`.
         settle_steps (int): no-op steps after a reset. Defaults to ``10``.
@@ -678,10 +679,10 @@ class LiberoSimEnv(LiberoWrapper):
 
     def _select_init_state(self) -> np.ndarray | None:
         if self.init_state_mode == "seeded":
-            if self._episode_seed not in self.seed_states:
-                raise ValueError(f"{self.scene}: episode seed {self._episode_seed} names no official initial state "
-                                 f"(seed_states has seeds {sorted(self.seed_states)[:3]}...)")
-            self._current_init_state_index = self.seed_states[self._episode_seed]
+            # a seed outside the map (a collector's reset after the last counted episode) draws a placement
+            self._current_init_state_index = self.seed_states.get(self._episode_seed)
+            if self._current_init_state_index is None:
+                return None
             return self.init_states[self._current_init_state_index]
         return super()._select_init_state()
 
