@@ -291,7 +291,7 @@ _SHARES = ("data.missed_grasps", "optim.min_lr_ratio")
 #: dropout probabilities in [0, 1)
 _DROPOUTS = ("model.dropout", "ttt.dropout")
 #: numeric keys checked elsewhere in :func:`_check_values` (``model.encoder_kernel`` is a choice)
-_OTHER_NUMBERS = ("model.encoder_kernel", "eval.replan_interval", "ttt.seeds", "ttt.val_fraction", "train.eval_every",
+_OTHER_NUMBERS = ("model.encoder_kernel", "eval.replan_interval", "ttt.seeds", "eval.init_states", "ttt.val_fraction", "train.eval_every",
                   "train.peak_flops")
 
 

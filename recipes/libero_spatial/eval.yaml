@@ -1,6 +1,3 @@
-# The benchmark's protocol: eval.split=test plays each task's official initial states (the first eval.episodes,
-# or the subset eval.init_states names); the default validation split plays seeded placements, never those.
+# LIBERO-Spatial under the benchmark's protocol (recipes/_base/libero_eval.yaml):
 #   MUJOCO_GL=egl .venv-libero/bin/python -m worldagen_rl eval recipes/libero_spatial/eval.yaml eval.split=test
-base: [pretrain.yaml, ../_base/eval.yaml]
-eval:
-  episodes: 50  # per task: all 50 official initial states on the test split
+base: [pretrain.yaml, ../_base/eval.yaml, ../_base/libero_eval.yaml]
