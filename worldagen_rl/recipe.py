@@ -178,7 +178,7 @@ class EvalConfig:
     seed: Optional[int] = None  # an explicit first scene, overriding the split's (None: the split's seed)
     # a benchmark with official initial states (LIBERO's 50 per task): the test split plays these, in order
     # (empty: the first eval.episodes of them); the validation split plays seeded placements, never these
-    init_states: list[int] = field(default_factory=list)
+    init_states: list[int] = field(default_factory=list, metadata=read_by())  # TTT and detection play placements
     replan_interval: Optional[int] = None  # 1..m; None: m, open loop over each unit's chunk
     temporal_ensemble: Optional[float] = None  # ACT's k: re-plan every step, average the chunks' predictions
     history: Optional[int] = None  # past units kept when acting; None: units - 1
