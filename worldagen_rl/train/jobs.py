@@ -13,7 +13,7 @@ from worldagen_rl.recipe import RecipeError, save_recipe, store_paths, task_name
 from worldagen_rl.acting.metrics import markdown_table
 
 
-def run_collect(cfg: DictConfig, *, progress: bool = True, env_factory=None) -> list:
+def run_collect(cfg: DictConfig, *, progress: bool = True, env_factory=None, tasks=None) -> list:
     """Collect expert demonstrations for every task of the recipe into ``data.store``.
 
     With several tasks, each task gets a sub-store ``data.store/<task>``, and the
@@ -27,6 +27,8 @@ def run_collect(cfg: DictConfig, *, progress: bool = True, env_factory=None) -> 
         progress: show a bar per task. Defaults to ``True``.
         env_factory: passed to :func:`~worldagen_rl.data.collect.collect_demos`
             (tests); ``None``: the registry's envs. Defaults to ``None``.
+        tasks: indices into the recipe's tasks to collect now (each store exactly as a
+            whole run fills it: task ``i`` keeps its seeds); ``None``: every task. Defaults to ``None``.
 
     Raises:
         RecipeError: a store could not be filled in its attempts (the message
@@ -45,6 +47,8 @@ def run_collect(cfg: DictConfig, *, progress: bool = True, env_factory=None) -> 
         raise RecipeError(f"recipe: env.shift: {err}") from None
     reports = []
     for i, (name, store) in enumerate(zip(task_names(cfg), store_paths(cfg))):
+        if tasks is not None and i not in tasks:
+            continue
         report = collect_demos(
             name,
             store,
