@@ -407,6 +407,21 @@ def test_run_collect_with_nothing_to_do_leaves_the_recipe_as_it_was(tmp_path):
     assert (tmp_path / "demos" / "collect_recipe.json").read_text() == saved
 
 
+def test_run_collect_of_some_tasks_fills_their_stores_as_a_whole_run_does(tmp_path):
+    # the LIBERO quickstart collects one task per cell (benchmarks/libero_quickstart.py)
+    from worldagen_rl.train.jobs import run_collect
+
+    factory = _shift_recording_factory([])
+    tasks = ["env.tasks=[toy/A,toy/B]", "data.episodes=2", "data.batch_size=4"]
+    (only_b,) = run_collect(_recipe(tmp_path / "cells", *tasks), progress=False, env_factory=factory, tasks=[1])
+    assert only_b.env_name == "toy/B" and not (tmp_path / "cells" / "demos" / "toy_A").exists()
+    whole = run_collect(_recipe(tmp_path / "whole", *tasks), progress=False, env_factory=factory)
+    seeds = [[a["seed"] for a in TrajectoryStore.open(tmp_path / d / "demos" / "toy_B").attempts] for d in ("cells", "whole")]
+    assert seeds[0] == seeds[1] and min(seeds[0]) == 1_000_000  # task 1 keeps its seeds: data.seed + 1,000,000
+    rest = run_collect(_recipe(tmp_path / "cells", *tasks), progress=False, env_factory=factory)
+    assert [r.kept for r in rest] == [2, 0] and [r.kept for r in whole] == [2, 2]
+
+
 # -- a disk that refuses a write (issue 32) ------------------------------------
 
 
