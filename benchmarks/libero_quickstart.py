@@ -19,8 +19,8 @@ run's own schedule, cut at checkpoints), ``curve-s<seed>-<step>-validation``
 ``eval-s<seed>-<split>`` (the final weights under the benchmark's protocol:
 ``validation`` plays seeded placements, ``test`` the named official states). Each finished cell
 writes one small JSON under ``cells/`` (its figures, seconds, peak memory, the
-load average, the host, the command, the commit, the digest of the resolved
-recipe it ran and of the stores or weights it read) and, with ``--commit``,
+load average, the host, the command, the commit, what it read of its resolved
+recipe and that part's digest, and the digest of the store or weights it read) and, with ``--commit``,
 commits it at once; a rerun skips finished cells whose recipe digest is
 today's and refuses to pool one whose digest differs. Stores and checkpoints
 stay under ``runs/libero_quickstart/`` (out of git): the plan, the recipe and
@@ -119,13 +119,25 @@ class Plan:
     def cell_file(self, cell: str) -> Path:
         return self.results / "cells" / f"{cell}.json"
 
+    def reads(self, cell: str) -> dict:
+        """What ``cell`` reads of its recipe: a collection its ``env`` and ``data`` groups, training the groups
+        that build and train the model too, an evaluation everything (the policy, the scenes, the protocol)."""
+        cfg = OmegaConf.to_container(self.recipe(cell), resolve=True)
+        groups = {"collect": ("env", "data"), "pretrain": ("env", "data", "model", "loss", "optim", "train")}
+        kind = cell.split("-")[0]
+        return {k: v for k, v in cfg.items() if k in groups[kind]} if kind in groups else cfg
+
+    def digest(self, cell: str) -> str:
+        """The sha256 of what ``cell`` reads (:meth:`reads`)."""
+        return json_digest(self.reads(cell))
+
     def finished(self, cell: str) -> dict | None:
         """The cell's file where it holds today's recipe; ``None`` where it has none."""
         path = self.cell_file(cell)
         if not path.is_file():
             return None
         record = json.loads(path.read_text())
-        if record["recipe_sha256"] != json_digest(OmegaConf.to_container(self.recipe(cell), resolve=True)):
+        if record["recipe_sha256"] != self.digest(cell):
             raise SystemExit(f"{path}: ran another recipe than today's plan gives; move it to cells/superseded/ "
                              "to run the cell again, or restore the plan")
         return record
@@ -180,7 +192,7 @@ def run_cell(plan: Plan, cell: str) -> dict:
     record.update(
         seconds=round(time.perf_counter() - start, 1), peak_memory_mb=round(peak_memory_mb(), 1),
         load_after=_load(), host=platform.node(), processor=platform.processor() or platform.machine(),
-        recipe_sha256=json_digest(OmegaConf.to_container(cfg, resolve=True)), plan=str(plan.path.relative_to(ROOT)),
+        recipe_sha256=plan.digest(cell), recipe=plan.reads(cell), plan=str(plan.path.relative_to(ROOT)),
         command=" ".join(shlex.quote(a) for a in [Path(sys.executable).name, "-m", "benchmarks.libero_quickstart",
                                                   *sys.argv[1:]]),
         git_commit=_git_commit(),
@@ -248,11 +260,13 @@ def main(argv=None) -> int:
         print(f"libero_quickstart: {cell}", flush=True)
         record = run_cell(plan, cell)
         path = plan.cell_file(cell)
+        path.parent.mkdir(parents=True, exist_ok=True)
         write_atomic(path, json.dumps(record, indent=1) + "\n")
         if args.commit:
             _commit(path, f"libero quickstart: cell {cell} ({record['seconds']:.0f} s)")
         ran += 1
     readme = plan.results / "README.md"
+    readme.parent.mkdir(parents=True, exist_ok=True)
     write_atomic(readme, table(plan))
     print(readme.read_text())
     return 0
