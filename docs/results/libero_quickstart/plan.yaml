@@ -6,6 +6,10 @@ overrides:
   - data.workers=1  # one core per cell
   - eval.workers=1
   - logger.backend=
+  # success only: the world step (the world-model error of each unit) doubled the policy's cost per unit in the
+  # first end-to-end evaluation (the backbone ran 98 times for 2 episodes of 60 steps); decided before any
+  # evaluation cell ran
+  - eval.world_step=false
 seeds: [0, 1, 2]  # training seeds
 validation_episodes: 5  # per task: seeded placements (eval.validation_seed + 1000 i + k), never an official state
 # the named subset of every task's official initial states that the test cells play (all 50 cost ~5 h per seed
