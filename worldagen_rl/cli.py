@@ -106,7 +106,7 @@ _REFUSED_GL = _set_aside_refused_gl()
 # (importing every runner cost 13 s of CPU on this machine, against 0.3 s for --help without them)
 from worldagen_rl.models.config import PRESETS, WorldAgenConfig  # noqa: E402
 from worldagen_rl.recipe import (  # noqa: E402
-    LossConfig, check_device, check_env, check_logger, check_writable, load_recipe, recipe_keys,
+    LossConfig, check_backend, check_device, check_env, check_logger, check_writable, load_recipe, recipe_keys,
 )
 
 
@@ -292,6 +292,17 @@ def _check_exploration_window(job: Job) -> None:
 
 def _check_env(job: Job) -> None:
     check_env(job.cfg, job.where)  # imports the env modules: last
+
+
+#: the verbs whose episodes ``eval.backend=ray`` plays on Ray (the others refuse it in one line)
+_RAY_VERBS = ("eval", "quickstart")
+
+
+def _check_backend(job: Job) -> None:
+    if job.cfg.eval.backend != "local" and job.verb.name not in _RAY_VERBS:
+        raise RecipeError(f"{job.where}: eval.backend: {job.cfg.eval.backend} plays the episodes of "
+                          f"{' and '.join(_RAY_VERBS)}; {job.verb.name} runs locally (eval.backend=local)")
+    check_backend(job.cfg, job.where)
 
 
 def _check_before_work(job: Job) -> None:
@@ -501,7 +512,7 @@ _EVAL_WHILE_TRAINING = ("eval.split", "eval.seed", "eval.validation_seed", "eval
                         "eval.replan_interval", "eval.temporal_ensemble", "eval.history", "eval.world_step",
                         "eval.approximate_slide")
 #: the checks of every verb that acts with a trained policy, before its own
-_ACTING = (_check_policy_named, _check_no_ignored_loss, _check_text_encoder, _check_causal)
+_ACTING = (_check_backend, _check_policy_named, _check_no_ignored_loss, _check_text_encoder, _check_causal)
 _ACTING_READS = ("", "env", "model", "eval", "logger")
 _TTT_READS = ("", "env", "data", "model", "eval", "ttt", "logger")
 
@@ -515,7 +526,7 @@ VERBS: dict[str, Verb] = {v.name: v for v in (
          reads=("", "env", "data", "model", "loss", "optim", "train", "logger", *_EVAL_WHILE_TRAINING),
          writes=("out_dir",), trains=True, checks=(_check_text_encoder,)),
     Verb("eval", "roll the trained actor out and report success.", _eval,
-         reads=_ACTING_READS, writes=("out_dir",), acts=True, checks=(*_ACTING, _check_env)),
+         reads=(*_ACTING_READS, "ray", "train.threads"), writes=("out_dir",), acts=True, checks=(*_ACTING, _check_env)),
     Verb("ttt", "explore, adapt and evaluate per shifted scene.", _ttt,
          reads=_TTT_READS, writes=("out_dir", "ttt.heldout_dir"), acts=True,
          checks=(*_ACTING, _check_scenes, _check_exploration_window, _check_env)),
@@ -529,8 +540,9 @@ VERBS: dict[str, Verb] = {v.name: v for v in (
     # trains the policy it then evaluates: the recipe's model group is its geometry
     Verb("quickstart", "collect, pretrain and evaluate in one go (the README's command; with no recipe, "
          "recipes/lift/quickstart.yaml).", _quickstart,
-         reads=("", "env", "data", "model", "loss", "optim", "train", "eval", "logger"),
-         writes=("out_dir", "data.store"), trains=True, checks=(_check_text_encoder, _check_causal, _check_env)),
+         reads=("", "env", "data", "model", "loss", "optim", "train", "eval", "logger", "ray"),
+         writes=("out_dir", "data.store"), trains=True,
+         checks=(_check_backend, _check_text_encoder, _check_causal, _check_env)),
     Verb("study", "a grid of regime x arm x training seed cells, each collected, pretrained and evaluated on "
          "validation and test scenes; resumable, one JSON per cell.", _study),
     Verb("model-info", "parameter counts, tokens and FLOPs per unit.", _model_info, simulator=False,

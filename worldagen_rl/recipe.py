@@ -169,6 +169,9 @@ class EvalConfig:
     # act in an env the policy was not trained on (its trained_on.json); a shift of a trained env (env.shift,
     # a LIBERO-PRO perturbation libero/<suite>_<perturbation> of a trained libero/<suite>) is not another env
     allow_other_env: bool = False
+    # where the episodes are played: "local" (this process and its eval.workers env workers) or "ray" (shards of
+    # ray.shard_episodes seeds, each a Ray task; the ray group); the same seeds give the same episodes either way
+    backend: str = "local"
 
 
 @dataclass
@@ -220,6 +223,18 @@ class LoggerConfig:
 
 
 @dataclass
+class RayConfig:
+    """Where and how Ray runs the tasks of ``eval.backend=ray`` (docs/ray.md)."""
+
+    # the cluster to join ("auto", "ray://head:10001"); null: RAY_ADDRESS where it is set, else a local cluster
+    address: Optional[str] = None
+    num_cpus: float = 1.0  # CPUs each Ray task reserves (set it to eval.workers where a shard runs env workers)
+    num_gpus: float = 0.0  # GPUs each Ray task reserves
+    shard_episodes: int = 10  # episodes per Ray task: more spends less on env and policy start-up, fewer balances better
+    max_retries: int = 3  # times Ray runs a task again whose worker process died (a shard is replayed whole)
+
+
+@dataclass
 class Recipe:
     run_name: str = "lift"  # names the run: out_dir and data.store default to runs/<run_name>
     out_dir: str = "runs/${run_name}"  # the run folder: checkpoints, logs, eval and ttt results
@@ -232,6 +247,7 @@ class Recipe:
     eval: EvalConfig = field(default_factory=EvalConfig)
     ttt: TTTConfig = field(default_factory=TTTConfig)
     logger: LoggerConfig = field(default_factory=LoggerConfig)
+    ray: RayConfig = field(default_factory=RayConfig)
 
 
 _CHOICES = {
@@ -252,6 +268,7 @@ _CHOICES = {
     "ttt.trigger": ("always", "never", "auto"),
     "logger.backend": ("csv", "tensorboard", "wandb", "mlflow", "", None),
     "eval.split": ("validation", "test"),
+    "eval.backend": ("local", "ray"),
 }
 #: the groups of ``worldagen ttt-ablations`` (the keys of :data:`worldagen_rl.ttt.ablations.ABLATIONS`,
 #: listed here as every choice key repeats its owner's values: the recipe module imports no runner)
@@ -271,7 +288,7 @@ _POSITIVE = (
     "train.steps", "train.checkpoint_every", "train.log_every", "eval.episodes", "eval.workers",
     "train.eval_episodes",
     "ttt.frames", "ttt.windows", "ttt.explorations", "ttt.rank", "ttt.steps", "ttt.patience",
-    "ttt.detect_units",
+    "ttt.detect_units", "ray.shard_episodes",
 )
 #: numbers > 0 (a zero learning rate or clip leaves the weights unchanged)
 _POSITIVE_NUMBERS = ("optim.lr", "optim.clip_grad", "ttt.lr", "ttt.clip_grad", "ttt.alpha")
@@ -281,7 +298,7 @@ _NON_NEGATIVE = (
     "loss.obs_weight", "optim.weight_decay", "optim.warmup_steps", "train.seed", "train.threads",
     "train.max_bad_steps", "eval.seed", "eval.validation_seed", "eval.test_seed", "eval.temporal_ensemble", "eval.history", "eval.videos",
     "ttt.explore_noise", "ttt.weight_decay", "ttt.heldout_episodes", "ttt.rollout_episodes", "ttt.grid_frames",
-    "ttt.momentum",
+    "ttt.momentum", "ray.num_cpus", "ray.num_gpus", "ray.max_retries",
 )
 #: shares in [0, 1]
 _SHARES = ("data.missed_grasps", "optim.min_lr_ratio")
@@ -516,6 +533,19 @@ def check_logger(logger_cfg: DictConfig, where: str) -> None:
     if package is not None and importlib.util.find_spec(package) is None:
         raise RecipeError(f"{where}: logger.backend: {backend} needs the {package} package, which is not installed "
                           f"here: pip install {package} (or logger.backend=csv, or logger.backend= for no logger)")
+
+
+def check_backend(cfg: DictConfig, where: str) -> None:
+    """Check that this machine can run ``eval.backend`` (before any work): ``ray`` needs the ``ray`` extra.
+
+    Examples:
+        >>> check_backend(load_recipe(None), "<defaults>")  # local: nothing to install
+    """
+    import importlib.util
+
+    if cfg.eval.backend == "ray" and importlib.util.find_spec("ray") is None:
+        raise RecipeError(f"{where}: eval.backend: ray needs the ray package, which is not installed here: "
+                          "pip install -e \".[ray]\" (or eval.backend=local)")
 
 
 def check_writable(cfg: DictConfig, keys, where: str) -> None:

@@ -26,7 +26,8 @@ from omegaconf import DictConfig, OmegaConf
 from worldagen_rl.acting.loggers import log_clips, make_logger
 from worldagen_rl.acting.metrics import SuccessRate, markdown_table
 from worldagen_rl.acting.policy_env import check_trained_envs, load_policy
-from worldagen_rl.acting.rollout import eval_task, save_videos
+from worldagen_rl.acting.ray_backend import RayEpisodes
+from worldagen_rl.acting.rollout import eval_task, play_episodes, save_videos
 from worldagen_rl.io import json_digest, sha256_file, write_atomic
 from worldagen_rl.recipe import changed_keys, eval_seed, flat_keys, load_recipe, save_recipe, task_names
 
@@ -63,14 +64,14 @@ def _checkpoint_step(ckpt) -> int | None:
 
 #: eval settings that say how an evaluation runs or what it shows, not what it measures (the policy's path and
 #: adapter name are replaced by their digests)
-_NOT_MEASURED = ("eval.workers", "eval.videos", "eval.checkpoint", "eval.policy", "eval.adapter")
+_NOT_MEASURED = ("eval.workers", "eval.videos", "eval.checkpoint", "eval.policy", "eval.adapter", "eval.backend")
 
 
 def measured_with(cfg: DictConfig, identity: dict) -> dict:
     """What an evaluation's figures depend on: the policy's weights (and adapter), the env and eval settings.
 
     Flat ``{"env.size": 64, ..., "policy_sha256": ...}``, without what only says how it runs
-    (``eval.workers``: the episodes are the same scenes whatever the workers) or what it shows.
+    (``eval.workers``, ``eval.backend``: the episodes are the same scenes whatever plays them) or what it shows.
 
     Examples:
         >>> cfg = load_recipe(None, ["eval.workers=2"])
@@ -159,6 +160,10 @@ def run_eval(cfg: DictConfig, *, progress: bool = True, checkpoint: str | None =
     returned and 0 episodes played; else it is moved to ``eval/superseded/``
     first. One from before ``measured_with`` counts as this run's where its
     policy, tasks, episodes and seeds are (with a one-line notice).
+
+    With ``eval.backend=ray`` each task's episodes are Ray tasks of ``ray.shard_episodes`` seeds
+    (:class:`~worldagen_rl.acting.ray_backend.RayEpisodes`): the same episodes and figures, and each
+    row records under ``workers`` which host and processor played which seeds.
     """
     seed = eval_seed(cfg)
     split = cfg.eval.split if cfg.eval.seed is None else "custom"
@@ -180,10 +185,12 @@ def run_eval(cfg: DictConfig, *, progress: bool = True, checkpoint: str | None =
     identity["measured_with"] = today
     logger = make_logger(cfg.logger, Path(cfg.out_dir), "eval")
     step = _checkpoint_step(policy.folder)
+    play = RayEpisodes(cfg, policy) if cfg.eval.backend == "ray" else play_episodes
     results = []
     for task_i, task in enumerate(tasks):
         result, frames, rollouts = eval_task(cfg, policy, task_i, keep_frames=cfg.eval.videos,
-                                             keep_rollouts=4 if cfg.eval.world_step else 0, progress=progress)
+                                             keep_rollouts=4 if cfg.eval.world_step else 0, progress=progress,
+                                             play=play)
         if cfg.eval.world_step and rollouts:
             result.world_model_error, grid = policy.world_model_error(rollouts, return_grid=True)
             if grid is not None:
@@ -192,6 +199,8 @@ def run_eval(cfg: DictConfig, *, progress: bool = True, checkpoint: str | None =
         save_videos(frames, out / "videos" / task.replace("/", "_"))
         results.append({**result.summary(), "split": split, "first_seed": seed + 1000 * task_i, **identity,
                         "other_env": task in envs["other_envs"]})
+        if play is not play_episodes:  # which host and processor played which seeds
+            results[-1]["workers"] = play.workers
         if logger is not None:
             for key in ("success", "success_low", "success_high", "episode_length", "world_model_error"):
                 if results[-1][key] is not None:

@@ -186,7 +186,7 @@ def load_policy(cfg: DictConfig, checkpoint: str | None = None):
 
 
 def make_policy_env(cfg: DictConfig, policy, task: str, *, seed: int, shift=None, workers: int | None = None,
-                    render_all: bool = True):
+                    render_all: bool = True, scene_seed: int | None = None):
     """The env the policy acts in (batched over ``eval.workers``) and its chunk-executing actor.
 
     The unit layout, scaling and instruction encoding are the policy's
@@ -204,6 +204,10 @@ def make_policy_env(cfg: DictConfig, policy, task: str, *, seed: int, shift=None
     With ``render_all=False`` the env renders only the frames the policy reads
     (the executor's ``"render"`` flag, :mod:`worldagen_rl.envs.render`); keep
     the default wherever every frame is kept (videos, exploration, online TTT).
+
+    ``scene_seed`` is the seed the env is built from (a shift with a range samples its one scene from
+    it). Defaults to ``seed``; a shard of a task's seeds (``eval.backend=ray``) gives the task's first
+    seed, so that it plays the same scene as the whole task.
     """
     workers = workers or cfg.eval.workers
     kwargs = env_kwargs(cfg)
@@ -212,7 +216,8 @@ def make_policy_env(cfg: DictConfig, policy, task: str, *, seed: int, shift=None
         kwargs["shift"] = shift
     # every worker built from one seed: a shift with a range samples one scene for all of them
     factories = [
-        partial(seeded_env, partial(make_env, task, seed=seed, **kwargs), seed, offset=w, stride=workers)
+        partial(seeded_env, partial(make_env, task, seed=seed if scene_seed is None else scene_seed, **kwargs), seed,
+                offset=w, stride=workers)
         for w in range(workers)
     ]
     if not render_all:  # each worker declares the flag: a ParallelEnv hands its workers only the keys they declare

@@ -288,7 +288,8 @@ def save_videos(frames: list[np.ndarray], folder: Path, fps: int = 20, scale: in
 
 
 def play_episodes(cfg: DictConfig, policy, task: str, seeds, *, shift=None, wrap=None, keep_frames: int = 0,
-                  keep_rollouts: int = 0, progress: bool = True, desc: str | None = None):
+                  keep_rollouts: int = 0, progress: bool = True, desc: str | None = None,
+                  scene_seed: int | None = None):
     """Play ``policy`` in ``task`` from the episode ``seeds`` (consecutive), in the env evaluation builds.
 
     The one path by which evaluation, TTT's scenes, online TTT and shift
@@ -303,12 +304,14 @@ def play_episodes(cfg: DictConfig, policy, task: str, seeds, *, shift=None, wrap
     Args:
         shift: the scene's shift (``None``: the recipe's ``env.shift``).
         wrap: ``wrap(actor) -> policy`` acts instead of the actor (online TTT).
+        scene_seed: the seed the env is built from (``None``: the first of ``seeds``): a shard of a
+            task's seeds gives the task's first, so that a shift with a range is the same scene.
 
     Returns:
         :func:`rollout_episodes`' episodes, frames and rollouts.
     """
     seeds = [int(s) for s in seeds]
-    env, actor = make_policy_env(cfg, policy, task, seed=seeds[0], shift=shift,
+    env, actor = make_policy_env(cfg, policy, task, seed=seeds[0], shift=shift, scene_seed=scene_seed,
                                  render_all=bool(keep_frames) or wrap is not None)
     try:
         return rollout_episodes(env, wrap(actor) if wrap is not None else actor, len(seeds), seeds=seeds,
@@ -319,7 +322,8 @@ def play_episodes(cfg: DictConfig, policy, task: str, seeds, *, shift=None, wrap
 
 
 def eval_task(cfg: DictConfig, policy, task_index: int, *, episodes: int | None = None, keep_frames: int = 0,
-              keep_rollouts: int = 0, progress: bool = True) -> tuple[EvalResult, list, list]:
+              keep_rollouts: int = 0, progress: bool = True,
+              play: Callable = play_episodes) -> tuple[EvalResult, list, list]:
     """Roll ``policy`` out on task ``task_index`` of the recipe, seeds ``first + 1000 * task_index + k``.
 
     ``first`` is the split's first scene (:func:`~worldagen_rl.recipe.eval_seed`).
@@ -328,6 +332,8 @@ def eval_task(cfg: DictConfig, policy, task_index: int, *, episodes: int | None 
         policy: the :class:`~worldagen_rl.policy.WorldAgenPolicy` (:func:`~worldagen_rl.acting.policy_env.load_policy`,
             or :meth:`~worldagen_rl.policy.WorldAgenPolicy.acting_copy` during training).
         episodes: episodes to play. Defaults to ``eval.episodes``.
+        play: what plays them, :func:`play_episodes`' signature. Defaults to :func:`play_episodes`
+            (:class:`~worldagen_rl.acting.ray_backend.RayEpisodes` plays them on Ray).
 
     Returns:
         the :class:`EvalResult` and :func:`rollout_episodes`' frames and rollouts.
@@ -336,8 +342,8 @@ def eval_task(cfg: DictConfig, policy, task_index: int, *, episodes: int | None 
     task = task_names(cfg)[task_index]
     t0 = time.perf_counter()
     first = eval_seed(cfg) + 1000 * task_index
-    played, frames, rollouts = play_episodes(cfg, policy, task, range(first, first + episodes), keep_frames=keep_frames,
-                                             keep_rollouts=keep_rollouts, progress=progress, desc=f"eval {task}")
+    played, frames, rollouts = play(cfg, policy, task, range(first, first + episodes), keep_frames=keep_frames,
+                                    keep_rollouts=keep_rollouts, progress=progress, desc=f"eval {task}")
     return EvalResult(task, played, seconds=time.perf_counter() - t0), frames, rollouts
 
 

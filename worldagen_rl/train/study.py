@@ -110,6 +110,7 @@ CELL_READS = ("env", "data", "model", "loss", "optim", "train", "eval")
 _NOT_IDENTITY = (
     "data.store", "data.workers", "train.resume", "train.threads", "train.device", "train.log_every",
     "train.peak_flops", "eval.checkpoint", "eval.split", "eval.seed", "eval.episodes", "eval.workers", "eval.videos",
+    "eval.backend",
 )
 #: the key of a cell file that holds the digest (io.json_digest) of its figures
 FIGURES_DIGEST = "figures_sha256"

@@ -1,0 +1,115 @@
+"""``eval.backend=ray`` against a real local Ray cluster (2 CPUs): the episodes, figures and faults of a local run."""
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+from omegaconf import OmegaConf
+
+ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install -e '.[ray]')")
+
+from worldagen_rl.acting.evaluate import run_eval  # noqa: E402
+from worldagen_rl.acting.ray_backend import RayEpisodes, connect  # noqa: E402
+from worldagen_rl.envs import registry  # noqa: E402
+from worldagen_rl.recipe import RecipeError, load_recipe  # noqa: E402
+from worldagen_rl.train.jobs import run_collect  # noqa: E402
+from worldagen_rl.train.pretrain import pretrain  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _ray_toy  # noqa: E402
+
+TINY = [
+    "env.name=toy/Reach", "model.depth=1", "model.width=32", "model.heads=2", "model.kv_heads=2", "model.head_dim=16",
+    "model.mlp_width=64", "env.size=16", "data.batch_size=4", "data.workers=1", "data.episodes=2", "train.steps=2",
+    "train.threads=1", "logger.backend=", "env.horizon=12", "data.stop_after_success=12", "model.m=2", "model.units=2",
+    "eval.episodes=5", "eval.videos=1", "eval.workers=1",
+]
+
+
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("ray")
+    _ray_toy.ray_init(tmp)
+    yield tmp
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def policy_run(tmp_path_factory, cluster):
+    registry._REGISTRY["toy/Reach"] = _ray_toy.toy_entry()
+    run = tmp_path_factory.mktemp("run")
+    cfg = load_recipe(None, [f"out_dir={run}", f"data.store={run}/demos", *TINY])
+    run_collect(cfg, progress=False)
+    pretrain(cfg, progress=False)
+    yield cfg
+    registry._REGISTRY.pop("toy/Reach", None)
+
+
+def _without_timing(result, drop=("seconds", "workers", "policy")):
+    rows = json.loads(json.dumps(result["tasks"]))
+    for row in rows:
+        for key in drop:
+            row.pop(key, None)
+    return rows
+
+
+def _eval(cfg, out, *overrides):
+    return run_eval(OmegaConf.merge(cfg, OmegaConf.from_dotlist([f"out_dir={out}", f"eval.policy={cfg.out_dir}",
+                                                                   *overrides])), progress=False)
+
+
+def test_ray_plays_the_episodes_of_the_local_run(policy_run, tmp_path):
+    local = _eval(policy_run, tmp_path / "local")
+    on_ray = _eval(policy_run, tmp_path / "ray", "eval.backend=ray", "ray.shard_episodes=2")
+    row = on_ray["tasks"][0]
+    assert [e["seed"] for e in row["per_episode"]] == list(range(100_000, 100_005))
+    # the same per-episode list, world-model error (of the first episodes' rollouts) and figures
+    assert _without_timing(on_ray) == _without_timing(local)
+    assert local["tasks"][0]["world_model_error"] is not None
+    # every shard says where it ran: 3 shards of 2, 2 and 1 seeds
+    assert [w["seeds"] for w in row["workers"]] == [[100_000, 100_001], [100_002, 100_003], [100_004, 100_004]]
+    assert all(w["host"] and w["processor"] and w["pid"] for w in row["workers"])
+    assert "workers" not in local["tasks"][0]  # a local result keeps its keys
+    saved = json.loads((tmp_path / "ray" / "eval" / "eval.json").read_text())
+    assert saved[0]["workers"] == row["workers"] and list((tmp_path / "ray" / "eval" / "videos").rglob("*.mp4"))
+    # a finished evaluation is kept whichever backend asks again: the backend is no part of what it measured
+    assert _eval(policy_run, tmp_path / "ray")["tasks"] == saved
+
+
+def test_a_worker_killed_mid_shard_is_retried_and_nothing_is_lost_or_counted_twice(policy_run, tmp_path, cluster):
+    local = _eval(policy_run, tmp_path / "local")
+    (cluster / "armed").write_text("")  # the worker playing seed 100003 (the second of shard 2) dies at step 2
+    on_ray = _eval(policy_run, tmp_path / "ray", "eval.backend=ray", "ray.shard_episodes=2")
+    assert not (cluster / "armed").exists() and list(cluster.glob("fired-*")), "no worker died"
+    assert _without_timing(on_ray) == _without_timing(local)
+    assert len(on_ray["tasks"][0]["per_episode"]) == 5
+    # with no retries left, the death is an error, never a shorter list
+    (cluster / "armed").write_text("")
+    with pytest.raises(ray.exceptions.RayError):
+        _eval(policy_run, tmp_path / "no_retry", "eval.backend=ray", "ray.shard_episodes=2", "ray.max_retries=0")
+    assert not (tmp_path / "no_retry" / "eval" / "eval.json").exists()
+
+
+def test_the_workers_load_the_policy_by_content_and_check_its_digest(policy_run, tmp_path):
+    from worldagen_rl.acting.policy_env import load_policy
+    from worldagen_rl.acting.ray_backend import PolicyFiles
+    from worldagen_rl.errors import CheckpointError
+
+    policy = load_policy(policy_run)
+    files = PolicyFiles.of(policy)
+    assert "model.safetensors" in files.files and "manifest.json" in files.files
+    forged = PolicyFiles(files.files, "0" * 64)
+    with pytest.raises(CheckpointError, match="on the driver"):
+        forged.load(tmp_path / "w")
+    player = RayEpisodes(policy_run, policy)
+    with pytest.raises(RecipeError, match="online TTT"):
+        player(policy_run, policy, "toy/Reach", [1], wrap=lambda actor: actor)
+
+
+def test_a_bad_backend_is_one_line_naming_the_key_and_the_choices():
+    with pytest.raises(RecipeError, match=r"eval.backend: expected one of \['local', 'ray'\], got 'dask'"):
+        load_recipe(None, ["eval.backend=dask"])
+    from worldagen_rl.cli import main
+
+    assert main(["detect", "eval.backend=ray", "eval.policy=/nonexistent"]) == 2
