@@ -7,10 +7,11 @@ from pathlib import Path
 import pytest
 from omegaconf import OmegaConf
 
-ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install -e '.[ray]')")
-
+from worldagen_rl.acting import ray_backend  # noqa: E402
 from worldagen_rl.acting.evaluate import run_eval  # noqa: E402
-from worldagen_rl.acting.ray_backend import RayEpisodes, connect  # noqa: E402
+from worldagen_rl.acting.policy_env import load_policy  # noqa: E402
+from worldagen_rl.acting.ray_backend import PolicyFiles, RayEpisodes, connect  # noqa: E402
+from worldagen_rl.errors import CheckpointError, PolicyFolderError  # noqa: E402
 from worldagen_rl.envs import registry  # noqa: E402
 from worldagen_rl.recipe import RecipeError, load_recipe  # noqa: E402
 from worldagen_rl.train.jobs import run_collect  # noqa: E402
@@ -27,8 +28,13 @@ TINY = [
 ]
 
 
+NO_RAY = "the ray extra is not installed (pip install -e '.[ray]')"
+
+
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory):
+    """A real local Ray cluster of 2 CPUs whose workers have the toy env; yields its arming folder."""
+    ray = pytest.importorskip("ray", reason=NO_RAY)
     tmp = tmp_path_factory.mktemp("ray")
     _ray_toy.ray_init(tmp)
     yield tmp
@@ -36,7 +42,7 @@ def cluster(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def policy_run(tmp_path_factory, cluster):
+def policy_run(tmp_path_factory):
     registry._REGISTRY["toy/Reach"] = _ray_toy.toy_entry()
     run = tmp_path_factory.mktemp("run")
     cfg = load_recipe(None, [f"out_dir={run}", f"data.store={run}/demos", *TINY])
@@ -59,7 +65,8 @@ def _eval(cfg, out, *overrides):
                                                                    *overrides])), progress=False)
 
 
-def test_ray_plays_the_episodes_of_the_local_run(policy_run, tmp_path):
+@pytest.mark.slow
+def test_ray_plays_the_episodes_of_the_local_run(policy_run, cluster, tmp_path):
     local = _eval(policy_run, tmp_path / "local")
     on_ray = _eval(policy_run, tmp_path / "ray", "eval.backend=ray", "ray.shard_episodes=2")
     row = on_ray["tasks"][0]
@@ -77,6 +84,7 @@ def test_ray_plays_the_episodes_of_the_local_run(policy_run, tmp_path):
     assert _eval(policy_run, tmp_path / "ray")["tasks"] == saved
 
 
+@pytest.mark.slow
 def test_a_worker_killed_mid_shard_is_retried_and_nothing_is_lost_or_counted_twice(policy_run, tmp_path, cluster):
     local = _eval(policy_run, tmp_path / "local")
     (cluster / "armed").write_text("")  # the worker playing seed 100003 (the second of shard 2) dies at step 2
@@ -84,32 +92,47 @@ def test_a_worker_killed_mid_shard_is_retried_and_nothing_is_lost_or_counted_twi
     assert not (cluster / "armed").exists() and list(cluster.glob("fired-*")), "no worker died"
     assert _without_timing(on_ray) == _without_timing(local)
     assert len(on_ray["tasks"][0]["per_episode"]) == 5
-    # with no retries left, the death is an error, never a shorter list
+    # with no retries left, the death is a one-line error, never a shorter list
     (cluster / "armed").write_text("")
-    with pytest.raises(ray.exceptions.RayError):
+    with pytest.raises(RuntimeError, match=r"playing seeds 100002\.\.100003 died 1 times \(ray.max_retries=0"):
         _eval(policy_run, tmp_path / "no_retry", "eval.backend=ray", "ray.shard_episodes=2", "ray.max_retries=0")
     assert not (tmp_path / "no_retry" / "eval" / "eval.json").exists()
 
 
-def test_the_workers_load_the_policy_by_content_and_check_its_digest(policy_run, tmp_path):
-    from worldagen_rl.acting.policy_env import load_policy
-    from worldagen_rl.acting.ray_backend import PolicyFiles
-    from worldagen_rl.errors import CheckpointError
-
+def test_the_workers_load_the_policy_by_content_and_check_its_digests(policy_run, tmp_path):
     policy = load_policy(policy_run)
     files = PolicyFiles.of(policy)
-    assert "model.safetensors" in files.files and "manifest.json" in files.files
-    forged = PolicyFiles(files.files, "0" * 64)
+    assert {"model.safetensors", "manifest.json", "config.json"} <= set(files.files)
+    assert not any(name.startswith("training_state") for name in files.files)  # the run's, not the policy's
+    loaded = files.load(tmp_path / "w")
+    assert loaded.weights_digest == policy.weights_digest and loaded.folder == tmp_path / "w"
     with pytest.raises(CheckpointError, match="on the driver"):
-        forged.load(tmp_path / "w")
-    player = RayEpisodes(policy_run, policy)
+        PolicyFiles(files.files, "0" * 64).load(tmp_path / "forged")
+    bent = dict(files.files, **{"stats.json": files.files["stats.json"].replace(b"0", b"1", 1)})
+    with pytest.raises(PolicyFolderError, match="stats.json"):  # the manifest is checked on the worker too
+        PolicyFiles(bent, files.weights_digest).load(tmp_path / "bent")
+
+
+@pytest.mark.slow
+def test_a_wrapped_actor_is_refused_on_ray(policy_run, cluster):
+    policy = load_policy(policy_run)
     with pytest.raises(RecipeError, match="online TTT"):
-        player(policy_run, policy, "toy/Reach", [1], wrap=lambda actor: actor)
+        RayEpisodes(policy_run, policy)(policy_run, policy, "toy/Reach", [1], wrap=lambda actor: actor)
 
 
-def test_a_bad_backend_is_one_line_naming_the_key_and_the_choices():
+def test_without_ray_the_backend_is_refused_in_one_line(monkeypatch):
+    monkeypatch.setattr(ray_backend, "ray", None)
+    with pytest.raises(RecipeError, match=r"eval.backend: ray needs the ray package.*pip install"):
+        connect(load_recipe(None, ["eval.backend=ray"]).ray)
+
+
+def test_a_bad_backend_is_one_line_naming_the_key_and_the_choices(tmp_path, capsys):
     with pytest.raises(RecipeError, match=r"eval.backend: expected one of \['local', 'ray'\], got 'dask'"):
         load_recipe(None, ["eval.backend=dask"])
     from worldagen_rl.cli import main
 
-    assert main(["detect", "eval.backend=ray", "eval.policy=/nonexistent"]) == 2
+    assert main(["eval", "eval.backend=dask", f"out_dir={tmp_path}"]) == 2
+    # a verb whose episodes Ray does not play refuses it before any work, naming the key
+    assert main(["detect", "eval.backend=ray", f"out_dir={tmp_path}"]) == 2
+    said = capsys.readouterr()
+    assert "eval.backend: ray plays the episodes of eval and quickstart; detect runs locally" in said.out + said.err

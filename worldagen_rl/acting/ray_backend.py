@@ -239,7 +239,14 @@ class RayEpisodes:
                 ready, waiting = ray.wait(waiting, num_returns=1)
                 for ref in ready:
                     i = refs[ref]
-                    done[i] = ray.get(ref)  # an error inside the shard is raised here, as it would be locally
+                    try:
+                        done[i] = ray.get(ref)  # an error inside the shard is raised here, as it would be locally
+                    except (ray.exceptions.WorkerCrashedError, ray.exceptions.NodeDiedError,
+                            ray.exceptions.OutOfMemoryError) as err:
+                        raise RuntimeError(
+                            f"{desc or task}: the Ray worker playing seeds {parts[i][0]}..{parts[i][-1]} died "
+                            f"{self.ray_cfg.max_retries + 1} times (ray.max_retries={self.ray_cfg.max_retries}; "
+                            f"{type(err).__name__}); nothing was written, run the same command again") from err
                     bar.update(len(parts[i]))
         except BaseException:
             for ref in waiting:
