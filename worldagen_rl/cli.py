@@ -14,8 +14,8 @@ Verbs (each one record of :data:`VERBS`, which ``worldagen --help`` lists):
 * ``detect``: how well the policy's live world-model error detects each shift of ttt.scenes (AUROC, detection at 5% false alarm, units to decide).
 * ``ttt-ablations``: the paper's TTT ablations (LoRA rank, TTT data, LoRA vs full) on the recipe's scenes.
 * ``quickstart``: collect, pretrain and evaluate in one go (the README's command; with no recipe, recipes/lift/quickstart.yaml).
-* ``study STUDY.yaml [--report] [--commit] [--jobs N] [--cells] [--check] [--seal]``: a grid of regime x arm x
-  training seed cells, each collected, pretrained and evaluated on validation and test scenes; resumable, one JSON per cell.
+* ``study STUDY.yaml [--report] [--commit] [--jobs N | --backend ray] [--cells] [--check] [--seal]``: a grid of
+  regime x arm x training seed cells, each collected, pretrained and evaluated on validation and test scenes; resumable, one JSON per cell.
 * ``model-info PRESET``: parameter counts, tokens and FLOPs per unit.
 * ``convert SRC --format libero|lerobot|calvin DEST``: a dataset into our store.
 * ``verify STORE``: check every file of a trajectory store against its checksums.

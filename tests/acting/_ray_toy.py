@@ -66,13 +66,14 @@ def register() -> None:
     registry._REGISTRY["toy/Reach"] = toy_entry()
 
 
-def ray_init(tmp: Path, num_cpus: int = 2):
-    """A local Ray cluster of ``num_cpus`` CPUs whose workers have the toy env; ``tmp`` is the arming folder."""
+def ray_init(tmp: Path, num_cpus: int = 2, address: "str | None" = None):
+    """A local Ray cluster of ``num_cpus`` CPUs (or the one at ``address``) whose workers have the toy env;
+    ``tmp`` is the arming folder."""
     import ray
 
     # the checkout under test first (the workers' setup hook imports the package before Ray adds the driver's paths)
     path = os.pathsep.join([str(TESTS.parent), str(HERE), *filter(None, [os.environ.get("PYTHONPATH")])])
-    ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False,
+    ray.init(address=address, num_cpus=None if address else num_cpus, include_dashboard=False, log_to_driver=False,
              runtime_env={"env_vars": {"PYTHONPATH": path, DIR_VAR: str(tmp), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")},
                           "worker_process_setup_hook": "_ray_toy.register"})
     return ray

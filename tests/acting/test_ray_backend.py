@@ -123,7 +123,7 @@ def test_a_wrapped_actor_is_refused_on_ray(policy_run, cluster):
 def test_without_ray_the_backend_is_refused_in_one_line(monkeypatch):
     monkeypatch.setattr(ray_backend, "ray", None)
     with pytest.raises(RecipeError, match=r"eval.backend: ray needs the ray package.*pip install"):
-        connect(load_recipe(None, ["eval.backend=ray"]).ray)
+        connect(load_recipe(None, ["eval.backend=ray"]).ray.address)
 
 
 def test_a_bad_backend_is_one_line_naming_the_key_and_the_choices(tmp_path, capsys):

@@ -35,6 +35,7 @@ import hashlib
 import os
 import platform
 import tempfile
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -55,19 +56,19 @@ except ImportError:  # the ray extra: only eval.backend=ray needs it
     ray = None
 
 
-def connect(ray_cfg: DictConfig) -> None:
-    """Join the recipe's cluster (``ray.address``, else ``RAY_ADDRESS``, else a local one), once per process.
+def connect(address: str | None = None, asked: str = "eval.backend: ray") -> None:
+    """Join the cluster at ``address`` (a recipe's ``ray.address``), else ``RAY_ADDRESS``'s, else start a local one.
 
-    A process that has called ``ray.init`` itself keeps its cluster.
+    Once per process: a process that has called ``ray.init`` itself keeps its cluster.
 
     Raises:
-        RecipeError: one line, where the ``ray`` package is not installed.
+        RecipeError: one line naming what ``asked`` for Ray, where the ``ray`` package is not installed.
     """
     if ray is None:
-        raise RecipeError('recipe: eval.backend: ray needs the ray package, which is not installed here: '
-                          'pip install -e ".[ray]" (or eval.backend=local)')
+        raise RecipeError(f'recipe: {asked} needs the ray package, which is not installed here: '
+                          'pip install -e ".[ray]"')
     if not ray.is_initialized():
-        ray.init(address=ray_cfg.address or os.environ.get("RAY_ADDRESS") or None, include_dashboard=False)
+        ray.init(address=address or os.environ.get("RAY_ADDRESS") or None, include_dashboard=False)
 
 
 def cpu_model() -> str:
@@ -175,14 +176,18 @@ def play_shard(files: PolicyFiles, cfg: DictConfig, task: str, seeds: list[int],
         threads: the torch threads to act on (a reduction split over more threads rounds differently).
 
     Returns:
-        ``{"episodes": [EpisodeResult, ...], "frames": [...], "rollouts": [...], "worker": worker_info()}``.
+        ``{"episodes": [EpisodeResult, ...], "frames": [...], "rollouts": [...], "worker": worker_info(),
+        "seconds": {"load": ..., "play": ...}}``: the policy's load and the env's build plus the episodes.
     """
+    t0 = time.perf_counter()
     torch.set_num_threads(threads)
     torch.manual_seed(scene_seed)
     policy = files.load(worker_folder(files), text_encoder_path=cfg.model.text_encoder_path)
+    t1 = time.perf_counter()
     played, frames, rollouts = play_episodes(cfg, policy, task, seeds, shift=shift, scene_seed=scene_seed,
                                              keep_frames=keep_frames, keep_rollouts=keep_rollouts, progress=False)
-    return {"episodes": played, "frames": frames, "rollouts": rollouts, "worker": worker_info()}
+    return {"episodes": played, "frames": frames, "rollouts": rollouts, "worker": worker_info(),
+            "seconds": {"load": t1 - t0, "play": time.perf_counter() - t1}}
 
 
 class RayEpisodes:
@@ -195,10 +200,11 @@ class RayEpisodes:
 
     Attributes:
         workers: per shard of the last call, its seeds and where it ran (:func:`worker_info`).
+        seconds: per shard of the last call, its worker's seconds (:func:`play_shard`).
     """
 
     def __init__(self, cfg: DictConfig, policy: WorldAgenPolicy):
-        connect(cfg.ray)
+        connect(cfg.ray.address)
         self.ray_cfg = cfg.ray
         self.files = ray.put(PolicyFiles.of(policy))
         self.remote = ray.remote(play_shard).options(
@@ -207,6 +213,7 @@ class RayEpisodes:
         # train.threads, else the driver's own: on one host the episodes are then the local run's
         self.threads = cfg.train.threads or torch.get_num_threads()
         self.workers: list[dict] = []
+        self.seconds: list[dict] = []
 
     def __call__(self, cfg: DictConfig, policy, task: str, seeds, *, shift=None, wrap=None, keep_frames: int = 0,
                  keep_rollouts: int = 0, progress: bool = True, desc: str | None = None):
@@ -256,6 +263,7 @@ class RayEpisodes:
             bar.close()
         ordered = [done[i] for i in range(len(parts))]
         self.workers = [{"seeds": [p[0], p[-1]], **d["worker"]} for p, d in zip(parts, ordered)]
+        self.seconds = [d["seconds"] for d in ordered]
         episodes = [e for d in ordered for e in d["episodes"]]
         frames = [f for d in ordered for f in d["frames"]][:keep_frames]
         rollouts = [r for d in ordered for r in d["rollouts"]][:keep_rollouts]

@@ -18,7 +18,9 @@ Running the study again skips finished cells and resumes the one it was in
 (collection and pretraining resume; an evaluation split already written is
 reused); a cell whose file holds another recipe's run is run again, the old file moved to
 ``cells/superseded/``, never overwritten. Several runners may share one study (``--jobs 2``, or two commands):
-each takes a cell by locking it, so no cell runs twice at once.
+each takes a cell by locking it, so no cell runs twice at once. ``--backend ray`` sends the cells to a Ray
+cluster instead, each a task on a worker, the driver alone writing and committing the cell files
+(:func:`run_study_on_ray`, docs/ray.md).
 
 ``worldagen study ... --report`` rebuilds the report from the cell files
 alone: success with Wilson 95% intervals per cell and pooled per arm and
@@ -89,11 +91,13 @@ from typing import Any, Callable, Iterator
 
 import torch
 from omegaconf import DictConfig, OmegaConf
+from tqdm.auto import tqdm
 from omegaconf.errors import OmegaConfBaseException
 
 from worldagen_rl.io import json_digest, write_atomic
 from worldagen_rl.models.config import PRESET_VALUES, WorldAgenConfig
 from worldagen_rl.recipe import RecipeError, changed_keys, check_env, flat_keys, load_recipe, task_names
+from worldagen_rl.acting.ray_backend import connect, ray, worker_info
 from worldagen_rl.acting.run_folder import latest_checkpoint
 from worldagen_rl.acting.evaluate import run_eval
 from worldagen_rl.acting.loggers import make_logger
@@ -617,13 +621,7 @@ def run_study(
         the report built from the cell files (:func:`build_report`), also written to ``<results>/``.
     """
     execute = execute or (lambda s, c: run_cell(s, c, progress=progress))
-    checked = set()
-    for cell in study.pending():  # the envs exist and have the cameras asked for, before any work
-        cfg = study.recipe(cell)
-        key = json.dumps(OmegaConf.to_container(cfg.env, resolve=True), sort_keys=True)
-        if key not in checked:
-            check_env(cfg, f"{study.path} (cell {cell.name})")
-            checked.add(key)
+    _check_envs(study)
     done = 0
     logger = None
     for cell in study.cells:
@@ -638,27 +636,112 @@ def run_study(
         with _claim(study.runs / "locks" / f"{cell.name}.lock") as mine:
             if not mine or study.status(cell).state != "pending":  # another runner has it, or just finished it
                 continue
-            if state.result is not None:  # kept, not overwritten: cells/superseded/ is outside the report's files
-                old = study.cell_file(cell)
-                kept = old.parent / "superseded" / f"{cell.name}-{state.result.get('finished', 'unknown').replace(':', '')}.json"
-                kept.parent.mkdir(exist_ok=True)
-                os.replace(old, kept)
-                print(f"study: {cell.name}: {state.why}; running it again (the old file kept as {kept})")
+            _supersede(study, cell, state)
             print(f"study {study.spec.study}: cell {cell.name} ({study.cells.index(cell) + 1}/{len(study.cells)})")
-            result = seal(execute(study, cell))
-            path = study.cell_file(cell)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            write_atomic(path, json.dumps(result, indent=1))
+            logger = _write_cell(study, cell, execute(study, cell), commit=commit, logger=logger)
             done += 1
-            said = ", ".join(f"{split} {100 * f['success']:.1f}% [{100 * f['low']:.1f}, {100 * f['high']:.1f}] "
-                             f"over {f['episodes']} scenes" for split, f in result["figures"].items())
-            print(f"study: {cell.name}: {said}; wrote {path}")
-            if study.logger is not None:
-                logger = logger or make_logger(study.logger, study.runs, "study")
-                log_cell(logger, cell, result)
-            if commit:
-                _commit(path, f"study {study.spec.study}: cell {cell.name}: " + ", ".join(
-                    f"{split} {round(100 * f['success'])}% of {f['episodes']}" for split, f in result["figures"].items()))
+    report = build_report(study)
+    return write_report(study) if report["cells"] else report
+
+
+def _supersede(study: Study, cell: Cell, state: CellState) -> None:
+    """Move a cell file that holds another recipe's run to ``cells/superseded/`` (kept, never overwritten)."""
+    if state.result is None:
+        return
+    old = study.cell_file(cell)  # cells/superseded/ is outside the report's files
+    kept = old.parent / "superseded" / f"{cell.name}-{state.result.get('finished', 'unknown').replace(':', '')}.json"
+    kept.parent.mkdir(exist_ok=True)
+    os.replace(old, kept)
+    print(f"study: {cell.name}: {state.why}; running it again (the old file kept as {kept})")
+
+
+def _write_cell(study: Study, cell: Cell, result: dict, *, commit: bool, logger):
+    """Seal and write a finished cell's file, say its figures, log and (with ``commit``) commit it; returns the
+    study's logger (made on the first cell that logs)."""
+    result = seal(result)
+    path = study.cell_file(cell)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(path, json.dumps(result, indent=1))
+    said = ", ".join(f"{split} {100 * f['success']:.1f}% [{100 * f['low']:.1f}, {100 * f['high']:.1f}] "
+                     f"over {f['episodes']} scenes" for split, f in result["figures"].items())
+    print(f"study: {cell.name}: {said}; wrote {path}")
+    if study.logger is not None:
+        logger = logger or make_logger(study.logger, study.runs, "study")
+        log_cell(logger, cell, result)
+    if commit:
+        _commit(path, f"study {study.spec.study}: cell {cell.name}: " + ", ".join(
+            f"{split} {round(100 * f['success'])}% of {f['episodes']}" for split, f in result["figures"].items()))
+    return logger
+
+
+def _check_envs(study: Study) -> None:
+    """The envs of the pending cells exist and have the cameras asked for, before any work."""
+    checked = set()
+    for cell in study.pending():
+        cfg = study.recipe(cell)
+        key = json.dumps(OmegaConf.to_container(cfg.env, resolve=True), sort_keys=True)
+        if key not in checked:
+            check_env(cfg, f"{study.path} (cell {cell.name})")
+            checked.add(key)
+
+
+def _cell_on_worker(study: Study, cell: Cell) -> dict:
+    """One Ray task: :func:`run_cell` on this worker, the result saying where it ran (not written here)."""
+    return {**run_cell(study, cell, progress=False), "worker": worker_info()}
+
+
+def run_study_on_ray(study: Study, *, commit: bool = False, progress: bool = True, limit: int | None = None,
+                     max_retries: int = 3) -> dict:
+    """``--backend ray``: every pending cell this driver can claim as a Ray task; the driver alone writes and commits.
+
+    Each cell is :func:`run_cell` on a Ray worker (``RAY_ADDRESS``'s cluster, else a local one), reserving
+    ``threads`` CPUs (one where the study sets 0); a cell whose worker dies is run again (``max_retries``),
+    resuming from its run folder where the worker sees the same ``runs`` folder (one host, or a shared
+    filesystem). The driver claims each cell's lock before it is sent, holds it until the cell's file is
+    written, and writes, logs and commits the files as the cells finish (``ray.wait``; the bar advances per
+    cell): a driver killed and run again skips the finished cells and runs the rest, as a local runner does.
+    Each cell file records its worker's host and processor under ``worker``.
+
+    Returns:
+        the report built from the cell files (:func:`build_report`), also written to ``<results>/``.
+    """
+    connect(None, "study --backend ray")
+    _check_envs(study)
+    remote = ray.remote(_cell_on_worker).options(num_cpus=max(study.spec.threads, 1), max_retries=max_retries,
+                                                 retry_exceptions=False)
+    refs: dict = {}
+    logger = None
+    with contextlib.ExitStack() as locks:
+        for cell in study.cells:
+            if limit is not None and len(refs) >= limit:
+                break
+            state = study.status(cell)
+            if state.state == "flagged":
+                print(f"study: {cell.name}: flagged ({state.why}); its file is left as it is: restore it from git, "
+                      f"or remove it to run the cell again")
+            if state.state != "pending":
+                continue
+            if not locks.enter_context(_claim(study.runs / "locks" / f"{cell.name}.lock")) \
+                    or study.status(cell).state != "pending":  # another runner has it, or just finished it
+                continue
+            _supersede(study, cell, state)
+            refs[remote.remote(study, cell)] = cell
+        print(f"study {study.spec.study}: {len(refs)} cells sent to Ray: {', '.join(c.name for c in refs.values())}")
+        waiting = list(refs)
+        bar = tqdm(total=len(refs), desc=f"study {study.spec.study} (ray)", unit="cell", disable=not progress,
+                   dynamic_ncols=True)
+        try:
+            while waiting:
+                ready, waiting = ray.wait(waiting, num_returns=1)
+                for ref in ready:
+                    logger = _write_cell(study, refs[ref], ray.get(ref), commit=commit, logger=logger)
+                    bar.update(1)
+        except BaseException:
+            for ref in waiting:
+                ray.cancel(ref, force=True)
+            raise
+        finally:
+            bar.close()
     report = build_report(study)
     return write_report(study) if report["cells"] else report
 
@@ -910,7 +993,8 @@ def check_cells(study: Study) -> int:
 
 
 def main(argv: list[str]) -> int:
-    """``worldagen study STUDY.yaml [--report] [--commit] [--jobs N] [--limit K] [--cells] [--check] [--seal]``."""
+    """``worldagen study STUDY.yaml [--report] [--commit] [--jobs N | --backend ray] [--limit K] [--cells] [--check]
+    [--seal]``."""
     import argparse
 
     parser = argparse.ArgumentParser(prog="worldagen study", description=__doc__.split("\n\n")[0])
@@ -918,6 +1002,8 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--report", action="store_true", help="rebuild the report from the cell files and exit")
     parser.add_argument("--commit", action="store_true", help="git commit each cell file as it is written")
     parser.add_argument("--jobs", type=int, default=1, help="runner processes sharing the study (one core each)")
+    parser.add_argument("--backend", choices=("local", "ray"), default="local",
+                        help="ray: each cell a Ray task on RAY_ADDRESS's cluster, else a local one (docs/ray.md)")
     parser.add_argument("--limit", type=int, default=None, help="stop after this many cells")
     parser.add_argument("--cells", action="store_true", help="list the cells and whether each is finished, and exit")
     parser.add_argument("--check", action="store_true",
@@ -946,6 +1032,13 @@ def main(argv: list[str]) -> int:
         report = write_report(study)
         print(report_markdown(report))
         return 0
+    if args.backend == "ray":
+        if args.jobs > 1:
+            raise RecipeError("--jobs: Ray runs as many cells at once as its cluster has CPUs for; "
+                              "give --jobs with --backend local")
+        report = run_study_on_ray(study, commit=args.commit, limit=args.limit)
+        print(report_markdown(report))
+        return 0
     if args.jobs > 1:
         rest = [*(["--commit"] if args.commit else []), *([f"--limit={args.limit}"] if args.limit else [])]
         code = run_jobs(args.study, args.jobs, rest)
@@ -958,5 +1051,6 @@ def main(argv: list[str]) -> int:
 
 
 __all__ = ["CELL_READS", "FIGURES_DIGEST", "Cell", "CellState", "Study", "StudyConfig", "build_report", "check_cells",
-           "code_version", "figures_fault", "log_cell", "report_markdown", "run_cell", "run_study", "seal", "seal_cells",
+           "code_version", "figures_fault", "log_cell", "report_markdown", "run_cell", "run_study", "run_study_on_ray", "seal",
+           "seal_cells",
            "write_report"]

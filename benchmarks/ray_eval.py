@@ -1,0 +1,231 @@
+"""Evaluation on Ray against local, on this machine: the same eval at 1 and 2 workers, and what Ray adds per episode.
+
+One Lift task's episodes, played by an untrained policy of the ``tiny`` preset
+(every episode runs to the horizon, so each costs the same), through
+evaluation's own path (:func:`~worldagen_rl.acting.rollout.eval_task`), four ways:
+
+* ``local_1``: ``eval.backend=local``, ``eval.workers=1`` (one env in this process);
+* ``local_2``: ``eval.workers=2`` (a ``ParallelEnv`` of two env processes);
+* ``ray_1``: ``eval.backend=ray`` on a local Ray cluster of 2 CPUs, each task reserving both
+  (``ray.num_cpus=2``: one shard at a time);
+* ``ray_2``: the same cluster, ``ray.num_cpus=1`` (two shards at once).
+
+Ray plays ``episodes / 4`` seeds a shard (4 shards). Each way is played once to
+warm up (Ray's worker processes start and import the package), then ``repeats``
+times, the four ways in turn so that a busy moment of the shared machine falls
+on each; the figures are the medians. Ray's cost per episode is
+``(ray_1 - local_1) / episodes``, the same work on one core either way; each
+shard's own seconds (loading the policy from the object store, then building
+the env and playing) say where it goes. The cluster's start (``ray.init``) and
+the first, cold run are reported beside them.
+
+Beside the figures, :func:`estimate` (labelled ``ESTIMATE``) scales measured
+per-episode and per-cell costs to 10 and 100 machines of this kind.
+
+Run as ``python -m benchmarks --only ray_eval`` (skipped without the ``ray``
+extra) or ``python benchmarks/ray_eval.py [--quick]``; writes
+``docs/results/ray/ray_eval.json``. (Not ``ray.py``: run as a script, this
+folder would come first on ``sys.path`` and the name would hide the ``ray`` package.)
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import torchrl  # noqa: E402,F401  (before robosuite: see worldagen_rl.envs.libero_env)
+import torch  # noqa: E402
+
+from worldagen_rl.acting.ray_backend import RayEpisodes, cpu_model  # noqa: E402
+from worldagen_rl.acting.rollout import eval_task, play_episodes  # noqa: E402
+from worldagen_rl.policy import WorldAgenPolicy  # noqa: E402
+from worldagen_rl.recipe import load_recipe  # noqa: E402
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+RESULTS = ROOT / "docs" / "results" / "ray" / "ray_eval.json"
+WAYS = ("local_1", "local_2", "ray_1", "ray_2")
+#: machines of this kind the estimate scales to, and the CPUs each has
+MACHINES = (10, 100)
+CPUS_PER_MACHINE = 2
+
+
+def skip_reason() -> str | None:
+    """Why this benchmark cannot run here (``None``: it can)."""
+    if importlib.util.find_spec("ray") is None:
+        return "needs the ray extra (pip install -e '.[ray]')"
+    return None
+
+
+def _policy_folder(size: int) -> Path:
+    from benchmarks.render import tiny_policy
+
+    folder = Path(tempfile.mkdtemp(prefix="bench-ray-")) / "policy"
+    tiny_policy(size, n=1, m=4, units=3).save_pretrained(folder)
+    return folder
+
+
+def _load() -> list[float]:
+    return [round(x, 2) for x in os.getloadavg()] if hasattr(os, "getloadavg") else []
+
+
+def run(quick: bool = False) -> dict:
+    import ray
+
+    episodes, repeats, horizon, size = (4, 1, 20, 32) if quick else (8, 3, 40, 32)
+    shard = max(episodes // 4, 1)
+    torch.set_num_threads(1)  # one core per env process locally, as each Ray task has
+    folder = _policy_folder(size)
+    policy = WorldAgenPolicy.from_pretrained(folder)
+    base = [f"env.size={size}", f"env.horizon={horizon}", f"eval.episodes={episodes}", "eval.videos=0",
+            "eval.world_step=false", "train.threads=1", f"ray.shard_episodes={shard}", "logger.backend="]
+    cfgs = {
+        "local_1": load_recipe(None, [*base, "eval.workers=1"]),
+        "local_2": load_recipe(None, [*base, "eval.workers=2"]),
+        "ray_1": load_recipe(None, [*base, "eval.backend=ray", "ray.num_cpus=2"]),
+        "ray_2": load_recipe(None, [*base, "eval.backend=ray", "ray.num_cpus=1"]),
+    }
+    t0 = time.perf_counter()
+    if not ray.is_initialized():
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    init_s = time.perf_counter() - t0
+    players = {way: (RayEpisodes(cfg, policy) if way.startswith("ray") else play_episodes) for way, cfg in cfgs.items()}
+    walls: dict[str, list[float]] = {w: [] for w in WAYS}
+    shards: dict[str, list[dict]] = {w: [] for w in WAYS}
+    loads, cold, outcomes = [], {}, {}
+    for rep in range(repeats + 1):
+        for way in WAYS:
+            loads.append(_load())
+            t = time.perf_counter()
+            result, _, _ = eval_task(cfgs[way], policy, 0, progress=False, play=players[way])
+            wall = time.perf_counter() - t
+            outcomes.setdefault(way, [(e.seed, e.success, e.length) for e in result.episodes])
+            if rep == 0:
+                cold[way] = round(wall, 2)
+                continue
+            walls[way].append(wall)
+            if way.startswith("ray"):
+                shards[way] += players[way].seconds
+    loads.append(_load())
+    same = all(outcomes[w] == outcomes["local_1"] for w in WAYS)
+    median = {w: statistics.median(walls[w]) for w in WAYS}
+    figures = {
+        "episodes": episodes, "horizon": horizon, "shard_episodes": shard, "repeats": repeats,
+        "wall_s": {w: round(median[w], 2) for w in WAYS},
+        "episodes_per_s": {w: round(episodes / median[w], 3) for w in WAYS},
+        "speedup_2_over_1": {"local": round(median["local_1"] / median["local_2"], 2),
+                             "ray": round(median["ray_1"] / median["ray_2"], 2)},
+        "ray_overhead_per_episode_s": round((median["ray_1"] - median["local_1"]) / episodes, 3),
+        "local_episode_s": round(median["local_1"] / episodes, 3),
+        "ray_shard_s": {w: {k: round(statistics.median(s[k] for s in shards[w]), 3) for k in ("load", "play")}
+                        for w in ("ray_1", "ray_2")},
+        "ray_init_s": round(init_s, 2),
+        "cold_wall_s": cold,
+        "same_episodes_every_way": same,
+        "load_average": {"min": min(min(x) for x in loads if x), "max": max(max(x) for x in loads if x),
+                         "samples_1min": [x[0] for x in loads if x]},
+        "host": {"node": os.uname().nodename, "processor": cpu_model(), "cpus": os.cpu_count()},
+    }
+    figures["estimate"] = estimate(figures)
+    return figures
+
+
+def _cells_seconds(study: str) -> list[dict]:
+    return [json.loads(p.read_text())["seconds"] for p in sorted((ROOT / "docs" / "results" / study / "cells").glob("*.json"))]
+
+
+def _scaled(units: int, unit_s: float, longest_s: float, fixed_s: float, machines: int) -> float:
+    """Wall seconds of ``units`` independent tasks of ``unit_s`` each on ``machines`` x 2 CPUs, never under the
+    longest task, plus a fixed start-up."""
+    slots = machines * CPUS_PER_MACHINE
+    return fixed_s + max(math.ceil(units / slots) * unit_s, longest_s)
+
+
+def estimate(figures: dict) -> dict:
+    """ESTIMATE: what a LIBERO suite protocol, a TTT table and the Lift study would take on 10 and 100 machines.
+
+    From measured costs only (each input named in the result): Ray's start-up and per-shard costs from
+    ``figures`` (this benchmark), the Lift study's per-cell seconds (its committed cell files,
+    ``docs/results/wm_lift/cells``), LIBERO's env steps per second (``benchmarks/results/libero.json``,
+    two cameras at 128 px) and a TTT scene's exploration and adaptation (``benchmarks/results/ttt.json``).
+    Every task is independent, so the wall time is ``ceil(tasks / CPUs) x task`` (never under the longest
+    task) plus the start-up; what bounds it is named per row.
+    """
+    ep_s = figures["local_episode_s"] * 40 / figures["horizon"]  # the benchmark's Lift episode, per 40 steps
+    shard_fixed = figures["ray_shard_s"]["ray_2"]["load"]
+    start = figures["ray_init_s"] + max(figures["cold_wall_s"]["ray_2"] - figures["wall_s"]["ray_2"], 0)
+    out: dict = {"label": "ESTIMATE (not measured): measured per-task costs scaled to more machines of this kind",
+                 "cpus_per_machine": CPUS_PER_MACHINE, "start_s": round(start, 1)}
+    cells = _cells_seconds("wm_lift")
+    if cells:
+        per_cell = [sum(c.values()) for c in cells]
+        out["lift_study"] = {
+            "cells": len(cells), "cell_s_median": round(statistics.median(per_cell), 1), "cell_s_max": round(max(per_cell), 1),
+            "one_machine_s": round(_scaled(len(cells), statistics.median(per_cell), max(per_cell), 0, 1), 0),
+            **{f"machines_{m}_s": round(_scaled(len(cells), statistics.median(per_cell), max(per_cell), start, m), 0)
+               for m in MACHINES},
+            "bound": "18 cells fill 9 machines: beyond that the longest cell (its pretraining) is the wall time",
+            "source": "docs/results/wm_lift/cells/*.json seconds (collect + pretrain + validation + test)",
+        }
+    libero = ROOT / "benchmarks" / "results" / "libero.json"
+    if libero.is_file():
+        steps_s = _libero_steps_per_s(json.loads(libero.read_text()))
+        if steps_s:
+            episode = 300 / steps_s  # an episode of up to a few hundred steps: 300, every one to its limit
+            shards_of = 10
+            shard_s = shard_fixed + shards_of * episode
+            out["libero_suite_500"] = {
+                "episode_steps": 300, "env_steps_per_s": steps_s, "episode_s": round(episode, 1),
+                "shards": 500 // shards_of, "shard_episodes": shards_of,
+                "one_machine_s": round(_scaled(50, shard_s, shard_s, 0, 1), 0),
+                **{f"machines_{m}_s": round(_scaled(500 // shards_of, shard_s, shard_s, start, m), 0) for m in MACHINES},
+                **{f"machines_{m}_one_episode_shards_s": round(_scaled(500, shard_fixed + episode, shard_fixed + episode,
+                                                                      start, m), 0) for m in MACHINES},
+                "bound": "10 machines: the simulator (25 rounds of shards); 100 machines: one shard of 10 episodes, "
+                         "then one episode a task (ray.shard_episodes=1: 500 tasks on 200 CPUs, 3 rounds)",
+                "source": "benchmarks/results/libero.json eval.only_read steps/s (a tiny policy acting in libero_10, "
+                          "two cameras at 128 px)",
+            }
+    ttt = ROOT / "benchmarks" / "results" / "ttt.json"
+    if ttt.is_file():
+        t = json.loads(ttt.read_text())
+        scene = t["scene_s"] + 2 * 17 * ep_s * 4  # explore + adapt, then 17 paired episodes a side (Lift's 160 steps)
+        out["ttt_table_15"] = {
+            "scene_s": round(scene, 1), "scenes": 15,
+            "one_machine_s": round(_scaled(15, scene, scene, 0, 1), 0),
+            **{f"machines_{m}_s": round(_scaled(15, scene, scene, start, m), 0) for m in MACHINES},
+            "bound": "15 scenes fill 8 machines: beyond that one scene (its exploration, adaptation and 34 episodes "
+                     "in series) is the wall time, unless its episodes are shards of their own",
+            "source": "benchmarks/results/ttt.json scene_s (explore + adapt) + 34 Lift episodes of this benchmark's "
+                      "per-step cost at 160 steps",
+        }
+    out["not_measured"] = ("the policy's transfer over a network (here the object store is in one machine's memory: "
+                           f"{figures['ray_shard_s']['ray_2']['load']:.2f} s a shard to write and load it), the "
+                           "driver's own limit (one ray.wait per finished shard: milliseconds), a cluster's start")
+    return out
+
+
+def _libero_steps_per_s(data: dict) -> float | None:
+    """Env steps per second of a policy acting in LIBERO through evaluation's path (``benchmarks/results/libero.json``:
+    libero_10, two cameras at 128 px, rendering the frames the policy reads)."""
+    value = data.get("eval", {}).get("only_read", {}).get("steps_per_s")
+    return float(value) if isinstance(value, (int, float)) else None
+
+
+if __name__ == "__main__":
+    figures = run(quick="--quick" in sys.argv)
+    if "--quick" not in sys.argv:
+        RESULTS.parent.mkdir(parents=True, exist_ok=True)
+        RESULTS.write_text(json.dumps(figures, indent=2))
+    print(json.dumps(figures, indent=2))
