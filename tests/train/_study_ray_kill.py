@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-sys.path[:0] = [str(HERE), str(HERE.parent / "acting")]
+sys.path[:0] = [str(HERE.parents[1]), str(HERE), str(HERE.parent / "acting")]  # the checkout under test first
 
 from _pretrain_kill import die  # noqa: E402
 import _ray_toy  # noqa: E402

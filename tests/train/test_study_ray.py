@@ -49,8 +49,9 @@ def test_a_study_on_ray_killed_and_rerun_resumes_and_plays_the_local_episodes(tm
     path = study_file(tmp_path, "ray")
     address = cluster.get_runtime_context().gcs_address
     killed = subprocess.run([sys.executable, str(HERE / "_study_ray_kill.py"), str(path), address, str(tmp_path / "arming")],
-                            capture_output=True, text=True, timeout=600, env={**os.environ, "MUJOCO_GL": "egl"})
-    assert killed.returncode == -9, killed.stderr[-2000:]
+                            capture_output=True, text=True, timeout=600, cwd=HERE.parents[1],
+                            env={**os.environ, "MUJOCO_GL": "egl"})
+    assert killed.returncode == -9, killed.stdout[-3000:] + killed.stderr[-3000:]
     cells = tmp_path / "ray" / "results" / "cells"
     written = {p.name: p.read_bytes() for p in cells.glob("*.json")}
     assert len(written) == 1, "the driver died after writing one cell file"
@@ -60,6 +61,8 @@ def test_a_study_on_ray_killed_and_rerun_resumes_and_plays_the_local_episodes(tm
     report = run_study_on_ray(study, progress=False)  # the rerun: the finished cell is skipped
     assert {p.name: p.read_bytes() for p in cells.glob("*.json") if p.name in written} == written
     assert not study.pending() and not report["flagged"] and len(list(cells.glob("*.json"))) == 2
+    # the two arms of the regime read one store, collected once by one task before either cell started
+    assert len(list((tmp_path / "ray" / "runs" / "stores").iterdir())) == 1
     # the driver wrote every cell file; each says which worker ran the cell
     results = {c.name: json.loads(study.cell_file(c).read_text()) for c in study.cells}
     assert all(r["worker"]["host"] and r["worker"]["processor"] and r["worker"]["pid"] != os.getpid()

@@ -685,8 +685,18 @@ def _check_envs(study: Study) -> None:
             checked.add(key)
 
 
-def _cell_on_worker(study: Study, cell: Cell) -> dict:
-    """One Ray task: :func:`run_cell` on this worker, the result saying where it ran (not written here)."""
+def _collect_on_worker(cfg: DictConfig) -> str:
+    """One Ray task: collect (or find complete) the store a regime's cells share; returns its path."""
+    run_collect(cfg, progress=False)
+    return str(cfg.data.store)
+
+
+def _cell_on_worker(study: Study, cell: Cell, store: str | None = None) -> dict:
+    """One Ray task: :func:`run_cell` on this worker, the result saying where it ran (not written here).
+
+    ``store`` is the result of the task that collected the cell's store: Ray starts the cell once it is
+    there, so that two cells of one regime never write the same store at once.
+    """
     return {**run_cell(study, cell, progress=False), "worker": worker_info()}
 
 
@@ -695,7 +705,8 @@ def run_study_on_ray(study: Study, *, commit: bool = False, progress: bool = Tru
     """``--backend ray``: every pending cell this driver can claim as a Ray task; the driver alone writes and commits.
 
     Each cell is :func:`run_cell` on a Ray worker (``RAY_ADDRESS``'s cluster, else a local one), reserving
-    ``threads`` CPUs (one where the study sets 0); a cell whose worker dies is run again (``max_retries``),
+    ``threads`` CPUs (one where the study sets 0), started once the store its regime shares is collected
+    (one task per store, which the cells depend on); a cell whose worker dies is run again (``max_retries``),
     resuming from its run folder where the worker sees the same ``runs`` folder (one host, or a shared
     filesystem). The driver claims each cell's lock before it is sent, holds it until the cell's file is
     written, and writes, logs and commits the files as the cells finish (``ray.wait``; the bar advances per
@@ -707,8 +718,10 @@ def run_study_on_ray(study: Study, *, commit: bool = False, progress: bool = Tru
     """
     connect(None, "study --backend ray")
     _check_envs(study)
-    remote = ray.remote(_cell_on_worker).options(num_cpus=max(study.spec.threads, 1), max_retries=max_retries,
-                                                 retry_exceptions=False)
+    options = {"num_cpus": max(study.spec.threads, 1), "max_retries": max_retries, "retry_exceptions": False}
+    remote = ray.remote(_cell_on_worker).options(**options)
+    collect = ray.remote(_collect_on_worker).options(**options)
+    stores: dict[str, Any] = {}  # store path -> the task that collects it, once for all the cells that read it
     refs: dict = {}
     logger = None
     with contextlib.ExitStack() as locks:
@@ -725,7 +738,10 @@ def run_study_on_ray(study: Study, *, commit: bool = False, progress: bool = Tru
                     or study.status(cell).state != "pending":  # another runner has it, or just finished it
                 continue
             _supersede(study, cell, state)
-            refs[remote.remote(study, cell)] = cell
+            cfg = study.recipe(cell)
+            if str(cfg.data.store) not in stores:
+                stores[str(cfg.data.store)] = collect.remote(cfg)
+            refs[remote.remote(study, cell, stores[str(cfg.data.store)])] = cell
         print(f"study {study.spec.study}: {len(refs)} cells sent to Ray: {', '.join(c.name for c in refs.values())}")
         waiting = list(refs)
         bar = tqdm(total=len(refs), desc=f"study {study.spec.study} (ray)", unit="cell", disable=not progress,
