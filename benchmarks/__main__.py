@@ -34,13 +34,14 @@ import torch
 HERE = Path(__file__).resolve().parent
 #: in the order they run; the quick suite runs every one at its quick size
 BENCHMARKS = ("envs", "store", "units", "model", "cache_bound", "sliding_cache", "growth", "attention", "control", "memory", "experts",
-              "ttt", "convert", "soak", "render", "libero")
+              "ttt", "convert", "soak", "render", "libero", "ray_eval")
 #: what a bare ``--quick`` runs. Measured at quick sizes on the shared 2-core machine (load 3-5): envs 199 s and
 #: experts 122 s, the other ten 282 s together; both are left out so that the quick suite stays under 5 minutes
 #: (``--quick --only envs experts`` runs them at their quick sizes)
 #: (``libero`` runs only in the LIBERO venv, elsewhere it is skipped with the reason; it builds four LIBERO envs)
 #: (``render`` acts with a policy in Lift, both ways: about 2 minutes at its quick size, left out like envs)
-QUICK = tuple(n for n in BENCHMARKS if n not in ("envs", "experts", "render", "libero"))
+#: (``ray_eval`` plays Lift locally and on a local Ray cluster, four ways: left out like render; skipped without ray)
+QUICK = tuple(n for n in BENCHMARKS if n not in ("envs", "experts", "render", "libero", "ray_eval"))
 
 
 def selection(only: list[str] | None, quick: bool) -> list[str]:

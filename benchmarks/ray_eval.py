@@ -23,8 +23,8 @@ Beside the figures, :func:`estimate` (labelled ``ESTIMATE``) scales measured
 per-episode and per-cell costs to 10 and 100 machines of this kind.
 
 Run as ``python -m benchmarks --only ray_eval`` (skipped without the ``ray``
-extra) or ``python benchmarks/ray_eval.py [--quick]``; writes
-``docs/results/ray/ray_eval.json``. (Not ``ray.py``: run as a script, this
+extra) or ``python benchmarks/ray_eval.py [--quick]``; a full run writes
+``docs/results/ray/ray_eval.json`` and its table, ``docs/results/ray/README.md``. (Not ``ray.py``: run as a script, this
 folder would come first on ``sys.path`` and the name would hide the ``ray`` package.)
 """
 
@@ -136,9 +136,86 @@ def run(quick: bool = False) -> dict:
         "load_average": {"min": min(min(x) for x in loads if x), "max": max(max(x) for x in loads if x),
                          "samples_1min": [x[0] for x in loads if x]},
         "host": {"node": os.uname().nodename, "processor": cpu_model(), "cpus": os.cpu_count()},
+        "command": "python benchmarks/ray_eval.py" + (" --quick" if quick else ""),
+        "commit": _commit(),
     }
     figures["estimate"] = estimate(figures)
+    if not quick:  # the published figures and their table, together
+        RESULTS.parent.mkdir(parents=True, exist_ok=True)
+        RESULTS.write_text(json.dumps(figures, indent=2))
+        (RESULTS.parent / "README.md").write_text(readme(figures))
     return figures
+
+
+def _commit() -> dict:
+    import subprocess
+
+    def git(*args):
+        return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+
+    return {"commit": git("rev-parse", "HEAD"), "dirty": bool(git("status", "--porcelain", "--", "worldagen_rl", "benchmarks"))}
+
+
+def readme(f: dict) -> str:
+    """The results folder's README: the measured table, then the estimate, from the figures alone."""
+    w, e = f["wall_s"], f["estimate"]
+    rows = [("local, 1 env worker", "local_1"), ("local, 2 env workers (ParallelEnv)", "local_2"),
+            ("Ray, 1 task at a time (ray.num_cpus=2)", "ray_1"), ("Ray, 2 tasks at a time (ray.num_cpus=1)", "ray_2")]
+    load = f["load_average"]
+    lines = [
+        "# Evaluation on Ray against local, on this machine",
+        "",
+        f"Measured by `{f['command']}` (also `python -m benchmarks --only ray_eval`) at commit "
+        f"`{f['commit']['commit'][:12]}`{' (uncommitted changes)' if f['commit']['dirty'] else ''} on `{f['host']['node']}` "
+        f"({f['host']['processor']}, {f['host']['cpus']} CPUs), shared with other jobs: 1-minute load average "
+        f"{load['min']} to {load['max']} during the run. Raw figures: [ray_eval.json](ray_eval.json).",
+        "",
+        f"The same Lift eval ({f['episodes']} episodes of {f['horizon']} steps, an untrained tiny policy, "
+        f"`train.threads=1`; Ray: shards of {f['shard_episodes']} seeds on a local cluster of 2 CPUs), "
+        f"median of {f['repeats']} runs after a warm-up run; every way played the same episodes: "
+        f"{'yes' if f['same_episodes_every_way'] else 'NO'}.",
+        "",
+        "| how | wall s | episodes/s |",
+        "| --- | --- | --- |",
+        *[f"| {label} | {w[k]:.1f} | {f['episodes_per_s'][k]:.3f} |" for label, k in rows],
+        "",
+        f"- 2 workers over 1: x{f['speedup_2_over_1']['local']} locally, x{f['speedup_2_over_1']['ray']} on Ray.",
+        f"- Ray's cost per episode (1 worker, the same work on one core): {f['ray_overhead_per_episode_s']:.3f} s over "
+        f"{f['local_episode_s']:.3f} s a local episode. Each shard spends {f['ray_shard_s']['ray_1']['load']:.2f} s "
+        f"loading the policy from the object store (1 worker; {f['ray_shard_s']['ray_2']['load']:.2f} s with 2), then "
+        f"builds its env and plays ({f['ray_shard_s']['ray_1']['play']:.1f} s); a local run builds its env once a task.",
+        f"- Start-up: `ray.init` of the local cluster {f['ray_init_s']:.1f} s; the first (cold) run "
+        f"{f['cold_wall_s']['ray_2']:.1f} s against {w['ray_2']:.1f} s warm (the workers start and import the package).",
+        "",
+        "## ESTIMATE (not measured): more machines of this kind",
+        "",
+        f"{e['label']}; {e['cpus_per_machine']} CPUs a machine, every task independent: wall time = "
+        "ceil(tasks / CPUs) x a task, never under the longest task, plus the start-up "
+        f"({e['start_s']} s: `ray.init` and the cold run's extra).",
+        "",
+        "| work | one machine | 10 machines | 100 machines | what bounds it |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+
+    def hours(sec):
+        return f"{sec / 3600:.1f} h" if sec >= 3600 else f"{sec / 60:.0f} min"
+
+    for key, label in (("libero_suite_500", "LIBERO suite protocol, 500 episodes (shards of 10)"),
+                       ("ttt_table_15", "TTT table, 15 scenes"), ("lift_study", "Lift study, 18 cells")):
+        if key in e:
+            r = e[key]
+            lines.append(f"| {label} | {hours(r['one_machine_s'])} | {hours(r['machines_10_s'])} | "
+                         f"{hours(r['machines_100_s'])} | {r['bound']} |")
+    lines += ["", "Inputs (measured, named in `ray_eval.json` under `estimate`): "
+              + "; ".join(f"{k}: {e[k]['source']}" for k in ("libero_suite_500", "ttt_table_15", "lift_study") if k in e)
+              + f". Not measured: {e['not_measured']}.", ""]
+    if "libero_suite_500" in e:
+        r = e["libero_suite_500"]
+        lines.insert(-2, f"With one episode a task (`ray.shard_episodes=1`), the LIBERO protocol would take "
+                         f"{hours(r['machines_10_one_episode_shards_s'])} on 10 machines and "
+                         f"{hours(r['machines_100_one_episode_shards_s'])} on 100.")
+        lines.insert(-2, "")
+    return "\n".join(lines)
 
 
 def _cells_seconds(study: str) -> list[dict]:
@@ -225,7 +302,5 @@ def _libero_steps_per_s(data: dict) -> float | None:
 
 if __name__ == "__main__":
     figures = run(quick="--quick" in sys.argv)
-    if "--quick" not in sys.argv:
-        RESULTS.parent.mkdir(parents=True, exist_ok=True)
-        RESULTS.write_text(json.dumps(figures, indent=2))
     print(json.dumps(figures, indent=2))
+    print(readme(figures))

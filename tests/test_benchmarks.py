@@ -391,3 +391,24 @@ def test_a_sliding_cache_run_without_policies_keeps_the_published_policy_figures
     # given policies, or at the quick size, nothing is carried over
     assert "policies_kept_from" not in sliding.run(quick=True, results_file=published)
     assert sliding.run(quick=False, results_file=tmp_path / "none.json")["policies"] == []
+
+
+def test_the_ray_benchmark_is_skipped_without_ray_and_its_estimate_comes_from_measured_costs(monkeypatch):
+    import importlib.util
+
+    from benchmarks import ray_eval
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "ray" else real(name, *a))
+    assert "ray extra" in ray_eval.skip_reason()
+    figures = {"local_episode_s": 2.0, "horizon": 40, "ray_shard_s": {"ray_1": {"load": 0.5, "play": 9.0},
+               "ray_2": {"load": 0.5, "play": 9.0}}, "ray_init_s": 6.0, "cold_wall_s": {"ray_2": 30.0},
+               "wall_s": {"ray_2": 10.0}}
+    est = ray_eval.estimate(figures)
+    assert est["label"].startswith("ESTIMATE") and est["start_s"] == 26.0
+    study = est["lift_study"]  # the committed wm_lift cells: 18, each as long as its own seconds say
+    assert study["cells"] == 18 and study["machines_100_s"] == study["machines_10_s"] == round(26.0 + study["cell_s_max"])
+    # 10 machines are 20 CPUs: the 50 LIBERO shards take 3 rounds
+    libero = est["libero_suite_500"]
+    shard = 0.5 + 10 * libero["episode_s"]
+    assert abs(libero["machines_10_s"] - (26.0 + 3 * shard)) <= 2  # episode_s is rounded to 0.1 s

@@ -67,8 +67,8 @@ def _eval(cfg, out, *overrides):
 
 @pytest.mark.slow
 def test_ray_plays_the_episodes_of_the_local_run(policy_run, cluster, tmp_path):
-    local = _eval(policy_run, tmp_path / "local")
-    on_ray = _eval(policy_run, tmp_path / "ray", "eval.backend=ray", "ray.shard_episodes=2")
+    local = _eval(policy_run, tmp_path / "local", "logger.backend=csv")
+    on_ray = _eval(policy_run, tmp_path / "ray", "eval.backend=ray", "ray.shard_episodes=2", "logger.backend=csv")
     row = on_ray["tasks"][0]
     assert [e["seed"] for e in row["per_episode"]] == list(range(100_000, 100_005))
     # the same per-episode list, world-model error (of the first episodes' rollouts) and figures
@@ -80,6 +80,10 @@ def test_ray_plays_the_episodes_of_the_local_run(policy_run, cluster, tmp_path):
     assert "workers" not in local["tasks"][0]  # a local result keeps its keys
     saved = json.loads((tmp_path / "ray" / "eval" / "eval.json").read_text())
     assert saved[0]["workers"] == row["workers"] and list((tmp_path / "ray" / "eval" / "videos").rglob("*.mp4"))
+    # the logger got the same keys at the same steps, with the same values
+    logged = {name: {p.relative_to(tmp_path / name / "logs"): p.read_text() for p in (tmp_path / name / "logs").rglob("*.csv")}
+              for name in ("local", "ray")}
+    assert logged["local"] and logged["ray"] == logged["local"]
     # a finished evaluation is kept whichever backend asks again: the backend is no part of what it measured
     assert _eval(policy_run, tmp_path / "ray")["tasks"] == saved
 
