@@ -76,6 +76,14 @@ def _policy_folder(size: int) -> Path:
     return folder
 
 
+def _cpu() -> float:
+    """CPU seconds of this process and of its children that have ended (a ``ParallelEnv``'s workers)."""
+    import resource
+
+    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+
+
 def _load() -> list[float]:
     return [round(x, 2) for x in os.getloadavg()] if hasattr(os, "getloadavg") else []
 
@@ -102,19 +110,23 @@ def run(quick: bool = False) -> dict:
     init_s = time.perf_counter() - t0
     players = {way: (RayEpisodes(cfg, policy) if way.startswith("ray") else play_episodes) for way, cfg in cfgs.items()}
     walls: dict[str, list[float]] = {w: [] for w in WAYS}
+    cpus: dict[str, list[float]] = {w: [] for w in WAYS}
     shards: dict[str, list[dict]] = {w: [] for w in WAYS}
     loads, cold, outcomes = [], {}, {}
     for rep in range(repeats + 1):
-        for way in WAYS:
+        for way in (WAYS if rep % 2 else WAYS[::-1]):  # the order alternates: a trend in the load falls on each
             loads.append(_load())
-            t = time.perf_counter()
+            t, cpu = time.perf_counter(), _cpu()
             result, _, _ = eval_task(cfgs[way], policy, 0, progress=False, play=players[way])
             wall = time.perf_counter() - t
+            # this process's and its env workers' CPU seconds, and the Ray workers' own (not children of this one)
+            used = _cpu() - cpu + (sum(s["cpu"] for s in players[way].seconds) if way.startswith("ray") else 0.0)
             outcomes.setdefault(way, [(e.seed, e.success, e.length) for e in result.episodes])
             if rep == 0:
                 cold[way] = round(wall, 2)
                 continue
             walls[way].append(wall)
+            cpus[way].append(used)
             if way.startswith("ray"):
                 shards[way] += players[way].seconds
     loads.append(_load())
@@ -126,9 +138,12 @@ def run(quick: bool = False) -> dict:
         "episodes_per_s": {w: round(episodes / median[w], 3) for w in WAYS},
         "speedup_2_over_1": {"local": round(median["local_1"] / median["local_2"], 2),
                              "ray": round(median["ray_1"] / median["ray_2"], 2)},
+        "cpu_s_per_episode": {w: round(statistics.median(cpus[w]) / episodes, 3) for w in WAYS},
         "ray_overhead_per_episode_s": round((median["ray_1"] - median["local_1"]) / episodes, 3),
+        "ray_overhead_cpu_s_per_episode": round((statistics.median(cpus["ray_1"]) - statistics.median(cpus["local_1"]))
+                                                / episodes, 3),
         "local_episode_s": round(median["local_1"] / episodes, 3),
-        "ray_shard_s": {w: {k: round(statistics.median(s[k] for s in shards[w]), 3) for k in ("load", "play")}
+        "ray_shard_s": {w: {k: round(statistics.median(s[k] for s in shards[w]), 3) for k in ("load", "play", "cpu")}
                         for w in ("ray_1", "ray_2")},
         "ray_init_s": round(init_s, 2),
         "cold_wall_s": cold,
@@ -175,17 +190,25 @@ def readme(f: dict) -> str:
         f"median of {f['repeats']} runs after a warm-up run; every way played the same episodes: "
         f"{'yes' if f['same_episodes_every_way'] else 'NO'}.",
         "",
-        "| how | wall s | episodes/s |",
-        "| --- | --- | --- |",
-        *[f"| {label} | {w[k]:.1f} | {f['episodes_per_s'][k]:.3f} |" for label, k in rows],
+        "| how | wall s | episodes/s | CPU s per episode |",
+        "| --- | --- | --- | --- |",
+        *[f"| {label} | {w[k]:.1f} | {f['episodes_per_s'][k]:.3f} | {f['cpu_s_per_episode'][k]:.2f} |"
+          for label, k in rows],
+        "",
+        "On a machine whose 2 cores other jobs share (the load above), the wall times measure the machine's "
+        "business as much as the backends; the CPU seconds (this process, its env workers and the Ray workers' own) "
+        "measure the work.",
         "",
         f"- 2 workers over 1: x{f['speedup_2_over_1']['local']} locally, x{f['speedup_2_over_1']['ray']} on Ray.",
-        f"- Ray's cost per episode (1 worker, the same work on one core): {f['ray_overhead_per_episode_s']:.3f} s over "
-        f"{f['local_episode_s']:.3f} s a local episode. Each shard spends {f['ray_shard_s']['ray_1']['load']:.2f} s "
+        f"- Ray's cost per episode (1 worker, the same work on one core): {f['ray_overhead_per_episode_s']:.3f} s of "
+        f"wall time over {f['local_episode_s']:.3f} s a local episode, "
+        f"{f['ray_overhead_cpu_s_per_episode']:.3f} CPU s over {f['cpu_s_per_episode']['local_1']:.3f}. "
+        f"Each shard spends {f['ray_shard_s']['ray_1']['load']:.2f} s "
         f"loading the policy from the object store (1 worker; {f['ray_shard_s']['ray_2']['load']:.2f} s with 2), then "
         f"builds its env and plays ({f['ray_shard_s']['ray_1']['play']:.1f} s); a local run builds its env once a task.",
-        f"- Start-up: `ray.init` of the local cluster {f['ray_init_s']:.1f} s; the first (cold) run "
-        f"{f['cold_wall_s']['ray_2']:.1f} s against {w['ray_2']:.1f} s warm (the workers start and import the package).",
+        f"- Start-up: `ray.init` of the local cluster {f['ray_init_s']:.1f} s; the first (cold) runs "
+        f"{f['cold_wall_s']['ray_1']:.1f} s and {f['cold_wall_s']['ray_2']:.1f} s against {w['ray_1']:.1f} s and "
+        f"{w['ray_2']:.1f} s warm (the cold run starts the workers, which import the package).",
         "",
         "## ESTIMATE (not measured): more machines of this kind",
         "",

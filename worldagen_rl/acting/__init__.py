@@ -13,5 +13,7 @@ imports the other):
 * :mod:`~worldagen_rl.acting.outcomes`: evaluation results of ours and LeRobot's as one outcome record per
   episode, and two of them compared on the same scenes (``worldagen compare``);
 * :mod:`~worldagen_rl.acting.loggers`: the run's TorchRL logger and its video clips;
+* :mod:`~worldagen_rl.acting.ray_backend`: ``eval.backend=ray``, a task's episodes as Ray tasks of seed shards,
+  the policy sent by content;
 * :mod:`~worldagen_rl.acting.evaluate`: ``worldagen eval``.
 """

@@ -177,9 +177,10 @@ def play_shard(files: PolicyFiles, cfg: DictConfig, task: str, seeds: list[int],
 
     Returns:
         ``{"episodes": [EpisodeResult, ...], "frames": [...], "rollouts": [...], "worker": worker_info(),
-        "seconds": {"load": ..., "play": ...}}``: the policy's load and the env's build plus the episodes.
+        "seconds": {"load": ..., "play": ..., "cpu": ...}}``: the policy's load, the env's build plus the
+        episodes, and this process's CPU seconds for both.
     """
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
     torch.set_num_threads(threads)
     torch.manual_seed(scene_seed)
     policy = files.load(worker_folder(files), text_encoder_path=cfg.model.text_encoder_path)
@@ -187,7 +188,7 @@ def play_shard(files: PolicyFiles, cfg: DictConfig, task: str, seeds: list[int],
     played, frames, rollouts = play_episodes(cfg, policy, task, seeds, shift=shift, scene_seed=scene_seed,
                                              keep_frames=keep_frames, keep_rollouts=keep_rollouts, progress=False)
     return {"episodes": played, "frames": frames, "rollouts": rollouts, "worker": worker_info(),
-            "seconds": {"load": t1 - t0, "play": time.perf_counter() - t1}}
+            "seconds": {"load": t1 - t0, "play": time.perf_counter() - t1, "cpu": time.process_time() - cpu0}}
 
 
 class RayEpisodes:
