@@ -24,7 +24,8 @@ per-episode and per-cell costs to 10 and 100 machines of this kind.
 
 Run as ``python -m benchmarks --only ray_eval`` (skipped without the ``ray``
 extra) or ``python benchmarks/ray_eval.py [--quick]``; a full run writes
-``docs/results/ray/ray_eval.json`` and its table, ``docs/results/ray/README.md``. (Not ``ray.py``: run as a script, this
+``docs/results/ray/ray_eval.json`` and its table, ``docs/results/ray/README.md``
+(``--table`` makes the estimate and the table again from the figures written). (Not ``ray.py``: run as a script, this
 folder would come first on ``sys.path`` and the name would hide the ``ray`` package.)
 """
 
@@ -262,7 +263,6 @@ def estimate(figures: dict) -> dict:
     Every task is independent, so the wall time is ``ceil(tasks / CPUs) x task`` (never under the longest
     task) plus the start-up; what bounds it is named per row.
     """
-    ep_s = figures["local_episode_s"] * 40 / figures["horizon"]  # the benchmark's Lift episode, per 40 steps
     shard_fixed = figures["ray_shard_s"]["ray_2"]["load"]
     start = figures["ray_init_s"] + max(figures["cold_wall_s"]["ray_2"] - figures["wall_s"]["ray_2"], 0)
     out: dict = {"label": "ESTIMATE (not measured): measured per-task costs scaled to more machines of this kind",
@@ -275,7 +275,8 @@ def estimate(figures: dict) -> dict:
             "one_machine_s": round(_scaled(len(cells), statistics.median(per_cell), max(per_cell), 0, 1), 0),
             **{f"machines_{m}_s": round(_scaled(len(cells), statistics.median(per_cell), max(per_cell), start, m), 0)
                for m in MACHINES},
-            "bound": "18 cells fill 9 machines: beyond that the longest cell (its pretraining) is the wall time",
+            "bound": f"{len(cells)} cells fill {math.ceil(len(cells) / CPUS_PER_MACHINE)} machines: beyond that the "
+                     "longest cell (mostly its pretraining, which one cell cannot split) is the wall time",
             "source": "docs/results/wm_lift/cells/*.json seconds (collect + pretrain + validation + test)",
         }
     libero = ROOT / "benchmarks" / "results" / "libero.json"
@@ -292,23 +293,26 @@ def estimate(figures: dict) -> dict:
                 **{f"machines_{m}_s": round(_scaled(500 // shards_of, shard_s, shard_s, start, m), 0) for m in MACHINES},
                 **{f"machines_{m}_one_episode_shards_s": round(_scaled(500, shard_fixed + episode, shard_fixed + episode,
                                                                       start, m), 0) for m in MACHINES},
-                "bound": "10 machines: the simulator (25 rounds of shards); 100 machines: one shard of 10 episodes, "
-                         "then one episode a task (ray.shard_episodes=1: 500 tasks on 200 CPUs, 3 rounds)",
+                "bound": f"the simulator: {math.ceil(50 / (MACHINES[0] * CPUS_PER_MACHINE))} rounds of shards on "
+                         f"{MACHINES[0]} machines, one shard of {shards_of} episodes in series on {MACHINES[1]} "
+                         "(ray.shard_episodes=1 splits it further, each task then paying its env build)",
                 "source": "benchmarks/results/libero.json eval.only_read steps/s (a tiny policy acting in libero_10, "
                           "two cameras at 128 px)",
             }
     ttt = ROOT / "benchmarks" / "results" / "ttt.json"
-    if ttt.is_file():
+    if ttt.is_file() and cells:
         t = json.loads(ttt.read_text())
-        scene = t["scene_s"] + 2 * 17 * ep_s * 4  # explore + adapt, then 17 paired episodes a side (Lift's 160 steps)
+        # a Lift episode as the study's cells played them: their test split's seconds over its 50 episodes
+        episode = statistics.median(c["test"] / 50 for c in cells)
+        scene = t["scene_s"] + 2 * 17 * episode  # explore + adapt, then 17 paired episodes a side
         out["ttt_table_15"] = {
-            "scene_s": round(scene, 1), "scenes": 15,
+            "scene_s": round(scene, 1), "scenes": 15, "lift_episode_s": round(episode, 2),
             "one_machine_s": round(_scaled(15, scene, scene, 0, 1), 0),
             **{f"machines_{m}_s": round(_scaled(15, scene, scene, start, m), 0) for m in MACHINES},
-            "bound": "15 scenes fill 8 machines: beyond that one scene (its exploration, adaptation and 34 episodes "
-                     "in series) is the wall time, unless its episodes are shards of their own",
-            "source": "benchmarks/results/ttt.json scene_s (explore + adapt) + 34 Lift episodes of this benchmark's "
-                      "per-step cost at 160 steps",
+            "bound": f"15 scenes fill {math.ceil(15 / CPUS_PER_MACHINE)} machines: beyond that one scene (its "
+                     "exploration, adaptation and 34 episodes in series) is the wall time",
+            "source": "benchmarks/results/ttt.json scene_s (explore + adapt) + 34 Lift episodes at the wm_lift "
+                      "cells' seconds per test episode",
         }
     out["not_measured"] = ("the policy's transfer over a network (here the object store is in one machine's memory: "
                            f"{figures['ray_shard_s']['ray_2']['load']:.2f} s a shard to write and load it), the "
@@ -324,6 +328,12 @@ def _libero_steps_per_s(data: dict) -> float | None:
 
 
 if __name__ == "__main__":
-    figures = run(quick="--quick" in sys.argv)
-    print(json.dumps(figures, indent=2))
+    if "--table" in sys.argv:  # the estimate and the README again from the measured figures already written
+        figures = json.loads(RESULTS.read_text())
+        figures["estimate"] = estimate(figures)
+        RESULTS.write_text(json.dumps(figures, indent=2))
+        (RESULTS.parent / "README.md").write_text(readme(figures))
+    else:
+        figures = run(quick="--quick" in sys.argv)
+        print(json.dumps(figures, indent=2))
     print(readme(figures))
