@@ -240,18 +240,28 @@ def test_eval_adapter_acts_with_a_saved_adapter(trained, tmp_path):
         ttt_parts(OmegaConf.merge(trained, {"eval": {"adapter": "scene"}}))
 
 
-def test_eval_json_says_which_policy_and_envs_and_another_env_is_refused_before_any_work(trained, tmp_path, capsys):
+def test_eval_json_says_which_policy_and_envs_and_another_env_is_refused_before_any_work(trained, tmp_path, capsys,
+                                                                                          monkeypatch):
     import warnings
 
     from worldagen_rl.cli import main
     from worldagen_rl.io import sha256_file
     from worldagen_rl.acting.run_folder import latest_checkpoint
 
+    import worldagen_rl.acting.evaluate as evaluate
+    import worldagen_rl.acting.policy_env as policy_env
+
     ckpt = latest_checkpoint(trained.out_dir)
     assert (ckpt / "manifest.json").is_file()  # pretraining's checkpoints are sealed too
+    checks = []
+    check = policy_env.check_trained_envs
+    counted = lambda *args: checks.append(args) or check(*args)  # noqa: E731
+    monkeypatch.setattr(policy_env, "check_trained_envs", counted)
+    monkeypatch.setattr(evaluate, "check_trained_envs", counted, raising=False)
     with warnings.catch_warnings():
         warnings.simplefilter("error", UserWarning)  # no notice: the checkpoint has its manifest and envs
         row = run_eval(trained, progress=False)["tasks"][0]
+    assert len(checks) == 1  # the envs are checked once per evaluation, and that check's record is what rows keep
     assert row["policy_sha256"] == sha256_file(ckpt / "model.safetensors")
     assert row["trained_on"] == ["robosuite/Lift"] and row["allow_other_env"] is False and row["other_env"] is False
     assert json.loads((tmp_path / "run" / "eval" / "eval.json").read_text())[0]["trained_on"] == ["robosuite/Lift"]

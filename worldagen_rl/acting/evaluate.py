@@ -25,7 +25,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from worldagen_rl.acting.loggers import log_clips, make_logger
 from worldagen_rl.acting.metrics import SuccessRate, markdown_table
-from worldagen_rl.acting.policy_env import check_trained_envs, load_policy
+from worldagen_rl.acting.policy_env import load_checked_policy
 from worldagen_rl.acting.rollout import eval_task, save_videos
 from worldagen_rl.io import json_digest, sha256_file, write_atomic
 from worldagen_rl.recipe import changed_keys, eval_seed, flat_keys, load_recipe, save_recipe, task_names
@@ -163,8 +163,8 @@ def run_eval(cfg: DictConfig, *, progress: bool = True, checkpoint: str | None =
     seed = eval_seed(cfg)
     split = cfg.eval.split if cfg.eval.seed is None else "custom"
     torch.manual_seed(seed)
-    policy = load_policy(cfg, checkpoint)  # refuses an env it was not trained on (unless eval.allow_other_env)
-    envs = check_trained_envs(cfg, policy, policy.folder)
+    # refuses an env it was not trained on (unless eval.allow_other_env); envs: that one check's record
+    policy, envs = load_checked_policy(cfg, checkpoint)
     identity = {"policy": str(policy.folder), "policy_sha256": policy.weights_digest,
                 "trained_on": envs["trained_on"], "allow_other_env": envs["allow_other_env"]}
     if cfg.eval.adapter:

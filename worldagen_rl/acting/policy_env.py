@@ -49,8 +49,8 @@ def _model_defaults(preset: str) -> dict:
     return {**defaults, **{k: v for k, v in PRESET_VALUES.get(preset, {}).items() if k in defaults}}
 
 
-def check_fits(cfg: DictConfig, policy, where: str | Path) -> None:
-    """Refuse a policy that the recipe's envs or model keys disagree with, in one line.
+def check_fits(cfg: DictConfig, policy, where: str | Path) -> dict:
+    """Refuse a policy that the recipe's envs or model keys disagree with, in one line; returns the envs' record.
 
     The policy's own config is its unit layout (``n``, ``m``, ``units``, the
     causal rule), text encoder and architecture: a recipe that leaves its
@@ -60,6 +60,9 @@ def check_fits(cfg: DictConfig, policy, where: str | Path) -> None:
     policy's is refused too (a FetchReach policy on Lift would otherwise fail
     deep inside the rollout), and so is an ``eval.history`` longer than the
     policy's context.
+
+    Returns:
+        :func:`check_trained_envs`' record (which envs the policy was trained on, which of the recipe's are others).
     """
     config = policy.config
     for key, task, info in task_infos(cfg, "recipe"):
@@ -85,7 +88,7 @@ def check_fits(cfg: DictConfig, policy, where: str | Path) -> None:
     if history is not None and history + 1 > config.units:
         raise RecipeError(f"{where}: trained on windows of {config.units} units; acting would keep {history + 1} "
                           f"(eval.history={history}), at most {config.units}")
-    check_trained_envs(cfg, policy, where)
+    return check_trained_envs(cfg, policy, where)
 
 
 #: LIBERO-PRO's perturbed suites are named after the suite they perturb: ``libero/<suite>_<perturbation>``
@@ -168,6 +171,17 @@ def policy_folder(cfg: DictConfig, checkpoint: str | None = None) -> Path:
 def load_policy(cfg: DictConfig, checkpoint: str | None = None):
     """The trained :class:`~worldagen_rl.policy.WorldAgenPolicy` a recipe evaluates or adapts, checked against it.
 
+    :func:`load_checked_policy` without the envs' record.
+    """
+    return load_checked_policy(cfg, checkpoint)[0]
+
+
+def load_checked_policy(cfg: DictConfig, checkpoint: str | None = None) -> tuple[WorldAgenPolicy, dict]:
+    """The policy :func:`load_policy` gives and the record of its one :func:`check_trained_envs`.
+
+    For a caller that records which envs the policy was trained on (``worldagen eval``'s rows): the check
+    ran once, inside :func:`check_fits`, and its record is returned rather than computed again.
+
     With ``eval.adapter`` (a file, or a name in the policy's ``adapters/``, else in
     ``<out_dir>/ttt/adapters/``, resolved as
     :meth:`~worldagen_rl.policy.WorldAgenPolicy.adapter_file` says: the full
@@ -176,14 +190,14 @@ def load_policy(cfg: DictConfig, checkpoint: str | None = None):
     """
     folder = policy_folder(cfg, checkpoint)
     policy = WorldAgenPolicy.from_pretrained(folder, text_encoder_path=cfg.model.text_encoder_path)
-    check_fits(cfg, policy, folder)
+    envs = check_fits(cfg, policy, folder)
     if cfg.eval.adapter:
         try:
             adapter = policy.adapter_file(cfg.eval.adapter, also=[Path(cfg.out_dir) / "ttt" / "adapters"])
         except CheckpointError as err:
             raise RecipeError(f"recipe: eval.adapter: {err}") from None
         policy.load_adapter(adapter)
-    return policy
+    return policy, envs
 
 
 def make_policy_env(cfg: DictConfig, policy, task: str, *, seed: int, shift=None, workers: int | None = None,
@@ -251,6 +265,6 @@ def make_policy_env(cfg: DictConfig, policy, task: str, *, seed: int, shift=None
 
 
 __all__ = [
-    "MODEL_FIELDS", "check_fits", "check_trained_envs", "env_kwargs", "load_policy", "make_policy_env",
+    "MODEL_FIELDS", "check_fits", "check_trained_envs", "env_kwargs", "load_checked_policy", "load_policy", "make_policy_env",
     "policy_folder", "trained_env_of",
 ]
