@@ -12,6 +12,7 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
+import worldagen_rl
 from worldagen_rl.errors import CheckpointError
 from worldagen_rl.models import WorldAgen
 from worldagen_rl.models.config import tiny
@@ -145,6 +146,38 @@ def test_the_window_pipeline_is_named_and_cuts_the_policys_units():
     assert pipe.units.m == 4 and pipe.units.num_units == 2 and pipe.step_transforms[-1] is pipe.encode
     assert [type(t).__name__ for t in pipe.step_transforms] == [
         "ContextActions", "ActionScaling", "StateNormalization", "EncodeInstruction"]
+
+
+def test_one_unit_grid_per_use_from_the_policy_store_held_out_and_acting():
+    import ast
+
+    policy = make_policy(m=4, units=2)
+    c = policy.config
+    store = policy.window_transforms(random_start=True).units
+    heldout = policy.heldout_transforms().units
+    for grid in (store, heldout, policy.unit_grid()):
+        assert (grid.n, grid.m, grid.num_units, grid.causal) == (c.n, c.m, c.units, c.causal)
+    assert store.random_start and not heldout.random_start  # the held-out figure never depends on the RNG
+    assert policy.unit_grid(1).num_units == 1 and store.fixed_grid(1).random_start is False
+    assert [type(t).__name__ for t in policy.heldout_transforms().step_transforms] == [
+        "ContextActions", "ActionScaling", "StateNormalization", "EncodeInstruction"]
+    # nothing outside the policy (and the transforms that define them) builds a unit cutter or a unit history
+    package = Path(worldagen_rl.__file__).parent
+    built = []
+    for path in package.rglob("*.py"):
+        if path.name == "policy.py" or path.parent.name == "transforms":
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Call) and getattr(node.func, "id", getattr(node.func, "attr", None)) in (
+                    "TrajectoryUnits", "UnitHistory"):
+                built.append(f"{path.relative_to(package)}:{node.lineno}")
+    assert not built, built
+
+
+def test_policy_names_the_unit_of_its_world_model_error():
+    policy = make_policy(m=4, units=2)
+    assert policy.error_unit() == "pixel MSE"
+    assert policy.error_unit(weighted=True) == f"loss_obs ({policy.config.obs_weight:g} x pixel MSE)"
 
 
 def test_history_longer_than_the_context_is_refused():

@@ -78,8 +78,18 @@ from worldagen_rl.errors import CheckpointError, PolicyFolderError
 from worldagen_rl.io import load_model_state, load_state_strict, sha256_file, tensor_digest, write_atomic
 from worldagen_rl.keys import ACTION_KEY, CAMERA_KEYS, EXECUTED_ACTION_KEY, NO_LANGUAGE, STATE_KEY
 from worldagen_rl.models import WorldAgen
-from worldagen_rl.models.adapters import push_adapter
+from worldagen_rl.models.adapters import AdapterManager, push_adapter
 from worldagen_rl.models.config import WorldAgenConfig
+from worldagen_rl.models.heads import unpatchify
+from worldagen_rl.models.text import make_text_encoder
+from worldagen_rl.objectives.loss import WorldAgenLoss
+from worldagen_rl.objectives.world_error import WorldModelError, error_unit, world_model_error
+from worldagen_rl.transforms.context import ContextActions
+from worldagen_rl.transforms.history import UnitHistory
+from worldagen_rl.transforms.instruction import EncodeInstruction
+from worldagen_rl.transforms.multistep import UnitChunkExecutor
+from worldagen_rl.transforms.scaling import StateNormalization, action_scaling
+from worldagen_rl.transforms.units import TrajectoryUnits, unit_start, window_length
 
 #: the files every policy folder has (the others are optional)
 POLICY_FILES = ("config.json", "model.safetensors", "stats.json", "vocabulary.json")
@@ -323,7 +333,6 @@ def rollout_windows(rollouts: list, n: int, m: int, units: int, causal: bool = F
         >>> rollout_windows([episode], n=1, m=5, units=3).shape  # windows of 20 steps, from steps 0 and 11
         torch.Size([2, 20])
     """
-    from worldagen_rl.transforms.units import unit_start, window_length
 
     length = window_length(n, m, units, causal=causal)
     windows = []
@@ -364,7 +373,6 @@ class WorldAgenPolicy:
 
     def __init__(self, model, *, stats: dict, vocabulary, text_encoder=None, text_encoder_path: str | None = None,
                  recipe: dict | None = None, folder: str | Path | None = None, trained_on: Sequence[str] | None = None):
-        from worldagen_rl.models.text import make_text_encoder
 
         self.model = model
         self.stats = {k: {s: torch.as_tensor(v) for s, v in d.items()} for k, d in stats.items()}
@@ -423,8 +431,6 @@ class WorldAgenPolicy:
         acts in the scaled space and the env receives its own units. On windows,
         ``executed=True`` scales ``"executed_action"`` with the labels' statistics too.
         """
-        from worldagen_rl.transforms.scaling import StateNormalization, action_scaling
-
         keys = [ACTION_KEY, EXECUTED_ACTION_KEY] if executed else [ACTION_KEY]
         return [
             action_scaling(self.stats) if env else action_scaling(self.stats, in_keys=keys, in_keys_inv=[]),
@@ -449,9 +455,6 @@ class WorldAgenPolicy:
         """
         from torchrl.envs import Compose
 
-        from worldagen_rl.transforms.history import UnitHistory
-        from worldagen_rl.transforms.instruction import EncodeInstruction
-
         c = self.config
         return Compose(
             *self.scaling_transforms(env=True),
@@ -473,8 +476,6 @@ class WorldAgenPolicy:
         slides the unit grid every step, so nothing of the context can be cached
         (and ``approximate_slide``, which keeps the cache of a full context, is refused).
         """
-        from worldagen_rl.transforms.multistep import UnitChunkExecutor
-
         c = self.config
         cache = not self.sliding(replan_interval, temporal_ensemble)
         return UnitChunkExecutor(self.actor(world_step=world_step, cache=cache, approximate_slide=approximate_slide),
@@ -484,59 +485,82 @@ class WorldAgenPolicy:
         """Whether acting this way re-plans inside a unit (the grid then starts at the current step)."""
         return (replan_interval or self.config.m) < self.config.m or temporal_ensemble is not None
 
+    def unit_grid(self, units: int | None = None, *, random_start: bool = False) -> TrajectoryUnits:
+        """The policy's unit cutter: its ``n``, ``m`` and causal rule over ``units`` units (default its context's).
+
+        The one place a :class:`~worldagen_rl.transforms.units.TrajectoryUnits` is built from the
+        policy's layout: :meth:`window_transforms` (from a store), :meth:`heldout_transforms` (held out)
+        and :meth:`world_model_error` (finished rollouts) cut with it; acting keeps units with
+        :meth:`env_transforms`.
+        """
+        c = self.config
+        return TrajectoryUnits(c.n, c.m, c.units if units is None else units, causal=c.causal,
+                               random_start=random_start)
+
     def window_transforms(self, *, context_actions: str = "labels", random_start: bool = False) -> WindowPipeline:
-        """Windows of steps to units, as pretraining and TTT cut them.
+        """Windows of steps from a store to units, as pretraining (and TTT's exploration) cut them.
 
         Args:
             context_actions: the context's past actions (``"labels"`` or ``"executed"``,
                 :class:`~worldagen_rl.transforms.context.ContextActions`).
             random_start: start each window's unit grid at a random step.
         """
-        from worldagen_rl.transforms.context import ContextActions
-        from worldagen_rl.transforms.instruction import EncodeInstruction
-        from worldagen_rl.transforms.units import TrajectoryUnits
-
-        c = self.config
         return WindowPipeline(
             context=ContextActions(context_actions),
             scaling=self.scaling_transforms(env=False, executed=context_actions == "executed"),
             encode=EncodeInstruction(self.text_encoder),
-            units=TrajectoryUnits(c.n, c.m, c.units, causal=c.causal, random_start=random_start),
+            units=self.unit_grid(random_start=random_start),
         )
 
-    def world_model_error(self, rollouts: list, *, return_grid: bool = False):
+    def heldout_transforms(self, *, context_actions: str = "labels") -> WindowPipeline:
+        """Held-out episodes to units (TTT's world-model figures): :meth:`window_transforms` on a fixed grid.
+
+        The held-out figure must be the same windows in every run and every variant, whatever grid
+        pretraining sampled (``data.random_start``), so each episode is cut on its own unit grid.
+        """
+        return self.window_transforms(context_actions=context_actions, random_start=False)
+
+    def world_model_error(self, rollouts: list, *, return_grid: bool = False) -> tuple[WorldModelError, Any]:
         """The world model's unweighted pixel MSE on units cut from finished rollouts (the env's own frames).
 
         Teacher-forced: the rollouts hold the observations the env gave and the
         actions that were executed (the env transforms' keys, already scaled).
+        The measure is :func:`~worldagen_rl.objectives.world_error.world_model_error`'s,
+        in :meth:`error_unit` (the JSON results keep ``.value`` under ``world_model_error``).
 
         Returns:
-            ``(error, figure)``: the MSE (``None`` when no whole window fits, or the
-            model has no world head) and, with ``return_grid``, a matplotlib figure of
-            real and predicted next frames of the primary camera (else ``None``).
+            ``(error, figure)``: the :class:`~worldagen_rl.objectives.world_error.WorldModelError`
+            (its value ``None`` when no whole window fits, or the model has no world head) and, with
+            ``return_grid``, a matplotlib figure of real and predicted next frames of the primary
+            camera (else ``None``).
         """
-        from worldagen_rl.objectives import WorldAgenLoss
-        from worldagen_rl.objectives.loss import observation_loss
-        from worldagen_rl.transforms.units import TrajectoryUnits
-
         model, c = self.model, self.config
         if not c.world_model:
-            return None, None
+            return WorldModelError(None, self.error_unit()), None
         keep = [ACTION_KEY, STATE_KEY, "step_count", "instruction_embedding", "language_instruction",
                 *[CAMERA_KEYS[cam] for cam in self.cameras]]
         batch = rollout_windows([r.select(*keep, strict=False) for r in rollouts], c.n, c.m, c.units, c.causal)
         if batch is None:
-            return None, None
-        units = TrajectoryUnits(c.n, c.m, c.units, causal=c.causal)(batch)
+            return WorldModelError(None, self.error_unit()), None
+        units = self.unit_grid()(batch)
         was_training = model.training
         model.eval()
         with torch.no_grad():
             units = model(units)  # once: the loss reuses these predictions, the grid shows them
         model.train(was_training)
-        error = observation_loss(WorldAgenLoss(model), units, batch_size=max(len(units), 1), scale=c.obs_weight)
+        error = world_model_error(WorldAgenLoss(model), units, batch_size=max(len(units), 1))
         if not return_grid:
             return error, None
-        return error, self._frame_grid(units, error)
+        return error, self._frame_grid(units, error.value)
+
+    def error_unit(self, *, weighted: bool = False) -> str:
+        """The unit of this policy's world-model error: the pixel MSE, or (``weighted``) ``loss_obs``.
+
+        :func:`~worldagen_rl.objectives.world_error.error_unit` with the policy's ``obs_weight`` and
+        ``obs_norm``: what every report of its world-model error names in its header.
+        """
+        c = self.config
+        return error_unit(weight=c.obs_weight if weighted else None, obs_norm=c.obs_norm)
 
     def _frame_grid(self, units, error: float):
         """Real and predicted next frames of the primary camera (``units`` hold the model's predictions)."""
@@ -545,7 +569,6 @@ class WorldAgenPolicy:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        from worldagen_rl.models.heads import unpatchify
 
         cam, c = self.cameras[0], self.config
         real = units.get(("unit", "target", cam))[:, :, 0].flatten(0, 1)  # [W*N, 3, H, W] uint8
@@ -624,8 +647,6 @@ class WorldAgenPolicy:
         even of the same shapes, is refused in one line; one from before bindings
         loads with a one-line notice.
         """
-        from worldagen_rl.models.adapters import AdapterManager
-
         manager = AdapterManager(self.model)
         file = self.adapter_file(adapter)
         manager.load(file, base_digest=self.weights_digest)

@@ -36,6 +36,7 @@ def test_eval_writes_figures_and_is_deterministic(trained, tmp_path):
     assert saved[0]["world_model_error"] > 0  # one whole window (20 steps) fits in each rollout
     assert (out / "robosuite_Lift_world_model.png").stat().st_size > 0
     assert "success [95% CI]" in (out / "eval.md").read_text()
+    assert "| world-model error (pixel MSE) |" in (out / "eval.md").read_text()  # the header names its unit
     assert list((out / "videos").rglob("*.mp4"))
     assert (out / "recipe.json").is_file()
     # played again into another folder (into this one it would be kept: test_a_finished_evaluation_is_kept...)

@@ -139,6 +139,9 @@ class _Policy:
     folder = "policy"
     weights_digest = "ab" * 32
 
+    def error_unit(self, *, weighted=False):  # a policy trained with obs_norm="patch"
+        return "loss_obs (0.1 x patch-normalised pixel MSE)" if weighted else "patch-normalised pixel MSE"
+
 
 def _fake_errors(cfg, policy, task, seeds, *, shift=None, units=None, **kwargs):
     """Live errors that depend on the shift alone: a shifted scene's are higher from the second unit on."""
@@ -160,6 +163,8 @@ def test_detect_logs_its_auroc_figures_to_the_recipes_logger(tmp_path, monkeypat
     rows = payload["tasks"]["robosuite/Lift"]["rows"]
     assert logged == {r["units"]: pytest.approx(r["auroc"]) for r in rows} and logged[2] == 1.0
     assert (scalars / "detection_rate.csv").is_file()
+    # the table names the unit of the live errors its thresholds are in: the policy's, unweighted
+    assert "| threshold (patch-normalised pixel MSE) |" in (tmp_path / "detect" / "detect.md").read_text()
     # the finished groups are keyed on the policy's weights, not its folder
     played = __import__("json").loads((tmp_path / "detect" / "played.json").read_text())["settings"]
     assert played["policy"] == _Policy.weights_digest and played["recipe"]["eval.episodes"] == 20

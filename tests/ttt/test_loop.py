@@ -15,6 +15,7 @@ from worldagen_rl.models.text import LearnedTextEncoder
 from worldagen_rl.models.worldagen import WorldAgen
 from worldagen_rl.objectives.loss import WorldAgenLoss
 from worldagen_rl.transforms import EncodeInstruction, TrajectoryUnits
+from worldagen_rl.objectives.world_error import world_model_error
 from worldagen_rl.ttt.adapt import observation_loss
 from worldagen_rl.models.adapters import AdapterManager
 from worldagen_rl.ttt.explore import ExplorationWindows
@@ -131,6 +132,13 @@ def test_lora_scenes_report_and_leave_the_model_as_it_was(toy, tmp_path):
     assert saved["overall"]["scenes"] == 2 and saved == json.loads(json.dumps(payload))
     table = (tmp_path / "ttt.md").read_text()
     assert "overall (2)" in table and "mass (1 scenes)" in table and "light (1 scenes)" in table
+    # the header names the unit the figures are in: loss_obs as the loss weights it, not the pixel MSE
+    assert "| loss_obs before (loss_obs (obs_weight x pixel MSE)) |" in table.splitlines()[0]
+    write_report(results, tmp_path / "named", None, error_unit=world_model_error(WorldAgenLoss(model), None,
+                                                                                  weighted=True).unit)
+    header = (tmp_path / "named" / "ttt.md").read_text().splitlines()[0]
+    assert f"| loss_obs after (loss_obs ({model.config.obs_weight:g} x pixel MSE)) |" in header
+    assert json.loads((tmp_path / "named" / "ttt.json").read_text()) == saved  # the JSON keeps its keys and numbers
     assert set(saved["families"]) == {"mass", "light"}
     assert saved["families"]["mass"]["after"]["world_model_loss"] == results[0]["after"]["world_model_loss"]
     change = results[0]["after"]["world_model_loss"] - results[0]["before"]["world_model_loss"]

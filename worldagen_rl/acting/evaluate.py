@@ -28,11 +28,29 @@ from worldagen_rl.acting.metrics import SuccessRate, markdown_table
 from worldagen_rl.acting.policy_env import load_checked_policy
 from worldagen_rl.acting.rollout import eval_task, save_videos
 from worldagen_rl.io import json_digest, sha256_file, write_atomic
+from worldagen_rl.objectives.world_error import PIXEL_MSE
 from worldagen_rl.recipe import changed_keys, eval_seed, flat_keys, load_recipe, save_recipe, task_names
 
 
-def write_results(results: list[dict], folder: Path, cfg: DictConfig | None = None, name: str = "eval") -> None:
-    """JSON + markdown table (+ the resolved recipe) of per-task results."""
+def write_results(results: list[dict], folder: Path, cfg: DictConfig | None = None, name: str = "eval", *,
+                  error_unit: str = PIXEL_MSE) -> None:
+    """JSON + markdown table (+ the resolved recipe) of per-task results.
+
+    The table's world-model error column names ``error_unit`` (the policy's
+    :meth:`~worldagen_rl.policy.WorldAgenPolicy.error_unit`); the JSON keeps the plain number.
+
+    Examples:
+        >>> import json, tempfile
+        >>> from pathlib import Path
+        >>> row = {"task": "toy/Reach", "success": 0.5, "success_low": 0.1, "success_high": 0.9, "episodes": 2,
+        ...        "chain_length": 1.0, "episode_length": 9.0, "world_model_error": 0.01234}
+        >>> folder = Path(tempfile.mkdtemp())
+        >>> write_results([row], folder)  # doctest: +ELLIPSIS
+        | task | ... | world-model error (pixel MSE) | unstable |
+        ...
+        >>> json.loads((folder / "eval.json").read_text())[0]["world_model_error"]
+        0.01234
+    """
     folder.mkdir(parents=True, exist_ok=True)
     write_atomic(folder / f"{name}.json", json.dumps(results, indent=2))  # a killed run leaves no torn file
     rows = []
@@ -44,7 +62,8 @@ def write_results(results: list[dict], folder: Path, cfg: DictConfig | None = No
                 "episodes": r["episodes"],
                 "chain length": f"{r['chain_length']:.2f}",
                 "episode length": f"{r['episode_length']:.1f}",
-                "world-model error": "-" if r["world_model_error"] is None else f"{r['world_model_error']:.5f}",
+                f"world-model error ({error_unit})":
+                    "-" if r["world_model_error"] is None else f"{r['world_model_error']:.5f}",
                 "unstable": r.get("unstable", 0),
             }
         )
@@ -185,7 +204,8 @@ def run_eval(cfg: DictConfig, *, progress: bool = True, checkpoint: str | None =
         result, frames, rollouts = eval_task(cfg, policy, task_i, keep_frames=cfg.eval.videos,
                                              keep_rollouts=4 if cfg.eval.world_step else 0, progress=progress)
         if cfg.eval.world_step and rollouts:
-            result.world_model_error, grid = policy.world_model_error(rollouts, return_grid=True)
+            error, grid = policy.world_model_error(rollouts, return_grid=True)
+            result.world_model_error = error.value
             if grid is not None:
                 out.mkdir(parents=True, exist_ok=True)
                 grid.savefig(out / f"{task.replace('/', '_')}_world_model.png", dpi=120)
@@ -197,7 +217,7 @@ def run_eval(cfg: DictConfig, *, progress: bool = True, checkpoint: str | None =
                 if results[-1][key] is not None:
                     logger.log_scalar(f"{task}/{key}", results[-1][key], step=step)
             log_clips(logger, task, frames, step=step)
-    write_results(results, out, cfg)
+    write_results(results, out, cfg, error_unit=policy.error_unit())
     return _summary(results, split)
 
 

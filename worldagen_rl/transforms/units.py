@@ -495,6 +495,20 @@ class TrajectoryUnits(Transform):
         self.slice_len = slice_len
         self.random_start = bool(random_start)
 
+    def fixed_grid(self, num_units: int | None = None) -> TrajectoryUnits:
+        """The same unit layout (``n``, ``m``, the causal rule) on each episode's own grid, never a random start.
+
+        Over ``num_units`` units (default this one's): what held-out figures and online TTT's latest windows cut
+        with, whatever the grid pretraining sampled (the policy builds the first grid:
+        :meth:`~worldagen_rl.policy.WorldAgenPolicy.unit_grid`).
+
+        Examples:
+            >>> grid = TrajectoryUnits(1, 5, 3, causal=True, random_start=True).fixed_grid(2)
+            >>> grid.n, grid.m, grid.num_units, grid.causal, grid.random_start
+            (1, 5, 2, True, False)
+        """
+        return TrajectoryUnits(self.n, self.m, self.num_units if num_units is None else num_units, causal=self.causal)
+
     @property
     def min_length(self) -> int:
         """``T = n + N m``: the window length of Algorithm 1 (a window starting at step 0)."""

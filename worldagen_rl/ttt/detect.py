@@ -43,6 +43,8 @@ from worldagen_rl.acting.policy_env import load_policy
 from worldagen_rl.acting.rollout import play_episodes
 from worldagen_rl.errors import RecipeError
 from worldagen_rl.io import write_atomic
+from worldagen_rl.objectives.world_error import PIXEL_MSE
+from worldagen_rl.recipe import save_recipe
 from worldagen_rl.transforms.units import unit_start
 
 __all__ = ["ShiftDetector", "auroc", "calibrate", "detection_report", "episode_errors", "live_errors", "log_detection",
@@ -220,6 +222,10 @@ def live_errors(cfg, policy, task: str, seeds: Sequence[int], *, shift=None, uni
                 progress: bool = False, desc: str = "detect") -> list[list[float]]:
     """The policy's live world-model errors in the episodes ``seeds`` of ``task`` (one list per episode).
 
+    Each error is in the policy's :meth:`~worldagen_rl.policy.WorldAgenPolicy.error_unit` (the pixel
+    MSE, unweighted: the chunk executor's :data:`~worldagen_rl.models.actor.WORLD_ERROR_KEY`, the
+    same squared error on patches as :func:`~worldagen_rl.objectives.world_error.world_model_error`'s).
+
     The policy acts as evaluation makes it act (:func:`~worldagen_rl.acting.rollout.play_episodes`), with its
     world step on; with ``units``, each episode stops once it has given
     ``units`` errors (the error of unit ``j`` comes when unit ``j + 1`` starts).
@@ -333,7 +339,7 @@ def run_detect(cfg, *, progress: bool = True) -> dict:
                                                            "unshifted_test": held}}
     finally:
         bar.close()
-    print(write_detect_report(payload, folder, cfg))
+    print(write_detect_report(payload, folder, cfg, error_unit=policy.error_unit()))
     log_detection(logger, payload)
     return payload
 
@@ -382,14 +388,20 @@ class _Played:
         write_atomic(self.path, json.dumps({"settings": self.settings, "groups": self.groups}))
 
 
-def write_detect_report(payload: dict, folder, cfg=None) -> str:
+def write_detect_report(payload: dict, folder, cfg=None, *, error_unit: str = PIXEL_MSE) -> str:
     """``detect.json`` (``payload``) and ``detect.md`` (a row per task, family and units) in ``folder``; returns the table.
+
+    The scores and thresholds are live world-model errors in ``error_unit`` (the policy's
+    :meth:`~worldagen_rl.policy.WorldAgenPolicy.error_unit`: the pixel MSE the chunk executor
+    measures), named in the threshold column's header.
 
     Examples:
         >>> import tempfile
         >>> calm = [[0.01, 0.01]] * 20
         >>> report = detection_report(calm, {"light": [[0.03, 0.03]] * 4}, units=(1, 2))
         >>> table = write_detect_report({"tasks": {"toy/Reach": report}}, tempfile.mkdtemp())
+        >>> table.splitlines()[0].split(" | ")[5]
+        'threshold (pixel MSE)'
         >>> table.splitlines()[2]
         '| toy/Reach | light | 1 | 1.000 | 100.0% | 0.01 | 0.0% (calibration) | 4 | 1 |'
     """
@@ -402,13 +414,11 @@ def write_detect_report(payload: dict, folder, cfg=None) -> str:
             decides = report["decides_after"].get(r["family"])
             rows.append({"task": task, "family": r["family"], "units": r["units"], "AUROC": f"{r['auroc']:.3f}",
                          "detected at 5% false alarm": f"{100 * r['detection_rate']:.1f}%",
-                         "threshold": f"{r['threshold']:.4g}",
+                         f"threshold ({error_unit})": f"{r['threshold']:.4g}",
                          "false alarm": f"{100 * r['false_alarm_rate']:.1f}% ({r['false_alarm_measured_on']})",
                          "episodes": r["episodes"], "decides after (units)": "never" if decides is None else decides})
     table = markdown_table(rows) if rows else "no episode gave a live error (episodes shorter than two units?)"
     write_atomic(folder / "detect.md", table + "\n")
     if cfg is not None:
-        from worldagen_rl.recipe import save_recipe
-
         save_recipe(cfg, folder / "recipe.json")
     return table

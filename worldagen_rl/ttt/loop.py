@@ -72,8 +72,9 @@ from worldagen_rl.envs.shifts import make_shift
 from worldagen_rl.errors import CheckpointError, NonFiniteLossError, RecipeError, WorldAgenError
 from worldagen_rl.io import tensor_digest, write_atomic
 from worldagen_rl.models.adapters import AdapterManager, find_backbone
+from worldagen_rl.objectives.world_error import world_model_error
 from worldagen_rl.recipe import check_writable
-from worldagen_rl.ttt.adapt import AdaptationReport, WeightSnapshot, adapt, observation_loss
+from worldagen_rl.ttt.adapt import AdaptationReport, WeightSnapshot, adapt
 from worldagen_rl.ttt.detect import calibrate, scene_score
 from worldagen_rl.ttt.explore import exploration_collector, exploration_policy
 from worldagen_rl.ttt.identity import (
@@ -96,8 +97,9 @@ def _measure(parts: TTTParts, loss_module, heldout, task, scene, seed, evaluate:
              figures: dict | None = None, rollouts=None) -> dict:
     if figures is None:
         figures = dict(parts.evaluate(task, scene, seed)) if evaluate else {"episodes": 0}
-    figures["world_model_loss"] = observation_loss(loss_module, heldout) if heldout is not None else None
-    figures["world_model_loss_rollouts"] = observation_loss(loss_module, rollouts) if rollouts is not None else None
+    # loss_obs as the loss weights it (the JSON's world_model_loss keys; the report names the unit)
+    figures["world_model_loss"] = world_model_error(loss_module, heldout, weighted=True).value
+    figures["world_model_loss_rollouts"] = world_model_error(loss_module, rollouts, weighted=True).value
     side = {k: figures.get(k) for k in _SIDE_KEYS}
     if side["per_episode"] is not None:
         side["per_episode"] = [{"seed": e["seed"], "success": bool(e["success"])} for e in side["per_episode"]]
@@ -424,6 +426,7 @@ def run_ttt(cfg, *, progress: bool = True, checkpoint: str | None = None) -> dic
             raise
         logger = make_logger(cfg.logger, Path(cfg.out_dir), "ttt")
         results = run_scenes(parts, settings, out, progress=progress, logger=logger)
-        return write_report(results, out, cfg)
+        unit = world_model_error(parts.make_loss(parts.model), None, weighted=True).unit  # what the figures are in
+        return write_report(results, out, cfg, error_unit=unit)
     finally:
         os.close(lock)

@@ -41,6 +41,7 @@ from worldagen_rl.errors import NonFiniteLossError
 from worldagen_rl.keys import ACTION_KEY, EPISODE_KEY, STEP_COUNT_KEY, UNIT
 from worldagen_rl.models.actor import WorldAgenActor
 from worldagen_rl.ttt.explore import ExplorationWindows
+from worldagen_rl.transforms.units import unit_start
 from worldagen_rl.ttt.hook import OptimizerSettings, observation_loss, ttt_optimizer
 
 __all__ = ["OnlineAdaptation", "OnlineReport", "unit_ends"]
@@ -182,8 +183,6 @@ class OnlineAdaptation(TensorDictModuleBase):
             offset: the episode step of ``steps[0]``.
             unit: the unit of the episode's grid that has just been executed.
         """
-        from worldagen_rl.transforms.units import TrajectoryUnits, unit_start
-
         count = min(unit + 1, self.units)
         first = int(unit_start(torch.tensor(unit + 1 - count), self.n, self.m))
         steps = steps[first - offset :]
@@ -199,7 +198,7 @@ class OnlineAdaptation(TensorDictModuleBase):
         piece.set(STEP_COUNT_KEY, torch.arange(first, first + length).unsqueeze(-1))
         piece.set(EPISODE_KEY, (torch.arange(length) >= real).long())
         if count not in self._units:
-            self._units[count] = TrajectoryUnits(self.n, self.m, count, causal=self.template.units.causal)
+            self._units[count] = self.template.units.fixed_grid(count)
         return self.template.finish(piece.unsqueeze(0), self._units[count])
 
     def _step(self, steps: list[TensorDictBase], offset: int, unit: int) -> None:

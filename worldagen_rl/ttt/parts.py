@@ -94,6 +94,7 @@ class RecipeParts:
         self.cfg, self.policy = cfg, policy
         self.pipeline = policy.window_transforms(context_actions=cfg.data.context_actions,
                                                  random_start=cfg.data.random_start)
+        self.heldout_pipeline = policy.heldout_transforms(context_actions=cfg.data.context_actions)
         #: where the held-out episodes (and the kept figures, ``before/``, ``adapted/``) are kept
         self.heldout_root = Path(cfg.ttt.heldout_dir or Path(cfg.out_dir) / "ttt" / "heldout")
 
@@ -129,7 +130,7 @@ class RecipeParts:
                 time.sleep(5.0)
         store = TrajectoryStore.open(folder)
         try:
-            cutter = heldout_windows(self.pipeline.units, self.pipeline.step_transforms)
+            cutter = heldout_windows(self.heldout_pipeline.units, self.heldout_pipeline.step_transforms)
             # the first ttt.heldout_episodes: a store shared with a run that asked for more holds more
             episodes = (ep for _, ep in zip(range(cfg.ttt.heldout_episodes), store.episodes()))
             pieces = [cutter(ep.unsqueeze(0)) for ep in episodes if ep.shape[0] >= cutter.window_length]
@@ -156,7 +157,7 @@ class RecipeParts:
             if lock is not None:
                 os.close(lock)
         # the steps are scaled already (the acting env's): only the relabelled instruction is encoded again
-        return heldout_windows(self.pipeline.units, [self.pipeline.encode])(batch)
+        return heldout_windows(self.heldout_pipeline.units, [self.heldout_pipeline.encode])(batch)
 
     def evaluate(self, task, scene, seed, wrap=None) -> dict:
         first = eval_seed(self.cfg) + 1000 * seed
@@ -206,8 +207,7 @@ def heldout_windows(units, step_transforms, count: int = 8) -> ExplorationWindow
         >>> cut.units.random_start, cut.windows
         (False, 8)
     """
-    fixed = TrajectoryUnits(units.n, units.m, units.num_units, causal=units.causal)
-    return ExplorationWindows(fixed, count, step_transforms=step_transforms)
+    return ExplorationWindows(units.fixed_grid(), count, step_transforms=step_transforms)
 
 
 def exploration_lock(heldout_dir: str) -> int | None:

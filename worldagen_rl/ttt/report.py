@@ -10,9 +10,11 @@ finished scene each). Each finished scene's before/after figures (``<scene>/befo
 step, ``<scene>/adapt/loss_obs_after``) go to the recipe's TorchRL logger (``logger.backend``, experiment
 ``ttt``: :func:`log_scene`).
 
-The world-model figure is ``loss_obs`` as the loss module returns it
-(weighted by ``loss.obs_weight``, 0.1 by default: divide by it for the
-pixel MSE that evaluation's ``world_model_error`` reports).
+The world-model figures (``world_model_loss``, ``world_model_loss_rollouts``) are
+:func:`~worldagen_rl.objectives.world_error.world_model_error` with ``weighted=True``:
+``loss_obs`` as the loss module returns it, weighted by ``obs_weight`` (0.1 by
+default: divide by it for the pixel MSE that evaluation's ``world_model_error``
+reports). ``ttt.md`` names that unit in its loss columns' headers.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from torch import nn
 from worldagen_rl.acting.metrics import markdown_table, paired_comparison, wilson_interval
 from worldagen_rl.io import write_atomic
 from worldagen_rl.keys import UNIT
+from worldagen_rl.objectives.world_error import LOSS_OBS
 from worldagen_rl.models.heads import unpatchify
 from worldagen_rl.recipe import save_recipe
 
@@ -208,8 +211,13 @@ def summarize(results: list[dict]) -> dict:
     return out
 
 
-def write_report(results: list[dict], folder: Path, cfg=None) -> dict:
-    """``ttt.json``, ``ttt.md`` and ``ttt_before_after.png`` in ``folder``; returns the JSON payload."""
+def write_report(results: list[dict], folder: Path, cfg=None, *, error_unit: str = LOSS_OBS) -> dict:
+    """``ttt.json``, ``ttt.md`` and ``ttt_before_after.png`` in ``folder``; returns the JSON payload.
+
+    ``error_unit`` is the unit of the scenes' world-model figures
+    (:func:`~worldagen_rl.objectives.world_error.world_model_error`'s, ``weighted``), named in the
+    headers of ``ttt.md``'s loss columns; by default ``loss_obs`` of an unstated ``obs_weight``.
+    """
     folder.mkdir(parents=True, exist_ok=True)
     families = by_family(results)
     payload = {"scenes": results, "families": {f: summarize(rs) for f, rs in families.items()},
@@ -234,9 +242,10 @@ def write_report(results: list[dict], folder: Path, cfg=None) -> dict:
         return "-" if p is None else f"+{p['won']}/-{p['lost']} (p={p['p']:.3g})"
 
     def row(label, mode, before, after, explore, adapt, adapted="-", pairs=None):
-        return {"scene": label, "mode": mode, "adapted": adapted, "loss_obs before": loss(before),
-                "loss_obs after": loss(after), "rollouts before": loss(before, "world_model_loss_rollouts"),
-                "rollouts after": loss(after, "world_model_loss_rollouts"),
+        return {"scene": label, "mode": mode, "adapted": adapted, f"loss_obs before ({error_unit})": loss(before),
+                f"loss_obs after ({error_unit})": loss(after),
+                f"rollouts before ({error_unit})": loss(before, "world_model_loss_rollouts"),
+                f"rollouts after ({error_unit})": loss(after, "world_model_loss_rollouts"),
                 "success before": rate(before), "success after": rate(after), "paired": paired(pairs),
                 "chain before": chain(before), "chain after": chain(after), "explore s": explore, "adapt s": adapt}
 
