@@ -13,6 +13,10 @@ threads included) beside the wall-clock rate, as ``benchmarks/envs.py``
 does. Two cameras at 128 px are measured with the default render (MSAA,
 shadows, reflections, skybox) too, for the fast render's ratio.
 
+``meshes clustered``: the same with the visual meshes drawn on LIBERO's
+recipes' grid (``env.mesh_cells=32``, :func:`~worldagen_rl.envs.render.cluster_visual_meshes`),
+for its ratio in the same run (``clustered_speedup_64`` / ``_128``; ``eval_clustered``).
+
 ``eval``: env steps per second while a policy acts, evaluation's path, at
 ``recipes/libero_10``'s units (n=1, m=3) and 128 px with both cameras,
 rendering every step vs only the frames the policy reads (one step in m),
@@ -45,12 +49,16 @@ from benchmarks.render import RECIPES, eval_rates, recipe_units  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results" / "libero.json"
 SUITE, TASK = "libero_object", 0
-#: (label, cameras, size, fast render)
+#: the grid of the clustered visual meshes LIBERO's recipes draw (``env.mesh_cells``)
+MESH_CELLS = 32
+#: (label, cameras, size, fast render, mesh cells)
 CASES = (
-    ("two cameras 64 px", ("image", "wrist_image"), 64, True),
-    ("two cameras 128 px", ("image", "wrist_image"), 128, True),
-    ("two cameras 128 px, default render", ("image", "wrist_image"), 128, False),
-    ("cameras off", (), 128, True),
+    ("two cameras 64 px", ("image", "wrist_image"), 64, True, None),
+    ("two cameras 64 px, meshes clustered", ("image", "wrist_image"), 64, True, MESH_CELLS),
+    ("two cameras 128 px", ("image", "wrist_image"), 128, True, None),
+    ("two cameras 128 px, meshes clustered", ("image", "wrist_image"), 128, True, MESH_CELLS),
+    ("two cameras 128 px, default render", ("image", "wrist_image"), 128, False, None),
+    ("cameras off", (), 128, True, None),
 )
 
 
@@ -92,19 +100,20 @@ def run(quick: bool = False) -> dict:
     torch.set_num_threads(1)
     results: dict = {"suite": SUITE, "task_id": TASK, "quick": quick, "load_average_start": os.getloadavg(),
                      "cpu_count": os.cpu_count(), "cases": []}
-    for label, cameras, size, fast in CASES:
+    for label, cameras, size, fast, cells in CASES:
         if quick and not fast:
             continue
         on = bool(cameras)
         steps, repeats, warmup = ((10, 3, 5) if quick else (20, 5, 10)) if on else ((50, 3, 10) if quick else (100, 5, 20))
         t0 = time.perf_counter()
-        env = make_libero_env(SUITE, TASK, size=size, cameras=cameras, fast_render=fast, seed=0)
+        env = make_libero_env(SUITE, TASK, size=size, cameras=cameras, fast_render=fast, seed=0,
+                              **({"mesh_cells": cells} if cells else {}))
         build_s = time.perf_counter() - t0
         try:
             wall, cpu = _rates(env, steps, repeats, warmup)
         finally:
             env.close()
-        row = {"case": label, "cameras": list(cameras), "size": size, "fast_render": fast,
+        row = {"case": label, "cameras": list(cameras), "size": size, "fast_render": fast, "mesh_cells": cells,
                "steps_per_s": statistics.median(wall), "steps_per_cpu_s": statistics.median(cpu),
                "blocks": [round(r, 2) for r in wall], "steps_per_block": steps, "build_s": round(build_s, 1)}
         results["cases"].append(row)
@@ -116,17 +125,26 @@ def run(quick: bool = False) -> dict:
                                  m=units["m"], units=units["units"], horizon=horizon, episodes=1, repeats=repeats,
                                  env_only_steps=horizon)
     results["eval"]["recipe"] = units["recipe"]
-    results["eval"]["target_25_steps_per_s"] = results["eval"]["only_read"]["steps_per_s"] >= 25
-    row = results["eval"]
-    for mode in ("every_step", "only_read"):
-        print(f"eval, m={row['m']}, 128 px, {mode:10s} {row[mode]['steps_per_s']:7.1f} steps/s "
-              f"(env only {row[mode]['env_only_steps_per_s']:.1f}), blocks {row[mode]['blocks']}", flush=True)
-    print(f"eval, only what is read / every step: {row['ratio']:.2f} (env only {row['env_only_ratio']:.2f})")
+    results["eval_clustered"] = eval_rates(units["task"], size=units["size"], cameras=["image", "wrist_image"],
+                                           n=units["n"], m=units["m"], units=units["units"], horizon=horizon,
+                                           episodes=1, repeats=repeats, env_only_steps=horizon,
+                                           extra=[f"env.mesh_cells={MESH_CELLS}"])
+    for name, label in (("eval", ""), ("eval_clustered", f", meshes clustered ({MESH_CELLS})")):
+        row = results[name]
+        row["target_25_steps_per_s"] = row["only_read"]["steps_per_s"] >= 25
+        for mode in ("every_step", "only_read"):
+            print(f"eval, m={row['m']}, 128 px{label}, {mode:10s} {row[mode]['steps_per_s']:7.1f} steps/s "
+                  f"(env only {row[mode]['env_only_steps_per_s']:.1f}), blocks {row[mode]['blocks']}", flush=True)
+        print(f"eval{label}, only what is read / every step: {row['ratio']:.2f} (env only {row['env_only_ratio']:.2f})")
     by = {r["case"]: r for r in results["cases"]}
     if "two cameras 128 px, default render" in by:
         fast, default = by["two cameras 128 px"], by["two cameras 128 px, default render"]
         results["fast_render_speedup_128"] = fast["steps_per_s"] / default["steps_per_s"]
         results["fast_render_speedup_128_per_cpu_s"] = fast["steps_per_cpu_s"] / default["steps_per_cpu_s"]
+    for size in (64, 128):
+        plain, clustered = by[f"two cameras {size} px"], by[f"two cameras {size} px, meshes clustered"]
+        results[f"clustered_speedup_{size}"] = clustered["steps_per_s"] / plain["steps_per_s"]
+        results[f"clustered_speedup_{size}_per_cpu_s"] = clustered["steps_per_cpu_s"] / plain["steps_per_cpu_s"]
     results["load_average_end"] = os.getloadavg()
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(results, indent=2))

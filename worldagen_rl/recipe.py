@@ -43,21 +43,24 @@ from worldagen_rl.models.config import PRESET_VALUES
 KEPT_RESULTS = ("before", "adaptation", "online", "trigger", "detection", "calibration")
 
 
-def read_by(*kinds: str) -> dict[str, tuple[str, ...]]:
+def read_by(*kinds: str, added: bool = False) -> dict[str, Any]:
     """The metadata of a recipe field that kept TTT results read: which of :data:`KEPT_RESULTS` (none: ``()``).
 
     A result kept under other values of a setting it reads is refused, one of settings it never reads is kept
     (:func:`worldagen_rl.ttt.identity.depends`). On a group's field (``Recipe.env``) the kinds stand for every
-    key of the group that declares none of its own.
+    key of the group that declares none of its own. ``added``: a setting newer than results already kept, which
+    at its default leaves their keys as they were (it enters a key only where it is set to another value).
 
     Examples:
         >>> read_by("before", "calibration")
         {'read_by': ('before', 'calibration')}
+        >>> read_by("before", added=True)
+        {'read_by': ('before',), 'added': True}
     """
     unknown = [k for k in kinds if k not in KEPT_RESULTS]
     if unknown:
         raise ValueError(f"read_by: {unknown[0]!r} is not a kept TTT result; expected some of {', '.join(KEPT_RESULTS)}")
-    return {"read_by": kinds}
+    return {"read_by": kinds, "added": True} if added else {"read_by": kinds}
 
 
 @dataclass
@@ -68,6 +71,9 @@ class EnvConfig:
     size: int = 64  # image height and width
     shift: dict[str, Any] = field(default_factory=dict)  # {shift name: value}, see envs/shifts.py
     horizon: Optional[int] = None  # None: the task's standard horizon
+    # LIBERO scenes: draw the visual meshes with fewer triangles (vertex clustering on a grid of this many cells,
+    # envs/render.py cluster_visual_meshes); None: the meshes as they ship. Physics untouched
+    mesh_cells: Optional[int] = field(default=None, metadata=read_by("before", "calibration", added=True))
 
 
 @dataclass
@@ -199,8 +205,9 @@ class EvalConfig:
     # a LIBERO-PRO perturbation libero/<suite>_<perturbation> of a trained libero/<suite>) is not another env
     allow_other_env: bool = False
     # where the episodes are played: "local" (this process and its eval.workers env workers) or "ray" (shards of
-    # ray.shard_episodes seeds, each a Ray task; the ray group); the same seeds give the same episodes either way
-    backend: str = "local"
+    # ray.shard_episodes seeds, each a Ray task; the ray group); the same seeds give the same episodes either way,
+    # so no kept result reads it
+    backend: str = field(default="local", metadata=read_by())
 
 
 @dataclass
@@ -332,7 +339,7 @@ _POSITIVE = (
     "train.steps", "train.checkpoint_every", "train.log_every", "eval.episodes", "eval.workers",
     "train.eval_episodes",
     "ttt.frames", "ttt.windows", "ttt.explorations", "ttt.rank", "ttt.steps", "ttt.patience",
-    "ttt.detect_units", "ray.shard_episodes",
+    "ttt.detect_units", "ray.shard_episodes", "env.mesh_cells",
 )
 #: numbers > 0 (a zero learning rate or clip leaves the weights unchanged)
 _POSITIVE_NUMBERS = ("optim.lr", "optim.clip_grad", "ttt.lr", "ttt.clip_grad", "ttt.alpha")
@@ -655,6 +662,9 @@ def check_env(cfg: DictConfig, where: str) -> None:
     from worldagen_rl.envs.experts import takes_missed_grasps
 
     for key, name, info in task_infos(cfg, where):
+        if cfg.env.mesh_cells is not None and not name.startswith("libero/"):
+            raise RecipeError(f"{where}: env.mesh_cells: only LIBERO scenes draw clustered meshes; {name} is not one "
+                              f"(leave env.mesh_cells unset)")
         if cfg.data.missed_grasps > 0 and not takes_missed_grasps(name):
             raise RecipeError(
                 f"{where}: data.missed_grasps: the {name} expert cannot show a missed grasp "
@@ -670,6 +680,17 @@ def check_env(cfg: DictConfig, where: str) -> None:
                 info.check_cameras(tuple(cfg.env.cameras))
             except ValueError as err:
                 raise RecipeError(f"{where}: env.cameras: {err}") from None
+
+
+def render_kwargs(cfg: DictConfig) -> dict:
+    """The env factory's keyword arguments for how the recipe's scenes are drawn (``env.mesh_cells`` where set).
+
+    Examples:
+        >>> render_kwargs(load_recipe(None)), render_kwargs(load_recipe(None, ["env.name=libero/libero_object/0",
+        ...                                                                    "env.mesh_cells=32"]))
+        ({}, {'mesh_cells': 32})
+    """
+    return {} if cfg.env.mesh_cells is None else {"mesh_cells": int(cfg.env.mesh_cells)}
 
 
 def task_names(cfg: DictConfig) -> list[str]:

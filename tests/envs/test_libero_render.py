@@ -62,3 +62,31 @@ def test_a_skipped_step_gives_the_last_frames_and_the_next_read_one_is_as_render
                 assert torch.equal(every[t]["observation", key], lazy[t]["observation", key])
         else:  # the frame of the last rendered step, again
             assert torch.equal(lazy[t]["observation", "image"], lazy[t - t % 3]["observation", "image"])
+
+
+def test_clustered_meshes_change_the_frames_a_little_and_the_physics_not_at_all():
+    """``mesh_cells`` (LIBERO's recipes: 32) draws fewer triangles; states and object poses stay bit-identical."""
+
+    def episode(mesh_cells):
+        env = make_libero_env("libero_object", 0, size=64, seed=0, init_state_mode="fixed", mesh_cells=mesh_cells)
+        try:
+            model = env.base_env.sim_env.env.sim.model._model
+            faces = int(model.mesh_facenum.sum())
+            g = torch.Generator().manual_seed(0)
+            td, out = env.reset(), []
+            for _ in range(6):
+                td["action"] = torch.rand(7, generator=g) * 2 - 1
+                td = env.step(td)["next"]
+                out.append((td["observation", "state"].clone(), td["observation", "image"].clone(),
+                            env.base_env.raw_obs["alphabet_soup_1_pos"].copy()))
+        finally:
+            env.close()
+        return faces, out
+
+    faces_full, full = episode(None)
+    faces_clustered, clustered = episode(32)
+    assert faces_clustered < 0.5 * faces_full
+    for (state, image, soup), (state_c, image_c, soup_c) in zip(full, clustered):
+        assert torch.equal(state, state_c) and (soup == soup_c).all()
+        change = (image.float() - image_c.float()).abs().mean().item()
+        assert 0 < change < 8, change  # of 255: the same scene, drawn with fewer triangles

@@ -98,3 +98,13 @@ def test_a_rerun_of_a_committed_auto_run_calibrates_nothing_again(path, tmp_path
         assert detector.threshold == entry["threshold"]
     assert json.loads((tmp_path / "calibration.json").read_text()) == committed  # nothing rewritten
     assert len(_committed_calibrations()) >= 6
+
+
+def test_a_setting_added_after_results_were_kept_enters_their_keys_only_when_set():
+    """``env.mesh_cells`` is newer than the kept Lift results: at its default (None) every key is as it was,
+    set it is read by the figures before TTT and the calibration like the rest of the env group."""
+    plain, set_ = load_recipe(None), load_recipe(None, ["env.name=libero/libero_object/0", "env.mesh_cells=32"])
+    named = load_recipe(None, ["env.name=libero/libero_object/0"])
+    assert "env.mesh_cells" not in recipe_values(plain) and recipe_values(set_)["env.mesh_cells"] == 32
+    assert before_key(named, "p") != before_key(set_, "p")
+    assert READ_BY["env.mesh_cells"] == ("before", "calibration") and "eval.backend" not in READ_BY

@@ -521,6 +521,10 @@ class LiberoSimEnv(LiberoWrapper):
         size (int): image height and width. Defaults to ``128``.
         cameras (sequence of str): of ``"image"``, ``"wrist_image"``; ``()``
             turns rendering off (no renderer, no image keys). Defaults to both.
+        mesh_cells (int, optional): with the fast render, draw the visual meshes with
+            fewer triangles (:func:`~worldagen_rl.envs.render.cluster_visual_meshes` on a grid
+            of this many cells; LIBERO's recipes set 32, ``env.mesh_cells``); the physics is
+            untouched. Defaults to ``None`` (the meshes as they ship).
         fast_render (bool): no multisampling, shadows, reflections or skybox
             (:func:`~worldagen_rl.envs.render.fast_render_robosuite`). Defaults to ``True``.
         shift: a model shift (anything :func:`~worldagen_rl.envs.shifts.make_shift`
@@ -549,6 +553,7 @@ class LiberoSimEnv(LiberoWrapper):
         size: int = 128,
         cameras: Sequence[str] | None = DEFAULT_CAMERAS,
         fast_render: bool = True,
+        mesh_cells: int | None = None,
         shift=None,
         shift_seed: int | None = None,
         init_state_mode: str = "cycle",
@@ -603,8 +608,10 @@ class LiberoSimEnv(LiberoWrapper):
         self.task_init_states = init_states
         self.scene = f"{played} task {int(task_id)} ({sim_env.env.__class__.__name__}, {os.path.basename(bddl)})"
         self.raw_obs: dict | None = None
+        if mesh_cells is not None and not fast_render:
+            raise ValueError("mesh_cells: the clustered meshes are part of the fast render (fast_render=True)")
         if render and fast_render:
-            fast_render_robosuite(sim_env.sim)
+            fast_render_robosuite(sim_env.sim, mesh_cells=mesh_cells)
         make_robosuite_context_current(sim_env.sim)
         #: skips the camera renders of steps whose observation is not read (``"render"`` False in the action)
         self.camera_gate = CameraGate(sim_env.env, camera_names) if render else None

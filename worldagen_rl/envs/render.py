@@ -33,6 +33,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 
 import mujoco
+import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Categorical, Composite
@@ -42,6 +43,7 @@ from worldagen_rl.keys import RENDER_KEY
 
 __all__ = [
     "CameraGate",
+    "cluster_visual_meshes",
     "EXPENSIVE_SCENE_FLAGS",
     "RenderFlag",
     "fast_render_model",
@@ -104,7 +106,83 @@ def fast_render_scene(scene: mujoco.MjvScene) -> mujoco.MjvScene:
     return scene
 
 
-def fast_render_robosuite(sim) -> None:
+def cluster_visual_meshes(model: mujoco.MjModel, cells: int) -> tuple[int, int]:
+    """Fewer triangles for the meshes that are only drawn: vertex clustering on a grid, in place.
+
+    On a CPU renderer a frame of a scene with heavy meshes costs its
+    triangles, whatever the image size: LIBERO-Object's scanned groceries,
+    basket and robot are 308k visual triangles and 120 ms per 64 px frame on
+    llvmpipe. Each mesh used only by geoms that collide with nothing
+    (``contype == conaffinity == 0``: the visual geoms) is cut into a grid of
+    ``cells`` cells along its longest side; every vertex of a cell is replaced
+    by the first vertex of that cell (an existing vertex, so its normal and
+    texture coordinates stay valid), and the triangles that collapse or repeat
+    are dropped. The kept triangles are written at the start of the mesh's
+    face block and ``mesh_facenum`` shrinks; vertices, collision meshes, their
+    convex hulls and the physics are untouched. Written by hand: no MuJoCo or
+    registry function decimates a compiled model's meshes while keeping its
+    vertex, normal and texture indices.
+
+    A GL context made afterwards draws the fewer triangles (one that exists
+    must be rebuilt: :func:`fast_render_robosuite` does it).
+
+    Args:
+        model: the raw MuJoCo model.
+        cells: grid cells along each mesh's longest side (LIBERO's recipes use
+            32: 72% fewer triangles on LIBERO-Object, a mean pixel change of
+            1.8 / 255 at 64 px; ``docs/libero.md``).
+
+    Returns:
+        ``(triangles before, triangles after)`` over the meshes it changed.
+
+    Examples:
+        A tetrahedron with a fifth vertex near its second: on a grid of 4 cells
+        the two merge, and the faces through the fifth collapse or repeat.
+
+        >>> import mujoco
+        >>> xml = ('<mujoco><asset><mesh name="m" vertex="0 0 0  1 0 0  0 1 0  0 0 1  0.9 0.05 0.05" '
+        ...        'face="0 2 1  0 1 3  0 3 2  1 2 4  4 2 3  1 4 3"/></asset><worldbody>'
+        ...        '<geom type="mesh" mesh="m" contype="0" conaffinity="0"/></worldbody></mujoco>')
+        >>> model = mujoco.MjModel.from_xml_string(xml)
+        >>> cluster_visual_meshes(model, cells=4)
+        (6, 4)
+    """
+    if cells < 1:
+        raise ValueError(f"cluster_visual_meshes: cells must be at least 1, got {cells}")
+    mesh_geoms = model.geom_type == mujoco.mjtGeom.mjGEOM_MESH
+    collides = (model.geom_contype != 0) | (model.geom_conaffinity != 0)
+    drawn_only = set(model.geom_dataid[mesh_geoms & ~collides].tolist()) - set(
+        model.geom_dataid[mesh_geoms & collides].tolist())
+    before = after = 0
+    for mesh in sorted(drawn_only):
+        first_vert, verts = model.mesh_vertadr[mesh], model.mesh_vertnum[mesh]
+        first_face, faces = model.mesh_faceadr[mesh], model.mesh_facenum[mesh]
+        points = model.mesh_vert[first_vert:first_vert + verts]
+        low = points.min(0)
+        size = max(float((points.max(0) - low).max()) / cells, 1e-12)
+        cell = np.minimum(np.floor((points - low) / size).astype(np.int64), cells)
+        _, first, which = np.unique((cell[:, 0] * (cells + 1) + cell[:, 1]) * (cells + 1) + cell[:, 2],
+                                    return_index=True, return_inverse=True)
+        corners = first[which.reshape(-1)][model.mesh_face[first_face:first_face + faces]]
+        whole = ((corners[:, 0] != corners[:, 1]) & (corners[:, 1] != corners[:, 2])
+                 & (corners[:, 0] != corners[:, 2]))
+        # one triangle per set of corners and winding: rotate each so that its smallest corner comes first
+        rolled = corners[whole]
+        shift = rolled.argmin(1)
+        rolled = np.take_along_axis(rolled, (np.arange(3)[None] + shift[:, None]) % 3, axis=1)
+        _, unique = np.unique(rolled, axis=0, return_index=True)
+        kept = np.flatnonzero(whole)[np.sort(unique)]
+        block = slice(first_face, first_face + len(kept))
+        model.mesh_face[block] = corners[kept]
+        model.mesh_facenormal[block] = model.mesh_facenormal[first_face:first_face + faces][kept]
+        if model.mesh_texcoordadr[mesh] >= 0:
+            model.mesh_facetexcoord[block] = model.mesh_facetexcoord[first_face:first_face + faces][kept]
+        model.mesh_facenum[mesh] = len(kept)
+        before, after = before + int(faces), after + len(kept)
+    return before, after
+
+
+def fast_render_robosuite(sim, *, mesh_cells: int | None = None) -> None:
     """Fast-render mode for a robosuite ``MjSim`` whose offscreen context exists.
 
     Sets ``offsamples = 0``, frees and rebuilds the GL context so that it is
@@ -113,9 +191,16 @@ def fast_render_robosuite(sim) -> None:
 
     Args:
         sim: ``robosuite_env.sim`` (a ``robosuite.utils.binding_utils.MjSim``).
+
+    Keyword Args:
+        mesh_cells: also draw the visual meshes with fewer triangles
+            (:func:`cluster_visual_meshes` on a grid of this many cells), before the
+            context is rebuilt. Defaults to ``None`` (the meshes as they are).
     """
     context = getattr(sim, "_render_context_offscreen", None)
     fast_render_model(sim.model._model)
+    if mesh_cells is not None and context is not None:
+        cluster_visual_meshes(sim.model._model, mesh_cells)
     if context is None:
         return
     context.gl_ctx.make_current()

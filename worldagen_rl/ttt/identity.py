@@ -50,7 +50,7 @@ from worldagen_rl.ttt.adapt import AdaptationReport
 from worldagen_rl.ttt.settings import TTTParts, TTTSettings
 
 __all__ = [
-    "DEPENDS_ON", "READ_BY", "adaptation_key", "adapter_name", "before_key", "calibration_key", "depends", "kept",
+    "ADDED", "DEPENDS_ON", "READ_BY", "adaptation_key", "adapter_name", "before_key", "calibration_key", "depends", "kept",
     "read_scene", "recipe_values", "save_adapter", "scene_key", "scene_kinds", "scene_record", "shared_adaptation",
     "shared_before",
 ]
@@ -76,6 +76,20 @@ def _read_by(schema=Recipe, prefix: str = "", group: tuple[str, ...] = ()) -> di
 #: the recipe fields' ``read_by`` metadata, never written by hand. Every kept result is also keyed on its scene
 #: (its file's name) and on the policy's weights digest; a setting it does not list never invalidates it.
 READ_BY: dict[str, tuple[str, ...]] = _read_by()
+
+def _added(schema=Recipe, prefix: str = "") -> dict[str, Any]:
+    """The keys declared ``read_by(..., added=True)``, with their defaults."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(schema):
+        if dataclasses.is_dataclass(f.default_factory):
+            out.update(_added(f.default_factory, f"{prefix}{f.name}."))
+        elif f.metadata.get("added"):
+            out[prefix + f.name] = f.default
+    return out
+
+
+#: settings newer than the kept results, with their defaults: at the default they enter no key
+ADDED: dict[str, Any] = _added()
 #: :data:`READ_BY` turned round: the keys each kind of kept result reads, in the recipe's order
 DEPENDS_ON: dict[str, tuple[str, ...]] = {kind: tuple(k for k, kinds in READ_BY.items() if kind in kinds)
                                           for kind in KEPT_RESULTS}
@@ -83,7 +97,7 @@ DEPENDS_ON: dict[str, tuple[str, ...]] = {kind: tuple(k for k, kinds in READ_BY.
 
 def recipe_values(cfg) -> dict[str, Any]:
     """The recipe's values outside ``ttt`` that kept results read (:data:`READ_BY`), flat
-    (``{"eval.episodes": 50, ...}``).
+    (``{"eval.episodes": 50, ...}``), without the :data:`ADDED` settings left at their defaults.
 
     Examples:
         >>> values = recipe_values(load_recipe(None, ["eval.episodes=3", "eval.workers=4"]))
@@ -93,7 +107,8 @@ def recipe_values(cfg) -> dict[str, Any]:
     out = {}
     for group in sorted({key.partition(".")[0] for key in READ_BY if not key.startswith("ttt.")}):
         values = OmegaConf.to_container(cfg[group], resolve=True)
-        out.update({f"{group}.{k}": v for k, v in values.items() if f"{group}.{k}" in READ_BY})
+        out.update({f"{group}.{k}": v for k, v in values.items() if f"{group}.{k}" in READ_BY
+                    and not (f"{group}.{k}" in ADDED and v == ADDED[f"{group}.{k}"])})
     return out
 
 

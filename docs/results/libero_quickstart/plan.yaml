@@ -10,6 +10,12 @@ overrides:
   # first end-to-end evaluation (the backbone ran 98 times for 2 episodes of 60 steps); decided before any
   # evaluation cell ran
   - eval.world_step=false
+# Amended 2026-12-22, before any cell had finished (the first collection cell was stopped at 3 of 20
+# demonstrations and its store deleted): the recipe now draws LIBERO's visual meshes clustered
+# (env.mesh_cells: 32 in recipes/libero_object/collect.yaml, so in every cell's env group): on the second host
+# a 64 px agentview frame took 121 -> 27 ms, mean pixel change 1.8 / 255, states and object poses bit-identical
+# (tests/envs/test_libero_render.py). Collection had run at 2.0 steps/s, 80 s per demonstration, which put the
+# 10 collection cells alone at 4.4 h. Nothing else changed; the decision rule below stands as committed.
 seeds: [0, 1, 2]  # training seeds
 validation_episodes: 5  # per task: seeded placements (eval.validation_seed + 1000 i + k), never an official state
 # the named subset of every task's official initial states that the test cells play (all 50 cost ~5 h per seed
