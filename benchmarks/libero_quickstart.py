@@ -151,7 +151,7 @@ def run_cell(plan: Plan, cell: str) -> dict:
     """Run ``cell`` (resuming whatever of it is on disk) and return its record."""
     from worldagen_rl.acting.evaluate import run_eval
     from worldagen_rl.policy import WorldAgenPolicy
-    from worldagen_rl.train.jobs import peak_memory_mb, run_collect
+    from worldagen_rl.app.jobs import peak_memory_mb, run_collect
     from worldagen_rl.train.pretrain import pretrain
 
     cfg = plan.recipe(cell)

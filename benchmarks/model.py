@@ -162,7 +162,7 @@ def quickstart_settings() -> tuple[dict, int]:
     from omegaconf import OmegaConf
 
     from worldagen_rl.recipe import load_recipe
-    from worldagen_rl.train.jobs import quickstart_recipe
+    from worldagen_rl.app.jobs import quickstart_recipe
 
     cfg, default = load_recipe(quickstart_recipe()), load_recipe(None)
     overrides = {k: v for k, v in OmegaConf.to_container(cfg.model).items() if v != default.model[k]}
@@ -380,7 +380,7 @@ def profile_training_step(batch: int | None = None, steps: int = 5, *, device: s
 
     from worldagen_rl.recipe import load_recipe
     from worldagen_rl.train.factory import build_training
-    from worldagen_rl.train.jobs import quickstart_recipe
+    from worldagen_rl.app.jobs import quickstart_recipe
 
     root = Path(tempfile.mkdtemp(prefix="profile_"))
     try:

@@ -181,7 +181,7 @@ def test_a_quick_standalone_run_leaves_the_published_figures_alone(tmp_path, cap
 def test_the_training_consumption_is_the_quickstart_step(one_thread):
     from benchmarks.model import quickstart_settings, training_consumption
     from worldagen_rl.recipe import load_recipe
-    from worldagen_rl.train.jobs import quickstart_recipe
+    from worldagen_rl.app.jobs import quickstart_recipe
 
     overrides, batch = quickstart_settings()
     shipped = load_recipe(quickstart_recipe())  # the quickstart's recipe, not a copy of its settings

@@ -233,7 +233,7 @@ def test_quickstart_reads_its_settings_from_the_file_alone(tmp_path, monkeypatch
     # nothing is added in code: a setting changed in the file is the quickstart's
     import yaml
 
-    import worldagen_rl.train.jobs as jobs
+    import worldagen_rl.app.jobs as jobs
 
     edited = tmp_path / "quickstart.yaml"
     edited.write_text(f"base: {jobs.quickstart_recipe()}\nmodel:\n  resampler_tokens: 8\n")

@@ -182,7 +182,7 @@ FLOORS: list[set[str]] = [
     {"policy"},
     {"acting"},
     {"train", "ttt"},
-    {"cli", "__main__"},
+    {"app", "cli", "__main__"},  # the application: the jobs and studies that chain the floors below, the verbs
 ]
 #: parts of one floor that must not import each other
 SIBLINGS: list[set[str]] = [{"train", "ttt"}]
@@ -220,8 +220,8 @@ def floor_violations(root: Path, floors: list[set[str]], siblings: list[set[str]
 def test_the_packages_parts_import_only_their_floor_and_those_under_it():
     """Floors: no import points up, train and ttt (siblings) never import each other."""
     parts = part_graph(PACKAGE)
-    assert {"acting", "train", "ttt", "policy", "cli"} <= set(parts)
-    assert "acting" in parts["ttt"] and "acting" in parts["train"]  # the edges were read
+    assert {"acting", "train", "ttt", "policy", "app", "cli"} <= set(parts)
+    assert "acting" in parts["ttt"] and "acting" in parts["train"] and "train" in parts["app"]  # the edges were read
     bad = floor_violations(PACKAGE, FLOORS, SIBLINGS, ALLOWED)
     assert not bad, "imports that break the floors (docs/architecture.md):\n" + "\n".join(bad)
     stale = {(a, b) for a, b in ALLOWED if b not in parts.get(a, set())}

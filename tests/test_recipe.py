@@ -10,7 +10,7 @@ import pytest
 from worldagen_rl.cli import main
 from worldagen_rl.recipe import RecipeError, load_recipe, save_recipe
 
-# recipes/studies/ holds study files (a grid of recipes: tests/train/test_study.py loads them)
+# recipes/studies/ holds study files (a grid of recipes: tests/app/test_study.py loads them)
 RECIPES = sorted(p for p in Path(__file__).resolve().parents[1].joinpath("recipes").rglob("*.yaml")
                  if "studies" not in p.parts)
 

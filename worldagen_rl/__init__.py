@@ -9,7 +9,9 @@ The package is laid out by domain (see ``shared/DESIGN.md``):
 * :mod:`worldagen_rl.objectives`: ``WorldAgenLoss``.
 * :mod:`worldagen_rl.acting`: the policy in an env, rollouts, evaluation, metrics.
 * :mod:`worldagen_rl.ttt`: test-time training.
-* :mod:`worldagen_rl.train`: pretraining, checkpoints, studies.
+* :mod:`worldagen_rl.train`: pretraining, checkpoints, distributed.
+* :mod:`worldagen_rl.app`: the jobs behind ``worldagen collect`` / ``quickstart``, and studies.
+* :mod:`worldagen_rl.cli`: the ``worldagen`` command.
 """
 
 __version__ = "0.1.0"

@@ -460,7 +460,7 @@ def _bench(argv: list[str]) -> int:
 
 
 def _collect(job: Job) -> None:
-    from worldagen_rl.train import jobs
+    from worldagen_rl.app import jobs
 
     jobs.run_collect(job.cfg)
 
@@ -496,13 +496,13 @@ def _ablate(job: Job) -> None:
 
 
 def _quickstart(job: Job) -> None:
-    from worldagen_rl.train import jobs
+    from worldagen_rl.app import jobs
 
     jobs.quickstart(job.cfg)
 
 
 def _study(argv: list[str]) -> int:
-    from worldagen_rl.train import study
+    from worldagen_rl.app import study
 
     return study.main(argv)
 
@@ -599,7 +599,7 @@ def _verb_help(verb: Verb) -> str:
 
 def _quickstart_recipe() -> str:
     """``recipes/lift/quickstart.yaml``, as a path relative to the current folder where it lies below it."""
-    from worldagen_rl.train import jobs
+    from worldagen_rl.app import jobs
 
     path = jobs.quickstart_recipe()
     return str(path.relative_to(Path.cwd().resolve()) if path.is_relative_to(Path.cwd().resolve()) else path)

@@ -1,6 +1,6 @@
 """The toy env for Ray's worker processes, and a worker that dies once where a test arms it.
 
-Not a test module: ``tests/acting/test_ray_backend.py`` and ``tests/train/test_study_ray.py`` start a local
+Not a test module: ``tests/acting/test_ray_backend.py`` and ``tests/app/test_study_ray.py`` start a local
 Ray cluster whose workers import it (``PYTHONPATH``) and run :func:`register` as their setup hook, so that
 ``toy/Reach`` exists in every worker as it does in the test's process.
 
@@ -16,7 +16,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 TESTS = HERE.parent
-for path in (TESTS / "train", TESTS / "data"):
+for path in (TESTS / "app", TESTS / "train", TESTS / "data"):
     if str(path) not in sys.path:
         sys.path.insert(0, str(path))
 

@@ -119,7 +119,7 @@ def test_ttt_refuses_a_scene_whose_episodes_after_are_not_those_before():
 
 
 def test_the_study_pairs_the_seeds_both_arms_have_and_refuses_cells_of_other_scenes():
-    from worldagen_rl.train.study import _paired
+    from worldagen_rl.app.study import _paired
 
     def cell(seed, outcomes, split="test"):
         return {"cell": {"seed": seed}, "figures": {split: {"per_episode": outcomes}}}

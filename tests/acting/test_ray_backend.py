@@ -14,7 +14,7 @@ from worldagen_rl.acting.ray_backend import PolicyFiles, RayEpisodes, connect  #
 from worldagen_rl.errors import CheckpointError, PolicyFolderError  # noqa: E402
 from worldagen_rl.envs import registry  # noqa: E402
 from worldagen_rl.recipe import RecipeError, load_recipe  # noqa: E402
-from worldagen_rl.train.jobs import run_collect  # noqa: E402
+from worldagen_rl.app.jobs import run_collect  # noqa: E402
 from worldagen_rl.train.pretrain import pretrain  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))

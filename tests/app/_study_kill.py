@@ -1,6 +1,6 @@
 """Run ``worldagen study STUDY.yaml`` on the toy env and SIGKILL this very process at a chosen point.
 
-Not a test module: ``tests/train/test_study.py`` starts it as ``python _study_kill.py POINT STEP STUDY.yaml``.
+Not a test module: ``tests/app/test_study.py`` starts it as ``python _study_kill.py POINT STEP STUDY.yaml``.
 The points are ``_pretrain_kill.py``'s (inside the cell's pretraining) and ``in_eval``: when the cell's
 first evaluation starts, its pretraining having returned (``STEP`` unused).
 """
@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-sys.path[:0] = [str(HERE), str(HERE.parent / "data")]
+sys.path[:0] = [str(HERE), str(HERE.parent / "train"), str(HERE.parent / "data")]
 
 from _pretrain_kill import die, install  # noqa: E402
 from _toy_env import INSTRUCTION, ToyReachEnv  # noqa: E402
@@ -35,7 +35,7 @@ def toy_info():
 if __name__ == "__main__":
     point, step, study = sys.argv[1:]
     from worldagen_rl.envs import registry
-    from worldagen_rl.train import study as study_mod
+    from worldagen_rl.app import study as study_mod
 
     registry._REGISTRY["toy/Reach"] = toy_info()
     if point == "in_eval":

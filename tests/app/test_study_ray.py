@@ -10,7 +10,7 @@ import pytest
 
 from worldagen_rl.envs import registry
 from worldagen_rl.recipe import RecipeError
-from worldagen_rl.train.study import Study, run_study, run_study_on_ray
+from worldagen_rl.app.study import Study, run_study, run_study_on_ray
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "acting"))
@@ -83,6 +83,6 @@ def test_ray_and_jobs_do_not_mix(tmp_path, toy_env):
 
     assert main(["study", str(study_file(tmp_path, "s")), "--backend", "ray", "--jobs", "2"]) == 2
     with pytest.raises(RecipeError, match="--jobs"):
-        from worldagen_rl.train.study import main as study_main
+        from worldagen_rl.app.study import main as study_main
 
         study_main([str(study_file(tmp_path, "s")), "--backend", "ray", "--jobs", "2"])

@@ -101,7 +101,7 @@ from worldagen_rl.acting.ray_backend import connect, ray, worker_info
 from worldagen_rl.acting.run_folder import latest_checkpoint
 from worldagen_rl.acting.evaluate import run_eval
 from worldagen_rl.acting.loggers import make_logger
-from worldagen_rl.train.jobs import run_collect
+from worldagen_rl.app.jobs import run_collect
 from worldagen_rl.acting.metrics import SuccessRate, markdown_table, paired_comparison
 from worldagen_rl.train.pretrain import pretrain, read_records
 

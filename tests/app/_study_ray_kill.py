@@ -1,6 +1,6 @@
 """Run ``worldagen study STUDY.yaml --backend ray`` on the toy env and SIGKILL this driver once a cell file is written.
 
-Not a test module: ``tests/train/test_study_ray.py`` starts it as ``python _study_ray_kill.py STUDY.yaml ADDRESS
+Not a test module: ``tests/app/test_study_ray.py`` starts it as ``python _study_ray_kill.py STUDY.yaml ADDRESS
 ARMING_DIR``, joining the test's Ray cluster at ``ADDRESS`` (its workers get the toy env, ``_ray_toy.register``).
 """
 
@@ -8,7 +8,8 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-sys.path[:0] = [str(HERE.parents[1]), str(HERE), str(HERE.parent / "acting")]  # the checkout under test first
+# the checkout under test first
+sys.path[:0] = [str(HERE.parents[1]), str(HERE), str(HERE.parent / "train"), str(HERE.parent / "acting")]
 
 from _pretrain_kill import die  # noqa: E402
 import _ray_toy  # noqa: E402
@@ -17,7 +18,7 @@ if __name__ == "__main__":
     study, address, arming = sys.argv[1:]
     _ray_toy.register()  # the driver's own registry
     _ray_toy.ray_init(Path(arming), address=address)
-    from worldagen_rl.train import study as study_mod
+    from worldagen_rl.app import study as study_mod
 
     write_cell = study_mod._write_cell
 

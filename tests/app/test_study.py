@@ -13,10 +13,10 @@ from omegaconf import OmegaConf
 
 from worldagen_rl.envs import registry
 from worldagen_rl.recipe import RecipeError
-from worldagen_rl.train import study as study_mod
+from worldagen_rl.app import study as study_mod
 from worldagen_rl.acting.metrics import SuccessRate, mcnemar_exact
 from worldagen_rl.train.pretrain import read_records
-from worldagen_rl.train.study import FIGURES_DIGEST, Cell, Study, build_report, run_cell, run_study
+from worldagen_rl.app.study import FIGURES_DIGEST, Cell, Study, build_report, run_cell, run_study
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
@@ -68,7 +68,7 @@ def test_grid_runs_resumes_after_a_kill_and_reports_from_files(study_file, tmp_p
             from worldagen_rl.train.pretrain import pretrain
 
             cfg = s.recipe(cell)
-            from worldagen_rl.train.jobs import run_collect
+            from worldagen_rl.app.jobs import run_collect
 
             run_collect(cfg, progress=False)
             pretrain(cfg, progress=False, stop_after=1)
@@ -228,7 +228,7 @@ def test_every_shipped_study_loads_with_every_cell_recipe(path):
 def test_the_wm_lift_quickstart_regime_is_the_quickstart():
     # the study's ceiling case is the shipped quickstart: the same recipe but where and how fast it runs
     from worldagen_rl.recipe import flat_keys, load_recipe
-    from worldagen_rl.train.jobs import quickstart_recipe
+    from worldagen_rl.app.jobs import quickstart_recipe
 
     root = Path(__file__).resolve().parents[2]
     study = Study(root / "recipes" / "studies" / "wm_lift.yaml")
