@@ -199,8 +199,9 @@ class EvalConfig:
     # a LIBERO-PRO perturbation libero/<suite>_<perturbation> of a trained libero/<suite>) is not another env
     allow_other_env: bool = False
     # where the episodes are played: "local" (this process and its eval.workers env workers) or "ray" (shards of
-    # ray.shard_episodes seeds, each a Ray task; the ray group); the same seeds give the same episodes either way
-    backend: str = "local"
+    # ray.shard_episodes seeds, each a Ray task; the ray group); the same seeds give the same episodes either way,
+    # so no kept result reads it
+    backend: str = field(default="local", metadata=read_by())
 
 
 @dataclass
