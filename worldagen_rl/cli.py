@@ -10,8 +10,8 @@ Verbs (each one record of :data:`VERBS`, which ``worldagen --help`` lists):
 * ``collect``: roll scripted experts out into a trajectory store.
 * ``pretrain``: train WorldAgen on the store.
 * ``eval``: roll the trained actor out and report success.
-* ``ttt``: explore, adapt and evaluate per shifted scene.
-* ``detect``: how well the policy's live world-model error detects each shift of ttt.scenes (AUROC, detection at 5% false alarm, units to decide).
+* ``ttt``: explore, adapt and evaluate per shifted scene (eval.backend=ray: each scene a Ray task).
+* ``detect``: how well the policy's live world-model error detects each shift of ttt.scenes (AUROC, detection at 5% false alarm, units to decide; eval.backend=ray: each group of episodes a Ray task).
 * ``ttt-ablations``: the paper's TTT ablations (LoRA rank, TTT data, LoRA vs full) on the recipe's scenes.
 * ``quickstart``: collect, pretrain and evaluate in one go (the README's command; with no recipe, recipes/lift/quickstart.yaml).
 * ``study STUDY.yaml [--report] [--commit] [--jobs N | --backend ray] [--cells] [--check] [--seal]``: a grid of
@@ -294,14 +294,16 @@ def _check_env(job: Job) -> None:
     check_env(job.cfg, job.where)  # imports the env modules: last
 
 
-#: the verbs whose episodes ``eval.backend=ray`` plays on Ray (the others refuse it in one line)
-_RAY_VERBS = ("eval", "quickstart")
+#: the verbs whose work ``eval.backend=ray`` runs on Ray (the others refuse it in one line): eval's episodes,
+#: TTT's scenes, detect's groups of episodes (docs/ray.md)
+_RAY_VERBS = ("eval", "quickstart", "ttt", "detect")
 
 
 def _check_backend(job: Job) -> None:
     if job.cfg.eval.backend != "local" and job.verb.name not in _RAY_VERBS:
-        raise RecipeError(f"{job.where}: eval.backend: {job.cfg.eval.backend} plays the episodes of "
-                          f"{' and '.join(_RAY_VERBS)}; {job.verb.name} runs locally (eval.backend=local)")
+        verbs = f"{', '.join(_RAY_VERBS[:-1])} and {_RAY_VERBS[-1]}"
+        raise RecipeError(f"{job.where}: eval.backend: {job.cfg.eval.backend} plays the episodes of {verbs}; "
+                          f"{job.verb.name} runs locally (eval.backend=local)")
     check_backend(job.cfg, job.where)
 
 
@@ -527,12 +529,13 @@ VERBS: dict[str, Verb] = {v.name: v for v in (
          writes=("out_dir",), trains=True, checks=(_check_text_encoder,)),
     Verb("eval", "roll the trained actor out and report success.", _eval,
          reads=(*_ACTING_READS, "ray", "train.threads"), writes=("out_dir",), acts=True, checks=(*_ACTING, _check_env)),
-    Verb("ttt", "explore, adapt and evaluate per shifted scene.", _ttt,
-         reads=_TTT_READS, writes=("out_dir", "ttt.heldout_dir"), acts=True,
+    Verb("ttt", "explore, adapt and evaluate per shifted scene (eval.backend=ray: each scene a Ray task).", _ttt,
+         reads=(*_TTT_READS, "ray", "train.threads"), writes=("out_dir", "ttt.heldout_dir"), acts=True,
          checks=(*_ACTING, _check_scenes, _check_exploration_window, _check_env)),
     Verb("detect", "how well the policy's live world-model error detects each shift of ttt.scenes (AUROC, "
-         "detection at 5% false alarm, units to decide).", _detect,
-         reads=("", "env", "model", "eval", "ttt", "logger"), writes=("out_dir",), acts=True,
+         "detection at 5% false alarm, units to decide; eval.backend=ray: each group of episodes a Ray task).",
+         _detect, reads=("", "env", "model", "eval", "ttt", "logger", "ray", "train.threads"), writes=("out_dir",),
+         acts=True,
          checks=(*_ACTING, _check_scenes, _check_env)),
     Verb("ttt-ablations", "the paper's TTT ablations (LoRA rank, TTT data, LoRA vs full) on the recipe's scenes.",
          _ablate, reads=_TTT_READS, writes=("out_dir",), acts=True,

@@ -137,6 +137,7 @@ def test_a_bad_backend_is_one_line_naming_the_key_and_the_choices(tmp_path, caps
 
     assert main(["eval", "eval.backend=dask", f"out_dir={tmp_path}"]) == 2
     # a verb whose episodes Ray does not play refuses it before any work, naming the key
-    assert main(["detect", "eval.backend=ray", f"out_dir={tmp_path}"]) == 2
+    assert main(["ttt-ablations", "eval.backend=ray", f"out_dir={tmp_path}"]) == 2
     said = capsys.readouterr()
-    assert "eval.backend: ray plays the episodes of eval and quickstart; detect runs locally" in said.out + said.err
+    assert ("eval.backend: ray plays the episodes of eval, quickstart, ttt and detect; ttt-ablations runs locally"
+            in said.out + said.err)

@@ -36,9 +36,10 @@ import os
 import platform
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
 from omegaconf import DictConfig
@@ -193,6 +194,50 @@ def play_shard(files: PolicyFiles, cfg: DictConfig, task: str, seeds: list[int],
             "seconds": {"load": t1 - t0, "play": time.perf_counter() - t1, "cpu": time.process_time() - cpu0}}
 
 
+def remote(function: Callable, ray_cfg: DictConfig):
+    """``function`` as a Ray task with a recipe's ``ray`` group's resources (``ray.num_cpus``, ``ray.num_gpus``),
+    run again up to ``ray.max_retries`` times where its worker process dies (never for an error it raises)."""
+    return ray.remote(function).options(num_cpus=ray_cfg.num_cpus, num_gpus=ray_cfg.num_gpus,
+                                        max_retries=ray_cfg.max_retries, retry_exceptions=False)
+
+
+#: how a Ray task's worker process dies (a segfault, an OOM kill, a lost node): Ray runs the task again
+_DIED = () if ray is None else (ray.exceptions.WorkerCrashedError, ray.exceptions.NodeDiedError,
+                                ray.exceptions.OutOfMemoryError)
+
+
+def finish(refs: dict, done: Callable[[Any, Any], None], *, died: Callable[[Any, str], str], retries: int) -> None:
+    """Wait for the Ray tasks ``refs`` (``{ref: key}``) and call ``done(key, result)`` as each one finishes.
+
+    The driver's half of every task sent to Ray (an eval's shards, TTT's scenes, detect's groups): ``done``
+    writes, logs and moves the bar in this process, in the order the tasks finish (``ray.wait``).
+
+    Args:
+        died: ``died(key, how) -> message``: the one line of a task whose worker died more than ``retries``
+            times (``how`` says how often and of what), raised as a ``RuntimeError``.
+        retries: the task's ``max_retries``, for that message.
+
+    Raises:
+        RuntimeError: a task's worker died past its retries. An error inside a task (or in ``done``) is raised
+            as it is. Either way the tasks still running are cancelled.
+    """
+    waiting = list(refs)
+    try:
+        while waiting:
+            ready, waiting = ray.wait(waiting, num_returns=1)
+            for ref in ready:
+                try:
+                    result = ray.get(ref)  # an error inside the task is raised here, as it would be locally
+                except _DIED as err:
+                    how = f"died {retries + 1} times (ray.max_retries={retries}; {type(err).__name__})"
+                    raise RuntimeError(died(refs[ref], how)) from err
+                done(refs[ref], result)
+    except BaseException:
+        for ref in waiting:
+            ray.cancel(ref, force=True)
+        raise
+
+
 class RayEpisodes:
     """Plays episodes as Ray tasks: a drop-in for :func:`~worldagen_rl.acting.rollout.play_episodes`.
 
@@ -210,9 +255,7 @@ class RayEpisodes:
         connect(cfg.ray.address)
         self.ray_cfg = cfg.ray
         self.files = ray.put(PolicyFiles.of(policy))
-        self.remote = ray.remote(play_shard).options(
-            num_cpus=cfg.ray.num_cpus, num_gpus=cfg.ray.num_gpus, max_retries=cfg.ray.max_retries,
-            retry_exceptions=False)
+        self.remote = remote(play_shard, cfg.ray)
         # train.threads, else the driver's own: on one host the episodes are then the local run's
         self.threads = cfg.train.threads or torch.get_num_threads()
         self.workers: list[dict] = []
@@ -242,27 +285,19 @@ class RayEpisodes:
                                      starts=starts)
             refs[ref] = i
         done: dict[int, dict] = {}
-        waiting = list(refs)
         bar = tqdm(total=len(seeds), desc=desc or f"eval {task} (ray)", unit="ep", disable=not progress,
                    dynamic_ncols=True)
+
+        def finished(i: int, shard: dict) -> None:
+            done[i] = shard
+            bar.update(len(parts[i]))
+
+        def died(i: int, how: str) -> str:
+            return (f"{desc or task}: the Ray worker playing seeds {parts[i][0]}..{parts[i][-1]} {how}; nothing was "
+                    "written, run the same command again")
+
         try:
-            while waiting:
-                ready, waiting = ray.wait(waiting, num_returns=1)
-                for ref in ready:
-                    i = refs[ref]
-                    try:
-                        done[i] = ray.get(ref)  # an error inside the shard is raised here, as it would be locally
-                    except (ray.exceptions.WorkerCrashedError, ray.exceptions.NodeDiedError,
-                            ray.exceptions.OutOfMemoryError) as err:
-                        raise RuntimeError(
-                            f"{desc or task}: the Ray worker playing seeds {parts[i][0]}..{parts[i][-1]} died "
-                            f"{self.ray_cfg.max_retries + 1} times (ray.max_retries={self.ray_cfg.max_retries}; "
-                            f"{type(err).__name__}); nothing was written, run the same command again") from err
-                    bar.update(len(parts[i]))
-        except BaseException:
-            for ref in waiting:
-                ray.cancel(ref, force=True)
-            raise
+            finish(refs, finished, died=died, retries=self.ray_cfg.max_retries)
         finally:
             bar.close()
         ordered = [done[i] for i in range(len(parts))]
@@ -274,4 +309,5 @@ class RayEpisodes:
         return episodes, frames, rollouts
 
 
-__all__ = ["PolicyFiles", "RayEpisodes", "connect", "cpu_model", "play_shard", "shards", "worker_info"]
+__all__ = ["PolicyFiles", "RayEpisodes", "connect", "cpu_model", "finish", "play_shard", "remote", "shards", "worker_folder",
+           "worker_info"]

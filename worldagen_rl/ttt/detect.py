@@ -37,18 +37,22 @@ import numpy as np
 import torch
 from omegaconf import OmegaConf
 
+from tqdm.auto import tqdm
+
 from worldagen_rl.acting.loggers import make_logger
 from worldagen_rl.acting.metrics import markdown_table
 from worldagen_rl.acting.policy_env import load_policy
+from worldagen_rl.acting.ray_backend import PolicyFiles, connect, finish, ray, remote, worker_folder, worker_info
 from worldagen_rl.acting.rollout import play_episodes
+from worldagen_rl.envs.shifts import make_shift
 from worldagen_rl.errors import RecipeError
 from worldagen_rl.io import write_atomic
 from worldagen_rl.objectives.world_error import PIXEL_MSE
-from worldagen_rl.recipe import save_recipe
+from worldagen_rl.recipe import eval_seed, save_recipe, task_names
 from worldagen_rl.transforms.units import unit_start
 
-__all__ = ["ShiftDetector", "auroc", "calibrate", "detection_report", "episode_errors", "live_errors", "log_detection",
-           "scene_score", "scores_after"]
+__all__ = ["RayErrors", "ShiftDetector", "auroc", "calibrate", "detect_groups", "detection_report", "episode_errors",
+           "errors_on_worker", "live_errors", "log_detection", "scene_score", "scores_after"]
 
 
 def auroc(positives: Sequence[float], negatives: Sequence[float]) -> float:
@@ -259,6 +263,82 @@ def report_units(detect_units: int) -> list[int]:
     return sorted({1, 2, 4, 8, int(detect_units)})
 
 
+def errors_on_worker(files: PolicyFiles, cfg, task: str, seeds: list[int], *, shift=None, units: int | None = None,
+                     threads: int) -> dict:
+    """One Ray task (also callable in-process): :func:`live_errors` of ``seeds`` with the policy of ``files``.
+
+    Args:
+        threads: the torch threads to act on (a reduction split over more threads rounds differently).
+
+    Returns:
+        ``{"errors": [[error, ...], ...], "worker": worker_info()}``.
+    """
+    torch.set_num_threads(threads)
+    policy = files.load(worker_folder(files), text_encoder_path=cfg.model.text_encoder_path)
+    return {"errors": live_errors(cfg, policy, task, seeds, shift=shift, units=units), "worker": worker_info()}
+
+
+class RayErrors:
+    """:func:`live_errors` played on Ray (``eval.backend=ray``): each group of episodes one Ray task.
+
+    The policy folder travels by content (:class:`~worldagen_rl.acting.ray_backend.PolicyFiles`, checked against
+    its digests on the worker); each task acts on ``train.threads`` torch threads, else on as many as the driver
+    has, so that on one host its errors are the local ones. A task whose worker dies is run again, whole, up to
+    ``ray.max_retries`` times.
+
+    Args:
+        cfg: the recipe (its ``ray`` group says where and how).
+        policy: the policy the driver loaded.
+    """
+
+    def __init__(self, cfg, policy) -> None:
+        connect(cfg.ray.address)
+        self.retries = cfg.ray.max_retries
+        self.files = ray.put(PolicyFiles.of(policy))
+        self.remote = remote(errors_on_worker, cfg.ray)
+        self.threads = cfg.train.threads or torch.get_num_threads()
+
+    def submit(self, cfg, task: str, seeds, *, shift=None, units: int | None = None):
+        """Send one group; returns its Ray reference (its result: :func:`errors_on_worker`'s)."""
+        return self.remote.remote(self.files, cfg, task, [int(s) for s in seeds], shift=shift, units=units,
+                                  threads=self.threads)
+
+    def died(self, what: str, how: str) -> str:
+        """The one line of a group whose worker died past its retries."""
+        return f"{what}: the Ray worker playing its episodes {how}; run the same command again"
+
+    def __call__(self, cfg, policy, task: str, seeds, *, shift=None, units: int | None = None, progress: bool = False,
+                 desc: str = "detect") -> list[list[float]]:
+        """:func:`live_errors`' errors, played on Ray (``policy`` is not sent: the one given at construction is)."""
+        got: dict = {}
+        finish({self.submit(cfg, task, seeds, shift=shift, units=units): desc}, got.__setitem__, died=self.died,
+               retries=self.retries)
+        return got[desc]["errors"]
+
+
+def detect_groups(cfg) -> dict[str, tuple]:
+    """The groups of episodes ``worldagen detect`` plays, by the key ``played.json`` keeps them under:
+    ``{key: (task, seeds, shift)}``, in the order a local run plays them (:func:`run_detect` says which)."""
+    episodes = cfg.eval.episodes
+    groups: dict[str, tuple] = {}
+    for t, task in enumerate(task_names(cfg)):
+        first = cfg.eval.validation_seed + 1000 * t
+        groups[f"{task} calibration"] = (task, range(first, first + episodes), None)
+        for index, spec in enumerate(cfg.ttt.scenes):
+            for seed in cfg.ttt.seeds:
+                scene = make_shift(dict(spec), seed=seed)
+                start = eval_seed(cfg) + 1000 * seed
+                groups[f"{task} {index} {_family(scene)} seed {seed}"] = (task, range(start, start + episodes), scene)
+                if cfg.eval.split == "test":  # a seed's unshifted test episodes: the same for every scene of that seed
+                    groups.setdefault(f"{task} unshifted {cfg.eval.split} seed {seed}",
+                                      (task, range(start, start + episodes), None))
+    return groups
+
+
+def _family(scene) -> str:
+    return "+".join(scene.values) if scene is not None else "none"
+
+
 def run_detect(cfg, *, progress: bool = True) -> dict:
     """``worldagen detect``: how well the policy's live world-model error detects each shift of ``ttt.scenes``.
 
@@ -278,67 +358,64 @@ def run_detect(cfg, *, progress: bool = True) -> dict:
     plays only the others (keyed on the policy's weights digest and the env and eval settings the episodes are
     played with). Each row's AUROC and detection rate go to the recipe's TorchRL logger
     (``logger.backend``, experiment ``detect``: :func:`log_detection`).
+
+    With ``eval.backend=ray`` each group of episodes (:func:`detect_groups`) is a Ray task (:class:`RayErrors`),
+    all sent at once; the driver alone writes ``played.json`` as they finish, and ``detect.json`` gains
+    ``workers``: per group played in this run, where it ran (:func:`~worldagen_rl.acting.ray_backend.worker_info`).
+    The bar advances per finished group.
     """
-    from tqdm.auto import tqdm
-
-    from worldagen_rl.envs.shifts import make_shift
-    from worldagen_rl.recipe import eval_seed, task_names
-
     settings_units = report_units(cfg.ttt.detect_units)
     most = max(settings_units)
     policy = load_policy(cfg)
     episodes = cfg.eval.episodes
-    tasks = task_names(cfg)
-    scenes = [(i, seed, make_shift(dict(spec), seed=seed)) for i, spec in enumerate(cfg.ttt.scenes)
-              for seed in cfg.ttt.seeds]
-    groups = len(tasks) * (1 + len(scenes) * (2 if cfg.eval.split == "test" else 1))
-    bar = tqdm(total=groups, desc="detect", unit="group", disable=not progress, dynamic_ncols=True)
+    groups = detect_groups(cfg)
     payload = {"units": settings_units, "false_alarm": 0.05, "episodes": episodes, "tasks": {}}
     folder = Path(cfg.out_dir) / "detect"
     # what the played episodes depend on: the policy's weights, where and how it acts, which seeds
     acting = {f"{group}.{k}": v for group in ("env", "eval")
               for k, v in OmegaConf.to_container(cfg[group], resolve=True).items()
-              if f"{group}.{k}" not in ("eval.workers", "eval.videos", "eval.policy", "eval.checkpoint")}
+              if f"{group}.{k}" not in ("eval.workers", "eval.videos", "eval.policy", "eval.checkpoint",
+                                        "eval.backend")}
     played = _Played(folder / "played.json", {"units": most, "episodes": episodes, "policy": policy.weights_digest,
                                               "recipe": acting},
                      legacy={"units": most, "episodes": episodes, "policy": str(policy.folder)})
     logger = make_logger(cfg.logger, Path(cfg.out_dir), "detect")
-
-    def errors(key: str, *args, **kwargs) -> list:
-        if key not in played.groups:
-            played.add(key, live_errors(*args, **kwargs))
-        return played.groups[key]
-
+    missing = {key: group for key, group in groups.items() if key not in played.groups}
+    bar = tqdm(total=len(groups), initial=len(groups) - len(missing), desc="detect", unit="group",
+               disable=not progress, dynamic_ncols=True)
     try:
-        for t, task in enumerate(tasks):
-            first = cfg.eval.validation_seed + 1000 * t
-            bar.set_postfix_str(f"{task} calibration")
-            calm = errors(f"{task} calibration", cfg, policy, task, range(first, first + episodes), units=most,
-                          progress=False, desc=f"detect calibration {task}")
-            bar.update(1)
-            shifted: dict[str, list] = {}
-            held: list | None = [] if cfg.eval.split == "test" else None
-            unshifted: dict[int, list] = {}  # a seed's unshifted test episodes: the same for every scene of that seed
-            for index, seed, scene in scenes:
-                family = "+".join(scene.values) if scene is not None else "none"
-                start = eval_seed(cfg) + 1000 * seed
-                bar.set_postfix_str(f"{task} {family} seed {seed}")
-                shifted.setdefault(family, []).extend(errors(
-                    f"{task} {index} {family} seed {seed}", cfg, policy, task, range(start, start + episodes),
-                    shift=scene, units=most, progress=False, desc=f"detect {family} {task}"))
+        if cfg.eval.backend == "ray":
+            on_ray = RayErrors(cfg, policy)
+            workers = payload["workers"] = {}
+
+            def finished(key: str, got: dict) -> None:
+                played.add(key, got["errors"])
+                workers[key] = got["worker"]
                 bar.update(1)
-                if held is not None:
-                    if seed not in unshifted:
-                        unshifted[seed] = errors(f"{task} unshifted {cfg.eval.split} seed {seed}", cfg, policy, task,
-                                                 range(start, start + episodes), units=most, progress=False,
-                                                 desc=f"detect unshifted {task}")
-                    held.extend(unshifted[seed])
-                    bar.update(1)
-            report = detection_report(calm, shifted, units=settings_units, in_distribution_test=held)
-            payload["tasks"][task] = {**report, "errors": {"calibration": calm, "shifted": shifted,
-                                                           "unshifted_test": held}}
+
+            refs = {on_ray.submit(cfg, task, seeds, shift=scene, units=most): key
+                    for key, (task, seeds, scene) in missing.items()}
+            finish(refs, finished, died=on_ray.died, retries=on_ray.retries)
+        for key, (task, seeds, scene) in missing.items() if cfg.eval.backend != "ray" else ():
+            bar.set_postfix_str(key)
+            played.add(key, live_errors(cfg, policy, task, seeds, shift=scene, units=most, progress=False,
+                                        desc=f"detect {key}"))
+            bar.update(1)
     finally:
         bar.close()
+    for task in task_names(cfg):
+        calm = played.groups[f"{task} calibration"]
+        shifted: dict[str, list] = {}
+        held: list | None = [] if cfg.eval.split == "test" else None
+        for index, spec in enumerate(cfg.ttt.scenes):
+            for seed in cfg.ttt.seeds:
+                family = _family(make_shift(dict(spec), seed=seed))
+                shifted.setdefault(family, []).extend(played.groups[f"{task} {index} {family} seed {seed}"])
+                if held is not None:
+                    held.extend(played.groups[f"{task} unshifted {cfg.eval.split} seed {seed}"])
+        report = detection_report(calm, shifted, units=settings_units, in_distribution_test=held)
+        payload["tasks"][task] = {**report, "errors": {"calibration": calm, "shifted": shifted,
+                                                       "unshifted_test": held}}
     print(write_detect_report(payload, folder, cfg, error_unit=policy.error_unit()))
     log_detection(logger, payload)
     return payload
@@ -375,7 +452,7 @@ class _Played:
         self.path, self.settings, self.groups = Path(path), settings, {}
         if self.path.is_file():
             saved = json.loads(self.path.read_text())
-            if saved.get("settings") == settings:
+            if _backend_left_out(saved.get("settings")) == settings:
                 self.groups = saved["groups"]
             elif legacy is not None and saved.get("settings") == legacy:
                 warnings.warn(f"{self.path}: played before detect keyed its episodes on the policy's weights; kept on "
@@ -386,6 +463,14 @@ class _Played:
         self.groups[key] = errors
         self.path.parent.mkdir(parents=True, exist_ok=True)
         write_atomic(self.path, json.dumps({"settings": self.settings, "groups": self.groups}))
+
+
+def _backend_left_out(settings):
+    """Kept settings as they are keyed now: files written before ``eval.backend`` was left out of their key held it
+    (it is no part of what an episode measured: a Ray worker plays the local episodes)."""
+    if isinstance(settings, dict) and isinstance(settings.get("recipe"), dict):
+        return {**settings, "recipe": {k: v for k, v in settings["recipe"].items() if k != "eval.backend"}}
+    return settings
 
 
 def write_detect_report(payload: dict, folder, cfg=None, *, error_unit: str = PIXEL_MSE) -> str:

@@ -51,7 +51,7 @@ from worldagen_rl.ttt.settings import TTTParts, TTTSettings
 
 __all__ = [
     "DEPENDS_ON", "READ_BY", "adaptation_key", "adapter_name", "before_key", "calibration_key", "depends", "kept",
-    "read_scene", "recipe_values", "save_adapter", "scene_key", "scene_kinds", "scene_record", "shared_adaptation",
+    "place_adapter", "read_scene", "recipe_values", "save_adapter", "scene_key", "scene_kinds", "scene_record", "shared_adaptation",
     "shared_before",
 ]
 
@@ -309,6 +309,40 @@ def save_adapter(manager: AdapterManager, name: str, path: Path, base_digest: st
     path.parent.mkdir(parents=True, exist_ok=True)
     new = path.with_name(f".{path.name}.new")
     manager.save(name, new, peft=False, base_digest=base_digest)
+    digest = _link_new(new, path)
+    manager.save_peft(name, path.with_suffix(""))
+    return str(path), digest
+
+
+def place_adapter(data: bytes, peft: dict[str, bytes], path: Path) -> tuple[str, str]:
+    """An adapter saved elsewhere (:func:`save_adapter` on a Ray worker, ``eval.backend=ray``), placed at ``path``
+    by its bytes as :func:`save_adapter` places its own: never over another adapter.
+
+    Args:
+        data: the adapter file's bytes.
+        peft: the files of its peft folder (``adapter_config.json``, ...), by name.
+
+    Returns:
+        ``(path, sha256)``, as :func:`save_adapter`.
+
+    Raises:
+        AdapterError: ``path`` holds another adapter.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    new = path.with_name(f".{path.name}.new")
+    new.write_bytes(data)
+    digest = _link_new(new, path)
+    folder = path.with_suffix("")
+    folder.mkdir(exist_ok=True)
+    for file, content in peft.items():
+        write_atomic(folder / file, content)
+    return str(path), digest
+
+
+def _link_new(new: Path, path: Path) -> str:
+    """Link the adapter file ``new`` into place at ``path`` where there is none (then remove ``new``); an existing
+    ``path`` must hold the same adapter. Returns ``path``'s sha256."""
     try:
         os.link(new, path)  # fails where path exists: the check and the write are one step
     except FileExistsError:
@@ -322,9 +356,7 @@ def save_adapter(manager: AdapterManager, name: str, path: Path, base_digest: st
                 "scene again") from None
     finally:
         new.unlink(missing_ok=True)
-    digest = sha256_file(path)
-    manager.save_peft(name, path.with_suffix(""))
-    return str(path), digest
+    return sha256_file(path)
 
 
 def _adapter_header(path: Path) -> dict:

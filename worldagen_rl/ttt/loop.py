@@ -54,18 +54,23 @@ The rest of a run, one module each:
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import os
+import shutil
+import tempfile
 import time
 import warnings
 from pathlib import Path
 
 import torch
+from omegaconf import OmegaConf
 from tqdm.auto import tqdm
 
 from worldagen_rl.acting.loggers import make_logger
 from worldagen_rl.acting.policy_env import policy_folder
+from worldagen_rl.acting.ray_backend import PolicyFiles, finish, remote, worker_folder, worker_info
 from worldagen_rl.data.store import exclusive_lock
 from worldagen_rl.envs.runtime import guard_physics, worker_died
 from worldagen_rl.envs.shifts import make_shift
@@ -75,17 +80,19 @@ from worldagen_rl.models.adapters import AdapterManager, find_backbone
 from worldagen_rl.objectives.world_error import world_model_error
 from worldagen_rl.recipe import check_writable
 from worldagen_rl.ttt.adapt import AdaptationReport, WeightSnapshot, adapt
-from worldagen_rl.ttt.detect import calibrate, scene_score
+from worldagen_rl.ttt.detect import RayErrors, calibrate, scene_score
 from worldagen_rl.ttt.explore import exploration_collector, exploration_policy
 from worldagen_rl.ttt.identity import (
-    adapter_name, calibration_key, read_scene, save_adapter, scene_key, scene_record, shared_adaptation, shared_before,
+    adapter_name, calibration_key, place_adapter, read_scene, save_adapter, scene_key, scene_record, shared_adaptation,
+    shared_before,
 )
 from worldagen_rl.ttt.online import OnlineAdaptation
-from worldagen_rl.ttt.parts import exploration_lock, shutdown_collector, ttt_parts
+from worldagen_rl.ttt.parts import exploration_lock, policy_parts, shutdown_collector, ttt_parts, ttt_policy
 from worldagen_rl.ttt.report import log_scene, plot_frame_grid, predict_frames, write_report
 from worldagen_rl.ttt.settings import SceneResult, TTTParts, TTTSettings, scene_name
 
-__all__ = ["calibrated_detector", "check_folder_writable", "detect_scene", "run_scenes", "run_ttt"]
+__all__ = ["RayScenes", "calibrated_detector", "check_folder_writable", "detect_scene", "play_scene", "run_scenes",
+           "run_ttt", "scene_adapters", "scene_on_worker"]
 
 
 #: what a scene keeps of each side's figures; ``per_episode`` (seed and success of each episode) pairs the sides
@@ -107,7 +114,7 @@ def _measure(parts: TTTParts, loss_module, heldout, task, scene, seed, evaluate:
 
 
 def run_scenes(parts: TTTParts, settings: TTTSettings, out: Path, *, progress: bool = True,
-               logger=None) -> list[dict]:
+               logger=None, on_ray: RayScenes | None = None) -> list[dict]:
     """Measure, explore, adapt and measure again for every task x scene x seed.
 
     A scene whose result file ``out/scenes/<scene>.json`` exists (a run that
@@ -120,9 +127,13 @@ def run_scenes(parts: TTTParts, settings: TTTSettings, out: Path, *, progress: b
         progress: a tqdm bar over the scenes and a line per scene. Defaults to ``True``.
         logger: a TorchRL logger for each finished scene's figures (:func:`~worldagen_rl.ttt.report.log_scene`).
             Defaults to ``None``.
+        on_ray: play the scenes not finished yet as Ray tasks (:class:`RayScenes`, ``eval.backend=ray``), all sent
+            at once, each one :func:`play_scene` on a worker; this process alone writes the adapters, frame grids
+            and scene files, as the scenes finish, and each result records its worker (``worker``). ``None``: one
+            after the other in this process. Defaults to ``None``.
 
     Returns:
-        one :meth:`SceneResult.to_dict` per scene.
+        one :meth:`SceneResult.to_dict` per scene, in the order of ``parts.tasks`` x ``ttt.scenes`` x ``ttt.seeds``.
     """
     if not settings.scenes:
         raise ValueError("ttt.scenes: expected at least one shift (e.g. [{mass: 2.0}]), got none")
@@ -132,84 +143,220 @@ def run_scenes(parts: TTTParts, settings: TTTSettings, out: Path, *, progress: b
         except (ValueError, TypeError) as err:
             raise ValueError(f"ttt.scenes[{index}]: {err}") from None
     out.mkdir(parents=True, exist_ok=True)
-    model = parts.model
-    digest = parts.policy_digest or tensor_digest(model.state_dict())  # before any adapter is added
-    manager = None
-    if settings.mode == "lora":
-        manager = AdapterManager(model, rank=settings.rank, alpha=settings.alpha, dropout=settings.dropout)
-    results = []
-    detectors: dict = {}  # per task, calibrated once (ttt.trigger=auto)
-    total = len(parts.tasks) * len(settings.scenes) * len(settings.seeds)
-    bar = tqdm(total=total, desc="ttt", unit="scene", disable=not progress, dynamic_ncols=True)
-    for task in parts.tasks:
-        for index, spec in enumerate(settings.scenes):
-            for seed in settings.seeds:
-                scene = make_shift(dict(spec), seed=seed)
-                shift = scene.values if scene is not None else {}
-                name = scene_name(task, index, shift, seed)
-                scene_file = out / "scenes" / f"{name}.json"
-                kept = read_scene(scene_file, settings, policy=digest, recipe=parts.recipe)
-                if kept is not None:
-                    results.append(kept)
-                    bar.update(1)
-                    if progress:
-                        tqdm.write(f"[ttt] {name}: finished by an earlier run, kept ({scene_file})")
-                    continue
-                bar.set_postfix_str(name)
-                t_scene = time.perf_counter()
-                heldout = parts.heldout(task, scene, seed)
-                # the policy's own frames, collected once and while the model is still as pretrained
-                collect_rollouts = functools.cache(
-                    lambda: parts.rollouts(task, scene, seed) if parts.rollouts is not None else None)
-                base_loss = parts.make_loss(model)
-                before = shared_before(parts, scene_name(task, 0, shift, seed), lambda: _measure(
-                    parts, base_loss, heldout, task, scene, seed, settings.evaluate, rollouts=collect_rollouts()))
-                key = scene_key(settings, digest, parts.before_key, parts.recipe)
-                adapter = adapter_name(name, key)
-                triggered, detection, online = settings.trigger != "never", None, None
-                adapter_sha256 = None
-                if settings.trigger == "auto":
-                    detection = detect_scene(parts, settings, out, task, scene, seed, detectors, digest)
-                    triggered = detection["fires"]
-                if not triggered:  # nothing changes: the figures after are the ones before
-                    after, report, adapter_file = before, AdaptationReport(settings.mode, windows=0, steps=0), None
-                elif settings.online:
-                    after, report, (adapter_file, adapter_sha256), online = _adapt_online(
-                        parts, settings, out, manager, adapter, digest, task, scene, seed, heldout, collect_rollouts())
-                else:
-                    def explore_and_adapt():  # not called where another run adapted the scene already
-                        rollouts = collect_rollouts()  # before the adapter exists
-                        frames = settings.grid_frames if heldout is not None else 0
-                        grid = predict_frames(model, heldout, frames) if frames else None  # real, and before TTT
-                        return _explore_and_adapt(parts, settings, out, manager, name, adapter, digest, task, scene,
-                                                  seed, heldout, len(results), grid, progress, rollouts)
+    digest = parts.policy_digest or tensor_digest(parts.model.state_dict())  # before any adapter is added
+    todo = [(task, index, seed) for task in parts.tasks for index in range(len(settings.scenes))
+            for seed in settings.seeds]
+    names = [_name(settings, *scene) for scene in todo]
+    done: dict[int, dict] = {}  # by place in todo
+    bar = tqdm(total=len(todo), desc="ttt", unit="scene", disable=not progress, dynamic_ncols=True)
 
-                    after, report, adapter_file, adapter_sha256 = shared_adaptation(
-                        parts, settings, scene_name(task, 0, shift, seed), key, explore_and_adapt, progress)
-                result = SceneResult(name, task, shift, seed, settings.mode, before, after, report, adapter_file,
-                                     triggered=triggered, detection=detection, online=online,
-                                     adapter_sha256=adapter_sha256)
-                results.append(result.to_dict())
-                # the scene's commit point: from here on a stopped run keeps it (written last, atomically)
-                scene_file.parent.mkdir(parents=True, exist_ok=True)
-                write_atomic(scene_file, json.dumps({**scene_record(settings, digest, parts.recipe),
-                                                      "result": results[-1]}, indent=2))
-                write_atomic(out / "ttt_partial.json", json.dumps({"scenes": results}, indent=2))
-                log_scene(logger, results[-1])
+    def kept_in() -> str:
+        return f"the {len(done)} finished scenes are kept in {out / 'scenes'}"
+
+    def finished(i: int, result: dict, seconds: float) -> None:
+        # the scene's commit point: from here on a stopped run keeps it (written last, atomically)
+        done[i] = result
+        scene_file = out / "scenes" / f"{names[i]}.json"
+        scene_file.parent.mkdir(parents=True, exist_ok=True)
+        write_atomic(scene_file, json.dumps({**scene_record(settings, digest, parts.recipe), "result": result},
+                                            indent=2))
+        write_atomic(out / "ttt_partial.json", json.dumps({"scenes": [done[j] for j in sorted(done)]}, indent=2))
+        log_scene(logger, result)
+        bar.update(1)
+        if progress:
+            before, after = result["before"], result["after"]
+            said = "" if result["triggered"] else "not triggered: "
+            tqdm.write(
+                f"[ttt] {names[i]}: {said}loss_obs {before['world_model_loss']} -> {after['world_model_loss']}, "
+                f"success {before['success']} -> {after['success']}, explore {result['explore_s']:.1f}s, "
+                f"adapt {result['adapt_s']:.2f}s, scene {seconds:.1f}s"
+            )
+
+    try:
+        for i, name in enumerate(names):
+            scene_file = out / "scenes" / f"{name}.json"
+            kept = read_scene(scene_file, settings, policy=digest, recipe=parts.recipe)
+            if kept is not None:
+                done[i] = kept
                 bar.update(1)
                 if progress:
-                    said = "" if triggered else "not triggered: "
-                    tqdm.write(
-                        f"[ttt] {name}: {said}loss_obs {before['world_model_loss']} -> {after['world_model_loss']}, "
-                        f"success {before['success']} -> {after['success']}, explore {report.explore_s:.1f}s, "
-                        f"adapt {report.adapt_s:.2f}s, scene {time.perf_counter() - t_scene:.1f}s"
-                    )
-    bar.close()
-    return results
+                    tqdm.write(f"[ttt] {name}: finished by an earlier run, kept ({scene_file})")
+        pending = [i for i in range(len(todo)) if i not in done]
+        detectors: dict = {}  # per task, calibrated once (ttt.trigger=auto)
+        if on_ray is None:
+            manager = scene_adapters(parts.model, settings)
+            for i in pending:
+                bar.set_postfix_str(names[i])
+                t_scene = time.perf_counter()
+                result = play_scene(parts, settings, out, manager, *todo[i], digest=digest, detectors=detectors,
+                                    kept=kept_in(), progress=progress)
+                finished(i, result, time.perf_counter() - t_scene)
+        else:
+            if settings.trigger == "auto":  # calibrated here (its episodes on Ray), before any scene is sent
+                for task in dict.fromkeys(todo[i][0] for i in pending):
+                    detectors[task] = calibrated_detector(parts, settings, out, task, digest)
+            refs = {on_ray.submit(*todo[i], detectors=detectors, kept=f"the finished scenes are kept in "
+                                  f"{out / 'scenes'}"): i for i in pending}
+            finish(refs, lambda i, got: finished(i, on_ray.place(got, parts, out), got["seconds"]),
+                   died=lambda i, how: (f"ttt {names[i]}: the Ray worker playing the scene {how}; {kept_in()}, "
+                                        "run the same command again to resume"),
+                   retries=on_ray.retries)
+    finally:
+        bar.close()
+    return [done[i] for i in range(len(todo))]
+
+
+def scene_adapters(model, settings: TTTSettings) -> AdapterManager | None:
+    """The manager of the scenes' LoRA adapters on ``model`` (``None``: ``ttt.mode=full``)."""
+    if settings.mode != "lora":
+        return None
+    return AdapterManager(model, rank=settings.rank, alpha=settings.alpha, dropout=settings.dropout)
+
+
+def _name(settings: TTTSettings, task: str, index: int, seed: int) -> str:
+    scene = make_shift(dict(settings.scenes[index]), seed=seed)
+    return scene_name(task, index, scene.values if scene is not None else {}, seed)
+
+
+def play_scene(parts: TTTParts, settings: TTTSettings, out: Path, manager: AdapterManager | None, task: str,
+               index: int, seed: int, *, digest: str, detectors: dict, kept: str = "", progress: bool = True) -> dict:
+    """One scene (``ttt.scenes[index]`` sampled by ``seed``): the figures before, its trigger, exploration and
+    adaptation, the figures after; its adapter and frame grid saved, the model back as pretrained.
+
+    The work of :func:`run_scenes`, in this process or on a Ray worker (:func:`scene_on_worker`); the scene file is
+    the caller's to write.
+
+    Args:
+        manager: the adapters (:func:`scene_adapters`; ``None``: full fine-tuning).
+        digest: the policy's weights digest, which the adapter is bound to.
+        detectors: per task, the shift detector of ``ttt.trigger=auto``, calibrated into it where it has none.
+        kept: what an error stopping the run says of the finished scenes.
+
+    Returns:
+        the scene's :meth:`SceneResult.to_dict`.
+    """
+    model = parts.model
+    scene = make_shift(dict(settings.scenes[index]), seed=seed)
+    shift = scene.values if scene is not None else {}
+    name = scene_name(task, index, shift, seed)
+    heldout = parts.heldout(task, scene, seed)
+    # the policy's own frames, collected once and while the model is still as pretrained
+    collect_rollouts = functools.cache(
+        lambda: parts.rollouts(task, scene, seed) if parts.rollouts is not None else None)
+    base_loss = parts.make_loss(model)
+    before = shared_before(parts, scene_name(task, 0, shift, seed), lambda: _measure(
+        parts, base_loss, heldout, task, scene, seed, settings.evaluate, rollouts=collect_rollouts()))
+    key = scene_key(settings, digest, parts.before_key, parts.recipe)
+    adapter = adapter_name(name, key)
+    triggered, detection, online = settings.trigger != "never", None, None
+    adapter_sha256 = None
+    if settings.trigger == "auto":
+        detection = detect_scene(parts, settings, out, task, scene, seed, detectors, digest)
+        triggered = detection["fires"]
+    if not triggered:  # nothing changes: the figures after are the ones before
+        after, report, adapter_file = before, AdaptationReport(settings.mode, windows=0, steps=0), None
+    elif settings.online:
+        after, report, (adapter_file, adapter_sha256), online = _adapt_online(
+            parts, settings, out, manager, adapter, digest, task, scene, seed, heldout, collect_rollouts())
+    else:
+        def explore_and_adapt():  # not called where another run adapted the scene already
+            rollouts = collect_rollouts()  # before the adapter exists
+            frames = settings.grid_frames if heldout is not None else 0
+            grid = predict_frames(model, heldout, frames) if frames else None  # real, and before TTT
+            return _explore_and_adapt(parts, settings, out, manager, name, adapter, digest, task, scene,
+                                      seed, heldout, kept, grid, progress, rollouts)
+
+        after, report, adapter_file, adapter_sha256 = shared_adaptation(
+            parts, settings, scene_name(task, 0, shift, seed), key, explore_and_adapt, progress)
+    return SceneResult(name, task, shift, seed, settings.mode, before, after, report, adapter_file,
+                       triggered=triggered, detection=detection, online=online,
+                       adapter_sha256=adapter_sha256).to_dict()
+
+
+def scene_on_worker(files: PolicyFiles, cfg, task: str, index: int, seed: int, *, threads: int, detectors: dict,
+                    kept: str = "") -> dict:
+    """One Ray task (also callable in-process): :func:`play_scene` with the policy of ``files``, in a folder of its
+    own that it removes after; what the driver writes comes back as bytes.
+
+    The scene's held-out episodes are collected into that folder, and no figures are shared with other runs
+    there (``ttt.heldout_dir``'s ``before/`` and ``adapted/`` are the driver's machine's): a scene's figures
+    depend on its seed alone, so they are those of a local run.
+
+    Args:
+        threads: the torch threads to act and adapt on (a reduction split over more threads rounds differently).
+        detectors: per task, the driver's calibrated shift detector (``ttt.trigger=auto``).
+
+    Returns:
+        ``{"result": the scene's result (its adapter_file this worker's), "adapter": the adapter file's bytes,
+        "peft": its peft folder's files, "frames": the frame grid's PNG (``None`` where there is none),
+        "worker": worker_info(), "seconds": the scene's wall time here}``.
+    """
+    t0 = time.perf_counter()
+    torch.set_num_threads(threads)
+    scratch = Path(tempfile.mkdtemp(prefix="worldagen-ttt-"))
+    try:
+        policy = files.load(worker_folder(files), text_encoder_path=cfg.model.text_encoder_path)
+        cfg = OmegaConf.merge(cfg, {"ttt": {"heldout_dir": str(scratch / "heldout")}})
+        settings = TTTSettings.from_recipe(cfg)
+        parts = dataclasses.replace(policy_parts(cfg, policy), adapter_dir=scratch / "adapters", before_dir=None)
+        torch.manual_seed(settings.seeds[0] if settings.seeds else 0)  # as run_ttt seeds a local run
+        result = play_scene(parts, settings, scratch, scene_adapters(parts.model, settings), task, index, seed,
+                            digest=policy.weights_digest, detectors=dict(detectors), kept=kept, progress=False)
+        adapter = peft = None
+        if result["adapter_file"] is not None:
+            file = Path(result["adapter_file"])
+            adapter = file.read_bytes()
+            peft = {p.name: p.read_bytes() for p in sorted(file.with_suffix("").iterdir()) if p.is_file()}
+        grid = scratch / f"frames_{result['scene']}.png"
+        return {"result": result, "adapter": adapter, "peft": peft,
+                "frames": grid.read_bytes() if grid.is_file() else None, "worker": worker_info(),
+                "seconds": time.perf_counter() - t0}
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+
+
+class RayScenes:
+    """TTT's scenes as Ray tasks (``eval.backend=ray``), for :func:`run_scenes`.
+
+    The policy folder travels by content (:class:`~worldagen_rl.acting.ray_backend.PolicyFiles`, loaded and checked
+    against its digests on the worker); each scene is :func:`scene_on_worker`, reserving ``ray.num_cpus`` CPUs and
+    ``ray.num_gpus`` GPUs, acting and adapting on ``train.threads`` torch threads (else as many as the driver has),
+    and run again, whole, up to ``ray.max_retries`` times where its worker dies. The calibration of
+    ``ttt.trigger=auto`` is played on Ray too (:attr:`errors`).
+
+    Args:
+        cfg: the recipe (its ``ray`` group says where and how).
+        policy: the policy the driver loaded.
+    """
+
+    def __init__(self, cfg, policy) -> None:
+        self.cfg = cfg
+        #: :func:`~worldagen_rl.ttt.detect.live_errors` on Ray: the driver's calibration episodes
+        self.errors = RayErrors(cfg, policy)
+        self.files, self.threads, self.retries = self.errors.files, self.errors.threads, self.errors.retries
+        self.remote = remote(scene_on_worker, cfg.ray)
+
+    def submit(self, task: str, index: int, seed: int, *, detectors: dict, kept: str = ""):
+        """Send one scene; returns its Ray reference (its result: :func:`scene_on_worker`'s)."""
+        return self.remote.remote(self.files, self.cfg, task, index, seed, threads=self.threads,
+                                  detectors=detectors, kept=kept)
+
+    @staticmethod
+    def place(got: dict, parts: TTTParts, out: Path) -> dict:
+        """A finished scene's adapter and frame grid written on this machine (where a local run writes them); its
+        result, naming them, with its worker."""
+        result = dict(got["result"])
+        if got["adapter"] is not None:
+            name = Path(result["adapter_file"]).stem
+            result["adapter_file"], result["adapter_sha256"] = place_adapter(
+                got["adapter"], got["peft"], parts.adapter_path(out, name))
+        if got["frames"] is not None:
+            write_atomic(out / f"frames_{result['scene']}.png", got["frames"])
+        return {**result, "worker": got["worker"]}
 
 
 def _explore_and_adapt(parts: TTTParts, settings: TTTSettings, out: Path, manager, name, adapter, digest, task, scene,
-                       seed, heldout, finished: int, grid, progress: bool, rollouts=None):
+                       seed, heldout, kept: str, grid, progress: bool, rollouts=None):
     """Explore the scene, adapt (a fresh adapter named ``adapter``, or the backbone), measure again; the model back
     as it was.
 
@@ -245,16 +392,14 @@ def _explore_and_adapt(parts: TTTParts, settings: TTTSettings, out: Path, manage
             )
         except NonFiniteLossError as err:
             raise NonFiniteLossError(
-                f"ttt {name}: {err}; the model is left as pretrained and the {finished} finished "
-                f"scenes are kept in {out / 'scenes'}"
+                f"ttt {name}: {err}; the model is left as pretrained and {kept}"
             ) from None
         except (RuntimeError, EOFError, BrokenPipeError, ConnectionResetError) as err:
             if not worker_died(err):
                 raise
             raise RuntimeError(
                 f"ttt {name}: an exploration env worker process died ({type(err).__name__}: {err}); "
-                f"the {finished} finished scenes are kept in {out / 'scenes'}, run the same "
-                "command again to resume"
+                f"{kept}, run the same command again to resume"
             ) from err
         finally:
             # the exploration's worker processes (about 1.5 GB each) end before the evaluation after
@@ -415,8 +560,14 @@ def run_ttt(cfg, *, progress: bool = True, checkpoint: str | None = None) -> dic
     lock = exclusive_lock(out, f"the TTT folder {out}", error=CheckpointError)
     try:
         torch.manual_seed(settings.seeds[0] if settings.seeds else 0)
+        on_ray = None
         try:
-            parts = ttt_parts(cfg, checkpoint)  # else the recipe's policy, as `worldagen eval` resolves it
+            if cfg.eval.backend == "ray":  # the scenes as Ray tasks, the calibration's episodes too
+                policy = ttt_policy(cfg, checkpoint)
+                on_ray = RayScenes(cfg, policy)
+                parts = policy_parts(cfg, policy, errors=on_ray.errors)
+            else:
+                parts = ttt_parts(cfg, checkpoint)  # else the recipe's policy, as `worldagen eval` resolves it
         except WorldAgenError as err:
             if err.exit_code == 2:  # a policy or recipe refused before any work: leave nothing behind
                 (out / ".lock").unlink(missing_ok=True)
@@ -425,7 +576,7 @@ def run_ttt(cfg, *, progress: bool = True, checkpoint: str | None = None) -> dic
                         folder.rmdir()
             raise
         logger = make_logger(cfg.logger, Path(cfg.out_dir), "ttt")
-        results = run_scenes(parts, settings, out, progress=progress, logger=logger)
+        results = run_scenes(parts, settings, out, progress=progress, logger=logger, on_ray=on_ray)
         unit = world_model_error(parts.make_loss(parts.model), None, weighted=True).unit  # what the figures are in
         return write_report(results, out, cfg, error_unit=unit)
     finally:

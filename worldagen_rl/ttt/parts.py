@@ -13,6 +13,7 @@ from __future__ import annotations
 import fcntl
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -32,7 +33,7 @@ from worldagen_rl.ttt.identity import before_key, recipe_values
 from worldagen_rl.ttt.settings import TTTParts, scene_name
 
 __all__ = ["DETECT_SEED", "EXPLORE_SEED", "HELDOUT_SEED", "ROLLOUT_SEED", "RecipeParts", "exploration_lock",
-           "heldout_windows", "shutdown_collector", "ttt_parts"]
+           "heldout_windows", "policy_parts", "shutdown_collector", "ttt_parts", "ttt_policy"]
 
 #: seed offsets of a scene's data, so that exploration, held-out demonstrations,
 #: evaluation and the pretraining demonstrations (``data.seed + k``) never share an episode
@@ -52,11 +53,26 @@ def ttt_parts(cfg, checkpoint: str | None = None) -> TTTParts:
     Raises:
         RecipeError: the recipe sets ``eval.adapter`` (TTT adapts the pretrained policy itself).
     """
+    return policy_parts(cfg, ttt_policy(cfg, checkpoint))
+
+
+def ttt_policy(cfg, checkpoint: str | None = None):
+    """The pretrained policy TTT adapts (``load_policy``).
+
+    Raises:
+        RecipeError: the recipe sets ``eval.adapter`` (TTT adapts the pretrained policy itself).
+    """
     if cfg.eval.adapter:
         raise RecipeError(f"recipe: eval.adapter: {cfg.eval.adapter!r}; TTT adapts the pretrained policy itself "
                           "(evaluate a saved adapter with `worldagen eval eval.adapter=...`)")
-    policy = load_policy(cfg, checkpoint)
-    made = RecipeParts(cfg, policy)
+    return load_policy(cfg, checkpoint)
+
+
+def policy_parts(cfg, policy, errors: Callable = live_errors) -> TTTParts:
+    """:func:`ttt_parts` of a policy already loaded (a Ray worker's, ``eval.backend=ray``), its live errors played
+    by ``errors`` (:func:`~worldagen_rl.ttt.detect.live_errors`, or the driver's
+    :class:`~worldagen_rl.ttt.detect.RayErrors`)."""
+    made = RecipeParts(cfg, policy, errors)
     return TTTParts(
         model=policy.model, make_loss=WorldAgenLoss, windows=made.windows, explore_env=made.explore_env,
         heldout=made.heldout, rollouts=made.rollouts, evaluate=made.evaluate, evaluate_online=made.evaluate,
@@ -88,10 +104,12 @@ class RecipeParts:
     Args:
         cfg: the resolved recipe.
         policy: the pretrained :class:`~worldagen_rl.policy.WorldAgenPolicy`.
+        errors: what plays the episodes of :meth:`calibration` and :meth:`probe`. Defaults to
+            :func:`~worldagen_rl.ttt.detect.live_errors` (in this process).
     """
 
-    def __init__(self, cfg, policy) -> None:
-        self.cfg, self.policy = cfg, policy
+    def __init__(self, cfg, policy, errors: Callable = live_errors) -> None:
+        self.cfg, self.policy, self.errors = cfg, policy, errors
         self.pipeline = policy.window_transforms(context_actions=cfg.data.context_actions,
                                                  random_start=cfg.data.random_start)
         self.heldout_pipeline = policy.heldout_transforms(context_actions=cfg.data.context_actions)
@@ -171,13 +189,13 @@ class RecipeParts:
         ``eval.validation_seed + 1000 i + k`` (the episodes of ``worldagen eval`` on the validation split), each
         acting ``units`` units."""
         first = self.cfg.eval.validation_seed + 1000 * task_names(self.cfg).index(task)
-        return live_errors(self.cfg, self.policy, task, range(first, first + self.cfg.eval.episodes), units=units,
+        return self.errors(self.cfg, self.policy, task, range(first, first + self.cfg.eval.episodes), units=units,
                            desc=f"ttt calibration {task}")
 
     def probe(self, task, scene, seed, units):
         """``ttt.explorations`` episodes in the scene, seeds ``60000 + 1000 * seed + k``."""
         first = DETECT_SEED + 1000 * seed
-        return live_errors(self.cfg, self.policy, task, range(first, first + self.cfg.ttt.explorations),
+        return self.errors(self.cfg, self.policy, task, range(first, first + self.cfg.ttt.explorations),
                            shift=scene, units=units, desc=f"ttt detect {task}")
 
 
