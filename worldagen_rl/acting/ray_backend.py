@@ -19,6 +19,10 @@ episode is never lost nor counted twice; an error inside a shard (a bad env,
 another policy) is not retried and stops the evaluation with that error.
 Progress advances per finished shard (``ray.wait``).
 
+The same pieces send TTT's scenes (:class:`~worldagen_rl.ttt.loop.RayScenes`) and detect's groups of episodes
+(:class:`~worldagen_rl.ttt.detect.RayErrors`): :func:`remote` makes a function a Ray task with the recipe's
+resources and retries, :func:`finish` waits on the tasks and hands each result to the driver as it comes.
+
 Ray is the ``ray`` extra (``pip install -e ".[ray]"``); without it this module
 imports, and :func:`connect` refuses in one line.
 

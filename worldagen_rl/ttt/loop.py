@@ -42,6 +42,10 @@ a non-finite ``loss_obs`` is never stepped: the run stops with a
 :class:`~worldagen_rl.errors.NonFiniteLossError` naming the scene, the
 step and the loss term, the model back as pretrained.
 
+With ``eval.backend=ray`` (:class:`RayScenes`, docs/ray.md) every scene not finished yet is one Ray task,
+:func:`play_scene` on a worker (:func:`scene_on_worker`), and this process alone writes the adapters, frame grids
+and scene files as the scenes finish, so a rerun resumes from what ``out_dir`` holds as a local one does.
+
 The rest of a run, one module each:
 
 * :mod:`~worldagen_rl.ttt.settings`: the ``ttt`` settings, the parts the loop takes, a scene's result;
