@@ -63,7 +63,9 @@ def _recipe(cfg, out, *overrides):
 
 def _without(scene: dict) -> dict:
     out = {k: v for k, v in scene.items() if k not in TIMES}
-    out["adaptation"] = {k: v for k, v in scene["adaptation"].items() if k not in TIMES}
+    for part in ("adaptation", "online"):
+        if scene.get(part) is not None:
+            out[part] = {k: v for k, v in scene[part].items() if k not in TIMES}
     return out
 
 
@@ -146,3 +148,20 @@ def test_without_ray_ttt_and_detect_refuse_the_ray_backend_in_one_line(monkeypat
     for player in (loop.RayScenes, RayErrors):
         with pytest.raises(RecipeError, match=r"^recipe: eval.backend: ray needs the ray package.*pip install"):
             player(cfg, None)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1200)
+@pytest.mark.parametrize("mode", [["ttt.trigger=auto"], ["ttt.online=true"]], ids=["auto", "online"])
+def test_auto_trigger_and_online_ttt_on_ray_play_the_local_scenes(policy_run, cluster, tmp_path, mode):
+    overrides = ["ttt.seeds=[1]", "eval.episodes=2", "logger.backend=", *mode]
+    local = loop.run_ttt(_recipe(policy_run, tmp_path / "local", *overrides), progress=False)
+    on_ray = loop.run_ttt(_recipe(policy_run, tmp_path / "ray", *overrides, "eval.backend=ray"), progress=False)
+    (here,), (there,) = local["scenes"], on_ray["scenes"]
+    assert there["after"]["per_episode"] == here["after"]["per_episode"]
+    assert _close(_without(there), _without(here)), (there, here)
+    if mode == ["ttt.trigger=auto"]:  # the driver calibrated on Ray: the local threshold, in the run's calibration.json
+        assert there["detection"]["threshold"] == pytest.approx(here["detection"]["threshold"], rel=1e-5)
+        assert (tmp_path / "ray" / "ttt" / "calibration.json").is_file()
+    else:
+        assert there["online"]["steps"] == here["online"]["steps"] > 0
