@@ -181,3 +181,12 @@ def test_played_groups_of_another_policy_are_played_again_and_old_files_are_read
         assert _Played(path, new, legacy=old).groups == {"robosuite/Lift calibration": [[0.01]]}
     _Played(path, new).add("robosuite/Lift calibration", [[0.02]])
     assert _Played(path, {**new, "policy": "cd" * 32}, legacy=old).groups == {}  # another policy: played again
+
+
+def test_played_groups_kept_before_the_backend_left_their_key_are_kept(tmp_path):
+    from worldagen_rl.ttt.detect import _Played
+
+    path = tmp_path / "played.json"
+    now = {"units": 8, "episodes": 2, "policy": "ab" * 32, "recipe": {"eval.episodes": 2}}
+    _Played(path, {**now, "recipe": {"eval.episodes": 2, "eval.backend": "local"}}).add("toy calibration", [[0.01]])
+    assert _Played(path, now).groups == {"toy calibration": [[0.01]]}  # ray or local, the same episodes

@@ -275,7 +275,8 @@ class RayEpisodes:
         """
         if wrap is not None:
             raise RecipeError("recipe: eval.backend: ray plays the policy itself; a wrapped actor (online TTT, "
-                              "ttt.online=true) acts in this process only: use eval.backend=local")
+                              "ttt.online=true) acts in this process only: play it here, or play the whole TTT "
+                              "scene on a worker (worldagen ttt eval.backend=ray)")
         seeds = [int(s) for s in seeds]
         parts = shards(seeds, self.ray_cfg.shard_episodes)
         refs = {}
