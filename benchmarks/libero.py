@@ -2,7 +2,7 @@
 
 Run from the LIBERO venv (``scripts/libero_venv.sh``)::
 
-    MUJOCO_GL=egl .venv-libero/bin/python -m benchmarks --only libero      # or: python benchmarks/libero.py [--quick]
+    MUJOCO_GL=egl .venv-libero/bin/python -m benchmarks --only libero [--quick]   # or: python -m benchmarks.libero [--quick]
 
 Elsewhere the section is skipped with the reason (LIBERO is not importable
 beside robosuite 1.5.2). One task (``libero_object`` task 0, the protocol's
