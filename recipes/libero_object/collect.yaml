@@ -5,8 +5,8 @@
 base: ../_base/collect.yaml
 run_name: libero_object
 env:
-  # the visual meshes drawn with 72% fewer triangles: a 64 px frame 4.5x faster on llvmpipe, a mean pixel change
-  # of 1.8 / 255, the physics untouched (docs/libero.md, rendering)
+  # the visual meshes drawn with fewer triangles (LIBERO-Object task 0: 72% fewer, a 64 px frame 3-4x faster on
+  # llvmpipe, a mean pixel change of 1.8 / 255), the physics untouched (docs/libero.md, rendering)
   mesh_cells: 32
   tasks: [libero/libero_object/0, libero/libero_object/1, libero/libero_object/2, libero/libero_object/3, libero/libero_object/4, libero/libero_object/5, libero/libero_object/6, libero/libero_object/7, libero/libero_object/8, libero/libero_object/9]
 data:

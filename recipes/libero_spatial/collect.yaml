@@ -5,8 +5,8 @@
 base: ../_base/collect.yaml
 run_name: libero_spatial
 env:
-  # the visual meshes drawn with 72% fewer triangles: a 64 px frame 4.5x faster on llvmpipe, a mean pixel change
-  # of 1.8 / 255, the physics untouched (docs/libero.md, rendering)
+  # the visual meshes drawn with fewer triangles (LIBERO-Object task 0: 72% fewer, a 64 px frame 3-4x faster on
+  # llvmpipe, a mean pixel change of 1.8 / 255), the physics untouched (docs/libero.md, rendering)
   mesh_cells: 32
   tasks: [libero/libero_spatial/0, libero/libero_spatial/1, libero/libero_spatial/2, libero/libero_spatial/3, libero/libero_spatial/4, libero/libero_spatial/5, libero/libero_spatial/6, libero/libero_spatial/7, libero/libero_spatial/8, libero/libero_spatial/9]
 data:
