@@ -35,6 +35,8 @@ from pathlib import Path
 from worldagen_rl.envs.libero_env import EPISODES_PER_TASK, MAX_STEPS, SETTLE_STEPS
 from worldagen_rl.io import write_atomic
 
+from benchmarks._git import git_commit
+
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "docs" / "results" / "libero_experts"
 TASKS_PER_SUITE = 10
@@ -49,14 +51,6 @@ def cell_path(results: Path, suite: str, task_id: int) -> Path:
         'libero_object-task3.json'
     """
     return results / f"{suite}-task{task_id}.json"
-
-
-def _git_commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True,
-                              check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def _load(path: Path) -> dict | None:
@@ -83,7 +77,7 @@ def run_cell(suite: str, task_id: int, states: list[int], *, path: Path | None =
     done = {} if old is None else {i: (ok, n, sec) for i, ok, n, sec in
                                    zip(old["states"], old["success"], old["steps"], old["seconds"])}
     commits = [] if old is None else list(old["git_commit"].split(", "))
-    commit = commit if commit is not None else _git_commit()
+    commit = commit if commit is not None else git_commit()
     if commit not in commits and any(i not in done for i in states):
         commits.append(commit)
     start = time.perf_counter()
@@ -198,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     args.results.mkdir(parents=True, exist_ok=True)
     states = list(range(args.states))
-    commit = _git_commit()  # the code this process runs, whatever is committed while it runs
+    commit = git_commit()  # the code this process runs, whatever is committed while it runs
     for task_id in args.tasks:  # the suites side by side, so that a cut-short run has some of each
         for suite in args.suites:
             path = cell_path(args.results, suite, task_id)

@@ -52,16 +52,10 @@ from worldagen_rl.acting.metrics import SuccessRate  # noqa: E402
 from worldagen_rl.io import json_digest, write_atomic  # noqa: E402
 from worldagen_rl.recipe import load_recipe, store_paths, task_names  # noqa: E402
 
+from benchmarks._git import git_commit  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 PLAN = ROOT / "docs" / "results" / "libero_quickstart" / "plan.yaml"
-
-
-def _git_commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True,
-                              check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 class Plan:
@@ -195,7 +189,7 @@ def run_cell(plan: Plan, cell: str) -> dict:
         recipe_sha256=plan.digest(cell), recipe=plan.reads(cell), plan=str(plan.path.relative_to(ROOT)),
         command=" ".join(shlex.quote(a) for a in [Path(sys.executable).name, "-m", "benchmarks.libero_quickstart",
                                                   *sys.argv[1:]]),
-        git_commit=_git_commit(),
+        git_commit=git_commit(),
     )
     return record
 

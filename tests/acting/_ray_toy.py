@@ -77,3 +77,21 @@ def ray_init(tmp: Path, num_cpus: int = 2, address: "str | None" = None):
              runtime_env={"env_vars": {"PYTHONPATH": path, DIR_VAR: str(tmp), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")},
                           "worker_process_setup_hook": "_ray_toy.register"})
     return ray
+
+
+#: why the Ray tests skip where the extra is missing
+NO_RAY = "the ray extra is not installed (pip install -e '.[ray]')"
+
+
+def cluster(tmp_path_factory):
+    """A real local Ray cluster of 2 CPUs whose workers have the toy env; yields its arming folder.
+
+    Each test module makes it its fixture: ``cluster = pytest.fixture(scope="module")(_ray_toy.cluster)``.
+    """
+    import pytest
+
+    ray = pytest.importorskip("ray", reason=NO_RAY)
+    tmp = tmp_path_factory.mktemp("ray")
+    ray_init(tmp)
+    yield tmp
+    ray.shutdown()

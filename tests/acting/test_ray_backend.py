@@ -28,17 +28,10 @@ TINY = [
 ]
 
 
-NO_RAY = "the ray extra is not installed (pip install -e '.[ray]')"
+NO_RAY = _ray_toy.NO_RAY
 
 
-@pytest.fixture(scope="module")
-def cluster(tmp_path_factory):
-    """A real local Ray cluster of 2 CPUs whose workers have the toy env; yields its arming folder."""
-    ray = pytest.importorskip("ray", reason=NO_RAY)
-    tmp = tmp_path_factory.mktemp("ray")
-    _ray_toy.ray_init(tmp)
-    yield tmp
-    ray.shutdown()
+cluster = pytest.fixture(scope="module")(_ray_toy.cluster)
 
 
 @pytest.fixture(scope="module")

@@ -36,14 +36,7 @@ TINY = [
 TIMES = ("explore_s", "adapt_s", "worker")
 
 
-@pytest.fixture(scope="module")
-def cluster(tmp_path_factory):
-    """A real local Ray cluster of 2 CPUs whose workers have the toy env; yields its arming folder."""
-    ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install -e '.[ray]')")
-    tmp = tmp_path_factory.mktemp("ray")
-    _ray_toy.ray_init(tmp)
-    yield tmp
-    ray.shutdown()
+cluster = pytest.fixture(scope="module")(_ray_toy.cluster)
 
 
 @pytest.fixture(scope="module")
