@@ -24,7 +24,9 @@ recipe and that part's digest, and the digest of the store or weights it read) a
 commits it at once; a rerun skips finished cells whose recipe digest is
 today's and refuses to pool one whose digest differs. Stores and checkpoints
 stay under ``runs/libero_quickstart/`` (out of git): the plan, the recipe and
-the commit regenerate them.
+the commit regenerate them, and on a machine that starts empty a cell does so
+first (:func:`restore_inputs`), recording under ``regenerated`` whether each
+store's and each earlier chunk's digest is the one committed.
 """
 
 from __future__ import annotations
@@ -141,8 +143,64 @@ def _load() -> list[float]:
     return [round(x, 2) for x in os.getloadavg()]
 
 
+def restore_inputs(plan: Plan, cell: str) -> dict:
+    """Regenerate what ``cell`` reads that a machine starting empty lacks, and say whether it is what the cells
+    before it recorded.
+
+    Stores and checkpoints stay out of git, so on a fresh machine a training or evaluation cell first re-collects
+    each finished collection's task (the same seeds) and compares the store's digest with the one its cell
+    committed. A training chunk whose run has no checkpoint trains from step 0 (the run's own schedule) and its
+    earlier chunks' weights are compared after it (:func:`check_chunks`); an evaluation of a seed without its
+    checkpoint trains the seed's whole run first. Returns what was regenerated and whether each digest matched.
+    """
+    from worldagen_rl.app.jobs import run_collect
+    from worldagen_rl.train.pretrain import pretrain
+
+    kind, *rest = cell.split("-")
+    out: dict = {}
+    if kind == "collect":
+        return out
+    collect = plan.recipe("collect-task0")
+    for k, store in enumerate(store_paths(collect)):
+        record = plan.finished(f"collect-task{k}")
+        if record is None or (store / "meta.json").is_file():
+            continue
+        print(f"libero_quickstart: {cell} reads collect-task{k}'s store, absent here: collecting it again", flush=True)
+        run_collect(collect, tasks=[k], progress=True)
+        digest = json_digest(json.loads((store / "meta.json").read_text()))
+        out.setdefault("stores", {})[f"collect-task{k}"] = {"store_sha256": digest,
+                                                           "matches": digest == record["store_sha256"]}
+    if kind in ("eval", "curve"):
+        seed = rest[0]
+        final = plan.recipe(f"pretrain-{seed}-0")
+        step = int(rest[1]) if kind == "curve" else int(final.train.steps)
+        if not (Path(final.out_dir) / "checkpoints" / f"step-{step:06d}").is_dir():
+            print(f"libero_quickstart: {cell}: run {final.out_dir} has no step {step} here: training it again",
+                  flush=True)
+            pretrain(OmegaConf.merge(final, {"train": {"resume": True}}), progress=True)
+            out["retrained"] = check_chunks(plan, seed, step)
+    return out
+
+
+def check_chunks(plan: Plan, seed: str, upto: int) -> dict:
+    """Whether the weights of ``seed``'s checkpoints up to step ``upto`` are those its finished training cells
+    committed (``weights_sha256``), by chunk cell."""
+    from worldagen_rl.policy import WorldAgenPolicy
+
+    run = Path(plan.recipe(f"pretrain-{seed}-0").out_dir)
+    out = {}
+    for cell in plan.cells():
+        if not cell.startswith(f"pretrain-{seed}-") or int(cell.split("-")[-1]) > upto:
+            continue
+        record, ckpt = plan.finished(cell), run / "checkpoints" / f"step-{int(cell.split('-')[-1]):06d}"
+        if record is not None and ckpt.is_dir():
+            out[cell] = WorldAgenPolicy.from_pretrained(ckpt).weights_digest == record["weights_sha256"]
+    return out
+
+
 def run_cell(plan: Plan, cell: str) -> dict:
-    """Run ``cell`` (resuming whatever of it is on disk) and return its record."""
+    """Run ``cell`` (resuming whatever of it is on disk, regenerating what it reads: :func:`restore_inputs`) and
+    return its record."""
     from worldagen_rl.acting.evaluate import run_eval
     from worldagen_rl.policy import WorldAgenPolicy
     from worldagen_rl.app.jobs import peak_memory_mb, run_collect
@@ -152,6 +210,7 @@ def run_cell(plan: Plan, cell: str) -> dict:
     kind = cell.split("-")[0]
     record = {"cell": cell, "load_before": _load()}
     start = time.perf_counter()
+    regenerated = restore_inputs(plan, cell)
     if kind == "collect":
         k = int(cell.removeprefix("collect-task"))
         (report,) = run_collect(cfg, tasks=[k], progress=True)
@@ -172,6 +231,8 @@ def run_cell(plan: Plan, cell: str) -> dict:
         record["figures"]["resumed_from_step"] = done
         ckpt = Path(cfg.out_dir) / "checkpoints" / f"step-{end:06d}"
         record["weights_sha256"] = WorldAgenPolicy.from_pretrained(ckpt).weights_digest
+        if done == 0 and end > int(plan.spec.pretrain_chunk):  # its earlier chunks ran on another machine
+            regenerated["retrained"] = check_chunks(plan, cell.split("-")[1], end - 1)
     else:
         result = run_eval(cfg, progress=True)
         rows = result["tasks"]
@@ -183,6 +244,8 @@ def run_cell(plan: Plan, cell: str) -> dict:
                           "per_episode": r["per_episode"]} for r in rows],
         }
         record["weights_sha256"] = rows[0]["policy_sha256"]
+    if regenerated:
+        record["regenerated"] = regenerated  # what a machine starting empty made again, and whether it matched
     record.update(
         seconds=round(time.perf_counter() - start, 1), peak_memory_mb=round(peak_memory_mb(), 1),
         load_after=_load(), host=platform.node(), processor=platform.processor() or platform.machine(),
