@@ -77,7 +77,9 @@ import fcntl
 import hashlib
 import json
 import os
+import platform
 import re
+import shlex
 import socket
 import subprocess
 import sys
@@ -94,14 +96,15 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 from omegaconf.errors import OmegaConfBaseException
 
-from worldagen_rl.io import json_digest, write_atomic
+from worldagen_rl.io import json_digest, sha256_file, write_atomic
 from worldagen_rl.models.config import PRESET_VALUES, WorldAgenConfig
-from worldagen_rl.recipe import RecipeError, changed_keys, check_env, flat_keys, load_recipe, task_names
+from worldagen_rl.recipe import (RecipeError, changed_keys, check_env, eval_seed, flat_keys, load_recipe, store_paths,
+                                 task_names)
 from worldagen_rl.acting.ray_backend import connect, ray, worker_info
 from worldagen_rl.acting.run_folder import latest_checkpoint
 from worldagen_rl.acting.evaluate import run_eval
 from worldagen_rl.acting.loggers import make_logger
-from worldagen_rl.app.jobs import run_collect
+from worldagen_rl.app.jobs import peak_memory_mb, run_collect
 from worldagen_rl.acting.metrics import SuccessRate, markdown_table, paired_comparison
 from worldagen_rl.train.pretrain import pretrain, read_records
 
@@ -116,6 +119,10 @@ _NOT_IDENTITY = (
     "train.peak_flops", "eval.checkpoint", "eval.split", "eval.seed", "eval.episodes", "eval.workers", "eval.videos",
     "eval.backend",
 )
+#: what a chained study's train cells read (an evaluation reads :data:`CELL_READS`)
+TRAIN_READS = ("env", "data", "model", "loss", "optim", "train")
+#: the data keys that decide a store's contents (with the env group)
+_COLLECTION_KEYS = ("episodes", "seed", "action_noise", "missed_grasps", "stop_after_success", "keep_failed")
 #: the key of a cell file that holds the digest (io.json_digest) of its figures
 FIGURES_DIGEST = "figures_sha256"
 #: what a regime or arm name may hold: never the "-" that joins them into a cell's name, nor a path's "/" or "."
@@ -144,6 +151,9 @@ class StudyConfig:
     runs: str = ""  # stores and checkpoints, out of git (empty: runs/studies/<study>)
     dropped: dict[str, str] = field(default_factory=dict)  # cell name -> why it is not run (never pending)
     logger: dict[str, Any] = field(default_factory=dict)  # a recipe's logger keys (empty: the study does not log)
+    # a chained study (either key > 0): each training run a chain of cells, collect -> train -> evaluate
+    train_chunk: int = 0  # training steps per train cell, each resuming the run (0: the whole run in one cell)
+    eval_shard_episodes: int = 0  # episodes per task one evaluation cell plays (0: a split in one cell)
 
 
 @dataclass(frozen=True)
@@ -181,6 +191,47 @@ class Cell:
         return f"{self.regime}-{self.arm}-s{self.seed}"
 
 
+@dataclass(frozen=True)
+class ChainCell:
+    """One cell of a chained study: a regime's collection of one task, a training run up to a step, or an
+    evaluation of episodes ``[first, last)`` of each task on one split.
+
+    Examples:
+        >>> ChainCell("collect", "demos_10", task=3).name
+        'demos_10-collect-t3'
+        >>> ChainCell("train", "demos_10", "wm", 1, end=2000).name
+        'demos_10-wm-s1-train2000'
+        >>> ChainCell("eval", "demos_10", "wm", 1, split="test", first=25, last=50, shards=2).name
+        'demos_10-wm-s1-test-25-50'
+        >>> ChainCell("eval", "demos_10", "wm", 1, split="test", first=0, last=50).name
+        'demos_10-wm-s1-test'
+    """
+
+    kind: str  # "collect", "train" or "eval"
+    regime: str
+    arm: str = ""
+    seed: int = 0
+    task: int = 0  # collect: the task's index
+    end: int = 0  # train: the step it trains to
+    split: str = ""  # eval: the split, and the episodes of each task it plays
+    first: int = 0
+    last: int = 0
+    shards: int = 1  # eval: how many cells the split is cut into
+
+    @property
+    def run(self) -> Cell:
+        """The grid's cell (the training run) this cell belongs to."""
+        return Cell(self.regime, self.arm, self.seed)
+
+    @property
+    def name(self) -> str:
+        if self.kind == "collect":
+            return f"{self.regime}-collect-t{self.task}"
+        if self.kind == "train":
+            return f"{self.run.name}-train{self.end}"
+        return f"{self.run.name}-{self.split}" + (f"-{self.first}-{self.last}" if self.shards > 1 else "")
+
+
 class Study:
     """A study file, loaded and checked; builds each cell's recipe and reads its results.
 
@@ -216,6 +267,8 @@ class Study:
             ("test_episodes", s.test_episodes >= 0, "a number >= 0 (0: a pilot on validation scenes only)"),
             ("validation_episodes", s.validation_episodes + s.test_episodes > 0, "some episodes on one split at least"),
             ("threads", s.threads >= 0, "a number >= 0"),
+            ("train_chunk", s.train_chunk >= 0, "a number of steps >= 0 (0: each run trained in one cell)"),
+            ("eval_shard_episodes", s.eval_shard_episodes >= 0, "a number >= 0 (0: each split in one cell)"),
         ):
             if not ok:
                 raise RecipeError(f"{self.path}: {key}: expected {want}")
@@ -235,10 +288,16 @@ class Study:
         self.base = (self.path.parent / s.recipe) if s.recipe else None
         # seed by seed: a study cut short has every regime and arm of its first seeds, paired
         self.cells = [Cell(r, a, seed) for seed in s.seeds for r in s.regimes for a in s.arms]
-        self._hashes: dict[Cell, str] = {}
+        self._hashes: dict = {}  # Cell -> recipe hash, ("train", Cell) -> training hash
+        #: a chained study's cells in the order they run (empty: each cell of the grid is one cell)
+        self.chained = bool(s.train_chunk or s.eval_shard_episodes)
+        self.chain: list[ChainCell] = []
+        self._recipes: dict[tuple, DictConfig] = {}
         self._check_distinct()
+        if self.chained:
+            self.chain = self._make_chain()
         for name, why in s.dropped.items():
-            if name not in {c.name for c in self.cells} or not str(why).strip():
+            if name not in {c.name for c in [*self.cells, *self.chain]} or not str(why).strip():
                 raise RecipeError(f"{self.path}: dropped: {name!r}: expected a cell of the grid and why it is dropped")
         try:  # checked as a recipe's logger keys are
             keys = [f"logger.{k}={'' if v is None else v}" for k, v in s.logger.items()]
@@ -250,6 +309,11 @@ class Study:
         self.code = code_version()
         for cell in self.cells:  # every cell's recipe loads before any work
             self.recipe(cell)
+
+    @property
+    def units(self) -> list:
+        """What runs one at a time and writes one file: the chain's cells, else the grid's."""
+        return self.chain if self.chained else self.cells
 
     def _check_distinct(self) -> None:
         """Refuse a grid two of whose cells would share a file or folder (on a filesystem that ignores case too)."""
@@ -276,6 +340,11 @@ class Study:
 
     def recipe(self, cell: Cell, split: str | None = None) -> DictConfig:
         """The cell's resolved recipe; with ``split``, the one its evaluation on that split runs."""
+        if (cell, split) not in self._recipes:
+            self._recipes[cell, split] = self._recipe(cell, split)
+        return self._recipes[cell, split]
+
+    def _recipe(self, cell: Cell, split: str | None) -> DictConfig:
         extra = []
         if split is not None:
             episodes = self.spec.validation_episodes if split == "validation" else self.spec.test_episodes
@@ -297,7 +366,94 @@ class Study:
     def run_dir(self, cell: Cell) -> Path:
         """The cell's run folder (checkpoints, losses, its evaluations), named by the cell and the hash of what
         it computes: a cell whose recipe changed never resumes the run before it nor reuses its evaluations."""
+        if self.chained:  # what it trains: more evaluation episodes never train the run again
+            return self.runs / f"{cell.name}-{self._train_hash(cell)}"
         return self.runs / f"{cell.name}-{self.recipe_hash(cell)}"
+
+    def _train_hash(self, cell: Cell) -> str:
+        if ("train", cell) not in self._hashes:
+            cfg = load_recipe(self.base, self._overrides(cell, self.runs / cell.name))
+            self._hashes["train", cell] = _digest(_reads("train", OmegaConf.to_container(cfg, resolve=True)))
+        return self._hashes["train", cell]
+
+    # -- a chained study's cells -----------------------------------------------------------------------
+    def _make_chain(self) -> list[ChainCell]:
+        """Every regime's collection, task by task, then per training run (seed by seed, as the grid) its
+        train cells up to each chunk's end and its evaluation cells, split by split and shard by shard."""
+        s = self.spec
+        chain = []
+        for regime in s.regimes:
+            stores = {str(self.recipe(Cell(regime, a, seed)).data.store) for a in s.arms for seed in s.seeds}
+            if len(stores) > 1:
+                raise RecipeError(f"{self.path}: regimes: {regime}: its arms collect different stores; in a chained "
+                                  f"study (train_chunk, eval_shard_episodes) a regime's cells share one")
+            tasks = task_names(self._collect_recipe(regime))
+            chain += [ChainCell("collect", regime, task=k) for k in range(len(tasks))]
+        episodes = {"validation": s.validation_episodes, "test": s.test_episodes}
+        for cell in self.cells:
+            train = self.recipe(cell).train
+            chunk = s.train_chunk or train.steps
+            if chunk < train.steps and chunk % train.checkpoint_every:
+                raise RecipeError(f"{self.path}: train_chunk: {chunk} is not a multiple of cell {cell.name}'s "
+                                  f"train.checkpoint_every ({train.checkpoint_every}): a train cell ends at a checkpoint")
+            ends = [*range(chunk, train.steps, chunk), train.steps]
+            chain += [ChainCell("train", cell.regime, cell.arm, cell.seed, end=end) for end in ends]
+            for split in SPLITS:
+                n = episodes[split]
+                firsts = range(0, n, s.eval_shard_episodes or max(n, 1))
+                chain += [ChainCell("eval", cell.regime, cell.arm, cell.seed, split=split, first=a,
+                                    last=min(a + (s.eval_shard_episodes or n), n), shards=len(firsts)) for a in firsts]
+        return chain
+
+    def _collect_recipe(self, regime: str) -> DictConfig:
+        return self.recipe(Cell(regime, next(iter(self.spec.arms)), self.spec.seeds[0]))
+
+    def chain_recipe(self, cell: ChainCell) -> DictConfig:
+        """The resolved recipe a chain cell runs (a collection: that of its regime's first cell)."""
+        if cell.kind == "collect":
+            return self._collect_recipe(cell.regime)
+        return self.recipe(cell.run, cell.split or None)
+
+    def depends(self, cell: ChainCell) -> list[ChainCell]:
+        """The cells ``cell`` runs after: a regime's first train cell after its collections, a train cell after
+        the one before it, an evaluation after its run's last train cell."""
+        trains = [c for c in self.chain if c.kind == "train" and c.run == cell.run]
+        if cell.kind == "eval":
+            return trains[-1:]
+        if cell.kind == "train" and trains.index(cell):
+            return [trains[trains.index(cell) - 1]]
+        if cell.kind == "train":
+            return [c for c in self.chain if c.kind == "collect" and c.regime == cell.regime]
+        return []
+
+    def shard(self, cell: ChainCell) -> dict | None:
+        """What an evaluation cell plays: its split, episodes ``[first, last)`` of each task, and the split's total."""
+        if cell.kind != "eval":
+            return None
+        total = self.spec.validation_episodes if cell.split == "validation" else self.spec.test_episodes
+        return {"split": cell.split, "first": cell.first, "last": cell.last, "of": total}
+
+    def reads(self, cell: ChainCell) -> dict:
+        """What a chain cell reads of its recipe, in full: a collection the env and data groups, a train cell
+        those that build and train the model too, an evaluation :data:`CELL_READS`."""
+        groups = {"collect": ("env", "data"), "train": TRAIN_READS}.get(cell.kind, CELL_READS)
+        cfg = OmegaConf.to_container(self.chain_recipe(cell), resolve=True)
+        return {k: v for k, v in cfg.items() if k in groups}
+
+    def chain_digest(self, cell: ChainCell) -> str:
+        """The sha256 of what the cell computes: its reads less where and how fast (:func:`_reads`), its task,
+        step or episodes."""
+        what = {"collect": {"task": cell.task}, "train": {"end": cell.end}}.get(cell.kind) or self.shard(cell)
+        return json_digest({"reads": _reads(cell.kind, self.reads(cell)), **what})
+
+    def _chain_difference(self, cell: ChainCell, result: dict) -> str | None:
+        if "recipe" not in result:
+            return "no recipe recorded"
+        why = _recipe_difference(flat_keys(_reads(cell.kind, result["recipe"])),
+                                 flat_keys(_reads(cell.kind, self.reads(cell))))
+        if why is None and cell.kind == "eval" and result.get("shard") != self.shard(cell):
+            why = f"played {result.get('shard')}, the study asks {self.shard(cell)}"
+        return why
 
     def difference(self, cell: Cell, result: dict) -> str | None:
         """How a cell file's run differs from what the study asks of that cell, or ``None``.
@@ -311,14 +467,8 @@ class Study:
         if "recipe" not in result:
             return "no recipe recorded"
         current = flat_keys(_identity(OmegaConf.to_container(self.recipe(cell), resolve=True)))
-        stored = flat_keys(_identity(result["recipe"]))
-        for key in changed_keys(stored, current):
-            if key not in current:
-                return f"{key}: in the cell's recipe, not in today's schema"
-            if key not in stored:
-                return f"{key}: {current[key]!r} in the study, absent (the default) in the cell"
-            if not _preset_value(stored, key, current[key]):
-                return f"{key}: {stored[key]!r} in the cell, {current[key]!r} in the study"
+        if (why := _recipe_difference(flat_keys(_identity(result["recipe"])), current)) is not None:
+            return why
         asked = {"validation": self.spec.validation_episodes, "test": self.spec.test_episodes}
         for split, episodes in asked.items():
             played = result.get("figures", {}).get(split, {}).get("episodes", 0)
@@ -337,9 +487,11 @@ class Study:
         A file from before cells carried a digest of their figures is read with a one-line notice.
         """
         path = self.cell_file(cell)
+        chained = isinstance(cell, ChainCell)
         if not path.is_file():
-            if cell.name in self.spec.dropped:
-                return CellState("dropped", self.spec.dropped[cell.name])
+            for name in (cell.name, *([cell.run.name] if chained and cell.kind != "collect" else [])):
+                if name in self.spec.dropped:
+                    return CellState("dropped", self.spec.dropped[name])
             return CellState("pending", "no result yet")
         try:
             result = json.loads(path.read_text())
@@ -348,10 +500,17 @@ class Study:
             return CellState("flagged", "not a cell result")
         if named != cell.name or result.get("study") != self.spec.study:
             return CellState("flagged", f"holds the result of cell {named} of study {result.get('study')}")
-        if (fault := figures_fault(result)) is not None:
+        fault = figures_fault(result) if not chained or cell.kind == "eval" else _digest_fault(result)
+        if fault is not None:
             return CellState("flagged", fault, result)
-        if (why := self.difference(cell, result)) is not None:
+        why = self._chain_difference(cell, result) if chained else self.difference(cell, result)
+        if why is not None:
             return CellState("pending", f"its file holds another recipe's result ({why})", result)
+        if chained and cell.kind == "eval" and (trained := self.finished(self.depends(cell)[0])) is not None \
+                and trained.get("weights_sha256") != result.get("weights_sha256"):
+            return CellState("flagged", f"measured weights {str(result.get('weights_sha256'))[:12]}, "
+                                        f"not those {self.depends(cell)[0].name} trained "
+                                        f"({str(trained.get('weights_sha256'))[:12]})", result)
         if FIGURES_DIGEST not in result:
             if not self._unsealed_said:
                 self._unsealed_said = True
@@ -365,8 +524,8 @@ class Study:
         state = self.status(cell)
         return state.result if state.state == "done" else None
 
-    def pending(self) -> list[Cell]:
-        return [c for c in self.cells if self.status(c).state == "pending"]
+    def pending(self) -> list:
+        return [c for c in self.units if self.status(c).state == "pending"]
 
 
 def figures_fault(result: dict) -> str | None:
@@ -420,6 +579,45 @@ def _preset_value(stored: dict, key: str, value) -> bool:
     return default is not None and preset.get(name, default.default) == value
 
 
+def _recipe_difference(stored: dict, current: dict) -> str | None:
+    """How a recorded recipe's flat keys differ from today's, or ``None``: a key the schema gained since is
+    the same run where today's value is its default, and a model key recorded as ``None`` stands for its
+    preset's value (:func:`_preset_value`)."""
+    for key in changed_keys(stored, current):
+        if key not in current:
+            return f"{key}: in the cell's recipe, not in today's schema"
+        if key not in stored:
+            return f"{key}: {current[key]!r} in the study, absent (the default) in the cell"
+        if not _preset_value(stored, key, current[key]):
+            return f"{key}: {stored[key]!r} in the cell, {current[key]!r} in the study"
+    return None
+
+
+def _digest_fault(result: dict) -> str | None:
+    """A collection's or training's cell file: whether its figures are those its digest was made from."""
+    if not isinstance(result.get("figures"), dict) or FIGURES_DIGEST not in result:
+        return "no figures, or no digest of them"
+    if result[FIGURES_DIGEST] != json_digest(result["figures"]):
+        return f"its figures are not those its {FIGURES_DIGEST} was made from (edited since it was written)"
+    return None
+
+
+def _reads(kind: str, data: dict) -> dict:
+    """What a chain cell of ``kind`` computes from a recipe's groups ``data``: a collection its store's
+    settings (:func:`_collection`), a train cell :data:`TRAIN_READS`, an evaluation :data:`CELL_READS`, each
+    without where or how fast it runs (:data:`_NOT_IDENTITY`).
+
+    Examples:
+        >>> _reads("train", {"eval": {"episodes": 3}, "train": {"steps": 2, "threads": 1}})
+        {'train': {'steps': 2}}
+    """
+    if kind == "collect":
+        return {"env": json.loads(json.dumps(data["env"])),
+                "data": {k: data["data"][k] for k in _COLLECTION_KEYS if k in data["data"]}}
+    identity = _identity(data)
+    return {k: v for k, v in identity.items() if k in TRAIN_READS} if kind == "train" else identity
+
+
 def _identity(data: dict) -> dict:
     """What a cell reads of a resolved recipe (:data:`CELL_READS`), without where or how fast it runs.
 
@@ -447,8 +645,7 @@ def _drop(data: dict, dotted: str) -> None:
 def _collection(cfg: DictConfig) -> dict:
     """What decides a store's contents: the env group and the collection settings."""
     data = OmegaConf.to_container(cfg.data, resolve=True)
-    keys = ("episodes", "seed", "action_noise", "missed_grasps", "stop_after_success", "keep_failed")
-    return {"env": OmegaConf.to_container(cfg.env, resolve=True), "data": {k: data[k] for k in keys}}
+    return {"env": OmegaConf.to_container(cfg.env, resolve=True), "data": {k: data[k] for k in _COLLECTION_KEYS}}
 
 
 def code_version(root: str | Path = ".") -> dict:
@@ -591,6 +788,128 @@ def run_cell(study: Study, cell: Cell, *, progress: bool = True) -> dict:
     }
 
 
+# -- a chained study's cells ---------------------------------------------------------------------------
+def _load() -> list[float]:
+    return [round(x, 2) for x in os.getloadavg()]
+
+
+def _command() -> str:
+    return " ".join(shlex.quote(a) for a in [Path(sys.executable).name, "-m", "worldagen_rl", *sys.argv[1:]])
+
+
+def _step_weights(run: Path, step: int) -> str | None:
+    """The sha256 of the weights of the run's checkpoint at ``step`` (a policy's ``weights_digest``), or ``None``."""
+    file = run / "checkpoints" / f"step-{step:06d}" / "model.safetensors"
+    return sha256_file(file) if file.is_file() else None
+
+
+def _train_to(cfg: DictConfig, end: int, *, progress: bool) -> dict:
+    """Collect what is missing of the run's store, then train the run from its last checkpoint to step ``end``
+    (a checkpoint: the run's own schedule, ``train.steps``, cut there); nothing where that checkpoint exists.
+    Returns the step it started from and the pretraining's summary (``None``: nothing trained)."""
+    run = Path(cfg.out_dir)
+    if _step_weights(run, end) is not None:
+        return {"from_step": end, "summary": None}
+    run_collect(cfg, progress=progress)  # a machine that started empty: the store again, from the same seeds
+    start = _checkpoint_step(latest_checkpoint(run)) if (run / "checkpoints").is_dir() else 0
+    if start > end:
+        raise RecipeError(f"{run}: holds checkpoints past step {end} but not step {end} itself; "
+                          f"move the run folder away to train it again")
+    _note_start(run)
+    summary = pretrain(cfg, progress=progress, stop_after=None if end >= cfg.train.steps else end - start)
+    if _step_weights(run, end) is None:
+        raise RecipeError(f"{run}: pretraining stopped at step {summary['steps']}, before the checkpoint of step {end}")
+    return {"from_step": start, "summary": summary}
+
+
+def _play_shard(scfg: DictConfig, run: Path, first: int, last: int, *, progress: bool) -> dict:
+    """Episodes ``[first, last)`` of each task of ``scfg``'s split, each the episode the whole split's
+    evaluation (:func:`~worldagen_rl.acting.evaluate.run_eval`) plays with that seed: the same env build
+    (the task's first seed), scenes and initial states. Returns ``run_eval``'s ``tasks`` rows."""
+    from worldagen_rl.acting.policy_env import load_checked_policy
+    from worldagen_rl.acting.rollout import eval_task, play_episodes
+
+    def shard(cfg, policy, task, seeds, **kwargs):
+        return play_episodes(cfg, policy, task, list(seeds)[first:last], scene_seed=int(seeds[0]), **kwargs)
+
+    torch.manual_seed(eval_seed(scfg))  # as run_eval seeds
+    policy, _ = load_checked_policy(scfg, str(run))
+    rows = []
+    for task_i, task in enumerate(task_names(scfg)):
+        result, _, rollouts = eval_task(scfg, policy, task_i, keep_rollouts=4 if scfg.eval.world_step else 0,
+                                        progress=progress, play=shard)
+        if scfg.eval.world_step and rollouts:
+            result.world_model_error = policy.world_model_error(rollouts).value
+        rows.append({**result.summary(), "split": scfg.eval.split, "first_seed": eval_seed(scfg) + 1000 * task_i,
+                     "policy_sha256": policy.weights_digest})
+    return {"tasks": rows}
+
+
+def run_chain_cell(study: Study, cell: ChainCell, *, progress: bool = True) -> dict:
+    """Run one cell of a chained study (resuming whatever of it is on disk); returns its result (not yet written).
+
+    A collection fills its task's store; a train cell trains its run from the last checkpoint to its chunk's
+    end; an evaluation plays its shard of the final weights. Where a machine started empty, a train or
+    evaluation cell first makes again what it reads (the store from its seeds, the run from its last
+    checkpoint there, else from step 0: the same stream), which its ``seconds`` then include.
+    """
+    cfg = study.chain_recipe(cell)
+    if study.spec.threads:
+        torch.set_num_threads(study.spec.threads)
+    record = {"load_before": _load()}
+    t = time.perf_counter()
+    if cell.kind == "collect":
+        (report,) = run_collect(cfg, tasks=[cell.task], progress=progress)
+        done = report.to_dict()
+        figures = {k: done[k] for k in ("env_name", "episodes_in_store", "episodes_before", "attempts", "successes",
+                                        "steps", "steps_per_second")}
+        store = store_paths(cfg)[cell.task]
+        record["store_sha256"] = json_digest(json.loads((store / "meta.json").read_text()))
+    elif cell.kind == "train":
+        run = Path(cfg.out_dir)
+        trained = _train_to(cfg, cell.end, progress=progress)
+        records = [r for r in read_records(run / "losses.jsonl") if r["step"] <= cell.end] \
+            if (run / "losses.jsonl").is_file() else []
+        summary = trained["summary"] or {}
+        figures = {"steps": cell.end, "from_step": trained["from_step"],
+                   "losses": {k: v for k, v in records[-1].items() if k.startswith("loss_")} if records else {},
+                   "units_per_s": round(summary.get("units_per_s", 0.0), 1)}
+        record["weights_sha256"] = _step_weights(run, cell.end)
+    else:
+        run = Path(cfg.out_dir).parent  # the split's folder is inside the run's
+        final = study.depends(cell)[0].end
+        _train_to(study.recipe(cell.run), final, progress=progress)  # nothing where the final checkpoint is there
+        out = run / f"{cell.split}-{cell.first}-{cell.last}"
+        saved = out / "cell_eval.json"
+        weights = _step_weights(run, final)
+        result = json.loads(saved.read_text()) if saved.is_file() else None
+        if result is None or result["tasks"][0]["policy_sha256"] != weights:  # a killed cell's finished shard
+            result = _play_shard(cfg, run, cell.first, cell.last, progress=progress)
+            write_atomic(saved, json.dumps(result))
+        figures = {cell.split: _split_figures(result)}
+        record["weights_sha256"] = result["tasks"][0]["policy_sha256"]
+        record["shard"] = study.shard(cell)
+        record["per_task"] = [{k: r[k] for k in ("task", "success", "episodes", "seconds", "episode_length",
+                                                 "world_model_error")} for r in result["tasks"]]
+    return {
+        "study": study.spec.study,
+        "cell": {"kind": cell.kind, "name": cell.name, "regime": cell.regime,
+                 **({"arm": cell.arm, "seed": cell.seed} if cell.kind != "collect" else {"task": cell.task})},
+        "figures": figures,
+        **record,
+        "seconds": round(time.perf_counter() - t, 1),
+        "peak_memory_mb": round(peak_memory_mb(), 1),
+        "load_after": _load(),
+        "host": socket.gethostname(),
+        "processor": platform.processor() or platform.machine(),
+        "command": _command(),
+        "code": study.code,
+        "finished": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "recipe_sha256": study.chain_digest(cell),
+        "recipe": study.reads(cell),
+    }
+
+
 def _commit(path: Path, message: str) -> None:
     """Commit one file (only it: whatever else is staged or changed stays as it is)."""
     path = path.resolve()  # git runs in the file's folder: a path relative to elsewhere would not name it
@@ -620,6 +939,8 @@ def run_study(
     Returns:
         the report built from the cell files (:func:`build_report`), also written to ``<results>/``.
     """
+    if study.chained:
+        return _run_chain(study, commit=commit, progress=progress, execute=execute, limit=limit)
     execute = execute or (lambda s, c: run_cell(s, c, progress=progress))
     _check_envs(study)
     done = 0
@@ -644,6 +965,46 @@ def run_study(
     return write_report(study) if report["cells"] else report
 
 
+#: seconds a runner of a chained study waits before looking again where every cell left is another's or after one
+POLL_SECONDS = 10.0
+
+
+def _run_chain(study: Study, *, commit: bool, progress: bool, execute, limit: int | None) -> dict:
+    """:func:`run_study` for a chained study: pass over the chain running each pending cell whose cells before
+    it (:meth:`Study.depends`) are done and that no other runner holds, until nothing is left that this runner
+    can run; while another runner holds a cell, it waits for it (every ``POLL_SECONDS``) and looks again."""
+    execute = execute or (lambda s, c: run_chain_cell(s, c, progress=progress))
+    _check_envs(study)
+    done, said = 0, set()
+    while limit is None or done < limit:
+        ran = held = False
+        for cell in study.chain:
+            if limit is not None and done >= limit:
+                break
+            state = study.status(cell)
+            if state.state == "flagged" and cell not in said:
+                said.add(cell)
+                print(f"study: {cell.name}: flagged ({state.why}); its file is left as it is: restore it from git, "
+                      f"or remove it to run the cell again (the cells after it wait)")
+            if state.state != "pending" or any(study.status(d).state != "done" for d in study.depends(cell)):
+                continue
+            with _claim(study.runs / "locks" / f"{cell.name}.lock") as mine:
+                held |= not mine
+                if not mine or study.status(cell).state != "pending":  # another runner has it, or just finished it
+                    continue
+                _supersede(study, cell, state)
+                print(f"study {study.spec.study}: cell {cell.name} ({study.chain.index(cell) + 1}/{len(study.chain)})")
+                _write_cell(study, cell, execute(study, cell), commit=commit, logger=None)
+                done += 1
+                ran = True
+        if not ran and not held:
+            break
+        if not ran:
+            time.sleep(POLL_SECONDS)
+    report = build_report(study)
+    return write_report(study) if report["cells"] else report
+
+
 def _supersede(study: Study, cell: Cell, state: CellState) -> None:
     """Move a cell file that holds another recipe's run to ``cells/superseded/`` (kept, never overwritten)."""
     if state.result is None:
@@ -662,15 +1023,23 @@ def _write_cell(study: Study, cell: Cell, result: dict, *, commit: bool, logger)
     path = study.cell_file(cell)
     path.parent.mkdir(parents=True, exist_ok=True)
     write_atomic(path, json.dumps(result, indent=1))
-    said = ", ".join(f"{split} {100 * f['success']:.1f}% [{100 * f['low']:.1f}, {100 * f['high']:.1f}] "
-                     f"over {f['episodes']} scenes" for split, f in result["figures"].items())
+    kind = getattr(cell, "kind", "eval")
+    f = result["figures"]
+    if kind == "collect":
+        said = short = f"{f['episodes_in_store']} demonstrations in the store ({f['attempts']} attempts)"
+    elif kind == "train":
+        said = short = f"steps {f['from_step']}-{f['steps']}, weights {str(result.get('weights_sha256'))[:12]}"
+    else:
+        said = ", ".join(f"{split} {100 * r['success']:.1f}% [{100 * r['low']:.1f}, {100 * r['high']:.1f}] "
+                         f"over {r['episodes']} scenes" for split, r in f.items())
+        short = ", ".join(f"{split} {round(100 * r['success'])}% of {r['episodes']}" for split, r in f.items())
+    seconds = f" ({result['seconds']:.0f} s)" if isinstance(result.get("seconds"), (int, float)) else ""
     print(f"study: {cell.name}: {said}; wrote {path}")
-    if study.logger is not None:
+    if study.logger is not None and isinstance(cell, Cell):  # a chained study's figures are pooled, not logged
         logger = logger or make_logger(study.logger, study.runs, "study")
         log_cell(logger, cell, result)
     if commit:
-        _commit(path, f"study {study.spec.study}: cell {cell.name}: " + ", ".join(
-            f"{split} {round(100 * f['success'])}% of {f['episodes']}" for split, f in result["figures"].items()))
+        _commit(path, f"study {study.spec.study}: cell {cell.name}: {short}{seconds}")
     return logger
 
 
@@ -678,7 +1047,7 @@ def _check_envs(study: Study) -> None:
     """The envs of the pending cells exist and have the cameras asked for, before any work."""
     checked = set()
     for cell in study.pending():
-        cfg = study.recipe(cell)
+        cfg = study.chain_recipe(cell) if isinstance(cell, ChainCell) else study.recipe(cell)
         key = json.dumps(OmegaConf.to_container(cfg.env, resolve=True), sort_keys=True)
         if key not in checked:
             check_env(cfg, f"{study.path} (cell {cell.name})")
@@ -817,22 +1186,29 @@ def _paired(a: list[dict], b: list[dict], split: str) -> dict:
 
 
 def build_report(study: Study) -> dict:
-    """The study's report from its cell files alone (flagging files of another recipe or code)."""
+    """The study's report from its cell files alone (flagging files of another recipe or code).
+
+    In a chained study each training run's figures are its evaluation cells' episodes pooled, split by split,
+    where every shard of the split is done: the same figures, intervals and pairs as one cell playing them all.
+    """
     files = sorted((study.results / "cells").glob("*.json")) if (study.results / "cells").is_dir() else []
-    by_file = {study.cell_file(c).name: c for c in study.cells}
-    loaded, flagged = [], []
+    by_file = {study.cell_file(c).name: c for c in study.units}
+    loaded, flagged, states = [], [], {}
     for path in files:
         cell = by_file.get(path.name)
         state = study.status(cell) if cell is not None else None
+        states[cell] = state
         if cell is None:
             flagged.append({"file": path.name, "why": "not a cell of this study's grid"})
         elif state.state == "flagged":
             flagged.append({"file": path.name, "why": state.why})
         elif state.state == "pending":
-            flagged.append({"file": path.name,
-                            "why": f"run from another recipe than the study's ({study.difference(cell, state.result)})"})
-        else:
+            why = study._chain_difference(cell, state.result) if study.chained else study.difference(cell, state.result)
+            flagged.append({"file": path.name, "why": f"run from another recipe than the study's ({why})"})
+        elif not study.chained:
             loaded.append(state.result)
+    if study.chained:
+        loaded = [r for run in study.cells if (r := _pooled_run(study, run, states)) is not None]
     # the code the cells ran: the version most of them share; the others are flagged, not pooled
     versions = Counter((r["code"].get("tree"), r["code"].get("dirty", False)) for r in loaded)
     reference = versions.most_common(1)[0][0] if versions else (None, False)
@@ -878,11 +1254,40 @@ def build_report(study: Study) -> dict:
                 "per_seed": {str(s): _paired([r for r in a if r["cell"]["seed"] == s],
                                              [r for r in b if r["cell"]["seed"] == s], "test") for s in seeds},
             })
-    missing = [c.name for c in study.cells if c.name not in {r["cell"]["name"] for r in kept}]
-    dropped = {name: why for name, why in study.spec.dropped.items() if name in missing}
+    if study.chained:  # the chain's cells not done; dropped: those the study names (a cell, or a whole run)
+        left = [c for c in study.chain if (states.get(c) or study.status(c)).state != "done"]
+        missing = [c.name for c in left if study.status(c).state != "dropped"]
+        dropped = {name: why for name, why in study.spec.dropped.items()
+                   if any(name in (c.name, c.run.name) for c in left)}
+    else:
+        missing = [c.name for c in study.cells if c.name not in {r["cell"]["name"] for r in kept}]
+        dropped = {name: why for name, why in study.spec.dropped.items() if name in missing}
     return {"study": study.spec.study, "cells": cells, "pooled": pooled, "paired": paired, "flagged": flagged,
             "missing": [name for name in missing if name not in dropped], **({"dropped": dropped} if dropped else {}),
             "code": {"tree": reference[0]}}
+
+
+def _pooled_run(study: Study, run: Cell, states: dict) -> dict | None:
+    """A training run's result as an unchained cell's file would hold it, from its evaluation cells: per split
+    whose every shard is done, their episodes in seed order (the order one cell plays them), their rate and
+    Wilson interval; the code, the one they ran (``several`` where they differ). ``None``: no split done."""
+    figures, codes = {}, []
+    for split in SPLITS:
+        shards = [c for c in study.chain if c.kind == "eval" and c.run == run and c.split == split]
+        results = [states[c].result for c in shards if c in states and states[c].state == "done"]
+        if not shards or len(results) < len(shards):
+            continue
+        episodes = sorted((e for r in results for e in r["figures"][split]["per_episode"]), key=lambda e: e[0])
+        rate = SuccessRate.of(ok for _, ok in episodes)
+        figures[split] = {"success": rate.rate, "low": rate.low, "high": rate.high, "episodes": rate.episodes,
+                          "first_seed": episodes[0][0] if episodes else None, "per_episode": episodes}
+        codes += [r["code"] for r in results]
+    if not figures:
+        return None
+    versions = {(c.get("tree"), c.get("dirty", False)) for c in codes}
+    code = codes[0] if len(versions) == 1 else {"commit": "several", "tree": "several", "dirty": True}
+    return {"cell": {"regime": run.regime, "arm": run.arm, "seed": run.seed, "name": run.name},
+            "figures": figures, "code": code}
 
 
 def _rate(d: dict | None) -> str:
@@ -965,7 +1370,7 @@ def write_report(study: Study) -> dict:
     """
     report = build_report(study)
     if not report["cells"]:
-        said = Counter(study.status(c).state for c in study.cells)
+        said = Counter(study.status(c).state for c in study.units)
         raise RecipeError(f"{study.path}: no finished cell to report ({', '.join(f'{n} {k}' for k, n in said.items())}); "
                           f"the report and the README's tables are left as they are")
     study.results.mkdir(parents=True, exist_ok=True)
@@ -989,7 +1394,7 @@ def seal_cells(study: Study) -> list[str]:
     episodes is not sealed (it stays flagged). Returns the names of the cells sealed.
     """
     sealed = []
-    for cell in study.cells:
+    for cell in study.units:
         path = study.cell_file(cell)
         state = study.status(cell)
         if state.result is not None and state.state != "flagged" and FIGURES_DIGEST not in state.result:
@@ -999,10 +1404,14 @@ def seal_cells(study: Study) -> list[str]:
 
 
 def check_cells(study: Study) -> int:
-    """``--cells`` / ``--check``: one line per cell; the number of cells pending, flagged or unsealed."""
+    """``--cells`` / ``--check``: one line per cell (a chained study's, in the order they run, each pending one
+    saying the cells it waits for); the number of cells pending, flagged or unsealed."""
     bad = 0
-    for cell in study.cells:
+    for cell in study.units:
         state = study.status(cell)
+        if isinstance(cell, ChainCell) and state.state == "pending" and state.result is None:
+            waits = [d.name for d in study.depends(cell) if study.status(d).state != "done"]
+            state = CellState("pending", f"after {', '.join(waits)}" if waits else "ready to run")
         print(state.line(cell.name))
         bad += state.state in ("pending", "flagged") or (state.state == "done" and FIGURES_DIGEST not in state.result)
     return bad
@@ -1041,7 +1450,7 @@ def main(argv: list[str]) -> int:
     if args.cells or args.check:
         bad = check_cells(study)
         if args.check and bad:
-            print(f"study: {args.study}: {bad} of {len(study.cells)} cells pending, flagged or unsealed", file=sys.stderr)
+            print(f"study: {args.study}: {bad} of {len(study.units)} cells pending, flagged or unsealed", file=sys.stderr)
             return 1
         return 0
     if args.report:
@@ -1049,6 +1458,9 @@ def main(argv: list[str]) -> int:
         print(report_markdown(report))
         return 0
     if args.backend == "ray":
+        if study.chained:
+            raise RecipeError(f"{args.study}: --backend ray runs a study's grid cells whole; a chained study "
+                              "(train_chunk, eval_shard_episodes) runs with --backend local (--jobs N)")
         if args.jobs > 1:
             raise RecipeError("--jobs: Ray runs as many cells at once as its cluster has CPUs for; "
                               "give --jobs with --backend local")
