@@ -839,7 +839,7 @@ def _play_shard(scfg: DictConfig, run: Path, first: int, last: int, *, progress:
         result, _, rollouts = eval_task(scfg, policy, task_i, keep_rollouts=4 if scfg.eval.world_step else 0,
                                         progress=progress, play=shard)
         if scfg.eval.world_step and rollouts:
-            result.world_model_error = policy.world_model_error(rollouts).value
+            result.world_model_error = policy.world_model_error(rollouts)[0].value
         rows.append({**result.summary(), "split": scfg.eval.split, "first_seed": eval_seed(scfg) + 1000 * task_i,
                      "policy_sha256": policy.weights_digest})
     return {"tasks": rows}
@@ -885,6 +885,7 @@ def run_chain_cell(study: Study, cell: ChainCell, *, progress: bool = True) -> d
         result = json.loads(saved.read_text()) if saved.is_file() else None
         if result is None or result["tasks"][0]["policy_sha256"] != weights:  # a killed cell's finished shard
             result = _play_shard(cfg, run, cell.first, cell.last, progress=progress)
+            out.mkdir(parents=True, exist_ok=True)
             write_atomic(saved, json.dumps(result))
         figures = {cell.split: _split_figures(result)}
         record["weights_sha256"] = result["tasks"][0]["policy_sha256"]
@@ -1172,10 +1173,10 @@ def _pool(results: list[dict], split: str) -> SuccessRate:
 
 
 def _paired(a: list[dict], b: list[dict], split: str) -> dict:
-    """Exact McNemar over the (training seed, scene) pairs of the training seeds both arms have
+    """Exact McNemar over the (training seed, scene) pairs of the training seeds both arms have on ``split``
     (:func:`~worldagen_rl.acting.metrics.paired_comparison`); a cell's scenes that the other arm's cell of its
     seed did not play are an :class:`~worldagen_rl.errors.UnmatchedEpisodesError`."""
-    both = {r["cell"]["seed"] for r in a} & {r["cell"]["seed"] for r in b}
+    both = {r["cell"]["seed"] for r in a if split in r["figures"]} & {r["cell"]["seed"] for r in b if split in r["figures"]}
 
     def rows(arm):
         return [{"training seed": r["cell"]["seed"], "scene": seed, "success": ok} for r in arm
