@@ -44,6 +44,33 @@ else. With ``logger`` keys (those of a recipe: ``backend``, ``project``) the
 study logs each finished cell's figures through TorchRL's logger, in
 ``<runs>/logs/study``.
 
+A chained study (``train_chunk`` or ``eval_shard_episodes`` set) is one a whole cell would not fit in a
+sitting of one core (LIBERO: issue 35 asks for cells of at most about an hour). Each training run of the grid
+becomes a chain of cells, each its own small file under ``cells/`` and, with ``--commit``, its own commit:
+
+- ``<regime>-collect-t<k>``: task ``k``'s demonstrations into the store the regime's arms and seeds share
+  (task ``k`` keeps the seeds a whole collection gives it);
+- ``<regime>-<arm>-s<seed>-train<end>``: the run trained from its last checkpoint to step ``end``, every
+  ``train_chunk`` steps and ``train.steps`` (a multiple of ``train.checkpoint_every``): the run's own schedule
+  cut at checkpoints, so the training stream is the uncut run's, bit for bit (the RNGs, optimiser and
+  scheduler resume from the checkpoint; tested);
+- ``<regime>-<arm>-s<seed>-<split>`` or ``...-<split>-<first>-<last>``: episodes ``[first, last)`` of each task
+  of the final weights on a split, ``eval_shard_episodes`` a cell, each the episode the uncut evaluation
+  plays with that seed (the same env build, scene and, on LIBERO's test split, official initial state).
+
+A cell file holds its figures, ``seconds``, ``peak_memory_mb``, the load average before and after, the host,
+the command, the code's commit, what it read of its recipe (``recipe``) and that part's digest
+(``recipe_sha256``), and the digest of the weights it trained or measured (``weights_sha256``); an evaluation
+whose weights are not those its run's last train cell recorded is flagged. A cell runs once the cells before it
+(:meth:`Study.depends`) are done; with ``--jobs 2`` a runner waits while another holds the cell it needs next.
+``--cells`` lists the chain, each pending cell with what it waits for. ``--report`` pools each run's
+evaluation cells, split by split once every shard of it is done, into the figures one cell would have: the
+same rates, Wilson intervals and exact McNemar pairs on (training seed, scene); a LIBERO test scene is one
+official initial state. A machine that starts empty makes again what a cell reads before it runs (the store
+from its seeds; the run from the last checkpoint it has, else from step 0), which that cell's ``seconds``
+then include: keep ``<runs>/`` between machines where that costs more than a cell. A chained study runs on
+the local backend only; it logs no figures (``logger``).
+
 A study file:
 
 .. code-block:: yaml
@@ -63,6 +90,8 @@ A study file:
     dropped:                       # cells not to run, and why (optional)
       demos_25-nowm-s2: the machine was needed elsewhere
     logger: {backend: csv}         # log each finished cell's figures (optional)
+    train_chunk: 1000              # chained (optional): training steps per train cell
+    eval_shard_episodes: 10        # chained (optional): episodes per task one evaluation cell plays
 
 Examples:
     >>> from worldagen_rl.acting.metrics import mcnemar_exact
@@ -1479,7 +1508,6 @@ def main(argv: list[str]) -> int:
     return 0
 
 
-__all__ = ["CELL_READS", "FIGURES_DIGEST", "Cell", "CellState", "Study", "StudyConfig", "build_report", "check_cells",
-           "code_version", "figures_fault", "log_cell", "report_markdown", "run_cell", "run_study", "run_study_on_ray", "seal",
-           "seal_cells",
-           "write_report"]
+__all__ = ["CELL_READS", "FIGURES_DIGEST", "TRAIN_READS", "Cell", "CellState", "ChainCell", "Study", "StudyConfig",
+           "build_report", "check_cells", "code_version", "figures_fault", "log_cell", "report_markdown", "run_cell",
+           "run_chain_cell", "run_study", "run_study_on_ray", "seal", "seal_cells", "write_report"]
