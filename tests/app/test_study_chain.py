@@ -3,6 +3,10 @@ figures of the uncut run; a killed chain resumes at its next cell; runners wait 
 
 import dataclasses
 import json
+import os
+import shutil
+import signal
+import subprocess
 import sys
 import threading
 import time
@@ -20,6 +24,7 @@ from worldagen_rl.recipe import RecipeError
 from worldagen_rl.train.pretrain import pretrain, read_records
 
 HERE = Path(__file__).resolve().parent
+ROOT = HERE.parents[1]
 sys.path[:0] = [str(HERE), str(HERE.parent / "data")]
 from _study_kill import toy_info  # noqa: E402
 from test_study import TINY  # noqa: E402
@@ -132,6 +137,37 @@ def test_a_killed_chunked_sharded_study_resumes_and_gives_the_uncut_runs_figures
     run_study(Study(chained.path), execute=lambda s, c: ran.append(c.name))
     assert ran == [], "a finished chain runs nothing"
 
+    # a machine that starts empty (no stores, no checkpoints) with one shard left: the cell collects the store
+    # again and trains the run again from step 0 before it plays, to the weights its train cell recorded
+    shutil.rmtree(chained.runs)
+    chained.cell_file(chained.chain[5]).unlink()
+    assert Study(chained.path).status(chained.chain[5]).state == "pending"
+    run_study(Study(chained.path), progress=False)
+    again = json.loads(chained.cell_file(chained.chain[5]).read_text())
+    assert again["weights_sha256"] == train4["weights_sha256"] and again["figures"] == test["figures"]
+    assert build_report(Study(chained.path)) == report
+
+
+@pytest.mark.timeout(600)
+def test_a_chain_killed_by_sigkill_in_a_train_cell_resumes_it(tmp_path, monkeypatch):
+    # kill -9 with the checkpoint of the chunk's end renamed into place but ``last`` not yet moved to it:
+    # the rerun trains that chunk from ``last`` again, and the evaluation measures that chunk's weights
+    monkeypatch.setitem(registry._REGISTRY, "toy/Reach", toy_info())  # the toy the killed process plays
+    path = _study(tmp_path, "sigkill", arms={"wm": ["model.world_model=true"]}, train_chunk=2,
+                  validation_episodes=1, test_episodes=0)
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, str(HERE / "_study_kill.py"), "before_pointer", "4", str(path)],
+                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=500)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr[-3000:]
+    study = Study(path)
+    assert [study.status(c).state for c in study.chain] == ["done", "done", "pending", "pending"]
+    run_study(study, progress=False)
+    train4 = json.loads(study.cell_file(study.chain[2]).read_text())
+    assert train4["figures"]["from_step"] == 2
+    assert [r["step"] for r in read_records(study.run_dir(study.cells[0]) / "losses.jsonl")] == [1, 2, 3, 4]
+    assert json.loads(study.cell_file(study.chain[3]).read_text())["weights_sha256"] == train4["weights_sha256"]
+    assert all(study.status(c).state == "done" for c in study.chain)
+
 
 def _fake(study, cell, outcomes=(True, False, True), weights="w" * 64):
     """A chain cell's result as run_chain_cell writes it, without running anything."""
@@ -242,3 +278,22 @@ def test_bad_chain_keys_are_one_line(tmp_path, toy_env):
         from worldagen_rl.app.study import main
 
         main([str(_study(tmp_path, "ray", train_chunk=2)), "--backend", "ray"])
+
+
+def test_commit_puts_each_chain_cell_in_its_own_commit(tmp_path, toy_env, monkeypatch):
+    repo = tmp_path / "repo"
+    repo.mkdir()
+    git = lambda *a: subprocess.run(["git", *a], cwd=repo, check=True, capture_output=True, text=True).stdout
+    git("init", "-q")
+    git("config", "user.email", "t@t"), git("config", "user.name", "t")
+    (repo / "x").write_text("x")
+    git("add", "x"), git("commit", "-qm", "first")
+    path = _study(repo, "c", train_chunk=2, eval_shard_episodes=2)
+    study = Study(path)
+    run_study(study, commit=True, execute=lambda s, c: study_mod.seal(_fake(s, c)) | {"seconds": 1.0})
+    subjects = git("log", "--format=%s").splitlines()[::-1][1:]
+    assert len(subjects) == len(study.chain)
+    assert subjects[0] == "study toy_chain: cell few-collect-t0: 2 demonstrations in the store (2 attempts) (1 s)"
+    assert subjects[1] == "study toy_chain: cell few-wm-s0-train2: steps 0-2, weights wwwwwwwwwwww (1 s)"
+    assert subjects[4] == "study toy_chain: cell few-wm-s0-test-0-2: test 50% of 2 (1 s)"
+    assert git("show", "--name-only", "--format=", "HEAD").split() == ["c/results/cells/few-nowm-s0-test-2-3.json"]

@@ -102,6 +102,7 @@ Examples:
 from __future__ import annotations
 
 import contextlib
+import copy
 import fcntl
 import hashlib
 import json
@@ -369,9 +370,9 @@ class Study:
 
     def recipe(self, cell: Cell, split: str | None = None) -> DictConfig:
         """The cell's resolved recipe; with ``split``, the one its evaluation on that split runs."""
-        if (cell, split) not in self._recipes:
+        if (cell, split) not in self._recipes:  # loaded once (a chain asks often), a copy each time (runs change theirs)
             self._recipes[cell, split] = self._recipe(cell, split)
-        return self._recipes[cell, split]
+        return copy.deepcopy(self._recipes[cell, split])
 
     def _recipe(self, cell: Cell, split: str | None) -> DictConfig:
         extra = []
@@ -837,13 +838,15 @@ def _train_to(cfg: DictConfig, end: int, *, progress: bool) -> dict:
     (a checkpoint: the run's own schedule, ``train.steps``, cut there); nothing where that checkpoint exists.
     Returns the step it started from and the pretraining's summary (``None``: nothing trained)."""
     run = Path(cfg.out_dir)
-    if _step_weights(run, end) is not None:
-        return {"from_step": end, "summary": None}
-    run_collect(cfg, progress=progress)  # a machine that started empty: the store again, from the same seeds
     start = _checkpoint_step(latest_checkpoint(run)) if (run / "checkpoints").is_dir() else 0
+    # trained where ``last`` has reached the step (a checkpoint renamed into place before a kill moved ``last``
+    # to it is trained again: the resume starts from ``last``)
+    if start >= end and _step_weights(run, end) is not None:
+        return {"from_step": end, "summary": None}
     if start > end:
         raise RecipeError(f"{run}: holds checkpoints past step {end} but not step {end} itself; "
                           f"move the run folder away to train it again")
+    run_collect(cfg, progress=progress)  # a machine that started empty: the store again, from the same seeds
     _note_start(run)
     summary = pretrain(cfg, progress=progress, stop_after=None if end >= cfg.train.steps else end - start)
     if _step_weights(run, end) is None:
@@ -851,7 +854,7 @@ def _train_to(cfg: DictConfig, end: int, *, progress: bool) -> dict:
     return {"from_step": start, "summary": summary}
 
 
-def _play_shard(scfg: DictConfig, run: Path, first: int, last: int, *, progress: bool) -> dict:
+def _play_shard(scfg: DictConfig, checkpoint: Path, first: int, last: int, *, progress: bool) -> dict:
     """Episodes ``[first, last)`` of each task of ``scfg``'s split, each the episode the whole split's
     evaluation (:func:`~worldagen_rl.acting.evaluate.run_eval`) plays with that seed: the same env build
     (the task's first seed), scenes and initial states. Returns ``run_eval``'s ``tasks`` rows."""
@@ -862,7 +865,7 @@ def _play_shard(scfg: DictConfig, run: Path, first: int, last: int, *, progress:
         return play_episodes(cfg, policy, task, list(seeds)[first:last], scene_seed=int(seeds[0]), **kwargs)
 
     torch.manual_seed(eval_seed(scfg))  # as run_eval seeds
-    policy, _ = load_checked_policy(scfg, str(run))
+    policy, _ = load_checked_policy(scfg, str(checkpoint))
     rows = []
     for task_i, task in enumerate(task_names(scfg)):
         result, _, rollouts = eval_task(scfg, policy, task_i, keep_rollouts=4 if scfg.eval.world_step else 0,
@@ -913,7 +916,8 @@ def run_chain_cell(study: Study, cell: ChainCell, *, progress: bool = True) -> d
         weights = _step_weights(run, final)
         result = json.loads(saved.read_text()) if saved.is_file() else None
         if result is None or result["tasks"][0]["policy_sha256"] != weights:  # a killed cell's finished shard
-            result = _play_shard(cfg, run, cell.first, cell.last, progress=progress)
+            result = _play_shard(cfg, run / "checkpoints" / f"step-{final:06d}", cell.first, cell.last,
+                                 progress=progress)
             out.mkdir(parents=True, exist_ok=True)
             write_atomic(saved, json.dumps(result))
         figures = {cell.split: _split_figures(result)}
