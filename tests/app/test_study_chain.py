@@ -161,9 +161,12 @@ def test_a_chain_killed_by_sigkill_in_a_train_cell_resumes_it(tmp_path, monkeypa
     assert proc.returncode == -signal.SIGKILL, proc.stderr[-3000:]
     study = Study(path)
     assert [study.status(c).state for c in study.chain] == ["done", "done", "pending", "pending"]
+    killed = sha256_file(study.run_dir(study.cells[0]) / "checkpoints" / "step-000004" / "model.safetensors")
     run_study(study, progress=False)
     train4 = json.loads(study.cell_file(study.chain[2]).read_text())
     assert train4["figures"]["from_step"] == 2
+    # steps 3 and 4 trained again in this process from the killed one's step 2: the same weights, bit for bit
+    assert train4["weights_sha256"] == killed
     assert [r["step"] for r in read_records(study.run_dir(study.cells[0]) / "losses.jsonl")] == [1, 2, 3, 4]
     assert json.loads(study.cell_file(study.chain[3]).read_text())["weights_sha256"] == train4["weights_sha256"]
     assert all(study.status(c).state == "done" for c in study.chain)
@@ -272,6 +275,9 @@ def test_a_chain_cell_of_another_recipe_is_superseded_and_other_weights_are_flag
 def test_bad_chain_keys_are_one_line(tmp_path, toy_env):
     with pytest.raises(RecipeError, match=r"train_chunk: 3 is not a multiple of cell few-wm-s0's train.checkpoint_every"):
         Study(_study(tmp_path, "odd", train_chunk=3))
+    with pytest.raises(RecipeError, match="test_episodes: 3, but cell few-wm-s0's eval.init_states names 2 initial"):
+        Study(_study(tmp_path, "states", train_chunk=2, overrides=["env.name=toy/Reach", *STEPS,
+                                                                    "eval.init_states=[0,1]"]))
     with pytest.raises(RecipeError, match="eval_shard_episodes: expected a number >= 0"):
         Study(_study(tmp_path, "neg", eval_shard_episodes=-1))
     with pytest.raises(RecipeError, match="--backend ray runs a study's grid cells whole"):

@@ -426,6 +426,10 @@ class Study:
             if chunk < train.steps and chunk % train.checkpoint_every:
                 raise RecipeError(f"{self.path}: train_chunk: {chunk} is not a multiple of cell {cell.name}'s "
                                   f"train.checkpoint_every ({train.checkpoint_every}): a train cell ends at a checkpoint")
+            states = list(self.recipe(cell).eval.init_states)
+            if s.test_episodes and states and len(states) != s.test_episodes:  # a shard is a range of them
+                raise RecipeError(f"{self.path}: test_episodes: {s.test_episodes}, but cell {cell.name}'s "
+                                  f"eval.init_states names {len(states)} initial states: give one per test episode")
             ends = [*range(chunk, train.steps, chunk), train.steps]
             chain += [ChainCell("train", cell.regime, cell.arm, cell.seed, end=end) for end in ends]
             for split in SPLITS:
@@ -1445,7 +1449,8 @@ def check_cells(study: Study) -> int:
         state = study.status(cell)
         if isinstance(cell, ChainCell) and state.state == "pending" and state.result is None:
             waits = [d.name for d in study.depends(cell) if study.status(d).state != "done"]
-            state = CellState("pending", f"after {', '.join(waits)}" if waits else "ready to run")
+            named = ", ".join(waits) if len(waits) <= 3 else f"{len(waits)} cells, {waits[0]} ... {waits[-1]}"
+            state = CellState("pending", f"after {named}" if waits else "ready to run")
         print(state.line(cell.name))
         bad += state.state in ("pending", "flagged") or (state.state == "done" and FIGURES_DIGEST not in state.result)
     return bad
