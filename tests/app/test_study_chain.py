@@ -16,7 +16,7 @@ import pytest
 import torch
 
 from worldagen_rl.app import study as study_mod
-from worldagen_rl.app.study import ChainCell, Study, build_report, run_chain_cell, run_study
+from worldagen_rl.app.study import Study, build_report, run_chain_cell, run_study
 from worldagen_rl.acting.metrics import SuccessRate
 from worldagen_rl.envs import registry
 from worldagen_rl.io import sha256_file
