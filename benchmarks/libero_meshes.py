@@ -27,7 +27,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import torch  # noqa: E402,F401 - before LIBERO (robosuite first crashes when triton loads)
 
 from worldagen_rl.envs.libero_env import make_libero_env  # noqa: E402
-from worldagen_rl.envs.render import EXPENSIVE_SCENE_FLAGS, cluster_visual_meshes  # noqa: E402
+from worldagen_rl.envs.render import cluster_visual_meshes, fast_render_model, fast_render_scene  # noqa: E402
 
 import mujoco  # noqa: E402  - after the toolkit: mujoco first, then tensordict, crashes
 import numpy as np  # noqa: E402
@@ -38,8 +38,7 @@ CAMERAS = ("agentview", "robot0_eye_in_hand")
 
 def _frames(model, data, camera: str, size: int, count: int) -> tuple[np.ndarray, float]:
     renderer = mujoco.Renderer(model, size, size)
-    for flag in EXPENSIVE_SCENE_FLAGS:
-        renderer.scene.flags[flag] = 0
+    fast_render_scene(renderer.scene)
     option = mujoco.MjvOption()
     option.geomgroup[:] = 0
     option.geomgroup[1] = 1  # robosuite's and LIBERO's visual geoms
@@ -59,7 +58,7 @@ def run(grids=(None, 48, 32, 24, 16), size: int = 64, frames: int = 25) -> dict:
     env.reset()
     sim = env.base_env.sim_env.env.sim
     model, data = sim.model._model, sim.data._data
-    model.vis.quality.offsamples = 0
+    fast_render_model(model)
     faces = (model.mesh_face.copy(), model.mesh_facenormal.copy(), model.mesh_facetexcoord.copy(),
              model.mesh_facenum.copy())
     rows, plain = [], {}

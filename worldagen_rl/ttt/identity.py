@@ -34,7 +34,7 @@ import functools
 import json
 import os
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -57,17 +57,15 @@ __all__ = [
 ]
 
 
-def _read_by(schema=Recipe, prefix: str = "", group: tuple[str, ...] = ()) -> dict[str, tuple[str, ...]]:
-    """Every recipe key some kept result reads, with the results that read it: the fields' ``read_by``
-    metadata, a group field's standing for those of its keys that declare none."""
-    out: dict[str, tuple[str, ...]] = {}
+def _leaves(schema=Recipe, prefix: str = "", group: tuple[str, ...] = ()) -> Iterator[tuple[str, tuple, Any]]:
+    """Every recipe key, the kept results that read it and its field: the field's ``read_by`` metadata, a group
+    field's standing for those of its keys that declare none."""
     for f in dataclasses.fields(schema):
         kinds = tuple(f.metadata.get("read_by", group))
         if dataclasses.is_dataclass(f.default_factory):  # a group: Recipe.env, Recipe.ttt, ...
-            out.update(_read_by(f.default_factory, f"{prefix}{f.name}.", kinds))
-        elif kinds:
-            out[prefix + f.name] = kinds
-    return out
+            yield from _leaves(f.default_factory, f"{prefix}{f.name}.", kinds)
+        else:
+            yield prefix + f.name, kinds, f
 
 
 #: Each recipe key that kept TTT results are computed from, with those results (kinds of
@@ -76,21 +74,10 @@ def _read_by(schema=Recipe, prefix: str = "", group: tuple[str, ...] = ()) -> di
 #: (``<heldout_dir>/adapted``), the adapters' names, a run's calibration (``calibration.json``). Derived from
 #: the recipe fields' ``read_by`` metadata, never written by hand. Every kept result is also keyed on its scene
 #: (its file's name) and on the policy's weights digest; a setting it does not list never invalidates it.
-READ_BY: dict[str, tuple[str, ...]] = _read_by()
-
-def _added(schema=Recipe, prefix: str = "") -> dict[str, Any]:
-    """The keys declared ``read_by(..., added=True)``, with their defaults."""
-    out: dict[str, Any] = {}
-    for f in dataclasses.fields(schema):
-        if dataclasses.is_dataclass(f.default_factory):
-            out.update(_added(f.default_factory, f"{prefix}{f.name}."))
-        elif f.metadata.get("added"):
-            out[prefix + f.name] = f.default
-    return out
-
-
-#: settings newer than the kept results, with their defaults: at the default they enter no key
-ADDED: dict[str, Any] = _added()
+READ_BY: dict[str, tuple[str, ...]] = {key: kinds for key, kinds, _ in _leaves() if kinds}
+#: settings newer than the kept results (``read_by(..., added=True)``), with their defaults: at the default they
+#: enter no key
+ADDED: dict[str, Any] = {key: f.default for key, _, f in _leaves() if f.metadata.get("added")}
 #: :data:`READ_BY` turned round: the keys each kind of kept result reads, in the recipe's order
 DEPENDS_ON: dict[str, tuple[str, ...]] = {kind: tuple(k for k, kinds in READ_BY.items() if kind in kinds)
                                           for kind in KEPT_RESULTS}
