@@ -22,6 +22,7 @@ from worldagen_rl.ttt.detect import run_detect
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "acting"))
 import _ray_toy  # noqa: E402
+from _close import close  # noqa: E402
 
 TINY = [
     "env.name=toy/Reach", "model.depth=1", "model.width=32", "model.heads=2", "model.kv_heads=2", "model.head_dim=16",
@@ -63,17 +64,6 @@ def _without(scene: dict) -> dict:
     return out
 
 
-def _close(got, want) -> bool:
-    """Equal, floats to 1e-5 relative (the same scene in two processes can differ in the last bits)."""
-    if isinstance(want, dict):
-        return isinstance(got, dict) and set(got) == set(want) and all(_close(got[k], want[k]) for k in want)
-    if isinstance(want, list):
-        return isinstance(got, list) and len(got) == len(want) and all(map(_close, got, want))
-    if isinstance(want, float):
-        return got == pytest.approx(want, rel=1e-5, abs=1e-9)
-    return got == want
-
-
 def _logged(folder: Path) -> dict:
     return {p.relative_to(folder): p.read_text() for p in folder.rglob("*.csv")}
 
@@ -96,7 +86,7 @@ def test_ttt_on_ray_plays_the_local_scenes_survives_a_killed_worker_and_a_rerun_
     for here, there in zip(local["scenes"], on_ray["scenes"]):
         for side in ("before", "after"):  # the same episodes, each once: the retried scene was played whole
             assert there[side]["per_episode"] == here[side]["per_episode"] and len(here[side]["per_episode"]) == 4
-        assert _close(_without(there), _without(here)), (there, here)
+        assert close(_without(there), _without(here)), (there, here)
         # each scene says where it ran; its adapter is the local run's file, in the policy folder's adapters/
         assert there["worker"]["host"] and there["worker"]["processor"] and there["worker"]["pid"]
         assert "worker" not in here
@@ -127,7 +117,7 @@ def test_detect_on_ray_gives_the_local_errors(policy_run, cluster, tmp_path):
     workers = on_ray.pop("workers")
     assert sorted(workers) == ["toy/Reach 0 mass seed 1", "toy/Reach 0 mass seed 2", "toy/Reach calibration"]
     assert all(w["host"] and w["processor"] for w in workers.values())
-    assert _close(json.loads(json.dumps(on_ray)), json.loads(json.dumps(local)))
+    assert close(json.loads(json.dumps(on_ray)), json.loads(json.dumps(local)))
     assert local["tasks"]["toy/Reach"]["errors"]["calibration"]
     assert _logged(tmp_path / "local" / "logs") == _logged(tmp_path / "ray" / "logs")
 
@@ -153,7 +143,7 @@ def test_auto_trigger_and_online_ttt_on_ray_play_the_local_scenes(policy_run, cl
     on_ray = loop.run_ttt(_recipe(policy_run, tmp_path / "ray", *overrides, "eval.backend=ray"), progress=False)
     (here,), (there,) = local["scenes"], on_ray["scenes"]
     assert there["after"]["per_episode"] == here["after"]["per_episode"]
-    assert _close(_without(there), _without(here)), (there, here)
+    assert close(_without(there), _without(here)), (there, here)
     if mode == ["ttt.trigger=auto"]:  # the driver calibrated on Ray: the local threshold, in the run's calibration.json
         assert there["detection"]["threshold"] == pytest.approx(here["detection"]["threshold"], rel=1e-5)
         assert (tmp_path / "ray" / "ttt" / "calibration.json").is_file()

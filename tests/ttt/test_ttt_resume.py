@@ -17,6 +17,7 @@ import pytest
 import torch
 
 import _toy_ttt
+from _close import close
 from worldagen_rl.io import sha256_file
 from worldagen_rl.recipe import RecipeError
 from worldagen_rl.train.checkpoint import CheckpointError
@@ -46,18 +47,6 @@ def _figures(scene: dict) -> dict:
     out["adapter_sha256"] = scene["adapter_sha256"] is not None
     out["adaptation"] = {k: v for k, v in scene["adaptation"].items() if k not in TIMES}
     return out
-
-
-def _close(got, want) -> bool:
-    """Equal, floats to 1e-5 relative: the same scene in two processes can differ in the last bits
-    (CPU kernels pick their vector paths by memory alignment)."""
-    if isinstance(want, dict):
-        return isinstance(got, dict) and set(got) == set(want) and all(_close(got[k], want[k]) for k in want)
-    if isinstance(want, list):
-        return isinstance(got, list) and len(got) == len(want) and all(map(_close, got, want))
-    if isinstance(want, float):
-        return got == pytest.approx(want, rel=1e-5, abs=1e-9)
-    return got == want
 
 
 def _run(out: Path, scenes=_toy_ttt.SCENES):
@@ -91,13 +80,13 @@ def test_sigkill_then_rerun_keeps_finished_scenes(name, reference, tmp_path):
     assert len(scenes) == finished
     kept = {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in scenes}
     for p in scenes:  # what survived is complete and is the uninterrupted run's
-        assert any(_close(_figures(json.loads(p.read_bytes())["result"]), want) for want in reference), p.name
+        assert any(close(_figures(json.loads(p.read_bytes())["result"]), want) for want in reference), p.name
     if finished:
         partial = json.loads((out / "ttt_partial.json").read_text())  # never torn; written after the scene file
         assert len(partial["scenes"]) in (finished - 1, finished)
 
     parts, payload = _run(out)
-    assert _close([_figures(s) for s in payload["scenes"]], reference)
+    assert close([_figures(s) for s in payload["scenes"]], reference)
     assert len(parts.evaluate.calls) == 2 * (3 - finished), "a finished scene is not measured again"
     for file, (data, mtime) in kept.items():
         assert (out / "scenes" / file).read_bytes() == data and (out / "scenes" / file).stat().st_mtime_ns == mtime
@@ -193,7 +182,7 @@ def test_a_non_finite_loss_stops_the_run_naming_it_and_the_rerun_resumes(tmp_pat
 
     monkeypatch.setattr(WorldAgenLoss, "forward", real_forward)
     parts, payload = _run(tmp_path, scenes=_toy_ttt.SCENES[:2])
-    assert len(parts.evaluate.calls) == 2 and _close([_figures(s) for s in payload["scenes"]], reference[:2])
+    assert len(parts.evaluate.calls) == 2 and close([_figures(s) for s in payload["scenes"]], reference[:2])
 
 
 #: the committed TTT folders and the README commands that made them (each a resume of its committed files):
