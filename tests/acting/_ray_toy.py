@@ -95,3 +95,25 @@ def cluster(tmp_path_factory):
     ray_init(tmp)
     yield tmp
     ray.shutdown()
+
+
+def trained_run(tmp_path_factory, overrides: list[str]):
+    """A tiny policy trained on the toy env's demos (the recipe of ``overrides`` in a fresh run folder); yields
+    the recipe. The toy env is registered here for its lifetime.
+
+    Each test module makes it its fixture, with its own overrides (see tests/acting/test_ray_backend.py).
+    """
+    from worldagen_rl.data.collect import collect_demos
+    from worldagen_rl.envs import registry
+    from worldagen_rl.recipe import load_recipe
+    from worldagen_rl.train.pretrain import pretrain
+
+    registry._REGISTRY["toy/Reach"] = toy_entry()
+    run = tmp_path_factory.mktemp("run")
+    cfg = load_recipe(None, [f"out_dir={run}", f"data.store={run}/demos", *overrides])
+    collect_demos("toy/Reach", cfg.data.store, cfg.data.episodes, seed=cfg.data.seed, size=cfg.env.size,
+                  max_steps=cfg.env.horizon, action_noise=cfg.data.action_noise,
+                  stop_after_success=cfg.data.stop_after_success, progress=False)
+    pretrain(cfg, progress=False)
+    yield cfg
+    registry._REGISTRY.pop("toy/Reach", None)

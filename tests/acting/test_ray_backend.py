@@ -12,10 +12,7 @@ from worldagen_rl.acting.evaluate import run_eval  # noqa: E402
 from worldagen_rl.acting.policy_env import load_policy  # noqa: E402
 from worldagen_rl.acting.ray_backend import PolicyFiles, RayEpisodes, connect  # noqa: E402
 from worldagen_rl.errors import CheckpointError, PolicyFolderError  # noqa: E402
-from worldagen_rl.envs import registry  # noqa: E402
 from worldagen_rl.recipe import RecipeError, load_recipe  # noqa: E402
-from worldagen_rl.app.jobs import run_collect  # noqa: E402
-from worldagen_rl.train.pretrain import pretrain  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _ray_toy  # noqa: E402
@@ -36,13 +33,7 @@ cluster = pytest.fixture(scope="module")(_ray_toy.cluster)
 
 @pytest.fixture(scope="module")
 def policy_run(tmp_path_factory):
-    registry._REGISTRY["toy/Reach"] = _ray_toy.toy_entry()
-    run = tmp_path_factory.mktemp("run")
-    cfg = load_recipe(None, [f"out_dir={run}", f"data.store={run}/demos", *TINY])
-    run_collect(cfg, progress=False)
-    pretrain(cfg, progress=False)
-    yield cfg
-    registry._REGISTRY.pop("toy/Reach", None)
+    yield from _ray_toy.trained_run(tmp_path_factory, TINY)
 
 
 def _without_timing(result, drop=("seconds", "workers", "policy")):

@@ -13,10 +13,7 @@ from pathlib import Path
 import pytest
 from omegaconf import OmegaConf
 
-from worldagen_rl.data.collect import collect_demos
-from worldagen_rl.envs import registry
 from worldagen_rl.recipe import load_recipe
-from worldagen_rl.train.pretrain import pretrain
 from worldagen_rl.ttt import loop
 from worldagen_rl.ttt.detect import run_detect
 
@@ -42,14 +39,7 @@ cluster = pytest.fixture(scope="module")(_ray_toy.cluster)
 
 @pytest.fixture(scope="module")
 def policy_run(tmp_path_factory):
-    registry._REGISTRY["toy/Reach"] = _ray_toy.toy_entry()
-    run = tmp_path_factory.mktemp("run")
-    cfg = load_recipe(None, [f"out_dir={run}", f"data.store={run}/demos", *TINY])
-    collect_demos("toy/Reach", cfg.data.store, cfg.data.episodes, seed=cfg.data.seed, size=cfg.env.size,
-                  max_steps=cfg.env.horizon, stop_after_success=cfg.data.stop_after_success, progress=False)
-    pretrain(cfg, progress=False)
-    yield cfg
-    registry._REGISTRY.pop("toy/Reach", None)
+    yield from _ray_toy.trained_run(tmp_path_factory, TINY)
 
 
 def _recipe(cfg, out, *overrides):
