@@ -7,6 +7,8 @@ from pathlib import Path
 import pytest
 
 from worldagen_rl.cli import main
+from worldagen_rl.envs.libero_env import libero_available
+from worldagen_rl.recipe import load_recipe, task_names
 
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 # the papers' datasets, not made here: their recipes are validated in test_recipe.py and their readers tested on
@@ -16,7 +18,7 @@ DATASET_RECIPES = ("libero_10", "calvin")
 PRETRAIN = sorted(p for p in RECIPES.glob("*/pretrain.yaml") if p.parent.name not in DATASET_RECIPES + ("_base",))
 TINY = [
     "model.depth=1", "model.width=32", "model.heads=2", "model.kv_heads=2", "model.head_dim=16",
-    "model.mlp_width=64", "env.size=32", "data.batch_size=4", "data.workers=1", "train.threads=1",
+    "model.mlp_width=64", "env.size=32", "data.workers=1", "train.threads=1",
     "train.log_every=1", "logger.backend=",
     # one short expert episode per task, kept whether or not the expert finishes in time
     "data.episodes=1", "data.keep_failed=true", "env.horizon=30", "train.steps=1",
@@ -29,11 +31,29 @@ def test_every_recipe_folder_is_run_or_named_as_a_dataset_recipe():
     assert set(DATASET_RECIPES) <= folders and len(PRETRAIN) >= 10
 
 
+def _tasks(path: Path) -> list[str]:
+    return task_names(load_recipe(path))
+
+
+def _case(path: Path):
+    """A recipe's case; a LIBERO recipe's runs in the LIBERO venv (``-m libero``) and is skipped elsewhere."""
+    on_libero = any(name.startswith("libero/") for name in _tasks(path))
+    marks = [pytest.mark.libero, pytest.mark.skipif(not libero_available(), reason="LIBERO lives in its own venv (scripts/libero_venv.sh)")]
+    return pytest.param(path, id=path.parent.name, marks=marks if on_libero else [])
+
+
+def test_libero_recipes_are_run_in_the_libero_venv():
+    libero = [p.parent.name for p in PRETRAIN if any(n.startswith("libero/") for n in _tasks(p))]
+    assert {"libero_object", "libero_spatial"} <= set(libero)
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(900)
-@pytest.mark.parametrize("path", PRETRAIN, ids=[p.parent.name for p in PRETRAIN])
+@pytest.mark.parametrize("path", [_case(p) for p in PRETRAIN])
 def test_recipe_collects_and_trains_one_step(path, tmp_path):
-    run = [f"out_dir={tmp_path}/run", f"data.store={tmp_path}/demos", *TINY]
+    # four windows per task: a multi-task recipe's batch gives each task an equal share
+    batch = 4 * len(_tasks(path))
+    run = [f"out_dir={tmp_path}/run", f"data.store={tmp_path}/demos", f"data.batch_size={batch}", *TINY]
     assert main(["collect", str(path), *run]) == 0
     assert main(["pretrain", str(path), *run]) == 0
     losses = [json.loads(line) for line in (tmp_path / "run" / "losses.jsonl").read_text().splitlines()]

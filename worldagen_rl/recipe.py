@@ -244,6 +244,10 @@ class TTTConfig:
     val_fraction: float = field(default=0.25, metadata=read_by("adaptation"))
     # steps without a lower held-out loss_obs before early stopping stops
     patience: int = field(default=2, metadata=read_by("adaptation"))
+    # share of the exploration's windows (the last explorations', after early stopping's) that judge whether a
+    # scene's adaptation is kept: undone (the policy as pretrained, the figures after are the ones before) unless
+    # its loss_obs there fell (0: off; issue 35's guard)
+    guard_fraction: float = field(default=0.0, metadata=read_by("adaptation", added=True))
     # shifted expert episodes for the world-model loss
     heldout_episodes: int = field(default=4, metadata=read_by("before"))
     # the pretrained policy's own episodes in the scene (ttt.frames steps each), the second world-model loss (0: off)
@@ -356,7 +360,7 @@ _SHARES = ("data.missed_grasps", "optim.min_lr_ratio")
 #: dropout probabilities in [0, 1)
 _DROPOUTS = ("model.dropout", "ttt.dropout")
 #: numeric keys checked elsewhere in :func:`_check_values` (``model.encoder_kernel`` is a choice)
-_OTHER_NUMBERS = ("model.encoder_kernel", "eval.replan_interval", "ttt.seeds", "eval.init_states", "ttt.val_fraction", "train.eval_every",
+_OTHER_NUMBERS = ("model.encoder_kernel", "eval.replan_interval", "ttt.seeds", "eval.init_states", "ttt.val_fraction", "ttt.guard_fraction", "train.eval_every",
                   "train.peak_flops")
 
 
@@ -470,6 +474,12 @@ def _check_values(cfg: DictConfig, where: str) -> None:
     _check_seeds(cfg, fail)
     if not 0.0 <= cfg.ttt.val_fraction < 1.0:
         fail("ttt.val_fraction", f"expected a share in [0, 1), got {cfg.ttt.val_fraction}")
+    if not 0.0 <= cfg.ttt.guard_fraction < 1.0 or cfg.ttt.val_fraction + cfg.ttt.guard_fraction >= 1.0:
+        fail("ttt.guard_fraction", f"expected a share in [0, 1) that leaves windows to train on beside "
+                                   f"ttt.val_fraction={cfg.ttt.val_fraction}, got {cfg.ttt.guard_fraction}")
+    if cfg.ttt.guard_fraction > 0 and cfg.ttt.online:
+        fail("ttt.guard_fraction", "the guard judges an adaptation made before acting; ttt.online adapts while "
+                                   "acting (set one of them off)")
     if cfg.ttt.patience < 1:
         fail("ttt.patience", f"expected a positive integer, got {cfg.ttt.patience}")
     if cfg.ttt.online and cfg.ttt.trigger == "never":

@@ -245,3 +245,49 @@ def test_the_optimiser_is_one_record_whose_defaults_are_the_recipes():
                                                momentum=0.9)
     opt = ttt_optimizer([torch.nn.Parameter(torch.zeros(1))], settings.optim)
     assert type(opt).__name__ == "SGD" and opt.param_groups[0]["lr"] == 0.002 and opt.param_groups[0]["momentum"] == 0.9
+
+
+def test_the_guard_undoes_an_adaptation_that_raised_loss_obs_on_its_own_windows(lora_model):
+    model, adapters = lora_model
+    loss = _Loss(model)
+    windows = _windows(model, batch=8)
+    before = {k: v.clone() for k, v in adapters.state_dict("scene").items()}
+    start = observation_loss(loss, windows[6:])
+    hook = TTTHook(model, adapters=adapters, guard_fraction=0.25)
+    # a rate far too high: the steps on windows 0-5 make the guard's windows 6-7 worse
+    history = hook.run_steps(loss, windows, steps=3, optim=OptimizerSettings(lr=1.0))
+    assert len(history) == 3 and hook.last_batch.shape[0] == 6  # the guard's windows were never trained on
+    guard = hook.guard
+    assert guard.loss[0] == pytest.approx(start, rel=1e-6) and guard.loss[1] > guard.loss[0]
+    assert guard.kept is False
+    after = adapters.state_dict("scene")
+    assert all(torch.equal(before[k], after[k]) for k in before)  # undone: the fresh adapter, bit for bit
+
+
+def test_the_guard_keeps_an_adaptation_that_lowered_loss_obs_on_its_windows(lora_model):
+    model, adapters = lora_model
+    loss = _Loss(model)
+    windows = _windows(model, batch=8)
+    windows = torch.cat([windows[:4], windows[:4]])  # the guard's windows repeat the training ones: steps help them
+    before = {k: v.clone() for k, v in adapters.state_dict("scene").items()}
+    hook = TTTHook(model, adapters=adapters, guard_fraction=0.5)
+    hook.run_steps(loss, windows, steps=2, optim=OptimizerSettings(lr=5e-3))
+    assert hook.guard.kept is True and hook.guard.loss[1] < hook.guard.loss[0]
+    after = adapters.state_dict("scene")
+    assert any(not torch.equal(before[k], after[k]) for k in before)
+
+
+def test_the_guard_and_early_stopping_hold_out_disjoint_windows(lora_model):
+    model, adapters = lora_model
+    loss = _Loss(model)
+    windows = _windows(model, batch=8)
+    val, guarded = observation_loss(loss, windows[4:6]), observation_loss(loss, windows[6:])
+    assert val != guarded
+    hook = TTTHook(model, adapters=adapters, val_fraction=0.25, guard_fraction=0.25)
+    hook.run_steps(loss, windows, steps=2, optim=OptimizerSettings(lr=1e-3))
+    # in exploration order: windows 0-3 train, 4-5 stop early, 6-7 (the last explorations') guard
+    assert hook.last_batch.shape[0] == 4
+    assert hook.stepper.stopper.history[0] == pytest.approx(val, rel=1e-6)
+    assert hook.guard.loss[0] == pytest.approx(guarded, rel=1e-6)
+    with pytest.raises(ValueError, match="ttt.guard_fraction"):
+        TTTHook(model, adapters=adapters, val_fraction=0.5, guard_fraction=0.5)

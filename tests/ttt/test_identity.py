@@ -108,3 +108,12 @@ def test_a_setting_added_after_results_were_kept_enters_their_keys_only_when_set
     assert "env.mesh_cells" not in recipe_values(plain) and recipe_values(set_)["env.mesh_cells"] == 32
     assert before_key(named, "p") != before_key(set_, "p")
     assert READ_BY["env.mesh_cells"] == ("before", "calibration") and "eval.backend" not in READ_BY
+
+
+def test_the_guard_is_read_by_the_adaptation_alone_and_only_where_it_is_on():
+    settings = lambda *o: TTTSettings.from_recipe(load_recipe(None, list(o)))  # noqa: E731
+    assert READ_BY["ttt.guard_fraction"] == ("adaptation",)
+    assert "ttt.guard_fraction" not in recipe_values(load_recipe(None))  # off: the kept keys as they were
+    on = settings("ttt.guard_fraction=0.25")
+    assert adaptation_key(on, "k") != adaptation_key(settings(), "k")
+    assert before_key(load_recipe(None, ["ttt.guard_fraction=0.25"]), "p") == before_key(load_recipe(None), "p")

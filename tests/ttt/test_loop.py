@@ -190,6 +190,27 @@ def test_full_fine_tuning_scene_is_undone_exactly(toy, tmp_path):
     assert all(torch.equal(v, weights[k]) for k, v in model.state_dict().items())
 
 
+def test_a_scene_whose_adaptation_the_guard_refuses_keeps_the_pretrained_policy(toy, tmp_path):
+    model, make_env, heldout = toy
+    weights = {k: v.clone() for k, v in model.state_dict().items()}
+    parts = _parts(model, make_env, heldout)
+    # steps far too long (SGD at 1e4 on a gradient clipped to 0.1): the steps on the first exploration's windows
+    # raise loss_obs on the second's, the guard's
+    settings = _settings(scenes=[{"mass": 2.0}], optimizer="sgd", lr=1e4, steps=2, guard_fraction=0.5)
+    (result,) = run_scenes(parts, settings, tmp_path, progress=False)
+    adaptation = result["adaptation"]
+    assert adaptation["guard_kept"] is False and adaptation["guard_loss"][1] >= adaptation["guard_loss"][0]
+    assert adaptation["windows"] == 2 and adaptation["steps"] == 2  # trained on the first exploration's 2 windows
+    assert result["after"] == result["before"] and result["adapter_file"] is None
+    assert [c[3] for c in parts.evaluate.calls] == [False]  # undone: nothing to measure again
+    assert not list(tmp_path.glob("frames_*.png"))
+    assert all(torch.equal(v, weights[k]) for k, v in model.state_dict().items())
+    payload = write_report([result], tmp_path, None)
+    assert payload["overall"]["guard_refused"] == 1
+    table = (tmp_path / "ttt.md").read_text()
+    assert "no (refused by the guard)" in table and "1 of 1, 1 refused by the guard" in table
+
+
 def test_no_scenes_is_an_error(toy, tmp_path):
     model, make_env, heldout = toy
     with pytest.raises(ValueError, match="ttt.scenes"):

@@ -57,6 +57,10 @@ class AdaptationReport:
         val_loss: with early stopping, ``loss_obs`` on the held-out exploration windows
             before any step and after each (else empty).
         best_step: the step whose weights were kept (early stopping; 0: none helped).
+        guard_loss: with a guard, ``loss_obs`` on its windows before the first step and after the last
+            (:class:`~worldagen_rl.ttt.hook.AdaptationGuard`; else empty).
+        guard_kept: with a guard, whether the adaptation was kept (``False``: undone, the policy as
+            pretrained); ``None`` without one.
 
     Examples:
         >>> AdaptationReport("lora", windows=36, steps=1, loss_obs=[0.02]).to_dict()["windows"]
@@ -75,6 +79,8 @@ class AdaptationReport:
     unstable: int = 0
     val_loss: list[float] = field(default_factory=list)
     best_step: int | None = None
+    guard_loss: list[float] = field(default_factory=list)
+    guard_kept: bool | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -128,6 +134,7 @@ def adapt(
     logger=None,
     val_fraction: float = 0.0,
     patience: int = 2,
+    guard_fraction: float = 0.0,
 ) -> tuple[AdaptationReport, TTTHook]:
     """Explore with ``collector`` and adapt ``model`` on the windows cut from it.
 
@@ -150,11 +157,14 @@ def adapt(
         val_fraction, patience: early stopping on a held-out share of the
             exploration's own windows (:class:`~worldagen_rl.ttt.hook.EarlyStopping`);
             ``0`` trains every step on every window. Defaults to ``0.0``, ``2``.
+        guard_fraction: share of the windows (the last explorations') that judge whether the adaptation is
+            kept (:class:`~worldagen_rl.ttt.hook.AdaptationGuard`); ``0``: always kept. Defaults to ``0.0``.
 
     Returns:
         the report and the hook (its ``last_batch`` holds the windows used).
     """
-    hook = TTTHook(model, mode=mode, adapters=adapters, windows=windows, val_fraction=val_fraction, patience=patience)
+    hook = TTTHook(model, mode=mode, adapters=adapters, windows=windows, val_fraction=val_fraction, patience=patience,
+                   guard_fraction=guard_fraction)
     trainable = sum(p.numel() for p in hook.trainable())
     trainer = hook.make_trainer(
         collector, loss_module, total_frames=total_frames, steps=steps, optim=optim, logger=logger,
@@ -180,4 +190,6 @@ def adapt(
     stopper = hook.stepper.stopper
     if stopper is not None:
         report.val_loss, report.best_step = list(stopper.history), stopper.best_step
+    if hook.guard is not None:
+        report.guard_loss, report.guard_kept = list(hook.guard.loss), hook.guard.kept
     return report, hook

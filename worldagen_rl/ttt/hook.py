@@ -28,7 +28,9 @@ collector, with two pieces from this module:
 
 :func:`ttt_optimizer` builds the optimiser (AdamW with DESIGN.md's defaults, or SGD);
 :class:`EarlyStopping` stops the steps when ``loss_obs`` on a held-out share of the
-exploration's own windows stops falling, and puts the best step's weights back.
+exploration's own windows stops falling, and puts the best step's weights back;
+:class:`AdaptationGuard` keeps the adaptation only where it lowered ``loss_obs`` on a
+further share of the exploration's windows that neither the steps nor early stopping saw.
 
 Examples:
     >>> import torch
@@ -73,7 +75,7 @@ from worldagen_rl.models.adapters import AdapterManager, find_backbone
 from worldagen_rl.recipe import TTTConfig
 
 __all__ = [
-    "EarlyStopping", "ObservationLossStepper", "OptimizerSettings", "TTTHook", "check_no_language", "observation_loss",
+    "AdaptationGuard", "EarlyStopping", "ObservationLossStepper", "OptimizerSettings", "TTTHook", "check_no_language", "observation_loss",
     "ttt_optimizer",
 ]
 
@@ -241,6 +243,66 @@ class ObservationLossStepper(DefaultOptimizationStepper):
         return losses
 
 
+def _measure_in_place(loss_module, windows: TensorDictBase) -> float:
+    """``loss_obs`` on ``windows``, every submodule's train/eval mode as it was (TTT's modes are per submodule)."""
+    # observation_loss switches the whole module to eval and back
+    modes = {m: m.training for m in loss_module.modules()}
+    try:
+        return observation_loss(loss_module, windows)
+    finally:
+        for m, mode in modes.items():
+            m.training = mode
+
+
+class AdaptationGuard:
+    """Keeps an adaptation only where it lowered ``loss_obs`` on exploration windows it never trained or stopped on.
+
+    Early stopping picks its step on its own held-out windows, so their loss after is biased low; the guard's
+    windows are a further share of the scene's exploration that neither the optimiser nor early stopping read.
+    Where the adapted weights' ``loss_obs`` on them is not below the pretrained weights', the trainable
+    parameters are put back as they were before the first step (a fresh LoRA adapter: no change to the policy).
+
+    Args:
+        params: the trainable parameters.
+        windows: the guard's windows.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> from torchrl.objectives import LossModule
+        >>> class Fit(LossModule):
+        ...     def __init__(self):
+        ...         super().__init__(); self.w = torch.nn.Parameter(torch.zeros(1))
+        ...     def forward(self, td):
+        ...         return TensorDict(loss_obs=(self.w - td["y"]).pow(2).mean())
+        >>> fit = Fit(); guard = AdaptationGuard([fit.w], TensorDict(y=torch.ones(4), batch_size=[4]))
+        >>> guard.start(fit); _ = fit.w.data.fill_(2.5)  # an adaptation that made the guard's loss worse
+        >>> guard.check(fit), guard.loss, float(fit.w)  # refused: the weights go back
+        (False, [1.0, 2.25], 0.0)
+    """
+
+    def __init__(self, params: Sequence[nn.Parameter], windows: TensorDictBase) -> None:
+        self.params = list(params)
+        self.windows = windows
+        self.loss: list[float] = []  # loss_obs on the guard's windows: before the first step, then after the last
+        self.kept: bool | None = None
+        self._start: list[torch.Tensor] = []
+
+    def start(self, loss_module) -> None:
+        """The guard's loss with the weights before any step; those weights kept to put back."""
+        self.loss, self.kept = [_measure_in_place(loss_module, self.windows)], None
+        self._start = [p.detach().clone() for p in self.params]
+
+    def check(self, loss_module) -> bool:
+        """Whether the adaptation is kept: its loss on the guard's windows below the start's (else undone)."""
+        self.loss = self.loss[:1] + [_measure_in_place(loss_module, self.windows)]
+        self.kept = self.loss[1] < self.loss[0]
+        if not self.kept:
+            with torch.no_grad():
+                for p, start in zip(self.params, self._start):
+                    p.copy_(start)
+        return self.kept
+
+
 class EarlyStopping:
     """Stops TTT when ``loss_obs`` on held-out exploration windows stops improving, and keeps the best step.
 
@@ -280,23 +342,14 @@ class EarlyStopping:
         self.stopped = False
         self._best: list[torch.Tensor] = []
 
-    def _measure(self, loss_module) -> float:
-        # observation_loss switches the whole module to eval and back; TTT's modes are per submodule
-        modes = {m: m.training for m in loss_module.modules()}
-        try:
-            return observation_loss(loss_module, self.windows)
-        finally:
-            for m, mode in modes.items():
-                m.training = mode
-
     def start(self, loss_module) -> None:
         """The validation loss before any step (the pretrained adapter's)."""
-        self.history = [self._measure(loss_module)]
+        self.history = [_measure_in_place(loss_module, self.windows)]
         self.best_step, self.stopped = 0, False
         self._best = [p.detach().clone() for p in self.params]
 
     def after_step(self, loss_module, losses: TensorDictBase) -> None:
-        value = self._measure(loss_module)
+        value = _measure_in_place(loss_module, self.windows)
         self.history.append(value)
         if value < self.history[self.best_step]:
             self.best_step = len(self.history) - 1
@@ -335,12 +388,15 @@ class TTTHook(TrainerHookBase):
             explorations') to stop early on (:class:`EarlyStopping`); ``0``
             trains on every window for every step. Defaults to ``0.0``.
         patience: early stopping's patience, in steps. Defaults to ``2``.
+        guard_fraction: share of the windows (the very last ones, after early stopping's) that the
+            :class:`AdaptationGuard` judges the adaptation on; ``0``: no guard. Defaults to ``0.0``.
 
     Attributes:
         trainable_names: the names of the parameters that train.
         timings: ``{"explore_s", "adapt_s"}`` wall seconds of the last run
             (collection plus window cutting, then the optimiser steps).
         stepper: the :class:`ObservationLossStepper` :meth:`make_trainer` uses.
+        guard: the last run's :class:`AdaptationGuard` (``None`` without one).
 
     Examples:
         >>> net = torch.nn.Module(); net.backbone = torch.nn.Linear(2, 2); net.head = torch.nn.Linear(2, 1)
@@ -361,6 +417,7 @@ class TTTHook(TrainerHookBase):
         instruction: str | None = NO_LANGUAGE,
         val_fraction: float = 0.0,
         patience: int = 2,
+        guard_fraction: float = 0.0,
     ) -> None:
         if mode not in MODES:
             raise ValueError(f"ttt.mode: expected one of {list(MODES)}, got {mode!r}")
@@ -368,7 +425,11 @@ class TTTHook(TrainerHookBase):
             raise ValueError("TTTHook(mode='lora') needs an AdapterManager with an active adapter")
         if not 0.0 <= val_fraction < 1.0:
             raise ValueError(f"ttt.val_fraction: expected a share in [0, 1), got {val_fraction}")
-        self.val_fraction, self.patience = val_fraction, patience
+        if not 0.0 <= guard_fraction < 1.0 or val_fraction + guard_fraction >= 1.0:
+            raise ValueError(f"ttt.guard_fraction: expected a share in [0, 1) leaving windows to train on beside "
+                             f"ttt.val_fraction={val_fraction}, got {guard_fraction}")
+        self.val_fraction, self.patience, self.guard_fraction = val_fraction, patience, guard_fraction
+        self.guard: AdaptationGuard | None = None
         self.model = model
         self.mode = mode
         self.adapters = adapters
@@ -423,23 +484,36 @@ class TTTHook(TrainerHookBase):
             if stopper.stopped:
                 raise StopIteration  # the Trainer's way to end its optimisation steps early
             return self.last_batch
+        if self.guard is not None:
+            return self.last_batch
         if self.instruction is not None:
             check_no_language(batch, self.instruction)
         self.last_batch = batch
-        if self.val_fraction > 0:
-            held = max(1, round(self.val_fraction * batch.shape[0]))
-            if batch.shape[0] - held < 1:
-                raise ValueError(f"ttt.val_fraction: {batch.shape[0]} windows leave none to train on after holding "
-                                 f"out {held}; collect more (ttt.windows, ttt.explorations) or lower it")
-            self.last_batch = batch[: batch.shape[0] - held]
-            self.stepper.stopper = EarlyStopping(self.trainable(), batch[batch.shape[0] - held :], self.patience)
+        # the windows are in exploration order: the guard takes the last explorations', early stopping the ones
+        # before, the optimiser the rest
+        total = batch.shape[0]
+        guarded = max(1, round(self.guard_fraction * total)) if self.guard_fraction > 0 else 0
+        held = max(1, round(self.val_fraction * total)) if self.val_fraction > 0 else 0
+        if total - guarded - held < 1:
+            raise ValueError(f"ttt.val_fraction, ttt.guard_fraction: {total} windows leave none to train on after "
+                             f"holding out {held} and {guarded}; collect more (ttt.windows, ttt.explorations) or "
+                             "lower them")
+        train_end, val_end = total - guarded - held, total - guarded
+        self.last_batch = batch[:train_end]
+        if guarded:
+            self.guard = AdaptationGuard(self.trainable(), batch[val_end:])
+            self.guard.start(self._loss_module)
+        if held:
+            self.stepper.stopper = EarlyStopping(self.trainable(), batch[train_end:val_end], self.patience)
             self.stepper.stopper.start(self._loss_module)
         return self.last_batch
 
     def stop_clock(self) -> None:
-        """``post_steps``: the best step's weights back (early stopping); the adaptation clock stops."""
+        """``post_steps``: the best step's weights back (early stopping), then the guard's verdict; the clock stops."""
         if self.stepper.stopper is not None:
             self.stepper.stopper.restore()
+        if self.guard is not None:
+            self.guard.check(self._loss_module)
         self.timings["adapt_s"] = time.perf_counter() - self._t1
 
     def teardown(self) -> None:
@@ -507,6 +581,7 @@ class TTTHook(TrainerHookBase):
         )
         self._loss_module = loss_module
         self.stepper.stopper = None
+        self.guard = None
         self.register(trainer)
         return trainer
 

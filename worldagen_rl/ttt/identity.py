@@ -121,7 +121,9 @@ def depends(kinds: Sequence[str], settings: TTTSettings, recipe: dict[str, Any])
         if not any(kind in read for kind in kinds):
             continue
         if key.startswith("ttt."):
-            out[key] = getattr(settings, key.removeprefix("ttt."))
+            value = getattr(settings, key.removeprefix("ttt."))
+            if not (key in ADDED and value == ADDED[key]):  # a newer setting at its default: the keys as they were
+                out[key] = value
         elif key in recipe:
             out[key] = recipe[key]
     return out

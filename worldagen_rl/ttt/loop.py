@@ -25,7 +25,13 @@ scene adapts only where the median of their live errors is above the
 threshold of a :class:`~worldagen_rl.ttt.detect.ShiftDetector` calibrated on
 unshifted validation episodes (computed once per run and kept in
 ``calibration.json``); the scene result says ``triggered`` and, under
-``detection``, the score and the threshold. ``ttt.online`` replaces explore
+``detection``, the score and the threshold. ``ttt.guard_fraction`` keeps an
+adaptation only where it helped the scene by the scene's own evidence: that share of the
+exploration's windows (the last explorations', never trained or stopped on) is measured before the
+first step and after the last (:class:`~worldagen_rl.ttt.hook.AdaptationGuard`); where ``loss_obs``
+there did not fall, the adaptation is undone, no adapter is saved and the figures after are the ones
+before (the result's ``adaptation.guard_kept``; the report counts the refusals). ``auto`` applies the
+same check to the scenes it triggers. ``ttt.online`` replaces explore
 then adapt by adaptation while acting
 (:class:`~worldagen_rl.ttt.online.OnlineAdaptation`): the evaluation
 episodes after are played from the same seeds as before, with one step into a
@@ -268,7 +274,7 @@ def play_scene(parts: TTTParts, settings: TTTSettings, out: Path, manager: Adapt
             frames = settings.grid_frames if heldout is not None else 0
             grid = predict_frames(model, heldout, frames) if frames else None  # real, and before TTT
             return _explore_and_adapt(parts, settings, out, manager, name, adapter, digest, task, scene,
-                                      seed, heldout, kept, grid, progress, rollouts)
+                                      seed, heldout, kept, grid, progress, rollouts, before=before)
 
         after, report, adapter_file, adapter_sha256 = shared_adaptation(
             parts, settings, scene_name(task, 0, shift, seed), key, explore_and_adapt, progress)
@@ -360,9 +366,10 @@ class RayScenes:
 
 
 def _explore_and_adapt(parts: TTTParts, settings: TTTSettings, out: Path, manager, name, adapter, digest, task, scene,
-                       seed, heldout, kept: str, grid, progress: bool, rollouts=None):
+                       seed, heldout, kept: str, grid, progress: bool, rollouts=None, *, before: dict):
     """Explore the scene, adapt (a fresh adapter named ``adapter``, or the backbone), measure again; the model back
-    as it was.
+    as it was. An adaptation the guard refuses (``ttt.guard_fraction``) was undone: the figures after are
+    ``before``, and no adapter is saved.
 
     Returns:
         ``(after, report, adapter_file, adapter_sha256)`` (``None`` for the two last with full fine-tuning).
@@ -393,6 +400,7 @@ def _explore_and_adapt(parts: TTTParts, settings: TTTSettings, out: Path, manage
                 total_frames=settings.frames * settings.explorations, mode=settings.mode,
                 adapters=manager, steps=settings.steps, optim=settings.optim,
                 val_fraction=settings.val_fraction, patience=settings.patience,
+                guard_fraction=settings.guard_fraction,
             )
         except NonFiniteLossError as err:
             raise NonFiniteLossError(
@@ -415,6 +423,11 @@ def _explore_and_adapt(parts: TTTParts, settings: TTTSettings, out: Path, manage
         if report.unstable and progress:
             tqdm.write(f"[ttt] {name}: {report.unstable} exploration episode(s) ended by unstable "
                        "physics, left out of the adaptation")
+        if report.guard_kept is False:  # undone: the policy is the pretrained one, as a scene not triggered
+            if progress:
+                tqdm.write(f"[ttt] {name}: the guard refused the adaptation (loss_obs on its windows "
+                           f"{report.guard_loss[0]:.4g} -> {report.guard_loss[1]:.4g}); the policy stays as pretrained")
+            return before, report, None, None
         after = _measure(parts, loss_module, heldout, task, scene, seed, settings.evaluate, rollouts=rollouts)
         if grid is not None:
             real, pred_before = grid

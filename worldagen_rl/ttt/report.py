@@ -182,7 +182,8 @@ def summarize(results: list[dict]) -> dict:
     held-out loss (paired: the same windows before and after), with how many
     scenes it went down in; ``rollouts_change`` and ``rollouts_down`` say the
     same of the loss on the policy's own rollouts, and ``paired`` compares the
-    episodes before and after (:func:`paired_success`).
+    episodes before and after (:func:`paired_success`). With the guard on
+    (``ttt.guard_fraction``), ``guard_refused`` counts the scenes whose adaptation it undid.
 
     Examples:
         >>> side = lambda s, l: {"success": s, "episodes": 10, "chain_length": s, "world_model_loss": l}
@@ -206,6 +207,9 @@ def summarize(results: list[dict]) -> dict:
         out[f"{name}_down"] = sum(c < 0 for c in changes)
     out["paired"] = paired_success(results) if results else None
     out["triggered"] = sum(bool(r.get("triggered", True)) for r in results)
+    guarded = [r for r in results if r.get("adaptation", {}).get("guard_kept") is not None]
+    if guarded:  # ttt.guard_fraction: how often the guard undid a scene's adaptation
+        out["guard_refused"] = sum(r["adaptation"]["guard_kept"] is False for r in guarded)
     out["explore_s_median"] = float(np.median([r["explore_s"] for r in results])) if results else 0.0
     out["adapt_s_median"] = float(np.median([r["adapt_s"] for r in results])) if results else 0.0
     return out
@@ -252,7 +256,13 @@ def write_report(results: list[dict], folder: Path, cfg=None, *, error_unit: str
     def adapted(r):
         if not r.get("triggered", True):
             return "no (not triggered)" if r.get("detection") else "no"
+        if r.get("adaptation", {}).get("guard_kept") is False:
+            return "no (refused by the guard)"
         return "online" if r.get("online") else "yes"
+
+    def adapted_count(summary):
+        said = f"{summary['triggered']} of {summary['scenes']}"
+        return f"{said}, {summary['guard_refused']} refused by the guard" if "guard_refused" in summary else said
 
     rows = [row(r["scene"], r["mode"], r["before"], r["after"], f"{r['explore_s']:.1f}", f"{r['adapt_s']:.2f}",
                 adapted(r), paired_success([r])) for r in results]
@@ -260,7 +270,7 @@ def write_report(results: list[dict], folder: Path, cfg=None, *, error_unit: str
     for label, summary in pooled + [(f"overall ({payload['overall']['scenes']})", payload["overall"])]:
         rows.append(row(label, results[0]["mode"] if results else "-", summary["before"], summary["after"],
                         f"{summary['explore_s_median']:.1f} (median)", f"{summary['adapt_s_median']:.2f} (median)",
-                        f"{summary['triggered']} of {summary['scenes']}", summary["paired"]))
+                        adapted_count(summary), summary["paired"]))
     table = markdown_table(rows)
     write_atomic(folder / "ttt.md", table + "\n")
     if results:
