@@ -692,15 +692,19 @@ def check_env(cfg: DictConfig, where: str) -> None:
                 raise RecipeError(f"{where}: env.cameras: {err}") from None
 
 
-def render_kwargs(cfg: DictConfig) -> dict:
-    """The env factory's keyword arguments for how the recipe's scenes are drawn (``env.mesh_cells`` where set).
+def scene_kwargs(cfg: DictConfig, shift=None) -> dict:
+    """The env factory's keyword arguments for how the recipe's scenes are drawn (``env.mesh_cells`` where set)
+    and the shift they are played under (``shift``, where given).
 
     Examples:
-        >>> render_kwargs(load_recipe(None)), render_kwargs(load_recipe(None, ["env.name=libero/libero_object/0",
-        ...                                                                    "env.mesh_cells=32"]))
+        >>> scene_kwargs(load_recipe(None)), scene_kwargs(load_recipe(None, ["env.name=libero/libero_object/0",
+        ...                                                                   "env.mesh_cells=32"]))
         ({}, {'mesh_cells': 32})
+        >>> scene_kwargs(load_recipe(None), shift="a scene")
+        {'shift': 'a scene'}
     """
-    return {} if cfg.env.mesh_cells is None else {"mesh_cells": int(cfg.env.mesh_cells)}
+    drawn = {} if cfg.env.mesh_cells is None else {"mesh_cells": int(cfg.env.mesh_cells)}
+    return drawn if shift is None else {**drawn, "shift": shift}
 
 
 def task_names(cfg: DictConfig) -> list[str]:

@@ -25,7 +25,7 @@ from worldagen_rl.errors import CheckpointError
 from worldagen_rl.keys import CAMERA_KEYS
 from worldagen_rl.models.config import PRESET_VALUES
 from worldagen_rl.policy import WorldAgenPolicy
-from worldagen_rl.recipe import ModelConfig, RecipeError, render_kwargs, task_infos, task_names
+from worldagen_rl.recipe import ModelConfig, RecipeError, scene_kwargs, task_infos, task_names
 
 #: the recipe's ``model`` keys that are WorldAgenConfig fields (all but where the preset starts and the text files are)
 MODEL_FIELDS = tuple(k for k in ModelConfig.__dataclass_fields__ if k not in ("preset", "text_encoder_path"))
@@ -33,7 +33,7 @@ MODEL_FIELDS = tuple(k for k in ModelConfig.__dataclass_fields__ if k not in ("p
 
 def env_kwargs(cfg: DictConfig) -> dict:
     """The keyword arguments of ``make_env`` that a recipe's ``env`` group sets."""
-    kwargs = {"size": cfg.env.size, **render_kwargs(cfg)}
+    kwargs = {"size": cfg.env.size, **scene_kwargs(cfg)}
     if cfg.env.cameras:
         kwargs["cameras"] = tuple(cfg.env.cameras)
     return kwargs

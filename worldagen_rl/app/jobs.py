@@ -9,7 +9,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
-from worldagen_rl.recipe import RecipeError, render_kwargs, save_recipe, store_paths, task_names
+from worldagen_rl.recipe import RecipeError, save_recipe, scene_kwargs, store_paths, task_names
 from worldagen_rl.acting.metrics import markdown_table
 
 
@@ -62,7 +62,7 @@ def run_collect(cfg: DictConfig, *, progress: bool = True, env_factory=None, tas
             cameras=tuple(cfg.env.cameras) or None,
             size=cfg.env.size,
             max_steps=cfg.env.horizon,
-            env_kwargs={**render_kwargs(cfg), **({"shift": scene} if scene is not None else {})} or None,
+            env_kwargs=scene_kwargs(cfg, scene) or None,
             env_factory=env_factory,
             progress=progress,
         )

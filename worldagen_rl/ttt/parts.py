@@ -25,7 +25,7 @@ from worldagen_rl.data.store import StoreError, TrajectoryStore
 from worldagen_rl.envs.runtime import close_env, guard_physics
 from worldagen_rl.errors import RecipeError
 from worldagen_rl.objectives.loss import WorldAgenLoss
-from worldagen_rl.recipe import eval_seed, render_kwargs, task_names
+from worldagen_rl.recipe import eval_seed, scene_kwargs, task_names
 from worldagen_rl.transforms import TrajectoryUnits
 from worldagen_rl.ttt.detect import live_errors
 from worldagen_rl.ttt.explore import ExplorationWindows, exploration_collector, exploration_policy
@@ -139,7 +139,7 @@ class RecipeParts:
                     action_noise=cfg.data.action_noise, stop_after_success=cfg.data.stop_after_success,
                     keep_failed=True,  # the world model's data: an unsolved episode is as good as a solved one
                     cameras=list(cfg.env.cameras) or None, size=cfg.env.size, max_steps=cfg.env.horizon,
-                    env_kwargs={**render_kwargs(cfg), **({"shift": scene} if scene is not None else {})} or None,
+                    env_kwargs=scene_kwargs(cfg, scene) or None,
                     progress=False,
                 )
                 break
