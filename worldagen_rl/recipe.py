@@ -224,7 +224,8 @@ class TTTConfig:
     frames: int = field(default=60, metadata=read_by("before", "adaptation"))  # frames per exploration
     windows: int = field(default=10, metadata=read_by("adaptation"))  # windows sampled per exploration (the paper: 6)
     explorations: int = field(default=6, metadata=read_by("adaptation"))  # explorations (seeds) per scene
-    mode: str = field(default="lora", metadata=read_by("adaptation", "online"))  # "lora" or "full"
+    # "lora", "full" (every backbone weight) or "obs_query" (only the world model's query embeddings)
+    mode: str = field(default="lora", metadata=read_by("adaptation", "online"))
     rank: int = field(default=64, metadata=read_by("adaptation", "online"))  # LoRA rank
     # LoRA alpha (the update is scaled by alpha / rank)
     alpha: int = field(default=32, metadata=read_by("adaptation", "online"))
@@ -317,7 +318,7 @@ _CHOICES = {
     "data.context_actions": ("executed", "labels"),
     "ttt.explore": ("random", "noisy_policy", "policy"),
     "train.distributed": ("ddp", "fsdp"),
-    "ttt.mode": ("lora", "full"),
+    "ttt.mode": ("lora", "full", "obs_query"),
     "ttt.preset": ("", "paper"),
     "ttt.optimizer": ("adamw", "sgd"),
     "ttt.trigger": ("always", "never", "auto"),
@@ -485,7 +486,7 @@ def _check_values(cfg: DictConfig, where: str) -> None:
     if cfg.ttt.online and cfg.ttt.trigger == "never":
         fail("ttt.online", "adapts while acting, and ttt.trigger=never never adapts; drop one of the two")
     if cfg.ttt.online and cfg.ttt.mode != "lora":
-        fail("ttt.online", f"steps a fresh LoRA adapter per scene; ttt.mode={cfg.ttt.mode} asks for full fine-tuning")
+        fail("ttt.online", f"steps a fresh LoRA adapter per scene; ttt.mode={cfg.ttt.mode} trains no adapter")
     if cfg.ttt.online and not cfg.ttt.evaluate:
         fail("ttt.online", "adapts during the evaluation episodes; ttt.evaluate=false rolls none out")
     if cfg.ttt.preset:

@@ -291,3 +291,27 @@ def test_the_guard_and_early_stopping_hold_out_disjoint_windows(lora_model):
     assert hook.guard.loss[0] == pytest.approx(guarded, rel=1e-6)
     with pytest.raises(ValueError, match="ttt.guard_fraction"):
         TTTHook(model, adapters=adapters, val_fraction=0.5, guard_fraction=0.5)
+
+
+def test_obs_query_mode_trains_the_world_models_queries_and_nothing_else():
+    model = _model()
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    hook = TTTHook(model, mode="obs_query")
+    assert hook.trainable_names == ["obs_query", "obs_query_pos"]
+    loss, windows = _Loss(model), _windows(model)
+    start = observation_loss(loss, windows)
+    history = hook.run_steps(loss, windows, steps=3, optim=OptimizerSettings(lr=1e-2))
+    assert len(history) == 3 and sorted(hook.stepper.grad_names) == ["obs_query", "obs_query_pos"]
+    after = model.state_dict()
+    changed = sorted(k for k in before if not torch.equal(before[k], after[k]))
+    assert changed == ["obs_query", "obs_query_pos"]
+    assert observation_loss(loss, windows) < start
+    assert all(p.requires_grad for p in model.parameters())  # the flags given back
+
+
+def test_obs_query_mode_needs_a_world_model():
+    torch.manual_seed(0)
+    model = WorldAgen(tiny(image_size=32, depth=1, width=64, heads=2, kv_heads=2, mlp_width=128, encoder_width=64,
+                           world_model=False))
+    with pytest.raises(ValueError, match="ttt.mode=obs_query: the model has no world-model query embeddings"):
+        TTTHook(model, mode="obs_query")

@@ -190,6 +190,18 @@ def test_full_fine_tuning_scene_is_undone_exactly(toy, tmp_path):
     assert all(torch.equal(v, weights[k]) for k, v in model.state_dict().items())
 
 
+def test_an_obs_query_scene_adapts_the_world_models_queries_alone_and_is_undone_exactly(toy, tmp_path):
+    model, make_env, heldout = toy
+    weights = {k: v.clone() for k, v in model.state_dict().items()}
+    results = run_scenes(_parts(model, make_env, heldout), _settings(scenes=[{"mass": 2.0}], mode="obs_query"),
+                         tmp_path, progress=False)
+    (r,) = results
+    assert r["adapter_file"] is None and r["mode"] == "obs_query"
+    assert r["adaptation"]["trainable"] == model.obs_query.numel() + model.obs_query_pos.numel()
+    assert r["after"]["world_model_loss"] != r["before"]["world_model_loss"]
+    assert all(torch.equal(v, weights[k]) for k, v in model.state_dict().items())
+
+
 def test_a_scene_whose_adaptation_the_guard_refuses_keeps_the_pretrained_policy(toy, tmp_path):
     model, make_env, heldout = toy
     weights = {k: v.clone() for k, v in model.state_dict().items()}

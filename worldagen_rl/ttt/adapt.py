@@ -43,7 +43,7 @@ class AdaptationReport:
     """What one scene's adaptation did.
 
     Attributes:
-        mode: ``"lora"`` or ``"full"``.
+        mode: ``"lora"``, ``"full"`` or ``"obs_query"`` (:data:`~worldagen_rl.ttt.hook.MODES`).
         windows: unit windows the optimiser saw (every step saw all of them).
         steps: optimiser steps.
         loss_obs: ``loss_obs`` at each step (before that step's update).
@@ -147,8 +147,8 @@ def adapt(
 
     Keyword Args:
         total_frames: frames the collector yields.
-        mode: ``"lora"`` (the active adapter of ``adapters`` trains) or
-            ``"full"`` (every backbone weight). Defaults to ``"lora"``.
+        mode: ``"lora"`` (the active adapter of ``adapters`` trains), ``"full"`` (every backbone weight)
+            or ``"obs_query"`` (the world model's query embeddings alone). Defaults to ``"lora"``.
         adapters: the adapter manager (``mode="lora"``).
         steps: optimiser steps over all windows (at most, with early stopping). Defaults to ``1``.
         optim: the optimiser and clipping (:class:`~worldagen_rl.ttt.hook.OptimizerSettings`). Defaults to

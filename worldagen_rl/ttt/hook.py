@@ -6,8 +6,9 @@ collector, with two pieces from this module:
 
 * :class:`TTTHook` (a :class:`~torchrl.trainers.TrainerHookBase`) decides
   *what* trains. At ``setup`` it freezes every parameter of the model except
-  the trainable set (the active LoRA adapter's ``lora_A``/``lora_B``, or
-  every backbone weight in full fine-tuning), puts the model in eval mode
+  the trainable set (the active LoRA adapter's ``lora_A``/``lora_B``, every
+  backbone weight in full fine-tuning, or the world model's query embeddings
+  alone, ``obs_query`` and ``obs_query_pos``), puts the model in eval mode
   with only the backbone in train mode (so LoRA dropout, if any, acts and no
   normalisation statistics move), and starts the clock; at
   ``batch_process`` it turns the collected trajectories into windows of
@@ -75,11 +76,15 @@ from worldagen_rl.models.adapters import AdapterManager, find_backbone
 from worldagen_rl.recipe import TTTConfig
 
 __all__ = [
-    "AdaptationGuard", "EarlyStopping", "ObservationLossStepper", "OptimizerSettings", "TTTHook", "check_no_language", "observation_loss",
+    "MODES", "OBS_QUERY", "AdaptationGuard", "EarlyStopping", "ObservationLossStepper", "OptimizerSettings", "TTTHook", "check_no_language", "observation_loss",
     "ttt_optimizer",
 ]
 
-MODES = ("lora", "full")
+#: what TTT trains: the active LoRA adapter, every backbone weight, or only the world model's query embeddings
+#: (T3VF (2026) adapts only a VLA's foresight tokens; issue 35's variant)
+MODES = ("lora", "full", "obs_query")
+#: the parameters ``mode="obs_query"`` trains: the world model's query tokens and their positions
+OBS_QUERY = ("obs_query", "obs_query_pos")
 
 
 OPTIMIZERS = ("adamw", "sgd")
@@ -372,9 +377,10 @@ class TTTHook(TrainerHookBase):
             except the trainable set is frozen while the trainer runs.
 
     Keyword Args:
-        mode: ``"lora"`` (train the active adapter of ``adapters``) or
+        mode: ``"lora"`` (train the active adapter of ``adapters``),
             ``"full"`` (every backbone weight: the paper's full fine-tuning
-            comparison). Defaults to ``"lora"``.
+            comparison) or ``"obs_query"`` (only the world model's query
+            embeddings, :data:`OBS_QUERY`). Defaults to ``"lora"``.
         adapters: the :class:`~worldagen_rl.models.adapters.AdapterManager`
             whose active adapter trains (``mode="lora"``).
         backbone: the module whose weights train in ``mode="full"``.
@@ -402,6 +408,9 @@ class TTTHook(TrainerHookBase):
         >>> net = torch.nn.Module(); net.backbone = torch.nn.Linear(2, 2); net.head = torch.nn.Linear(2, 1)
         >>> TTTHook(net, mode="full").trainable_names  # full fine-tuning: the backbone, never the head
         ['backbone.weight', 'backbone.bias']
+        >>> from worldagen_rl.models import WorldAgen, tiny
+        >>> TTTHook(WorldAgen(tiny(depth=1)), mode="obs_query").trainable_names  # the world model's queries alone
+        ['obs_query', 'obs_query_pos']
 
         A whole LoRA adaptation is in the module docstring.
     """
@@ -423,6 +432,9 @@ class TTTHook(TrainerHookBase):
             raise ValueError(f"ttt.mode: expected one of {list(MODES)}, got {mode!r}")
         if mode == "lora" and (adapters is None or adapters.active is None):
             raise ValueError("TTTHook(mode='lora') needs an AdapterManager with an active adapter")
+        if mode == "obs_query" and not any(n.rsplit(".", 1)[-1] in OBS_QUERY for n, _ in model.named_parameters()):
+            raise ValueError("ttt.mode=obs_query: the model has no world-model query embeddings (obs_query); "
+                             "was it trained with model.world_model=false?")
         if not 0.0 <= val_fraction < 1.0:
             raise ValueError(f"ttt.val_fraction: expected a share in [0, 1), got {val_fraction}")
         if not 0.0 <= guard_fraction < 1.0 or val_fraction + guard_fraction >= 1.0:
@@ -447,9 +459,11 @@ class TTTHook(TrainerHookBase):
 
     # --------------------------------------------------------- what trains
     def trainable(self) -> list[nn.Parameter]:
-        """The parameters that train: the active adapter's, or every backbone weight."""
+        """The parameters that train: the active adapter's, every backbone weight, or the world model's queries."""
         if self.mode == "lora":
             return self.adapters.parameters(self.adapters.active)
+        if self.mode == "obs_query":
+            return [p for n, p in self.model.named_parameters() if n.rsplit(".", 1)[-1] in OBS_QUERY]
         return [p for n, p in self.backbone.named_parameters() if "lora_" not in n]
 
     @property

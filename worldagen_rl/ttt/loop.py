@@ -9,12 +9,13 @@ and evaluation all run in that same scene. Per scene (:func:`run_scenes`):
    trajectories, and the policy's success rate (Wilson 95% interval) and
    chain length;
 2. explore (``ttt.explorations`` seeds x ``ttt.frames`` frames, one
-   batched collector) and adapt (a fresh LoRA adapter, or full fine-tuning
-   of the backbone), timed apart;
+   batched collector) and adapt (a fresh LoRA adapter, full fine-tuning
+   of the backbone, or ``ttt.mode=obs_query``: the world model's query
+   embeddings alone), timed apart;
 3. *after*: the same figures with the adapter active; the adapter is saved
    (``adapters/<scene>--<key12>.safetensors`` of the policy folder with ``worldagen ttt``,
-   :attr:`~worldagen_rl.ttt.settings.TTTParts.adapter_dir`) and removed (full fine-tuning: the
-   backbone is restored from its exact snapshot), so every scene starts from
+   :attr:`~worldagen_rl.ttt.settings.TTTParts.adapter_dir`) and removed (full fine-tuning and
+   obs_query: the weights are restored from their exact snapshot), so every scene starts from
    the pretrained model.
 
 ``ttt.trigger`` says which scenes adapt: ``always`` (every one, as above),
@@ -217,7 +218,7 @@ def run_scenes(parts: TTTParts, settings: TTTSettings, out: Path, *, progress: b
 
 
 def scene_adapters(model, settings: TTTSettings) -> AdapterManager | None:
-    """The manager of the scenes' LoRA adapters on ``model`` (``None``: ``ttt.mode=full``)."""
+    """The manager of the scenes' LoRA adapters on ``model`` (``None``: ``ttt.mode`` full or obs_query)."""
     if settings.mode != "lora":
         return None
     return AdapterManager(model, rank=settings.rank, alpha=settings.alpha, dropout=settings.dropout)
@@ -379,8 +380,8 @@ def _explore_and_adapt(parts: TTTParts, settings: TTTSettings, out: Path, manage
     adapter_sha256 = None
     if manager is not None:
         manager.add(adapter, seed=seed)
-    else:
-        snapshot = WeightSnapshot(find_backbone(model))
+    else:  # full fine-tuning or the world model's queries: an exact copy to put back
+        snapshot = WeightSnapshot(find_backbone(model) if settings.mode == "full" else model)
     adapter_file = None
     collector = None
     try:
@@ -552,7 +553,7 @@ def check_folder_writable(folder: Path, what: str) -> None:
                           "expected a folder")
     if not os.access(nearest, os.W_OK | os.X_OK):
         raise RecipeError(f"{what}: {folder}: cannot write in {nearest} (permission denied); copy the policy "
-                          "folder somewhere writable, or give ttt.mode=full, which saves no adapter")
+                          "folder somewhere writable, or give ttt.mode=full or obs_query, which save no adapter")
 
 
 def run_ttt(cfg, *, progress: bool = True, checkpoint: str | None = None) -> dict:
