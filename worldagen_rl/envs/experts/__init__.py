@@ -61,7 +61,7 @@ from worldagen_rl.envs.experts.base import (
 )
 from worldagen_rl.envs.experts.door import DoorExpert
 from worldagen_rl.envs.experts.fetch import FetchPickAndPlaceExpert, FetchPushExpert, FetchReachExpert
-from worldagen_rl.envs.experts.libero import LiberoObjectExpert, LiberoSpatialExpert
+from worldagen_rl.envs.experts.libero import LiberoGoalExpert, LiberoObjectExpert, LiberoSpatialExpert
 from worldagen_rl.envs.experts.lift import LiftExpert
 from worldagen_rl.envs.experts.nut_assembly import NutAssemblyRoundExpert
 from worldagen_rl.envs.experts.pick_place import PickPlaceCanExpert, PickPlaceChainExpert, StackExpert
@@ -84,6 +84,7 @@ __all__ = [
     "FetchPickAndPlaceExpert",
     "FetchPushExpert",
     "FetchReachExpert",
+    "LiberoGoalExpert",
     "LiberoObjectExpert",
     "LiberoSpatialExpert",
     "LiftExpert",

@@ -1,4 +1,4 @@
-"""Scripted experts for LIBERO pick-and-place tasks (LIBERO-Object, LIBERO-Spatial).
+"""Scripted experts for LIBERO pick-and-place tasks (LIBERO-Object, LIBERO-Spatial, LIBERO-Goal's).
 
 An expert reads the task's BDDL goal (``env.parsed_problem["goal_state"]``
 of LIBERO's env, e.g. ``["in", "alphabet_soup_1", "basket_1_contain_region"]``
@@ -61,6 +61,7 @@ __all__ = [
     "demonstration_start",
     "make_task_env",
     "run_episode",
+    "LiberoGoalExpert",
     "LiberoObjectExpert",
     "LiberoPickPlaceExpert",
     "LiberoSpatialExpert",
@@ -487,14 +488,30 @@ class LiberoSpatialExpert(LiberoPickPlaceExpert):
     suite = "libero_spatial"
 
 
+@register_expert
+class LiberoGoalExpert(LiberoPickPlaceExpert):
+    """LIBERO-Goal's pick-and-place tasks: one ``In`` / ``On`` goal (the bowl on the stove, the wine bottle on the
+    rack, ...); the suite's other tasks (open a drawer, turn on the stove, a drawer to open before the bowl goes
+    in) need articulation this expert does not do, and a goal other than one ``In`` / ``On`` is refused.
+
+    Examples:
+        >>> LiberoGoalExpert().env_name
+        'libero/libero_goal'
+    """
+
+    env_name = "libero/libero_goal"
+    suite = "libero_goal"
+
+
 #: the LIBERO experts by registry name
 LIBERO_EXPERTS: dict[str, type[LiberoPickPlaceExpert]] = {
-    cls.env_name: cls for cls in (LiberoObjectExpert, LiberoSpatialExpert)
+    cls.env_name: cls for cls in (LiberoObjectExpert, LiberoSpatialExpert, LiberoGoalExpert)
 }
 
 
 def make_libero_expert(env_name: str, seed: int = 0, **kwargs) -> LiberoPickPlaceExpert:
-    """The scripted expert of a LIBERO suite (``"libero/libero_object"``, ``"libero/libero_spatial"``).
+    """The scripted expert of a LIBERO suite (``"libero/libero_object"``, ``"libero/libero_spatial"``,
+    ``"libero/libero_goal"``: its pick-and-place tasks).
 
     One expert serves every task of its suite: it reads the task's goal from the env it acts on.
 
