@@ -26,12 +26,13 @@ pytestmark = ON_LIBERO_SIM
 def test_ttt_explores_adapts_and_measures_a_libero_pro_scene(tmp_path):
     folder = tiny_policy(32, n=1, m=3, units=3).save_pretrained(tmp_path / "policy")
     cfg = load_recipe(None, [
-        "env.name=libero/libero_object/0", "env.size=32", "env.horizon=9", "env.mesh_cells=32",
+        # a window is N=3 units of m=3 actions after n=1 frame, 12 steps: 13 give two windows per exploration
+        "env.name=libero/libero_object/0", "env.size=32", "env.horizon=13", "env.mesh_cells=32",
         "eval.split=test", "eval.init_states=[0]", "eval.episodes=1", "eval.world_step=false", "eval.workers=1",
         "logger.backend=", f"eval.policy={folder}", f"out_dir={tmp_path / 'ttt'}",
         # one LIBERO-PRO scene, explored by the policy twice; two windows each: the first exploration's train,
         # the second's judge (the guard)
-        "ttt.scenes=[{pro_object: 1}]", "ttt.seeds=[0]", "ttt.explore=policy", "ttt.frames=9", "ttt.explorations=2",
+        "ttt.scenes=[{pro_object: 1}]", "ttt.seeds=[0]", "ttt.explore=policy", "ttt.frames=13", "ttt.explorations=2",
         "ttt.windows=2", "ttt.steps=1", "ttt.val_fraction=0", "ttt.guard_fraction=0.5", "ttt.rank=4",
         "ttt.heldout_episodes=1", "ttt.rollout_episodes=1", "ttt.grid_frames=0",
     ])
