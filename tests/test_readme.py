@@ -74,7 +74,8 @@ def test_the_libero_commands_are_the_ones_ci_runs():
     section = dict(blocks("bash"))["LIBERO"]
     setup, tests = section.strip().splitlines()
     venv, quickstart = setup.split(" && ")
-    assert venv == "scripts/libero_venv.sh" and f"\n{venv}\n" in CI
+    # CI runs it in the background (its log kept) while the main suites run, and waits for it before the LIBERO line
+    assert venv == "scripts/libero_venv.sh" and re.search(rf"^{venv} .*&$", CI, re.M)
     assert quickstart == ("MUJOCO_GL=egl .venv-libero/bin/python -m worldagen_rl quickstart "
                           "recipes/libero_object/quickstart.yaml")  # resolved with the other lines below
     assert tests.startswith("MUJOCO_GL=egl ") and "export MUJOCO_GL=egl" in CI  # .ci/run exports it

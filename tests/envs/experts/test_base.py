@@ -25,8 +25,9 @@ def registry(monkeypatch):
     return base._EXPERTS
 
 
-#: the LIBERO suites with an expert (their simulator lives in the LIBERO venv; the experts import without it)
-LIBERO_SUITES = ("libero/libero_object", "libero/libero_spatial")
+#: the LIBERO suites with an expert (their simulator lives in the LIBERO venv; the experts import without it);
+#: LIBERO-Goal's serves its pick-and-place tasks
+LIBERO_SUITES = ("libero/libero_goal", "libero/libero_object", "libero/libero_spatial")
 
 
 def test_every_task_has_an_expert():
