@@ -2,13 +2,16 @@
 
 import json
 import math
+import sys
 from pathlib import Path
 
 import pytest
 
 from worldagen_rl.cli import main
-from worldagen_rl.envs.libero_env import libero_available
 from worldagen_rl.recipe import load_recipe, task_names
+
+sys.path.insert(0, str(Path(__file__).resolve().parent / "envs"))
+from _libero_util import ON_LIBERO_SIM  # noqa: E402
 
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 # the papers' datasets, not made here: their recipes are validated in test_recipe.py and their readers tested on
@@ -35,16 +38,17 @@ def _tasks(path: Path) -> list[str]:
     return task_names(load_recipe(path))
 
 
+def _on_libero(path: Path) -> bool:
+    return any(name.startswith("libero/") for name in _tasks(path))
+
+
 def _case(path: Path):
     """A recipe's case; a LIBERO recipe's runs in the LIBERO venv (``-m libero``) and is skipped elsewhere."""
-    on_libero = any(name.startswith("libero/") for name in _tasks(path))
-    marks = [pytest.mark.libero, pytest.mark.skipif(not libero_available(), reason="LIBERO lives in its own venv (scripts/libero_venv.sh)")]
-    return pytest.param(path, id=path.parent.name, marks=marks if on_libero else [])
+    return pytest.param(path, id=path.parent.name, marks=ON_LIBERO_SIM if _on_libero(path) else [])
 
 
 def test_libero_recipes_are_run_in_the_libero_venv():
-    libero = [p.parent.name for p in PRETRAIN if any(n.startswith("libero/") for n in _tasks(p))]
-    assert {"libero_object", "libero_spatial"} <= set(libero)
+    assert {"libero_object", "libero_spatial"} <= {p.parent.name for p in PRETRAIN if _on_libero(p)}
 
 
 @pytest.mark.slow
