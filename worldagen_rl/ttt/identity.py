@@ -78,6 +78,13 @@ READ_BY: dict[str, tuple[str, ...]] = {key: kinds for key, kinds, _ in _leaves()
 #: settings newer than the kept results (``read_by(..., added=True)``), with their defaults: at the default they
 #: enter no key
 ADDED: dict[str, Any] = {key: f.default for key, _, f in _leaves() if f.metadata.get("added")}
+
+
+def _at_added_default(key: str, value) -> bool:
+    """Whether ``key`` is a setting newer than the kept results, left at its default (it then enters no key)."""
+    return key in ADDED and value == ADDED[key]
+
+
 #: :data:`READ_BY` turned round: the keys each kind of kept result reads, in the recipe's order
 DEPENDS_ON: dict[str, tuple[str, ...]] = {kind: tuple(k for k, kinds in READ_BY.items() if kind in kinds)
                                           for kind in KEPT_RESULTS}
@@ -96,7 +103,7 @@ def recipe_values(cfg) -> dict[str, Any]:
     for group in sorted({key.partition(".")[0] for key in READ_BY if not key.startswith("ttt.")}):
         values = OmegaConf.to_container(cfg[group], resolve=True)
         out.update({f"{group}.{k}": v for k, v in values.items() if f"{group}.{k}" in READ_BY
-                    and not (f"{group}.{k}" in ADDED and v == ADDED[f"{group}.{k}"])})
+                    and not _at_added_default(f"{group}.{k}", v)})
     return out
 
 
@@ -122,7 +129,7 @@ def depends(kinds: Sequence[str], settings: TTTSettings, recipe: dict[str, Any])
             continue
         if key.startswith("ttt."):
             value = getattr(settings, key.removeprefix("ttt."))
-            if not (key in ADDED and value == ADDED[key]):  # a newer setting at its default: the keys as they were
+            if not _at_added_default(key, value):
                 out[key] = value
         elif key in recipe:
             out[key] = recipe[key]
