@@ -259,6 +259,13 @@ def _measure_in_place(loss_module, windows: TensorDictBase) -> float:
             m.training = mode
 
 
+def _put_back(params: Sequence[nn.Parameter], values: Sequence[torch.Tensor]) -> None:
+    """Copy saved values into the parameters, in place (the optimiser keeps holding the same tensors)."""
+    with torch.no_grad():
+        for p, value in zip(params, values):
+            p.copy_(value)
+
+
 class AdaptationGuard:
     """Keeps an adaptation only where it lowered ``loss_obs`` on exploration windows it never trained or stopped on.
 
@@ -302,9 +309,7 @@ class AdaptationGuard:
         self.loss = self.loss[:1] + [_measure_in_place(loss_module, self.windows)]
         self.kept = self.loss[1] < self.loss[0]
         if not self.kept:
-            with torch.no_grad():
-                for p, start in zip(self.params, self._start):
-                    p.copy_(start)
+            _put_back(self.params, self._start)
         return self.kept
 
 
@@ -364,9 +369,7 @@ class EarlyStopping:
 
     def restore(self) -> None:
         """Put the best step's values back into the trainable parameters."""
-        with torch.no_grad():
-            for p, best in zip(self.params, self._best):
-                p.copy_(best)
+        _put_back(self.params, self._best)
 
 
 class TTTHook(TrainerHookBase):
@@ -494,11 +497,9 @@ class TTTHook(TrainerHookBase):
     def optim_batch(self, batch: TensorDictBase) -> TensorDictBase:
         """``process_optim_batch``: every window, once checked for the no-language instruction."""
         stopper = self.stepper.stopper
-        if stopper is not None:  # called before every step: the split is made once
-            if stopper.stopped:
-                raise StopIteration  # the Trainer's way to end its optimisation steps early
-            return self.last_batch
-        if self.guard is not None:
+        if stopper is not None and stopper.stopped:
+            raise StopIteration  # the Trainer's way to end its optimisation steps early
+        if stopper is not None or self.guard is not None:  # called before every step: the split is made once
             return self.last_batch
         if self.instruction is not None:
             check_no_language(batch, self.instruction)
