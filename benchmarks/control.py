@@ -90,7 +90,7 @@ def policy_env(world_step: bool, size: int = 64, task: str = "robosuite/Lift", s
     cfg = load_recipe(None, overrides)
     info = env_info(task)
     cameras = ["image", "wrist_image"]  # the key contract's names of the env's two default cameras
-    text_encoder, vocabulary = text_encoder_for(cfg, [info.instruction, *info.paraphrases])
+    text_encoder, vocabulary = text_encoder_for(cfg.model, [info.instruction, *info.paraphrases])
     config = model_config(cfg, cameras=cameras, state_dim=info.state_dim, action_dim=info.action_dim,
                           instruction_dim=text_encoder.dim)
     if model_overrides:

@@ -52,7 +52,7 @@ from omegaconf import OmegaConf  # noqa: E402
 
 from worldagen_rl.acting.metrics import SuccessRate  # noqa: E402
 from worldagen_rl.io import json_digest, write_atomic  # noqa: E402
-from worldagen_rl.recipe import load_recipe, store_paths, task_names  # noqa: E402
+from worldagen_rl.recipe import load_recipe, recipe_dict, store_paths, task_names, with_values  # noqa: E402
 
 from benchmarks._git import git_commit  # noqa: E402
 
@@ -118,7 +118,7 @@ class Plan:
     def reads(self, cell: str) -> dict:
         """What ``cell`` reads of its recipe: a collection its ``env`` and ``data`` groups, training the groups
         that build and train the model too, an evaluation everything (the policy, the scenes, the protocol)."""
-        cfg = OmegaConf.to_container(self.recipe(cell), resolve=True)
+        cfg = recipe_dict(self.recipe(cell))
         groups = {"collect": ("env", "data"), "pretrain": ("env", "data", "model", "loss", "optim", "train")}
         kind = cell.split("-")[0]
         return {k: v for k, v in cfg.items() if k in groups[kind]} if kind in groups else cfg
@@ -177,7 +177,7 @@ def restore_inputs(plan: Plan, cell: str) -> dict:
         if not (Path(final.out_dir) / "checkpoints" / f"step-{step:06d}").is_dir():
             print(f"libero_quickstart: {cell}: run {final.out_dir} has no step {step} here: training it again",
                   flush=True)
-            pretrain(OmegaConf.merge(final, {"train": {"resume": True}}), progress=True)
+            pretrain(with_values(final, {"train": {"resume": True}}), progress=True)
             out["retrained"] = check_chunks(plan, seed, step)
     return out
 
@@ -225,7 +225,7 @@ def run_cell(plan: Plan, cell: str) -> dict:
         last = Path(cfg.out_dir) / "checkpoints" / "last"
         done = int(last.read_text().strip().removeprefix("step-")) if last.is_file() else 0
         stop = None if end >= cfg.train.steps else end - done
-        summary = pretrain(OmegaConf.merge(cfg, {"train": {"resume": True}}), progress=True, stop_after=stop)
+        summary = pretrain(with_values(cfg, {"train": {"resume": True}}), progress=True, stop_after=stop)
         record["figures"] = {k: v for k, v in summary.items() if isinstance(v, (int, float, str))}
         record["figures"]["losses"] = summary.get("losses")
         record["figures"]["resumed_from_step"] = done

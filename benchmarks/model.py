@@ -159,13 +159,11 @@ def quickstart_settings() -> tuple[dict, int]:
         >>> quickstart_settings()
         ({'encoder_kernel': 3, 'resampler_tokens': 16}, 64)
     """
-    from omegaconf import OmegaConf
-
-    from worldagen_rl.recipe import load_recipe
+    from worldagen_rl.recipe import load_recipe, recipe_dict
     from worldagen_rl.app.jobs import quickstart_recipe
 
     cfg, default = load_recipe(quickstart_recipe()), load_recipe(None)
-    overrides = {k: v for k, v in OmegaConf.to_container(cfg.model).items() if v != default.model[k]}
+    overrides = {k: v for k, v in recipe_dict(cfg.model).items() if v != getattr(default.model, k)}
     return overrides, cfg.data.batch_size
 
 

@@ -185,7 +185,7 @@ def test_the_training_consumption_is_the_quickstart_step(one_thread):
 
     overrides, batch = quickstart_settings()
     shipped = load_recipe(quickstart_recipe())  # the quickstart's recipe, not a copy of its settings
-    assert batch == shipped.data.batch_size == 64 and all(shipped.model[k] == v for k, v in overrides.items())
+    assert batch == shipped.data.batch_size == 64 and all(getattr(shipped.model, k) == v for k, v in overrides.items())
     assert overrides == {"resampler_tokens": 16, "encoder_kernel": 3}
     row = training_consumption(quick=True)
     _finite_numbers(row)
@@ -354,18 +354,16 @@ def results_date():
 
 @pytest.mark.slow
 def test_sliding_cache_plays_both_arms_on_the_same_scenes_and_compares_every_plan(tmp_path):
-    from omegaconf import OmegaConf
-
     from benchmarks.sliding_cache import policy_figures
     from worldagen_rl.models import WorldAgen, tiny
     from worldagen_rl.policy import WorldAgenPolicy
-    from worldagen_rl.recipe import load_recipe
+    from worldagen_rl.recipe import load_recipe, recipe_dict
 
     torch.manual_seed(0)
     config = tiny(depth=1, width=32, heads=2, kv_heads=2, head_dim=16, mlp_width=64, image_size=32,
                   action_dim=7, state_dim=7, instruction_dim=3)
     stats = {k: {s: torch.zeros(7) for s in ("min", "max", "mean", "std")} for k in ("observation/state", "action")}
-    recipe = OmegaConf.to_container(load_recipe(None, ["env.size=32", "env.horizon=20"]), resolve=True)
+    recipe = recipe_dict(load_recipe(None, ["env.size=32", "env.horizon=20"]))
     folder = WorldAgenPolicy(WorldAgen(config), stats=stats, vocabulary=["reach"], recipe=recipe).save_pretrained(tmp_path / "p")
     split = policy_figures(folder, {"validation": 2}, progress=False)["splits"]["validation"]
     assert [len(v) for v in split["outcomes"].values()] == [2, 2] and split["first_seed"] == 100_000

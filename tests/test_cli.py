@@ -214,11 +214,9 @@ def test_a_logger_backend_whose_package_is_missing_stops_before_any_work(tmp_pat
 
 def test_quickstart_without_a_recipe_runs_recipes_lift_quickstart_yaml(capsys):
     import yaml
-    from omegaconf import OmegaConf
+    from worldagen_rl.recipe import load_recipe, recipe_dict
 
-    from worldagen_rl.recipe import load_recipe
-
-    shipped = OmegaConf.to_container(load_recipe("recipes/lift/quickstart.yaml"))
+    shipped = recipe_dict(load_recipe("recipes/lift/quickstart.yaml"))
     assert main(["quickstart", "--print-config"]) == 0
     assert yaml.safe_load(capsys.readouterr().out) == shipped
     assert main(["quickstart", "train.steps=7", "--print-config"]) == 0  # overrides go over it

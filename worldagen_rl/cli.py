@@ -63,7 +63,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from omegaconf import Container, DictConfig, OmegaConf
+from omegaconf import OmegaConf
 
 from worldagen_rl.errors import CheckpointError, RecipeError, SetupError, WorldAgenError
 
@@ -106,7 +106,8 @@ _REFUSED_GL = _set_aside_refused_gl()
 # (importing every runner cost 13 s of CPU on this machine, against 0.3 s for --help without them)
 from worldagen_rl.models.config import PRESETS, WorldAgenConfig  # noqa: E402
 from worldagen_rl.recipe import (  # noqa: E402
-    LossConfig, check_backend, check_device, check_env, check_logger, check_writable, load_recipe, recipe_keys,
+    LossConfig, Recipe, check_backend, check_device, check_env, check_logger, check_writable, load_recipe,
+    recipe_dict, recipe_keys,
 )
 
 
@@ -178,7 +179,7 @@ class ActingPolicy:
     text_encoder_path: str | None
 
     @classmethod
-    def read(cls, cfg: DictConfig) -> ActingPolicy | None:
+    def read(cls, cfg: Recipe) -> ActingPolicy | None:
         """The policy folder the recipe points at, ``None`` where there is none yet or it cannot be read.
 
         ``None`` leaves the verdict to the loader (:func:`~worldagen_rl.acting.policy_env.load_policy`), which
@@ -202,7 +203,7 @@ class Job:
     """A recipe verb's work: the verb, the resolved recipe, where it came from and the command line's overrides."""
 
     verb: Verb
-    cfg: DictConfig
+    cfg: Recipe
     where: str
     path: str | None = None
     overrides: tuple[str, ...] = ()
@@ -242,7 +243,7 @@ def _check_no_ignored_loss(job: Job) -> None:
         return
     defaults = LossConfig()
     for key in (f.name for f in dataclasses.fields(LossConfig)):
-        value, default, own = job.cfg.loss[key], getattr(defaults, key), getattr(job.policy.config, key)
+        value, default, own = getattr(job.cfg.loss, key), getattr(defaults, key), getattr(job.policy.config, key)
         if value != default and value != own:
             raise RecipeError(f"{job.where}: loss.{key}: {value!r}, but the policy {job.policy.folder} was trained "
                               f"with {key}={own!r}; {name} acts with the policy's (leave loss.{key} at its default "
@@ -494,7 +495,7 @@ def _detect(job: Job) -> None:
 def _ablate(job: Job) -> None:
     from worldagen_rl.ttt import ablations
 
-    ablations.run_ablations(job.cfg, list(job.overrides), recipe_path=job.path)
+    ablations.run_ablations(job.cfg)
 
 
 def _quickstart(job: Job) -> None:
@@ -617,8 +618,8 @@ def _quickstart_rows(rows: list) -> tuple[list, str]:
     cfg = load_recipe(path)
     shown = []
     for key, kind, _, text in rows:
-        value = OmegaConf.select(cfg, key)
-        value = OmegaConf.to_container(value) if isinstance(value, Container) else value
+        value = functools.reduce(getattr, key.split("."), cfg)  # a dotted key of the typed recipe
+        value = recipe_dict(value) if dataclasses.is_dataclass(value) else value
         shown.append((key, kind, (value or "''") if isinstance(value, str) else json.dumps(value), text))
     return shown, f"default (from {path})"
 
@@ -652,7 +653,7 @@ def _run_recipe(verb: Verb, rest: list[str]) -> int:
         path = _quickstart_recipe()
     cfg = load_recipe(path, overrides)
     if "--print-config" in flags:
-        print(OmegaConf.to_yaml(cfg), end="")
+        print(OmegaConf.to_yaml(recipe_dict(cfg)), end="")
         return 0
     where = path or ("<overrides>" if overrides else "<defaults>")  # as load_recipe names it
     job = Job(verb, cfg, where, path, tuple(overrides))

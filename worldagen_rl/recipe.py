@@ -8,7 +8,11 @@ below (OmegaConf structured configs), then ``key=value`` overrides are merged
 on top, then the values that no type can check (``n <= m``, a camera the env
 lacks, a store that must exist) are checked. Any problem raises a
 :class:`RecipeError` whose one-line message names the key, the file and what
-was expected; the CLI prints it and exits with code 2.
+was expected; the CLI prints it and exits with code 2. What comes out is a
+frozen :class:`Recipe` of frozen groups: the typed objects the runtime takes
+(a function that reads one group takes that group), resolved once at the
+edge; :func:`with_values` makes a variant, :func:`recipe_dict` the plain
+mapping a result records.
 
 Examples:
     >>> recipe = load_recipe(None, ["train.steps=3", "model.m=4"])
@@ -63,7 +67,7 @@ def read_by(*kinds: str, added: bool = False) -> dict[str, Any]:
     return {"read_by": kinds, "added": True} if added else {"read_by": kinds}
 
 
-@dataclass
+@dataclass(frozen=True)
 class EnvConfig:
     name: str = "robosuite/Lift"  # a registry name (`worldagen envs` lists them)
     tasks: list[str] = field(default_factory=list)  # several env names: one multi-task model
@@ -76,7 +80,7 @@ class EnvConfig:
     mesh_cells: Optional[int] = field(default=None, metadata=read_by("before", "calibration", added=True))
 
 
-@dataclass
+@dataclass(frozen=True)
 class DataConfig:
     store: str = "runs/${run_name}/demos"  # the trajectory store (written by collect)
     episodes: int = 100  # expert episodes to collect (per task)
@@ -127,8 +131,8 @@ def _model_group():
             hint = Optional[next(a for a in typing.get_args(hint) if a is not type(None))]
         fields.append((f.name, hint, field(default=f.default)))
     fields.append(("text_encoder_path", Optional[str], field(default=None)))
-    return dataclasses.make_dataclass("ModelConfig", fields, namespace={"__doc__": _model_group.__doc__.split("\n\n")[1],
-                                                                       "__module__": __name__})
+    return dataclasses.make_dataclass("ModelConfig", fields, frozen=True,
+                                      namespace={"__doc__": _model_group.__doc__.split("\n\n")[1], "__module__": __name__})
 
 
 ModelConfig = _model_group()
@@ -137,7 +141,7 @@ _MODEL_HELP = {"preset": '"tiny" or "paper": the preset whose values the recipe 
                "text_encoder_path": "CLIP or MiniLM: a local folder with the text encoder on this machine"}
 
 
-@dataclass
+@dataclass(frozen=True)
 class LossConfig:
     arm_weight: float = 1.0  # weight of the arm-action loss
     gripper_weight: float = 0.01  # weight of the gripper-action loss
@@ -145,7 +149,7 @@ class LossConfig:
     obs_norm: str = "raw"  # "raw" or "patch" (per-patch normalised targets)
 
 
-@dataclass
+@dataclass(frozen=True)
 class OptimConfig:
     lr: float = 1e-3  # peak AdamW learning rate (after the warm-up)
     weight_decay: float = 0.01  # AdamW weight decay
@@ -154,7 +158,7 @@ class OptimConfig:
     clip_grad: float = 1.0  # gradient-norm clip (> 0)
 
 
-@dataclass
+@dataclass(frozen=True)
 class TrainConfig:
     steps: int = 1000  # optimiser steps (a fixed number, never a time budget)
     seed: int = 0  # torch seed of the initial weights and the batches (plus the rank)
@@ -172,7 +176,7 @@ class TrainConfig:
     eval_episodes: int = 4  # episodes per task of each such evaluation (eval.seed's seeds)
 
 
-@dataclass
+@dataclass(frozen=True)
 class EvalConfig:
     episodes: int = 50  # episodes per task
     workers: int = field(default=1, metadata=read_by())  # parallel env workers while evaluating
@@ -210,7 +214,7 @@ class EvalConfig:
     backend: str = field(default="local", metadata=read_by())
 
 
-@dataclass
+@dataclass(frozen=True)
 class TTTConfig:
     # "paper": the paper's TTT, whatever the fields below say of what it fixes (random exploration, one AdamW
     # step of lr 5e-4 over every window into LoRA r64; TTT_PRESETS); empty: the fields as they are set
@@ -272,13 +276,13 @@ class TTTConfig:
     online: bool = field(default=False, metadata=read_by("online"))
 
 
-@dataclass
+@dataclass(frozen=True)
 class LoggerConfig:
     backend: Optional[str] = "csv"  # "csv", "tensorboard", "wandb", "mlflow" (TorchRL's loggers), or empty (`logger.backend=`): off
     project: str = "worldagen"  # the wandb project
 
 
-@dataclass
+@dataclass(frozen=True)
 class RayConfig:
     """Where and how Ray runs the tasks of ``eval.backend=ray`` (docs/ray.md)."""
 
@@ -290,7 +294,7 @@ class RayConfig:
     max_retries: int = 3  # times Ray runs a task again whose worker process died (a shard is replayed whole)
 
 
-@dataclass
+@dataclass(frozen=True)
 class Recipe:
     run_name: str = "lift"  # names the run: out_dir and data.store default to runs/<run_name>
     out_dir: str = "runs/${run_name}"  # the run folder: checkpoints, logs, eval and ttt results
@@ -365,8 +369,10 @@ _OTHER_NUMBERS = ("model.encoder_kernel", "eval.replan_interval", "ttt.seeds", "
                   "train.peak_flops")
 
 
-def _select(cfg: DictConfig, key: str):
-    return OmegaConf.select(cfg, key)
+def _select(cfg, key: str):
+    for part in key.split("."):  # a Recipe's groups and fields, or a DictConfig's while it is still being checked
+        cfg = getattr(cfg, part)
+    return cfg
 
 
 def _float_keys(schema=Recipe, prefix: str = "") -> list[str]:
@@ -492,7 +498,7 @@ def _check_values(cfg: DictConfig, where: str) -> None:
     if cfg.ttt.preset:
         default = TTTConfig()
         for key, value in TTT_PRESETS[cfg.ttt.preset].items():
-            set_to = cfg.ttt[key]
+            set_to = getattr(cfg.ttt, key)
             if set_to != value and set_to != getattr(default, key):
                 fail(f"ttt.{key}", f"ttt.preset={cfg.ttt.preset} fixes it to {value!r}, the recipe sets {set_to!r}; "
                                    "drop one of the two")
@@ -502,7 +508,7 @@ def _check_values(cfg: DictConfig, where: str) -> None:
 SCENES_PER_TASK = 1000
 
 
-def eval_seed(cfg: DictConfig) -> int:
+def eval_seed(cfg: Recipe) -> int:
     """The first evaluation scene: ``eval.seed`` if set, else the seed of ``eval.split``.
 
     Examples:
@@ -514,7 +520,7 @@ def eval_seed(cfg: DictConfig) -> int:
     return cfg.eval.validation_seed if cfg.eval.split == "validation" else cfg.eval.test_seed
 
 
-def _split_span(cfg: DictConfig) -> int:
+def _split_span(cfg: Recipe) -> int:
     """How many scene seeds one split spans: 1000 per task or TTT scene seed."""
     blocks = max(len(task_names(cfg)), max(cfg.ttt.seeds, default=0) + 1)
     return SCENES_PER_TASK * blocks
@@ -549,7 +555,7 @@ def _parse_device(text: str):
         return None
 
 
-def check_device(cfg: DictConfig, where: str) -> None:
+def check_device(cfg: Recipe, where: str) -> None:
     """Check that this machine has ``train.device`` (before training; a recipe read back elsewhere is not).
 
     Examples:
@@ -580,7 +586,7 @@ def check_device(cfg: DictConfig, where: str) -> None:
 LOGGER_PACKAGES = {"tensorboard": "tensorboard", "wandb": "wandb", "mlflow": "mlflow"}
 
 
-def check_logger(logger_cfg: DictConfig, where: str) -> None:
+def check_logger(logger_cfg: LoggerConfig, where: str) -> None:
     """Check that this machine has the package ``logger.backend`` needs (before any work), naming what to install.
 
     Args:
@@ -600,7 +606,7 @@ def check_logger(logger_cfg: DictConfig, where: str) -> None:
                           f"here: pip install {package} (or logger.backend=csv, or logger.backend= for no logger)")
 
 
-def check_backend(cfg: DictConfig, where: str) -> None:
+def check_backend(cfg: Recipe, where: str) -> None:
     """Check that this machine can run ``eval.backend`` (before any work): ``ray`` needs the ``ray`` extra.
 
     Examples:
@@ -613,7 +619,7 @@ def check_backend(cfg: DictConfig, where: str) -> None:
                           "pip install -e \".[ray]\" (or eval.backend=local)")
 
 
-def check_writable(cfg: DictConfig, keys, where: str) -> None:
+def check_writable(cfg: Recipe, keys, where: str) -> None:
     """Check that each path key (``out_dir``, ``data.store``...) is, or can be made, a folder this process writes in.
 
     The path itself, or else its nearest existing parent, must be a writable
@@ -654,7 +660,7 @@ def check_writable(cfg: DictConfig, keys, where: str) -> None:
             raise RecipeError(f"{where}: {key}: {text}: cannot write in {nearest} (permission denied)")
 
 
-def task_infos(cfg: DictConfig, where: str) -> list[tuple[str, str, Any]]:
+def task_infos(cfg: Recipe, where: str) -> list[tuple[str, str, Any]]:
     """``(recipe key, env name, EnvInfo)`` of every task; an unknown env is a :class:`RecipeError` naming its key."""
     from worldagen_rl.envs.registry import env_info
 
@@ -668,7 +674,7 @@ def task_infos(cfg: DictConfig, where: str) -> list[tuple[str, str, Any]]:
     return out
 
 
-def check_env(cfg: DictConfig, where: str) -> None:
+def check_env(cfg: Recipe, where: str) -> None:
     """Check the env names and cameras against the registry (imports the env modules)."""
     from worldagen_rl.envs.experts import takes_missed_grasps
 
@@ -693,34 +699,34 @@ def check_env(cfg: DictConfig, where: str) -> None:
                 raise RecipeError(f"{where}: env.cameras: {err}") from None
 
 
-def scene_kwargs(cfg: DictConfig, shift=None) -> dict:
+def scene_kwargs(env: EnvConfig, shift=None) -> dict:
     """The env factory's keyword arguments for how the recipe's scenes are drawn (``env.mesh_cells`` where set)
     and the shift they are played under (``shift``, where given).
 
     Examples:
-        >>> scene_kwargs(load_recipe(None)), scene_kwargs(load_recipe(None, ["env.name=libero/libero_object/0",
-        ...                                                                   "env.mesh_cells=32"]))
+        >>> scene_kwargs(load_recipe(None).env), scene_kwargs(load_recipe(None, ["env.name=libero/libero_object/0",
+        ...                                                                       "env.mesh_cells=32"]).env)
         ({}, {'mesh_cells': 32})
-        >>> scene_kwargs(load_recipe(None), shift="a scene")
+        >>> scene_kwargs(load_recipe(None).env, shift="a scene")
         {'shift': 'a scene'}
     """
-    drawn = {} if cfg.env.mesh_cells is None else {"mesh_cells": int(cfg.env.mesh_cells)}
+    drawn = {} if env.mesh_cells is None else {"mesh_cells": int(env.mesh_cells)}
     return drawn if shift is None else {**drawn, "shift": shift}
 
 
-def task_names(cfg: DictConfig) -> list[str]:
+def task_names(cfg: Recipe) -> list[str]:
     """The env names a recipe trains on: ``env.tasks`` or ``[env.name]``."""
     return list(cfg.env.tasks) or [cfg.env.name]
 
 
-def store_paths(cfg: DictConfig) -> list[Path]:
+def store_paths(cfg: Recipe) -> list[Path]:
     """The trajectory store of each task: ``data.store`` itself for one task, ``data.store/<task>`` for several."""
     names = task_names(cfg)
     root = Path(cfg.data.store)
     return [root] if len(names) == 1 else [root / name.replace("/", "_") for name in names]
 
 
-def check_store(cfg: DictConfig, where: str) -> None:
+def check_store(cfg: Recipe, where: str) -> None:
     """Check that the recipe's trajectory store exists (before pretraining); one per task for several tasks."""
     for path in store_paths(cfg):
         if not (path / "meta.json").is_file():
@@ -762,15 +768,16 @@ def _read_layers(path: Path, seen: tuple = ()) -> list[DictConfig]:
     return layers + [loaded]
 
 
-def load_recipe(path: str | Path | None, overrides: list[str] = ()) -> DictConfig:
-    """Load, merge and check a recipe.
+def load_recipe(path: str | Path | None, overrides: list[str] = ()) -> Recipe:
+    """Load, merge and check a recipe: the edge where YAML becomes the typed objects the runtime takes.
 
     Args:
         path: a YAML file, or ``None`` for the schema's defaults.
         overrides: ``key=value`` strings, applied after the file.
 
     Returns:
-        the resolved recipe (a read-only :class:`~omegaconf.DictConfig`).
+        the resolved recipe: a frozen :class:`Recipe` of frozen groups (:class:`EnvConfig`, :class:`EvalConfig`,
+        :class:`TTTConfig`...), its values checked and its interpolations resolved.
 
     Raises:
         RecipeError: with a one-line message naming the key and the file.
@@ -796,7 +803,7 @@ def load_recipe(path: str | Path | None, overrides: list[str] = ()) -> DictConfi
         if values:  # the preset's values under the recipe's own keys
             preset_model = {k: v for k, v in values.items() if k in ModelConfig.__dataclass_fields__}
             cfg = OmegaConf.merge(OmegaConf.structured(Recipe), {"model": preset_model}, *layers)
-        OmegaConf.resolve(cfg)
+        OmegaConf.to_container(cfg, resolve=True)  # an interpolation that cannot resolve fails here, naming its key
     except OmegaConfBaseException as err:
         # a merge error (e.g. a value where a section belongs) carries its text in str(err), not err.msg
         text = err.msg or str(err) or type(err).__name__
@@ -805,8 +812,48 @@ def load_recipe(path: str | Path | None, overrides: list[str] = ()) -> DictConfi
     for key in ("model.backbone_path", "model.encoder_path", "model.text_encoder_path"):  # this machine's files
         if _select(cfg, key) and not Path(_select(cfg, key)).exists():
             raise RecipeError(f"{where}: {key}: no such file or folder {_select(cfg, key)}")
-    OmegaConf.set_readonly(cfg, True)
-    return cfg
+    return OmegaConf.to_object(cfg)
+
+
+def with_values(cfg: Recipe, values: dict | list[str]) -> Recipe:
+    """The recipe with some values replaced, typed and checked as a file's are.
+
+    Args:
+        cfg: a resolved recipe (:func:`load_recipe`).
+        values: nested ``{group: {key: value}}``, or ``key=value`` strings as on the command line.
+
+    Examples:
+        >>> recipe = with_values(load_recipe(None), {"train": {"resume": True}})
+        >>> recipe.train.resume, load_recipe(None).train.resume
+        (True, False)
+        >>> with_values(recipe, ["eval.episodes=3"]).eval.episodes
+        3
+        >>> try:
+        ...     with_values(recipe, {"train": {"steps": "many"}})
+        ... except RecipeError as err:
+        ...     print(err)  # doctest: +ELLIPSIS
+        <recipe>: train.steps: Value 'many' of type 'str' could not be converted to Integer
+    """
+    try:
+        merged = OmegaConf.merge(OmegaConf.structured(cfg),
+                                 OmegaConf.from_dotlist(list(values)) if isinstance(values, list) else values)
+    except OmegaConfBaseException as err:
+        text = err.msg or str(err) or type(err).__name__
+        raise RecipeError(f"<recipe>: {err.full_key or '?'}: {text.splitlines()[0]}") from None
+    _check_values(merged, "<recipe>")
+    return OmegaConf.to_object(merged)
+
+
+def recipe_dict(cfg) -> dict:
+    """A recipe, or one of its groups, as plain nested dicts and lists (what results record and hash).
+
+    Examples:
+        >>> recipe_dict(load_recipe(None).optim)
+        {'lr': 0.001, 'weight_decay': 0.01, 'warmup_steps': 50, 'min_lr_ratio': 0.1, 'clip_grad': 1.0}
+    """
+    import dataclasses
+
+    return dataclasses.asdict(cfg)
 
 
 def flat_keys(data: dict, prefix: str = "") -> dict:
@@ -853,9 +900,9 @@ def changed_keys(stored: dict, current: dict) -> list[str]:
             or (key in stored and stored[key] != current[key])]
 
 
-def save_recipe(cfg: DictConfig, path: str | Path) -> None:
+def save_recipe(cfg: Recipe, path: str | Path) -> None:
     """Write the resolved recipe as JSON (atomically) beside a checkpoint or result."""
-    write_atomic(path, json.dumps(OmegaConf.to_container(cfg, resolve=True), indent=2))
+    write_atomic(path, json.dumps(recipe_dict(cfg), indent=2))
 
 
 def recipe_keys(schema=Recipe, prefix: str = "") -> list[tuple[str, str, str, str]]:

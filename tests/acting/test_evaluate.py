@@ -3,9 +3,8 @@
 import json
 
 import pytest
-from omegaconf import OmegaConf
 
-from worldagen_rl.recipe import load_recipe
+from worldagen_rl.recipe import load_recipe, with_values
 from worldagen_rl.acting.evaluate import run_eval
 from worldagen_rl.train.pretrain import pretrain
 
@@ -40,7 +39,7 @@ def test_eval_writes_figures_and_is_deterministic(trained, tmp_path):
     assert list((out / "videos").rglob("*.mp4"))
     assert (out / "recipe.json").is_file()
     # played again into another folder (into this one it would be kept: test_a_finished_evaluation_is_kept...)
-    again = OmegaConf.merge(trained, {"eval": {"policy": str(tmp_path / "run")}, "out_dir": str(tmp_path / "again")})
+    again = with_values(trained, {"eval": {"policy": str(tmp_path / "run")}, "out_dir": str(tmp_path / "again")})
     second = run_eval(again, progress=False)
     for result in (first, second):
         for task in result["tasks"]:
@@ -49,11 +48,10 @@ def test_eval_writes_figures_and_is_deterministic(trained, tmp_path):
 
 
 def test_eval_can_re_plan_every_step_on_a_sliding_grid(trained):
-    from omegaconf import OmegaConf
 
     from worldagen_rl.acting.policy_env import load_policy, make_policy_env
 
-    cfg = OmegaConf.merge(trained, {"eval": {"temporal_ensemble": 0.01, "episodes": 1, "videos": 0}})
+    cfg = with_values(trained, {"eval": {"temporal_ensemble": 0.01, "episodes": 1, "videos": 0}})
     env, policy = make_policy_env(cfg, load_policy(cfg), "robosuite/Lift", seed=3)
     try:
         assert env.transform[-1].anchor == "current" and not policy.actor.use_cache
@@ -63,7 +61,7 @@ def test_eval_can_re_plan_every_step_on_a_sliding_grid(trained):
         env.close()
     # every step is the start of the unit the actor read
     assert rollout["unit", "step_count"][0, :, -1, 0].tolist() == list(range(7))
-    again = OmegaConf.merge(cfg, {"eval": {"policy": str(cfg.out_dir)}, "out_dir": f"{cfg.out_dir}-again"})
+    again = with_values(cfg, {"eval": {"policy": str(cfg.out_dir)}, "out_dir": f"{cfg.out_dir}-again"})
     first, second = run_eval(cfg, progress=False), run_eval(again, progress=False)
     for result in (first, second):
         for task in result["tasks"]:
@@ -84,11 +82,11 @@ def test_a_finished_evaluation_is_kept_and_another_is_never_written_over_it(trai
 
     with monkeypatch.context() as m:  # the same policy, scenes and settings: 0 episodes played
         m.setattr(evaluate, "eval_task", no_episodes)
-        again = run_eval(OmegaConf.merge(trained, {"eval": {"workers": 2, "videos": 0}}), progress=False)
+        again = run_eval(with_values(trained, {"eval": {"workers": 2, "videos": 0}}), progress=False)
     assert again == json.loads(json.dumps(first)) and (out / "eval.json").read_text() == written
     assert "0 episodes played" in capsys.readouterr().out
     # other settings: the new figures are written, the old ones moved aside whole
-    other = run_eval(OmegaConf.merge(trained, {"eval": {"episodes": 1}}), progress=False)
+    other = run_eval(with_values(trained, {"eval": {"episodes": 1}}), progress=False)
     assert other["tasks"][0]["episodes"] == 1
     moved = list((out / "superseded").glob("eval-*/eval.json"))
     assert len(moved) == 1 and moved[0].read_text() == written
@@ -108,7 +106,7 @@ def test_an_evaluation_from_before_measured_with_is_kept_when_it_says_it_is_this
         warnings.simplefilter("always")
         kept = run_eval(trained, progress=False)
     assert kept["tasks"] == rows and any("written before evaluations recorded" in str(w.message) for w in caught)
-    run_eval(OmegaConf.merge(trained, {"eval": {"split": "test"}}), progress=False)  # another: moved aside
+    run_eval(with_values(trained, {"eval": {"split": "test"}}), progress=False)  # another: moved aside
     assert json.loads(next((file.parent / "superseded").glob("eval-*/eval.json")).read_text()) == rows
 
 
@@ -123,7 +121,6 @@ def test_eval_of_a_model_without_world_modelling(tmp_path, synthetic_store):
 
 @pytest.mark.slow
 def test_eval_episodes_are_the_same_scenes_whatever_the_number_of_workers(trained):
-    from omegaconf import OmegaConf
 
     from worldagen_rl.envs.runtime import SEED_KEY, close_env
     from worldagen_rl.keys import IMAGE_KEY
@@ -133,7 +130,7 @@ def test_eval_episodes_are_the_same_scenes_whatever_the_number_of_workers(traine
     parts = load_policy(trained)
     seen = {}
     for workers in (1, 2):
-        cfg = OmegaConf.merge(trained, {"eval": {"workers": workers}})
+        cfg = with_values(trained, {"eval": {"workers": workers}})
         env, policy = make_policy_env(cfg, parts, "robosuite/Lift", seed=500)
         try:
             episodes, _, rollouts = rollout_episodes(env, policy, 3, seeds=[500, 501, 502], keep_rollouts=6,
@@ -151,9 +148,8 @@ def test_eval_episodes_are_the_same_scenes_whatever_the_number_of_workers(traine
 
 
 def test_eval_logs_each_task_and_its_videos_to_the_recipe_logger(trained, tmp_path):
-    from omegaconf import OmegaConf
 
-    cfg = OmegaConf.merge(trained, {"logger": {"backend": "csv"}, "eval": {"episodes": 1}})
+    cfg = with_values(trained, {"logger": {"backend": "csv"}, "eval": {"episodes": 1}})
     result = run_eval(cfg, progress=False)
     logs = tmp_path / "run" / "logs" / "eval"
     scalars = logs / "scalars" / "robosuite" / "Lift"
@@ -231,14 +227,13 @@ def test_eval_adapter_acts_with_a_saved_adapter(trained, tmp_path):
         torch.nn.init.normal_(p, std=0.5)
     manager.save("scene", ckpt / "adapters" / "scene.safetensors")
     plain = run_eval(trained, progress=False)["tasks"][0]
-    from omegaconf import OmegaConf
 
-    adapted = run_eval(OmegaConf.merge(trained, {"eval": {"adapter": "scene"}}), progress=False)["tasks"][0]
+    adapted = run_eval(with_values(trained, {"eval": {"adapter": "scene"}}), progress=False)["tasks"][0]
     assert adapted["adapter"] == "scene" and adapted["world_model_error"] != plain["world_model_error"]
     with pytest.raises(RecipeError, match="TTT adapts the pretrained policy"):
         from worldagen_rl.ttt.parts import ttt_parts
 
-        ttt_parts(OmegaConf.merge(trained, {"eval": {"adapter": "scene"}}))
+        ttt_parts(with_values(trained, {"eval": {"adapter": "scene"}}))
 
 
 def test_eval_json_says_which_policy_and_envs_and_another_env_is_refused_before_any_work(trained, tmp_path, capsys,

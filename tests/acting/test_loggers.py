@@ -6,9 +6,8 @@ import types
 from pathlib import Path
 
 import pytest
-from omegaconf import OmegaConf
 
-from worldagen_rl.recipe import RecipeError, check_logger, load_recipe
+from worldagen_rl.recipe import LoggerConfig, RecipeError, check_logger, load_recipe
 from worldagen_rl.acting.loggers import make_logger
 
 
@@ -40,7 +39,7 @@ def test_the_recipe_admits_mlflow():
 def test_mlflow_builds_torchrls_mlflow_logger_in_the_run_folder(tmp_path, fake_mlflow):
     from torchrl.record.loggers import MLFlowLogger
 
-    logger = make_logger(OmegaConf.create({"backend": "mlflow", "project": "p"}), tmp_path, "eval")
+    logger = make_logger(LoggerConfig(backend="mlflow", project="p"), tmp_path, "eval")
     assert isinstance(logger, MLFlowLogger)
     logger.log_scalar("robosuite/Lift/success", 0.5, step=3)
     database = (tmp_path / "logs" / "mlflow.db").resolve()
@@ -57,14 +56,14 @@ def test_a_backend_whose_package_is_missing_is_one_line_naming_pip_install(monke
     real = importlib.util.find_spec
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == backend else real(name, *a))
     with pytest.raises(RecipeError) as err:
-        check_logger(OmegaConf.create({"backend": backend}), "lift.yaml")
+        check_logger(LoggerConfig(backend=backend), "lift.yaml")
     assert str(err.value) == (f"lift.yaml: logger.backend: {backend} needs the {backend} package, which is not "
                               f"installed here: pip install {backend} (or logger.backend=csv, or logger.backend= for "
                               "no logger)")
     with pytest.raises(RecipeError, match=f"pip install {backend}"):
-        make_logger(OmegaConf.create({"backend": backend, "project": "p"}), Path("/nonexistent"), "eval")
+        make_logger(LoggerConfig(backend=backend, project="p"), Path("/nonexistent"), "eval")
 
 
 @pytest.mark.parametrize("backend", ["csv", "", None])
 def test_csv_and_no_logger_need_nothing(backend):
-    check_logger(OmegaConf.create({"backend": backend}), "lift.yaml")
+    check_logger(LoggerConfig(backend=backend), "lift.yaml")

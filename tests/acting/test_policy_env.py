@@ -60,9 +60,7 @@ def test_a_multi_task_policy_takes_its_tasks_and_names_the_one_it_was_not_traine
 
 
 def test_a_libero_pro_perturbation_of_a_trained_suite_is_not_another_env():
-    from omegaconf import OmegaConf
-
-    from worldagen_rl.recipe import RecipeError
+    from worldagen_rl.recipe import RecipeError, with_values
     from worldagen_rl.acting.policy_env import check_trained_envs, trained_env_of
 
     trained = ["libero/libero_goal", "libero/libero_10"]
@@ -75,7 +73,7 @@ def test_a_libero_pro_perturbation_of_a_trained_suite_is_not_another_env():
         trained_on = trained
 
     def cfg(name, allow=False):
-        return OmegaConf.create({"env": {"name": name, "tasks": []}, "eval": {"allow_other_env": allow}})
+        return with_values(load_recipe(None), {"env": {"name": name}, "eval": {"allow_other_env": allow}})
 
     assert check_trained_envs(cfg("libero/libero_goal_object"), Policy(), "P")["other_envs"] == []
     with pytest.raises(RecipeError, match="env.name: libero/libero_spatial_swap, but the policy P"):

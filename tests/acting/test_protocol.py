@@ -26,27 +26,27 @@ def test_a_suites_tasks_resolve_by_name_and_stay_out_of_the_listing():
 def test_the_test_split_plays_the_named_official_states_one_per_seed():
     cfg = load_recipe(None, ["eval.split=test", "eval.init_states=[7, 2, 40]"])
     first = eval_seed(cfg) + 1000 * 4
-    starts = episode_starts(cfg, TASK, first)
+    starts = episode_starts(cfg.eval, TASK, first)
     assert starts.seeds == [first, first + 1, first + 2]  # eval.episodes gives way to the named states
     assert starts.init_states == [7, 2, 40]
     assert starts.env_kwargs == {"init_state_mode": "seeded", "seed_states": {first: 7, first + 1: 2, first + 2: 40}}
     assert [starts.state_of(s) for s in (first + 2, first + 3, None)] == [40, None, None]
     # by default the first eval.episodes official states
-    default = episode_starts(load_recipe(None, ["eval.split=test", "eval.episodes=5"]), TASK, first)
+    default = episode_starts(load_recipe(None, ["eval.split=test", "eval.episodes=5"]).eval, TASK, first)
     assert default.init_states == [0, 1, 2, 3, 4]
 
 
 @pytest.mark.parametrize("overrides", [[], ["eval.seed=123"], ["eval.split=test", "eval.seed=123"]])
 def test_validation_and_custom_seeds_play_seeded_placements(overrides):
     cfg = load_recipe(None, ["eval.episodes=3", *overrides])
-    starts = episode_starts(cfg, TASK, 100_000)
+    starts = episode_starts(cfg.eval, TASK, 100_000)
     assert starts.seeds == [100_000, 100_001, 100_002] and starts.init_states is None
     assert starts.env_kwargs == {"init_state_mode": "placement"}
 
 
 def test_an_env_without_official_states_draws_every_scene_from_its_seed():
     cfg = load_recipe(None, ["eval.split=test", "eval.episodes=2", "eval.init_states=[3]"])
-    starts = episode_starts(cfg, "robosuite/Lift", 500_000)
+    starts = episode_starts(cfg.eval, "robosuite/Lift", 500_000)
     assert (starts.seeds, starts.env_kwargs, starts.init_states) == ([500_000, 500_001], {}, None)
     assert start_kwargs("robosuite/Lift") == {} and start_kwargs(TASK) == {"init_state_mode": "placement"}
 
@@ -56,7 +56,7 @@ def test_an_env_without_official_states_draws_every_scene_from_its_seed():
 def test_more_states_than_the_benchmark_fixes_are_refused_in_one_line(overrides, named):
     cfg = load_recipe(None, ["eval.split=test", *overrides])
     with pytest.raises(RecipeError) as err:
-        episode_starts(cfg, TASK, 500_000)
+        episode_starts(cfg.eval, TASK, 500_000)
     assert str(err.value).startswith(f"recipe: {named}: {TASK}'s benchmark fixes 50 initial states")
     assert "\n" not in str(err.value)
 

@@ -5,14 +5,13 @@ import sys
 from pathlib import Path
 
 import pytest
-from omegaconf import OmegaConf
 
 from worldagen_rl.acting import ray_backend  # noqa: E402
 from worldagen_rl.acting.evaluate import run_eval  # noqa: E402
 from worldagen_rl.acting.policy_env import load_policy  # noqa: E402
 from worldagen_rl.acting.ray_backend import PolicyFiles, RayEpisodes, connect  # noqa: E402
 from worldagen_rl.errors import CheckpointError, PolicyFolderError  # noqa: E402
-from worldagen_rl.recipe import RecipeError, load_recipe  # noqa: E402
+from worldagen_rl.recipe import RecipeError, load_recipe, with_values  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _ray_toy  # noqa: E402
@@ -45,8 +44,7 @@ def _without_timing(result, drop=("seconds", "workers", "policy")):
 
 
 def _eval(cfg, out, *overrides):
-    return run_eval(OmegaConf.merge(cfg, OmegaConf.from_dotlist([f"out_dir={out}", f"eval.policy={cfg.out_dir}",
-                                                                   *overrides])), progress=False)
+    return run_eval(with_values(cfg, [f"out_dir={out}", f"eval.policy={cfg.out_dir}", *overrides]), progress=False)
 
 
 @pytest.mark.slow

@@ -9,10 +9,9 @@ from pathlib import Path
 
 import pytest
 import torch
-from omegaconf import OmegaConf
 
 from worldagen_rl.envs import registry
-from worldagen_rl.recipe import RecipeError
+from worldagen_rl.recipe import RecipeError, recipe_dict
 from worldagen_rl.app import study as study_mod
 from worldagen_rl.acting.metrics import SuccessRate, mcnemar_exact
 from worldagen_rl.train.pretrain import read_records
@@ -113,7 +112,7 @@ def _fake_result(study, cell, outcomes, sealed=True, **change):
     result = {
         "study": study.spec.study, "cell": {"regime": cell.regime, "arm": cell.arm, "seed": cell.seed, "name": cell.name},
         "recipe_hash": study.recipe_hash(cell), "code": {"commit": "abc", "tree": "t1", "dirty": False},
-        "recipe": OmegaConf.to_container(study.recipe(cell), resolve=True),
+        "recipe": recipe_dict(study.recipe(cell)),
         # the study asks 2 validation and 3 test episodes: validation plays the first two outcomes
         "figures": {split: {"success": rate.rate, "low": rate.low, "high": rate.high, "episodes": len(o),
                             "first_seed": first, "per_episode": [[first + k, ok] for k, ok in enumerate(o)]}
@@ -233,9 +232,9 @@ def test_the_wm_lift_quickstart_regime_is_the_quickstart():
     root = Path(__file__).resolve().parents[2]
     study = Study(root / "recipes" / "studies" / "wm_lift.yaml")
     cell = next(c for c in study.cells if c.name == "quickstart-wm-s0")
-    cell_recipe = flat_keys(study_mod._identity(OmegaConf.to_container(study.recipe(cell), resolve=True)))
+    cell_recipe = flat_keys(study_mod._identity(recipe_dict(study.recipe(cell))))
     # the quickstart as it was shipped when the study ran: 1,000 steps (600 since issue 25), which the regime names
-    shipped = flat_keys(study_mod._identity(OmegaConf.to_container(
+    shipped = flat_keys(study_mod._identity(recipe_dict(
         load_recipe(quickstart_recipe(), ["train.steps=1000"]))))
     assert {"eval.split", "eval.episodes", "eval.seed"} <= set(study_mod._NOT_IDENTITY)  # left out with the paths
     assert cell_recipe == shipped

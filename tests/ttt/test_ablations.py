@@ -25,9 +25,8 @@ def test_each_variant_is_one_ttt_run_on_the_shared_checkpoint_and_heldout(tmp_pa
         return _payload(cfg)
 
     monkeypatch.setattr(loop, "run_ttt", fake_run_ttt)
-    cfg = load_recipe("recipes/lift/ttt_ablations.yaml", [f"out_dir={tmp_path}"])
-    results = run_ablations(cfg, [f"out_dir={tmp_path}", "ttt.seeds=[0,1]"],
-                            recipe_path="recipes/lift/ttt_ablations.yaml", groups=["rank", "samples"])
+    cfg = load_recipe("recipes/lift/ttt_ablations.yaml", [f"out_dir={tmp_path}", "ttt.seeds=[0,1]"])
+    results = run_ablations(cfg, groups=["rank", "samples"])
 
     assert [c.ttt.rank for c in seen[:4]] == [16, 64, 128, 256]
     assert [c.ttt.explorations * c.ttt.windows for c in seen[4:]] == [6, 90, 204, 340]
@@ -48,7 +47,7 @@ def test_the_recipes_own_setting_is_one_run_shared_by_the_groups(tmp_path, monke
     seen = []
     monkeypatch.setattr(loop, "run_ttt", lambda cfg, **kw: seen.append(cfg.out_dir) or _payload(cfg))
     cfg = load_recipe("recipes/lift/ttt_ablations.yaml", [f"out_dir={tmp_path}", "ttt.ablations=[rank,mode,explore]"])
-    results = run_ablations(cfg, [f"out_dir={tmp_path}"], recipe_path="recipes/lift/ttt_ablations.yaml")
+    results = run_ablations(cfg)
     baseline = str(tmp_path / "ttt_ablations" / "baseline")
     assert seen.count(baseline) == 1 and len(seen) == 3 + 1 + 2 + 1  # rank 16/128/256, full, 2 explorers, baseline
     assert results["mode"]["lora"] is results["rank"]["rank64"] is results["explore"]["random"]
@@ -65,10 +64,9 @@ def test_ablation_verb_reaches_run_ablations(tmp_path, monkeypatch):
     from worldagen_rl import cli
 
     calls = []
-    monkeypatch.setattr(ablations, "run_ablations", lambda cfg, overrides, recipe_path=None: calls.append(
-        (cfg.out_dir, overrides, recipe_path)))
+    monkeypatch.setattr(ablations, "run_ablations", lambda cfg: calls.append((cfg.out_dir, cfg.ttt.scenes)))
     assert cli.main(["ttt-ablations", "recipes/lift/ttt_ablations.yaml", f"out_dir={tmp_path}"]) == 0
-    assert calls == [(str(tmp_path), [f"out_dir={tmp_path}"], "recipes/lift/ttt_ablations.yaml")]
+    assert calls == [(str(tmp_path), [{"mass": 3.0}])]  # the recipe as resolved once, with the command's overrides
 
 
 def test_the_recipe_knows_every_ablation_group():

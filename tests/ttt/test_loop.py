@@ -275,12 +275,11 @@ def test_a_second_ttt_run_on_the_same_folder_is_refused(tmp_path):
 
 
 def test_scene_figures_and_adaptation_loss_go_to_the_logger(toy, tmp_path):
-    from omegaconf import OmegaConf
-
     from worldagen_rl.acting.loggers import make_logger
+    from worldagen_rl.recipe import LoggerConfig
 
     model, make_env, heldout = toy
-    logger = make_logger(OmegaConf.create({"backend": "csv", "project": "worldagen"}), tmp_path, "ttt")
+    logger = make_logger(LoggerConfig(backend="csv", project="worldagen"), tmp_path, "ttt")
     (result,) = run_scenes(_parts(model, make_env, heldout), _settings(scenes=[{"mass": 2.0}]), tmp_path / "ttt",
                            progress=False, logger=logger)
     scalars = tmp_path / "logs" / "ttt" / "scalars" / result["scene"]

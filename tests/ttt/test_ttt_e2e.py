@@ -5,7 +5,7 @@ import json
 import pytest
 import torch
 
-from worldagen_rl.recipe import load_recipe
+from worldagen_rl.recipe import load_recipe, with_values
 from worldagen_rl.train.pretrain import pretrain
 from worldagen_rl.models.adapters import AdapterManager
 from worldagen_rl.ttt.loop import run_ttt
@@ -55,7 +55,6 @@ def test_run_ttt_end_to_end(tmp_path, store_factory):
 
 @pytest.mark.slow
 def test_detect_auto_trigger_and_online_ttt_end_to_end(tmp_path, store_factory):
-    from omegaconf import OmegaConf
 
     from worldagen_rl.ttt.detect import run_detect
 
@@ -71,7 +70,7 @@ def test_detect_auto_trigger_and_online_ttt_end_to_end(tmp_path, store_factory):
     assert [len(e) for e in report["errors"]["calibration"]] == [6, 6]  # 30 steps: units 1..6 start (steps 1, 6, .., 26), 8 asked
     assert {r["family"] for r in report["rows"]} == {"mass"} and (out / "detect.md").is_file()
 
-    auto = OmegaConf.merge(cfg, {"ttt": {"trigger": "auto"}})
+    auto = with_values(cfg, {"ttt": {"trigger": "auto"}})
     (scene,) = run_ttt(auto, progress=False)["scenes"]
     detection = scene["detection"]
     assert detection["units"] == 2 and detection["episodes"] == 1
@@ -79,7 +78,7 @@ def test_detect_auto_trigger_and_online_ttt_end_to_end(tmp_path, store_factory):
     calibration = json.loads((tmp_path / "run" / "ttt" / "calibration.json").read_text())["robosuite/Lift"]
     assert calibration["threshold"] == detection["threshold"] and len(calibration["errors"]) == 2
 
-    online = OmegaConf.merge(cfg, {"out_dir": f"{tmp_path}/online", "eval": {"policy": f"{tmp_path}/run"},
+    online = with_values(cfg, {"out_dir": f"{tmp_path}/online", "eval": {"policy": f"{tmp_path}/run"},
                                    "ttt": {"online": True}})
     (scene,) = run_ttt(online, progress=False)["scenes"]
     assert scene["online"]["steps"] == scene["online"]["units"] > 0 and scene["after"]["episodes"] == 2

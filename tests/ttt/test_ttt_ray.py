@@ -11,9 +11,8 @@ import time
 from pathlib import Path
 
 import pytest
-from omegaconf import OmegaConf
 
-from worldagen_rl.recipe import load_recipe
+from worldagen_rl.recipe import load_recipe, with_values
 from worldagen_rl.ttt import loop
 from worldagen_rl.ttt.detect import run_detect
 
@@ -43,7 +42,7 @@ def policy_run(tmp_path_factory):
 
 
 def _recipe(cfg, out, *overrides):
-    return OmegaConf.merge(cfg, OmegaConf.from_dotlist([f"out_dir={out}", f"eval.policy={cfg.out_dir}", *overrides]))
+    return with_values(cfg, [f"out_dir={out}", f"eval.policy={cfg.out_dir}", *overrides])
 
 
 def _without(scene: dict) -> dict:

@@ -21,7 +21,6 @@ from collections.abc import Callable
 from pathlib import Path
 
 import torch
-from omegaconf import DictConfig, OmegaConf
 
 from worldagen_rl.acting.loggers import log_clips, make_logger
 from worldagen_rl.acting.metrics import SuccessRate, markdown_table
@@ -30,10 +29,11 @@ from worldagen_rl.acting.ray_backend import RayEpisodes
 from worldagen_rl.acting.rollout import eval_task, play_episodes, save_videos
 from worldagen_rl.io import json_digest, sha256_file, write_atomic
 from worldagen_rl.objectives.world_error import PIXEL_MSE
-from worldagen_rl.recipe import changed_keys, eval_seed, flat_keys, load_recipe, save_recipe, task_names
+from worldagen_rl.recipe import (Recipe, changed_keys, eval_seed, flat_keys, load_recipe, recipe_dict, save_recipe,
+                                 task_names)
 
 
-def write_results(results: list[dict], folder: Path, cfg: DictConfig | None = None, name: str = "eval", *,
+def write_results(results: list[dict], folder: Path, cfg: Recipe | None = None, name: str = "eval", *,
                   error_unit: str = PIXEL_MSE) -> None:
     """JSON + markdown table (+ the resolved recipe) of per-task results.
 
@@ -86,7 +86,7 @@ def _checkpoint_step(ckpt) -> int | None:
 _NOT_MEASURED = ("eval.workers", "eval.videos", "eval.checkpoint", "eval.policy", "eval.adapter", "eval.backend")
 
 
-def measured_with(cfg: DictConfig, identity: dict) -> dict:
+def measured_with(cfg: Recipe, identity: dict) -> dict:
     """What an evaluation's figures depend on: the policy's weights (and adapter), the env and eval settings.
 
     Flat ``{"env.size": 64, ..., "policy_sha256": ...}``, without what only says how it runs
@@ -98,15 +98,15 @@ def measured_with(cfg: DictConfig, identity: dict) -> dict:
         >>> with_["eval.episodes"], "eval.workers" in with_, with_["policy_sha256"]
         (50, False, 'ab')
     """
-    settings = {**flat_keys(OmegaConf.to_container(cfg.env, resolve=True), "env."),
-                **flat_keys(OmegaConf.to_container(cfg.eval, resolve=True), "eval.")}
+    settings = {**flat_keys(recipe_dict(cfg.env), "env."),
+                **flat_keys(recipe_dict(cfg.eval), "eval.")}
     settings = {k: v for k, v in settings.items() if k not in _NOT_MEASURED}
     settings["policy_sha256"] = identity["policy_sha256"]
     settings["adapter_sha256"] = identity.get("adapter_sha256")
     return settings
 
 
-def _legacy_differs(rows: list, cfg: DictConfig, identity: dict, seed: int, tasks: list[str]) -> list[str]:
+def _legacy_differs(rows: list, cfg: Recipe, identity: dict, seed: int, tasks: list[str]) -> list[str]:
     """What an ``eval.json`` from before ``measured_with`` says of itself that differs from today's run."""
     want = [(task, cfg.eval.episodes, seed + 1000 * i, identity["policy"], cfg.eval.adapter or None)
             for i, task in enumerate(tasks)]
@@ -156,7 +156,7 @@ def _finished(out: Path, today: dict, legacy: Callable[[list], list[str]]) -> li
     return None
 
 
-def run_eval(cfg: DictConfig, *, progress: bool = True, checkpoint: str | None = None) -> dict:
+def run_eval(cfg: Recipe, *, progress: bool = True, checkpoint: str | None = None) -> dict:
     """``worldagen eval``: evaluate a policy on every task of the recipe.
 
     The policy is ``eval.policy`` (a policy folder, or a run folder's last

@@ -12,12 +12,11 @@ import weakref
 from pathlib import Path
 
 import torch
-from omegaconf import DictConfig
 
-from worldagen_rl.recipe import check_logger
+from worldagen_rl.recipe import LoggerConfig, check_logger
 
 
-def make_logger(logger_cfg: DictConfig, out: Path, experiment: str = "pretrain"):
+def make_logger(logger_cfg: LoggerConfig, out: Path, experiment: str = "pretrain"):
     """A TorchRL logger (``logger.backend``: csv, tensorboard, wandb or mlflow) in ``out/logs``, or ``None`` when off.
 
     The csv logger keeps videos as mp4 where torchcodec is installed, else as ``.pt`` tensors.
@@ -32,9 +31,9 @@ def make_logger(logger_cfg: DictConfig, out: Path, experiment: str = "pretrain")
 
     Examples:
         >>> import tempfile
-        >>> from omegaconf import OmegaConf
+        >>> from worldagen_rl.recipe import LoggerConfig
         >>> out = Path(tempfile.mkdtemp())
-        >>> logger = make_logger(OmegaConf.create({"backend": "csv", "project": "p"}), out, "eval")
+        >>> logger = make_logger(LoggerConfig(backend="csv", project="p"), out, "eval")
         >>> logger.log_scalar("robosuite/Lift/success", 0.5, step=3)
         >>> (out / "logs" / "eval" / "scalars" / "robosuite" / "Lift" / "success.csv").read_text().strip()
         '3,0.5'

@@ -13,7 +13,6 @@ from __future__ import annotations
 from functools import partial
 from pathlib import Path
 
-from omegaconf import DictConfig, OmegaConf
 from torchrl.envs import Compose, InitTracker, ParallelEnv, SerialEnv, StepCounter, TransformedEnv
 
 from worldagen_rl.acting.run_folder import latest_checkpoint, resolve_checkpoint
@@ -25,17 +24,17 @@ from worldagen_rl.errors import CheckpointError
 from worldagen_rl.keys import CAMERA_KEYS
 from worldagen_rl.models.config import PRESET_VALUES
 from worldagen_rl.policy import WorldAgenPolicy
-from worldagen_rl.recipe import ModelConfig, RecipeError, scene_kwargs, task_infos, task_names
+from worldagen_rl.recipe import EnvConfig, ModelConfig, Recipe, RecipeError, scene_kwargs, task_infos, task_names
 
 #: the recipe's ``model`` keys that are WorldAgenConfig fields (all but where the preset starts and the text files are)
 MODEL_FIELDS = tuple(k for k in ModelConfig.__dataclass_fields__ if k not in ("preset", "text_encoder_path"))
 
 
-def env_kwargs(cfg: DictConfig) -> dict:
+def env_kwargs(env: EnvConfig) -> dict:
     """The keyword arguments of ``make_env`` that a recipe's ``env`` group sets."""
-    kwargs = {"size": cfg.env.size, **scene_kwargs(cfg)}
-    if cfg.env.cameras:
-        kwargs["cameras"] = tuple(cfg.env.cameras)
+    kwargs = {"size": env.size, **scene_kwargs(env)}
+    if env.cameras:
+        kwargs["cameras"] = tuple(env.cameras)
     return kwargs
 
 
@@ -49,7 +48,7 @@ def _model_defaults(preset: str) -> dict:
     return {**defaults, **{k: v for k, v in PRESET_VALUES.get(preset, {}).items() if k in defaults}}
 
 
-def check_fits(cfg: DictConfig, policy, where: str | Path) -> dict:
+def check_fits(cfg: Recipe, policy, where: str | Path) -> dict:
     """Refuse a policy that the recipe's envs or model keys disagree with, in one line; returns the envs' record.
 
     The policy's own config is its unit layout (``n``, ``m``, ``units``, the
@@ -75,7 +74,7 @@ def check_fits(cfg: DictConfig, policy, where: str | Path) -> dict:
         raise RecipeError(f"{where}: trained on {config.image_size} px images; env.size is {cfg.env.size}")
     defaults = _model_defaults(cfg.model.preset)
     for key in (*_GEOMETRY, *(k for k in MODEL_FIELDS if k not in _GEOMETRY)):
-        asked, default = cfg.model[key], defaults[key]
+        asked, default = getattr(cfg.model, key), defaults[key]
         if asked is None or asked == default:
             continue  # not set by the recipe: the policy's own
         if asked != getattr(config, key):
@@ -114,7 +113,7 @@ def trained_env_of(name: str, trained_on) -> str | None:
     return None
 
 
-def check_trained_envs(cfg: DictConfig, policy, where: str | Path) -> dict:
+def check_trained_envs(cfg: Recipe, policy, where: str | Path) -> dict:
     """Refuse an env the policy was not trained on, unless ``eval.allow_other_env``; returns what to record.
 
     The one check of ``worldagen eval``, ``ttt`` and ``detect`` (:func:`check_fits`, through
@@ -140,7 +139,7 @@ def check_trained_envs(cfg: DictConfig, policy, where: str | Path) -> dict:
     return {"trained_on": trained, "allow_other_env": bool(cfg.eval.allow_other_env), "other_envs": other}
 
 
-def policy_folder(cfg: DictConfig, checkpoint: str | None = None) -> Path:
+def policy_folder(cfg: Recipe, checkpoint: str | None = None) -> Path:
     """The policy folder a recipe points at: ``checkpoint``, else ``eval.policy``, ``eval.checkpoint``, ``out_dir``.
 
     ``eval.policy`` is a policy folder or a run folder (its ``last`` checkpoint).
@@ -168,7 +167,7 @@ def policy_folder(cfg: DictConfig, checkpoint: str | None = None) -> Path:
     return found
 
 
-def load_policy(cfg: DictConfig, checkpoint: str | None = None):
+def load_policy(cfg: Recipe, checkpoint: str | None = None):
     """The trained :class:`~worldagen_rl.policy.WorldAgenPolicy` a recipe evaluates or adapts, checked against it.
 
     :func:`load_checked_policy` without the envs' record.
@@ -176,7 +175,7 @@ def load_policy(cfg: DictConfig, checkpoint: str | None = None):
     return load_checked_policy(cfg, checkpoint)[0]
 
 
-def load_checked_policy(cfg: DictConfig, checkpoint: str | None = None) -> tuple[WorldAgenPolicy, dict]:
+def load_checked_policy(cfg: Recipe, checkpoint: str | None = None) -> tuple[WorldAgenPolicy, dict]:
     """The policy :func:`load_policy` gives and the record of its one :func:`check_trained_envs`.
 
     For a caller that records which envs the policy was trained on (``worldagen eval``'s rows): the check
@@ -200,7 +199,7 @@ def load_checked_policy(cfg: DictConfig, checkpoint: str | None = None) -> tuple
     return policy, envs
 
 
-def make_policy_env(cfg: DictConfig, policy, task: str, *, seed: int, shift=None, workers: int | None = None,
+def make_policy_env(cfg: Recipe, policy, task: str, *, seed: int, shift=None, workers: int | None = None,
                     render_all: bool = True, scene_seed: int | None = None, starts: dict | None = None):
     """The env the policy acts in (batched over ``eval.workers``) and its chunk-executing actor.
 
@@ -229,8 +228,8 @@ def make_policy_env(cfg: DictConfig, policy, task: str, *, seed: int, shift=None
     from seeded draws, never an official state.
     """
     workers = workers or cfg.eval.workers
-    kwargs = {**env_kwargs(cfg), **(starts if starts is not None else start_kwargs(task))}
-    shift = shift if shift is not None else (OmegaConf.to_container(cfg.env.shift) or None)
+    kwargs = {**env_kwargs(cfg.env), **(starts if starts is not None else start_kwargs(task))}
+    shift = shift if shift is not None else (dict(cfg.env.shift) or None)
     if shift:
         kwargs["shift"] = shift
     # every worker built from one seed: a shift with a range samples one scene for all of them

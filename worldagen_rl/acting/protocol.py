@@ -14,12 +14,12 @@ seeds disjoint from both splits (:func:`worldagen_rl.recipe.validate`).
 Examples:
     >>> from worldagen_rl.recipe import load_recipe
     >>> cfg = load_recipe(None, ["eval.split=test", "eval.init_states=[4, 9]"])
-    >>> starts = episode_starts(cfg, "libero/libero_object/2", first=502000)
+    >>> starts = episode_starts(cfg.eval, "libero/libero_object/2", first=502000)
     >>> starts.seeds, starts.env_kwargs
     ([502000, 502001], {'init_state_mode': 'seeded', 'seed_states': {502000: 4, 502001: 9}})
-    >>> episode_starts(load_recipe(None), "libero/libero_object/2", first=102000).env_kwargs
+    >>> episode_starts(load_recipe(None).eval, "libero/libero_object/2", first=102000).env_kwargs
     {'init_state_mode': 'placement'}
-    >>> episode_starts(cfg, "robosuite/Lift", first=500000).env_kwargs
+    >>> episode_starts(cfg.eval, "robosuite/Lift", first=500000).env_kwargs
     {}
 """
 
@@ -27,11 +27,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from omegaconf import DictConfig
 
 from worldagen_rl.envs import env_info
 from worldagen_rl.envs.registry import start_kwargs
 from worldagen_rl.errors import RecipeError
+from worldagen_rl.recipe import EvalConfig
 
 __all__ = ["EpisodeStarts", "episode_starts"]
 
@@ -57,8 +57,8 @@ class EpisodeStarts:
         return dict(zip(self.seeds, self.init_states)).get(int(seed))
 
 
-def episode_starts(cfg: DictConfig, task: str, first: int, episodes: int | None = None) -> EpisodeStarts:
-    """How ``task``'s evaluation episodes start from the split's ``first`` seed.
+def episode_starts(eval_cfg: EvalConfig, task: str, first: int, episodes: int | None = None) -> EpisodeStarts:
+    """How ``task``'s evaluation episodes start from the split's ``first`` seed, as the recipe's ``eval`` group says.
 
     On the test split of a benchmark with official states: those named by
     ``eval.init_states`` (default: the first ``episodes``), one per seed; elsewhere
@@ -68,13 +68,13 @@ def episode_starts(cfg: DictConfig, task: str, first: int, episodes: int | None 
         RecipeError: ``eval.init_states`` names a state the benchmark does not
             have, or more episodes are asked of the test split than it has states.
     """
-    episodes = episodes or cfg.eval.episodes
+    episodes = episodes or eval_cfg.episodes
     official = env_info(task).official_states
-    if not official or cfg.eval.split != "test" or cfg.eval.seed is not None:
+    if not official or eval_cfg.split != "test" or eval_cfg.seed is not None:
         return EpisodeStarts(list(range(first, first + episodes)), start_kwargs(task))
-    states = list(cfg.eval.init_states) or list(range(episodes))
+    states = list(eval_cfg.init_states) or list(range(episodes))
     if max(states) >= official:
-        hint = f"eval.episodes={episodes}" if not cfg.eval.init_states else f"eval.init_states={states}"
+        hint = f"eval.episodes={episodes}" if not eval_cfg.init_states else f"eval.init_states={states}"
         raise RecipeError(f"recipe: {hint}: {task}'s benchmark fixes {official} initial states for testing "
                           f"(0..{official - 1}); name a subset with eval.init_states")
     seeds = list(range(first, first + len(states)))

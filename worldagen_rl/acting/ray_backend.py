@@ -46,14 +46,13 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from omegaconf import DictConfig
 from tqdm.auto import tqdm
 
 from worldagen_rl.acting.rollout import play_episodes
 from worldagen_rl.errors import CheckpointError
 from worldagen_rl.io import sha256_file
 from worldagen_rl.policy import ADAPTERS, WorldAgenPolicy
-from worldagen_rl.recipe import RecipeError
+from worldagen_rl.recipe import RayConfig, Recipe, RecipeError
 
 try:
     import ray
@@ -173,7 +172,7 @@ def worker_folder(files: PolicyFiles) -> Path:
     return root
 
 
-def play_shard(files: PolicyFiles, cfg: DictConfig, task: str, seeds: list[int], *, scene_seed: int,
+def play_shard(files: PolicyFiles, cfg: Recipe, task: str, seeds: list[int], *, scene_seed: int,
                threads: int, shift=None, keep_frames: int = 0, keep_rollouts: int = 0,
                starts: dict | None = None) -> dict:
     """One Ray task's work (also callable in-process): load the policy, play ``seeds`` as a local eval would.
@@ -198,7 +197,7 @@ def play_shard(files: PolicyFiles, cfg: DictConfig, task: str, seeds: list[int],
             "seconds": {"load": t1 - t0, "play": time.perf_counter() - t1, "cpu": time.process_time() - cpu0}}
 
 
-def remote(function: Callable, ray_cfg: DictConfig):
+def remote(function: Callable, ray_cfg: RayConfig):
     """``function`` as a Ray task with a recipe's ``ray`` group's resources (``ray.num_cpus``, ``ray.num_gpus``),
     run again up to ``ray.max_retries`` times where its worker process dies (never for an error it raises)."""
     return ray.remote(function).options(num_cpus=ray_cfg.num_cpus, num_gpus=ray_cfg.num_gpus,
@@ -255,7 +254,7 @@ class RayEpisodes:
         seconds: per shard of the last call, its worker's seconds (:func:`play_shard`).
     """
 
-    def __init__(self, cfg: DictConfig, policy: WorldAgenPolicy):
+    def __init__(self, cfg: Recipe, policy: WorldAgenPolicy):
         connect(cfg.ray.address)
         self.ray_cfg = cfg.ray
         self.files = ray.put(PolicyFiles.of(policy))
@@ -265,7 +264,7 @@ class RayEpisodes:
         self.workers: list[dict] = []
         self.seconds: list[dict] = []
 
-    def __call__(self, cfg: DictConfig, policy, task: str, seeds, *, shift=None, wrap=None, keep_frames: int = 0,
+    def __call__(self, cfg: Recipe, policy, task: str, seeds, *, shift=None, wrap=None, keep_frames: int = 0,
                  keep_rollouts: int = 0, progress: bool = True, desc: str | None = None, starts: dict | None = None):
         """:func:`~worldagen_rl.acting.rollout.play_episodes`' episodes, frames and rollouts, played on Ray.
 

@@ -30,7 +30,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from omegaconf import DictConfig
 from tensordict import TensorDictBase
 from tqdm.auto import tqdm
 
@@ -39,7 +38,7 @@ from worldagen_rl.acting.policy_env import make_policy_env
 from worldagen_rl.acting.protocol import episode_starts
 from worldagen_rl.envs.runtime import PHYSICS_UNSTABLE_KEY, SEED_KEY, close_env, guard_physics, worker_died
 from worldagen_rl.keys import IMAGE_KEY, SUBTASKS_DONE_KEY, SUCCESS_KEY
-from worldagen_rl.recipe import eval_seed, task_names
+from worldagen_rl.recipe import Recipe, eval_seed, task_names
 
 
 @dataclass
@@ -292,7 +291,7 @@ def save_videos(frames: list[np.ndarray], folder: Path, fps: int = 20, scale: in
     return paths
 
 
-def play_episodes(cfg: DictConfig, policy, task: str, seeds, *, shift=None, wrap=None, keep_frames: int = 0,
+def play_episodes(cfg: Recipe, policy, task: str, seeds, *, shift=None, wrap=None, keep_frames: int = 0,
                   keep_rollouts: int = 0, progress: bool = True, desc: str | None = None,
                   scene_seed: int | None = None, starts: dict | None = None):
     """Play ``policy`` in ``task`` from the episode ``seeds`` (consecutive), in the env evaluation builds.
@@ -328,7 +327,7 @@ def play_episodes(cfg: DictConfig, policy, task: str, seeds, *, shift=None, wrap
         close_env(env)  # also after a dead worker: the live ones are stopped
 
 
-def eval_task(cfg: DictConfig, policy, task_index: int, *, episodes: int | None = None, keep_frames: int = 0,
+def eval_task(cfg: Recipe, policy, task_index: int, *, episodes: int | None = None, keep_frames: int = 0,
               keep_rollouts: int = 0, progress: bool = True,
               play: Callable = play_episodes) -> tuple[EvalResult, list, list]:
     """Roll ``policy`` out on task ``task_index`` of the recipe, seeds ``first + 1000 * task_index + k``.
@@ -350,7 +349,7 @@ def eval_task(cfg: DictConfig, policy, task_index: int, *, episodes: int | None 
     episodes = episodes or cfg.eval.episodes
     task = task_names(cfg)[task_index]
     t0 = time.perf_counter()
-    starts = episode_starts(cfg, task, eval_seed(cfg) + 1000 * task_index, episodes)
+    starts = episode_starts(cfg.eval, task, eval_seed(cfg) + 1000 * task_index, episodes)
     played, frames, rollouts = play(cfg, policy, task, starts.seeds, keep_frames=keep_frames,
                                     keep_rollouts=keep_rollouts, progress=progress, desc=f"eval {task}",
                                     starts=starts.env_kwargs)

@@ -7,13 +7,12 @@ import resource
 import time
 from pathlib import Path
 
-from omegaconf import DictConfig, OmegaConf
 
-from worldagen_rl.recipe import RecipeError, save_recipe, scene_kwargs, store_paths, task_names
+from worldagen_rl.recipe import Recipe, RecipeError, save_recipe, scene_kwargs, store_paths, task_names, with_values
 from worldagen_rl.acting.metrics import markdown_table
 
 
-def run_collect(cfg: DictConfig, *, progress: bool = True, env_factory=None, tasks=None) -> list:
+def run_collect(cfg: Recipe, *, progress: bool = True, env_factory=None, tasks=None) -> list:
     """Collect expert demonstrations for every task of the recipe into ``data.store``.
 
     With several tasks, each task gets a sub-store ``data.store/<task>``, and the
@@ -40,7 +39,7 @@ def run_collect(cfg: DictConfig, *, progress: bool = True, env_factory=None, tas
     from worldagen_rl.data.collect import collect_demos
     from worldagen_rl.envs.shifts import make_shift
 
-    spec = OmegaConf.to_container(cfg.env.shift) or None
+    spec = dict(cfg.env.shift) or None
     try:
         scene = make_shift(spec, seed=cfg.data.seed) if spec else None
     except ValueError as err:
@@ -62,7 +61,7 @@ def run_collect(cfg: DictConfig, *, progress: bool = True, env_factory=None, tas
             cameras=tuple(cfg.env.cameras) or None,
             size=cfg.env.size,
             max_steps=cfg.env.horizon,
-            env_kwargs=scene_kwargs(cfg, scene) or None,
+            env_kwargs=scene_kwargs(cfg.env, scene) or None,
             env_factory=env_factory,
             progress=progress,
         )
@@ -86,7 +85,7 @@ def run_collect(cfg: DictConfig, *, progress: bool = True, env_factory=None, tas
     return reports
 
 
-def _save_collect_recipe(cfg: DictConfig) -> None:
+def _save_collect_recipe(cfg: Recipe) -> None:
     Path(cfg.data.store).mkdir(parents=True, exist_ok=True)
     save_recipe(cfg, Path(cfg.data.store) / "collect_recipe.json")
 
@@ -118,7 +117,7 @@ def quickstart_recipe() -> Path:
     return path
 
 
-def quickstart(cfg: DictConfig, *, progress: bool = True) -> dict:
+def quickstart(cfg: Recipe, *, progress: bool = True) -> dict:
     """Collect expert demonstrations, pretrain the tiny model and evaluate it.
 
     Its recipe, ``recipes/lift/quickstart.yaml`` (:func:`quickstart_recipe`, what
@@ -137,7 +136,7 @@ def quickstart(cfg: DictConfig, *, progress: bool = True) -> dict:
     run_collect(cfg, progress=progress)
     times["collect_s"] = time.perf_counter() - t
     t = time.perf_counter()
-    resumed = OmegaConf.merge(cfg, {"train": {"resume": True}})
+    resumed = with_values(cfg, {"train": {"resume": True}})
     train_summary = pretrain(resumed, progress=progress)
     times["pretrain_s"] = time.perf_counter() - t
     t = time.perf_counter()

@@ -102,7 +102,6 @@ Examples:
 from __future__ import annotations
 
 import contextlib
-import copy
 import fcntl
 import hashlib
 import json
@@ -122,14 +121,14 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import OmegaConf
 from tqdm.auto import tqdm
 from omegaconf.errors import OmegaConfBaseException
 
 from worldagen_rl.io import json_digest, sha256_file, write_atomic
 from worldagen_rl.models.config import PRESET_VALUES, WorldAgenConfig
-from worldagen_rl.recipe import (RecipeError, changed_keys, check_env, eval_seed, flat_keys, load_recipe, store_paths,
-                                 task_names)
+from worldagen_rl.recipe import (Recipe, RecipeError, changed_keys, check_env, eval_seed, flat_keys, load_recipe,
+                                 recipe_dict, store_paths, task_names, with_values)
 from worldagen_rl.acting.ray_backend import connect, ray, worker_info
 from worldagen_rl.acting.run_folder import latest_checkpoint
 from worldagen_rl.acting.evaluate import run_eval
@@ -322,7 +321,7 @@ class Study:
         #: a chained study's cells in the order they run (empty: each cell of the grid is one cell)
         self.chained = bool(s.train_chunk or s.eval_shard_episodes)
         self.chain: list[ChainCell] = []
-        self._recipes: dict[tuple, DictConfig] = {}
+        self._recipes: dict[tuple, Recipe] = {}
         self._check_distinct()
         if self.chained:
             self.chain = self._make_chain()
@@ -368,13 +367,13 @@ class Study:
             "eval.videos=0", *([f"train.threads={s.threads}"] if s.threads else []),
         ]
 
-    def recipe(self, cell: Cell, split: str | None = None) -> DictConfig:
+    def recipe(self, cell: Cell, split: str | None = None) -> Recipe:
         """The cell's resolved recipe; with ``split``, the one its evaluation on that split runs."""
-        if (cell, split) not in self._recipes:  # loaded once (a chain asks often), a copy each time (runs change theirs)
+        if (cell, split) not in self._recipes:  # loaded once: a chain asks often
             self._recipes[cell, split] = self._recipe(cell, split)
-        return copy.deepcopy(self._recipes[cell, split])
+        return self._recipes[cell, split]
 
-    def _recipe(self, cell: Cell, split: str | None) -> DictConfig:
+    def _recipe(self, cell: Cell, split: str | None) -> Recipe:
         extra = []
         if split is not None:
             episodes = self.spec.validation_episodes if split == "validation" else self.spec.test_episodes
@@ -382,13 +381,13 @@ class Study:
         cfg = load_recipe(self.base, self.overrides(cell) + extra)
         # the store depends on what is collected only: arms and seeds of one regime share it
         store = self.runs / "stores" / f"{cell.regime}-{_digest(_collection(cfg))}"
-        return OmegaConf.merge(cfg, {"data": {"store": str(store)}})
+        return with_values(cfg, {"data": {"store": str(store)}})
 
     def recipe_hash(self, cell: Cell) -> str:
         """A hash of what the cell computes (its recipe without paths and speed settings, the episode counts)."""
         if cell not in self._hashes:  # out_dir is no part of it: any folder will do here
             cfg = load_recipe(self.base, self._overrides(cell, self.runs / cell.name))
-            data = _identity(OmegaConf.to_container(cfg, resolve=True))
+            data = _identity(recipe_dict(cfg))
             data["study_episodes"] = [self.spec.validation_episodes, self.spec.test_episodes]
             self._hashes[cell] = _digest(data)
         return self._hashes[cell]
@@ -403,7 +402,7 @@ class Study:
     def _train_hash(self, cell: Cell) -> str:
         if ("train", cell) not in self._hashes:
             cfg = load_recipe(self.base, self._overrides(cell, self.runs / cell.name))
-            self._hashes["train", cell] = _digest(_reads("train", OmegaConf.to_container(cfg, resolve=True)))
+            self._hashes["train", cell] = _digest(_reads("train", recipe_dict(cfg)))
         return self._hashes["train", cell]
 
     # -- a chained study's cells -----------------------------------------------------------------------
@@ -439,10 +438,10 @@ class Study:
                                     last=min(a + (s.eval_shard_episodes or n), n), shards=len(firsts)) for a in firsts]
         return chain
 
-    def _collect_recipe(self, regime: str) -> DictConfig:
+    def _collect_recipe(self, regime: str) -> Recipe:
         return self.recipe(Cell(regime, next(iter(self.spec.arms)), self.spec.seeds[0]))
 
-    def chain_recipe(self, cell: ChainCell) -> DictConfig:
+    def chain_recipe(self, cell: ChainCell) -> Recipe:
         """The resolved recipe a chain cell runs (a collection: that of its regime's first cell)."""
         if cell.kind == "collect":
             return self._collect_recipe(cell.regime)
@@ -471,7 +470,7 @@ class Study:
         """What a chain cell reads of its recipe, in full: a collection the env and data groups, a train cell
         those that build and train the model too, an evaluation :data:`CELL_READS`."""
         groups = {"collect": ("env", "data"), "train": TRAIN_READS}.get(cell.kind, CELL_READS)
-        cfg = OmegaConf.to_container(self.chain_recipe(cell), resolve=True)
+        cfg = recipe_dict(self.chain_recipe(cell))
         return {k: v for k, v in cfg.items() if k in groups}
 
     def chain_digest(self, cell: ChainCell) -> str:
@@ -500,7 +499,7 @@ class Study:
         """
         if "recipe" not in result:
             return "no recipe recorded"
-        current = flat_keys(_identity(OmegaConf.to_container(self.recipe(cell), resolve=True)))
+        current = flat_keys(_identity(recipe_dict(self.recipe(cell))))
         if (why := _recipe_difference(flat_keys(_identity(result["recipe"])), current)) is not None:
             return why
         asked = {"validation": self.spec.validation_episodes, "test": self.spec.test_episodes}
@@ -676,10 +675,10 @@ def _drop(data: dict, dotted: str) -> None:
     data.pop(last, None)
 
 
-def _collection(cfg: DictConfig) -> dict:
+def _collection(cfg: Recipe) -> dict:
     """What decides a store's contents: the env group and the collection settings."""
-    data = OmegaConf.to_container(cfg.data, resolve=True)
-    return {"env": OmegaConf.to_container(cfg.env, resolve=True), "data": {k: data[k] for k in _COLLECTION_KEYS}}
+    data = recipe_dict(cfg.data)
+    return {"env": recipe_dict(cfg.env), "data": {k: data[k] for k in _COLLECTION_KEYS}}
 
 
 def code_version(root: str | Path = ".") -> dict:
@@ -818,7 +817,7 @@ def run_cell(study: Study, cell: Cell, *, progress: bool = True) -> dict:
         "host": socket.gethostname(),
         "finished": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "overrides": study.overrides(cell),
-        "recipe": OmegaConf.to_container(cfg, resolve=True),
+        "recipe": recipe_dict(cfg),
     }
 
 
@@ -837,7 +836,7 @@ def _step_weights(run: Path, step: int) -> str | None:
     return sha256_file(file) if file.is_file() else None
 
 
-def _train_to(cfg: DictConfig, end: int, *, progress: bool) -> dict:
+def _train_to(cfg: Recipe, end: int, *, progress: bool) -> dict:
     """Collect what is missing of the run's store, then train the run from its last checkpoint to step ``end``
     (a checkpoint: the run's own schedule, ``train.steps``, cut there); nothing where that checkpoint exists.
     Returns the step it started from and the pretraining's summary (``None``: nothing trained)."""
@@ -858,7 +857,7 @@ def _train_to(cfg: DictConfig, end: int, *, progress: bool) -> dict:
     return {"from_step": start, "summary": summary}
 
 
-def _play_shard(scfg: DictConfig, checkpoint: Path, first: int, last: int, *, progress: bool) -> dict:
+def _play_shard(scfg: Recipe, checkpoint: Path, first: int, last: int, *, progress: bool) -> dict:
     """Episodes ``[first, last)`` of each task of ``scfg``'s split, each the episode the whole split's
     evaluation (:func:`~worldagen_rl.acting.evaluate.run_eval`) plays with that seed: the same env build
     (the task's first seed), scenes and initial states. Returns ``run_eval``'s ``tasks`` rows."""
@@ -1086,13 +1085,13 @@ def _check_envs(study: Study) -> None:
     checked = set()
     for cell in study.pending():
         cfg = study.chain_recipe(cell) if isinstance(cell, ChainCell) else study.recipe(cell)
-        key = json.dumps(OmegaConf.to_container(cfg.env, resolve=True), sort_keys=True)
+        key = json.dumps(recipe_dict(cfg.env), sort_keys=True)
         if key not in checked:
             check_env(cfg, f"{study.path} (cell {cell.name})")
             checked.add(key)
 
 
-def _collect_on_worker(cfg: DictConfig) -> str:
+def _collect_on_worker(cfg: Recipe) -> str:
     """One Ray task: collect (or find complete) the store a regime's cells share; returns its path."""
     run_collect(cfg, progress=False)
     return str(cfg.data.store)
@@ -1175,9 +1174,9 @@ def log_cell(logger, cell: Cell, result: dict) -> None:
 
     Examples:
         >>> import tempfile
-        >>> from omegaconf import OmegaConf
+        >>> from worldagen_rl.recipe import LoggerConfig
         >>> out = Path(tempfile.mkdtemp())
-        >>> logger = make_logger(OmegaConf.create({"backend": "csv", "project": "p"}), out, "study")
+        >>> logger = make_logger(LoggerConfig(backend="csv", project="p"), out, "study")
         >>> figures = {"test": {"success": 0.5, "low": 0.1, "high": 0.9}}
         >>> log_cell(logger, Cell("r", "a", 2), {"figures": figures, "train": {"units_per_s": 9.0, "losses": {}}})
         >>> (out / "logs" / "study" / "scalars" / "test" / "r" / "a" / "success.csv").read_text().strip()

@@ -11,18 +11,17 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from omegaconf import DictConfig
 
 from worldagen_rl.acting.metrics import SuccessRate
 from worldagen_rl.acting.policy_env import env_kwargs
 from worldagen_rl.acting.rollout import eval_task
 from worldagen_rl.envs.registry import env_info, make_env
 from worldagen_rl.envs.runtime import close_env
-from worldagen_rl.recipe import task_names
+from worldagen_rl.recipe import Recipe, task_names
 from worldagen_rl.train.checkpoint import kept_rng
 
 
-def unbuildable_env(cfg: DictConfig) -> str | None:
+def unbuildable_env(cfg: Recipe) -> str | None:
     """Why the recipe's envs cannot be built here (an unregistered name, a simulator not installed), or ``None``.
 
     Builds each env once (and closes it), with the RNGs left as they were.
@@ -39,13 +38,13 @@ def unbuildable_env(cfg: DictConfig) -> str | None:
             return f"{name} is not a registered env"
         try:
             with kept_rng():
-                close_env(make_env(name, **env_kwargs(cfg)))
+                close_env(make_env(name, **env_kwargs(cfg.env)))
         except ImportError as err:
             return f"{name} cannot be built here ({str(err).splitlines()[0] if str(err) else type(err).__name__})"
     return None
 
 
-def evaluate_during_training(cfg: DictConfig, parts, episodes: int) -> dict:
+def evaluate_during_training(cfg: Recipe, parts, episodes: int) -> dict:
     """Evaluation inside pretraining (``train.eval_every``): the current weights, every task, no file written.
 
     Acts with a CPU copy of the policy's weights (:meth:`~worldagen_rl.policy.WorldAgenPolicy.acting_copy`)

@@ -14,7 +14,6 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from omegaconf import DictConfig, OmegaConf
 from torchrl.envs import Compose
 
 from worldagen_rl.acting.loggers import make_logger
@@ -29,7 +28,7 @@ from worldagen_rl.models.config import WorldAgenConfig
 from worldagen_rl.models.text import make_text_encoder
 from worldagen_rl.objectives import WorldAgenLoss
 from worldagen_rl.policy import WorldAgenPolicy, instruction_vocabulary
-from worldagen_rl.recipe import RecipeError, store_paths, task_names
+from worldagen_rl.recipe import ModelConfig, Recipe, RecipeError, recipe_dict, store_paths, task_names
 from worldagen_rl.transforms.units import window_length
 
 
@@ -83,7 +82,7 @@ class Parts:
         return make_logger(self.cfg_logger, out) if self.cfg_logger is not None else None
 
 
-def open_stores(cfg: DictConfig, *, fresh: bool = False):
+def open_stores(cfg: Recipe, *, fresh: bool = False):
     """The recipe's stores, every file's checksum verified: once per store content (remembered in the store),
     or with ``fresh`` now whatever the store remembers (a run's start: bit rot moves no modification time)."""
     stores = []
@@ -104,7 +103,7 @@ def _size(store, key: str) -> int | None:
     return int(spec["shape"][-1]) if spec and spec["shape"] else None
 
 
-def check_stores(cfg: DictConfig, *, fresh: bool = False) -> list:
+def check_stores(cfg: Recipe, *, fresh: bool = False) -> list:
     """Open the recipe's stores (checksums verified as :func:`open_stores` does) and check them against the
     recipe; return them.
 
@@ -163,7 +162,7 @@ def check_stores(cfg: DictConfig, *, fresh: bool = False) -> list:
     return stores
 
 
-def _check_resumed_layout(cfg: DictConfig, store) -> None:
+def _check_resumed_layout(cfg: Recipe, store) -> None:
     """A resumed run's checkpoint must have been trained on the store's layout (else it fails to load mid-run)."""
     try:
         ckpt = latest_checkpoint(cfg.out_dir)
@@ -204,9 +203,9 @@ def merged_stats(stores) -> dict:
     return out
 
 
-def model_config(cfg: DictConfig, *, cameras, state_dim: int, action_dim: int, instruction_dim: int):
+def model_config(cfg: Recipe, *, cameras, state_dim: int, action_dim: int, instruction_dim: int):
     """The :class:`~worldagen_rl.models.config.WorldAgenConfig` a recipe asks for (its model group, the store's sizes)."""
-    values = {k: cfg.model[k] for k in MODEL_FIELDS}
+    values = {k: getattr(cfg.model, k) for k in MODEL_FIELDS}
     values.update(
         cameras=tuple(cameras), image_size=cfg.env.size, state_dim=state_dim, action_dim=action_dim,
         instruction_dim=instruction_dim, arm_weight=cfg.loss.arm_weight,
@@ -224,18 +223,20 @@ def model_config(cfg: DictConfig, *, cameras, state_dim: int, action_dim: int, i
         raise RecipeError(f"recipe: model: {err}") from None
 
 
-def text_encoder_for(cfg: DictConfig, vocabulary: list[str]):
+def text_encoder_for(model: ModelConfig, vocabulary: list[str]):
+    """The recipe's text encoder (``model.text_encoder``, ``model.text_encoder_path``) and the vocabulary it was
+    given."""
     vocab = instruction_vocabulary(vocabulary)
-    return make_text_encoder(cfg.model.text_encoder, vocabulary=vocab, path=cfg.model.text_encoder_path), vocab
+    return make_text_encoder(model.text_encoder, vocabulary=vocab, path=model.text_encoder_path), vocab
 
 
-def build_training(cfg: DictConfig) -> Parts:
+def build_training(cfg: Recipe) -> Parts:
     """Store windows -> units -> model -> loss, as the recipe says."""
     stores = open_stores(cfg)
     cameras = list(stores[0].info["cameras"])
     stats = merged_stats(stores)
     vocabulary = sorted({text for s in stores for text in s.instructions})
-    text_encoder, vocab = text_encoder_for(cfg, vocabulary)
+    text_encoder, vocab = text_encoder_for(cfg.model, vocabulary)
     state_dim = int(stats["observation/state"]["mean"].numel())
     action_dim = int(stats["action"]["mean"].numel())
     config = model_config(cfg, cameras=cameras, state_dim=state_dim, action_dim=action_dim,
@@ -243,7 +244,7 @@ def build_training(cfg: DictConfig) -> Parts:
     model = WorldAgen(config)
     policy = WorldAgenPolicy(model, stats=stats, vocabulary=vocab, text_encoder=text_encoder,
                              text_encoder_path=cfg.model.text_encoder_path,
-                             recipe=OmegaConf.to_container(cfg, resolve=True))
+                             recipe=recipe_dict(cfg))
     loss = WorldAgenLoss(model)
     slice_len = window_length(config.n, config.m, config.units, causal=config.causal)
     windows = policy.window_transforms(context_actions=cfg.data.context_actions, random_start=cfg.data.random_start)

@@ -30,14 +30,13 @@ import warnings
 from pathlib import Path
 
 import torch
-from omegaconf import DictConfig
 from tqdm.auto import tqdm
 
 from worldagen_rl.data.store import StoreError, TrajectoryStore, exclusive_lock
 from worldagen_rl.errors import NonFiniteLossError, WriteError
 from worldagen_rl.acting.run_folder import BEST, best_checkpoint, latest_checkpoint
 from worldagen_rl.io import ignore_file_size_signal, write_atomic
-from worldagen_rl.recipe import RecipeError, check_device, check_store, check_writable, save_recipe, store_paths
+from worldagen_rl.recipe import Recipe, RecipeError, check_device, check_store, check_writable, save_recipe, store_paths
 from worldagen_rl.train import distributed
 from worldagen_rl.train.checkpoint import (
     CheckpointError,
@@ -127,7 +126,7 @@ def plot_losses(records: list[dict], path: Path) -> None:
 EVAL_JSON = "eval.json"
 
 
-def _evaluates(cfg: DictConfig, rank: int) -> bool:
+def _evaluates(cfg: Recipe, rank: int) -> bool:
     """Whether this run evaluates during training (``train.eval_every``); says once why not."""
     if not cfg.train.eval_every:
         return False
@@ -219,7 +218,7 @@ def check_same_data(out: Path, stores: list[TrajectoryStore]) -> None:
             raise RecipeError(f"recipe: train.resume: {changed}, since the run {out} started from it; {fix}")
 
 
-def pretrain(cfg: DictConfig, *, stop_after: int | None = None, progress: bool = True) -> dict:
+def pretrain(cfg: Recipe, *, stop_after: int | None = None, progress: bool = True) -> dict:
     """Run (or resume) pretraining as the recipe says.
 
     Every check comes before any file is written: the stores (every file's
@@ -291,7 +290,7 @@ def _resumes(out: Path) -> bool:
         return False
 
 
-def _pretrain(cfg: DictConfig, rank: int, world: int, out: Path, stores: list, *, stop_after: int | None,
+def _pretrain(cfg: Recipe, rank: int, world: int, out: Path, stores: list, *, stop_after: int | None,
               progress: bool) -> dict:
     from worldagen_rl.train.factory import build_training
 
@@ -470,7 +469,7 @@ def _pretrain(cfg: DictConfig, rank: int, world: int, out: Path, stores: list, *
     return summary
 
 
-def _evaluate(cfg: DictConfig, parts, step: int, logger, best: float | None, progress: bool) -> dict:
+def _evaluate(cfg: Recipe, parts, step: int, logger, best: float | None, progress: bool) -> dict:
     """Evaluate the current weights, log the figures, say them in one line; returns them."""
     from worldagen_rl.train.evaluate import evaluate_during_training
 

@@ -30,7 +30,7 @@ from pathlib import Path
 
 from worldagen_rl.acting.metrics import markdown_table
 from worldagen_rl.io import write_atomic
-from worldagen_rl.recipe import load_recipe
+from worldagen_rl.recipe import Recipe, with_values
 from worldagen_rl.ttt import loop
 
 #: variant name -> ``ttt`` overrides; the first of each group is shared with the others' defaults
@@ -82,7 +82,7 @@ def variant_overrides(cfg, group: str, name: str) -> list[str]:
     key, checkpoint = ("eval.policy", cfg.eval.policy) if cfg.eval.policy else (
         "eval.checkpoint", cfg.eval.checkpoint or str(Path(cfg.out_dir)))
     # the recipe's own settings (rank 64, LoRA, the exploration policy...) are one run, shared by every group
-    folder = root / "baseline" if all(cfg.ttt[k] == v for k, v in values.items()) else root / group / name
+    folder = root / "baseline" if all(getattr(cfg.ttt, k) == v for k, v in values.items()) else root / group / name
     return [f"ttt.{k}={v}" for k, v in values.items()] + [
         f"out_dir={folder}",
         f"{key}={checkpoint}",
@@ -152,14 +152,12 @@ def ablation_rows(results: dict[str, dict[str, dict]]) -> list[dict]:
     return rows
 
 
-def run_ablations(cfg, overrides: list[str] | None = None, *, recipe_path: str | None = None,
-                  groups: list[str] | None = None) -> dict:
+def run_ablations(cfg: Recipe, groups: list[str] | None = None) -> dict:
     """Run every variant of ``groups`` (default: all of :data:`ABLATIONS`) and write the tables.
 
     Args:
-        cfg: the resolved recipe (its ``ttt.scenes`` are the shift family ablated).
-        overrides: the command line's overrides, applied to every variant before its own.
-        recipe_path: the recipe file the variants are loaded from.
+        cfg: the resolved recipe (its ``ttt.scenes`` are the shift family ablated); each variant is it with the
+            variant's values (:func:`variant_overrides`).
         groups: which ablations to run (default: the recipe's ``ttt.ablations``, else all).
 
     Returns:
@@ -176,7 +174,7 @@ def run_ablations(cfg, overrides: list[str] | None = None, *, recipe_path: str |
     for group in groups:
         for name in ABLATIONS[group]:
             print(f"[ttt-ablations] {group}: {name}", flush=True)
-            variant = load_recipe(recipe_path, list(overrides or []) + variant_overrides(cfg, group, name))
+            variant = with_values(cfg, variant_overrides(cfg, group, name))
             if variant.out_dir not in done:  # the baseline, once run for one group, serves the others
                 done[variant.out_dir] = loop.run_ttt(variant)
             results.setdefault(group, {})[name] = done[variant.out_dir]

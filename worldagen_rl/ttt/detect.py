@@ -35,7 +35,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from omegaconf import OmegaConf
 
 from tqdm.auto import tqdm
 
@@ -48,7 +47,7 @@ from worldagen_rl.envs.shifts import make_shift
 from worldagen_rl.errors import RecipeError
 from worldagen_rl.io import write_atomic
 from worldagen_rl.objectives.world_error import PIXEL_MSE
-from worldagen_rl.recipe import eval_seed, save_recipe, task_names
+from worldagen_rl.recipe import eval_seed, recipe_dict, save_recipe, task_names, with_values
 from worldagen_rl.transforms.units import unit_start
 
 __all__ = ["RayErrors", "ShiftDetector", "auroc", "calibrate", "detect_groups", "detection_report", "episode_errors",
@@ -246,7 +245,7 @@ def live_errors(cfg, policy, task: str, seeds: Sequence[int], *, shift=None, uni
     if units is not None:
         steps = int(unit_start(torch.tensor(units), c.n, c.m)) + 1  # the step at which the units-th error comes
         override["env"] = {"horizon": min(steps, cfg.env.horizon) if cfg.env.horizon else steps}
-    acting = OmegaConf.merge(cfg, override)
+    acting = with_values(cfg, override)
     seeds = [int(s) for s in seeds]
     _, _, rollouts = play_episodes(acting, policy, task, seeds, shift=shift, keep_rollouts=len(seeds),
                                    progress=progress, desc=desc)
@@ -373,7 +372,7 @@ def run_detect(cfg, *, progress: bool = True) -> dict:
     folder = Path(cfg.out_dir) / "detect"
     # what the played episodes depend on: the policy's weights, where and how it acts, which seeds
     acting = {f"{group}.{k}": v for group in ("env", "eval")
-              for k, v in OmegaConf.to_container(cfg[group], resolve=True).items()
+              for k, v in recipe_dict(getattr(cfg, group)).items()
               if f"{group}.{k}" not in ("eval.workers", "eval.videos", "eval.policy", "eval.checkpoint",
                                         "eval.backend")}
     played = _Played(folder / "played.json", {"units": most, "episodes": episodes, "policy": policy.weights_digest,

@@ -38,14 +38,13 @@ from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
-from omegaconf import OmegaConf
 from safetensors import SafetensorError, safe_open
 from tqdm.auto import tqdm
 
 from worldagen_rl.errors import AdapterError, CheckpointError, RecipeError
 from worldagen_rl.io import json_digest, sha256_file, write_atomic
 from worldagen_rl.models.adapters import AdapterManager
-from worldagen_rl.recipe import KEPT_RESULTS, Recipe, load_recipe
+from worldagen_rl.recipe import KEPT_RESULTS, Recipe, load_recipe, recipe_dict
 from worldagen_rl.ttt.adapt import AdaptationReport
 from worldagen_rl.ttt.settings import TTTParts, TTTSettings
 
@@ -101,7 +100,7 @@ def recipe_values(cfg) -> dict[str, Any]:
     """
     out = {}
     for group in sorted({key.partition(".")[0] for key in READ_BY if not key.startswith("ttt.")}):
-        values = OmegaConf.to_container(cfg[group], resolve=True)
+        values = recipe_dict(getattr(cfg, group))
         out.update({f"{group}.{k}": v for k, v in values.items() if f"{group}.{k}" in READ_BY
                     and not _at_added_default(f"{group}.{k}", v)})
     return out

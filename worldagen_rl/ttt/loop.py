@@ -76,7 +76,6 @@ import warnings
 from pathlib import Path
 
 import torch
-from omegaconf import OmegaConf
 from tqdm.auto import tqdm
 
 from worldagen_rl.acting.loggers import make_logger
@@ -89,7 +88,7 @@ from worldagen_rl.errors import CheckpointError, NonFiniteLossError, RecipeError
 from worldagen_rl.io import tensor_digest, write_atomic
 from worldagen_rl.models.adapters import AdapterManager, find_backbone
 from worldagen_rl.objectives.world_error import world_model_error
-from worldagen_rl.recipe import check_writable
+from worldagen_rl.recipe import check_writable, with_values
 from worldagen_rl.ttt.adapt import AdaptationReport, WeightSnapshot, adapt
 from worldagen_rl.ttt.detect import RayErrors, calibrate, scene_score
 from worldagen_rl.ttt.explore import exploration_collector, exploration_policy
@@ -307,7 +306,7 @@ def scene_on_worker(files: PolicyFiles, cfg, task: str, index: int, seed: int, *
     scratch = Path(tempfile.mkdtemp(prefix="worldagen-ttt-"))
     try:
         policy = files.load(worker_folder(files), text_encoder_path=cfg.model.text_encoder_path)
-        cfg = OmegaConf.merge(cfg, {"ttt": {"heldout_dir": str(scratch / "heldout")}})
+        cfg = with_values(cfg, {"ttt": {"heldout_dir": str(scratch / "heldout")}})
         settings = TTTSettings.from_recipe(cfg)
         parts = dataclasses.replace(policy_parts(cfg, policy), adapter_dir=scratch / "adapters", before_dir=None)
         torch.manual_seed(settings.seeds[0] if settings.seeds else 0)  # as run_ttt seeds a local run

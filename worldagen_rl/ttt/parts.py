@@ -139,7 +139,7 @@ class RecipeParts:
                     action_noise=cfg.data.action_noise, stop_after_success=cfg.data.stop_after_success,
                     keep_failed=True,  # the world model's data: an unsolved episode is as good as a solved one
                     cameras=list(cfg.env.cameras) or None, size=cfg.env.size, max_steps=cfg.env.horizon,
-                    env_kwargs=scene_kwargs(cfg, scene) or None,
+                    env_kwargs=scene_kwargs(cfg.env, scene) or None,
                     progress=False,
                 )
                 break

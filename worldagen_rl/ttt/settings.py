@@ -16,11 +16,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from omegaconf import OmegaConf
 from tensordict import TensorDictBase
 from torch import nn
 
-from worldagen_rl.recipe import TTT_PRESETS, TTTConfig
+from worldagen_rl.recipe import TTTConfig, TTT_PRESETS, recipe_dict
 from worldagen_rl.ttt.adapt import AdaptationReport
 from worldagen_rl.ttt.explore import ExplorationWindows
 from worldagen_rl.ttt.hook import OptimizerSettings
@@ -28,7 +27,7 @@ from worldagen_rl.ttt.hook import OptimizerSettings
 __all__ = ["SceneResult", "TTTParts", "TTTSettings", "scene_name"]
 
 
-@dataclass
+@dataclass(frozen=True)
 class TTTSettings(TTTConfig):
     """The ``ttt`` group of a recipe, as plain values: the fields and defaults of
     :class:`worldagen_rl.recipe.TTTConfig`, read from a resolved recipe.
@@ -51,7 +50,7 @@ class TTTSettings(TTTConfig):
     @classmethod
     def from_recipe(cls, cfg) -> TTTSettings:
         """The recipe's ``ttt`` group, with its preset's values (``ttt.preset``) applied."""
-        values = OmegaConf.to_container(cfg.ttt, resolve=True)
+        values = recipe_dict(cfg.ttt)
         known = {k: v for k, v in values.items() if k in cls.__dataclass_fields__}
         if known.get("preset"):
             known.update(TTT_PRESETS[known["preset"]])
