@@ -265,7 +265,7 @@ def _commit(path: Path, message: str) -> None:
 def table(plan: Plan) -> str:
     """The README of the results folder, from the cell files alone."""
     lines = ["# The LIBERO-Object quickstart, as committed cells", "",
-             f"Made by `python -m benchmarks.libero_quickstart --table` from `cells/` (plan: `plan.yaml`).", "",
+             "Made by `python -m benchmarks.libero_quickstart --table` from `cells/` (plan: `plan.yaml`).", "",
              "| cell | figure | seconds | peak MiB | load before |", "| --- | --- | --- | --- | --- |"]
     pooled: dict[str, list[bool]] = {}
     for cell in plan.cells():

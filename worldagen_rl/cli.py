@@ -57,7 +57,6 @@ import functools
 import json
 import os
 import platform
-import re
 import sys
 from dataclasses import dataclass
 from pathlib import Path

@@ -133,7 +133,7 @@ def test_an_environment_perturbation_that_changes_nothing_is_refused():
     with pytest.raises(ShiftError) as err:
         make_libero_env("libero_10", task_id, shift="pro_env:1", cameras=())
     assert err.value.exit_code == 2 and "\n" not in str(err.value)
-    assert f"shift 'pro_env'" in str(err.value) and f"libero/libero_10 task {task_id} unchanged" in str(err.value)
+    assert "shift 'pro_env'" in str(err.value) and f"libero/libero_10 task {task_id} unchanged" in str(err.value)
 
 
 def test_language_changes_the_instruction_and_not_the_frames():

@@ -10,7 +10,6 @@ episode pair: building one takes 4-25 s on the shared 2-core machine.
 
 from __future__ import annotations
 
-import pytest
 import torch
 from torchrl.envs.utils import check_env_specs  # torchrl before LIBERO: robosuite first crashes when triton loads
 

@@ -3,7 +3,6 @@
 import json
 
 import pytest
-import torch
 
 from worldagen_rl.errors import NonFiniteLossError
 from worldagen_rl.recipe import load_recipe

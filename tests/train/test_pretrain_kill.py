@@ -7,7 +7,6 @@ weights of that step; the resumed run must end with the uninterrupted run's
 losses and weights, bit for bit, and leave nothing temporary behind.
 """
 
-import json
 import os
 import signal
 import subprocess

@@ -3,7 +3,6 @@
 import json
 
 import pytest
-import torch
 
 from worldagen_rl.recipe import load_recipe, with_values
 from worldagen_rl.train.pretrain import pretrain

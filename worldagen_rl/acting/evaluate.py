@@ -29,7 +29,7 @@ from worldagen_rl.acting.ray_backend import RayEpisodes
 from worldagen_rl.acting.rollout import eval_task, play_episodes, save_videos
 from worldagen_rl.io import json_digest, sha256_file, write_atomic
 from worldagen_rl.objectives.world_error import PIXEL_MSE
-from worldagen_rl.recipe import (Recipe, changed_keys, eval_seed, flat_keys, load_recipe, recipe_dict, save_recipe,
+from worldagen_rl.recipe import (Recipe, changed_keys, eval_seed, flat_keys, recipe_dict, save_recipe,
                                  task_names)
 
 

@@ -36,7 +36,7 @@ from worldagen_rl.data.store import StoreError, TrajectoryStore, exclusive_lock
 from worldagen_rl.errors import NonFiniteLossError, WriteError
 from worldagen_rl.acting.run_folder import BEST, best_checkpoint, latest_checkpoint
 from worldagen_rl.io import ignore_file_size_signal, write_atomic
-from worldagen_rl.recipe import Recipe, RecipeError, check_device, check_store, check_writable, save_recipe, store_paths
+from worldagen_rl.recipe import Recipe, RecipeError, check_device, check_store, check_writable, save_recipe
 from worldagen_rl.train import distributed
 from worldagen_rl.train.checkpoint import (
     CheckpointError,

@@ -26,7 +26,6 @@ from worldagen_rl.envs.runtime import close_env, guard_physics
 from worldagen_rl.errors import RecipeError
 from worldagen_rl.objectives.loss import WorldAgenLoss
 from worldagen_rl.recipe import eval_seed, scene_kwargs, task_names
-from worldagen_rl.transforms import TrajectoryUnits
 from worldagen_rl.ttt.detect import live_errors
 from worldagen_rl.ttt.explore import ExplorationWindows, exploration_collector, exploration_policy
 from worldagen_rl.ttt.identity import before_key, recipe_values
