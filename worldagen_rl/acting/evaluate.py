@@ -93,6 +93,7 @@ def measured_with(cfg: Recipe, identity: dict) -> dict:
     (``eval.workers``, ``eval.backend``: the episodes are the same scenes whatever plays them) or what it shows.
 
     Examples:
+        >>> from worldagen_rl.recipe import load_recipe
         >>> cfg = load_recipe(None, ["eval.workers=2"])
         >>> with_ = measured_with(cfg, {"policy_sha256": "ab"})
         >>> with_["eval.episodes"], "eval.workers" in with_, with_["policy_sha256"]

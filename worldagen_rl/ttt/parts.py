@@ -221,6 +221,7 @@ def heldout_windows(units, step_transforms, count: int = 8) -> ExplorationWindow
     every run and every variant, so its grid is fixed.
 
     Examples:
+        >>> from worldagen_rl.transforms import TrajectoryUnits
         >>> cut = heldout_windows(TrajectoryUnits(1, 5, 3, random_start=True), [])
         >>> cut.units.random_start, cut.windows
         (False, 8)
