@@ -65,3 +65,15 @@ def test_the_results_index_names_every_result():
     results = [p.name + "/" for p in RESULTS.iterdir() if p.is_dir()] + [
         p.name for p in RESULTS.glob("*.md") if p.name not in ("README.md", "recipe_notes.md")]
     assert results and [name for name in results if f"]({name}" not in index] == []
+
+
+def test_the_guard_table_is_reproduced_from_its_scene_files(tmp_path):
+    # run on a copy: the script writes tables.json beside the runs it reads
+    folder = RESULTS / "ttt_guard"
+    for part in ("guarded", "unguarded"):
+        shutil.copytree(folder / part, tmp_path / part)
+    out = run(folder / "make_table.py", str(tmp_path))
+    assert (tmp_path / "tables.json").read_bytes() == (folder / "tables.json").read_bytes()
+    readme = (folder / "README.md").read_text()
+    printed = tables(out)
+    assert len(printed) == 2 and [t for t in printed if t not in readme] == []
