@@ -106,7 +106,7 @@ _REFUSED_GL = _set_aside_refused_gl()
 from worldagen_rl.models.config import PRESETS, WorldAgenConfig  # noqa: E402
 from worldagen_rl.recipe import (  # noqa: E402
     LossConfig, Recipe, check_backend, check_device, check_env, check_logger, check_writable, load_recipe,
-    recipe_dict, recipe_keys,
+    recipe_dict, recipe_keys, recipe_value,
 )
 
 
@@ -617,7 +617,7 @@ def _quickstart_rows(rows: list) -> tuple[list, str]:
     cfg = load_recipe(path)
     shown = []
     for key, kind, _, text in rows:
-        value = functools.reduce(getattr, key.split("."), cfg)  # a dotted key of the typed recipe
+        value = recipe_value(cfg, key)
         value = recipe_dict(value) if dataclasses.is_dataclass(value) else value
         shown.append((key, kind, (value or "''") if isinstance(value, str) else json.dumps(value), text))
     return shown, f"default (from {path})"

@@ -30,7 +30,7 @@ from __future__ import annotations
 import functools
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Optional
 
@@ -369,10 +369,14 @@ _OTHER_NUMBERS = ("model.encoder_kernel", "eval.replan_interval", "ttt.seeds", "
                   "train.peak_flops")
 
 
-def _select(cfg, key: str):
-    for part in key.split("."):  # a Recipe's groups and fields, or a DictConfig's while it is still being checked
-        cfg = getattr(cfg, part)
-    return cfg
+def recipe_value(cfg, key: str):
+    """The value of a dotted key (``"ttt.lr"``) in a recipe.
+
+    Examples:
+        >>> recipe_value(load_recipe(None), "ttt.lr")
+        0.0005
+    """
+    return functools.reduce(getattr, key.split("."), cfg)
 
 
 def _float_keys(schema=Recipe, prefix: str = "") -> list[str]:
@@ -411,16 +415,16 @@ def check_shift(spec, key: str, where: str) -> None:
             raise RecipeError(f"{where}: {key}.{name}: {err}") from None
 
 
-def _check_values(cfg: DictConfig, where: str) -> None:
+def _check_values(cfg: Recipe, where: str) -> None:
     def fail(key: str, msg: str):
         raise RecipeError(f"{where}: {key}: {msg}")
 
     for key in _float_keys():  # NaN passes every comparison below: refuse it (and infinities) first
-        value = _select(cfg, key)
+        value = recipe_value(cfg, key)
         if value is not None and not math.isfinite(value):
             fail(key, f"expected a finite number, got {value}")
     for key, choices in _CHOICES.items():
-        value = _select(cfg, key)
+        value = recipe_value(cfg, key)
         if value not in choices:
             fail(key, f"expected one of {[c for c in choices if c is not None]}, got {value!r}")
     for keys, ok, expected in (
@@ -431,7 +435,7 @@ def _check_values(cfg: DictConfig, where: str) -> None:
         (_DROPOUTS, lambda v: 0 <= v < 1, "a probability in [0, 1)"),
     ):
         for key in keys:
-            value = _select(cfg, key)
+            value = recipe_value(cfg, key)
             if value is not None and not ok(value):
                 kind = expected.replace("number", "integer") if isinstance(value, int) else expected
                 fail(key, f"expected {kind}, got {value}")
@@ -454,10 +458,10 @@ def _check_values(cfg: DictConfig, where: str) -> None:
         fail("eval.approximate_slide", "keeps the cache of a full context, but re-planning inside a unit "
              "(eval.replan_interval < m or eval.temporal_ensemble) acts without a cache")
     for key in ("out_dir", "data.store"):
-        if not str(_select(cfg, key)).strip():
+        if not str(recipe_value(cfg, key)).strip():
             fail(key, "expected a path, got an empty string")
     for key in ("env.tasks", "env.cameras"):
-        values = list(_select(cfg, key))
+        values = list(recipe_value(cfg, key))
         repeated = sorted({v for v in values if values.count(v) > 1})
         if repeated:
             fail(key, f"{repeated[0]!r} is given more than once")
@@ -526,7 +530,7 @@ def _split_span(cfg: Recipe) -> int:
     return SCENES_PER_TASK * blocks
 
 
-def _check_seeds(cfg: DictConfig, fail) -> None:
+def _check_seeds(cfg: Recipe, fail) -> None:
     """Validation, test and demonstration seeds never meet."""
     if cfg.eval.episodes > SCENES_PER_TASK:
         fail("eval.episodes", f"expected at most {SCENES_PER_TASK} (task i's scenes start 1000 after task i-1's), "
@@ -640,7 +644,7 @@ def check_writable(cfg: Recipe, keys, where: str) -> None:
     import os
 
     for key in keys:
-        text = _select(cfg, key)
+        text = recipe_value(cfg, key)
         if not text:
             continue
         path = Path(text).absolute()
@@ -803,16 +807,21 @@ def load_recipe(path: str | Path | None, overrides: list[str] = ()) -> Recipe:
         if values:  # the preset's values under the recipe's own keys
             preset_model = {k: v for k, v in values.items() if k in ModelConfig.__dataclass_fields__}
             cfg = OmegaConf.merge(OmegaConf.structured(Recipe), {"model": preset_model}, *layers)
-        OmegaConf.to_container(cfg, resolve=True)  # an interpolation that cannot resolve fails here, naming its key
+        recipe = OmegaConf.to_object(cfg)  # resolves the interpolations: one that cannot fails here, naming its key
     except OmegaConfBaseException as err:
-        # a merge error (e.g. a value where a section belongs) carries its text in str(err), not err.msg
-        text = err.msg or str(err) or type(err).__name__
-        raise RecipeError(f"{where}: {err.full_key or '?'}: {text.splitlines()[0]}") from None
-    _check_values(cfg, where)
+        raise _recipe_error(err, where) from None
+    _check_values(recipe, where)
     for key in ("model.backbone_path", "model.encoder_path", "model.text_encoder_path"):  # this machine's files
-        if _select(cfg, key) and not Path(_select(cfg, key)).exists():
-            raise RecipeError(f"{where}: {key}: no such file or folder {_select(cfg, key)}")
-    return OmegaConf.to_object(cfg)
+        if recipe_value(recipe, key) and not Path(recipe_value(recipe, key)).exists():
+            raise RecipeError(f"{where}: {key}: no such file or folder {recipe_value(recipe, key)}")
+    return recipe
+
+
+def _recipe_error(err: OmegaConfBaseException, where: str) -> RecipeError:
+    """OmegaConf's refusal as one line naming the file and the key."""
+    # a merge error (e.g. a value where a section belongs) carries its text in str(err), not err.msg
+    text = err.msg or str(err) or type(err).__name__
+    return RecipeError(f"{where}: {err.full_key or '?'}: {text.splitlines()[0]}")
 
 
 def with_values(cfg: Recipe, values: dict | list[str]) -> Recipe:
@@ -835,13 +844,12 @@ def with_values(cfg: Recipe, values: dict | list[str]) -> Recipe:
         <recipe>: train.steps: Value 'many' of type 'str' could not be converted to Integer
     """
     try:
-        merged = OmegaConf.merge(OmegaConf.structured(cfg),
-                                 OmegaConf.from_dotlist(list(values)) if isinstance(values, list) else values)
+        merged = OmegaConf.to_object(OmegaConf.merge(
+            OmegaConf.structured(cfg), OmegaConf.from_dotlist(list(values)) if isinstance(values, list) else values))
     except OmegaConfBaseException as err:
-        text = err.msg or str(err) or type(err).__name__
-        raise RecipeError(f"<recipe>: {err.full_key or '?'}: {text.splitlines()[0]}") from None
+        raise _recipe_error(err, "<recipe>") from None
     _check_values(merged, "<recipe>")
-    return OmegaConf.to_object(merged)
+    return merged
 
 
 def recipe_dict(cfg) -> dict:
@@ -851,9 +859,7 @@ def recipe_dict(cfg) -> dict:
         >>> recipe_dict(load_recipe(None).optim)
         {'lr': 0.001, 'weight_decay': 0.01, 'warmup_steps': 50, 'min_lr_ratio': 0.1, 'clip_grad': 1.0}
     """
-    import dataclasses
-
-    return dataclasses.asdict(cfg)
+    return asdict(cfg)
 
 
 def flat_keys(data: dict, prefix: str = "") -> dict:

@@ -7,7 +7,6 @@ import resource
 import time
 from pathlib import Path
 
-
 from worldagen_rl.recipe import Recipe, RecipeError, save_recipe, scene_kwargs, store_paths, task_names, with_values
 from worldagen_rl.acting.metrics import markdown_table
 

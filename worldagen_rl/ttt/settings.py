@@ -50,11 +50,8 @@ class TTTSettings(TTTConfig):
     @classmethod
     def from_recipe(cls, cfg) -> TTTSettings:
         """The recipe's ``ttt`` group, with its preset's values (``ttt.preset``) applied."""
-        values = recipe_dict(cfg.ttt)
-        known = {k: v for k, v in values.items() if k in cls.__dataclass_fields__}
-        if known.get("preset"):
-            known.update(TTT_PRESETS[known["preset"]])
-        return cls(**known)
+        values = recipe_dict(cfg.ttt)  # TTTConfig's fields, which are this class's
+        return cls(**{**values, **TTT_PRESETS.get(values["preset"], {})})
 
 
 @dataclass
